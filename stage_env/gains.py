@@ -1,0 +1,134 @@
+"""The learning gain set: a small validated value type, JSON in and out.
+
+JSON layout (keys exactly these; ``kp`` and ``kd`` are ``[x, y]`` lists)::
+
+    {"kp": [8.0, 8.0], "kd": [4.0, 4.0], "kp_eps": 4.0, "kd_eps": 2.0, "alpha": 1.0,
+     "delta_um": 0.01, "q_cutoff_hz": 1500.0, "q_order": 2}
+
+An optional ``"tuning"`` object (how the gains were obtained) is carried along unread.
+"""
+
+from __future__ import annotations
+
+import json
+import math
+from dataclasses import asdict, dataclass, field, replace
+from pathlib import Path
+from typing import Any
+
+from .plant import FS_HZ
+
+_SCALARS = ("kp_eps", "kd_eps", "alpha", "delta_um", "q_cutoff_hz")
+KEYS = ("kp", "kd", *_SCALARS, "q_order")
+
+
+def _check(name: str, v: Any) -> float:
+    if isinstance(v, bool) or not isinstance(v, int | float):
+        raise ValueError(f"gain {name} must be a number, got {v!r}")
+    v = float(v)
+    if not math.isfinite(v):
+        raise ValueError(f"gain {name} must be finite, got {v!r}")
+    if v < 0:
+        raise ValueError(f"gain {name} must be >= 0, got {v!r}")
+    return v
+
+
+@dataclass(frozen=True)
+class GainSet:
+    """Learning gains of the ILC / CCILC update (SPEC section 3).
+
+    Parameters
+    ----------
+    kp, kd : tuple of float (x, y)
+        PD learning function ``L_e`` per axis, ``(L e)(k) = kp e(k+1) + kd (e(k+1) - e(k))``
+        [V/um].
+    kp_eps, kd_eps : float
+        PD learning function ``L_eps`` of the contour error [V/um].
+    alpha : float
+        Nonlinear gain height, ``Phi = alpha (1 - delta/|eps|)`` for ``|eps| > delta``.
+    delta_um : float
+        Threshold of the nonlinear gain [um].
+    q_cutoff_hz : float
+        Cutoff of the zero-phase Butterworth Q filter, ``0 < f < fs/2``.
+    q_order : int
+        Order of the Butterworth filter (1 ... 8), applied forward and backward.
+    """
+
+    kp: tuple[float, float] = (8.0, 8.0)
+    kd: tuple[float, float] = (4.0, 4.0)
+    kp_eps: float = 4.0
+    kd_eps: float = 2.0
+    alpha: float = 1.0
+    delta_um: float = 0.01
+    q_cutoff_hz: float = 1500.0
+    q_order: int = 2
+    tuning: dict | None = field(default=None, compare=False, repr=False)
+
+    def __post_init__(self) -> None:
+        for name in ("kp", "kd"):
+            v = getattr(self, name)
+            if isinstance(v, int | float) and not isinstance(v, bool):
+                v = (v, v)
+            if not isinstance(v, list | tuple) or len(v) != 2:
+                raise ValueError(f"gain {name} must be a list [x, y], got {v!r}")
+            object.__setattr__(self, name, (_check(f"{name}[0]", v[0]), _check(f"{name}[1]", v[1])))
+        for name in _SCALARS:
+            object.__setattr__(self, name, _check(name, getattr(self, name)))
+        if not 0 < self.q_cutoff_hz < FS_HZ / 2:
+            raise ValueError(
+                f"gain q_cutoff_hz must lie in (0, {FS_HZ / 2:g}) Hz (below Nyquist), "
+                f"got {self.q_cutoff_hz!r}"
+            )
+        q = self.q_order
+        if isinstance(q, bool) or not isinstance(q, int | float) or q != int(q) or not 1 <= q <= 8:
+            raise ValueError(f"gain q_order must be a whole number in 1 ... 8, got {q!r}")
+        object.__setattr__(self, "q_order", int(q))
+
+    def replace(self, **changes: Any) -> GainSet:
+        return replace(self, **changes)
+
+    def to_dict(self) -> dict[str, Any]:
+        d = asdict(self)
+        d["kp"], d["kd"] = list(self.kp), list(self.kd)
+        tuning = d.pop("tuning")
+        if tuning is not None:
+            d["tuning"] = tuning
+        return d
+
+    @classmethod
+    def from_dict(cls, d: dict[str, Any]) -> GainSet:
+        if not isinstance(d, dict):
+            raise ValueError(f"a gain set must be a JSON object, got {type(d).__name__}")
+        unknown = sorted(set(d) - set(KEYS) - {"tuning"})
+        if unknown:
+            raise ValueError(f"unknown gain key(s) {unknown}; expected {list(KEYS)}")
+        missing = [k for k in KEYS if k not in d]
+        if missing:
+            raise ValueError(f"gain set is missing key(s) {missing}")
+        return cls(**{k: d[k] for k in KEYS}, tuning=d.get("tuning"))
+
+    def to_json(self, path: str | Path | None = None) -> str:
+        text = json.dumps(self.to_dict(), indent=2) + "\n"
+        if path is not None:
+            p = Path(path)
+            tmp = p.with_name(p.name + ".tmp")
+            tmp.write_text(text)
+            tmp.replace(p)
+        return text
+
+    @classmethod
+    def from_json(cls, path_or_text: str | Path) -> GainSet:
+        """Read a gain set from a JSON file path (or a JSON string starting with ``{``)."""
+        s = str(path_or_text)
+        if s.lstrip().startswith("{"):
+            text = s
+        else:
+            p = Path(s)
+            if not p.is_file():
+                raise ValueError(f"gains file {s!r} does not exist")
+            text = p.read_text()
+        try:
+            d = json.loads(text)
+        except json.JSONDecodeError as exc:
+            raise ValueError(f"gains file {s!r} is not valid JSON ({exc.msg})") from None
+        return cls.from_dict(d)

@@ -1,0 +1,169 @@
+"""The four control schemes of the paper and their learning laws (SPEC section 3).
+
+- ``pi``: PI feedback alone (no learned input).
+- ``ilc``: ``u_{i+1} = Q(u_i + L_e e_i)`` (Eq. 5).
+- ``ilc+ccilc``: ``u_{i+1} = Q(u_i + L_e e_i + C L_eps eps_i)`` (Eq. 8 with alpha = 0).
+- ``ilc+nlccilc``: ``u_{i+1} = Q(u_i + L_e e_i + (1 + Phi(eps_i)) C L_eps eps_i)`` (Eqs. 8, 10).
+
+Array conventions: a trial of N input samples has errors at samples k = 0 ... N (shape
+``(..., N + 1)``) and inputs at k = 0 ... N - 1 (shape ``(..., N)``); axes are the second-to-last
+dimension where there are two.
+"""
+
+from __future__ import annotations
+
+from functools import lru_cache
+
+import numpy as np
+from scipy import signal
+
+from .gains import GainSet
+from .plant import FS_HZ
+
+SCHEMES = ("pi", "ilc", "ilc+ccilc", "ilc+nlccilc")
+
+
+def check_scheme(scheme: str) -> str:
+    if scheme not in SCHEMES:
+        raise ValueError(f"unknown scheme {scheme!r}; choose one of {', '.join(SCHEMES)}")
+    return scheme
+
+
+def nonlinear_gain(eps: np.ndarray, alpha: float, delta_um: float) -> np.ndarray:
+    """``Phi(eps) = alpha (1 - delta / |eps|)`` for ``|eps| > delta``, else 0 (Eq. 10)."""
+    a = np.abs(eps)
+    with np.errstate(divide="ignore", invalid="ignore"):
+        phi = alpha * (1.0 - delta_um / a)
+    return np.where(a > delta_um, phi, 0.0)
+
+
+def pd_lead(e: np.ndarray, kp: np.ndarray | float, kd: np.ndarray | float) -> np.ndarray:
+    """PD learning function with one-sample lead: ``kp e(k+1) + kd (e(k+1) - e(k))``.
+
+    ``e`` has N + 1 samples along the last axis; the result has N (k = 0 ... N - 1).
+    """
+    return (kp + kd) * e[..., 1:] - kd * e[..., :-1]
+
+
+class ZeroPhaseLowpass:
+    """Zero-phase Butterworth low-pass Q, run forward and backward.
+
+    Exactly ``scipy.signal.filtfilt(b, a, x)`` with its default odd padding (``padlen =
+    3 * max(len(a), len(b))``) and initial states, written as a chain of linear maps so that the
+    adjoint (``apply_adjoint``, needed by the matrix-free analysis) is exact too.
+
+    Parameters
+    ----------
+    cutoff_hz : float
+        -3 dB point of each pass (so -6 dB for the forward-backward filter).
+    order : int
+        Butterworth order of each pass.
+    """
+
+    def __init__(self, cutoff_hz: float, order: int, fs_hz: float = FS_HZ) -> None:
+        self.cutoff_hz, self.order, self.fs_hz = float(cutoff_hz), int(order), fs_hz
+        self.b, self.a = signal.butter(self.order, self.cutoff_hz, fs=fs_hz)
+        self.padlen = 3 * max(len(self.a), len(self.b))
+        self.zi = signal.lfilter_zi(self.b, self.a)
+
+    def _ext(self, x: np.ndarray) -> np.ndarray:
+        p = self.padlen
+        left = 2 * x[..., :1] - x[..., p:0:-1]
+        right = 2 * x[..., -1:] - x[..., -2 : -p - 2 : -1]
+        return np.concatenate([left, x, right], axis=-1)
+
+    def _ext_adjoint(self, w: np.ndarray, n: int) -> np.ndarray:
+        p = self.padlen
+        x = w[..., p : p + n].copy()
+        x[..., 0] += 2 * w[..., :p].sum(axis=-1)
+        x[..., p:0:-1] -= w[..., :p]
+        x[..., -1] += 2 * w[..., p + n :].sum(axis=-1)
+        x[..., -2 : -p - 2 : -1] -= w[..., p + n :]
+        return x
+
+    def _pass(self, x: np.ndarray) -> np.ndarray:
+        """lfilter with initial state ``zi * x[0]`` (a linear map of x)."""
+        zi = self.zi * x[..., :1]
+        return signal.lfilter(self.b, self.a, x, axis=-1, zi=zi)[0]
+
+    def _pass_adjoint(self, w: np.ndarray) -> np.ndarray:
+        # F^T w = J F J w; (g e0^T)^T w = e0 <g, w>, g = zero-input response to zi.
+        out = signal.lfilter(self.b, self.a, w[..., ::-1], axis=-1)[..., ::-1].copy()
+        g = self._zero_input_response(w.shape[-1])
+        out[..., 0] += w @ g
+        return out
+
+    @lru_cache(maxsize=8)  # noqa: B019 - a handful of lengths per filter
+    def _zero_input_response(self, n: int) -> np.ndarray:
+        return signal.lfilter(self.b, self.a, np.zeros(n), zi=self.zi)[0]
+
+    def apply(self, x: np.ndarray) -> np.ndarray:
+        """Filter along the last axis (length must exceed ``padlen``)."""
+        y = self._pass(self._ext(x))
+        y = self._pass(y[..., ::-1])[..., ::-1]
+        p = self.padlen
+        return y[..., p:-p]
+
+    def apply_adjoint(self, w: np.ndarray) -> np.ndarray:
+        """The transpose of ``apply`` along the last axis."""
+        n = w.shape[-1]
+        p = self.padlen
+        z = np.zeros((*w.shape[:-1], n + 2 * p))
+        z[..., p:-p] = w
+        z = self._pass_adjoint(z[..., ::-1])[..., ::-1]
+        z = self._pass_adjoint(z)
+        return self._ext_adjoint(z, n)
+
+    def frequency_response(self, w_rad: np.ndarray) -> np.ndarray:
+        """|H(e^jw)|^2: the (real, zero-phase) response of the forward-backward filter."""
+        _, h = signal.freqz(self.b, self.a, worN=w_rad)
+        return np.abs(h) ** 2
+
+
+@lru_cache(maxsize=64)
+def q_filter(cutoff_hz: float, order: int, fs_hz: float = FS_HZ) -> ZeroPhaseLowpass:
+    """A cached Q filter."""
+    return ZeroPhaseLowpass(cutoff_hz, order, fs_hz)
+
+
+def learning_update(
+    scheme: str,
+    gains: GainSet,
+    u: np.ndarray,
+    e: np.ndarray,
+    eps: np.ndarray,
+    direction: np.ndarray,
+) -> np.ndarray:
+    """The next trial's learned input (SPEC Eqs. 5, 7, 8, 10).
+
+    Parameters
+    ----------
+    scheme : str
+        One of ``SCHEMES``.
+    gains : GainSet
+    u : array (..., 2, N)
+        This trial's learned input [V].
+    e : array (..., 2, N + 1)
+        Measured tracking error ``r_d - r`` [um].
+    eps : array (..., N + 1)
+        Contour error [um] (exact or linear estimate).
+    direction : array (..., 2, N + 1)
+        ``(C_x, C_y)`` per sample.
+
+    Returns
+    -------
+    array (..., 2, N)
+        ``u_{i+1}`` [V]; zeros for ``pi``.
+    """
+    check_scheme(scheme)
+    if scheme == "pi":
+        return np.zeros_like(u)
+    kp = np.asarray(gains.kp)[:, None]
+    kd = np.asarray(gains.kd)[:, None]
+    v = u + pd_lead(e, kp, kd)
+    if scheme != "ilc":
+        s = pd_lead(eps, gains.kp_eps, gains.kd_eps)
+        if scheme == "ilc+nlccilc":
+            s = s * (1.0 + nonlinear_gain(eps[..., 1:], gains.alpha, gains.delta_um))
+        v = v + direction[..., 1:] * s[..., None, :]
+    return q_filter(gains.q_cutoff_hz, gains.q_order).apply(v)

@@ -1,0 +1,471 @@
+"""Trials, learning runs and the noise floor.
+
+One trial: the stage starts at rest at the path's start point (the PI integrator holding the
+voltage that keeps it there), runs ``periods`` periods with PI feedback plus the learned
+feedforward at the plant input, and records the true position, the measured position (true plus
+gauge noise) and the actuator voltage. Samples k = 0 ... N of position, k = 0 ... N - 1 of input.
+Metrics use the last ``measure_periods`` periods, samples N - n ... N - 1 (whole periods of
+the reference, the convention of SPEC section 6's known answers).
+
+The per-sample loop runs in a Numba kernel over ``(runs, 2 axes)``; ``fast=False`` runs the same
+recursion in plain NumPy (the reference path the tests compare against).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from .contour import contour_error, linear_contour_error
+from .feedback import closed_loop, markov_parameters
+from .gains import GainSet
+from .plant import FS_HZ, coupling_matrix, discretise_nominal, discretise_truth, equilibrium_state
+from .schemes import check_scheme, learning_update
+from .tasks import Task, load_task
+
+#: A run is declared diverged when a tracking error exceeds this [um] (the stage's stroke is
+#: 40 um), an input exceeds ``DIVERGENCE_LIMIT_V``, or a signal is not finite.
+DIVERGENCE_LIMIT_UM = 100.0
+DIVERGENCE_LIMIT_V = 1.0e4
+#: Metrics of diverged trials are capped here so that no inf or NaN leaves the simulator.
+METRIC_CAP = 1.0e6
+
+try:  # pragma: no cover - exercised implicitly
+    import numba
+
+    _njit = numba.njit(cache=True, nogil=True)
+    HAVE_NUMBA = True
+except ImportError:  # pragma: no cover
+    HAVE_NUMBA = False
+
+
+def _trial_loop(A, B, C, cpl, c0, c1, ulim, hyst, x0, uf0, r, uff, noise, dist, y, u, sat):
+    """The closed-loop recursion (written scalar-wise so Numba compiles it).
+
+    A (2, ns, ns), B (2, ns), C (2, ns): discrete axes; cpl (2, 2) output coupling; c0, c1 (2,):
+    PI coefficients; ulim: |u| limit (inf: none); hyst (4,): on, a, b, g; x0 (2, ns): initial
+    state; uf0 (2,): initial PI output; r (2, N+1); uff, dist (R, 2, N); noise (R, 2, N+1);
+    outputs y (R, 2, N+1), u (R, 2, N), sat (R,).
+    """
+    runs = uff.shape[0]
+    n = uff.shape[2]
+    ns = A.shape[1]
+    x = np.empty((2, ns))
+    xn = np.empty(ns)
+    q = np.empty(2)
+    for run in range(runs):
+        for a in range(2):
+            for i in range(ns):
+                x[a, i] = x0[a, i]
+        ufb_prev0 = uf0[0]
+        ufb_prev1 = uf0[1]
+        e_prev0 = 0.0
+        e_prev1 = 0.0
+        h0 = 0.0
+        h1 = 0.0
+        v_prev0 = uf0[0]
+        v_prev1 = uf0[1]
+        saturated = False
+        for k in range(n + 1):
+            for a in range(2):
+                s = 0.0
+                for i in range(ns):
+                    s += C[a, i] * x[a, i]
+                q[a] = s
+            p0 = cpl[0, 0] * q[0] + cpl[0, 1] * q[1]
+            p1 = cpl[1, 0] * q[0] + cpl[1, 1] * q[1]
+            y[run, 0, k] = p0
+            y[run, 1, k] = p1
+            if k == n:
+                break
+            for a in range(2):
+                if a == 0:
+                    e = r[0, k] - (p0 + noise[run, 0, k])
+                    ufb = ufb_prev0 + c0[0] * e + c1[0] * e_prev0
+                    ufb_prev0 = ufb
+                    e_prev0 = e
+                else:
+                    e = r[1, k] - (p1 + noise[run, 1, k])
+                    ufb = ufb_prev1 + c0[1] * e + c1[1] * e_prev1
+                    ufb_prev1 = ufb
+                    e_prev1 = e
+                uk = ufb + uff[run, a, k]
+                if uk > ulim:
+                    uk = ulim
+                    saturated = True
+                elif uk < -ulim:
+                    uk = -ulim
+                    saturated = True
+                u[run, a, k] = uk
+                veff = uk
+                if hyst[0] != 0.0:
+                    if a == 0:
+                        dv = uk - v_prev0
+                        h0 += hyst[1] * dv - hyst[2] * abs(dv) * h0 - hyst[3] * dv * abs(h0)
+                        v_prev0 = uk
+                        veff = uk - h0
+                    else:
+                        dv = uk - v_prev1
+                        h1 += hyst[1] * dv - hyst[2] * abs(dv) * h1 - hyst[3] * dv * abs(h1)
+                        v_prev1 = uk
+                        veff = uk - h1
+                veff += dist[run, a, k]
+                for i in range(ns):
+                    s = B[a, i] * veff
+                    for j in range(ns):
+                        s += A[a, i, j] * x[a, j]
+                    xn[i] = s
+                for i in range(ns):
+                    x[a, i] = xn[i]
+        sat[run] = saturated
+
+
+_trial_kernel = _njit(_trial_loop) if HAVE_NUMBA else _trial_loop
+
+
+def _trial_reference(A, B, C, cpl, c0, c1, ulim, hyst, x0, uf0, r, uff, noise, dist, y, u, sat):
+    """The same recursion in vectorised NumPy over (runs, axes): the reference path."""
+    runs, _, n = uff.shape
+    x = np.broadcast_to(x0, (runs, *x0.shape)).copy()  # (R, 2, ns)
+    ufb = np.broadcast_to(uf0, (runs, 2)).copy()
+    e_prev = np.zeros((runs, 2))
+    h = np.zeros((runs, 2))
+    v_prev = ufb.copy()
+    sat[:] = False
+    for k in range(n + 1):
+        qv = np.einsum("ai,rai->ra", C, x)
+        p = qv @ cpl.T
+        y[:, :, k] = p
+        if k == n:
+            break
+        e = r[:, k] - (p + noise[:, :, k])
+        ufb = ufb + c0 * e + c1 * e_prev
+        e_prev = e
+        uk = ufb + uff[:, :, k]
+        sat |= np.any(np.abs(uk) > ulim, axis=1)
+        uk = np.clip(uk, -ulim, ulim)
+        u[:, :, k] = uk
+        veff = uk
+        if hyst[0] != 0.0:
+            dv = uk - v_prev
+            h = h + hyst[1] * dv - hyst[2] * np.abs(dv) * h - hyst[3] * dv * np.abs(h)
+            v_prev = uk
+            veff = uk - h
+        veff = veff + dist[:, :, k]
+        x = np.einsum("aij,raj->rai", A, x) + B[None] * veff[:, :, None]
+
+
+@dataclass
+class TrialRecord:
+    """Signals of trials of a batch of runs.
+
+    Attributes
+    ----------
+    position : (R, 2, N + 1) true position [um]
+    measured : (R, 2, N + 1) gauge reading (position + noise) [um]
+    voltage : (R, 2, N) actuator voltage (PI + feedforward, after saturation) [V]
+    feedforward : (R, 2, N) learned input of the trial [V]
+    saturated : (R,) bool
+    """
+
+    position: np.ndarray
+    measured: np.ndarray
+    voltage: np.ndarray
+    feedforward: np.ndarray
+    saturated: np.ndarray
+
+
+class Simulator:
+    """The simulator of one task: truth plant + PI + noise, vectorised over runs.
+
+    Parameters
+    ----------
+    task : Task or str
+        A task or a registered name / TOML path.
+    fast : bool
+        Use the compiled kernel (default) or the NumPy reference recursion.
+    """
+
+    def __init__(self, task: Task | str, fast: bool = True) -> None:
+        self.task = task = load_task(task)
+        self.fast = fast
+        self.path = task.trajectory
+        self.n_period = self.path.period_samples
+        self.n = task.periods * self.n_period
+        self.n_measure = task.measure_periods * self.n_period
+        #: reference (2, N + 1) and its left normal (K_x, K_y) (2, N + 1)
+        self.reference = self.path.reference(task.periods)
+        self.normal = self.path.reference_normal(task.periods)
+        self.measure = slice(self.n - self.n_measure, self.n)
+        truth = task.truth
+        axes = discretise_truth(truth, task.nominal)
+        self._A = np.ascontiguousarray(np.stack([ax.A for ax in axes]))
+        self._B = np.ascontiguousarray(np.stack([ax.B for ax in axes]))
+        self._C = np.ascontiguousarray(np.stack([ax.C for ax in axes]))
+        self._cpl = coupling_matrix(truth)
+        c0, c1 = task.feedback.coefficients(FS_HZ)
+        self._c0 = np.array([c0, c0])
+        self._c1 = np.array([c1, c1])
+        self._ulim = np.inf if truth.voltage_limit_v is None else float(truth.voltage_limit_v)
+        self._hyst = np.array(
+            [float(truth.hysteresis), truth.hysteresis_a, truth.hysteresis_b_per_v,
+             truth.hysteresis_g_per_v]
+        )
+        # At rest at the start point: solve the coupling for the axis outputs, then each axis.
+        q0 = np.linalg.solve(self._cpl, self.reference[:, 0])
+        dc = [float(ax.C @ equilibrium_state(ax, 1.0)) for ax in axes]
+        self._uf0 = np.array([q0[0] / dc[0], q0[1] / dc[1]])
+        self._x0 = np.stack([equilibrium_state(ax, v) for ax, v in zip(axes, self._uf0, strict=True)])
+        self.truth_axes = axes
+        self.nominal_axes = discretise_nominal(task.nominal)
+
+    # --- noise ---------------------------------------------------------------------------------
+    def rngs(self, seeds) -> list[np.random.Generator]:
+        """One noise stream per seed; iteration i's draw is the i-th of the stream."""
+        return [np.random.default_rng(int(s)) for s in seeds]
+
+    def draw_noise(self, rngs: list[np.random.Generator]) -> tuple[np.ndarray, np.ndarray]:
+        """Next trial's measurement noise ``(R, 2, N + 1)`` [um] and disturbance ``(R, 2, N)``
+        [V]: both are always drawn, in that order, so streams stay aligned (common random
+        numbers) whatever the noise levels, scheme or gains."""
+        nz = self.task.noise
+        m = np.empty((len(rngs), 2, self.n + 1))
+        d = np.empty((len(rngs), 2, self.n))
+        for i, g in enumerate(rngs):
+            m[i] = g.standard_normal((2, self.n + 1))
+            d[i] = g.standard_normal((2, self.n))
+        return m * nz.measurement_std_um, d * nz.disturbance_std_v
+
+    # --- one trial -----------------------------------------------------------------------------
+    def trial(
+        self,
+        feedforward: np.ndarray,
+        noise: np.ndarray | None = None,
+        disturbance: np.ndarray | None = None,
+    ) -> TrialRecord:
+        """Simulate one trial of each run.
+
+        Parameters
+        ----------
+        feedforward : (R, 2, N) or (2, N)
+            Learned input [V].
+        noise : (R, 2, N + 1), optional
+            Gauge noise [um] (default none).
+        disturbance : (R, 2, N), optional
+            Input disturbance [V] (default none).
+        """
+        uff = np.asarray(feedforward, dtype=float)
+        if uff.ndim == 2:
+            uff = uff[None]
+        if uff.shape[1:] != (2, self.n):
+            raise ValueError(f"feedforward must have shape (R, 2, {self.n}), got {uff.shape}")
+        runs = uff.shape[0]
+        noise = np.zeros((runs, 2, self.n + 1)) if noise is None else noise
+        disturbance = np.zeros((runs, 2, self.n)) if disturbance is None else disturbance
+        y = np.empty((runs, 2, self.n + 1))
+        u = np.empty((runs, 2, self.n))
+        sat = np.zeros(runs, dtype=np.bool_)
+        kernel = _trial_kernel if self.fast else _trial_reference
+        kernel(
+            self._A, self._B, self._C, self._cpl, self._c0, self._c1, self._ulim, self._hyst,
+            self._x0, self._uf0, self.reference, np.ascontiguousarray(uff),
+            np.ascontiguousarray(noise), np.ascontiguousarray(disturbance), y, u, sat,
+        )
+        return TrialRecord(y, y + noise, u, uff, sat)
+
+    # --- errors and metrics --------------------------------------------------------------------
+    def errors(
+        self, measured: np.ndarray, contour: str = "exact"
+    ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """Tracking error ``(R, 2, N+1)``, contour error ``(R, N+1)`` and direction
+        ``(R, 2, N+1)`` of measured positions. ``contour="linear"`` uses Koren's estimate with
+        C = K (what the lifted analysis assumes)."""
+        e = self.reference - measured
+        if contour == "linear":
+            eps = linear_contour_error(self.normal, e)
+            return e, eps, np.broadcast_to(self.normal, e.shape)
+        if contour != "exact":
+            raise ValueError(f"contour must be 'exact' or 'linear', got {contour!r}")
+        ce = contour_error(self.path, measured)
+        return e, ce.eps, ce.direction
+
+    def metrics(self, rec: TrialRecord) -> dict[str, np.ndarray]:
+        """Per-run metrics over the measurement window (arrays of shape (R,) or (R, 2))."""
+        m = self.measure
+        true_eps = contour_error(self.path, rec.position[..., m]).eps
+        meas_eps = contour_error(self.path, rec.measured[..., m]).eps
+        trk = self.reference[:, m] - rec.position[..., m]
+        u = rec.voltage[..., m]
+        out = {
+            "contour_rms_um": np.sqrt(np.mean(true_eps**2, axis=-1)),
+            "contour_max_um": np.max(np.abs(true_eps), axis=-1),
+            "contour_rms_measured_um": np.sqrt(np.mean(meas_eps**2, axis=-1)),
+            "contour_max_measured_um": np.max(np.abs(meas_eps), axis=-1),
+            "tracking_rms_um": np.sqrt(np.mean(trk**2, axis=-1)),
+            "input_rms_v": np.sqrt(np.mean(u**2, axis=-1)),
+            "input_peak_v": np.max(np.abs(u), axis=-1),
+        }
+        bad = ~np.isfinite(rec.position).all(axis=(1, 2)) | ~np.isfinite(rec.voltage).all(axis=(1, 2))
+        with np.errstate(invalid="ignore"):
+            big = (np.abs(self.reference - rec.position).max(axis=(1, 2)) > DIVERGENCE_LIMIT_UM) | (
+                np.abs(rec.voltage).max(axis=(1, 2)) > DIVERGENCE_LIMIT_V
+            )
+        out["diverged"] = bad | big
+        out["saturated"] = rec.saturated.copy()
+        for k, v in out.items():
+            if v.dtype.kind == "f":
+                out[k] = np.nan_to_num(np.minimum(v, METRIC_CAP), nan=METRIC_CAP, posinf=METRIC_CAP)
+        return out
+
+
+@dataclass
+class RunHistory:
+    """History of learning runs over seeds.
+
+    Per-iteration arrays have shape ``(iterations + 1, R)`` (or ``(iterations + 1, R, 2)`` per
+    axis): entry 0 is the PI-only first trial, entry i the trial after i learning updates.
+    A diverged run is frozen at its first diverged trial (metrics capped at ``METRIC_CAP``).
+    """
+
+    task: str
+    scheme: str
+    gains: GainSet
+    seeds: list[int]
+    metrics: dict[str, np.ndarray]
+    noise_floor_um: float
+    last: TrialRecord | None = None
+    extra: dict = field(default_factory=dict)
+
+    @property
+    def diverged(self) -> np.ndarray:
+        return self.metrics["diverged"][-1]
+
+    def final(self) -> dict[str, np.ndarray]:
+        return {k: v[-1] for k, v in self.metrics.items()}
+
+
+class LearningRun:
+    """A batch of learning runs (one per seed) advanced one iteration at a time.
+
+    This is the state machine the Gymnasium environments and ``learning_run`` share.
+    """
+
+    def __init__(self, sim: Simulator, scheme: str, seeds, contour: str = "exact") -> None:
+        self.sim = sim
+        self.scheme = check_scheme(scheme)
+        self.seeds = [int(s) for s in seeds]
+        self.contour = contour
+        self.rngs = sim.rngs(self.seeds)
+        self.u = np.zeros((len(self.seeds), 2, sim.n))
+        self.iteration = -1
+        self.diverged = np.zeros(len(self.seeds), dtype=bool)
+        self.record: TrialRecord | None = None
+        self.last_metrics: dict[str, np.ndarray] | None = None
+
+    def step(self, gains: GainSet | list[GainSet] | None = None) -> dict[str, np.ndarray]:
+        """Form this trial's input from the previous trial (with ``gains``; ignored on the first,
+        PI-only trial), simulate it, and return its metrics."""
+        sim = self.sim
+        if self.record is not None and self.scheme != "pi":
+            e, eps, c = sim.errors(self.record.measured, self.contour)
+            if isinstance(gains, list):
+                u = np.stack([
+                    learning_update(self.scheme, g, self.u[i], e[i], eps[i], c[i])
+                    for i, g in enumerate(gains)
+                ])
+            else:
+                u = learning_update(self.scheme, gains, self.u, e, eps, c)
+            u[self.diverged] = 0.0
+            self.u = u
+        noise, dist = sim.draw_noise(self.rngs)
+        rec = sim.trial(self.u, noise, dist)
+        met = sim.metrics(rec)
+        if self.last_metrics is not None:
+            frozen = self.diverged
+            for k in met:
+                met[k][frozen] = self.last_metrics[k][frozen]
+        self.diverged = self.diverged | met["diverged"]
+        met["diverged"] = self.diverged.copy()
+        self.u[self.diverged] = 0.0
+        self.record = rec
+        self.last_metrics = met
+        self.iteration += 1
+        return met
+
+
+def learning_run(
+    task: Task | str,
+    scheme: str,
+    gains: GainSet | None = None,
+    iterations: int = 30,
+    seeds=(0,),
+    contour: str = "exact",
+    sim: Simulator | None = None,
+    progress: bool = False,
+) -> RunHistory:
+    """Run ``iterations`` learning iterations of ``scheme`` on ``task`` for each seed.
+
+    Parameters
+    ----------
+    task : Task or str
+    scheme : {"pi", "ilc", "ilc+ccilc", "ilc+nlccilc"}
+    gains : GainSet, optional
+        Default: the task's default gains for the scheme.
+    iterations : int
+        Learning updates after the PI-only first trial (default 30).
+    seeds : sequence of int
+        One run per seed; run i's noise at iteration j is the same for every scheme and gain
+        set (common random numbers).
+    contour : {"exact", "linear"}
+        Contour error used by the learning law (metrics always use the exact one).
+    """
+    sim = sim or Simulator(task)
+    task = sim.task
+    if isinstance(iterations, bool) or not isinstance(iterations, int) or iterations < 0:
+        raise ValueError(f"iterations must be a whole number >= 0, got {iterations!r}")
+    gains = gains or task.gains_for(scheme)
+    run = LearningRun(sim, scheme, seeds, contour)
+    hist: dict[str, list] = {}
+    it = range(iterations + 1)
+    if progress:
+        from tqdm import tqdm
+
+        it = tqdm(it, desc=f"{task.name} {scheme}", leave=False)
+    for _ in it:
+        met = run.step(gains)
+        for k, v in met.items():
+            hist.setdefault(k, []).append(v)
+    return RunHistory(
+        task=task.name,
+        scheme=scheme,
+        gains=gains,
+        seeds=run.seeds,
+        metrics={k: np.array(v) for k, v in hist.items()},
+        noise_floor_um=noise_floor(sim),
+        last=run.record,
+    )
+
+
+def noise_floor(sim: Simulator | Task | str, horizon: int = 20000) -> float:
+    """RMS true contour error that measurement noise and disturbance alone produce [um].
+
+    Through the (linear part of the) closed loop of each axis, gauge noise n moves the stage by
+    ``-T n`` and disturbance d by ``P d`` (T: complementary sensitivity, P: process
+    sensitivity). In stationarity the variance of the position along the path normal K is
+    ``K_x^2 var_x + K_y^2 var_y`` with ``var = std_n^2 ||t||^2 + std_d^2 ||p||^2``; the floor is
+    its root-mean over the measurement window. No feedforward, however learned, removes it: a
+    feedforward repeats from trial to trial and the noise does not. (Coupling and hysteresis of
+    the truth plant are left out of this bound.)
+    """
+    if not isinstance(sim, Simulator):
+        sim = Simulator(sim)
+    nz = sim.task.noise
+    var = []
+    for ax in sim.truth_axes:
+        cl = closed_loop(ax, sim.task.feedback)
+        t = markov_parameters(*cl["complementary"], horizon)
+        p = markov_parameters(*cl["process"], horizon)
+        var.append(nz.measurement_std_um**2 * t @ t + nz.disturbance_std_v**2 * p @ p)
+    k = sim.normal[:, sim.measure]
+    return float(np.sqrt(np.mean(k[0] ** 2 * var[0] + k[1] ** 2 * var[1])))

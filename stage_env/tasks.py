@@ -1,0 +1,262 @@
+"""Tasks: a trajectory, a nominal model, a truth plant, noise and feedback, with default gains.
+
+A task is written as TOML (see ``stage_env/task_specs/*.toml`` for the named tasks)::
+
+    [trajectory]            # kind = circle | square | lissajous | samples
+    kind = "circle"
+    radius_um = 5.0
+    freq_hz = 200.0
+    periods = 5             # periods per trial (the stage starts at rest at the start point)
+    measure_periods = 1     # steady-state periods at the end of the trial used for metrics
+
+    [nominal]
+    preset = "paper"        # the identified models of SPEC section 1
+
+    [truth]
+    preset = "paper-stage"  # or "nominal"; any TruthPlant field overrides the preset
+
+    [noise]
+    measurement_std_um = 0.005
+    disturbance_std_v = 0.0
+    seed = 0
+
+    [feedback]
+    kp = 1.0
+    ki = 6000.0
+    form = "backward"
+
+    [gains.ilc]             # default gains per scheme (GainSet keys)
+    kp = [8.0, 8.0]
+    ...
+"""
+
+from __future__ import annotations
+
+import tomllib
+from dataclasses import dataclass, field, fields
+from importlib import resources
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from .feedback import PIController
+from .gains import GainSet
+from .plant import NOMINAL_PRESETS, TRUTH_PRESETS, AxisModel, TruthPlant
+from .schemes import SCHEMES
+from .trajectory import Circle, Lissajous, SampledPath, Square, Trajectory
+
+TRAJECTORY_KINDS = ("circle", "square", "lissajous", "samples")
+_TRAJ_KEYS = {
+    "kind", "radius_um", "side_um", "freq_hz", "amp_x_um", "amp_y_um", "freq_x_hz", "freq_y_hz",
+    "phase_rad", "file", "periods", "measure_periods", "center_um",
+}
+_TRUTH_KEYS = {"preset"} | {f.name for f in fields(TruthPlant)}
+_SECTIONS = {"name", "description", "trajectory", "nominal", "truth", "noise", "feedback", "gains"}
+
+
+@dataclass(frozen=True)
+class NoiseSpec:
+    """Measurement noise and non-repeating disturbance.
+
+    Parameters
+    ----------
+    measurement_std_um : float
+        White noise on each length gauge, standard deviation [um] (default 0.005 = 5 nm RMS).
+    disturbance_std_v : float
+        White, non-repeating input disturbance at each actuator [V] (default 0).
+    seed : int
+        Default seed of the noise streams (default 0).
+    """
+
+    measurement_std_um: float = 0.005
+    disturbance_std_v: float = 0.0
+    seed: int = 0
+
+    def __post_init__(self) -> None:
+        for name in ("measurement_std_um", "disturbance_std_v"):
+            v = getattr(self, name)
+            if isinstance(v, bool) or not isinstance(v, int | float) or not np.isfinite(v) or v < 0:
+                raise ValueError(f"noise.{name} must be a finite number >= 0, got {v!r}")
+        if isinstance(self.seed, bool) or not isinstance(self.seed, int) or self.seed < 0:
+            raise ValueError(f"noise.seed must be a whole number >= 0, got {self.seed!r}")
+
+
+@dataclass(frozen=True)
+class Task:
+    """Everything a learning run needs. Build with ``load_task`` or ``task_from_dict``."""
+
+    name: str
+    trajectory: Trajectory
+    periods: int
+    measure_periods: int
+    nominal: tuple[AxisModel, AxisModel]
+    truth: TruthPlant
+    noise: NoiseSpec
+    feedback: PIController
+    default_gains: dict[str, GainSet] = field(default_factory=dict)
+    description: str = ""
+    spec: dict = field(default_factory=dict, repr=False, compare=False)
+
+    def gains_for(self, scheme: str) -> GainSet:
+        """The task's default gains for ``scheme`` (the ``ilc+nlccilc`` set when not given)."""
+        if scheme in self.default_gains:
+            return self.default_gains[scheme]
+        if "ilc+nlccilc" in self.default_gains:
+            return self.default_gains["ilc+nlccilc"]
+        return GainSet()
+
+    def with_overrides(self, **sections: dict[str, Any]) -> Task:
+        """A copy with TOML-style overrides, e.g. ``with_overrides(noise={"seed": 3})``."""
+        spec = {k: dict(v) if isinstance(v, dict) else v for k, v in self.spec.items()}
+        for sec, vals in sections.items():
+            if sec not in _SECTIONS:
+                raise ValueError(f"unknown task section {sec!r}")
+            spec.setdefault(sec, {}).update(vals)
+        return task_from_dict(spec, name=self.name)
+
+
+def _section(spec: dict, name: str, allowed: set[str]) -> dict:
+    sec = spec.get(name, {})
+    if not isinstance(sec, dict):
+        raise ValueError(f"[{name}] must be a table")
+    unknown = sorted(set(sec) - allowed)
+    if unknown:
+        raise ValueError(f"unknown key(s) in [{name}]: {', '.join(unknown)}")
+    return sec
+
+
+def _int(sec: str, key: str, v: Any, minimum: int) -> int:
+    if isinstance(v, bool) or not isinstance(v, int | float) or v != int(v) or v < minimum:
+        raise ValueError(f"{sec}.{key} must be a whole number >= {minimum}, got {v!r}")
+    return int(v)
+
+
+def _float(sec: str, key: str, v: Any) -> float:
+    if isinstance(v, bool) or not isinstance(v, int | float):
+        raise ValueError(f"{sec}.{key} must be a number, got {v!r}")
+    return float(v)
+
+
+def _trajectory(sec: dict, base: Path | None) -> Trajectory:
+    kind = sec.get("kind", "circle")
+    if kind not in TRAJECTORY_KINDS:
+        raise ValueError(f"trajectory.kind must be one of {TRAJECTORY_KINDS}, got {kind!r}")
+    f = {k: _float("trajectory", k, v) for k, v in sec.items()
+         if k not in {"kind", "file", "periods", "measure_periods", "center_um"}}
+    center = tuple(sec.get("center_um", (0.0, 0.0)))
+    if len(center) != 2:
+        raise ValueError("trajectory.center_um must be [x, y]")
+    if kind == "circle":
+        return Circle(f.get("radius_um", 5.0), f.get("freq_hz", 200.0), center)
+    if kind == "square":
+        return Square(f.get("side_um", 10.0), f.get("freq_hz", 20.0), center)
+    if kind == "lissajous":
+        return Lissajous(
+            f.get("amp_x_um", 5.0), f.get("amp_y_um", 5.0), f.get("freq_x_hz", 100.0),
+            f.get("freq_y_hz", 200.0), f.get("phase_rad", np.pi / 2), center,
+        )
+    if "file" not in sec:
+        raise ValueError("trajectory.kind = 'samples' needs trajectory.file (a CSV of x_um,y_um)")
+    p = Path(sec["file"])
+    if not p.is_absolute() and base is not None:
+        p = base / p
+    return SampledPath.from_csv(p)
+
+
+def task_from_dict(spec: dict, name: str = "custom", base: Path | None = None) -> Task:
+    """Build and validate a task from a parsed TOML document."""
+    unknown = sorted(set(spec) - _SECTIONS)
+    if unknown:
+        raise ValueError(f"unknown section(s) in task spec: {', '.join(unknown)}")
+    tr = _section(spec, "trajectory", _TRAJ_KEYS)
+    traj = _trajectory(tr, base)
+    periods = _int("trajectory", "periods", tr.get("periods", 5), 1)
+    measure = _int("trajectory", "measure_periods", tr.get("measure_periods", 1), 1)
+    if measure > periods:
+        raise ValueError(
+            f"trajectory.measure_periods ({measure}) must not exceed periods ({periods})"
+        )
+
+    nom = _section(spec, "nominal", {"preset"})
+    nom_preset = nom.get("preset", "paper")
+    if nom_preset not in NOMINAL_PRESETS:
+        raise ValueError(f"nominal.preset must be one of {sorted(NOMINAL_PRESETS)}, got {nom_preset!r}")
+
+    t = dict(_section(spec, "truth", _TRUTH_KEYS))
+    t_preset = t.pop("preset", "nominal")
+    if t_preset not in TRUTH_PRESETS:
+        raise ValueError(f"truth.preset must be one of {sorted(TRUTH_PRESETS)}, got {t_preset!r}")
+    for k, v in t.items():
+        if k == "hysteresis":
+            if not isinstance(v, bool):
+                raise ValueError(f"truth.hysteresis must be true or false, got {v!r}")
+        elif v is not None and (isinstance(v, bool) or not isinstance(v, int | float)):
+            raise ValueError(f"truth.{k} must be a number, got {v!r}")
+    for k in ("flexible_mode_hz", "voltage_limit_v"):  # TOML has no null: 0 or "none" disables
+        if k in t and t[k] in (0, 0.0, "none"):
+            t[k] = None
+    truth = TRUTH_PRESETS[t_preset].replace(**t)
+
+    noise = NoiseSpec(**_section(spec, "noise", {"measurement_std_um", "disturbance_std_v", "seed"}))
+    fb = PIController(**_section(spec, "feedback", {"kp", "ki", "form"}))
+
+    gains_sec = spec.get("gains", {})
+    if not isinstance(gains_sec, dict):
+        raise ValueError("[gains] must be a table of per-scheme tables")
+    defaults: dict[str, GainSet] = {}
+    for scheme, g in gains_sec.items():
+        if scheme not in SCHEMES or scheme == "pi":
+            raise ValueError(f"unknown scheme {scheme!r} in [gains]")
+        defaults[scheme] = GainSet.from_dict(g)
+
+    return Task(
+        name=str(spec.get("name", name)),
+        trajectory=traj,
+        periods=periods,
+        measure_periods=measure,
+        nominal=NOMINAL_PRESETS[nom_preset],
+        truth=truth,
+        noise=noise,
+        feedback=fb,
+        default_gains=defaults,
+        description=str(spec.get("description", "")),
+        spec=spec,
+    )
+
+
+def _spec_dir():
+    return resources.files("stage_env") / "task_specs"
+
+
+def registered_tasks() -> dict[str, str]:
+    """Names of the registered tasks and their one-line descriptions."""
+    out = {}
+    for f in sorted(_spec_dir().iterdir(), key=lambda p: p.name):
+        if f.name.endswith(".toml"):
+            d = tomllib.loads(f.read_text())
+            out[f.name[:-5]] = d.get("description", "")
+    return out
+
+
+def load_task(name_or_path: str | Path | Task) -> Task:
+    """A registered task by name, or a TOML task spec by path."""
+    if isinstance(name_or_path, Task):
+        return name_or_path
+    s = str(name_or_path)
+    builtin = _spec_dir() / f"{s}.toml"
+    if "/" not in s and not s.endswith(".toml"):
+        if not builtin.is_file():
+            raise ValueError(
+                f"unknown task {s!r}; registered tasks: {', '.join(registered_tasks())} "
+                "(or give a path to a .toml spec)"
+            )
+        return task_from_dict(tomllib.loads(builtin.read_text()), name=s)
+    p = Path(s)
+    if not p.is_file():
+        raise ValueError(f"task spec {s!r} does not exist")
+    try:
+        spec = tomllib.loads(p.read_text())
+    except tomllib.TOMLDecodeError as exc:
+        raise ValueError(f"{s}: invalid TOML ({exc})") from None
+    return task_from_dict(spec, name=p.stem, base=p.parent)

@@ -1,0 +1,284 @@
+"""Closed reference paths: reference samples and the geometry contour errors need.
+
+Every path is periodic and traversed counter-clockwise where it has an inside. The reference of a
+trial of ``periods`` periods has ``periods * period_samples + 1`` samples, k = 0 ... N (the stage
+starts at rest at sample 0; the input has N samples, the lifted output is samples 1 ... N).
+
+Each path gives:
+
+- ``reference(periods)``: positions ``(2, N + 1)`` in um;
+- ``nearest(points)``: the nearest point on the whole path to each point ``(2, n)`` and the unit
+  left normal of the direction of travel there (for a vertex of a polyline: of the mean tangent).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from fractions import Fraction
+from math import lcm
+from pathlib import Path
+
+import numpy as np
+from scipy.spatial import cKDTree
+
+from .plant import FS_HZ
+
+
+def _samples_per_period(freq_hz: float, fs_hz: float, what: str) -> int:
+    if not np.isfinite(freq_hz) or freq_hz <= 0:
+        raise ValueError(f"{what} must be finite and > 0 Hz, got {freq_hz!r}")
+    n = fs_hz / freq_hz
+    if abs(n - round(n)) > 1e-9 * n or round(n) < 4:
+        raise ValueError(
+            f"{what} = {freq_hz:g} Hz must divide the sample rate {fs_hz:g} Hz into a whole "
+            "number (>= 4) of samples per period"
+        )
+    return int(round(n))
+
+
+class Trajectory:
+    """Base class of closed reference paths (positions in um)."""
+
+    fs_hz: float = FS_HZ
+
+    @property
+    def period_samples(self) -> int:  # pragma: no cover - abstract
+        raise NotImplementedError
+
+    def positions(self, k: np.ndarray) -> np.ndarray:  # pragma: no cover - abstract
+        """Reference position ``(2, len(k))`` at sample indices ``k``."""
+        raise NotImplementedError
+
+    def nearest(self, points: np.ndarray) -> tuple[np.ndarray, np.ndarray]:  # pragma: no cover
+        """Nearest point on the path ``(2, n)`` and the unit left normal there ``(2, n)``."""
+        raise NotImplementedError
+
+    @property
+    def start_um(self) -> np.ndarray:
+        return self.positions(np.array([0]))[:, 0]
+
+    def reference(self, periods: int) -> np.ndarray:
+        """Reference ``(2, periods * period_samples + 1)`` in um."""
+        if int(periods) != periods or periods < 1:
+            raise ValueError(f"periods must be a whole number >= 1, got {periods!r}")
+        return self.positions(np.arange(int(periods) * self.period_samples + 1))
+
+    def reference_normal(self, periods: int) -> np.ndarray:
+        """Unit left normal of the reference at each sample ``(2, N + 1)`` (Koren's K_x, K_y).
+
+        The tangent is the central difference of the periodic reference, so on a circle it is
+        exact and at a square's corner it is the bisector.
+        """
+        k = np.arange(int(periods) * self.period_samples + 1)
+        t = self.positions(k + 1) - self.positions(k - 1)
+        t /= np.linalg.norm(t, axis=0, keepdims=True)
+        return np.stack([-t[1], t[0]])
+
+
+@dataclass(frozen=True)
+class Circle(Trajectory):
+    """Circle ``c + r (cos 2 pi f t, sin 2 pi f t)``, counter-clockwise from angle 0."""
+
+    radius_um: float = 5.0
+    freq_hz: float = 200.0
+    center_um: tuple[float, float] = (0.0, 0.0)
+
+    def __post_init__(self) -> None:
+        if not np.isfinite(self.radius_um) or self.radius_um <= 0:
+            raise ValueError(f"trajectory.radius_um must be > 0, got {self.radius_um!r}")
+        _samples_per_period(self.freq_hz, self.fs_hz, "trajectory.freq_hz")
+
+    @property
+    def period_samples(self) -> int:
+        return _samples_per_period(self.freq_hz, self.fs_hz, "trajectory.freq_hz")
+
+    def positions(self, k: np.ndarray) -> np.ndarray:
+        ph = 2 * np.pi * np.asarray(k) / self.period_samples
+        c = np.asarray(self.center_um, dtype=float)[:, None]
+        return c + self.radius_um * np.stack([np.cos(ph), np.sin(ph)])
+
+    def nearest(self, points: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        c = np.asarray(self.center_um, dtype=float)[:, None]
+        d = points - c
+        rho = np.hypot(d[0], d[1])
+        safe = np.where(rho > 0, rho, 1.0)
+        radial = np.where(rho > 0, d / safe, np.array([[1.0], [0.0]]))
+        return c + self.radius_um * radial, -radial
+
+
+@dataclass(frozen=True)
+class Square(Trajectory):
+    """Square of side ``side_um`` centred at ``center_um``, counter-clockwise at constant path
+    speed (one perimeter per period), starting at the midpoint of the right side."""
+
+    side_um: float = 10.0
+    freq_hz: float = 20.0
+    center_um: tuple[float, float] = (0.0, 0.0)
+
+    def __post_init__(self) -> None:
+        if not np.isfinite(self.side_um) or self.side_um <= 0:
+            raise ValueError(f"trajectory.side_um must be > 0, got {self.side_um!r}")
+        _samples_per_period(self.freq_hz, self.fs_hz, "trajectory.freq_hz")
+
+    @property
+    def period_samples(self) -> int:
+        return _samples_per_period(self.freq_hz, self.fs_hz, "trajectory.freq_hz")
+
+    def positions(self, k: np.ndarray) -> np.ndarray:
+        h = self.side_um / 2
+        corners = np.array([[h, -h], [h, h], [-h, h], [-h, -h], [h, -h]])
+        s = (np.asarray(k) / self.period_samples + 0.125) % 1.0 * 4.0
+        i = np.minimum(np.floor(s).astype(int), 3)
+        fr = (s - i)[:, None]
+        p = corners[i] + (corners[i + 1] - corners[i]) * fr
+        return p.T + np.asarray(self.center_um, dtype=float)[:, None]
+
+    def nearest(self, points: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        h = self.side_um / 2
+        c = np.asarray(self.center_um, dtype=float)[:, None]
+        d = points - c
+        ax, ay = np.abs(d[0]), np.abs(d[1])
+        outside = (ax > h) | (ay > h)
+        # Outside: clamp to the box. Inside: project onto the nearest side.
+        clamp = np.clip(d, -h, h)
+        to_x_side = (h - ax) <= (h - ay)
+        sx = np.where(d[0] >= 0, 1.0, -1.0)
+        sy = np.where(d[1] >= 0, 1.0, -1.0)
+        inside = np.where(to_x_side, np.stack([sx * h, d[1]]), np.stack([d[0], sy * h]))
+        p = np.where(outside, clamp, inside)
+        # Inward normal of the side the point lies on (a corner: the diagonal bisector).
+        on_x = np.isclose(np.abs(p[0]), h)
+        on_y = np.isclose(np.abs(p[1]), h)
+        n = np.stack([np.where(on_x, -np.sign(p[0]), 0.0), np.where(on_y, -np.sign(p[1]), 0.0)])
+        n /= np.linalg.norm(n, axis=0, keepdims=True)
+        return p + c, n
+
+
+class Polyline(Trajectory):
+    """A closed polyline path: nearest point by a KD-tree over the vertices, then exact
+    projection onto the segments next to the ``k`` nearest vertices."""
+
+    def __init__(self, vertices_um: np.ndarray, neighbours: int = 6) -> None:
+        v = np.asarray(vertices_um, dtype=float)
+        if v.ndim != 2 or v.shape[1] != 2 or len(v) < 3 or not np.all(np.isfinite(v)):
+            raise ValueError("a path needs at least 3 finite (x_um, y_um) vertices")
+        self._v = v
+        self._seg = np.roll(v, -1, axis=0) - v
+        seg_len = np.linalg.norm(self._seg, axis=1)
+        if np.any(seg_len == 0):
+            raise ValueError("a path's consecutive vertices must differ")
+        self._t = self._seg / seg_len[:, None]
+        self._tree = cKDTree(v)
+        self._k = min(neighbours, len(v))
+
+    def nearest(self, points: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        m = len(self._v)
+        pts = points.T
+        _, idx = self._tree.query(pts, k=self._k)
+        idx = np.atleast_2d(idx.T).T if self._k == 1 else idx
+        cand = np.concatenate([idx, (idx - 1) % m], axis=1)  # segments starting there or before
+        a = self._v[cand]  # (n, c, 2)
+        s = self._seg[cand]
+        t = np.einsum("ncd,ncd->nc", pts[:, None, :] - a, s) / np.einsum("ncd,ncd->nc", s, s)
+        t = np.clip(t, 0.0, 1.0)
+        proj = a + t[..., None] * s
+        dist = np.linalg.norm(pts[:, None, :] - proj, axis=2)
+        j = np.argmin(dist, axis=1)
+        rows = np.arange(len(pts))
+        seg_i = cand[rows, j]
+        tj = t[rows, j]
+        p = proj[rows, j]
+        tang = self._t[seg_i].copy()
+        at_start = tj <= 0.0
+        at_end = tj >= 1.0
+        tang[at_start] += self._t[(seg_i[at_start] - 1) % m]
+        tang[at_end] += self._t[(seg_i[at_end] + 1) % m]
+        tang /= np.linalg.norm(tang, axis=1, keepdims=True)
+        return p.T, np.stack([-tang[:, 1], tang[:, 0]])
+
+
+class Lissajous(Polyline):
+    """Lissajous path ``c + (ax sin(2 pi fx t + phase), ay sin(2 pi fy t))``.
+
+    Geometry is a dense polyline (``vertices`` per period, default 20000: chord error below
+    1e-6 um for the amplitudes used here).
+    """
+
+    def __init__(
+        self,
+        amp_x_um: float = 5.0,
+        amp_y_um: float = 5.0,
+        freq_x_hz: float = 100.0,
+        freq_y_hz: float = 200.0,
+        phase_rad: float = np.pi / 2,
+        center_um: tuple[float, float] = (0.0, 0.0),
+        vertices: int = 20000,
+    ) -> None:
+        for name, v in (("amp_x_um", amp_x_um), ("amp_y_um", amp_y_um)):
+            if not np.isfinite(v) or v <= 0:
+                raise ValueError(f"trajectory.{name} must be > 0, got {v!r}")
+        nx = _samples_per_period(freq_x_hz, self.fs_hz, "trajectory.freq_x_hz")
+        ny = _samples_per_period(freq_y_hz, self.fs_hz, "trajectory.freq_y_hz")
+        if not np.isfinite(phase_rad):
+            raise ValueError(f"trajectory.phase_rad must be finite, got {phase_rad!r}")
+        self.amp_x_um, self.amp_y_um = float(amp_x_um), float(amp_y_um)
+        self.freq_x_hz, self.freq_y_hz = float(freq_x_hz), float(freq_y_hz)
+        self.phase_rad = float(phase_rad)
+        self.center_um = tuple(float(c) for c in center_um)
+        self._n = lcm(nx, ny)
+        ratio = Fraction(self._n, 1) / vertices
+        dense_k = np.arange(vertices) * float(ratio)
+        super().__init__(self.positions(dense_k).T)
+
+    @property
+    def period_samples(self) -> int:
+        return self._n
+
+    def positions(self, k: np.ndarray) -> np.ndarray:
+        t = np.asarray(k, dtype=float) / self.fs_hz
+        c = np.asarray(self.center_um)[:, None]
+        return c + np.stack(
+            [
+                self.amp_x_um * np.sin(2 * np.pi * self.freq_x_hz * t + self.phase_rad),
+                self.amp_y_um * np.sin(2 * np.pi * self.freq_y_hz * t),
+            ]
+        )
+
+
+class SampledPath(Polyline):
+    """An arbitrary closed path given as one period of samples at the sample rate.
+
+    Parameters
+    ----------
+    samples_um : array, shape (n, 2)
+        ``(x_um, y_um)`` per sample; the path closes from the last sample to the first.
+    """
+
+    def __init__(self, samples_um: np.ndarray) -> None:
+        super().__init__(samples_um)
+        self._samples = np.asarray(samples_um, dtype=float)
+
+    @classmethod
+    def from_csv(cls, path: str | Path) -> SampledPath:
+        """Read a CSV with header ``x_um,y_um`` and one row per sample."""
+        path = Path(path)
+        if not path.is_file():
+            raise ValueError(f"trajectory.file {str(path)!r} does not exist")
+        with path.open() as fh:
+            header = fh.readline().strip().replace(" ", "")
+            if header != "x_um,y_um":
+                raise ValueError(f"{path}: first line must be 'x_um,y_um', got {header!r}")
+            try:
+                data = np.loadtxt(fh, delimiter=",", ndmin=2)
+            except ValueError as exc:
+                raise ValueError(f"{path}: not numeric CSV ({exc})") from None
+        if data.shape[1] != 2:
+            raise ValueError(f"{path}: expected 2 columns, got {data.shape[1]}")
+        return cls(data)
+
+    @property
+    def period_samples(self) -> int:
+        return len(self._samples)
+
+    def positions(self, k: np.ndarray) -> np.ndarray:
+        return self._samples[np.asarray(k) % len(self._samples)].T
