@@ -83,9 +83,9 @@ def closed_loop(axis: DiscreteAxis, pi: PIController, fs_hz: float = FS_HZ) -> d
     """
     bg, ag = axis.tf()
     bc, ac = pi.tf(fs_hz)
-    den = _padd(np.polymul(ag, ac), np.polymul(bg, bc))
-    ps = (np.polymul(bg, ac), den)
-    t = (np.polymul(bg, bc), den)
+    den = _padd(np.convolve(ag, ac), np.convolve(bg, bc))
+    ps = (np.convolve(bg, ac), den)
+    t = (np.convolve(bg, bc), den)
     return {"process": _normalise(*ps), "complementary": _normalise(*t)}
 
 

@@ -169,7 +169,11 @@ class DiscreteAxis:
     def tf(self) -> tuple[np.ndarray, np.ndarray]:
         """Discrete transfer function ``(num, den)`` in powers of z^-1 (num[0] == 0)."""
         num, den = signal.ss2tf(self.A, self.B[:, None], self.C[None, :], np.zeros((1, 1)))
-        return np.atleast_1d(num.ravel()), den
+        num = np.atleast_1d(num.ravel())
+        # ss2tf gives powers of z; same length as den turns them into powers of z^-1.
+        num = np.concatenate([np.zeros(len(den) - len(num)), num])
+        num[0] = 0.0  # strictly proper: D = 0
+        return num, den
 
 
 def axis_state_space(

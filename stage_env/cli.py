@@ -1,0 +1,191 @@
+"""``stage-ilc``: the command line (thin: parse, call the library, print).
+
+Every error exits with status 2 and one line ``stage-ilc: error: ...`` on stderr, never a
+traceback.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+import warnings
+
+import numpy as np
+
+from .gains import GainSet
+from .schemes import SCHEMES
+
+
+class _Parser(argparse.ArgumentParser):
+    def error(self, message: str) -> None:  # one line, no usage dump
+        raise SystemExit(_fail(message))
+
+
+def _fail(message: str) -> int:
+    print(f"stage-ilc: error: {message}", file=sys.stderr)
+    return 2
+
+
+def _seeds(text: str) -> list[int]:
+    try:
+        seeds = [int(s) for s in text.split(",") if s.strip() != ""]
+    except ValueError:
+        raise argparse.ArgumentTypeError(
+            f"--seeds must be comma-separated whole numbers, got {text!r}"
+        ) from None
+    if not seeds or any(s < 0 for s in seeds):
+        raise argparse.ArgumentTypeError(f"--seeds must be whole numbers >= 0, got {text!r}")
+    return seeds
+
+
+def _nonneg_int(text: str) -> int:
+    try:
+        v = int(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected a whole number, got {text!r}") from None
+    if v < 0:
+        raise argparse.ArgumentTypeError(f"expected a whole number >= 0, got {v}")
+    return v
+
+
+def _scheme(text: str) -> str:
+    if text not in SCHEMES:
+        raise argparse.ArgumentTypeError(f"unknown scheme {text!r}; choose one of {', '.join(SCHEMES)}")
+    return text
+
+
+def build_parser() -> argparse.ArgumentParser:
+    p = _Parser(prog="stage-ilc", description="ILC / CCILC on a two-axis flexure micro-motion stage")
+    sub = p.add_subparsers(dest="command", required=True, parser_class=_Parser)
+
+    sub.add_parser("tasks", help="list the registered tasks")
+
+    ev = sub.add_parser("evaluate", help="run learning iterations and report contour errors")
+    ev.add_argument("task", help="registered task name or path to a TOML task spec")
+    ev.add_argument("--scheme", type=_scheme, default="ilc+nlccilc", help="default: ilc+nlccilc")
+    ev.add_argument("--gains", help="gain set JSON (default: the task's defaults for the scheme)")
+    ev.add_argument("--iterations", type=_nonneg_int, default=30, help="default: 30")
+    ev.add_argument("--seeds", type=_seeds, default=[0, 1, 2], help="default: 0,1,2")
+    ev.add_argument("--json", action="store_true", help="print one JSON object")
+
+    an = sub.add_parser("analyze", help="convergence numbers of the lifted system")
+    an.add_argument("task")
+    an.add_argument("--scheme", type=_scheme, default="ilc+nlccilc", help="default: ilc+nlccilc")
+    an.add_argument("--gains")
+    an.add_argument("--route", choices=("auto", "dense", "matrix-free"), default="auto",
+                    help="auto: dense up to 1000 samples per axis, matrix-free above")
+    an.add_argument("--json", action="store_true")
+
+    pa = sub.add_parser("paper", help="reproduce the paper's experiments (tables and figures)")
+    pa.add_argument("--out", default="paper-out", help="output folder (default: paper-out)")
+    pa.add_argument("--iterations", type=_nonneg_int, default=30, help="default: 30")
+    pa.add_argument("--seeds", type=_seeds, default=[0, 1, 2], help="default: 0,1,2")
+    return p
+
+
+def _gains(args, task, scheme) -> GainSet:
+    return GainSet.from_json(args.gains) if args.gains else task.gains_for(scheme)
+
+
+def cmd_tasks(args) -> int:
+    from .tasks import registered_tasks
+
+    for name, desc in registered_tasks().items():
+        print(f"{name:14s} {desc}")
+    return 0
+
+
+def cmd_evaluate(args) -> int:
+    from .simulate import Simulator, learning_run
+    from .tasks import load_task
+
+    task = load_task(args.task)
+    gains = _gains(args, task, args.scheme)
+    sim = Simulator(task)
+    h = learning_run(task, args.scheme, gains, args.iterations, args.seeds, sim=sim,
+                     progress=not args.json and sys.stderr.isatty())
+    m = h.metrics
+    fin = h.final()
+    out = {
+        "task": task.name,
+        "scheme": args.scheme,
+        "iterations": args.iterations,
+        "seeds": args.seeds,
+        "gains": gains.to_dict(),
+        "history": [float(v) for v in m["contour_rms_um"].mean(axis=1)],
+        "final": {
+            "contour_rms_um": float(fin["contour_rms_um"].mean()),
+            "contour_max_um": float(fin["contour_max_um"].mean()),
+            "contour_rms_measured_um": float(fin["contour_rms_measured_um"].mean()),
+            "contour_max_measured_um": float(fin["contour_max_measured_um"].mean()),
+            "tracking_rms_um": [float(v) for v in fin["tracking_rms_um"].mean(axis=0)],
+            "input_rms_v": [float(v) for v in fin["input_rms_v"].mean(axis=0)],
+            "input_peak_v": [float(v) for v in fin["input_peak_v"].max(axis=0)],
+        },
+        "noise_floor_um": h.noise_floor_um,
+        "ratio_to_noise_floor": float(fin["contour_rms_um"].mean() / h.noise_floor_um)
+        if h.noise_floor_um > 0 else None,
+        "diverged": bool(h.diverged.any()),
+        "saturated": bool(m["saturated"].any()),
+    }
+    if args.json:
+        print(json.dumps(out))
+        return 0
+    f = out["final"]
+    print(f"{task.name}  {args.scheme}  {args.iterations} iterations  seeds {args.seeds}")
+    print(f"  true contour error    RMS {f['contour_rms_um'] * 1e3:9.2f} nm   max "
+          f"{f['contour_max_um'] * 1e3:9.2f} nm")
+    print(f"  measured contour err  RMS {f['contour_rms_measured_um'] * 1e3:9.2f} nm   max "
+          f"{f['contour_max_measured_um'] * 1e3:9.2f} nm")
+    print(f"  tracking RMS x, y     {f['tracking_rms_um'][0] * 1e3:.2f}, "
+          f"{f['tracking_rms_um'][1] * 1e3:.2f} nm")
+    ratio = out["ratio_to_noise_floor"]
+    print(f"  noise floor           {h.noise_floor_um * 1e3:9.3f} nm   (achieved / floor = "
+          f"{ratio:.1f})" if ratio is not None else "  noise floor           0 (no noise)")
+    print(f"  diverged {out['diverged']}   saturated {out['saturated']}")
+    return 0
+
+
+def cmd_analyze(args) -> int:
+    from .lifted import analyze
+    from .tasks import load_task
+
+    task = load_task(args.task)
+    gains = _gains(args, task, args.scheme)
+    res = analyze(task, args.scheme, gains, route=args.route)
+    res = {"task": task.name, "scheme": args.scheme, **res}
+    if args.json:
+        print(json.dumps(res))
+        return 0
+    print(f"{task.name}  {args.scheme}  M is {res['size']} x {res['size']}  (route: {res['route']})")
+    for k in ("rho", "rho_upper_gain", "norm2", "norm2_robust"):
+        verdict = "< 1" if res[k] < 1 else ">= 1"
+        print(f"  {k:16s} {res[k]:.6f}  ({verdict})")
+    print(f"  freq_bound       x {res['freq_bound'][0]:.6f}  y {res['freq_bound'][1]:.6f}")
+    return 0
+
+
+def cmd_paper(args) -> int:
+    from benchmarks.paper import run_paper
+
+    run_paper(args.out, iterations=args.iterations, seeds=args.seeds, progress=True)
+    return 0
+
+
+def main(argv: list[str] | None = None) -> int:
+    args = build_parser().parse_args(argv)
+    handlers = {"tasks": cmd_tasks, "evaluate": cmd_evaluate, "analyze": cmd_analyze,
+                "paper": cmd_paper}
+    try:
+        with warnings.catch_warnings(), np.errstate(all="ignore"):
+            warnings.simplefilter("ignore", RuntimeWarning)
+            return handlers[args.command](args)
+    except (ValueError, RuntimeError, OSError) as exc:
+        return _fail(str(exc).splitlines()[0] if str(exc) else type(exc).__name__)
+    except KeyboardInterrupt:
+        return _fail("interrupted")
+
+
+if __name__ == "__main__":  # pragma: no cover
+    sys.exit(main())

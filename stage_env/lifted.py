@@ -1,0 +1,300 @@
+"""The lifted system and the convergence numbers of a scheme with a gain set (SPEC section 4).
+
+Lifted per axis (Eq. 12): ``R = P U + d`` with P the lower-triangular Toeplitz matrix of the
+Markov parameters p_1 ... p_N of the *nominal* closed-loop process sensitivity G / (1 + C G)
+(the learned input is a feedforward at the plant input), U = [u(0) ... u(N-1)],
+R = [r(1) ... r(N)]. With E = R_d - R and the linear contour estimate eps = K_x E_x + K_y E_y,
+the update of ``schemes.learning_update`` becomes ``U_{i+1} = M U_i + D`` (Eq. 18), with::
+
+    M11 = Q (I - (L_e + N C_x L_eps K_x) P_x)      M12 = -Q N C_x L_eps K_y P_y
+    M21 = -Q N C_y L_eps K_x P_x                    M22 = Q (I - (L_e + N C_y L_eps K_y) P_y)
+
+(the order of the factors follows from substituting E and eps into Eq. 8: the diagonal N, C, K
+do not commute with the Toeplitz P, L). K and C are taken at the reference (C = K: the
+linearisation about the path), N = I + diag(Phi) with 0 <= Phi <= alpha.
+
+Numbers returned by ``analyze`` (all of them plain floats):
+
+- ``rho``: spectral radius of M at N = I (Eq. 19: convergence iff rho < 1);
+- ``rho_upper_gain``: spectral radius at N = (1 + alpha) I;
+- ``norm2``: ||M||_2 at N = I (< 1 guarantees monotonic convergence of U in the 2-norm);
+- ``norm2_robust``: a bound on ||M(N)||_2 valid for *every* diagonal N between I and
+  (1 + alpha) I. M is affine in N: M(N) = M(N_mid) - Q Delta B with N_mid = (1 + alpha/2) I,
+  ||Delta|| <= alpha/2 and B = C L_eps [K_x P_x, K_y P_y], so
+  ``||M(N)|| <= ||M(N_mid)|| + alpha/2 ||Q|| ||B||`` (and ||C w|| = ||w|| because C is a unit
+  vector per sample);
+- ``freq_bound``: per axis, ``sup_w |Q(e^jw) (1 - L_e(e^jw) P(e^jw))|``, the long-trial
+  frequency-domain bound of the per-axis loop (the CCILC term is time-varying and is covered by
+  the lifted numbers; ``freq_bound_contour`` gives the same bound for the error along the path
+  normal, where the learning gain is L_e + (1 + alpha) L_eps).
+
+Routes: ``dense`` forms M and calls LAPACK (small N); ``matrix-free`` applies M and M^T as
+filters (O(N) each) and uses ARPACK (scipy.sparse.linalg ``eigs`` / ``svds``), with a residual
+check. ``route="auto"`` picks dense for N <= 1000 samples per axis.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+from scipy import linalg, signal
+from scipy.sparse.linalg import ArpackNoConvergence, LinearOperator, eigs, svds
+
+from .feedback import closed_loop, markov_parameters
+from .gains import GainSet
+from .schemes import check_scheme, q_filter
+from .simulate import Simulator
+from .tasks import Task
+
+DENSE_MAX_SAMPLES = 1000
+ARPACK_TOL = 1e-10
+
+
+def _shift_down(v: np.ndarray) -> np.ndarray:
+    out = np.empty_like(v)
+    out[..., 0] = 0.0
+    out[..., 1:] = v[..., :-1]
+    return out
+
+
+def _shift_up(v: np.ndarray) -> np.ndarray:
+    out = np.empty_like(v)
+    out[..., -1] = 0.0
+    out[..., :-1] = v[..., 1:]
+    return out
+
+
+@dataclass
+class LiftedSystem:
+    """Lifted operators of a task, scheme and gain set on the nominal model.
+
+    Parameters
+    ----------
+    sim : Simulator
+        Supplies the trial length, the reference normal and the nominal axes.
+    scheme : str
+    gains : GainSet
+    phi : float
+        N = (1 + phi) I (0 for N = I).
+    """
+
+    sim: Simulator
+    scheme: str
+    gains: GainSet
+    phi: float = 0.0
+
+    def __post_init__(self) -> None:
+        check_scheme(self.scheme)
+        self.n = self.sim.n
+        self.cl = [closed_loop(ax, self.sim.task.feedback)["process"] for ax in self.sim.nominal_axes]
+        self.q = q_filter(self.gains.q_cutoff_hz, self.gains.q_order)
+        self.k = self.sim.normal[:, 1:]  # lifted index i <-> sample i + 1
+        self.c = self.k
+        self.cc = self.scheme in ("ilc+ccilc", "ilc+nlccilc")
+        self.kp = np.asarray(self.gains.kp)
+        self.kd = np.asarray(self.gains.kd)
+
+    # --- building blocks (vectors along the last axis, length N) --------------------------------
+    def p(self, v: np.ndarray, axis: int) -> np.ndarray:
+        b, a = self.cl[axis]
+        ext = np.concatenate([v, np.zeros((*v.shape[:-1], 1))], axis=-1)
+        return signal.lfilter(b, a, ext, axis=-1)[..., 1:]
+
+    def p_t(self, w: np.ndarray, axis: int) -> np.ndarray:
+        return self.p(w[..., ::-1], axis)[..., ::-1]
+
+    @staticmethod
+    def pd(v: np.ndarray, kp, kd) -> np.ndarray:
+        return (kp + kd) * v - kd * _shift_down(v)
+
+    @staticmethod
+    def pd_t(v: np.ndarray, kp, kd) -> np.ndarray:
+        return (kp + kd) * v - kd * _shift_up(v)
+
+    def matvec(self, v: np.ndarray) -> np.ndarray:
+        """M v for v = [U_x; U_y] (length 2N)."""
+        n = self.n
+        v = np.asarray(v, dtype=float).reshape(2, n)
+        pv = np.stack([self.p(v[0], 0), self.p(v[1], 1)])
+        w = v - self.pd(pv, self.kp[:, None], self.kd[:, None])
+        if self.cc:
+            s = self.pd(np.sum(self.k * pv, axis=0), self.gains.kp_eps, self.gains.kd_eps)
+            w = w - (1.0 + self.phi) * self.c * s
+        return self.q.apply(w).ravel()
+
+    def rmatvec(self, w: np.ndarray) -> np.ndarray:
+        """M^T w."""
+        n = self.n
+        a = self.q.apply_adjoint(np.asarray(w, dtype=float).reshape(2, n))
+        g = self.pd_t(a, self.kp[:, None], self.kd[:, None])
+        if self.cc:
+            t = -(1.0 + self.phi) * np.sum(self.c * a, axis=0)
+            s = self.pd_t(t, self.gains.kp_eps, self.gains.kd_eps)
+            g = g - self.k * s
+        out = a - np.stack([self.p_t(g[0], 0), self.p_t(g[1], 1)])
+        return out.ravel()
+
+    def operator(self) -> LinearOperator:
+        m = 2 * self.n
+        return LinearOperator((m, m), matvec=self.matvec, rmatvec=self.rmatvec, dtype=float)
+
+    # --- dense matrices -------------------------------------------------------------------------
+    def P_dense(self, axis: int) -> np.ndarray:
+        h = markov_parameters(*self.cl[axis], self.n + 1)
+        return linalg.toeplitz(h[1:], np.zeros(self.n))
+
+    def Q_dense(self) -> np.ndarray:
+        """Q's lifted matrix: the filter applied to identity columns (padding included)."""
+        return self.q.apply(np.eye(self.n)).T
+
+    def L_dense(self, kp: float, kd: float) -> np.ndarray:
+        n = self.n
+        return (kp + kd) * np.eye(n) - kd * np.eye(n, k=-1)
+
+    def M_dense(self) -> np.ndarray:
+        n = self.n
+        Q = self.Q_dense()
+        P = [self.P_dense(0), self.P_dense(1)]
+        I = np.eye(n)
+        Le = [self.L_dense(self.kp[a], self.kd[a]) for a in range(2)]
+        M = np.zeros((2 * n, 2 * n))
+        if self.scheme == "pi":
+            return M
+        Leps = self.L_dense(self.gains.kp_eps, self.gains.kd_eps) if self.cc else np.zeros((n, n))
+        NC = [(1.0 + self.phi) * self.c[a][:, None] for a in range(2)]
+        for i in range(2):
+            for j in range(2):
+                blk = -(NC[i] * (Leps * self.k[j][None, :])) @ P[j]
+                if i == j:
+                    blk += I - Le[i] @ P[i]
+                M[i * n : (i + 1) * n, j * n : (j + 1) * n] = Q @ blk
+        return M
+
+
+def _with_phi(ls: LiftedSystem, phi: float) -> LiftedSystem:
+    return LiftedSystem(ls.sim, ls.scheme, ls.gains, phi)
+
+
+def _rho_matrix_free(ls: LiftedSystem) -> float:
+    op = ls.operator()
+    try:
+        vals, vecs = eigs(op, k=1, which="LM", tol=ARPACK_TOL, maxiter=20000, ncv=min(64, op.shape[0] - 2))
+    except ArpackNoConvergence as exc:  # pragma: no cover - reported, not hidden
+        raise RuntimeError(f"ARPACK did not converge on rho ({exc})") from None
+    lam, x = vals[0], vecs[:, 0]
+    res = np.linalg.norm(op.matvec(x.real) + 1j * op.matvec(x.imag) - lam * x) / np.linalg.norm(x)
+    if res > 1e-6 * max(abs(lam), 1e-12):
+        raise RuntimeError(f"rho eigenpair residual {res:.2e} too large")
+    return float(abs(lam))
+
+
+def _norm2_matrix_free(op: LinearOperator) -> float:
+    s = svds(op, k=1, which="LM", tol=ARPACK_TOL, maxiter=20000, return_singular_vectors=True,
+             ncv=min(32, min(op.shape) - 1))
+    u, sv, vt = s
+    res = np.linalg.norm(op.matvec(vt[0]) - sv[0] * u[:, 0])
+    if res > 1e-6 * max(sv[0], 1e-12):
+        raise RuntimeError(f"norm2 singular-pair residual {res:.2e} too large")
+    return float(sv[0])
+
+
+def _b_operator(ls: LiftedSystem) -> LinearOperator:
+    """B = L_eps [K_x P_x, K_y P_y] (N x 2N); ||C B|| = ||B||."""
+    n = ls.n
+    g = ls.gains
+
+    def mv(v):
+        v = np.asarray(v, dtype=float).reshape(2, n)
+        s = ls.k[0] * ls.p(v[0], 0) + ls.k[1] * ls.p(v[1], 1)
+        return ls.pd(s, g.kp_eps, g.kd_eps)
+
+    def rmv(w):
+        t = ls.pd_t(np.ravel(w).astype(float), g.kp_eps, g.kd_eps)
+        return np.concatenate([ls.p_t(ls.k[0] * t, 0), ls.p_t(ls.k[1] * t, 1)])
+
+    return LinearOperator((n, 2 * n), matvec=mv, rmatvec=rmv, dtype=float)
+
+
+def _q_operator(ls: LiftedSystem) -> LinearOperator:
+    n = ls.n
+    return LinearOperator(
+        (n, n),
+        matvec=lambda v: ls.q.apply(np.ravel(v)),
+        rmatvec=lambda w: ls.q.apply_adjoint(np.ravel(w)),
+        dtype=float,
+    )
+
+
+def freq_bounds(ls: LiftedSystem, points: int = 4096) -> tuple[list[float], list[float]]:
+    """Per-axis ``sup_w |Q (1 - L P)|`` for L = L_e, and for L = L_e + (1 + alpha) L_eps."""
+    w = np.linspace(0.0, np.pi, points)
+    qmag = ls.q.frequency_response(w)
+    lead = np.exp(1j * w)
+    g = ls.gains
+    out, out_c = [], []
+    alpha = g.alpha if ls.scheme == "ilc+nlccilc" else 0.0
+    for a in range(2):
+        _, pw = signal.freqz(*ls.cl[a], worN=w)
+        le = (ls.kp[a] + ls.kd[a]) * lead - ls.kd[a]
+        leps = ((g.kp_eps + g.kd_eps) * lead - g.kd_eps) if ls.cc else 0.0
+        out.append(float(np.max(np.abs(qmag * (1 - le * pw)))))
+        out_c.append(float(np.max(np.abs(qmag * (1 - (le + (1 + alpha) * leps) * pw)))))
+    return out, out_c
+
+
+def analyze(
+    task: Task | str | Simulator,
+    scheme: str = "ilc+nlccilc",
+    gains: GainSet | None = None,
+    route: str = "auto",
+) -> dict:
+    """Convergence numbers of ``scheme`` with ``gains`` on the task's nominal model.
+
+    Returns
+    -------
+    dict
+        ``rho``, ``rho_upper_gain``, ``norm2``, ``norm2_robust``, ``freq_bound`` [x, y],
+        ``freq_bound_contour`` [x, y], ``size`` (the dimension 2N of M), ``route``.
+    """
+    sim = task if isinstance(task, Simulator) else Simulator(task)
+    check_scheme(scheme)
+    gains = gains or sim.task.gains_for(scheme)
+    if route == "auto":
+        route = "dense" if sim.n <= DENSE_MAX_SAMPLES else "matrix-free"
+    if route not in ("dense", "matrix-free"):
+        raise ValueError(f"route must be 'auto', 'dense' or 'matrix-free', got {route!r}")
+    ls = LiftedSystem(sim, scheme, gains)
+    alpha = gains.alpha if scheme == "ilc+nlccilc" else 0.0
+    fb, fbc = freq_bounds(ls)
+    out: dict = {"size": 2 * sim.n, "route": route, "freq_bound": fb, "freq_bound_contour": fbc}
+    if scheme == "pi":
+        out.update(rho=0.0, rho_upper_gain=0.0, norm2=0.0, norm2_robust=0.0)
+        return out
+    hi = _with_phi(ls, alpha)
+    mid = _with_phi(ls, alpha / 2)
+    if route == "dense":
+        M = ls.M_dense()
+        out["rho"] = float(np.max(np.abs(np.linalg.eigvals(M))))
+        out["norm2"] = float(np.linalg.norm(M, 2))
+        if alpha > 0:
+            Mh = hi.M_dense()
+            out["rho_upper_gain"] = float(np.max(np.abs(np.linalg.eigvals(Mh))))
+            nm = float(np.linalg.norm(mid.M_dense(), 2))
+            qn = float(np.linalg.norm(ls.Q_dense(), 2))
+            B = np.column_stack([_b_operator(ls).matvec(e) for e in np.eye(2 * sim.n)])
+            bn = float(np.linalg.norm(B, 2))
+            out["norm2_robust"] = nm + alpha / 2 * qn * bn
+    else:
+        out["rho"] = _rho_matrix_free(ls)
+        out["norm2"] = _norm2_matrix_free(ls.operator())
+        if alpha > 0:
+            out["rho_upper_gain"] = _rho_matrix_free(hi)
+            nm = _norm2_matrix_free(mid.operator())
+            qn = _norm2_matrix_free(_q_operator(ls))
+            bn = _norm2_matrix_free(_b_operator(ls))
+            out["norm2_robust"] = nm + alpha / 2 * qn * bn
+    if alpha == 0:
+        out["rho_upper_gain"] = out["rho"]
+        out["norm2_robust"] = out["norm2"]
+    return out
