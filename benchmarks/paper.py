@@ -88,8 +88,8 @@ def findings(table: list[dict]) -> list[tuple[str, bool, str]]:
     out.append((
         "At 200 Hz ILC & nonlinear CCILC < ILC & CCILC < ILC",
         order,
-        "Reproduced." if order else
-        "Not reproduced after 30 iterations. The cross-coupled term adds learning gain along "
+        "" if order else
+        "After 30 iterations, the cross-coupled term adds learning gain along "
         "the path normal, which speeds up the first iterations (see the iteration plot), but "
         "with the learned signal entering at the plant input and integral PI feedback, the "
         "process sensitivity vanishes at DC, so |1 - L P| > 1 at low frequencies for any PD "
@@ -104,10 +104,10 @@ def findings(table: list[dict]) -> list[tuple[str, bool, str]]:
     out.append((
         "At 5 Hz the learning schemes bring little over PI",
         little,
-        "Reproduced: PI already tracks a 5 Hz circle closely; what remains is at low frequency, "
+        "PI already tracks a 5 Hz circle closely; what remains is at low frequency, "
         "where a feedforward at the plant input barely moves the stage (the PI integrator "
-        "rejects it), so learning is slow there and brings little or even adds error within "
-        "30 iterations." if little else "Not reproduced: learning gave a large gain at 5 Hz.",
+        "rejects it), so learning is slow there. Within 30 iterations the learning schemes here "
+        "even add error over PI (the slow low-frequency modes described above)." if little else "Learning gave a large gain at 5 Hz.",
     ))
     return out
 

@@ -1,0 +1,88 @@
+import numpy as np
+import pytest
+
+from stage_env.contour import contour_error, linear_contour_error
+from stage_env.trajectory import Circle, Lissajous, SampledPath, Square
+
+
+def test_circle_points_on_and_off():
+    c = Circle(radius_um=5.0, freq_hz=200.0, center_um=(1.0, -2.0))
+    pts = np.array([[1 + 5, 1 + 7, 1 + 3, 1.0], [-2.0, -2.0, -2.0, -2.0 + 5.0]])
+    ce = contour_error(c, pts)
+    np.testing.assert_allclose(ce.eps, [0.0, 2.0, -2.0, 0.0], atol=1e-12)
+    np.testing.assert_allclose(ce.nearest[:, 1], [6.0, -2.0])
+    # direction: eps * C = p* - y, unit length; inward normal on a circle
+    np.testing.assert_allclose(ce.eps * ce.direction, ce.nearest - pts, atol=1e-12)
+    np.testing.assert_allclose(np.linalg.norm(ce.direction, axis=0), 1.0)
+    np.testing.assert_allclose(ce.direction[:, 1], [-1.0, 0.0])
+
+
+def test_square_sides_and_corners():
+    s = Square(side_um=10.0, freq_hz=20.0)
+    pts = np.array([[6.0, 4.0, 8.0, 0.0, 3.0], [0.0, 0.0, 9.0, -7.0, 4.5]])
+    ce = contour_error(s, pts)
+    np.testing.assert_allclose(ce.eps, [1.0, -1.0, 5.0, 2.0, -0.5], atol=1e-12)
+    np.testing.assert_allclose(ce.nearest[:, 2], [5.0, 5.0])  # outside a corner: the corner
+    np.testing.assert_allclose(ce.direction[:, 2], [-0.6, -0.8])  # along p* - y
+    np.testing.assert_allclose(ce.nearest[:, 4], [3.0, 5.0])
+    np.testing.assert_allclose(ce.eps * ce.direction, ce.nearest - pts, atol=1e-12)
+
+
+def test_square_reference_geometry():
+    s = Square(side_um=10.0, freq_hz=20.0)
+    r = s.reference(1)
+    assert r.shape == (2, 1001)
+    np.testing.assert_allclose(r[:, 0], [5.0, 0.0])
+    # constant path speed: every step is perimeter / samples long (corners included)
+    step = np.linalg.norm(np.diff(r, axis=1), axis=0)
+    corner = np.abs(np.abs(r[0, :-1]) - np.abs(r[1, :-1])) < 0.05
+    np.testing.assert_allclose(step[~corner], 40.0 / 1000, rtol=1e-9)
+    assert np.allclose(contour_error(s, r).eps, 0.0, atol=1e-12)
+
+
+def test_polyline_agrees_with_analytic_circle(rng):
+    c = Circle(radius_um=5.0, freq_hz=5.0)
+    poly = SampledPath(c.reference(1)[:, :-1].T)  # 4000 vertices
+    pts = 5.0 * np.stack([np.cos(t := rng.uniform(0, 2 * np.pi, 200)), np.sin(t)])
+    pts *= rng.uniform(0.9, 1.1, 200)
+    a, b = contour_error(c, pts), contour_error(poly, pts)
+    chord = 5.0 * (1 - np.cos(np.pi / 4000))
+    np.testing.assert_allclose(b.eps, a.eps, atol=chord * 1.01)
+    np.testing.assert_allclose(b.direction, a.direction, atol=1e-3)
+
+
+def test_lissajous_points_on_path_have_zero_error():
+    lj = Lissajous(5.0, 3.0, 100.0, 200.0)
+    r = lj.reference(1)
+    assert np.abs(contour_error(lj, r).eps).max() < 1e-5
+
+
+def test_linear_estimate_matches_exact_for_small_errors(rng):
+    c = Circle(radius_um=5.0, freq_hz=200.0)
+    r = c.reference(1)
+    k = c.reference_normal(1)
+    y = r + 1e-3 * rng.standard_normal(r.shape)
+    exact = contour_error(c, y).eps
+    lin = linear_contour_error(k, r - y)
+    np.testing.assert_allclose(lin, exact, atol=1e-5)
+    # K is the left normal (-sin theta, cos theta) of the tangent angle theta
+    theta = np.arctan2(np.gradient(r[1]), np.gradient(r[0]))
+    np.testing.assert_allclose(k[:, 1:-1], np.stack([-np.sin(theta), np.cos(theta)])[:, 1:-1],
+                               atol=1e-3)
+
+
+def test_batched_shapes():
+    c = Circle()
+    pts = np.zeros((3, 2, 7)) + np.array([[6.0], [0.0]])
+    ce = contour_error(c, pts)
+    assert ce.eps.shape == (3, 7) and ce.direction.shape == (3, 2, 7)
+    np.testing.assert_allclose(ce.eps, 1.0)
+
+
+def test_bad_csv(tmp_path):
+    p = tmp_path / "p.csv"
+    p.write_text("a,b\n1,2\n")
+    with pytest.raises(ValueError, match="x_um,y_um"):
+        SampledPath.from_csv(p)
+    with pytest.raises(ValueError, match="does not exist"):
+        SampledPath.from_csv(tmp_path / "none.csv")

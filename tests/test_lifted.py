@@ -1,0 +1,97 @@
+import numpy as np
+import pytest
+from scipy import signal
+
+from stage_env.gains import GainSet
+from stage_env.lifted import DENSE_MAX_SAMPLES, LiftedSystem, analyze
+from stage_env.schemes import SCHEMES
+from stage_env.simulate import LearningRun, Simulator
+from conftest import make_task
+
+GAINS = GainSet(kp=(2.0, 3.0), kd=(4.0, 2.0), kp_eps=1.0, kd_eps=1.5, alpha=0.8,
+                delta_um=0.005, q_cutoff_hz=1500.0, q_order=2)
+
+
+@pytest.fixture(scope="module")
+def sim():
+    return Simulator(make_task("circle"))
+
+
+@pytest.mark.parametrize("scheme", ["ilc", "ilc+ccilc"])
+def test_simulator_iteration_equals_lifted_map(sim, scheme):
+    """No noise, nominal truth, linear contour estimate: U_{i+1} = M U_i + D for 20+ iterations."""
+    run = LearningRun(sim, scheme, [0], contour="linear")
+    us = []
+    for _ in range(23):
+        run.step(GAINS)
+        us.append(run.u[0].ravel().copy())
+    ls = LiftedSystem(sim, scheme, GAINS)
+    assert not us[0].any()  # U_0 = 0: the PI-only first trial
+    D = us[1]  # U_1 = M U_0 + D
+    for i in range(1, 22):
+        pred = ls.matvec(us[i]) + D
+        assert np.linalg.norm(pred - us[i + 1]) <= 1e-9 * np.linalg.norm(us[i + 1])
+
+
+def test_dense_blocks_match_filters(sim, rng):
+    ls = LiftedSystem(sim, "ilc+nlccilc", GAINS, phi=0.4)
+    v = rng.standard_normal(sim.n)
+    np.testing.assert_allclose(ls.Q_dense() @ v, signal.filtfilt(ls.q.b, ls.q.a, v), atol=1e-12)
+    w = rng.standard_normal(2 * sim.n)
+    x = rng.standard_normal(2 * sim.n)
+    M = ls.M_dense()
+    np.testing.assert_allclose(M @ x, ls.matvec(x), atol=1e-11)
+    np.testing.assert_allclose(M.T @ w, ls.rmatvec(w), atol=1e-11)
+    # P is the Toeplitz matrix of the Markov parameters: simulate a unit input pulse
+    u = np.zeros((1, 2, sim.n))
+    u[0, 0, 10] = 1.0
+    base = sim.trial(np.zeros((1, 2, sim.n))).position[0, 0, 1:]
+    resp = sim.trial(u).position[0, 0, 1:] - base
+    np.testing.assert_allclose(resp, ls.P_dense(0)[:, 10], atol=1e-12)
+
+
+@pytest.mark.parametrize("scheme", SCHEMES)
+def test_matrix_free_agrees_with_dense(scheme):
+    sim = Simulator(make_task("circle", periods=3))
+    d = analyze(sim, scheme, GAINS, route="dense")
+    m = analyze(sim, scheme, GAINS, route="matrix-free")
+    for k in ("rho", "rho_upper_gain", "norm2", "norm2_robust"):
+        assert m[k] == pytest.approx(d[k], rel=1e-6, abs=1e-12), k
+    assert d["route"] == "dense" and m["route"] == "matrix-free"
+
+
+def test_route_selection():
+    small = Simulator(make_task("circle", periods=1))
+    big = Simulator(make_task("circle", freq_hz=10.0, periods=1))
+    assert small.n <= DENSE_MAX_SAMPLES < big.n
+    assert analyze(small, "ilc", GAINS)["route"] == "dense"
+    assert analyze(big, "ilc", GAINS)["route"] == "matrix-free"
+
+
+def test_robust_bound_covers_every_n(sim, rng):
+    sim3 = Simulator(make_task("circle", periods=2))
+    res = analyze(sim3, "ilc+nlccilc", GAINS, route="dense")
+    assert res["norm2_robust"] >= res["norm2"]
+    base = LiftedSystem(sim3, "ilc+nlccilc", GAINS)
+    A = LiftedSystem(sim3, "ilc+nlccilc", GAINS.replace(kp_eps=0.0, kd_eps=0.0)).M_dense()
+    B = base.M_dense() - A  # = -Q C L_eps K P at N = I
+    for _ in range(5):
+        phi = rng.uniform(0, GAINS.alpha, sim3.n)
+        nvec = np.concatenate([1 + phi, 1 + phi])
+        # M(N) = A + Q N Q^-1 B is not how N enters; build it from the definition instead
+        ls = LiftedSystem(sim3, "ilc+nlccilc", GAINS)
+        Q = ls.Q_dense()
+        inner = np.linalg.lstsq(np.kron(np.eye(2), Q), B, rcond=None)[0]
+        MN = A + np.kron(np.eye(2), Q) @ (nvec[:, None] * inner)
+        assert np.linalg.norm(MN, 2) <= res["norm2_robust"] + 1e-9
+
+
+def test_freq_bound_is_one_at_dc_for_pd_learning(sim):
+    """The process sensitivity vanishes at DC (integral PI), so sup |Q (1 - L P)| >= 1."""
+    res = analyze(sim, "ilc", GAINS)
+    assert min(res["freq_bound"]) >= 1.0 - 1e-9
+
+
+def test_pi_scheme_has_zero_map(sim):
+    res = analyze(sim, "pi", GAINS)
+    assert res["rho"] == 0.0 and res["norm2"] == 0.0

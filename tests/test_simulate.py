@@ -1,0 +1,108 @@
+import numpy as np
+import pytest
+
+from stage_env.gains import GainSet
+from stage_env.simulate import LearningRun, Simulator, learning_run, noise_floor
+from stage_env.tasks import load_task
+from conftest import make_task
+
+
+def test_fast_kernel_equals_reference_on_paper_stage(rng):
+    task = load_task("circle-200hz").with_overrides(
+        truth={"voltage_limit_v": 30.0}, noise={"disturbance_std_v": 0.01}
+    )
+    fast, ref = Simulator(task, fast=True), Simulator(task, fast=False)
+    uff = 5 * rng.standard_normal((3, 2, fast.n))
+    noise, dist = fast.draw_noise(fast.rngs([0, 1, 2]))
+    a, b = fast.trial(uff, noise, dist), ref.trial(uff, noise, dist)
+    np.testing.assert_allclose(a.position, b.position, rtol=0, atol=1e-12)
+    np.testing.assert_allclose(a.voltage, b.voltage, rtol=0, atol=1e-12)
+    np.testing.assert_array_equal(a.saturated, b.saturated)
+    assert a.saturated.any()
+    assert np.abs(a.voltage).max() <= 30.0
+
+
+def test_linear_truth_matches_closed_loop_filters():
+    from scipy import signal
+
+    from stage_env.feedback import closed_loop
+
+    sim = Simulator(make_task("circle", truth={"preset": "nominal", "gain_scale_x": 1.1,
+                                                "flexible_mode_hz": 2000.0}))
+    u = np.zeros((1, 2, sim.n))
+    u[0, 0, 3] = 1.0
+    resp = sim.trial(u).position[0, 0] - sim.trial(0 * u).position[0, 0]
+    b, a = closed_loop(sim.truth_axes[0], sim.task.feedback)["process"]
+    imp = np.zeros(sim.n + 1)
+    imp[3] = 1.0
+    np.testing.assert_allclose(resp, signal.lfilter(b, a, imp), atol=1e-10)
+
+
+def test_determinism_and_common_random_numbers():
+    h1 = learning_run("circle-200hz", "ilc", iterations=3, seeds=[4, 5])
+    h2 = learning_run("circle-200hz", "ilc", iterations=3, seeds=[4, 5])
+    for k in h1.metrics:
+        np.testing.assert_array_equal(h1.metrics[k], h2.metrics[k])
+    # The same seed gives the same noise at each iteration whatever the scheme and gains.
+    sim = Simulator("circle-200hz")
+    ra = LearningRun(sim, "ilc", [7])
+    rb = LearningRun(sim, "ilc+nlccilc", [7])
+    for _ in range(3):
+        ra.step(GainSet())
+        rb.step(GainSet(kp=(1.0, 1.0)))
+        np.testing.assert_allclose(ra.record.measured - ra.record.position,
+                                   rb.record.measured - rb.record.position, rtol=0, atol=1e-14)
+    assert not np.allclose(ra.record.position, rb.record.position)
+
+
+def test_history_shapes_and_flags():
+    h = learning_run("circle-200hz", "ilc+nlccilc", iterations=4, seeds=[0, 1, 2])
+    assert h.metrics["contour_rms_um"].shape == (5, 3)
+    assert h.metrics["tracking_rms_um"].shape == (5, 3, 2)
+    for k in ("contour_max_um", "contour_rms_measured_um", "input_rms_v", "input_peak_v",
+              "saturated", "diverged"):
+        assert k in h.metrics
+    assert h.last.position.shape == (3, 2, 501)
+    assert not h.diverged.any()
+
+
+def test_every_learning_scheme_beats_pi_tenfold_at_200hz():
+    seeds = [0, 1, 2]
+    pi = learning_run("circle-200hz", "pi", iterations=30, seeds=seeds).final()["contour_rms_um"]
+    for scheme in ("ilc", "ilc+ccilc", "ilc+nlccilc"):
+        f = learning_run("circle-200hz", scheme, iterations=30, seeds=seeds).final()
+        assert 10 * f["contour_rms_um"].mean() <= pi.mean(), scheme
+
+
+def test_divergence_is_flagged_and_finite():
+    g = GainSet(kp=(200.0, 200.0), kd=(0.0, 0.0), q_cutoff_hz=9000.0)
+    h = learning_run("circle-200hz", "ilc", g, iterations=15, seeds=[0])
+    assert h.diverged.all()
+    for v in h.metrics.values():
+        assert np.all(np.isfinite(v))
+
+
+def test_noise_floor_matches_monte_carlo():
+    """Deviation caused by gauge noise alone, along the path normal, has the floor's RMS."""
+    task = make_task("circle", noise_std=0.005)
+    sim = Simulator(task)
+    floor = noise_floor(sim)
+    clean = sim.trial(np.zeros((1, 2, sim.n))).position
+    seeds = list(range(1000))
+    noise, _ = sim.draw_noise(sim.rngs(seeds))
+    rec = sim.trial(np.zeros((len(seeds), 2, sim.n)), noise)
+    dev = np.einsum("rin,in->rn", (rec.position - clean)[..., sim.measure],
+                    sim.normal[:, sim.measure])
+    assert np.sqrt(np.mean(dev**2)) == pytest.approx(floor, rel=0.03)
+
+
+def test_learning_never_beats_the_noise_floor():
+    task = load_task("circle-200hz").with_overrides(noise={"measurement_std_um": 0.05})
+    h = learning_run(task, "ilc", iterations=30, seeds=[0, 1, 2, 3])
+    assert h.metrics["contour_rms_um"].mean(axis=1).min() >= 0.9 * h.noise_floor_um
+
+
+def test_bad_feedforward_shape():
+    sim = Simulator("circle-200hz")
+    with pytest.raises(ValueError, match="shape"):
+        sim.trial(np.zeros((1, 2, 10)))
