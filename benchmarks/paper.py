@@ -107,7 +107,9 @@ def findings(table: list[dict]) -> list[tuple[str, bool, str]]:
         "PI already tracks a 5 Hz circle closely; what remains is at low frequency, "
         "where a feedforward at the plant input barely moves the stage (the PI integrator "
         "rejects it), so learning is slow there. Within 30 iterations the learning schemes here "
-        "even add error over PI (the slow low-frequency modes described above)." if little else "Learning gave a large gain at 5 Hz.",
+        "even add error over PI (the slow low-frequency modes described above)."
+        if little
+        else "Learning gave a large gain at 5 Hz.",
     ))
     return out
 

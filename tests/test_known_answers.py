@@ -2,9 +2,9 @@
 
 import numpy as np
 import pytest
+from conftest import make_task
 
 from stage_env.simulate import Simulator
-from conftest import make_task
 
 ROWS = [
     ("circle", "backward", 1.705507, 1.813100),

@@ -1,12 +1,12 @@
 import numpy as np
 import pytest
+from conftest import make_task
 from scipy import signal
 
 from stage_env.gains import GainSet
 from stage_env.lifted import DENSE_MAX_SAMPLES, LiftedSystem, analyze
 from stage_env.schemes import SCHEMES
 from stage_env.simulate import LearningRun, Simulator
-from conftest import make_task
 
 GAINS = GainSet(kp=(2.0, 3.0), kd=(4.0, 2.0), kp_eps=1.0, kd_eps=1.5, alpha=0.8,
                 delta_um=0.005, q_cutoff_hz=1500.0, q_order=2)

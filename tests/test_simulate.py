@@ -1,10 +1,10 @@
 import numpy as np
 import pytest
+from conftest import make_task
 
 from stage_env.gains import GainSet
 from stage_env.simulate import LearningRun, Simulator, learning_run, noise_floor
 from stage_env.tasks import load_task
-from conftest import make_task
 
 
 def test_fast_kernel_equals_reference_on_paper_stage(rng):

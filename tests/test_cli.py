@@ -1,0 +1,128 @@
+import json
+import subprocess
+import sys
+
+import pytest
+
+from stage_env.cli import main
+
+
+def run(capsys, *argv):
+    code = main(list(argv))
+    out = capsys.readouterr()
+    return code, out.out, out.err
+
+
+def test_tasks(capsys):
+    code, out, _ = run(capsys, "tasks")
+    assert code == 0 and "circle-200hz" in out and "square" in out
+
+
+def test_evaluate_json(capsys):
+    code, out, _ = run(capsys, "evaluate", "circle-200hz", "--scheme", "ilc", "--iterations",
+                       "3", "--seeds", "0,1", "--json")
+    assert code == 0
+    d = json.loads(out)
+    for k in ("task", "scheme", "iterations", "seeds", "history", "final", "noise_floor_um",
+              "diverged"):
+        assert k in d
+    assert len(d["history"]) == 4 and d["seeds"] == [0, 1]
+    assert set(d["final"]) >= {"contour_rms_um", "contour_max_um", "contour_rms_measured_um",
+                               "tracking_rms_um"}
+    assert len(d["final"]["tracking_rms_um"]) == 2
+
+
+def test_evaluate_with_gains_file(capsys, tmp_path):
+    from stage_env.gains import GainSet
+
+    p = tmp_path / "g.json"
+    GainSet(kp=(1.0, 1.0)).to_json(p)
+    code, out, _ = run(capsys, "evaluate", "square", "--gains", str(p), "--iterations", "1",
+                       "--seeds", "0")
+    assert code == 0 and "true contour error" in out
+
+
+def test_analyze_json(capsys):
+    code, out, _ = run(capsys, "analyze", "circle-200hz", "--scheme", "ilc+nlccilc", "--json")
+    d = json.loads(out)
+    assert code == 0
+    for k in ("rho", "rho_upper_gain", "norm2", "norm2_robust", "freq_bound", "size"):
+        assert k in d
+    assert d["size"] == 1000 and d["route"] == "dense"
+
+
+@pytest.mark.parametrize(
+    "argv,match",
+    [
+        (["evaluate", "circle-9hz"], "unknown task 'circle-9hz'"),
+        (["evaluate", "circle-200hz", "--scheme", "lqr"], "unknown scheme 'lqr'"),
+        (["evaluate", "circle-200hz", "--seeds", "a,b"], "--seeds"),
+        (["evaluate", "circle-200hz", "--iterations", "-3"], ">= 0"),
+        (["analyze", "circle-200hz", "--gains", "/nonexistent.json"], "does not exist"),
+    ],
+)
+def test_errors_are_one_line(capsys, argv, match):
+    with pytest.raises(SystemExit) as exc:
+        raise SystemExit(main(argv))
+    assert exc.value.code == 2
+    err = capsys.readouterr().err.strip()
+    assert len(err.splitlines()) == 1 and err.startswith("stage-ilc: error:")
+    assert __import__("re").search(match, err)
+
+
+def _write(tmp_path, name, text):
+    p = tmp_path / name
+    p.write_text(text)
+    return str(p)
+
+
+@pytest.mark.parametrize(
+    "gains,match",
+    [
+        ('{"kp": [NaN, 1], "kd": [0, 0], "kp_eps": 0, "kd_eps": 0, "alpha": 0, "delta_um": 0, '
+         '"q_cutoff_hz": 1000, "q_order": 2}', "finite"),
+        ('{"kp": [-1, 1], "kd": [0, 0], "kp_eps": 0, "kd_eps": 0, "alpha": 0, "delta_um": 0, '
+         '"q_cutoff_hz": 1000, "q_order": 2}', ">= 0"),
+        ('{"kp": [1, 1], "kd": [0, 0], "kp_eps": 0, "kd_eps": 0, "alpha": 0, "delta_um": 0, '
+         '"q_cutoff_hz": 10000, "q_order": 2}', "Nyquist"),
+    ],
+)
+def test_bad_gain_files(capsys, tmp_path, gains, match):
+    p = _write(tmp_path, "g.json", gains)
+    code = main(["evaluate", "circle-200hz", "--gains", p, "--iterations", "1"])
+    err = capsys.readouterr().err
+    assert code == 2 and match in err and len(err.strip().splitlines()) == 1
+
+
+@pytest.mark.parametrize(
+    "toml,match",
+    [
+        ('[trajectory]\nkind = "circle"\nperiods = 0\n', "periods"),
+        ('[trajectory]\nradius = 5.0\n', "unknown key"),
+        ('[trajectory]\nradius_um = "five"\n', "radius_um"),
+        ('[trajectory\n', "invalid TOML"),
+    ],
+)
+def test_bad_toml(capsys, tmp_path, toml, match):
+    p = _write(tmp_path, "t.toml", toml)
+    code = main(["evaluate", p, "--iterations", "1"])
+    err = capsys.readouterr().err
+    assert code == 2 and match in err and len(err.strip().splitlines()) == 1
+
+
+def test_console_script_has_no_traceback():
+    r = subprocess.run([sys.executable, "-m", "stage_env.cli", "evaluate", "nope"],
+                       capture_output=True, text=True)
+    assert r.returncode == 2
+    assert "Traceback" not in r.stderr and "unknown task 'nope'" in r.stderr
+
+
+def test_paper_writes_outputs(tmp_path):
+    from benchmarks.paper import run_paper
+
+    doc = run_paper(tmp_path, iterations=2, seeds=(0,))
+    for f in ("paper.md", "paper.csv", "paper.json", "paper_circle-200hz.png",
+              "paper_iterations.png"):
+        assert (tmp_path / f).stat().st_size > 0
+    assert len(doc["table"]) == 12 and len(doc["findings"]) == 3
+    assert not list(tmp_path.glob("*.tmp"))

@@ -1,0 +1,119 @@
+import json
+import math
+
+import pytest
+
+from stage_env.gains import GainSet
+from stage_env.tasks import load_task, registered_tasks, task_from_dict
+
+
+def test_gain_json_round_trip(tmp_path):
+    g = GainSet(kp=(1.5, 2.5), kd=(0.5, 0.0), kp_eps=0.3, kd_eps=0.1, alpha=2.0, delta_um=0.02,
+                q_cutoff_hz=800.0, q_order=3)
+    p = tmp_path / "g.json"
+    g.to_json(p)
+    d = json.loads(p.read_text())
+    assert d["kp"] == [1.5, 2.5] and d["q_order"] == 3
+    assert set(d) == {"kp", "kd", "kp_eps", "kd_eps", "alpha", "delta_um", "q_cutoff_hz",
+                      "q_order"}
+    assert GainSet.from_json(p) == g
+
+
+@pytest.mark.parametrize(
+    "change,match",
+    [
+        ({"kp": [math.nan, 1.0]}, "finite"),
+        ({"kd": [1.0, -1.0]}, ">= 0"),
+        ({"alpha": -0.1}, ">= 0"),
+        ({"q_cutoff_hz": 10000.0}, "Nyquist"),
+        ({"q_cutoff_hz": 0.0}, "Nyquist"),
+        ({"q_order": 2.5}, "q_order"),
+        ({"kp": [1.0]}, r"\[x, y\]"),
+        ({"kp_eps": "a"}, "number"),
+    ],
+)
+def test_bad_gains(change, match):
+    d = GainSet().to_dict()
+    d.update(change)
+    with pytest.raises(ValueError, match=match):
+        GainSet.from_dict(d)
+
+
+def test_gain_keys_checked(tmp_path):
+    d = GainSet().to_dict()
+    d["gamma"] = 1
+    with pytest.raises(ValueError, match="unknown gain key"):
+        GainSet.from_dict(d)
+    del d["gamma"], d["alpha"]
+    with pytest.raises(ValueError, match="missing"):
+        GainSet.from_dict(d)
+    bad = tmp_path / "bad.json"
+    bad.write_text("{not json")
+    with pytest.raises(ValueError, match="not valid JSON"):
+        GainSet.from_json(bad)
+
+
+def test_registry_has_the_paper_tasks():
+    names = registered_tasks()
+    for n in ("circle-5hz", "circle-200hz", "square"):
+        assert n in names
+        t = load_task(n)
+        assert t.truth.coupling == pytest.approx(0.01)
+        assert t.truth.hysteresis and t.truth.flexible_mode_hz == 2000.0
+        assert t.noise.measurement_std_um == pytest.approx(0.005)
+        for s in ("ilc", "ilc+ccilc", "ilc+nlccilc"):
+            assert s in t.default_gains
+    assert load_task("circle-5hz").trajectory.period_samples == 4000
+    assert load_task("circle-200hz").periods == 5
+
+
+def test_default_gains_certified_where_the_lifted_map_is_small():
+    from stage_env.lifted import analyze
+
+    for s in ("ilc", "ilc+ccilc", "ilc+nlccilc"):
+        res = analyze("circle-200hz", s)
+        assert res["rho"] < 1 and res["rho_upper_gain"] < 1, s
+
+
+def test_toml_file(tmp_path):
+    p = tmp_path / "my.toml"
+    p.write_text(
+        '[trajectory]\nkind = "lissajous"\namp_x_um = 4.0\namp_y_um = 3.0\nfreq_x_hz = 100.0\n'
+        'freq_y_hz = 200.0\nperiods = 2\n[truth]\npreset = "nominal"\ncoupling = 0.02\n'
+    )
+    t = load_task(p)
+    assert t.name == "my" and t.truth.coupling == 0.02 and t.periods == 2
+    csv = tmp_path / "path.csv"
+    csv.write_text("x_um,y_um\n" + "\n".join(f"{math.cos(k / 50 * math.tau)},"
+                                              f"{math.sin(k / 50 * math.tau)}" for k in range(50)))
+    p2 = tmp_path / "s.toml"
+    p2.write_text('[trajectory]\nkind = "samples"\nfile = "path.csv"\nperiods = 2\n')
+    assert load_task(p2).trajectory.period_samples == 50
+
+
+@pytest.mark.parametrize(
+    "spec,match",
+    [
+        ({"trajectory": {"kind": "triangle"}}, "trajectory.kind"),
+        ({"trajectory": {"radius": 5}}, r"unknown key\(s\) in \[trajectory\]: radius"),
+        ({"trajectory": {"periods": 0}}, "periods"),
+        ({"trajectory": {"radius_um": -1.0}}, "radius_um"),
+        ({"trajectory": {"freq_hz": 333.0}}, "whole"),
+        ({"trajectory": {"periods": 2, "measure_periods": 3}}, "measure_periods"),
+        ({"truth": {"preset": "mars"}}, "truth.preset"),
+        ({"truth": {"coupling": "big"}}, "truth.coupling"),
+        ({"truth": {"gain_scale_x": 0.0}}, "gain_scale_x"),
+        ({"noise": {"measurement_std_um": -1.0}}, "measurement_std_um"),
+        ({"feedback": {"form": "euler"}}, "feedback.form"),
+        ({"colour": {}}, "unknown section"),
+        ({"gains": {"lqr": {}}}, "unknown scheme"),
+    ],
+)
+def test_bad_task_specs(spec, match):
+    with pytest.raises(ValueError, match=match):
+        task_from_dict(spec)
+
+
+def test_unknown_task_name():
+    with pytest.raises(ValueError, match="unknown task 'circle-9hz'"):
+        load_task("circle-9hz")
