@@ -46,18 +46,23 @@ def contour_error(path: Trajectory, points: np.ndarray) -> ContourError:
         raise ValueError(f"points must have shape (..., 2, n), got {pts.shape}")
     lead = pts.shape[:-2]
     n = pts.shape[-1]
-    flat = np.moveaxis(pts, -2, 0).reshape(2, -1)
+    flat = pts if not lead else pts.reshape(-1, 2, n).transpose(1, 0, 2).reshape(2, -1)
     p_star, normal = path.nearest(flat)
     v = p_star - flat
     dist = np.hypot(v[0], v[1])
     # Right of travel (v along +left normal) -> positive.
-    side = np.where(np.einsum("ij,ij->j", v, normal) >= 0, 1.0, -1.0)
+    side = np.where(v[0] * normal[0] + v[1] * normal[1] >= 0, 1.0, -1.0)
     eps = side * dist
-    safe = np.where(dist > 0, dist, 1.0)
-    direction = np.where(dist > 0, v / (side * safe), normal)
+    if dist.all():
+        direction = v / eps
+    else:
+        safe = np.where(dist > 0, dist, 1.0)
+        direction = np.where(dist > 0, v / (side * safe), normal)
 
     def back(a: np.ndarray) -> np.ndarray:
-        return np.moveaxis(a.reshape((2, *lead, n)), 0, -2)
+        if not lead:
+            return a
+        return a.reshape(2, -1, n).transpose(1, 0, 2).reshape((*lead, 2, n))
 
     return ContourError(eps=eps.reshape((*lead, n)), direction=back(direction), nearest=back(p_star))
 

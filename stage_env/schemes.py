@@ -23,6 +23,32 @@ from .plant import FS_HZ
 SCHEMES = ("pi", "ilc", "ilc+ccilc", "ilc+nlccilc")
 
 
+def _iir_pass_loop(b, a, zi, x, out):
+    """lfilter (direct form II transposed, a[0] = 1) along the last axis of 2-D ``x``, each row
+    starting from the state ``zi * x[row, 0]``; writes ``out``."""
+    m = len(zi)
+    z = np.empty(m)
+    for r in range(x.shape[0]):
+        x0 = x[r, 0]
+        for i in range(m):
+            z[i] = zi[i] * x0
+        for k in range(x.shape[1]):
+            xk = x[r, k]
+            yk = b[0] * xk + z[0]
+            for i in range(m - 1):
+                z[i] = b[i + 1] * xk + z[i + 1] - a[i + 1] * yk
+            z[m - 1] = b[m] * xk - a[m] * yk
+            out[r, k] = yk
+
+
+try:  # pragma: no cover - exercised implicitly
+    import numba
+
+    _iir_pass = numba.njit(cache=True, nogil=True)(_iir_pass_loop)
+except ImportError:  # pragma: no cover
+    _iir_pass = None
+
+
 def check_scheme(scheme: str) -> str:
     if scheme not in SCHEMES:
         raise ValueError(f"unknown scheme {scheme!r}; choose one of {', '.join(SCHEMES)}")
@@ -83,6 +109,11 @@ class ZeroPhaseLowpass:
 
     def _pass(self, x: np.ndarray) -> np.ndarray:
         """lfilter with initial state ``zi * x[0]`` (a linear map of x)."""
+        if _iir_pass is not None:
+            flat = np.ascontiguousarray(x.reshape(-1, x.shape[-1]))
+            out = np.empty_like(flat)
+            _iir_pass(self.b, self.a, self.zi, flat, out)
+            return out.reshape(x.shape)
         zi = self.zi * x[..., :1]
         return signal.lfilter(self.b, self.a, x, axis=-1, zi=zi)[0]
 

@@ -17,7 +17,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from .contour import contour_error, linear_contour_error
+from .contour import ContourError, contour_error, linear_contour_error
 from .feedback import closed_loop, markov_parameters
 from .gains import GainSet
 from .plant import FS_HZ, coupling_matrix, discretise_nominal, discretise_truth, equilibrium_state
@@ -174,6 +174,8 @@ class TrialRecord:
     voltage: np.ndarray
     feedforward: np.ndarray
     saturated: np.ndarray
+    #: exact contour error of ``measured`` over the whole trial (set by ``Simulator.metrics``)
+    measured_contour: ContourError | None = None
 
 
 class Simulator:
@@ -232,10 +234,14 @@ class Simulator:
         nz = self.task.noise
         m = np.empty((len(rngs), 2, self.n + 1))
         d = np.empty((len(rngs), 2, self.n))
+        k = 2 * (self.n + 1)
         for i, g in enumerate(rngs):
-            m[i] = g.standard_normal((2, self.n + 1))
-            d[i] = g.standard_normal((2, self.n))
-        return m * nz.measurement_std_um, d * nz.disturbance_std_v
+            z = g.standard_normal(k + 2 * self.n)
+            m[i] = z[:k].reshape(2, self.n + 1)
+            d[i] = z[k:].reshape(2, self.n)
+        m *= nz.measurement_std_um
+        d *= nz.disturbance_std_v
+        return m, d
 
     # --- one trial -----------------------------------------------------------------------------
     def trial(
@@ -276,46 +282,57 @@ class Simulator:
 
     # --- errors and metrics --------------------------------------------------------------------
     def errors(
-        self, measured: np.ndarray, contour: str = "exact"
+        self, measured: np.ndarray | TrialRecord, contour: str = "exact"
     ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         """Tracking error ``(R, 2, N+1)``, contour error ``(R, N+1)`` and direction
-        ``(R, 2, N+1)`` of measured positions. ``contour="linear"`` uses Koren's estimate with
-        C = K (what the lifted analysis assumes)."""
+        ``(R, 2, N+1)`` of measured positions (an array, or a record whose measured contour
+        error is reused). ``contour="linear"`` uses Koren's estimate with C = K (what the lifted
+        analysis assumes)."""
+        rec = measured if isinstance(measured, TrialRecord) else None
+        measured = rec.measured if rec is not None else measured
         e = self.reference - measured
         if contour == "linear":
             eps = linear_contour_error(self.normal, e)
             return e, eps, np.broadcast_to(self.normal, e.shape)
         if contour != "exact":
             raise ValueError(f"contour must be 'exact' or 'linear', got {contour!r}")
-        ce = contour_error(self.path, measured)
+        ce = rec.measured_contour if rec is not None and rec.measured_contour else None
+        ce = ce or contour_error(self.path, measured)
         return e, ce.eps, ce.direction
 
+    @np.errstate(over="ignore", invalid="ignore")
     def metrics(self, rec: TrialRecord) -> dict[str, np.ndarray]:
         """Per-run metrics over the measurement window (arrays of shape (R,) or (R, 2))."""
         m = self.measure
-        true_eps = contour_error(self.path, rec.position[..., m]).eps
-        meas_eps = contour_error(self.path, rec.measured[..., m]).eps
+        runs = rec.position.shape[0]
+        both = contour_error(self.path, np.concatenate([rec.position, rec.measured]))
+        rec.measured_contour = ContourError(
+            both.eps[runs:], both.direction[runs:], both.nearest[runs:]
+        )
+        eps_w = both.eps[:, m]
+        eps_rms = np.sqrt(np.mean(eps_w * eps_w, axis=-1))
+        eps_max = np.max(np.abs(eps_w), axis=-1)
         trk = self.reference[:, m] - rec.position[..., m]
         u = rec.voltage[..., m]
         out = {
-            "contour_rms_um": np.sqrt(np.mean(true_eps**2, axis=-1)),
-            "contour_max_um": np.max(np.abs(true_eps), axis=-1),
-            "contour_rms_measured_um": np.sqrt(np.mean(meas_eps**2, axis=-1)),
-            "contour_max_measured_um": np.max(np.abs(meas_eps), axis=-1),
-            "tracking_rms_um": np.sqrt(np.mean(trk**2, axis=-1)),
-            "input_rms_v": np.sqrt(np.mean(u**2, axis=-1)),
+            "contour_rms_um": eps_rms[:runs],
+            "contour_max_um": eps_max[:runs],
+            "contour_rms_measured_um": eps_rms[runs:],
+            "contour_max_measured_um": eps_max[runs:],
+            "tracking_rms_um": np.sqrt(np.mean(trk * trk, axis=-1)),
+            "input_rms_v": np.sqrt(np.mean(u * u, axis=-1)),
             "input_peak_v": np.max(np.abs(u), axis=-1),
         }
-        bad = ~np.isfinite(rec.position).all(axis=(1, 2)) | ~np.isfinite(rec.voltage).all(axis=(1, 2))
-        with np.errstate(invalid="ignore"):
-            big = (np.abs(self.reference - rec.position).max(axis=(1, 2)) > DIVERGENCE_LIMIT_UM) | (
-                np.abs(rec.voltage).max(axis=(1, 2)) > DIVERGENCE_LIMIT_V
-            )
-        out["diverged"] = bad | big
+        # "not <=" is also true for NaN: non-finite signals count as diverged.
+        worst_e = np.max(np.abs(self.reference - rec.position), axis=(1, 2))
+        worst_u = np.max(np.abs(rec.voltage), axis=(1, 2))
+        out["diverged"] = ~((worst_e <= DIVERGENCE_LIMIT_UM) & (worst_u <= DIVERGENCE_LIMIT_V))
         out["saturated"] = rec.saturated.copy()
-        for k, v in out.items():
-            if v.dtype.kind == "f":
-                out[k] = np.nan_to_num(np.minimum(v, METRIC_CAP), nan=METRIC_CAP, posinf=METRIC_CAP)
+        if out["diverged"].any():
+            for k, v in out.items():
+                if v.dtype.kind == "f":
+                    out[k] = np.nan_to_num(np.minimum(v, METRIC_CAP), nan=METRIC_CAP,
+                                           posinf=METRIC_CAP)
         return out
 
 
@@ -368,7 +385,7 @@ class LearningRun:
         PI-only trial), simulate it, and return its metrics."""
         sim = self.sim
         if self.record is not None and self.scheme != "pi":
-            e, eps, c = sim.errors(self.record.measured, self.contour)
+            e, eps, c = sim.errors(self.record, self.contour)
             if isinstance(gains, list):
                 u = np.stack([
                     learning_update(self.scheme, g, self.u[i], e[i], eps[i], c[i])
@@ -376,18 +393,20 @@ class LearningRun:
                 ])
             else:
                 u = learning_update(self.scheme, gains, self.u, e, eps, c)
-            u[self.diverged] = 0.0
+            if self.diverged.any():
+                u[self.diverged] = 0.0
             self.u = u
         noise, dist = sim.draw_noise(self.rngs)
         rec = sim.trial(self.u, noise, dist)
         met = sim.metrics(rec)
-        if self.last_metrics is not None:
-            frozen = self.diverged
+        frozen = self.diverged
+        if self.last_metrics is not None and frozen.any():
             for k in met:
                 met[k][frozen] = self.last_metrics[k][frozen]
-        self.diverged = self.diverged | met["diverged"]
+        self.diverged = frozen | met["diverged"]
         met["diverged"] = self.diverged.copy()
-        self.u[self.diverged] = 0.0
+        if self.diverged.any():
+            self.u[self.diverged] = 0.0
         self.record = rec
         self.last_metrics = met
         self.iteration += 1

@@ -101,8 +101,10 @@ class Circle(Trajectory):
         c = np.asarray(self.center_um, dtype=float)[:, None]
         d = points - c
         rho = np.hypot(d[0], d[1])
-        safe = np.where(rho > 0, rho, 1.0)
-        radial = np.where(rho > 0, d / safe, np.array([[1.0], [0.0]]))
+        if rho.all():
+            radial = d / rho
+        else:
+            radial = np.where(rho > 0, d / np.where(rho > 0, rho, 1.0), np.array([[1.0], [0.0]]))
         return c + self.radius_um * radial, -radial
 
 
