@@ -179,10 +179,15 @@ def _with_phi(ls: LiftedSystem, phi: float) -> LiftedSystem:
 def _rho_matrix_free(ls: LiftedSystem) -> float:
     op = ls.operator()
     try:
-        vals, vecs = eigs(op, k=1, which="LM", tol=ARPACK_TOL, maxiter=20000, ncv=min(64, op.shape[0] - 2))
+        # Several eigenvalues at once: the dominant ones come in conjugate pairs of equal
+        # modulus and in tight clusters, where k = 1 stalls.
+        k = min(8, op.shape[0] - 2)
+        vals, vecs = eigs(op, k=k, which="LM", tol=ARPACK_TOL, maxiter=20000,
+                          ncv=min(op.shape[0] - 1, max(20 * k, 160)))
     except ArpackNoConvergence as exc:  # pragma: no cover - reported, not hidden
         raise RuntimeError(f"ARPACK did not converge on rho ({exc})") from None
-    lam, x = vals[0], vecs[:, 0]
+    i = int(np.argmax(np.abs(vals)))
+    lam, x = vals[i], vecs[:, i]
     res = np.linalg.norm(op.matvec(x.real) + 1j * op.matvec(x.imag) - lam * x) / np.linalg.norm(x)
     if res > 1e-6 * max(abs(lam), 1e-12):
         raise RuntimeError(f"rho eigenpair residual {res:.2e} too large")
@@ -190,13 +195,17 @@ def _rho_matrix_free(ls: LiftedSystem) -> float:
 
 
 def _norm2_matrix_free(op: LinearOperator) -> float:
-    s = svds(op, k=1, which="LM", tol=ARPACK_TOL, maxiter=20000, return_singular_vectors=True,
-             ncv=min(32, min(op.shape) - 1))
-    u, sv, vt = s
-    res = np.linalg.norm(op.matvec(vt[0]) - sv[0] * u[:, 0])
-    if res > 1e-6 * max(sv[0], 1e-12):
+    k = 3
+    try:
+        u, sv, vt = svds(op, k=k, which="LM", tol=ARPACK_TOL, maxiter=20000,
+                         return_singular_vectors=True, ncv=min(min(op.shape) - 1, 60))
+    except ArpackNoConvergence as exc:  # pragma: no cover - reported, not hidden
+        raise RuntimeError(f"ARPACK did not converge on norm2 ({exc})") from None
+    i = int(np.argmax(sv))
+    res = np.linalg.norm(op.matvec(vt[i]) - sv[i] * u[:, i])
+    if res > 1e-6 * max(sv[i], 1e-12):
         raise RuntimeError(f"norm2 singular-pair residual {res:.2e} too large")
-    return float(sv[0])
+    return float(sv[i])
 
 
 def _b_operator(ls: LiftedSystem) -> LinearOperator:

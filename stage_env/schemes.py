@@ -74,9 +74,16 @@ def pd_lead(e: np.ndarray, kp: np.ndarray | float, kd: np.ndarray | float) -> np
 class ZeroPhaseLowpass:
     """Zero-phase Butterworth low-pass Q, run forward and backward.
 
-    Exactly ``scipy.signal.filtfilt(b, a, x)`` with its default odd padding (``padlen =
-    3 * max(len(a), len(b))``) and initial states, written as a chain of linear maps so that the
-    adjoint (``apply_adjoint``, needed by the matrix-free analysis) is exact too.
+    Exactly ``scipy.signal.filtfilt(b, a, x, padtype=padtype)`` (``padlen = 3 * max(len(a),
+    len(b))``, initial states ``lfilter_zi`` scaled by the first sample of each pass), written as
+    a chain of linear maps so that the adjoint (``apply_adjoint``, needed by the matrix-free
+    analysis) is exact too.
+
+    The default padding is ``"even"`` (mirror), not SciPy's default ``"odd"``: both keep
+    constants exactly, but the odd (point-reflected) extension makes the lifted Q expansive at the
+    trial's ends (||Q||_2 = 1.32 at 1.5 kHz and 1.99 at 500 Hz for 500 samples, against 1.01 and
+    1.003 with even padding), and that edge gain alone drives ||M||_2 above 1 and the error
+    growth of the learning runs. ``padtype="odd"`` remains available.
 
     Parameters
     ----------
@@ -84,9 +91,16 @@ class ZeroPhaseLowpass:
         -3 dB point of each pass (so -6 dB for the forward-backward filter).
     order : int
         Butterworth order of each pass.
+    padtype : {"even", "odd"}
+        Extension at both ends of the trial before filtering.
     """
 
-    def __init__(self, cutoff_hz: float, order: int, fs_hz: float = FS_HZ) -> None:
+    def __init__(
+        self, cutoff_hz: float, order: int, fs_hz: float = FS_HZ, padtype: str = "even"
+    ) -> None:
+        if padtype not in ("even", "odd"):
+            raise ValueError(f"padtype must be 'even' or 'odd', got {padtype!r}")
+        self.padtype = padtype
         self.cutoff_hz, self.order, self.fs_hz = float(cutoff_hz), int(order), fs_hz
         self.b, self.a = signal.butter(self.order, self.cutoff_hz, fs=fs_hz)
         self.padlen = 3 * max(len(self.a), len(self.b))
@@ -94,17 +108,23 @@ class ZeroPhaseLowpass:
 
     def _ext(self, x: np.ndarray) -> np.ndarray:
         p = self.padlen
-        left = 2 * x[..., :1] - x[..., p:0:-1]
-        right = 2 * x[..., -1:] - x[..., -2 : -p - 2 : -1]
+        if self.padtype == "even":
+            left = x[..., p:0:-1]
+            right = x[..., -2 : -p - 2 : -1]
+        else:
+            left = 2 * x[..., :1] - x[..., p:0:-1]
+            right = 2 * x[..., -1:] - x[..., -2 : -p - 2 : -1]
         return np.concatenate([left, x, right], axis=-1)
 
     def _ext_adjoint(self, w: np.ndarray, n: int) -> np.ndarray:
         p = self.padlen
         x = w[..., p : p + n].copy()
-        x[..., 0] += 2 * w[..., :p].sum(axis=-1)
-        x[..., p:0:-1] -= w[..., :p]
-        x[..., -1] += 2 * w[..., p + n :].sum(axis=-1)
-        x[..., -2 : -p - 2 : -1] -= w[..., p + n :]
+        sign = 1.0 if self.padtype == "even" else -1.0
+        if self.padtype == "odd":
+            x[..., 0] += 2 * w[..., :p].sum(axis=-1)
+            x[..., -1] += 2 * w[..., p + n :].sum(axis=-1)
+        x[..., p:0:-1] += sign * w[..., :p]
+        x[..., -2 : -p - 2 : -1] += sign * w[..., p + n :]
         return x
 
     def _pass(self, x: np.ndarray) -> np.ndarray:

@@ -36,7 +36,8 @@ def test_simulator_iteration_equals_lifted_map(sim, scheme):
 def test_dense_blocks_match_filters(sim, rng):
     ls = LiftedSystem(sim, "ilc+nlccilc", GAINS, phi=0.4)
     v = rng.standard_normal(sim.n)
-    np.testing.assert_allclose(ls.Q_dense() @ v, signal.filtfilt(ls.q.b, ls.q.a, v), atol=1e-12)
+    np.testing.assert_allclose(ls.Q_dense() @ v, signal.filtfilt(ls.q.b, ls.q.a, v, padtype="even"),
+                               atol=1e-12)
     w = rng.standard_normal(2 * sim.n)
     x = rng.standard_normal(2 * sim.n)
     M = ls.M_dense()
@@ -95,3 +96,24 @@ def test_freq_bound_is_one_at_dc_for_pd_learning(sim):
 def test_pi_scheme_has_zero_map(sim):
     res = analyze(sim, "pi", GAINS)
     assert res["rho"] == 0.0 and res["norm2"] == 0.0
+
+
+@pytest.mark.parametrize("padtype", ["even", "odd"])
+def test_q_filter_is_scipy_filtfilt_with_exact_adjoint(padtype, rng):
+    from stage_env.schemes import ZeroPhaseLowpass
+
+    q = ZeroPhaseLowpass(800.0, 3, padtype=padtype)
+    x = rng.standard_normal((3, 2, 300))
+    np.testing.assert_allclose(q.apply(x), signal.filtfilt(q.b, q.a, x, padtype=padtype),
+                               atol=1e-12)
+    w = rng.standard_normal((3, 2, 300))
+    assert np.sum(q.apply(x) * w) == pytest.approx(np.sum(x * q.apply_adjoint(w)), rel=1e-12)
+
+
+def test_even_padding_keeps_q_nearly_non_expansive():
+    from stage_env.schemes import ZeroPhaseLowpass
+
+    eye = np.eye(500)
+    even = np.linalg.norm(ZeroPhaseLowpass(500.0, 2).apply(eye), 2)
+    odd = np.linalg.norm(ZeroPhaseLowpass(500.0, 2, padtype="odd").apply(eye), 2)
+    assert even < 1.01 < 1.9 < odd
