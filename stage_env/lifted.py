@@ -39,7 +39,7 @@ from dataclasses import dataclass
 
 import numpy as np
 from scipy import linalg, signal
-from scipy.sparse.linalg import ArpackNoConvergence, LinearOperator, eigs, svds
+from scipy.sparse.linalg import ArpackNoConvergence, LinearOperator, eigs, eigsh
 
 from .feedback import closed_loop, markov_parameters
 from .gains import GainSet
@@ -195,17 +195,25 @@ def _rho_matrix_free(ls: LiftedSystem) -> float:
 
 
 def _norm2_matrix_free(op: LinearOperator) -> float:
-    k = 3
+    """Largest singular value by Lanczos (``eigsh``) on ``A^T A`` (or ``A A^T``, the smaller),
+    several eigenvalues at once since the top of the spectrum is clustered near 1."""
+    m, n = op.shape
+    if n <= m:
+        gram = LinearOperator((n, n), matvec=lambda v: op.rmatvec(op.matvec(v)), dtype=float)
+    else:
+        gram = LinearOperator((m, m), matvec=lambda v: op.matvec(op.rmatvec(v)), dtype=float)
+    k = min(6, gram.shape[0] - 1)
     try:
-        u, sv, vt = svds(op, k=k, which="LM", tol=ARPACK_TOL, maxiter=20000,
-                         return_singular_vectors=True, ncv=min(min(op.shape) - 1, 60))
+        vals, vecs = eigsh(gram, k=k, which="LA", tol=ARPACK_TOL, maxiter=20000,
+                           ncv=min(gram.shape[0], max(20 * k, 120)))
     except ArpackNoConvergence as exc:  # pragma: no cover - reported, not hidden
         raise RuntimeError(f"ARPACK did not converge on norm2 ({exc})") from None
-    i = int(np.argmax(sv))
-    res = np.linalg.norm(op.matvec(vt[i]) - sv[i] * u[:, i])
-    if res > 1e-6 * max(sv[i], 1e-12):
-        raise RuntimeError(f"norm2 singular-pair residual {res:.2e} too large")
-    return float(sv[i])
+    i = int(np.argmax(vals))
+    lam, x = vals[i], vecs[:, i]
+    res = np.linalg.norm(gram.matvec(x) - lam * x)
+    if res > 1e-6 * max(abs(lam), 1e-12):
+        raise RuntimeError(f"norm2 eigenpair residual {res:.2e} too large")
+    return float(np.sqrt(max(lam, 0.0)))
 
 
 def _b_operator(ls: LiftedSystem) -> LinearOperator:
