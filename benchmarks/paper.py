@@ -71,8 +71,31 @@ def rows(results: dict) -> list[dict]:
     return table
 
 
-def findings(table: list[dict]) -> list[tuple[str, bool, str]]:
-    """The paper's stated findings, each checked against this simulation."""
+def _ordered_iterations(results: dict, task: str, order: tuple[str, ...]) -> list[int]:
+    """Iterations (>= 1) at which the mean true contour RMS is strictly ordered as ``order``
+    (best first)."""
+    curves = [results[task][s].metrics["contour_rms_um"].mean(axis=1) for s in order]
+    n = len(curves[0])
+    return [i for i in range(1, n) if all(a[i] < b[i] for a, b in zip(curves, curves[1:], strict=False))]
+
+
+def _spans(its: list[int]) -> str:
+    if not its:
+        return "none"
+    spans, lo = [], its[0]
+    for a, b in zip(its, [*its[1:], None], strict=True):
+        if b != a + 1:
+            spans.append(f"{lo}" if lo == a else f"{lo}-{a}")
+            lo = b
+    return ", ".join(spans)
+
+
+def findings(table: list[dict], results: dict | None = None) -> list[tuple[str, bool, str]]:
+    """The paper's stated findings, each checked against this simulation.
+
+    ``results`` (the learning histories) lets the text say at which iterations an ordering
+    holds; the verdict itself is taken at the final iteration of the table.
+    """
     r = {(row["task"], row["scheme"]): row["contour_rms_nm"] for row in table}
     out = []
     hi = [r[("circle-200hz", s)] for s in SCHEMES]
@@ -84,30 +107,50 @@ def findings(table: list[dict]) -> list[tuple[str, bool, str]]:
         "it); a learned feedforward removes the repeating error, so this is what physics "
         "guarantees." if ok else "A learning scheme did not reach 10x: see the iteration plot.",
     ))
-    order = hi[3] < hi[2] < hi[1]
-    out.append((
-        "At 200 Hz ILC & nonlinear CCILC < ILC & CCILC < ILC",
-        order,
-        "" if order else
-        "After 30 iterations, the cross-coupled term adds learning gain along "
-        "the path normal, which speeds up the first iterations (see the iteration plot), but "
-        "with the learned signal entering at the plant input and integral PI feedback, the "
-        "process sensitivity vanishes at DC, so |1 - L P| > 1 at low frequencies for any PD "
-        "learning function: rho(M) is just below 1 (about 0.99) and norm2(M) > 1, and the "
-        "slow, non-normal low-frequency modes make the error wander over tens of iterations. "
-        "More learning gain (CCILC) makes that wander larger. The simulated noise (5 nm, "
-        "white) is also far below the contour error, which leaves the nonlinear gain's "
-        "noise-rejection little to do.",
-    ))
+    order = ("ilc+nlccilc", "ilc+ccilc", "ilc")
+    for task, label in (("circle-200hz", "At 200 Hz"), ("square", "On the square")):
+        held = hi[3] < hi[2] < hi[1] if task == "circle-200hz" else (
+            r[(task, order[0])] < r[(task, order[1])] < r[(task, order[2])])
+        when = _spans(_ordered_iterations(results, task, order)) if results else "not computed"
+        if task == "circle-200hz":
+            why = (
+                f"The ordering holds at iterations {when}. The cross-coupled term adds "
+                "learning gain along the path normal, so ILC & CCILC (and more so the nonlinear "
+                "gain, which raises that gain where the contour error is large) removes the "
+                "error faster in the first iterations, as the paper reports. Later the "
+                "last-period error of every scheme rises again and falls (a learning transient "
+                "that travels through the trial: it is there with truth = nominal and no noise "
+                "too, so it is not noise or model error) although norm2(M) < 1: the certificate "
+                "bounds the whole-trial input error ||u_i - u*||, which does fall monotonically, "
+                "not the contour error of the last period. The faster schemes reach that "
+                "transient sooner, so which one is ahead depends on the iteration you stop at."
+                if not held else
+                f"The ordering holds at iterations {when}: the cross-coupled term adds learning "
+                "gain along the path normal, and the nonlinear gain more where the error is "
+                "large, so the contour error falls faster."
+            )
+        else:
+            why = (
+                f"The ordering holds at iterations {when}. At the corners the tracking errors "
+                "of the two axes are large and of opposite effect on the contour; CCILC learns "
+                "along the path normal directly, and the nonlinear gain raises that learning "
+                "where the contour error is large (the corners)."
+                + ("" if held else " At the final iteration it does not: see the iteration plot.")
+            )
+        out.append((f"{label} ILC & nonlinear CCILC < ILC & CCILC < ILC", held, why))
     lo = [r[("circle-5hz", s)] for s in SCHEMES]
     little = all(v >= lo[0] / 2 for v in lo[1:])
     out.append((
         "At 5 Hz the learning schemes bring little over PI",
         little,
-        "PI already tracks a 5 Hz circle closely; what remains is at low frequency, "
-        "where a feedforward at the plant input barely moves the stage (the PI integrator "
-        "rejects it), so learning is slow there. Within 30 iterations the learning schemes here "
-        "even add error over PI (the slow low-frequency modes described above)."
+        "PI already tracks a 5 Hz circle to within a few nm (a few times the noise floor). "
+        "What remains is at low frequency, where a feedforward at the plant input barely "
+        "moves the stage (with integral PI the process sensitivity vanishes at DC, so "
+        "|1 - L P| = 1 there for any PD learning function and learning is slow), and the "
+        "contour error is mostly below the nonlinear gain's threshold delta, which leaves the "
+        "nonlinear gain little to do. Learning roughly halves the error by iteration 10, then "
+        "the learning transient described at 200 Hz brings it back to about PI's level or a "
+        "little above by iteration 30 (noise-free runs do the same, so it is not the noise)."
         if little
         else "Learning gave a large gain at 5 Hz.",
     ))
@@ -209,7 +252,7 @@ def run_paper(out_dir: str | Path = "paper-out", iterations: int = 30, seeds=(0,
     out.mkdir(parents=True, exist_ok=True)
     results = run_experiments(iterations, seeds, progress)
     table = rows(results)
-    found = findings(table)
+    found = findings(table, results)
     _atomic_write(out / "paper.md", markdown(table, found, iterations, seeds))
     buf = io.StringIO()
     w = csv.DictWriter(buf, fieldnames=list(table[0]))

@@ -7,6 +7,7 @@ from stage_env.gains import GainSet
 from stage_env.lifted import DENSE_MAX_SAMPLES, LiftedSystem, analyze
 from stage_env.schemes import SCHEMES
 from stage_env.simulate import LearningRun, Simulator
+from stage_env.tasks import load_task
 
 GAINS = GainSet(kp=(2.0, 3.0), kd=(4.0, 2.0), kp_eps=1.0, kd_eps=1.5, alpha=0.8,
                 delta_um=0.005, q_cutoff_hz=1500.0, q_order=2)
@@ -117,3 +118,22 @@ def test_even_padding_keeps_q_nearly_non_expansive():
     even = np.linalg.norm(ZeroPhaseLowpass(500.0, 2).apply(eye), 2)
     odd = np.linalg.norm(ZeroPhaseLowpass(500.0, 2, padtype="odd").apply(eye), 2)
     assert even < 1.01 < 1.9 < odd
+
+
+def test_norm2_below_one_gives_monotone_input_error():
+    """What the certificate promises: with norm2(M) < 1 the whole-trial input error
+    ||u_i - u*|| falls at every iteration (the last period's contour error need not)."""
+    task = load_task("circle-200hz").with_overrides(
+        truth={"preset": "nominal"}, noise={"measurement_std_um": 0.0}
+    )
+    gains = task.gains_for("ilc")
+    assert analyze(task, "ilc", gains)["norm2"] < 1
+    run = LearningRun(Simulator(task), "ilc", [0])
+    us = []
+    for i in range(3000):
+        run.step(gains)
+        if i <= 60:
+            us.append(run.u[0].copy())
+    d = np.array([np.linalg.norm(u - run.u[0]) for u in us[1:]])
+    assert d[0] > 2 * d[-1] > 0  # a real transient to begin with
+    assert np.all(np.diff(d) < 0)
