@@ -2,12 +2,15 @@
 PYTHON ?= python3
 VENV   ?= .venv
 PY     := $(VENV)/bin/python
+TORCH  ?= 2.13.0
 
 .PHONY: paper test lint speed clean
 
 $(VENV)/.installed: pyproject.toml
 	$(PYTHON) -m venv $(VENV)
 	$(PY) -m pip install -q --upgrade pip
+	# the CPU build of torch (a plain `torch` can pull a multi-GB CUDA build)
+	$(PY) -m pip install -q "torch==$(TORCH)"
 	$(PY) -m pip install -q -e ".[dev]"
 	touch $@
 

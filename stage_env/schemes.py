@@ -12,6 +12,7 @@ dimension where there are two.
 
 from __future__ import annotations
 
+import math
 from functools import lru_cache
 
 import numpy as np
@@ -169,6 +170,133 @@ class ZeroPhaseLowpass:
         """|H(e^jw)|^2: the (real, zero-phase) response of the forward-backward filter."""
         _, h = signal.freqz(self.b, self.a, worN=w_rad)
         return np.abs(h) ** 2
+
+
+def butter_lowpass_batch(
+    cutoff_hz: np.ndarray, order: int, fs_hz: float = FS_HZ
+) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Digital Butterworth low-passes for many cutoffs at once (``scipy.signal.butter`` and
+    ``lfilter_zi``, vectorised).
+
+    The same design as SciPy's: analog prototype poles, pre-warped cutoff, bilinear transform,
+    DC gain 1. Used where every run of a batch has its own Q cutoff (the Gymnasium environments),
+    so that no per-run Python call is needed.
+
+    Parameters
+    ----------
+    cutoff_hz : array (R,)
+        -3 dB frequencies, each in (0, fs/2) [Hz].
+    order : int
+
+    Returns
+    -------
+    b, a : arrays (R, order + 1)
+        Numerator and denominator (``a[:, 0] = 1``).
+    zi : array (R, order)
+        ``lfilter_zi`` of each filter (steady state for a unit step).
+    """
+    fc = np.asarray(cutoff_hz, dtype=float).reshape(-1)
+    if not np.all((fc > 0) & (fc < fs_hz / 2)):
+        raise ValueError(f"cutoff_hz must lie in (0, {fs_hz / 2:g}) Hz, got {fc}")
+    n = int(order)
+    # scipy.signal.butter(n, fc, fs=fs): Wn = 2 fc / fs, pre-warped with an internal fs of 2.
+    warped = 4.0 * np.tan(np.pi * (2.0 * fc / fs_hz) / 2.0)
+    m = np.arange(-n + 1, n, 2)
+    proto = -np.exp(1j * np.pi * m / (2 * n))  # buttap poles
+    p_analog = warped[:, None] * proto[None, :]
+    p_z = (4.0 + p_analog) / (4.0 - p_analog)
+    k = warped**n / np.real(np.prod(4.0 - p_analog, axis=1))
+    a = np.ones((fc.size, 1), dtype=complex)
+    for j in range(n):
+        shifted = np.zeros((fc.size, a.shape[1] + 1), dtype=complex)
+        shifted[:, :-1] += a
+        shifted[:, 1:] -= p_z[:, j : j + 1] * a
+        a = shifted
+    a = np.real(a)
+    binom = np.array([float(math.comb(n, i)) for i in range(n + 1)])
+    b = k[:, None] * binom[None, :]
+    # lfilter_zi: solve (I - A^T) zi = b[1:] - a[1:] b[0], A the companion matrix of a.
+    comp = np.zeros((fc.size, n, n))
+    comp[:, 0, :] = -a[:, 1:]
+    if n > 1:
+        comp[:, np.arange(1, n), np.arange(n - 1)] = 1.0
+    lhs = np.eye(n)[None] - comp.transpose(0, 2, 1)
+    rhs = b[:, 1:] - a[:, 1:] * b[:, :1]
+    zi = np.linalg.solve(lhs, rhs[..., None])[..., 0]
+    return b, a, zi
+
+
+def _filtfilt_rows_loop(b, a, zi, padlen, x, out):
+    """Zero-phase filtering of each row of ``x`` (R, N) with its own filter (rows of b, a, zi)
+    and pad length: even extension, forward pass from ``zi * first``, backward pass from
+    ``zi * last``, trim; ``scipy.signal.filtfilt(..., padtype="even")`` row by row."""
+    rows, n = x.shape
+    m = zi.shape[1]
+    pmax = 0
+    for r in range(rows):
+        if padlen[r] > pmax:
+            pmax = padlen[r]
+    ext = np.empty(n + 2 * pmax)
+    z = np.empty(m)
+    for r in range(rows):
+        p = padlen[r]
+        ln = n + 2 * p
+        for k in range(p):
+            ext[k] = x[r, p - k]
+            ext[p + n + k] = x[r, n - 2 - k]
+        for k in range(n):
+            ext[p + k] = x[r, k]
+        for direction in range(2):
+            start = ln - 1 if direction == 1 else 0
+            x0 = ext[start]
+            for i in range(m):
+                z[i] = zi[r, i] * x0
+            for j in range(ln):
+                k = ln - 1 - j if direction == 1 else j
+                xk = ext[k]
+                yk = b[r, 0] * xk + z[0]
+                for i in range(m - 1):
+                    z[i] = b[r, i + 1] * xk + z[i + 1] - a[r, i + 1] * yk
+                z[m - 1] = b[r, m] * xk - a[r, m] * yk
+                ext[k] = yk
+        for k in range(n):
+            out[r, k] = ext[p + k]
+
+
+try:  # pragma: no cover - exercised implicitly
+    import numba
+
+    _filtfilt_rows = numba.njit(cache=True, nogil=True)(_filtfilt_rows_loop)
+except ImportError:  # pragma: no cover
+    _filtfilt_rows = _filtfilt_rows_loop
+
+
+def filtfilt_rows(
+    b: np.ndarray, a: np.ndarray, zi: np.ndarray, x: np.ndarray, padlen: np.ndarray | None = None
+) -> np.ndarray:
+    """``ZeroPhaseLowpass.apply`` (even padding) for rows that each have their own filter.
+
+    Parameters
+    ----------
+    b, a : arrays (R, m + 1)
+        Filter coefficients per row (``a[:, 0] = 1``; a lower order may be zero-padded).
+    zi : array (R, m)
+        ``lfilter_zi`` per row.
+    x : array (R, N)
+    padlen : int array (R,), optional
+        Extension length per row (default ``3 (m + 1)``, as SciPy).
+    """
+    x = np.ascontiguousarray(x, dtype=float)
+    rows = x.shape[0]
+    if padlen is None:
+        padlen = np.full(rows, 3 * b.shape[1], dtype=np.int64)
+    padlen = np.ascontiguousarray(padlen, dtype=np.int64)
+    if np.any(padlen >= x.shape[1]):
+        raise ValueError(f"rows of {x.shape[1]} samples are too short for pad length {padlen.max()}")
+    out = np.empty_like(x)
+    _filtfilt_rows(np.ascontiguousarray(b), np.ascontiguousarray(a), np.ascontiguousarray(zi),
+                   padlen, x, out)
+    return out
 
 
 @lru_cache(maxsize=64)

@@ -1,0 +1,445 @@
+"""The batched engine behind the Gymnasium environments: R agent learning runs and their R ILC
+baseline runs, advanced in lockstep with common random numbers.
+
+One engine serves the single environments (R = 1) and the native vector environments (R =
+``num_envs``), so both compute exactly the same arithmetic row by row.
+
+Action mapping
+--------------
+The action is a vector in [-1, 1]^d; component j maps to a physical gain by one of two scales
+(t = (a + 1) / 2 in [0, 1]):
+
+- ``log1p`` (gains that may be zero): ``g = s ((1 + hi / s)^t - 1)``: a = -1 gives exactly 0,
+  a = 1 gives ``hi``; logarithmic above the knee ``s``, linear below it.
+- ``log``: ``g = lo (hi / lo)^t``.
+
+=====  =============  ===========  =====  ======  ========  =========================
+index  gain           unit         scale  knee s  range     schemes
+=====  =============  ===========  =====  ======  ========  =========================
+0      kp (x)         V/um         log1p  0.01    0 ... 20  all
+1      kp (y)         V/um         log1p  0.01    0 ... 20  all
+2      kd (x)         V/um         log1p  0.01    0 ... 20  all
+3      kd (y)         V/um         log1p  0.01    0 ... 20  all
+4      q_cutoff_hz    Hz           log            100 ...   all
+                                                  5000
+5      kp_eps         V/um         log1p  0.01    0 ... 50  ilc+ccilc, ilc+nlccilc
+6      kd_eps         V/um         log1p  0.01    0 ... 50  ilc+ccilc, ilc+nlccilc
+7      alpha          1            log1p  0.01    0 ... 10  ilc+nlccilc
+8      delta_um       um           log            1e-4 ...  ilc+nlccilc
+                                                  1
+=====  =============  ===========  =====  ======  ========  =========================
+
+``d`` is 5 for ``ilc``, 7 for ``ilc+ccilc`` and 9 for ``ilc+nlccilc``; ``q_order`` is the task's
+(its default gains for the scheme).
+
+Observation
+-----------
+Features of the last trial, from what a real stage would measure (the gauge readings), over the
+task's measurement window; logarithms are base 10 of values in um, floored at 1e-8 um; every
+entry is clipped to [-10, 10], so the observation is finite even after divergence.
+
+=======  ==========================================================================
+index    feature
+=======  ==========================================================================
+0        log10 measured contour RMS [um]
+1        log10 measured contour max [um]
+2        log10 measured tracking RMS, x [um]
+3        log10 measured tracking RMS, y [um]
+4        log10 (measured contour RMS / noise floor)
+5 ... 8  log10 RMS of the measured contour error in the bands 0-500 Hz, 500-1500 Hz,
+         1500-4000 Hz and 4000-10000 Hz [um]
+9        iteration / iterations_per_run (0 at the PI-only first trial)
+10 ...   the previous action (zeros at the first trial of a run)
+=======  ==========================================================================
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+from ..contour import contour_error
+from ..gains import GainSet
+from ..schemes import butter_lowpass_batch, check_scheme, filtfilt_rows, nonlinear_gain
+from ..simulate import DIVERGENCE_LIMIT_UM, DIVERGENCE_LIMIT_V, METRIC_CAP, Simulator, noise_floor
+from ..tasks import Task, load_task
+
+#: Names of the action components, in order (the first ``d`` are used).
+ACTION_NAMES = ("kp_x", "kp_y", "kd_x", "kd_y", "q_cutoff_hz", "kp_eps", "kd_eps", "alpha", "delta_um")
+#: Scale, knee / low end, high end of each component (see the module docstring).
+ACTION_SCALES = (
+    ("log1p", 0.01, 20.0), ("log1p", 0.01, 20.0), ("log1p", 0.01, 20.0), ("log1p", 0.01, 20.0),
+    ("log", 100.0, 5000.0), ("log1p", 0.01, 50.0), ("log1p", 0.01, 50.0), ("log1p", 0.01, 10.0),
+    ("log", 1.0e-4, 1.0),
+)
+ACTION_DIMS = {"ilc": 5, "ilc+ccilc": 7, "ilc+nlccilc": 9}
+BANDS_HZ = ((0.0, 500.0), (500.0, 1500.0), (1500.0, 4000.0), (4000.0, 10000.0))
+OBS_BASE = 10
+OBS_CLIP = 10.0
+LOG_FLOOR_UM = 1.0e-8
+REWARDS = ("baseline", "contour")
+
+
+def action_dim(scheme: str) -> int:
+    check_scheme(scheme)
+    if scheme not in ACTION_DIMS:
+        raise ValueError(f"scheme {scheme!r} has no learning gains; choose one of {list(ACTION_DIMS)}")
+    return ACTION_DIMS[scheme]
+
+
+def actions_to_array(actions: np.ndarray) -> np.ndarray:
+    """Physical gains ``(R, 9)`` (columns ``ACTION_NAMES``) of actions ``(R, d)`` in [-1, 1];
+    the components beyond d are 0 (delta_um: 0.01, unused)."""
+    a = np.asarray(actions, dtype=float)
+    out = np.zeros((a.shape[0], len(ACTION_NAMES)))
+    out[:, 8] = 0.01
+    t = 0.5 * (np.clip(a, -1.0, 1.0) + 1.0)
+    for j in range(a.shape[1]):
+        kind, lo, hi = ACTION_SCALES[j]
+        if kind == "log1p":
+            out[:, j] = lo * np.expm1(t[:, j] * np.log1p(hi / lo))
+        else:
+            out[:, j] = lo * np.exp(t[:, j] * np.log(hi / lo))
+    return out
+
+
+def gains_to_array(g: GainSet) -> np.ndarray:
+    return np.array([g.kp[0], g.kp[1], g.kd[0], g.kd[1], g.q_cutoff_hz, g.kp_eps, g.kd_eps,
+                     g.alpha, g.delta_um])
+
+
+def array_to_gains(row: np.ndarray, scheme: str, q_order: int) -> GainSet:
+    """The GainSet of one row of physical gains (unused terms of the scheme set to 0)."""
+    kp_eps, kd_eps, alpha = (row[5], row[6], row[7]) if scheme != "ilc" else (0.0, 0.0, 0.0)
+    if scheme == "ilc+ccilc":
+        alpha = 0.0
+    return GainSet(kp=(float(row[0]), float(row[1])), kd=(float(row[2]), float(row[3])),
+                   kp_eps=float(kp_eps), kd_eps=float(kd_eps), alpha=float(alpha),
+                   delta_um=float(row[8]), q_cutoff_hz=float(row[4]), q_order=q_order)
+
+
+def gains_to_action_vector(g: GainSet, scheme: str) -> np.ndarray:
+    """The action (float32, shape (d,)) that maps to ``g``; raises if a gain is out of range."""
+    d = action_dim(scheme)
+    vals = gains_to_array(g)
+    out = np.empty(d)
+    for j in range(d):
+        kind, lo, hi = ACTION_SCALES[j]
+        v = vals[j]
+        low = 0.0 if kind == "log1p" else lo
+        if not low <= v <= hi * (1 + 1e-12):
+            raise ValueError(
+                f"gain {ACTION_NAMES[j]} = {v:g} is outside the action range [{low:g}, {hi:g}]"
+            )
+        t = np.log1p(v / lo) / np.log1p(hi / lo) if kind == "log1p" else np.log(v / lo) / np.log(hi / lo)
+        out[j] = 2.0 * t - 1.0
+    return np.clip(out, -1.0, 1.0).astype(np.float32)
+
+
+def check_actions(actions, num: int, d: int) -> tuple[np.ndarray, np.ndarray]:
+    """Validate a batch of actions ``(num, d)``: NaN/inf raise ``ValueError`` naming the action;
+    values outside [-1, 1] are clipped. Returns (clipped actions, clipped flags)."""
+    try:
+        a = np.asarray(actions, dtype=np.float64)
+    except (TypeError, ValueError):
+        raise ValueError(f"action must be a numeric array of shape ({d},), got {actions!r}") from None
+    if num == 1 and a.shape == (d,):
+        a = a[None]
+    if a.shape != (num, d):
+        want = f"({d},)" if num == 1 else f"({num}, {d})"
+        raise ValueError(f"action must have shape {want}, got {np.shape(actions)}")
+    if not np.all(np.isfinite(a)):
+        raise ValueError(f"action contains NaN or inf: {np.asarray(actions).tolist()}")
+    clipped = np.any((a < -1.0) | (a > 1.0), axis=1)
+    return np.clip(a, -1.0, 1.0), clipped
+
+
+@dataclass
+class StepResult:
+    """What one engine step (or run start) returns, per run (arrays of leading size R)."""
+
+    obs: np.ndarray
+    reward: np.ndarray
+    diverged: np.ndarray
+    saturated: np.ndarray
+    contour_rms_um: np.ndarray
+    contour_max_um: np.ndarray
+    contour_rms_measured_um: np.ndarray
+    tracking_rms_um: np.ndarray
+    baseline_contour_rms_um: np.ndarray
+    iteration: np.ndarray
+
+
+class StageEngine:
+    """R agent runs of ``scheme`` and R baseline runs of ``ilc`` with the task's default gains.
+
+    Run r of the agent and run r of the baseline see the same gauge noise and disturbance at
+    every iteration (one noise stream per run seed, drawn once and applied to both).
+
+    Parameters
+    ----------
+    task : Task or str
+    scheme : {"ilc", "ilc+ccilc", "ilc+nlccilc"}
+    num_runs : int
+    iterations_per_run : int
+    reward : {"baseline", "contour"}
+        ``baseline``: ``log(baseline true contour RMS / agent true contour RMS)``;
+        ``contour``: ``-log(agent true contour RMS / 1 um)``.
+    """
+
+    def __init__(self, task: Task | str, scheme: str, num_runs: int, iterations_per_run: int,
+                 reward: str = "baseline") -> None:
+        self.sim = sim = Simulator(task)
+        self.task = sim.task
+        self.scheme = scheme
+        self.d = action_dim(scheme)
+        if reward not in REWARDS:
+            raise ValueError(f"unknown reward {reward!r}; choose one of {', '.join(REWARDS)}")
+        self.reward_mode = reward
+        if isinstance(iterations_per_run, bool) or not isinstance(iterations_per_run, int) \
+                or iterations_per_run < 1:
+            raise ValueError(f"iterations_per_run must be a whole number >= 1, got {iterations_per_run!r}")
+        self.iterations_per_run = iterations_per_run
+        self.R = int(num_runs)
+        self.q_order = self.task.gains_for(scheme).q_order
+        self.baseline_gains = self.task.gains_for("ilc")
+        self._base_row = gains_to_array(self.baseline_gains)
+        self.noise_floor_um = noise_floor(sim)
+        R, n = self.R, sim.n
+        self.u = np.zeros((R, 2, n))
+        self.u_base = np.zeros((R, 2, n))
+        self.iteration = np.zeros(R, dtype=np.int64)
+        self.diverged = np.zeros(R, dtype=bool)
+        self.base_diverged = np.zeros(R, dtype=bool)
+        self.prev_action = np.zeros((R, self.d))
+        self.seeds = np.zeros(R, dtype=np.int64)
+        self.rngs: list[np.random.Generator | None] = [None] * R
+        # last trial's measured tracking error, contour error and direction (agent), and the
+        # baseline's measured tracking error
+        self._e = np.zeros((R, 2, n + 1))
+        self._eps = np.zeros((R, n + 1))
+        self._dir = np.zeros((R, 2, n + 1))
+        self._e_base = np.zeros((R, 2, n + 1))
+        self.last: StepResult | None = None
+        self.last_position = np.zeros((R, 2, n + 1))
+        self.history: list[list[tuple[float, float]]] = [[] for _ in range(R)]
+        m = sim.measure
+        freqs = np.fft.rfftfreq(m.stop - m.start, 1.0 / sim.path.fs_hz)
+        self._band_masks = np.stack([(freqs >= lo) & (freqs < hi) for lo, hi in BANDS_HZ])
+        self._base_q = butter_lowpass_batch(np.array([self.baseline_gains.q_cutoff_hz]),
+                                            self.baseline_gains.q_order)
+        self.obs_dim = OBS_BASE + self.d
+
+    # --- runs ----------------------------------------------------------------------------------
+    def start(self, idx: np.ndarray, seeds: np.ndarray) -> StepResult:
+        """Start new runs ``idx`` with noise seeds ``seeds``: simulate their PI-only first trial
+        (the same for agent and baseline). Returns the result of all R runs (others unchanged)."""
+        idx = np.asarray(idx, dtype=np.int64)
+        sim = self.sim
+        for i, s in zip(idx, seeds, strict=True):
+            self.seeds[i] = int(s)
+            self.rngs[i] = np.random.default_rng(int(s))
+        self.u[idx] = 0.0
+        self.u_base[idx] = 0.0
+        self.iteration[idx] = 0
+        self.diverged[idx] = False
+        self.base_diverged[idx] = False
+        self.prev_action[idx] = 0.0
+        noise, dist = sim.draw_noise([self.rngs[i] for i in idx])
+        rec = sim.trial(self.u[idx], noise, dist)
+        pos, meas = rec.position, rec.measured
+        ce = contour_error(sim.path, np.concatenate([pos, meas]))
+        k = len(idx)
+        met = self._metrics(pos, meas, rec.voltage, rec.saturated, ce.eps[:k], ce.eps[k:])
+        e = sim.reference - meas
+        self._e[idx] = e
+        self._e_base[idx] = e
+        self._eps[idx] = ce.eps[k:]
+        self._dir[idx] = ce.direction[k:]
+        self.last_position[idx] = pos
+        res = self._result_template()
+        self._write(res, idx, met, met["contour_rms_um"], np.zeros(k, dtype=bool))
+        for j, i in enumerate(idx):
+            self.history[i] = [(float(met["contour_rms_um"][j]), float(met["contour_rms_um"][j]))]
+        res.reward[idx] = 0.0
+        self.last = res
+        return res
+
+    def step(self, idx: np.ndarray, actions: np.ndarray) -> StepResult:
+        """One learning iteration of runs ``idx`` with clipped actions ``(len(idx), d)``."""
+        idx = np.asarray(idx, dtype=np.int64)
+        sim = self.sim
+        k = len(idx)
+        g = actions_to_array(actions)
+        if self.scheme == "ilc":
+            g[:, 5:8] = 0.0
+        elif self.scheme == "ilc+ccilc":
+            g[:, 7] = 0.0
+        u_new = self._update(self.u[idx], self._e[idx], self._eps[idx], self._dir[idx], g)
+        u_new[self.diverged[idx]] = 0.0
+        ub_new = self._update_baseline(self.u_base[idx], self._e_base[idx])
+        ub_new[self.base_diverged[idx]] = 0.0
+        noise, dist = sim.draw_noise([self.rngs[i] for i in idx])
+        rec = sim.trial(np.concatenate([u_new, ub_new]), np.concatenate([noise, noise]),
+                        np.concatenate([dist, dist]))
+        pos, meas = rec.position, rec.measured
+        ce = contour_error(sim.path, np.concatenate([pos, meas[:k]]))
+        eps_true = ce.eps[: 2 * k]
+        met = self._metrics(pos[:k], meas[:k], rec.voltage[:k], rec.saturated[:k], eps_true[:k],
+                            ce.eps[2 * k :])
+        base_rms, base_div = self._baseline_metrics(pos[k:], rec.voltage[k:], eps_true[k:])
+        # frozen (diverged) runs keep their last metrics
+        was = self.diverged[idx]
+        base_was = self.base_diverged[idx]
+        prev = self.last
+        if was.any() and prev is not None:
+            for key in ("contour_rms_um", "contour_max_um", "contour_rms_measured_um",
+                        "tracking_rms_um", "saturated"):
+                met[key][was] = getattr(prev, key)[idx[was]]
+        if base_was.any() and prev is not None:
+            base_rms[base_was] = prev.baseline_contour_rms_um[idx[base_was]]
+        div = was | met["diverged"]
+        self.diverged[idx] = div
+        self.base_diverged[idx] = base_was | base_div
+        keep = ~was
+        self.u[idx] = np.where(div[:, None, None], 0.0, u_new)
+        self.u_base[idx] = np.where(self.base_diverged[idx][:, None, None], 0.0, ub_new)
+        e = sim.reference - meas
+        upd = idx[keep]
+        self._e[upd] = e[:k][keep]
+        self._eps[upd] = ce.eps[2 * k :][keep]
+        self._dir[upd] = ce.direction[2 * k :][keep]
+        self.last_position[upd] = pos[:k][keep]
+        base_keep = ~base_was
+        self._e_base[idx[base_keep]] = e[k:][base_keep]
+        self.iteration[idx] += 1
+        self.prev_action[idx] = actions
+        res = self.last if self.last is not None else self._result_template()
+        self._write(res, idx, met, base_rms, div)
+        for j, i in enumerate(idx):
+            self.history[i].append((float(met["contour_rms_um"][j]), float(base_rms[j])))
+        self.last = res
+        return res
+
+    # --- pieces --------------------------------------------------------------------------------
+    def _update(self, u, e, eps, direction, g) -> np.ndarray:
+        """SPEC Eqs. 5, 8, 10 with per-run gains (rows of ``g``)."""
+        kp = g[:, 0:2, None]
+        kd = g[:, 2:4, None]
+        v = u + (kp + kd) * e[..., 1:] - kd * e[..., :-1]
+        if self.scheme != "ilc":
+            s = (g[:, 5:6] + g[:, 6:7]) * eps[:, 1:] - g[:, 6:7] * eps[:, :-1]
+            if self.scheme == "ilc+nlccilc":
+                s = s * (1.0 + nonlinear_gain(eps[:, 1:], g[:, 7:8], g[:, 8:9]))
+            v = v + direction[..., 1:] * s[:, None, :]
+        b, a, zi = butter_lowpass_batch(g[:, 4], self.q_order)
+        rows = v.reshape(-1, v.shape[-1])
+        out = filtfilt_rows(np.repeat(b, 2, axis=0), np.repeat(a, 2, axis=0),
+                            np.repeat(zi, 2, axis=0), rows)
+        return out.reshape(v.shape)
+
+    def _update_baseline(self, u, e) -> np.ndarray:
+        gb = self.baseline_gains
+        kp = np.asarray(gb.kp)[:, None]
+        kd = np.asarray(gb.kd)[:, None]
+        v = u + (kp + kd) * e[..., 1:] - kd * e[..., :-1]
+        b, a, zi = self._base_q
+        rows = v.reshape(-1, v.shape[-1])
+        r = rows.shape[0]
+        out = filtfilt_rows(np.repeat(b, r, axis=0), np.repeat(a, r, axis=0),
+                            np.repeat(zi, r, axis=0), rows)
+        return out.reshape(v.shape)
+
+    @np.errstate(over="ignore", invalid="ignore")
+    def _metrics(self, pos, meas, volt, sat, eps_true, eps_meas) -> dict:
+        sim = self.sim
+        m = sim.measure
+        et = eps_true[:, m]
+        em = eps_meas[:, m]
+        trk = sim.reference[:, m] - meas[..., m]
+        out = {
+            "contour_rms_um": np.sqrt(np.mean(et * et, axis=-1)),
+            "contour_max_um": np.max(np.abs(et), axis=-1),
+            "contour_rms_measured_um": np.sqrt(np.mean(em * em, axis=-1)),
+            "contour_max_measured_um": np.max(np.abs(em), axis=-1),
+            "tracking_rms_um": np.sqrt(np.mean(trk * trk, axis=-1)),
+            "saturated": np.asarray(sat, dtype=bool).copy(),
+        }
+        spec = np.fft.rfft(np.nan_to_num(em, nan=METRIC_CAP, posinf=METRIC_CAP, neginf=-METRIC_CAP),
+                           axis=-1)
+        power = np.abs(spec) ** 2
+        power[:, 1:] *= 2.0  # one-sided
+        nm = em.shape[-1]
+        out["bands"] = np.sqrt(power @ self._band_masks.T.astype(float)) / nm
+        worst_e = np.max(np.abs(sim.reference - pos), axis=(1, 2))
+        worst_u = np.max(np.abs(volt), axis=(1, 2))
+        out["diverged"] = ~((worst_e <= DIVERGENCE_LIMIT_UM) & (worst_u <= DIVERGENCE_LIMIT_V))
+        for key, v in out.items():
+            if v.dtype.kind == "f":
+                out[key] = np.nan_to_num(np.minimum(v, METRIC_CAP), nan=METRIC_CAP, posinf=METRIC_CAP)
+        return out
+
+    @np.errstate(over="ignore", invalid="ignore")
+    def _baseline_metrics(self, pos, volt, eps_true) -> tuple[np.ndarray, np.ndarray]:
+        m = self.sim.measure
+        et = eps_true[:, m]
+        rms = np.sqrt(np.mean(et * et, axis=-1))
+        rms = np.nan_to_num(np.minimum(rms, METRIC_CAP), nan=METRIC_CAP, posinf=METRIC_CAP)
+        worst_e = np.max(np.abs(self.sim.reference - pos), axis=(1, 2))
+        worst_u = np.max(np.abs(volt), axis=(1, 2))
+        return rms, ~((worst_e <= DIVERGENCE_LIMIT_UM) & (worst_u <= DIVERGENCE_LIMIT_V))
+
+    def _result_template(self) -> StepResult:
+        R = self.R
+        z = np.zeros(R)
+        return StepResult(
+            obs=np.zeros((R, self.obs_dim), dtype=np.float32), reward=z.copy(),
+            diverged=np.zeros(R, dtype=bool), saturated=np.zeros(R, dtype=bool),
+            contour_rms_um=z.copy(), contour_max_um=z.copy(), contour_rms_measured_um=z.copy(),
+            tracking_rms_um=np.zeros((R, 2)), baseline_contour_rms_um=z.copy(),
+            iteration=np.zeros(R, dtype=np.int64),
+        )
+
+    def _write(self, res: StepResult, idx, met, base_rms, div) -> None:
+        rms = met["contour_rms_um"]
+        if self.reward_mode == "baseline":
+            reward = np.log(np.maximum(base_rms, LOG_FLOOR_UM) / np.maximum(rms, LOG_FLOOR_UM))
+        else:
+            reward = -np.log(np.maximum(rms, LOG_FLOOR_UM))
+        res.reward[idx] = reward
+        res.diverged[idx] = div
+        res.saturated[idx] = met["saturated"]
+        res.contour_rms_um[idx] = rms
+        res.contour_max_um[idx] = met["contour_max_um"]
+        res.contour_rms_measured_um[idx] = met["contour_rms_measured_um"]
+        res.tracking_rms_um[idx] = met["tracking_rms_um"]
+        res.baseline_contour_rms_um[idx] = base_rms
+        res.iteration[idx] = self.iteration[idx]
+        lg = lambda x: np.log10(np.maximum(x, LOG_FLOOR_UM))  # noqa: E731
+        k = len(idx)
+        obs = np.empty((k, self.obs_dim))
+        obs[:, 0] = lg(met["contour_rms_measured_um"])
+        obs[:, 1] = lg(met["contour_max_measured_um"])
+        obs[:, 2:4] = lg(met["tracking_rms_um"])
+        obs[:, 4] = lg(met["contour_rms_measured_um"] / max(self.noise_floor_um, LOG_FLOOR_UM))
+        obs[:, 5:9] = lg(met["bands"])
+        obs[:, 9] = self.iteration[idx] / self.iterations_per_run
+        obs[:, OBS_BASE:] = self.prev_action[idx]
+        res.obs[idx] = np.clip(np.nan_to_num(obs, nan=OBS_CLIP), -OBS_CLIP, OBS_CLIP).astype(np.float32)
+
+
+def make_task(task: Task | str, measurement_std_um: float | None = None,
+              disturbance_std_v: float | None = None, truth: dict | None = None) -> Task:
+    """The task with the environment's noise and truth-plant overrides applied."""
+    t = load_task(task)
+    noise = {}
+    if measurement_std_um is not None:
+        noise["measurement_std_um"] = measurement_std_um
+    if disturbance_std_v is not None:
+        noise["disturbance_std_v"] = disturbance_std_v
+    if truth is not None and not isinstance(truth, dict):
+        raise ValueError(f"truth must be a dict of truth-plant overrides, got {truth!r}")
+    if noise or truth:
+        t = t.with_overrides(**({"noise": noise} if noise else {}), **({"truth": truth} if truth else {}))
+    return t

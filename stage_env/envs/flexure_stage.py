@@ -1,0 +1,234 @@
+"""``stage_env/FlexureStage-v0``: one episode is one learning iteration."""
+
+from __future__ import annotations
+
+from typing import Any
+
+import gymnasium as gym
+import numpy as np
+from gymnasium import spaces
+
+from ..gains import GainSet
+from .engine import (
+    OBS_CLIP,
+    StageEngine,
+    StepResult,
+    action_dim,
+    actions_to_array,
+    array_to_gains,
+    check_actions,
+    gains_to_action_vector,
+    make_task,
+)
+from .render import render_frame
+
+
+class FlexureStageEnv(gym.Env):
+    """
+    ## Description
+
+    A two-axis piezo-driven flexure micro-motion stage (Jia et al., AIP Advances 7, 015026,
+    2017) tracks a repetitive trajectory under PI feedback, and a learned feedforward is improved
+    from trial to trial by iterative learning control. **One episode is one learning
+    iteration** (one trial): the action is the set of learning gains used to form this trial's
+    input from the previous trial's data under the ``ilc+nlccilc`` law (or ``ilc`` /
+    ``ilc+ccilc``, see ``scheme``), the trial is simulated on the task's truth plant, and the
+    single step returns the new trial's observation, the reward and ``terminated=True``.
+
+    The learning state (the stored input and the previous trial's signals) carries over to the
+    next episode, so a sequence of episodes is one learning run. A new run (PI-only first trial,
+    zero learned input) starts at ``reset`` when:
+
+    - ``reset`` is given a ``seed`` (and at the very first reset),
+    - ``reset(options={"new_run": True})``,
+    - the previous step diverged, or
+    - ``iterations_per_run`` episodes of the run have been played.
+
+    Otherwise ``reset`` simulates nothing and returns the observation of the last trial.
+
+    ## Action Space
+
+    ``Box(-1, 1, (d,), float32)``, ``d`` = 5 (``ilc``), 7 (``ilc+ccilc``) or 9
+    (``ilc+nlccilc``). Component j maps to a physical gain (``t = (a + 1) / 2``; ``log1p``:
+    ``g = s ((1 + hi/s)^t - 1)``, 0 at a = -1; ``log``: ``g = lo (hi/lo)^t``):
+
+    | Num | Gain          | Unit | Scale | Range          |
+    |-----|---------------|------|-------|----------------|
+    | 0   | kp (x)        | V/um | log1p (s = 0.01) | 0 ... 20 |
+    | 1   | kp (y)        | V/um | log1p (s = 0.01) | 0 ... 20 |
+    | 2   | kd (x)        | V/um | log1p (s = 0.01) | 0 ... 20 |
+    | 3   | kd (y)        | V/um | log1p (s = 0.01) | 0 ... 20 |
+    | 4   | q_cutoff_hz   | Hz   | log   | 100 ... 5000   |
+    | 5   | kp_eps        | V/um | log1p (s = 0.01) | 0 ... 50 |
+    | 6   | kd_eps        | V/um | log1p (s = 0.01) | 0 ... 50 |
+    | 7   | alpha         | 1    | log1p (s = 0.01) | 0 ... 10 |
+    | 8   | delta_um      | um   | log   | 1e-4 ... 1     |
+
+    ``q_order`` is the task's. The mapping is exposed as ``env.unwrapped.action_to_gains(a)``
+    and ``env.unwrapped.gains_to_action(g)``; the baseline's gain set is
+    ``env.unwrapped.baseline_gains``. Actions outside [-1, 1] are clipped
+    (``info["action_clipped"]``); NaN or inf raise ``ValueError``.
+
+    ## Observation Space
+
+    ``Box(-10, 10, (10 + d,), float32)``: features of the last trial from the gauge readings
+    (what a real stage measures), over the task's measurement window; logs are base 10 of um,
+    floored at 1e-8 um; finite always, even after divergence.
+
+    | Num     | Observation                                                    |
+    |---------|----------------------------------------------------------------|
+    | 0       | log10 measured contour RMS                                     |
+    | 1       | log10 measured contour max                                     |
+    | 2, 3    | log10 measured tracking RMS, x and y                           |
+    | 4       | log10 (measured contour RMS / noise floor)                     |
+    | 5 ... 8 | log10 RMS of the measured contour error in 0-500, 500-1500, 1500-4000, 4000-10000 Hz |
+    | 9       | iteration / iterations_per_run (0 at the PI-only first trial)  |
+    | 10 ...  | the previous action (zeros at the first trial of a run)        |
+
+    ## Rewards
+
+    ``reward="baseline"`` (default): a baseline learning run (plain ``ilc`` with the task's
+    default ``ilc`` gains) advances in lockstep with the agent's run and sees the same gauge
+    noise and disturbance (common random numbers); the reward is
+    ``log(baseline true contour RMS / agent true contour RMS)`` at the same iteration: 0 is "as
+    good as ILC", positive is better. ``reward="contour"``: ``-log(agent true contour RMS /
+    1 um)``. The true contour RMS is the simulator's (distance of the true position to the path
+    over the measurement window), capped at 1e6 um, so rewards are finite.
+
+    ## Starting State
+
+    A new run starts with the stage at rest at the path's start point, no learned input, and
+    simulates the PI-only first trial (iteration 0), whose observation ``reset`` returns. The
+    noise seed of each run is drawn from ``self.np_random``.
+
+    ## Episode End
+
+    Every episode ends after its one step with ``terminated=True`` (``truncated=False``).
+    Divergence (tracking error above 100 um or voltage above 1e4 V) is reported as
+    ``info["diverged"]=True`` and the next ``reset`` starts a new run.
+
+    ## Arguments
+
+    ```python
+    gymnasium.make("stage_env/FlexureStage-v0", task="circle-200hz", scheme="ilc+nlccilc",
+                   iterations_per_run=30, reward="baseline", render_mode=None,
+                   measurement_std_um=None, disturbance_std_v=None, truth=None)
+    ```
+
+    - ``task``: a registered task name or a TOML spec path (default ``"circle-200hz"``).
+    - ``scheme``: ``"ilc"``, ``"ilc+ccilc"`` or ``"ilc+nlccilc"`` (default).
+    - ``iterations_per_run``: learning iterations per run (default 30).
+    - ``reward``: ``"baseline"`` (default) or ``"contour"``.
+    - ``render_mode``: ``None`` or ``"rgb_array"``.
+    - ``measurement_std_um``, ``disturbance_std_v``: noise overrides (default: the task's).
+    - ``truth``: a dict of truth-plant overrides (TOML ``[truth]`` keys, e.g.
+      ``{"gain_scale_x": 1.15}`` or ``{"preset": "nominal"}``).
+
+    ## Info
+
+    ``gains`` (the physical gain set used, as a dict), ``contour_rms_um``, ``contour_max_um``
+    (true), ``contour_rms_measured_um``, ``tracking_rms_um`` [x, y], ``baseline_contour_rms_um``,
+    ``noise_floor_um``, ``iteration``, ``run_seed``, ``saturated``, ``diverged``,
+    ``action_clipped``, ``new_run`` (reset only).
+
+    ## Version History
+
+    * v0: Initial version.
+    """
+
+    metadata = {"render_modes": ["rgb_array"], "render_fps": 4}
+
+    def __init__(
+        self,
+        task: str = "circle-200hz",
+        scheme: str = "ilc+nlccilc",
+        iterations_per_run: int = 30,
+        reward: str = "baseline",
+        render_mode: str | None = None,
+        measurement_std_um: float | None = None,
+        disturbance_std_v: float | None = None,
+        truth: dict | None = None,
+    ) -> None:
+        if render_mode is not None and render_mode not in self.metadata["render_modes"]:
+            raise ValueError(f"unknown render_mode {render_mode!r}; choose None or 'rgb_array'")
+        self.render_mode = render_mode
+        d = action_dim(scheme)
+        self.engine = StageEngine(
+            make_task(task, measurement_std_um, disturbance_std_v, truth), scheme, 1,
+            iterations_per_run, reward,
+        )
+        self.scheme = scheme
+        self.iterations_per_run = iterations_per_run
+        self.action_space = spaces.Box(-1.0, 1.0, (d,), dtype=np.float32)
+        self.observation_space = spaces.Box(-OBS_CLIP, OBS_CLIP, (self.engine.obs_dim,), dtype=np.float32)
+        self.baseline_gains: GainSet = self.engine.baseline_gains
+        self._need_new_run = True
+        self._last_gains: GainSet | None = None
+        self._fig = None
+
+    # --- the documented mapping ----------------------------------------------------------------
+    def action_to_gains(self, action) -> GainSet:
+        """The physical gain set of an action (clipped to [-1, 1])."""
+        a, _ = check_actions(action, 1, self.action_space.shape[0])
+        return array_to_gains(actions_to_array(a)[0], self.scheme, self.engine.q_order)
+
+    def gains_to_action(self, gains: GainSet) -> np.ndarray:
+        """The action that maps to ``gains`` (raises ``ValueError`` if a gain is out of range)."""
+        return gains_to_action_vector(gains, self.scheme)
+
+    # --- Gymnasium API ---------------------------------------------------------------------------
+    def reset(self, *, seed: int | None = None, options: dict[str, Any] | None = None):
+        super().reset(seed=seed)
+        options = options or {}
+        unknown = set(options) - {"new_run"}
+        if unknown:
+            raise ValueError(f"unknown reset option(s) {sorted(unknown)}; the only one is 'new_run'")
+        new = seed is not None or bool(options.get("new_run")) or self._need_new_run
+        if new:
+            run_seed = int(self.np_random.integers(2**31 - 1))
+            res = self.engine.start(np.array([0]), np.array([run_seed]))
+            self._need_new_run = False
+            self._last_gains = None
+        else:
+            res = self.engine.last
+        info = self._info(res, action_clipped=False)
+        info["new_run"] = new
+        return res.obs[0].copy(), info
+
+    def step(self, action):
+        if self.engine.last is None:
+            raise RuntimeError("call reset() before step()")
+        a, clipped = check_actions(action, 1, self.action_space.shape[0])
+        self._last_gains = array_to_gains(actions_to_array(a)[0], self.scheme, self.engine.q_order)
+        res = self.engine.step(np.array([0]), a)
+        diverged = bool(res.diverged[0])
+        if diverged or res.iteration[0] >= self.iterations_per_run:
+            self._need_new_run = True
+        info = self._info(res, action_clipped=bool(clipped[0]))
+        return res.obs[0].copy(), float(res.reward[0]), True, False, info
+
+    def render(self):
+        if self.render_mode != "rgb_array":
+            return None
+        return render_frame(self, 0)
+
+    def close(self):
+        self._fig = None
+
+    # --- helpers -------------------------------------------------------------------------------
+    def _info(self, res: StepResult, action_clipped: bool) -> dict[str, Any]:
+        eng = self.engine
+        return {
+            "gains": self._last_gains.to_dict() if self._last_gains is not None else None,
+            "contour_rms_um": float(res.contour_rms_um[0]),
+            "contour_max_um": float(res.contour_max_um[0]),
+            "contour_rms_measured_um": float(res.contour_rms_measured_um[0]),
+            "tracking_rms_um": res.tracking_rms_um[0].tolist(),
+            "baseline_contour_rms_um": float(res.baseline_contour_rms_um[0]),
+            "noise_floor_um": eng.noise_floor_um,
+            "iteration": int(res.iteration[0]),
+            "run_seed": int(eng.seeds[0]),
+            "saturated": bool(res.saturated[0]),
+            "diverged": bool(res.diverged[0]),
+            "action_clipped": action_clipped,
+        }

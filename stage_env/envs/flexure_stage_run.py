@@ -1,0 +1,77 @@
+"""``stage_env/FlexureStageRun-v0``: one episode is one learning run."""
+
+from __future__ import annotations
+
+from typing import Any
+
+import numpy as np
+
+from .engine import actions_to_array, array_to_gains, check_actions
+from .flexure_stage import FlexureStageEnv
+
+
+class FlexureStageRunEnv(FlexureStageEnv):
+    """
+    ## Description
+
+    The dynamics of ``stage_env/FlexureStage-v0`` (see its documentation: the stage, the
+    learning laws, the spaces, the reward against the ILC baseline and the info keys are the
+    same), with **one episode = one learning run** and **one step = one learning iteration**,
+    for research on credit assignment across iterations.
+
+    ## Action Space
+
+    As ``FlexureStage-v0``: ``Box(-1, 1, (d,), float32)``, the learning gains of this
+    iteration.
+
+    ## Observation Space
+
+    As ``FlexureStage-v0``: ``Box(-10, 10, (10 + d,), float32)``.
+
+    ## Rewards
+
+    As ``FlexureStage-v0``, per iteration: by default ``log(baseline true contour RMS / agent
+    true contour RMS)`` at the same iteration, so the return of a run is the sum over its
+    iterations.
+
+    ## Starting State
+
+    Every ``reset`` starts a new run (noise seed drawn from ``self.np_random``) and returns the
+    observation of its PI-only first trial.
+
+    ## Episode End
+
+    ``terminated=True`` when the run diverges (tracking error above 100 um or voltage above
+    1e4 V; ``info["diverged"]``); ``truncated=True`` after ``iterations_per_run`` steps
+    (default 30).
+
+    ## Arguments
+
+    As ``FlexureStage-v0``: ``task``, ``scheme``, ``iterations_per_run``, ``reward``,
+    ``render_mode``, ``measurement_std_um``, ``disturbance_std_v``, ``truth``.
+
+    ## Version History
+
+    * v0: Initial version.
+    """
+
+    def reset(self, *, seed: int | None = None, options: dict[str, Any] | None = None):
+        options = dict(options or {})
+        options["new_run"] = True
+        obs, info = super().reset(seed=seed, options=options)
+        self._ended = False
+        return obs, info
+
+    def step(self, action):
+        if self.engine.last is None:
+            raise RuntimeError("call reset() before step()")
+        if getattr(self, "_ended", False):
+            raise RuntimeError("the run has ended (terminated or truncated); call reset()")
+        a, clipped = check_actions(action, 1, self.action_space.shape[0])
+        self._last_gains = array_to_gains(actions_to_array(a)[0], self.scheme, self.engine.q_order)
+        res = self.engine.step(np.array([0]), a)
+        terminated = bool(res.diverged[0])
+        truncated = not terminated and int(res.iteration[0]) >= self.iterations_per_run
+        self._ended = terminated or truncated
+        info = self._info(res, action_clipped=bool(clipped[0]))
+        return res.obs[0].copy(), float(res.reward[0]), terminated, truncated, info

@@ -1,0 +1,249 @@
+"""The Gymnasium environments: contracts, the one-episode-one-iteration semantics, the vector
+environment, the reward against the baseline and bad input."""
+
+import subprocess
+import sys
+import warnings
+
+import gymnasium as gym
+import numpy as np
+import pytest
+from gymnasium.utils.env_checker import check_env
+from scipy import signal
+
+import stage_env  # noqa: F401 - registers the environments
+from stage_env.schemes import ZeroPhaseLowpass, butter_lowpass_batch, filtfilt_rows
+from stage_env.simulate import learning_run
+
+IDS = ["stage_env/FlexureStage-v0", "stage_env/FlexureStageRun-v0"]
+
+
+@pytest.mark.parametrize("env_id", IDS)
+def test_gymnasium_and_sb3_checkers_pass_without_warnings(env_id):
+    from stable_baselines3.common.env_checker import check_env as sb3_check_env
+
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")
+        env = gym.make(env_id, iterations_per_run=5)  # passive checker on (the default)
+        check_env(env.unwrapped, skip_render_check=False)
+        sb3_check_env(env.unwrapped, warn=True)
+        # the wrapped env, passive checker included, through a whole run
+        obs, _ = env.reset(seed=3)
+        for _ in range(6):
+            obs, r, term, trunc, _ = env.step(env.action_space.sample())
+            assert env.observation_space.contains(obs) and np.isfinite(r)
+            if term or trunc:
+                env.reset()
+        env.close()
+
+
+def test_make_by_module_prefix_without_prior_import():
+    code = (
+        "import gymnasium as gym; env = gym.make('stage_env:FlexureStage-v0'); "
+        "o, i = env.reset(seed=0); print(o.shape)"
+    )
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=300)
+    assert out.returncode == 0, out.stderr
+    assert "(19,)" in out.stdout
+
+
+def test_one_episode_is_one_iteration_and_state_carries_over():
+    env = gym.make("stage_env/FlexureStage-v0", iterations_per_run=3)
+    base = env.unwrapped.baseline_gains
+    obs, info = env.reset(seed=7)
+    assert info["iteration"] == 0 and info["new_run"]
+    seed = info["run_seed"]
+    a = env.unwrapped.gains_to_action(base.replace(kp_eps=0.5, kd_eps=2.0, alpha=0.5))
+    gains = env.unwrapped.action_to_gains(a)
+    rms = []
+    for it in (1, 2, 3):
+        obs, r, term, trunc, info = env.step(a)
+        assert term and not trunc and info["iteration"] == it
+        rms.append(info["contour_rms_um"])
+        obs2, info2 = env.reset()
+        if it < 3:  # the run goes on: reset simulates nothing
+            assert not info2["new_run"] and info2["iteration"] == it
+            np.testing.assert_array_equal(obs2, obs)
+        else:  # iterations_per_run reached: a new run from the PI-only trial
+            assert info2["new_run"] and info2["iteration"] == 0
+            assert info2["run_seed"] != seed
+    # the same physics as the core's learning run with these gains and this noise seed
+    h = learning_run("circle-200hz", "ilc+nlccilc", gains, iterations=3, seeds=[seed])
+    np.testing.assert_allclose(rms, h.metrics["contour_rms_um"][1:, 0], rtol=1e-9)
+    _, info3 = env.reset(options={"new_run": True})
+    assert info3["new_run"] and info3["iteration"] == 0
+
+
+def test_same_seed_same_numbers():
+    def play(seed):
+        env = gym.make("stage_env/FlexureStage-v0", iterations_per_run=4)
+        rng = np.random.default_rng(0)
+        obs, _ = env.reset(seed=seed)
+        out = [obs]
+        for _ in range(6):
+            obs, r, *_ = env.step(rng.uniform(-0.6, 0.6, 9).astype(np.float32))
+            out += [obs, np.array([r])]
+            env.reset()
+        return np.concatenate(out)
+
+    np.testing.assert_array_equal(play(5), play(5))
+    assert not np.array_equal(play(5), play(6))
+
+
+def test_reward_is_zero_at_the_baseline_gains():
+    for scheme in ("ilc", "ilc+nlccilc"):
+        env = gym.make("stage_env/FlexureStage-v0", scheme=scheme, task="square")
+        env.reset(seed=1)
+        a = env.unwrapped.gains_to_action(env.unwrapped.baseline_gains)
+        for _ in range(4):
+            _, r, _, _, info = env.step(a)
+            assert abs(r) < 1e-6
+            assert info["baseline_contour_rms_um"] > 0
+            env.reset()
+        # and a different gain set gives a different reward
+        _, r, *_ = env.step(np.zeros_like(a))
+        assert abs(r) > 1e-3
+
+
+@pytest.mark.parametrize("env_id", IDS)
+def test_vector_env_equals_single_envs(env_id):
+    n, seed, steps = 3, 11, 7
+    venv = gym.make_vec(env_id, num_envs=n, vectorization_mode="vector_entry_point",
+                        iterations_per_run=3)
+    assert type(venv.unwrapped).__name__.endswith("VectorEnv")
+    rng = np.random.default_rng(2)
+    actions = rng.uniform(-0.5, 0.5, (steps, n, 9)).astype(np.float32)
+    vobs, _ = venv.reset(seed=seed)
+    v_rewards, v_obs, v_final = [], [vobs], []
+    for t in range(steps):
+        o, r, term, trunc, info = venv.step(actions[t])
+        v_rewards.append(r)
+        v_obs.append(o)
+        done = term | trunc
+        v_final.append(np.where(done, info["final_info"]["contour_rms_um"] if done.any() else 0,
+                                info["contour_rms_um"]))
+    for i in range(n):
+        env = gym.make(env_id, iterations_per_run=3)
+        o, _ = env.reset(seed=seed + i)
+        np.testing.assert_allclose(o, v_obs[0][i], rtol=1e-6)
+        for t in range(steps):
+            o, r, term, trunc, info = env.step(actions[t, i])
+            assert r == pytest.approx(v_rewards[t][i], rel=1e-9, abs=1e-12)
+            assert info["contour_rms_um"] == pytest.approx(v_final[t][i], rel=1e-9)
+            if term or trunc:
+                o, _ = env.reset()
+            np.testing.assert_allclose(o, v_obs[t + 1][i], rtol=1e-6, atol=1e-7)
+
+
+def test_bad_input_is_named():
+    env = gym.make("stage_env/FlexureStage-v0")
+    env.reset(seed=0)
+    bad = np.zeros(9, dtype=np.float32)
+    bad[3] = np.nan
+    with pytest.raises(ValueError, match="action"):
+        env.unwrapped.step(bad)
+    with pytest.raises(ValueError, match="action"):
+        env.unwrapped.step(np.full(9, np.inf, dtype=np.float32))
+    with pytest.raises(ValueError, match="shape"):
+        env.unwrapped.step(np.zeros(4, dtype=np.float32))
+    _, r, _, _, info = env.unwrapped.step(np.full(9, 3.0))
+    assert info["action_clipped"] and np.isfinite(r)
+    with pytest.raises(ValueError, match="nope"):
+        gym.make("stage_env/FlexureStage-v0", task="nope")
+    with pytest.raises(ValueError, match="scheme"):
+        gym.make("stage_env/FlexureStage-v0", scheme="pid")
+    with pytest.raises(ValueError, match="scheme"):
+        gym.make("stage_env/FlexureStage-v0", scheme="pi")
+    with pytest.raises(TypeError, match="colour"):
+        gym.make("stage_env/FlexureStage-v0", colour="red")
+    with pytest.raises(ValueError, match="reward"):
+        gym.make("stage_env/FlexureStage-v0", reward="speed")
+    with pytest.warns(UserWarning, match="render_mode"), pytest.raises(ValueError, match="render_mode"):
+        gym.make("stage_env/FlexureStage-v0", render_mode="ansi")
+    with pytest.raises(ValueError, match="gain_scale_x"):
+        gym.make("stage_env/FlexureStage-v0", truth={"gain_scale_x": -1.0})
+    with pytest.raises(ValueError, match="iterations_per_run"):
+        gym.make("stage_env/FlexureStage-v0", iterations_per_run=0)
+    with pytest.raises(ValueError, match="option"):
+        env.reset(options={"restart": True})
+    with pytest.raises(ValueError, match="outside the action range"):
+        env.unwrapped.gains_to_action(env.unwrapped.baseline_gains.replace(q_cutoff_hz=9000.0))
+
+
+def test_divergence_ends_the_run_with_finite_numbers():
+    for env_id in IDS:
+        env = gym.make(env_id, task="circle-200hz", scheme="ilc")
+        obs, _ = env.reset(seed=0)
+        wild = np.ones(5, dtype=np.float32)  # kp = kd = 20 V/um, Q at 5 kHz
+        for _ in range(30):
+            obs, r, term, trunc, info = env.step(wild)
+            assert np.all(np.isfinite(obs)) and np.isfinite(r)
+            assert env.observation_space.contains(obs)
+            if info["diverged"]:
+                break
+            if env_id.endswith("Run-v0"):
+                assert not term
+            else:
+                env.reset()
+        assert info["diverged"] and term
+        _, info = env.reset()
+        assert info["new_run"] and info["iteration"] == 0
+
+
+def test_run_env_truncates_after_iterations_per_run():
+    env = gym.make("stage_env/FlexureStageRun-v0", iterations_per_run=4)
+    env.reset(seed=0)
+    a = env.unwrapped.gains_to_action(env.unwrapped.baseline_gains)
+    flags = [env.step(a)[2:4] for _ in range(4)]
+    assert flags == [(False, False)] * 3 + [(False, True)]
+
+
+def test_render_rgb_array():
+    env = gym.make("stage_env/FlexureStage-v0", render_mode="rgb_array", task="square")
+    env.reset(seed=0)
+    env.step(env.action_space.sample())
+    img = env.render()
+    assert img.dtype == np.uint8 and img.ndim == 3 and img.shape[2] == 3
+    assert img.std() > 5  # something is drawn
+
+
+def test_action_mapping_round_trip():
+    env = gym.make("stage_env/FlexureStage-v0").unwrapped
+    rng = np.random.default_rng(0)
+    for _ in range(20):
+        a = rng.uniform(-1, 1, 9).astype(np.float32)
+        back = env.gains_to_action(env.action_to_gains(a))
+        np.testing.assert_allclose(back, a, atol=1e-5)
+    lo = env.action_to_gains(-np.ones(9))
+    assert lo.kp == (0.0, 0.0) and lo.kp_eps == 0.0 and lo.alpha == 0.0
+    assert lo.q_cutoff_hz == pytest.approx(100.0) and lo.delta_um == pytest.approx(1e-4)
+    hi = env.action_to_gains(np.ones(9))
+    assert hi.kp == pytest.approx((20.0, 20.0)) and hi.q_cutoff_hz == pytest.approx(5000.0)
+
+
+def test_batched_butterworth_and_filtfilt_match_scipy():
+    fc = np.array([100.0, 800.0, 1500.0, 4999.0])
+    x = np.random.default_rng(0).standard_normal((len(fc), 300))
+    for order in (1, 2, 3, 4):
+        b, a, zi = butter_lowpass_batch(fc, order)
+        y = filtfilt_rows(b, a, zi, x)
+        for i, f in enumerate(fc):
+            bb, aa = signal.butter(order, f, fs=20000.0)
+            np.testing.assert_allclose(b[i], bb, rtol=1e-9, atol=1e-15)
+            np.testing.assert_allclose(a[i], aa, rtol=1e-9, atol=1e-12)
+            np.testing.assert_allclose(zi[i], signal.lfilter_zi(bb, aa), rtol=1e-7, atol=1e-10)
+            ref = signal.filtfilt(bb, aa, x[i], padtype="even")
+            np.testing.assert_allclose(y[i], ref, rtol=0, atol=1e-9)
+            np.testing.assert_allclose(ZeroPhaseLowpass(f, order).apply(x[i]), ref, atol=1e-12)
+
+
+def test_readme_random_agent_runs_as_written():
+    import re
+    from pathlib import Path
+
+    text = (Path(__file__).resolve().parents[1] / "README.md").read_text()
+    section = text.split("## Use it from your RL code", 1)[1]
+    code = re.search(r"```python\n(.*?)```", section, re.S).group(1)
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=300)
+    assert out.returncode == 0, out.stderr
+    assert out.stdout.count("ILC baseline") == 30
