@@ -1,12 +1,17 @@
-"""Speed figures, each beside its baseline, measured in one run.
+"""Speed figures, each beside its baseline where one exists, measured in one run.
 
-``python -m benchmarks.speed [--repeats R]`` prints a Markdown table:
+``python -m benchmarks.speed [--repeats R] [--long]`` (or ``make speed``) prints a Markdown
+table:
 
-1. one learning iteration of ``circle-200hz`` (trial + metrics + update, 1 run), compiled kernel
-   vs the NumPy reference recursion;
-2. batched learning iterations (64 runs per call), per run-iteration;
-3. the convergence numbers (rho, norm2) of M for ``circle-200hz`` (N = 500 per axis), dense
-   LAPACK vs matrix-free ARPACK, and matrix-free for ``circle-5hz`` (N = 8000 per axis).
+1. one learning iteration of ``circle-200hz`` (trial + metrics + update, 1 run): compiled kernels
+   against the NumPy reference recursion;
+2. learning iterations with 64 runs per call, per run-iteration, against 64 single-run calls;
+3. ``FlexureStage-v0`` on ``circle-200hz``: steps per second of the single environment (ILC
+   baseline included), and learning iterations per second of the native vector environment with
+   64 runs, against 64 single environments stepped one after the other;
+4. ``rho`` + ``norm2`` of M for ``circle-200hz`` (N = 500 per axis): dense LAPACK against the
+   matrix-free route; with ``--long`` also the matrix-free route on ``circle-5hz`` (N = 8000 per
+   axis, where dense needs minutes).
 
 Each figure is the median of ``repeats`` timings (default 7) after one warm-up call.
 """
@@ -45,9 +50,43 @@ def iteration_time(fast: bool, runs: int, repeats: int, inner: int) -> float:
     return _median_time(lambda: run.step(g), repeats, inner)
 
 
+def env_times(repeats: int) -> tuple[float, float, float]:
+    """Seconds per step: single env (step + reset), vector env of 64, 64 single envs."""
+    import gymnasium as gym
+
+    import stage_env  # noqa: F401
+
+    env = gym.make("stage_env/FlexureStage-v0").unwrapped
+    env.reset(seed=0)
+    a = env.gains_to_action(env.baseline_gains)
+
+    def single():
+        env.step(a)
+        env.reset()
+
+    t_single = _median_time(single, repeats, 200)
+    venv = gym.make_vec("stage_env/FlexureStage-v0", num_envs=64,
+                        vectorization_mode="vector_entry_point")
+    venv.reset(seed=0)
+    acts = np.tile(a, (64, 1))
+    t_vec = _median_time(lambda: venv.step(acts), repeats, 10)
+    envs = [gym.make("stage_env/FlexureStage-v0").unwrapped for _ in range(64)]
+    for i, e in enumerate(envs):
+        e.reset(seed=i)
+
+    def loop():
+        for e in envs:
+            e.step(a)
+            e.reset()
+
+    t_loop = _median_time(loop, max(3, repeats // 2), 2)
+    return t_single, t_vec, t_loop
+
+
 def main(argv=None) -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--repeats", type=int, default=7)
+    ap.add_argument("--long", action="store_true", help="also time the matrix-free route on circle-5hz")
     args = ap.parse_args(argv)
     r = args.repeats
     rows = []
@@ -60,17 +99,24 @@ def main(argv=None) -> None:
     rows.append(("learning iteration, circle-200hz, 64 runs per call", f"{fast64 * 1e3:.2f} ms",
                  f"{64 * fast1 * 1e3:.2f} ms (64 single-run calls)", f"{64 * fast1 / fast64:.1f}x",
                  f"{64 / fast64:,.0f} run-iterations/s"))
+    t_single, t_vec, t_loop = env_times(r)
+    rows.append(("FlexureStage-v0, circle-200hz, 1 env: step + reset (baseline included)",
+                 f"{t_single * 1e3:.3f} ms", "", "", f"{1 / t_single:,.0f} steps/s"))
+    rows.append(("FlexureStage-v0 native vector env, 64 runs: one step",
+                 f"{t_vec * 1e3:.2f} ms", f"{t_loop * 1e3:.2f} ms (64 single envs)",
+                 f"{t_loop / t_vec:.1f}x", f"{64 / t_vec:,.0f} learning iterations/s"))
     sim = Simulator("circle-200hz")
     g = GainSet(**{**sim.task.gains_for("ilc+nlccilc").to_dict(), "alpha": 0.0})
     dense = _median_time(lambda: analyze(sim, "ilc+ccilc", g, route="dense"), max(3, r // 2))
     mfree = _median_time(lambda: analyze(sim, "ilc+ccilc", g, route="matrix-free"), r)
     rows.append(("rho + norm2 of M, circle-200hz (1000 x 1000)", f"{mfree:.3f} s (matrix-free)",
                  f"{dense:.3f} s (dense LAPACK)", f"{dense / mfree:.1f}x", ""))
-    sim5 = Simulator("circle-5hz")
-    g5 = GainSet(**{**sim5.task.gains_for("ilc+nlccilc").to_dict(), "alpha": 0.0})
-    m5 = _median_time(lambda: analyze(sim5, "ilc+ccilc", g5, route="matrix-free"), 3)
-    rows.append(("rho + norm2 of M, circle-5hz (16000 x 16000)", f"{m5:.2f} s (matrix-free)",
-                 "dense: not run (minutes, 2 GB)", "", ""))
+    if args.long:
+        sim5 = Simulator("circle-5hz")
+        g5 = GainSet(**{**sim5.task.gains_for("ilc+nlccilc").to_dict(), "alpha": 0.0})
+        m5 = _median_time(lambda: analyze(sim5, "ilc+ccilc", g5, route="matrix-free"), 1)
+        rows.append(("rho + norm2 of M, circle-5hz (16000 x 16000)", f"{m5:.2f} s (matrix-free)",
+                     "dense: not run (minutes, 2 GB)", "", ""))
     print(f"machine: {platform.processor() or platform.machine()}, {os.cpu_count()} cores, "
           f"Python {platform.python_version()}, NumPy {np.__version__}; median of {r} runs\n")
     print("| what | this code | baseline | ratio | rate |")

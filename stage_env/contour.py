@@ -13,7 +13,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from .trajectory import Trajectory
+from .trajectory import Circle, Square, Trajectory
 
 
 @dataclass(frozen=True)
@@ -35,15 +35,29 @@ class ContourError:
     nearest: np.ndarray
 
 
-def contour_error(path: Trajectory, points: np.ndarray) -> ContourError:
+def contour_error(path: Trajectory, points: np.ndarray, fast: bool = True) -> ContourError:
     """Exact contour error of ``points`` (shape ``(..., 2, n)``, um) with respect to ``path``.
 
     The nearest point is searched on the whole path (not near the reference sample), vectorised
-    over all points.
+    over all points. For circles and squares a compiled kernel evaluates the closed-form nearest
+    point (``fast=False``: the NumPy path through ``path.nearest``, which it equals).
     """
     pts = np.asarray(points, dtype=float)
     if pts.ndim < 2 or pts.shape[-2] != 2:
         raise ValueError(f"points must have shape (..., 2, n), got {pts.shape}")
+    if _HAVE_NUMBA and isinstance(path, Circle | Square) and fast:
+        flat = np.ascontiguousarray(pts.reshape(-1, 2, pts.shape[-1]))
+        eps = np.empty((flat.shape[0], flat.shape[2]))
+        direction = np.empty_like(flat)
+        nearest = np.empty_like(flat)
+        if isinstance(path, Circle):
+            _circle_kernel(path.center_um[0], path.center_um[1], path.radius_um, flat, eps,
+                           direction, nearest)
+        else:
+            _square_kernel(path.center_um[0], path.center_um[1], path.side_um / 2, flat, eps,
+                           direction, nearest)
+        return ContourError(eps.reshape(pts.shape[:-2] + pts.shape[-1:]),
+                            direction.reshape(pts.shape), nearest.reshape(pts.shape))
     lead = pts.shape[:-2]
     n = pts.shape[-1]
     flat = pts if not lead else pts.reshape(-1, 2, n).transpose(1, 0, 2).reshape(2, -1)
@@ -78,3 +92,79 @@ def linear_contour_error(normal: np.ndarray, tracking_error: np.ndarray) -> np.n
         ``e = r_d - r`` per axis [um].
     """
     return np.einsum("...in,in->...n", tracking_error, normal)
+
+
+def _finish(px, py, qx, qy, nx, ny, out_eps, out_dir, out_near, r, k):
+    """Sign, direction and nearest point of point p with nearest point q and left normal n."""
+    vx = qx - px
+    vy = qy - py
+    dist = np.sqrt(vx * vx + vy * vy)
+    side = 1.0 if vx * nx + vy * ny >= 0 else -1.0
+    e = side * dist
+    out_eps[r, k] = e
+    if dist > 0:
+        out_dir[r, 0, k] = vx / e
+        out_dir[r, 1, k] = vy / e
+    else:
+        out_dir[r, 0, k] = nx
+        out_dir[r, 1, k] = ny
+    out_near[r, 0, k] = qx
+    out_near[r, 1, k] = qy
+
+
+def _circle_loop(cx, cy, radius, pts, out_eps, out_dir, out_near):
+    for r in range(pts.shape[0]):
+        for k in range(pts.shape[2]):
+            px = pts[r, 0, k]
+            py = pts[r, 1, k]
+            dx = px - cx
+            dy = py - cy
+            rho = np.sqrt(dx * dx + dy * dy)
+            if rho > 0:
+                ux = dx / rho
+                uy = dy / rho
+            else:
+                ux = 1.0
+                uy = 0.0
+            _finish_c(px, py, cx + radius * ux, cy + radius * uy, -ux, -uy, out_eps, out_dir,
+                      out_near, r, k)
+
+
+def _isclose(a, b):
+    return abs(a - b) <= 1e-8 + 1e-5 * abs(b)
+
+
+def _square_loop(cx, cy, h, pts, out_eps, out_dir, out_near):
+    for r in range(pts.shape[0]):
+        for k in range(pts.shape[2]):
+            px = pts[r, 0, k]
+            py = pts[r, 1, k]
+            dx = px - cx
+            dy = py - cy
+            ax = abs(dx)
+            ay = abs(dy)
+            if ax > h or ay > h:
+                qx = min(max(dx, -h), h)
+                qy = min(max(dy, -h), h)
+            elif (h - ax) <= (h - ay):
+                qx = h if dx >= 0 else -h
+                qy = dy
+            else:
+                qx = dx
+                qy = h if dy >= 0 else -h
+            nx = -np.sign(qx) if _isclose_c(abs(qx), h) else 0.0
+            ny = -np.sign(qy) if _isclose_c(abs(qy), h) else 0.0
+            nn = np.sqrt(nx * nx + ny * ny)
+            _finish_c(px, py, qx + cx, qy + cy, nx / nn, ny / nn, out_eps, out_dir, out_near, r, k)
+
+
+try:  # pragma: no cover - exercised implicitly
+    import numba
+
+    _finish_c = numba.njit(cache=True, inline="always")(_finish)
+    _isclose_c = numba.njit(cache=True, inline="always")(_isclose)
+    _circle_kernel = numba.njit(cache=True, nogil=True)(_circle_loop)
+    _square_kernel = numba.njit(cache=True, nogil=True)(_square_loop)
+    _HAVE_NUMBA = True
+except ImportError:  # pragma: no cover
+    _HAVE_NUMBA = False

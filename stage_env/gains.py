@@ -12,7 +12,8 @@ from __future__ import annotations
 
 import json
 import math
-from dataclasses import asdict, dataclass, field, replace
+from copy import deepcopy
+from dataclasses import dataclass, field, replace
 from pathlib import Path
 from typing import Any
 
@@ -88,11 +89,11 @@ class GainSet:
         return replace(self, **changes)
 
     def to_dict(self) -> dict[str, Any]:
-        d = asdict(self)
-        d["kp"], d["kd"] = list(self.kp), list(self.kd)
-        tuning = d.pop("tuning")
-        if tuning is not None:
-            d["tuning"] = tuning
+        d: dict[str, Any] = {"kp": list(self.kp), "kd": list(self.kd)}
+        for name in (*_SCALARS, "q_order"):
+            d[name] = getattr(self, name)
+        if self.tuning is not None:
+            d["tuning"] = deepcopy(self.tuning)
         return d
 
     @classmethod

@@ -12,7 +12,6 @@ dimension where there are two.
 
 from __future__ import annotations
 
-import math
 from functools import lru_cache
 
 import numpy as np
@@ -172,15 +171,90 @@ class ZeroPhaseLowpass:
         return np.abs(h) ** 2
 
 
+def _butter_rows_loop(fc, order, fs, b, a, zi):
+    """``scipy.signal.butter(order, fc[r], fs=fs)`` and ``lfilter_zi`` for each r, in scalar
+    loops: analog prototype poles, pre-warped cutoff, bilinear transform, DC gain 1."""
+    n = order
+    poles = np.empty(n, dtype=np.complex128)
+    poly = np.empty(n + 1, dtype=np.complex128)
+    lhs = np.empty((n, n))
+    rhs = np.empty(n)
+    binom = np.empty(n + 1)
+    binom[0] = 1.0
+    for i in range(1, n + 1):
+        binom[i] = binom[i - 1] * (n - i + 1) / i
+    for r in range(fc.shape[0]):
+        # scipy: Wn = 2 fc / fs, pre-warped with an internal sample rate of 2
+        warped = 4.0 * np.tan(np.pi * (2.0 * fc[r] / fs) / 2.0)
+        den = 1.0 + 0.0j
+        for j in range(n):
+            m = -n + 1 + 2 * j
+            pa = warped * (-np.exp(1j * np.pi * m / (2 * n)))
+            den *= 4.0 - pa
+            poles[j] = (4.0 + pa) / (4.0 - pa)
+        k = warped**n / den.real
+        poly[0] = 1.0
+        for i in range(1, n + 1):
+            poly[i] = 0.0
+        for j in range(n):
+            for i in range(j + 1, 0, -1):
+                poly[i] = poly[i] - poles[j] * poly[i - 1]
+        for i in range(n + 1):
+            a[r, i] = poly[i].real
+            b[r, i] = k * binom[i]
+        # lfilter_zi: (I - A^T) zi = b[1:] - a[1:] b[0], A the companion matrix of a
+        for i in range(n):
+            for j in range(n):
+                lhs[i, j] = 1.0 if i == j else 0.0
+        for i in range(n):
+            lhs[i, 0] += a[r, i + 1]  # -(A^T)[i, 0] = a[i + 1]
+            if i + 1 < n:
+                lhs[i, i + 1] -= 1.0  # -(A^T)[i, i + 1] = -1
+            rhs[i] = b[r, i + 1] - a[r, i + 1] * b[r, 0]
+        # Gaussian elimination with partial pivoting
+        for c in range(n):
+            p = c
+            for i in range(c + 1, n):
+                if abs(lhs[i, c]) > abs(lhs[p, c]):
+                    p = i
+            if p != c:
+                for j in range(n):
+                    t = lhs[c, j]
+                    lhs[c, j] = lhs[p, j]
+                    lhs[p, j] = t
+                t = rhs[c]
+                rhs[c] = rhs[p]
+                rhs[p] = t
+            for i in range(c + 1, n):
+                f = lhs[i, c] / lhs[c, c]
+                for j in range(c, n):
+                    lhs[i, j] -= f * lhs[c, j]
+                rhs[i] -= f * rhs[c]
+        for i in range(n - 1, -1, -1):
+            t = rhs[i]
+            for j in range(i + 1, n):
+                t -= lhs[i, j] * zi[r, j]
+            zi[r, i] = t / lhs[i, i]
+
+
+try:  # pragma: no cover - exercised implicitly
+    import numba
+
+    _butter_rows = numba.njit(cache=True, nogil=True)(_butter_rows_loop)
+except ImportError:  # pragma: no cover
+    _butter_rows = _butter_rows_loop
+
+
 def butter_lowpass_batch(
     cutoff_hz: np.ndarray, order: int, fs_hz: float = FS_HZ
 ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """Digital Butterworth low-passes for many cutoffs at once (``scipy.signal.butter`` and
-    ``lfilter_zi``, vectorised).
+    ``lfilter_zi``, compiled).
 
     The same design as SciPy's: analog prototype poles, pre-warped cutoff, bilinear transform,
     DC gain 1. Used where every run of a batch has its own Q cutoff (the Gymnasium environments),
-    so that no per-run Python call is needed.
+    so that no per-run Python call is needed. Agrees with SciPy to rounding (high orders at low
+    cutoffs are ill-conditioned in both).
 
     Parameters
     ----------
@@ -195,34 +269,14 @@ def butter_lowpass_batch(
     zi : array (R, order)
         ``lfilter_zi`` of each filter (steady state for a unit step).
     """
-    fc = np.asarray(cutoff_hz, dtype=float).reshape(-1)
+    fc = np.ascontiguousarray(cutoff_hz, dtype=float).reshape(-1)
     if not np.all((fc > 0) & (fc < fs_hz / 2)):
         raise ValueError(f"cutoff_hz must lie in (0, {fs_hz / 2:g}) Hz, got {fc}")
     n = int(order)
-    # scipy.signal.butter(n, fc, fs=fs): Wn = 2 fc / fs, pre-warped with an internal fs of 2.
-    warped = 4.0 * np.tan(np.pi * (2.0 * fc / fs_hz) / 2.0)
-    m = np.arange(-n + 1, n, 2)
-    proto = -np.exp(1j * np.pi * m / (2 * n))  # buttap poles
-    p_analog = warped[:, None] * proto[None, :]
-    p_z = (4.0 + p_analog) / (4.0 - p_analog)
-    k = warped**n / np.real(np.prod(4.0 - p_analog, axis=1))
-    a = np.ones((fc.size, 1), dtype=complex)
-    for j in range(n):
-        shifted = np.zeros((fc.size, a.shape[1] + 1), dtype=complex)
-        shifted[:, :-1] += a
-        shifted[:, 1:] -= p_z[:, j : j + 1] * a
-        a = shifted
-    a = np.real(a)
-    binom = np.array([float(math.comb(n, i)) for i in range(n + 1)])
-    b = k[:, None] * binom[None, :]
-    # lfilter_zi: solve (I - A^T) zi = b[1:] - a[1:] b[0], A the companion matrix of a.
-    comp = np.zeros((fc.size, n, n))
-    comp[:, 0, :] = -a[:, 1:]
-    if n > 1:
-        comp[:, np.arange(1, n), np.arange(n - 1)] = 1.0
-    lhs = np.eye(n)[None] - comp.transpose(0, 2, 1)
-    rhs = b[:, 1:] - a[:, 1:] * b[:, :1]
-    zi = np.linalg.solve(lhs, rhs[..., None])[..., 0]
+    b = np.empty((fc.size, n + 1))
+    a = np.empty((fc.size, n + 1))
+    zi = np.empty((fc.size, n))
+    _butter_rows(fc, n, float(fs_hz), b, a, zi)
     return b, a, zi
 
 

@@ -47,81 +47,88 @@ def _trial_loop(A, B, C, cpl, c0, c1, ulim, hyst, x0, uf0, r, uff, noise, dist, 
     PI coefficients; ulim: |u| limit (inf: none); hyst (4,): on, a, b, g; x0 (2, ns): initial
     state; uf0 (2,): initial PI output; r (2, N+1); uff, dist (R, 2, N); noise (R, 2, N+1);
     outputs y (R, 2, N+1), u (R, 2, N), sat (R,).
+
+    The sample loop is outside and the run loop inside: the runs' recursions are independent, so
+    the CPU overlaps them (the recursion of one run is a chain of dependent multiply-adds). Each
+    run's arithmetic is the same, in the same order, as if it were simulated alone.
     """
     runs = uff.shape[0]
     n = uff.shape[2]
     ns = A.shape[1]
-    x = np.empty((2, ns))
-    xn = np.empty(ns)
+    x = np.empty((runs, 2, ns))
+    ufb = np.empty((runs, 2))
+    e_prev = np.zeros((runs, 2))
+    h = np.zeros((runs, 2))
+    v_prev = np.empty((runs, 2))
     q = np.empty(2)
+    xn = np.empty(ns)
+    use_hyst = hyst[0] != 0.0
     for run in range(runs):
         for a in range(2):
             for i in range(ns):
-                x[a, i] = x0[a, i]
-        ufb_prev0 = uf0[0]
-        ufb_prev1 = uf0[1]
-        e_prev0 = 0.0
-        e_prev1 = 0.0
-        h0 = 0.0
-        h1 = 0.0
-        v_prev0 = uf0[0]
-        v_prev1 = uf0[1]
-        saturated = False
-        for k in range(n + 1):
+                x[run, a, i] = x0[a, i]
+            ufb[run, a] = uf0[a]
+            v_prev[run, a] = uf0[a]
+        sat[run] = False
+    for k in range(n + 1):
+        for run in range(runs):
             for a in range(2):
                 s = 0.0
                 for i in range(ns):
-                    s += C[a, i] * x[a, i]
+                    s += C[a, i] * x[run, a, i]
                 q[a] = s
             p0 = cpl[0, 0] * q[0] + cpl[0, 1] * q[1]
             p1 = cpl[1, 0] * q[0] + cpl[1, 1] * q[1]
             y[run, 0, k] = p0
             y[run, 1, k] = p1
             if k == n:
-                break
+                continue
             for a in range(2):
-                if a == 0:
-                    e = r[0, k] - (p0 + noise[run, 0, k])
-                    ufb = ufb_prev0 + c0[0] * e + c1[0] * e_prev0
-                    ufb_prev0 = ufb
-                    e_prev0 = e
-                else:
-                    e = r[1, k] - (p1 + noise[run, 1, k])
-                    ufb = ufb_prev1 + c0[1] * e + c1[1] * e_prev1
-                    ufb_prev1 = ufb
-                    e_prev1 = e
-                uk = ufb + uff[run, a, k]
+                pa = p0 if a == 0 else p1
+                e = r[a, k] - (pa + noise[run, a, k])
+                f = ufb[run, a] + c0[a] * e + c1[a] * e_prev[run, a]
+                ufb[run, a] = f
+                e_prev[run, a] = e
+                uk = f + uff[run, a, k]
                 if uk > ulim:
                     uk = ulim
-                    saturated = True
+                    sat[run] = True
                 elif uk < -ulim:
                     uk = -ulim
-                    saturated = True
+                    sat[run] = True
                 u[run, a, k] = uk
                 veff = uk
-                if hyst[0] != 0.0:
-                    if a == 0:
-                        dv = uk - v_prev0
-                        h0 += hyst[1] * dv - hyst[2] * abs(dv) * h0 - hyst[3] * dv * abs(h0)
-                        v_prev0 = uk
-                        veff = uk - h0
-                    else:
-                        dv = uk - v_prev1
-                        h1 += hyst[1] * dv - hyst[2] * abs(dv) * h1 - hyst[3] * dv * abs(h1)
-                        v_prev1 = uk
-                        veff = uk - h1
+                if use_hyst:
+                    dv = uk - v_prev[run, a]
+                    ha = h[run, a]
+                    ha += hyst[1] * dv - hyst[2] * abs(dv) * ha - hyst[3] * dv * abs(ha)
+                    h[run, a] = ha
+                    v_prev[run, a] = uk
+                    veff = uk - ha
                 veff += dist[run, a, k]
                 for i in range(ns):
                     s = B[a, i] * veff
                     for j in range(ns):
-                        s += A[a, i, j] * x[a, j]
+                        s += A[a, i, j] * x[run, a, j]
                     xn[i] = s
                 for i in range(ns):
-                    x[a, i] = xn[i]
-        sat[run] = saturated
+                    x[run, a, i] = xn[i]
 
 
-_trial_kernel = _njit(_trial_loop) if HAVE_NUMBA else _trial_loop
+def _trial_chunks(A, B, C, cpl, c0, c1, ulim, hyst, x0, uf0, r, uff, noise, dist, y, u, sat, nthreads,
+                  group):
+    """``_trial_loop`` on ``nthreads`` parallel threads, each over a contiguous share of the runs
+    taken ``group`` runs at a time (a few interleaved recursions fill the pipeline; many would
+    thrash the caches)."""
+    runs = uff.shape[0]
+    share = (runs + nthreads - 1) // nthreads
+    for t in numba.prange(nthreads):
+        lo = t * share
+        hi = min(runs, lo + share)
+        for g in range(lo, hi, group):
+            e = min(hi, g + group)
+            _trial_kernel(A, B, C, cpl, c0, c1, ulim, hyst, x0, uf0, r, uff[g:e], noise[g:e],
+                          dist[g:e], y[g:e], u[g:e], sat[g:e])
 
 
 def _trial_reference(A, B, C, cpl, c0, c1, ulim, hyst, x0, uf0, r, uff, noise, dist, y, u, sat):
@@ -154,6 +161,28 @@ def _trial_reference(A, B, C, cpl, c0, c1, ulim, hyst, x0, uf0, r, uff, noise, d
             veff = uk - h
         veff = veff + dist[:, :, k]
         x = np.einsum("aij,raj->rai", A, x) + B[None] * veff[:, :, None]
+
+
+_trial_kernel = _njit(_trial_loop) if HAVE_NUMBA else _trial_loop
+_trial_parallel = (
+    numba.njit(cache=True, nogil=True, parallel=True)(_trial_chunks) if HAVE_NUMBA else None
+)
+#: Batches of at least this many runs are split over threads, ``RUN_GROUP`` runs interleaved.
+PARALLEL_MIN_RUNS = 8
+RUN_GROUP = 4
+
+
+class NoiseStream:
+    """The noise of one seed: independent generators for gauge noise and disturbance
+    (``SeedSequence(seed).spawn(2)``)."""
+
+    __slots__ = ("seed", "measurement", "disturbance")
+
+    def __init__(self, seed: int) -> None:
+        self.seed = int(seed)
+        meas, dist = np.random.SeedSequence(self.seed).spawn(2)
+        self.measurement = np.random.Generator(np.random.PCG64(meas))
+        self.disturbance = np.random.Generator(np.random.PCG64(dist))
 
 
 @dataclass
@@ -223,24 +252,34 @@ class Simulator:
         self.nominal_axes = discretise_nominal(task.nominal)
 
     # --- noise ---------------------------------------------------------------------------------
-    def rngs(self, seeds) -> list[np.random.Generator]:
+    def rngs(self, seeds) -> list[NoiseStream]:
         """One noise stream per seed; iteration i's draw is the i-th of the stream."""
-        return [np.random.default_rng(int(s)) for s in seeds]
+        return [NoiseStream(int(s)) for s in seeds]
 
-    def draw_noise(self, rngs: list[np.random.Generator]) -> tuple[np.ndarray, np.ndarray]:
+    def draw_noise(self, streams: list[NoiseStream]) -> tuple[np.ndarray, np.ndarray]:
         """Next trial's measurement noise ``(R, 2, N + 1)`` [um] and disturbance ``(R, 2, N)``
-        [V]: both are always drawn, in that order, so streams stay aligned (common random
-        numbers) whatever the noise levels, scheme or gains."""
+        [V] of each stream (common random numbers: the same for every scheme and gain set).
+
+        Gauge noise and disturbance come from two independent generators of the seed, each
+        drawn only when its level is not zero (``2 (N + 1)`` and ``2 N`` standard normals per
+        trial), so the draws of one never shift those of the other.
+        """
         nz = self.task.noise
-        m = np.empty((len(rngs), 2, self.n + 1))
-        d = np.empty((len(rngs), 2, self.n))
-        k = 2 * (self.n + 1)
-        for i, g in enumerate(rngs):
-            z = g.standard_normal(k + 2 * self.n)
-            m[i] = z[:k].reshape(2, self.n + 1)
-            d[i] = z[k:].reshape(2, self.n)
-        m *= nz.measurement_std_um
-        d *= nz.disturbance_std_v
+        runs = len(streams)
+        if nz.measurement_std_um > 0:
+            m = np.empty((runs, 2, self.n + 1))
+            for i, st in enumerate(streams):
+                st.measurement.standard_normal(out=m[i].reshape(-1))
+            m *= nz.measurement_std_um
+        else:
+            m = np.zeros((runs, 2, self.n + 1))
+        if nz.disturbance_std_v > 0:
+            d = np.empty((runs, 2, self.n))
+            for i, st in enumerate(streams):
+                st.disturbance.standard_normal(out=d[i].reshape(-1))
+            d *= nz.disturbance_std_v
+        else:
+            d = np.zeros((runs, 2, self.n))
         return m, d
 
     # --- one trial -----------------------------------------------------------------------------
@@ -272,12 +311,20 @@ class Simulator:
         y = np.empty((runs, 2, self.n + 1))
         u = np.empty((runs, 2, self.n))
         sat = np.zeros(runs, dtype=np.bool_)
-        kernel = _trial_kernel if self.fast else _trial_reference
-        kernel(
+        args = (
             self._A, self._B, self._C, self._cpl, self._c0, self._c1, self._ulim, self._hyst,
             self._x0, self._uf0, self.reference, np.ascontiguousarray(uff),
             np.ascontiguousarray(noise), np.ascontiguousarray(disturbance), y, u, sat,
         )
+        if not self.fast:
+            _trial_reference(*args)
+        elif runs >= PARALLEL_MIN_RUNS and _trial_parallel is not None:
+            _trial_parallel(*args, numba.get_num_threads(), RUN_GROUP)
+        else:
+            for g in range(0, runs, RUN_GROUP):
+                sl = slice(g, g + RUN_GROUP)
+                _trial_kernel(*args[:11], args[11][sl], args[12][sl], args[13][sl], y[sl], u[sl],
+                              sat[sl])
         return TrialRecord(y, y + noise, u, uff, sat)
 
     # --- errors and metrics --------------------------------------------------------------------
@@ -300,40 +347,115 @@ class Simulator:
         ce = ce or contour_error(self.path, measured)
         return e, ce.eps, ce.direction
 
-    @np.errstate(over="ignore", invalid="ignore")
     def metrics(self, rec: TrialRecord) -> dict[str, np.ndarray]:
-        """Per-run metrics over the measurement window (arrays of shape (R,) or (R, 2))."""
+        """Per-run metrics over the measurement window (arrays of shape (R,) or (R, 2)).
+
+        The exact contour error of the measured positions (whole trial) is computed once and kept
+        on ``rec`` for the learning update; the true one only over the window. Non-finite or huge
+        values are capped at ``METRIC_CAP`` (never NaN); ``diverged`` flags them.
+        """
         m = self.measure
+        lo, hi = m.start, m.stop
+        rec.measured_contour = contour_error(self.path, rec.measured)
+        eps_true = contour_error(self.path, rec.position[..., lo:hi]).eps
+        rms_t, max_t = window_stats(eps_true, 0, hi - lo)
+        rms_m, max_m = window_stats(rec.measured_contour.eps, lo, hi)
         runs = rec.position.shape[0]
-        both = contour_error(self.path, np.concatenate([rec.position, rec.measured]))
-        rec.measured_contour = ContourError(
-            both.eps[runs:], both.direction[runs:], both.nearest[runs:]
-        )
-        eps_w = both.eps[:, m]
-        eps_rms = np.sqrt(np.mean(eps_w * eps_w, axis=-1))
-        eps_max = np.max(np.abs(eps_w), axis=-1)
-        trk = self.reference[:, m] - rec.position[..., m]
-        u = rec.voltage[..., m]
+        trk_rms, _ = window_stats_diff(self.reference, rec.position, lo, hi)
+        u_rms, u_max = window_stats(rec.voltage.reshape(2 * runs, -1), lo, hi)
+        _, worst_e = window_stats_diff(self.reference, rec.position, 0, self.n + 1)
+        worst_e = worst_e.reshape(runs, 2).max(axis=1)
+        _, worst_u_all = window_stats(rec.voltage.reshape(2 * runs, -1), 0, self.n)
+        worst_u = worst_u_all.reshape(runs, 2).max(axis=1)
         out = {
-            "contour_rms_um": eps_rms[:runs],
-            "contour_max_um": eps_max[:runs],
-            "contour_rms_measured_um": eps_rms[runs:],
-            "contour_max_measured_um": eps_max[runs:],
-            "tracking_rms_um": np.sqrt(np.mean(trk * trk, axis=-1)),
-            "input_rms_v": np.sqrt(np.mean(u * u, axis=-1)),
-            "input_peak_v": np.max(np.abs(u), axis=-1),
+            "contour_rms_um": rms_t,
+            "contour_max_um": max_t,
+            "contour_rms_measured_um": rms_m,
+            "contour_max_measured_um": max_m,
+            "tracking_rms_um": trk_rms.reshape(runs, 2),
+            "input_rms_v": u_rms.reshape(runs, 2),
+            "input_peak_v": u_max.reshape(runs, 2),
         }
         # "not <=" is also true for NaN: non-finite signals count as diverged.
-        worst_e = np.max(np.abs(self.reference - rec.position), axis=(1, 2))
-        worst_u = np.max(np.abs(rec.voltage), axis=(1, 2))
         out["diverged"] = ~((worst_e <= DIVERGENCE_LIMIT_UM) & (worst_u <= DIVERGENCE_LIMIT_V))
         out["saturated"] = rec.saturated.copy()
-        if out["diverged"].any():
-            for k, v in out.items():
-                if v.dtype.kind == "f":
-                    out[k] = np.nan_to_num(np.minimum(v, METRIC_CAP), nan=METRIC_CAP,
-                                           posinf=METRIC_CAP)
         return out
+
+
+def _window_stats_loop(x, lo, hi, rms, mx):
+    """RMS and max |x| of each row of x (M, L) over samples lo ... hi - 1, capped at
+    METRIC_CAP; a non-finite sample makes both the cap."""
+    cap = 1.0e6
+    for r in range(x.shape[0]):
+        s = 0.0
+        m = 0.0
+        bad = False
+        for k in range(lo, hi):
+            v = x[r, k]
+            if not np.isfinite(v):
+                bad = True
+                break
+            a = abs(v)
+            s += v * v
+            if a > m:
+                m = a
+        if bad:
+            rms[r] = cap
+            mx[r] = cap
+        else:
+            rms[r] = min(np.sqrt(s / (hi - lo)), cap)
+            mx[r] = min(m, cap)
+
+
+def _window_stats_diff_loop(ref, pos, lo, hi, rms, mx):
+    """``_window_stats_loop`` of ``ref - pos`` per run and axis (ref (2, L), pos (R, 2, L))."""
+    cap = 1.0e6
+    for r in range(pos.shape[0]):
+        for a in range(2):
+            s = 0.0
+            m = 0.0
+            bad = False
+            for k in range(lo, hi):
+                v = ref[a, k] - pos[r, a, k]
+                if not np.isfinite(v):
+                    bad = True
+                    break
+                s += v * v
+                if abs(v) > m:
+                    m = abs(v)
+            i = 2 * r + a
+            if bad:
+                rms[i] = cap
+                mx[i] = cap
+            else:
+                rms[i] = min(np.sqrt(s / (hi - lo)), cap)
+                mx[i] = min(m, cap)
+
+
+if HAVE_NUMBA:
+    _window_stats_kernel = _njit(_window_stats_loop)
+    _window_stats_diff_kernel = _njit(_window_stats_diff_loop)
+else:  # pragma: no cover
+    _window_stats_kernel = _window_stats_loop
+    _window_stats_diff_kernel = _window_stats_diff_loop
+
+
+def window_stats(x: np.ndarray, lo: int, hi: int) -> tuple[np.ndarray, np.ndarray]:
+    """RMS and max |x| over samples ``lo ... hi - 1`` of each row of ``x`` (``(M, L)``), capped at
+    ``METRIC_CAP`` (a row with a non-finite sample in the window gives the cap)."""
+    x = np.ascontiguousarray(x, dtype=float)
+    rms = np.empty(x.shape[0])
+    mx = np.empty(x.shape[0])
+    _window_stats_kernel(x, lo, hi, rms, mx)
+    return rms, mx
+
+
+def window_stats_diff(ref: np.ndarray, pos: np.ndarray, lo: int, hi: int):
+    """``window_stats`` of the tracking error ``ref - pos`` (rows run-major, axis-minor)."""
+    rms = np.empty(2 * pos.shape[0])
+    mx = np.empty(2 * pos.shape[0])
+    _window_stats_diff_kernel(ref, np.ascontiguousarray(pos), lo, hi, rms, mx)
+    return rms, mx
 
 
 @dataclass

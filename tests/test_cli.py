@@ -124,5 +124,5 @@ def test_paper_writes_outputs(tmp_path):
     for f in ("paper.md", "paper.csv", "paper.json", "paper_circle-200hz.png",
               "paper_iterations.png"):
         assert (tmp_path / f).stat().st_size > 0
-    assert len(doc["table"]) == 12 and len(doc["findings"]) == 3
+    assert len(doc["table"]) == 12 and len(doc["findings"]) == 4
     assert not list(tmp_path.glob("*.tmp"))

@@ -62,7 +62,16 @@ import numpy as np
 from ..contour import contour_error
 from ..gains import GainSet
 from ..schemes import butter_lowpass_batch, check_scheme, filtfilt_rows, nonlinear_gain
-from ..simulate import DIVERGENCE_LIMIT_UM, DIVERGENCE_LIMIT_V, METRIC_CAP, Simulator, noise_floor
+from ..simulate import (
+    DIVERGENCE_LIMIT_UM,
+    DIVERGENCE_LIMIT_V,
+    METRIC_CAP,
+    NoiseStream,
+    Simulator,
+    noise_floor,
+    window_stats,
+    window_stats_diff,
+)
 from ..tasks import Task, load_task
 
 #: Names of the action components, in order (the first ``d`` are used).
@@ -214,7 +223,7 @@ class StageEngine:
         self.base_diverged = np.zeros(R, dtype=bool)
         self.prev_action = np.zeros((R, self.d))
         self.seeds = np.zeros(R, dtype=np.int64)
-        self.rngs: list[np.random.Generator | None] = [None] * R
+        self.rngs: list[NoiseStream | None] = [None] * R
         # last trial's measured tracking error, contour error and direction (agent), and the
         # baseline's measured tracking error
         self._e = np.zeros((R, 2, n + 1))
@@ -226,7 +235,10 @@ class StageEngine:
         self.history: list[list[tuple[float, float]]] = [[] for _ in range(R)]
         m = sim.measure
         freqs = np.fft.rfftfreq(m.stop - m.start, 1.0 / sim.path.fs_hz)
-        self._band_masks = np.stack([(freqs >= lo) & (freqs < hi) for lo, hi in BANDS_HZ])
+        self._band_weights = np.stack(
+            [(freqs >= lo) & (freqs < hi) for lo, hi in BANDS_HZ]
+        ).T.astype(float)
+        self._lohi = (m.start, m.stop)
         self._base_q = butter_lowpass_batch(np.array([self.baseline_gains.q_cutoff_hz]),
                                             self.baseline_gains.q_order)
         self.obs_dim = OBS_BASE + self.d
@@ -239,7 +251,7 @@ class StageEngine:
         sim = self.sim
         for i, s in zip(idx, seeds, strict=True):
             self.seeds[i] = int(s)
-            self.rngs[i] = np.random.default_rng(int(s))
+            self.rngs[i] = NoiseStream(int(s))
         self.u[idx] = 0.0
         self.u_base[idx] = 0.0
         self.iteration[idx] = 0
@@ -249,14 +261,16 @@ class StageEngine:
         noise, dist = sim.draw_noise([self.rngs[i] for i in idx])
         rec = sim.trial(self.u[idx], noise, dist)
         pos, meas = rec.position, rec.measured
-        ce = contour_error(sim.path, np.concatenate([pos, meas]))
+        ce = contour_error(sim.path, meas)
+        lo, hi = self._lohi
+        eps_true = contour_error(sim.path, pos[..., lo:hi]).eps
         k = len(idx)
-        met = self._metrics(pos, meas, rec.voltage, rec.saturated, ce.eps[:k], ce.eps[k:])
+        met = self._metrics(pos, meas, rec.voltage, rec.saturated, eps_true, ce.eps)
         e = sim.reference - meas
         self._e[idx] = e
         self._e_base[idx] = e
-        self._eps[idx] = ce.eps[k:]
-        self._dir[idx] = ce.direction[k:]
+        self._eps[idx] = ce.eps
+        self._dir[idx] = ce.direction
         self.last_position[idx] = pos
         res = self._result_template()
         self._write(res, idx, met, met["contour_rms_um"], np.zeros(k, dtype=bool))
@@ -266,59 +280,88 @@ class StageEngine:
         self.last = res
         return res
 
-    def step(self, idx: np.ndarray, actions: np.ndarray) -> StepResult:
-        """One learning iteration of runs ``idx`` with clipped actions ``(len(idx), d)``."""
+    def step(self, idx: np.ndarray, actions: np.ndarray, gains: np.ndarray | None = None) -> StepResult:
+        """One learning iteration of runs ``idx`` with clipped actions ``(len(idx), d)``
+        (``gains``: their physical gains, ``actions_to_array(actions)``, if already known)."""
         idx = np.asarray(idx, dtype=np.int64)
         sim = self.sim
         k = len(idx)
-        g = actions_to_array(actions)
+        # all runs (the usual case): slices, so that reads are views
+        sel = slice(None) if k == self.R and np.array_equal(idx, np.arange(self.R)) else idx
+        g = actions_to_array(actions) if gains is None else gains.copy()
         if self.scheme == "ilc":
             g[:, 5:8] = 0.0
         elif self.scheme == "ilc+ccilc":
             g[:, 7] = 0.0
-        u_new = self._update(self.u[idx], self._e[idx], self._eps[idx], self._dir[idx], g)
-        u_new[self.diverged[idx]] = 0.0
-        ub_new = self._update_baseline(self.u_base[idx], self._e_base[idx])
-        ub_new[self.base_diverged[idx]] = 0.0
+        was = self.diverged[sel].copy()
+        base_was = self.base_diverged[sel].copy()
+        n = sim.n
+        u_all = np.empty((2 * k, 2, n))
+        u_all[:k] = self._update(self.u[sel], self._e[sel], self._eps[sel], self._dir[sel], g)
+        u_all[k:] = self._update_baseline(self.u_base[sel], self._e_base[sel])
+        if was.any():
+            u_all[:k][was] = 0.0
+        if base_was.any():
+            u_all[k:][base_was] = 0.0
         noise, dist = sim.draw_noise([self.rngs[i] for i in idx])
-        rec = sim.trial(np.concatenate([u_new, ub_new]), np.concatenate([noise, noise]),
-                        np.concatenate([dist, dist]))
+        noise2 = np.empty((2 * k, 2, n + 1))
+        noise2[:k] = noise
+        noise2[k:] = noise
+        dist2 = np.empty((2 * k, 2, n))
+        dist2[:k] = dist
+        dist2[k:] = dist
+        rec = sim.trial(u_all, noise2, dist2)
         pos, meas = rec.position, rec.measured
-        ce = contour_error(sim.path, np.concatenate([pos, meas[:k]]))
-        eps_true = ce.eps[: 2 * k]
+        ce = contour_error(sim.path, meas[:k])
+        lo, hi = self._lohi
+        eps_true = contour_error(sim.path, pos[..., lo:hi]).eps
         met = self._metrics(pos[:k], meas[:k], rec.voltage[:k], rec.saturated[:k], eps_true[:k],
-                            ce.eps[2 * k :])
+                            ce.eps)
         base_rms, base_div = self._baseline_metrics(pos[k:], rec.voltage[k:], eps_true[k:])
-        # frozen (diverged) runs keep their last metrics
-        was = self.diverged[idx]
-        base_was = self.base_diverged[idx]
         prev = self.last
-        if was.any() and prev is not None:
+        if was.any() and prev is not None:  # frozen (diverged) runs keep their last metrics
             for key in ("contour_rms_um", "contour_max_um", "contour_rms_measured_um",
-                        "tracking_rms_um", "saturated"):
-                met[key][was] = getattr(prev, key)[idx[was]]
+                        "contour_max_measured_um", "tracking_rms_um", "tracking_rms_measured_um",
+                        "bands"):
+                if key in met and hasattr(prev, key):
+                    met[key][was] = getattr(prev, key)[idx[was]]
         if base_was.any() and prev is not None:
             base_rms[base_was] = prev.baseline_contour_rms_um[idx[base_was]]
         div = was | met["diverged"]
-        self.diverged[idx] = div
-        self.base_diverged[idx] = base_was | base_div
-        keep = ~was
-        self.u[idx] = np.where(div[:, None, None], 0.0, u_new)
-        self.u_base[idx] = np.where(self.base_diverged[idx][:, None, None], 0.0, ub_new)
+        base_div = base_was | base_div
+        self.diverged[sel] = div
+        self.base_diverged[sel] = base_div
+        self.u[sel] = u_all[:k]
+        self.u_base[sel] = u_all[k:]
+        if div.any():
+            self.u[idx[div]] = 0.0
+        if base_div.any():
+            self.u_base[idx[base_div]] = 0.0
         e = sim.reference - meas
-        upd = idx[keep]
-        self._e[upd] = e[:k][keep]
-        self._eps[upd] = ce.eps[2 * k :][keep]
-        self._dir[upd] = ce.direction[2 * k :][keep]
-        self.last_position[upd] = pos[:k][keep]
-        base_keep = ~base_was
-        self._e_base[idx[base_keep]] = e[k:][base_keep]
-        self.iteration[idx] += 1
-        self.prev_action[idx] = actions
+        if was.any():
+            keep = ~was
+            upd = idx[keep]
+            self._e[upd] = e[:k][keep]
+            self._eps[upd] = ce.eps[keep]
+            self._dir[upd] = ce.direction[keep]
+            self.last_position[upd] = pos[:k][keep]
+        else:
+            self._e[sel] = e[:k]
+            self._eps[sel] = ce.eps
+            self._dir[sel] = ce.direction
+            self.last_position[sel] = pos[:k]
+        if base_was.any():
+            self._e_base[idx[~base_was]] = e[k:][~base_was]
+        else:
+            self._e_base[sel] = e[k:]
+        self.iteration[sel] += 1
+        self.prev_action[sel] = actions
         res = self.last if self.last is not None else self._result_template()
-        self._write(res, idx, met, base_rms, div)
-        for j, i in enumerate(idx):
-            self.history[i].append((float(met["contour_rms_um"][j]), float(base_rms[j])))
+        self._write(res, sel, met, base_rms, div)
+        rms_list = met["contour_rms_um"].tolist()
+        base_list = base_rms.tolist()
+        for j, i in enumerate(idx.tolist()):
+            self.history[i].append((rms_list[j], base_list[j]))
         self.last = res
         return res
 
@@ -351,44 +394,48 @@ class StageEngine:
                             np.repeat(zi, r, axis=0), rows)
         return out.reshape(v.shape)
 
-    @np.errstate(over="ignore", invalid="ignore")
-    def _metrics(self, pos, meas, volt, sat, eps_true, eps_meas) -> dict:
+    def _metrics(self, pos, meas, volt, sat, eps_true_w, eps_meas) -> dict:
+        """Window metrics of the agent's trials (``eps_true_w``: true contour error over the
+        window only; ``eps_meas``: measured contour error, whole trial)."""
         sim = self.sim
-        m = sim.measure
-        et = eps_true[:, m]
-        em = eps_meas[:, m]
-        trk = sim.reference[:, m] - meas[..., m]
+        lo, hi = self._lohi
+        k = pos.shape[0]
+        rms_t, max_t = window_stats(eps_true_w, 0, hi - lo)
+        rms_m, max_m = window_stats(eps_meas, lo, hi)
+        trk, _ = window_stats_diff(sim.reference, pos, lo, hi)
+        trk_m, _ = window_stats_diff(sim.reference, meas, lo, hi)
         out = {
-            "contour_rms_um": np.sqrt(np.mean(et * et, axis=-1)),
-            "contour_max_um": np.max(np.abs(et), axis=-1),
-            "contour_rms_measured_um": np.sqrt(np.mean(em * em, axis=-1)),
-            "contour_max_measured_um": np.max(np.abs(em), axis=-1),
-            "tracking_rms_um": np.sqrt(np.mean(trk * trk, axis=-1)),
+            "contour_rms_um": rms_t,
+            "contour_max_um": max_t,
+            "contour_rms_measured_um": rms_m,
+            "contour_max_measured_um": max_m,
+            "tracking_rms_um": trk.reshape(k, 2),
+            "tracking_rms_measured_um": trk_m.reshape(k, 2),
             "saturated": np.asarray(sat, dtype=bool).copy(),
+            "diverged": self._diverged(pos, volt),
         }
-        spec = np.fft.rfft(np.nan_to_num(em, nan=METRIC_CAP, posinf=METRIC_CAP, neginf=-METRIC_CAP),
-                           axis=-1)
-        power = np.abs(spec) ** 2
+        em = eps_meas[:, lo:hi]
+        finite = bool(np.all(rms_m < METRIC_CAP))
+        if not finite:
+            em = np.clip(np.nan_to_num(em, nan=METRIC_CAP), -METRIC_CAP, METRIC_CAP)
+        spec = np.fft.rfft(em, axis=-1)
+        power = spec.real**2 + spec.imag**2
         power[:, 1:] *= 2.0  # one-sided
-        nm = em.shape[-1]
-        out["bands"] = np.sqrt(power @ self._band_masks.T.astype(float)) / nm
-        worst_e = np.max(np.abs(sim.reference - pos), axis=(1, 2))
-        worst_u = np.max(np.abs(volt), axis=(1, 2))
-        out["diverged"] = ~((worst_e <= DIVERGENCE_LIMIT_UM) & (worst_u <= DIVERGENCE_LIMIT_V))
-        for key, v in out.items():
-            if v.dtype.kind == "f":
-                out[key] = np.nan_to_num(np.minimum(v, METRIC_CAP), nan=METRIC_CAP, posinf=METRIC_CAP)
+        bands = np.sqrt(power @ self._band_weights) / (hi - lo)
+        out["bands"] = bands if finite else np.minimum(np.nan_to_num(bands, nan=METRIC_CAP), METRIC_CAP)
         return out
 
-    @np.errstate(over="ignore", invalid="ignore")
-    def _baseline_metrics(self, pos, volt, eps_true) -> tuple[np.ndarray, np.ndarray]:
-        m = self.sim.measure
-        et = eps_true[:, m]
-        rms = np.sqrt(np.mean(et * et, axis=-1))
-        rms = np.nan_to_num(np.minimum(rms, METRIC_CAP), nan=METRIC_CAP, posinf=METRIC_CAP)
-        worst_e = np.max(np.abs(self.sim.reference - pos), axis=(1, 2))
-        worst_u = np.max(np.abs(volt), axis=(1, 2))
-        return rms, ~((worst_e <= DIVERGENCE_LIMIT_UM) & (worst_u <= DIVERGENCE_LIMIT_V))
+    def _diverged(self, pos, volt) -> np.ndarray:
+        k = pos.shape[0]
+        _, worst_e = window_stats_diff(self.sim.reference, pos, 0, pos.shape[-1])
+        _, worst_u = window_stats(volt.reshape(2 * k, -1), 0, volt.shape[-1])
+        worst_e = worst_e.reshape(k, 2).max(axis=1)
+        worst_u = worst_u.reshape(k, 2).max(axis=1)
+        return ~((worst_e <= DIVERGENCE_LIMIT_UM) & (worst_u <= DIVERGENCE_LIMIT_V))
+
+    def _baseline_metrics(self, pos, volt, eps_true_w) -> tuple[np.ndarray, np.ndarray]:
+        rms, _ = window_stats(eps_true_w, 0, eps_true_w.shape[-1])
+        return rms, self._diverged(pos, volt)
 
     def _result_template(self) -> StepResult:
         R = self.R
@@ -417,16 +464,17 @@ class StageEngine:
         res.baseline_contour_rms_um[idx] = base_rms
         res.iteration[idx] = self.iteration[idx]
         lg = lambda x: np.log10(np.maximum(x, LOG_FLOOR_UM))  # noqa: E731
-        k = len(idx)
+        k = len(rms)
         obs = np.empty((k, self.obs_dim))
         obs[:, 0] = lg(met["contour_rms_measured_um"])
         obs[:, 1] = lg(met["contour_max_measured_um"])
-        obs[:, 2:4] = lg(met["tracking_rms_um"])
+        obs[:, 2:4] = lg(met["tracking_rms_measured_um"])
         obs[:, 4] = lg(met["contour_rms_measured_um"] / max(self.noise_floor_um, LOG_FLOOR_UM))
         obs[:, 5:9] = lg(met["bands"])
         obs[:, 9] = self.iteration[idx] / self.iterations_per_run
         obs[:, OBS_BASE:] = self.prev_action[idx]
-        res.obs[idx] = np.clip(np.nan_to_num(obs, nan=OBS_CLIP), -OBS_CLIP, OBS_CLIP).astype(np.float32)
+        # every input is finite (metrics are capped), so clipping is all that is needed
+        res.obs[idx] = np.clip(obs, -OBS_CLIP, OBS_CLIP)
 
 
 def make_task(task: Task | str, measurement_std_um: float | None = None,

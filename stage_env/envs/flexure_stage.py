@@ -165,6 +165,7 @@ class FlexureStageEnv(gym.Env):
         self._need_new_run = True
         self._last_gains: GainSet | None = None
         self._fig = None
+        self._idx = np.array([0])
 
     # --- the documented mapping ----------------------------------------------------------------
     def action_to_gains(self, action) -> GainSet:
@@ -199,8 +200,9 @@ class FlexureStageEnv(gym.Env):
         if self.engine.last is None:
             raise RuntimeError("call reset() before step()")
         a, clipped = check_actions(action, 1, self.action_space.shape[0])
-        self._last_gains = array_to_gains(actions_to_array(a)[0], self.scheme, self.engine.q_order)
-        res = self.engine.step(np.array([0]), a)
+        g = actions_to_array(a)
+        self._last_gains = array_to_gains(g[0], self.scheme, self.engine.q_order)
+        res = self.engine.step(self._idx, a, g)
         diverged = bool(res.diverged[0])
         if diverged or res.iteration[0] >= self.iterations_per_run:
             self._need_new_run = True

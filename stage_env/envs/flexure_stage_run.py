@@ -4,8 +4,6 @@ from __future__ import annotations
 
 from typing import Any
 
-import numpy as np
-
 from .engine import actions_to_array, array_to_gains, check_actions
 from .flexure_stage import FlexureStageEnv
 
@@ -68,8 +66,9 @@ class FlexureStageRunEnv(FlexureStageEnv):
         if getattr(self, "_ended", False):
             raise RuntimeError("the run has ended (terminated or truncated); call reset()")
         a, clipped = check_actions(action, 1, self.action_space.shape[0])
-        self._last_gains = array_to_gains(actions_to_array(a)[0], self.scheme, self.engine.q_order)
-        res = self.engine.step(np.array([0]), a)
+        g = actions_to_array(a)
+        self._last_gains = array_to_gains(g[0], self.scheme, self.engine.q_order)
+        res = self.engine.step(self._idx, a, g)
         terminated = bool(res.diverged[0])
         truncated = not terminated and int(res.iteration[0]) >= self.iterations_per_run
         self._ended = terminated or truncated

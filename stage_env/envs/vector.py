@@ -114,7 +114,7 @@ class FlexureStageVectorEnv(VectorEnv):
             raise RuntimeError("call reset() before step()")
         a, clipped = check_actions(actions, self.num_envs, self.single_action_space.shape[0])
         self._gains = actions_to_array(a)
-        res = self.engine.step(self._all, a)
+        res = self.engine.step(self._all, a, self._gains)
         obs = res.obs.copy()
         rewards = res.reward.copy()
         diverged = res.diverged.copy()
