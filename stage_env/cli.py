@@ -49,6 +49,13 @@ def _nonneg_int(text: str) -> int:
     return v
 
 
+def _pos_int(text: str) -> int:
+    v = _nonneg_int(text)
+    if v < 1:
+        raise argparse.ArgumentTypeError(f"expected a whole number >= 1, got {v}")
+    return v
+
+
 def _scheme(text: str) -> str:
     if text not in SCHEMES:
         raise argparse.ArgumentTypeError(f"unknown scheme {text!r}; choose one of {', '.join(SCHEMES)}")
@@ -76,6 +83,16 @@ def build_parser() -> argparse.ArgumentParser:
     an.add_argument("--route", choices=("auto", "dense", "matrix-free"), default="auto",
                     help="auto: dense up to 1000 samples per axis, matrix-free above")
     an.add_argument("--json", action="store_true")
+
+    tu = sub.add_parser("tune", help="tune the learning gains on the task's nominal model")
+    tu.add_argument("task")
+    tu.add_argument("--method", required=True,
+                    help="default, random, cvxpy (see `tuning.METHODS`)")
+    tu.add_argument("--scheme", type=_scheme, default="ilc+nlccilc", help="default: ilc+nlccilc")
+    tu.add_argument("--budget", type=_pos_int, default=None,
+                    help="simulated trials the tuner may use (default: the method's)")
+    tu.add_argument("--seed", type=_nonneg_int, default=0, help="default: 0")
+    tu.add_argument("--out", required=True, help="gain set JSON to write (with a 'tuning' record)")
 
     pa = sub.add_parser("paper", help="reproduce the paper's experiments (tables and figures)")
     pa.add_argument("--out", default="paper-out", help="output folder (default: paper-out)")
@@ -160,9 +177,35 @@ def cmd_analyze(args) -> int:
         return 0
     print(f"{task.name}  {args.scheme}  M is {res['size']} x {res['size']}  (route: {res['route']})")
     for k in ("rho", "rho_upper_gain", "norm2", "norm2_robust"):
+        if res[k] is None:
+            print(f"  {k:16s} not converged")
+            continue
         verdict = "< 1" if res[k] < 1 else ">= 1"
         print(f"  {k:16s} {res[k]:.6f}  ({verdict})")
+    for note in res.get("notes", []):
+        print(f"  note: {note}")
     print(f"  freq_bound       x {res['freq_bound'][0]:.6f}  y {res['freq_bound'][1]:.6f}")
+    return 0
+
+
+def cmd_tune(args) -> int:
+    from tuning import get_tuner
+
+    from .tasks import load_task
+
+    tuner = get_tuner(args.method)
+    task = load_task(args.task)
+    gains = tuner.tune(task, args.scheme, budget=args.budget, seed=args.seed)
+    gains.to_json(args.out)
+    rec = gains.tuning
+    cert = rec["certificate"]
+    def f(v):
+        return "n/a" if v is None else f"{v:.4f}"
+
+    print(f"{task.name}  {args.scheme}  method {args.method}: {rec['trials_used']} trials, "
+          f"{rec['wall_time_s']:.1f} s; rho {f(cert['rho'])}, rho_upper_gain "
+          f"{f(cert['rho_upper_gain'])}, norm2 {f(cert['norm2'])}, norm2_robust "
+          f"{f(cert['norm2_robust'])}; wrote {args.out}")
     return 0
 
 
@@ -176,7 +219,7 @@ def cmd_paper(args) -> int:
 def main(argv: list[str] | None = None) -> int:
     args = build_parser().parse_args(argv)
     handlers = {"tasks": cmd_tasks, "evaluate": cmd_evaluate, "analyze": cmd_analyze,
-                "paper": cmd_paper}
+                "tune": cmd_tune, "paper": cmd_paper}
     try:
         with warnings.catch_warnings(), np.errstate(all="ignore"):
             warnings.simplefilter("ignore", RuntimeWarning)

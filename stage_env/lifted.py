@@ -49,6 +49,8 @@ from .tasks import Task
 
 DENSE_MAX_SAMPLES = 1000
 ARPACK_TOL = 1e-10
+#: restarts ARPACK may take before the number is reported as not converged
+ARPACK_MAXITER = 2000
 
 
 def _shift_down(v: np.ndarray) -> np.ndarray:
@@ -182,7 +184,7 @@ def _rho_matrix_free(ls: LiftedSystem) -> float:
         # Several eigenvalues at once: the dominant ones come in conjugate pairs of equal
         # modulus and in tight clusters, where k = 1 stalls.
         k = min(8, op.shape[0] - 2)
-        vals, vecs = eigs(op, k=k, which="LM", tol=ARPACK_TOL, maxiter=20000,
+        vals, vecs = eigs(op, k=k, which="LM", tol=ARPACK_TOL, maxiter=ARPACK_MAXITER,
                           ncv=min(op.shape[0] - 1, max(20 * k, 160)))
     except ArpackNoConvergence as exc:  # pragma: no cover - reported, not hidden
         raise RuntimeError(f"ARPACK did not converge on rho ({exc})") from None
@@ -204,7 +206,7 @@ def _norm2_matrix_free(op: LinearOperator) -> float:
         gram = LinearOperator((m, m), matvec=lambda v: op.matvec(op.rmatvec(v)), dtype=float)
     k = min(6, gram.shape[0] - 1)
     try:
-        vals, vecs = eigsh(gram, k=k, which="LA", tol=ARPACK_TOL, maxiter=20000,
+        vals, vecs = eigsh(gram, k=k, which="LA", tol=ARPACK_TOL, maxiter=ARPACK_MAXITER,
                            ncv=min(gram.shape[0], max(20 * k, 120)))
     except ArpackNoConvergence as exc:  # pragma: no cover - reported, not hidden
         raise RuntimeError(f"ARPACK did not converge on norm2 ({exc})") from None
@@ -304,13 +306,25 @@ def analyze(
             out["norm2_robust"] = nm + alpha / 2 * qn * bn
     else:
         out["rho"] = _rho_matrix_free(ls)
-        out["norm2"] = _norm2_matrix_free(ls.operator())
+        notes = []
+
+        def norm_or_none(op, what):
+            # a norm that ARPACK cannot resolve is reported as None with a note, not guessed
+            try:
+                return _norm2_matrix_free(op)
+            except RuntimeError as exc:
+                notes.append(f"{what}: {exc}")
+                return None
+
+        out["norm2"] = norm_or_none(ls.operator(), "norm2")
         if alpha > 0:
             out["rho_upper_gain"] = _rho_matrix_free(hi)
-            nm = _norm2_matrix_free(mid.operator())
-            qn = _norm2_matrix_free(_q_operator(ls))
-            bn = _norm2_matrix_free(_b_operator(ls))
-            out["norm2_robust"] = nm + alpha / 2 * qn * bn
+            nm = norm_or_none(mid.operator(), "norm2_robust")
+            qn = norm_or_none(_q_operator(ls), "norm2_robust (Q)") if nm is not None else None
+            bn = norm_or_none(_b_operator(ls), "norm2_robust (B)") if qn is not None else None
+            out["norm2_robust"] = nm + alpha / 2 * qn * bn if bn is not None else None
+        if notes:
+            out["notes"] = notes
     if alpha == 0:
         out["rho_upper_gain"] = out["rho"]
         out["norm2_robust"] = out["norm2"]

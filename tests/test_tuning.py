@@ -1,0 +1,118 @@
+"""Tuners: the interface, the certificate rule, the convex program, the CLI."""
+
+import json
+import subprocess
+import sys
+
+import numpy as np
+import pytest
+from scipy import signal
+
+from stage_env.feedback import closed_loop
+from stage_env.gains import GainSet
+from stage_env.lifted import analyze
+from stage_env.simulate import Simulator
+from tuning import get_tuner
+from tuning.base import UncertifiedError, best_certified, certify, nominal_task
+from tuning.cvxpy_tuner import CvxpyTuner, _harmonic_weights
+
+
+def test_tuner_never_sees_the_truth_plant():
+    t = nominal_task("circle-200hz")
+    assert t.truth.coupling == 0 and t.truth.flexible_mode_hz is None and not t.truth.hysteresis
+
+
+def test_certificate_is_the_exact_analysis_of_the_nominal_model():
+    g = GainSet(kp=(1.0, 1.0), kd=(2.0, 2.0), kp_eps=0.5, kd_eps=1.0, alpha=0.5, delta_um=0.01,
+                q_cutoff_hz=1200.0, q_order=2)
+    cert = certify("circle-200hz", "ilc+nlccilc", g)
+    ref = analyze(Simulator(nominal_task("circle-200hz")), "ilc+nlccilc", g)
+    for k in ("rho", "rho_upper_gain", "norm2", "norm2_robust"):
+        assert cert[k] == pytest.approx(ref[k], rel=1e-12)
+    assert cert["certified"] == (ref["rho"] < 1 and ref["rho_upper_gain"] < 1)
+
+
+def test_uncertifiable_candidates_are_reported_not_returned():
+    sim = Simulator(nominal_task("circle-200hz"))
+    wild = GainSet(kp=(2000.0, 2000.0), kd=(0.0, 0.0), kp_eps=0.0, kd_eps=0.0, alpha=0.0,
+                   delta_um=0.01, q_cutoff_hz=5000.0, q_order=2)
+    assert not certify(sim, "ilc", wild)["certified"]
+    with pytest.raises(UncertifiedError):
+        best_certified(sim, "ilc", [(wild, 0.0)])
+    # a certified candidate behind a better-scoring uncertified one is returned, with a note
+    ok = sim.task.gains_for("ilc")
+    g, extra = best_certified(sim, "ilc", [(wild, 0.0), (ok, 1.0)])
+    assert g == ok and "not certified" in extra["note"]
+
+
+def test_convex_program_meets_its_constraints_on_a_finer_grid():
+    sim = Simulator(nominal_task("circle-200hz"))
+    tuner = CvxpyTuner()
+    w_h, e0 = _harmonic_weights(sim)
+    x, _, status = tuner._solve(sim, "ilc+ccilc", 1200.0, 0.0, 2, w_h, e0, cc_ratio=1.0)
+    assert status.startswith("optimal") and np.all(x >= -1e-9) and x[:4].max() > 0.01
+    assert x[4] == pytest.approx((x[0] + x[1]) / 2, rel=1e-6, abs=1e-8)
+    fs = sim.path.fs_hz
+    w = np.geomspace(2 * np.pi * 300.0 / fs, np.pi * 0.999, 5000)
+    _, h = signal.freqz(*signal.butter(2, 1200.0, fs=fs), worN=w)
+    q = np.abs(h) ** 2
+    r = tuner.uncertainty(w * fs / (2 * np.pi))
+    z = np.exp(1j * w)
+    worst = 0.0
+    for ax, model in enumerate(sim.nominal_axes):
+        _, p = signal.freqz(*closed_loop(model, sim.task.feedback)["process"], worN=w)
+        for s in (0.0, 1.0):
+            lp = ((x[ax] + s * x[4]) * z + (x[2 + ax] + s * x[5]) * (z - 1)) * p
+            worst = max(worst, float(np.max(q * (np.abs(1 - lp) + r * np.abs(lp)))))
+    assert worst <= 1.0 + 1e-3
+
+
+def test_random_search_is_deterministic_and_within_budget():
+    a = get_tuner("random").tune("circle-200hz", "ilc", budget=100, seed=3)
+    b = get_tuner("random").tune("circle-200hz", "ilc", budget=100, seed=3)
+    assert a == b
+    rec = a.tuning
+    assert rec["trials_used"] <= 100 and rec["candidates"] == 3
+    assert rec["certificate"]["certified"] and rec["method"] == "random"
+
+
+def test_cvxpy_tuner_returns_a_certified_record(tmp_path):
+    g = get_tuner("cvxpy").tune("circle-200hz", "ilc+nlccilc", budget=200, seed=0)
+    rec = g.tuning
+    assert rec["certificate"]["certified"] and rec["trials_used"] <= 200
+    assert rec["convex"]["status"].startswith("optimal")
+    path = tmp_path / "g.json"
+    g.to_json(path)
+    back = GainSet.from_json(path)
+    assert back == g and back.tuning["method"] == "cvxpy"
+
+
+def _cli(*args):
+    return subprocess.run([sys.executable, "-m", "stage_env.cli", *args], capture_output=True,
+                          text=True, timeout=300)
+
+
+def test_cli_tune_writes_gains_that_evaluate_reads(tmp_path):
+    out = tmp_path / "g.json"
+    r = _cli("tune", "circle-200hz", "--method", "default", "--scheme", "ilc", "--out", str(out))
+    assert r.returncode == 0, r.stderr
+    d = json.loads(out.read_text())
+    assert d["tuning"]["certificate"]["certified"] and d["kp"] == [2.0, 2.0]
+    r = _cli("evaluate", "circle-200hz", "--scheme", "ilc", "--gains", str(out), "--iterations",
+             "1", "--seeds", "0", "--json")
+    assert r.returncode == 0 and json.loads(r.stdout)["gains"]["kp"] == [2.0, 2.0]
+
+
+@pytest.mark.parametrize(("args", "needle"), [
+    (["--method", "nope"], "nope"),
+    (["--method", "random", "--budget", "0"], "budget"),
+    (["--method", "random", "--budget", "lots"], "lots"),
+    (["--method", "random", "--scheme", "pid"], "pid"),
+    (["--method", "random", "--scheme", "pi"], "pi"),
+    (["--method", "cvxpy", "--budget", "5"], "budget"),
+])
+def test_cli_tune_bad_input_is_one_line(tmp_path, args, needle):
+    r = _cli("tune", "circle-200hz", *args, "--out", str(tmp_path / "g.json"))
+    assert r.returncode == 2
+    lines = [ln for ln in r.stderr.splitlines() if ln.strip()]
+    assert len(lines) == 1 and needle in lines[0] and "Traceback" not in r.stderr

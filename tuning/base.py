@@ -1,0 +1,165 @@
+"""The one interface of every tuner: task + scheme + budget + seed -> gain set + record.
+
+A tuner sees only the task's **nominal** model: ``nominal_task`` replaces the truth plant by the
+nominal one (the task's noise levels are kept: a tuner may simulate, on the model it has). The
+returned gain set carries a ``tuning`` record (method, scheme, task, budget, seed, wall time,
+simulated trials used, certificate) and round-trips through the core's gain-set JSON.
+
+Certificate rule (every tuner): a gain set is *certified* when the exact lifted analysis of the
+nominal model gives ``rho < 1`` and ``rho_upper_gain < 1``; ``norm2`` and ``norm2_robust`` are
+reported beside them. A tuner that cannot certify its best candidate returns the best certified
+one it found, and says so in ``record["certificate"]["note"]``; if none is certified, it raises
+``UncertifiedError`` (never returns an uncertified gain set silently).
+"""
+
+from __future__ import annotations
+
+import time
+from dataclasses import dataclass, field
+from typing import Any
+
+import numpy as np
+
+from stage_env.gains import GainSet
+from stage_env.lifted import analyze
+from stage_env.schemes import check_scheme
+from stage_env.simulate import Simulator, learning_run
+from stage_env.tasks import Task, load_task
+
+#: Learning iterations of the runs that tuners evaluate (and the leaderboard scores).
+EVAL_ITERATIONS = 30
+
+
+class UncertifiedError(RuntimeError):
+    """No candidate of a tuner passed the certificate."""
+
+
+def nominal_task(task: Task | str) -> Task:
+    """The task as a tuner sees it: truth plant = nominal model (noise kept)."""
+    t = load_task(task)
+    return t.with_overrides(truth={"preset": "nominal"})
+
+
+def certify(task: Task | str | Simulator, scheme: str, gains: GainSet) -> dict[str, Any]:
+    """Exact lifted analysis on the nominal model and the certificate verdict."""
+    sim = task if isinstance(task, Simulator) else Simulator(nominal_task(task))
+    try:
+        a = analyze(sim, scheme, gains)
+    except RuntimeError as exc:  # the eigenvalue solver could not resolve rho: not certified
+        return {"certified": False, "rho": None, "rho_upper_gain": None, "norm2": None,
+                "norm2_robust": None, "route": "matrix-free", "notes": [str(exc)]}
+    ok = bool(a["rho"] < 1.0 and a["rho_upper_gain"] < 1.0)
+    return {
+        "notes": a.get("notes", []),
+        "certified": ok,
+        "rho": a["rho"],
+        "rho_upper_gain": a["rho_upper_gain"],
+        "norm2": a["norm2"],
+        "norm2_robust": a["norm2_robust"],
+        "route": a["route"],
+    }
+
+
+@dataclass
+class Budget:
+    """Simulated trials a tuner may spend (each learning run of K iterations costs K + 1)."""
+
+    trials: int
+    used: int = 0
+
+    def __post_init__(self) -> None:
+        if isinstance(self.trials, bool) or not isinstance(self.trials, int) or self.trials < 1:
+            raise ValueError(f"budget must be a whole number of simulated trials >= 1, got {self.trials!r}")
+
+    @property
+    def left(self) -> int:
+        return self.trials - self.used
+
+    def can_afford(self, iterations: int, runs: int = 1) -> bool:
+        return self.used + (iterations + 1) * runs <= self.trials
+
+    def charge(self, iterations: int, runs: int = 1) -> None:
+        self.used += (iterations + 1) * runs
+
+
+@dataclass
+class Objective:
+    """Mean true contour RMS after ``iterations`` learning iterations on the nominal model,
+    over ``seeds`` (the tuner's own seeds), charged to ``budget``; diverged runs score the cap."""
+
+    sim: Simulator
+    scheme: str
+    budget: Budget
+    seeds: list[int]
+    iterations: int = EVAL_ITERATIONS
+    evaluations: list[tuple[GainSet, float]] = field(default_factory=list)
+
+    def __call__(self, gains: GainSet) -> float:
+        if not self.budget.can_afford(self.iterations, len(self.seeds)):
+            raise BudgetExhausted
+        self.budget.charge(self.iterations, len(self.seeds))
+        h = learning_run(self.sim.task, self.scheme, gains, iterations=self.iterations,
+                         seeds=self.seeds, sim=self.sim)
+        score = float(np.mean(h.final()["contour_rms_um"]))
+        self.evaluations.append((gains, score))
+        return score
+
+
+class BudgetExhausted(Exception):
+    """Raised by ``Objective`` when the next evaluation would exceed the budget."""
+
+
+class Tuner:
+    """Base class: subclasses implement ``_tune`` and set ``name``.
+
+    ``tune`` validates the request, times it, certifies the result and attaches the record.
+    """
+
+    name = "base"
+    #: default budget in simulated trials
+    default_budget = 2000
+
+    def tune(self, task: Task | str, scheme: str = "ilc+nlccilc", budget: int | None = None,
+             seed: int = 0) -> GainSet:
+        check_scheme(scheme)
+        if scheme == "pi":
+            raise ValueError("scheme 'pi' has no learning gains to tune")
+        if isinstance(seed, bool) or not isinstance(seed, int) or seed < 0:
+            raise ValueError(f"seed must be a whole number >= 0, got {seed!r}")
+        b = Budget(self.default_budget if budget is None else budget)
+        t0 = time.perf_counter()
+        full = load_task(task)
+        sim = Simulator(nominal_task(full))
+        gains, extra = self._tune(sim, scheme, b, seed)
+        cert = certify(sim, scheme, gains)
+        if not cert["certified"]:
+            raise UncertifiedError(
+                f"{self.name}: the gain set it found is not certified (rho = {cert['rho']}, "
+                f"rho_upper_gain = {cert['rho_upper_gain']}; {'; '.join(cert.get('notes', []))})"
+            )
+        record = {
+            "method": self.name,
+            "task": full.name,
+            "scheme": scheme,
+            "budget_trials": b.trials,
+            "trials_used": b.used,
+            "seed": seed,
+            "wall_time_s": time.perf_counter() - t0,
+            "certificate": cert,
+            **extra,
+        }
+        return gains.replace(tuning=record)
+
+    def _tune(self, sim: Simulator, scheme: str, budget: Budget, seed: int) -> tuple[GainSet, dict]:
+        raise NotImplementedError
+
+
+def best_certified(sim: Simulator, scheme: str, ranked: list[tuple[GainSet, float]],
+                   limit: int = 10) -> tuple[GainSet, dict]:
+    """The best-scoring candidate that passes the certificate (trying at most ``limit``)."""
+    for i, (g, score) in enumerate(sorted(ranked, key=lambda gs: gs[1])[:limit]):
+        cert = certify(sim, scheme, g)
+        if cert["certified"]:
+            note = "" if i == 0 else f"the {i} better-scoring candidate(s) were not certified"
+            return g, {"objective_um": score, "note": note}
+    raise UncertifiedError(f"none of the {min(limit, len(ranked))} best candidates is certified")

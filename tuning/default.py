@@ -1,0 +1,18 @@
+"""``default``: the task's default gains for the scheme (what ``stage-ilc evaluate`` uses)."""
+
+from __future__ import annotations
+
+from stage_env.gains import GainSet
+from stage_env.simulate import Simulator
+
+from .base import Budget, Tuner
+
+
+class DefaultTuner(Tuner):
+    """Returns the task's default gain set for the scheme; spends no trials."""
+
+    name = "default"
+    default_budget = 1
+
+    def _tune(self, sim: Simulator, scheme: str, budget: Budget, seed: int) -> tuple[GainSet, dict]:
+        return sim.task.gains_for(scheme), {}
