@@ -1,0 +1,59 @@
+"""Matrix-free against dense analysis on a long trial, and the conditioning of rho.
+
+``python -m benchmarks.long_analysis [--samples 4000] [--dense] [--sensitivity]``
+
+- times ``analyze`` on a 5 Hz circle of one period (``--samples`` per axis: 4000 by default, so M
+  is 8000 x 8000) by the matrix-free route and, with ``--dense``, by dense LAPACK (minutes);
+- with ``--sensitivity``, shows how much ``rho`` moves when M is perturbed by a random matrix of
+  norm 1e-15 ||M|| (dense, at 1000 and 2000 samples per axis): the conditioning that limits any
+  double-precision eigenvalue method.
+"""
+
+from __future__ import annotations
+
+import argparse
+import time
+
+import numpy as np
+
+from stage_env.lifted import LiftedSystem, analyze
+from stage_env.plant import FS_HZ
+from stage_env.simulate import Simulator
+from stage_env.tasks import load_task
+
+
+def _sim(samples: int) -> Simulator:
+    t = load_task("circle-5hz").with_overrides(trajectory={"periods": 1, "freq_hz": FS_HZ / samples})
+    return Simulator(t)
+
+
+def main(argv=None) -> None:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--samples", type=int, default=4000)
+    ap.add_argument("--dense", action="store_true")
+    ap.add_argument("--sensitivity", action="store_true")
+    a = ap.parse_args(argv)
+    sim = _sim(a.samples)
+    for route in ["matrix-free"] + (["dense"] if a.dense else []):
+        t0 = time.perf_counter()
+        r = analyze(sim, "ilc", route=route)
+        print(f"N = {sim.n} per axis, {route}: {time.perf_counter() - t0:.1f} s, "
+              f"rho = {r['rho']:.10f}, norm2 = {r['norm2']:.12f}", flush=True)
+    if a.sensitivity:
+        rng = np.random.default_rng(0)
+        for n in (1000, 2000):
+            s = _sim(n)
+            M = LiftedSystem(s, "ilc", s.task.gains_for("ilc")).M_dense()
+            r0 = np.abs(np.linalg.eigvals(M)).max()
+            rs = []
+            for _ in range(3):
+                E = rng.standard_normal(M.shape)
+                E *= 1e-15 * np.linalg.norm(M, 2) / np.linalg.norm(E, 2)
+                rs.append(np.abs(np.linalg.eigvals(M + E)).max())
+            print(f"N = {n} per axis: rho = {r0:.8f}; perturbed by 1e-15 ||M||: "
+                  f"{', '.join(f'{v:.8f}' for v in rs)}; spread {(max(rs) - min(rs)) / r0:.1e}",
+                  flush=True)
+
+
+if __name__ == "__main__":  # pragma: no cover
+    main()
