@@ -104,6 +104,14 @@ class Objective:
         self.evaluations.append((gains, score))
         return score
 
+    def ranked(self) -> list[tuple[GainSet, float]]:
+        """The evaluations so far; raises ``ValueError`` if the budget allowed none."""
+        if not self.evaluations:
+            need = (self.iterations + 1) * len(self.seeds)
+            raise ValueError(f"budget of {self.budget.trials} trials is too small for one "
+                             f"evaluation ({need} trials)")
+        return self.evaluations
+
 
 class BudgetExhausted(Exception):
     """Raised by ``Objective`` when the next evaluation would exceed the budget."""

@@ -207,10 +207,7 @@ class CvxpyTuner(Tuner):
                     obj(g)
         except BudgetExhausted:
             pass
-        if not obj.evaluations:
-            raise ValueError(f"budget of {budget.trials} trials is too small for one evaluation "
-                             f"({obj.iterations + 2} trials)")
-        gains, extra = best_certified(sim, scheme, obj.evaluations)
+        gains, extra = best_certified(sim, scheme, obj.ranked())
         i = [g for g, _ in obj.evaluations].index(gains)
         extra.update(candidates=len(obj.evaluations), convex=solved[i],
                      margin={"robust_fraction": self.robust_fraction, "mode_hz": self.mode_hz,

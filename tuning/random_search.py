@@ -37,9 +37,6 @@ class RandomSearchTuner(Tuner):
                 candidate = array_to_gains(actions_to_array(a)[0], scheme, q_order)
         except BudgetExhausted:
             pass
-        if not obj.evaluations:
-            raise ValueError(f"budget of {budget.trials} trials is too small for one evaluation "
-                             f"({obj.iterations + 1} trials)")
-        gains, extra = best_certified(sim, scheme, obj.evaluations)
+        gains, extra = best_certified(sim, scheme, obj.ranked())
         extra["candidates"] = len(obj.evaluations)
         return gains, extra

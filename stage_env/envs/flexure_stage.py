@@ -197,16 +197,11 @@ class FlexureStageEnv(gym.Env):
         return res.obs[0].copy(), info
 
     def step(self, action):
-        if self.engine.last is None:
-            raise RuntimeError("call reset() before step()")
-        a, clipped = check_actions(action, 1, self.action_space.shape[0])
-        g = actions_to_array(a)
-        self._last_gains = array_to_gains(g[0], self.scheme, self.engine.q_order)
-        res = self.engine.step(self._idx, a, g)
+        res, clipped = self._advance(action)
         diverged = bool(res.diverged[0])
         if diverged or res.iteration[0] >= self.iterations_per_run:
             self._need_new_run = True
-        info = self._info(res, action_clipped=bool(clipped[0]))
+        info = self._info(res, action_clipped=clipped)
         return res.obs[0].copy(), float(res.reward[0]), True, False, info
 
     def render(self):
@@ -218,6 +213,15 @@ class FlexureStageEnv(gym.Env):
         self._fig = None
 
     # --- helpers -------------------------------------------------------------------------------
+    def _advance(self, action) -> tuple[StepResult, bool]:
+        """Validate the action and run one learning iteration; returns (result, clipped)."""
+        if self.engine.last is None:
+            raise RuntimeError("call reset() before step()")
+        a, clipped = check_actions(action, 1, self.action_space.shape[0])
+        g = actions_to_array(a)
+        self._last_gains = array_to_gains(g[0], self.scheme, self.engine.q_order)
+        return self.engine.step(self._idx, a, g), bool(clipped[0])
+
     def _info(self, res: StepResult, action_clipped: bool) -> dict[str, Any]:
         eng = self.engine
         return {

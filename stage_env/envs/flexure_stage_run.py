@@ -4,7 +4,6 @@ from __future__ import annotations
 
 from typing import Any
 
-from .engine import actions_to_array, array_to_gains, check_actions
 from .flexure_stage import FlexureStageEnv
 
 
@@ -61,16 +60,11 @@ class FlexureStageRunEnv(FlexureStageEnv):
         return obs, info
 
     def step(self, action):
-        if self.engine.last is None:
-            raise RuntimeError("call reset() before step()")
         if getattr(self, "_ended", False):
             raise RuntimeError("the run has ended (terminated or truncated); call reset()")
-        a, clipped = check_actions(action, 1, self.action_space.shape[0])
-        g = actions_to_array(a)
-        self._last_gains = array_to_gains(g[0], self.scheme, self.engine.q_order)
-        res = self.engine.step(self._idx, a, g)
+        res, clipped = self._advance(action)
         terminated = bool(res.diverged[0])
         truncated = not terminated and int(res.iteration[0]) >= self.iterations_per_run
         self._ended = terminated or truncated
-        info = self._info(res, action_clipped=bool(clipped[0]))
+        info = self._info(res, action_clipped=clipped)
         return res.obs[0].copy(), float(res.reward[0]), terminated, truncated, info
