@@ -116,3 +116,40 @@ def test_cli_tune_bad_input_is_one_line(tmp_path, args, needle):
     assert r.returncode == 2
     lines = [ln for ln in r.stderr.splitlines() if ln.strip()]
     assert len(lines) == 1 and needle in lines[0] and "Traceback" not in r.stderr
+
+
+def test_casadi_surrogate_and_its_gradient_match_the_simulator():
+    import casadi as ca
+
+    from stage_env.simulate import LearningRun
+    from tuning.casadi_tuner import Surrogate
+
+    sur = Surrogate(Simulator(nominal_task("circle-200hz")), "ilc+ccilc", iterations=8)
+    fc = float(sur.q_grid[9])
+    g = GainSet(kp=(1.5, 1.5), kd=(3.0, 3.0), kp_eps=0.5, kd_eps=2.0, alpha=0.0, delta_um=0.01,
+                q_cutoff_hz=fc, q_order=2)
+
+    def simulated(gs):  # the simulator's linear contour RMS after 8 iterations, no noise
+        run = LearningRun(sur.sim, "ilc+ccilc", [0], contour="linear")
+        for _ in range(9):
+            run.step(gs)
+        _, eps, _ = sur.sim.errors(run.record, "linear")
+        return float(np.sqrt(np.mean(eps[0][sur.sim.measure] ** 2)))
+
+    d = {"kp": list(g.kp), "kd": list(g.kd), "kp_eps": 0.5, "kd_eps": 2.0, "alpha": 0.0,
+         "delta_um": 0.01, "q_cutoff_hz": fc}
+    assert sur.objective(d) == pytest.approx(simulated(g), rel=1e-5)
+    x = ca.MX.sym("x", 2)
+    dx = {**d, "kp": [x[0], 1.5], "kd_eps": x[1]}
+    f = sur.objective(dx, ca)
+    val, grad = ca.Function("J", [x], [f, ca.gradient(f, x)])([1.5, 2.0])
+    h = 1e-5
+    fd = [(simulated(g.replace(kp=(1.5 + h, 1.5))) - simulated(g.replace(kp=(1.5 - h, 1.5)))) / (2 * h),
+          (simulated(g.replace(kd_eps=2.0 + h)) - simulated(g.replace(kd_eps=2.0 - h))) / (2 * h)]
+    np.testing.assert_allclose(np.asarray(grad).ravel(), fd, rtol=1e-4, atol=1e-8)
+
+
+def test_optuna_baseline_is_deterministic_and_within_budget():
+    a = get_tuner("optuna").tune("circle-200hz", "ilc", budget=100, seed=1)
+    b = get_tuner("optuna").tune("circle-200hz", "ilc", budget=100, seed=1)
+    assert a == b and a.tuning["trials_used"] <= 100 and a.tuning["certificate"]["certified"]

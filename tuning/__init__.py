@@ -1,8 +1,8 @@
 """Tuners of the learning gains, all behind one interface (``tuning.base.Tuner``).
 
 ``get_tuner(name).tune(task, scheme, budget, seed)`` returns a ``GainSet`` whose ``tuning``
-record says how it was obtained. Methods: ``default``, ``random``, ``cvxpy`` (this package);
-``casadi``, the black-box baseline and ``rl`` are registered as they land.
+record says how it was obtained. Methods: ``default``, ``random``, ``cvxpy``, ``casadi``,
+``optuna`` (the black-box baseline); ``rl`` is registered when it lands.
 """
 
 from __future__ import annotations
@@ -14,6 +14,8 @@ METHODS = {
     "default": "tuning.default:DefaultTuner",
     "random": "tuning.random_search:RandomSearchTuner",
     "cvxpy": "tuning.cvxpy_tuner:CvxpyTuner",
+    "casadi": "tuning.casadi_tuner:CasadiTuner",
+    "optuna": "tuning.blackbox:OptunaTuner",
 }
 
 

@@ -1,0 +1,243 @@
+"""``casadi``: all learning gains, Q cutoff included, by a nonlinear program (IPOPT) on a
+differentiable surrogate of the learning run.
+
+The surrogate (nominal model, no noise) is the lifted recursion of the scheme,
+
+    E_i = E_0 - P U_i,   eps_i = K_x E_x,i + K_y E_y,i          (C = K: the linear estimate)
+    U_{i+1} = Q(f_Q) (U_i + L_e E_i + C (1 + Phi_s(eps_i)) L_eps eps_i),
+
+run for ``iterations`` iterations (30) on a trial of at most ``surrogate_periods`` periods (2,
+the last one measured), with
+
+- ``Phi_s(eps) = alpha (1 - delta / sqrt(eps^2 + delta^2))``, a smooth stand-in for the
+  nonlinear gain (0 at eps = 0, ``alpha (1 - delta/|eps|)`` for ``|eps| >> delta``);
+- ``Q(f_Q)`` the exact lifted zero-phase Butterworth filters precomputed on a grid of cutoffs and
+  blended with smooth (Gaussian, normalised) weights in log f_Q, so that the cutoff is a
+  continuous decision variable.
+
+For a linear scheme (alpha = 0) on a cutoff of the grid the surrogate is the simulator's own
+iteration on the nominal model (the lifted map is exact), which the tests check together with its
+gradient. Decision variables are the environments' action coordinates (the same log-scaled box
+as ``random`` and ``optuna``), so every gain stays in its range. The objective is the RMS of the
+linear contour error over the measured period after the last iteration. Constraints: the robust
+per-frequency condition of the ``cvxpy`` tuner (same uncertainty weight, so the same margin
+against a 2 kHz mode and 15 % gain mismatch), now smooth in all gains and in f_Q (the Butterworth
+magnitude is analytic in the cutoff). The start is the task's default gains (or a given gain
+set, e.g. the ``cvxpy`` result). The IPOPT result and the start are each scored by a learning run
+on the nominal model (charged to the budget); the better certified one is returned.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+from scipy import signal
+
+from stage_env.envs.engine import ACTION_SCALES, action_dim, gains_to_action_vector
+from stage_env.feedback import closed_loop
+from stage_env.gains import GainSet
+from stage_env.lifted import LiftedSystem
+from stage_env.schemes import ZeroPhaseLowpass
+from stage_env.simulate import Simulator
+
+from .base import Budget, BudgetExhausted, Objective, Tuner, best_certified
+from .cvxpy_tuner import HARD_FROM_HZ, CvxpyTuner
+from .random_search import TUNING_SEED_BASE
+
+Q_GRID_HZ = tuple(np.geomspace(100.0, 5000.0, 15))
+CONSTRAINT_POINTS = 80
+
+
+def _gain_of(z, j, np_like):
+    """Gain j of action coordinate z (the action map of ``stage_env.envs.engine``), written with
+    the operations of ``np_like`` (numpy or casadi)."""
+    kind, lo, hi = ACTION_SCALES[j]
+    t = 0.5 * (z + 1.0)
+    if kind == "log1p":
+        return lo * (np_like.exp(t * np.log1p(hi / lo)) - 1.0)
+    return lo * np_like.exp(t * np.log(hi / lo))
+
+
+class Surrogate:
+    """The lifted surrogate of a scheme's learning run on a (shortened) nominal trial."""
+
+    def __init__(self, sim: Simulator, scheme: str, iterations: int = 30, surrogate_periods: int = 2,
+                 order: int = 2, q_grid_hz=Q_GRID_HZ) -> None:
+        periods = min(sim.task.periods, surrogate_periods)
+        task = sim.task.with_overrides(trajectory={"periods": periods, "measure_periods": 1},
+                                       noise={"measurement_std_um": 0.0, "disturbance_std_v": 0.0})
+        self.sim = Simulator(task)
+        self.scheme = scheme
+        self.iterations = iterations
+        self.order = order
+        g0 = task.gains_for(scheme)
+        ls = LiftedSystem(self.sim, scheme, g0)
+        n = self.sim.n
+        self.n = n
+        self.P = [ls.P_dense(0), ls.P_dense(1)]
+        self.K = ls.k  # (2, N), lifted index i <-> sample i + 1
+        rec = self.sim.trial(np.zeros((1, 2, n)))
+        self.E0 = (self.sim.reference - rec.position[0])[:, 1:]  # e(1) ... e(N)
+        self.q_grid = np.asarray(q_grid_hz, dtype=float)
+        self.Qs = [ZeroPhaseLowpass(fc, order).apply(np.eye(n)).T for fc in self.q_grid]
+        m = self.sim.measure
+        # lifted index of samples N - n ... N - 1 is (N - n - 1) ... (N - 2)
+        self.window = slice(m.start - 1, m.stop - 1)
+        # Gaussian blend of width 0.3 grid steps: on a grid cutoff the neighbours weigh < 2e-5
+        self.width = 0.3 * float(np.mean(np.diff(np.log(self.q_grid))))
+
+    def weights(self, log_fc, np_like):
+        u = np.log(self.q_grid)
+        w = [np_like.exp(-(((log_fc - uj) / self.width) ** 2)) for uj in u]
+        total = w[0]
+        for wj in w[1:]:
+            total = total + wj
+        return [wj / total for wj in w]
+
+    def objective(self, gains: dict, np_like=np):
+        """RMS of the linear contour error over the measured period after the iterations.
+
+        ``gains``: kp (2,), kd (2,), kp_eps, kd_eps, alpha, delta_um, q_cutoff_hz, as numbers
+        (``np_like=numpy``) or casadi expressions (``np_like=casadi``).
+        """
+        cc = self.scheme != "ilc"
+        nl = self.scheme == "ilc+nlccilc"
+        if np_like is np:
+            const, mm, sumsqr = (lambda x: x), (lambda A, v: A @ v), (lambda v: float(v @ v))
+
+            def shift(v):
+                return np.concatenate([[0.0], v[:-1]])
+        else:
+            import casadi as ca
+
+            const, mm, sumsqr = ca.DM, ca.mtimes, ca.sumsqr
+
+            def shift(v):
+                return ca.vertcat(0.0, v[:-1])
+
+        wts = self.weights(np_like.log(gains["q_cutoff_hz"]), np_like)
+        Q = wts[0] * const(self.Qs[0])
+        for wj, Qj in zip(wts[1:], self.Qs[1:], strict=True):
+            Q = Q + wj * const(Qj)
+        P = [const(p) for p in self.P]
+        K = [const(k) for k in self.K]
+        E0 = [const(e) for e in self.E0]
+
+        def pd(v, kp, kd):
+            return (kp + kd) * v - kd * shift(v)
+
+        U = [const(np.zeros(self.n)), const(np.zeros(self.n))]
+        eps = None
+        for it in range(self.iterations + 1):
+            E = [E0[a] - mm(P[a], U[a]) for a in range(2)]
+            eps = K[0] * E[0] + K[1] * E[1]
+            if it == self.iterations:
+                break
+            s = 0.0
+            if cc:
+                s = pd(eps, gains["kp_eps"], gains["kd_eps"])
+                if nl:
+                    dl = gains["delta_um"]
+                    # the law scales the lead sample's gain: Phi(eps(k + 1)), smooth stand-in
+                    s = s * (1.0 + gains["alpha"] * (1.0 - dl / np_like.sqrt(eps * eps + dl * dl)))
+            U = [mm(Q, U[a] + pd(E[a], gains["kp"][a], gains["kd"][a]) + K[a] * s)
+                 for a in range(2)]
+        w = eps[self.window.start : self.window.stop]
+        return np_like.sqrt(sumsqr(w) / (self.window.stop - self.window.start))
+
+
+class CasadiTuner(Tuner):
+    """IPOPT on the lifted surrogate (see the module docstring)."""
+
+    name = "casadi"
+    default_budget = 200
+
+    def __init__(self, warm_start: GainSet | None = None, max_iter: int = 60) -> None:
+        self.warm_start = warm_start
+        self.max_iter = max_iter
+
+    def _constraints(self, sim: Simulator, gains: dict, levels, ca):
+        """Robust per-frequency condition of the cvxpy tuner, smooth in every gain and f_Q."""
+        fs = sim.path.fs_hz
+        w = np.geomspace(2 * np.pi * max(HARD_FROM_HZ, fs / sim.n_period) / fs, np.pi * 0.999,
+                         CONSTRAINT_POINTS)
+        r = CvxpyTuner().uncertainty(w * fs / (2 * np.pi))
+        order = sim.task.gains_for(self._scheme).q_order
+        tw = np.tan(w / 2)
+        tc = ca.tan(np.pi * gains["q_cutoff_hz"] / fs)
+        qmag = 1.0 / (1.0 + (tw / tc) ** (2 * order))  # |H|^2 of the digital Butterworth
+        z = np.exp(1j * w)
+        out = []
+        for ax, model in enumerate(sim.nominal_axes):
+            _, p = signal.freqz(*closed_loop(model, sim.task.feedback)["process"], worN=w)
+            zp, z1p = z * p, (z - 1) * p
+            for s in levels:
+                along = isinstance(s, float) and s == 0.0
+                kp = gains["kp"][ax] + (0.0 if along else s * gains["kp_eps"])
+                kd = gains["kd"][ax] + (0.0 if along else s * gains["kd_eps"])
+                re = kp * zp.real + kd * z1p.real
+                im = kp * zp.imag + kd * z1p.imag
+                one = ca.sqrt((1.0 - re) ** 2 + im**2 + 1e-12)
+                lp = ca.sqrt(re**2 + im**2 + 1e-12)
+                out.append(qmag * (one + r * lp))
+        return ca.vertcat(*out)
+
+    def _tune(self, sim: Simulator, scheme: str, budget: Budget, seed: int) -> tuple[GainSet, dict]:
+        import casadi as ca
+
+        self._scheme = scheme
+        d = action_dim(scheme)
+        start = self.warm_start or sim.task.gains_for(scheme)
+        order = start.q_order
+        sur = Surrogate(sim, scheme, order=order)
+        z = ca.MX.sym("z", d)
+
+        def gains_of(zz, lib):
+            g = [_gain_of(zz[j], j, lib) for j in range(d)]
+            out = {"kp": [g[0], g[1]], "kd": [g[2], g[3]], "q_cutoff_hz": g[4],
+                   "kp_eps": 0.0, "kd_eps": 0.0, "alpha": 0.0, "delta_um": start.delta_um}
+            if d >= 7:
+                out["kp_eps"], out["kd_eps"] = g[5], g[6]
+            if d >= 9:
+                out["alpha"], out["delta_um"] = g[7], g[8]
+            return out
+
+        gz = gains_of(z, ca)
+        f = sur.objective(gz, ca) * 1e3  # nm: a well-scaled objective
+        levels = [0.0] if scheme == "ilc" else [0.0, 1.0]
+        if scheme == "ilc+nlccilc":
+            levels.append(None)  # 1 + alpha, symbolic
+        cons = []
+        for s in levels:
+            if s is None:
+                s = 1.0 + gz["alpha"]
+            cons.append(self._constraints(sim, gz, [s], ca))
+        gcon = ca.vertcat(*cons)
+        nlp = {"x": z, "f": f, "g": gcon}
+        solver = ca.nlpsol("s", "ipopt", nlp, {
+            "ipopt.print_level": 0, "print_time": False, "ipopt.max_iter": self.max_iter,
+            "ipopt.tol": 1e-6, "ipopt.sb": "yes",
+        })
+        z0 = gains_to_action_vector(start, scheme).astype(float)
+        sol = solver(x0=z0, lbx=-np.ones(d), ubx=np.ones(d), lbg=-np.inf, ubg=1.0)
+        stats = solver.stats()
+        zopt = np.clip(np.asarray(sol["x"]).ravel(), -1.0, 1.0)
+        gv = gains_of(zopt, np)
+        tuned = GainSet(kp=(float(gv["kp"][0]), float(gv["kp"][1])),
+                        kd=(float(gv["kd"][0]), float(gv["kd"][1])),
+                        kp_eps=float(gv["kp_eps"]), kd_eps=float(gv["kd_eps"]),
+                        alpha=float(gv["alpha"]), delta_um=float(gv["delta_um"]),
+                        q_cutoff_hz=float(gv["q_cutoff_hz"]), q_order=order)
+        obj = Objective(sim, scheme, budget, seeds=[TUNING_SEED_BASE + seed])
+        try:
+            for g in (tuned, start):
+                obj(g)
+        except BudgetExhausted:
+            pass
+        gains, extra = best_certified(sim, scheme, obj.ranked())
+        extra.update(
+            ipopt={"status": stats["return_status"], "iterations": int(stats["iter_count"]),
+                   "surrogate_nm_start": float(sur.objective(gains_of(z0, np)) * 1e3),
+                   "surrogate_nm_opt": float(sol["f"])},
+            returned="ipopt" if gains == tuned else "start",
+        )
+        return gains, extra
