@@ -45,6 +45,8 @@ from .random_search import TUNING_SEED_BASE
 
 Q_GRID_HZ = tuple(np.geomspace(100.0, 5000.0, 15))
 CONSTRAINT_POINTS = 80
+#: the dense lifted surrogate is limited to this many samples per axis
+MAX_SURROGATE_SAMPLES = 1000
 
 
 def _gain_of(z, j, np_like):
@@ -62,7 +64,13 @@ class Surrogate:
 
     def __init__(self, sim: Simulator, scheme: str, iterations: int = 30, surrogate_periods: int = 2,
                  order: int = 2, q_grid_hz=Q_GRID_HZ) -> None:
-        periods = min(sim.task.periods, surrogate_periods)
+        if sim.n_period > MAX_SURROGATE_SAMPLES:
+            raise ValueError(
+                f"casadi tuner: a period of {sim.n_period} samples per axis is beyond its dense "
+                f"lifted surrogate (at most {MAX_SURROGATE_SAMPLES}); use --method cvxpy"
+            )
+        periods = max(1, min(sim.task.periods, surrogate_periods,
+                             MAX_SURROGATE_SAMPLES // sim.n_period))
         task = sim.task.with_overrides(trajectory={"periods": periods, "measure_periods": 1},
                                        noise={"measurement_std_um": 0.0, "disturbance_std_v": 0.0})
         self.sim = Simulator(task)
@@ -115,9 +123,16 @@ class Surrogate:
                 return ca.vertcat(0.0, v[:-1])
 
         wts = self.weights(np_like.log(gains["q_cutoff_hz"]), np_like)
-        Q = wts[0] * const(self.Qs[0])
-        for wj, Qj in zip(wts[1:], self.Qs[1:], strict=True):
-            Q = Q + wj * const(Qj)
+        Qs = [const(Qj) for Qj in self.Qs]
+
+        def q_apply(v):
+            # sum_j w_j (Q_j v): products with the constant matrices only, so the reverse pass
+            # never forms an N x N matrix
+            out = wts[0] * mm(Qs[0], v)
+            for wj, Qj in zip(wts[1:], Qs[1:], strict=True):
+                out = out + wj * mm(Qj, v)
+            return out
+
         P = [const(p) for p in self.P]
         K = [const(k) for k in self.K]
         E0 = [const(e) for e in self.E0]
@@ -139,7 +154,7 @@ class Surrogate:
                     dl = gains["delta_um"]
                     # the law scales the lead sample's gain: Phi(eps(k + 1)), smooth stand-in
                     s = s * (1.0 + gains["alpha"] * (1.0 - dl / np_like.sqrt(eps * eps + dl * dl)))
-            U = [mm(Q, U[a] + pd(E[a], gains["kp"][a], gains["kd"][a]) + K[a] * s)
+            U = [q_apply(U[a] + pd(E[a], gains["kp"][a], gains["kd"][a]) + K[a] * s)
                  for a in range(2)]
         w = eps[self.window.start : self.window.stop]
         return np_like.sqrt(sumsqr(w) / (self.window.stop - self.window.start))
@@ -216,6 +231,8 @@ class CasadiTuner(Tuner):
         solver = ca.nlpsol("s", "ipopt", nlp, {
             "ipopt.print_level": 0, "print_time": False, "ipopt.max_iter": self.max_iter,
             "ipopt.tol": 1e-6, "ipopt.sb": "yes",
+            # second derivatives through 30 iterations cost more than they bring: L-BFGS
+            "ipopt.hessian_approximation": "limited-memory",
         })
         z0 = gains_to_action_vector(start, scheme).astype(float)
         sol = solver(x0=z0, lbx=-np.ones(d), ubx=np.ones(d), lbg=-np.inf, ubg=1.0)

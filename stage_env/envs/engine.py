@@ -69,8 +69,6 @@ from ..simulate import (
     NoiseStream,
     Simulator,
     noise_floor,
-    window_stats,
-    window_stats_diff,
 )
 from ..tasks import Task, load_task
 
@@ -97,19 +95,21 @@ def action_dim(scheme: str) -> int:
     return ACTION_DIMS[scheme]
 
 
+_LO = np.array([lo for _, lo, _ in ACTION_SCALES])
+_IS_LOG1P = np.array([kind == "log1p" for kind, _, _ in ACTION_SCALES])
+_RATE = np.array([np.log1p(hi / lo) if kind == "log1p" else np.log(hi / lo)
+                  for kind, lo, hi in ACTION_SCALES])
+
+
 def actions_to_array(actions: np.ndarray) -> np.ndarray:
     """Physical gains ``(R, 9)`` (columns ``ACTION_NAMES``) of actions ``(R, d)`` in [-1, 1];
     the components beyond d are 0 (delta_um: 0.01, unused)."""
     a = np.asarray(actions, dtype=float)
+    d = a.shape[1]
     out = np.zeros((a.shape[0], len(ACTION_NAMES)))
     out[:, 8] = 0.01
-    t = 0.5 * (np.clip(a, -1.0, 1.0) + 1.0)
-    for j in range(a.shape[1]):
-        kind, lo, hi = ACTION_SCALES[j]
-        if kind == "log1p":
-            out[:, j] = lo * np.expm1(t[:, j] * np.log1p(hi / lo))
-        else:
-            out[:, j] = lo * np.exp(t[:, j] * np.log(hi / lo))
+    x = 0.5 * (np.clip(a, -1.0, 1.0) + 1.0) * _RATE[:d]
+    out[:, :d] = _LO[:d] * np.where(_IS_LOG1P[:d], np.expm1(x), np.exp(x))
     return out
 
 
@@ -162,6 +162,74 @@ def check_actions(actions, num: int, d: int) -> tuple[np.ndarray, np.ndarray]:
         raise ValueError(f"action contains NaN or inf: {np.asarray(actions).tolist()}")
     clipped = np.any((a < -1.0) | (a > 1.0), axis=1)
     return np.clip(a, -1.0, 1.0), clipped
+
+
+def _metrics_loop(ref, pos, meas, volt, eps_t, eps_m, lo, hi, rms_t, max_t, worst_e, worst_u,
+                  rms_m, max_m, trk, trk_m):
+    """All window metrics of a batch in one pass (values capped at METRIC_CAP, a non-finite
+    sample gives the cap). Rows of pos / volt / eps_t: every trial (agent runs first); rows of
+    meas / eps_m: the agent's runs."""
+    cap = 1.0e6
+    width = hi - lo
+    for r in range(pos.shape[0]):
+        s = 0.0
+        m = 0.0
+        bad = False
+        for j in range(eps_t.shape[1]):
+            v = eps_t[r, j]
+            if not np.isfinite(v):
+                bad = True
+                break
+            s += v * v
+            if abs(v) > m:
+                m = abs(v)
+        rms_t[r] = cap if bad else min(np.sqrt(s / eps_t.shape[1]), cap)
+        max_t[r] = cap if bad else min(m, cap)
+        we = 0.0
+        wu = 0.0
+        for a in range(2):
+            for j in range(pos.shape[2]):
+                v = abs(ref[a, j] - pos[r, a, j])
+                if not v <= we:  # NaN too
+                    we = v if np.isfinite(v) else np.inf
+            for j in range(volt.shape[2]):
+                v = abs(volt[r, a, j])
+                if not v <= wu:
+                    wu = v if np.isfinite(v) else np.inf
+        worst_e[r] = we
+        worst_u[r] = wu
+        if r < meas.shape[0]:
+            s = 0.0
+            m = 0.0
+            bad = False
+            for j in range(lo, hi):
+                v = eps_m[r, j]
+                if not np.isfinite(v):
+                    bad = True
+                    break
+                s += v * v
+                if abs(v) > m:
+                    m = abs(v)
+            rms_m[r] = cap if bad else min(np.sqrt(s / width), cap)
+            max_m[r] = cap if bad else min(m, cap)
+            for a in range(2):
+                st = 0.0
+                sm = 0.0
+                for j in range(lo, hi):
+                    dt = ref[a, j] - pos[r, a, j]
+                    dm = ref[a, j] - meas[r, a, j]
+                    st += dt * dt
+                    sm += dm * dm
+                trk[r, a] = min(np.sqrt(st / width), cap) if np.isfinite(st) else cap
+                trk_m[r, a] = min(np.sqrt(sm / width), cap) if np.isfinite(sm) else cap
+
+
+try:  # pragma: no cover - exercised implicitly
+    import numba
+
+    _metrics_kernel = numba.njit(cache=True, nogil=True)(_metrics_loop)
+except ImportError:  # pragma: no cover
+    _metrics_kernel = _metrics_loop
 
 
 @dataclass
@@ -265,7 +333,7 @@ class StageEngine:
         lo, hi = self._lohi
         eps_true = contour_error(sim.path, pos[..., lo:hi]).eps
         k = len(idx)
-        met = self._metrics(pos, meas, rec.voltage, rec.saturated, eps_true, ce.eps)
+        met, _, _ = self._metrics(pos, meas, rec.voltage, rec.saturated, eps_true, ce.eps)
         e = sim.reference - meas
         self._e[idx] = e
         self._e_base[idx] = e
@@ -315,9 +383,8 @@ class StageEngine:
         ce = contour_error(sim.path, meas[:k])
         lo, hi = self._lohi
         eps_true = contour_error(sim.path, pos[..., lo:hi]).eps
-        met = self._metrics(pos[:k], meas[:k], rec.voltage[:k], rec.saturated[:k], eps_true[:k],
-                            ce.eps)
-        base_rms, base_div = self._baseline_metrics(pos[k:], rec.voltage[k:], eps_true[k:])
+        met, base_rms, base_div = self._metrics(pos, meas[:k], rec.voltage, rec.saturated, eps_true,
+                                                ce.eps)
         prev = self.last
         if was.any() and prev is not None:  # frozen (diverged) runs keep their last metrics
             for key in ("contour_rms_um", "contour_max_um", "contour_rms_measured_um",
@@ -394,25 +461,31 @@ class StageEngine:
                             np.repeat(zi, r, axis=0), rows)
         return out.reshape(v.shape)
 
-    def _metrics(self, pos, meas, volt, sat, eps_true_w, eps_meas) -> dict:
-        """Window metrics of the agent's trials (``eps_true_w``: true contour error over the
-        window only; ``eps_meas``: measured contour error, whole trial)."""
-        sim = self.sim
+    def _metrics(self, pos, meas, volt, sat, eps_true_w, eps_meas) -> tuple[dict, np.ndarray, np.ndarray]:
+        """Window metrics of a batch: the agent's trials (the first ``len(meas)`` rows) in a
+        dict, and the true contour RMS and divergence flags of the remaining (baseline) rows.
+        ``eps_true_w``: true contour error over the window only (all rows); ``eps_meas``:
+        measured contour error of the agent's trials, whole trial."""
         lo, hi = self._lohi
-        k = pos.shape[0]
-        rms_t, max_t = window_stats(eps_true_w, 0, hi - lo)
-        rms_m, max_m = window_stats(eps_meas, lo, hi)
-        trk, _ = window_stats_diff(sim.reference, pos, lo, hi)
-        trk_m, _ = window_stats_diff(sim.reference, meas, lo, hi)
+        k = meas.shape[0]
+        rows = pos.shape[0]
+        rms_t, max_t, worst_e, worst_u = (np.empty(rows) for _ in range(4))
+        rms_m, max_m = np.empty(k), np.empty(k)
+        trk, trk_m = np.empty((k, 2)), np.empty((k, 2))
+        _metrics_kernel(self.sim.reference, np.ascontiguousarray(pos), np.ascontiguousarray(meas),
+                        np.ascontiguousarray(volt), np.ascontiguousarray(eps_true_w),
+                        np.ascontiguousarray(eps_meas), lo, hi, rms_t, max_t, worst_e, worst_u,
+                        rms_m, max_m, trk, trk_m)
+        diverged = ~((worst_e <= DIVERGENCE_LIMIT_UM) & (worst_u <= DIVERGENCE_LIMIT_V))
         out = {
-            "contour_rms_um": rms_t,
-            "contour_max_um": max_t,
+            "contour_rms_um": rms_t[:k],
+            "contour_max_um": max_t[:k],
             "contour_rms_measured_um": rms_m,
             "contour_max_measured_um": max_m,
-            "tracking_rms_um": trk.reshape(k, 2),
-            "tracking_rms_measured_um": trk_m.reshape(k, 2),
-            "saturated": np.asarray(sat, dtype=bool).copy(),
-            "diverged": self._diverged(pos, volt),
+            "tracking_rms_um": trk,
+            "tracking_rms_measured_um": trk_m,
+            "saturated": np.asarray(sat[:k], dtype=bool).copy(),
+            "diverged": diverged[:k],
         }
         em = eps_meas[:, lo:hi]
         finite = bool(np.all(rms_m < METRIC_CAP))
@@ -423,19 +496,7 @@ class StageEngine:
         power[:, 1:] *= 2.0  # one-sided
         bands = np.sqrt(power @ self._band_weights) / (hi - lo)
         out["bands"] = bands if finite else np.minimum(np.nan_to_num(bands, nan=METRIC_CAP), METRIC_CAP)
-        return out
-
-    def _diverged(self, pos, volt) -> np.ndarray:
-        k = pos.shape[0]
-        _, worst_e = window_stats_diff(self.sim.reference, pos, 0, pos.shape[-1])
-        _, worst_u = window_stats(volt.reshape(2 * k, -1), 0, volt.shape[-1])
-        worst_e = worst_e.reshape(k, 2).max(axis=1)
-        worst_u = worst_u.reshape(k, 2).max(axis=1)
-        return ~((worst_e <= DIVERGENCE_LIMIT_UM) & (worst_u <= DIVERGENCE_LIMIT_V))
-
-    def _baseline_metrics(self, pos, volt, eps_true_w) -> tuple[np.ndarray, np.ndarray]:
-        rms, _ = window_stats(eps_true_w, 0, eps_true_w.shape[-1])
-        return rms, self._diverged(pos, volt)
+        return out, rms_t[k:], diverged[k:]
 
     def _result_template(self) -> StepResult:
         R = self.R
