@@ -1,20 +1,26 @@
 # Two entry points (see README): `make paper` and `make test`. Both create .venv on first use.
+# `paper` installs the core only (numpy, scipy, numba, gymnasium, matplotlib, tqdm); `test`
+# adds the test, RL and tuner dependencies (torch first, pinned to the CPU build).
 PYTHON ?= python3
 VENV   ?= .venv
 PY     := $(VENV)/bin/python
 TORCH  ?= 2.13.0
 
-.PHONY: paper test lint speed clean
+.PHONY: paper test lint speed tuners clean
 
-$(VENV)/.installed: pyproject.toml
+$(VENV)/.core: pyproject.toml
 	$(PYTHON) -m venv $(VENV)
 	$(PY) -m pip install -q --upgrade pip
+	$(PY) -m pip install -q -e .
+	touch $@
+
+$(VENV)/.installed: $(VENV)/.core
 	# the CPU build of torch (a plain `torch` can pull a multi-GB CUDA build)
 	$(PY) -m pip install -q "torch==$(TORCH)"
 	$(PY) -m pip install -q -e ".[dev]"
 	touch $@
 
-paper: $(VENV)/.installed
+paper: $(VENV)/.core
 	$(VENV)/bin/stage-ilc paper --out paper-out
 
 lint: $(VENV)/.installed
@@ -26,5 +32,8 @@ test: $(VENV)/.installed lint
 speed: $(VENV)/.installed
 	$(PY) -m benchmarks.speed
 
+tuners: $(VENV)/.installed
+	$(PY) -m benchmarks.tuners --methods default,random,cvxpy,casadi,optuna --out tuners-out
+
 clean:
-	rm -rf $(VENV) paper-out .pytest_cache
+	rm -rf $(VENV) paper-out tuners-out .pytest_cache

@@ -87,7 +87,7 @@ def build_parser() -> argparse.ArgumentParser:
     tu = sub.add_parser("tune", help="tune the learning gains on the task's nominal model")
     tu.add_argument("task")
     tu.add_argument("--method", required=True,
-                    help="default, random, cvxpy (see `tuning.METHODS`)")
+                    help="default, random, cvxpy, casadi or optuna (see `tuning.METHODS`)")
     tu.add_argument("--scheme", type=_scheme, default="ilc+nlccilc", help="default: ilc+nlccilc")
     tu.add_argument("--budget", type=_pos_int, default=None,
                     help="simulated trials the tuner may use (default: the method's)")

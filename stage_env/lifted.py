@@ -178,6 +178,12 @@ def _with_phi(ls: LiftedSystem, phi: float) -> LiftedSystem:
     return LiftedSystem(ls.sim, ls.scheme, ls.gains, phi)
 
 
+def _v0(n: int) -> np.ndarray:
+    """A fixed ARPACK start vector, so that the same inputs give the same numbers (ARPACK's own
+    start is random, and the top of these spectra is clustered and ill-conditioned)."""
+    return np.random.default_rng(0).standard_normal(n)
+
+
 def _rho_matrix_free(ls: LiftedSystem) -> float:
     op = ls.operator()
     try:
@@ -185,6 +191,7 @@ def _rho_matrix_free(ls: LiftedSystem) -> float:
         # modulus and in tight clusters, where k = 1 stalls.
         k = min(8, op.shape[0] - 2)
         vals, vecs = eigs(op, k=k, which="LM", tol=ARPACK_TOL, maxiter=ARPACK_MAXITER,
+                          v0=_v0(op.shape[0]),
                           ncv=min(op.shape[0] - 1, max(20 * k, 160)))
     except ArpackNoConvergence as exc:  # pragma: no cover - reported, not hidden
         raise RuntimeError(f"ARPACK did not converge on rho ({exc})") from None
@@ -207,6 +214,7 @@ def _norm2_matrix_free(op: LinearOperator) -> float:
     k = min(6, gram.shape[0] - 1)
     try:
         vals, vecs = eigsh(gram, k=k, which="LA", tol=ARPACK_TOL, maxiter=ARPACK_MAXITER,
+                           v0=_v0(gram.shape[0]),
                            ncv=min(gram.shape[0], max(20 * k, 120)))
     except ArpackNoConvergence as exc:  # pragma: no cover - reported, not hidden
         raise RuntimeError(f"ARPACK did not converge on norm2 ({exc})") from None
