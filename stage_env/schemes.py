@@ -55,9 +55,15 @@ def check_scheme(scheme: str) -> str:
     return scheme
 
 
-def nonlinear_gain(eps: np.ndarray, alpha: float, delta_um: float) -> np.ndarray:
-    """``Phi(eps) = alpha (1 - delta / |eps|)`` for ``|eps| > delta``, else 0 (Eq. 10)."""
+def nonlinear_gain(eps: np.ndarray, alpha, delta_um) -> np.ndarray:
+    """``Phi(eps) = alpha (1 - delta / |eps|)`` for ``|eps| > delta``, else 0 (Eq. 10).
+
+    Computed as ``alpha * max(0, 1 - delta / max(|eps|, delta))``, the same numbers without a
+    division by zero (for delta = 0: alpha wherever eps != 0).
+    """
     a = np.abs(eps)
+    if np.all(np.asarray(delta_um) > 0):
+        return alpha * np.maximum(0.0, 1.0 - delta_um / np.maximum(a, delta_um))
     with np.errstate(divide="ignore", invalid="ignore"):
         phi = alpha * (1.0 - delta_um / a)
     return np.where(a > delta_um, phi, 0.0)
@@ -345,7 +351,7 @@ def filtfilt_rows(
     if padlen is None:
         padlen = np.full(rows, 3 * b.shape[1], dtype=np.int64)
     padlen = np.ascontiguousarray(padlen, dtype=np.int64)
-    if np.any(padlen >= x.shape[1]):
+    if (padlen >= x.shape[1]).any():
         raise ValueError(f"rows of {x.shape[1]} samples are too short for pad length {padlen.max()}")
     out = np.empty_like(x)
     _filtfilt_rows(np.ascontiguousarray(b), np.ascontiguousarray(a), np.ascontiguousarray(zi),

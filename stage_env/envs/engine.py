@@ -119,13 +119,21 @@ def gains_to_array(g: GainSet) -> np.ndarray:
 
 
 def array_to_gains(row: np.ndarray, scheme: str, q_order: int) -> GainSet:
-    """The GainSet of one row of physical gains (unused terms of the scheme set to 0)."""
-    kp_eps, kd_eps, alpha = (row[5], row[6], row[7]) if scheme != "ilc" else (0.0, 0.0, 0.0)
+    """The GainSet of one row of physical gains (unused terms of the scheme set to 0).
+
+    Rows from ``actions_to_array`` are valid by construction (finite, >= 0, cutoff in
+    100 ... 5000 Hz), so the value type's checks are skipped for them (this runs every step).
+    """
+    r = row.tolist()
+    kp_eps, kd_eps, alpha = (r[5], r[6], r[7]) if scheme != "ilc" else (0.0, 0.0, 0.0)
     if scheme == "ilc+ccilc":
         alpha = 0.0
-    return GainSet(kp=(float(row[0]), float(row[1])), kd=(float(row[2]), float(row[3])),
-                   kp_eps=float(kp_eps), kd_eps=float(kd_eps), alpha=float(alpha),
-                   delta_um=float(row[8]), q_cutoff_hz=float(row[4]), q_order=q_order)
+    g = object.__new__(GainSet)
+    for name, value in (("kp", (r[0], r[1])), ("kd", (r[2], r[3])), ("kp_eps", kp_eps),
+                        ("kd_eps", kd_eps), ("alpha", alpha), ("delta_um", r[8]),
+                        ("q_cutoff_hz", r[4]), ("q_order", int(q_order)), ("tuning", None)):
+        object.__setattr__(g, name, value)
+    return g
 
 
 def gains_to_action_vector(g: GainSet, scheme: str) -> np.ndarray:
@@ -158,9 +166,9 @@ def check_actions(actions, num: int, d: int) -> tuple[np.ndarray, np.ndarray]:
     if a.shape != (num, d):
         want = f"({d},)" if num == 1 else f"({num}, {d})"
         raise ValueError(f"action must have shape {want}, got {np.shape(actions)}")
-    if not np.all(np.isfinite(a)):
+    if not np.isfinite(a).all():
         raise ValueError(f"action contains NaN or inf: {np.asarray(actions).tolist()}")
-    clipped = np.any((a < -1.0) | (a > 1.0), axis=1)
+    clipped = ((a < -1.0) | (a > 1.0)).any(axis=1)
     return np.clip(a, -1.0, 1.0), clipped
 
 
@@ -309,7 +317,12 @@ class StageEngine:
         self._lohi = (m.start, m.stop)
         self._base_q = butter_lowpass_batch(np.array([self.baseline_gains.q_cutoff_hz]),
                                             self.baseline_gains.q_order)
+        self._q_width = max(self.q_order, self.baseline_gains.q_order)
+        kp_b, kd_b = np.asarray(self.baseline_gains.kp), np.asarray(self.baseline_gains.kd)
+        self._base_kpkd = (kp_b + kd_b)[:, None]
+        self._base_kd = kd_b[:, None]
         self.obs_dim = OBS_BASE + self.d
+        self._arange = np.arange(self.R)
 
     # --- runs ----------------------------------------------------------------------------------
     def start(self, idx: np.ndarray, seeds: np.ndarray) -> StepResult:
@@ -355,7 +368,7 @@ class StageEngine:
         sim = self.sim
         k = len(idx)
         # all runs (the usual case): slices, so that reads are views
-        sel = slice(None) if k == self.R and np.array_equal(idx, np.arange(self.R)) else idx
+        sel = slice(None) if k == self.R and (k == 1 or (idx == self._arange).all()) else idx
         g = actions_to_array(actions) if gains is None else gains.copy()
         if self.scheme == "ilc":
             g[:, 5:8] = 0.0
@@ -365,8 +378,8 @@ class StageEngine:
         base_was = self.base_diverged[sel].copy()
         n = sim.n
         u_all = np.empty((2 * k, 2, n))
-        u_all[:k] = self._update(self.u[sel], self._e[sel], self._eps[sel], self._dir[sel], g)
-        u_all[k:] = self._update_baseline(self.u_base[sel], self._e_base[sel])
+        self._update(self.u[sel], self._e[sel], self._eps[sel], self._dir[sel], g,
+                     self.u_base[sel], self._e_base[sel], u_all)
         if was.any():
             u_all[:k][was] = 0.0
         if base_was.any():
@@ -433,33 +446,46 @@ class StageEngine:
         return res
 
     # --- pieces --------------------------------------------------------------------------------
-    def _update(self, u, e, eps, direction, g) -> np.ndarray:
-        """SPEC Eqs. 5, 8, 10 with per-run gains (rows of ``g``)."""
+    def _update(self, u, e, eps, direction, g, u_base, e_base, out) -> None:
+        """SPEC Eqs. 5, 8, 10 with per-run gains (rows of ``g``) for the agent's runs, and plain
+        ILC with the baseline gains for the baseline runs, Q filtered in one compiled call;
+        writes ``out`` (2k, 2, N): agent runs first."""
+        k = u.shape[0]
         kp = g[:, 0:2, None]
         kd = g[:, 2:4, None]
-        v = u + (kp + kd) * e[..., 1:] - kd * e[..., :-1]
+        v = out[:k]
+        np.multiply(kp + kd, e[..., 1:], out=v)
+        v -= kd * e[..., :-1]
+        v += u
         if self.scheme != "ilc":
             s = (g[:, 5:6] + g[:, 6:7]) * eps[:, 1:] - g[:, 6:7] * eps[:, :-1]
             if self.scheme == "ilc+nlccilc":
                 s = s * (1.0 + nonlinear_gain(eps[:, 1:], g[:, 7:8], g[:, 8:9]))
-            v = v + direction[..., 1:] * s[:, None, :]
+            v += direction[..., 1:] * s[:, None, :]
+        vb = out[k:]
+        np.multiply(self._base_kpkd, e_base[..., 1:], out=vb)
+        vb -= self._base_kd * e_base[..., :-1]
+        vb += u_base
         b, a, zi = butter_lowpass_batch(g[:, 4], self.q_order)
-        rows = v.reshape(-1, v.shape[-1])
-        out = filtfilt_rows(np.repeat(b, 2, axis=0), np.repeat(a, 2, axis=0),
-                            np.repeat(zi, 2, axis=0), rows)
-        return out.reshape(v.shape)
-
-    def _update_baseline(self, u, e) -> np.ndarray:
-        gb = self.baseline_gains
-        kp = np.asarray(gb.kp)[:, None]
-        kd = np.asarray(gb.kd)[:, None]
-        v = u + (kp + kd) * e[..., 1:] - kd * e[..., :-1]
-        b, a, zi = self._base_q
-        rows = v.reshape(-1, v.shape[-1])
-        r = rows.shape[0]
-        out = filtfilt_rows(np.repeat(b, r, axis=0), np.repeat(a, r, axis=0),
-                            np.repeat(zi, r, axis=0), rows)
-        return out.reshape(v.shape)
+        m = self._q_width
+        rows = 4 * k
+        bb = np.zeros((rows, m + 1))
+        aa = np.zeros((rows, m + 1))
+        zz = np.zeros((rows, m))
+        n_a = self.q_order
+        bb[: 2 * k, : n_a + 1] = np.repeat(b, 2, axis=0)
+        aa[: 2 * k, : n_a + 1] = np.repeat(a, 2, axis=0)
+        zz[: 2 * k, :n_a] = np.repeat(zi, 2, axis=0)
+        bq, aq, zq = self._base_q
+        n_b = self.baseline_gains.q_order
+        bb[2 * k :, : n_b + 1] = bq
+        aa[2 * k :, : n_b + 1] = aq
+        zz[2 * k :, :n_b] = zq
+        padlen = np.empty(rows, dtype=np.int64)
+        padlen[: 2 * k] = 3 * (n_a + 1)
+        padlen[2 * k :] = 3 * (n_b + 1)
+        flat = out.reshape(rows, -1)
+        flat[:] = filtfilt_rows(bb, aa, zz, flat, padlen)
 
     def _metrics(self, pos, meas, volt, sat, eps_true_w, eps_meas) -> tuple[dict, np.ndarray, np.ndarray]:
         """Window metrics of a batch: the agent's trials (the first ``len(meas)`` rows) in a
@@ -488,7 +514,7 @@ class StageEngine:
             "diverged": diverged[:k],
         }
         em = eps_meas[:, lo:hi]
-        finite = bool(np.all(rms_m < METRIC_CAP))
+        finite = bool((rms_m < METRIC_CAP).all())
         if not finite:
             em = np.clip(np.nan_to_num(em, nan=METRIC_CAP), -METRIC_CAP, METRIC_CAP)
         spec = np.fft.rfft(em, axis=-1)
