@@ -94,6 +94,18 @@ def build_parser() -> argparse.ArgumentParser:
     tu.add_argument("--seed", type=_nonneg_int, default=0, help="default: 0")
     tu.add_argument("--out", required=True, help="gain set JSON to write (with a 'tuning' record)")
 
+    lb = sub.add_parser("leaderboard", help="rank tuners: tasks x methods x seeds, resumable")
+    lb.add_argument("--tasks", default=None,
+                    help="comma-separated (default: circle-200hz,square)")
+    lb.add_argument("--methods", default=None,
+                    help="comma-separated (default: pi,ilc,ilc+ccilc,ilc+nlccilc,random,cvxpy,"
+                         "casadi,optuna)")
+    lb.add_argument("--seeds", type=_pos_int, default=3, help="evaluation seeds 0 ... N-1 (default 3)")
+    lb.add_argument("--quick", action="store_true", help="small tuner budgets (about 15 min)")
+    lb.add_argument("--out", default="leaderboard-out", help="output folder (resumes if it exists)")
+    lb.add_argument("--executor", choices=("local", "dask"), default="local")
+    lb.add_argument("--address", default=None, help="Dask scheduler address (default: a LocalCluster)")
+
     pa = sub.add_parser("paper", help="reproduce the paper's experiments (tables and figures)")
     pa.add_argument("--out", default="paper-out", help="output folder (default: paper-out)")
     pa.add_argument("--iterations", type=_nonneg_int, default=30, help="default: 30")
@@ -209,6 +221,19 @@ def cmd_tune(args) -> int:
     return 0
 
 
+def cmd_leaderboard(args) -> int:
+    from benchmarks.leaderboard import PAPER_SCHEMES, QUICK, TUNERS, run_leaderboard
+
+    tasks = args.tasks.split(",") if args.tasks else list(QUICK["tasks"])
+    methods = args.methods.split(",") if args.methods else list(PAPER_SCHEMES + TUNERS)
+    doc = run_leaderboard(tasks, methods, args.seeds, args.out, args.executor, args.address,
+                          budgets=QUICK["budgets"] if args.quick else None, progress=True)
+    for r in doc["ranking"]:
+        print(f"{r['place']:2d}. {r['method']:12s} mean rank {r['mean_rank']:.2f}")
+    print(f"wrote {args.out}/leaderboard.md, .csv, .json and figures")
+    return 0
+
+
 def cmd_paper(args) -> int:
     from benchmarks.paper import run_paper
 
@@ -219,7 +244,7 @@ def cmd_paper(args) -> int:
 def main(argv: list[str] | None = None) -> int:
     args = build_parser().parse_args(argv)
     handlers = {"tasks": cmd_tasks, "evaluate": cmd_evaluate, "analyze": cmd_analyze,
-                "tune": cmd_tune, "paper": cmd_paper}
+                "tune": cmd_tune, "leaderboard": cmd_leaderboard, "paper": cmd_paper}
     try:
         with warnings.catch_warnings(), np.errstate(all="ignore"):
             warnings.simplefilter("ignore", RuntimeWarning)

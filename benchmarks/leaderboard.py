@@ -1,0 +1,328 @@
+"""Leaderboard of tuners: tasks x methods x seeds, on the truth plant and on a fixed set of
+mismatched plants, locally or on a Dask cluster; every cell written as soon as it finishes.
+
+``stage-ilc leaderboard [--tasks ...] [--methods ...] [--seeds N] [--quick] [--out DIR]
+[--executor local|dask] [--address ADDR]``
+
+A cell is (task, method, seed): the method tunes with that seed on the nominal model (the paper's
+schemes, ``pi`` ... ``ilc+nlccilc``, use the task's default gains), then the gains run
+``ITERATIONS`` learning iterations on the task's truth plant with evaluation seed ``seed`` (the
+tuners' own seeds start at 10000, so it is unseen) and on every plant of ``PLANTS`` with the same
+noise (common random numbers: every method sees the same noise). The cell is written to
+``DIR/cells/`` atomically (write, then rename); a run started again with the same ``--out`` skips
+the cells already there, and a cell that fails is recorded with its error.
+
+Ranking rule (stated in the output too): within each task, methods are ordered by mean true
+contour RMS after the last iteration on the truth plant; a method with any divergence (truth
+plant or mismatched plants, any seed) or any failed cell is placed after every method without.
+The overall order is by mean rank over the tasks, ties broken by the mean worst-case plant RMS.
+"""
+
+from __future__ import annotations
+
+import csv
+import io
+import json
+import os
+import platform
+import sys
+import time
+import traceback
+from pathlib import Path
+
+import numpy as np
+
+PAPER_SCHEMES = ("pi", "ilc", "ilc+ccilc", "ilc+nlccilc")
+TUNERS = ("random", "cvxpy", "casadi", "optuna")
+TUNED_SCHEME = "ilc+nlccilc"
+ITERATIONS = 30
+#: fixed mismatched plants (TOML [truth] overrides on the nominal model)
+PLANTS = {
+    "gain+15%": {"preset": "nominal", "gain_scale_x": 1.15, "gain_scale_y": 1.15},
+    "poles-10%": {"preset": "nominal", "pole_scale_x": 0.9, "pole_scale_y": 0.9},
+    "mode-2khz+cpl": {"preset": "nominal", "flexible_mode_hz": 2000.0, "coupling": 0.01},
+    "hyst+vlimit": {"preset": "nominal", "hysteresis": True, "voltage_limit_v": 150.0},
+}
+QUICK = {"tasks": ("circle-200hz", "square"), "seeds": 3,
+         "budgets": {"random": 200, "optuna": 200, "cvxpy": 600, "casadi": 100}}
+RULE = (
+    "Within each task, methods are ordered by mean true contour RMS after the last iteration on "
+    "the truth plant; a method with any divergence (truth or mismatched plants, any seed) or a "
+    "failed cell comes after every method without. Overall order: mean rank over the tasks, "
+    "ties broken by the mean worst-case plant RMS."
+)
+
+
+def _atomic(path: Path, data: str | bytes) -> None:
+    tmp = path.with_name(path.name + ".tmp")
+    tmp.write_bytes(data.encode() if isinstance(data, str) else data)
+    os.replace(tmp, path)
+
+
+def cell_name(task: str, method: str, seed: int) -> str:
+    safe = method.replace("+", "_")
+    return f"{Path(task).stem}__{safe}__{seed}.json"
+
+
+def run_cell(task: str, method: str, seed: int, budget: int | None = None,
+             iterations: int = ITERATIONS, plants: dict | None = None) -> dict:
+    """Tune (or take the defaults) and evaluate one cell; never raises (errors are recorded)."""
+    from stage_env.simulate import learning_run
+    from stage_env.tasks import load_task
+    from tuning import certify, get_tuner
+
+    plants = PLANTS if plants is None else plants
+    out: dict = {"task": task, "method": method, "seed": seed, "iterations": iterations}
+    t0 = time.perf_counter()
+    try:
+        t = load_task(task)
+        if method in PAPER_SCHEMES:
+            scheme = method
+            gains = t.gains_for(scheme)
+            cert = certify(t, scheme, gains) if scheme != "pi" else {"rho": 0.0, "norm2": 0.0}
+            tune_s, trials = 0.0, 0
+        else:
+            scheme = TUNED_SCHEME
+            gains = get_tuner(method).tune(t, scheme, budget=budget, seed=seed)
+            cert, tune_s, trials = (gains.tuning["certificate"], gains.tuning["wall_time_s"],
+                                    gains.tuning["trials_used"])
+        h = learning_run(t, scheme, gains, iterations, [seed])
+        out.update(
+            scheme=scheme,
+            gains={k: v for k, v in gains.to_dict().items() if k != "tuning"},
+            history_um=[float(v) for v in h.metrics["contour_rms_um"][:, 0]],
+            contour_rms_um=float(h.final()["contour_rms_um"][0]),
+            contour_max_um=float(h.final()["contour_max_um"][0]),
+            noise_floor_um=h.noise_floor_um,
+            diverged=bool(h.diverged[0]),
+            rho=cert.get("rho"), norm2=cert.get("norm2"),
+            tuning_time_s=tune_s, trials_used=trials,
+            plants={},
+        )
+        for name, truth in plants.items():
+            hp = learning_run(t.with_overrides(truth=truth), scheme, gains, iterations, [seed])
+            out["plants"][name] = {"contour_rms_um": float(hp.final()["contour_rms_um"][0]),
+                                   "diverged": bool(hp.diverged[0])}
+    except Exception as exc:  # noqa: BLE001 - a failing cell is recorded, the run goes on
+        out["error"] = f"{type(exc).__name__}: {exc}"
+        out["traceback"] = traceback.format_exc(limit=3)
+    out["wall_time_s"] = time.perf_counter() - t0
+    return out
+
+
+def _cells(tasks, methods, seeds) -> list[tuple[str, str, int]]:
+    return [(t, m, s) for t in tasks for m in methods for s in range(seeds)]
+
+
+def run_leaderboard(tasks=QUICK["tasks"], methods=PAPER_SCHEMES + TUNERS, seeds: int = 3,
+                    out_dir: str | Path = "leaderboard-out", executor: str = "local",
+                    address: str | None = None, budgets: dict | None = None,
+                    iterations: int = ITERATIONS, plants: dict | None = None,
+                    workers: int | None = None, progress: bool = False) -> dict:
+    """Run (or resume) every cell, then aggregate; returns the leaderboard document."""
+    from tqdm import tqdm
+
+    if isinstance(seeds, bool) or not isinstance(seeds, int) or seeds < 1:
+        raise ValueError(f"--seeds must be a whole number >= 1, got {seeds!r}")
+    known = set(PAPER_SCHEMES) | set(TUNERS)
+    for m in methods:
+        if m not in known:
+            raise ValueError(f"unknown method {m!r}; choose from {', '.join(sorted(known))}")
+    if executor not in ("local", "dask"):
+        raise ValueError(f"unknown executor {executor!r}; choose local or dask")
+    from stage_env.tasks import load_task
+
+    for t in tasks:
+        load_task(t)  # fail fast on an unknown task
+    out = Path(out_dir)
+    (out / "cells").mkdir(parents=True, exist_ok=True)
+    budgets = budgets or {}
+    todo = [c for c in _cells(tasks, methods, seeds) if not (out / "cells" / cell_name(*c)).exists()]
+    args = [(t, m, s, budgets.get(m), iterations, plants) for t, m, s in todo]
+    bar = tqdm(total=len(args), desc="leaderboard cells", disable=not progress, file=sys.stderr)
+
+    def store(res: dict) -> None:
+        _atomic(out / "cells" / cell_name(res["task"], res["method"], res["seed"]),
+                json.dumps(res, indent=1))
+        bar.update(1)
+
+    if args and executor == "local":
+        from concurrent.futures import ProcessPoolExecutor, as_completed
+
+        n = workers or min(len(args), os.cpu_count() or 1)
+        if n == 1:
+            for a in args:
+                store(run_cell(*a))
+        else:
+            with ProcessPoolExecutor(max_workers=n) as pool:
+                futs = [pool.submit(run_cell, *a) for a in args]
+                for f in as_completed(futs):
+                    store(f.result())
+    elif args:
+        from distributed import Client, LocalCluster, as_completed
+
+        cluster = None
+        if address is None:
+            cluster = LocalCluster(n_workers=workers or (os.cpu_count() or 1), threads_per_worker=1,
+                                   processes=True, dashboard_address=None)
+        client = Client(address or cluster)
+        try:
+            futs = [client.submit(run_cell, *a, pure=False) for a in args]
+            for f in as_completed(futs):
+                store(f.result())
+        finally:
+            client.close()
+            if cluster is not None:
+                cluster.close()
+    bar.close()
+    cells = [json.loads((out / "cells" / cell_name(*c)).read_text())
+             for c in _cells(tasks, methods, seeds)]
+    doc = aggregate(cells, list(tasks), list(methods))
+    doc["plants"] = list((PLANTS if plants is None else plants).keys())
+    doc["seeds"] = seeds
+    doc["iterations"] = iterations
+    write_outputs(doc, cells, out)
+    return doc
+
+
+def _iterations_to_10pct(hist: list[float]) -> int:
+    final = hist[-1]
+    for i in range(len(hist)):
+        if all(abs(w - final) <= 0.1 * final for w in hist[i:]):
+            return i
+    return len(hist) - 1
+
+
+def aggregate(cells: list[dict], tasks: list[str], methods: list[str]) -> dict:
+    """Per (task, method) statistics over seeds, and the ranking (see ``RULE``)."""
+    rows = []
+    for t in tasks:
+        for m in methods:
+            cs = [c for c in cells if c["task"] == t and c["method"] == m]
+            ok = [c for c in cs if "error" not in c]
+            row: dict = {"task": t, "method": m, "cells": len(cs), "failed": len(cs) - len(ok)}
+            if ok:
+                rms = np.array([c["contour_rms_um"] for c in ok])
+                worst = [max([c["contour_rms_um"]] + [p["contour_rms_um"] for p in c["plants"].values()])
+                         for c in ok]
+                div = sum(int(c["diverged"]) + sum(int(p["diverged"]) for p in c["plants"].values())
+                          for c in ok)
+                rhos = [c["rho"] for c in ok if c.get("rho") is not None]
+                norms = [c["norm2"] for c in ok if c.get("norm2") is not None]
+                row.update(
+                    contour_rms_um=float(rms.mean()), contour_rms_std_um=float(rms.std()),
+                    contour_max_um=float(np.mean([c["contour_max_um"] for c in ok])),
+                    ratio_to_floor=float(rms.mean() / max(ok[0]["noise_floor_um"], 1e-12)),
+                    iterations_to_10pct=float(np.mean([_iterations_to_10pct(c["history_um"]) for c in ok])),
+                    worst_plant_rms_um=float(np.mean(worst)), divergences=div,
+                    rho=float(np.mean(rhos)) if rhos else None,
+                    norm2=float(np.mean(norms)) if norms else None,
+                    tuning_time_s=float(np.mean([c["tuning_time_s"] for c in ok])),
+                    trials_used=float(np.mean([c["trials_used"] for c in ok])),
+                    history_um=list(np.mean([c["history_um"] for c in ok], axis=0)),
+                )
+            rows.append(row)
+    return {"rule": RULE, "tasks": tasks, "methods": methods, "rows": rows,
+            "ranking": rank(rows, tasks, methods)}
+
+
+def rank(rows: list[dict], tasks: list[str], methods: list[str]) -> list[dict]:
+    """The ranking of ``RULE`` from aggregated rows."""
+    ranks: dict[str, list[int]] = {m: [] for m in methods}
+    worst: dict[str, list[float]] = {m: [] for m in methods}
+    for t in tasks:
+        rs = [r for r in rows if r["task"] == t]
+
+        def key(r):
+            bad = r["failed"] > 0 or r.get("divergences", 1) > 0 or "contour_rms_um" not in r
+            return (bad, r.get("contour_rms_um", np.inf))
+
+        for i, r in enumerate(sorted(rs, key=key)):
+            ranks[r["method"]].append(i + 1)
+            worst[r["method"]].append(r.get("worst_plant_rms_um", np.inf))
+    order = sorted(methods, key=lambda m: (np.mean(ranks[m]), np.mean(worst[m])))
+    out = []
+    for i, m in enumerate(order):
+        w = float(np.mean(worst[m]))
+        out.append({"place": i + 1, "method": m, "mean_rank": float(np.mean(ranks[m])),
+                    "mean_worst_plant_rms_um": w if np.isfinite(w) else None})
+    return out
+
+
+def write_outputs(doc: dict, cells: list[dict], out: Path) -> None:
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+    import numpy
+    import scipy
+
+    lines = ["# Leaderboard of tuners", "",
+             f"Ranking rule: {doc['rule']}", "",
+             f"Machine: {platform.machine()}, {os.cpu_count()} cores, Python "
+             f"{platform.python_version()}, NumPy {numpy.__version__}, SciPy {scipy.__version__}. "
+             f"Mismatched plants: {', '.join(doc['plants'])}.", "", "## Ranking", "",
+             "| place | method | mean rank | mean worst-plant RMS (nm) |", "|---:|---|---:|---:|"]
+    for r in doc["ranking"]:
+        w = r["mean_worst_plant_rms_um"]
+        lines.append(f"| {r['place']} | {r['method']} | {r['mean_rank']:.2f} | "
+                     f"{'n/a' if w is None else format(1e3 * w, '.1f')} |")
+    lines += ["", "## Per task", "",
+              "| task | method | RMS (nm) | std | max (nm) | / floor | it. to 10 % | worst plant (nm) "
+              "| divergences | failed | rho | norm2 | tuning (s) | trials |",
+              "|---|---|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|"]
+
+    def f(v, fmt):
+        return "n/a" if v is None else format(v, fmt)
+
+    for r in doc["rows"]:
+        if "contour_rms_um" not in r:
+            lines.append(f"| {r['task']} | {r['method']} | failed |" + " |" * 6
+                         + f" {r['failed']} |" + " |" * 4)
+            continue
+        lines.append(
+            f"| {r['task']} | {r['method']} | {1e3 * r['contour_rms_um']:.2f} | "
+            f"{1e3 * r['contour_rms_std_um']:.2f} | {1e3 * r['contour_max_um']:.1f} | "
+            f"{r['ratio_to_floor']:.1f} | {r['iterations_to_10pct']:.1f} | "
+            f"{1e3 * r['worst_plant_rms_um']:.1f} | {r['divergences']} | {r['failed']} | "
+            f"{f(r['rho'], '.4f')} | {f(r['norm2'], '.4f')} | {r['tuning_time_s']:.1f} | "
+            f"{r['trials_used']:.0f} |")
+    errors = [c for c in cells if "error" in c]
+    if errors:
+        lines += ["", "## Failed cells", ""]
+        lines += [f"- {c['task']} / {c['method']} / seed {c['seed']}: {c['error']}" for c in errors]
+    _atomic(out / "leaderboard.md", "\n".join(lines) + "\n")
+    _atomic(out / "leaderboard.json", json.dumps(doc, indent=1))
+    buf = io.StringIO()
+    keys = ["task", "method", "cells", "failed", "contour_rms_um", "contour_rms_std_um",
+            "contour_max_um", "ratio_to_floor", "iterations_to_10pct", "worst_plant_rms_um",
+            "divergences", "rho", "norm2", "tuning_time_s", "trials_used"]
+    w = csv.DictWriter(buf, fieldnames=keys, extrasaction="ignore")
+    w.writeheader()
+    w.writerows(doc["rows"])
+    _atomic(out / "leaderboard.csv", buf.getvalue())
+    tasks = doc["tasks"]
+    fig, axes = plt.subplots(1, len(tasks), figsize=(5.5 * len(tasks), 4), squeeze=False)
+    for ax, t in zip(axes[0], tasks, strict=True):
+        for r in doc["rows"]:
+            if r["task"] == t and "history_um" in r:
+                ax.semilogy(1e3 * np.maximum(np.array(r["history_um"]), 1e-9), label=r["method"])
+        ax.set_title(t)
+        ax.set_xlabel("iteration")
+        ax.set_ylabel("true contour RMS (nm)")
+    axes[0][0].legend(fontsize=7)
+    fig.tight_layout()
+    b = io.BytesIO()
+    fig.savefig(b, format="png", dpi=100)
+    plt.close(fig)
+    _atomic(out / "leaderboard_iterations.png", b.getvalue())
+    fig, ax = plt.subplots(figsize=(7, 3.5))
+    rk = doc["ranking"]
+    ax.bar([r["method"] for r in rk], [r["mean_rank"] for r in rk], color="tab:blue")
+    ax.set_ylabel("mean rank over tasks (lower is better)")
+    ax.tick_params(axis="x", labelrotation=30, labelsize=8)
+    fig.tight_layout()
+    b = io.BytesIO()
+    fig.savefig(b, format="png", dpi=100)
+    plt.close(fig)
+    _atomic(out / "leaderboard_score.png", b.getvalue())

@@ -1,0 +1,91 @@
+"""The leaderboard: ranking rule, resume, failing cells, the Dask executor."""
+
+import json
+
+import pytest
+
+from benchmarks.leaderboard import cell_name, rank, run_leaderboard
+
+TINY = {"tasks": ["circle-200hz"], "methods": ["pi", "ilc", "random"], "seeds": 2,
+        "iterations": 3, "budgets": {"random": 20},  # too small: the random cells fail
+        "plants": {"gain+15%": {"preset": "nominal", "gain_scale_x": 1.15}}}
+
+
+def test_ranking_follows_the_stated_rule():
+    rows = [  # two tasks; b diverges on task 1, c failed on task 2
+        {"task": "t1", "method": "a", "failed": 0, "divergences": 0,
+         "contour_rms_um": 2.0, "worst_plant_rms_um": 3.0},
+        {"task": "t1", "method": "b", "failed": 0, "divergences": 1,
+         "contour_rms_um": 1.0, "worst_plant_rms_um": 9.0},
+        {"task": "t1", "method": "c", "failed": 0, "divergences": 0,
+         "contour_rms_um": 3.0, "worst_plant_rms_um": 4.0},
+        {"task": "t2", "method": "a", "failed": 0, "divergences": 0,
+         "contour_rms_um": 2.0, "worst_plant_rms_um": 3.0},
+        {"task": "t2", "method": "b", "failed": 0, "divergences": 0,
+         "contour_rms_um": 1.0, "worst_plant_rms_um": 2.0},
+        {"task": "t2", "method": "c", "failed": 1, "cells": 1},
+    ]
+    r = rank(rows, ["t1", "t2"], ["a", "b", "c"])
+    # t1: a (1), c (2), b (3, diverged); t2: b (1), a (2), c (3, failed)
+    assert [x["method"] for x in r] == ["a", "b", "c"]
+    assert [x["mean_rank"] for x in r] == [1.5, 2.0, 2.5]
+    # a tie in mean rank is broken by the worst-case plant RMS
+    rows2 = [dict(x) for x in rows[:3]]
+    rows2[1]["divergences"] = 0  # now t1: b, a, c
+    rows2 += [{"task": "t2", "method": "a", "failed": 0, "divergences": 0, "contour_rms_um": 1.0,
+               "worst_plant_rms_um": 1.0},
+              {"task": "t2", "method": "b", "failed": 0, "divergences": 0, "contour_rms_um": 2.0,
+               "worst_plant_rms_um": 2.0},
+              {"task": "t2", "method": "c", "failed": 0, "divergences": 0, "contour_rms_um": 3.0,
+               "worst_plant_rms_um": 3.0}]
+    r2 = rank(rows2, ["t1", "t2"], ["a", "b", "c"])
+    assert [x["method"] for x in r2] == ["a", "b", "c"]  # a and b both 1.5: a's worst is lower
+
+
+def test_resume_skips_finished_cells_and_gives_the_same_table(tmp_path):
+    out = tmp_path / "lb"
+    doc1 = run_leaderboard(out_dir=out, workers=1, **TINY)
+    cells = out / "cells"
+    assert len(list(cells.glob("*.json"))) == 6 and not list(out.rglob("*.tmp"))
+    failed = json.loads((cells / cell_name("circle-200hz", "random", 0)).read_text())
+    assert "too small" in failed["error"]  # recorded, and the run went on
+    assert [r["failed"] for r in doc1["rows"]] == [0, 0, 2]
+    # an interrupted run: one finished cell is missing; the others must not be recomputed
+    (cells / cell_name("circle-200hz", "ilc", 1)).unlink()
+    kept = cells / cell_name("circle-200hz", "pi", 0)
+    mtime = kept.stat().st_mtime_ns
+    doc2 = run_leaderboard(out_dir=out, workers=1, **TINY)
+    assert kept.stat().st_mtime_ns == mtime
+    assert doc2["rows"] == doc1["rows"] and doc2["ranking"] == doc1["ranking"]
+    assert (out / "leaderboard.md").read_text().count("| circle-200hz |") == 3
+
+
+def test_dask_executor_gives_the_same_cells_as_local(tmp_path):
+    pytest.importorskip("distributed")
+    kw = {**TINY, "methods": ["pi", "ilc"], "seeds": 1}
+    a = run_leaderboard(out_dir=tmp_path / "local", workers=1, **kw)
+    b = run_leaderboard(out_dir=tmp_path / "dask", executor="dask", workers=1, **kw)
+    for name in (cell_name("circle-200hz", "pi", 0), cell_name("circle-200hz", "ilc", 0)):
+        ca = json.loads((tmp_path / "local" / "cells" / name).read_text())
+        cb = json.loads((tmp_path / "dask" / "cells" / name).read_text())
+        ca.pop("wall_time_s")
+        cb.pop("wall_time_s")
+        # eigenvalue numbers agree to rounding (LAPACK's thread count differs between the
+        # driver and the workers, and rho is ill-conditioned); everything simulated is equal
+        for k in ("rho", "norm2"):
+            assert ca.pop(k) == pytest.approx(cb.pop(k), rel=1e-8)
+        assert ca == cb
+    for ra, rb in zip(a["rows"], b["rows"], strict=True):
+        assert {k: v for k, v in ra.items() if k not in ("rho", "norm2", "tuning_time_s")} == \
+            {k: v for k, v in rb.items() if k not in ("rho", "norm2", "tuning_time_s")}
+
+
+def test_bad_leaderboard_input(tmp_path):
+    with pytest.raises(ValueError, match="nope"):
+        run_leaderboard(["circle-200hz"], ["nope"], 1, tmp_path)
+    with pytest.raises(ValueError, match="seeds"):
+        run_leaderboard(["circle-200hz"], ["pi"], 0, tmp_path)
+    with pytest.raises(ValueError, match="executor"):
+        run_leaderboard(["circle-200hz"], ["pi"], 1, tmp_path, executor="spark")
+    with pytest.raises(ValueError, match="nowhere"):
+        run_leaderboard(["nowhere"], ["pi"], 1, tmp_path)
