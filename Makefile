@@ -6,7 +6,7 @@ VENV   ?= .venv
 PY     := $(VENV)/bin/python
 TORCH  ?= 2.13.0
 
-.PHONY: paper test lint speed tuners clean
+.PHONY: paper test lint speed tuners leaderboard clean
 
 $(VENV)/.core: pyproject.toml
 	$(PYTHON) -m venv $(VENV)
@@ -35,5 +35,8 @@ speed: $(VENV)/.installed
 tuners: $(VENV)/.installed
 	$(PY) -m benchmarks.tuners --methods default,random,cvxpy,casadi,optuna --out tuners-out
 
+leaderboard: $(VENV)/.installed
+	$(VENV)/bin/stage-ilc leaderboard --quick --out leaderboard-out
+
 clean:
-	rm -rf $(VENV) paper-out tuners-out .pytest_cache
+	rm -rf $(VENV) paper-out tuners-out leaderboard-out .pytest_cache
