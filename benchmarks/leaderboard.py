@@ -4,8 +4,9 @@ mismatched plants, locally or on a Dask cluster; every cell written as soon as i
 ``stage-ilc leaderboard [--tasks ...] [--methods ...] [--seeds N] [--quick] [--out DIR]
 [--executor local|dask] [--address ADDR]``
 
-A cell is (task, method, seed): the method tunes with that seed on the nominal model (the paper's
-schemes, ``pi`` ... ``ilc+nlccilc``, use the task's default gains), then the gains run
+Each tuner tunes once per task (tuning seed 0, nominal model; written to ``DIR/tuned/``), the
+paper's schemes ``pi`` ... ``ilc+nlccilc`` use the task's default gains. A cell is (task, method,
+seed): those gains run
 ``ITERATIONS`` learning iterations on the task's truth plant with evaluation seed ``seed`` (the
 tuners' own seeds start at 10000, so it is unseen) and on every plant of ``PLANTS`` with the same
 noise (common random numbers: every method sees the same noise). The cell is written to
@@ -64,12 +65,27 @@ def cell_name(task: str, method: str, seed: int) -> str:
     return f"{Path(task).stem}__{safe}__{seed}.json"
 
 
-def run_cell(task: str, method: str, seed: int, budget: int | None = None,
+def tune_job(task: str, method: str, budget: int | None = None) -> dict:
+    """Tune ``method`` once on ``task`` (tuning seed 0, nominal model); never raises."""
+    from tuning import get_tuner
+
+    out: dict = {"task": task, "method": method}
+    try:
+        g = get_tuner(method).tune(task, TUNED_SCHEME, budget=budget, seed=0)
+        out["gains"] = g.to_dict()
+    except Exception as exc:  # noqa: BLE001 - recorded; its cells report it
+        out["error"] = f"{type(exc).__name__}: {exc}"
+    return out
+
+
+def run_cell(task: str, method: str, seed: int, tuned: dict | None = None,
              iterations: int = ITERATIONS, plants: dict | None = None) -> dict:
-    """Tune (or take the defaults) and evaluate one cell; never raises (errors are recorded)."""
+    """Evaluate one cell (the paper's schemes: the task's default gains; a tuner: the gains of
+    its tuning job ``tuned``); never raises (errors are recorded)."""
+    from stage_env.gains import GainSet
     from stage_env.simulate import learning_run
     from stage_env.tasks import load_task
-    from tuning import certify, get_tuner
+    from tuning import certify
 
     plants = PLANTS if plants is None else plants
     out: dict = {"task": task, "method": method, "seed": seed, "iterations": iterations}
@@ -82,8 +98,10 @@ def run_cell(task: str, method: str, seed: int, budget: int | None = None,
             cert = certify(t, scheme, gains) if scheme != "pi" else {"rho": 0.0, "norm2": 0.0}
             tune_s, trials = 0.0, 0
         else:
+            if tuned is None or "error" in tuned:
+                raise RuntimeError((tuned or {}).get("error", "no tuning result"))
             scheme = TUNED_SCHEME
-            gains = get_tuner(method).tune(t, scheme, budget=budget, seed=seed)
+            gains = GainSet.from_dict(tuned["gains"])
             cert, tune_s, trials = (gains.tuning["certificate"], gains.tuning["wall_time_s"],
                                     gains.tuning["trials_used"])
         h = learning_run(t, scheme, gains, iterations, [seed])
@@ -136,44 +154,29 @@ def run_leaderboard(tasks=QUICK["tasks"], methods=PAPER_SCHEMES + TUNERS, seeds:
         load_task(t)  # fail fast on an unknown task
     out = Path(out_dir)
     (out / "cells").mkdir(parents=True, exist_ok=True)
+    (out / "tuned").mkdir(parents=True, exist_ok=True)
     budgets = budgets or {}
+    tuners = [(t, m) for t in tasks for m in methods if m not in PAPER_SCHEMES]
+
+    def tuned_path(t, m):
+        return out / "tuned" / cell_name(t, m, "tuned")
+
+    jobs = [(t, m, budgets.get(m)) for t, m in tuners if not tuned_path(t, m).exists()]
     todo = [c for c in _cells(tasks, methods, seeds) if not (out / "cells" / cell_name(*c)).exists()]
-    args = [(t, m, s, budgets.get(m), iterations, plants) for t, m, s in todo]
-    bar = tqdm(total=len(args), desc="leaderboard cells", disable=not progress, file=sys.stderr)
-
-    def store(res: dict) -> None:
-        _atomic(out / "cells" / cell_name(res["task"], res["method"], res["seed"]),
-                json.dumps(res, indent=1))
-        bar.update(1)
-
-    if args and executor == "local":
-        from concurrent.futures import ProcessPoolExecutor, as_completed
-
-        n = workers or min(len(args), os.cpu_count() or 1)
-        if n == 1:
-            for a in args:
-                store(run_cell(*a))
-        else:
-            with ProcessPoolExecutor(max_workers=n) as pool:
-                futs = [pool.submit(run_cell, *a) for a in args]
-                for f in as_completed(futs):
-                    store(f.result())
-    elif args:
-        from distributed import Client, LocalCluster, as_completed
-
-        cluster = None
-        if address is None:
-            cluster = LocalCluster(n_workers=workers or (os.cpu_count() or 1), threads_per_worker=1,
-                                   processes=True, dashboard_address=None)
-        client = Client(address or cluster)
-        try:
-            futs = [client.submit(run_cell, *a, pure=False) for a in args]
-            for f in as_completed(futs):
-                store(f.result())
-        finally:
-            client.close()
-            if cluster is not None:
-                cluster.close()
+    bar = tqdm(total=len(jobs) + len(todo), desc="leaderboard", disable=not progress, file=sys.stderr)
+    with _Executor(executor, address, workers, len(jobs) + len(todo)) as ex:
+        # phase 1: tune each method once per task; phase 2: evaluate every cell
+        for res in ex.map(tune_job, jobs):
+            _atomic(tuned_path(res["task"], res["method"]), json.dumps(res, indent=1))
+            bar.update(1)
+        args = []
+        for t, m, sd in todo:
+            tuned = json.loads(tuned_path(t, m).read_text()) if m not in PAPER_SCHEMES else None
+            args.append((t, m, sd, tuned, iterations, plants))
+        for res in ex.map(run_cell, args):
+            _atomic(out / "cells" / cell_name(res["task"], res["method"], res["seed"]),
+                    json.dumps(res, indent=1))
+            bar.update(1)
     bar.close()
     cells = [json.loads((out / "cells" / cell_name(*c)).read_text())
              for c in _cells(tasks, methods, seeds)]
@@ -183,6 +186,58 @@ def run_leaderboard(tasks=QUICK["tasks"], methods=PAPER_SCHEMES + TUNERS, seeds:
     doc["iterations"] = iterations
     write_outputs(doc, cells, out)
     return doc
+
+
+class _Executor:
+    """Runs jobs in a local process pool (or in this process for one worker) or on Dask, and
+    yields results as they complete."""
+
+    def __init__(self, kind: str, address: str | None, workers: int | None, jobs: int) -> None:
+        self.kind, self.address, self.jobs = kind, address, jobs
+        self.workers = workers or min(max(jobs, 1), os.cpu_count() or 1)
+        self.pool = self.client = self.cluster = None
+
+    def __enter__(self):
+        if self.jobs == 0:
+            return self
+        if self.kind == "local" and self.workers > 1:
+            from concurrent.futures import ProcessPoolExecutor
+
+            self.pool = ProcessPoolExecutor(max_workers=self.workers)
+        elif self.kind == "dask":
+            from distributed import Client, LocalCluster
+
+            if self.address is None:
+                self.cluster = LocalCluster(n_workers=self.workers, threads_per_worker=1,
+                                            processes=True, dashboard_address=None)
+            self.client = Client(self.address or self.cluster)
+        return self
+
+    def map(self, fn, arglists):
+        if not arglists:
+            return
+        if self.client is not None:
+            from distributed import as_completed
+
+            for f in as_completed([self.client.submit(fn, *a, pure=False) for a in arglists]):
+                yield f.result()
+        elif self.pool is not None:
+            from concurrent.futures import as_completed
+
+            for f in as_completed([self.pool.submit(fn, *a) for a in arglists]):
+                yield f.result()
+        else:
+            for a in arglists:
+                yield fn(*a)
+
+    def __exit__(self, *exc):
+        if self.pool is not None:
+            self.pool.shutdown()
+        if self.client is not None:
+            self.client.close()
+        if self.cluster is not None:
+            self.cluster.close()
+        return False
 
 
 def _iterations_to_10pct(hist: list[float]) -> int:
