@@ -68,6 +68,7 @@ from ..simulate import (
     METRIC_CAP,
     NoiseStream,
     Simulator,
+    _window_stats_kernel,
     noise_floor,
 )
 from ..tasks import Task, load_task
@@ -174,25 +175,14 @@ def check_actions(actions, num: int, d: int) -> tuple[np.ndarray, np.ndarray]:
 
 def _metrics_loop(ref, pos, meas, volt, eps_t, eps_m, lo, hi, rms_t, max_t, worst_e, worst_u,
                   rms_m, max_m, trk, trk_m):
-    """All window metrics of a batch in one pass (values capped at METRIC_CAP, a non-finite
+    """All window metrics of a batch in one call (values capped at METRIC_CAP, a non-finite
     sample gives the cap). Rows of pos / volt / eps_t: every trial (agent runs first); rows of
-    meas / eps_m: the agent's runs."""
+    meas / eps_m: the agent's runs. Contour RMS and max are ``simulate``'s window kernel."""
     cap = 1.0e6
     width = hi - lo
+    _window_stats_kernel(eps_t, 0, eps_t.shape[1], rms_t, max_t)
+    _window_stats_kernel(eps_m, lo, hi, rms_m, max_m)
     for r in range(pos.shape[0]):
-        s = 0.0
-        m = 0.0
-        bad = False
-        for j in range(eps_t.shape[1]):
-            v = eps_t[r, j]
-            if not np.isfinite(v):
-                bad = True
-                break
-            s += v * v
-            if abs(v) > m:
-                m = abs(v)
-        rms_t[r] = cap if bad else min(np.sqrt(s / eps_t.shape[1]), cap)
-        max_t[r] = cap if bad else min(m, cap)
         we = 0.0
         wu = 0.0
         for a in range(2):
@@ -207,19 +197,6 @@ def _metrics_loop(ref, pos, meas, volt, eps_t, eps_m, lo, hi, rms_t, max_t, wors
         worst_e[r] = we
         worst_u[r] = wu
         if r < meas.shape[0]:
-            s = 0.0
-            m = 0.0
-            bad = False
-            for j in range(lo, hi):
-                v = eps_m[r, j]
-                if not np.isfinite(v):
-                    bad = True
-                    break
-                s += v * v
-                if abs(v) > m:
-                    m = abs(v)
-            rms_m[r] = cap if bad else min(np.sqrt(s / width), cap)
-            max_m[r] = cap if bad else min(m, cap)
             for a in range(2):
                 st = 0.0
                 sm = 0.0
