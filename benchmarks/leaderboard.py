@@ -4,9 +4,10 @@ mismatched plants, locally or on a Dask cluster; every cell written as soon as i
 ``stage-ilc leaderboard [--tasks ...] [--methods ...] [--seeds N] [--quick] [--out DIR]
 [--executor local|dask] [--address ADDR]``
 
-Each tuner tunes once per task (tuning seed 0, nominal model; written to ``DIR/tuned/``), the
-paper's schemes ``pi`` ... ``ilc+nlccilc`` use the task's default gains. A cell is (task, method,
-seed): those gains run
+Each tuner tunes once per task (tuning seed 0, nominal model; written to ``DIR/tuned/``; ``rl``
+also writes its policy to ``DIR/tuned/TASK__rl_policy/`` and its cells run that policy in the
+loop, choosing the gains every iteration, on every plant), the paper's schemes ``pi`` ...
+``ilc+nlccilc`` use the task's default gains. A cell is (task, method, seed): those gains run
 ``ITERATIONS`` learning iterations on the task's truth plant with evaluation seed ``seed`` (the
 tuners' own seeds start at 10000, so it is unseen) and on every plant of ``PLANTS`` with the same
 noise (common random numbers: every method sees the same noise). The cell is written to
@@ -34,7 +35,7 @@ from pathlib import Path
 import numpy as np
 
 PAPER_SCHEMES = ("pi", "ilc", "ilc+ccilc", "ilc+nlccilc")
-TUNERS = ("random", "cvxpy", "casadi", "optuna")
+TUNERS = ("random", "cvxpy", "casadi", "optuna", "rl")
 TUNED_SCHEME = "ilc+nlccilc"
 ITERATIONS = 30
 #: fixed mismatched plants (TOML [truth] overrides on the nominal model)
@@ -45,7 +46,7 @@ PLANTS = {
     "hyst+vlimit": {"preset": "nominal", "hysteresis": True, "voltage_limit_v": 150.0},
 }
 QUICK = {"tasks": ("circle-200hz", "square"), "seeds": 3,
-         "budgets": {"random": 200, "optuna": 200, "cvxpy": 600, "casadi": 100}}
+         "budgets": {"random": 200, "optuna": 200, "cvxpy": 600, "casadi": 100, "rl": 50_000}}
 RULE = (
     "Within each task, methods are ordered by mean true contour RMS after the last iteration on "
     "the truth plant; a method with any divergence (truth or mismatched plants, any seed) or a "
@@ -65,14 +66,24 @@ def cell_name(task: str, method: str, seed: int) -> str:
     return f"{Path(task).stem}__{safe}__{seed}.json"
 
 
-def tune_job(task: str, method: str, budget: int | None = None) -> dict:
-    """Tune ``method`` once on ``task`` (tuning seed 0, nominal model); never raises."""
+def tune_job(task: str, method: str, budget: int | None = None,
+             policy_dir: str | None = None) -> dict:
+    """Tune ``method`` once on ``task`` (tuning seed 0, nominal model); never raises. ``rl``
+    writes its policy to ``policy_dir`` (a path every worker can read), and its cells run the
+    policy in the loop."""
     from tuning import get_tuner
 
     out: dict = {"task": task, "method": method}
     try:
-        g = get_tuner(method).tune(task, TUNED_SCHEME, budget=budget, seed=0)
+        if method == "rl":  # an interrupted training resumes from its last checkpoint
+            resume = policy_dir is not None and (Path(policy_dir) / "checkpoints" / "latest.json").is_file()
+            tuner = get_tuner(method, out=policy_dir, resume=resume)
+        else:
+            tuner = get_tuner(method)
+        g = tuner.tune(task, TUNED_SCHEME, budget=budget, seed=0)
         out["gains"] = g.to_dict()
+        if method == "rl":
+            out["policy_dir"] = str(policy_dir)
     except Exception as exc:  # noqa: BLE001 - recorded; its cells report it
         out["error"] = f"{type(exc).__name__}: {exc}"
     return out
@@ -104,23 +115,41 @@ def run_cell(task: str, method: str, seed: int, tuned: dict | None = None,
             gains = GainSet.from_dict(tuned["gains"])
             cert, tune_s, trials = (gains.tuning["certificate"], gains.tuning["wall_time_s"],
                                     gains.tuning["trials_used"])
-        h = learning_run(t, scheme, gains, iterations, [seed])
+        policy = None
+        if tuned is not None and tuned.get("policy_dir"):  # rl: the policy in the loop
+            from tuning.rl.policy import load_policy, rollout
+
+            policy = load_policy(tuned["policy_dir"])
+
+        def run(truth):
+            """(history of true contour RMS, final max, diverged, noise floor) on one plant."""
+            if policy is not None:
+                ro = rollout(policy, t, [seed], iterations, truth=truth)
+                return ro.rms_um[:, 0], ro.max_um[-1, 0], bool(ro.diverged[0]), ro.noise_floor_um
+            tt = t if truth is None else t.with_overrides(truth=truth)
+            h = learning_run(tt, scheme, gains, iterations, [seed])
+            return (h.metrics["contour_rms_um"][:, 0], h.final()["contour_max_um"][0],
+                    bool(h.diverged[0]), h.noise_floor_um)
+
+        hist, mx, div, floor = run(None)
         out.update(
             scheme=scheme,
             gains={k: v for k, v in gains.to_dict().items() if k != "tuning"},
-            history_um=[float(v) for v in h.metrics["contour_rms_um"][:, 0]],
-            contour_rms_um=float(h.final()["contour_rms_um"][0]),
-            contour_max_um=float(h.final()["contour_max_um"][0]),
-            noise_floor_um=h.noise_floor_um,
-            diverged=bool(h.diverged[0]),
+            history_um=[float(v) for v in hist],
+            contour_rms_um=float(hist[-1]),
+            contour_max_um=float(mx),
+            noise_floor_um=floor,
+            diverged=div,
             rho=cert.get("rho"), norm2=cert.get("norm2"),
             tuning_time_s=tune_s, trials_used=trials,
             plants={},
         )
+        if policy is not None:
+            out["note"] = ("rl: the policy chooses the gains each iteration; rho/norm2 are its "
+                           "static gain set's")
         for name, truth in plants.items():
-            hp = learning_run(t.with_overrides(truth=truth), scheme, gains, iterations, [seed])
-            out["plants"][name] = {"contour_rms_um": float(hp.final()["contour_rms_um"][0]),
-                                   "diverged": bool(hp.diverged[0])}
+            hp, _, dp, _ = run(truth)
+            out["plants"][name] = {"contour_rms_um": float(hp[-1]), "diverged": dp}
     except Exception as exc:  # noqa: BLE001 - a failing cell is recorded, the run goes on
         out["error"] = f"{type(exc).__name__}: {exc}"
         out["traceback"] = traceback.format_exc(limit=3)
@@ -161,7 +190,9 @@ def run_leaderboard(tasks=QUICK["tasks"], methods=PAPER_SCHEMES + TUNERS, seeds:
     def tuned_path(t, m):
         return out / "tuned" / cell_name(t, m, "tuned")
 
-    jobs = [(t, m, budgets.get(m)) for t, m in tuners if not tuned_path(t, m).exists()]
+    jobs = [(t, m, budgets.get(m),
+             str((out / "tuned" / f"{Path(t).stem}__rl_policy").resolve()) if m == "rl" else None)
+            for t, m in tuners if not tuned_path(t, m).exists()]
     todo = [c for c in _cells(tasks, methods, seeds) if not (out / "cells" / cell_name(*c)).exists()]
     bar = tqdm(total=len(jobs) + len(todo), desc="leaderboard", disable=not progress, file=sys.stderr)
     with _Executor(executor, address, workers, len(jobs) + len(todo)) as ex:

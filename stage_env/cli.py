@@ -56,6 +56,16 @@ def _pos_int(text: str) -> int:
     return v
 
 
+def _timesteps(text: str) -> int:
+    try:
+        v = int(float(text))
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"--timesteps must be a whole number, got {text!r}") from None
+    if v < 1:
+        raise argparse.ArgumentTypeError(f"--timesteps must be >= 1, got {text!r}")
+    return v
+
+
 def _scheme(text: str) -> str:
     if text not in SCHEMES:
         raise argparse.ArgumentTypeError(f"unknown scheme {text!r}; choose one of {', '.join(SCHEMES)}")
@@ -72,6 +82,10 @@ def build_parser() -> argparse.ArgumentParser:
     ev.add_argument("task", help="registered task name or path to a TOML task spec")
     ev.add_argument("--scheme", type=_scheme, default="ilc+nlccilc", help="default: ilc+nlccilc")
     ev.add_argument("--gains", help="gain set JSON (default: the task's defaults for the scheme)")
+    ev.add_argument("--policy", metavar="DIR",
+                    help="an RL tuner's policy directory: run the policy in the loop beside the ILC "
+                         "baseline (only load directories you trust: see `stage-ilc tune --help`)")
+    ev.add_argument("--report", metavar="DIR", help="with --policy: write the table and PNG to DIR")
     ev.add_argument("--iterations", type=_nonneg_int, default=30, help="default: 30")
     ev.add_argument("--seeds", type=_seeds, default=[0, 1, 2], help="default: 0,1,2")
     ev.add_argument("--json", action="store_true", help="print one JSON object")
@@ -84,15 +98,36 @@ def build_parser() -> argparse.ArgumentParser:
                     help="auto: dense up to 1000 samples per axis, matrix-free above")
     an.add_argument("--json", action="store_true")
 
-    tu = sub.add_parser("tune", help="tune the learning gains on the task's nominal model")
+    tu = sub.add_parser(
+        "tune", help="tune the learning gains on the task's nominal model",
+        description="Tune the learning gains on the task's nominal model. --method rl trains a "
+                    "stable-baselines3 agent and writes a policy directory. SAFETY: its model.zip "
+                    "and vecnormalize.pkl contain pickles, and loading a pickle from an untrusted "
+                    "source runs its code; stage-ilc loads them only from the directory you name "
+                    "(--resume), and `evaluate --policy` reads only the weights (policy.pth, "
+                    "weights_only) after checking the manifest's schema and SHA-256 sums.")
     tu.add_argument("task")
     tu.add_argument("--method", required=True,
-                    help="default, random, cvxpy, casadi or optuna (see `tuning.METHODS`)")
+                    help="default, random, cvxpy, casadi, optuna or rl (see `tuning.METHODS`)")
     tu.add_argument("--scheme", type=_scheme, default="ilc+nlccilc", help="default: ilc+nlccilc")
     tu.add_argument("--budget", type=_pos_int, default=None,
-                    help="simulated trials the tuner may use (default: the method's)")
+                    help="simulated trials the tuner may use (default: the method's; for rl: "
+                         "training steps, as --timesteps)")
     tu.add_argument("--seed", type=_nonneg_int, default=0, help="default: 0")
-    tu.add_argument("--out", required=True, help="gain set JSON to write (with a 'tuning' record)")
+    tu.add_argument("--out", required=True,
+                    help="gain set JSON to write (with a 'tuning' record); for rl: the policy "
+                         "directory (gains.json is written in it)")
+    rl = tu.add_argument_group("rl method")
+    rl.add_argument("--algo", default="ppo", help="ppo (default) or sac")
+    rl.add_argument("--timesteps", type=_timesteps, default=None,
+                    help="training steps (default: n_timesteps of the algorithm's YAML)")
+    rl.add_argument("--resume", action="store_true",
+                    help="continue from the last checkpoint in --out (loads its pickles)")
+    rl.add_argument("--n-envs", type=_pos_int, default=None, help="parallel runs (default: the YAML's)")
+    rl.add_argument("--hyperparams", default=None, metavar="YAML",
+                    help="hyperparameter file in the RL Zoo layout (default: tuning/rl/hyperparams/ALGO.yml)")
+    rl.add_argument("--tensorboard", default=None, metavar="DIR", help="TensorBoard log folder")
+    rl.add_argument("--max-minutes", type=float, default=None, help="stop training after this long")
 
     lb = sub.add_parser("leaderboard", help="rank tuners: tasks x methods x seeds, resumable")
     lb.add_argument("--tasks", default=None,
@@ -129,6 +164,10 @@ def cmd_evaluate(args) -> int:
     from .simulate import Simulator, learning_run
     from .tasks import load_task
 
+    if args.policy:
+        return _evaluate_policy(args)
+    if args.report:
+        raise ValueError("--report needs --policy")
     task = load_task(args.task)
     gains = _gains(args, task, args.scheme)
     sim = Simulator(task)
@@ -176,6 +215,32 @@ def cmd_evaluate(args) -> int:
     return 0
 
 
+def _evaluate_policy(args) -> int:
+    from tuning.rl.evaluate import evaluate_policy, write_report
+
+    if args.gains:
+        raise ValueError("give either --gains or --policy, not both")
+    if args.iterations < 1:
+        raise ValueError("--iterations must be >= 1 with --policy")
+    doc = evaluate_policy(args.policy, args.task, args.seeds, args.iterations)
+    if args.report:
+        write_report(doc, args.report)
+    if args.json:
+        print(json.dumps(doc))
+        return 0
+    K = doc["iterations"]
+    print(f"{doc['task']}  RL policy {args.policy} ({doc['scheme']})  {K} iterations  seeds {doc['seeds']}")
+    print(f"  true contour RMS      policy {doc['policy_rms_um'][-1] * 1e3:9.2f} nm   ILC baseline "
+          f"{doc['baseline_rms_um'][-1] * 1e3:9.2f} nm   ratio {doc['final_ratio_to_baseline']:.3f}")
+    if "static_rms_um" in doc:
+        print(f"  static gain set       {doc['static_rms_um'][-1] * 1e3:9.2f} nm (gains.json as fixed gains)")
+    print(f"  noise floor           {doc['noise_floor_um'] * 1e3:9.3f} nm")
+    print(f"  mean reward {doc['mean_reward']:.3f}   diverged runs {doc['diverged']}")
+    if args.report:
+        print(f"  wrote {args.report}/rl_eval.md, .csv, .json, .png")
+    return 0
+
+
 def cmd_analyze(args) -> int:
     from .lifted import analyze
     from .tasks import load_task
@@ -205,10 +270,27 @@ def cmd_tune(args) -> int:
 
     from .tasks import load_task
 
-    tuner = get_tuner(args.method)
+    rl_opts = (args.algo != "ppo", args.timesteps is not None, args.resume, args.n_envs is not None,
+               args.hyperparams is not None, args.tensorboard is not None, args.max_minutes is not None)
+    if args.method == "rl":
+        if args.timesteps is not None and args.budget is not None and args.timesteps != args.budget:
+            raise ValueError("--timesteps and --budget disagree; give one")
+        if args.max_minutes is not None and not args.max_minutes > 0:
+            raise ValueError(f"--max-minutes must be > 0, got {args.max_minutes}")
+        tuner = get_tuner("rl", out=args.out, algo=args.algo, resume=args.resume, n_envs=args.n_envs,
+                          tensorboard=args.tensorboard, progress=sys.stderr.isatty(),
+                          hyperparams=args.hyperparams, max_minutes=args.max_minutes)
+        budget = args.timesteps if args.timesteps is not None else args.budget
+    else:
+        if any(rl_opts):
+            raise ValueError("--algo, --timesteps, --resume, --n-envs, --hyperparams, --tensorboard "
+                             "and --max-minutes are options of --method rl")
+        tuner = get_tuner(args.method)
+        budget = args.budget
     task = load_task(args.task)
-    gains = tuner.tune(task, args.scheme, budget=args.budget, seed=args.seed)
-    gains.to_json(args.out)
+    gains = tuner.tune(task, args.scheme, budget=budget, seed=args.seed)
+    if args.method != "rl":
+        gains.to_json(args.out)
     rec = gains.tuning
     cert = rec["certificate"]
     def f(v):
@@ -218,6 +300,9 @@ def cmd_tune(args) -> int:
           f"{rec['wall_time_s']:.1f} s; rho {f(cert['rho'])}, rho_upper_gain "
           f"{f(cert['rho_upper_gain'])}, norm2 {f(cert['norm2'])}, norm2_robust "
           f"{f(cert['norm2_robust'])}; wrote {args.out}")
+    if args.method == "rl":
+        print(f"  policy (model, normalisation, schedule) in {args.out}; run it in the loop with "
+              f"`stage-ilc evaluate {task.name} --policy {args.out}`")
     return 0
 
 

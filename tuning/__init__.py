@@ -2,7 +2,7 @@
 
 ``get_tuner(name).tune(task, scheme, budget, seed)`` returns a ``GainSet`` whose ``tuning``
 record says how it was obtained. Methods: ``default``, ``random``, ``cvxpy``, ``casadi``,
-``optuna`` (the black-box baseline); ``rl`` is registered when it lands.
+``optuna`` (the black-box baseline), ``rl`` (a stable-baselines3 agent, ``tuning.rl``).
 """
 
 from __future__ import annotations
@@ -16,6 +16,7 @@ METHODS = {
     "cvxpy": "tuning.cvxpy_tuner:CvxpyTuner",
     "casadi": "tuning.casadi_tuner:CasadiTuner",
     "optuna": "tuning.blackbox:OptunaTuner",
+    "rl": "tuning.rl.tuner:RLTuner",
 }
 
 
@@ -29,8 +30,9 @@ def get_tuner(method: str, **kwargs) -> Tuner:
     try:
         module = importlib.import_module(mod)
     except ImportError as exc:
+        extra = "rl" if method == "rl" else "tune"
         raise ValueError(f"method {method!r} needs an optional dependency that is missing "
-                         f"({exc.name}); pip install 'stage-ilc[tune]'") from None
+                         f"({exc.name}); pip install 'stage-ilc[{extra}]'") from None
     return getattr(module, cls)(**kwargs)
 
 

@@ -1,0 +1,225 @@
+"""The RL tuner: config, the SB3 vector env, a short training that loads back, resume,
+determinism, the saved policy's safety checks, bad input, its leaderboard cells."""
+
+import json
+import shutil
+
+import numpy as np
+import pytest
+
+pytest.importorskip("stable_baselines3")
+
+from stage_env.cli import main  # noqa: E402
+from stage_env.envs.vector import FlexureStageVectorEnv  # noqa: E402
+from tuning import get_tuner  # noqa: E402
+from tuning.rl.config import load_config  # noqa: E402
+from tuning.rl.policy import MANIFEST_SCHEMA, load_policy, rollout, validate_manifest  # noqa: E402
+from tuning.rl.train import train, training_plants  # noqa: E402
+from tuning.rl.vec_env import StageVecEnv  # noqa: E402
+
+TASK = "circle-200hz"
+STEPS = 2048  # one PPO rollout of 16 envs x 64 steps is 1024
+
+
+@pytest.fixture(scope="module")
+def trained(tmp_path_factory):
+    out = tmp_path_factory.mktemp("rl") / "policy"
+    g = get_tuner("rl", out=out, checkpoint_every=1024).tune(TASK, budget=STEPS, seed=0)
+    return out, g
+
+
+def _one_line_error(capsys, argv):
+    try:
+        rc = main(argv)
+    except SystemExit as exc:  # argparse errors
+        rc = exc.code
+    assert rc == 2
+    err = capsys.readouterr().err.strip()
+    assert err.startswith("stage-ilc: error:") and "\n" not in err and "Traceback" not in err
+    return err
+
+
+# --- configuration ------------------------------------------------------------------------------
+@pytest.mark.parametrize("algo", ["ppo", "sac"])
+def test_zoo_layout_hyperparams_load(algo):
+    cfg = load_config(algo)
+    assert cfg.env_id == "stage_env/FlexureStage-v0"
+    assert cfg.n_envs >= 1 and cfg.n_timesteps >= 1 and cfg.normalize == {"norm_obs": True,
+                                                                          "norm_reward": False}
+    assert "net_arch" in cfg.policy_kwargs and "n_envs" not in cfg.algo_kwargs
+
+
+def test_hyperparams_reject_code_and_unknown_algorithm(tmp_path):
+    with pytest.raises(ValueError, match="unknown algorithm"):
+        load_config("dqn")
+    bad = tmp_path / "ppo.yml"
+    bad.write_text("stage_env/FlexureStage-v0:\n  policy_kwargs: \"__import__('os').system('x')\"\n")
+    with pytest.raises(ValueError, match="policy_kwargs"):
+        load_config("ppo", path=bad)
+    bad.write_text("other-env: {}\n")
+    with pytest.raises(ValueError, match="no entry"):
+        load_config("ppo", path=bad)
+
+
+def test_training_plants_are_seeded_and_start_with_nominal():
+    a, b = training_plants(8, 0), training_plants(8, 0)
+    assert a == b and a[0] == {"preset": "nominal"} and a != training_plants(8, 1)
+    assert all(0.85 <= p["gain_scale_x"] <= 1.2 for p in a[1:])
+
+
+# --- the SB3 vector env over the native one -------------------------------------------------------
+def test_sb3_vec_env_matches_native_vector_env():
+    sb = StageVecEnv(4, task=TASK)
+    native = FlexureStageVectorEnv(num_envs=4, task=TASK)
+    sb.seed(5)
+    o1 = sb.reset()
+    o2, _ = native.reset(seed=5)
+    np.testing.assert_array_equal(o1, o2)
+    a = np.random.default_rng(0).uniform(-0.3, 0.3, (4, 9)).astype(np.float32)
+    obs, rew, done, infos = sb.step(a)
+    obs2, rew2, term, trunc, info2 = native.step(a)
+    np.testing.assert_allclose(rew, rew2, rtol=1e-6)
+    assert done.all() and len(infos) == 4
+    np.testing.assert_array_equal(infos[2]["terminal_observation"], info2["final_obs"][2])
+    assert infos[1]["contour_rms_um"] == pytest.approx(info2["final_info"]["contour_rms_um"][1])
+    # 2 trials per env per step (agent + baseline), plus one PI-only first trial per run start
+    assert sb.trials == 4 + 2 * 4
+
+
+def test_sb3_vec_env_splits_runs_over_plants():
+    plants = training_plants(3, 0)
+    sb = StageVecEnv(5, plants=plants, task=TASK)
+    assert [s.stop - s.start for s in sb.slices] == [2, 2, 1]
+    sb.seed(0)
+    obs = sb.reset()
+    assert obs.shape == (5, 19) and np.isfinite(obs).all()
+    with pytest.raises(ValueError, match="plants"):
+        StageVecEnv(2, plants=plants, task=TASK)
+
+
+# --- training, loading back, the schedule and the static gain set -------------------------------
+def test_short_training_loads_back_and_is_certified(trained):
+    out, g = trained
+    for name in ("model.zip", "vecnormalize.pkl", "policy.pth", "policy.json", "gains.json"):
+        assert (out / name).is_file(), name
+    rec = g.tuning
+    assert rec["method"] == "rl" and rec["certificate"]["certified"]
+    assert rec["timesteps"] >= STEPS and rec["trials_used"] > 2 * STEPS
+    assert len(rec["schedule"]) == 30
+    # the static gain set is the schedule's final (certified) entry
+    assert rec["schedule"][-1]["kp"] == list(g.kp) or rec["note"]
+    doc = json.loads((out / "policy.json").read_text())
+    validate_manifest(doc)
+    pol = load_policy(out)
+    r1 = rollout(pol, TASK, [3, 4], iterations=4)
+    r2 = rollout(pol, TASK, [3, 4], iterations=4)
+    np.testing.assert_array_equal(r1.rms_um, r2.rms_um)  # deterministic policy, same noise
+    assert r1.rms_um.shape == (5, 2) and np.isfinite(r1.rms_um).all()
+    assert (r1.gains[..., 0] >= 0).all() and (r1.gains[..., 4] >= 100).all()
+
+
+def test_rollout_baseline_is_plain_ilc_on_the_same_noise(trained):
+    from stage_env.simulate import learning_run
+
+    pol = load_policy(trained[0])
+    ro = rollout(pol, TASK, [7], iterations=3)
+    h = learning_run(TASK, "ilc", iterations=3, seeds=[7])
+    np.testing.assert_allclose(ro.baseline_rms_um[:, 0], h.metrics["contour_rms_um"][:, 0], rtol=1e-9)
+
+
+def test_same_seed_same_policy(trained, tmp_path):
+    import torch
+
+    train(TASK, tmp_path / "again", timesteps=STEPS, seed=0, checkpoint_every=10**9)
+    a = torch.load(trained[0] / "policy.pth", weights_only=True)
+    b = torch.load(tmp_path / "again" / "policy.pth", weights_only=True)
+    assert a.keys() == b.keys()
+    for k in a:
+        torch.testing.assert_close(a[k], b[k], rtol=0, atol=0)
+
+
+def test_resume_continues_from_the_last_checkpoint(trained, tmp_path):
+    out = tmp_path / "p"
+    shutil.copytree(trained[0], out)
+    latest = json.loads((out / "checkpoints" / "latest.json").read_text())
+    assert latest["timesteps"] == STEPS and (out / "checkpoints" / latest["model"]).is_file()
+    rec = train(TASK, out, timesteps=STEPS + 1024, resume=True)
+    assert rec["resumed_from"] == STEPS and rec["timesteps"] == STEPS + 1024
+    with pytest.raises(ValueError, match="no checkpoint"):
+        train(TASK, tmp_path / "empty", timesteps=1024, resume=True)
+
+
+def test_evaluate_policy_cli_writes_table_and_png(trained, tmp_path, capsys):
+    rep = tmp_path / "rep"
+    assert main(["evaluate", TASK, "--policy", str(trained[0]), "--seeds", "0,1", "--iterations", "3",
+                 "--report", str(rep), "--json"]) == 0
+    doc = json.loads(capsys.readouterr().out)
+    assert len(doc["policy_rms_um"]) == 4 and np.isfinite(doc["mean_reward"])
+    assert doc["noise_floor_um"] > 0 and len(doc["static_rms_um"]) == 4
+    for ext in ("md", "csv", "json", "png"):
+        assert (rep / f"rl_eval.{ext}").stat().st_size > 0
+
+
+# --- safety of saved models, bad input ------------------------------------------------------------
+def test_corrupt_or_changed_policy_directory_is_refused(trained, tmp_path, capsys):
+    bad = tmp_path / "bad"
+    shutil.copytree(trained[0], bad)
+    with open(bad / "policy.pth", "r+b") as f:  # flip bytes: the SHA-256 no longer matches
+        f.seek(100)
+        f.write(b"\x00\x01\x02\x03")
+    err = _one_line_error(capsys, ["evaluate", TASK, "--policy", str(bad)])
+    assert "SHA-256" in err
+    doc = json.loads((trained[0] / "policy.json").read_text())
+    doc["files"]["policy"] = "../../etc/passwd"
+    (bad / "policy.json").write_text(json.dumps(doc))
+    assert "not a valid policy manifest" in _one_line_error(capsys, ["evaluate", TASK, "--policy", str(bad)])
+    (bad / "policy.json").write_text("{not json")
+    assert "not valid JSON" in _one_line_error(capsys, ["evaluate", TASK, "--policy", str(bad)])
+    (bad / "policy.json").unlink()
+    assert "no policy.json" in _one_line_error(capsys, ["evaluate", TASK, "--policy", str(bad)])
+    assert "does not exist" in _one_line_error(capsys, ["evaluate", TASK, "--policy", str(tmp_path / "x")])
+
+
+def test_manifest_schema_requires_the_safety_fields(trained):
+    assert {"sha256", "files", "obs_norm"} <= set(MANIFEST_SCHEMA["required"])
+    doc = json.loads((trained[0] / "policy.json").read_text())
+    with pytest.raises(ValueError, match="version"):
+        validate_manifest({**doc, "version": 99})
+    with pytest.raises(ValueError, match="sha256"):
+        validate_manifest({k: v for k, v in doc.items() if k != "sha256"})
+    bad_norm = {**doc, "obs_norm": {**doc["obs_norm"], "mean": [0.0]}}
+    with pytest.raises(ValueError, match="obs_dim"):
+        validate_manifest(bad_norm)
+
+
+@pytest.mark.parametrize("argv, message", [
+    (["--algo", "dqn"], "unknown algorithm"),
+    (["--timesteps", "0"], "--timesteps must be >= 1"),
+    (["--timesteps", "ten"], "--timesteps must be a whole number"),
+])
+def test_bad_rl_tune_input_exits_with_one_line(argv, message, capsys, tmp_path):
+    err = _one_line_error(capsys, ["tune", TASK, "--method", "rl", "--out", str(tmp_path / "o"), *argv])
+    assert message in err
+
+
+def test_resume_without_checkpoint_and_rl_options_elsewhere(capsys, tmp_path):
+    err = _one_line_error(capsys, ["tune", TASK, "--method", "rl", "--resume", "--timesteps", "10",
+                                   "--out", str(tmp_path / "none")])
+    assert "no checkpoint" in err
+    err = _one_line_error(capsys, ["tune", TASK, "--method", "random", "--algo", "sac", "--out", "x.json"])
+    assert "options of --method rl" in err
+
+
+# --- the leaderboard runs the policy in the loop --------------------------------------------------
+def test_leaderboard_rl_cell_runs_the_policy(trained):
+    from benchmarks.leaderboard import run_cell
+
+    out, g = trained
+    tuned = {"task": TASK, "method": "rl", "gains": g.to_dict(), "policy_dir": str(out)}
+    plants = {"gain+15%": {"preset": "nominal", "gain_scale_x": 1.15, "gain_scale_y": 1.15}}
+    cell = run_cell(TASK, "rl", 0, tuned, iterations=3, plants=plants)
+    assert "error" not in cell, cell.get("error")
+    pol = load_policy(out)
+    ro = rollout(pol, TASK, [0], iterations=3)
+    assert cell["history_um"] == pytest.approx(ro.rms_um[:, 0].tolist())
+    assert set(cell["plants"]) == {"gain+15%"} and "policy" in cell["note"]

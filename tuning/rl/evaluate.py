@@ -1,0 +1,112 @@
+"""The RL tuner's policy on seeds it never trained on, beside the ILC baseline and the noise floor.
+
+``evaluate_policy(directory, task, seeds)`` runs the policy in the loop on the task's **truth**
+plant (``rollout``) and returns per-iteration means over the seeds; ``write_report`` writes them
+as ``rl_eval.md`` / ``rl_eval.csv`` / ``rl_eval.json`` and ``rl_eval.png`` (true contour RMS
+against iteration: policy, ILC baseline, the static gain set, the noise floor).
+"""
+
+from __future__ import annotations
+
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from stage_env.gains import GainSet
+from stage_env.simulate import learning_run
+from stage_env.tasks import load_task
+
+from .policy import load_policy, rollout
+from .train import atomic_write_bytes, atomic_write_json
+
+#: evaluation seeds (the tuners' own seeds start at 10000; training runs draw theirs from 10000 + s)
+EVAL_SEEDS = (0, 1, 2, 3, 4)
+
+
+def evaluate_policy(directory: str | Path, task: str | None = None, seeds=EVAL_SEEDS,
+                    iterations: int | None = None, truth: dict | None = None,
+                    static: bool = True) -> dict[str, Any]:
+    """Per-iteration true contour RMS (um, mean over ``seeds``) of the policy and of the ILC
+    baseline on the same noise, the noise floor, the reward log(baseline / policy) per
+    iteration, and (``static=True``) the policy's static gain set run as a fixed gain set."""
+    pol = load_policy(directory)
+    t = load_task(task or pol.manifest["task"])
+    ro = rollout(pol, t, seeds, iterations, truth=truth)
+    reward = np.log(ro.baseline_rms_um[1:] / ro.rms_um[1:])
+    doc: dict[str, Any] = {
+        "task": t.name,
+        "scheme": pol.scheme,
+        "policy_dir": str(directory),
+        "seeds": list(ro.seeds),
+        "iterations": int(ro.rms_um.shape[0] - 1),
+        "policy_rms_um": ro.rms_um.mean(axis=1).tolist(),
+        "baseline_rms_um": ro.baseline_rms_um.mean(axis=1).tolist(),
+        "policy_max_um": ro.max_um.mean(axis=1).tolist(),
+        "noise_floor_um": ro.noise_floor_um,
+        "reward_per_iteration": reward.mean(axis=1).tolist(),
+        "mean_reward": float(reward.mean()),
+        "final_ratio_to_baseline": float(ro.rms_um[-1].mean() / ro.baseline_rms_um[-1].mean()),
+        "diverged": int(ro.diverged.sum()),
+        "schedule_seed0": [dict(zip(("kp_x", "kp_y", "kd_x", "kd_y", "q_cutoff_hz", "kp_eps",
+                                     "kd_eps", "alpha", "delta_um"), map(float, g), strict=True))
+                           for g in ro.gains[:, 0]],
+    }
+    gfile = Path(directory) / "gains.json"
+    if static and gfile.is_file():
+        g = GainSet.from_json(gfile)
+        h = learning_run(t.with_overrides(truth=truth) if truth else t, pol.scheme, g,
+                         iterations=doc["iterations"], seeds=list(ro.seeds))
+        doc["static_rms_um"] = h.metrics["contour_rms_um"].mean(axis=1).tolist()
+    return doc
+
+
+def write_report(doc: dict[str, Any], out: str | Path, stem: str = "rl_eval") -> list[Path]:
+    """Table (md, csv), JSON and PNG of ``evaluate_policy``'s result, each written atomically."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    out = Path(out)
+    out.mkdir(parents=True, exist_ok=True)
+    K = doc["iterations"]
+    has_static = "static_rms_um" in doc
+    rows = ["iteration,policy_rms_nm,baseline_rms_nm" + (",static_rms_nm" if has_static else "")
+            + ",noise_floor_nm,reward"]
+    md = [f"# RL policy on {doc['task']} ({doc['scheme']}), seeds {doc['seeds']}", "",
+          f"Mean reward {doc['mean_reward']:.3f}; true contour RMS after {K} iterations "
+          f"{doc['policy_rms_um'][-1] * 1e3:.2f} nm against the ILC baseline's "
+          f"{doc['baseline_rms_um'][-1] * 1e3:.2f} nm (ratio {doc['final_ratio_to_baseline']:.3f}); "
+          f"noise floor {doc['noise_floor_um'] * 1e3:.3f} nm; diverged runs {doc['diverged']}.", "",
+          "| iteration | policy (nm) | ILC baseline (nm) |" + (" static gains (nm) |" if has_static else "")
+          + " reward |",
+          "|---:|---:|---:|" + ("---:|" if has_static else "") + "---:|"]
+    for k in range(K + 1):
+        r = doc["reward_per_iteration"][k - 1] if k else 0.0
+        st = [doc["static_rms_um"][k] * 1e3] if has_static else []
+        vals = [doc["policy_rms_um"][k] * 1e3, doc["baseline_rms_um"][k] * 1e3, *st]
+        rows.append(",".join([str(k)] + [f"{v:.4f}" for v in vals]
+                             + [f"{doc['noise_floor_um'] * 1e3:.4f}", f"{r:.4f}"]))
+        md.append(f"| {k} | " + " | ".join(f"{v:.2f}" for v in vals) + f" | {r:.3f} |")
+    paths = [out / f"{stem}.md", out / f"{stem}.csv", out / f"{stem}.json", out / f"{stem}.png"]
+    atomic_write_bytes(paths[0], lambda p: Path(p).write_text("\n".join(md) + "\n"))
+    atomic_write_bytes(paths[1], lambda p: Path(p).write_text("\n".join(rows) + "\n"))
+    atomic_write_json(paths[2], doc)
+    fig, ax = plt.subplots(figsize=(6.4, 4.0), dpi=110)
+    it = np.arange(K + 1)
+    ax.semilogy(it, np.asarray(doc["policy_rms_um"]) * 1e3, "o-", ms=3, label="RL policy (schedule)")
+    ax.semilogy(it, np.asarray(doc["baseline_rms_um"]) * 1e3, "s-", ms=3, label="ILC baseline")
+    if has_static:
+        ax.semilogy(it, np.asarray(doc["static_rms_um"]) * 1e3, "^-", ms=3,
+                    label="policy's static gain set")
+    ax.axhline(doc["noise_floor_um"] * 1e3, color="k", ls="--", lw=1, label="noise floor")
+    ax.set_xlabel("iteration")
+    ax.set_ylabel("true contour RMS (nm)")
+    ax.set_title(f"{doc['task']}: RL policy vs ILC, mean of {len(doc['seeds'])} unseen seeds")
+    ax.grid(True, which="both", alpha=0.3)
+    ax.legend(fontsize=8)
+    fig.tight_layout()
+    atomic_write_bytes(paths[3], lambda p: fig.savefig(p, format="png"))
+    plt.close(fig)
+    return paths

@@ -1,0 +1,295 @@
+"""Training of the RL tuner: a stable-baselines3 agent on ``stage_env/FlexureStage-v0``.
+
+``train(task, out, algo="ppo", ...)`` trains on the task's **nominal** model (a tuner never sees
+the truth plant) in the native vector environment (``StageVecEnv``), with the reward against
+the ILC baseline, observation normalisation (``VecNormalize``), an optional TensorBoard log, a
+progress bar, and a checkpoint every ``checkpoint_every`` steps written atomically to
+``out/checkpoints/`` (model, normalisation, and ``latest.json`` naming them, each written then
+renamed); ``resume=True`` continues from the last checkpoint.
+
+Warm start: the policy's mean action starts at the task's default gains of the scheme (the
+last layer's bias is set to ``gains_to_action(defaults)``, its weights scaled down), so training
+begins at the gains the other tuners start from, and ``log_std_init`` sets how far it explores.
+
+Outputs in ``out/`` (see ``tuning.rl.policy`` for the manifest): ``model.zip`` (SB3's format:
+contains pickles, needed to resume or to continue training), ``vecnormalize.pkl`` (pickle),
+``policy.pth`` (the policy's weights, loadable without unpickling code) and ``policy.json``.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import time
+from dataclasses import asdict
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from stage_env.envs.engine import gains_to_action_vector
+from stage_env.tasks import Task, load_task
+
+from ..base import nominal_task
+from ..random_search import TUNING_SEED_BASE
+from .config import RLConfig, load_config
+
+#: default steps between checkpoints
+CHECKPOINT_EVERY = 20_000
+
+#: The uncertainty the RL tuner trains against (domain randomisation) [assumed]: plant 0 is the
+#: nominal model; every other training plant is the nominal model with these perturbations,
+#: drawn once per training seed. It is the margin of the RL tuner, as the uncertainty weight is
+#: the cvxpy tuner's: the same kinds of error a tuner must survive (issue 5: 15 % gain, a 2 kHz
+#: mode, 1 % coupling), none of them the task's truth plant itself.
+PLANT_FAMILY = {
+    "gain_scale": (0.85, 1.2),  # per axis, uniform
+    "pole_scale": (0.9, 1.1),  # per axis, uniform
+    "coupling": (-0.02, 0.02),  # uniform
+    "flexible_mode_hz": (1500.0, 4000.0),  # log-uniform, on 3 of 4 plants
+    "flexible_mode_damping": (0.01, 0.05),  # log-uniform
+}
+#: default number of training plants (nominal + 7 perturbed)
+N_PLANTS = 8
+
+
+def training_plants(n: int, seed: int) -> list[dict]:
+    """``n`` truth-plant overrides: the nominal model and ``n - 1`` draws from ``PLANT_FAMILY``."""
+    if n < 1:
+        raise ValueError(f"the number of training plants must be >= 1, got {n}")
+    rng = np.random.default_rng([TUNING_SEED_BASE, seed, 7])
+    f = PLANT_FAMILY
+    plants: list[dict] = [{"preset": "nominal"}]
+    for j in range(1, n):
+        p = {"preset": "nominal"}
+        for ax in ("x", "y"):
+            p[f"gain_scale_{ax}"] = float(rng.uniform(*f["gain_scale"]))
+            p[f"pole_scale_{ax}"] = float(rng.uniform(*f["pole_scale"]))
+        p["coupling"] = float(rng.uniform(*f["coupling"]))
+        if j % 4 != 0:
+            lo, hi = np.log(f["flexible_mode_hz"])
+            p["flexible_mode_hz"] = float(np.exp(rng.uniform(lo, hi)))
+            lo, hi = np.log(f["flexible_mode_damping"])
+            p["flexible_mode_damping"] = float(np.exp(rng.uniform(lo, hi)))
+        plants.append(p)
+    return plants
+
+
+def atomic_write_bytes(path: Path, write) -> None:
+    """Call ``write(tmp_path)`` then rename ``tmp_path`` to ``path`` (atomic on one filesystem)."""
+    path = Path(path)
+    tmp = path.with_name(f".{path.name}.tmp{os.getpid()}")
+    write(tmp)
+    os.replace(tmp, path)
+
+
+def atomic_write_json(path: Path, doc: Any) -> None:
+    atomic_write_bytes(path, lambda p: Path(p).write_text(json.dumps(doc, indent=1)))
+
+
+def _algo_class(algo: str):
+    from stable_baselines3 import PPO, SAC
+
+    return {"ppo": PPO, "sac": SAC}[algo]
+
+
+def make_training_env(task: Task, scheme: str, n_envs: int, iterations_per_run: int,
+                      normalize: dict | None, plants: list[dict] | None = None,
+                      episode: str = "iteration"):
+    """``StageVecEnv`` over ``plants`` (+ ``VecMonitor``, + ``VecNormalize`` if ``normalize``
+    is a dict)."""
+    from stable_baselines3.common.vec_env import VecMonitor, VecNormalize
+
+    from .vec_env import StageVecEnv
+
+    base = StageVecEnv(n_envs, episode=episode, plants=plants, task=task, scheme=scheme,
+                       iterations_per_run=iterations_per_run)
+    env = VecMonitor(base)
+    if normalize is not None:
+        env = VecNormalize(env, **{"norm_reward": False, **normalize})
+    return env, base
+
+
+def _warm_start(model, algo: str, a0: np.ndarray) -> None:
+    """Set the policy's mean action to ``a0`` (in [-1, 1])."""
+    import torch as th
+
+    with th.no_grad():
+        if algo == "ppo":
+            layer = model.policy.action_net
+            target = th.as_tensor(a0, dtype=layer.bias.dtype)
+        else:  # SAC: tanh-squashed mean
+            layer = model.policy.actor.mu
+            target = th.as_tensor(np.arctanh(np.clip(a0, -0.95, 0.95)), dtype=layer.bias.dtype)
+        layer.weight.mul_(0.01)
+        layer.bias.copy_(target)
+
+
+class _Checkpoint:
+    """SB3 callback factory (kept here so that SB3 is imported on use only)."""
+
+    @staticmethod
+    def make(out: Path, every: int, progress_total: int | None, deadline: float | None):
+        from stable_baselines3.common.callbacks import BaseCallback
+
+        class Checkpoint(BaseCallback):
+            def __init__(self) -> None:
+                super().__init__()
+                self.next_at = 0
+                self.bar = None
+
+            def _on_training_start(self) -> None:
+                self.next_at = (self.num_timesteps // every + 1) * every
+                if progress_total:
+                    from tqdm.auto import tqdm
+
+                    self.bar = tqdm(total=progress_total, initial=self.num_timesteps,
+                                    unit="step", desc="rl training", dynamic_ncols=True)
+
+            def _on_step(self) -> bool:
+                if self.bar is not None:
+                    self.bar.update(self.model.num_timesteps - self.bar.n)
+                if self.num_timesteps >= self.next_at:
+                    save_checkpoint(self.model, out)
+                    self.next_at += every
+                return deadline is None or time.monotonic() < deadline
+
+            def _on_training_end(self) -> None:
+                if self.bar is not None:
+                    self.bar.close()
+
+        return Checkpoint()
+
+
+def save_checkpoint(model, out: Path) -> None:
+    """Model and normalisation to ``out/checkpoints``, then ``latest.json`` (all atomic)."""
+    ck = Path(out) / "checkpoints"
+    ck.mkdir(parents=True, exist_ok=True)
+    steps = int(model.num_timesteps)
+    name = f"model_{steps}_steps.zip"
+    atomic_write_bytes(ck / name, lambda p: model.save(str(p)) or _fix_zip(p))
+    vn = model.get_vec_normalize_env()
+    norm_name = None
+    if vn is not None:
+        norm_name = f"vecnormalize_{steps}_steps.pkl"
+        atomic_write_bytes(ck / norm_name, lambda p: vn.save(str(p)))
+    atomic_write_json(ck / "latest.json", {"timesteps": steps, "model": name, "vecnormalize": norm_name})
+    models = sorted(ck.glob("model_*_steps.zip"), key=lambda q: int(q.stem.split("_")[1]))
+    for old in models[:-2]:  # keep the newest two
+        s = old.stem.split("_")[1]
+        old.unlink(missing_ok=True)
+        (ck / f"vecnormalize_{s}_steps.pkl").unlink(missing_ok=True)
+
+
+def _fix_zip(p) -> None:
+    """SB3 appends ``.zip`` to a path without that suffix; move it back to ``p``."""
+    p = Path(p)
+    z = p.with_name(p.name + ".zip")
+    if z.exists() and not p.exists():
+        os.replace(z, p)
+
+
+def train(
+    task: Task | str,
+    out: str | Path,
+    algo: str = "ppo",
+    scheme: str = "ilc+nlccilc",
+    timesteps: int | None = None,
+    seed: int = 0,
+    resume: bool = False,
+    n_envs: int | None = None,
+    iterations_per_run: int = 30,
+    tensorboard: str | Path | None = None,
+    progress: bool = False,
+    hyperparams: str | Path | None = None,
+    checkpoint_every: int = CHECKPOINT_EVERY,
+    max_minutes: float | None = None,
+    warm_start: bool = True,
+    n_plants: int = N_PLANTS,
+) -> dict[str, Any]:
+    """Train (or resume) the agent; write ``model.zip``, ``vecnormalize.pkl`` and ``policy.pth``
+    to ``out``. Returns the training record (config, steps, wall time, simulated trials).
+
+    ``timesteps`` defaults to the YAML's ``n_timesteps``; ``max_minutes`` stops training early
+    (the record says so). The tuner sees only ``nominal_task(task)``: the nominal model and
+    ``n_plants - 1`` perturbations of it (``training_plants``), ``n_envs`` runs split over them."""
+    import torch as th
+
+    t0 = time.perf_counter()
+    cfg: RLConfig = load_config(algo, "iteration", hyperparams)
+    total = cfg.n_timesteps if timesteps is None else timesteps
+    if isinstance(total, bool) or not isinstance(total, int) or total < 1:
+        raise ValueError(f"timesteps must be a whole number >= 1, got {total!r}")
+    if isinstance(seed, bool) or not isinstance(seed, int) or seed < 0:
+        raise ValueError(f"seed must be a whole number >= 0, got {seed!r}")
+    n = cfg.n_envs if n_envs is None else int(n_envs)
+    full = load_task(task)
+    nominal = nominal_task(full)
+    out = Path(out)
+    out.mkdir(parents=True, exist_ok=True)
+    th.set_num_threads(1)
+    plants = training_plants(min(n_plants, n), seed)
+    env, base = make_training_env(nominal, scheme, n, iterations_per_run, cfg.normalize, plants)
+    cls = _algo_class(algo)
+    ck = out / "checkpoints" / "latest.json"
+    resumed_from = None
+    if resume:
+        if not ck.is_file():
+            raise ValueError(f"--resume: no checkpoint in {str(out / 'checkpoints')!r}")
+        latest = json.loads(ck.read_text())
+        if latest.get("vecnormalize"):
+            from stable_baselines3.common.vec_env import VecNormalize
+
+            env = VecNormalize.load(str(out / "checkpoints" / latest["vecnormalize"]), env.venv)
+        model = cls.load(str(out / "checkpoints" / latest["model"]), env=env, device="cpu")
+        resumed_from = int(latest["timesteps"])
+    else:
+        kwargs = dict(cfg.algo_kwargs)
+        model = cls(cfg.policy, env, seed=TUNING_SEED_BASE + seed, device="cpu", verbose=0,
+                    policy_kwargs=cfg.policy_kwargs,
+                    tensorboard_log=str(tensorboard) if tensorboard else None, **kwargs)
+        if warm_start:
+            a0 = gains_to_action_vector(full.gains_for(scheme), scheme)
+            _warm_start(model, algo, a0)
+    left = total - int(model.num_timesteps)
+    deadline = None if max_minutes is None else time.monotonic() + 60.0 * max_minutes
+    if left > 0:
+        cb = _Checkpoint.make(out, checkpoint_every, total if progress else None, deadline)
+        model.learn(total_timesteps=left, callback=cb, reset_num_timesteps=resume is False,
+                    tb_log_name=f"{algo}_{full.name}")
+    save_final(model, out)
+    return {
+        "algo": algo,
+        "env_id": cfg.env_id,
+        "hyperparams": cfg.source,
+        "config": {k: v for k, v in asdict(cfg).items() if k not in ("policy_kwargs",)}
+        | {"policy_kwargs": repr(cfg.policy_kwargs)},
+        "timesteps_requested": total,
+        "timesteps": int(model.num_timesteps),
+        "stopped_early": int(model.num_timesteps) < total,
+        "resumed_from": resumed_from,
+        "n_envs": n,
+        "training_plants": plants,
+        "seed": seed,
+        "train_wall_time_s": time.perf_counter() - t0,
+        "trials_simulated": int(base.trials),
+        "obs_norm": _obs_norm(model),
+    }
+
+
+def _obs_norm(model) -> dict | None:
+    vn = model.get_vec_normalize_env()
+    if vn is None or not vn.norm_obs:
+        return None
+    return {"mean": vn.obs_rms.mean.tolist(), "var": vn.obs_rms.var.tolist(),
+            "clip_obs": float(vn.clip_obs), "epsilon": float(vn.epsilon)}
+
+
+def save_final(model, out: Path) -> None:
+    import torch as th
+
+    atomic_write_bytes(out / "model.zip", lambda p: model.save(str(p)) or _fix_zip(p))
+    vn = model.get_vec_normalize_env()
+    if vn is not None:
+        atomic_write_bytes(out / "vecnormalize.pkl", lambda p: vn.save(str(p)))
+    atomic_write_bytes(out / "policy.pth", lambda p: th.save(model.policy.state_dict(), p))

@@ -1,0 +1,135 @@
+"""``rl``: the RL tuner behind the common ``Tuner`` interface.
+
+``RLTuner(out=DIR, algo="ppo").tune(task, scheme, budget=timesteps, seed=s)`` trains an agent
+(``tuning.rl.train``) on the task's nominal model, writes the policy directory ``DIR``
+(``tuning.rl.policy``), runs the deterministic policy in the loop on the nominal model (tuning
+seed ``10000 + s``, never an evaluation seed) to read off its **gain schedule** (one gain set per
+iteration), and returns the schedule's final entry as the **static gain set**, certified like
+every tuner's (if the final entry is not certified, the latest certified entry of the schedule,
+with a note; if none is, ``UncertifiedError``).
+
+Budget: for ``rl`` the budget is the number of training steps (agent trials); each step also
+simulates the baseline's trial, and each run its PI-only first trial, so ``trials_used``
+(counted) is about 2.07 times the steps.
+"""
+
+from __future__ import annotations
+
+import tempfile
+from pathlib import Path
+from typing import Any
+
+from stage_env.envs.engine import ACTION_NAMES, action_dim
+from stage_env.gains import GainSet
+from stage_env.simulate import Simulator
+
+from ..base import Budget, Tuner, UncertifiedError, certify
+from ..random_search import TUNING_SEED_BASE
+from .config import load_config
+from .policy import FORMAT, FORMAT_VERSION, load_policy, rollout, sha256
+from .train import atomic_write_json, train
+
+
+class RLTuner(Tuner):
+    """Stable-baselines3 agent on ``stage_env/FlexureStage-v0`` (see the module docstring).
+
+    Parameters
+    ----------
+    out : path, optional
+        Policy directory (default: a new temporary directory, named in the record).
+    algo : {"ppo", "sac"}
+    resume : bool
+        Continue from the last checkpoint in ``out``.
+    n_envs, tensorboard, progress, hyperparams, max_minutes, checkpoint_every
+        See ``tuning.rl.train.train``.
+    """
+
+    name = "rl"
+
+    def __init__(self, out: str | Path | None = None, algo: str = "ppo", resume: bool = False,
+                 n_envs: int | None = None, tensorboard: str | Path | None = None,
+                 progress: bool = False, hyperparams: str | Path | None = None,
+                 max_minutes: float | None = None, checkpoint_every: int | None = None) -> None:
+        self.cfg = load_config(algo, "iteration", hyperparams)  # validates algo and the file
+        self.default_budget = self.cfg.n_timesteps
+        self.out = out
+        self.algo = algo
+        self.opts = {"resume": resume, "n_envs": n_envs, "tensorboard": tensorboard,
+                     "progress": progress, "hyperparams": hyperparams, "max_minutes": max_minutes}
+        if checkpoint_every is not None:
+            self.opts["checkpoint_every"] = checkpoint_every
+
+    def _tune(self, sim: Simulator, scheme: str, budget: Budget, seed: int) -> tuple[GainSet, dict]:
+        out = Path(self.out) if self.out is not None else Path(tempfile.mkdtemp(prefix="stage-rl-"))
+        task = sim.task  # nominal: truth = nominal model
+        rec = train(task, out, algo=self.algo, scheme=scheme, timesteps=budget.trials, seed=seed,
+                    **self.opts)
+        budget.used = rec["trials_simulated"]
+        manifest = write_manifest(out, task.name, scheme, rec, self.cfg.policy_kwargs_text)
+        pol = load_policy(out)
+        ro = rollout(pol, task, [TUNING_SEED_BASE + seed])
+        budget.used += (ro.gains.shape[0] * 2 + 1)
+        q_order = task.gains_for(scheme).q_order
+        schedule = ro.schedule(0, scheme, q_order)
+        chosen, note = None, ""
+        for j in range(len(schedule) - 1, -1, -1):
+            if certify(sim, scheme, schedule[j])["certified"]:
+                chosen = schedule[j]
+                if j != len(schedule) - 1:
+                    note = (f"the schedule's final entry is not certified; returned entry {j + 1} "
+                            f"of {len(schedule)}, the latest certified one")
+                break
+            if len(schedule) - j >= 5:
+                break
+        if chosen is None:
+            raise UncertifiedError("rl: none of the last 5 gain sets of the policy's schedule is certified")
+        manifest["schedule"] = [g.to_dict() for g in schedule]
+        manifest["schedule_nominal_rms_um"] = ro.rms_um[:, 0].tolist()
+        manifest["schedule_nominal_baseline_rms_um"] = ro.baseline_rms_um[:, 0].tolist()
+        atomic_write_json(out / "policy.json", manifest)
+        extra: dict[str, Any] = {
+            "note": note,
+            "algo": self.algo,
+            "policy_dir": str(out),
+            "timesteps": rec["timesteps"],
+            "training": {k: v for k, v in rec.items() if k != "obs_norm"},
+            "schedule": manifest["schedule"],
+            "objective_um": float(ro.rms_um[-1, 0]),
+        }
+        return chosen, extra
+
+    def tune(self, task, scheme: str = "ilc+nlccilc", budget: int | None = None, seed: int = 0) -> GainSet:
+        if scheme not in ("ilc", "ilc+ccilc", "ilc+nlccilc") and scheme != "pi":
+            from stage_env.schemes import check_scheme
+
+            check_scheme(scheme)
+        g = super().tune(task, scheme, budget, seed)
+        out = Path(g.tuning["policy_dir"])
+        g.to_json(out / "gains.json")
+        return g
+
+
+def write_manifest(out: Path, task_name: str, scheme: str, rec: dict, policy_kwargs: str) -> dict:
+    """``policy.json`` for the files in ``out`` (written atomically); returns the manifest."""
+    files = {"policy": "policy.pth", "model": "model.zip"}
+    if (out / "vecnormalize.pkl").is_file():
+        files["vecnormalize"] = "vecnormalize.pkl"
+    doc = {
+        "format": FORMAT,
+        "version": FORMAT_VERSION,
+        "algo": rec["algo"],
+        "env_id": rec["env_id"],
+        "task": task_name,
+        "scheme": scheme,
+        "iterations_per_run": 30,
+        "obs_dim": 10 + action_dim(scheme),
+        "action_dim": action_dim(scheme),
+        "action_names": list(ACTION_NAMES),
+        "policy_kwargs": policy_kwargs,
+        "obs_norm": rec["obs_norm"],
+        "files": files,
+        "sha256": {k: sha256(out / v) for k, v in files.items()},
+        "training": {k: v for k, v in rec.items() if k != "obs_norm"},
+    }
+    atomic_write_json(out / "policy.json", doc)
+    return doc
