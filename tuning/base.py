@@ -139,7 +139,8 @@ class Tuner:
         full = load_task(task)
         sim = Simulator(nominal_task(full))
         gains, extra = self._tune(sim, scheme, b, seed)
-        cert = certify(sim, scheme, gains)
+        # a tuner that certified its result already passes the certificate on (one analysis)
+        cert = extra.pop("certificate", None) or certify(sim, scheme, gains)
         if not cert["certified"]:
             raise UncertifiedError(
                 f"{self.name}: the gain set it found is not certified (rho = {cert['rho']}, "
@@ -169,5 +170,5 @@ def best_certified(sim: Simulator, scheme: str, ranked: list[tuple[GainSet, floa
         cert = certify(sim, scheme, g)
         if cert["certified"]:
             note = "" if i == 0 else f"the {i} better-scoring candidate(s) were not certified"
-            return g, {"objective_um": score, "note": note}
+            return g, {"objective_um": score, "note": note, "certificate": cert}
     raise UncertifiedError(f"none of the {min(limit, len(ranked))} best candidates is certified")

@@ -223,6 +223,11 @@ def train(
     if isinstance(seed, bool) or not isinstance(seed, int) or seed < 0:
         raise ValueError(f"seed must be a whole number >= 0, got {seed!r}")
     n = cfg.n_envs if n_envs is None else int(n_envs)
+    if tensorboard:
+        try:
+            import tensorboard as _tb  # noqa: F401
+        except ImportError:
+            raise ValueError("--tensorboard needs the tensorboard package: pip install tensorboard") from None
     full = load_task(task)
     nominal = nominal_task(full)
     out = Path(out)

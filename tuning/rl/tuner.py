@@ -71,9 +71,10 @@ class RLTuner(Tuner):
         budget.used += (ro.gains.shape[0] * 2 + 1)
         q_order = task.gains_for(scheme).q_order
         schedule = ro.schedule(0, scheme, q_order)
-        chosen, note = None, ""
+        chosen, note, cert = None, "", None
         for j in range(len(schedule) - 1, -1, -1):
-            if certify(sim, scheme, schedule[j])["certified"]:
+            cert = certify(sim, scheme, schedule[j])
+            if cert["certified"]:
                 chosen = schedule[j]
                 if j != len(schedule) - 1:
                     note = (f"the schedule's final entry is not certified; returned entry {j + 1} "
@@ -88,6 +89,7 @@ class RLTuner(Tuner):
         manifest["schedule_nominal_baseline_rms_um"] = ro.baseline_rms_um[:, 0].tolist()
         atomic_write_json(out / "policy.json", manifest)
         extra: dict[str, Any] = {
+            "certificate": cert,
             "note": note,
             "algo": self.algo,
             "policy_dir": str(out),
