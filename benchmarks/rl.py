@@ -32,6 +32,8 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--out", default="docs/rl")
     p.add_argument("--resume", action="store_true")
+    p.add_argument("--n-plants", type=int, default=None,
+                   help="training plants (default 8: nominal + 7 perturbed; 1: nominal only)")
     p.add_argument("--evaluate-only", action="store_true",
                    help="skip training: evaluate the policy already in OUT/policy")
     a = p.parse_args(argv)
@@ -41,7 +43,8 @@ def main(argv: list[str] | None = None) -> int:
     if a.evaluate_only:
         rec = GainSet.from_json(out / "policy" / "gains.json").tuning
     else:
-        tuner = RLTuner(out=out / "policy", algo=a.algo, resume=a.resume, progress=sys.stderr.isatty())
+        tuner = RLTuner(out=out / "policy", algo=a.algo, resume=a.resume, progress=sys.stderr.isatty(),
+                        n_plants=a.n_plants)
         rec = tuner.tune(a.task, budget=a.timesteps, seed=a.seed).tuning
     doc = evaluate_policy(out / "policy", a.task, EVAL_SEEDS)
     write_report(doc, out)

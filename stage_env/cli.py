@@ -126,7 +126,10 @@ def build_parser() -> argparse.ArgumentParser:
     rl.add_argument("--n-envs", type=_pos_int, default=None, help="parallel runs (default: the YAML's)")
     rl.add_argument("--hyperparams", default=None, metavar="YAML",
                     help="hyperparameter file in the RL Zoo layout (default: tuning/rl/hyperparams/ALGO.yml)")
-    rl.add_argument("--tensorboard", default=None, metavar="DIR", help="TensorBoard log folder")
+    rl.add_argument("--tensorboard", default=None, metavar="DIR",
+                    help="TensorBoard log folder (needs the tensorboard package)")
+    rl.add_argument("--checkpoint-every", type=_pos_int, default=None, metavar="STEPS",
+                    help="steps between checkpoints in OUT/checkpoints (default 20000)")
     rl.add_argument("--max-minutes", type=float, default=None, help="stop training after this long")
 
     lb = sub.add_parser("leaderboard", help="rank tuners: tasks x methods x seeds, resumable")
@@ -271,7 +274,8 @@ def cmd_tune(args) -> int:
     from .tasks import load_task
 
     rl_opts = (args.algo != "ppo", args.timesteps is not None, args.resume, args.n_envs is not None,
-               args.hyperparams is not None, args.tensorboard is not None, args.max_minutes is not None)
+               args.hyperparams is not None, args.tensorboard is not None, args.max_minutes is not None,
+               args.checkpoint_every is not None)
     if args.method == "rl":
         if args.timesteps is not None and args.budget is not None and args.timesteps != args.budget:
             raise ValueError("--timesteps and --budget disagree; give one")
@@ -279,12 +283,13 @@ def cmd_tune(args) -> int:
             raise ValueError(f"--max-minutes must be > 0, got {args.max_minutes}")
         tuner = get_tuner("rl", out=args.out, algo=args.algo, resume=args.resume, n_envs=args.n_envs,
                           tensorboard=args.tensorboard, progress=sys.stderr.isatty(),
-                          hyperparams=args.hyperparams, max_minutes=args.max_minutes)
+                          hyperparams=args.hyperparams, max_minutes=args.max_minutes,
+                          checkpoint_every=args.checkpoint_every)
         budget = args.timesteps if args.timesteps is not None else args.budget
     else:
         if any(rl_opts):
-            raise ValueError("--algo, --timesteps, --resume, --n-envs, --hyperparams, --tensorboard "
-                             "and --max-minutes are options of --method rl")
+            raise ValueError("--algo, --timesteps, --resume, --n-envs, --hyperparams, --tensorboard, "
+                             "--checkpoint-every and --max-minutes are options of --method rl")
         tuner = get_tuner(args.method)
         budget = args.budget
     task = load_task(args.task)

@@ -160,6 +160,23 @@ def test_evaluate_policy_cli_writes_table_and_png(trained, tmp_path, capsys):
         assert (rep / f"rl_eval.{ext}").stat().st_size > 0
 
 
+def test_sac_trains_saves_and_loads_back(tmp_path):
+    out = tmp_path / "sac"
+    g = get_tuner("rl", out=out, algo="sac", n_envs=4).tune(TASK, budget=256, seed=1)
+    assert g.tuning["algo"] == "sac" and g.tuning["certificate"]["certified"]
+    pol = load_policy(out)
+    ro = rollout(pol, TASK, [0], iterations=2)
+    assert np.isfinite(ro.rms_um).all() and ro.gains.shape == (2, 1, 9)
+
+
+def test_cli_trains_a_policy_directory(tmp_path, capsys):
+    out = tmp_path / "cli"
+    assert main(["tune", TASK, "--method", "rl", "--timesteps", "1024", "--checkpoint-every", "512",
+                 "--out", str(out)]) == 0
+    assert "evaluate" in capsys.readouterr().out
+    assert (out / "gains.json").is_file() and (out / "checkpoints" / "latest.json").is_file()
+
+
 # --- safety of saved models, bad input ------------------------------------------------------------
 def test_corrupt_or_changed_policy_directory_is_refused(trained, tmp_path, capsys):
     bad = tmp_path / "bad"

@@ -274,6 +274,7 @@ def train(
         "stopped_early": int(model.num_timesteps) < total,
         "resumed_from": resumed_from,
         "n_envs": n,
+        "iterations_per_run": iterations_per_run,
         "training_plants": plants,
         "seed": seed,
         "train_wall_time_s": time.perf_counter() - t0,

@@ -40,7 +40,7 @@ class RLTuner(Tuner):
     algo : {"ppo", "sac"}
     resume : bool
         Continue from the last checkpoint in ``out``.
-    n_envs, tensorboard, progress, hyperparams, max_minutes, checkpoint_every
+    n_envs, tensorboard, progress, hyperparams, max_minutes, checkpoint_every, n_plants
         See ``tuning.rl.train.train``.
     """
 
@@ -49,7 +49,8 @@ class RLTuner(Tuner):
     def __init__(self, out: str | Path | None = None, algo: str = "ppo", resume: bool = False,
                  n_envs: int | None = None, tensorboard: str | Path | None = None,
                  progress: bool = False, hyperparams: str | Path | None = None,
-                 max_minutes: float | None = None, checkpoint_every: int | None = None) -> None:
+                 max_minutes: float | None = None, checkpoint_every: int | None = None,
+                 n_plants: int | None = None) -> None:
         self.cfg = load_config(algo, "iteration", hyperparams)  # validates algo and the file
         self.default_budget = self.cfg.n_timesteps
         self.out = out
@@ -58,6 +59,8 @@ class RLTuner(Tuner):
                      "progress": progress, "hyperparams": hyperparams, "max_minutes": max_minutes}
         if checkpoint_every is not None:
             self.opts["checkpoint_every"] = checkpoint_every
+        if n_plants is not None:
+            self.opts["n_plants"] = n_plants
 
     def _tune(self, sim: Simulator, scheme: str, budget: Budget, seed: int) -> tuple[GainSet, dict]:
         out = Path(self.out) if self.out is not None else Path(tempfile.mkdtemp(prefix="stage-rl-"))
@@ -123,7 +126,7 @@ def write_manifest(out: Path, task_name: str, scheme: str, rec: dict, policy_kwa
         "env_id": rec["env_id"],
         "task": task_name,
         "scheme": scheme,
-        "iterations_per_run": 30,
+        "iterations_per_run": rec["iterations_per_run"],
         "obs_dim": 10 + action_dim(scheme),
         "action_dim": action_dim(scheme),
         "action_names": list(ACTION_NAMES),
