@@ -45,13 +45,17 @@ def test_uncertifiable_candidates_are_reported_not_returned():
     assert g == ok and "not certified" in extra["note"]
 
 
-def test_convex_program_meets_its_constraints_on_a_finer_grid():
+@pytest.mark.parametrize("ratio", [1.0, float("inf")])
+def test_convex_program_meets_its_constraints_on_a_finer_grid(ratio):
     sim = Simulator(nominal_task("circle-200hz"))
     tuner = CvxpyTuner()
     w_h, e0 = _harmonic_weights(sim)
-    x, _, status = tuner._solve(sim, "ilc+ccilc", 1200.0, 0.0, 2, w_h, e0, cc_ratio=1.0)
-    assert status.startswith("optimal") and np.all(x >= -1e-9) and x[:4].max() > 0.01
-    assert x[4] == pytest.approx((x[0] + x[1]) / 2, rel=1e-6, abs=1e-8)
+    x, _, status = tuner._solve(sim, "ilc+ccilc", 1200.0, 0.0, 2, w_h, e0, cc_ratio=ratio)
+    assert status.startswith("optimal") and np.all(x >= -1e-9)
+    if np.isinf(ratio):  # contour-only learning: no L_e, all learning through the contour error
+        assert np.all(x[:4] == 0) and x[4:].min() > 0.01
+    else:
+        assert x[:4].max() > 0.01 and x[4] == pytest.approx((x[0] + x[1]) / 2, rel=1e-6, abs=1e-8)
     fs = sim.path.fs_hz
     w = np.geomspace(2 * np.pi * 300.0 / fs, np.pi * 0.999, 5000)
     _, h = signal.freqz(*signal.butter(2, 1200.0, fs=fs), worN=w)
@@ -118,13 +122,15 @@ def test_cli_tune_bad_input_is_one_line(tmp_path, args, needle):
     assert len(lines) == 1 and needle in lines[0] and "Traceback" not in r.stderr
 
 
-def test_casadi_surrogate_and_its_gradient_match_the_simulator():
+@pytest.mark.parametrize("periods", [5, 1])  # 1: the measured window starts at sample 0
+def test_casadi_surrogate_and_its_gradient_match_the_simulator(periods):
     import casadi as ca
 
     from stage_env.simulate import LearningRun
     from tuning.casadi_tuner import Surrogate
 
-    sur = Surrogate(Simulator(nominal_task("circle-200hz")), "ilc+ccilc", iterations=8)
+    task = nominal_task("circle-200hz").with_overrides(trajectory={"periods": periods})
+    sur = Surrogate(Simulator(task), "ilc+ccilc", iterations=8)
     fc = float(sur.q_grid[9])
     g = GainSet(kp=(1.5, 1.5), kd=(3.0, 3.0), kp_eps=0.5, kd_eps=2.0, alpha=0.0, delta_um=0.01,
                 q_cutoff_hz=fc, q_order=2)

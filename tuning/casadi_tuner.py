@@ -22,9 +22,13 @@ as ``random`` and ``optuna``), so every gain stays in its range. The objective i
 linear contour error over the measured period after the last iteration. Constraints: the robust
 per-frequency condition of the ``cvxpy`` tuner (same uncertainty weight, so the same margin
 against a 2 kHz mode and 15 % gain mismatch), now smooth in all gains and in f_Q (the Butterworth
-magnitude is analytic in the cutoff). The start is the task's default gains (or a given gain
-set, e.g. the ``cvxpy`` result). The IPOPT result and the start are each scored by a learning run
-on the nominal model (charged to the budget); the better certified one is returned.
+magnitude is analytic in the cutoff). Starts: a given gain set (e.g. the ``cvxpy`` result), else
+the task's default gains and, for the CCILC schemes, the convex program of the ``cvxpy`` tuner
+for contour-only learning (L_e = 0) at each of its Q cutoffs with the defaults' alpha (one SOCP
+each, no simulation); IPOPT (at most ``max_iter`` iterations and ``max_cpu_s`` seconds) starts
+from the one the surrogate scores best. The IPOPT result and then the starts, in the surrogate's
+order, are each scored by a learning run on the nominal model (charged to the budget, which
+ends the list); the best certified one is returned.
 """
 
 from __future__ import annotations
@@ -88,8 +92,11 @@ class Surrogate:
         self.q_grid = np.asarray(q_grid_hz, dtype=float)
         self.Qs = [ZeroPhaseLowpass(fc, order).apply(np.eye(n)).T for fc in self.q_grid]
         m = self.sim.measure
-        # lifted index of samples N - n ... N - 1 is (N - n - 1) ... (N - 2)
-        self.window = slice(m.start - 1, m.stop - 1)
+        # lifted index i is sample i + 1 (sample 0 is the initial condition, not in the lifted
+        # vector), so samples max(start, 1) ... stop - 1 are lifted (start - 1) ... (stop - 2);
+        # a one-period surrogate (square: 1000 samples per period) measures from sample 1
+        self.window = slice(max(m.start - 1, 0), m.stop - 1)
+        self.n_measure = m.stop - m.start  # the RMS is over the measured window (e(0) = 0)
         # Gaussian blend of width 0.3 grid steps: on a grid cutoff the neighbours weigh < 2e-5
         self.width = 0.3 * float(np.mean(np.diff(np.log(self.q_grid))))
 
@@ -157,7 +164,7 @@ class Surrogate:
             U = [q_apply(U[a] + pd(E[a], gains["kp"][a], gains["kd"][a]) + K[a] * s)
                  for a in range(2)]
         w = eps[self.window.start : self.window.stop]
-        return np_like.sqrt(sumsqr(w) / (self.window.stop - self.window.start))
+        return np_like.sqrt(sumsqr(w) / self.n_measure)
 
 
 class CasadiTuner(Tuner):
@@ -166,9 +173,11 @@ class CasadiTuner(Tuner):
     name = "casadi"
     default_budget = 200
 
-    def __init__(self, warm_start: GainSet | None = None, max_iter: int = 60) -> None:
+    def __init__(self, warm_start: GainSet | None = None, max_iter: int = 60,
+                 max_cpu_s: float = 60.0) -> None:
         self.warm_start = warm_start
         self.max_iter = max_iter
+        self.max_cpu_s = max_cpu_s
 
     def _constraints(self, sim: Simulator, gains: dict, levels, ca):
         """Robust per-frequency condition of the cvxpy tuner, smooth in every gain and f_Q."""
@@ -201,9 +210,20 @@ class CasadiTuner(Tuner):
 
         self._scheme = scheme
         d = action_dim(scheme)
-        start = self.warm_start or sim.task.gains_for(scheme)
-        order = start.q_order
+        defaults = sim.task.gains_for(scheme)
+        order = defaults.q_order
         sur = Surrogate(sim, scheme, order=order)
+        # starts: the given one, else the defaults and (CCILC schemes) the convex contour-only
+        # solutions at the cvxpy tuner's Q cutoffs; IPOPT starts from the one the surrogate
+        # scores best, and the starts are scored by simulation in the surrogate's order
+        starts = [self.warm_start] if self.warm_start is not None else [defaults]
+        if self.warm_start is None and scheme != "ilc":
+            starts += convex_contour_starts(sim, scheme, defaults)
+        start_nm = [float(sur.objective(_as_dict(g)) * 1e3) for g in starts]
+        rank = np.argsort(start_nm, kind="stable")
+        starts = [starts[i] for i in rank]
+        start_nm = [start_nm[i] for i in rank]
+        start = starts[0]
         z = ca.MX.sym("z", d)
 
         def gains_of(zz, lib):
@@ -233,6 +253,7 @@ class CasadiTuner(Tuner):
             "ipopt.tol": 1e-6, "ipopt.sb": "yes",
             # second derivatives through 30 iterations cost more than they bring: L-BFGS
             "ipopt.hessian_approximation": "limited-memory",
+            "ipopt.max_cpu_time": self.max_cpu_s,
         })
         z0 = gains_to_action_vector(start, scheme).astype(float)
         sol = solver(x0=z0, lbx=-np.ones(d), ubx=np.ones(d), lbg=-np.inf, ubg=1.0)
@@ -246,15 +267,44 @@ class CasadiTuner(Tuner):
                         q_cutoff_hz=float(gv["q_cutoff_hz"]), q_order=order)
         obj = Objective(sim, scheme, budget, seeds=[TUNING_SEED_BASE + seed])
         try:
-            for g in (tuned, start):
+            for g in (tuned, *starts):
                 obj(g)
         except BudgetExhausted:
             pass
         gains, extra = best_certified(sim, scheme, obj.ranked())
+        names = ["defaults" if g is defaults else
+                 f"convex contour-only, Q {g.q_cutoff_hz:.0f} Hz" if self.warm_start is None
+                 else "given" for g in starts]
         extra.update(
             ipopt={"status": stats["return_status"], "iterations": int(stats["iter_count"]),
                    "surrogate_nm_start": float(sur.objective(gains_of(z0, np)) * 1e3),
                    "surrogate_nm_opt": float(sol["f"])},
-            returned="ipopt" if gains == tuned else "start",
+            starts={n: v for n, v in zip(names, start_nm, strict=True)},
+            start=names[starts.index(start)],
+            returned="ipopt" if gains == tuned else
+            f"start ({names[next(i for i, g in enumerate(starts) if g == gains)]})",
         )
         return gains, extra
+
+
+def _as_dict(g: GainSet) -> dict:
+    """A gain set in the surrogate's dict form."""
+    return {"kp": list(g.kp), "kd": list(g.kd), "q_cutoff_hz": g.q_cutoff_hz, "kp_eps": g.kp_eps,
+            "kd_eps": g.kd_eps, "alpha": g.alpha, "delta_um": g.delta_um}
+
+
+def convex_contour_starts(sim: Simulator, scheme: str, defaults: GainSet) -> list[GainSet]:
+    """The ``cvxpy`` tuner's convex program for contour-only learning (L_e = 0) at each of its
+    Q cutoffs, with the defaults' alpha and delta: one SOCP each, no simulation."""
+    from .cvxpy_tuner import Q_CUTOFFS_HZ, _harmonic_weights
+
+    w_h, e0 = _harmonic_weights(sim)
+    alpha = defaults.alpha if scheme == "ilc+nlccilc" else 0.0
+    out = []
+    for fc in Q_CUTOFFS_HZ:
+        if fc >= sim.path.fs_hz / 2:
+            continue
+        x, _, _ = CvxpyTuner()._solve(sim, scheme, fc, alpha, defaults.q_order, w_h, e0, float("inf"))
+        out.append(defaults.replace(kp=(0.0, 0.0), kd=(0.0, 0.0), kp_eps=float(x[4]),
+                                    kd_eps=float(x[5]), q_cutoff_hz=fc))
+    return out

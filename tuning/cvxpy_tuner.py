@@ -31,9 +31,11 @@ is *affine* in the PD gains ``x = (kp_x, kp_y, kd_x, kd_y, kp_eps, kd_eps)``. He
   the program is always feasible, and so is any scaled-down solution.
 
 The program (Clarabel, else SCS) is solved for every outer candidate (Q cutoff x alpha x the
-ratio of the CCILC gains to L_e, an equality constraint); each solution, scaled by each of
-``SCALES`` (delta: the task's), is scored by a learning run of ``EVAL_ITERATIONS`` iterations on the
-nominal model (charged to the budget) and the best certified one is returned.
+ratio of the CCILC gains to L_e, an equality constraint, or L_e = 0 for contour-only learning);
+each solution, scaled by each of ``SCALES`` (delta: the task's), is scored by a learning run of
+``EVAL_ITERATIONS`` iterations on the nominal model (charged to the budget), the families
+(ratio x scale) in turn so that a small budget scores each, and the best certified one is
+returned.
 
 What the certificate means
 --------------------------
@@ -63,8 +65,10 @@ Q_CUTOFFS_HZ = (800.0, 1200.0, 1800.0, 2500.0)
 ALPHAS = (0.5, 1.0)
 #: ratio of the CCILC gains to the mean L_e gains, fixed per outer candidate: the per-axis
 #: frequency model sees only the sum L_e + L_eps across the path, not how to split it, while the
-#: split matters on paths with corners (CCILC acts on the contour error directly)
-CC_RATIOS = (0.0, 1.0, 5.0)
+#: split matters on paths with corners (CCILC acts on the contour error directly). ``inf``:
+#: contour-only learning (L_e = 0, all learning through the contour error), the family the RL
+#: tuner's policy settles in after its first iterations (benchmarks/README.md#rl-tuner)
+CC_RATIOS = (0.0, 1.0, 5.0, float("inf"))
 #: scalings of each convex solution tried by simulation: a scaled-down solution stays feasible
 #: (the constraint set is convex and contains zero gains), and less gain often learns better
 #: over a fixed number of iterations than the one-iteration optimum
@@ -135,6 +139,8 @@ class CvxpyTuner(Tuner):
         cons = [x <= np.array(GAIN_MAX)]
         if not cc:
             cons.append(x[4:] == 0)
+        elif np.isinf(cc_ratio):
+            cons.append(x[:4] == 0)
         else:
             cons += [x[4] == cc_ratio * (x[0] + x[1]) / 2, x[5] == cc_ratio * (x[2] + x[3]) / 2]
         for ax, model in enumerate(sim.nominal_axes):
@@ -193,11 +199,24 @@ class CvxpyTuner(Tuner):
         deltas = (sim.task.gains_for(scheme).delta_um,)
         ratios = CC_RATIOS if scheme != "ilc" else (0.0,)
         obj = Objective(sim, scheme, budget, seeds=[TUNING_SEED_BASE + seed])
+        # every convex program first (cheap), then the simulations, visiting the families
+        # (CC ratio x scale) in turn and, within each, the solutions by convex objective, so that
+        # a small budget still scores every family
+        groups: dict[tuple[float, float], list] = {}
+        for ratio in ratios:
+            sols = []
+            for fc, alpha in product(cutoffs, alphas):
+                x0, value, status = self._solve(sim, scheme, fc, alpha, order, w_h, e0, ratio)
+                sols.append((value, fc, alpha, x0, status))
+            sols.sort(key=lambda t: t[0])
+            for scale in SCALES:
+                groups[(ratio, scale)] = sols
+        order_ = [(key, sol) for j in range(len(cutoffs) * len(alphas))
+                  for key, sols in groups.items() for sol in sols[j:j + 1]]
         solved = []
         try:
-            for fc, alpha, ratio in product(cutoffs, alphas, ratios):
-                x0, value, status = self._solve(sim, scheme, fc, alpha, order, w_h, e0, ratio)
-                for scale, delta in product(SCALES, deltas):
+            for (ratio, scale), (value, fc, alpha, x0, status) in order_:
+                for delta in deltas:
                     xv = scale * x0
                     g = GainSet(kp=(xv[0], xv[1]), kd=(xv[2], xv[3]), kp_eps=xv[4], kd_eps=xv[5],
                                 alpha=alpha, delta_um=delta, q_cutoff_hz=fc, q_order=order)
