@@ -137,7 +137,7 @@ def build_parser() -> argparse.ArgumentParser:
                     help="comma-separated (default: circle-200hz,square)")
     lb.add_argument("--methods", default=None,
                     help="comma-separated (default: pi,ilc,ilc+ccilc,ilc+nlccilc,random,cvxpy,"
-                         "casadi,optuna)")
+                         "casadi,optuna,rl)")
     lb.add_argument("--seeds", type=_pos_int, default=3, help="evaluation seeds 0 ... N-1 (default 3)")
     lb.add_argument("--quick", action="store_true", help="small tuner budgets (about 15 min)")
     lb.add_argument("--out", default="leaderboard-out", help="output folder (resumes if it exists)")
