@@ -5,8 +5,8 @@
 (``tuning.rl.policy``), runs the deterministic policy in the loop on the nominal model (tuning
 seed ``10000 + s``, never an evaluation seed) to read off its **gain schedule** (one gain set per
 iteration), and returns the schedule's final entry as the **static gain set**, certified like
-every tuner's (if the final entry is not certified, the latest certified entry of the schedule,
-with a note; if none is, ``UncertifiedError``).
+every tuner's (if the final entry is not certified, the warm start, i.e. the task's default
+gains, with a note; if neither is, ``UncertifiedError``).
 
 Budget: for ``rl`` the budget is the number of training steps (agent trials); each step also
 simulates the baseline's trial, and each run its PI-only first trial, so ``trials_used``
@@ -74,19 +74,18 @@ class RLTuner(Tuner):
         budget.used += (ro.gains.shape[0] * 2 + 1)
         q_order = task.gains_for(scheme).q_order
         schedule = ro.schedule(0, scheme, q_order)
-        chosen, note, cert = None, "", None
-        for j in range(len(schedule) - 1, -1, -1):
-            cert = certify(sim, scheme, schedule[j])
-            if cert["certified"]:
-                chosen = schedule[j]
-                if j != len(schedule) - 1:
-                    note = (f"the schedule's final entry is not certified; returned entry {j + 1} "
-                            f"of {len(schedule)}, the latest certified one")
-                break
-            if len(schedule) - j >= 5:
-                break
-        if chosen is None:
-            raise UncertifiedError("rl: none of the last 5 gain sets of the policy's schedule is certified")
+        # the schedule's final entry, else the warm start (the task's defaults): at most two
+        # certificates (on long trials with rho near 1 each can take minutes)
+        chosen, note = schedule[-1], ""
+        cert = certify(sim, scheme, chosen)
+        if not cert["certified"]:
+            note = ("the schedule's final entry is not certified (rho = "
+                    f"{cert.get('rho')}); returned the warm start, the task's default gains")
+            chosen = task.gains_for(scheme)
+            cert = certify(sim, scheme, chosen)
+            if not cert["certified"]:
+                raise UncertifiedError("rl: neither the schedule's final entry nor the task's "
+                                       "default gains are certified")
         manifest["schedule"] = [g.to_dict() for g in schedule]
         manifest["schedule_nominal_rms_um"] = ro.rms_um[:, 0].tolist()
         manifest["schedule_nominal_baseline_rms_um"] = ro.baseline_rms_um[:, 0].tolist()
