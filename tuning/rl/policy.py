@@ -138,7 +138,7 @@ def load_policy(directory: str | Path) -> Policy:
     validate_manifest(doc, str(mf))
     for key, name in doc["files"].items():
         p = d / name
-        if key in ("policy",) and not p.is_file():
+        if key == "policy" and not p.is_file():
             raise ValueError(f"{str(d)!r} is missing {name}")
         if p.is_file() and key in doc["sha256"] and sha256(p) != doc["sha256"][key]:
             raise ValueError(f"{str(p)!r} does not match the SHA-256 in policy.json (corrupt or changed)")

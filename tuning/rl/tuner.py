@@ -103,10 +103,6 @@ class RLTuner(Tuner):
         return chosen, extra
 
     def tune(self, task, scheme: str = "ilc+nlccilc", budget: int | None = None, seed: int = 0) -> GainSet:
-        if scheme not in ("ilc", "ilc+ccilc", "ilc+nlccilc") and scheme != "pi":
-            from stage_env.schemes import check_scheme
-
-            check_scheme(scheme)
         g = super().tune(task, scheme, budget, seed)
         out = Path(g.tuning["policy_dir"])
         g.to_json(out / "gains.json")
