@@ -6,6 +6,8 @@ table:
 1. one learning iteration of ``circle-200hz`` (trial + metrics + update, 1 run): compiled kernels
    against the NumPy reference recursion;
 2. learning iterations with 64 runs per call, per run-iteration, against 64 single-run calls;
+   the engine behind the environments (agent and ILC baseline trial per run), 1 and 64 runs:
+   the fused kernel against the reference path of separate batch calls;
 3. ``FlexureStage-v0`` on ``circle-200hz``: steps per second of the single environment (ILC
    baseline included), and learning iterations per second of the native vector environment with
    64 runs, against 64 single environments stepped one after the other;
@@ -48,6 +50,18 @@ def iteration_time(fast: bool, runs: int, repeats: int, inner: int) -> float:
     g = sim.task.gains_for("ilc+nlccilc")
     run.step(g)
     return _median_time(lambda: run.step(g), repeats, inner)
+
+
+def engine_time(fast: bool, runs: int, repeats: int, inner: int) -> float:
+    """Seconds per ``StageEngine.step`` (``ilc+nlccilc`` at the default gains, ``runs`` agent runs
+    and their ``runs`` ILC baseline runs): the fused kernel or the reference path."""
+    from stage_env.envs.engine import StageEngine, gains_to_action_vector
+
+    eng = StageEngine("circle-200hz", "ilc+nlccilc", runs, 10**9, fast=fast)
+    a = np.tile(gains_to_action_vector(eng.task.gains_for("ilc+nlccilc"), "ilc+nlccilc"), (runs, 1))
+    idx = np.arange(runs)
+    eng.start(idx, idx)
+    return _median_time(lambda: eng.step(idx, a), repeats, inner)
 
 
 def env_times(repeats: int) -> tuple[float, float, float]:
@@ -99,6 +113,14 @@ def main(argv=None) -> None:
     rows.append(("learning iteration, circle-200hz, 64 runs per call", f"{fast64 * 1e3:.2f} ms",
                  f"{64 * fast1 * 1e3:.2f} ms (64 single-run calls)", f"{64 * fast1 / fast64:.1f}x",
                  f"{64 / fast64:,.0f} run-iterations/s"))
+    for runs, inner in ((1, 200), (64, 10)):
+        fused = engine_time(True, runs, r, inner)
+        ref = engine_time(False, runs, r, max(2, inner // 4))
+        rows.append((f"engine step, circle-200hz, {runs} run{'s' if runs > 1 else ''} (agent + ILC "
+                     "baseline trial each, update, metrics, observation)",
+                     f"{fused * 1e3:.3f} ms (fused kernel)",
+                     f"{ref * 1e3:.3f} ms (separate batch calls)", f"{ref / fused:.1f}x",
+                     f"{runs / fused:,.0f} agent iterations/s"))
     t_single, t_vec, t_loop = env_times(r)
     rows.append(("FlexureStage-v0, circle-200hz, 1 env: step + reset (baseline included)",
                  f"{t_single * 1e3:.3f} ms", "", "", f"{1 / t_single:,.0f} steps/s"))

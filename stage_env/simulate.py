@@ -41,7 +41,18 @@ except ImportError:  # pragma: no cover
 
 
 def _trial_loop(A, B, C, cpl, c0, c1, ulim, hyst, x0, uf0, r, uff, noise, dist, y, u, sat):
-    """The closed-loop recursion (written scalar-wise so Numba compiles it).
+    """The closed-loop recursion: ``_trial4_loop`` for 4 states per axis, else
+    ``_trial_general_loop`` (same arguments, same numbers)."""
+    if A.shape[1] == 4:
+        _trial4_c(A, B, C, cpl, c0, c1, ulim, hyst, x0, uf0, r, uff, noise, dist, y, u, sat)
+    else:
+        _trial_general_c(A, B, C, cpl, c0, c1, ulim, hyst, x0, uf0, r, uff, noise, dist, y, u,
+                         sat)
+
+
+def _trial_general_loop(A, B, C, cpl, c0, c1, ulim, hyst, x0, uf0, r, uff, noise, dist, y, u,
+                        sat):
+    """The closed-loop recursion for any state size (written scalar-wise so Numba compiles it).
 
     A (2, ns, ns), B (2, ns), C (2, ns): discrete axes; cpl (2, 2) output coupling; c0, c1 (2,):
     PI coefficients; ulim: |u| limit (inf: none); hyst (4,): on, a, b, g; x0 (2, ns): initial
@@ -115,6 +126,104 @@ def _trial_loop(A, B, C, cpl, c0, c1, ulim, hyst, x0, uf0, r, uff, noise, dist, 
                     x[run, a, i] = xn[i]
 
 
+def _axis4(A, B, a, c0a, c1a, ulim, use_hyst, h1, h2, h3, x0, x1, x2, x3, f, ep, h, vp, p, rk,
+           nk, uffk, dk):
+    """Axis ``a`` of one run one sample on, for plants of 4 states per axis: PI on the measured
+    error, feedforward, saturation, Bouc-Wen hysteresis, disturbance, state update; the
+    operations of ``_trial_loop`` in its order (so the same numbers), on scalars.
+
+    Returns the new state (x0, x1, x2, x3), PI output, error, hysteresis state, previous input,
+    the input applied and whether it saturated."""
+    e = rk - (p + nk)
+    f = f + c0a * e + c1a * ep
+    uk = f + uffk
+    sat = False
+    if uk > ulim:
+        uk = ulim
+        sat = True
+    elif uk < -ulim:
+        uk = -ulim
+        sat = True
+    veff = uk
+    if use_hyst:
+        dv = uk - vp
+        h += h1 * dv - h2 * abs(dv) * h - h3 * dv * abs(h)
+        vp = uk
+        veff = uk - h
+    veff += dk
+    n0 = B[a, 0] * veff + A[a, 0, 0] * x0 + A[a, 0, 1] * x1 + A[a, 0, 2] * x2 + A[a, 0, 3] * x3
+    n1 = B[a, 1] * veff + A[a, 1, 0] * x0 + A[a, 1, 1] * x1 + A[a, 1, 2] * x2 + A[a, 1, 3] * x3
+    n2 = B[a, 2] * veff + A[a, 2, 0] * x0 + A[a, 2, 1] * x1 + A[a, 2, 2] * x2 + A[a, 2, 3] * x3
+    n3 = B[a, 3] * veff + A[a, 3, 0] * x0 + A[a, 3, 1] * x1 + A[a, 3, 2] * x2 + A[a, 3, 3] * x3
+    return n0, n1, n2, n3, f, e, h, vp, uk, sat
+
+
+def _trial4_loop(A, B, C, cpl, c0, c1, ulim, hyst, x0, uf0, r, uff, noise, dist, y, u, sat):
+    """``_trial_loop`` for plants of 4 states per axis (the truth plant with its flexible mode):
+    the state in scalars (registers) and two runs per sample loop, whose independent chains the
+    CPU overlaps. Bit for bit the numbers of ``_trial_loop``; about twice as fast."""
+    runs = uff.shape[0]
+    n = uff.shape[2]
+    hy = hyst[0] != 0.0
+    h1 = hyst[1]
+    h2 = hyst[2]
+    h3 = hyst[3]
+    for p in range(0, runs, 2):
+        q = p + 1
+        pair = q < runs
+        if not pair:
+            q = p  # a lone last run: its twin is skipped below
+        # run p: axes (a, b); run q: axes (c, d)
+        a0, a1, a2, a3 = x0[0, 0], x0[0, 1], x0[0, 2], x0[0, 3]
+        b0, b1, b2, b3 = x0[1, 0], x0[1, 1], x0[1, 2], x0[1, 3]
+        c0_, c1_, c2_, c3_ = a0, a1, a2, a3
+        d0, d1, d2, d3 = b0, b1, b2, b3
+        fa = fc = va = vc = uf0[0]
+        fb = fd = vb = vd = uf0[1]
+        ea = eb = ec = ed = 0.0
+        ha = hb = hc = hd = 0.0
+        sp = False
+        sq = False
+        for k in range(n + 1):
+            qa = C[0, 0] * a0 + C[0, 1] * a1 + C[0, 2] * a2 + C[0, 3] * a3
+            qb = C[1, 0] * b0 + C[1, 1] * b1 + C[1, 2] * b2 + C[1, 3] * b3
+            px = cpl[0, 0] * qa + cpl[0, 1] * qb
+            py = cpl[1, 0] * qa + cpl[1, 1] * qb
+            y[p, 0, k] = px
+            y[p, 1, k] = py
+            if pair:
+                qc = C[0, 0] * c0_ + C[0, 1] * c1_ + C[0, 2] * c2_ + C[0, 3] * c3_
+                qd = C[1, 0] * d0 + C[1, 1] * d1 + C[1, 2] * d2 + C[1, 3] * d3
+                pxq = cpl[0, 0] * qc + cpl[0, 1] * qd
+                pyq = cpl[1, 0] * qc + cpl[1, 1] * qd
+                y[q, 0, k] = pxq
+                y[q, 1, k] = pyq
+            if k == n:
+                break
+            a0, a1, a2, a3, fa, ea, ha, va, ua, s1 = _axis4_c(
+                A, B, 0, c0[0], c1[0], ulim, hy, h1, h2, h3, a0, a1, a2, a3, fa, ea, ha, va, px,
+                r[0, k], noise[p, 0, k], uff[p, 0, k], dist[p, 0, k])
+            b0, b1, b2, b3, fb, eb, hb, vb, ub, s2 = _axis4_c(
+                A, B, 1, c0[1], c1[1], ulim, hy, h1, h2, h3, b0, b1, b2, b3, fb, eb, hb, vb, py,
+                r[1, k], noise[p, 1, k], uff[p, 1, k], dist[p, 1, k])
+            u[p, 0, k] = ua
+            u[p, 1, k] = ub
+            sp = sp or s1 or s2
+            if pair:
+                c0_, c1_, c2_, c3_, fc, ec, hc, vc, uc, s3 = _axis4_c(
+                    A, B, 0, c0[0], c1[0], ulim, hy, h1, h2, h3, c0_, c1_, c2_, c3_, fc, ec, hc,
+                    vc, pxq, r[0, k], noise[q, 0, k], uff[q, 0, k], dist[q, 0, k])
+                d0, d1, d2, d3, fd, ed, hd, vd, ud, s4 = _axis4_c(
+                    A, B, 1, c0[1], c1[1], ulim, hy, h1, h2, h3, d0, d1, d2, d3, fd, ed, hd, vd,
+                    pyq, r[1, k], noise[q, 1, k], uff[q, 1, k], dist[q, 1, k])
+                u[q, 0, k] = uc
+                u[q, 1, k] = ud
+                sq = sq or s3 or s4
+        sat[p] = sp
+        if pair:
+            sat[q] = sq
+
+
 def _trial_chunks(A, B, C, cpl, c0, c1, ulim, hyst, x0, uf0, r, uff, noise, dist, y, u, sat, nthreads,
                   group):
     """``_trial_loop`` on ``nthreads`` parallel threads, each over a contiguous share of the runs
@@ -163,6 +272,12 @@ def _trial_reference(A, B, C, cpl, c0, c1, ulim, hyst, x0, uf0, r, uff, noise, d
         x = np.einsum("aij,raj->rai", A, x) + B[None] * veff[:, :, None]
 
 
+if HAVE_NUMBA:
+    _axis4_c = numba.njit(cache=True, nogil=True, inline="always")(_axis4)
+    _trial4_c = _njit(_trial4_loop)
+    _trial_general_c = _njit(_trial_general_loop)
+else:  # pragma: no cover
+    _axis4_c, _trial4_c, _trial_general_c = _axis4, _trial4_loop, _trial_general_loop
 _trial_kernel = _njit(_trial_loop) if HAVE_NUMBA else _trial_loop
 _trial_parallel = (
     numba.njit(cache=True, nogil=True, parallel=True)(_trial_chunks) if HAVE_NUMBA else None

@@ -247,3 +247,44 @@ def test_readme_random_agent_runs_as_written():
     out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=300)
     assert out.returncode == 0, out.stderr
     assert out.stdout.count("ILC baseline") == 30
+
+
+def _finite_max(y: np.ndarray) -> float:
+    fin = np.abs(y[np.isfinite(y)])
+    return float(fin.max()) if fin.size else 0.0
+
+
+@pytest.mark.parametrize(
+    "task, scheme", [("circle-200hz", "ilc+nlccilc"), ("circle-200hz", "ilc"), ("square", "ilc+ccilc")]
+)
+def test_fused_engine_step_equals_the_reference_path(task, scheme):
+    """The one-call engine step (``fused_step``) against the separate batch calls: the same
+    numbers to 1e-12 in every output and every piece of learning state, through subsets of runs
+    and a run that diverges (and is then frozen)."""
+    from stage_env.envs.engine import StageEngine, gains_to_action_vector
+
+    R = 6
+    engines = [StageEngine(task, scheme, R, 30, fast=f) for f in (True, False)]
+    assert [e.fast for e in engines] == [True, False]
+    rng = np.random.default_rng(1)
+    base = gains_to_action_vector(engines[0].task.gains_for(scheme), scheme)
+    for e in engines:
+        e.start(np.arange(R), np.arange(R) + 40)
+    for it in range(8):
+        a = np.clip(base + 0.3 * rng.standard_normal((R, base.size)), -1.0, 1.0)
+        if it >= 1:
+            a[2] = 1.0  # the largest gains: diverges
+        idx = np.arange(R) if it % 2 == 0 else np.array([0, 2, 5])
+        fast, ref = (e.step(idx, a[idx]) for e in engines)
+        for name in ("obs", "reward", "contour_rms_um", "contour_max_um",
+                     "contour_rms_measured_um", "tracking_rms_um", "baseline_contour_rms_um",
+                     "diverged", "saturated", "iteration"):
+            x, y = (np.asarray(getattr(r, name), dtype=float) for r in (fast, ref))
+            np.testing.assert_allclose(x, y, rtol=1e-12, atol=1e-12 * _finite_max(y),
+                                       err_msg=f"{name} at iteration {it}")
+        for name in ("u", "u_base", "_e", "_eps", "_dir", "_e_base", "last_position"):
+            x, y = (getattr(e, name) for e in engines)
+            np.testing.assert_allclose(x, y, rtol=1e-12, atol=1e-12 * _finite_max(y),
+                                       err_msg=f"state {name} at iteration {it}")
+    if scheme == "ilc+nlccilc":
+        assert engines[0].diverged[2], "the test meant run 2 to diverge"

@@ -22,6 +22,34 @@ def test_fast_kernel_equals_reference_on_paper_stage(rng):
     assert np.abs(a.voltage).max() <= 30.0
 
 
+def test_four_state_kernel_equals_the_general_kernel_bit_for_bit(rng):
+    """The register kernel for 4 states per axis (runs in pairs, a lone last run) against the
+    general per-state loop: the same numbers exactly, with saturation, hysteresis and
+    disturbance; and the threaded batch path against one call."""
+    from stage_env.simulate import _trial_general_c, _trial_kernel
+
+    task = load_task("circle-200hz").with_overrides(
+        truth={"voltage_limit_v": 45.0}, noise={"disturbance_std_v": 0.01}
+    )
+    sim = Simulator(task)
+    assert sim._A.shape[1] == 4
+    runs = 9
+    uff = rng.standard_normal((runs, 2, sim.n)) * np.linspace(0.0, 10.0, runs)[:, None, None]
+    noise, dist = sim.draw_noise(sim.rngs(range(runs)))
+    outs = []
+    for kernel in (_trial_kernel, _trial_general_c):
+        y, u, sat = np.empty((runs, 2, sim.n + 1)), np.empty((runs, 2, sim.n)), np.zeros(runs, bool)
+        kernel(sim._A, sim._B, sim._C, sim._cpl, sim._c0, sim._c1, sim._ulim, sim._hyst, sim._x0,
+               sim._uf0, sim.reference, uff, noise, dist, y, u, sat)
+        outs.append((y, u, sat))
+    for a, b in zip(*outs, strict=True):
+        np.testing.assert_array_equal(a, b)
+    assert outs[0][2].any() and not outs[0][2].all()
+    batch = sim.trial(uff, noise, dist)  # 9 runs: the threaded path
+    np.testing.assert_array_equal(batch.position, outs[0][0])
+    np.testing.assert_array_equal(batch.voltage, outs[0][1])
+
+
 def test_linear_truth_matches_closed_loop_filters():
     from scipy import signal
 

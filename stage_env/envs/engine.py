@@ -72,6 +72,8 @@ from ..simulate import (
     noise_floor,
 )
 from ..tasks import Task, load_task
+from ..trajectory import Circle, Square
+from .fused import PATH_CIRCLE, PATH_SQUARE, SCHEME_CODES, TypedList, fused_step
 
 #: Names of the action components, in order (the first ``d`` are used).
 ACTION_NAMES = ("kp_x", "kp_y", "kd_x", "kd_y", "q_cutoff_hz", "kp_eps", "kd_eps", "alpha", "delta_um")
@@ -248,10 +250,14 @@ class StageEngine:
     reward : {"baseline", "contour"}
         ``baseline``: ``log(baseline true contour RMS / agent true contour RMS)``;
         ``contour``: ``-log(agent true contour RMS / 1 um)``.
+    fast : bool
+        Advance a step in one compiled, threaded call (``fused.fused_step``; default, for circle
+        and square paths) or by the separate batch calls of the reference path (``False``).
+        Both give the same numbers (to 1e-12).
     """
 
     def __init__(self, task: Task | str, scheme: str, num_runs: int, iterations_per_run: int,
-                 reward: str = "baseline") -> None:
+                 reward: str = "baseline", fast: bool = True) -> None:
         self.sim = sim = Simulator(task)
         self.task = sim.task
         self.scheme = scheme
@@ -300,6 +306,24 @@ class StageEngine:
         self._base_kd = kd_b[:, None]
         self.obs_dim = OBS_BASE + self.d
         self._arange = np.arange(self.R)
+        path = sim.path
+        if isinstance(path, Circle):
+            self._path = (PATH_CIRCLE, float(path.center_um[0]), float(path.center_um[1]),
+                          float(path.radius_um))
+        elif isinstance(path, Square):
+            self._path = (PATH_SQUARE, float(path.center_um[0]), float(path.center_um[1]),
+                          float(path.side_um) / 2)
+        else:
+            self._path = None
+        self.fast = bool(fast) and fused_step is not None and self._path is not None
+        if self.fast:
+            # each run's generators, shared with its NoiseStream (the kernel draws from them)
+            placeholder = np.random.Generator(np.random.PCG64(0))
+            self._meas_gens = TypedList([placeholder] * R)
+            self._dist_gens = TypedList([placeholder] * R)
+            self._g_base = np.zeros(9)
+            self._g_base[0:2] = kp_b
+            self._g_base[2:4] = kd_b
 
     # --- runs ----------------------------------------------------------------------------------
     def start(self, idx: np.ndarray, seeds: np.ndarray) -> StepResult:
@@ -309,7 +333,10 @@ class StageEngine:
         sim = self.sim
         for i, s in zip(idx, seeds, strict=True):
             self.seeds[i] = int(s)
-            self.rngs[i] = NoiseStream(int(s))
+            self.rngs[i] = stream = NoiseStream(int(s))
+            if self.fast:
+                self._meas_gens[i] = stream.measurement
+                self._dist_gens[i] = stream.disturbance
         self.u[idx] = 0.0
         self.u_base[idx] = 0.0
         self.iteration[idx] = 0
@@ -342,7 +369,6 @@ class StageEngine:
         """One learning iteration of runs ``idx`` with clipped actions ``(len(idx), d)``
         (``gains``: their physical gains, ``actions_to_array(actions)``, if already known)."""
         idx = np.asarray(idx, dtype=np.int64)
-        sim = self.sim
         k = len(idx)
         # all runs (the usual case): slices, so that reads are views
         sel = slice(None) if k == self.R and (k == 1 or (idx == self._arange).all()) else idx
@@ -353,6 +379,86 @@ class StageEngine:
             g[:, 7] = 0.0
         was = self.diverged[sel].copy()
         base_was = self.base_diverged[sel].copy()
+        if self.fast:
+            met, base_rms, base_div = self._step_fused(idx, g, was, base_was)
+        else:
+            met, base_rms, base_div = self._step_reference(idx, sel, g, was, base_was)
+        prev = self.last
+        if was.any() and prev is not None:  # frozen (diverged) runs keep their last metrics
+            for key in ("contour_rms_um", "contour_max_um", "contour_rms_measured_um",
+                        "contour_max_measured_um", "tracking_rms_um", "tracking_rms_measured_um",
+                        "bands"):
+                if key in met and hasattr(prev, key):
+                    met[key][was] = getattr(prev, key)[idx[was]]
+        if base_was.any() and prev is not None:
+            base_rms[base_was] = prev.baseline_contour_rms_um[idx[base_was]]
+        div = was | met["diverged"]
+        base_div = base_was | base_div
+        self.diverged[sel] = div
+        self.base_diverged[sel] = base_div
+        if div.any():
+            self.u[idx[div]] = 0.0
+        if base_div.any():
+            self.u_base[idx[base_div]] = 0.0
+        self.iteration[sel] += 1
+        self.prev_action[sel] = actions
+        res = self.last if self.last is not None else self._result_template()
+        self._write(res, sel, met, base_rms, div)
+        rms_list = met["contour_rms_um"].tolist()
+        base_list = base_rms.tolist()
+        for j, i in enumerate(idx.tolist()):
+            self.history[i].append((rms_list[j], base_list[j]))
+        self.last = res
+        return res
+
+    def _step_fused(self, idx, g, was, base_was) -> tuple[dict, np.ndarray, np.ndarray]:
+        """The step's trials, metrics and learning-state updates in one ``fused_step`` call."""
+        sim = self.sim
+        k = len(idx)
+        lo, hi = self._lohi
+        b, a, zi = butter_lowpass_batch(g[:, 4], self.q_order)
+        bq, aq, zq = self._base_q
+        rms_t, max_t, worst_e, worst_u = (np.empty(2 * k) for _ in range(4))
+        sat = np.empty(2 * k, dtype=np.bool_)
+        rms_m, max_m = np.empty(k), np.empty(k)
+        trk, trk_m = np.empty((k, 2)), np.empty((k, 2))
+        eps_win = np.empty((k, hi - lo))
+        nz = self.task.noise
+        kind, cx, cy, size = self._path
+        fused_step(
+            sim._A, sim._B, sim._C, sim._cpl, sim._c0, sim._c1, sim._ulim, sim._hyst, sim._x0,
+            sim._uf0, sim.reference, kind, cx, cy, size, lo, hi, idx, SCHEME_CODES[self.scheme],
+            np.ascontiguousarray(g), b, a, zi, 3 * (self.q_order + 1), self._g_base, bq[0], aq[0],
+            zq[0], 3 * (self.baseline_gains.q_order + 1), was, base_was, self._meas_gens,
+            float(nz.measurement_std_um), self._dist_gens, float(nz.disturbance_std_v), self.u,
+            self.u_base, self._e, self._eps, self._dir, self._e_base, self.last_position, rms_t,
+            max_t, worst_e, worst_u, sat, rms_m, max_m, trk, trk_m, eps_win,
+        )
+        return self._collect(rms_t, max_t, worst_e, worst_u, sat, rms_m, max_m, trk, trk_m, eps_win)
+
+    def _collect(self, rms_t, max_t, worst_e, worst_u, sat, rms_m, max_m, trk, trk_m, eps_win
+                 ) -> tuple[dict, np.ndarray, np.ndarray]:
+        """The metrics dict of the agent's k trials (rows :k of the 2k-row arrays), and the
+        baseline's true contour RMS and divergence flags (rows k:)."""
+        k = rms_m.shape[0]
+        diverged = ~((worst_e <= DIVERGENCE_LIMIT_UM) & (worst_u <= DIVERGENCE_LIMIT_V))
+        out = {
+            "contour_rms_um": rms_t[:k],
+            "contour_max_um": max_t[:k],
+            "contour_rms_measured_um": rms_m,
+            "contour_max_measured_um": max_m,
+            "tracking_rms_um": trk,
+            "tracking_rms_measured_um": trk_m,
+            "saturated": np.asarray(sat[:k], dtype=bool).copy(),
+            "diverged": diverged[:k],
+            "bands": self._bands(eps_win, rms_m),
+        }
+        return out, rms_t[k:], diverged[k:]
+
+    def _step_reference(self, idx, sel, g, was, base_was) -> tuple[dict, np.ndarray, np.ndarray]:
+        """The step by separate batch calls (update, Q, noise, trial, contour, metrics)."""
+        sim = self.sim
+        k = len(idx)
         n = sim.n
         u_all = np.empty((2 * k, 2, n))
         self._update(self.u[sel], self._e[sel], self._eps[sel], self._dir[sel], g,
@@ -375,25 +481,8 @@ class StageEngine:
         eps_true = contour_error(sim.path, pos[..., lo:hi]).eps
         met, base_rms, base_div = self._metrics(pos, meas[:k], rec.voltage, rec.saturated, eps_true,
                                                 ce.eps)
-        prev = self.last
-        if was.any() and prev is not None:  # frozen (diverged) runs keep their last metrics
-            for key in ("contour_rms_um", "contour_max_um", "contour_rms_measured_um",
-                        "contour_max_measured_um", "tracking_rms_um", "tracking_rms_measured_um",
-                        "bands"):
-                if key in met and hasattr(prev, key):
-                    met[key][was] = getattr(prev, key)[idx[was]]
-        if base_was.any() and prev is not None:
-            base_rms[base_was] = prev.baseline_contour_rms_um[idx[base_was]]
-        div = was | met["diverged"]
-        base_div = base_was | base_div
-        self.diverged[sel] = div
-        self.base_diverged[sel] = base_div
         self.u[sel] = u_all[:k]
         self.u_base[sel] = u_all[k:]
-        if div.any():
-            self.u[idx[div]] = 0.0
-        if base_div.any():
-            self.u_base[idx[base_div]] = 0.0
         e = sim.reference - meas
         if was.any():
             keep = ~was
@@ -411,16 +500,7 @@ class StageEngine:
             self._e_base[idx[~base_was]] = e[k:][~base_was]
         else:
             self._e_base[sel] = e[k:]
-        self.iteration[sel] += 1
-        self.prev_action[sel] = actions
-        res = self.last if self.last is not None else self._result_template()
-        self._write(res, sel, met, base_rms, div)
-        rms_list = met["contour_rms_um"].tolist()
-        base_list = base_rms.tolist()
-        for j, i in enumerate(idx.tolist()):
-            self.history[i].append((rms_list[j], base_list[j]))
-        self.last = res
-        return res
+        return met, base_rms, base_div
 
     # --- pieces --------------------------------------------------------------------------------
     def _update(self, u, e, eps, direction, g, u_base, e_base, out) -> None:
@@ -435,10 +515,11 @@ class StageEngine:
         v -= kd * e[..., :-1]
         v += u
         if self.scheme != "ilc":
-            s = (g[:, 5:6] + g[:, 6:7]) * eps[:, 1:] - g[:, 6:7] * eps[:, :-1]
-            if self.scheme == "ilc+nlccilc":
-                s = s * (1.0 + nonlinear_gain(eps[:, 1:], g[:, 7:8], g[:, 8:9]))
-            v += direction[..., 1:] * s[:, None, :]
+            with np.errstate(invalid="ignore", over="ignore"):  # diverged runs: zeroed below
+                s = (g[:, 5:6] + g[:, 6:7]) * eps[:, 1:] - g[:, 6:7] * eps[:, :-1]
+                if self.scheme == "ilc+nlccilc":
+                    s = s * (1.0 + nonlinear_gain(eps[:, 1:], g[:, 7:8], g[:, 8:9]))
+                v += direction[..., 1:] * s[:, None, :]
         vb = out[k:]
         np.multiply(self._base_kpkd, e_base[..., 1:], out=vb)
         vb -= self._base_kd * e_base[..., :-1]
@@ -479,27 +560,19 @@ class StageEngine:
                         np.ascontiguousarray(volt), np.ascontiguousarray(eps_true_w),
                         np.ascontiguousarray(eps_meas), lo, hi, rms_t, max_t, worst_e, worst_u,
                         rms_m, max_m, trk, trk_m)
-        diverged = ~((worst_e <= DIVERGENCE_LIMIT_UM) & (worst_u <= DIVERGENCE_LIMIT_V))
-        out = {
-            "contour_rms_um": rms_t[:k],
-            "contour_max_um": max_t[:k],
-            "contour_rms_measured_um": rms_m,
-            "contour_max_measured_um": max_m,
-            "tracking_rms_um": trk,
-            "tracking_rms_measured_um": trk_m,
-            "saturated": np.asarray(sat[:k], dtype=bool).copy(),
-            "diverged": diverged[:k],
-        }
-        em = eps_meas[:, lo:hi]
+        return self._collect(rms_t, max_t, worst_e, worst_u, sat, rms_m, max_m, trk, trk_m,
+                             eps_meas[:, lo:hi])
+
+    def _bands(self, em: np.ndarray, rms_m: np.ndarray) -> np.ndarray:
+        """RMS of the measured contour error ``em`` (k, window) in ``BANDS_HZ`` (k, 4), finite."""
         finite = bool((rms_m < METRIC_CAP).all())
         if not finite:
             em = np.clip(np.nan_to_num(em, nan=METRIC_CAP), -METRIC_CAP, METRIC_CAP)
         spec = np.fft.rfft(em, axis=-1)
         power = spec.real**2 + spec.imag**2
         power[:, 1:] *= 2.0  # one-sided
-        bands = np.sqrt(power @ self._band_weights) / (hi - lo)
-        out["bands"] = bands if finite else np.minimum(np.nan_to_num(bands, nan=METRIC_CAP), METRIC_CAP)
-        return out, rms_t[k:], diverged[k:]
+        bands = np.sqrt(power @ self._band_weights) / em.shape[-1]
+        return bands if finite else np.minimum(np.nan_to_num(bands, nan=METRIC_CAP), METRIC_CAP)
 
     def _result_template(self) -> StepResult:
         R = self.R

@@ -1,0 +1,294 @@
+"""One compiled call per engine step: learning update, Q filter, noise, both trials, contour
+errors and window metrics of every run, the runs spread over threads.
+
+``StageEngine.step`` used to make a dozen NumPy and Numba calls per step (update, zero-phase Q
+filter, noise draws, the trial, two contour-error passes, metrics), each over the whole batch and
+each with its own temporaries. ``fused_step`` does the same arithmetic, in the same order, run by
+run inside one ``numba.prange`` loop: the update and Q filter of the agent's and the baseline's
+input, the gauge noise drawn from the run's own ``numpy.random.Generator`` (Numba's Generator
+gives NumPy's numbers, and each run's generator is used by one thread only), both closed-loop
+trials interleaved in one sample loop, the exact contour error of the agent's measured positions
+(kept for the next update) and of both true positions over the measurement window, and the
+window metrics. The engine's reference path (``StageEngine(..., fast=False)``) makes the separate
+calls; the tests hold the two to 1e-12.
+
+Only circles and squares have a compiled nearest-point kernel; an engine of another path uses the
+reference path.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+try:  # pragma: no cover - exercised implicitly
+    import numba
+
+    HAVE_NUMBA = True
+except ImportError:  # pragma: no cover
+    HAVE_NUMBA = False
+
+#: Path kinds the fused kernel knows.
+PATH_CIRCLE = 0
+PATH_SQUARE = 1
+#: Batches of at least this many runs are spread over threads.
+PARALLEL_MIN_RUNS = 4
+#: Scheme codes: plain ILC, linear CCILC, nonlinear CCILC.
+SCHEME_CODES = {"ilc": 0, "ilc+ccilc": 1, "ilc+nlccilc": 2}
+
+
+def _update_row(scheme, g, u, e, eps, direction, out):
+    """SPEC Eqs. 5, 8, 10 for one run before Q: ``out (2, N)`` from ``u (2, N)``, ``e (2, N+1)``,
+    ``eps (N+1)``, ``direction (2, N+1)`` and the gain row ``g (9,)``; the operations of
+    ``StageEngine._update``, in its order."""
+    n = u.shape[1]
+    for a in range(2):
+        kp = g[a]
+        kd = g[2 + a]
+        kpkd = kp + kd
+        for j in range(n):
+            out[a, j] = kpkd * e[a, j + 1] - kd * e[a, j] + u[a, j]
+    if scheme == 0:
+        return
+    ckp = g[5]
+    ckd = g[6]
+    cc = ckp + ckd
+    alpha = g[7]
+    delta = g[8]
+    for j in range(n):
+        s = cc * eps[j + 1] - ckd * eps[j]
+        if scheme == 2:
+            ae = abs(eps[j + 1])
+            if delta > 0.0:
+                phi = alpha * max(0.0, 1.0 - delta / max(ae, delta))
+            else:
+                phi = alpha * (1.0 - delta / ae) if ae > delta else 0.0
+            s = s * (1.0 + phi)
+        out[0, j] += direction[0, j + 1] * s
+        out[1, j] += direction[1, j + 1] * s
+
+
+def _filtfilt_row(b, a, zi, p, x, ext, z, out):
+    """``scipy.signal.filtfilt(b, a, x, padtype="even", padlen=p)`` of one row ``x`` into
+    ``out`` (``ext``: scratch of at least ``len(x) + 2 p``; ``z``: scratch of ``len(zi)``); the
+    arithmetic of ``schemes._filtfilt_rows_loop``."""
+    n = x.shape[0]
+    m = zi.shape[0]
+    ln = n + 2 * p
+    for k in range(p):
+        ext[k] = x[p - k]
+        ext[p + n + k] = x[n - 2 - k]
+    for k in range(n):
+        ext[p + k] = x[k]
+    for direction in range(2):
+        start = ln - 1 if direction == 1 else 0
+        x0 = ext[start]
+        for i in range(m):
+            z[i] = zi[i] * x0
+        for j in range(ln):
+            k = ln - 1 - j if direction == 1 else j
+            xk = ext[k]
+            yk = b[0] * xk + z[0]
+            for i in range(m - 1):
+                z[i] = b[i + 1] * xk + z[i + 1] - a[i + 1] * yk
+            z[m - 1] = b[m] * xk - a[m] * yk
+            ext[k] = yk
+    for k in range(n):
+        out[k] = ext[p + k]
+
+
+def _filtfilt4_order2(b, a, zi, bb, ba, bzi, p, x, ext, out):
+    """``_filtfilt_row`` of the four rows of ``x (4, N)`` at once for second-order filters: rows
+    0, 1 with (b, a, zi), rows 2, 3 with (bb, ba, bzi), all with pad length ``p``; the four
+    recursions interleaved in one loop, each with the arithmetic of ``_filtfilt_row``
+    (``ext``: scratch (4, N + 2 p)). Writes ``out (4, N)``."""
+    n = x.shape[1]
+    ln = n + 2 * p
+    for r in range(4):
+        for k in range(p):
+            ext[r, k] = x[r, p - k]
+            ext[r, p + n + k] = x[r, n - 2 - k]
+        for k in range(n):
+            ext[r, p + k] = x[r, k]
+    b0, b1, b2, a1, a2 = b[0], b[1], b[2], a[1], a[2]
+    c0, c1, c2, d1, d2 = bb[0], bb[1], bb[2], ba[1], ba[2]
+    for direction in range(2):
+        start = ln - 1 if direction == 1 else 0
+        s0 = ext[0, start]
+        s1 = ext[1, start]
+        s2 = ext[2, start]
+        s3 = ext[3, start]
+        z00, z01 = zi[0] * s0, zi[1] * s0
+        z10, z11 = zi[0] * s1, zi[1] * s1
+        z20, z21 = bzi[0] * s2, bzi[1] * s2
+        z30, z31 = bzi[0] * s3, bzi[1] * s3
+        for j in range(ln):
+            k = ln - 1 - j if direction == 1 else j
+            x0 = ext[0, k]
+            x1 = ext[1, k]
+            x2 = ext[2, k]
+            x3 = ext[3, k]
+            y0 = b0 * x0 + z00
+            y1 = b0 * x1 + z10
+            y2 = c0 * x2 + z20
+            y3 = c0 * x3 + z30
+            z00 = b1 * x0 + z01 - a1 * y0
+            z10 = b1 * x1 + z11 - a1 * y1
+            z20 = c1 * x2 + z21 - d1 * y2
+            z30 = c1 * x3 + z31 - d1 * y3
+            z01 = b2 * x0 - a2 * y0
+            z11 = b2 * x1 - a2 * y1
+            z21 = c2 * x2 - d2 * y2
+            z31 = c2 * x3 - d2 * y3
+            ext[0, k] = y0
+            ext[1, k] = y1
+            ext[2, k] = y2
+            ext[3, k] = y3
+    for r in range(4):
+        for k in range(n):
+            out[r, k] = ext[r, p + k]
+
+
+def _fused_loop(A, B, C, cpl, c0, c1, ulim, hyst, x0, uf0, ref, path_kind, pcx, pcy, psize,
+                lo, hi, idx, scheme, g, qb, qa, qzi, qpad, g_base, bqb, bqa, bqzi, bqpad, was,
+                base_was, meas_gens, meas_std, dist_gens, dist_std, u, u_base, e, eps, direction,
+                e_base, last_pos, rms_t, max_t, worst_e, worst_u, sat, rms_m, max_m, trk, trk_m, eps_win):
+    """The fused step (see the module docstring). Runs ``idx[j]`` (j < k) of the state arrays
+    (leading size R) are advanced; outputs have leading size 2 k (agent rows j, baseline rows
+    k + j) or k (the agent's measured metrics; ``eps_win (k, hi - lo)``: its measured contour
+    error over the window)."""
+    k = idx.shape[0]
+    n = u.shape[2]
+    width = hi - lo
+    cap = 1.0e6
+    pmax = max(qpad, bqpad)
+    order2 = qzi.shape[1] == 2 and bqzi.shape[0] == 2 and qpad == bqpad
+    for j in numba.prange(k):
+        r = idx[j]
+        uff = np.empty((2, 2, n))
+        v = np.zeros((2, 2, n))
+        # --- learning update and Q filter: agent (v[0]), baseline (v[1]); zero when frozen -----
+        if not was[j]:
+            _update_row_c(scheme, g[j], u[r], e[r], eps[r], direction[r], v[0])
+        if not base_was[j]:
+            _update_row_c(0, g_base, u_base[r], e_base[r], eps[r], direction[r], v[1])
+        if order2:
+            ext4 = np.empty((4, n + 2 * qpad))
+            _filtfilt4_c(qb[j], qa[j], qzi[j], bqb, bqa, bqzi, qpad, v.reshape(4, n), ext4,
+                         uff.reshape(4, n))
+        else:
+            ext = np.empty(n + 2 * pmax)
+            z = np.empty(max(qzi.shape[1], bqzi.shape[0]))
+            for a in range(2):
+                _filtfilt_row_c(qb[j], qa[j], qzi[j], qpad, v[0, a], ext, z, uff[0, a])
+                _filtfilt_row_c(bqb, bqa, bqzi, bqpad, v[1, a], ext, z, uff[1, a])
+        # --- common random numbers: one draw for both trials -----------------------------------
+        noise = np.zeros((2, 2, n + 1))
+        if meas_std > 0.0:
+            gen = meas_gens[r]
+            for a in range(2):
+                for t in range(n + 1):
+                    noise[0, a, t] = gen.standard_normal() * meas_std
+            noise[1] = noise[0]
+        dist = np.zeros((2, 2, n))
+        if dist_std > 0.0:
+            gen = dist_gens[r]
+            for a in range(2):
+                for t in range(n):
+                    dist[0, a, t] = gen.standard_normal() * dist_std
+            dist[1] = dist[0]
+        # --- both trials in one sample loop ---------------------------------------------------
+        y = np.empty((2, 2, n + 1))
+        volt = np.empty((2, 2, n))
+        sat2 = np.zeros(2, dtype=np.bool_)
+        _trial_c(A, B, C, cpl, c0, c1, ulim, hyst, x0, uf0, ref, uff, noise, dist, y, volt, sat2)
+        # --- contour errors -------------------------------------------------------------------
+        meas = np.empty((1, 2, n + 1))
+        for a in range(2):
+            for t in range(n + 1):
+                meas[0, a, t] = y[0, a, t] + noise[0, a, t]
+        eps_m = np.empty((1, n + 1))
+        dir_m = np.empty((1, 2, n + 1))
+        near = np.empty((2, 2, n + 1))
+        eps_w = np.empty((2, width))
+        dir_w = np.empty((2, 2, width))
+        if path_kind == 0:
+            _circle_c(pcx, pcy, psize, meas, eps_m, dir_m, near[:1])
+            _circle_c(pcx, pcy, psize, y[:, :, lo:hi], eps_w, dir_w, near[:, :, :width])
+        else:
+            _square_c(pcx, pcy, psize, meas, eps_m, dir_m, near[:1])
+            _square_c(pcx, pcy, psize, y[:, :, lo:hi], eps_w, dir_w, near[:, :, :width])
+        # --- metrics (the arithmetic of engine._metrics_loop) ---------------------------------
+        for t in range(2):
+            row = j + t * k
+            _window_c(eps_w[t:t + 1], 0, width, rms_t[row:row + 1], max_t[row:row + 1])
+        _window_c(eps_m, lo, hi, rms_m[j:j + 1], max_m[j:j + 1])
+        for s in range(width):
+            eps_win[j, s] = eps_m[0, lo + s]
+        for t in range(2):
+            we = 0.0
+            wu = 0.0
+            for a in range(2):
+                for s in range(n + 1):
+                    val = abs(ref[a, s] - y[t, a, s])
+                    if not val <= we:  # NaN too
+                        we = val if np.isfinite(val) else np.inf
+                for s in range(n):
+                    val = abs(volt[t, a, s])
+                    if not val <= wu:
+                        wu = val if np.isfinite(val) else np.inf
+            worst_e[j + t * k] = we
+            worst_u[j + t * k] = wu
+            sat[j + t * k] = sat2[t]
+        for a in range(2):
+            st = 0.0
+            sm = 0.0
+            for s in range(lo, hi):
+                dt = ref[a, s] - y[0, a, s]
+                dm = ref[a, s] - meas[0, a, s]
+                st += dt * dt
+                sm += dm * dm
+            trk[j, a] = min(np.sqrt(st / width), cap) if np.isfinite(st) else cap
+            trk_m[j, a] = min(np.sqrt(sm / width), cap) if np.isfinite(sm) else cap
+        # --- the learning state for the next iteration ----------------------------------------
+        for a in range(2):
+            for s in range(n):
+                u[r, a, s] = uff[0, a, s]
+                u_base[r, a, s] = uff[1, a, s]
+        if not was[j]:
+            for s in range(n + 1):
+                eps[r, s] = eps_m[0, s]
+            for a in range(2):
+                for s in range(n + 1):
+                    e[r, a, s] = ref[a, s] - meas[0, a, s]
+                    direction[r, a, s] = dir_m[0, a, s]
+                    last_pos[r, a, s] = y[0, a, s]
+        if not base_was[j]:
+            for a in range(2):
+                for s in range(n + 1):
+                    e_base[r, a, s] = ref[a, s] - (y[1, a, s] + noise[1, a, s])
+
+
+if HAVE_NUMBA:
+    from numba.typed import List as TypedList
+
+    from ..contour import _circle_kernel as _circle_c
+    from ..contour import _square_kernel as _square_c
+    from ..simulate import _trial_kernel as _trial_c
+    from ..simulate import _window_stats_kernel as _window_c
+
+    _update_row_c = numba.njit(cache=True, nogil=True)(_update_row)
+    _filtfilt_row_c = numba.njit(cache=True, nogil=True)(_filtfilt_row)
+    _filtfilt4_c = numba.njit(cache=True, nogil=True)(_filtfilt4_order2)
+    _fused_parallel = numba.njit(cache=True, nogil=True, parallel=True)(_fused_loop)
+    _fused_serial = numba.njit(cache=True, nogil=True)(_fused_loop)
+
+    def fused_step(*args) -> None:
+        """``_fused_loop`` compiled; batches of fewer than ``PARALLEL_MIN_RUNS`` runs stay on
+        the calling thread (waking the thread pool costs more than it saves)."""
+        if args[17].shape[0] < PARALLEL_MIN_RUNS:
+            _fused_serial(*args)
+        else:
+            _fused_parallel(*args)
+else:  # pragma: no cover
+    fused_step = None
+    TypedList = list
