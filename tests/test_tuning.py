@@ -155,6 +155,29 @@ def test_casadi_surrogate_and_its_gradient_match_the_simulator(periods):
     np.testing.assert_allclose(np.asarray(grad).ravel(), fd, rtol=1e-4, atol=1e-8)
 
 
+def test_casadi_long_trial_surrogate_matches_the_simulator_on_its_stretch():
+    """circle-5hz (4000 samples per period): the surrogate runs on the trial's first 1000
+    samples; its contour RMS after 30 iterations is the simulator's over those samples (the
+    long trial's own run, noise off) up to Q's end effects at the cut."""
+    from stage_env.contour import linear_contour_error
+    from stage_env.simulate import LearningRun
+    from tuning.casadi_tuner import MAX_SURROGATE_SAMPLES, Surrogate, _as_dict
+
+    task = nominal_task("circle-5hz").with_overrides(
+        noise={"measurement_std_um": 0.0, "disturbance_std_v": 0.0})
+    sim = Simulator(task)
+    assert sim.n_period > MAX_SURROGATE_SAMPLES
+    sur = Surrogate(sim, "ilc+ccilc", iterations=30)
+    assert sur.long_trial and sur.n == MAX_SURROGATE_SAMPLES
+    g = task.gains_for("ilc+ccilc").replace(q_cutoff_hz=float(sur.q_grid[7]))
+    run = LearningRun(sim, "ilc+ccilc", [0], contour="linear")
+    for _ in range(31):
+        run.step(g)
+    eps = linear_contour_error(sim.normal, sim.reference - run.record.measured[0])
+    simulated = float(np.sqrt(np.mean(eps[: MAX_SURROGATE_SAMPLES + 1] ** 2)))
+    assert sur.objective(_as_dict(g)) == pytest.approx(simulated, rel=1e-3)
+
+
 def test_optuna_baseline_is_deterministic_and_within_budget():
     a = get_tuner("optuna").tune("circle-200hz", "ilc", budget=100, seed=1)
     b = get_tuner("optuna").tune("circle-200hz", "ilc", budget=100, seed=1)

@@ -7,13 +7,23 @@ The surrogate (nominal model, no noise) is the lifted recursion of the scheme,
     U_{i+1} = Q(f_Q) (U_i + L_e E_i + C (1 + Phi_s(eps_i)) L_eps eps_i),
 
 run for ``iterations`` iterations (30) on a trial of at most ``surrogate_periods`` periods (2,
-the last one measured), with
+the last one measured) and at most ``MAX_SURROGATE_SAMPLES`` (1000) samples per axis, with
 
 - ``Phi_s(eps) = alpha (1 - delta / sqrt(eps^2 + delta^2))``, a smooth stand-in for the
   nonlinear gain (0 at eps = 0, ``alpha (1 - delta/|eps|)`` for ``|eps| >> delta``);
 - ``Q(f_Q)`` the exact lifted zero-phase Butterworth filters precomputed on a grid of cutoffs and
   blended with smooth (Gaussian, normalised) weights in log f_Q, so that the cutoff is a
   continuous decision variable.
+
+**Long trials** (a period of more than 1000 samples per axis, e.g. ``circle-5hz``: 4000): the
+surrogate runs on the trial's first 1000 samples, all of them measured. P is causal, so its
+leading 1000 x 1000 block is exactly the long trial's, and the impulse responses of the closed
+loop and of Q are short against 1000 samples (50 ms), so the truncated recursion is the long
+trial's own learning dynamics on that stretch, up to Q's end effects at the cut; the stretch
+holds the start-up transient, which is what ILC must learn on a slow path. The constraints are
+per frequency and do not depend on the trial length; the certificate (``best_certified``) is
+the exact analysis of the whole trial (matrix-free at this size), and the scoring runs are whole
+trials.
 
 For a linear scheme (alpha = 0) on a cutoff of the grid the surrogate is the simulator's own
 iteration on the nominal model (the lifted map is exact), which the tests check together with its
@@ -34,10 +44,10 @@ ends the list); the best certified one is returned.
 from __future__ import annotations
 
 import numpy as np
-from scipy import signal
+from scipy import linalg, signal
 
 from stage_env.envs.engine import ACTION_SCALES, action_dim, gains_to_action_vector
-from stage_env.feedback import closed_loop
+from stage_env.feedback import closed_loop, markov_parameters
 from stage_env.gains import GainSet
 from stage_env.lifted import LiftedSystem
 from stage_env.schemes import ZeroPhaseLowpass
@@ -49,7 +59,8 @@ from .random_search import TUNING_SEED_BASE
 
 Q_GRID_HZ = tuple(np.geomspace(100.0, 5000.0, 15))
 CONSTRAINT_POINTS = 80
-#: the dense lifted surrogate is limited to this many samples per axis
+#: the dense lifted surrogate is limited to this many samples per axis (longer periods: the
+#: long-trial route, the trial's first MAX_SURROGATE_SAMPLES samples)
 MAX_SURROGATE_SAMPLES = 1000
 
 
@@ -68,35 +79,44 @@ class Surrogate:
 
     def __init__(self, sim: Simulator, scheme: str, iterations: int = 30, surrogate_periods: int = 2,
                  order: int = 2, q_grid_hz=Q_GRID_HZ) -> None:
-        if sim.n_period > MAX_SURROGATE_SAMPLES:
-            raise ValueError(
-                f"casadi tuner: a period of {sim.n_period} samples per axis is beyond its dense "
-                f"lifted surrogate (at most {MAX_SURROGATE_SAMPLES}); use --method cvxpy"
-            )
-        periods = max(1, min(sim.task.periods, surrogate_periods,
-                             MAX_SURROGATE_SAMPLES // sim.n_period))
-        task = sim.task.with_overrides(trajectory={"periods": periods, "measure_periods": 1},
-                                       noise={"measurement_std_um": 0.0, "disturbance_std_v": 0.0})
+        self.long_trial = sim.n_period > MAX_SURROGATE_SAMPLES
+        quiet = {"measurement_std_um": 0.0, "disturbance_std_v": 0.0}
+        if self.long_trial:
+            # the long-trial route: the first MAX_SURROGATE_SAMPLES samples of the trial, all
+            # measured (see the module docstring)
+            task = sim.task.with_overrides(noise=quiet)
+        else:
+            periods = max(1, min(sim.task.periods, surrogate_periods,
+                                 MAX_SURROGATE_SAMPLES // sim.n_period))
+            task = sim.task.with_overrides(trajectory={"periods": periods, "measure_periods": 1},
+                                           noise=quiet)
         self.sim = Simulator(task)
         self.scheme = scheme
         self.iterations = iterations
         self.order = order
         g0 = task.gains_for(scheme)
         ls = LiftedSystem(self.sim, scheme, g0)
-        n = self.sim.n
+        n = MAX_SURROGATE_SAMPLES if self.long_trial else self.sim.n
         self.n = n
-        self.P = [ls.P_dense(0), ls.P_dense(1)]
-        self.K = ls.k  # (2, N), lifted index i <-> sample i + 1
-        rec = self.sim.trial(np.zeros((1, 2, n)))
-        self.E0 = (self.sim.reference - rec.position[0])[:, 1:]  # e(1) ... e(N)
+        # P is lower-triangular Toeplitz: its leading n x n block is P of a trial of n samples
+        h = [markov_parameters(*cl, n + 1) for cl in ls.cl]
+        self.P = [linalg.toeplitz(hh[1:], np.zeros(n)) for hh in h]
+        self.K = ls.k[:, :n]  # (2, N), lifted index i <-> sample i + 1
+        rec = self.sim.trial(np.zeros((1, 2, self.sim.n)))
+        self.E0 = (self.sim.reference - rec.position[0])[:, 1 : n + 1]  # e(1) ... e(n)
         self.q_grid = np.asarray(q_grid_hz, dtype=float)
         self.Qs = [ZeroPhaseLowpass(fc, order).apply(np.eye(n)).T for fc in self.q_grid]
-        m = self.sim.measure
-        # lifted index i is sample i + 1 (sample 0 is the initial condition, not in the lifted
-        # vector), so samples max(start, 1) ... stop - 1 are lifted (start - 1) ... (stop - 2);
-        # a one-period surrogate (square: 1000 samples per period) measures from sample 1
-        self.window = slice(max(m.start - 1, 0), m.stop - 1)
-        self.n_measure = m.stop - m.start  # the RMS is over the measured window (e(0) = 0)
+        if self.long_trial:
+            self.window = slice(0, n)
+            self.n_measure = n + 1  # samples 0 ... n (e(0) = 0)
+        else:
+            m = self.sim.measure
+            # lifted index i is sample i + 1 (sample 0 is the initial condition, not in the
+            # lifted vector), so samples max(start, 1) ... stop - 1 are lifted (start - 1) ...
+            # (stop - 2); a one-period surrogate (square: 1000 samples per period) measures
+            # from sample 1
+            self.window = slice(max(m.start - 1, 0), m.stop - 1)
+            self.n_measure = m.stop - m.start  # the RMS is over the measured window (e(0) = 0)
         # Gaussian blend of width 0.3 grid steps: on a grid cutoff the neighbours weigh < 2e-5
         self.width = 0.3 * float(np.mean(np.diff(np.log(self.q_grid))))
 
