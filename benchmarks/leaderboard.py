@@ -25,6 +25,7 @@ from __future__ import annotations
 import csv
 import io
 import json
+import multiprocessing
 import os
 import platform
 import sys
@@ -234,7 +235,10 @@ class _Executor:
         if self.kind == "local" and self.workers > 1:
             from concurrent.futures import ProcessPoolExecutor
 
-            self.pool = ProcessPoolExecutor(max_workers=self.workers)
+            # spawn, not fork: the parent may have started Numba's OpenMP threads, which a
+            # forked child must not inherit
+            self.pool = ProcessPoolExecutor(max_workers=self.workers,
+                                            mp_context=multiprocessing.get_context("spawn"))
         elif self.kind == "dask":
             from distributed import Client, LocalCluster
 
@@ -250,12 +254,13 @@ class _Executor:
         if self.client is not None:
             from distributed import as_completed
 
-            for f in as_completed([self.client.submit(fn, *a, pure=False) for a in arglists]):
+            for f in as_completed([self.client.submit(_one_thread, fn, *a, pure=False)
+                                   for a in arglists]):
                 yield f.result()
         elif self.pool is not None:
             from concurrent.futures import as_completed
 
-            for f in as_completed([self.pool.submit(fn, *a) for a in arglists]):
+            for f in as_completed([self.pool.submit(_one_thread, fn, *a) for a in arglists]):
                 yield f.result()
         else:
             for a in arglists:
@@ -269,6 +274,15 @@ class _Executor:
         if self.cluster is not None:
             self.cluster.close()
         return False
+
+
+def _one_thread(fn, *args):
+    """Run a job in a worker process with one Numba thread: the workers already share the
+    cores, and threaded kernels in every worker would oversubscribe them."""
+    import numba
+
+    numba.set_num_threads(1)
+    return fn(*args)
 
 
 def _iterations_to_10pct(hist: list[float]) -> int:

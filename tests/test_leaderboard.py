@@ -60,11 +60,15 @@ def test_resume_skips_finished_cells_and_gives_the_same_table(tmp_path):
     assert (out / "leaderboard.md").read_text().count("| circle-200hz |") == 3
 
 
-def test_dask_executor_gives_the_same_cells_as_local(tmp_path):
-    pytest.importorskip("distributed")
+@pytest.mark.parametrize("executor, workers", [("dask", 1), ("local", 2)])
+def test_worker_executors_give_the_same_cells_as_in_process(tmp_path, executor, workers):
+    """Dask, and the local pool of spawned processes (one Numba thread each), against the
+    cells computed in this process."""
+    if executor == "dask":
+        pytest.importorskip("distributed")
     kw = {**TINY, "methods": ["pi", "ilc"], "seeds": 1}
     a = run_leaderboard(out_dir=tmp_path / "local", workers=1, **kw)
-    b = run_leaderboard(out_dir=tmp_path / "dask", executor="dask", workers=1, **kw)
+    b = run_leaderboard(out_dir=tmp_path / "dask", executor=executor, workers=workers, **kw)
     for name in (cell_name("circle-200hz", "pi", 0), cell_name("circle-200hz", "ilc", 0)):
         ca = json.loads((tmp_path / "local" / "cells" / name).read_text())
         cb = json.loads((tmp_path / "dask" / "cells" / name).read_text())
