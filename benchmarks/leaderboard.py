@@ -35,6 +35,8 @@ from pathlib import Path
 
 import numpy as np
 
+from stage_env.atomic import atomic_write
+
 PAPER_SCHEMES = ("pi", "ilc", "ilc+ccilc", "ilc+nlccilc")
 TUNERS = ("random", "cvxpy", "casadi", "optuna", "rl")
 TUNED_SCHEME = "ilc+nlccilc"
@@ -54,12 +56,6 @@ RULE = (
     "failed cell comes after every method without. Overall order: mean rank over the tasks, "
     "ties broken by the mean worst-case plant RMS."
 )
-
-
-def _atomic(path: Path, data: str | bytes) -> None:
-    tmp = path.with_name(path.name + ".tmp")
-    tmp.write_bytes(data.encode() if isinstance(data, str) else data)
-    os.replace(tmp, path)
 
 
 def cell_name(task: str, method: str, seed: int) -> str:
@@ -199,14 +195,14 @@ def run_leaderboard(tasks=QUICK["tasks"], methods=PAPER_SCHEMES + TUNERS, seeds:
     with _Executor(executor, address, workers, len(jobs) + len(todo)) as ex:
         # phase 1: tune each method once per task; phase 2: evaluate every cell
         for res in ex.map(tune_job, jobs):
-            _atomic(tuned_path(res["task"], res["method"]), json.dumps(res, indent=1))
+            atomic_write(tuned_path(res["task"], res["method"]), json.dumps(res, indent=1))
             bar.update(1)
         args = []
         for t, m, sd in todo:
             tuned = json.loads(tuned_path(t, m).read_text()) if m not in PAPER_SCHEMES else None
             args.append((t, m, sd, tuned, iterations, plants))
         for res in ex.map(run_cell, args):
-            _atomic(out / "cells" / cell_name(res["task"], res["method"], res["seed"]),
+            atomic_write(out / "cells" / cell_name(res["task"], res["method"], res["seed"]),
                     json.dumps(res, indent=1))
             bar.update(1)
     bar.close()
@@ -391,8 +387,8 @@ def write_outputs(doc: dict, cells: list[dict], out: Path) -> None:
     if errors:
         lines += ["", "## Failed cells", ""]
         lines += [f"- {c['task']} / {c['method']} / seed {c['seed']}: {c['error']}" for c in errors]
-    _atomic(out / "leaderboard.md", "\n".join(lines) + "\n")
-    _atomic(out / "leaderboard.json", json.dumps(doc, indent=1))
+    atomic_write(out / "leaderboard.md", "\n".join(lines) + "\n")
+    atomic_write(out / "leaderboard.json", json.dumps(doc, indent=1))
     buf = io.StringIO()
     keys = ["task", "method", "cells", "failed", "contour_rms_um", "contour_rms_std_um",
             "contour_max_um", "ratio_to_floor", "iterations_to_10pct", "worst_plant_rms_um",
@@ -400,7 +396,7 @@ def write_outputs(doc: dict, cells: list[dict], out: Path) -> None:
     w = csv.DictWriter(buf, fieldnames=keys, extrasaction="ignore")
     w.writeheader()
     w.writerows(doc["rows"])
-    _atomic(out / "leaderboard.csv", buf.getvalue())
+    atomic_write(out / "leaderboard.csv", buf.getvalue())
     tasks = doc["tasks"]
     fig, axes = plt.subplots(1, len(tasks), figsize=(5.5 * len(tasks), 4), squeeze=False)
     for ax, t in zip(axes[0], tasks, strict=True):
@@ -415,7 +411,7 @@ def write_outputs(doc: dict, cells: list[dict], out: Path) -> None:
     b = io.BytesIO()
     fig.savefig(b, format="png", dpi=100)
     plt.close(fig)
-    _atomic(out / "leaderboard_iterations.png", b.getvalue())
+    atomic_write(out / "leaderboard_iterations.png", b.getvalue())
     fig, ax = plt.subplots(figsize=(7, 3.5))
     rk = doc["ranking"]
     ax.bar([r["method"] for r in rk], [r["mean_rank"] for r in rk], color="tab:blue")
@@ -425,4 +421,4 @@ def write_outputs(doc: dict, cells: list[dict], out: Path) -> None:
     b = io.BytesIO()
     fig.savefig(b, format="png", dpi=100)
     plt.close(fig)
-    _atomic(out / "leaderboard_score.png", b.getvalue())
+    atomic_write(out / "leaderboard_score.png", b.getvalue())

@@ -10,12 +10,12 @@ from __future__ import annotations
 import csv
 import io
 import json
-import os
 import sys
 from pathlib import Path
 
 import numpy as np
 
+from stage_env.atomic import atomic_write
 from stage_env.contour import contour_error
 from stage_env.schemes import SCHEMES
 from stage_env.simulate import Simulator, learning_run
@@ -24,16 +24,10 @@ TASKS = ("circle-5hz", "circle-200hz", "square")
 LABELS = {"pi": "PI", "ilc": "ILC", "ilc+ccilc": "ILC & CCILC", "ilc+nlccilc": "ILC & nonlinear CCILC"}
 
 
-def _atomic_write(path: Path, data: str | bytes) -> None:
-    tmp = path.with_name(path.name + ".tmp")
-    tmp.write_bytes(data.encode() if isinstance(data, str) else data)
-    os.replace(tmp, path)
-
-
 def _savefig(fig, path: Path) -> None:
     buf = io.BytesIO()
     fig.savefig(buf, format="png", dpi=110)
-    _atomic_write(path, buf.getvalue())
+    atomic_write(path, buf.getvalue())
 
 
 def run_experiments(iterations: int = 30, seeds=(0, 1, 2), progress: bool = False) -> dict:
@@ -253,15 +247,15 @@ def run_paper(out_dir: str | Path = "paper-out", iterations: int = 30, seeds=(0,
     results = run_experiments(iterations, seeds, progress)
     table = rows(results)
     found = findings(table, results)
-    _atomic_write(out / "paper.md", markdown(table, found, iterations, seeds))
+    atomic_write(out / "paper.md", markdown(table, found, iterations, seeds))
     buf = io.StringIO()
     w = csv.DictWriter(buf, fieldnames=list(table[0]))
     w.writeheader()
     w.writerows(table)
-    _atomic_write(out / "paper.csv", buf.getvalue())
+    atomic_write(out / "paper.csv", buf.getvalue())
     doc = {"iterations": iterations, "seeds": list(seeds), "table": table,
            "findings": [{"finding": t, "reproduced": ok, "why": why} for t, ok, why in found]}
-    _atomic_write(out / "paper.json", json.dumps(doc, indent=2))
+    atomic_write(out / "paper.json", json.dumps(doc, indent=2))
     figs = figures(results, out)
     if progress:
         print(f"wrote {out / 'paper.md'}, paper.csv, paper.json and {len(figs)} figures",

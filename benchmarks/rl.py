@@ -18,9 +18,9 @@ from pathlib import Path
 
 import numpy as np
 
+from stage_env.atomic import atomic_write
 from stage_env.gains import GainSet
 from tuning.rl.evaluate import EVAL_SEEDS, evaluate_policy, write_report
-from tuning.rl.train import atomic_write_bytes
 from tuning.rl.tuner import RLTuner
 
 
@@ -93,7 +93,7 @@ def main(argv: list[str] | None = None) -> int:
                          f"{s['q_cutoff_hz']:.0f} | {s['kp_eps']:.3g} | {s['kd_eps']:.3g} | "
                          f"{s['alpha']:.3g} | {s['delta_um']:.3g} |")
     lines += ["", "Per-iteration table: rl_eval.md; figure: rl_eval.png.", ""]
-    atomic_write_bytes(out / "rl.md", lambda q: Path(q).write_text("\n".join(lines)))
+    atomic_write(out / "rl.md", "\n".join(lines))
     print("\n".join(lines))
     return 0
 

@@ -16,6 +16,7 @@ import platform
 import sys
 from pathlib import Path
 
+from stage_env.atomic import atomic_write
 from stage_env.simulate import learning_run
 from stage_env.tasks import load_task
 from tuning import get_tuner
@@ -23,12 +24,6 @@ from tuning import get_tuner
 EVAL_SEEDS = (0, 1, 2, 3, 4)
 ROBUST_TRUTH = {"preset": "nominal", "gain_scale_x": 1.15, "gain_scale_y": 1.15,
                 "flexible_mode_hz": 2000.0, "coupling": 0.01}
-
-
-def _atomic(path: Path, text: str) -> None:
-    tmp = path.with_name(path.name + ".tmp")
-    tmp.write_text(text)
-    os.replace(tmp, path)
 
 
 def run(tasks, methods, scheme="ilc+nlccilc", out: Path | None = None) -> list[dict]:
@@ -75,8 +70,8 @@ def run(tasks, methods, scheme="ilc+nlccilc", out: Path | None = None) -> list[d
     print(text)
     if out is not None:
         out.mkdir(parents=True, exist_ok=True)
-        _atomic(out / "tuners.md", text)
-        _atomic(out / "tuners.json", json.dumps(rows, indent=2))
+        atomic_write(out / "tuners.md", text)
+        atomic_write(out / "tuners.json", json.dumps(rows, indent=2))
     return rows
 
 

@@ -111,10 +111,9 @@ class GainSet:
     def to_json(self, path: str | Path | None = None) -> str:
         text = json.dumps(self.to_dict(), indent=2) + "\n"
         if path is not None:
-            p = Path(path)
-            tmp = p.with_name(p.name + ".tmp")
-            tmp.write_text(text)
-            tmp.replace(p)
+            from .atomic import atomic_write
+
+            atomic_write(path, text)
         return text
 
     @classmethod

@@ -13,13 +13,13 @@ from typing import Any
 
 import numpy as np
 
+from stage_env.atomic import atomic_write, atomic_write_json
 from stage_env.envs.engine import ACTION_NAMES
 from stage_env.gains import GainSet
 from stage_env.simulate import learning_run
 from stage_env.tasks import load_task
 
 from .policy import load_policy, rollout
-from .train import atomic_write_bytes, atomic_write_json
 
 #: evaluation seeds (the tuners' own seeds start at 10000; training runs draw theirs from 10000 + s)
 EVAL_SEEDS = (0, 1, 2, 3, 4)
@@ -89,8 +89,8 @@ def write_report(doc: dict[str, Any], out: str | Path, stem: str = "rl_eval") ->
                              + [f"{doc['noise_floor_um'] * 1e3:.4f}", f"{r:.4f}"]))
         md.append(f"| {k} | " + " | ".join(f"{v:.2f}" for v in vals) + f" | {r:.3f} |")
     paths = [out / f"{stem}.md", out / f"{stem}.csv", out / f"{stem}.json", out / f"{stem}.png"]
-    atomic_write_bytes(paths[0], lambda p: Path(p).write_text("\n".join(md) + "\n"))
-    atomic_write_bytes(paths[1], lambda p: Path(p).write_text("\n".join(rows) + "\n"))
+    atomic_write(paths[0], "\n".join(md) + "\n")
+    atomic_write(paths[1], "\n".join(rows) + "\n")
     atomic_write_json(paths[2], doc)
     fig, ax = plt.subplots(figsize=(6.4, 4.0), dpi=110)
     it = np.arange(K + 1)
@@ -106,6 +106,6 @@ def write_report(doc: dict[str, Any], out: str | Path, stem: str = "rl_eval") ->
     ax.grid(True, which="both", alpha=0.3)
     ax.legend(fontsize=8)
     fig.tight_layout()
-    atomic_write_bytes(paths[3], lambda p: fig.savefig(p, format="png"))
+    atomic_write(paths[3], lambda p: fig.savefig(p, format="png"))
     plt.close(fig)
     return paths

@@ -27,6 +27,7 @@ from typing import Any
 
 import numpy as np
 
+from stage_env.atomic import atomic_write, atomic_write_json
 from stage_env.envs.engine import gains_to_action_vector
 from stage_env.tasks import Task, load_task
 
@@ -73,18 +74,6 @@ def training_plants(n: int, seed: int) -> list[dict]:
             p["flexible_mode_damping"] = float(np.exp(rng.uniform(lo, hi)))
         plants.append(p)
     return plants
-
-
-def atomic_write_bytes(path: Path, write) -> None:
-    """Call ``write(tmp_path)`` then rename ``tmp_path`` to ``path`` (atomic on one filesystem)."""
-    path = Path(path)
-    tmp = path.with_name(f".{path.name}.tmp{os.getpid()}")
-    write(tmp)
-    os.replace(tmp, path)
-
-
-def atomic_write_json(path: Path, doc: Any) -> None:
-    atomic_write_bytes(path, lambda p: Path(p).write_text(json.dumps(doc, indent=1)))
 
 
 def _algo_class(algo: str):
@@ -167,12 +156,12 @@ def save_checkpoint(model, out: Path) -> None:
     ck.mkdir(parents=True, exist_ok=True)
     steps = int(model.num_timesteps)
     name = f"model_{steps}_steps.zip"
-    atomic_write_bytes(ck / name, lambda p: model.save(str(p)) or _fix_zip(p))
+    atomic_write(ck / name, lambda p: model.save(str(p)) or _fix_zip(p))
     vn = model.get_vec_normalize_env()
     norm_name = None
     if vn is not None:
         norm_name = f"vecnormalize_{steps}_steps.pkl"
-        atomic_write_bytes(ck / norm_name, lambda p: vn.save(str(p)))
+        atomic_write(ck / norm_name, lambda p: vn.save(str(p)))
     atomic_write_json(ck / "latest.json", {"timesteps": steps, "model": name, "vecnormalize": norm_name})
     models = sorted(ck.glob("model_*_steps.zip"), key=lambda q: int(q.stem.split("_")[1]))
     for old in models[:-2]:  # keep the newest two
@@ -294,8 +283,8 @@ def _obs_norm(model) -> dict | None:
 def save_final(model, out: Path) -> None:
     import torch as th
 
-    atomic_write_bytes(out / "model.zip", lambda p: model.save(str(p)) or _fix_zip(p))
+    atomic_write(out / "model.zip", lambda p: model.save(str(p)) or _fix_zip(p))
     vn = model.get_vec_normalize_env()
     if vn is not None:
-        atomic_write_bytes(out / "vecnormalize.pkl", lambda p: vn.save(str(p)))
-    atomic_write_bytes(out / "policy.pth", lambda p: th.save(model.policy.state_dict(), p))
+        atomic_write(out / "vecnormalize.pkl", lambda p: vn.save(str(p)))
+    atomic_write(out / "policy.pth", lambda p: th.save(model.policy.state_dict(), p))

@@ -19,6 +19,7 @@ import tempfile
 from pathlib import Path
 from typing import Any
 
+from stage_env.atomic import atomic_write_json
 from stage_env.envs.engine import ACTION_NAMES, action_dim
 from stage_env.gains import GainSet
 from stage_env.simulate import Simulator
@@ -27,7 +28,7 @@ from ..base import Budget, Tuner, UncertifiedError, certify
 from ..random_search import TUNING_SEED_BASE
 from .config import load_config
 from .policy import FORMAT, FORMAT_VERSION, load_policy, rollout, sha256
-from .train import atomic_write_json, train
+from .train import train
 
 
 class RLTuner(Tuner):
