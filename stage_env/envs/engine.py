@@ -61,6 +61,7 @@ import numpy as np
 
 from ..contour import contour_error
 from ..gains import GainSet
+from ..plant import FS_HZ
 from ..schemes import butter_lowpass_batch, check_scheme, filtfilt_rows, nonlinear_gain
 from ..simulate import (
     DIVERGENCE_LIMIT_UM,
@@ -416,7 +417,9 @@ class StageEngine:
         sim = self.sim
         k = len(idx)
         lo, hi = self._lohi
-        b, a, zi = butter_lowpass_batch(g[:, 4], self.q_order)
+        fc = g[:, 4]
+        if not (fc.min() > 0.0 and fc.max() < FS_HZ / 2):  # NaN fails too
+            raise ValueError(f"q_cutoff_hz must lie in (0, {FS_HZ / 2:g}) Hz, got {fc}")
         bq, aq, zq = self._base_q
         rms_t, max_t, worst_e, worst_u = (np.empty(2 * k) for _ in range(4))
         sat = np.empty(2 * k, dtype=np.bool_)
@@ -428,7 +431,7 @@ class StageEngine:
         fused_step(
             sim._A, sim._B, sim._C, sim._cpl, sim._c0, sim._c1, sim._ulim, sim._hyst, sim._x0,
             sim._uf0, sim.reference, kind, cx, cy, size, lo, hi, idx, SCHEME_CODES[self.scheme],
-            np.ascontiguousarray(g), b, a, zi, 3 * (self.q_order + 1), self._g_base, bq[0], aq[0],
+            np.ascontiguousarray(g), self.q_order, float(FS_HZ), self._g_base, bq[0], aq[0],
             zq[0], 3 * (self.baseline_gains.q_order + 1), was, base_was, self._meas_gens,
             float(nz.measurement_std_um), self._dist_gens, float(nz.disturbance_std_v), self.u,
             self.u_base, self._e, self._eps, self._dir, self._e_base, self.last_position, rms_t,
@@ -600,18 +603,21 @@ class StageEngine:
         res.tracking_rms_um[idx] = met["tracking_rms_um"]
         res.baseline_contour_rms_um[idx] = base_rms
         res.iteration[idx] = self.iteration[idx]
-        lg = lambda x: np.log10(np.maximum(x, LOG_FLOOR_UM))  # noqa: E731
         k = len(rms)
         obs = np.empty((k, self.obs_dim))
-        obs[:, 0] = lg(met["contour_rms_measured_um"])
-        obs[:, 1] = lg(met["contour_max_measured_um"])
-        obs[:, 2:4] = lg(met["tracking_rms_measured_um"])
-        obs[:, 4] = lg(met["contour_rms_measured_um"] / max(self.noise_floor_um, LOG_FLOOR_UM))
-        obs[:, 5:9] = lg(met["bands"])
+        # the logged features (0 ... 8) in one log10 call
+        obs[:, 0] = met["contour_rms_measured_um"]
+        obs[:, 1] = met["contour_max_measured_um"]
+        obs[:, 2:4] = met["tracking_rms_measured_um"]
+        obs[:, 4] = met["contour_rms_measured_um"] / max(self.noise_floor_um, LOG_FLOOR_UM)
+        obs[:, 5:9] = met["bands"]
+        np.log10(np.maximum(obs[:, :9], LOG_FLOOR_UM), out=obs[:, :9])
         obs[:, 9] = self.iteration[idx] / self.iterations_per_run
         obs[:, OBS_BASE:] = self.prev_action[idx]
         # every input is finite (metrics are capped), so clipping is all that is needed
-        res.obs[idx] = np.clip(obs, -OBS_CLIP, OBS_CLIP)
+        np.minimum(obs, OBS_CLIP, out=obs)
+        np.maximum(obs, -OBS_CLIP, out=obs)
+        res.obs[idx] = obs
 
 
 def make_task(task: Task | str, measurement_std_um: float | None = None,

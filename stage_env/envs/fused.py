@@ -149,7 +149,7 @@ def _filtfilt4_order2(b, a, zi, bb, ba, bzi, p, x, ext, out):
 
 
 def _fused_loop(A, B, C, cpl, c0, c1, ulim, hyst, x0, uf0, ref, path_kind, pcx, pcy, psize,
-                lo, hi, idx, scheme, g, qb, qa, qzi, qpad, g_base, bqb, bqa, bqzi, bqpad, was,
+                lo, hi, idx, scheme, g, q_order, fs, g_base, bqb, bqa, bqzi, bqpad, was,
                 base_was, meas_gens, meas_std, dist_gens, dist_std, u, u_base, e, eps, direction,
                 e_base, last_pos, rms_t, max_t, worst_e, worst_u, sat, rms_m, max_m, trk, trk_m, eps_win):
     """The fused step (see the module docstring). Runs ``idx[j]`` (j < k) of the state arrays
@@ -160,10 +160,16 @@ def _fused_loop(A, B, C, cpl, c0, c1, ulim, hyst, x0, uf0, ref, path_kind, pcx, 
     n = u.shape[2]
     width = hi - lo
     cap = 1.0e6
+    qpad = 3 * (q_order + 1)
     pmax = max(qpad, bqpad)
-    order2 = qzi.shape[1] == 2 and bqzi.shape[0] == 2 and qpad == bqpad
+    order2 = q_order == 2 and bqzi.shape[0] == 2 and qpad == bqpad
     for j in numba.prange(k):
         r = idx[j]
+        # this run's Q filter (scipy.signal.butter and lfilter_zi, compiled)
+        qb = np.empty((1, q_order + 1))
+        qa = np.empty((1, q_order + 1))
+        qzi = np.empty((1, q_order))
+        _butter_c(g[j, 4:5], q_order, fs, qb, qa, qzi)
         uff = np.empty((2, 2, n))
         v = np.zeros((2, 2, n))
         # --- learning update and Q filter: agent (v[0]), baseline (v[1]); zero when frozen -----
@@ -173,13 +179,13 @@ def _fused_loop(A, B, C, cpl, c0, c1, ulim, hyst, x0, uf0, ref, path_kind, pcx, 
             _update_row_c(0, g_base, u_base[r], e_base[r], eps[r], direction[r], v[1])
         if order2:
             ext4 = np.empty((4, n + 2 * qpad))
-            _filtfilt4_c(qb[j], qa[j], qzi[j], bqb, bqa, bqzi, qpad, v.reshape(4, n), ext4,
+            _filtfilt4_c(qb[0], qa[0], qzi[0], bqb, bqa, bqzi, qpad, v.reshape(4, n), ext4,
                          uff.reshape(4, n))
         else:
             ext = np.empty(n + 2 * pmax)
-            z = np.empty(max(qzi.shape[1], bqzi.shape[0]))
+            z = np.empty(max(q_order, bqzi.shape[0]))
             for a in range(2):
-                _filtfilt_row_c(qb[j], qa[j], qzi[j], qpad, v[0, a], ext, z, uff[0, a])
+                _filtfilt_row_c(qb[0], qa[0], qzi[0], qpad, v[0, a], ext, z, uff[0, a])
                 _filtfilt_row_c(bqb, bqa, bqzi, bqpad, v[1, a], ext, z, uff[1, a])
         # --- common random numbers: one draw for both trials -----------------------------------
         noise = np.zeros((2, 2, n + 1))
@@ -273,6 +279,7 @@ if HAVE_NUMBA:
 
     from ..contour import _circle_kernel as _circle_c
     from ..contour import _square_kernel as _square_c
+    from ..schemes import _butter_rows as _butter_c
     from ..simulate import _trial_kernel as _trial_c
     from ..simulate import _window_stats_kernel as _window_c
 
