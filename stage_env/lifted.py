@@ -275,8 +275,17 @@ def analyze(
     scheme: str = "ilc+nlccilc",
     gains: GainSet | None = None,
     route: str = "auto",
+    norms: bool | str = True,
 ) -> dict:
     """Convergence numbers of ``scheme`` with ``gains`` on the task's nominal model.
+
+    Parameters
+    ----------
+    norms : bool or "if_stable"
+        Compute ``norm2`` and ``norm2_robust`` (default ``True``). ``"if_stable"``, matrix-free
+        route: only when ``rho < 1`` and ``rho_upper_gain < 1`` (else None; ``rho_upper_gain`` is
+        not computed either when ``rho >= 1``): what a certificate needs, at a fraction of the
+        cost on long trials for gain sets that fail it. The dense route computes everything.
 
     Returns
     -------
@@ -313,7 +322,18 @@ def analyze(
             bn = float(np.linalg.norm(B, 2))
             out["norm2_robust"] = nm + alpha / 2 * qn * bn
     else:
+        lazy = norms == "if_stable"
         out["rho"] = _rho_matrix_free(ls)
+        if alpha > 0:
+            out["rho_upper_gain"] = None if lazy and out["rho"] >= 1.0 else _rho_matrix_free(hi)
+        else:
+            out["rho_upper_gain"] = out["rho"]
+        stable = out["rho"] < 1.0 and out["rho_upper_gain"] is not None \
+            and out["rho_upper_gain"] < 1.0
+        if lazy and not stable:
+            out["norm2"] = out["norm2_robust"] = None
+            out["notes"] = ["norms not computed: the spectral radius condition fails"]
+            return out
         notes = []
 
         def norm_or_none(op, what):
@@ -326,7 +346,6 @@ def analyze(
 
         out["norm2"] = norm_or_none(ls.operator(), "norm2")
         if alpha > 0:
-            out["rho_upper_gain"] = _rho_matrix_free(hi)
             nm = norm_or_none(mid.operator(), "norm2_robust")
             qn = norm_or_none(_q_operator(ls), "norm2_robust (Q)") if nm is not None else None
             bn = norm_or_none(_b_operator(ls), "norm2_robust (B)") if qn is not None else None

@@ -62,6 +62,24 @@ def test_matrix_free_agrees_with_dense(scheme):
     assert d["route"] == "dense" and m["route"] == "matrix-free"
 
 
+def test_lazy_norms_give_the_verdict_and_skip_the_norms_when_it_fails():
+    """``norms="if_stable"`` (what certificates use): the same radii, and the norms only for a
+    gain set whose radii pass; a diverging set gets neither norm nor the upper-gain radius."""
+    sim = Simulator(make_task("circle", periods=3))
+    full = analyze(sim, "ilc+nlccilc", GAINS, route="matrix-free")
+    lazy = analyze(sim, "ilc+nlccilc", GAINS, route="matrix-free", norms="if_stable")
+    assert full["rho"] < 1.0 and full["rho_upper_gain"] < 1.0
+    for k in ("rho", "rho_upper_gain", "norm2", "norm2_robust"):
+        assert lazy[k] == full[k], k
+    wild = GAINS.replace(kp=(200.0, 200.0), kd=(0.0, 0.0), q_cutoff_hz=9000.0)
+    bad = analyze(sim, "ilc+nlccilc", wild, route="matrix-free", norms="if_stable")
+    assert bad["rho"] > 1.0
+    assert bad["rho_upper_gain"] is None and bad["norm2"] is None and bad["norm2_robust"] is None
+    from tuning.base import certify
+
+    assert certify(sim, "ilc+nlccilc", wild)["certified"] is False
+
+
 def test_route_selection():
     small = Simulator(make_task("circle", periods=1))
     big = Simulator(make_task("circle", freq_hz=10.0, periods=1))

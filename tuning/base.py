@@ -44,11 +44,13 @@ def certify(task: Task | str | Simulator, scheme: str, gains: GainSet) -> dict[s
     """Exact lifted analysis on the nominal model and the certificate verdict."""
     sim = task if isinstance(task, Simulator) else Simulator(nominal_task(task))
     try:
-        a = analyze(sim, scheme, gains)
+        # the norms are reported for certified gain sets only (on long trials they cost more
+        # than the verdict)
+        a = analyze(sim, scheme, gains, norms="if_stable")
     except RuntimeError as exc:  # the eigenvalue solver could not resolve rho: not certified
         return {"certified": False, "rho": None, "rho_upper_gain": None, "norm2": None,
                 "norm2_robust": None, "route": "matrix-free", "notes": [str(exc)]}
-    ok = bool(a["rho"] < 1.0 and a["rho_upper_gain"] < 1.0)
+    ok = bool(a["rho"] < 1.0 and a["rho_upper_gain"] is not None and a["rho_upper_gain"] < 1.0)
     return {
         "notes": a.get("notes", []),
         "certified": ok,
