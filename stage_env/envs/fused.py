@@ -148,14 +148,14 @@ def _filtfilt4_order2(b, a, zi, bb, ba, bzi, p, x, ext, out):
             out[r, k] = ext[r, p + k]
 
 
-def _fused_loop(A, B, C, cpl, c0, c1, ulim, hyst, x0, uf0, ref, path_kind, pcx, pcy, psize,
-                lo, hi, idx, scheme, g, q_order, fs, g_base, bqb, bqa, bqzi, bqpad, was,
-                base_was, meas_gens, meas_std, dist_gens, dist_std, u, u_base, e, eps, direction,
-                e_base, last_pos, rms_t, max_t, worst_e, worst_u, sat, rms_m, max_m, trk, trk_m, eps_win):
-    """The fused step (see the module docstring). Runs ``idx[j]`` (j < k) of the state arrays
-    (leading size R) are advanced; outputs have leading size 2 k (agent rows j, baseline rows
-    k + j) or k (the agent's measured metrics; ``eps_win (k, hi - lo)``: its measured contour
-    error over the window)."""
+def _fused_run(j, A, B, C, cpl, c0, c1, ulim, hyst, x0, uf0, ref, path_kind, pcx, pcy, psize, lo,
+               hi, idx, scheme, g, q_order, fs, g_base, bqb, bqa, bqzi, bqpad, was, base_was,
+               meas_gens, meas_std, dist_gens, dist_std, u, u_base, e, eps, direction, e_base,
+               last_pos, rms_t, max_t, worst_e, worst_u, sat, rms_m, max_m, trk, trk_m, eps_win):
+    """Run ``idx[j]`` of the fused step (the body of ``_fused_serial_loop`` and
+    ``_fused_parallel_loop``; see the module docstring). State arrays have leading size R;
+    outputs have leading size 2 k (agent rows j, baseline rows k + j) or k (the agent's measured
+    metrics; ``eps_win (k, hi - lo)``: its measured contour error over the window)."""
     k = idx.shape[0]
     n = u.shape[2]
     width = hi - lo
@@ -163,115 +163,142 @@ def _fused_loop(A, B, C, cpl, c0, c1, ulim, hyst, x0, uf0, ref, path_kind, pcx, 
     qpad = 3 * (q_order + 1)
     pmax = max(qpad, bqpad)
     order2 = q_order == 2 and bqzi.shape[0] == 2 and qpad == bqpad
-    for j in numba.prange(k):
-        r = idx[j]
-        # this run's Q filter (scipy.signal.butter and lfilter_zi, compiled)
-        qb = np.empty((1, q_order + 1))
-        qa = np.empty((1, q_order + 1))
-        qzi = np.empty((1, q_order))
-        _butter_c(g[j, 4:5], q_order, fs, qb, qa, qzi)
-        uff = np.empty((2, 2, n))
-        v = np.zeros((2, 2, n))
-        # --- learning update and Q filter: agent (v[0]), baseline (v[1]); zero when frozen -----
-        if not was[j]:
-            _update_row_c(scheme, g[j], u[r], e[r], eps[r], direction[r], v[0])
-        if not base_was[j]:
-            _update_row_c(0, g_base, u_base[r], e_base[r], eps[r], direction[r], v[1])
-        if order2:
-            ext4 = np.empty((4, n + 2 * qpad))
-            _filtfilt4_c(qb[0], qa[0], qzi[0], bqb, bqa, bqzi, qpad, v.reshape(4, n), ext4,
-                         uff.reshape(4, n))
-        else:
-            ext = np.empty(n + 2 * pmax)
-            z = np.empty(max(q_order, bqzi.shape[0]))
-            for a in range(2):
-                _filtfilt_row_c(qb[0], qa[0], qzi[0], qpad, v[0, a], ext, z, uff[0, a])
-                _filtfilt_row_c(bqb, bqa, bqzi, bqpad, v[1, a], ext, z, uff[1, a])
-        # --- common random numbers: one draw for both trials -----------------------------------
-        noise = np.zeros((2, 2, n + 1))
-        if meas_std > 0.0:
-            gen = meas_gens[r]
-            for a in range(2):
-                for t in range(n + 1):
-                    noise[0, a, t] = gen.standard_normal() * meas_std
-            noise[1] = noise[0]
-        dist = np.zeros((2, 2, n))
-        if dist_std > 0.0:
-            gen = dist_gens[r]
-            for a in range(2):
-                for t in range(n):
-                    dist[0, a, t] = gen.standard_normal() * dist_std
-            dist[1] = dist[0]
-        # --- both trials in one sample loop ---------------------------------------------------
-        y = np.empty((2, 2, n + 1))
-        volt = np.empty((2, 2, n))
-        sat2 = np.zeros(2, dtype=np.bool_)
-        _trial_c(A, B, C, cpl, c0, c1, ulim, hyst, x0, uf0, ref, uff, noise, dist, y, volt, sat2)
-        # --- contour errors -------------------------------------------------------------------
-        meas = np.empty((1, 2, n + 1))
+    r = idx[j]
+    # this run's Q filter (scipy.signal.butter and lfilter_zi, compiled)
+    qb = np.empty((1, q_order + 1))
+    qa = np.empty((1, q_order + 1))
+    qzi = np.empty((1, q_order))
+    _butter_c(g[j, 4:5], q_order, fs, qb, qa, qzi)
+    uff = np.empty((2, 2, n))
+    v = np.zeros((2, 2, n))
+    # --- learning update and Q filter: agent (v[0]), baseline (v[1]); zero when frozen -----
+    if not was[j]:
+        _update_row_c(scheme, g[j], u[r], e[r], eps[r], direction[r], v[0])
+    if not base_was[j]:
+        _update_row_c(0, g_base, u_base[r], e_base[r], eps[r], direction[r], v[1])
+    if order2:
+        ext4 = np.empty((4, n + 2 * qpad))
+        _filtfilt4_c(qb[0], qa[0], qzi[0], bqb, bqa, bqzi, qpad, v.reshape(4, n), ext4,
+                     uff.reshape(4, n))
+    else:
+        ext = np.empty(n + 2 * pmax)
+        z = np.empty(max(q_order, bqzi.shape[0]))
+        for a in range(2):
+            _filtfilt_row_c(qb[0], qa[0], qzi[0], qpad, v[0, a], ext, z, uff[0, a])
+            _filtfilt_row_c(bqb, bqa, bqzi, bqpad, v[1, a], ext, z, uff[1, a])
+    # --- common random numbers: one draw for both trials -----------------------------------
+    noise = np.zeros((2, 2, n + 1))
+    if meas_std > 0.0:
+        gen = meas_gens[r]
         for a in range(2):
             for t in range(n + 1):
-                meas[0, a, t] = y[0, a, t] + noise[0, a, t]
-        eps_m = np.empty((1, n + 1))
-        dir_m = np.empty((1, 2, n + 1))
-        near = np.empty((2, 2, n + 1))
-        eps_w = np.empty((2, width))
-        dir_w = np.empty((2, 2, width))
-        if path_kind == 0:
-            _circle_c(pcx, pcy, psize, meas, eps_m, dir_m, near[:1])
-            _circle_c(pcx, pcy, psize, y[:, :, lo:hi], eps_w, dir_w, near[:, :, :width])
-        else:
-            _square_c(pcx, pcy, psize, meas, eps_m, dir_m, near[:1])
-            _square_c(pcx, pcy, psize, y[:, :, lo:hi], eps_w, dir_w, near[:, :, :width])
-        # --- metrics (the arithmetic of engine._metrics_loop) ---------------------------------
-        for t in range(2):
-            row = j + t * k
-            _window_c(eps_w[t:t + 1], 0, width, rms_t[row:row + 1], max_t[row:row + 1])
-        _window_c(eps_m, lo, hi, rms_m[j:j + 1], max_m[j:j + 1])
-        for s in range(width):
-            eps_win[j, s] = eps_m[0, lo + s]
-        for t in range(2):
-            we = 0.0
-            wu = 0.0
-            for a in range(2):
-                for s in range(n + 1):
-                    val = abs(ref[a, s] - y[t, a, s])
-                    if not val <= we:  # NaN too
-                        we = val if np.isfinite(val) else np.inf
-                for s in range(n):
-                    val = abs(volt[t, a, s])
-                    if not val <= wu:
-                        wu = val if np.isfinite(val) else np.inf
-            worst_e[j + t * k] = we
-            worst_u[j + t * k] = wu
-            sat[j + t * k] = sat2[t]
+                noise[0, a, t] = gen.standard_normal() * meas_std
+        noise[1] = noise[0]
+    dist = np.zeros((2, 2, n))
+    if dist_std > 0.0:
+        gen = dist_gens[r]
         for a in range(2):
-            st = 0.0
-            sm = 0.0
-            for s in range(lo, hi):
-                dt = ref[a, s] - y[0, a, s]
-                dm = ref[a, s] - meas[0, a, s]
-                st += dt * dt
-                sm += dm * dm
-            trk[j, a] = min(np.sqrt(st / width), cap) if np.isfinite(st) else cap
-            trk_m[j, a] = min(np.sqrt(sm / width), cap) if np.isfinite(sm) else cap
-        # --- the learning state for the next iteration ----------------------------------------
+            for t in range(n):
+                dist[0, a, t] = gen.standard_normal() * dist_std
+        dist[1] = dist[0]
+    # --- both trials in one sample loop ---------------------------------------------------
+    y = np.empty((2, 2, n + 1))
+    volt = np.empty((2, 2, n))
+    sat2 = np.zeros(2, dtype=np.bool_)
+    _trial_c(A, B, C, cpl, c0, c1, ulim, hyst, x0, uf0, ref, uff, noise, dist, y, volt, sat2)
+    # --- contour errors -------------------------------------------------------------------
+    meas = np.empty((1, 2, n + 1))
+    for a in range(2):
+        for t in range(n + 1):
+            meas[0, a, t] = y[0, a, t] + noise[0, a, t]
+    eps_m = np.empty((1, n + 1))
+    dir_m = np.empty((1, 2, n + 1))
+    near = np.empty((2, 2, n + 1))
+    eps_w = np.empty((2, width))
+    dir_w = np.empty((2, 2, width))
+    if path_kind == 0:
+        _circle_c(pcx, pcy, psize, meas, eps_m, dir_m, near[:1])
+        _circle_c(pcx, pcy, psize, y[:, :, lo:hi], eps_w, dir_w, near[:, :, :width])
+    else:
+        _square_c(pcx, pcy, psize, meas, eps_m, dir_m, near[:1])
+        _square_c(pcx, pcy, psize, y[:, :, lo:hi], eps_w, dir_w, near[:, :, :width])
+    # --- metrics (the arithmetic of engine._metrics_loop) ---------------------------------
+    for t in range(2):
+        row = j + t * k
+        _window_c(eps_w[t:t + 1], 0, width, rms_t[row:row + 1], max_t[row:row + 1])
+    _window_c(eps_m, lo, hi, rms_m[j:j + 1], max_m[j:j + 1])
+    for s in range(width):
+        eps_win[j, s] = eps_m[0, lo + s]
+    for t in range(2):
+        we = 0.0
+        wu = 0.0
         for a in range(2):
-            for s in range(n):
-                u[r, a, s] = uff[0, a, s]
-                u_base[r, a, s] = uff[1, a, s]
-        if not was[j]:
             for s in range(n + 1):
-                eps[r, s] = eps_m[0, s]
-            for a in range(2):
-                for s in range(n + 1):
-                    e[r, a, s] = ref[a, s] - meas[0, a, s]
-                    direction[r, a, s] = dir_m[0, a, s]
-                    last_pos[r, a, s] = y[0, a, s]
-        if not base_was[j]:
-            for a in range(2):
-                for s in range(n + 1):
-                    e_base[r, a, s] = ref[a, s] - (y[1, a, s] + noise[1, a, s])
+                val = abs(ref[a, s] - y[t, a, s])
+                if not val <= we:  # NaN too
+                    we = val if np.isfinite(val) else np.inf
+            for s in range(n):
+                val = abs(volt[t, a, s])
+                if not val <= wu:
+                    wu = val if np.isfinite(val) else np.inf
+        worst_e[j + t * k] = we
+        worst_u[j + t * k] = wu
+        sat[j + t * k] = sat2[t]
+    for a in range(2):
+        st = 0.0
+        sm = 0.0
+        for s in range(lo, hi):
+            dt = ref[a, s] - y[0, a, s]
+            dm = ref[a, s] - meas[0, a, s]
+            st += dt * dt
+            sm += dm * dm
+        trk[j, a] = min(np.sqrt(st / width), cap) if np.isfinite(st) else cap
+        trk_m[j, a] = min(np.sqrt(sm / width), cap) if np.isfinite(sm) else cap
+    # --- the learning state for the next iteration ----------------------------------------
+    for a in range(2):
+        for s in range(n):
+            u[r, a, s] = uff[0, a, s]
+            u_base[r, a, s] = uff[1, a, s]
+    if not was[j]:
+        for s in range(n + 1):
+            eps[r, s] = eps_m[0, s]
+        for a in range(2):
+            for s in range(n + 1):
+                e[r, a, s] = ref[a, s] - meas[0, a, s]
+                direction[r, a, s] = dir_m[0, a, s]
+                last_pos[r, a, s] = y[0, a, s]
+    if not base_was[j]:
+        for a in range(2):
+            for s in range(n + 1):
+                e_base[r, a, s] = ref[a, s] - (y[1, a, s] + noise[1, a, s])
+
+
+def _fused_serial_loop(A, B, C, cpl, c0, c1, ulim, hyst, x0, uf0, ref, path_kind, pcx, pcy, psize,
+                       lo, hi, idx, scheme, g, q_order, fs, g_base, bqb, bqa, bqzi, bqpad, was,
+                       base_was, meas_gens, meas_std, dist_gens, dist_std, u, u_base, e, eps,
+                       direction, e_base, last_pos, rms_t, max_t, worst_e, worst_u, sat, rms_m,
+                       max_m, trk, trk_m, eps_win):
+    """The fused step, run after run on the calling thread."""
+    for j in range(idx.shape[0]):
+        _fused_run_c(j, A, B, C, cpl, c0, c1, ulim, hyst, x0, uf0, ref, path_kind, pcx, pcy,
+                     psize, lo, hi, idx, scheme, g, q_order, fs, g_base, bqb, bqa, bqzi, bqpad,
+                     was, base_was, meas_gens, meas_std, dist_gens, dist_std, u, u_base, e, eps,
+                     direction, e_base, last_pos, rms_t, max_t, worst_e, worst_u, sat, rms_m,
+                     max_m, trk, trk_m, eps_win)
+
+
+def _fused_parallel_loop(A, B, C, cpl, c0, c1, ulim, hyst, x0, uf0, ref, path_kind, pcx, pcy,
+                         psize, lo, hi, idx, scheme, g, q_order, fs, g_base, bqb, bqa, bqzi,
+                         bqpad, was, base_was, meas_gens, meas_std, dist_gens, dist_std, u,
+                         u_base, e, eps, direction, e_base, last_pos, rms_t, max_t, worst_e,
+                         worst_u, sat, rms_m, max_m, trk, trk_m, eps_win):
+    """The fused step, the runs spread over Numba's threads."""
+    for j in numba.prange(idx.shape[0]):
+        _fused_run_c(j, A, B, C, cpl, c0, c1, ulim, hyst, x0, uf0, ref, path_kind, pcx, pcy,
+                     psize, lo, hi, idx, scheme, g, q_order, fs, g_base, bqb, bqa, bqzi, bqpad,
+                     was, base_was, meas_gens, meas_std, dist_gens, dist_std, u, u_base, e, eps,
+                     direction, e_base, last_pos, rms_t, max_t, worst_e, worst_u, sat, rms_m,
+                     max_m, trk, trk_m, eps_win)
 
 
 if HAVE_NUMBA:
@@ -286,11 +313,14 @@ if HAVE_NUMBA:
     _update_row_c = numba.njit(cache=True, nogil=True)(_update_row)
     _filtfilt_row_c = numba.njit(cache=True, nogil=True)(_filtfilt_row)
     _filtfilt4_c = numba.njit(cache=True, nogil=True)(_filtfilt4_order2)
-    _fused_parallel = numba.njit(cache=True, nogil=True, parallel=True)(_fused_loop)
-    _fused_serial = numba.njit(cache=True, nogil=True)(_fused_loop)
+    _fused_run_c = numba.njit(cache=True, nogil=True)(_fused_run)
+    # two functions, not one compiled twice: Numba's cache keys a function by its source, so
+    # a parallel and a serial build of one function would share (and overwrite) one entry
+    _fused_parallel = numba.njit(cache=True, nogil=True, parallel=True)(_fused_parallel_loop)
+    _fused_serial = numba.njit(cache=True, nogil=True)(_fused_serial_loop)
 
     def fused_step(*args) -> None:
-        """``_fused_loop`` compiled; batches of fewer than ``PARALLEL_MIN_RUNS`` runs stay on
+        """The fused step compiled; batches of fewer than ``PARALLEL_MIN_RUNS`` runs stay on
         the calling thread (waking the thread pool costs more than it saves)."""
         if args[17].shape[0] < PARALLEL_MIN_RUNS:
             _fused_serial(*args)
