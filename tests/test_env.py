@@ -275,7 +275,10 @@ def test_fused_engine_step_equals_the_reference_path(task, scheme):
         if it >= 1:
             a[2] = 1.0  # the largest gains: diverges
         idx = np.arange(R) if it % 2 == 0 else np.array([0, 2, 5])
-        fast, ref = (e.step(idx, a[idx]) for e in engines)
+        if it == 4:  # a new run for some (the PI-only first trial, fused from a zero state)
+            fast, ref = (e.start(np.array([1, 3]), np.array([7, 8])) for e in engines)
+        else:
+            fast, ref = (e.step(idx, a[idx]) for e in engines)
         for name in ("obs", "reward", "contour_rms_um", "contour_max_um",
                      "contour_rms_measured_um", "tracking_rms_um", "baseline_contour_rms_um",
                      "diverged", "saturated", "iteration"):

@@ -318,10 +318,13 @@ class StageEngine:
             self._path = None
         self.fast = bool(fast) and fused_step is not None and self._path is not None
         if self.fast:
-            # each run's generators, shared with its NoiseStream (the kernel draws from them)
-            placeholder = np.random.Generator(np.random.PCG64(0))
-            self._meas_gens = TypedList([placeholder] * R)
-            self._dist_gens = TypedList([placeholder] * R)
+            # one generator pair per run, for the engine's life: the kernel draws from them
+            # through a typed list; a new run re-seeds them in place (a typed list's item
+            # assignment costs a third of a millisecond, a state copy two microseconds)
+            self._meas_pool = [np.random.Generator(np.random.PCG64(0)) for _ in range(R)]
+            self._dist_pool = [np.random.Generator(np.random.PCG64(0)) for _ in range(R)]
+            self._meas_gens = TypedList(self._meas_pool)
+            self._dist_gens = TypedList(self._dist_pool)
             self._g_base = np.zeros(9)
             self._g_base[0:2] = kp_b
             self._g_base[2:4] = kd_b
@@ -335,30 +338,43 @@ class StageEngine:
         for i, s in zip(idx, seeds, strict=True):
             self.seeds[i] = int(s)
             self.rngs[i] = stream = NoiseStream(int(s))
-            if self.fast:
-                self._meas_gens[i] = stream.measurement
-                self._dist_gens[i] = stream.disturbance
+            if self.fast:  # the run's pooled generators take the stream's state and place
+                for pool, name in ((self._meas_pool, "measurement"), (self._dist_pool, "disturbance")):
+                    gen = pool[i]
+                    gen.bit_generator.state = getattr(stream, name).bit_generator.state
+                    setattr(stream, name, gen)
         self.u[idx] = 0.0
         self.u_base[idx] = 0.0
         self.iteration[idx] = 0
         self.diverged[idx] = False
         self.base_diverged[idx] = False
         self.prev_action[idx] = 0.0
-        noise, dist = sim.draw_noise([self.rngs[i] for i in idx])
-        rec = sim.trial(self.u[idx], noise, dist)
-        pos, meas = rec.position, rec.measured
-        ce = contour_error(sim.path, meas)
-        lo, hi = self._lohi
-        eps_true = contour_error(sim.path, pos[..., lo:hi]).eps
         k = len(idx)
-        met, _, _ = self._metrics(pos, meas, rec.voltage, rec.saturated, eps_true, ce.eps)
-        e = sim.reference - meas
-        self._e[idx] = e
-        self._e_base[idx] = e
-        self._eps[idx] = ce.eps
-        self._dir[idx] = ce.direction
-        self.last_position[idx] = pos
-        res = self._result_template()
+        if self.fast:
+            # the fused step from a zero learning state is the PI-only trial (the update of
+            # zeros is exactly zero), for agent and baseline alike; it writes the new state
+            for arr in (self._e, self._e_base, self._eps, self._dir):
+                arr[idx] = 0.0
+            g = np.zeros((k, len(ACTION_NAMES)))
+            g[:, 4] = self.baseline_gains.q_cutoff_hz
+            g[:, 8] = 1.0
+            no = np.zeros(k, dtype=bool)
+            met, _, _ = self._step_fused(idx, g, no, no)
+        else:
+            noise, dist = sim.draw_noise([self.rngs[i] for i in idx])
+            rec = sim.trial(self.u[idx], noise, dist)
+            pos, meas = rec.position, rec.measured
+            ce = contour_error(sim.path, meas)
+            lo, hi = self._lohi
+            eps_true = contour_error(sim.path, pos[..., lo:hi]).eps
+            met, _, _ = self._metrics(pos, meas, rec.voltage, rec.saturated, eps_true, ce.eps)
+            e = sim.reference - meas
+            self._e[idx] = e
+            self._e_base[idx] = e
+            self._eps[idx] = ce.eps
+            self._dir[idx] = ce.direction
+            self.last_position[idx] = pos
+        res = self.last if self.last is not None else self._result_template()
         self._write(res, idx, met, met["contour_rms_um"], np.zeros(k, dtype=bool))
         for j, i in enumerate(idx):
             self.history[i] = [(float(met["contour_rms_um"][j]), float(met["contour_rms_um"][j]))]
