@@ -190,6 +190,31 @@ def test_divergence_ends_the_run_with_finite_numbers():
         assert info["new_run"] and info["iteration"] == 0
 
 
+def test_vector_env_restart_of_one_run_leaves_the_others_observation():
+    """FlexureStage-v0 ends every episode each step; when one sub-environment's run diverges
+    and restarts, the others continue their runs, so their next observation is the step's own
+    (a regression: it used to be zeros), and it equals the single environment's."""
+    n = 3
+    venv = gym.make_vec("stage_env/FlexureStage-v0", num_envs=n, vectorization_mode="vector_entry_point",
+                        task="circle-200hz", scheme="ilc")
+    single = gym.make("stage_env/FlexureStage-v0", task="circle-200hz", scheme="ilc")
+    venv.reset(seed=0)
+    single.reset(seed=1)  # sub-environment 1 is a single env reset with seed 0 + 1
+    base = venv.unwrapped.gains_to_action(venv.unwrapped.engine.baseline_gains)
+    acts = np.tile(base, (n, 1))
+    acts[0] = 1.0  # diverges within a few iterations
+    for _ in range(30):
+        obs, _, _, _, infos = venv.step(acts)
+        s_obs, *_ = single.step(base)
+        np.testing.assert_array_equal(obs[1], s_obs)
+        if infos["new_run"][0]:
+            break
+    assert infos["new_run"][0] and not infos["new_run"][1:].any()
+    for i in (1, 2):
+        np.testing.assert_array_equal(obs[i], infos["final_obs"][i])
+        assert np.abs(obs[i]).sum() > 0
+
+
 def test_run_env_truncates_after_iterations_per_run():
     env = gym.make("stage_env/FlexureStageRun-v0", iterations_per_run=4)
     env.reset(seed=0)
