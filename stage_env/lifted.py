@@ -49,6 +49,17 @@ from .tasks import Task
 
 DENSE_MAX_SAMPLES = 1000
 ARPACK_TOL = 1e-10
+#: above this dimension of M, ``rho`` and the norms are computed to ARPACK_TOL_LARGE (the
+#: norms' Gram operators have clustered tops too: ||Q|| has many singular values near 1); for
+#: ``rho``: at 16,000 (circle-5hz)
+#: ARPACK needs more than 6 min per radius at 1e-10 and 31 s at 1e-8, while different Krylov
+#: settings already scatter rho by about 1e-3 there (the spectrum's top is a tight cluster next
+#: to 1), so the tighter tolerance buys nothing
+ARPACK_LARGE = 12000
+ARPACK_TOL_LARGE = 1e-8
+#: ... and with at most this many restarts: a number ARPACK cannot resolve in them is reported
+#: as not converged (rho: not certified; a norm: None with a note), not waited for
+ARPACK_MAXITER_LARGE = 200
 #: restarts ARPACK may take before the number is reported as not converged
 ARPACK_MAXITER = 2000
 
@@ -190,7 +201,9 @@ def _rho_matrix_free(ls: LiftedSystem) -> float:
         # Several eigenvalues at once: the dominant ones come in conjugate pairs of equal
         # modulus and in tight clusters, where k = 1 stalls.
         k = min(8, op.shape[0] - 2)
-        vals, vecs = eigs(op, k=k, which="LM", tol=ARPACK_TOL, maxiter=ARPACK_MAXITER,
+        large = op.shape[0] > ARPACK_LARGE
+        tol, maxiter = (ARPACK_TOL_LARGE, ARPACK_MAXITER_LARGE) if large else (ARPACK_TOL, ARPACK_MAXITER)
+        vals, vecs = eigs(op, k=k, which="LM", tol=tol, maxiter=maxiter,
                           v0=_v0(op.shape[0]),
                           ncv=min(op.shape[0] - 1, max(20 * k, 160)))
     except ArpackNoConvergence as exc:  # pragma: no cover - reported, not hidden
@@ -213,7 +226,9 @@ def _norm2_matrix_free(op: LinearOperator) -> float:
         gram = LinearOperator((m, m), matvec=lambda v: op.matvec(op.rmatvec(v)), dtype=float)
     k = min(6, gram.shape[0] - 1)
     try:
-        vals, vecs = eigsh(gram, k=k, which="LA", tol=ARPACK_TOL, maxiter=ARPACK_MAXITER,
+        large = gram.shape[0] > ARPACK_LARGE
+        tol, maxiter = (ARPACK_TOL_LARGE, ARPACK_MAXITER_LARGE) if large else (ARPACK_TOL, ARPACK_MAXITER)
+        vals, vecs = eigsh(gram, k=k, which="LA", tol=tol, maxiter=maxiter,
                            v0=_v0(gram.shape[0]),
                            ncv=min(gram.shape[0], max(20 * k, 120)))
     except ArpackNoConvergence as exc:  # pragma: no cover - reported, not hidden
