@@ -195,14 +195,18 @@ def _v0(n: int) -> np.ndarray:
     return np.random.default_rng(0).standard_normal(n)
 
 
+def _arpack_settings(n: int) -> tuple[float, int]:
+    """ARPACK's tolerance and restart limit for an operator of dimension n."""
+    return (ARPACK_TOL_LARGE, ARPACK_MAXITER_LARGE) if n > ARPACK_LARGE else (ARPACK_TOL, ARPACK_MAXITER)
+
+
 def _rho_matrix_free(ls: LiftedSystem) -> float:
     op = ls.operator()
     try:
         # Several eigenvalues at once: the dominant ones come in conjugate pairs of equal
         # modulus and in tight clusters, where k = 1 stalls.
         k = min(8, op.shape[0] - 2)
-        large = op.shape[0] > ARPACK_LARGE
-        tol, maxiter = (ARPACK_TOL_LARGE, ARPACK_MAXITER_LARGE) if large else (ARPACK_TOL, ARPACK_MAXITER)
+        tol, maxiter = _arpack_settings(op.shape[0])
         vals, vecs = eigs(op, k=k, which="LM", tol=tol, maxiter=maxiter,
                           v0=_v0(op.shape[0]),
                           ncv=min(op.shape[0] - 1, max(20 * k, 160)))
@@ -226,8 +230,7 @@ def _norm2_matrix_free(op: LinearOperator) -> float:
         gram = LinearOperator((m, m), matvec=lambda v: op.matvec(op.rmatvec(v)), dtype=float)
     k = min(6, gram.shape[0] - 1)
     try:
-        large = gram.shape[0] > ARPACK_LARGE
-        tol, maxiter = (ARPACK_TOL_LARGE, ARPACK_MAXITER_LARGE) if large else (ARPACK_TOL, ARPACK_MAXITER)
+        tol, maxiter = _arpack_settings(gram.shape[0])
         vals, vecs = eigsh(gram, k=k, which="LA", tol=tol, maxiter=maxiter,
                            v0=_v0(gram.shape[0]),
                            ncv=min(gram.shape[0], max(20 * k, 120)))

@@ -251,6 +251,12 @@ except ImportError:  # pragma: no cover
     _butter_rows = _butter_rows_loop
 
 
+def check_cutoffs(cutoff_hz: np.ndarray, fs_hz: float = FS_HZ) -> None:
+    """Raise ``ValueError`` unless every cutoff lies in (0, fs/2) Hz (NaN does not)."""
+    if not np.all((cutoff_hz > 0) & (cutoff_hz < fs_hz / 2)):
+        raise ValueError(f"cutoff_hz must lie in (0, {fs_hz / 2:g}) Hz, got {cutoff_hz}")
+
+
 def butter_lowpass_batch(
     cutoff_hz: np.ndarray, order: int, fs_hz: float = FS_HZ
 ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
@@ -276,8 +282,7 @@ def butter_lowpass_batch(
         ``lfilter_zi`` of each filter (steady state for a unit step).
     """
     fc = np.ascontiguousarray(cutoff_hz, dtype=float).reshape(-1)
-    if not np.all((fc > 0) & (fc < fs_hz / 2)):
-        raise ValueError(f"cutoff_hz must lie in (0, {fs_hz / 2:g}) Hz, got {fc}")
+    check_cutoffs(fc, fs_hz)
     n = int(order)
     b = np.empty((fc.size, n + 1))
     a = np.empty((fc.size, n + 1))
@@ -286,48 +291,56 @@ def butter_lowpass_batch(
     return b, a, zi
 
 
+def _filtfilt_row(b, a, zi, p, x, ext, z, out):
+    """``scipy.signal.filtfilt(b, a, x, padtype="even", padlen=p)`` of one row ``x`` into ``out``:
+    even extension, forward pass from ``zi * first``, backward pass from ``zi * last``, trim
+    (``ext``: scratch of at least ``len(x) + 2 p``; ``z``: scratch of ``len(zi)``)."""
+    n = x.shape[0]
+    m = zi.shape[0]
+    ln = n + 2 * p
+    for k in range(p):
+        ext[k] = x[p - k]
+        ext[p + n + k] = x[n - 2 - k]
+    for k in range(n):
+        ext[p + k] = x[k]
+    for direction in range(2):
+        start = ln - 1 if direction == 1 else 0
+        x0 = ext[start]
+        for i in range(m):
+            z[i] = zi[i] * x0
+        for j in range(ln):
+            k = ln - 1 - j if direction == 1 else j
+            xk = ext[k]
+            yk = b[0] * xk + z[0]
+            for i in range(m - 1):
+                z[i] = b[i + 1] * xk + z[i + 1] - a[i + 1] * yk
+            z[m - 1] = b[m] * xk - a[m] * yk
+            ext[k] = yk
+    for k in range(n):
+        out[k] = ext[p + k]
+
+
 def _filtfilt_rows_loop(b, a, zi, padlen, x, out):
     """Zero-phase filtering of each row of ``x`` (R, N) with its own filter (rows of b, a, zi)
-    and pad length: even extension, forward pass from ``zi * first``, backward pass from
-    ``zi * last``, trim; ``scipy.signal.filtfilt(..., padtype="even")`` row by row."""
+    and pad length (``_filtfilt_row`` row by row: ``scipy.signal.filtfilt(..., padtype="even")``)."""
     rows, n = x.shape
-    m = zi.shape[1]
     pmax = 0
     for r in range(rows):
         if padlen[r] > pmax:
             pmax = padlen[r]
     ext = np.empty(n + 2 * pmax)
-    z = np.empty(m)
+    z = np.empty(zi.shape[1])
     for r in range(rows):
-        p = padlen[r]
-        ln = n + 2 * p
-        for k in range(p):
-            ext[k] = x[r, p - k]
-            ext[p + n + k] = x[r, n - 2 - k]
-        for k in range(n):
-            ext[p + k] = x[r, k]
-        for direction in range(2):
-            start = ln - 1 if direction == 1 else 0
-            x0 = ext[start]
-            for i in range(m):
-                z[i] = zi[r, i] * x0
-            for j in range(ln):
-                k = ln - 1 - j if direction == 1 else j
-                xk = ext[k]
-                yk = b[r, 0] * xk + z[0]
-                for i in range(m - 1):
-                    z[i] = b[r, i + 1] * xk + z[i + 1] - a[r, i + 1] * yk
-                z[m - 1] = b[r, m] * xk - a[r, m] * yk
-                ext[k] = yk
-        for k in range(n):
-            out[r, k] = ext[p + k]
+        _filtfilt_row_c(b[r], a[r], zi[r], padlen[r], x[r], ext, z, out[r])
 
 
 try:  # pragma: no cover - exercised implicitly
     import numba
 
+    _filtfilt_row_c = numba.njit(cache=True, nogil=True)(_filtfilt_row)
     _filtfilt_rows = numba.njit(cache=True, nogil=True)(_filtfilt_rows_loop)
 except ImportError:  # pragma: no cover
+    _filtfilt_row_c = _filtfilt_row
     _filtfilt_rows = _filtfilt_rows_loop
 
 

@@ -126,6 +126,14 @@ def _trial_general_loop(A, B, C, cpl, c0, c1, ulim, hyst, x0, uf0, r, uff, noise
                     x[run, a, i] = xn[i]
 
 
+def _output4(C, cpl, a0, a1, a2, a3, b0, b1, b2, b3):
+    """Positions (x, y) of a run whose axis states are (a0 ... a3) and (b0 ... b3):
+    ``cpl @ (C_x x_x, C_y x_y)``, the arithmetic of ``_trial_loop``."""
+    qa = C[0, 0] * a0 + C[0, 1] * a1 + C[0, 2] * a2 + C[0, 3] * a3
+    qb = C[1, 0] * b0 + C[1, 1] * b1 + C[1, 2] * b2 + C[1, 3] * b3
+    return cpl[0, 0] * qa + cpl[0, 1] * qb, cpl[1, 0] * qa + cpl[1, 1] * qb
+
+
 def _axis4(A, B, a, c0a, c1a, ulim, use_hyst, h1, h2, h3, x0, x1, x2, x3, f, ep, h, vp, p, rk,
            nk, uffk, dk):
     """Axis ``a`` of one run one sample on, for plants of 4 states per axis: PI on the measured
@@ -185,17 +193,11 @@ def _trial4_loop(A, B, C, cpl, c0, c1, ulim, hyst, x0, uf0, r, uff, noise, dist,
         sp = False
         sq = False
         for k in range(n + 1):
-            qa = C[0, 0] * a0 + C[0, 1] * a1 + C[0, 2] * a2 + C[0, 3] * a3
-            qb = C[1, 0] * b0 + C[1, 1] * b1 + C[1, 2] * b2 + C[1, 3] * b3
-            px = cpl[0, 0] * qa + cpl[0, 1] * qb
-            py = cpl[1, 0] * qa + cpl[1, 1] * qb
+            px, py = _output4_c(C, cpl, a0, a1, a2, a3, b0, b1, b2, b3)
             y[p, 0, k] = px
             y[p, 1, k] = py
             if pair:
-                qc = C[0, 0] * c0_ + C[0, 1] * c1_ + C[0, 2] * c2_ + C[0, 3] * c3_
-                qd = C[1, 0] * d0 + C[1, 1] * d1 + C[1, 2] * d2 + C[1, 3] * d3
-                pxq = cpl[0, 0] * qc + cpl[0, 1] * qd
-                pyq = cpl[1, 0] * qc + cpl[1, 1] * qd
+                pxq, pyq = _output4_c(C, cpl, c0_, c1_, c2_, c3_, d0, d1, d2, d3)
                 y[q, 0, k] = pxq
                 y[q, 1, k] = pyq
             if k == n:
@@ -273,11 +275,13 @@ def _trial_reference(A, B, C, cpl, c0, c1, ulim, hyst, x0, uf0, r, uff, noise, d
 
 
 if HAVE_NUMBA:
+    _output4_c = numba.njit(cache=True, nogil=True, inline="always")(_output4)
     _axis4_c = numba.njit(cache=True, nogil=True, inline="always")(_axis4)
     _trial4_c = _njit(_trial4_loop)
     _trial_general_c = _njit(_trial_general_loop)
 else:  # pragma: no cover
-    _axis4_c, _trial4_c, _trial_general_c = _axis4, _trial4_loop, _trial_general_loop
+    _output4_c, _axis4_c = _output4, _axis4
+    _trial4_c, _trial_general_c = _trial4_loop, _trial_general_loop
 _trial_kernel = _njit(_trial_loop) if HAVE_NUMBA else _trial_loop
 _trial_parallel = (
     numba.njit(cache=True, nogil=True, parallel=True)(_trial_chunks) if HAVE_NUMBA else None

@@ -62,19 +62,24 @@ import numpy as np
 from ..contour import contour_error
 from ..gains import GainSet
 from ..plant import FS_HZ
-from ..schemes import butter_lowpass_batch, check_scheme, filtfilt_rows, nonlinear_gain
+from ..schemes import (
+    butter_lowpass_batch,
+    check_cutoffs,
+    check_scheme,
+    filtfilt_rows,
+    nonlinear_gain,
+)
 from ..simulate import (
     DIVERGENCE_LIMIT_UM,
     DIVERGENCE_LIMIT_V,
     METRIC_CAP,
     NoiseStream,
     Simulator,
-    _window_stats_kernel,
     noise_floor,
 )
 from ..tasks import Task, load_task
 from ..trajectory import Circle, Square
-from .fused import PATH_CIRCLE, PATH_SQUARE, SCHEME_CODES, TypedList, fused_step
+from .fused import PATH_CIRCLE, PATH_SQUARE, SCHEME_CODES, TypedList, _metrics_kernel, fused_step
 
 #: Names of the action components, in order (the first ``d`` are used).
 ACTION_NAMES = ("kp_x", "kp_y", "kd_x", "kd_y", "q_cutoff_hz", "kp_eps", "kd_eps", "alpha", "delta_um")
@@ -174,50 +179,6 @@ def check_actions(actions, num: int, d: int) -> tuple[np.ndarray, np.ndarray]:
         raise ValueError(f"action contains NaN or inf: {np.asarray(actions).tolist()}")
     clipped = ((a < -1.0) | (a > 1.0)).any(axis=1)
     return np.clip(a, -1.0, 1.0), clipped
-
-
-def _metrics_loop(ref, pos, meas, volt, eps_t, eps_m, lo, hi, rms_t, max_t, worst_e, worst_u,
-                  rms_m, max_m, trk, trk_m):
-    """All window metrics of a batch in one call (values capped at METRIC_CAP, a non-finite
-    sample gives the cap). Rows of pos / volt / eps_t: every trial (agent runs first); rows of
-    meas / eps_m: the agent's runs. Contour RMS and max are ``simulate``'s window kernel."""
-    cap = 1.0e6
-    width = hi - lo
-    _window_stats_kernel(eps_t, 0, eps_t.shape[1], rms_t, max_t)
-    _window_stats_kernel(eps_m, lo, hi, rms_m, max_m)
-    for r in range(pos.shape[0]):
-        we = 0.0
-        wu = 0.0
-        for a in range(2):
-            for j in range(pos.shape[2]):
-                v = abs(ref[a, j] - pos[r, a, j])
-                if not v <= we:  # NaN too
-                    we = v if np.isfinite(v) else np.inf
-            for j in range(volt.shape[2]):
-                v = abs(volt[r, a, j])
-                if not v <= wu:
-                    wu = v if np.isfinite(v) else np.inf
-        worst_e[r] = we
-        worst_u[r] = wu
-        if r < meas.shape[0]:
-            for a in range(2):
-                st = 0.0
-                sm = 0.0
-                for j in range(lo, hi):
-                    dt = ref[a, j] - pos[r, a, j]
-                    dm = ref[a, j] - meas[r, a, j]
-                    st += dt * dt
-                    sm += dm * dm
-                trk[r, a] = min(np.sqrt(st / width), cap) if np.isfinite(st) else cap
-                trk_m[r, a] = min(np.sqrt(sm / width), cap) if np.isfinite(sm) else cap
-
-
-try:  # pragma: no cover - exercised implicitly
-    import numba
-
-    _metrics_kernel = numba.njit(cache=True, nogil=True)(_metrics_loop)
-except ImportError:  # pragma: no cover
-    _metrics_kernel = _metrics_loop
 
 
 @dataclass
@@ -433,9 +394,7 @@ class StageEngine:
         sim = self.sim
         k = len(idx)
         lo, hi = self._lohi
-        fc = g[:, 4]
-        if not (fc.min() > 0.0 and fc.max() < FS_HZ / 2):  # NaN fails too
-            raise ValueError(f"q_cutoff_hz must lie in (0, {FS_HZ / 2:g}) Hz, got {fc}")
+        check_cutoffs(g[:, 4])
         bq, aq, zq = self._base_q
         rms_t, max_t, worst_e, worst_u = (np.empty(2 * k) for _ in range(4))
         sat = np.empty(2 * k, dtype=np.bool_)

@@ -67,39 +67,47 @@ def _update_row(scheme, g, u, e, eps, direction, out):
         out[1, j] += direction[1, j + 1] * s
 
 
-def _filtfilt_row(b, a, zi, p, x, ext, z, out):
-    """``scipy.signal.filtfilt(b, a, x, padtype="even", padlen=p)`` of one row ``x`` into
-    ``out`` (``ext``: scratch of at least ``len(x) + 2 p``; ``z``: scratch of ``len(zi)``); the
-    arithmetic of ``schemes._filtfilt_rows_loop``."""
-    n = x.shape[0]
-    m = zi.shape[0]
-    ln = n + 2 * p
-    for k in range(p):
-        ext[k] = x[p - k]
-        ext[p + n + k] = x[n - 2 - k]
-    for k in range(n):
-        ext[p + k] = x[k]
-    for direction in range(2):
-        start = ln - 1 if direction == 1 else 0
-        x0 = ext[start]
-        for i in range(m):
-            z[i] = zi[i] * x0
-        for j in range(ln):
-            k = ln - 1 - j if direction == 1 else j
-            xk = ext[k]
-            yk = b[0] * xk + z[0]
-            for i in range(m - 1):
-                z[i] = b[i + 1] * xk + z[i + 1] - a[i + 1] * yk
-            z[m - 1] = b[m] * xk - a[m] * yk
-            ext[k] = yk
-    for k in range(n):
-        out[k] = ext[p + k]
+def _metrics_loop(ref, pos, meas, volt, eps_t, eps_m, lo, hi, rms_t, max_t, worst_e, worst_u,
+                  rms_m, max_m, trk, trk_m):
+    """All window metrics of a batch in one call (values capped at METRIC_CAP, a non-finite
+    sample gives the cap). Rows of pos / volt / eps_t: every trial (agent runs first); rows of
+    meas / eps_m: the agent's runs. Contour RMS and max are ``simulate``'s window kernel. Used by
+    the engine's reference path for a batch and by ``_fused_run`` for one run's two trials."""
+    cap = 1.0e6
+    width = hi - lo
+    _window_stats_kernel(eps_t, 0, eps_t.shape[1], rms_t, max_t)
+    _window_stats_kernel(eps_m, lo, hi, rms_m, max_m)
+    for r in range(pos.shape[0]):
+        we = 0.0
+        wu = 0.0
+        for a in range(2):
+            for j in range(pos.shape[2]):
+                v = abs(ref[a, j] - pos[r, a, j])
+                if not v <= we:  # NaN too
+                    we = v if np.isfinite(v) else np.inf
+            for j in range(volt.shape[2]):
+                v = abs(volt[r, a, j])
+                if not v <= wu:
+                    wu = v if np.isfinite(v) else np.inf
+        worst_e[r] = we
+        worst_u[r] = wu
+        if r < meas.shape[0]:
+            for a in range(2):
+                st = 0.0
+                sm = 0.0
+                for j in range(lo, hi):
+                    dt = ref[a, j] - pos[r, a, j]
+                    dm = ref[a, j] - meas[r, a, j]
+                    st += dt * dt
+                    sm += dm * dm
+                trk[r, a] = min(np.sqrt(st / width), cap) if np.isfinite(st) else cap
+                trk_m[r, a] = min(np.sqrt(sm / width), cap) if np.isfinite(sm) else cap
 
 
 def _filtfilt4_order2(b, a, zi, bb, ba, bzi, p, x, ext, out):
-    """``_filtfilt_row`` of the four rows of ``x (4, N)`` at once for second-order filters: rows
+    """``schemes._filtfilt_row`` of the four rows of ``x (4, N)`` at once for second-order filters: rows
     0, 1 with (b, a, zi), rows 2, 3 with (bb, ba, bzi), all with pad length ``p``; the four
-    recursions interleaved in one loop, each with the arithmetic of ``_filtfilt_row``
+    recursions interleaved in one loop, each with the arithmetic of ``schemes._filtfilt_row``
     (``ext``: scratch (4, N + 2 p)). Writes ``out (4, N)``."""
     n = x.shape[1]
     ln = n + 2 * p
@@ -159,7 +167,6 @@ def _fused_run(j, A, B, C, cpl, c0, c1, ulim, hyst, x0, uf0, ref, path_kind, pcx
     k = idx.shape[0]
     n = u.shape[2]
     width = hi - lo
-    cap = 1.0e6
     qpad = 3 * (q_order + 1)
     pmax = max(qpad, bqpad)
     order2 = q_order == 2 and bqzi.shape[0] == 2 and qpad == bqpad
@@ -222,38 +229,22 @@ def _fused_run(j, A, B, C, cpl, c0, c1, ulim, hyst, x0, uf0, ref, path_kind, pcx
     else:
         _square_c(pcx, pcy, psize, meas, eps_m, dir_m, near[:1])
         _square_c(pcx, pcy, psize, y[:, :, lo:hi], eps_w, dir_w, near[:, :, :width])
-    # --- metrics (the arithmetic of engine._metrics_loop) ---------------------------------
+    # --- metrics: both trials (agent row 0, baseline row 1), the agent's measured ones -------
+    rt = np.empty(2)
+    mt = np.empty(2)
+    we = np.empty(2)
+    wu = np.empty(2)
+    _metrics_c(ref, y, meas, volt, eps_w, eps_m, lo, hi, rt, mt, we, wu, rms_m[j:j + 1],
+               max_m[j:j + 1], trk[j:j + 1], trk_m[j:j + 1])
     for t in range(2):
         row = j + t * k
-        _window_c(eps_w[t:t + 1], 0, width, rms_t[row:row + 1], max_t[row:row + 1])
-    _window_c(eps_m, lo, hi, rms_m[j:j + 1], max_m[j:j + 1])
+        rms_t[row] = rt[t]
+        max_t[row] = mt[t]
+        worst_e[row] = we[t]
+        worst_u[row] = wu[t]
+        sat[row] = sat2[t]
     for s in range(width):
         eps_win[j, s] = eps_m[0, lo + s]
-    for t in range(2):
-        we = 0.0
-        wu = 0.0
-        for a in range(2):
-            for s in range(n + 1):
-                val = abs(ref[a, s] - y[t, a, s])
-                if not val <= we:  # NaN too
-                    we = val if np.isfinite(val) else np.inf
-            for s in range(n):
-                val = abs(volt[t, a, s])
-                if not val <= wu:
-                    wu = val if np.isfinite(val) else np.inf
-        worst_e[j + t * k] = we
-        worst_u[j + t * k] = wu
-        sat[j + t * k] = sat2[t]
-    for a in range(2):
-        st = 0.0
-        sm = 0.0
-        for s in range(lo, hi):
-            dt = ref[a, s] - y[0, a, s]
-            dm = ref[a, s] - meas[0, a, s]
-            st += dt * dt
-            sm += dm * dm
-        trk[j, a] = min(np.sqrt(st / width), cap) if np.isfinite(st) else cap
-        trk_m[j, a] = min(np.sqrt(sm / width), cap) if np.isfinite(sm) else cap
     # --- the learning state for the next iteration ----------------------------------------
     for a in range(2):
         for s in range(n):
@@ -307,11 +298,12 @@ if HAVE_NUMBA:
     from ..contour import _circle_kernel as _circle_c
     from ..contour import _square_kernel as _square_c
     from ..schemes import _butter_rows as _butter_c
+    from ..schemes import _filtfilt_row_c
     from ..simulate import _trial_kernel as _trial_c
-    from ..simulate import _window_stats_kernel as _window_c
+    from ..simulate import _window_stats_kernel
 
     _update_row_c = numba.njit(cache=True, nogil=True)(_update_row)
-    _filtfilt_row_c = numba.njit(cache=True, nogil=True)(_filtfilt_row)
+    _metrics_c = _metrics_kernel = numba.njit(cache=True, nogil=True)(_metrics_loop)
     _filtfilt4_c = numba.njit(cache=True, nogil=True)(_filtfilt4_order2)
     _fused_run_c = numba.njit(cache=True, nogil=True)(_fused_run)
     # two functions, not one compiled twice: Numba's cache keys a function by its source, so
@@ -327,5 +319,6 @@ if HAVE_NUMBA:
         else:
             _fused_parallel(*args)
 else:  # pragma: no cover
+    _metrics_kernel = _metrics_loop
     fused_step = None
     TypedList = list
