@@ -258,7 +258,13 @@ def cmd_analyze(args) -> int:
     print(f"{task.name}  {args.scheme}  M is {res['size']} x {res['size']}  (route: {res['route']})")
     for k in ("rho", "rho_upper_gain", "norm2", "norm2_robust"):
         if res[k] is None:
-            print(f"  {k:16s} not converged")
+            b = res.get(k + "_bound")
+            if b is not None:
+                verdict = "< 1" if b < 1 else ">= 1"
+                print(f"  {k:16s} <= {b:.6f}  ({verdict}; ARPACK did not resolve it: weighted-norm "
+                      f"bound, gamma {res[k + '_bound_gamma']})")
+            else:
+                print(f"  {k:16s} not converged")
             continue
         verdict = "< 1" if res[k] < 1 else ">= 1"
         print(f"  {k:16s} {res[k]:.6f}  ({verdict})")
@@ -301,9 +307,15 @@ def cmd_tune(args) -> int:
     def f(v):
         return "n/a" if v is None else f"{v:.4f}"
 
+    def r(k):
+        # a radius ARPACK did not resolve: its weighted-norm bound
+        if cert.get(k) is None and cert.get(k + "_bound") is not None:
+            return f"<= {cert[k + '_bound']:.4f} (bound)"
+        return f(cert.get(k))
+
     print(f"{task.name}  {args.scheme}  method {args.method}: {rec['trials_used']} trials, "
-          f"{rec['wall_time_s']:.1f} s; rho {f(cert['rho'])}, rho_upper_gain "
-          f"{f(cert['rho_upper_gain'])}, norm2 {f(cert['norm2'])}, norm2_robust "
+          f"{rec['wall_time_s']:.1f} s; rho {r('rho')}, rho_upper_gain "
+          f"{r('rho_upper_gain')}, norm2 {f(cert['norm2'])}, norm2_robust "
           f"{f(cert['norm2_robust'])}; wrote {args.out}")
     if args.method == "rl":
         print(f"  policy (model, normalisation, schedule) in {args.out}; run it in the loop with "

@@ -13,10 +13,14 @@ the update of ``schemes.learning_update`` becomes ``U_{i+1} = M U_i + D`` (Eq. 1
 do not commute with the Toeplitz P, L). K and C are taken at the reference (C = K: the
 linearisation about the path), N = I + diag(Phi) with 0 <= Phi <= alpha.
 
-Numbers returned by ``analyze`` (all of them plain floats):
+Numbers returned by ``analyze`` (plain floats, or None where not computed or not resolved):
 
 - ``rho``: spectral radius of M at N = I (Eq. 19: convergence iff rho < 1);
 - ``rho_upper_gain``: spectral radius at N = (1 + alpha) I;
+- ``rho_bound``, ``rho_upper_gain_bound`` (matrix-free route, only where ARPACK could not
+  resolve the radius, which is then None): the upper bound of ``rho_bound``, the smallest
+  exponentially weighted 2-norm ``||D M D^-1||_2``, ``D = diag(gamma^t)``, over a few gamma
+  (``*_bound_gamma``); a certificate accepts either number below 1 (``below_one``);
 - ``norm2``: ||M||_2 at N = I (< 1 guarantees monotonic convergence of U in the 2-norm);
 - ``norm2_robust``: a bound on ||M(N)||_2 valid for *every* diagonal N between I and
   (1 + alpha) I. M is affine in N: M(N) = M(N_mid) - Q Delta B with N_mid = (1 + alpha/2) I,
@@ -220,9 +224,11 @@ def _rho_matrix_free(ls: LiftedSystem) -> float:
     return float(abs(lam))
 
 
-def _norm2_matrix_free(op: LinearOperator) -> float:
+def _norm2_matrix_free(op: LinearOperator, size: int | None = None) -> float:
     """Largest singular value by Lanczos (``eigsh``) on ``A^T A`` (or ``A A^T``, the smaller),
-    several eigenvalues at once since the top of the spectrum is clustered near 1."""
+    several eigenvalues at once since the top of the spectrum is clustered near 1. ``size``: the
+    dimension whose ARPACK settings apply (default the Gram operator's; the factors of a bound on
+    M take M's)."""
     m, n = op.shape
     if n <= m:
         gram = LinearOperator((n, n), matvec=lambda v: op.rmatvec(op.matvec(v)), dtype=float)
@@ -230,7 +236,7 @@ def _norm2_matrix_free(op: LinearOperator) -> float:
         gram = LinearOperator((m, m), matvec=lambda v: op.matvec(op.rmatvec(v)), dtype=float)
     k = min(6, gram.shape[0] - 1)
     try:
-        tol, maxiter = _arpack_settings(gram.shape[0])
+        tol, maxiter = _arpack_settings(size or gram.shape[0])
         vals, vecs = eigsh(gram, k=k, which="LA", tol=tol, maxiter=maxiter,
                            v0=_v0(gram.shape[0]),
                            ncv=min(gram.shape[0], max(20 * k, 120)))
@@ -261,6 +267,63 @@ def _b_operator(ls: LiftedSystem) -> LinearOperator:
     return LinearOperator((n, 2 * n), matvec=mv, rmatvec=rmv, dtype=float)
 
 
+#: exponential weights gamma that ``rho_bound`` tries, in this order (it stops once the bound
+#: rises again); the first is next to the plain 2-norm (gamma = 1)
+RHO_BOUND_GAMMAS = (0.9999, 0.999, 0.997, 0.995, 0.99, 0.98)
+
+
+def _weighted(op: LinearOperator, n: int, gamma: float) -> LinearOperator:
+    """D M D^-1 with D = diag(gamma^t), t = 0 ... n - 1 on each axis (M acts on [U_x; U_y]).
+
+    Its transpose is D^-1 M^T D. Every filter in M is applied to a weighted vector, so the
+    rounding error of each sample stays relative to its neighbours' size: the causal factors
+    (P, L, the forward pass of Q) see their tails shrink by gamma^j, the backward pass of Q sees
+    its tail grow by gamma^-j, which its own decay (the Butterworth poles, |p| < gamma) outruns.
+    """
+    d = np.tile(gamma ** np.arange(n, dtype=float), 2)
+    return LinearOperator(
+        op.shape,
+        matvec=lambda v: op.matvec(np.ravel(v) / d) * d,
+        rmatvec=lambda w: op.rmatvec(np.ravel(w) * d) / d,
+        dtype=float,
+    )
+
+
+def rho_bound(ls: LiftedSystem, gammas=RHO_BOUND_GAMMAS) -> tuple[float, float | None]:
+    """An upper bound on rho(M) that stays computable where the eigenvalue problem does not.
+
+    ``rho(M) = rho(D M D^-1) <= ||D M D^-1||_2`` for every invertible D. With
+    ``D = diag(gamma^t)`` this is the exponentially weighted ("lambda") norm of ILC theory: for
+    gamma < 1 it discounts the slow causal tail of the closed loop (the PI integrator), which
+    makes the plain ||M||_2 exceed 1 at low frequencies while the eigenvalues stay inside the
+    unit circle. Each norm is a symmetric Lanczos problem (``eigsh`` on the weighted Gram
+    operator), well conditioned even where the spectrum of the non-normal M is not: on long
+    trials (circle-5hz, 16,000 unknowns) ARPACK's Arnoldi on M itself may not converge at all,
+    while each weighted norm takes seconds.
+
+    Returns
+    -------
+    (bound, gamma)
+        The smallest ``||D M D^-1||_2`` over ``gammas`` (tried in order, stopping when it rises
+        again or when ``gamma^n`` would underflow below 1e-200) and its gamma; ``(inf, None)``
+        when no norm converged.
+    """
+    op = ls.operator()
+    best, best_gamma = np.inf, None
+    for gamma in gammas:
+        if gamma ** ls.n < 1e-200:
+            break
+        try:
+            b = _norm2_matrix_free(_weighted(op, ls.n, gamma))
+        except RuntimeError:
+            continue
+        if b < best:
+            best, best_gamma = b, float(gamma)
+        elif np.isfinite(best):
+            break
+    return float(best), best_gamma
+
+
 def _q_operator(ls: LiftedSystem) -> LinearOperator:
     n = ls.n
     return LinearOperator(
@@ -286,6 +349,15 @@ def freq_bounds(ls: LiftedSystem, points: int = 4096) -> tuple[list[float], list
         out.append(float(np.max(np.abs(qmag * (1 - le * pw)))))
         out_c.append(float(np.max(np.abs(qmag * (1 - (le + (1 + alpha) * leps) * pw)))))
     return out, out_c
+
+
+def below_one(res: dict, key: str = "rho") -> bool:
+    """Whether ``res[key]`` (a spectral radius of ``analyze``'s result), or where ARPACK could
+    not resolve it its weighted-norm bound ``res[key + "_bound"]``, is below 1."""
+    v = res.get(key)
+    if v is None:
+        v = res.get(key + "_bound")
+    return v is not None and v < 1.0
 
 
 def analyze(
@@ -341,23 +413,44 @@ def analyze(
             out["norm2_robust"] = nm + alpha / 2 * qn * bn
     else:
         lazy = norms == "if_stable"
-        out["rho"] = _rho_matrix_free(ls)
-        if alpha > 0:
-            out["rho_upper_gain"] = None if lazy and out["rho"] >= 1.0 else _rho_matrix_free(hi)
-        else:
-            out["rho_upper_gain"] = out["rho"]
-        stable = out["rho"] < 1.0 and out["rho_upper_gain"] is not None \
-            and out["rho_upper_gain"] < 1.0
-        if lazy and not stable:
-            out["norm2"] = out["norm2_robust"] = None
-            out["notes"] = ["norms not computed: the spectral radius condition fails"]
-            return out
         notes = []
 
-        def norm_or_none(op, what):
-            # a norm that ARPACK cannot resolve is reported as None with a note, not guessed
+        def radius(lsys, key):
+            # ARPACK's eigenvalue, else (no convergence: a long trial's tight, non-normal top of
+            # the spectrum) the weighted-norm bound, reported as such
             try:
-                return _norm2_matrix_free(op)
+                out[key] = _rho_matrix_free(lsys)
+            except RuntimeError as exc:
+                b, gamma = rho_bound(lsys)
+                out[key] = None
+                out[key + "_bound"] = b
+                out[key + "_bound_gamma"] = gamma
+                notes.append(f"{key}: {exc}; bounded instead by the exponentially weighted norm "
+                             f"||D M D^-1||_2 = {b:.6f} (D = diag({gamma}^t))")
+
+        radius(ls, "rho")
+        if alpha > 0:
+            if lazy and not below_one(out, "rho"):
+                out["rho_upper_gain"] = None
+            else:
+                radius(hi, "rho_upper_gain")
+        else:
+            out["rho_upper_gain"] = out["rho"]
+            for k in ("_bound", "_bound_gamma"):
+                if "rho" + k in out:
+                    out["rho_upper_gain" + k] = out["rho" + k]
+        stable = below_one(out, "rho") and below_one(out, "rho_upper_gain")
+        if lazy and not stable:
+            out["norm2"] = out["norm2_robust"] = None
+            out["notes"] = notes + ["norms not computed: the spectral radius condition fails"]
+            return out
+
+        def norm_or_none(op, what):
+            # a norm that ARPACK cannot resolve is reported as None with a note, not guessed;
+            # every factor with M's settings (||Q|| of a long trial: 8,000 x 8,000 at
+            # circle-5hz, whose Gram top is a cluster at 1, ran 2,000 restarts on the small ones)
+            try:
+                return _norm2_matrix_free(op, 2 * sim.n)
             except RuntimeError as exc:
                 notes.append(f"{what}: {exc}")
                 return None

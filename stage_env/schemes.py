@@ -21,6 +21,8 @@ from .gains import GainSet
 from .plant import FS_HZ
 
 SCHEMES = ("pi", "ilc", "ilc+ccilc", "ilc+nlccilc")
+#: scheme codes of the compiled update (``_update_row``) and the fused engine step
+SCHEME_CODES = {"ilc": 0, "ilc+ccilc": 1, "ilc+nlccilc": 2}
 
 
 def _iir_pass_loop(b, a, zi, x, out):
@@ -334,14 +336,64 @@ def _filtfilt_rows_loop(b, a, zi, padlen, x, out):
         _filtfilt_row_c(b[r], a[r], zi[r], padlen[r], x[r], ext, z, out[r])
 
 
+def _update_row(scheme, g, u, e, eps, direction, out):
+    """SPEC Eqs. 5, 8, 10 for one run before Q: ``out (2, N)`` from ``u (2, N)``, ``e (2, N+1)``,
+    ``eps (N+1)``, ``direction (2, N+1)`` and the gain row ``g (9,)`` (kp_x, kp_y, kd_x, kd_y,
+    Q cutoff, kp_eps, kd_eps, alpha, delta); ``scheme``: 0 ``ilc``, 1 ``ilc+ccilc``, 2
+    ``ilc+nlccilc``. The operations of ``learning_update`` (and ``StageEngine._update``), in
+    their order, so the same numbers bit for bit."""
+    n = u.shape[1]
+    for a in range(2):
+        kp = g[a]
+        kd = g[2 + a]
+        kpkd = kp + kd
+        for j in range(n):
+            out[a, j] = kpkd * e[a, j + 1] - kd * e[a, j] + u[a, j]
+    if scheme == 0:
+        return
+    ckp = g[5]
+    ckd = g[6]
+    cc = ckp + ckd
+    alpha = g[7]
+    delta = g[8]
+    for j in range(n):
+        s = cc * eps[j + 1] - ckd * eps[j]
+        if scheme == 2:
+            ae = abs(eps[j + 1])
+            if delta > 0.0:
+                phi = alpha * max(0.0, 1.0 - delta / max(ae, delta))
+            else:
+                phi = alpha * (1.0 - delta / ae) if ae > delta else 0.0
+            s = s * (1.0 + phi)
+        out[0, j] += direction[0, j + 1] * s
+        out[1, j] += direction[1, j + 1] * s
+
+
+def _learning_update_loop(scheme, g, u, e, eps, direction, b, a, zi, p, out):
+    """``learning_update`` of every run (rows of u (R, 2, N) ...) with one gain row ``g`` and
+    one Q filter (b, a, zi, pad length p): ``_update_row``, then ``_filtfilt_row`` per axis."""
+    n = u.shape[2]
+    v = np.empty((2, n))
+    ext = np.empty(n + 2 * p)
+    z = np.empty(zi.shape[0])
+    for r in range(u.shape[0]):
+        _update_row_c(scheme, g, u[r], e[r], eps[r], direction[r], v)
+        for ax in range(2):
+            _filtfilt_row_c(b, a, zi, p, v[ax], ext, z, out[r, ax])
+
+
 try:  # pragma: no cover - exercised implicitly
     import numba
 
     _filtfilt_row_c = numba.njit(cache=True, nogil=True)(_filtfilt_row)
     _filtfilt_rows = numba.njit(cache=True, nogil=True)(_filtfilt_rows_loop)
+    _update_row_c = numba.njit(cache=True, nogil=True)(_update_row)
+    _learning_update_c = numba.njit(cache=True, nogil=True)(_learning_update_loop)
 except ImportError:  # pragma: no cover
     _filtfilt_row_c = _filtfilt_row
     _filtfilt_rows = _filtfilt_rows_loop
+    _update_row_c = _update_row
+    _learning_update_c = None
 
 
 def filtfilt_rows(
@@ -385,6 +437,7 @@ def learning_update(
     e: np.ndarray,
     eps: np.ndarray,
     direction: np.ndarray,
+    fast: bool = True,
 ) -> np.ndarray:
     """The next trial's learned input (SPEC Eqs. 5, 7, 8, 10).
 
@@ -401,6 +454,9 @@ def learning_update(
         Contour error [um] (exact or linear estimate).
     direction : array (..., 2, N + 1)
         ``(C_x, C_y)`` per sample.
+    fast : bool
+        One compiled call (default, where Numba is installed) or the NumPy operations (the
+        reference path); the same numbers.
 
     Returns
     -------
@@ -410,6 +466,25 @@ def learning_update(
     check_scheme(scheme)
     if scheme == "pi":
         return np.zeros_like(u)
+    q = q_filter(gains.q_cutoff_hz, gains.q_order)
+    if fast and _learning_update_c is not None and u.ndim in (2, 3) and u.shape[-1] > q.padlen \
+            and q.padtype == "even":
+        # one compiled call: the same operations in the same order (bit for bit)
+        lead = u.shape[:-2]
+        n = u.shape[-1]
+
+        def rows(x, m):
+            # (runs, ...) rows of x, broadcast over the runs if it has fewer leading axes
+            if x.shape[:-m] != lead:
+                x = np.broadcast_to(x, (*lead, *x.shape[-m:]))
+            return np.ascontiguousarray(x, dtype=float).reshape(-1, *x.shape[-m:])
+
+        g = np.array([*gains.kp, *gains.kd, gains.q_cutoff_hz, gains.kp_eps, gains.kd_eps,
+                      gains.alpha, gains.delta_um], dtype=float)
+        out = np.empty((int(np.prod(lead, dtype=np.int64)), 2, n))
+        _learning_update_c(SCHEME_CODES[scheme], g, rows(u, 2), rows(e, 2), rows(eps, 1),
+                           rows(direction, 2), q.b, q.a, q.zi, q.padlen, out)
+        return out.reshape(u.shape)
     kp = np.asarray(gains.kp)[:, None]
     kd = np.asarray(gains.kd)[:, None]
     v = u + pd_lead(e, kp, kd)
@@ -418,4 +493,4 @@ def learning_update(
         if scheme == "ilc+nlccilc":
             s = s * (1.0 + nonlinear_gain(eps[..., 1:], gains.alpha, gains.delta_um))
         v = v + direction[..., 1:] * s[..., None, :]
-    return q_filter(gains.q_cutoff_hz, gains.q_order).apply(v)
+    return q.apply(v)

@@ -629,11 +629,11 @@ class LearningRun:
             e, eps, c = sim.errors(self.record, self.contour)
             if isinstance(gains, list):
                 u = np.stack([
-                    learning_update(self.scheme, g, self.u[i], e[i], eps[i], c[i])
+                    learning_update(self.scheme, g, self.u[i], e[i], eps[i], c[i], fast=sim.fast)
                     for i, g in enumerate(gains)
                 ])
             else:
-                u = learning_update(self.scheme, gains, self.u, e, eps, c)
+                u = learning_update(self.scheme, gains, self.u, e, eps, c, fast=sim.fast)
             if self.diverged.any():
                 u[self.diverged] = 0.0
             self.u = u

@@ -62,6 +62,50 @@ def test_matrix_free_agrees_with_dense(scheme):
     assert d["route"] == "dense" and m["route"] == "matrix-free"
 
 
+@pytest.mark.parametrize("scheme", ["ilc", "ilc+nlccilc"])
+def test_weighted_norm_matches_dense_and_bounds_rho(scheme):
+    """``||D M D^-1||_2`` from the filters equals the dense number (D = diag(gamma^t) scaling
+    M's entries by gamma^(t - s)), and ``rho_bound`` is never below the exact radius."""
+    from stage_env.lifted import _norm2_matrix_free, _weighted, rho_bound
+
+    sim = Simulator(make_task("circle", periods=3))
+    ls = LiftedSystem(sim, scheme, GAINS)
+    M = ls.M_dense()
+    t = np.tile(np.arange(sim.n), 2)
+    for gamma in (0.999, 0.99):
+        dense = np.linalg.norm(M * gamma ** (t[:, None] - t[None, :]), 2)
+        assert _norm2_matrix_free(_weighted(ls.operator(), sim.n, gamma)) == pytest.approx(
+            dense, rel=1e-6)
+    rho = np.max(np.abs(np.linalg.eigvals(M)))
+    b, gamma = rho_bound(ls)
+    assert gamma is not None and rho <= b * (1 + 1e-9)
+
+
+def test_unresolved_radius_falls_back_to_the_bound(monkeypatch):
+    """Where ARPACK cannot resolve a radius (long trials), ``analyze`` reports it as None with
+    the weighted-norm bound and a note, and the certificate decides on the bound."""
+    import stage_env.lifted as lifted
+    from tuning.base import certify
+
+    sim = Simulator(make_task("circle", periods=3))
+    exact = analyze(sim, "ilc+nlccilc", GAINS, route="dense")
+
+    def fail(ls):
+        raise RuntimeError("ARPACK did not converge on rho (test)")
+
+    monkeypatch.setattr(lifted, "_rho_matrix_free", fail)
+    monkeypatch.setattr(lifted, "DENSE_MAX_SAMPLES", 0)  # certify's "auto" route: matrix-free
+    res = analyze(sim, "ilc+nlccilc", GAINS, route="matrix-free", norms="if_stable")
+    assert res["rho"] is None and res["rho_upper_gain"] is None
+    assert exact["rho"] <= res["rho_bound"] * (1 + 1e-9)
+    assert exact["rho_upper_gain"] <= res["rho_upper_gain_bound"] * (1 + 1e-9)
+    assert any("weighted norm" in n for n in res["notes"])
+    cert = certify(sim, "ilc+nlccilc", GAINS)
+    assert cert["rho"] is None
+    assert cert["certified"] == (res["rho_bound"] < 1 and res["rho_upper_gain_bound"] < 1)
+    assert cert["rho_bound"] == res["rho_bound"]
+
+
 def test_lazy_norms_give_the_verdict_and_skip_the_norms_when_it_fails():
     """``norms="if_stable"`` (what certificates use): the same radii, and the norms only for a
     gain set whose radii pass; a diverging set gets neither norm nor the upper-gain radius."""

@@ -50,6 +50,27 @@ def test_four_state_kernel_equals_the_general_kernel_bit_for_bit(rng):
     np.testing.assert_array_equal(batch.voltage, outs[0][1])
 
 
+@pytest.mark.parametrize("scheme", ["ilc", "ilc+ccilc", "ilc+nlccilc"])
+def test_compiled_learning_update_equals_numpy_bit_for_bit(rng, scheme):
+    """``learning_update``'s one compiled call against its NumPy operations: batches, one run
+    without a run axis, a broadcast direction (the linear contour estimate), delta = 0."""
+    from stage_env.schemes import learning_update
+
+    sim = Simulator("circle-200hz")
+    n = sim.n
+    u, e = rng.standard_normal((4, 2, n)), rng.standard_normal((4, 2, n + 1))
+    eps = 0.02 * rng.standard_normal((4, n + 1))
+    g = sim.task.gains_for("ilc+nlccilc")
+    for gains, direction in ((g, rng.standard_normal((4, 2, n + 1))),
+                             (g.replace(delta_um=0.0), sim.normal)):
+        fast = learning_update(scheme, gains, u, e, eps, direction)
+        ref = learning_update(scheme, gains, u, e, eps, direction, fast=False)
+        np.testing.assert_array_equal(fast, ref)
+        one = learning_update(scheme, gains, u[1], e[1], eps[1], np.broadcast_to(direction, e.shape)[1])
+        np.testing.assert_array_equal(one, ref[1])
+    assert np.abs(fast - u).max() > 1e-3  # the update did something
+
+
 def test_linear_truth_matches_closed_loop_filters():
     from scipy import signal
 

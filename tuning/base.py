@@ -6,10 +6,12 @@ returned gain set carries a ``tuning`` record (method, scheme, task, budget, see
 simulated trials used, certificate) and round-trips through the core's gain-set JSON.
 
 Certificate rule (every tuner): a gain set is *certified* when the exact lifted analysis of the
-nominal model gives ``rho < 1`` and ``rho_upper_gain < 1``; ``norm2`` and ``norm2_robust`` are
-reported beside them. A tuner that cannot certify its best candidate returns the best certified
-one it found, and says so in ``record["certificate"]["note"]``; if none is certified, it raises
-``UncertifiedError`` (never returns an uncertified gain set silently).
+nominal model gives ``rho < 1`` and ``rho_upper_gain < 1`` (on long trials, where ARPACK cannot
+resolve a radius, its exponentially weighted norm bound ``lifted.rho_bound`` below 1 instead);
+``norm2`` and ``norm2_robust`` are reported beside them. A tuner that cannot certify its best
+candidate returns the best certified one it found, and says so in
+``record["certificate"]["note"]``; if none is certified, it raises ``UncertifiedError`` (never
+returns an uncertified gain set silently).
 """
 
 from __future__ import annotations
@@ -21,7 +23,7 @@ from typing import Any
 import numpy as np
 
 from stage_env.gains import GainSet
-from stage_env.lifted import analyze
+from stage_env.lifted import analyze, below_one
 from stage_env.schemes import check_scheme
 from stage_env.simulate import Simulator, learning_run
 from stage_env.tasks import Task, load_task
@@ -50,8 +52,10 @@ def certify(task: Task | str | Simulator, scheme: str, gains: GainSet) -> dict[s
     except RuntimeError as exc:  # the eigenvalue solver could not resolve rho: not certified
         return {"certified": False, "rho": None, "rho_upper_gain": None, "norm2": None,
                 "norm2_robust": None, "route": "matrix-free", "notes": [str(exc)]}
-    ok = bool(a["rho"] < 1.0 and a["rho_upper_gain"] is not None and a["rho_upper_gain"] < 1.0)
-    return {
+    # rho < 1 at both ends of the nonlinear gain: the eigenvalue, or where ARPACK could not
+    # resolve it (long trials) the weighted-norm upper bound (``lifted.rho_bound``)
+    ok = below_one(a, "rho") and below_one(a, "rho_upper_gain")
+    out = {
         "notes": a.get("notes", []),
         "certified": ok,
         "rho": a["rho"],
@@ -60,6 +64,10 @@ def certify(task: Task | str | Simulator, scheme: str, gains: GainSet) -> dict[s
         "norm2_robust": a["norm2_robust"],
         "route": a["route"],
     }
+    for k in ("rho_bound", "rho_upper_gain_bound"):
+        if k in a:
+            out[k] = a[k]
+    return out
 
 
 @dataclass

@@ -35,7 +35,9 @@ against a 2 kHz mode and 15 % gain mismatch), now smooth in all gains and in f_Q
 magnitude is analytic in the cutoff). Starts: a given gain set (e.g. the ``cvxpy`` result), else
 the task's default gains and, for the CCILC schemes, the convex program of the ``cvxpy`` tuner
 for contour-only learning (L_e = 0) at each of its Q cutoffs with the defaults' alpha (one SOCP
-each, no simulation); IPOPT (at most ``max_iter`` iterations and ``max_cpu_s`` seconds) starts
+each, no simulation; on the long-trial route its CC ratios 1 and 5 instead, since contour-only
+gains cannot be certified on a long trial: rho lies within ~1e-6 of 1 there); IPOPT (at
+most ``max_iter`` iterations and ``max_cpu_s`` seconds) starts
 from the one the surrogate scores best. The IPOPT result and then the starts, in the surrogate's
 order, are each scored by a learning run on the nominal model (charged to the budget, which
 ends the list); the best certified one is returned.
@@ -62,6 +64,9 @@ CONSTRAINT_POINTS = 80
 #: the dense lifted surrogate is limited to this many samples per axis (longer periods: the
 #: long-trial route, the trial's first MAX_SURROGATE_SAMPLES samples)
 MAX_SURROGATE_SAMPLES = 1000
+#: CC ratios (CCILC gains / L_e) of the convex starts on the long-trial route (short trials:
+#: contour-only, ratio inf)
+LONG_TRIAL_CC_RATIOS = (1.0, 5.0)
 
 
 def _gain_of(z, j, np_like):
@@ -144,7 +149,13 @@ class Surrogate:
         else:
             import casadi as ca
 
-            const, mm, sumsqr = ca.DM, ca.mtimes, ca.sumsqr
+            # one MX constant node per matrix, shared by every product: a DM operand would be
+            # copied into the graph at each of the 2 x 15 x 30 products (1000 x 1000 on a long
+            # trial: 8 MB each, 15 GB in all)
+            mm, sumsqr = ca.mtimes, ca.sumsqr
+
+            def const(x):
+                return ca.MX(ca.DM(x))
 
             def shift(v):
                 return ca.vertcat(0.0, v[:-1])
@@ -236,13 +247,19 @@ class CasadiTuner(Tuner):
         # starts: the given one, else the defaults and (CCILC schemes) the convex contour-only
         # solutions at the cvxpy tuner's Q cutoffs; IPOPT starts from the one the surrogate
         # scores best, and the starts are scored by simulation in the surrogate's order
-        starts = [self.warm_start] if self.warm_start is not None else [defaults]
+        named = [("given", self.warm_start)] if self.warm_start is not None else [("defaults", defaults)]
         if self.warm_start is None and scheme != "ilc":
-            starts += convex_contour_starts(sim, scheme, defaults)
+            # long trials: contour-only learning leaves the error along the path unlearned, so
+            # M keeps eigenvalues next to Q's (rho within ~1e-6 of 1), which no analysis of a
+            # 16,000-unknown M resolves: start from the convex programs with some L_e instead
+            ratios = LONG_TRIAL_CC_RATIOS if sur.long_trial else (float("inf"),)
+            named += convex_starts(sim, scheme, defaults, ratios)
+        starts = [g for _, g in named]
         start_nm = [float(sur.objective(_as_dict(g)) * 1e3) for g in starts]
         rank = np.argsort(start_nm, kind="stable")
         starts = [starts[i] for i in rank]
         start_nm = [start_nm[i] for i in rank]
+        names = [named[i][0] for i in rank]
         start = starts[0]
         z = ca.MX.sym("z", d)
 
@@ -292,9 +309,6 @@ class CasadiTuner(Tuner):
         except BudgetExhausted:
             pass
         gains, extra = best_certified(sim, scheme, obj.ranked())
-        names = ["defaults" if g is defaults else
-                 f"convex contour-only, Q {g.q_cutoff_hz:.0f} Hz" if self.warm_start is None
-                 else "given" for g in starts]
         extra.update(
             ipopt={"status": stats["return_status"], "iterations": int(stats["iter_count"]),
                    "surrogate_nm_start": float(sur.objective(gains_of(z0, np)) * 1e3),
@@ -313,18 +327,24 @@ def _as_dict(g: GainSet) -> dict:
             "kd_eps": g.kd_eps, "alpha": g.alpha, "delta_um": g.delta_um}
 
 
-def convex_contour_starts(sim: Simulator, scheme: str, defaults: GainSet) -> list[GainSet]:
-    """The ``cvxpy`` tuner's convex program for contour-only learning (L_e = 0) at each of its
-    Q cutoffs, with the defaults' alpha and delta: one SOCP each, no simulation."""
+def convex_starts(sim: Simulator, scheme: str, defaults: GainSet,
+                  ratios=(float("inf"),)) -> list[tuple[str, GainSet]]:
+    """The ``cvxpy`` tuner's convex program at each of its Q cutoffs and CC ratios (``inf``:
+    contour-only learning, L_e = 0), with the defaults' alpha and delta: one SOCP each, no
+    simulation. Returns (name, gain set) pairs."""
     from .cvxpy_tuner import Q_CUTOFFS_HZ, _harmonic_weights
 
     w_h, e0 = _harmonic_weights(sim)
     alpha = defaults.alpha if scheme == "ilc+nlccilc" else 0.0
     out = []
-    for fc in Q_CUTOFFS_HZ:
-        if fc >= sim.path.fs_hz / 2:
-            continue
-        x, _, _ = CvxpyTuner()._solve(sim, scheme, fc, alpha, defaults.q_order, w_h, e0, float("inf"))
-        out.append(defaults.replace(kp=(0.0, 0.0), kd=(0.0, 0.0), kp_eps=float(x[4]),
-                                    kd_eps=float(x[5]), q_cutoff_hz=fc))
+    for ratio in ratios:
+        for fc in Q_CUTOFFS_HZ:
+            if fc >= sim.path.fs_hz / 2:
+                continue
+            x, _, _ = CvxpyTuner()._solve(sim, scheme, fc, alpha, defaults.q_order, w_h, e0, ratio)
+            name = (f"convex contour-only, Q {fc:.0f} Hz" if np.isinf(ratio)
+                    else f"convex CC ratio {ratio:g}, Q {fc:.0f} Hz")
+            out.append((name, defaults.replace(kp=(float(x[0]), float(x[1])),
+                                               kd=(float(x[2]), float(x[3])), kp_eps=float(x[4]),
+                                               kd_eps=float(x[5]), q_cutoff_hz=fc)))
     return out

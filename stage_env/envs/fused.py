@@ -20,6 +20,8 @@ from __future__ import annotations
 
 import numpy as np
 
+from ..schemes import SCHEME_CODES  # noqa: F401 - re-exported: the kernel's scheme argument
+
 try:  # pragma: no cover - exercised implicitly
     import numba
 
@@ -32,39 +34,6 @@ PATH_CIRCLE = 0
 PATH_SQUARE = 1
 #: Batches of at least this many runs are spread over threads.
 PARALLEL_MIN_RUNS = 4
-#: Scheme codes: plain ILC, linear CCILC, nonlinear CCILC.
-SCHEME_CODES = {"ilc": 0, "ilc+ccilc": 1, "ilc+nlccilc": 2}
-
-
-def _update_row(scheme, g, u, e, eps, direction, out):
-    """SPEC Eqs. 5, 8, 10 for one run before Q: ``out (2, N)`` from ``u (2, N)``, ``e (2, N+1)``,
-    ``eps (N+1)``, ``direction (2, N+1)`` and the gain row ``g (9,)``; the operations of
-    ``StageEngine._update``, in its order."""
-    n = u.shape[1]
-    for a in range(2):
-        kp = g[a]
-        kd = g[2 + a]
-        kpkd = kp + kd
-        for j in range(n):
-            out[a, j] = kpkd * e[a, j + 1] - kd * e[a, j] + u[a, j]
-    if scheme == 0:
-        return
-    ckp = g[5]
-    ckd = g[6]
-    cc = ckp + ckd
-    alpha = g[7]
-    delta = g[8]
-    for j in range(n):
-        s = cc * eps[j + 1] - ckd * eps[j]
-        if scheme == 2:
-            ae = abs(eps[j + 1])
-            if delta > 0.0:
-                phi = alpha * max(0.0, 1.0 - delta / max(ae, delta))
-            else:
-                phi = alpha * (1.0 - delta / ae) if ae > delta else 0.0
-            s = s * (1.0 + phi)
-        out[0, j] += direction[0, j + 1] * s
-        out[1, j] += direction[1, j + 1] * s
 
 
 def _metrics_loop(ref, pos, meas, volt, eps_t, eps_m, lo, hi, rms_t, max_t, worst_e, worst_u,
@@ -298,11 +267,10 @@ if HAVE_NUMBA:
     from ..contour import _circle_kernel as _circle_c
     from ..contour import _square_kernel as _square_c
     from ..schemes import _butter_rows as _butter_c
-    from ..schemes import _filtfilt_row_c
+    from ..schemes import _filtfilt_row_c, _update_row_c
     from ..simulate import _trial_kernel as _trial_c
     from ..simulate import _window_stats_kernel
 
-    _update_row_c = numba.njit(cache=True, nogil=True)(_update_row)
     _metrics_c = _metrics_kernel = numba.njit(cache=True, nogil=True)(_metrics_loop)
     _filtfilt4_c = numba.njit(cache=True, nogil=True)(_filtfilt4_order2)
     _fused_run_c = numba.njit(cache=True, nogil=True)(_fused_run)
