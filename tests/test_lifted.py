@@ -72,7 +72,7 @@ def test_weighted_norm_matches_dense_and_bounds_rho(scheme):
     ls = LiftedSystem(sim, scheme, GAINS)
     M = ls.M_dense()
     t = np.tile(np.arange(sim.n), 2)
-    for gamma in (0.999, 0.99):
+    for gamma in (0.999, 0.99, 0.95):  # 0.95: D spans 7 decades over the 300 samples
         dense = np.linalg.norm(M * gamma ** (t[:, None] - t[None, :]), 2)
         assert _norm2_matrix_free(_weighted(ls.operator(), sim.n, gamma)) == pytest.approx(
             dense, rel=1e-6)

@@ -36,8 +36,10 @@ magnitude is analytic in the cutoff). Starts: a given gain set (e.g. the ``cvxpy
 the task's default gains and, for the CCILC schemes, the convex program of the ``cvxpy`` tuner
 for contour-only learning (L_e = 0) at each of its Q cutoffs with the defaults' alpha (one SOCP
 each, no simulation; on the long-trial route its CC ratios 1 and 5 instead, since contour-only
-gains cannot be certified on a long trial: rho lies within ~1e-6 of 1 there); IPOPT (at
-most ``max_iter`` iterations and ``max_cpu_s`` seconds) starts
+gains cannot be certified on a long trial: rho lies within ~1e-6 of 1 there); IPOPT (L-BFGS, at
+most ``max_iter`` iterations, 60, or ``max_iter_large``, 10, on surrogates of more than 400
+samples per axis such as square's and the long trials': an iteration cap, so that the result
+does not depend on the machine's speed; ``max_cpu_s``, 600 s, is only a safety net) starts
 from the one the surrogate scores best. The IPOPT result and then the starts, in the surrogate's
 order, are each scored by a learning run on the nominal model (charged to the budget, which
 ends the list); the best certified one is returned.
@@ -64,6 +66,8 @@ CONSTRAINT_POINTS = 80
 #: the dense lifted surrogate is limited to this many samples per axis (longer periods: the
 #: long-trial route, the trial's first MAX_SURROGATE_SAMPLES samples)
 MAX_SURROGATE_SAMPLES = 1000
+#: surrogates longer than this (samples per axis) get ``max_iter_large`` IPOPT iterations
+LARGE_SURROGATE = 400
 #: CC ratios (CCILC gains / L_e) of the convex starts on the long-trial route (short trials:
 #: contour-only, ratio inf)
 LONG_TRIAL_CC_RATIOS = (1.0, 5.0)
@@ -205,9 +209,10 @@ class CasadiTuner(Tuner):
     default_budget = 200
 
     def __init__(self, warm_start: GainSet | None = None, max_iter: int = 60,
-                 max_cpu_s: float = 60.0) -> None:
+                 max_iter_large: int = 10, max_cpu_s: float = 600.0) -> None:
         self.warm_start = warm_start
         self.max_iter = max_iter
+        self.max_iter_large = max_iter_large
         self.max_cpu_s = max_cpu_s
 
     def _constraints(self, sim: Simulator, gains: dict, levels, ca):
@@ -285,8 +290,12 @@ class CasadiTuner(Tuner):
             cons.append(self._constraints(sim, gz, [s], ca))
         gcon = ca.vertcat(*cons)
         nlp = {"x": z, "f": f, "g": gcon}
+        # an iteration cap, not a time cap, ends IPOPT, so that the result does not depend on
+        # the machine or its load; surrogates of more than LARGE_SURROGATE samples per axis
+        # (square, long trials: seconds per evaluation) get fewer iterations
+        max_iter = self.max_iter if sur.n <= LARGE_SURROGATE else self.max_iter_large
         solver = ca.nlpsol("s", "ipopt", nlp, {
-            "ipopt.print_level": 0, "print_time": False, "ipopt.max_iter": self.max_iter,
+            "ipopt.print_level": 0, "print_time": False, "ipopt.max_iter": max_iter,
             "ipopt.tol": 1e-6, "ipopt.sb": "yes",
             # second derivatives through 30 iterations cost more than they bring: L-BFGS
             "ipopt.hessian_approximation": "limited-memory",
