@@ -46,6 +46,8 @@ def run(tasks, methods, scheme="ilc+nlccilc", out: Path | None = None) -> list[d
                 "robust_100_final_nm": 1e3 * float(rob.final()["contour_rms_um"][0]),
                 "wall_time_s": rec["wall_time_s"], "trials_used": rec["trials_used"],
                 "rho": rec["certificate"]["rho"], "norm2": rec["certificate"]["norm2"],
+                # where ARPACK could not resolve rho (long trials): its weighted-norm bound
+                "rho_bound": rec["certificate"].get("rho_bound"),
                 "gains": {k: v for k, v in g.to_dict().items() if k != "tuning"},
             })
     lines = [
@@ -60,11 +62,13 @@ def run(tasks, methods, scheme="ilc+nlccilc", out: Path | None = None) -> list[d
     ]
     for r in rows:
         n2 = "n/a" if r["norm2"] is None else f"{r['norm2']:.4f}"
+        rho = (f"{r['rho']:.4f}" if r["rho"] is not None
+               else f"<= {r['rho_bound']:.4f}" if r.get("rho_bound") is not None else "n/a")
         lines.append(
             f"| {r['task']} | {r['method']} | {r['contour_rms_nm']:.2f} | "
             f"{r['ratio_to_default']:.2f} | {r['diverged']} | {r['robust_100_final_nm']:.1f} | "
             f"{r['robust_100_diverged']} | {r['wall_time_s']:.1f} | {r['trials_used']} | "
-            f"{r['rho']:.4f} | {n2} |"
+            f"{rho} | {n2} |"
         )
     text = "\n".join(lines) + "\n"
     print(text)
