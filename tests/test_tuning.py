@@ -155,6 +155,26 @@ def test_casadi_surrogate_and_its_gradient_match_the_simulator(periods):
     np.testing.assert_allclose(np.asarray(grad).ravel(), fd, rtol=1e-4, atol=1e-8)
 
 
+def test_casadi_surrogate_graph_holds_each_matrix_once():
+    """The symbolic surrogate shares one constant node per lifted matrix (Q grid, P): its
+    serialised graph is about the size of those matrices, not of one copy per product (2 axes
+    x 15 Q x iterations), which took 15.6 GB on circle-5hz."""
+    import casadi as ca
+
+    from tuning.casadi_tuner import Surrogate, _as_dict
+
+    task = nominal_task("circle-200hz").with_overrides(trajectory={"periods": 2})
+    sur = Surrogate(Simulator(task), "ilc+nlccilc", iterations=6)
+    g = _as_dict(task.gains_for("ilc+nlccilc"))
+    x = ca.MX.sym("x")
+    f = sur.objective({**g, "kp_eps": x}, ca)
+    size = len(ca.Function("J", [x], [f]).serialize())
+    matrices = 8 * sur.n**2 * (len(sur.Qs) + len(sur.P))
+    # shared: 1.9x the matrices' bytes (the serialised form is not 8 bytes a double);
+    # with a copy per product (DM operands) it was 20x
+    assert size < 3 * matrices, (size, matrices)
+
+
 def test_casadi_long_trial_surrogate_matches_the_simulator_on_its_stretch():
     """circle-5hz (4000 samples per period): the surrogate runs on the trial's first 1000
     samples; its contour RMS after 30 iterations is the simulator's over those samples (the
