@@ -423,6 +423,10 @@ def analyze(
             except RuntimeError as exc:
                 b, gamma = rho_bound(lsys)
                 out[key] = None
+                if gamma is None:  # no weighted norm converged either
+                    out[key + "_bound"] = out[key + "_bound_gamma"] = None
+                    notes.append(f"{key}: {exc}; its weighted-norm bound did not converge either")
+                    return
                 out[key + "_bound"] = b
                 out[key + "_bound_gamma"] = gamma
                 notes.append(f"{key}: {exc}; bounded instead by the exponentially weighted norm "

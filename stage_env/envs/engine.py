@@ -363,11 +363,10 @@ class StageEngine:
             met, base_rms, base_div = self._step_reference(idx, sel, g, was, base_was)
         prev = self.last
         if was.any() and prev is not None:  # frozen (diverged) runs keep their last metrics
+            # (those the result keeps; the observation's other features are the new trial's)
             for key in ("contour_rms_um", "contour_max_um", "contour_rms_measured_um",
-                        "contour_max_measured_um", "tracking_rms_um", "tracking_rms_measured_um",
-                        "bands"):
-                if key in met and hasattr(prev, key):
-                    met[key][was] = getattr(prev, key)[idx[was]]
+                        "tracking_rms_um"):
+                met[key][was] = getattr(prev, key)[idx[was]]
         if base_was.any() and prev is not None:
             base_rms[base_was] = prev.baseline_contour_rms_um[idx[base_was]]
         div = was | met["diverged"]
