@@ -16,7 +16,7 @@ import time
 
 import numpy as np
 
-from stage_env.lifted import LiftedSystem, analyze
+from stage_env.lifted import LiftedSystem, analyze, radius_text
 from stage_env.plant import FS_HZ
 from stage_env.simulate import Simulator
 from stage_env.tasks import load_task
@@ -37,16 +37,9 @@ def main(argv=None) -> None:
     for route in ["matrix-free"] + (["dense"] if a.dense else []):
         t0 = time.perf_counter()
         r = analyze(sim, "ilc", route=route)
-
-        def num(k, fmt, r=r):
-            # a number ARPACK did not resolve: its bound where there is one, else "n/a"
-            if r.get(k) is not None:
-                return format(r[k], fmt)
-            b = r.get(k + "_bound")
-            return f"<= {b:{fmt}} (weighted-norm bound)" if b is not None else "n/a"
-
         print(f"N = {sim.n} per axis, {route}: {time.perf_counter() - t0:.1f} s, "
-              f"rho = {num('rho', '.10f')}, norm2 = {num('norm2', '.12f')}", flush=True)
+              f"rho = {radius_text(r, 'rho', '.10f')}, norm2 = {radius_text(r, 'norm2', '.12f')}",
+              flush=True)
         for note in r.get("notes", []):
             print(f"  note: {note}", flush=True)
     if a.sensitivity:

@@ -17,6 +17,7 @@ import sys
 from pathlib import Path
 
 from stage_env.atomic import atomic_write
+from stage_env.lifted import radius_text
 from stage_env.simulate import learning_run
 from stage_env.tasks import load_task
 from tuning import get_tuner
@@ -62,8 +63,7 @@ def run(tasks, methods, scheme="ilc+nlccilc", out: Path | None = None) -> list[d
     ]
     for r in rows:
         n2 = "n/a" if r["norm2"] is None else f"{r['norm2']:.4f}"
-        rho = (f"{r['rho']:.4f}" if r["rho"] is not None
-               else f"<= {r['rho_bound']:.4f}" if r.get("rho_bound") is not None else "n/a")
+        rho = radius_text(r, "rho")
         lines.append(
             f"| {r['task']} | {r['method']} | {r['contour_rms_nm']:.2f} | "
             f"{r['ratio_to_default']:.2f} | {r['diverged']} | {r['robust_100_final_nm']:.1f} | "

@@ -277,6 +277,7 @@ def cmd_analyze(args) -> int:
 def cmd_tune(args) -> int:
     from tuning import get_tuner
 
+    from .lifted import radius_text
     from .tasks import load_task
 
     rl_opts = (args.algo != "ppo", args.timesteps is not None, args.resume, args.n_envs is not None,
@@ -307,15 +308,9 @@ def cmd_tune(args) -> int:
     def f(v):
         return "n/a" if v is None else f"{v:.4f}"
 
-    def r(k):
-        # a radius ARPACK did not resolve: its weighted-norm bound
-        if cert.get(k) is None and cert.get(k + "_bound") is not None:
-            return f"<= {cert[k + '_bound']:.4f} (bound)"
-        return f(cert.get(k))
-
     print(f"{task.name}  {args.scheme}  method {args.method}: {rec['trials_used']} trials, "
-          f"{rec['wall_time_s']:.1f} s; rho {r('rho')}, rho_upper_gain "
-          f"{r('rho_upper_gain')}, norm2 {f(cert['norm2'])}, norm2_robust "
+          f"{rec['wall_time_s']:.1f} s; rho {radius_text(cert, 'rho')}, rho_upper_gain "
+          f"{radius_text(cert, 'rho_upper_gain')}, norm2 {f(cert['norm2'])}, norm2_robust "
           f"{f(cert['norm2_robust'])}; wrote {args.out}")
     if args.method == "rl":
         print(f"  policy (model, normalisation, schedule) in {args.out}; run it in the loop with "

@@ -360,6 +360,15 @@ def below_one(res: dict, key: str = "rho") -> bool:
     return v is not None and v < 1.0
 
 
+def radius_text(res: dict, key: str, fmt: str = ".4f") -> str:
+    """``res[key]`` formatted, or where ARPACK did not resolve it ``"<= bound (bound)"``, else
+    ``"n/a"`` (for a result of ``analyze`` or a certificate)."""
+    if res.get(key) is not None:
+        return format(res[key], fmt)
+    b = res.get(key + "_bound")
+    return f"<= {b:{fmt}} (bound)" if b is not None else "n/a"
+
+
 def analyze(
     task: Task | str | Simulator,
     scheme: str = "ilc+nlccilc",

@@ -249,9 +249,10 @@ class CasadiTuner(Tuner):
         defaults = sim.task.gains_for(scheme)
         order = defaults.q_order
         sur = Surrogate(sim, scheme, order=order)
-        # starts: the given one, else the defaults and (CCILC schemes) the convex contour-only
-        # solutions at the cvxpy tuner's Q cutoffs; IPOPT starts from the one the surrogate
-        # scores best, and the starts are scored by simulation in the surrogate's order
+        # starts: the given one, else the defaults and (CCILC schemes) the convex solutions at
+        # the cvxpy tuner's Q cutoffs (contour-only; CC ratios 1 and 5 on long trials); IPOPT
+        # starts from the one the surrogate scores best, and the starts are scored by simulation
+        # in the surrogate's order
         named = [("given", self.warm_start)] if self.warm_start is not None else [("defaults", defaults)]
         if self.warm_start is None and scheme != "ilc":
             # long trials: contour-only learning leaves the error along the path unlearned, so

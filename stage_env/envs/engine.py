@@ -63,6 +63,7 @@ from ..contour import contour_error
 from ..gains import GainSet
 from ..plant import FS_HZ
 from ..schemes import (
+    SCHEME_CODES,
     butter_lowpass_batch,
     check_cutoffs,
     check_scheme,
@@ -79,7 +80,7 @@ from ..simulate import (
 )
 from ..tasks import Task, load_task
 from ..trajectory import Circle, Square
-from .fused import PATH_CIRCLE, PATH_SQUARE, SCHEME_CODES, TypedList, _metrics_kernel, fused_step
+from .fused import PATH_CIRCLE, PATH_SQUARE, TypedList, _metrics_kernel, fused_step
 
 #: Names of the action components, in order (the first ``d`` are used).
 ACTION_NAMES = ("kp_x", "kp_y", "kd_x", "kd_y", "q_cutoff_hz", "kp_eps", "kd_eps", "alpha", "delta_um")

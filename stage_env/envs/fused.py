@@ -20,8 +20,6 @@ from __future__ import annotations
 
 import numpy as np
 
-from ..schemes import SCHEME_CODES  # noqa: F401 - re-exported: the kernel's scheme argument
-
 try:  # pragma: no cover - exercised implicitly
     import numba
 
