@@ -147,14 +147,26 @@ class ZeroPhaseLowpass:
 
     def _pass_adjoint(self, w: np.ndarray) -> np.ndarray:
         # F^T w = J F J w; (g e0^T)^T w = e0 <g, w>, g = zero-input response to zi.
-        out = signal.lfilter(self.b, self.a, w[..., ::-1], axis=-1)[..., ::-1].copy()
+        rev = np.ascontiguousarray(w[..., ::-1])
+        if _iir_pass is not None:
+            flat = rev.reshape(-1, rev.shape[-1])
+            out = np.empty_like(flat)
+            _iir_pass(self.b, self.a, np.zeros_like(self.zi), flat, out)
+            out = out.reshape(w.shape)[..., ::-1].copy()
+        else:
+            out = signal.lfilter(self.b, self.a, rev, axis=-1)[..., ::-1].copy()
         g = self._zero_input_response(w.shape[-1])
-        out[..., 0] += w @ g
+        out[..., 0] += w[..., : g.shape[0]] @ g
         return out
 
     @lru_cache(maxsize=8)  # noqa: B019 - a handful of lengths per filter
     def _zero_input_response(self, n: int) -> np.ndarray:
-        return signal.lfilter(self.b, self.a, np.zeros(n), zi=self.zi)[0]
+        """The zero-input response to ``zi``, cut where it has decayed below 1e-250: its tail
+        would be subnormal numbers, which make the products of ``_pass_adjoint`` some 50 times
+        slower on long trials (0.6 ms of a 20,000-sample dot product) and add nothing."""
+        g = signal.lfilter(self.b, self.a, np.zeros(n), zi=self.zi)[0]
+        big = np.flatnonzero(np.abs(g) >= 1e-250)
+        return g[: big[-1] + 1 if big.size else 0].copy()
 
     def apply(self, x: np.ndarray) -> np.ndarray:
         """Filter along the last axis (length must exceed ``padlen``)."""

@@ -173,6 +173,23 @@ def test_q_filter_is_scipy_filtfilt_with_exact_adjoint(padtype, rng):
     assert np.sum(q.apply(x) * w) == pytest.approx(np.sum(x * q.apply_adjoint(w)), rel=1e-12)
 
 
+def test_q_adjoint_pass_on_a_long_trial_is_the_lfilter_formula(rng):
+    """The compiled adjoint pass equals the SciPy formula bit for bit on 20,000 samples, where
+    the zero-input response decays into subnormals (cut off, with nothing lost)."""
+    from stage_env.schemes import ZeroPhaseLowpass
+
+    q = ZeroPhaseLowpass(1000.0, 2)
+    w = rng.standard_normal((2, 20000))
+    full = signal.lfilter(q.b, q.a, np.zeros(w.shape[-1]), zi=q.zi)[0]
+    expected = signal.lfilter(q.b, q.a, w[..., ::-1], axis=-1)[..., ::-1].copy()
+    expected[..., 0] += w @ full
+    g = q._zero_input_response(w.shape[-1])
+    assert 0 < g.shape[0] < w.shape[-1]  # the subnormal tail is cut
+    assert abs(g[-1]) >= 1e-250
+    assert np.all(np.abs(full[g.shape[0]:]) < 1e-250)
+    np.testing.assert_array_equal(q._pass_adjoint(w), expected)
+
+
 def test_even_padding_keeps_q_nearly_non_expansive():
     from stage_env.schemes import ZeroPhaseLowpass
 
