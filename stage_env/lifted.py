@@ -68,6 +68,46 @@ ARPACK_MAXITER_LARGE = 200
 ARPACK_MAXITER = 2000
 
 
+def _matvec_loop(bp, ap, v, kp, kd, cc, kpe, kde, cphi, k, c, qb, qa, qzi, qpad, out):
+    """``LiftedSystem.matvec`` in one compiled call: the same operations in the same order, so
+    the same numbers bit for bit (a test checks). ``bp, ap (2, m)``: the closed loops' lfilter
+    coefficients; ``v, out (2, N)``; ``k, c (2, N)``; Q even-padded by ``qpad``."""
+    n = v.shape[1]
+    m = bp.shape[1] - 1
+    ext = np.empty((1, n + 1))
+    res = np.empty((1, n + 1))
+    z0 = np.zeros(m)
+    pv = np.empty((2, n))
+    for a in range(2):
+        for t in range(n):
+            ext[0, t] = v[a, t]
+        ext[0, n] = 0.0
+        _iir_pass_c(bp[a], ap[a], z0, ext, res)
+        for t in range(n):
+            pv[a, t] = res[0, t + 1]
+    w = np.empty((2, n))
+    for a in range(2):
+        g1 = kp[a] + kd[a]
+        w[a, 0] = v[a, 0] - (g1 * pv[a, 0] - kd[a] * 0.0)
+        for t in range(1, n):
+            w[a, t] = v[a, t] - (g1 * pv[a, t] - kd[a] * pv[a, t - 1])
+    if cc:
+        s = np.empty(n)
+        for t in range(n):
+            s[t] = k[0, t] * pv[0, t] + k[1, t] * pv[1, t]
+        g1 = kpe + kde
+        prev = 0.0
+        for t in range(n):
+            st = g1 * s[t] - kde * prev
+            prev = s[t]
+            for a in range(2):
+                w[a, t] = w[a, t] - cphi * c[a, t] * st
+    qext = np.empty(n + 2 * qpad)
+    zq = np.empty(qzi.shape[0])
+    for a in range(2):
+        _filtfilt_row_c(qb, qa, qzi, qpad, w[a], qext, zq, out[a])
+
+
 def _shift_down(v: np.ndarray) -> np.ndarray:
     out = np.empty_like(v)
     out[..., 0] = 0.0
@@ -109,8 +149,21 @@ class LiftedSystem:
         self.k = self.sim.normal[:, 1:]  # lifted index i <-> sample i + 1
         self.c = self.k
         self.cc = self.scheme in ("ilc+ccilc", "ilc+nlccilc")
-        self.kp = np.asarray(self.gains.kp)
-        self.kd = np.asarray(self.gains.kd)
+        self.kp = np.asarray(self.gains.kp, dtype=float)
+        self.kd = np.asarray(self.gains.kd, dtype=float)
+        self._mv = None
+        widths = {len(b) for b, _ in self.cl} | {len(a) for _, a in self.cl}
+        if _matvec_c is not None and self.q.padtype == "even" and len(widths) == 1 \
+                and all(a[0] == 1.0 for _, a in self.cl):
+            self._mv = _matvec_c
+            g = self.gains
+            self._mv_args = (
+                np.array([b for b, _ in self.cl], dtype=float),
+                np.array([a for _, a in self.cl], dtype=float),
+                self.kp, self.kd, self.cc, float(g.kp_eps), float(g.kd_eps), 1.0 + self.phi,
+                np.ascontiguousarray(self.k), np.ascontiguousarray(self.c), self.q.b, self.q.a,
+                self.q.zi, int(self.q.padlen),
+            )
 
     # --- building blocks (vectors along the last axis, length N) --------------------------------
     def p(self, v: np.ndarray, axis: int) -> np.ndarray:
@@ -130,7 +183,17 @@ class LiftedSystem:
         return (kp + kd) * v - kd * _shift_up(v)
 
     def matvec(self, v: np.ndarray) -> np.ndarray:
-        """M v for v = [U_x; U_y] (length 2N)."""
+        """M v for v = [U_x; U_y] (length 2N): one compiled call (``_matvec_loop``) where Numba
+        is installed and Q is even-padded, else ``matvec_numpy``; the same numbers."""
+        if self._mv is None:
+            return self.matvec_numpy(v)
+        out = np.empty((2, self.n))
+        self._mv(*self._mv_args[:2], np.ascontiguousarray(np.asarray(v, dtype=float).reshape(2, self.n)),
+                 *self._mv_args[2:], out)
+        return out.ravel()
+
+    def matvec_numpy(self, v: np.ndarray) -> np.ndarray:
+        """M v by NumPy and SciPy filter calls (the reference of ``matvec``)."""
         n = self.n
         v = np.asarray(v, dtype=float).reshape(2, n)
         pv = np.stack([self.p(v[0], 0), self.p(v[1], 1)])
@@ -187,6 +250,17 @@ class LiftedSystem:
                     blk += I - Le[i] @ P[i]
                 M[i * n : (i + 1) * n, j * n : (j + 1) * n] = Q @ blk
         return M
+
+
+try:  # pragma: no cover - exercised implicitly
+    import numba
+
+    from .schemes import _filtfilt_row_c
+    from .schemes import _iir_pass as _iir_pass_c
+
+    _matvec_c = numba.njit(cache=True, nogil=True)(_matvec_loop)
+except ImportError:  # pragma: no cover
+    _matvec_c = None
 
 
 def _with_phi(ls: LiftedSystem, phi: float) -> LiftedSystem:

@@ -173,6 +173,15 @@ def test_q_filter_is_scipy_filtfilt_with_exact_adjoint(padtype, rng):
     assert np.sum(q.apply(x) * w) == pytest.approx(np.sum(x * q.apply_adjoint(w)), rel=1e-12)
 
 
+@pytest.mark.parametrize("phi", [0.0, 0.7])
+@pytest.mark.parametrize("scheme", ["ilc", "ilc+ccilc", "ilc+nlccilc"])
+def test_compiled_matvec_is_the_numpy_one_bit_for_bit(sim, rng, scheme, phi):
+    ls = LiftedSystem(sim, scheme, GAINS, phi)
+    assert ls._mv is not None  # the compiled route is the one in use
+    v = rng.standard_normal(2 * sim.n)
+    np.testing.assert_array_equal(ls.matvec(v), ls.matvec_numpy(v))
+
+
 def test_q_adjoint_pass_on_a_long_trial_is_the_lfilter_formula(rng):
     """The compiled adjoint pass equals the SciPy formula bit for bit on 20,000 samples, where
     the zero-input response decays into subnormals (cut off, with nothing lost)."""
