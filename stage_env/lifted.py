@@ -34,7 +34,10 @@ Numbers returned by ``analyze`` (plain floats, or None where not computed or not
 
 Routes: ``dense`` forms M and calls LAPACK (small N); ``matrix-free`` applies M and M^T as
 filters (O(N) each) and uses ARPACK (scipy.sparse.linalg ``eigs`` / ``svds``), with a residual
-check. ``route="auto"`` picks dense for N <= 1000 samples per axis.
+check. ``route="auto"`` picks dense for N <= 1000 samples per axis. Above ``ARPACK_HUGE``
+unknowns (2N > 32,000: trials longer than 0.8 s) the matrix-free route bounds the radius first
+(``rho_bound``) and runs Arnoldi only where the bound does not certify; its norms are computed to
+``ARPACK_TOL_HUGE`` (1e-6).
 """
 
 from __future__ import annotations
@@ -66,25 +69,88 @@ ARPACK_TOL_LARGE = 1e-8
 ARPACK_MAXITER_LARGE = 200
 #: restarts ARPACK may take before the number is reported as not converged
 ARPACK_MAXITER = 2000
+#: above this dimension of M (a 1 s trial at 20 kHz is 40,000), ``rho`` is not attempted by
+#: Arnoldi unless its weighted-norm bound fails to certify: at 40,000 unknowns Arnoldi did not
+#: converge in 200 restarts in any run (about 100 s lost each time), while the bound takes
+#: seconds; the norms are computed to ARPACK_TOL_HUGE with 4 Ritz values
+ARPACK_HUGE = 32000
+ARPACK_TOL_HUGE = 1e-6
+
+
+def _iir2_loop(b, a, zi, x, out, backward):
+    """lfilter (direct form II transposed, a[0] = 1) of the two rows of ``x (2, L)`` at once, row
+    r with ``b[r], a[r]`` from the state ``zi[r] * x[r, first]``, run forward or (``backward``)
+    from the last sample to the first; writes ``out`` (may be ``x``). The two recursions are
+    interleaved (two independent dependency chains, about twice the speed of one row after the
+    other), each with the arithmetic of ``schemes._iir_pass_loop``, so the same numbers."""
+    ln = x.shape[1]
+    m = b.shape[1] - 1
+    f = ln - 1 if backward else 0
+    if m == 2:
+        p0, p1, p2, q1, q2 = b[0, 0], b[0, 1], b[0, 2], a[0, 1], a[0, 2]
+        r0, r1, r2, s1, s2 = b[1, 0], b[1, 1], b[1, 2], a[1, 1], a[1, 2]
+        u0, u1 = zi[0, 0] * x[0, f], zi[0, 1] * x[0, f]
+        w0, w1 = zi[1, 0] * x[1, f], zi[1, 1] * x[1, f]
+        for j in range(ln):
+            k = ln - 1 - j if backward else j
+            xa = x[0, k]
+            xb = x[1, k]
+            ya = p0 * xa + u0
+            yb = r0 * xb + w0
+            u0 = p1 * xa + u1 - q1 * ya
+            w0 = r1 * xb + w1 - s1 * yb
+            u1 = p2 * xa - q2 * ya
+            w1 = r2 * xb - s2 * yb
+            out[0, k] = ya
+            out[1, k] = yb
+    elif m == 3:
+        p0, p1, p2, p3, q1, q2, q3 = b[0, 0], b[0, 1], b[0, 2], b[0, 3], a[0, 1], a[0, 2], a[0, 3]
+        r0, r1, r2, r3, s1, s2, s3 = b[1, 0], b[1, 1], b[1, 2], b[1, 3], a[1, 1], a[1, 2], a[1, 3]
+        u0, u1, u2 = zi[0, 0] * x[0, f], zi[0, 1] * x[0, f], zi[0, 2] * x[0, f]
+        w0, w1, w2 = zi[1, 0] * x[1, f], zi[1, 1] * x[1, f], zi[1, 2] * x[1, f]
+        for j in range(ln):
+            k = ln - 1 - j if backward else j
+            xa = x[0, k]
+            xb = x[1, k]
+            ya = p0 * xa + u0
+            yb = r0 * xb + w0
+            u0 = p1 * xa + u1 - q1 * ya
+            w0 = r1 * xb + w1 - s1 * yb
+            u1 = p2 * xa + u2 - q2 * ya
+            w1 = r2 * xb + w2 - s2 * yb
+            u2 = p3 * xa - q3 * ya
+            w2 = r3 * xb - s3 * yb
+            out[0, k] = ya
+            out[1, k] = yb
+    else:
+        z = np.empty(m)
+        for r in range(2):
+            x0 = x[r, f]
+            for i in range(m):
+                z[i] = zi[r, i] * x0
+            for j in range(ln):
+                k = ln - 1 - j if backward else j
+                xk = x[r, k]
+                yk = b[r, 0] * xk + z[0]
+                for i in range(m - 1):
+                    z[i] = b[r, i + 1] * xk + z[i + 1] - a[r, i + 1] * yk
+                z[m - 1] = b[r, m] * xk - a[r, m] * yk
+                out[r, k] = yk
 
 
 def _matvec_loop(bp, ap, v, kp, kd, cc, kpe, kde, cphi, k, c, qb, qa, qzi, qpad, out):
     """``LiftedSystem.matvec`` in one compiled call: the same operations in the same order, so
     the same numbers bit for bit (a test checks). ``bp, ap (2, m)``: the closed loops' lfilter
-    coefficients; ``v, out (2, N)``; ``k, c (2, N)``; Q even-padded by ``qpad``."""
+    coefficients; ``v, out (2, N)``; ``k, c (2, N)``; ``qb, qa (2, mq + 1)``, ``qzi (2, mq)``: Q
+    (the same filter on both rows), even-padded by ``qpad``."""
     n = v.shape[1]
-    m = bp.shape[1] - 1
-    ext = np.empty((1, n + 1))
-    res = np.empty((1, n + 1))
-    z0 = np.zeros(m)
-    pv = np.empty((2, n))
+    ext = np.empty((2, n + 1))
     for a in range(2):
         for t in range(n):
-            ext[0, t] = v[a, t]
-        ext[0, n] = 0.0
-        _iir_pass_c(bp[a], ap[a], z0, ext, res)
-        for t in range(n):
-            pv[a, t] = res[0, t + 1]
+            ext[a, t] = v[a, t]
+        ext[a, n] = 0.0
+    _iir2_c(bp, ap, np.zeros((2, bp.shape[1] - 1)), ext, ext, False)
+    pv = ext[:, 1:]
     w = np.empty((2, n))
     for a in range(2):
         g1 = kp[a] + kd[a]
@@ -102,10 +168,87 @@ def _matvec_loop(bp, ap, v, kp, kd, cc, kpe, kde, cphi, k, c, qb, qa, qzi, qpad,
             prev = s[t]
             for a in range(2):
                 w[a, t] = w[a, t] - cphi * c[a, t] * st
-    qext = np.empty(n + 2 * qpad)
-    zq = np.empty(qzi.shape[0])
+    # Q: even extension, forward pass, backward pass, trim (``schemes._filtfilt_row``)
+    p = qpad
+    qext = np.empty((2, n + 2 * p))
     for a in range(2):
-        _filtfilt_row_c(qb, qa, qzi, qpad, w[a], qext, zq, out[a])
+        for t in range(p):
+            qext[a, t] = w[a, p - t]
+            qext[a, p + n + t] = w[a, n - 2 - t]
+        for t in range(n):
+            qext[a, p + t] = w[a, t]
+    _iir2_c(qb, qa, qzi, qext, qext, False)
+    _iir2_c(qb, qa, qzi, qext, qext, True)
+    for a in range(2):
+        for t in range(n):
+            out[a, t] = qext[a, p + t]
+
+
+def _rmatvec_loop(bp, ap, w, kp, kd, cc, kpe, kde, cphi, k, c, qb, qa, g0, qpad, out):
+    """``LiftedSystem.rmatvec`` in one compiled call: the operations of ``rmatvec_numpy`` in
+    their order, except the two inner products of Q's adjoint with its zero-input response
+    ``g0``, summed here in order rather than by BLAS (so equal to rounding, about 1e-16
+    relative, not necessarily bit for bit; M^T enters only the norms and the weighted-norm
+    bound, never Arnoldi's radius). ``w, out (2, N)``; the rest as ``_matvec_loop``."""
+    n = w.shape[1]
+    p = qpad
+    ln = n + 2 * p
+    ng = g0.shape[0]
+    zq = np.zeros((2, qb.shape[1] - 1))
+    z = np.zeros((2, ln))
+    for r in range(2):
+        for t in range(n):
+            z[r, p + t] = w[r, t]
+    # first adjoint pass (on the reversed padded rows, reversed back): a forward lfilter from
+    # rest, plus the zero-input response's inner product at the last sample
+    acc = np.zeros(2)
+    for r in range(2):
+        for j in range(ng):
+            acc[r] += z[r, ln - 1 - j] * g0[j]
+    _iir2_c(qb, qa, zq, z, z, False)
+    for r in range(2):
+        z[r, ln - 1] += acc[r]
+    # second adjoint pass: a backward lfilter from rest, plus the inner product at sample 0
+    for r in range(2):
+        acc[r] = 0.0
+        for j in range(ng):
+            acc[r] += z[r, j] * g0[j]
+    _iir2_c(qb, qa, zq, z, z, True)
+    a = np.empty((2, n))
+    for r in range(2):
+        z[r, 0] += acc[r]
+        # the even extension's adjoint
+        for t in range(n):
+            a[r, t] = z[r, p + t]
+        for t in range(p):
+            a[r, p - t] += z[r, t]
+        for t in range(p):
+            a[r, n - 2 - t] += z[r, p + n + t]
+    g = np.empty((2, n))
+    for r in range(2):
+        g1 = kp[r] + kd[r]
+        for t in range(n - 1):
+            g[r, t] = g1 * a[r, t] - kd[r] * a[r, t + 1]
+        g[r, n - 1] = g1 * a[r, n - 1] - kd[r] * 0.0
+    if cc:
+        tt = np.empty(n)
+        for t in range(n):
+            tt[t] = -cphi * (c[0, t] * a[0, t] + c[1, t] * a[1, t])
+        g1 = kpe + kde
+        for t in range(n):
+            nxt = tt[t + 1] if t + 1 < n else 0.0
+            st = g1 * tt[t] - kde * nxt
+            for r in range(2):
+                g[r, t] = g[r, t] - k[r, t] * st
+    ext = np.empty((2, n + 1))
+    for r in range(2):
+        for t in range(n):
+            ext[r, t] = g[r, n - 1 - t]
+        ext[r, n] = 0.0
+    _iir2_c(bp, ap, np.zeros((2, bp.shape[1] - 1)), ext, ext, False)
+    for r in range(2):
+        for t in range(n):
+            out[r, t] = a[r, t] - ext[r, n - t]
 
 
 def _shift_down(v: np.ndarray) -> np.ndarray:
@@ -161,8 +304,9 @@ class LiftedSystem:
                 np.array([b for b, _ in self.cl], dtype=float),
                 np.array([a for _, a in self.cl], dtype=float),
                 self.kp, self.kd, self.cc, float(g.kp_eps), float(g.kd_eps), 1.0 + self.phi,
-                np.ascontiguousarray(self.k), np.ascontiguousarray(self.c), self.q.b, self.q.a,
-                self.q.zi, int(self.q.padlen),
+                np.ascontiguousarray(self.k), np.ascontiguousarray(self.c),
+                np.tile(self.q.b, (2, 1)), np.tile(self.q.a, (2, 1)), np.tile(self.q.zi, (2, 1)),
+                int(self.q.padlen),
             )
 
     # --- building blocks (vectors along the last axis, length N) --------------------------------
@@ -204,7 +348,19 @@ class LiftedSystem:
         return self.q.apply(w).ravel()
 
     def rmatvec(self, w: np.ndarray) -> np.ndarray:
-        """M^T w."""
+        """M^T w: one compiled call (``_rmatvec_loop``) where ``matvec`` is compiled, else
+        ``rmatvec_numpy`` (equal to rounding)."""
+        if self._mv is None:
+            return self.rmatvec_numpy(w)
+        out = np.empty((2, self.n))
+        a = self._mv_args
+        g0 = self.q._zero_input_response(self.n + 2 * self.q.padlen)
+        _rmatvec_c(a[0], a[1], np.ascontiguousarray(np.asarray(w, dtype=float).reshape(2, self.n)),
+                   *a[2:12], g0, a[13], out)
+        return out.ravel()
+
+    def rmatvec_numpy(self, w: np.ndarray) -> np.ndarray:
+        """M^T w by NumPy and SciPy filter calls (the reference of ``rmatvec``)."""
         n = self.n
         a = self.q.apply_adjoint(np.asarray(w, dtype=float).reshape(2, n))
         g = self.pd_t(a, self.kp[:, None], self.kd[:, None])
@@ -255,12 +411,11 @@ class LiftedSystem:
 try:  # pragma: no cover - exercised implicitly
     import numba
 
-    from .schemes import _filtfilt_row_c
-    from .schemes import _iir_pass as _iir_pass_c
-
+    _iir2_c = numba.njit(cache=True, nogil=True)(_iir2_loop)
     _matvec_c = numba.njit(cache=True, nogil=True)(_matvec_loop)
+    _rmatvec_c = numba.njit(cache=True, nogil=True)(_rmatvec_loop)
 except ImportError:  # pragma: no cover
-    _matvec_c = None
+    _matvec_c = _rmatvec_c = None
 
 
 def _with_phi(ls: LiftedSystem, phi: float) -> LiftedSystem:
@@ -275,6 +430,8 @@ def _v0(n: int) -> np.ndarray:
 
 def _arpack_settings(n: int) -> tuple[float, int]:
     """ARPACK's tolerance and restart limit for an operator of dimension n."""
+    if n > ARPACK_HUGE:
+        return ARPACK_TOL_HUGE, ARPACK_MAXITER_LARGE
     return (ARPACK_TOL_LARGE, ARPACK_MAXITER_LARGE) if n > ARPACK_LARGE else (ARPACK_TOL, ARPACK_MAXITER)
 
 
@@ -298,22 +455,26 @@ def _rho_matrix_free(ls: LiftedSystem) -> float:
     return float(abs(lam))
 
 
-def _norm2_matrix_free(op: LinearOperator, size: int | None = None) -> float:
+def _norm2_matrix_free(op: LinearOperator, size: int | None = None, k: int | None = None) -> float:
     """Largest singular value by Lanczos (``eigsh``) on ``A^T A`` (or ``A A^T``, the smaller),
-    several eigenvalues at once since the top of the spectrum is clustered near 1. ``size``: the
-    dimension whose ARPACK settings apply (default the Gram operator's; the factors of a bound on
-    M take M's)."""
+    ``k`` eigenvalues at once (default 6, since the top of the plain spectrum is clustered near
+    1; 4 above ARPACK_HUGE; the weighted norms of ``rho_bound``, whose top stands apart, take 2).
+    ``size``: the dimension whose ARPACK settings apply (default the Gram operator's; the
+    factors of a bound on M take M's)."""
     m, n = op.shape
     if n <= m:
         gram = LinearOperator((n, n), matvec=lambda v: op.rmatvec(op.matvec(v)), dtype=float)
     else:
         gram = LinearOperator((m, m), matvec=lambda v: op.matvec(op.rmatvec(v)), dtype=float)
-    k = min(6, gram.shape[0] - 1)
+    dim = size or gram.shape[0]
+    if k is None:
+        k = 4 if dim > ARPACK_HUGE else 6
+    k = min(k, gram.shape[0] - 1)
     try:
-        tol, maxiter = _arpack_settings(size or gram.shape[0])
+        tol, maxiter = _arpack_settings(dim)
         vals, vecs = eigsh(gram, k=k, which="LA", tol=tol, maxiter=maxiter,
                            v0=_v0(gram.shape[0]),
-                           ncv=min(gram.shape[0], max(20 * k, 120)))
+                           ncv=min(gram.shape[0], 120 if k >= 6 else 100 if k >= 4 else 40))
     except ArpackNoConvergence as exc:  # pragma: no cover - reported, not hidden
         raise RuntimeError(f"ARPACK did not converge on norm2 ({exc})") from None
     i = int(np.argmax(vals))
@@ -341,9 +502,14 @@ def _b_operator(ls: LiftedSystem) -> LinearOperator:
     return LinearOperator((n, 2 * n), matvec=mv, rmatvec=rmv, dtype=float)
 
 
-#: exponential weights gamma that ``rho_bound`` tries, in this order (it stops once the bound
-#: rises again); the first is next to the plain 2-norm (gamma = 1)
+#: the exponential weights gamma that ``rho_bound`` may try, largest first (the first is next
+#: to the plain 2-norm, gamma = 1); it starts at RHO_BOUND_START and walks towards the side
+#: where the bound falls, until it rises again
 RHO_BOUND_GAMMAS = (0.9999, 0.999, 0.997, 0.995, 0.99, 0.98)
+RHO_BOUND_START = 0.995
+#: Ritz values per weighted norm: its top stands apart from the rest (at 40,000 unknowns two
+#: take 200 products where six take 5,000)
+RHO_BOUND_K = 2
 
 
 def _weighted(op: LinearOperator, n: int, gamma: float) -> LinearOperator:
@@ -363,7 +529,8 @@ def _weighted(op: LinearOperator, n: int, gamma: float) -> LinearOperator:
     )
 
 
-def rho_bound(ls: LiftedSystem, gammas=RHO_BOUND_GAMMAS) -> tuple[float, float | None]:
+def rho_bound(ls: LiftedSystem, gammas=RHO_BOUND_GAMMAS, start=RHO_BOUND_START
+              ) -> tuple[float, float | None]:
     """An upper bound on rho(M) that stays computable where the eigenvalue problem does not.
 
     ``rho(M) = rho(D M D^-1) <= ||D M D^-1||_2`` for every invertible D. With
@@ -371,31 +538,52 @@ def rho_bound(ls: LiftedSystem, gammas=RHO_BOUND_GAMMAS) -> tuple[float, float |
     gamma < 1 it discounts the slow causal tail of the closed loop (the PI integrator), which
     makes the plain ||M||_2 exceed 1 at low frequencies while the eigenvalues stay inside the
     unit circle. Each norm is a symmetric Lanczos problem (``eigsh`` on the weighted Gram
-    operator), well conditioned even where the spectrum of the non-normal M is not: on long
-    trials (circle-5hz, 16,000 unknowns) ARPACK's Arnoldi on M itself may not converge at all,
-    while each weighted norm takes seconds.
+    operator, ``RHO_BOUND_K`` Ritz values), well conditioned even where the spectrum of the
+    non-normal M is not: on long trials (circle-5hz, 16,000 unknowns) ARPACK's Arnoldi on M
+    itself may not converge at all, while each weighted norm takes about a second.
+
+    The search: ``gammas`` sorted from largest to smallest, start at ``start`` (or the nearest
+    entry), try both neighbours, then keep walking to the side where the bound fell until it
+    rises again (or the list ends, or ``gamma^n`` would underflow below 1e-200); a norm that
+    does not converge is passed over.
 
     Returns
     -------
     (bound, gamma)
-        The smallest ``||D M D^-1||_2`` over ``gammas`` (tried in order, stopping when it rises
-        again or when ``gamma^n`` would underflow below 1e-200) and its gamma; ``(inf, None)``
-        when no norm converged.
+        The smallest ``||D M D^-1||_2`` found and its gamma; ``(inf, None)`` when no norm
+        converged.
     """
     op = ls.operator()
-    best, best_gamma = np.inf, None
-    for gamma in gammas:
-        if gamma ** ls.n < 1e-200:
+    grid = sorted({float(g) for g in gammas}, reverse=True)
+    grid = [g for g in grid if g ** ls.n >= 1e-200]
+    if not grid:
+        return float("inf"), None
+    cache: dict[int, float] = {}
+
+    def value(i: int) -> float:
+        if i not in cache:
+            try:
+                cache[i] = _norm2_matrix_free(_weighted(op, ls.n, grid[i]), k=RHO_BOUND_K)
+            except RuntimeError:
+                cache[i] = np.inf
+        return cache[i]
+
+    i0 = int(np.argmin([abs(g - start) for g in grid]))
+    best = i0
+    for step in (-1, 1):  # towards larger gamma, then towards smaller
+        i = i0 + step
+        while 0 <= i < len(grid):
+            v = value(i)
+            if v < value(best):
+                best = i
+            elif np.isfinite(v) or not np.isfinite(value(best)):
+                break
+            i += step
+        if best != i0:  # it fell on this side: the other side is not walked
             break
-        try:
-            b = _norm2_matrix_free(_weighted(op, ls.n, gamma))
-        except RuntimeError:
-            continue
-        if b < best:
-            best, best_gamma = b, float(gamma)
-        elif np.isfinite(best):
-            break
-    return float(best), best_gamma
+    if value(best) == np.inf:
+        return float("inf"), None
+    return float(value(best)), grid[best]
 
 
 def _q_operator(ls: LiftedSystem) -> LinearOperator:
@@ -500,11 +688,23 @@ def analyze(
 
         def radius(lsys, key):
             # ARPACK's eigenvalue, else (no convergence: a long trial's tight, non-normal top of
-            # the spectrum) the weighted-norm bound, reported as such
+            # the spectrum) the weighted-norm bound, reported as such; above ARPACK_HUGE the
+            # bound first, and Arnoldi only where the bound does not certify
+            pre = None
+            if 2 * sim.n > ARPACK_HUGE:
+                b, gamma = pre = rho_bound(lsys)
+                if gamma is not None and b < 1.0:
+                    out[key] = None
+                    out[key + "_bound"] = b
+                    out[key + "_bound_gamma"] = gamma
+                    notes.append(f"{key}: not computed by Arnoldi above {ARPACK_HUGE} unknowns "
+                                 f"(it does not converge there); bounded by the exponentially "
+                                 f"weighted norm ||D M D^-1||_2 = {b:.6f} (D = diag({gamma}^t))")
+                    return
             try:
                 out[key] = _rho_matrix_free(lsys)
             except RuntimeError as exc:
-                b, gamma = rho_bound(lsys)
+                b, gamma = pre if pre is not None else rho_bound(lsys)
                 out[key] = None
                 if gamma is None:  # no weighted norm converged either
                     out[key + "_bound"] = out[key + "_bound_gamma"] = None

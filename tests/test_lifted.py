@@ -106,6 +106,42 @@ def test_unresolved_radius_falls_back_to_the_bound(monkeypatch):
     assert cert["rho_bound"] == res["rho_bound"]
 
 
+def test_huge_problems_bound_the_radius_first(monkeypatch):
+    """Above ``ARPACK_HUGE`` unknowns the radius comes from the weighted-norm bound, without
+    Arnoldi, where the bound certifies; Arnoldi still runs where it does not."""
+    import stage_env.lifted as lifted
+
+    sim = Simulator(make_task("circle", periods=3))
+    exact = analyze(sim, "ilc+nlccilc", GAINS, route="dense")
+    calls = []
+    real = lifted._rho_matrix_free
+
+    def counted(ls):
+        calls.append(ls.phi)
+        return real(ls)
+
+    monkeypatch.setattr(lifted, "_rho_matrix_free", counted)
+    monkeypatch.setattr(lifted, "ARPACK_HUGE", 2 * sim.n - 1)
+    res = analyze(sim, "ilc+nlccilc", GAINS, route="matrix-free")
+    assert calls == [] and res["rho"] is None and res["rho_upper_gain"] is None
+    assert exact["rho"] <= res["rho_bound"] < 1.0
+    assert exact["rho_upper_gain"] <= res["rho_upper_gain_bound"] < 1.0
+    assert any("not computed by Arnoldi" in n for n in res["notes"])
+    assert res["norm2"] == pytest.approx(exact["norm2"], rel=1e-6)  # ARPACK_TOL_HUGE
+    wild = GAINS.replace(kp=(200.0, 200.0), kd=(0.0, 0.0), q_cutoff_hz=9000.0)
+    bad = analyze(sim, "ilc+nlccilc", wild, route="matrix-free", norms="if_stable")
+    assert calls and bad["rho"] > 1.0  # the bound could not certify: Arnoldi decided
+
+
+@pytest.mark.parametrize("scheme", ["ilc", "ilc+nlccilc"])
+def test_compiled_rmatvec_is_the_transpose(sim, rng, scheme):
+    """The compiled M^T v equals the NumPy one to rounding, and <M v, w> = <v, M^T w>."""
+    ls = LiftedSystem(sim, scheme, GAINS, 0.4)
+    v, w = rng.standard_normal((2, 2 * sim.n))
+    np.testing.assert_allclose(ls.rmatvec(w), ls.rmatvec_numpy(w), rtol=1e-13, atol=1e-13)
+    assert np.dot(ls.matvec(v), w) == pytest.approx(np.dot(v, ls.rmatvec(w)), rel=1e-12)
+
+
 def test_lazy_norms_give_the_verdict_and_skip_the_norms_when_it_fails():
     """``norms="if_stable"`` (what certificates use): the same radii, and the norms only for a
     gain set whose radii pass; a diverging set gets neither norm nor the upper-gain radius."""
