@@ -209,6 +209,25 @@ def test_q_filter_is_scipy_filtfilt_with_exact_adjoint(padtype, rng):
     assert np.sum(q.apply(x) * w) == pytest.approx(np.sum(x * q.apply_adjoint(w)), rel=1e-12)
 
 
+@pytest.mark.parametrize("order", [1, 2, 3, 4])
+def test_two_row_recursion_is_lfilter_bit_for_bit(rng, order):
+    """``lifted._iir2_loop`` (both rows interleaved; orders 2 and 3 unrolled, others generic)
+    is SciPy's lfilter row by row, forward and backward, from ``zi * first sample``."""
+    from stage_env.lifted import _iir2_c
+
+    b = np.stack([signal.butter(order, f, fs=20000.0)[0] for f in (900.0, 2500.0)])
+    a = np.stack([signal.butter(order, f, fs=20000.0)[1] for f in (900.0, 2500.0)])
+    zi = np.stack([signal.lfilter_zi(b[r], a[r]) for r in range(2)])
+    x = rng.standard_normal((2, 400))
+    for backward in (False, True):
+        out = np.empty_like(x)
+        _iir2_c(b, a, zi, x, out, backward)
+        for r in range(2):
+            row = x[r, ::-1] if backward else x[r]
+            ref = signal.lfilter(b[r], a[r], row, zi=zi[r] * row[0])[0]
+            np.testing.assert_array_equal(out[r], ref[::-1] if backward else ref)
+
+
 @pytest.mark.parametrize("phi", [0.0, 0.7])
 @pytest.mark.parametrize("scheme", ["ilc", "ilc+ccilc", "ilc+nlccilc"])
 def test_compiled_matvec_is_the_numpy_one_bit_for_bit(sim, rng, scheme, phi):
