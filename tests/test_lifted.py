@@ -62,6 +62,20 @@ def test_matrix_free_agrees_with_dense(scheme):
     assert d["route"] == "dense" and m["route"] == "matrix-free"
 
 
+def test_matrix_free_agrees_with_dense_at_a_medium_size():
+    """600 samples per axis (M 1200 x 1200): the norms agree to rounding; the radii only to
+    their conditioning (about 1e-4 at this size; a 1e-15 perturbation of M moves the dense
+    radius that much, benchmarks/README.md), and always on the same side of 1."""
+    sim = Simulator(make_task("circle", periods=6))
+    d = analyze(sim, "ilc+nlccilc", GAINS, route="dense")
+    m = analyze(sim, "ilc+nlccilc", GAINS, route="matrix-free")
+    for k in ("norm2", "norm2_robust"):
+        assert m[k] == pytest.approx(d[k], rel=1e-9), k
+    for k in ("rho", "rho_upper_gain"):
+        assert m[k] == pytest.approx(d[k], rel=1e-3), k
+        assert (m[k] < 1.0) == (d[k] < 1.0), k
+
+
 @pytest.mark.parametrize("scheme", ["ilc", "ilc+nlccilc"])
 def test_weighted_norm_matches_dense_and_bounds_rho(scheme):
     """``||D M D^-1||_2`` from the filters equals the dense number (D = diag(gamma^t) scaling
