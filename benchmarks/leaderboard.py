@@ -31,6 +31,7 @@ import platform
 import sys
 import time
 import traceback
+from collections import deque
 from pathlib import Path
 
 import numpy as np
@@ -192,18 +193,29 @@ def run_leaderboard(tasks=QUICK["tasks"], methods=PAPER_SCHEMES + TUNERS, seeds:
             for t, m in tuners if not tuned_path(t, m).exists()]
     todo = [c for c in _cells(tasks, methods, seeds) if not (out / "cells" / cell_name(*c)).exists()]
     bar = tqdm(total=len(jobs) + len(todo), desc="leaderboard", disable=not progress, file=sys.stderr)
+
+    def cell_args(t, m, sd):
+        tuned = json.loads(tuned_path(t, m).read_text()) if m not in PAPER_SCHEMES else None
+        return (t, m, sd, tuned, iterations, plants)
+
+    waiting = {(t, m) for t, m, *_ in jobs}  # methods whose cells wait for their tuning job
     with _Executor(executor, address, workers, len(jobs) + len(todo)) as ex:
-        # phase 1: tune each method once per task; phase 2: evaluate every cell
-        for res in ex.map(tune_job, jobs):
-            atomic_write(tuned_path(res["task"], res["method"]), json.dumps(res, indent=1))
-            bar.update(1)
-        args = []
-        for t, m, sd in todo:
-            tuned = json.loads(tuned_path(t, m).read_text()) if m not in PAPER_SCHEMES else None
-            args.append((t, m, sd, tuned, iterations, plants))
-        for res in ex.map(run_cell, args):
-            atomic_write(out / "cells" / cell_name(res["task"], res["method"], res["seed"]),
-                    json.dumps(res, indent=1))
+        # tuning jobs first, rl (the longest) first of all; every cell is queued as soon as its
+        # gains exist, so the workers evaluate finished methods while the others still tune
+        for job in sorted(jobs, key=lambda j: j[1] != "rl"):
+            ex.add(("tune", job[0], job[1]), tune_job, job)
+        for c in todo:
+            if (c[0], c[1]) not in waiting:
+                ex.add(("cell", *c), run_cell, cell_args(*c))
+        for tag, res in ex.results():
+            if tag[0] == "tune":
+                _, t, m = tag
+                atomic_write(tuned_path(t, m), json.dumps(res, indent=1))
+                for c in todo:
+                    if (c[0], c[1]) == (t, m):
+                        ex.add(("cell", *c), run_cell, cell_args(*c))
+            else:
+                atomic_write(out / "cells" / cell_name(*tag[1:]), json.dumps(res, indent=1))
             bar.update(1)
     bar.close()
     cells = [json.loads((out / "cells" / cell_name(*c)).read_text())
@@ -218,12 +230,15 @@ def run_leaderboard(tasks=QUICK["tasks"], methods=PAPER_SCHEMES + TUNERS, seeds:
 
 class _Executor:
     """Runs jobs in a local process pool (or in this process for one worker) or on Dask, and
-    yields results as they complete."""
+    yields results as they complete; jobs may be added while results come in."""
 
     def __init__(self, kind: str, address: str | None, workers: int | None, jobs: int) -> None:
         self.kind, self.address, self.jobs = kind, address, jobs
         self.workers = workers or min(max(jobs, 1), os.cpu_count() or 1)
         self.pool = self.client = self.cluster = None
+        self._tags: dict = {}
+        self._queue: deque = deque()
+        self._stream = None
 
     def __enter__(self):
         if self.jobs == 0:
@@ -242,25 +257,38 @@ class _Executor:
                 self.cluster = LocalCluster(n_workers=self.workers, threads_per_worker=1,
                                             processes=True, dashboard_address=None)
             self.client = Client(self.address or self.cluster)
-        return self
-
-    def map(self, fn, arglists):
-        if not arglists:
-            return
-        if self.client is not None:
             from distributed import as_completed
 
-            for f in as_completed([self.client.submit(_one_thread, fn, *a, pure=False)
-                                   for a in arglists]):
-                yield f.result()
-        elif self.pool is not None:
-            from concurrent.futures import as_completed
+            self._stream = as_completed()
+        return self
 
-            for f in as_completed([self.pool.submit(_one_thread, fn, *a) for a in arglists]):
-                yield f.result()
+    def add(self, tag, fn, args) -> None:
+        """Queue ``fn(*args)``; its result comes out of ``results`` with ``tag``."""
+        if self.client is not None:
+            fut = self.client.submit(_one_thread, fn, *args, pure=False)
+            self._tags[fut.key] = tag
+            self._stream.add(fut)
+        elif self.pool is not None:
+            self._tags[self.pool.submit(_one_thread, fn, *args)] = tag
         else:
-            for a in arglists:
-                yield fn(*a)
+            self._queue.append((tag, fn, args))
+
+    def results(self):
+        """Yield ``(tag, result)`` as jobs complete, including jobs added while iterating."""
+        if self.client is not None:
+            for fut in self._stream:
+                yield self._tags.pop(fut.key), fut.result()
+        elif self.pool is not None:
+            from concurrent.futures import FIRST_COMPLETED, wait
+
+            while self._tags:
+                done, _ = wait(list(self._tags), return_when=FIRST_COMPLETED)
+                for fut in done:
+                    yield self._tags.pop(fut), fut.result()
+        else:
+            while self._queue:
+                tag, fn, args = self._queue.popleft()
+                yield tag, fn(*args)
 
     def __exit__(self, *exc):
         if self.pool is not None:

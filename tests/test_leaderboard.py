@@ -63,10 +63,10 @@ def test_resume_skips_finished_cells_and_gives_the_same_table(tmp_path):
 @pytest.mark.parametrize("executor, workers", [("dask", 1), ("local", 2)])
 def test_worker_executors_give_the_same_cells_as_in_process(tmp_path, executor, workers):
     """Dask, and the local pool of spawned processes (one Numba thread each), against the
-    cells computed in this process."""
+    cells computed in this process; a tuner's cells are queued once its tuning job is back."""
     if executor == "dask":
         pytest.importorskip("distributed")
-    kw = {**TINY, "methods": ["pi", "ilc"], "seeds": 1}
+    kw = {**TINY, "seeds": 1}
     a = run_leaderboard(out_dir=tmp_path / "local", workers=1, **kw)
     b = run_leaderboard(out_dir=tmp_path / "dask", executor=executor, workers=workers, **kw)
     for name in (cell_name("circle-200hz", "pi", 0), cell_name("circle-200hz", "ilc", 0)):
@@ -79,6 +79,7 @@ def test_worker_executors_give_the_same_cells_as_in_process(tmp_path, executor, 
         for k in ("rho", "norm2"):
             assert ca.pop(k) == pytest.approx(cb.pop(k), rel=1e-8)
         assert ca == cb
+    assert (tmp_path / "dask" / "cells" / cell_name("circle-200hz", "random", 0)).exists()
     for ra, rb in zip(a["rows"], b["rows"], strict=True):
         assert {k: v for k, v in ra.items() if k not in ("rho", "norm2", "tuning_time_s")} == \
             {k: v for k, v in rb.items() if k not in ("rho", "norm2", "tuning_time_s")}
