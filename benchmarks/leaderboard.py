@@ -200,9 +200,11 @@ def run_leaderboard(tasks=QUICK["tasks"], methods=PAPER_SCHEMES + TUNERS, seeds:
 
     waiting = {(t, m) for t, m, *_ in jobs}  # methods whose cells wait for their tuning job
     with _Executor(executor, address, workers, len(jobs) + len(todo)) as ex:
-        # tuning jobs first, rl (the longest) first of all; every cell is queued as soon as its
-        # gains exist, so the workers evaluate finished methods while the others still tune
-        for job in sorted(jobs, key=lambda j: j[1] != "rl"):
+        # tuning jobs first; every cell is queued as soon as its gains exist, so a worker that
+        # finds no tuning job left evaluates finished methods while the others still tune
+        # (queueing both rl jobs first was slower in a trial run: 17 of 64 jobs done after 19
+        # min against 9 after 11; two trainings at once shared the two cores)
+        for job in jobs:
             ex.add(("tune", job[0], job[1]), tune_job, job)
         for c in todo:
             if (c[0], c[1]) not in waiting:
