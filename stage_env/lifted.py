@@ -294,20 +294,20 @@ class LiftedSystem:
         self.cc = self.scheme in ("ilc+ccilc", "ilc+nlccilc")
         self.kp = np.asarray(self.gains.kp, dtype=float)
         self.kd = np.asarray(self.gains.kd, dtype=float)
-        self._mv = None
+        # the compiled M v / M^T v (``_matvec_loop``, ``_rmatvec_loop``) need Numba, an
+        # even-padded Q and closed loops of one lfilter width with a[0] = 1
         widths = {len(b) for b, _ in self.cl} | {len(a) for _, a in self.cl}
-        if _matvec_c is not None and self.q.padtype == "even" and len(widths) == 1 \
-                and all(a[0] == 1.0 for _, a in self.cl):
-            self._mv = _matvec_c
+        self._compiled = (_matvec_c is not None and self.q.padtype == "even" and len(widths) == 1
+                          and all(a[0] == 1.0 for _, a in self.cl))
+        if self._compiled:
             g = self.gains
-            self._mv_args = (
-                np.array([b for b, _ in self.cl], dtype=float),
-                np.array([a for _, a in self.cl], dtype=float),
-                self.kp, self.kd, self.cc, float(g.kp_eps), float(g.kd_eps), 1.0 + self.phi,
-                np.ascontiguousarray(self.k), np.ascontiguousarray(self.c),
-                np.tile(self.q.b, (2, 1)), np.tile(self.q.a, (2, 1)), np.tile(self.q.zi, (2, 1)),
-                int(self.q.padlen),
-            )
+            self._bp = np.array([b for b, _ in self.cl], dtype=float)
+            self._ap = np.array([a for _, a in self.cl], dtype=float)
+            self._gain_args = (self.kp, self.kd, self.cc, float(g.kp_eps), float(g.kd_eps),
+                               1.0 + self.phi, np.ascontiguousarray(self.k),
+                               np.ascontiguousarray(self.c))
+            self._qb2, self._qa2 = np.tile(self.q.b, (2, 1)), np.tile(self.q.a, (2, 1))
+            self._qzi2 = np.tile(self.q.zi, (2, 1))
 
     # --- building blocks (vectors along the last axis, length N) --------------------------------
     def p(self, v: np.ndarray, axis: int) -> np.ndarray:
@@ -329,11 +329,12 @@ class LiftedSystem:
     def matvec(self, v: np.ndarray) -> np.ndarray:
         """M v for v = [U_x; U_y] (length 2N): one compiled call (``_matvec_loop``) where Numba
         is installed and Q is even-padded, else ``matvec_numpy``; the same numbers."""
-        if self._mv is None:
+        if not self._compiled:
             return self.matvec_numpy(v)
         out = np.empty((2, self.n))
-        self._mv(*self._mv_args[:2], np.ascontiguousarray(np.asarray(v, dtype=float).reshape(2, self.n)),
-                 *self._mv_args[2:], out)
+        v = np.ascontiguousarray(np.asarray(v, dtype=float).reshape(2, self.n))
+        _matvec_c(self._bp, self._ap, v, *self._gain_args, self._qb2, self._qa2, self._qzi2,
+                  self.q.padlen, out)
         return out.ravel()
 
     def matvec_numpy(self, v: np.ndarray) -> np.ndarray:
@@ -350,13 +351,13 @@ class LiftedSystem:
     def rmatvec(self, w: np.ndarray) -> np.ndarray:
         """M^T w: one compiled call (``_rmatvec_loop``) where ``matvec`` is compiled, else
         ``rmatvec_numpy`` (equal to rounding)."""
-        if self._mv is None:
+        if not self._compiled:
             return self.rmatvec_numpy(w)
         out = np.empty((2, self.n))
-        a = self._mv_args
+        w = np.ascontiguousarray(np.asarray(w, dtype=float).reshape(2, self.n))
         g0 = self.q._zero_input_response(self.n + 2 * self.q.padlen)
-        _rmatvec_c(a[0], a[1], np.ascontiguousarray(np.asarray(w, dtype=float).reshape(2, self.n)),
-                   *a[2:12], g0, a[13], out)
+        _rmatvec_c(self._bp, self._ap, w, *self._gain_args, self._qb2, self._qa2, g0,
+                   self.q.padlen, out)
         return out.ravel()
 
     def rmatvec_numpy(self, w: np.ndarray) -> np.ndarray:
@@ -690,30 +691,29 @@ def analyze(
             # ARPACK's eigenvalue, else (no convergence: a long trial's tight, non-normal top of
             # the spectrum) the weighted-norm bound, reported as such; above ARPACK_HUGE the
             # bound first, and Arnoldi only where the bound does not certify
+            def bounded(bound, why):
+                b, gamma = bound
+                out[key] = None
+                if gamma is None:  # no weighted norm converged either
+                    out[key + "_bound"] = out[key + "_bound_gamma"] = None
+                    notes.append(f"{key}: {why}; its weighted-norm bound did not converge either")
+                    return
+                out[key + "_bound"] = b
+                out[key + "_bound_gamma"] = gamma
+                notes.append(f"{key}: {why}; bounded by the exponentially weighted norm "
+                             f"||D M D^-1||_2 = {b:.6f} (D = diag({gamma}^t))")
+
             pre = None
             if 2 * sim.n > ARPACK_HUGE:
-                b, gamma = pre = rho_bound(lsys)
-                if gamma is not None and b < 1.0:
-                    out[key] = None
-                    out[key + "_bound"] = b
-                    out[key + "_bound_gamma"] = gamma
-                    notes.append(f"{key}: not computed by Arnoldi above {ARPACK_HUGE} unknowns "
-                                 f"(it does not converge there); bounded by the exponentially "
-                                 f"weighted norm ||D M D^-1||_2 = {b:.6f} (D = diag({gamma}^t))")
+                pre = rho_bound(lsys)
+                if pre[1] is not None and pre[0] < 1.0:
+                    bounded(pre, f"not computed by Arnoldi above {ARPACK_HUGE} unknowns (it "
+                                 f"does not converge there)")
                     return
             try:
                 out[key] = _rho_matrix_free(lsys)
             except RuntimeError as exc:
-                b, gamma = pre if pre is not None else rho_bound(lsys)
-                out[key] = None
-                if gamma is None:  # no weighted norm converged either
-                    out[key + "_bound"] = out[key + "_bound_gamma"] = None
-                    notes.append(f"{key}: {exc}; its weighted-norm bound did not converge either")
-                    return
-                out[key + "_bound"] = b
-                out[key + "_bound_gamma"] = gamma
-                notes.append(f"{key}: {exc}; bounded instead by the exponentially weighted norm "
-                             f"||D M D^-1||_2 = {b:.6f} (D = diag({gamma}^t))")
+                bounded(pre if pre is not None else rho_bound(lsys), str(exc))
 
         radius(ls, "rho")
         if alpha > 0:

@@ -246,7 +246,7 @@ def test_two_row_recursion_is_lfilter_bit_for_bit(rng, order):
 @pytest.mark.parametrize("scheme", ["ilc", "ilc+ccilc", "ilc+nlccilc"])
 def test_compiled_matvec_is_the_numpy_one_bit_for_bit(sim, rng, scheme, phi):
     ls = LiftedSystem(sim, scheme, GAINS, phi)
-    assert ls._mv is not None  # the compiled route is the one in use
+    assert ls._compiled  # the compiled route is the one in use
     v = rng.standard_normal(2 * sim.n)
     np.testing.assert_array_equal(ls.matvec(v), ls.matvec_numpy(v))
 
