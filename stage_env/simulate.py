@@ -38,13 +38,28 @@ try:  # pragma: no cover - exercised implicitly
     HAVE_NUMBA = True
 except ImportError:  # pragma: no cover
     HAVE_NUMBA = False
+try:  # pragma: no cover - exercised implicitly
+    from .lanes import abs8, clamp8, flag8, lane, load8, pairs8, rows8, splat8, store_rows8, swap_pairs8
+
+    HAVE_LANES = HAVE_NUMBA
+except ImportError:  # pragma: no cover - an llvmlite without vector types
+    HAVE_LANES = False
 
 
 def _trial_loop(A, B, C, cpl, c0, c1, ulim, hyst, x0, uf0, r, uff, noise, dist, y, u, sat):
-    """The closed-loop recursion: ``_trial4_loop`` for 4 states per axis, else
-    ``_trial_general_loop`` (same arguments, same numbers)."""
+    """The closed-loop recursion: for 4 states per axis ``_trial_lanes_loop`` on each block of
+    ``LANE_TRIALS`` trials and ``_trial4_loop`` on the rest, else ``_trial_general_loop`` (same
+    arguments, same numbers)."""
     if A.shape[1] == 4:
-        _trial4_c(A, B, C, cpl, c0, c1, ulim, hyst, x0, uf0, r, uff, noise, dist, y, u, sat)
+        runs = uff.shape[0]
+        full = runs - runs % LANE_TRIALS if HAVE_LANES else 0
+        for g in range(0, full, LANE_TRIALS):
+            e = g + LANE_TRIALS
+            _trial_lanes_c(A, B, C, cpl, c0, c1, ulim, hyst, x0, uf0, r, uff[g:e], noise[g:e],
+                           dist[g:e], y[g:e], u[g:e], sat[g:e])
+        if full < runs:
+            _trial4_c(A, B, C, cpl, c0, c1, ulim, hyst, x0, uf0, r, uff[full:], noise[full:],
+                      dist[full:], y[full:], u[full:], sat[full:])
     else:
         _trial_general_c(A, B, C, cpl, c0, c1, ulim, hyst, x0, uf0, r, uff, noise, dist, y, u,
                          sat)
@@ -226,6 +241,109 @@ def _trial4_loop(A, B, C, cpl, c0, c1, ulim, hyst, x0, uf0, r, uff, noise, dist,
             sat[q] = sq
 
 
+
+#: Trials per call of ``_trial_lanes_loop``: two vectors of 8 lanes (4 trials x 2 axes each).
+LANE_TRIALS = 8
+
+
+def _lanes_output(k0, k1, k2, k3, own, cross, x0, x1, x2, x3):
+    """``_output4`` on 8 lanes (lane 2 t + a: trial t, axis a): ``C_a x`` of each lane, then the
+    coupling ``cpl[a, a] q_a + cpl[a, 1 - a] q_(1 - a)`` (the scalar sum's two terms, exchanged
+    for axis 1: the same number, as IEEE addition commutes)."""
+    q = k0 * x0 + k1 * x1 + k2 * x2 + k3 * x3
+    return own * q + cross * swap_pairs8(q)
+
+
+def _lanes_advance(cst, hy, x0, x1, x2, x3, f, ep, h, vp, flags, p, rk, nk, uffk, dk):
+    """``_axis4`` on 8 lanes: the same operations in the same order (``cst``: the per-lane
+    constants of ``_trial_lanes_loop``); the saturation flag is kept as a lane of ``flags``."""
+    (a00, a01, a02, a03, a10, a11, a12, a13, a20, a21, a22, a23, a30, a31, a32, a33,
+     b0, b1, b2, b3, g0, g1, hi, lo, h1, h2, h3) = cst
+    e = rk - (p + nk)
+    f = f + g0 * e + g1 * ep
+    uk = f + uffk
+    flags = flag8(uk, hi, lo, flags)
+    uk = clamp8(uk, hi, lo)
+    veff = uk
+    if hy:
+        dv = uk - vp
+        h = h + (h1 * dv - h2 * abs8(dv) * h - h3 * dv * abs8(h))
+        vp = uk
+        veff = uk - h
+    veff = veff + dk
+    n0 = b0 * veff + a00 * x0 + a01 * x1 + a02 * x2 + a03 * x3
+    n1 = b1 * veff + a10 * x0 + a11 * x1 + a12 * x2 + a13 * x3
+    n2 = b2 * veff + a20 * x0 + a21 * x1 + a22 * x2 + a23 * x3
+    n3 = b3 * veff + a30 * x0 + a31 * x1 + a32 * x2 + a33 * x3
+    return n0, n1, n2, n3, f, e, h, vp, flags, uk
+
+
+def _trial_lanes_loop(A, B, C, cpl, c0, c1, ulim, hyst, x0, uf0, r, uff, noise, dist, y, u, sat):
+    """``_trial4_loop`` for exactly ``LANE_TRIALS`` (8) trials, as two vectors of 8 lanes
+    (``lanes.Lanes8``; trials 0-3 and 4-7, lane 2 t + a for trial t, axis a).
+
+    The scalar kernel keeps two trials' recursions in flight and is bound by their latency;
+    here 16 (trial, axis) recursions advance together in vector registers. Every operation of
+    ``_trial4_loop`` is done in its order lane by lane, so the numbers are the same bit for bit
+    (the tests compare the two); about three times as fast per trial."""
+    n = uff.shape[2]
+    hy = hyst[0] != 0.0
+    rows = np.empty((32, 8))  # per-lane constants; lane l is axis l % 2
+    for ln in range(8):
+        a = ln % 2
+        for i in range(4):
+            for j in range(4):
+                rows[4 * i + j, ln] = A[a, i, j]
+            rows[16 + i, ln] = B[a, i]
+            rows[20 + i, ln] = C[a, i]
+        rows[24, ln] = cpl[a, a]
+        rows[25, ln] = cpl[a, 1 - a]
+        rows[26, ln] = c0[a]
+        rows[27, ln] = c1[a]
+        rows[28, ln] = ulim
+        rows[29, ln] = -ulim
+        rows[30, ln] = uf0[a]
+        rows[31, ln] = 0.0
+    cst = (load8(rows[0]), load8(rows[1]), load8(rows[2]), load8(rows[3]), load8(rows[4]),
+           load8(rows[5]), load8(rows[6]), load8(rows[7]), load8(rows[8]), load8(rows[9]),
+           load8(rows[10]), load8(rows[11]), load8(rows[12]), load8(rows[13]), load8(rows[14]),
+           load8(rows[15]), load8(rows[16]), load8(rows[17]), load8(rows[18]), load8(rows[19]),
+           load8(rows[26]), load8(rows[27]), load8(rows[28]), load8(rows[29]),
+           splat8(hyst[1]), splat8(hyst[2]), splat8(hyst[3]))
+    k0, k1, k2, k3 = load8(rows[20]), load8(rows[21]), load8(rows[22]), load8(rows[23])
+    own, cross = load8(rows[24]), load8(rows[25])
+    zero = load8(rows[31])
+    for ln in range(8):
+        for i in range(4):
+            rows[i, ln] = x0[ln % 2, i]
+    s0, s1, s2, s3 = load8(rows[0]), load8(rows[1]), load8(rows[2]), load8(rows[3])
+    fa = fb = vpa = vpb = load8(rows[30])
+    a0, a1, a2, a3 = s0, s1, s2, s3
+    b0, b1, b2, b3 = s0, s1, s2, s3
+    epa = epb = ha = hb = flaga = flagb = zero
+    ya, yb, ua, ub = y[0:4], y[4:8], u[0:4], u[4:8]
+    na, nb, wa, wb, da, db = noise[0:4], noise[4:8], uff[0:4], uff[4:8], dist[0:4], dist[4:8]
+    for k in range(n + 1):
+        pa = _lanes_output_c(k0, k1, k2, k3, own, cross, a0, a1, a2, a3)
+        pb = _lanes_output_c(k0, k1, k2, k3, own, cross, b0, b1, b2, b3)
+        store_rows8(ya, k, pa)
+        store_rows8(yb, k, pb)
+        if k == n:
+            break
+        rk = pairs8(r, k)
+        a0, a1, a2, a3, fa, epa, ha, vpa, flaga, uka = _lanes_advance_c(
+            cst, hy, a0, a1, a2, a3, fa, epa, ha, vpa, flaga, pa, rk, rows8(na, k),
+            rows8(wa, k), rows8(da, k))
+        b0, b1, b2, b3, fb, epb, hb, vpb, flagb, ukb = _lanes_advance_c(
+            cst, hy, b0, b1, b2, b3, fb, epb, hb, vpb, flagb, pb, rk, rows8(nb, k),
+            rows8(wb, k), rows8(db, k))
+        store_rows8(ua, k, uka)
+        store_rows8(ub, k, ukb)
+    for t in range(4):
+        sat[t] = lane(flaga, 2 * t) != 0.0 or lane(flaga, 2 * t + 1) != 0.0
+        sat[4 + t] = lane(flagb, 2 * t) != 0.0 or lane(flagb, 2 * t + 1) != 0.0
+
+
 def _trial_chunks(A, B, C, cpl, c0, c1, ulim, hyst, x0, uf0, r, uff, noise, dist, y, u, sat, nthreads,
                   group):
     """``_trial_loop`` on ``nthreads`` parallel threads, each over a contiguous share of the runs
@@ -279,16 +397,21 @@ if HAVE_NUMBA:
     _axis4_c = numba.njit(cache=True, nogil=True, inline="always")(_axis4)
     _trial4_c = _njit(_trial4_loop)
     _trial_general_c = _njit(_trial_general_loop)
+    _lanes_output_c = numba.njit(cache=True, nogil=True, inline="always")(_lanes_output)
+    _lanes_advance_c = numba.njit(cache=True, nogil=True, inline="always")(_lanes_advance)
+    _trial_lanes_c = _njit(_trial_lanes_loop)
 else:  # pragma: no cover
     _output4_c, _axis4_c = _output4, _axis4
     _trial4_c, _trial_general_c = _trial4_loop, _trial_general_loop
+    _trial_lanes_c = None
 _trial_kernel = _njit(_trial_loop) if HAVE_NUMBA else _trial_loop
 _trial_parallel = (
     numba.njit(cache=True, nogil=True, parallel=True)(_trial_chunks) if HAVE_NUMBA else None
 )
-#: Batches of at least this many runs are split over threads, ``RUN_GROUP`` runs interleaved.
+#: Batches of at least this many runs are split over threads, ``RUN_GROUP`` runs at a time (one
+#: call of ``_trial_lanes_loop`` for 4-state plants).
 PARALLEL_MIN_RUNS = 8
-RUN_GROUP = 4
+RUN_GROUP = LANE_TRIALS
 
 
 class NoiseStream:

@@ -155,3 +155,33 @@ def test_bad_feedforward_shape():
     sim = Simulator("circle-200hz")
     with pytest.raises(ValueError, match="shape"):
         sim.trial(np.zeros((1, 2, 10)))
+
+
+@pytest.mark.parametrize("hysteresis", [True, False])
+def test_vector_lane_trial_kernel_equals_the_scalar_kernel_bit_for_bit(rng, hysteresis):
+    """``_trial_lanes_loop`` (8 trials as two 8-lane vectors) against the scalar register kernel:
+    the same bits in positions, voltages and saturation flags, with and without hysteresis,
+    and where a feedforward holds NaN and inf (a diverged run's signals)."""
+    from stage_env.simulate import HAVE_LANES, LANE_TRIALS, _trial4_c, _trial_lanes_c
+
+    if not HAVE_LANES:
+        pytest.skip("no vector lanes (Numba missing)")
+    task = load_task("circle-200hz").with_overrides(
+        truth={"voltage_limit_v": 40.0, "hysteresis": hysteresis},
+        noise={"disturbance_std_v": 0.01},
+    )
+    sim = Simulator(task)
+    runs = LANE_TRIALS
+    uff = rng.standard_normal((runs, 2, sim.n)) * np.linspace(0.0, 12.0, runs)[:, None, None]
+    uff[3, 1, 40] = np.nan
+    uff[5, 0, 200:] = np.inf
+    noise, dist = sim.draw_noise(sim.rngs(range(runs)))
+    outs = []
+    for kernel in (_trial_lanes_c, _trial4_c):
+        y, u, sat = np.empty((runs, 2, sim.n + 1)), np.empty((runs, 2, sim.n)), np.zeros(runs, bool)
+        kernel(sim._A, sim._B, sim._C, sim._cpl, sim._c0, sim._c1, sim._ulim, sim._hyst, sim._x0,
+               sim._uf0, sim.reference, uff, noise, dist, y, u, sat)
+        outs.append((y, u, sat))
+    for a, b in zip(*outs, strict=True):
+        np.testing.assert_array_equal(a, b)  # NaN where NaN, bit for bit elsewhere
+    assert np.isnan(outs[0][0][3]).any() and outs[0][2].any() and not outs[0][2].all()

@@ -30,8 +30,10 @@ except ImportError:  # pragma: no cover
 #: Path kinds the fused kernel knows.
 PATH_CIRCLE = 0
 PATH_SQUARE = 1
-#: Batches of at least this many runs are spread over threads.
+#: Batches of at least this many runs are spread over threads (``GROUP_RUNS`` at a time).
 PARALLEL_MIN_RUNS = 4
+#: Runs per call of the vector trial kernel: 4 runs = 8 trials (agent and baseline).
+GROUP_RUNS = 4
 
 
 def _metrics_loop(ref, pos, meas, volt, eps_t, eps_m, lo, hi, rms_t, max_t, worst_e, worst_u,
@@ -123,17 +125,13 @@ def _filtfilt4_order2(b, a, zi, bb, ba, bzi, p, x, ext, out):
             out[r, k] = ext[r, p + k]
 
 
-def _fused_run(j, A, B, C, cpl, c0, c1, ulim, hyst, x0, uf0, ref, path_kind, pcx, pcy, psize, lo,
-               hi, idx, scheme, g, q_order, fs, g_base, bqb, bqa, bqzi, bqpad, was, base_was,
-               meas_gens, meas_std, dist_gens, dist_std, u, u_base, e, eps, direction, e_base,
-               last_pos, rms_t, max_t, worst_e, worst_u, sat, rms_m, max_m, trk, trk_m, eps_win):
-    """Run ``idx[j]`` of the fused step (the body of ``_fused_serial_loop`` and
-    ``_fused_parallel_loop``; see the module docstring). State arrays have leading size R;
-    outputs have leading size 2 k (agent rows j, baseline rows k + j) or k (the agent's measured
-    metrics; ``eps_win (k, hi - lo)``: its measured contour error over the window)."""
-    k = idx.shape[0]
-    n = u.shape[2]
-    width = hi - lo
+def _fused_inputs(j, scheme, g, q_order, fs, g_base, bqb, bqa, bqzi, bqpad, was, base_was,
+                  meas_gens, meas_std, dist_gens, dist_std, u, u_base, e, eps, direction,
+                  e_base, idx, uff, noise, dist):
+    """The inputs of run ``idx[j]``'s two trials (agent row 0, baseline row 1): the learning
+    updates, Q filtered (``uff (2, 2, N)``), and the common gauge noise and disturbance
+    (``noise (2, 2, N + 1)``, ``dist (2, 2, N)``, the same in both rows)."""
+    n = uff.shape[2]
     qpad = 3 * (q_order + 1)
     pmax = max(qpad, bqpad)
     order2 = q_order == 2 and bqzi.shape[0] == 2 and qpad == bqpad
@@ -143,7 +141,6 @@ def _fused_run(j, A, B, C, cpl, c0, c1, ulim, hyst, x0, uf0, ref, path_kind, pcx
     qa = np.empty((1, q_order + 1))
     qzi = np.empty((1, q_order))
     _butter_c(g[j, 4:5], q_order, fs, qb, qa, qzi)
-    uff = np.empty((2, 2, n))
     v = np.zeros((2, 2, n))
     # --- learning update and Q filter: agent (v[0]), baseline (v[1]); zero when frozen -----
     if not was[j]:
@@ -161,25 +158,33 @@ def _fused_run(j, A, B, C, cpl, c0, c1, ulim, hyst, x0, uf0, ref, path_kind, pcx
             _filtfilt_row_c(qb[0], qa[0], qzi[0], qpad, v[0, a], ext, z, uff[0, a])
             _filtfilt_row_c(bqb, bqa, bqzi, bqpad, v[1, a], ext, z, uff[1, a])
     # --- common random numbers: one draw for both trials -----------------------------------
-    noise = np.zeros((2, 2, n + 1))
     if meas_std > 0.0:
         gen = meas_gens[r]
         for a in range(2):
             for t in range(n + 1):
                 noise[0, a, t] = gen.standard_normal() * meas_std
-        noise[1] = noise[0]
-    dist = np.zeros((2, 2, n))
+    else:
+        noise[0] = 0.0
+    noise[1] = noise[0]
     if dist_std > 0.0:
         gen = dist_gens[r]
         for a in range(2):
             for t in range(n):
                 dist[0, a, t] = gen.standard_normal() * dist_std
-        dist[1] = dist[0]
-    # --- both trials in one sample loop ---------------------------------------------------
-    y = np.empty((2, 2, n + 1))
-    volt = np.empty((2, 2, n))
-    sat2 = np.zeros(2, dtype=np.bool_)
-    _trial_c(A, B, C, cpl, c0, c1, ulim, hyst, x0, uf0, ref, uff, noise, dist, y, volt, sat2)
+    else:
+        dist[0] = 0.0
+    dist[1] = dist[0]
+
+
+def _fused_outputs(j, ref, path_kind, pcx, pcy, psize, lo, hi, idx, was, base_was, uff, noise,
+                   y, volt, sat2, u, u_base, e, eps, direction, e_base, last_pos, rms_t, max_t,
+                   worst_e, worst_u, sat, rms_m, max_m, trk, trk_m, eps_win):
+    """Run ``idx[j]``'s contour errors and metrics from its two trials (``y (2, 2, N + 1)``,
+    ``volt (2, 2, N)``, ``sat2 (2,)``), and its learning state for the next iteration."""
+    k = idx.shape[0]
+    n = uff.shape[2]
+    width = hi - lo
+    r = idx[j]
     # --- contour errors -------------------------------------------------------------------
     meas = np.empty((1, 2, n + 1))
     for a in range(2):
@@ -231,6 +236,68 @@ def _fused_run(j, A, B, C, cpl, c0, c1, ulim, hyst, x0, uf0, ref, path_kind, pcx
                 e_base[r, a, s] = ref[a, s] - (y[1, a, s] + noise[1, a, s])
 
 
+def _fused_run(j, A, B, C, cpl, c0, c1, ulim, hyst, x0, uf0, ref, path_kind, pcx, pcy, psize, lo,
+               hi, idx, scheme, g, q_order, fs, g_base, bqb, bqa, bqzi, bqpad, was, base_was,
+               meas_gens, meas_std, dist_gens, dist_std, u, u_base, e, eps, direction, e_base,
+               last_pos, rms_t, max_t, worst_e, worst_u, sat, rms_m, max_m, trk, trk_m, eps_win):
+    """Run ``idx[j]`` of the fused step, its two trials by the scalar kernel (see the module
+    docstring). State arrays have leading size R; outputs have leading size 2 k (agent rows j,
+    baseline rows k + j) or k (the agent's measured metrics; ``eps_win (k, hi - lo)``: its
+    measured contour error over the window)."""
+    n = u.shape[2]
+    uff = np.empty((2, 2, n))
+    noise = np.empty((2, 2, n + 1))
+    dist = np.empty((2, 2, n))
+    _fused_inputs_c(j, scheme, g, q_order, fs, g_base, bqb, bqa, bqzi, bqpad, was, base_was,
+                    meas_gens, meas_std, dist_gens, dist_std, u, u_base, e, eps, direction,
+                    e_base, idx, uff, noise, dist)
+    y = np.empty((2, 2, n + 1))
+    volt = np.empty((2, 2, n))
+    sat2 = np.zeros(2, dtype=np.bool_)
+    _trial_c(A, B, C, cpl, c0, c1, ulim, hyst, x0, uf0, ref, uff, noise, dist, y, volt, sat2)
+    _fused_outputs_c(j, ref, path_kind, pcx, pcy, psize, lo, hi, idx, was, base_was, uff, noise,
+                     y, volt, sat2, u, u_base, e, eps, direction, e_base, last_pos, rms_t, max_t,
+                     worst_e, worst_u, sat, rms_m, max_m, trk, trk_m, eps_win)
+
+
+def _fused_group(gi, A, B, C, cpl, c0, c1, ulim, hyst, x0, uf0, ref, path_kind, pcx, pcy, psize,
+                 lo, hi, idx, scheme, g, q_order, fs, g_base, bqb, bqa, bqzi, bqpad, was,
+                 base_was, meas_gens, meas_std, dist_gens, dist_std, u, u_base, e, eps,
+                 direction, e_base, last_pos, rms_t, max_t, worst_e, worst_u, sat, rms_m, max_m,
+                 trk, trk_m, eps_win):
+    """Runs ``idx[4 gi : 4 gi + 4]`` of the fused step (``GROUP_RUNS``), their 8 trials in one
+    call of the 8-trial vector kernel (``simulate._trial_lanes_loop``: the same numbers as the
+    scalar kernel, about three times as fast). A last group of fewer runs fills its free trial
+    rows with copies of its first run's inputs, whose results are not used."""
+    k = idx.shape[0]
+    n = u.shape[2]
+    j0 = GROUP_RUNS * gi
+    m = min(GROUP_RUNS, k - j0)
+    uff = np.empty((2 * GROUP_RUNS, 2, n))
+    noise = np.empty((2 * GROUP_RUNS, 2, n + 1))
+    dist = np.empty((2 * GROUP_RUNS, 2, n))
+    for t in range(m):
+        _fused_inputs_c(j0 + t, scheme, g, q_order, fs, g_base, bqb, bqa, bqzi, bqpad, was,
+                        base_was, meas_gens, meas_std, dist_gens, dist_std, u, u_base, e, eps,
+                        direction, e_base, idx, uff[2 * t:2 * t + 2], noise[2 * t:2 * t + 2],
+                        dist[2 * t:2 * t + 2])
+    for t in range(2 * m, 2 * GROUP_RUNS):
+        uff[t] = uff[0]
+        noise[t] = noise[0]
+        dist[t] = dist[0]
+    y = np.empty((2 * GROUP_RUNS, 2, n + 1))
+    volt = np.empty((2 * GROUP_RUNS, 2, n))
+    sat8 = np.zeros(2 * GROUP_RUNS, dtype=np.bool_)
+    _trial_lanes_c(A, B, C, cpl, c0, c1, ulim, hyst, x0, uf0, ref, uff, noise, dist, y, volt,
+                   sat8)
+    for t in range(m):
+        sl = slice(2 * t, 2 * t + 2)
+        _fused_outputs_c(j0 + t, ref, path_kind, pcx, pcy, psize, lo, hi, idx, was, base_was,
+                         uff[sl], noise[sl], y[sl], volt[sl], sat8[sl], u, u_base, e, eps,
+                         direction, e_base, last_pos, rms_t, max_t, worst_e, worst_u, sat, rms_m,
+                         max_m, trk, trk_m, eps_win)
+
+
 def _fused_serial_loop(A, B, C, cpl, c0, c1, ulim, hyst, x0, uf0, ref, path_kind, pcx, pcy, psize,
                        lo, hi, idx, scheme, g, q_order, fs, g_base, bqb, bqa, bqzi, bqpad, was,
                        base_was, meas_gens, meas_std, dist_gens, dist_std, u, u_base, e, eps,
@@ -250,7 +317,16 @@ def _fused_parallel_loop(A, B, C, cpl, c0, c1, ulim, hyst, x0, uf0, ref, path_ki
                          bqpad, was, base_was, meas_gens, meas_std, dist_gens, dist_std, u,
                          u_base, e, eps, direction, e_base, last_pos, rms_t, max_t, worst_e,
                          worst_u, sat, rms_m, max_m, trk, trk_m, eps_win):
-    """The fused step, the runs spread over Numba's threads."""
+    """The fused step, the runs spread over Numba's threads: in groups of ``GROUP_RUNS`` for
+    plants of 4 states per axis (the vector trial kernel), else one by one."""
+    if A.shape[1] == 4 and HAVE_LANES:
+        for gi in numba.prange((idx.shape[0] + GROUP_RUNS - 1) // GROUP_RUNS):
+            _fused_group_c(gi, A, B, C, cpl, c0, c1, ulim, hyst, x0, uf0, ref, path_kind, pcx,
+                           pcy, psize, lo, hi, idx, scheme, g, q_order, fs, g_base, bqb, bqa,
+                           bqzi, bqpad, was, base_was, meas_gens, meas_std, dist_gens, dist_std,
+                           u, u_base, e, eps, direction, e_base, last_pos, rms_t, max_t, worst_e,
+                           worst_u, sat, rms_m, max_m, trk, trk_m, eps_win)
+        return
     for j in numba.prange(idx.shape[0]):
         _fused_run_c(j, A, B, C, cpl, c0, c1, ulim, hyst, x0, uf0, ref, path_kind, pcx, pcy,
                      psize, lo, hi, idx, scheme, g, q_order, fs, g_base, bqb, bqa, bqzi, bqpad,
@@ -266,12 +342,15 @@ if HAVE_NUMBA:
     from ..contour import _square_kernel as _square_c
     from ..schemes import _butter_rows as _butter_c
     from ..schemes import _filtfilt_row_c, _update_row_c
+    from ..simulate import HAVE_LANES, _trial_lanes_c, _window_stats_kernel
     from ..simulate import _trial_kernel as _trial_c
-    from ..simulate import _window_stats_kernel
 
     _metrics_c = _metrics_kernel = numba.njit(cache=True, nogil=True)(_metrics_loop)
     _filtfilt4_c = numba.njit(cache=True, nogil=True)(_filtfilt4_order2)
+    _fused_inputs_c = numba.njit(cache=True, nogil=True)(_fused_inputs)
+    _fused_outputs_c = numba.njit(cache=True, nogil=True)(_fused_outputs)
     _fused_run_c = numba.njit(cache=True, nogil=True)(_fused_run)
+    _fused_group_c = numba.njit(cache=True, nogil=True)(_fused_group)
     # two functions, not one compiled twice: Numba's cache keys a function by its source, so
     # a parallel and a serial build of one function would share (and overwrite) one entry
     _fused_parallel = numba.njit(cache=True, nogil=True, parallel=True)(_fused_parallel_loop)
