@@ -112,22 +112,71 @@ def _finish(px, py, qx, qy, nx, ny, out_eps, out_dir, out_near, r, k):
     out_near[r, 1, k] = qy
 
 
+def _circle_point(cx, cy, radius, pts, out_eps, out_dir, out_near, r, k):
+    """Nearest point on the circle of point ``pts[r, :, k]``; writes the outputs at (r, k)."""
+    px = pts[r, 0, k]
+    py = pts[r, 1, k]
+    dx = px - cx
+    dy = py - cy
+    rho = np.sqrt(dx * dx + dy * dy)
+    if rho > 0:
+        ux = dx / rho
+        uy = dy / rho
+    else:
+        ux = 1.0
+        uy = 0.0
+    _finish_c(px, py, cx + radius * ux, cy + radius * uy, -ux, -uy, out_eps, out_dir, out_near,
+              r, k)
+
+
 def _circle_loop(cx, cy, radius, pts, out_eps, out_dir, out_near):
+    """The circle's exact contour error of ``pts (M, 2, n)``, point by point."""
     for r in range(pts.shape[0]):
         for k in range(pts.shape[2]):
-            px = pts[r, 0, k]
-            py = pts[r, 1, k]
-            dx = px - cx
-            dy = py - cy
-            rho = np.sqrt(dx * dx + dy * dy)
-            if rho > 0:
-                ux = dx / rho
-                uy = dy / rho
-            else:
-                ux = 1.0
-                uy = 0.0
-            _finish_c(px, py, cx + radius * ux, cy + radius * uy, -ux, -uy, out_eps, out_dir,
-                      out_near, r, k)
+            _circle_point_c(cx, cy, radius, pts, out_eps, out_dir, out_near, r, k)
+
+
+def _circle_lanes_loop(cx, cy, radius, pts, out_eps, out_dir, out_near):
+    """``_circle_loop`` 8 samples at a time (``lanes.Lanes8``; the last ``n % 8`` one by one):
+    the operations of ``_circle_point`` and ``_finish`` lane by lane, in their order, with
+    selects for their branches, so the same numbers bit for bit; the two square roots and four
+    divisions per point then run 8 wide."""
+    zero = splat8(0.0)
+    one = splat8(1.0)
+    mone = splat8(-1.0)
+    vcx = splat8(cx)
+    vcy = splat8(cy)
+    vr = splat8(radius)
+    n = pts.shape[2]
+    full = n - n % 8
+    for r in range(pts.shape[0]):
+        xs, ys = pts[r, 0], pts[r, 1]
+        e_out, dx_out, dy_out, qx_out, qy_out = (out_eps[r], out_dir[r, 0], out_dir[r, 1],
+                                                 out_near[r, 0], out_near[r, 1])
+        for k in range(0, full, 8):
+            px = load8_at(xs, k)
+            py = load8_at(ys, k)
+            dx = px - vcx
+            dy = py - vcy
+            rho = sqrt8(dx * dx + dy * dy)
+            ux = select_gt8(rho, zero, dx / rho, one)
+            uy = select_gt8(rho, zero, dy / rho, zero)
+            qx = vcx + vr * ux
+            qy = vcy + vr * uy
+            nx = neg8(ux)
+            ny = neg8(uy)
+            # _finish
+            vx = qx - px
+            vy = qy - py
+            dist = sqrt8(vx * vx + vy * vy)
+            e = select_ge8(vx * nx + vy * ny, zero, one, mone) * dist
+            store8_at(e_out, k, e)
+            store8_at(dx_out, k, select_gt8(dist, zero, vx / e, nx))
+            store8_at(dy_out, k, select_gt8(dist, zero, vy / e, ny))
+            store8_at(qx_out, k, qx)
+            store8_at(qy_out, k, qy)
+        for k in range(full, n):
+            _circle_point_c(cx, cy, radius, pts, out_eps, out_dir, out_near, r, k)
 
 
 def _isclose(a, b):
@@ -163,7 +212,16 @@ try:  # pragma: no cover - exercised implicitly
 
     _finish_c = numba.njit(cache=True, inline="always")(_finish)
     _isclose_c = numba.njit(cache=True, inline="always")(_isclose)
+    _circle_point_c = numba.njit(cache=True, inline="always")(_circle_point)
     _circle_kernel = numba.njit(cache=True, nogil=True)(_circle_loop)
+    try:
+        from .lanes import load8_at, neg8, select_ge8, select_gt8, splat8, sqrt8, store8_at
+
+        # for strided points (a window of a longer record), which LLVM does not vectorise by
+        # itself: twice as fast there; on contiguous rows the plain loop is as fast
+        _circle_lanes_kernel = numba.njit(cache=True, nogil=True)(_circle_lanes_loop)
+    except ImportError:  # pragma: no cover - an llvmlite without vector types
+        _circle_lanes_kernel = _circle_kernel
     _square_kernel = numba.njit(cache=True, nogil=True)(_square_loop)
     _HAVE_NUMBA = True
 except ImportError:  # pragma: no cover

@@ -22,7 +22,10 @@ Operations (all inside ``numba.njit`` code only):
   1, 0, 3, 2, 5, 4, 7, 6);
 - ``clamp8(v, hi, lo)``: ``hi`` where ``v > hi``, else ``lo`` where ``v < lo``, else ``v``
   (what ``if v > hi: ... elif v < lo: ...`` gives, NaN kept);
-- ``flag8(v, hi, lo, f)``: ``1.0`` where ``v > hi`` or ``v < lo``, else ``f``.
+- ``flag8(v, hi, lo, f)``: ``1.0`` where ``v > hi`` or ``v < lo``, else ``f``;
+- ``load8_at(a, j)``, ``store8_at(a, j, v)``: lanes ``a[j:j + 8]`` of a 1-D array;
+- ``/``, ``sqrt8(v)``, ``neg8(v)``; ``select_gt8(a, b, x, y)`` and ``select_ge8``: ``x`` where
+  ``a > b`` (``a >= b``; false for NaN), else ``y``.
 """
 
 from __future__ import annotations
@@ -261,3 +264,132 @@ def splat8(typingctx, x):
         return vec
 
     return lanes8(x), codegen
+
+
+@intrinsic
+def load8_at(typingctx, a, j):
+    """Lanes ``a[j:j + 8]`` of a 1-D float64 array (the caller guarantees ``j + 8 <= len(a)``)."""
+    if not (_is_float_array(a, 1) and isinstance(j, types.Integer)):
+        return None
+
+    def codegen(context, builder, sig, args):
+        aryty = sig.args[0]
+        ary = context.make_array(aryty)(context, builder, value=args[0])
+        jj = context.cast(builder, args[1], sig.args[1], types.intp)
+        vec = ir.Constant(_VEC, None)
+        for lane_index in range(WIDTH):
+            idx = builder.add(jj, context.get_constant(types.intp, lane_index))
+            ptr = _item_pointer(context, builder, aryty, ary, [idx])
+            vec = builder.insert_element(vec, builder.load(ptr), _i32(lane_index))
+        return vec
+
+    return lanes8(a, j), codegen
+
+
+@intrinsic
+def store8_at(typingctx, a, j, v):
+    """``a[j:j + 8] = v`` for a 1-D float64 array."""
+    if not (_is_float_array(a, 1) and isinstance(j, types.Integer) and v == lanes8):
+        return None
+
+    def codegen(context, builder, sig, args):
+        aryty = sig.args[0]
+        ary = context.make_array(aryty)(context, builder, value=args[0])
+        jj = context.cast(builder, args[1], sig.args[1], types.intp)
+        for lane_index in range(WIDTH):
+            idx = builder.add(jj, context.get_constant(types.intp, lane_index))
+            ptr = _item_pointer(context, builder, aryty, ary, [idx])
+            builder.store(builder.extract_element(args[2], _i32(lane_index)), ptr)
+        return context.get_dummy_value()
+
+    return types.none(a, j, v), codegen
+
+
+_div8 = _binary("fdiv")
+
+
+@overload(operator.truediv)
+def _ov_truediv(a, b):
+    if a == lanes8 and b == lanes8:
+        return lambda a, b: _div8(a, b)
+    return None
+
+
+def _unary_intrinsic(name: str):
+    @intrinsic
+    def op(typingctx, v):
+        if v != lanes8:
+            return None
+
+        def codegen(context, builder, sig, args):
+            fn = cgutils.get_or_insert_function(
+                builder.module, ir.FunctionType(_VEC, [_VEC]), f"llvm.{name}.v{WIDTH}f64")
+            return builder.call(fn, [args[0]])
+
+        return lanes8(v), codegen
+
+    return op
+
+
+#: ``sqrt`` of each lane (IEEE, correctly rounded: the scalar ``np.sqrt``'s number).
+sqrt8 = _unary_intrinsic("sqrt")
+
+
+@intrinsic
+def neg8(typingctx, v):
+    """``-v`` lane by lane (the sign bit flipped, as the scalar unary minus)."""
+    if v != lanes8:
+        return None
+
+    def codegen(context, builder, sig, args):
+        return builder.fneg(args[0])
+
+    return lanes8(v), codegen
+
+
+def _select_cmp(op: str):
+    @intrinsic
+    def select(typingctx, a, b, x, y):
+        if not all(t == lanes8 for t in (a, b, x, y)):
+            return None
+
+        def codegen(context, builder, sig, args):
+            cond = builder.fcmp_ordered(op, args[0], args[1])
+            return builder.select(cond, args[2], args[3])
+
+        return lanes8(a, b, x, y), codegen
+
+    return select
+
+
+#: ``x`` where ``a > b`` (false for NaN), else ``y``.
+select_gt8 = _select_cmp(">")
+#: ``x`` where ``a >= b`` (false for NaN), else ``y``.
+select_ge8 = _select_cmp(">=")
+
+
+@intrinsic
+def column8(typingctx, a, k):
+    """Lanes ``a[0:8, k]`` of a 2-D float64 array of at least 8 rows."""
+    if not (_is_float_array(a, 2) and isinstance(k, types.Integer)):
+        return None
+    return lanes8(a, k), _gather_codegen(lambda lane_index: (lane_index,))
+
+
+@intrinsic
+def store_column8(typingctx, a, k, v):
+    """``a[l, k] = v[l]`` for the eight lanes of ``v`` (a 2-D float64 array)."""
+    if not (_is_float_array(a, 2) and isinstance(k, types.Integer) and v == lanes8):
+        return None
+
+    def codegen(context, builder, sig, args):
+        aryty = sig.args[0]
+        ary = context.make_array(aryty)(context, builder, value=args[0])
+        kk = context.cast(builder, args[1], sig.args[1], types.intp)
+        for lane_index in range(WIDTH):
+            idx = [context.get_constant(types.intp, lane_index), kk]
+            ptr = _item_pointer(context, builder, aryty, ary, idx)
+            builder.store(builder.extract_element(args[2], _i32(lane_index)), ptr)
+        return context.get_dummy_value()
+
+    return types.none(a, k, v), codegen

@@ -316,3 +316,50 @@ def test_fused_engine_step_equals_the_reference_path(task, scheme):
                                        err_msg=f"state {name} at iteration {it}")
     if scheme == "ilc+nlccilc":
         assert engines[0].diverged[2], "the test meant run 2 to diverge"
+
+
+def test_vector_lane_q_filter_and_worst_values_equal_the_scalar_ones_bit_for_bit(rng):
+    """The fused step's 8-lane pieces against the scalar kernels they replace: the zero-phase Q
+    filter of 16 rows (4 runs' agent and baseline rows, each run its own cutoff) against
+    ``_filtfilt4_order2`` run by run, and the worst |error| / |voltage| of a row (NaN and inf
+    counting as inf, a tail of n % 8 samples) against the scalar loop."""
+    from scipy import signal
+
+    from stage_env.envs import fused
+
+    n, p = 203, 9
+    x = rng.standard_normal((16, n))
+    coef = np.empty((7, 16))
+    filters = []
+    for run, cutoff in enumerate((900.0, 1500.0, 2500.0, 4000.0)):
+        pair = []
+        for wn in (cutoff, 1200.0):  # agent, baseline
+            b, a = signal.butter(2, wn, fs=20000.0)
+            pair.append((b, a, signal.lfilter_zi(b, a)))
+        filters.append(pair)
+        for row in range(4):
+            b, a, zi = pair[row // 2]
+            coef[:, 4 * run + row] = (*b, a[1], a[2], *zi)
+    out = np.empty((16, n))
+    fused._filtfilt_lanes_c(coef, p, x, np.empty((16, n + 2 * p)), out)
+    for run, ((b, a, zi), (bb, ba, bzi)) in enumerate(filters):
+        ref = np.empty((4, n))
+        fused._filtfilt4_c(b, a, zi, bb, ba, bzi, p, x[4 * run:4 * run + 4].copy(),
+                           np.empty((4, n + 2 * p)), ref)
+        np.testing.assert_array_equal(out[4 * run:4 * run + 4], ref)
+
+    def worst_reference(ref_row, row, diff):
+        w = 0.0
+        for j in range(row.size):
+            v = abs(ref_row[j] - row[j]) if diff else abs(row[j])
+            if not v <= w:
+                w = v if np.isfinite(v) else np.inf
+        return w
+
+    ref_row = rng.standard_normal(203)
+    for bad in (None, np.nan, np.inf, -np.inf):
+        row = 3.0 * rng.standard_normal(203)
+        if bad is not None:
+            row[rng.integers(203)] = bad
+        for diff in (True, False):
+            assert fused._worst_c(ref_row, row, 0.0, diff) == worst_reference(ref_row, row, diff)

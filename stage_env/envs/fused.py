@@ -36,6 +36,28 @@ PARALLEL_MIN_RUNS = 4
 GROUP_RUNS = 4
 
 
+def _worst(ref, x, w, diff):
+    """The largest of ``w`` and ``|ref - x|`` (``diff``) or ``|x|`` over a row, NaN and inf
+    counting as inf: 8 samples at a time (``lanes.Lanes8``; a maximum does not depend on the
+    order, so the number is the scalar loop's), the last ``n % 8`` one by one."""
+    n = x.shape[0]
+    full = n - n % 8 if HAVE_LANES else 0
+    if full > 0:
+        inf = splat8(np.inf)
+        m = splat8(w)
+        for j in range(0, full, 8):
+            v = abs8(load8_at(ref, j) - load8_at(x, j)) if diff else abs8(load8_at(x, j))
+            v = select_ge8(v, v, v, inf)  # NaN -> inf (v >= v is false only for NaN)
+            m = select_gt8(v, m, v, m)
+        for t in range(8):
+            w = max(w, lane(m, t))
+    for j in range(full, n):
+        v = abs(ref[j] - x[j]) if diff else abs(x[j])
+        if not v <= w:  # NaN too
+            w = v if np.isfinite(v) else np.inf
+    return w
+
+
 def _metrics_loop(ref, pos, meas, volt, eps_t, eps_m, lo, hi, rms_t, max_t, worst_e, worst_u,
                   rms_m, max_m, trk, trk_m):
     """All window metrics of a batch in one call (values capped at METRIC_CAP, a non-finite
@@ -50,14 +72,8 @@ def _metrics_loop(ref, pos, meas, volt, eps_t, eps_m, lo, hi, rms_t, max_t, wors
         we = 0.0
         wu = 0.0
         for a in range(2):
-            for j in range(pos.shape[2]):
-                v = abs(ref[a, j] - pos[r, a, j])
-                if not v <= we:  # NaN too
-                    we = v if np.isfinite(v) else np.inf
-            for j in range(volt.shape[2]):
-                v = abs(volt[r, a, j])
-                if not v <= wu:
-                    wu = v if np.isfinite(v) else np.inf
+            we = _worst_c(ref[a], pos[r, a], we, True)
+            wu = _worst_c(volt[r, a], volt[r, a], wu, False)
         worst_e[r] = we
         worst_u[r] = wu
         if r < meas.shape[0]:
@@ -125,29 +141,72 @@ def _filtfilt4_order2(b, a, zi, bb, ba, bzi, p, x, ext, out):
             out[r, k] = ext[r, p + k]
 
 
+def _filtfilt16_order2(coef, p, x, ext, out):
+    """``_filtfilt4_order2`` of the 16 rows of ``x (16, N)``, row ``i`` with the second-order
+    filter ``coef[:, i]`` = (b0, b1, b2, a1, a2, zi0, zi1), all with pad length ``p``: the rows
+    as two vectors of 8 lanes (``lanes.Lanes8``), each lane with the arithmetic of
+    ``_filtfilt4_order2`` in its order, so the same numbers bit for bit (``ext``: scratch
+    (16, N + 2 p)). Writes ``out (16, N)``."""
+    n = x.shape[1]
+    ln = n + 2 * p
+    for r in range(16):
+        for k in range(p):
+            ext[r, k] = x[r, p - k]
+            ext[r, p + n + k] = x[r, n - 2 - k]
+        for k in range(n):
+            ext[r, p + k] = x[r, k]
+    ea, eb = ext[0:8], ext[8:16]
+    lo, hi = coef[:, 0:8], coef[:, 8:16]
+    b0a, b1a, b2a, a1a, a2a = load8(lo[0]), load8(lo[1]), load8(lo[2]), load8(lo[3]), load8(lo[4])
+    b0b, b1b, b2b, a1b, a2b = load8(hi[0]), load8(hi[1]), load8(hi[2]), load8(hi[3]), load8(hi[4])
+    zia0, zia1, zib0, zib1 = load8(lo[5]), load8(lo[6]), load8(hi[5]), load8(hi[6])
+    for direction in range(2):
+        start = ln - 1 if direction == 1 else 0
+        sa = column8(ea, start)
+        sb = column8(eb, start)
+        za0, za1 = zia0 * sa, zia1 * sa
+        zb0, zb1 = zib0 * sb, zib1 * sb
+        for j in range(ln):
+            k = ln - 1 - j if direction == 1 else j
+            xa = column8(ea, k)
+            xb = column8(eb, k)
+            ya = b0a * xa + za0
+            yb = b0b * xb + zb0
+            za0 = b1a * xa + za1 - a1a * ya
+            zb0 = b1b * xb + zb1 - a1b * yb
+            za1 = b2a * xa - a2a * ya
+            zb1 = b2b * xb - a2b * yb
+            store_column8(ea, k, ya)
+            store_column8(eb, k, yb)
+    for r in range(16):
+        for k in range(n):
+            out[r, k] = ext[r, p + k]
+
+
 def _fused_inputs(j, scheme, g, q_order, fs, g_base, bqb, bqa, bqzi, bqpad, was, base_was,
                   meas_gens, meas_std, dist_gens, dist_std, u, u_base, e, eps, direction,
-                  e_base, idx, uff, noise, dist):
+                  e_base, idx, uff, noise, dist, v, qb, qa, qzi, filt):
     """The inputs of run ``idx[j]``'s two trials (agent row 0, baseline row 1): the learning
-    updates, Q filtered (``uff (2, 2, N)``), and the common gauge noise and disturbance
-    (``noise (2, 2, N + 1)``, ``dist (2, 2, N)``, the same in both rows)."""
+    updates (``v (2, 2, N)``, zeroed here) and the agent's Q filter (``qb``, ``qa (1, order + 1)``,
+    ``qzi (1, order)``), the updates Q filtered into ``uff (2, 2, N)`` if ``filt`` (else the
+    caller filters), and the common gauge noise and disturbance (``noise (2, 2, N + 1)``,
+    ``dist (2, 2, N)``, the same in both rows)."""
     n = uff.shape[2]
     qpad = 3 * (q_order + 1)
     pmax = max(qpad, bqpad)
     order2 = q_order == 2 and bqzi.shape[0] == 2 and qpad == bqpad
     r = idx[j]
     # this run's Q filter (scipy.signal.butter and lfilter_zi, compiled)
-    qb = np.empty((1, q_order + 1))
-    qa = np.empty((1, q_order + 1))
-    qzi = np.empty((1, q_order))
     _butter_c(g[j, 4:5], q_order, fs, qb, qa, qzi)
-    v = np.zeros((2, 2, n))
+    v[:] = 0.0
     # --- learning update and Q filter: agent (v[0]), baseline (v[1]); zero when frozen -----
     if not was[j]:
         _update_row_c(scheme, g[j], u[r], e[r], eps[r], direction[r], v[0])
     if not base_was[j]:
         _update_row_c(0, g_base, u_base[r], e_base[r], eps[r], direction[r], v[1])
-    if order2:
+    if not filt:
+        pass
+    elif order2:
         ext4 = np.empty((4, n + 2 * qpad))
         _filtfilt4_c(qb[0], qa[0], qzi[0], bqb, bqa, bqzi, qpad, v.reshape(4, n), ext4,
                      uff.reshape(4, n))
@@ -197,7 +256,7 @@ def _fused_outputs(j, ref, path_kind, pcx, pcy, psize, lo, hi, idx, was, base_wa
     dir_w = np.empty((2, 2, width))
     if path_kind == 0:
         _circle_c(pcx, pcy, psize, meas, eps_m, dir_m, near[:1])
-        _circle_c(pcx, pcy, psize, y[:, :, lo:hi], eps_w, dir_w, near[:, :, :width])
+        _circle_lanes_c(pcx, pcy, psize, y[:, :, lo:hi], eps_w, dir_w, near[:, :, :width])
     else:
         _square_c(pcx, pcy, psize, meas, eps_m, dir_m, near[:1])
         _square_c(pcx, pcy, psize, y[:, :, lo:hi], eps_w, dir_w, near[:, :, :width])
@@ -248,9 +307,13 @@ def _fused_run(j, A, B, C, cpl, c0, c1, ulim, hyst, x0, uf0, ref, path_kind, pcx
     uff = np.empty((2, 2, n))
     noise = np.empty((2, 2, n + 1))
     dist = np.empty((2, 2, n))
+    v = np.empty((2, 2, n))
+    qb = np.empty((1, q_order + 1))
+    qa = np.empty((1, q_order + 1))
+    qzi = np.empty((1, q_order))
     _fused_inputs_c(j, scheme, g, q_order, fs, g_base, bqb, bqa, bqzi, bqpad, was, base_was,
                     meas_gens, meas_std, dist_gens, dist_std, u, u_base, e, eps, direction,
-                    e_base, idx, uff, noise, dist)
+                    e_base, idx, uff, noise, dist, v, qb, qa, qzi, True)
     y = np.empty((2, 2, n + 1))
     volt = np.empty((2, 2, n))
     sat2 = np.zeros(2, dtype=np.bool_)
@@ -276,11 +339,31 @@ def _fused_group(gi, A, B, C, cpl, c0, c1, ulim, hyst, x0, uf0, ref, path_kind, 
     uff = np.empty((2 * GROUP_RUNS, 2, n))
     noise = np.empty((2 * GROUP_RUNS, 2, n + 1))
     dist = np.empty((2 * GROUP_RUNS, 2, n))
+    v = np.zeros((2 * GROUP_RUNS, 2, n))
+    qb = np.empty((GROUP_RUNS, q_order + 1))
+    qa = np.empty((GROUP_RUNS, q_order + 1))
+    qzi = np.empty((GROUP_RUNS, q_order))
+    qpad = 3 * (q_order + 1)
+    lanes_q = q_order == 2 and bqzi.shape[0] == 2 and qpad == bqpad
     for t in range(m):
         _fused_inputs_c(j0 + t, scheme, g, q_order, fs, g_base, bqb, bqa, bqzi, bqpad, was,
                         base_was, meas_gens, meas_std, dist_gens, dist_std, u, u_base, e, eps,
                         direction, e_base, idx, uff[2 * t:2 * t + 2], noise[2 * t:2 * t + 2],
-                        dist[2 * t:2 * t + 2])
+                        dist[2 * t:2 * t + 2], v[2 * t:2 * t + 2], qb[t:t + 1], qa[t:t + 1],
+                        qzi[t:t + 1], not lanes_q)
+    if lanes_q:  # the Q filter of all 16 rows (4 runs x (agent, baseline) x 2 axes) at once
+        coef = np.empty((7, 4 * GROUP_RUNS))
+        for t in range(4 * GROUP_RUNS):
+            run = min(t // 4, m - 1)
+            base = (t // 2) % 2 == 1
+            for c in range(3):
+                coef[c, t] = bqb[c] if base else qb[run, c]
+            for c in range(2):
+                coef[3 + c, t] = bqa[c + 1] if base else qa[run, c + 1]
+                coef[5 + c, t] = bqzi[c] if base else qzi[run, c]
+        ext = np.empty((4 * GROUP_RUNS, n + 2 * qpad))
+        _filtfilt_lanes_c(coef, qpad, v.reshape(4 * GROUP_RUNS, n), ext,
+                          uff.reshape(4 * GROUP_RUNS, n))
     for t in range(2 * m, 2 * GROUP_RUNS):
         uff[t] = uff[0]
         noise[t] = noise[0]
@@ -339,14 +422,18 @@ if HAVE_NUMBA:
     from numba.typed import List as TypedList
 
     from ..contour import _circle_kernel as _circle_c
+    from ..contour import _circle_lanes_kernel as _circle_lanes_c
     from ..contour import _square_kernel as _square_c
+    from ..lanes import abs8, column8, lane, load8, load8_at, select_ge8, select_gt8, splat8, store_column8
     from ..schemes import _butter_rows as _butter_c
     from ..schemes import _filtfilt_row_c, _update_row_c
     from ..simulate import HAVE_LANES, _trial_lanes_c, _window_stats_kernel
     from ..simulate import _trial_kernel as _trial_c
 
+    _worst_c = numba.njit(cache=True, nogil=True, inline="always")(_worst)
     _metrics_c = _metrics_kernel = numba.njit(cache=True, nogil=True)(_metrics_loop)
     _filtfilt4_c = numba.njit(cache=True, nogil=True)(_filtfilt4_order2)
+    _filtfilt_lanes_c = numba.njit(cache=True, nogil=True)(_filtfilt16_order2)
     _fused_inputs_c = numba.njit(cache=True, nogil=True)(_fused_inputs)
     _fused_outputs_c = numba.njit(cache=True, nogil=True)(_fused_outputs)
     _fused_run_c = numba.njit(cache=True, nogil=True)(_fused_run)
@@ -364,6 +451,8 @@ if HAVE_NUMBA:
         else:
             _fused_parallel(*args)
 else:  # pragma: no cover
+    HAVE_LANES = False
+    _worst_c = _worst
     _metrics_kernel = _metrics_loop
     fused_step = None
     TypedList = list
