@@ -339,7 +339,8 @@ def _fused_group(gi, A, B, C, cpl, c0, c1, ulim, hyst, x0, uf0, ref, path_kind, 
     uff = np.empty((2 * GROUP_RUNS, 2, n))
     noise = np.empty((2 * GROUP_RUNS, 2, n + 1))
     dist = np.empty((2 * GROUP_RUNS, 2, n))
-    v = np.zeros((2 * GROUP_RUNS, 2, n))
+    # the group's runs' rows are zeroed in _fused_inputs; a short group's other rows here
+    v = np.empty((2 * GROUP_RUNS, 2, n)) if m == GROUP_RUNS else np.zeros((2 * GROUP_RUNS, 2, n))
     qb = np.empty((GROUP_RUNS, q_order + 1))
     qa = np.empty((GROUP_RUNS, q_order + 1))
     qzi = np.empty((GROUP_RUNS, q_order))
