@@ -118,7 +118,7 @@ def actions_to_array(actions: np.ndarray) -> np.ndarray:
     d = a.shape[1]
     out = np.zeros((a.shape[0], len(ACTION_NAMES)))
     out[:, 8] = 0.01
-    x = 0.5 * (np.clip(a, -1.0, 1.0) + 1.0) * _RATE[:d]
+    x = 0.5 * (np.minimum(np.maximum(a, -1.0), 1.0) + 1.0) * _RATE[:d]
     out[:, :d] = _LO[:d] * np.where(_IS_LOG1P[:d], np.expm1(x), np.exp(x))
     return out
 
@@ -179,7 +179,7 @@ def check_actions(actions, num: int, d: int) -> tuple[np.ndarray, np.ndarray]:
     if not np.isfinite(a).all():
         raise ValueError(f"action contains NaN or inf: {np.asarray(actions).tolist()}")
     clipped = ((a < -1.0) | (a > 1.0)).any(axis=1)
-    return np.clip(a, -1.0, 1.0), clipped
+    return np.minimum(np.maximum(a, -1.0), 1.0), clipped  # np.clip's numbers, a third of its time
 
 
 @dataclass
@@ -254,7 +254,10 @@ class StageEngine:
         self._e_base = np.zeros((R, 2, n + 1))
         self.last: StepResult | None = None
         self.last_position = np.zeros((R, 2, n + 1))
-        self.history: list[list[tuple[float, float]]] = [[] for _ in range(R)]
+        # (true contour RMS, baseline's) of each iteration of the current run, run i's first
+        # _hist_len[i] rows (an array that doubles when full: no per-run Python list appends)
+        self._hist = np.zeros((R, 32, 2))
+        self._hist_len = np.zeros(R, dtype=np.int64)
         m = sim.measure
         freqs = np.fft.rfftfreq(m.stop - m.start, 1.0 / sim.path.fs_hz)
         self._band_weights = np.stack(
@@ -338,8 +341,8 @@ class StageEngine:
             self.last_position[idx] = pos
         res = self.last if self.last is not None else self._result_template()
         self._write(res, idx, met, met["contour_rms_um"], np.zeros(k, dtype=bool))
-        for j, i in enumerate(idx):
-            self.history[i] = [(float(met["contour_rms_um"][j]), float(met["contour_rms_um"][j]))]
+        self._hist_len[idx] = 0
+        self._record(idx, met["contour_rms_um"], met["contour_rms_um"])
         res.reward[idx] = 0.0
         self.last = res
         return res
@@ -382,12 +385,25 @@ class StageEngine:
         self.prev_action[sel] = actions
         res = self.last if self.last is not None else self._result_template()
         self._write(res, sel, met, base_rms, div)
-        rms_list = met["contour_rms_um"].tolist()
-        base_list = base_rms.tolist()
-        for j, i in enumerate(idx.tolist()):
-            self.history[i].append((rms_list[j], base_list[j]))
+        self._record(idx, met["contour_rms_um"], base_rms)
         self.last = res
         return res
+
+    def history(self, run: int) -> np.ndarray:
+        """``(iterations so far + 1, 2)``: true contour RMS [um] of run ``run``'s agent and of its
+        ILC baseline at each iteration of its current run (row 0: the PI-only first trial)."""
+        return self._hist[run, : self._hist_len[run]].copy()
+
+    def _record(self, idx: np.ndarray, rms: np.ndarray, base_rms: np.ndarray) -> None:
+        """Append one iteration's (rms, base_rms) to the history of runs ``idx``."""
+        pos = self._hist_len[idx]
+        if pos.max() >= self._hist.shape[1]:
+            grown = np.zeros((self.R, 2 * self._hist.shape[1], 2))
+            grown[:, : self._hist.shape[1]] = self._hist
+            self._hist = grown
+        self._hist[idx, pos, 0] = rms
+        self._hist[idx, pos, 1] = base_rms
+        self._hist_len[idx] = pos + 1
 
     def _step_fused(self, idx, g, was, base_was) -> tuple[dict, np.ndarray, np.ndarray]:
         """The step's trials, metrics and learning-state updates in one ``fused_step`` call."""

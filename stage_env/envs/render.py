@@ -39,7 +39,7 @@ def render_frame(env, run: int = 0, width_px: int = 800, height_px: int = 360) -
     ax0.set_xlabel("x (um)", fontsize=8)
     ax0.set_ylabel("y (um)", fontsize=8)
     ax0.legend(fontsize=7, loc="upper right")
-    hist = np.array(eng.history[run]) if eng.history[run] else np.zeros((0, 2))
+    hist = eng.history(run)
     if len(hist):
         it = np.arange(len(hist))
         ax1.semilogy(it, 1e3 * np.maximum(hist[:, 0], 1e-9), "o-", ms=3, color="tab:green",

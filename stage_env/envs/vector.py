@@ -139,8 +139,11 @@ class FlexureStageVectorEnv(VectorEnv):
         infos["new_run"] = restart.copy()
         infos["_new_run"] = done.copy()
         final_obs = np.empty(self.num_envs, dtype=object)
-        for i in np.flatnonzero(done):
-            final_obs[i] = obs[i]
+        if done.all():  # FlexureStage-v0: every step (rows of obs, as SyncVectorEnv's arrays)
+            final_obs[:] = list(obs)
+        else:
+            for i in np.flatnonzero(done):
+                final_obs[i] = obs[i]
         infos["final_obs"] = final_obs
         infos["_final_obs"] = done.copy()
         infos["final_info"] = step_info
@@ -159,7 +162,7 @@ class FlexureStageVectorEnv(VectorEnv):
         eng = self.engine
         R = self.num_envs
         info = {
-            "gains": {name: self._gains[:, j].copy() for j, name in enumerate(ACTION_NAMES)},
+            "gains": dict(zip(ACTION_NAMES, self._gains.T.copy(), strict=True)),
             "contour_rms_um": res.contour_rms_um.copy(),
             "contour_max_um": res.contour_max_um.copy(),
             "contour_rms_measured_um": res.contour_rms_measured_um.copy(),
@@ -173,8 +176,7 @@ class FlexureStageVectorEnv(VectorEnv):
             "action_clipped": np.asarray(clipped, dtype=bool).copy(),
         }
         mask = np.ones(R, dtype=bool)
-        for k in list(info):
-            info["_" + k] = mask
+        info.update({"_" + k: mask for k in info})
         return info
 
 
