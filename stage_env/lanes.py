@@ -16,7 +16,8 @@ Operations (all inside ``numba.njit`` code only):
 - ``load8(a)``: lanes ``a[0:8]`` of a 1-D float64 array; ``splat8(x)``: a float in every lane;
 - ``pairs8(a, k)``: lanes ``a[l % 2, k]`` of a 2-D array (a reference of two axes);
 - ``rows8(a, k)``: lanes ``a[l // 2, l % 2, k]`` of a 3-D array (4 trials of 2 axes), and
-  ``store_rows8(a, k, v)`` its inverse;
+  ``store_rows8(a, k, v)`` its inverse; ``pair_rows8(a, k)``: lanes ``a[l // 4, l % 2, k]``
+  (two trials per row);
 - ``lane(v, l)``: lane ``l`` as a float;
 - ``+``, ``-``, ``*`` between two ``Lanes8``, ``abs8(v)``, ``swap_pairs8(v)`` (lanes
   1, 0, 3, 2, 5, 4, 7, 6);
@@ -393,3 +394,12 @@ def store_column8(typingctx, a, k, v):
         return context.get_dummy_value()
 
     return types.none(a, k, v), codegen
+
+
+@intrinsic
+def pair_rows8(typingctx, a, k):
+    """Lanes ``a[l // 4, l % 2, k]`` of a 3-D float64 array (2 rows of 2 axes, each row read by
+    two neighbouring pairs of lanes: two trials that share a row, such as common noise)."""
+    if not (_is_float_array(a, 3) and isinstance(k, types.Integer)):
+        return None
+    return lanes8(a, k), _gather_codegen(lambda lane_index: (lane_index // 4, lane_index % 2))

@@ -39,7 +39,8 @@ try:  # pragma: no cover - exercised implicitly
 except ImportError:  # pragma: no cover
     HAVE_NUMBA = False
 try:  # pragma: no cover - exercised implicitly
-    from .lanes import abs8, clamp8, flag8, lane, load8, pairs8, rows8, splat8, store_rows8, swap_pairs8
+    from .lanes import (abs8, clamp8, flag8, lane, load8, pair_rows8, pairs8, rows8, splat8,
+                        store_rows8, swap_pairs8)
 
     HAVE_LANES = HAVE_NUMBA
 except ImportError:  # pragma: no cover - an llvmlite without vector types
@@ -278,9 +279,14 @@ def _lanes_advance(cst, hy, x0, x1, x2, x3, f, ep, h, vp, flags, p, rk, nk, uffk
     return n0, n1, n2, n3, f, e, h, vp, flags, uk
 
 
-def _trial_lanes_loop(A, B, C, cpl, c0, c1, ulim, hyst, x0, uf0, r, uff, noise, dist, y, u, sat):
+def _trial_lanes_loop(A, B, C, cpl, c0, c1, ulim, hyst, x0, uf0, r, uff, noise, dist, y, u, sat,
+                      paired=False):
     """``_trial4_loop`` for exactly ``LANE_TRIALS`` (8) trials, as two vectors of 8 lanes
     (``lanes.Lanes8``; trials 0-3 and 4-7, lane 2 t + a for trial t, axis a).
+
+    ``paired``: trials 2 i and 2 i + 1 share noise row i (``noise (4, 2, N + 1)``, ``dist
+    (4, 2, N)``: an agent and its baseline under common random numbers), and ``dist`` with no
+    rows means no disturbance (zeros: the same numbers as adding a row of zeros).
 
     The scalar kernel keeps two trials' recursions in flight and is bound by their latency;
     here 16 (trial, axis) recursions advance together in vector registers. Every operation of
@@ -321,8 +327,11 @@ def _trial_lanes_loop(A, B, C, cpl, c0, c1, ulim, hyst, x0, uf0, r, uff, noise, 
     a0, a1, a2, a3 = s0, s1, s2, s3
     b0, b1, b2, b3 = s0, s1, s2, s3
     epa = epb = ha = hb = flaga = flagb = zero
-    ya, yb, ua, ub = y[0:4], y[4:8], u[0:4], u[4:8]
-    na, nb, wa, wb, da, db = noise[0:4], noise[4:8], uff[0:4], uff[4:8], dist[0:4], dist[4:8]
+    ya, yb, ua, ub, wa, wb = y[0:4], y[4:8], u[0:4], u[4:8], uff[0:4], uff[4:8]
+    half = 2 if paired else 4  # noise rows per vector
+    na, nb = noise[0:half], noise[half:2 * half]
+    has_dist = dist.shape[0] > 0
+    da, db = dist[0:half], dist[half:2 * half]
     for k in range(n + 1):
         pa = _lanes_output_c(k0, k1, k2, k3, own, cross, a0, a1, a2, a3)
         pb = _lanes_output_c(k0, k1, k2, k3, own, cross, b0, b1, b2, b3)
@@ -331,12 +340,18 @@ def _trial_lanes_loop(A, B, C, cpl, c0, c1, ulim, hyst, x0, uf0, r, uff, noise, 
         if k == n:
             break
         rk = pairs8(r, k)
+        if paired:
+            nka, nkb = pair_rows8(na, k), pair_rows8(nb, k)
+            dka = pair_rows8(da, k) if has_dist else zero
+            dkb = pair_rows8(db, k) if has_dist else zero
+        else:
+            nka, nkb = rows8(na, k), rows8(nb, k)
+            dka = rows8(da, k) if has_dist else zero
+            dkb = rows8(db, k) if has_dist else zero
         a0, a1, a2, a3, fa, epa, ha, vpa, flaga, uka = _lanes_advance_c(
-            cst, hy, a0, a1, a2, a3, fa, epa, ha, vpa, flaga, pa, rk, rows8(na, k),
-            rows8(wa, k), rows8(da, k))
+            cst, hy, a0, a1, a2, a3, fa, epa, ha, vpa, flaga, pa, rk, nka, rows8(wa, k), dka)
         b0, b1, b2, b3, fb, epb, hb, vpb, flagb, ukb = _lanes_advance_c(
-            cst, hy, b0, b1, b2, b3, fb, epb, hb, vpb, flagb, pb, rk, rows8(nb, k),
-            rows8(wb, k), rows8(db, k))
+            cst, hy, b0, b1, b2, b3, fb, epb, hb, vpb, flagb, pb, rk, nkb, rows8(wb, k), dkb)
         store_rows8(ua, k, uka)
         store_rows8(ub, k, ukb)
     for t in range(4):

@@ -280,7 +280,9 @@ def _finite_max(y: np.ndarray) -> float:
 
 
 @pytest.mark.parametrize(
-    "task, scheme", [("circle-200hz", "ilc+nlccilc"), ("circle-200hz", "ilc"), ("square", "ilc+ccilc")]
+    "task, scheme",
+    [("circle-200hz", "ilc+nlccilc"), ("circle-200hz", "ilc"), ("square", "ilc+ccilc"),
+     ("circle-200hz+disturbance", "ilc+ccilc")],
 )
 def test_fused_engine_step_equals_the_reference_path(task, scheme):
     """The one-call engine step (``fused_step``) against the separate batch calls: the same
@@ -288,6 +290,11 @@ def test_fused_engine_step_equals_the_reference_path(task, scheme):
     and a run that diverges (and is then frozen)."""
     from stage_env.envs.engine import StageEngine, gains_to_action_vector
 
+    from stage_env.tasks import load_task
+
+    if task.endswith("+disturbance"):  # input disturbance drawn too, and a voltage limit
+        task = load_task(task.split("+")[0]).with_overrides(
+            noise={"disturbance_std_v": 0.02}, truth={"voltage_limit_v": 60.0})
     R = 6
     engines = [StageEngine(task, scheme, R, 30, fast=f) for f in (True, False)]
     assert [e.fast for e in engines] == [True, False]

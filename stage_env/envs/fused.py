@@ -197,8 +197,8 @@ def _fused_inputs(j, scheme, g, q_order, fs, g_base, bqb, bqa, bqzi, bqpad, was,
     """The inputs of run ``idx[j]``'s two trials (agent row 0, baseline row 1): the learning
     updates (``v (2, 2, N)``, zeroed here) and the agent's Q filter (``qb``, ``qa (1, order + 1)``,
     ``qzi (1, order)``), the updates Q filtered into ``uff (2, 2, N)`` if ``filt`` (else the
-    caller filters), and the common gauge noise and disturbance (``noise (2, 2, N + 1)``,
-    ``dist (2, 2, N)``, the same in both rows)."""
+    caller filters), and the gauge noise and disturbance both trials share (common random
+    numbers: ``noise (2, N + 1)``; ``dist (2, N)``, left alone when there is none)."""
     n = uff.shape[2]
     qpad = 3 * (q_order + 1)
     pmax = max(qpad, bqpad)
@@ -229,25 +229,22 @@ def _fused_inputs(j, scheme, g, q_order, fs, g_base, bqb, bqa, bqzi, bqpad, was,
         gen = meas_gens[r]
         for a in range(2):
             for t in range(n + 1):
-                noise[0, a, t] = gen.standard_normal() * meas_std
+                noise[a, t] = gen.standard_normal() * meas_std
     else:
-        noise[0] = 0.0
-    noise[1] = noise[0]
+        noise[:] = 0.0
     if dist_std > 0.0:
         gen = dist_gens[r]
         for a in range(2):
             for t in range(n):
-                dist[0, a, t] = gen.standard_normal() * dist_std
-    else:
-        dist[0] = 0.0
-    dist[1] = dist[0]
+                dist[a, t] = gen.standard_normal() * dist_std
 
 
 def _fused_outputs(j, ref, path_kind, pcx, pcy, psize, lo, hi, idx, was, base_was, uff, noise,
                    y, volt, sat2, u, u_base, e, eps, direction, e_base, last_pos, rms_t, max_t,
                    worst_e, worst_u, sat, rms_m, max_m, trk, trk_m, eps_win):
     """Run ``idx[j]``'s contour errors and metrics from its two trials (``y (2, 2, N + 1)``,
-    ``volt (2, 2, N)``, ``sat2 (2,)``), and its learning state for the next iteration."""
+    ``volt (2, 2, N)``, ``sat2 (2,)``; ``noise (2, N + 1)``: the gauge noise they share), and its
+    learning state for the next iteration."""
     k = idx.shape[0]
     n = uff.shape[2]
     width = hi - lo
@@ -256,7 +253,7 @@ def _fused_outputs(j, ref, path_kind, pcx, pcy, psize, lo, hi, idx, was, base_wa
     meas = np.empty((1, 2, n + 1))
     for a in range(2):
         for t in range(n + 1):
-            meas[0, a, t] = y[0, a, t] + noise[0, a, t]
+            meas[0, a, t] = y[0, a, t] + noise[a, t]
     eps_m = np.empty((1, n + 1))
     dir_m = np.empty((1, 2, n + 1))
     near = np.empty((2, 2, n + 1))
@@ -300,7 +297,7 @@ def _fused_outputs(j, ref, path_kind, pcx, pcy, psize, lo, hi, idx, was, base_wa
     if not base_was[j]:
         for a in range(2):
             for s in range(n + 1):
-                e_base[r, a, s] = ref[a, s] - (y[1, a, s] + noise[1, a, s])
+                e_base[r, a, s] = ref[a, s] - (y[1, a, s] + noise[a, s])
 
 
 def _fused_run(j, A, B, C, cpl, c0, c1, ulim, hyst, x0, uf0, ref, path_kind, pcx, pcy, psize, lo,
@@ -314,20 +311,22 @@ def _fused_run(j, A, B, C, cpl, c0, c1, ulim, hyst, x0, uf0, ref, path_kind, pcx
     n = u.shape[2]
     uff = np.empty((2, 2, n))
     noise = np.empty((2, 2, n + 1))
-    dist = np.empty((2, 2, n))
+    dist = np.zeros((2, 2, n))
     v = np.empty((2, 2, n))
     qb = np.empty((1, q_order + 1))
     qa = np.empty((1, q_order + 1))
     qzi = np.empty((1, q_order))
     _fused_inputs_c(j, scheme, g, q_order, fs, g_base, bqb, bqa, bqzi, bqpad, was, base_was,
                     meas_gens, meas_std, dist_gens, dist_std, u, u_base, e, eps, direction,
-                    e_base, idx, uff, noise, dist, v, qb, qa, qzi, True)
+                    e_base, idx, uff, noise[0], dist[0], v, qb, qa, qzi, True)
+    noise[1] = noise[0]  # the scalar kernel reads one row per trial
+    dist[1] = dist[0]
     y = np.empty((2, 2, n + 1))
     volt = np.empty((2, 2, n))
     sat2 = np.zeros(2, dtype=np.bool_)
     _trial_c(A, B, C, cpl, c0, c1, ulim, hyst, x0, uf0, ref, uff, noise, dist, y, volt, sat2)
-    _fused_outputs_c(j, ref, path_kind, pcx, pcy, psize, lo, hi, idx, was, base_was, uff, noise,
-                     y, volt, sat2, u, u_base, e, eps, direction, e_base, last_pos, rms_t, max_t,
+    _fused_outputs_c(j, ref, path_kind, pcx, pcy, psize, lo, hi, idx, was, base_was, uff,
+                     noise[0], y, volt, sat2, u, u_base, e, eps, direction, e_base, last_pos, rms_t, max_t,
                      worst_e, worst_u, sat, rms_m, max_m, trk, trk_m, eps_win)
 
 
@@ -345,8 +344,8 @@ def _fused_group(gi, A, B, C, cpl, c0, c1, ulim, hyst, x0, uf0, ref, path_kind, 
     j0 = GROUP_RUNS * gi
     m = min(GROUP_RUNS, k - j0)
     uff = np.empty((2 * GROUP_RUNS, 2, n))
-    noise = np.empty((2 * GROUP_RUNS, 2, n + 1))
-    dist = np.empty((2 * GROUP_RUNS, 2, n))
+    noise = np.empty((GROUP_RUNS, 2, n + 1))  # one row per run: agent and baseline share it
+    dist = np.empty((GROUP_RUNS if dist_std > 0.0 else 1, 2, n))
     # the group's runs' rows are zeroed in _fused_inputs; a short group's other rows here
     v = np.empty((2 * GROUP_RUNS, 2, n)) if m == GROUP_RUNS else np.zeros((2 * GROUP_RUNS, 2, n))
     qb = np.empty((GROUP_RUNS, q_order + 1))
@@ -357,9 +356,9 @@ def _fused_group(gi, A, B, C, cpl, c0, c1, ulim, hyst, x0, uf0, ref, path_kind, 
     for t in range(m):
         _fused_inputs_c(j0 + t, scheme, g, q_order, fs, g_base, bqb, bqa, bqzi, bqpad, was,
                         base_was, meas_gens, meas_std, dist_gens, dist_std, u, u_base, e, eps,
-                        direction, e_base, idx, uff[2 * t:2 * t + 2], noise[2 * t:2 * t + 2],
-                        dist[2 * t:2 * t + 2], v[2 * t:2 * t + 2], qb[t:t + 1], qa[t:t + 1],
-                        qzi[t:t + 1], not lanes_q)
+                        direction, e_base, idx, uff[2 * t:2 * t + 2], noise[t],
+                        dist[min(t, dist.shape[0] - 1)], v[2 * t:2 * t + 2], qb[t:t + 1],
+                        qa[t:t + 1], qzi[t:t + 1], not lanes_q)
     if lanes_q:  # the Q filter of all 16 rows (4 runs x (agent, baseline) x 2 axes) at once
         coef = np.empty((7, 4 * GROUP_RUNS))
         for t in range(4 * GROUP_RUNS):
@@ -375,17 +374,21 @@ def _fused_group(gi, A, B, C, cpl, c0, c1, ulim, hyst, x0, uf0, ref, path_kind, 
                           uff.reshape(4 * GROUP_RUNS, n))
     for t in range(2 * m, 2 * GROUP_RUNS):
         uff[t] = uff[0]
+    for t in range(m, GROUP_RUNS):
         noise[t] = noise[0]
-        dist[t] = dist[0]
+        if dist_std > 0.0:
+            dist[t] = dist[0]
+    if dist_std == 0.0:  # no disturbance: the kernel adds zeros without reading them
+        dist = dist[0:0]
     y = np.empty((2 * GROUP_RUNS, 2, n + 1))
     volt = np.empty((2 * GROUP_RUNS, 2, n))
     sat8 = np.zeros(2 * GROUP_RUNS, dtype=np.bool_)
     _trial_lanes_c(A, B, C, cpl, c0, c1, ulim, hyst, x0, uf0, ref, uff, noise, dist, y, volt,
-                   sat8)
+                   sat8, True)
     for t in range(m):
         sl = slice(2 * t, 2 * t + 2)
         _fused_outputs_c(j0 + t, ref, path_kind, pcx, pcy, psize, lo, hi, idx, was, base_was,
-                         uff[sl], noise[sl], y[sl], volt[sl], sat8[sl], u, u_base, e, eps,
+                         uff[sl], noise[t], y[sl], volt[sl], sat8[sl], u, u_base, e, eps,
                          direction, e_base, last_pos, rms_t, max_t, worst_e, worst_u, sat, rms_m,
                          max_m, trk, trk_m, eps_win)
 
