@@ -39,8 +39,19 @@ try:  # pragma: no cover - exercised implicitly
 except ImportError:  # pragma: no cover
     HAVE_NUMBA = False
 try:  # pragma: no cover - exercised implicitly
-    from .lanes import (abs8, clamp8, flag8, lane, load8, pair_rows8, pairs8, rows8, splat8,
-                        store_rows8, swap_pairs8)
+    from .lanes import (
+        abs8,
+        clamp8,
+        flag8,
+        lane,
+        load8,
+        pair_rows8,
+        pairs8,
+        rows8,
+        splat8,
+        store_rows8,
+        swap_pairs8,
+    )
 
     HAVE_LANES = HAVE_NUMBA
 except ImportError:  # pragma: no cover - an llvmlite without vector types

@@ -289,7 +289,6 @@ def test_fused_engine_step_equals_the_reference_path(task, scheme):
     numbers to 1e-12 in every output and every piece of learning state, through subsets of runs
     and a run that diverges (and is then frozen)."""
     from stage_env.envs.engine import StageEngine, gains_to_action_vector
-
     from stage_env.tasks import load_task
 
     if task.endswith("+disturbance"):  # input disturbance drawn too, and a voltage limit
