@@ -10,7 +10,8 @@ table:
    the fused kernel against the reference path of separate batch calls;
 3. ``FlexureStage-v0`` on ``circle-200hz``: steps per second of the single environment (ILC
    baseline included), and learning iterations per second of the native vector environment with
-   64 runs, against 64 single environments stepped one after the other;
+   64 runs (each timing one whole 30-step run, its restart of all 64 runs included), against 64
+   single environments stepped one after the other;
 4. ``rho`` + ``norm2`` of M for ``circle-200hz`` (N = 500 per axis): dense LAPACK against the
    matrix-free route; with ``--long`` also the matrix-free route on ``circle-5hz`` (N = 8000 per
    axis, where dense needs minutes).
@@ -83,7 +84,9 @@ def env_times(repeats: int) -> tuple[float, float, float]:
                         vectorization_mode="vector_entry_point")
     venv.reset(seed=0)
     acts = np.tile(a, (64, 1))
-    t_vec = _median_time(lambda: venv.step(acts), repeats, 10)
+    # each timing spans one whole run of 30 steps (iterations_per_run), so every sample holds
+    # exactly one restart of the 64 runs (new noise streams and their PI-only first trial)
+    t_vec = _median_time(lambda: venv.step(acts), repeats, venv.unwrapped.iterations_per_run)
     envs = [gym.make("stage_env/FlexureStage-v0").unwrapped for _ in range(64)]
     for i, e in enumerate(envs):
         e.reset(seed=i)
@@ -124,7 +127,8 @@ def main(argv=None) -> None:
     t_single, t_vec, t_loop = env_times(r)
     rows.append(("FlexureStage-v0, circle-200hz, 1 env: step + reset (baseline included)",
                  f"{t_single * 1e3:.3f} ms", "", "", f"{1 / t_single:,.0f} steps/s"))
-    rows.append(("FlexureStage-v0 native vector env, 64 runs: one step",
+    rows.append(("FlexureStage-v0 native vector env, 64 runs: one step (mean over a 30-step run, "
+                 "its restart included)",
                  f"{t_vec * 1e3:.2f} ms", f"{t_loop * 1e3:.2f} ms (64 single envs)",
                  f"{t_loop / t_vec:.1f}x", f"{64 / t_vec:,.0f} learning iterations/s"))
     sim = Simulator("circle-200hz")

@@ -185,3 +185,24 @@ def test_vector_lane_trial_kernel_equals_the_scalar_kernel_bit_for_bit(rng, hyst
     for a, b in zip(*outs, strict=True):
         np.testing.assert_array_equal(a, b)  # NaN where NaN, bit for bit elsewhere
     assert np.isnan(outs[0][0][3]).any() and outs[0][2].any() and not outs[0][2].all()
+
+
+def test_batched_noise_stream_seeding_is_numpys(rng):
+    """``seeding.pcg64_spawn_states`` (the vector environment's run starts) against NumPy's own
+    ``PCG64(SeedSequence(seed).spawn(2)[c])`` for many seeds, the ends of the range included,
+    and the same draws afterwards; seeds out of range are refused."""
+    from stage_env.seeding import MAX_SEED, pcg64_spawn_states
+    from stage_env.simulate import NoiseStream
+
+    seeds = [0, 1, 2, 12345, 2**31 - 1, 2**31, MAX_SEED - 1, *rng.integers(0, 2**31 - 1, 200)]
+    meas, dist = pcg64_spawn_states(seeds)
+    for s, m, d in zip(seeds, meas, dist, strict=True):
+        ref = NoiseStream(int(s))
+        assert m == ref.measurement.bit_generator.state
+        assert d == ref.disturbance.bit_generator.state
+    gen = np.random.Generator(np.random.PCG64(0))
+    gen.bit_generator.state = meas[3]
+    np.testing.assert_array_equal(gen.standard_normal(50), NoiseStream(12345).measurement.standard_normal(50))
+    for bad in ([-1], [MAX_SEED]):
+        with pytest.raises(ValueError, match="seeds must lie in"):
+            pcg64_spawn_states(bad)

@@ -70,6 +70,7 @@ from ..schemes import (
     filtfilt_rows,
     nonlinear_gain,
 )
+from ..seeding import MAX_SEED, pcg64_spawn_states
 from ..simulate import (
     DIVERGENCE_LIMIT_UM,
     DIVERGENCE_LIMIT_V,
@@ -300,14 +301,29 @@ class StageEngine:
         (the same for agent and baseline). Returns the result of all R runs (others unchanged)."""
         idx = np.asarray(idx, dtype=np.int64)
         sim = self.sim
-        for i, s in zip(idx, seeds, strict=True):
-            self.seeds[i] = int(s)
-            self.rngs[i] = stream = NoiseStream(int(s))
-            if self.fast:  # the run's pooled generators take the stream's state and place
-                for pool, name in ((self._meas_pool, "measurement"), (self._dist_pool, "disturbance")):
-                    gen = pool[i]
-                    gen.bit_generator.state = getattr(stream, name).bit_generator.state
-                    setattr(stream, name, gen)
+        seeds = [int(s) for s in seeds]
+        if len(seeds) != len(idx):
+            raise ValueError(f"start got {len(seeds)} seeds for {len(idx)} runs")
+        if self.fast and all(0 <= s < MAX_SEED for s in seeds):
+            # the run's pooled generators take NoiseStream(seed)'s states, computed for the
+            # batch at once (stage_env.seeding: NumPy's states exactly, a tenth of the time)
+            meas_states, dist_states = pcg64_spawn_states(seeds)
+            for i, s, ms, ds in zip(idx.tolist(), seeds, meas_states, dist_states, strict=True):
+                self.seeds[i] = s
+                meas, dist = self._meas_pool[i], self._dist_pool[i]
+                meas.bit_generator.state = ms
+                dist.bit_generator.state = ds
+                self.rngs[i] = NoiseStream.of(s, meas, dist)
+        else:
+            for i, s in zip(idx, seeds, strict=True):
+                self.seeds[i] = s
+                self.rngs[i] = stream = NoiseStream(s)
+                if self.fast:  # the run's pooled generators take the stream's state and place
+                    for pool, name in ((self._meas_pool, "measurement"),
+                                       (self._dist_pool, "disturbance")):
+                        gen = pool[i]
+                        gen.bit_generator.state = getattr(stream, name).bit_generator.state
+                        setattr(stream, name, gen)
         self.u[idx] = 0.0
         self.u_base[idx] = 0.0
         self.iteration[idx] = 0
