@@ -267,7 +267,8 @@ except ImportError:  # pragma: no cover
 
 def check_cutoffs(cutoff_hz: np.ndarray, fs_hz: float = FS_HZ) -> None:
     """Raise ``ValueError`` unless every cutoff lies in (0, fs/2) Hz (NaN does not)."""
-    if not np.all((cutoff_hz > 0) & (cutoff_hz < fs_hz / 2)):
+    c = np.asarray(cutoff_hz)
+    if c.size and not (c.min() > 0 and c.max() < fs_hz / 2):  # NaN fails both
         raise ValueError(f"cutoff_hz must lie in (0, {fs_hz / 2:g}) Hz, got {cutoff_hz}")
 
 

@@ -77,6 +77,7 @@ class FlexureStageVectorEnv(VectorEnv):
         self._need_new_run = np.ones(num_envs, dtype=bool)
         self._gains = np.zeros((num_envs, len(ACTION_NAMES)))
         self._all = np.arange(num_envs)
+        self._noise_floor = np.full(num_envs, self.engine.noise_floor_um)
 
     def action_to_gains(self, action) -> GainSet:
         a, _ = check_actions(action, 1, self.single_action_space.shape[0])
@@ -148,8 +149,11 @@ class FlexureStageVectorEnv(VectorEnv):
         infos["_final_obs"] = done.copy()
         infos["final_info"] = step_info
         infos["_final_info"] = done.copy()
-        new_obs = obs.copy()
-        new_obs[done] = res.obs[done]
+        if done.all():
+            new_obs = res.obs.copy()
+        else:
+            new_obs = obs.copy()
+            new_obs[done] = res.obs[done]
         return new_obs, rewards, terminated, truncated, infos
 
     # --- helpers -------------------------------------------------------------------------------
@@ -168,7 +172,7 @@ class FlexureStageVectorEnv(VectorEnv):
             "contour_rms_measured_um": res.contour_rms_measured_um.copy(),
             "tracking_rms_um": res.tracking_rms_um.copy(),
             "baseline_contour_rms_um": res.baseline_contour_rms_um.copy(),
-            "noise_floor_um": np.full(R, eng.noise_floor_um),
+            "noise_floor_um": self._noise_floor.copy(),
             "iteration": res.iteration.copy(),
             "run_seed": eng.seeds.copy(),
             "saturated": res.saturated.copy(),
