@@ -65,6 +65,9 @@ def _trial_loop(A, B, C, cpl, c0, c1, ulim, hyst, x0, uf0, r, uff, noise, dist, 
     if A.shape[1] == 4:
         runs = uff.shape[0]
         full = runs - runs % LANE_TRIALS if HAVE_LANES else 0
+        if full == 0:  # the arrays as given (contiguous): slices would be typed as strided
+            _trial4_c(A, B, C, cpl, c0, c1, ulim, hyst, x0, uf0, r, uff, noise, dist, y, u, sat)
+            return
         for g in range(0, full, LANE_TRIALS):
             e = g + LANE_TRIALS
             _trial_lanes_c(A, B, C, cpl, c0, c1, ulim, hyst, x0, uf0, r, uff[g:e], noise[g:e],
