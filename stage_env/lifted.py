@@ -50,7 +50,7 @@ from scipy.sparse.linalg import ArpackNoConvergence, LinearOperator, eigs, eigsh
 
 from .feedback import closed_loop, markov_parameters
 from .gains import GainSet
-from .schemes import check_scheme, q_filter
+from .schemes import _even_extend_c, check_scheme, q_filter
 from .simulate import Simulator
 from .tasks import Task
 
@@ -172,11 +172,7 @@ def _matvec_loop(bp, ap, v, kp, kd, cc, kpe, kde, cphi, k, c, qb, qa, qzi, qpad,
     p = qpad
     qext = np.empty((2, n + 2 * p))
     for a in range(2):
-        for t in range(p):
-            qext[a, t] = w[a, p - t]
-            qext[a, p + n + t] = w[a, n - 2 - t]
-        for t in range(n):
-            qext[a, p + t] = w[a, t]
+        _even_extend_c(w[a], p, qext[a])
     _iir2_c(qb, qa, qzi, qext, qext, False)
     _iir2_c(qb, qa, qzi, qext, qext, True)
     for a in range(2):

@@ -306,6 +306,18 @@ def butter_lowpass_batch(
     return b, a, zi
 
 
+def _even_extend(x, p, ext):
+    """The even extension of a row ``x`` (N,) by ``p`` samples on each side into
+    ``ext[:N + 2 p]`` (``padtype="even"``: x[p] ... x[1], x, x[N - 2] ... x[N - 1 - p]); the
+    one copy of it that every compiled zero-phase filter of the package uses."""
+    n = x.shape[0]
+    for k in range(p):
+        ext[k] = x[p - k]
+        ext[p + n + k] = x[n - 2 - k]
+    for k in range(n):
+        ext[p + k] = x[k]
+
+
 def _filtfilt_row(b, a, zi, p, x, ext, z, out):
     """``scipy.signal.filtfilt(b, a, x, padtype="even", padlen=p)`` of one row ``x`` into ``out``:
     even extension, forward pass from ``zi * first``, backward pass from ``zi * last``, trim
@@ -313,11 +325,7 @@ def _filtfilt_row(b, a, zi, p, x, ext, z, out):
     n = x.shape[0]
     m = zi.shape[0]
     ln = n + 2 * p
-    for k in range(p):
-        ext[k] = x[p - k]
-        ext[p + n + k] = x[n - 2 - k]
-    for k in range(n):
-        ext[p + k] = x[k]
+    _even_extend_c(x, p, ext)
     for direction in range(2):
         start = ln - 1 if direction == 1 else 0
         x0 = ext[start]
@@ -398,11 +406,13 @@ def _learning_update_loop(scheme, g, u, e, eps, direction, b, a, zi, p, out):
 try:  # pragma: no cover - exercised implicitly
     import numba
 
+    _even_extend_c = numba.njit(cache=True, nogil=True, inline="always")(_even_extend)
     _filtfilt_row_c = numba.njit(cache=True, nogil=True)(_filtfilt_row)
     _filtfilt_rows = numba.njit(cache=True, nogil=True)(_filtfilt_rows_loop)
     _update_row_c = numba.njit(cache=True, nogil=True)(_update_row)
     _learning_update_c = numba.njit(cache=True, nogil=True)(_learning_update_loop)
 except ImportError:  # pragma: no cover
+    _even_extend_c = _even_extend
     _filtfilt_row_c = _filtfilt_row
     _filtfilt_rows = _filtfilt_rows_loop
     _update_row_c = _update_row

@@ -105,11 +105,7 @@ def _filtfilt4_order2(b, a, zi, bb, ba, bzi, p, x, ext, out):
     n = x.shape[1]
     ln = n + 2 * p
     for r in range(4):
-        for k in range(p):
-            ext[r, k] = x[r, p - k]
-            ext[r, p + n + k] = x[r, n - 2 - k]
-        for k in range(n):
-            ext[r, p + k] = x[r, k]
+        _even_extend_c(x[r], p, ext[r])
     b0, b1, b2, a1, a2 = b[0], b[1], b[2], a[1], a[2]
     c0, c1, c2, d1, d2 = bb[0], bb[1], bb[2], ba[1], ba[2]
     for direction in range(2):
@@ -158,11 +154,7 @@ def _filtfilt16_order2(coef, p, x, ext, out):
     n = x.shape[1]
     ln = n + 2 * p
     for r in range(16):
-        for k in range(p):
-            ext[r, k] = x[r, p - k]
-            ext[r, p + n + k] = x[r, n - 2 - k]
-        for k in range(n):
-            ext[r, p + k] = x[r, k]
+        _even_extend_c(x[r], p, ext[r])
     ea, eb = ext[0:8], ext[8:16]
     lo, hi = coef[:, 0:8], coef[:, 8:16]
     b0a, b1a, b2a, a1a, a2a = load8(lo[0]), load8(lo[1]), load8(lo[2]), load8(lo[3]), load8(lo[4])
@@ -438,7 +430,7 @@ if HAVE_NUMBA:
     from ..contour import _square_kernel as _square_c
     from ..lanes import abs8, column8, lane, load8, load8_at, select_ge8, select_gt8, splat8, store_column8
     from ..schemes import _butter_rows as _butter_c
-    from ..schemes import _filtfilt_row_c, _update_row_c
+    from ..schemes import _even_extend_c, _filtfilt_row_c, _update_row_c
     from ..simulate import HAVE_LANES, _trial_lanes_c, _window_stats_kernel
     from ..simulate import _trial_kernel as _trial_c
 
