@@ -50,7 +50,7 @@ from scipy.sparse.linalg import ArpackNoConvergence, LinearOperator, eigs, eigsh
 
 from .feedback import closed_loop, markov_parameters
 from .gains import GainSet
-from .schemes import _even_extend_c, check_scheme, q_filter
+from .schemes import _biquad_c, _even_extend_c, check_scheme, q_filter
 from .simulate import Simulator
 from .tasks import Task
 
@@ -95,12 +95,8 @@ def _iir2_loop(b, a, zi, x, out, backward):
             k = ln - 1 - j if backward else j
             xa = x[0, k]
             xb = x[1, k]
-            ya = p0 * xa + u0
-            yb = r0 * xb + w0
-            u0 = p1 * xa + u1 - q1 * ya
-            w0 = r1 * xb + w1 - s1 * yb
-            u1 = p2 * xa - q2 * ya
-            w1 = r2 * xb - s2 * yb
+            ya, u0, u1 = _biquad_c(p0, p1, p2, q1, q2, xa, u0, u1)
+            yb, w0, w1 = _biquad_c(r0, r1, r2, s1, s2, xb, w0, w1)
             out[0, k] = ya
             out[1, k] = yb
     elif m == 3:

@@ -318,6 +318,14 @@ def _even_extend(x, p, ext):
         ext[p + k] = x[k]
 
 
+def _biquad(b0, b1, b2, a1, a2, x, z0, z1):
+    """One sample of a second-order section in direct form II transposed (a0 = 1), input ``x``,
+    state ``(z0, z1)``: returns ``(y, z0', z1')`` with the arithmetic of ``_filtfilt_row`` for
+    m = 2, in its order. Generic: floats, or ``lanes.Lanes8`` vectors of 8 rows at a time."""
+    y = b0 * x + z0
+    return y, b1 * x + z1 - a1 * y, b2 * x - a2 * y
+
+
 def _filtfilt_row(b, a, zi, p, x, ext, z, out):
     """``scipy.signal.filtfilt(b, a, x, padtype="even", padlen=p)`` of one row ``x`` into ``out``:
     even extension, forward pass from ``zi * first``, backward pass from ``zi * last``, trim
@@ -407,12 +415,14 @@ try:  # pragma: no cover - exercised implicitly
     import numba
 
     _even_extend_c = numba.njit(cache=True, nogil=True, inline="always")(_even_extend)
+    _biquad_c = numba.njit(cache=True, nogil=True, inline="always")(_biquad)
     _filtfilt_row_c = numba.njit(cache=True, nogil=True)(_filtfilt_row)
     _filtfilt_rows = numba.njit(cache=True, nogil=True)(_filtfilt_rows_loop)
     _update_row_c = numba.njit(cache=True, nogil=True)(_update_row)
     _learning_update_c = numba.njit(cache=True, nogil=True)(_learning_update_loop)
 except ImportError:  # pragma: no cover
     _even_extend_c = _even_extend
+    _biquad_c = _biquad
     _filtfilt_row_c = _filtfilt_row
     _filtfilt_rows = _filtfilt_rows_loop
     _update_row_c = _update_row

@@ -124,18 +124,10 @@ def _filtfilt4_order2(b, a, zi, bb, ba, bzi, p, x, ext, out):
             x1 = ext[1, k]
             x2 = ext[2, k]
             x3 = ext[3, k]
-            y0 = b0 * x0 + z00
-            y1 = b0 * x1 + z10
-            y2 = c0 * x2 + z20
-            y3 = c0 * x3 + z30
-            z00 = b1 * x0 + z01 - a1 * y0
-            z10 = b1 * x1 + z11 - a1 * y1
-            z20 = c1 * x2 + z21 - d1 * y2
-            z30 = c1 * x3 + z31 - d1 * y3
-            z01 = b2 * x0 - a2 * y0
-            z11 = b2 * x1 - a2 * y1
-            z21 = c2 * x2 - d2 * y2
-            z31 = c2 * x3 - d2 * y3
+            y0, z00, z01 = _biquad_c(b0, b1, b2, a1, a2, x0, z00, z01)
+            y1, z10, z11 = _biquad_c(b0, b1, b2, a1, a2, x1, z10, z11)
+            y2, z20, z21 = _biquad_c(c0, c1, c2, d1, d2, x2, z20, z21)
+            y3, z30, z31 = _biquad_c(c0, c1, c2, d1, d2, x3, z30, z31)
             ext[0, k] = y0
             ext[1, k] = y1
             ext[2, k] = y2
@@ -170,12 +162,8 @@ def _filtfilt16_order2(coef, p, x, ext, out):
             k = ln - 1 - j if direction == 1 else j
             xa = column8(ea, k)
             xb = column8(eb, k)
-            ya = b0a * xa + za0
-            yb = b0b * xb + zb0
-            za0 = b1a * xa + za1 - a1a * ya
-            zb0 = b1b * xb + zb1 - a1b * yb
-            za1 = b2a * xa - a2a * ya
-            zb1 = b2b * xb - a2b * yb
+            ya, za0, za1 = _biquad_c(b0a, b1a, b2a, a1a, a2a, xa, za0, za1)
+            yb, zb0, zb1 = _biquad_c(b0b, b1b, b2b, a1b, a2b, xb, zb0, zb1)
             store_column8(ea, k, ya)
             store_column8(eb, k, yb)
     for r in range(16):
@@ -429,8 +417,8 @@ if HAVE_NUMBA:
     from ..contour import _circle_lanes_kernel as _circle_lanes_c
     from ..contour import _square_kernel as _square_c
     from ..lanes import abs8, column8, lane, load8, load8_at, select_ge8, select_gt8, splat8, store_column8
+    from ..schemes import _biquad_c, _even_extend_c, _filtfilt_row_c, _update_row_c
     from ..schemes import _butter_rows as _butter_c
-    from ..schemes import _even_extend_c, _filtfilt_row_c, _update_row_c
     from ..simulate import HAVE_LANES, _trial_lanes_c, _window_stats_kernel
     from ..simulate import _trial_kernel as _trial_c
 
