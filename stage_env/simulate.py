@@ -256,7 +256,6 @@ def _trial4_loop(A, B, C, cpl, c0, c1, ulim, hyst, x0, uf0, r, uff, noise, dist,
             sat[q] = sq
 
 
-
 #: Trials per call of ``_trial_lanes_loop``: two vectors of 8 lanes (4 trials x 2 axes each).
 LANE_TRIALS = 8
 
@@ -308,7 +307,7 @@ def _trial_lanes_loop(A, B, C, cpl, c0, c1, ulim, hyst, x0, uf0, r, uff, noise, 
     (the tests compare the two); about three times as fast per trial."""
     n = uff.shape[2]
     hy = hyst[0] != 0.0
-    rows = np.empty((32, 8))  # per-lane constants; lane l is axis l % 2
+    rows = np.empty((36, 8))  # per-lane constants and initial state; lane l is axis l % 2
     for ln in range(8):
         a = ln % 2
         for i in range(4):
@@ -316,6 +315,7 @@ def _trial_lanes_loop(A, B, C, cpl, c0, c1, ulim, hyst, x0, uf0, r, uff, noise, 
                 rows[4 * i + j, ln] = A[a, i, j]
             rows[16 + i, ln] = B[a, i]
             rows[20 + i, ln] = C[a, i]
+            rows[32 + i, ln] = x0[a, i]
         rows[24, ln] = cpl[a, a]
         rows[25, ln] = cpl[a, 1 - a]
         rows[26, ln] = c0[a]
@@ -333,10 +333,7 @@ def _trial_lanes_loop(A, B, C, cpl, c0, c1, ulim, hyst, x0, uf0, r, uff, noise, 
     k0, k1, k2, k3 = load8(rows[20]), load8(rows[21]), load8(rows[22]), load8(rows[23])
     own, cross = load8(rows[24]), load8(rows[25])
     zero = load8(rows[31])
-    for ln in range(8):
-        for i in range(4):
-            rows[i, ln] = x0[ln % 2, i]
-    s0, s1, s2, s3 = load8(rows[0]), load8(rows[1]), load8(rows[2]), load8(rows[3])
+    s0, s1, s2, s3 = load8(rows[32]), load8(rows[33]), load8(rows[34]), load8(rows[35])
     fa = fb = vpa = vpb = load8(rows[30])
     a0, a1, a2, a3 = s0, s1, s2, s3
     b0, b1, b2, b3 = s0, s1, s2, s3

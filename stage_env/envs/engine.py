@@ -304,26 +304,25 @@ class StageEngine:
         seeds = [int(s) for s in seeds]
         if len(seeds) != len(idx):
             raise ValueError(f"start got {len(seeds)} seeds for {len(idx)} runs")
-        if self.fast and all(0 <= s < MAX_SEED for s in seeds):
-            # the run's pooled generators take NoiseStream(seed)'s states, computed for the
-            # batch at once (stage_env.seeding: NumPy's states exactly, a tenth of the time)
-            meas_states, dist_states = pcg64_spawn_states(seeds)
+        if self.fast:
+            # the run's pooled generators take NoiseStream(seed)'s states: computed for the
+            # batch at once (stage_env.seeding: NumPy's states exactly, a tenth of the time), or
+            # through NumPy for seeds beyond its range
+            if all(0 <= s < MAX_SEED for s in seeds):
+                meas_states, dist_states = pcg64_spawn_states(seeds)
+            else:
+                streams = [NoiseStream(s) for s in seeds]
+                meas_states = [st.measurement.bit_generator.state for st in streams]
+                dist_states = [st.disturbance.bit_generator.state for st in streams]
             for i, s, ms, ds in zip(idx.tolist(), seeds, meas_states, dist_states, strict=True):
-                self.seeds[i] = s
                 meas, dist = self._meas_pool[i], self._dist_pool[i]
                 meas.bit_generator.state = ms
                 dist.bit_generator.state = ds
                 self.rngs[i] = NoiseStream.of(s, meas, dist)
         else:
-            for i, s in zip(idx, seeds, strict=True):
-                self.seeds[i] = s
-                self.rngs[i] = stream = NoiseStream(s)
-                if self.fast:  # the run's pooled generators take the stream's state and place
-                    for pool, name in ((self._meas_pool, "measurement"),
-                                       (self._dist_pool, "disturbance")):
-                        gen = pool[i]
-                        gen.bit_generator.state = getattr(stream, name).bit_generator.state
-                        setattr(stream, name, gen)
+            for i, s in zip(idx.tolist(), seeds, strict=True):
+                self.rngs[i] = NoiseStream(s)
+        self.seeds[idx] = seeds
         self.u[idx] = 0.0
         self.u_base[idx] = 0.0
         self.iteration[idx] = 0

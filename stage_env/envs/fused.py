@@ -171,6 +171,12 @@ def _filtfilt16_order2(coef, p, x, ext, out):
             out[r, k] = ext[r, p + k]
 
 
+def _q_is_order2(q_order, bqzi, bqpad):
+    """Whether the agent's and the baseline's Q are both second order with one pad length (the
+    case of the interleaved order-2 kernels ``_filtfilt4_order2`` and ``_filtfilt16_order2``)."""
+    return q_order == 2 and bqzi.shape[0] == 2 and 3 * (q_order + 1) == bqpad
+
+
 def _fused_inputs(j, scheme, g, q_order, fs, g_base, bqb, bqa, bqzi, bqpad, was, base_was,
                   meas_gens, meas_std, dist_gens, dist_std, u, u_base, e, eps, direction,
                   e_base, idx, uff, noise, dist, v, qb, qa, qzi, filt):
@@ -182,7 +188,6 @@ def _fused_inputs(j, scheme, g, q_order, fs, g_base, bqb, bqa, bqzi, bqpad, was,
     n = uff.shape[2]
     qpad = 3 * (q_order + 1)
     pmax = max(qpad, bqpad)
-    order2 = q_order == 2 and bqzi.shape[0] == 2 and qpad == bqpad
     r = idx[j]
     # this run's Q filter (scipy.signal.butter and lfilter_zi, compiled)
     _butter_c(g[j, 4:5], q_order, fs, qb, qa, qzi)
@@ -192,13 +197,11 @@ def _fused_inputs(j, scheme, g, q_order, fs, g_base, bqb, bqa, bqzi, bqpad, was,
         _update_row_c(scheme, g[j], u[r], e[r], eps[r], direction[r], v[0])
     if not base_was[j]:
         _update_row_c(0, g_base, u_base[r], e_base[r], eps[r], direction[r], v[1])
-    if not filt:
-        pass
-    elif order2:
+    if filt and _q_is_order2_c(q_order, bqzi, bqpad):
         ext4 = np.empty((4, n + 2 * qpad))
         _filtfilt4_c(qb[0], qa[0], qzi[0], bqb, bqa, bqzi, qpad, v.reshape(4, n), ext4,
                      uff.reshape(4, n))
-    else:
+    elif filt:
         ext = np.empty(n + 2 * pmax)
         z = np.empty(max(q_order, bqzi.shape[0]))
         for a in range(2):
@@ -306,8 +309,8 @@ def _fused_run(j, A, B, C, cpl, c0, c1, ulim, hyst, x0, uf0, ref, path_kind, pcx
     sat2 = np.zeros(2, dtype=np.bool_)
     _trial_c(A, B, C, cpl, c0, c1, ulim, hyst, x0, uf0, ref, uff, noise, dist, y, volt, sat2)
     _fused_outputs_c(j, ref, path_kind, pcx, pcy, psize, lo, hi, idx, was, base_was, uff,
-                     noise[0], y, volt, sat2, u, u_base, e, eps, direction, e_base, last_pos, rms_t, max_t,
-                     worst_e, worst_u, sat, rms_m, max_m, trk, trk_m, eps_win)
+                     noise[0], y, volt, sat2, u, u_base, e, eps, direction, e_base, last_pos,
+                     rms_t, max_t, worst_e, worst_u, sat, rms_m, max_m, trk, trk_m, eps_win)
 
 
 def _fused_group(gi, A, B, C, cpl, c0, c1, ulim, hyst, x0, uf0, ref, path_kind, pcx, pcy, psize,
@@ -325,20 +328,20 @@ def _fused_group(gi, A, B, C, cpl, c0, c1, ulim, hyst, x0, uf0, ref, path_kind, 
     m = min(GROUP_RUNS, k - j0)
     uff = np.empty((2 * GROUP_RUNS, 2, n))
     noise = np.empty((GROUP_RUNS, 2, n + 1))  # one row per run: agent and baseline share it
-    dist = np.empty((GROUP_RUNS if dist_std > 0.0 else 1, 2, n))
+    dist = np.empty((GROUP_RUNS, 2, n))  # written only when there is a disturbance
     # the group's runs' rows are zeroed in _fused_inputs; a short group's other rows here
     v = np.empty((2 * GROUP_RUNS, 2, n)) if m == GROUP_RUNS else np.zeros((2 * GROUP_RUNS, 2, n))
     qb = np.empty((GROUP_RUNS, q_order + 1))
     qa = np.empty((GROUP_RUNS, q_order + 1))
     qzi = np.empty((GROUP_RUNS, q_order))
     qpad = 3 * (q_order + 1)
-    lanes_q = q_order == 2 and bqzi.shape[0] == 2 and qpad == bqpad
+    lanes_q = _q_is_order2_c(q_order, bqzi, bqpad)
     for t in range(m):
         _fused_inputs_c(j0 + t, scheme, g, q_order, fs, g_base, bqb, bqa, bqzi, bqpad, was,
                         base_was, meas_gens, meas_std, dist_gens, dist_std, u, u_base, e, eps,
-                        direction, e_base, idx, uff[2 * t:2 * t + 2], noise[t],
-                        dist[min(t, dist.shape[0] - 1)], v[2 * t:2 * t + 2], qb[t:t + 1],
-                        qa[t:t + 1], qzi[t:t + 1], not lanes_q)
+                        direction, e_base, idx, uff[2 * t:2 * t + 2], noise[t], dist[t],
+                        v[2 * t:2 * t + 2], qb[t:t + 1], qa[t:t + 1], qzi[t:t + 1],
+                        not lanes_q)
     if lanes_q:  # the Q filter of all 16 rows (4 runs x (agent, baseline) x 2 axes) at once
         coef = np.empty((7, 4 * GROUP_RUNS))
         for t in range(4 * GROUP_RUNS):
@@ -423,6 +426,7 @@ if HAVE_NUMBA:
     from ..simulate import _trial_kernel as _trial_c
 
     _worst_c = numba.njit(cache=True, nogil=True, inline="always")(_worst)
+    _q_is_order2_c = numba.njit(cache=True, nogil=True, inline="always")(_q_is_order2)
     _metrics_c = _metrics_kernel = numba.njit(cache=True, nogil=True)(_metrics_loop)
     _filtfilt4_c = numba.njit(cache=True, nogil=True)(_filtfilt4_order2)
     _filtfilt_lanes_c = numba.njit(cache=True, nogil=True)(_filtfilt16_order2)
@@ -445,6 +449,7 @@ if HAVE_NUMBA:
 else:  # pragma: no cover
     HAVE_LANES = False
     _worst_c = _worst
+    _q_is_order2_c = _q_is_order2
     _metrics_kernel = _metrics_loop
     fused_step = None
     TypedList = list

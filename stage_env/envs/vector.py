@@ -142,18 +142,16 @@ class FlexureStageVectorEnv(VectorEnv):
         final_obs = np.empty(self.num_envs, dtype=object)
         if done.all():  # FlexureStage-v0: every step (rows of obs, as SyncVectorEnv's arrays)
             final_obs[:] = list(obs)
+            new_obs = res.obs.copy()
         else:
             for i in np.flatnonzero(done):
                 final_obs[i] = obs[i]
+            new_obs = obs.copy()
+            new_obs[done] = res.obs[done]
         infos["final_obs"] = final_obs
         infos["_final_obs"] = done.copy()
         infos["final_info"] = step_info
         infos["_final_info"] = done.copy()
-        if done.all():
-            new_obs = res.obs.copy()
-        else:
-            new_obs = obs.copy()
-            new_obs[done] = res.obs[done]
         return new_obs, rewards, terminated, truncated, infos
 
     # --- helpers -------------------------------------------------------------------------------
