@@ -428,22 +428,45 @@ def _arpack_settings(n: int) -> tuple[float, int]:
     return (ARPACK_TOL_LARGE, ARPACK_MAXITER_LARGE) if n > ARPACK_LARGE else (ARPACK_TOL, ARPACK_MAXITER)
 
 
-def _rho_matrix_free(ls: LiftedSystem) -> float:
-    op = ls.operator()
+#: ``rho`` is computed by Arnoldi on ``M^RHO_POWER`` (whose eigenvalues are those of M to that
+#: power, so the same largest modulus): the top of M's spectrum is a tight cluster next to 1,
+#: where Arnoldi on M itself needs thousands of restarted steps, each orthogonalised against the
+#: whole basis (ARPACK's own dense work was 4.8 s of 5.5 s at 8,000 unknowns); on M^4 the
+#: cluster spreads by four times its gaps and the products with M (O(N) filters) are cheap, so
+#: one radius takes a fraction of the time (benchmarks/README.md). The radius returned is the
+#: Rayleigh quotient of the Ritz vector on M itself, with the residual checked on M.
+RHO_POWER = 4
+#: Ritz values and Krylov basis size of the radius (on ``M^RHO_POWER``)
+RHO_K = 16
+RHO_NCV = 80
+
+
+def _rho_matrix_free(ls: LiftedSystem, power: int = RHO_POWER) -> float:
+    """Spectral radius of M by ARPACK ``eigs`` on ``M^power`` (see ``RHO_POWER``), with the
+    eigenpair's residual on M checked against 1e-6 relative."""
+    n = 2 * ls.n
+    matvec = ls.matvec
+
+    def mv(v: np.ndarray) -> np.ndarray:
+        for _ in range(power):
+            v = matvec(v)
+        return v
+
+    op = LinearOperator((n, n), matvec=mv, dtype=float)
     try:
         # Several eigenvalues at once: the dominant ones come in conjugate pairs of equal
         # modulus and in tight clusters, where k = 1 stalls.
-        k = min(8, op.shape[0] - 2)
-        tol, maxiter = _arpack_settings(op.shape[0])
-        vals, vecs = eigs(op, k=k, which="LM", tol=tol, maxiter=maxiter,
-                          v0=_v0(op.shape[0]),
-                          ncv=min(op.shape[0] - 1, max(20 * k, 160)))
+        k = min(RHO_K, n - 2)
+        tol, maxiter = _arpack_settings(n)
+        vals, vecs = eigs(op, k=k, which="LM", tol=tol, maxiter=maxiter, v0=_v0(n),
+                          ncv=min(n - 1, max(RHO_NCV, 2 * k + 1)))
     except ArpackNoConvergence as exc:  # pragma: no cover - reported, not hidden
         raise RuntimeError(f"ARPACK did not converge on rho ({exc})") from None
-    i = int(np.argmax(np.abs(vals)))
-    lam, x = vals[i], vecs[:, i]
-    res = np.linalg.norm(op.matvec(x.real) + 1j * op.matvec(x.imag) - lam * x) / np.linalg.norm(x)
-    if res > 1e-6 * max(abs(lam), 1e-12):
+    x = vecs[:, int(np.argmax(np.abs(vals)))]
+    mx = matvec(x.real) + 1j * matvec(x.imag)
+    lam = np.vdot(x, mx) / np.vdot(x, x)
+    res = np.linalg.norm(mx - lam * x) / np.linalg.norm(x)
+    if not res <= 1e-6 * max(abs(lam), 1e-12):
         raise RuntimeError(f"rho eigenpair residual {res:.2e} too large")
     return float(abs(lam))
 
@@ -724,12 +747,11 @@ def analyze(
             out["notes"] = notes + ["norms not computed: the spectral radius condition fails"]
             return out
 
-        def norm_or_none(op, what):
+        def norm_or_none(op, what, k=None):
             # a norm that ARPACK cannot resolve is reported as None with a note, not guessed;
-            # every factor with M's settings (||Q|| of a long trial: 8,000 x 8,000 at
-            # circle-5hz, whose Gram top is a cluster at 1, ran 2,000 restarts on the small ones)
+            # every factor with M's settings
             try:
-                return _norm2_matrix_free(op, 2 * sim.n)
+                return _norm2_matrix_free(op, 2 * sim.n, k)
             except RuntimeError as exc:
                 notes.append(f"{what}: {exc}")
                 return None
@@ -737,7 +759,12 @@ def analyze(
         out["norm2"] = norm_or_none(ls.operator(), "norm2")
         if alpha > 0:
             nm = norm_or_none(mid.operator(), "norm2_robust")
-            qn = norm_or_none(_q_operator(ls), "norm2_robust (Q)") if nm is not None else None
+            # ||Q||: its top singular value (1.0065, the even padding's boundary bump) stands
+            # apart from a cluster at 1 (the passband), so two Ritz values resolve it in
+            # tens of products where six (the plain norm's setting) ran into the cluster: 44 s
+            # at square, and no convergence in 200 restarts at circle-5hz
+            qn = (norm_or_none(_q_operator(ls), "norm2_robust (Q)", k=2)
+                  if nm is not None else None)
             bn = norm_or_none(_b_operator(ls), "norm2_robust (B)") if qn is not None else None
             out["norm2_robust"] = nm + alpha / 2 * qn * bn if bn is not None else None
         if notes:

@@ -76,6 +76,39 @@ def test_matrix_free_agrees_with_dense_at_a_medium_size():
         assert (m[k] < 1.0) == (d[k] < 1.0), k
 
 
+@pytest.mark.parametrize("power", [1, 2, 4])
+def test_radius_by_arnoldi_on_a_power_of_m_is_the_dense_radius(power):
+    """Arnoldi on M^p (the default p = 4, ``lifted.RHO_POWER``) returns the radius of M itself,
+    as the dense route does, for every power."""
+    from stage_env.lifted import _rho_matrix_free
+
+    sim = Simulator(make_task("circle", periods=3))
+    ls = LiftedSystem(sim, "ilc+ccilc", GAINS)
+    dense = np.max(np.abs(np.linalg.eigvals(ls.M_dense())))
+    assert _rho_matrix_free(ls, power) == pytest.approx(dense, rel=1e-8)
+
+
+def test_radius_with_a_wrong_eigenvector_is_refused(monkeypatch):
+    """The Ritz pair is checked on M: a vector that is not an eigenvector raises, and
+    ``analyze`` falls back to the weighted-norm bound instead of reporting a wrong radius."""
+    import stage_env.lifted as lifted
+
+    sim = Simulator(make_task("circle", periods=3))
+    ls = LiftedSystem(sim, "ilc", GAINS)
+    real = lifted.eigs
+
+    def wrong(*args, **kw):
+        vals, vecs = real(*args, **kw)
+        return vals, vecs + np.random.default_rng(0).standard_normal(vecs.shape)
+
+    monkeypatch.setattr(lifted, "eigs", wrong)
+    with pytest.raises(RuntimeError, match="residual"):
+        lifted._rho_matrix_free(ls)
+    res = analyze(sim, "ilc", GAINS, route="matrix-free")
+    assert res["rho"] is None and res["rho_bound"] is not None
+    assert any("residual" in n for n in res["notes"])
+
+
 @pytest.mark.parametrize("scheme", ["ilc", "ilc+nlccilc"])
 def test_weighted_norm_matches_dense_and_bounds_rho(scheme):
     """``||D M D^-1||_2`` from the filters equals the dense number (D = diag(gamma^t) scaling
