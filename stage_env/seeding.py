@@ -8,6 +8,14 @@ seeds: SeedSequence's hash (M. O'Neill's ``seed_seq`` alternative, as NumPy impl
 pool size 4, the run entropy padded to the pool size because a spawn key follows) in one
 compiled loop, then PCG64's seeding (``pcg64_set_seed``: two steps of the 128-bit LCG) in
 Python integers. The states are NumPy's exactly; the tests compare them for many seeds.
+
+``pcg64_standard_normal`` draws ``Generator(PCG64).standard_normal`` inside compiled kernels
+from a state held in four ``uint64`` words (``pcg64_spawn_array``): PCG64's 128-bit LCG step
+(``state = state * MULT + inc``, as LLVM ``i128`` arithmetic) and its XSL-RR output, then
+NumPy's ziggurat (``random_standard_normal``, with the tables NumPy's C code uses, as Numba
+ports them), inlined, so that the state stays in registers. Numba's own ``Generator`` calls
+NumPy's bit generator through a function pointer for every number (about half of the time of a
+draw). The numbers and the final states are NumPy's bit for bit (tests).
 """
 
 from __future__ import annotations
@@ -20,6 +28,7 @@ _MIX_L, _MIX_R = 0xCA01F9DD, 0x4973F715
 _M32 = 0xFFFFFFFF
 _PCG_MULT = (2549297995355413924 << 64) | 4865540595714422341
 _M128 = (1 << 128) - 1
+_M64 = (1 << 64) - 1
 #: Seeds this module handles (one 32-bit word of entropy); others go through NumPy.
 MAX_SEED = 2**32
 
@@ -75,6 +84,25 @@ except ImportError:  # pragma: no cover
     _seed_words = _seed_words_loop
 
 
+def pcg64_spawn_array(seeds) -> np.ndarray:
+    """``pcg64_spawn_states`` as words: ``(len(seeds), 2, 4) uint64``, child c of seed j in row
+    ``[j, c]`` as (state >> 64, state & MASK64, inc >> 64, inc & MASK64), the form
+    ``pcg64_standard_normal`` reads. Seeds outside ``[0, MAX_SEED)`` go through NumPy."""
+    seeds = [int(v) for v in seeds]
+    if all(0 <= v < MAX_SEED for v in seeds):
+        meas, dist = pcg64_spawn_states(seeds)
+    else:
+        kids = [np.random.SeedSequence(v).spawn(2) for v in seeds]
+        meas = [np.random.PCG64(c[0]).state for c in kids]
+        dist = [np.random.PCG64(c[1]).state for c in kids]
+    out = np.empty((len(seeds), 2, 4), dtype=np.uint64)
+    for j, pair in enumerate(zip(meas, dist, strict=True)):
+        for c, st in enumerate(pair):
+            state, inc = st["state"]["state"], st["state"]["inc"]
+            out[j, c] = (state >> 64, state & _M64, inc >> 64, inc & _M64)
+    return out
+
+
 def pcg64_spawn_states(seeds) -> tuple[list[dict], list[dict]]:
     """The ``PCG64`` states of the two children of ``SeedSequence(seed).spawn(2)`` of each seed.
 
@@ -105,3 +133,106 @@ def pcg64_spawn_states(seeds) -> tuple[list[dict], list[dict]]:
         states.append({"bit_generator": "PCG64", "state": {"state": state, "inc": inc},
                        "has_uint32": 0, "uinteger": 0})
     return states[:n], states[n:]
+
+
+def _next64(s_hi, s_lo, i_hi, i_lo):
+    """PCG64's ``next64``: one LCG step, then XSL-RR of the new state; returns the number and
+    the new state words."""
+    s_hi, s_lo = _lcg_step(s_hi, s_lo, i_hi, i_lo)
+    x = s_hi ^ s_lo
+    rot = s_hi >> _U58
+    return (x >> rot) | (x << ((_U64 - rot) & _U63)), s_hi, s_lo
+
+
+def _next_double(s_hi, s_lo, i_hi, i_lo):
+    """PCG64's ``next_double``: the top 53 bits of ``next64`` over 2**53."""
+    r, s_hi, s_lo = _next64(s_hi, s_lo, i_hi, i_lo)
+    return (r >> _U11) * (1.0 / 9007199254740992.0), s_hi, s_lo
+
+
+def _standard_normal(s_hi, s_lo, i_hi, i_lo):
+    """NumPy's ``random_standard_normal`` (ziggurat) on PCG64 state words; returns the number
+    and the new state words (statement for statement Numba's port of NumPy's C function)."""
+    while True:
+        r, s_hi, s_lo = _next64(s_hi, s_lo, i_hi, i_lo)
+        idx = r & _UFF
+        r >>= _U8
+        sign = r & _U1
+        rabs = (r >> _U1) & _MASK52
+        x = rabs * _WI[idx]
+        if sign == _U1:
+            x = -x
+        if rabs < _KI[idx]:
+            return x, s_hi, s_lo
+        if idx == _U0:
+            while True:
+                d, s_hi, s_lo = _next_double(s_hi, s_lo, i_hi, i_lo)
+                xx = -_NOR_INV_R * np.log1p(-d)
+                d, s_hi, s_lo = _next_double(s_hi, s_lo, i_hi, i_lo)
+                yy = -np.log1p(-d)
+                if yy + yy > xx * xx:
+                    if ((rabs >> _U8) & _U1) == _U1:
+                        return -(_NOR_R + xx), s_hi, s_lo
+                    return _NOR_R + xx, s_hi, s_lo
+        else:
+            d, s_hi, s_lo = _next_double(s_hi, s_lo, i_hi, i_lo)
+            if (_FI[idx - _U1] - _FI[idx]) * d + _FI[idx] < np.exp(-0.5 * x * x):
+                return x, s_hi, s_lo
+
+
+def _standard_normal_fill(words, out, scale):
+    """``out[...] = Generator(PCG64).standard_normal(out.shape) * scale`` in C order, from and
+    back to the state ``words`` ((4,) uint64, see ``pcg64_spawn_array``); ``out`` 2-D."""
+    s_hi, s_lo, i_hi, i_lo = words[0], words[1], words[2], words[3]
+    for a in range(out.shape[0]):
+        for t in range(out.shape[1]):
+            x, s_hi, s_lo = _standard_normal(s_hi, s_lo, i_hi, i_lo)
+            out[a, t] = x * scale
+    words[0] = s_hi
+    words[1] = s_lo
+
+
+try:  # pragma: no cover - exercised implicitly
+    from llvmlite import ir as _ir
+    from numba.core import types as _types
+    from numba.extending import intrinsic as _intrinsic
+    from numba.np.random._constants import fi_double as _FI
+    from numba.np.random._constants import ki_double as _KI
+    from numba.np.random._constants import wi_double as _WI
+    from numba.np.random._constants import ziggurat_nor_inv_r as _NOR_INV_R
+    from numba.np.random._constants import ziggurat_nor_r as _NOR_R
+
+    _U0, _U1, _U8, _U11 = np.uint64(0), np.uint64(1), np.uint64(8), np.uint64(11)
+    _U58, _U63, _U64, _UFF = np.uint64(58), np.uint64(63), np.uint64(64), np.uint64(0xFF)
+    _MASK52 = np.uint64(0x000FFFFFFFFFFFFF)
+
+    @_intrinsic
+    def _lcg_step(typingctx, s_hi, s_lo, i_hi, i_lo):
+        """(state * MULT + inc) mod 2**128 of PCG64 in LLVM ``i128``, as (hi, lo) words."""
+        u64 = _types.uint64
+        sig = _types.UniTuple(u64, 2)(u64, u64, u64, u64)
+
+        def codegen(context, builder, signature, args):
+            i128, i64 = _ir.IntType(128), _ir.IntType(64)
+            sh = _ir.Constant(i128, 64)
+
+            def join(hi, lo):
+                return builder.or_(builder.shl(builder.zext(hi, i128), sh), builder.zext(lo, i128))
+
+            state = join(args[0], args[1])
+            inc = join(args[2], args[3])
+            new = builder.add(builder.mul(state, _ir.Constant(i128, _PCG_MULT)), inc)
+            hi = builder.trunc(builder.lshr(new, sh), i64)
+            lo = builder.trunc(new, i64)
+            return context.make_tuple(builder, signature.return_type, [hi, lo])
+
+        return sig, codegen
+
+    _next64 = numba.njit(cache=True, inline="always")(_next64)
+    _next_double = numba.njit(cache=True, inline="always")(_next_double)
+    _standard_normal = numba.njit(cache=True, inline="always")(_standard_normal)
+    pcg64_standard_normal = numba.njit(cache=True, nogil=True)(_standard_normal_fill)
+    HAVE_PCG64_KERNEL = True
+except ImportError:  # pragma: no cover
+    pcg64_standard_normal = None
+    HAVE_PCG64_KERNEL = False

@@ -452,17 +452,6 @@ class NoiseStream:
         self.measurement = np.random.Generator(np.random.PCG64(meas))
         self.disturbance = np.random.Generator(np.random.PCG64(dist))
 
-    @classmethod
-    def of(cls, seed: int, measurement: np.random.Generator,
-           disturbance: np.random.Generator) -> NoiseStream:
-        """The stream of ``seed`` made of two generators the caller has already seeded as
-        ``NoiseStream(seed)`` would (``stage_env.seeding.pcg64_spawn_states``)."""
-        stream = cls.__new__(cls)
-        stream.seed = int(seed)
-        stream.measurement = measurement
-        stream.disturbance = disturbance
-        return stream
-
 
 @dataclass
 class TrialRecord:

@@ -206,3 +206,29 @@ def test_batched_noise_stream_seeding_is_numpys(rng):
     for bad in ([-1], [MAX_SEED]):
         with pytest.raises(ValueError, match="seeds must lie in"):
             pcg64_spawn_states(bad)
+
+
+@pytest.mark.parametrize("seed", [0, 12345, 2**32 - 1, 2**40])
+def test_compiled_pcg64_normals_are_numpys(seed):
+    """``seeding.pcg64_standard_normal`` (the vector environment's noise) draws NumPy's
+    ``Generator(PCG64).standard_normal`` bit for bit from state words, and leaves the state
+    NumPy's generator has after the same draws: 10^6 numbers, so that the ziggurat's rare
+    branches (the tail, about 1 in 4000 draws, and the wedges) are taken many times; seeds
+    beyond ``MAX_SEED`` go through NumPy's seeding."""
+    from stage_env.seeding import pcg64_spawn_array, pcg64_standard_normal
+    from stage_env.simulate import NoiseStream
+
+    words = pcg64_spawn_array([seed])[0]
+    out = np.empty((2, 500_000))
+    pcg64_standard_normal(words[0], out, 0.25)
+    pcg64_standard_normal(words[1], out[:1, :7], 1.0)
+    ref = NoiseStream(seed)
+    expect = ref.measurement.standard_normal((2, 500_000)) * 0.25
+    np.testing.assert_array_equal(out[1], expect[1])
+    np.testing.assert_array_equal(out[0, 7:], expect[0, 7:])
+    np.testing.assert_array_equal(out[0, :7], ref.disturbance.standard_normal(7))
+    assert (np.abs(expect) > 0.25 * 3.6541528853610088).any()  # the tail branch was taken
+    for row, gen in ((words[0], ref.measurement), (words[1], ref.disturbance)):
+        st = gen.bit_generator.state["state"]
+        assert (int(row[0]) << 64 | int(row[1])) == st["state"]
+        assert (int(row[2]) << 64 | int(row[3])) == st["inc"]

@@ -70,7 +70,7 @@ from ..schemes import (
     filtfilt_rows,
     nonlinear_gain,
 )
-from ..seeding import MAX_SEED, pcg64_spawn_states
+from ..seeding import pcg64_spawn_array
 from ..simulate import (
     DIVERGENCE_LIMIT_UM,
     DIVERGENCE_LIMIT_V,
@@ -81,7 +81,7 @@ from ..simulate import (
 )
 from ..tasks import Task, load_task
 from ..trajectory import Circle, Square
-from .fused import PATH_CIRCLE, PATH_SQUARE, TypedList, _metrics_kernel, fused_step
+from .fused import PATH_CIRCLE, PATH_SQUARE, _metrics_kernel, fused_step
 
 #: Names of the action components, in order (the first ``d`` are used).
 ACTION_NAMES = ("kp_x", "kp_y", "kd_x", "kd_y", "q_cutoff_hz", "kp_eps", "kd_eps", "alpha", "delta_um")
@@ -284,13 +284,10 @@ class StageEngine:
             self._path = None
         self.fast = bool(fast) and fused_step is not None and self._path is not None
         if self.fast:
-            # one generator pair per run, for the engine's life: the kernel draws from them
-            # through a typed list; a new run re-seeds them in place (a typed list's item
-            # assignment costs a third of a millisecond, a state copy two microseconds)
-            self._meas_pool = [np.random.Generator(np.random.PCG64(0)) for _ in range(R)]
-            self._dist_pool = [np.random.Generator(np.random.PCG64(0)) for _ in range(R)]
-            self._meas_gens = TypedList(self._meas_pool)
-            self._dist_gens = TypedList(self._dist_pool)
+            # the PCG64 states of each run's two noise streams (gauge noise, disturbance) as
+            # words, (R, 2, 4) uint64 (stage_env.seeding.pcg64_spawn_array): the kernel draws
+            # NumPy's numbers from them and writes them back
+            self._pcg = np.zeros((R, 2, 4), dtype=np.uint64)
             self._g_base = np.zeros(9)
             self._g_base[0:2] = kp_b
             self._g_base[2:4] = kd_b
@@ -305,20 +302,9 @@ class StageEngine:
         if len(seeds) != len(idx):
             raise ValueError(f"start got {len(seeds)} seeds for {len(idx)} runs")
         if self.fast:
-            # the run's pooled generators take NoiseStream(seed)'s states: computed for the
-            # batch at once (stage_env.seeding: NumPy's states exactly, a tenth of the time), or
-            # through NumPy for seeds beyond its range
-            if all(0 <= s < MAX_SEED for s in seeds):
-                meas_states, dist_states = pcg64_spawn_states(seeds)
-            else:
-                streams = [NoiseStream(s) for s in seeds]
-                meas_states = [st.measurement.bit_generator.state for st in streams]
-                dist_states = [st.disturbance.bit_generator.state for st in streams]
-            for i, s, ms, ds in zip(idx.tolist(), seeds, meas_states, dist_states, strict=True):
-                meas, dist = self._meas_pool[i], self._dist_pool[i]
-                meas.bit_generator.state = ms
-                dist.bit_generator.state = ds
-                self.rngs[i] = NoiseStream.of(s, meas, dist)
+            # NoiseStream(seed)'s generator states, for the batch at once (NumPy's exactly);
+            # the kernel draws from them (self.rngs stays None: the reference path's)
+            self._pcg[idx] = pcg64_spawn_array(seeds)
         else:
             for i, s in zip(idx.tolist(), seeds, strict=True):
                 self.rngs[i] = NoiseStream(s)
@@ -438,8 +424,8 @@ class StageEngine:
             sim._A, sim._B, sim._C, sim._cpl, sim._c0, sim._c1, sim._ulim, sim._hyst, sim._x0,
             sim._uf0, sim.reference, kind, cx, cy, size, lo, hi, idx, SCHEME_CODES[self.scheme],
             np.ascontiguousarray(g), self.q_order, float(FS_HZ), self._g_base, bq[0], aq[0],
-            zq[0], 3 * (self.baseline_gains.q_order + 1), was, base_was, self._meas_gens,
-            float(nz.measurement_std_um), self._dist_gens, float(nz.disturbance_std_v), self.u,
+            zq[0], 3 * (self.baseline_gains.q_order + 1), was, base_was, self._pcg,
+            float(nz.measurement_std_um), float(nz.disturbance_std_v), self.u,
             self.u_base, self._e, self._eps, self._dir, self._e_base, self.last_position, rms_t,
             max_t, worst_e, worst_u, sat, rms_m, max_m, trk, trk_m, eps_win,
         )

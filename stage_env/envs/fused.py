@@ -5,8 +5,9 @@ errors and window metrics of every run, the runs spread over threads.
 filter, noise draws, the trial, two contour-error passes, metrics), each over the whole batch and
 each with its own temporaries. ``fused_step`` does the same arithmetic, in the same order, run by
 run inside one ``numba.prange`` loop: the update and Q filter of the agent's and the baseline's
-input, the gauge noise drawn from the run's own ``numpy.random.Generator`` (Numba's Generator
-gives NumPy's numbers, and each run's generator is used by one thread only), both closed-loop
+input, the gauge noise drawn from the run's own PCG64 state words
+(``stage_env.seeding.pcg64_standard_normal``: NumPy's numbers, inlined; each run's state is used
+by one thread only), both closed-loop
 trials interleaved in one sample loop, the exact contour error of the agent's measured positions
 (kept for the next update) and of both true positions over the measurement window, and the
 window metrics. The engine's reference path (``StageEngine(..., fast=False)``) makes the separate
@@ -178,7 +179,7 @@ def _q_is_order2(q_order, bqzi, bqpad):
 
 
 def _fused_inputs(j, scheme, g, q_order, fs, g_base, bqb, bqa, bqzi, bqpad, was, base_was,
-                  meas_gens, meas_std, dist_gens, dist_std, u, u_base, e, eps, direction,
+                  pcg, meas_std, dist_std, u, u_base, e, eps, direction,
                   e_base, idx, uff, noise, dist, v, qb, qa, qzi, filt):
     """The inputs of run ``idx[j]``'s two trials (agent row 0, baseline row 1): the learning
     updates (``v (2, 2, N)``, zeroed here) and the agent's Q filter (``qb``, ``qa (1, order + 1)``,
@@ -207,19 +208,14 @@ def _fused_inputs(j, scheme, g, q_order, fs, g_base, bqb, bqa, bqzi, bqpad, was,
         for a in range(2):
             _filtfilt_row_c(qb[0], qa[0], qzi[0], qpad, v[0, a], ext, z, uff[0, a])
             _filtfilt_row_c(bqb, bqa, bqzi, bqpad, v[1, a], ext, z, uff[1, a])
-    # --- common random numbers: one draw for both trials -----------------------------------
+    # --- common random numbers: one draw for both trials (NumPy's PCG64 streams, drawn from
+    # the run's state words: stage_env.seeding.pcg64_standard_normal) ----------------------
     if meas_std > 0.0:
-        gen = meas_gens[r]
-        for a in range(2):
-            for t in range(n + 1):
-                noise[a, t] = gen.standard_normal() * meas_std
+        _normal_c(pcg[r, 0], noise, meas_std)
     else:
         noise[:] = 0.0
     if dist_std > 0.0:
-        gen = dist_gens[r]
-        for a in range(2):
-            for t in range(n):
-                dist[a, t] = gen.standard_normal() * dist_std
+        _normal_c(pcg[r, 1], dist, dist_std)
 
 
 def _fused_outputs(j, ref, path_kind, pcx, pcy, psize, lo, hi, idx, was, base_was, uff, noise,
@@ -285,7 +281,7 @@ def _fused_outputs(j, ref, path_kind, pcx, pcy, psize, lo, hi, idx, was, base_wa
 
 def _fused_run(j, A, B, C, cpl, c0, c1, ulim, hyst, x0, uf0, ref, path_kind, pcx, pcy, psize, lo,
                hi, idx, scheme, g, q_order, fs, g_base, bqb, bqa, bqzi, bqpad, was, base_was,
-               meas_gens, meas_std, dist_gens, dist_std, u, u_base, e, eps, direction, e_base,
+               pcg, meas_std, dist_std, u, u_base, e, eps, direction, e_base,
                last_pos, rms_t, max_t, worst_e, worst_u, sat, rms_m, max_m, trk, trk_m, eps_win):
     """Run ``idx[j]`` of the fused step, its two trials by the scalar kernel (see the module
     docstring). State arrays have leading size R; outputs have leading size 2 k (agent rows j,
@@ -300,7 +296,7 @@ def _fused_run(j, A, B, C, cpl, c0, c1, ulim, hyst, x0, uf0, ref, path_kind, pcx
     qa = np.empty((1, q_order + 1))
     qzi = np.empty((1, q_order))
     _fused_inputs_c(j, scheme, g, q_order, fs, g_base, bqb, bqa, bqzi, bqpad, was, base_was,
-                    meas_gens, meas_std, dist_gens, dist_std, u, u_base, e, eps, direction,
+                    pcg, meas_std, dist_std, u, u_base, e, eps, direction,
                     e_base, idx, uff, noise[0], dist[0], v, qb, qa, qzi, True)
     noise[1] = noise[0]  # the scalar kernel reads one row per trial
     dist[1] = dist[0]
@@ -315,7 +311,7 @@ def _fused_run(j, A, B, C, cpl, c0, c1, ulim, hyst, x0, uf0, ref, path_kind, pcx
 
 def _fused_group(gi, A, B, C, cpl, c0, c1, ulim, hyst, x0, uf0, ref, path_kind, pcx, pcy, psize,
                  lo, hi, idx, scheme, g, q_order, fs, g_base, bqb, bqa, bqzi, bqpad, was,
-                 base_was, meas_gens, meas_std, dist_gens, dist_std, u, u_base, e, eps,
+                 base_was, pcg, meas_std, dist_std, u, u_base, e, eps,
                  direction, e_base, last_pos, rms_t, max_t, worst_e, worst_u, sat, rms_m, max_m,
                  trk, trk_m, eps_win):
     """Runs ``idx[4 gi : 4 gi + 4]`` of the fused step (``GROUP_RUNS``), their 8 trials in one
@@ -338,7 +334,7 @@ def _fused_group(gi, A, B, C, cpl, c0, c1, ulim, hyst, x0, uf0, ref, path_kind, 
     lanes_q = _q_is_order2_c(q_order, bqzi, bqpad)
     for t in range(m):
         _fused_inputs_c(j0 + t, scheme, g, q_order, fs, g_base, bqb, bqa, bqzi, bqpad, was,
-                        base_was, meas_gens, meas_std, dist_gens, dist_std, u, u_base, e, eps,
+                        base_was, pcg, meas_std, dist_std, u, u_base, e, eps,
                         direction, e_base, idx, uff[2 * t:2 * t + 2], noise[t], dist[t],
                         v[2 * t:2 * t + 2], qb[t:t + 1], qa[t:t + 1], qzi[t:t + 1],
                         not lanes_q)
@@ -378,21 +374,21 @@ def _fused_group(gi, A, B, C, cpl, c0, c1, ulim, hyst, x0, uf0, ref, path_kind, 
 
 def _fused_serial_loop(A, B, C, cpl, c0, c1, ulim, hyst, x0, uf0, ref, path_kind, pcx, pcy, psize,
                        lo, hi, idx, scheme, g, q_order, fs, g_base, bqb, bqa, bqzi, bqpad, was,
-                       base_was, meas_gens, meas_std, dist_gens, dist_std, u, u_base, e, eps,
+                       base_was, pcg, meas_std, dist_std, u, u_base, e, eps,
                        direction, e_base, last_pos, rms_t, max_t, worst_e, worst_u, sat, rms_m,
                        max_m, trk, trk_m, eps_win):
     """The fused step, run after run on the calling thread."""
     for j in range(idx.shape[0]):
         _fused_run_c(j, A, B, C, cpl, c0, c1, ulim, hyst, x0, uf0, ref, path_kind, pcx, pcy,
                      psize, lo, hi, idx, scheme, g, q_order, fs, g_base, bqb, bqa, bqzi, bqpad,
-                     was, base_was, meas_gens, meas_std, dist_gens, dist_std, u, u_base, e, eps,
+                     was, base_was, pcg, meas_std, dist_std, u, u_base, e, eps,
                      direction, e_base, last_pos, rms_t, max_t, worst_e, worst_u, sat, rms_m,
                      max_m, trk, trk_m, eps_win)
 
 
 def _fused_parallel_loop(A, B, C, cpl, c0, c1, ulim, hyst, x0, uf0, ref, path_kind, pcx, pcy,
                          psize, lo, hi, idx, scheme, g, q_order, fs, g_base, bqb, bqa, bqzi,
-                         bqpad, was, base_was, meas_gens, meas_std, dist_gens, dist_std, u,
+                         bqpad, was, base_was, pcg, meas_std, dist_std, u,
                          u_base, e, eps, direction, e_base, last_pos, rms_t, max_t, worst_e,
                          worst_u, sat, rms_m, max_m, trk, trk_m, eps_win):
     """The fused step, the runs spread over Numba's threads: in groups of ``GROUP_RUNS`` for
@@ -401,27 +397,26 @@ def _fused_parallel_loop(A, B, C, cpl, c0, c1, ulim, hyst, x0, uf0, ref, path_ki
         for gi in numba.prange((idx.shape[0] + GROUP_RUNS - 1) // GROUP_RUNS):
             _fused_group_c(gi, A, B, C, cpl, c0, c1, ulim, hyst, x0, uf0, ref, path_kind, pcx,
                            pcy, psize, lo, hi, idx, scheme, g, q_order, fs, g_base, bqb, bqa,
-                           bqzi, bqpad, was, base_was, meas_gens, meas_std, dist_gens, dist_std,
+                           bqzi, bqpad, was, base_was, pcg, meas_std, dist_std,
                            u, u_base, e, eps, direction, e_base, last_pos, rms_t, max_t, worst_e,
                            worst_u, sat, rms_m, max_m, trk, trk_m, eps_win)
         return
     for j in numba.prange(idx.shape[0]):
         _fused_run_c(j, A, B, C, cpl, c0, c1, ulim, hyst, x0, uf0, ref, path_kind, pcx, pcy,
                      psize, lo, hi, idx, scheme, g, q_order, fs, g_base, bqb, bqa, bqzi, bqpad,
-                     was, base_was, meas_gens, meas_std, dist_gens, dist_std, u, u_base, e, eps,
+                     was, base_was, pcg, meas_std, dist_std, u, u_base, e, eps,
                      direction, e_base, last_pos, rms_t, max_t, worst_e, worst_u, sat, rms_m,
                      max_m, trk, trk_m, eps_win)
 
 
 if HAVE_NUMBA:
-    from numba.typed import List as TypedList
-
     from ..contour import _circle_kernel as _circle_c
     from ..contour import _circle_lanes_kernel as _circle_lanes_c
     from ..contour import _square_kernel as _square_c
     from ..lanes import abs8, column8, lane, load8, load8_at, select_ge8, select_gt8, splat8, store_column8
     from ..schemes import _biquad_c, _even_extend_c, _filtfilt_row_c, _update_row_c
     from ..schemes import _butter_rows as _butter_c
+    from ..seeding import pcg64_standard_normal as _normal_c
     from ..simulate import HAVE_LANES, _trial_lanes_c, _window_stats_kernel
     from ..simulate import _trial_kernel as _trial_c
 
@@ -452,4 +447,3 @@ else:  # pragma: no cover
     _q_is_order2_c = _q_is_order2
     _metrics_kernel = _metrics_loop
     fused_step = None
-    TypedList = list
