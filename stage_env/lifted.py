@@ -33,8 +33,9 @@ Numbers returned by ``analyze`` (plain floats, or None where not computed or not
   normal, where the learning gain is L_e + (1 + alpha) L_eps).
 
 Routes: ``dense`` forms M and calls LAPACK (small N); ``matrix-free`` applies M and M^T as
-filters (O(N) each) and uses ARPACK (scipy.sparse.linalg ``eigs`` / ``svds``), with a residual
-check. ``route="auto"`` picks dense for N <= 1000 samples per axis. Above ``ARPACK_HUGE``
+filters (O(N) each) and uses ARPACK (scipy.sparse.linalg ``eigs`` on ``M^RHO_POWER`` for the
+radius, ``eigsh`` on Gram operators for the norms), with a residual check. ``route="auto"``
+picks dense for N <= 1000 samples per axis. Above ``ARPACK_HUGE``
 unknowns (2N > 32,000: trials longer than 0.8 s) the matrix-free route bounds the radius first
 (``rho_bound``) and runs Arnoldi only where the bound does not certify; its norms are computed to
 ``ARPACK_TOL_HUGE`` (1e-6).
