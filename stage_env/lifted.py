@@ -435,7 +435,8 @@ def _arpack_settings(n: int) -> tuple[float, int]:
 #: whole basis (ARPACK's own dense work was 4.8 s of 5.5 s at 8,000 unknowns); on M^4 the
 #: cluster spreads by four times its gaps and the products with M (O(N) filters) are cheap, so
 #: one radius takes a fraction of the time (benchmarks/README.md). The radius returned is the
-#: Rayleigh quotient of the Ritz vector on M itself, with the residual checked on M.
+#: Rayleigh quotient of the Ritz vector on M itself, with the residual checked on M; where that
+#: check fails (eigenvalues of M whose powers coincide), Arnoldi runs on M itself.
 RHO_POWER = 4
 #: Ritz values and Krylov basis size of the radius (on ``M^RHO_POWER``)
 RHO_K = 16
@@ -468,6 +469,10 @@ def _rho_matrix_free(ls: LiftedSystem, power: int = RHO_POWER) -> float:
     lam = np.vdot(x, mx) / np.vdot(x, x)
     res = np.linalg.norm(mx - lam * x) / np.linalg.norm(x)
     if not res <= 1e-6 * max(abs(lam), 1e-12):
+        if power > 1:
+            # two eigenvalues of M with one power (lambda and -lambda for power 2 or 4) make
+            # the Ritz vector of M^power a mix of their eigenvectors: Arnoldi on M decides
+            return _rho_matrix_free(ls, 1)
         raise RuntimeError(f"rho eigenpair residual {res:.2e} too large")
     return float(abs(lam))
 

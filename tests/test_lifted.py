@@ -109,6 +109,31 @@ def test_radius_with_a_wrong_eigenvector_is_refused(monkeypatch):
     assert any("residual" in n for n in res["notes"])
 
 
+def test_radius_falls_back_to_arnoldi_on_m_where_the_power_mixes_eigenvectors(monkeypatch):
+    """M = diag(0.9, -0.9, 0.5, ...) has two eigenvalues with one fourth power: Arnoldi on M^4
+    returns a mix of their eigenvectors, which the residual check on M refuses, and the radius
+    comes from Arnoldi on M itself."""
+    import stage_env.lifted as lifted
+
+    class Diagonal:
+        n = 40
+        d = np.concatenate([[0.9, -0.9], np.linspace(0.5, 0.1, 78)])
+
+        def matvec(self, v):
+            return self.d * v
+
+    calls = []
+    real = lifted.eigs
+
+    def counted(op, **kw):
+        calls.append(op.matvec(np.ones(80))[0])  # 0.9^4 on M^4, 0.9 on M
+        return real(op, **kw)
+
+    monkeypatch.setattr(lifted, "eigs", counted)
+    assert lifted._rho_matrix_free(Diagonal()) == pytest.approx(0.9, rel=1e-10)
+    assert calls == [pytest.approx(0.9**4), pytest.approx(0.9)]
+
+
 @pytest.mark.parametrize("scheme", ["ilc", "ilc+nlccilc"])
 def test_weighted_norm_matches_dense_and_bounds_rho(scheme):
     """``||D M D^-1||_2`` from the filters equals the dense number (D = diag(gamma^t) scaling
