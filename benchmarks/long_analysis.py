@@ -6,7 +6,12 @@
   is 8000 x 8000) by the matrix-free route and, with ``--dense``, by dense LAPACK (minutes);
 - with ``--sensitivity``, shows how much ``rho`` moves when M is perturbed by a random matrix of
   norm 1e-15 ||M|| (dense, at 1000 and 2000 samples per axis): the conditioning that limits any
-  double-precision eigenvalue method.
+  double-precision eigenvalue method;
+- with ``--random-gains K``, compares the matrix-free radius with the dense one on K random gain
+  sets (uniform actions of ``FlexureStage-v0``, schemes ``ilc`` and ``ilc+ccilc``, 600 samples
+  per axis); where the two fall on different sides of 1 it also prints the growth per iteration
+  of ``M^k v`` (the iterated filters, from a random start), which is what the learning does in
+  floating point.
 """
 
 from __future__ import annotations
@@ -32,6 +37,7 @@ def main(argv=None) -> None:
     ap.add_argument("--samples", type=int, default=4000)
     ap.add_argument("--dense", action="store_true")
     ap.add_argument("--sensitivity", action="store_true")
+    ap.add_argument("--random-gains", type=int, default=0, metavar="K")
     a = ap.parse_args(argv)
     sim = _sim(a.samples)
     for route in ["matrix-free"] + (["dense"] if a.dense else []):
@@ -56,6 +62,51 @@ def main(argv=None) -> None:
             print(f"N = {n} per axis: rho = {r0:.8f}; perturbed by 1e-15 ||M||: "
                   f"{', '.join(f'{v:.8f}' for v in rs)}; spread {(max(rs) - min(rs)) / r0:.1e}",
                   flush=True)
+    if a.random_gains:
+        random_gains(a.random_gains)
+
+
+def random_gains(count: int, samples: int = 600) -> None:
+    """Matrix-free against dense radius on ``count`` random gain sets (see the module doc)."""
+    from stage_env import lifted
+    from stage_env.envs.engine import actions_to_array, array_to_gains
+
+    s = _sim(samples)
+    rng = np.random.default_rng(1)
+    off = wrong = unresolved = total = 0
+    t_mf = t_d = 0.0
+    for _ in range(count):
+        g = array_to_gains(actions_to_array(rng.uniform(-1, 1, (1, 8)))[0], "ilc+nlccilc", 2)
+        for scheme in ("ilc", "ilc+ccilc"):
+            ls = LiftedSystem(s, scheme, g)
+            t0 = time.perf_counter()
+            d = float(np.abs(np.linalg.eigvals(ls.M_dense())).max())
+            t1 = time.perf_counter()
+            try:
+                m = lifted._rho_matrix_free(ls)
+            except RuntimeError:
+                m = None
+            t_mf += time.perf_counter() - t1
+            t_d += t1 - t0
+            total += 1
+            if m is None:
+                unresolved += 1
+                continue
+            off += abs(m - d) > 1e-3 * d
+            if (m < 1.0) != (d < 1.0):
+                wrong += 1
+                v = np.random.default_rng(5).standard_normal(2 * s.n)
+                logs = []
+                for _ in range(20000):
+                    v = ls.matvec(v)
+                    nv = np.linalg.norm(v)
+                    logs.append(np.log(nv))
+                    v /= nv
+                print(f"  {scheme}: dense {d:.5f}, matrix-free {m:.5f}, growth of M^k v per "
+                      f"iteration over k = 10,000-20,000: {np.exp(np.mean(logs[10000:])):.5f}")
+    print(f"{total} radii at N = {samples} per axis: {off} differ from dense by more than 1e-3, "
+          f"{wrong} on the other side of 1, {unresolved} not resolved; dense {t_d:.1f} s, "
+          f"matrix-free {t_mf:.1f} s", flush=True)
 
 
 if __name__ == "__main__":  # pragma: no cover
