@@ -416,6 +416,7 @@ if HAVE_NUMBA:
     from ..lanes import abs8, column8, lane, load8, load8_at, select_ge8, select_gt8, splat8, store_column8
     from ..schemes import _biquad_c, _even_extend_c, _filtfilt_row_c, _update_row_c
     from ..schemes import _butter_rows as _butter_c
+    from ..seeding import HAVE_PCG64_KERNEL
     from ..seeding import pcg64_standard_normal as _normal_c
     from ..simulate import HAVE_LANES, _trial_lanes_c, _window_stats_kernel
     from ..simulate import _trial_kernel as _trial_c
@@ -441,6 +442,9 @@ if HAVE_NUMBA:
             _fused_serial(*args)
         else:
             _fused_parallel(*args)
+
+    if not HAVE_PCG64_KERNEL:  # pragma: no cover - a Numba without the ported NumPy tables
+        fused_step = None  # the engine takes its reference path
 else:  # pragma: no cover
     HAVE_LANES = False
     _worst_c = _worst
