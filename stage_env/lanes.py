@@ -210,8 +210,8 @@ for _py_op, _name in ((operator.add, "fadd"), (operator.sub, "fsub"), (operator.
     _register_operator(_py_op, _name)
 
 
-def _unary_llvm(name: str):
-    """An intrinsic applying LLVM's ``llvm.<name>`` to every lane."""
+def _unary(build, doc: str):
+    """An intrinsic of one ``Lanes8`` whose LLVM code is ``build(builder, v)``."""
 
     @intrinsic
     def op(typingctx, v):
@@ -219,44 +219,34 @@ def _unary_llvm(name: str):
             return None
 
         def codegen(context, builder, sig, args):
-            fn = cgutils.get_or_insert_function(
-                builder.module, ir.FunctionType(_VEC, [_VEC]), f"llvm.{name}.v{WIDTH}f64")
-            return builder.call(fn, [args[0]])
+            return build(builder, args[0])
 
         return lanes8(v), codegen
 
+    op.__doc__ = doc
     return op
 
 
-abs8 = _unary_llvm("fabs")
-abs8.__doc__ = "``abs`` of each lane (the sign bit cleared, as the scalar ``abs``)."
-sqrt8 = _unary_llvm("sqrt")
-sqrt8.__doc__ = "``sqrt`` of each lane (IEEE, correctly rounded: the scalar ``np.sqrt``'s number)."
+def _unary_llvm(name: str, doc: str):
+    """An intrinsic applying LLVM's ``llvm.<name>`` to every lane."""
+
+    def build(builder, v):
+        fn = cgutils.get_or_insert_function(
+            builder.module, ir.FunctionType(_VEC, [_VEC]), f"llvm.{name}.v{WIDTH}f64")
+        return builder.call(fn, [v])
+
+    return _unary(build, doc)
 
 
-@intrinsic
-def neg8(typingctx, v):
-    """``-v`` lane by lane (the sign bit flipped, as the scalar unary minus)."""
-    if v != lanes8:
-        return None
+_PAIR_SWAP = ir.Constant(ir.VectorType(ir.IntType(32), WIDTH), [i ^ 1 for i in range(WIDTH)])
 
-    def codegen(context, builder, sig, args):
-        return builder.fneg(args[0])
-
-    return lanes8(v), codegen
-
-
-@intrinsic
-def swap_pairs8(typingctx, v):
-    """Lanes 1, 0, 3, 2, 5, 4, 7, 6 of ``v`` (the other axis of each pair)."""
-    if v != lanes8:
-        return None
-
-    def codegen(context, builder, sig, args):
-        mask = ir.Constant(ir.VectorType(ir.IntType(32), WIDTH), [i ^ 1 for i in range(WIDTH)])
-        return builder.shuffle_vector(args[0], args[0], mask)
-
-    return lanes8(v), codegen
+abs8 = _unary_llvm("fabs", "``abs`` of each lane (the sign bit cleared, as the scalar ``abs``).")
+sqrt8 = _unary_llvm(
+    "sqrt", "``sqrt`` of each lane (IEEE, correctly rounded: the scalar ``np.sqrt``'s number).")
+neg8 = _unary(lambda builder, v: builder.fneg(v),
+              "``-v`` lane by lane (the sign bit flipped, as the scalar unary minus).")
+swap_pairs8 = _unary(lambda builder, v: builder.shuffle_vector(v, v, _PAIR_SWAP),
+                     "Lanes 1, 0, 3, 2, 5, 4, 7, 6 of ``v`` (the other axis of each pair).")
 
 
 def _select_cmp(op: str):

@@ -91,10 +91,12 @@ def pcg64_spawn_array(seeds) -> np.ndarray:
     seeds = [int(v) for v in seeds]
     if all(0 <= v < MAX_SEED for v in seeds):
         meas, dist = pcg64_spawn_states(seeds)
-    else:
-        kids = [np.random.SeedSequence(v).spawn(2) for v in seeds]
-        meas = [np.random.PCG64(c[0]).state for c in kids]
-        dist = [np.random.PCG64(c[1]).state for c in kids]
+    else:  # rare: NoiseStream's own seeding, the definition the fast path reproduces
+        from .simulate import NoiseStream
+
+        streams = [NoiseStream(v) for v in seeds]
+        meas = [st.measurement.bit_generator.state for st in streams]
+        dist = [st.disturbance.bit_generator.state for st in streams]
     out = np.empty((len(seeds), 2, 4), dtype=np.uint64)
     for j, pair in enumerate(zip(meas, dist, strict=True)):
         for c, st in enumerate(pair):

@@ -7,6 +7,18 @@ from stage_env.simulate import LearningRun, Simulator, learning_run, noise_floor
 from stage_env.tasks import load_task
 
 
+def _run_trial_kernels(sim, kernels, uff, noise, dist):
+    """``(position, voltage, saturated)`` of the trials of ``uff`` by each compiled kernel."""
+    runs = uff.shape[0]
+    outs = []
+    for kernel in kernels:
+        y, u, sat = np.empty((runs, 2, sim.n + 1)), np.empty((runs, 2, sim.n)), np.zeros(runs, bool)
+        kernel(sim._A, sim._B, sim._C, sim._cpl, sim._c0, sim._c1, sim._ulim, sim._hyst, sim._x0,
+               sim._uf0, sim.reference, uff, noise, dist, y, u, sat)
+        outs.append((y, u, sat))
+    return outs
+
+
 def test_fast_kernel_equals_reference_on_paper_stage(rng):
     task = load_task("circle-200hz").with_overrides(
         truth={"voltage_limit_v": 30.0}, noise={"disturbance_std_v": 0.01}
@@ -36,12 +48,7 @@ def test_four_state_kernel_equals_the_general_kernel_bit_for_bit(rng):
     runs = 9
     uff = rng.standard_normal((runs, 2, sim.n)) * np.linspace(0.0, 10.0, runs)[:, None, None]
     noise, dist = sim.draw_noise(sim.rngs(range(runs)))
-    outs = []
-    for kernel in (_trial_kernel, _trial_general_c):
-        y, u, sat = np.empty((runs, 2, sim.n + 1)), np.empty((runs, 2, sim.n)), np.zeros(runs, bool)
-        kernel(sim._A, sim._B, sim._C, sim._cpl, sim._c0, sim._c1, sim._ulim, sim._hyst, sim._x0,
-               sim._uf0, sim.reference, uff, noise, dist, y, u, sat)
-        outs.append((y, u, sat))
+    outs = _run_trial_kernels(sim, (_trial_kernel, _trial_general_c), uff, noise, dist)
     for a, b in zip(*outs, strict=True):
         np.testing.assert_array_equal(a, b)
     assert outs[0][2].any() and not outs[0][2].all()
@@ -176,12 +183,7 @@ def test_vector_lane_trial_kernel_equals_the_scalar_kernel_bit_for_bit(rng, hyst
     uff[3, 1, 40] = np.nan
     uff[5, 0, 200:] = np.inf
     noise, dist = sim.draw_noise(sim.rngs(range(runs)))
-    outs = []
-    for kernel in (_trial_lanes_c, _trial4_c):
-        y, u, sat = np.empty((runs, 2, sim.n + 1)), np.empty((runs, 2, sim.n)), np.zeros(runs, bool)
-        kernel(sim._A, sim._B, sim._C, sim._cpl, sim._c0, sim._c1, sim._ulim, sim._hyst, sim._x0,
-               sim._uf0, sim.reference, uff, noise, dist, y, u, sat)
-        outs.append((y, u, sat))
+    outs = _run_trial_kernels(sim, (_trial_lanes_c, _trial4_c), uff, noise, dist)
     for a, b in zip(*outs, strict=True):
         np.testing.assert_array_equal(a, b)  # NaN where NaN, bit for bit elsewhere
     assert np.isnan(outs[0][0][3]).any() and outs[0][2].any() and not outs[0][2].all()
