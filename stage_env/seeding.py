@@ -7,7 +7,8 @@ in NumPy's objects, which is most of the cost of starting 64 runs of the vector 
 seeds: SeedSequence's hash (M. O'Neill's ``seed_seq`` alternative, as NumPy implements it:
 pool size 4, the run entropy padded to the pool size because a spawn key follows) in one
 compiled loop, then PCG64's seeding (``pcg64_set_seed``: two steps of the 128-bit LCG) in
-Python integers. The states are NumPy's exactly; the tests compare them for many seeds.
+another, on 128-bit words (``pcg64_spawn_array``; in Python integers where Numba is missing).
+The states are NumPy's exactly; the tests compare them for many seeds.
 
 ``pcg64_standard_normal`` draws ``Generator(PCG64).standard_normal`` inside compiled kernels
 from a state held in four ``uint64`` words (``pcg64_spawn_array``): PCG64's 128-bit LCG step
@@ -85,24 +86,54 @@ except ImportError:  # pragma: no cover
 
 
 def pcg64_spawn_array(seeds) -> np.ndarray:
-    """``pcg64_spawn_states`` as words: ``(len(seeds), 2, 4) uint64``, child c of seed j in row
-    ``[j, c]`` as (state >> 64, state & MASK64, inc >> 64, inc & MASK64), the form
-    ``pcg64_standard_normal`` reads. Seeds outside ``[0, MAX_SEED)`` go through NumPy."""
+    """The ``PCG64`` states of ``NoiseStream(seed)``'s two generators as words:
+    ``(len(seeds), 2, 4) uint64``, child c of seed j in row ``[j, c]`` as (state >> 64,
+    state & MASK64, inc >> 64, inc & MASK64), the form ``pcg64_standard_normal`` reads. Seeds in
+    ``[0, MAX_SEED)`` are seeded in two compiled loops (SeedSequence's hash, then PCG64's
+    seeding in 128-bit words); others go through NumPy."""
     seeds = [int(v) for v in seeds]
+    n = len(seeds)
+    out = np.empty((n, 2, 4), dtype=np.uint64)
     if all(0 <= v < MAX_SEED for v in seeds):
-        meas, dist = pcg64_spawn_states(seeds)
+        if _spawn_words is not None:
+            _spawn_words(_hash_words(np.asarray(seeds, dtype=np.int64)), out)
+            return out
+        meas, dist = _spawn_states_python(seeds)
     else:  # rare: NoiseStream's own seeding, the definition the fast path reproduces
         from .simulate import NoiseStream
 
         streams = [NoiseStream(v) for v in seeds]
         meas = [st.measurement.bit_generator.state for st in streams]
         dist = [st.disturbance.bit_generator.state for st in streams]
-    out = np.empty((len(seeds), 2, 4), dtype=np.uint64)
     for j, pair in enumerate(zip(meas, dist, strict=True)):
         for c, st in enumerate(pair):
             state, inc = st["state"]["state"], st["state"]["inc"]
             out[j, c] = (state >> 64, state & _M64, inc >> 64, inc & _M64)
     return out
+
+
+def _hash_words(s: np.ndarray) -> np.ndarray:
+    """``SeedSequence(s[j], spawn_key=(c,)).generate_state(8, uint32)`` of child c = 0 (rows
+    :n) and c = 1 (rows n:), as int64 ``(2 n, 8)``."""
+    n = s.size
+    words = np.empty((2 * n, 8), dtype=np.int64)
+    _seed_words(np.concatenate([s, s]), np.repeat(np.array([0, 1], dtype=np.int64), n), words)
+    return words
+
+
+def _spawn_states_python(seeds) -> tuple[list[dict], list[dict]]:
+    """PCG64's seeding of the hashed words in Python integers (without Numba)."""
+    n = len(seeds)
+    w = _hash_words(np.asarray(seeds, dtype=np.int64)).astype(np.uint64)
+    # generate_state(4, uint64): little-endian pairs of 32-bit words
+    u64 = (w[:, 0::2] | (w[:, 1::2] << np.uint64(32))).tolist()
+    states = []
+    for s_hi, s_lo, i_hi, i_lo in u64:
+        inc = ((((i_hi << 64) | i_lo) << 1) | 1) & _M128
+        state = (((inc + ((s_hi << 64) | s_lo)) * _PCG_MULT) + inc) & _M128
+        states.append({"bit_generator": "PCG64", "state": {"state": state, "inc": inc},
+                       "has_uint32": 0, "uinteger": 0})
+    return states[:n], states[n:]
 
 
 def pcg64_spawn_states(seeds) -> tuple[list[dict], list[dict]]:
@@ -122,19 +153,37 @@ def pcg64_spawn_states(seeds) -> tuple[list[dict], list[dict]]:
     s = np.asarray(seeds, dtype=np.int64)
     if s.size and (s.min() < 0 or s.max() >= MAX_SEED):
         raise ValueError(f"seeds must lie in [0, {MAX_SEED}), got {s.min()} ... {s.max()}")
-    n = s.size
-    words = np.empty((2 * n, 8), dtype=np.int64)
-    _seed_words(np.concatenate([s, s]), np.repeat(np.array([0, 1], dtype=np.int64), n), words)
-    # generate_state(4, uint64): little-endian pairs of 32-bit words
-    w = words.astype(np.uint64)
-    u64 = (w[:, 0::2] | (w[:, 1::2] << np.uint64(32))).tolist()
-    states = []
-    for s_hi, s_lo, i_hi, i_lo in u64:
-        inc = ((((i_hi << 64) | i_lo) << 1) | 1) & _M128
-        state = (((inc + ((s_hi << 64) | s_lo)) * _PCG_MULT) + inc) & _M128
-        states.append({"bit_generator": "PCG64", "state": {"state": state, "inc": inc},
-                       "has_uint32": 0, "uinteger": 0})
-    return states[:n], states[n:]
+    if _spawn_words is None:
+        return _spawn_states_python(seeds)
+    words = pcg64_spawn_array(s.tolist())
+    states = [[{"bit_generator": "PCG64",
+                "state": {"state": int(w[c, 0]) << 64 | int(w[c, 1]),
+                          "inc": int(w[c, 2]) << 64 | int(w[c, 3])},
+                "has_uint32": 0, "uinteger": 0} for w in words] for c in range(2)]
+    return states[0], states[1]
+
+
+def _spawn_words_loop(words, out):
+    """PCG64's seeding (``pcg64_set_seed``) of hashed words ``words (2 n, 8)`` (``_hash_words``)
+    into state words ``out (n, 2, 4)``: ``inc = (initseq << 1) | 1`` and ``state = (inc +
+    initstate) * MULT + inc`` modulo 2**128, in (hi, lo) uint64 words."""
+    n = out.shape[0]
+    for j in range(2 * n):
+        w = words[j]
+        s_hi = np.uint64(w[0]) | (np.uint64(w[1]) << _U32)
+        s_lo = np.uint64(w[2]) | (np.uint64(w[3]) << _U32)
+        i_hi = np.uint64(w[4]) | (np.uint64(w[5]) << _U32)
+        i_lo = np.uint64(w[6]) | (np.uint64(w[7]) << _U32)
+        inc_hi = (i_hi << _U1) | (i_lo >> _U63)
+        inc_lo = (i_lo << _U1) | _U1
+        lo = inc_lo + s_lo
+        hi = inc_hi + s_hi + (_U1 if lo < inc_lo else _U0)
+        st_hi, st_lo = _lcg_step(hi, lo, inc_hi, inc_lo)
+        row = out[j % n, j // n]
+        row[0] = st_hi
+        row[1] = st_lo
+        row[2] = inc_hi
+        row[3] = inc_lo
 
 
 def _next64(s_hi, s_lo, i_hi, i_lo):
@@ -205,6 +254,7 @@ try:  # pragma: no cover - exercised implicitly
     from numba.np.random._constants import ziggurat_nor_r as _NOR_R
 
     _U0, _U1, _U8, _U11 = np.uint64(0), np.uint64(1), np.uint64(8), np.uint64(11)
+    _U32 = np.uint64(32)
     _U58, _U63, _U64, _UFF = np.uint64(58), np.uint64(63), np.uint64(64), np.uint64(0xFF)
     _MASK52 = np.uint64(0x000FFFFFFFFFFFFF)
 
@@ -234,7 +284,8 @@ try:  # pragma: no cover - exercised implicitly
     _next_double = numba.njit(cache=True, inline="always")(_next_double)
     _standard_normal = numba.njit(cache=True, inline="always")(_standard_normal)
     pcg64_standard_normal = numba.njit(cache=True, nogil=True)(_standard_normal_fill)
+    _spawn_words = numba.njit(cache=True, nogil=True)(_spawn_words_loop)
     HAVE_PCG64_KERNEL = True
 except ImportError:  # pragma: no cover
-    pcg64_standard_normal = None
+    pcg64_standard_normal = _spawn_words = None
     HAVE_PCG64_KERNEL = False

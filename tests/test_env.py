@@ -288,7 +288,7 @@ def test_fused_engine_step_equals_the_reference_path(task, scheme):
     """The one-call engine step (``fused_step``) against the separate batch calls: the same
     numbers to 1e-12 in every output and every piece of learning state, through subsets of runs
     and a run that diverges (and is then frozen)."""
-    from stage_env.envs.engine import StageEngine, gains_to_action_vector
+    from stage_env.envs.engine import OBS_BANDS, StageEngine, gains_to_action_vector
     from stage_env.tasks import load_task
 
     if task.endswith("+disturbance"):  # input disturbance drawn too, and a voltage limit
@@ -314,6 +314,15 @@ def test_fused_engine_step_equals_the_reference_path(task, scheme):
                      "contour_rms_measured_um", "tracking_rms_um", "baseline_contour_rms_um",
                      "diverged", "saturated", "iteration"):
             x, y = (np.asarray(getattr(r, name), dtype=float) for r in (fast, ref))
+            if name == "obs":
+                # the band features: the kernel's direct DFT against NumPy's FFT, equal to
+                # rounding relative to the run's largest band (a band far below the others can
+                # differ in its log), as float32 features to float32's resolution
+                xb, yb = (10.0 ** v[:, OBS_BANDS] for v in (x, y))
+                scale = yb.max(axis=1, keepdims=True)
+                assert (np.abs(xb - yb) <= 3e-6 * yb + 1e-12 * scale).all(), \
+                    f"band features at iteration {it}: {xb} vs {yb}"
+                x[:, OBS_BANDS] = y[:, OBS_BANDS]
             np.testing.assert_allclose(x, y, rtol=1e-12, atol=1e-12 * _finite_max(y),
                                        err_msg=f"{name} at iteration {it}")
         for name in ("u", "u_base", "_e", "_eps", "_dir", "_e_base", "last_position"):
@@ -322,6 +331,42 @@ def test_fused_engine_step_equals_the_reference_path(task, scheme):
                                        err_msg=f"state {name} at iteration {it}")
     if scheme == "ilc+nlccilc":
         assert engines[0].diverged[2], "the test meant run 2 to diverge"
+
+
+@pytest.mark.parametrize("width", [100, 99, 7])
+def test_kernel_band_rms_equals_numpy_fft_bands(rng, width):
+    """The fused kernel's band RMS (a folded direct DFT of the bins in BANDS_HZ) against NumPy's
+    FFT: equal to rounding on noisy rows, on a pure tone in each band, and on rows with NaN,
+    +-inf and values beyond METRIC_CAP (counted as the cap; the bands stay finite), for even and
+    odd windows."""
+    from stage_env.envs import fused
+    from stage_env.envs.engine import BANDS_HZ, band_tables
+    from stage_env.simulate import METRIC_CAP
+
+    fs = 20_000.0 if width != 7 else 15_000.0
+    weights, dft, bins = band_tables(width, fs)
+    t = np.arange(width) / fs
+    tones = [f for f in (200.0, 1000.0, 2000.0, 6000.0) if (f * width / fs) % 1 == 0]
+    rows = [1e-3 * rng.standard_normal(width) + 2e-3, 0.5 + 1e-6 * rng.standard_normal(width)]
+    rows += [np.sin(2 * np.pi * f * t) for f in tones]
+    bad = 1e-3 * rng.standard_normal((4, width))
+    bad[0, 3], bad[1, 5], bad[2, 6], bad[3, :] = np.nan, np.inf, -5 * METRIC_CAP, np.nan
+    x = np.vstack([np.array(rows), bad])
+    xc = np.clip(np.nan_to_num(x, nan=METRIC_CAP), -METRIC_CAP, METRIC_CAP)
+    power = np.abs(np.fft.rfft(xc, axis=-1)) ** 2
+    power[:, 1:] *= 2.0
+    want = np.minimum(np.sqrt(power @ weights) / width, METRIC_CAP)
+    got = np.empty_like(want)
+    for i, row in enumerate(x):
+        fused._band_rms_c(row, dft, bins, got[i])
+    scale = want.max(axis=1, keepdims=True)
+    assert (np.abs(got - want) <= 1e-12 * scale).all(), np.abs(got - want) / scale
+    assert np.isfinite(got).all() and (got <= METRIC_CAP).all()
+    # a tone puts its whole RMS (amplitude / sqrt 2) into its band, nothing elsewhere
+    for i, f in enumerate(tones):
+        band = next(b for b, (lo, hi) in enumerate(BANDS_HZ) if lo <= f < hi)
+        assert got[2 + i, band] == pytest.approx(2**-0.5, rel=1e-12)
+        assert np.delete(got[2 + i], band).max() < 1e-12
 
 
 def test_vector_lane_q_filter_and_worst_values_equal_the_scalar_ones_bit_for_bit(rng):

@@ -127,10 +127,18 @@ def test_rollout_baseline_is_plain_ilc_on_the_same_noise(trained):
     np.testing.assert_allclose(ro.baseline_rms_um[:, 0], h.metrics["contour_rms_um"][:, 0], rtol=1e-9)
 
 
-def test_same_seed_same_policy(trained, tmp_path):
+def test_same_seed_same_policy(trained, tmp_path, monkeypatch):
+    """The same seed trains the same weights, and training leaves no log folder behind in the
+    temporary directory (SB3's default logger makes one at every learn())."""
+    import tempfile
+
     import torch
 
+    tmp = tmp_path / "tmp"
+    tmp.mkdir()
+    monkeypatch.setattr(tempfile, "tempdir", str(tmp))
     train(TASK, tmp_path / "again", timesteps=STEPS, seed=0, checkpoint_every=10**9)
+    assert list(tmp.iterdir()) == []
     a = torch.load(trained[0] / "policy.pth", weights_only=True)
     b = torch.load(tmp_path / "again" / "policy.pth", weights_only=True)
     assert a.keys() == b.keys()

@@ -193,6 +193,7 @@ def test_batched_noise_stream_seeding_is_numpys(rng):
     """``seeding.pcg64_spawn_states`` (the vector environment's run starts) against NumPy's own
     ``PCG64(SeedSequence(seed).spawn(2)[c])`` for many seeds, the ends of the range included,
     and the same draws afterwards; seeds out of range are refused."""
+    from stage_env import seeding
     from stage_env.seeding import MAX_SEED, pcg64_spawn_states
     from stage_env.simulate import NoiseStream
 
@@ -208,6 +209,11 @@ def test_batched_noise_stream_seeding_is_numpys(rng):
     for bad in ([-1], [MAX_SEED]):
         with pytest.raises(ValueError, match="seeds must lie in"):
             pcg64_spawn_states(bad)
+    # the compiled seeding (state words) and the Python-integer one give the same states
+    assert seeding._spawn_states_python(seeds) == (meas, dist)
+    words = seeding.pcg64_spawn_array(seeds)
+    assert words.shape == (len(seeds), 2, 4) and words.dtype == np.uint64
+    assert [int(w[0, 0]) << 64 | int(w[0, 1]) for w in words] == [m["state"]["state"] for m in meas]
 
 
 @pytest.mark.parametrize("seed", [0, 12345, 2**32 - 1, 2**40])

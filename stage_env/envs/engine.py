@@ -81,7 +81,7 @@ from ..simulate import (
 )
 from ..tasks import Task, load_task
 from ..trajectory import Circle, Square
-from .fused import PATH_CIRCLE, PATH_SQUARE, _metrics_kernel, fused_step
+from .fused import PATH_CIRCLE, PATH_SQUARE, _metrics_kernel, finish_step, fused_step
 
 #: Names of the action components, in order (the first ``d`` are used).
 ACTION_NAMES = ("kp_x", "kp_y", "kd_x", "kd_y", "q_cutoff_hz", "kp_eps", "kd_eps", "alpha", "delta_um")
@@ -94,6 +94,8 @@ ACTION_SCALES = (
 ACTION_DIMS = {"ilc": 5, "ilc+ccilc": 7, "ilc+nlccilc": 9}
 BANDS_HZ = ((0.0, 500.0), (500.0, 1500.0), (1500.0, 4000.0), (4000.0, 10000.0))
 OBS_BASE = 10
+#: The observation's band features (log10 of the measured contour error's RMS in BANDS_HZ).
+OBS_BANDS = slice(5, 9)
 OBS_CLIP = 10.0
 LOG_FLOOR_UM = 1.0e-8
 REWARDS = ("baseline", "contour")
@@ -183,6 +185,27 @@ def check_actions(actions, num: int, d: int) -> tuple[np.ndarray, np.ndarray]:
     return np.minimum(np.maximum(a, -1.0), 1.0), clipped  # np.clip's numbers, a third of its time
 
 
+def band_tables(width: int, fs_hz: float) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """The tables of the band features over a window of ``width`` samples at ``fs_hz``.
+
+    Returns
+    -------
+    weights : ndarray, shape (width // 2 + 1, len(BANDS_HZ))
+        1 where ``rfft`` bin k lies in band b (``lo <= f_k < hi``), else 0 (the reference path's
+        FFT bands).
+    dft : ndarray, shape (2, (width - 1) // 2, nbins)
+        cos and sin of ``2 pi k s / width`` for s = 1 ... (width - 1) // 2 and the nbins bins
+        that lie in a band (the fused kernel's folded direct DFT, ``fused._band_rms``).
+    bins : ndarray of int64, shape (2, nbins)
+        Those bins' indices k and their bands.
+    """
+    freqs = np.fft.rfftfreq(width, 1.0 / fs_hz)
+    weights = np.stack([(freqs >= lo) & (freqs < hi) for lo, hi in BANDS_HZ]).T.astype(float)
+    bins, band_of = np.nonzero(weights)
+    phase = 2.0 * np.pi * np.outer(np.arange(1, (width - 1) // 2 + 1), bins) / width
+    return weights, np.stack([np.cos(phase), np.sin(phase)]), np.stack([bins, band_of]).astype(np.int64)
+
+
 @dataclass
 class StepResult:
     """What one engine step (or run start) returns, per run (arrays of leading size R)."""
@@ -260,10 +283,7 @@ class StageEngine:
         self._hist = np.zeros((R, 32, 2))
         self._hist_len = np.zeros(R, dtype=np.int64)
         m = sim.measure
-        freqs = np.fft.rfftfreq(m.stop - m.start, 1.0 / sim.path.fs_hz)
-        self._band_weights = np.stack(
-            [(freqs >= lo) & (freqs < hi) for lo, hi in BANDS_HZ]
-        ).T.astype(float)
+        self._band_weights, self._dft, self._bins = band_tables(m.stop - m.start, sim.path.fs_hz)
         self._lohi = (m.start, m.stop)
         self._base_q = butter_lowpass_batch(np.array([self.baseline_gains.q_cutoff_hz]),
                                             self.baseline_gains.q_order)
@@ -362,6 +382,9 @@ class StageEngine:
             g[:, 7] = 0.0
         was = self.diverged[sel].copy()
         base_was = self.base_diverged[sel].copy()
+        if self.fast and not was.any() and not base_was.any():
+            # the usual case (no frozen run): the step's end compiled too (finish_step)
+            return self._finish(idx, actions, self._run_fused(idx, g, was, base_was))
         if self.fast:
             met, base_rms, base_div = self._step_fused(idx, g, was, base_was)
         else:
@@ -399,15 +422,44 @@ class StageEngine:
         """Append one iteration's (rms, base_rms) to the history of runs ``idx``."""
         pos = self._hist_len[idx]
         if pos.max() >= self._hist.shape[1]:
-            grown = np.zeros((self.R, 2 * self._hist.shape[1], 2))
-            grown[:, : self._hist.shape[1]] = self._hist
-            self._hist = grown
+            self._grow_history()
         self._hist[idx, pos, 0] = rms
         self._hist[idx, pos, 1] = base_rms
         self._hist_len[idx] = pos + 1
 
+    def _grow_history(self) -> None:
+        grown = np.zeros((self.R, 2 * self._hist.shape[1], 2))
+        grown[:, : self._hist.shape[1]] = self._hist
+        self._hist = grown
+
     def _step_fused(self, idx, g, was, base_was) -> tuple[dict, np.ndarray, np.ndarray]:
         """The step's trials, metrics and learning-state updates in one ``fused_step`` call."""
+        return self._collect(*self._run_fused(idx, g, was, base_was))
+
+    def _finish(self, idx: np.ndarray, actions: np.ndarray, raw: tuple) -> StepResult:
+        """The end of a step of runs ``idx`` none of which was frozen, in one compiled call
+        (``fused.finish_step``: what ``_collect``, the rest of ``step``, ``_write`` and ``_record``
+        do, the same operations); ``raw``: ``_run_fused``'s outputs."""
+        rms_t, max_t, worst_e, worst_u, sat, rms_m, max_m, trk, trk_m, bands = raw
+        res = self.last if self.last is not None else self._result_template()
+        if self._hist_len[idx].max() >= self._hist.shape[1]:
+            self._grow_history()
+        finish_step(
+            idx, rms_t, worst_e, worst_u, sat, max_t, rms_m, max_m, trk, trk_m, bands,
+            np.ascontiguousarray(actions, dtype=np.float64), DIVERGENCE_LIMIT_UM,
+            DIVERGENCE_LIMIT_V, LOG_FLOOR_UM, float(self.noise_floor_um), self.iterations_per_run,
+            OBS_CLIP, self.diverged, self.base_diverged, self.iteration, self.prev_action, self.u,
+            self.u_base, self._hist, self._hist_len, res.obs, res.diverged, res.saturated,
+            res.contour_rms_um, res.contour_max_um, res.contour_rms_measured_um,
+            res.tracking_rms_um, res.baseline_contour_rms_um, res.iteration,
+        )
+        res.reward[idx] = self._reward(rms_t[: len(idx)], rms_t[len(idx):])
+        self.last = res
+        return res
+
+    def _run_fused(self, idx, g, was, base_was) -> tuple[np.ndarray, ...]:
+        """``fused_step`` on runs ``idx``: its raw outputs (rows :k the agent's, k: the
+        baseline's, where two k)."""
         sim = self.sim
         k = len(idx)
         lo, hi = self._lohi
@@ -417,7 +469,7 @@ class StageEngine:
         sat = np.empty(2 * k, dtype=np.bool_)
         rms_m, max_m = np.empty(k), np.empty(k)
         trk, trk_m = np.empty((k, 2)), np.empty((k, 2))
-        eps_win = np.empty((k, hi - lo))
+        bands = np.empty((k, len(BANDS_HZ)))
         nz = self.task.noise
         kind, cx, cy, size = self._path
         fused_step(
@@ -427,11 +479,11 @@ class StageEngine:
             zq[0], 3 * (self.baseline_gains.q_order + 1), was, base_was, self._pcg,
             float(nz.measurement_std_um), float(nz.disturbance_std_v), self.u,
             self.u_base, self._e, self._eps, self._dir, self._e_base, self.last_position, rms_t,
-            max_t, worst_e, worst_u, sat, rms_m, max_m, trk, trk_m, eps_win,
+            max_t, worst_e, worst_u, sat, rms_m, max_m, trk, trk_m, self._dft, self._bins, bands,
         )
-        return self._collect(rms_t, max_t, worst_e, worst_u, sat, rms_m, max_m, trk, trk_m, eps_win)
+        return rms_t, max_t, worst_e, worst_u, sat, rms_m, max_m, trk, trk_m, bands
 
-    def _collect(self, rms_t, max_t, worst_e, worst_u, sat, rms_m, max_m, trk, trk_m, eps_win
+    def _collect(self, rms_t, max_t, worst_e, worst_u, sat, rms_m, max_m, trk, trk_m, bands
                  ) -> tuple[dict, np.ndarray, np.ndarray]:
         """The metrics dict of the agent's k trials (rows :k of the 2k-row arrays), and the
         baseline's true contour RMS and divergence flags (rows k:)."""
@@ -446,7 +498,7 @@ class StageEngine:
             "tracking_rms_measured_um": trk_m,
             "saturated": np.asarray(sat[:k], dtype=bool).copy(),
             "diverged": diverged[:k],
-            "bands": self._bands(eps_win, rms_m),
+            "bands": bands,
         }
         return out, rms_t[k:], diverged[k:]
 
@@ -556,18 +608,18 @@ class StageEngine:
                         np.ascontiguousarray(eps_meas), lo, hi, rms_t, max_t, worst_e, worst_u,
                         rms_m, max_m, trk, trk_m)
         return self._collect(rms_t, max_t, worst_e, worst_u, sat, rms_m, max_m, trk, trk_m,
-                             eps_meas[:, lo:hi])
+                             self._bands(eps_meas[:, lo:hi]))
 
-    def _bands(self, em: np.ndarray, rms_m: np.ndarray) -> np.ndarray:
-        """RMS of the measured contour error ``em`` (k, window) in ``BANDS_HZ`` (k, 4), finite."""
-        finite = bool((rms_m < METRIC_CAP).all())
-        if not finite:
+    def _bands(self, em: np.ndarray) -> np.ndarray:
+        """RMS of the measured contour error ``em`` (k, window) in ``BANDS_HZ`` (k, 4) by NumPy's
+        FFT (the fused kernel's ``_band_rms`` computes the same by a direct DFT); values beyond
+        +-``METRIC_CAP`` (and NaN) count as the cap, and so the bands are finite."""
+        if not (np.abs(em) <= METRIC_CAP).all():
             em = np.clip(np.nan_to_num(em, nan=METRIC_CAP), -METRIC_CAP, METRIC_CAP)
         spec = np.fft.rfft(em, axis=-1)
         power = spec.real**2 + spec.imag**2
         power[:, 1:] *= 2.0  # one-sided
-        bands = np.sqrt(power @ self._band_weights) / em.shape[-1]
-        return bands if finite else np.minimum(np.nan_to_num(bands, nan=METRIC_CAP), METRIC_CAP)
+        return np.minimum(np.sqrt(power @ self._band_weights) / em.shape[-1], METRIC_CAP)
 
     def _result_template(self) -> StepResult:
         R = self.R
@@ -580,13 +632,15 @@ class StageEngine:
             iteration=np.zeros(R, dtype=np.int64),
         )
 
+    def _reward(self, rms: np.ndarray, base_rms: np.ndarray) -> np.ndarray:
+        """The reward of the agent's true contour RMS ``rms`` [um] beside its baseline's."""
+        if self.reward_mode == "baseline":
+            return np.log(np.maximum(base_rms, LOG_FLOOR_UM) / np.maximum(rms, LOG_FLOOR_UM))
+        return -np.log(np.maximum(rms, LOG_FLOOR_UM))
+
     def _write(self, res: StepResult, idx, met, base_rms, div) -> None:
         rms = met["contour_rms_um"]
-        if self.reward_mode == "baseline":
-            reward = np.log(np.maximum(base_rms, LOG_FLOOR_UM) / np.maximum(rms, LOG_FLOOR_UM))
-        else:
-            reward = -np.log(np.maximum(rms, LOG_FLOOR_UM))
-        res.reward[idx] = reward
+        res.reward[idx] = self._reward(rms, base_rms)
         res.diverged[idx] = div
         res.saturated[idx] = met["saturated"]
         res.contour_rms_um[idx] = rms
@@ -602,7 +656,7 @@ class StageEngine:
         obs[:, 1] = met["contour_max_measured_um"]
         obs[:, 2:4] = met["tracking_rms_measured_um"]
         obs[:, 4] = met["contour_rms_measured_um"] / max(self.noise_floor_um, LOG_FLOOR_UM)
-        obs[:, 5:9] = met["bands"]
+        obs[:, OBS_BANDS] = met["bands"]
         np.log10(np.maximum(obs[:, :9], LOG_FLOOR_UM), out=obs[:, :9])
         obs[:, 9] = self.iteration[idx] / self.iterations_per_run
         obs[:, OBS_BASE:] = self.prev_action[idx]

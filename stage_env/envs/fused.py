@@ -29,6 +29,8 @@ from __future__ import annotations
 
 import numpy as np
 
+from ..simulate import METRIC_CAP
+
 try:  # pragma: no cover - exercised implicitly
     import numba
 
@@ -65,6 +67,45 @@ def _worst(ref, x, w, diff):
         if not v <= w:  # NaN too
             w = v if np.isfinite(v) else np.inf
     return w
+
+
+def _band_rms(x, dft, bins, out):
+    """The RMS of ``x`` (the window, ``n`` samples) in each band (``out (nbands,)``) from a
+    direct DFT of the bins the bands hold (``bins (2, nbins)``: bin k, its band), folded: the
+    samples s and n - s enter bin k's real part with one cosine and its imaginary part with one
+    sine, ``dft (2, (n - 1) // 2, nbins)`` (cos, sin of 2 pi k s / n for s = 1 ... (n - 1) // 2),
+    and the accumulators run over the bins, so the loop vectorises. NumPy's ``rfft`` gives the
+    same values to rounding (tests). A value beyond +-``METRIC_CAP`` (or NaN) counts as the cap,
+    and a band's RMS is capped likewise: finite always."""
+    n = x.shape[0]
+    h = dft.shape[1]
+    nb = dft.shape[2]
+    xc = np.empty(n)
+    for s in range(n):
+        v = x[s]
+        if not v <= METRIC_CAP:  # NaN too
+            v = METRIC_CAP
+        elif v < -METRIC_CAP:
+            v = -METRIC_CAP
+        xc[s] = v
+    re = np.empty(nb)
+    im = np.zeros(nb)
+    for b in range(nb):
+        re[b] = xc[0]
+    if n % 2 == 0:  # the middle sample: cos(pi k) = (-1)^k, sin(pi k) = 0
+        for b in range(nb):
+            re[b] += xc[n // 2] if bins[0, b] % 2 == 0 else -xc[n // 2]
+    for s in range(h):
+        a = xc[s + 1] + xc[n - 1 - s]
+        d = xc[s + 1] - xc[n - 1 - s]
+        for b in range(nb):
+            re[b] += a * dft[0, s, b]
+            im[b] += d * dft[1, s, b]
+    out[:] = 0.0
+    for b in range(nb):
+        out[bins[1, b]] += (1.0 if bins[0, b] == 0 else 2.0) * (re[b] * re[b] + im[b] * im[b])
+    for i in range(out.shape[0]):
+        out[i] = min(np.sqrt(out[i]) / n, METRIC_CAP)
 
 
 def _metrics_loop(ref, pos, meas, volt, eps_t, eps_m, lo, hi, rms_t, max_t, worst_e, worst_u,
@@ -220,7 +261,7 @@ def _fused_inputs(j, scheme, g, q_order, fs, g_base, bqb, bqa, bqzi, bqpad, was,
 
 def _fused_outputs(j, ref, path_kind, pcx, pcy, psize, lo, hi, idx, was, base_was, uff, noise,
                    y, volt, sat2, u, u_base, e, eps, direction, e_base, last_pos, rms_t, max_t,
-                   worst_e, worst_u, sat, rms_m, max_m, trk, trk_m, eps_win):
+                   worst_e, worst_u, sat, rms_m, max_m, trk, trk_m, dft, bins, bands):
     """Run ``idx[j]``'s contour errors and metrics from its two trials (``y (2, 2, N + 1)``,
     ``volt (2, 2, N)``, ``sat2 (2,)``; ``noise (2, N + 1)``: the gauge noise they share), and its
     learning state for the next iteration."""
@@ -258,8 +299,7 @@ def _fused_outputs(j, ref, path_kind, pcx, pcy, psize, lo, hi, idx, was, base_wa
         worst_e[row] = we[t]
         worst_u[row] = wu[t]
         sat[row] = sat2[t]
-    for s in range(width):
-        eps_win[j, s] = eps_m[0, lo + s]
+    _band_rms_c(eps_m[0, lo:hi], dft, bins, bands[j])
     # --- the learning state for the next iteration ----------------------------------------
     for a in range(2):
         for s in range(n):
@@ -282,11 +322,12 @@ def _fused_outputs(j, ref, path_kind, pcx, pcy, psize, lo, hi, idx, was, base_wa
 def _fused_run(j, A, B, C, cpl, c0, c1, ulim, hyst, x0, uf0, ref, path_kind, pcx, pcy, psize, lo,
                hi, idx, scheme, g, q_order, fs, g_base, bqb, bqa, bqzi, bqpad, was, base_was,
                pcg, meas_std, dist_std, u, u_base, e, eps, direction, e_base,
-               last_pos, rms_t, max_t, worst_e, worst_u, sat, rms_m, max_m, trk, trk_m, eps_win):
+               last_pos, rms_t, max_t, worst_e, worst_u, sat, rms_m, max_m, trk, trk_m, dft,
+               bins, bands):
     """Run ``idx[j]`` of the fused step, its two trials by the scalar kernel (see the module
     docstring). State arrays have leading size R; outputs have leading size 2 k (agent rows j,
-    baseline rows k + j) or k (the agent's measured metrics; ``eps_win (k, hi - lo)``: its
-    measured contour error over the window)."""
+    baseline rows k + j) or k (the agent's measured metrics; ``bands (k, nbands)``: the RMS of
+    its measured contour error over the window in each band, ``_band_rms``)."""
     n = u.shape[2]
     uff = np.empty((2, 2, n))
     noise = np.empty((2, 2, n + 1))
@@ -306,14 +347,14 @@ def _fused_run(j, A, B, C, cpl, c0, c1, ulim, hyst, x0, uf0, ref, path_kind, pcx
     _trial_c(A, B, C, cpl, c0, c1, ulim, hyst, x0, uf0, ref, uff, noise, dist, y, volt, sat2)
     _fused_outputs_c(j, ref, path_kind, pcx, pcy, psize, lo, hi, idx, was, base_was, uff,
                      noise[0], y, volt, sat2, u, u_base, e, eps, direction, e_base, last_pos,
-                     rms_t, max_t, worst_e, worst_u, sat, rms_m, max_m, trk, trk_m, eps_win)
+                     rms_t, max_t, worst_e, worst_u, sat, rms_m, max_m, trk, trk_m, dft, bins, bands)
 
 
 def _fused_group(gi, A, B, C, cpl, c0, c1, ulim, hyst, x0, uf0, ref, path_kind, pcx, pcy, psize,
                  lo, hi, idx, scheme, g, q_order, fs, g_base, bqb, bqa, bqzi, bqpad, was,
                  base_was, pcg, meas_std, dist_std, u, u_base, e, eps,
                  direction, e_base, last_pos, rms_t, max_t, worst_e, worst_u, sat, rms_m, max_m,
-                 trk, trk_m, eps_win):
+                 trk, trk_m, dft, bins, bands):
     """Runs ``idx[4 gi : 4 gi + 4]`` of the fused step (``GROUP_RUNS``), their 8 trials in one
     call of the 8-trial vector kernel (``simulate._trial_lanes_loop``: the same numbers as the
     scalar kernel, about three times as fast). A last group of fewer runs fills its free trial
@@ -369,28 +410,86 @@ def _fused_group(gi, A, B, C, cpl, c0, c1, ulim, hyst, x0, uf0, ref, path_kind, 
         _fused_outputs_c(j0 + t, ref, path_kind, pcx, pcy, psize, lo, hi, idx, was, base_was,
                          uff[sl], noise[t], y[sl], volt[sl], sat8[sl], u, u_base, e, eps,
                          direction, e_base, last_pos, rms_t, max_t, worst_e, worst_u, sat, rms_m,
-                         max_m, trk, trk_m, eps_win)
+                         max_m, trk, trk_m, dft, bins, bands)
+
+
+def _finish_loop(idx, rms_t, worst_e, worst_u, sat, max_t, rms_m, max_m, trk, trk_m, bands,
+                 actions, lim_um, lim_v, floor, noise_floor, iterations_per_run,
+                 obs_clip, diverged, base_diverged, iteration, prev_action, u, u_base, hist,
+                 hist_len, r_obs, r_div, r_sat, r_rms, r_max, r_rms_m, r_trk, r_base,
+                 r_iter):
+    """The end of an engine step of runs ``idx`` none of which was frozen (diverged) before it,
+    from ``fused_step``'s outputs (rows j and k + j: run ``idx[j]``'s agent and baseline): the
+    divergence flags (the learning input of a run that diverged zeroed), the iteration count,
+    the action kept, the observation features and the result's fields but the reward (``r_*``,
+    rows ``idx``), and the history (``hist (R, width, 2)``, room checked by the caller). The
+    same operations as ``StageEngine._collect``, ``_write`` and ``_record`` in NumPy, run by run
+    (the reward stays with NumPy's ``log``: Numba's can differ from it in the last bit)."""
+    k = idx.shape[0]
+    d = actions.shape[1]
+    nf = max(noise_floor, floor)
+    feat = np.empty(9)
+    for j in range(k):
+        r = idx[j]
+        div = not (worst_e[j] <= lim_um and worst_u[j] <= lim_v)
+        base_div = not (worst_e[k + j] <= lim_um and worst_u[k + j] <= lim_v)
+        diverged[r] = div
+        base_diverged[r] = base_div
+        if div:
+            u[r] = 0.0
+        if base_div:
+            u_base[r] = 0.0
+        iteration[r] += 1
+        for c in range(d):
+            prev_action[r, c] = actions[j, c]
+        rms = rms_t[j]
+        base = rms_t[k + j]
+        r_div[r] = div
+        r_sat[r] = sat[j]
+        r_rms[r] = rms
+        r_max[r] = max_t[j]
+        r_rms_m[r] = rms_m[j]
+        r_trk[r, 0] = trk[j, 0]
+        r_trk[r, 1] = trk[j, 1]
+        r_base[r] = base
+        r_iter[r] = iteration[r]
+        feat[0] = rms_m[j]
+        feat[1] = max_m[j]
+        feat[2] = trk_m[j, 0]
+        feat[3] = trk_m[j, 1]
+        feat[4] = rms_m[j] / nf
+        for b in range(4):
+            feat[5 + b] = bands[j, b]
+        for c in range(9):
+            r_obs[r, c] = min(max(np.log10(max(feat[c], floor)), -obs_clip), obs_clip)
+        r_obs[r, 9] = min(max(iteration[r] / iterations_per_run, -obs_clip), obs_clip)
+        for c in range(d):
+            r_obs[r, 10 + c] = min(max(prev_action[r, c], -obs_clip), obs_clip)
+        pos = hist_len[r]
+        hist[r, pos, 0] = rms
+        hist[r, pos, 1] = base
+        hist_len[r] = pos + 1
 
 
 def _fused_serial_loop(A, B, C, cpl, c0, c1, ulim, hyst, x0, uf0, ref, path_kind, pcx, pcy, psize,
                        lo, hi, idx, scheme, g, q_order, fs, g_base, bqb, bqa, bqzi, bqpad, was,
                        base_was, pcg, meas_std, dist_std, u, u_base, e, eps,
                        direction, e_base, last_pos, rms_t, max_t, worst_e, worst_u, sat, rms_m,
-                       max_m, trk, trk_m, eps_win):
+                       max_m, trk, trk_m, dft, bins, bands):
     """The fused step, run after run on the calling thread."""
     for j in range(idx.shape[0]):
         _fused_run_c(j, A, B, C, cpl, c0, c1, ulim, hyst, x0, uf0, ref, path_kind, pcx, pcy,
                      psize, lo, hi, idx, scheme, g, q_order, fs, g_base, bqb, bqa, bqzi, bqpad,
                      was, base_was, pcg, meas_std, dist_std, u, u_base, e, eps,
                      direction, e_base, last_pos, rms_t, max_t, worst_e, worst_u, sat, rms_m,
-                     max_m, trk, trk_m, eps_win)
+                     max_m, trk, trk_m, dft, bins, bands)
 
 
 def _fused_parallel_loop(A, B, C, cpl, c0, c1, ulim, hyst, x0, uf0, ref, path_kind, pcx, pcy,
                          psize, lo, hi, idx, scheme, g, q_order, fs, g_base, bqb, bqa, bqzi,
                          bqpad, was, base_was, pcg, meas_std, dist_std, u,
                          u_base, e, eps, direction, e_base, last_pos, rms_t, max_t, worst_e,
-                         worst_u, sat, rms_m, max_m, trk, trk_m, eps_win):
+                         worst_u, sat, rms_m, max_m, trk, trk_m, dft, bins, bands):
     """The fused step, the runs spread over Numba's threads: in groups of ``GROUP_RUNS`` for
     plants of 4 states per axis (the vector trial kernel), else one by one."""
     if A.shape[1] == 4 and HAVE_LANES:
@@ -399,14 +498,14 @@ def _fused_parallel_loop(A, B, C, cpl, c0, c1, ulim, hyst, x0, uf0, ref, path_ki
                            pcy, psize, lo, hi, idx, scheme, g, q_order, fs, g_base, bqb, bqa,
                            bqzi, bqpad, was, base_was, pcg, meas_std, dist_std,
                            u, u_base, e, eps, direction, e_base, last_pos, rms_t, max_t, worst_e,
-                           worst_u, sat, rms_m, max_m, trk, trk_m, eps_win)
+                           worst_u, sat, rms_m, max_m, trk, trk_m, dft, bins, bands)
         return
     for j in numba.prange(idx.shape[0]):
         _fused_run_c(j, A, B, C, cpl, c0, c1, ulim, hyst, x0, uf0, ref, path_kind, pcx, pcy,
                      psize, lo, hi, idx, scheme, g, q_order, fs, g_base, bqb, bqa, bqzi, bqpad,
                      was, base_was, pcg, meas_std, dist_std, u, u_base, e, eps,
                      direction, e_base, last_pos, rms_t, max_t, worst_e, worst_u, sat, rms_m,
-                     max_m, trk, trk_m, eps_win)
+                     max_m, trk, trk_m, dft, bins, bands)
 
 
 if HAVE_NUMBA:
@@ -423,6 +522,7 @@ if HAVE_NUMBA:
 
     _worst_c = numba.njit(cache=True, nogil=True, inline="always")(_worst)
     _q_is_order2_c = numba.njit(cache=True, nogil=True, inline="always")(_q_is_order2)
+    _band_rms_c = numba.njit(cache=True, nogil=True)(_band_rms)
     _metrics_c = _metrics_kernel = numba.njit(cache=True, nogil=True)(_metrics_loop)
     _filtfilt4_c = numba.njit(cache=True, nogil=True)(_filtfilt4_order2)
     _filtfilt_lanes_c = numba.njit(cache=True, nogil=True)(_filtfilt16_order2)
@@ -434,6 +534,7 @@ if HAVE_NUMBA:
     # a parallel and a serial build of one function would share (and overwrite) one entry
     _fused_parallel = numba.njit(cache=True, nogil=True, parallel=True)(_fused_parallel_loop)
     _fused_serial = numba.njit(cache=True, nogil=True)(_fused_serial_loop)
+    finish_step = numba.njit(cache=True, nogil=True)(_finish_loop)
 
     def fused_step(*args) -> None:
         """The fused step compiled; batches of fewer than ``PARALLEL_MIN_RUNS`` runs stay on
@@ -444,10 +545,10 @@ if HAVE_NUMBA:
             _fused_parallel(*args)
 
     if not HAVE_PCG64_KERNEL:  # pragma: no cover - a Numba without the ported NumPy tables
-        fused_step = None  # the engine takes its reference path
+        fused_step = finish_step = None  # the engine takes its reference path
 else:  # pragma: no cover
     HAVE_LANES = False
     _worst_c = _worst
     _q_is_order2_c = _q_is_order2
     _metrics_kernel = _metrics_loop
-    fused_step = None
+    fused_step = finish_step = None

@@ -247,6 +247,11 @@ def train(
             _warm_start(model, algo, a0)
     left = total - int(model.num_timesteps)
     deadline = None if max_minutes is None else time.monotonic() + 60.0 * max_minutes
+    if not tensorboard:
+        # SB3's default logger makes an empty /tmp/SB3-<date> folder at every learn(): log nowhere
+        from stable_baselines3.common.logger import Logger
+
+        model.set_logger(Logger(folder=None, output_formats=[]))
     if left > 0:
         cb = _Checkpoint.make(out, checkpoint_every, total if progress else None, deadline)
         model.learn(total_timesteps=left, callback=cb, reset_num_timesteps=resume is False,
