@@ -277,7 +277,8 @@ class StageEngine:
         self._dir = np.zeros((R, 2, n + 1))
         self._e_base = np.zeros((R, 2, n + 1))
         self.last: StepResult | None = None
-        self.last_position = np.zeros((R, 2, n + 1))
+        # the agent's last true position over the measurement window (what render draws)
+        self.last_position = np.zeros((R, 2, sim.measure.stop - sim.measure.start))
         # (true contour RMS, baseline's) of each iteration of the current run, run i's first
         # _hist_len[i] rows (an array that doubles when full: no per-run Python list appends)
         self._hist = np.zeros((R, 32, 2))
@@ -345,7 +346,8 @@ class StageEngine:
             g[:, 4] = self.baseline_gains.q_cutoff_hz
             g[:, 8] = 1.0
             no = np.zeros(k, dtype=bool)
-            met, _, _ = self._step_fused(idx, g, no, no)
+            self._hist_len[idx] = 0
+            return self._finish(idx, self.prev_action[idx], self._run_fused(idx, g, no, no), True)
         else:
             noise, dist = sim.draw_noise([self.rngs[i] for i in idx])
             rec = sim.trial(self.u[idx], noise, dist)
@@ -359,7 +361,7 @@ class StageEngine:
             self._e_base[idx] = e
             self._eps[idx] = ce.eps
             self._dir[idx] = ce.direction
-            self.last_position[idx] = pos
+            self.last_position[idx] = pos[..., lo:hi]
         res = self.last if self.last is not None else self._result_template()
         self._write(res, idx, met, met["contour_rms_um"], np.zeros(k, dtype=bool))
         self._hist_len[idx] = 0
@@ -384,7 +386,7 @@ class StageEngine:
         base_was = self.base_diverged[sel].copy()
         if self.fast and not was.any() and not base_was.any():
             # the usual case (no frozen run): the step's end compiled too (finish_step)
-            return self._finish(idx, actions, self._run_fused(idx, g, was, base_was))
+            return self._finish(idx, actions, self._run_fused(idx, g, was, base_was), False)
         if self.fast:
             met, base_rms, base_div = self._step_fused(idx, g, was, base_was)
         else:
@@ -436,24 +438,25 @@ class StageEngine:
         """The step's trials, metrics and learning-state updates in one ``fused_step`` call."""
         return self._collect(*self._run_fused(idx, g, was, base_was))
 
-    def _finish(self, idx: np.ndarray, actions: np.ndarray, raw: tuple) -> StepResult:
+    def _finish(self, idx: np.ndarray, actions: np.ndarray, raw: tuple, starting: bool) -> StepResult:
         """The end of a step of runs ``idx`` none of which was frozen, in one compiled call
         (``fused.finish_step``: what ``_collect``, the rest of ``step``, ``_write`` and ``_record``
-        do, the same operations); ``raw``: ``_run_fused``'s outputs."""
+        do, the same operations), or of their PI-only first trial (``starting``: reward 0, no
+        divergence judged); ``raw``: ``_run_fused``'s outputs."""
         rms_t, max_t, worst_e, worst_u, sat, rms_m, max_m, trk, trk_m, bands = raw
         res = self.last if self.last is not None else self._result_template()
         if self._hist_len[idx].max() >= self._hist.shape[1]:
             self._grow_history()
         finish_step(
             idx, rms_t, worst_e, worst_u, sat, max_t, rms_m, max_m, trk, trk_m, bands,
-            np.ascontiguousarray(actions, dtype=np.float64), DIVERGENCE_LIMIT_UM,
+            np.ascontiguousarray(actions, dtype=np.float64), starting, DIVERGENCE_LIMIT_UM,
             DIVERGENCE_LIMIT_V, LOG_FLOOR_UM, float(self.noise_floor_um), self.iterations_per_run,
             OBS_CLIP, self.diverged, self.base_diverged, self.iteration, self.prev_action, self.u,
             self.u_base, self._hist, self._hist_len, res.obs, res.diverged, res.saturated,
             res.contour_rms_um, res.contour_max_um, res.contour_rms_measured_um,
             res.tracking_rms_um, res.baseline_contour_rms_um, res.iteration,
         )
-        res.reward[idx] = self._reward(rms_t[: len(idx)], rms_t[len(idx):])
+        res.reward[idx] = 0.0 if starting else self._reward(rms_t[: len(idx)], rms_t[len(idx):])
         self.last = res
         return res
 
@@ -537,12 +540,12 @@ class StageEngine:
             self._e[upd] = e[:k][keep]
             self._eps[upd] = ce.eps[keep]
             self._dir[upd] = ce.direction[keep]
-            self.last_position[upd] = pos[:k][keep]
+            self.last_position[upd] = pos[:k, :, lo:hi][keep]
         else:
             self._e[sel] = e[:k]
             self._eps[sel] = ce.eps
             self._dir[sel] = ce.direction
-            self.last_position[sel] = pos[:k]
+            self.last_position[sel] = pos[:k, :, lo:hi]
         if base_was.any():
             self._e_base[idx[~base_was]] = e[k:][~base_was]
         else:

@@ -312,7 +312,8 @@ def _fused_outputs(j, ref, path_kind, pcx, pcy, psize, lo, hi, idx, was, base_wa
             for s in range(n + 1):
                 e[r, a, s] = ref[a, s] - meas[0, a, s]
                 direction[r, a, s] = dir_m[0, a, s]
-                last_pos[r, a, s] = y[0, a, s]
+            for s in range(width):
+                last_pos[r, a, s] = y[0, a, lo + s]
     if not base_was[j]:
         for a in range(2):
             for s in range(n + 1):
@@ -414,14 +415,15 @@ def _fused_group(gi, A, B, C, cpl, c0, c1, ulim, hyst, x0, uf0, ref, path_kind, 
 
 
 def _finish_loop(idx, rms_t, worst_e, worst_u, sat, max_t, rms_m, max_m, trk, trk_m, bands,
-                 actions, lim_um, lim_v, floor, noise_floor, iterations_per_run,
+                 actions, starting, lim_um, lim_v, floor, noise_floor, iterations_per_run,
                  obs_clip, diverged, base_diverged, iteration, prev_action, u, u_base, hist,
                  hist_len, r_obs, r_div, r_sat, r_rms, r_max, r_rms_m, r_trk, r_base,
                  r_iter):
     """The end of an engine step of runs ``idx`` none of which was frozen (diverged) before it,
     from ``fused_step``'s outputs (rows j and k + j: run ``idx[j]``'s agent and baseline): the
     divergence flags (the learning input of a run that diverged zeroed), the iteration count,
-    the action kept, the observation features and the result's fields but the reward (``r_*``,
+    the action kept (none of these three when ``starting``: the PI-only first trial of new runs,
+    whose state ``start`` has set), the observation features and the result's fields but the reward (``r_*``,
     rows ``idx``), and the history (``hist (R, width, 2)``, room checked by the caller). The
     same operations as ``StageEngine._collect``, ``_write`` and ``_record`` in NumPy, run by run
     (the reward stays with NumPy's ``log``: Numba's can differ from it in the last bit)."""
@@ -431,17 +433,19 @@ def _finish_loop(idx, rms_t, worst_e, worst_u, sat, max_t, rms_m, max_m, trk, tr
     feat = np.empty(9)
     for j in range(k):
         r = idx[j]
-        div = not (worst_e[j] <= lim_um and worst_u[j] <= lim_v)
-        base_div = not (worst_e[k + j] <= lim_um and worst_u[k + j] <= lim_v)
-        diverged[r] = div
-        base_diverged[r] = base_div
-        if div:
-            u[r] = 0.0
-        if base_div:
-            u_base[r] = 0.0
-        iteration[r] += 1
-        for c in range(d):
-            prev_action[r, c] = actions[j, c]
+        div = False
+        if not starting:  # a run's PI-only first trial is not judged (start() resets the flags)
+            div = not (worst_e[j] <= lim_um and worst_u[j] <= lim_v)
+            base_div = not (worst_e[k + j] <= lim_um and worst_u[k + j] <= lim_v)
+            diverged[r] = div
+            base_diverged[r] = base_div
+            if div:
+                u[r] = 0.0
+            if base_div:
+                u_base[r] = 0.0
+            iteration[r] += 1
+            for c in range(d):
+                prev_action[r, c] = actions[j, c]
         rms = rms_t[j]
         base = rms_t[k + j]
         r_div[r] = div

@@ -26,7 +26,7 @@ def render_frame(env, run: int = 0, width_px: int = 800, height_px: int = 360) -
     canvas = FigureCanvasAgg(fig)
     ax0, ax1 = fig.subplots(1, 2)
     ref = sim.reference[:, m]
-    pos = eng.last_position[run][:, m]
+    pos = eng.last_position[run]  # over the measurement window m
     ce = contour_error(sim.path, pos)
     span = float(max(np.ptp(ref[0]), np.ptp(ref[1]), 1e-9))
     worst = float(np.max(np.abs(ce.eps))) if np.all(np.isfinite(ce.eps)) else 0.0
