@@ -9,9 +9,12 @@ input, the gauge noise drawn from the run's own PCG64 state words
 (``stage_env.seeding.pcg64_standard_normal``: NumPy's numbers, inlined; each run's state is used
 by one thread only), both closed-loop
 trials interleaved in one sample loop, the exact contour error of the agent's measured positions
-(kept for the next update) and of both true positions over the measurement window, and the
-window metrics. The engine's reference path (``StageEngine(..., fast=False)``) makes the separate
-calls; the tests hold the two to 1e-12.
+(kept for the next update) and of both true positions over the measurement window, the
+window metrics, and the observation's band features (``_band_rms``: a folded direct DFT of the
+bins the bands hold, where the reference path takes NumPy's FFT). ``finish_step`` then ends the
+step in one more call: divergence flags, observation, result fields and history (the engine's
+``_collect``, ``_write`` and ``_record`` in NumPy). The engine's reference path
+(``StageEngine(..., fast=False)``) makes the separate calls; the tests hold the two to 1e-12.
 
 For plants of 4 states per axis the threads take the runs in groups of ``GROUP_RUNS`` (4): the
 group's 8 trials run as two vectors of 8 lanes (``simulate._trial_lanes_loop``), its 16 Q
