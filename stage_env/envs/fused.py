@@ -117,7 +117,7 @@ def _metrics_loop(ref, pos, meas, volt, eps_t, eps_m, lo, hi, rms_t, max_t, wors
     sample gives the cap). Rows of pos / volt / eps_t: every trial (agent runs first); rows of
     meas / eps_m: the agent's runs. Contour RMS and max are ``simulate``'s window kernel. Used by
     the engine's reference path for a batch and by ``_fused_run`` for one run's two trials."""
-    cap = 1.0e6
+    cap = METRIC_CAP
     width = hi - lo
     _window_stats_kernel(eps_t, 0, eps_t.shape[1], rms_t, max_t)
     _window_stats_kernel(eps_m, lo, hi, rms_m, max_m)
