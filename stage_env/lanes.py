@@ -27,7 +27,9 @@ Operations (all inside ``numba.njit`` code only):
 - selects: ``select_gt8(a, b, x, y)`` / ``select_ge8``: ``x`` where ``a > b`` (``a >= b``;
   false for NaN), else ``y``; ``clamp8(v, hi, lo)``: ``hi`` where ``v > hi``, else ``lo`` where
   ``v < lo``, else ``v`` (what ``if v > hi: ... elif v < lo: ...`` gives, NaN kept);
-  ``flag8(v, hi, lo, f)``: ``1.0`` where ``v > hi`` or ``v < lo``, else ``f``.
+  ``flag8(v, hi, lo, f)``: ``1.0`` where ``v > hi`` or ``v < lo``, else ``f``;
+- and one scalar helper for the threads that run these kernels: ``fetch_add(counter, inc)``,
+  an atomic ``counter[0] += inc`` that returns the old value.
 """
 
 from __future__ import annotations
@@ -296,3 +298,23 @@ def flag8(typingctx, v, hi, lo, f):
         return builder.select(out, ir.Constant(_VEC, [1.0] * WIDTH), flags)
 
     return lanes8(v, hi, lo, f), codegen
+
+
+@intrinsic
+def fetch_add(typingctx, counter, inc):
+    """``counter[0] += inc`` as one atomic operation (sequentially consistent) on a 1-D int64
+    array; returns the value before the addition. Not a lane operation: the fused step's
+    threads share one counter to take its groups of runs one at a time."""
+    if not (isinstance(counter, types.Array) and counter.dtype == types.int64
+            and counter.ndim == 1 and isinstance(inc, types.Integer)):
+        return None
+
+    def codegen(context, builder, sig, args):
+        aryty = sig.args[0]
+        ary = context.make_array(aryty)(context, builder, value=args[0])
+        ptr = cgutils.get_item_pointer(context, builder, aryty, ary,
+                                       [context.get_constant(types.intp, 0)])
+        value = context.cast(builder, args[1], sig.args[1], types.int64)
+        return builder.atomic_rmw("add", ptr, value, "seq_cst")
+
+    return types.int64(counter, inc), codegen

@@ -370,7 +370,9 @@ def _update_row(scheme, g, u, e, eps, direction, out):
     ``eps (N+1)``, ``direction (2, N+1)`` and the gain row ``g (9,)`` (kp_x, kp_y, kd_x, kd_y,
     Q cutoff, kp_eps, kd_eps, alpha, delta); ``scheme``: 0 ``ilc``, 1 ``ilc+ccilc``, 2
     ``ilc+nlccilc``. The operations of ``learning_update`` (and ``StageEngine._update``), in
-    their order, so the same numbers bit for bit."""
+    their order, so the same numbers bit for bit. The nonlinear gain's samples (a division
+    each) go 8 at a time where the lanes exist (``_cc_lanes``, compiled): the same operations
+    lane by lane, so the same numbers."""
     n = u.shape[1]
     for a in range(2):
         kp = g[a]
@@ -385,7 +387,11 @@ def _update_row(scheme, g, u, e, eps, direction, out):
     cc = ckp + ckd
     alpha = g[7]
     delta = g[8]
-    for j in range(n):
+    full = 0
+    if scheme == 2 and delta > 0.0 and _cc_lanes is not None:
+        full = n - n % 8
+        _cc_lanes(cc, ckd, alpha, delta, eps, direction, out, full)
+    for j in range(full, n):
         s = cc * eps[j + 1] - ckd * eps[j]
         if scheme == 2:
             ae = abs(eps[j + 1])
@@ -396,6 +402,24 @@ def _update_row(scheme, g, u, e, eps, direction, out):
             s = s * (1.0 + phi)
         out[0, j] += direction[0, j + 1] * s
         out[1, j] += direction[1, j + 1] * s
+
+
+def _cc_lanes_loop(cc, ckd, alpha, delta, eps, direction, out, full):
+    """The cross-coupled terms of ``_update_row`` (``ilc+nlccilc``, ``delta > 0``) for samples
+    ``0 ... full - 1`` (a multiple of 8), 8 at a time (``lanes.Lanes8``): each ``max(a, b)`` as
+    Numba's (``b if b > a else a``), every operation in the scalar loop's order."""
+    vcc, vckd, va, vd = splat8(cc), splat8(ckd), splat8(alpha), splat8(delta)
+    one = splat8(1.0)
+    zero = splat8(0.0)
+    x0, x1, d0, d1 = out[0], out[1], direction[0], direction[1]
+    for j in range(0, full, 8):
+        e1 = load8_at(eps, j + 1)
+        s = vcc * e1 - vckd * load8_at(eps, j)
+        ae = abs8(e1)
+        w = one - vd / select_gt8(vd, ae, vd, ae)
+        s = s * (one + va * select_gt8(w, zero, w, zero))
+        store8_at(x0, j, load8_at(x0, j) + load8_at(d0, j + 1) * s)
+        store8_at(x1, j, load8_at(x1, j) + load8_at(d1, j + 1) * s)
 
 
 def _learning_update_loop(scheme, g, u, e, eps, direction, b, a, zi, p, out):
@@ -418,6 +442,12 @@ try:  # pragma: no cover - exercised implicitly
     _biquad_c = numba.njit(cache=True, nogil=True, inline="always")(_biquad)
     _filtfilt_row_c = numba.njit(cache=True, nogil=True)(_filtfilt_row)
     _filtfilt_rows = numba.njit(cache=True, nogil=True)(_filtfilt_rows_loop)
+    try:
+        from .lanes import abs8, load8_at, select_gt8, splat8, store8_at
+
+        _cc_lanes = numba.njit(cache=True, nogil=True)(_cc_lanes_loop)
+    except ImportError:  # pragma: no cover - an llvmlite without vector types
+        _cc_lanes = None
     _update_row_c = numba.njit(cache=True, nogil=True)(_update_row)
     _learning_update_c = numba.njit(cache=True, nogil=True)(_learning_update_loop)
 except ImportError:  # pragma: no cover
@@ -425,6 +455,7 @@ except ImportError:  # pragma: no cover
     _biquad_c = _biquad
     _filtfilt_row_c = _filtfilt_row
     _filtfilt_rows = _filtfilt_rows_loop
+    _cc_lanes = None
     _update_row_c = _update_row
     _learning_update_c = None
 

@@ -78,6 +78,32 @@ def test_compiled_learning_update_equals_numpy_bit_for_bit(rng, scheme):
     assert np.abs(fast - u).max() > 1e-3  # the update did something
 
 
+def test_vector_lane_nonlinear_gain_equals_the_scalar_loop_bit_for_bit(rng, monkeypatch):
+    """``ilc+nlccilc``'s update row with its nonlinear gain 8 samples at a time
+    (``schemes._cc_lanes``) against the scalar loop alone (the row run in Python without the
+    lanes): the same bits, signs of zero included, through NaN, +-inf, zero and |eps| = delta,
+    on lengths with and without a tail of n % 8 samples and shorter than 8."""
+    from stage_env import schemes
+
+    if schemes._cc_lanes is None:
+        pytest.skip("no vector lanes in this llvmlite")
+    g = np.array([0.3, 0.4, 0.05, 0.06, 800.0, 0.7, 0.08, 2.5, 0.01])
+    for n in (500, 203, 7):
+        u, e = rng.standard_normal((2, n)), rng.standard_normal((2, n + 1))
+        eps = 0.02 * rng.standard_normal(n + 1)
+        direction = rng.standard_normal((2, n + 1))
+        eps[:6] = (np.nan, np.inf, -np.inf, 0.0, -0.0, 0.01)
+        direction[1, 3] = np.nan
+        outs = [np.empty((2, n)), np.empty((2, n))]
+        schemes._update_row_c(2, g, u, e, eps, direction, outs[0])
+        monkeypatch.setattr(schemes, "_cc_lanes", None)
+        schemes._update_row(2, g, u, e, eps, direction, outs[1])  # Python: the scalar loop
+        monkeypatch.undo()
+        np.testing.assert_array_equal(outs[0], outs[1])  # NaN where NaN, the bits elsewhere
+        np.testing.assert_array_equal(np.signbit(outs[0]), np.signbit(outs[1]))
+    assert np.isnan(outs[0]).any() and np.isfinite(outs[0]).any()
+
+
 def test_linear_truth_matches_closed_loop_filters():
     from scipy import signal
 

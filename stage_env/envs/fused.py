@@ -492,20 +492,32 @@ def _fused_serial_loop(A, B, C, cpl, c0, c1, ulim, hyst, x0, uf0, ref, path_kind
                      max_m, trk, trk_m, dft, bins, bands)
 
 
-def _fused_parallel_loop(A, B, C, cpl, c0, c1, ulim, hyst, x0, uf0, ref, path_kind, pcx, pcy,
-                         psize, lo, hi, idx, scheme, g, q_order, fs, g_base, bqb, bqa, bqzi,
-                         bqpad, was, base_was, pcg, meas_std, dist_std, u,
+def _fused_parallel_loop(nthreads, counter, A, B, C, cpl, c0, c1, ulim, hyst, x0, uf0, ref,
+                         path_kind, pcx, pcy, psize, lo, hi, idx, scheme, g, q_order, fs, g_base,
+                         bqb, bqa, bqzi, bqpad, was, base_was, pcg, meas_std, dist_std, u,
                          u_base, e, eps, direction, e_base, last_pos, rms_t, max_t, worst_e,
                          worst_u, sat, rms_m, max_m, trk, trk_m, dft, bins, bands):
     """The fused step, the runs spread over Numba's threads: in groups of ``GROUP_RUNS`` for
-    plants of 4 states per axis (the vector trial kernel), else one by one."""
+    plants of 4 states per axis (the vector trial kernel), else one by one.
+
+    The groups are handed out dynamically: each of ``nthreads`` threads takes the next group
+    from a shared counter (``counter (1,) int64``, zero on entry; ``lanes.fetch_add``) until
+    none is left, so a thread that the machine slows down (a shared VM's vCPU taken away for a
+    while) does fewer groups instead of holding up the step; OpenMP's static schedule gave each
+    thread half of them whatever its speed. Each group reads and writes only its own runs'
+    rows, so the numbers do not depend on which thread took it."""
     if A.shape[1] == 4 and HAVE_LANES:
-        for gi in numba.prange((idx.shape[0] + GROUP_RUNS - 1) // GROUP_RUNS):
-            _fused_group_c(gi, A, B, C, cpl, c0, c1, ulim, hyst, x0, uf0, ref, path_kind, pcx,
-                           pcy, psize, lo, hi, idx, scheme, g, q_order, fs, g_base, bqb, bqa,
-                           bqzi, bqpad, was, base_was, pcg, meas_std, dist_std,
-                           u, u_base, e, eps, direction, e_base, last_pos, rms_t, max_t, worst_e,
-                           worst_u, sat, rms_m, max_m, trk, trk_m, dft, bins, bands)
+        ngroups = (idx.shape[0] + GROUP_RUNS - 1) // GROUP_RUNS
+        for _ in numba.prange(min(nthreads, ngroups)):
+            while True:
+                gi = fetch_add(counter, 1)
+                if gi >= ngroups:
+                    break
+                _fused_group_c(gi, A, B, C, cpl, c0, c1, ulim, hyst, x0, uf0, ref, path_kind,
+                               pcx, pcy, psize, lo, hi, idx, scheme, g, q_order, fs, g_base, bqb,
+                               bqa, bqzi, bqpad, was, base_was, pcg, meas_std, dist_std, u,
+                               u_base, e, eps, direction, e_base, last_pos, rms_t, max_t,
+                               worst_e, worst_u, sat, rms_m, max_m, trk, trk_m, dft, bins, bands)
         return
     for j in numba.prange(idx.shape[0]):
         _fused_run_c(j, A, B, C, cpl, c0, c1, ulim, hyst, x0, uf0, ref, path_kind, pcx, pcy,
@@ -519,7 +531,18 @@ if HAVE_NUMBA:
     from ..contour import _circle_kernel as _circle_c
     from ..contour import _circle_lanes_kernel as _circle_lanes_c
     from ..contour import _square_kernel as _square_c
-    from ..lanes import abs8, column8, lane, load8, load8_at, select_ge8, select_gt8, splat8, store_column8
+    from ..lanes import (
+        abs8,
+        column8,
+        fetch_add,
+        lane,
+        load8,
+        load8_at,
+        select_ge8,
+        select_gt8,
+        splat8,
+        store_column8,
+    )
     from ..schemes import _biquad_c, _even_extend_c, _filtfilt_row_c, _update_row_c
     from ..schemes import _butter_rows as _butter_c
     from ..seeding import HAVE_PCG64_KERNEL
@@ -549,7 +572,7 @@ if HAVE_NUMBA:
         if args[17].shape[0] < PARALLEL_MIN_RUNS:
             _fused_serial(*args)
         else:
-            _fused_parallel(*args)
+            _fused_parallel(numba.get_num_threads(), np.zeros(1, dtype=np.int64), *args)
 
     if not HAVE_PCG64_KERNEL:  # pragma: no cover - a Numba without the ported NumPy tables
         fused_step = finish_step = None  # the engine takes its reference path
