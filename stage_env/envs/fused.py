@@ -500,19 +500,27 @@ def _fused_parallel_loop(nthreads, counter, A, B, C, cpl, c0, c1, ulim, hyst, x0
     """The fused step, the runs spread over Numba's threads: in groups of ``GROUP_RUNS`` for
     plants of 4 states per axis (the vector trial kernel), else one by one.
 
-    The groups are handed out dynamically: each of ``nthreads`` threads takes the next group
-    from a shared counter (``counter (1,) int64``, zero on entry; ``lanes.fetch_add``) until
-    none is left, so a thread that the machine slows down (a shared VM's vCPU taken away for a
-    while) does fewer groups instead of holding up the step; OpenMP's static schedule gave each
-    thread half of them whatever its speed. Each group reads and writes only its own runs'
-    rows, so the numbers do not depend on which thread took it."""
+    The groups are handed out dynamically, from both ends: each of ``nthreads`` threads claims
+    one group at a time (``counter (3,) int64``: claims so far, next group from the front, one
+    past the next from the back; ``lanes.fetch_add``), the even threads from the front and the
+    odd ones from the back, until all are claimed. A thread that the machine slows down (a
+    shared VM's vCPU taken away for a while, another process) then does fewer groups instead of
+    holding up the step, as it did under OpenMP's static halves; and when the threads keep
+    pace, each takes the same runs as in the last step, whose learning state is still in its
+    core's cache (handing groups out from one end only was slower than the static halves on
+    this 2-core VM for that reason). Each group reads and writes only its own runs' rows, so
+    the numbers do not depend on which thread took it."""
     if A.shape[1] == 4 and HAVE_LANES:
         ngroups = (idx.shape[0] + GROUP_RUNS - 1) // GROUP_RUNS
-        for _ in numba.prange(min(nthreads, ngroups)):
-            while True:
-                gi = fetch_add(counter, 1)
-                if gi >= ngroups:
-                    break
+        counter[0] = 0
+        counter[1] = 0
+        counter[2] = ngroups
+        for w in numba.prange(min(nthreads, ngroups)):
+            while fetch_add(counter[0:1], 1) < ngroups:
+                if w % 2 == 0:
+                    gi = fetch_add(counter[1:2], 1)
+                else:
+                    gi = fetch_add(counter[2:3], -1) - 1
                 _fused_group_c(gi, A, B, C, cpl, c0, c1, ulim, hyst, x0, uf0, ref, path_kind,
                                pcx, pcy, psize, lo, hi, idx, scheme, g, q_order, fs, g_base, bqb,
                                bqa, bqzi, bqpad, was, base_was, pcg, meas_std, dist_std, u,
@@ -572,7 +580,7 @@ if HAVE_NUMBA:
         if args[17].shape[0] < PARALLEL_MIN_RUNS:
             _fused_serial(*args)
         else:
-            _fused_parallel(numba.get_num_threads(), np.zeros(1, dtype=np.int64), *args)
+            _fused_parallel(numba.get_num_threads(), np.empty(3, dtype=np.int64), *args)
 
     if not HAVE_PCG64_KERNEL:  # pragma: no cover - a Numba without the ported NumPy tables
         fused_step = finish_step = None  # the engine takes its reference path
