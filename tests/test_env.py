@@ -135,6 +135,30 @@ def test_vector_env_equals_single_envs(env_id):
             np.testing.assert_allclose(o, v_obs[t + 1][i], rtol=1e-6, atol=1e-7)
 
 
+def test_compiled_action_check_clips_as_numpy_and_names_bad_values(rng):
+    """``check_actions``' one compiled call against ``np.clip`` and NumPy's flags: the same
+    values (signs of zero included) and clipped rows, on float32 and float64 batches with
+    components beyond, on and inside the bounds; a NaN or inf anywhere still raises the named
+    error."""
+    from stage_env.envs.engine import check_actions
+
+    a = 1.5 * rng.standard_normal((64, 9))
+    a[0, :4] = (-1.0, 1.0, -0.0, 0.0)
+    a[1] = 0.5  # a row inside the box
+    for batch in (a, a.astype(np.float32), a[::2]):
+        out, clipped = check_actions(batch, batch.shape[0], 9)
+        want = np.clip(np.asarray(batch, dtype=np.float64), -1.0, 1.0)
+        np.testing.assert_array_equal(out, want)
+        np.testing.assert_array_equal(np.signbit(out), np.signbit(want))
+        np.testing.assert_array_equal(clipped, (np.abs(batch) > 1.0).any(axis=1))
+    assert clipped.any() and not clipped.all()
+    for bad in (np.nan, np.inf, -np.inf):
+        b = a.copy()
+        b[40, 7] = bad
+        with pytest.raises(ValueError, match="NaN or inf"):
+            check_actions(b, 64, 9)
+
+
 def test_bad_input_is_named():
     env = gym.make("stage_env/FlexureStage-v0")
     env.reset(seed=0)
@@ -331,6 +355,30 @@ def test_fused_engine_step_equals_the_reference_path(task, scheme):
                                        err_msg=f"state {name} at iteration {it}")
     if scheme == "ilc+nlccilc":
         assert engines[0].diverged[2], "the test meant run 2 to diverge"
+
+
+def test_engine_history_grows_past_its_first_capacity_on_both_paths():
+    """A run longer than the history's first 32 rows: the fused path's compiled step end finds
+    no room, the engine grows the history and the step is written once; the history equals the
+    reference path's (agent and baseline true contour RMS, the PI-only trial first) and the
+    results' own contour RMS, row for row."""
+    from stage_env.envs.engine import StageEngine, gains_to_action_vector
+
+    R, iterations = 4, 40
+    engines = [StageEngine("circle-200hz", "ilc", R, iterations, fast=f) for f in (True, False)]
+    action = gains_to_action_vector(engines[0].task.gains_for("ilc"), "ilc")
+    seen = [[], []]
+    for e, rows in zip(engines, seen, strict=True):
+        rows.append(e.start(np.arange(R), np.arange(R) + 3).contour_rms_um.copy())
+        for _ in range(iterations):
+            rows.append(e.step(np.arange(R), np.tile(action, (R, 1))).contour_rms_um.copy())
+    for run in range(R):
+        fast, ref = (e.history(run) for e in engines)
+        assert fast.shape == (iterations + 1, 2)
+        np.testing.assert_allclose(fast, ref, rtol=1e-12)
+        np.testing.assert_array_equal(fast[:, 0], np.array(seen[0])[:, run])
+        # the agent runs the baseline's gains (through the action's round trip): close to it
+        np.testing.assert_allclose(fast[:, 0], fast[:, 1], rtol=1e-6)
 
 
 @pytest.mark.parametrize("width", [100, 99, 7])

@@ -81,7 +81,14 @@ from ..simulate import (
 )
 from ..tasks import Task, load_task
 from ..trajectory import Circle, Square
-from .fused import PATH_CIRCLE, PATH_SQUARE, _metrics_kernel, finish_step, fused_step
+from .fused import (
+    PATH_CIRCLE,
+    PATH_SQUARE,
+    _metrics_kernel,
+    clip_actions,
+    finish_step,
+    fused_step,
+)
 
 #: Names of the action components, in order (the first ``d`` are used).
 ACTION_NAMES = ("kp_x", "kp_y", "kd_x", "kd_y", "q_cutoff_hz", "kp_eps", "kd_eps", "alpha", "delta_um")
@@ -179,6 +186,10 @@ def check_actions(actions, num: int, d: int) -> tuple[np.ndarray, np.ndarray]:
     if a.shape != (num, d):
         want = f"({d},)" if num == 1 else f"({num}, {d})"
         raise ValueError(f"action must have shape {want}, got {np.shape(actions)}")
+    if clip_actions is not None:  # the checks and the clipping in one compiled call
+        out, clipped = np.empty(a.shape), np.empty(num, dtype=bool)
+        if clip_actions(a, out, clipped):
+            return out, clipped
     if not np.isfinite(a).all():
         raise ValueError(f"action contains NaN or inf: {np.asarray(actions).tolist()}")
     clipped = ((a < -1.0) | (a > 1.0)).any(axis=1)
@@ -445,9 +456,7 @@ class StageEngine:
         divergence judged); ``raw``: ``_run_fused``'s outputs."""
         rms_t, max_t, worst_e, worst_u, sat, rms_m, max_m, trk, trk_m, bands = raw
         res = self.last if self.last is not None else self._result_template()
-        if self._hist_len[idx].max() >= self._hist.shape[1]:
-            self._grow_history()
-        finish_step(
+        args = (
             idx, rms_t, worst_e, worst_u, sat, max_t, rms_m, max_m, trk, trk_m, bands,
             np.ascontiguousarray(actions, dtype=np.float64), starting, DIVERGENCE_LIMIT_UM,
             DIVERGENCE_LIMIT_V, LOG_FLOOR_UM, float(self.noise_floor_um), self.iterations_per_run,
@@ -456,6 +465,9 @@ class StageEngine:
             res.contour_rms_um, res.contour_max_um, res.contour_rms_measured_um,
             res.tracking_rms_um, res.baseline_contour_rms_um, res.iteration,
         )
+        if not finish_step(*args):  # a history full: nothing written yet
+            self._grow_history()
+            finish_step(*args[:25], self._hist, *args[26:])
         res.reward[idx] = 0.0 if starting else self._reward(rms_t[: len(idx)], rms_t[len(idx):])
         self.last = res
         return res

@@ -427,10 +427,14 @@ def _finish_loop(idx, rms_t, worst_e, worst_u, sat, max_t, rms_m, max_m, trk, tr
     divergence flags (the learning input of a run that diverged zeroed), the iteration count,
     the action kept (none of these three when ``starting``: the PI-only first trial of new runs,
     whose state ``start`` has set), the observation features and the result's fields but the reward (``r_*``,
-    rows ``idx``), and the history (``hist (R, width, 2)``, room checked by the caller). The
+    rows ``idx``), and the history (``hist (R, width, 2)``). Returns False, having changed
+    nothing, when a run's history has no room left (the caller grows it and calls again). The
     same operations as ``StageEngine._collect``, ``_write`` and ``_record`` in NumPy, run by run
     (the reward stays with NumPy's ``log``: Numba's can differ from it in the last bit)."""
     k = idx.shape[0]
+    for j in range(k):
+        if hist_len[idx[j]] >= hist.shape[1]:
+            return False
     d = actions.shape[1]
     nf = max(noise_floor, floor)
     feat = np.empty(9)
@@ -476,6 +480,28 @@ def _finish_loop(idx, rms_t, worst_e, worst_u, sat, max_t, rms_m, max_m, trk, tr
         hist[r, pos, 0] = rms
         hist[r, pos, 1] = base
         hist_len[r] = pos + 1
+    return True
+
+
+def _clip_loop(a, out, clipped):
+    """``check_actions``' clipping in one call: ``out = min(max(a, -1), 1)`` (``np.clip``'s
+    numbers) and ``clipped[i]``: a component of row i outside [-1, 1]. Returns False, at the
+    first NaN or inf, instead (``out`` and ``clipped`` then undefined)."""
+    for i in range(a.shape[0]):
+        flag = False
+        for c in range(a.shape[1]):
+            v = a[i, c]
+            if not np.isfinite(v):
+                return False
+            if v < -1.0:
+                flag = True
+                v = -1.0
+            elif v > 1.0:
+                flag = True
+                v = 1.0
+            out[i, c] = v
+        clipped[i] = flag
+    return True
 
 
 def _fused_serial_loop(A, B, C, cpl, c0, c1, ulim, hyst, x0, uf0, ref, path_kind, pcx, pcy, psize,
@@ -573,6 +599,7 @@ if HAVE_NUMBA:
     _fused_parallel = numba.njit(cache=True, nogil=True, parallel=True)(_fused_parallel_loop)
     _fused_serial = numba.njit(cache=True, nogil=True)(_fused_serial_loop)
     finish_step = numba.njit(cache=True, nogil=True)(_finish_loop)
+    clip_actions = numba.njit(cache=True, nogil=True)(_clip_loop)
 
     def fused_step(*args) -> None:
         """The fused step compiled; batches of fewer than ``PARALLEL_MIN_RUNS`` runs stay on
@@ -589,4 +616,4 @@ else:  # pragma: no cover
     _worst_c = _worst
     _q_is_order2_c = _q_is_order2
     _metrics_kernel = _metrics_loop
-    fused_step = finish_step = None
+    fused_step = finish_step = clip_actions = None
