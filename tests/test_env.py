@@ -462,3 +462,37 @@ def test_vector_lane_q_filter_and_worst_values_equal_the_scalar_ones_bit_for_bit
             row[rng.integers(203)] = bad
         for diff in (True, False):
             assert fused._worst_c(ref_row, row, 0.0, diff) == worst_reference(ref_row, row, diff)
+
+
+def test_one_run_window_metrics_equal_the_batch_kernel_bit_for_bit(rng):
+    """The fused step's metrics of one run's two trials (``_metrics_pair``: the window sums in
+    one loop) against the batch metrics kernel (``_metrics_loop``, which the reference path
+    uses): every output the same bits, with NaN, inf and values beyond the cap in the window
+    and outside it; the window metrics finite always."""
+    from stage_env.envs import fused
+    from stage_env.simulate import METRIC_CAP
+
+    n, lo, hi = 203, 150, 203
+    ref = rng.standard_normal((2, n))
+    for case in range(4):
+        pos = ref + 0.01 * rng.standard_normal((2, 2, n))
+        meas = pos[:1] + 0.001 * rng.standard_normal((1, 2, n))
+        volt = 5.0 * rng.standard_normal((2, 2, n - 1))
+        eps_t = 0.01 * rng.standard_normal((2, hi - lo))
+        eps_m = 0.01 * rng.standard_normal((1, n))
+        if case == 1:
+            eps_t[1, 7], eps_m[0, lo + 3], meas[0, 1, lo + 9] = np.nan, np.inf, -np.inf
+        elif case == 2:
+            pos[0, 0, lo + 4], eps_m[0, 10], volt[1, 0, 2] = np.nan, np.nan, np.inf
+        elif case == 3:
+            eps_t[0, :] = 3.0 * METRIC_CAP
+            pos[0, 1, hi - 1] = 2.0 * METRIC_CAP
+        outs = []
+        for kernel in (fused._metrics_pair_c, fused._metrics_kernel):
+            o = [np.empty(2) for _ in range(4)] + [np.empty(1), np.empty(1), np.empty((1, 2)),
+                                                   np.empty((1, 2))]
+            kernel(ref, pos, meas, volt, eps_t, eps_m, lo, hi, *o)
+            outs.append(o)
+        for i, (a, b) in enumerate(zip(*outs, strict=True)):
+            np.testing.assert_array_equal(a, b)
+            assert i in (2, 3) or np.isfinite(a).all()  # worst values: NaN counts as inf

@@ -142,6 +142,62 @@ def _metrics_loop(ref, pos, meas, volt, eps_t, eps_m, lo, hi, rms_t, max_t, wors
                 trk_m[r, a] = min(np.sqrt(sm / width), cap) if np.isfinite(sm) else cap
 
 
+def _metrics_pair(ref, pos, meas, volt, eps_t, eps_m, lo, hi, rms_t, max_t, worst_e, worst_u,
+                  rms_m, max_m, trk, trk_m):
+    """``_metrics_loop`` for one run's two trials (rows of pos / volt / eps_t: agent, baseline;
+    one row of meas / eps_m: the agent's), the same numbers bit for bit: the seven window sums
+    (contour error of both trials and the measured one, tracking error of two axes true and
+    measured) run in one loop over the window, each in its own order (seven independent
+    chains instead of seven loops, each bound by its additions' latency); maxima do not depend
+    on the order, and a non-finite sample still gives the cap."""
+    cap = METRIC_CAP
+    width = hi - lo
+    st0 = st1 = sm = 0.0
+    mt0 = mt1 = mm = 0.0
+    bt0 = bt1 = bm = False
+    tx = ty = qx = qy = 0.0
+    for k in range(width):
+        v0 = eps_t[0, k]
+        v1 = eps_t[1, k]
+        vm = eps_m[0, lo + k]
+        bt0 = bt0 or not np.isfinite(v0)
+        bt1 = bt1 or not np.isfinite(v1)
+        bm = bm or not np.isfinite(vm)
+        st0 += v0 * v0
+        st1 += v1 * v1
+        sm += vm * vm
+        mt0 = max(mt0, abs(v0))
+        mt1 = max(mt1, abs(v1))
+        mm = max(mm, abs(vm))
+        j = lo + k
+        dx = ref[0, j] - pos[0, 0, j]
+        dy = ref[1, j] - pos[0, 1, j]
+        ex = ref[0, j] - meas[0, 0, j]
+        ey = ref[1, j] - meas[0, 1, j]
+        tx += dx * dx
+        qx += ex * ex
+        ty += dy * dy
+        qy += ey * ey
+    rms_t[0] = cap if bt0 else min(np.sqrt(st0 / width), cap)
+    max_t[0] = cap if bt0 else min(mt0, cap)
+    rms_t[1] = cap if bt1 else min(np.sqrt(st1 / width), cap)
+    max_t[1] = cap if bt1 else min(mt1, cap)
+    rms_m[0] = cap if bm else min(np.sqrt(sm / width), cap)
+    max_m[0] = cap if bm else min(mm, cap)
+    trk[0, 0] = min(np.sqrt(tx / width), cap) if np.isfinite(tx) else cap
+    trk[0, 1] = min(np.sqrt(ty / width), cap) if np.isfinite(ty) else cap
+    trk_m[0, 0] = min(np.sqrt(qx / width), cap) if np.isfinite(qx) else cap
+    trk_m[0, 1] = min(np.sqrt(qy / width), cap) if np.isfinite(qy) else cap
+    for r in range(2):
+        we = 0.0
+        wu = 0.0
+        for a in range(2):
+            we = _worst_c(ref[a], pos[r, a], we, True)
+            wu = _worst_c(volt[r, a], volt[r, a], wu, False)
+        worst_e[r] = we
+        worst_u[r] = wu
+
+
 def _filtfilt4_order2(b, a, zi, bb, ba, bzi, p, x, ext, out):
     """``schemes._filtfilt_row`` of the four rows of ``x (4, N)`` at once for second-order filters: rows
     0, 1 with (b, a, zi), rows 2, 3 with (bb, ba, bzi), all with pad length ``p``; the four
@@ -293,7 +349,7 @@ def _fused_outputs(j, ref, path_kind, pcx, pcy, psize, lo, hi, idx, was, base_wa
     mt = np.empty(2)
     we = np.empty(2)
     wu = np.empty(2)
-    _metrics_c(ref, y, meas, volt, eps_w, eps_m, lo, hi, rt, mt, we, wu, rms_m[j:j + 1],
+    _metrics_pair_c(ref, y, meas, volt, eps_w, eps_m, lo, hi, rt, mt, we, wu, rms_m[j:j + 1],
                max_m[j:j + 1], trk[j:j + 1], trk_m[j:j + 1])
     for t in range(2):
         row = j + t * k
@@ -588,6 +644,7 @@ if HAVE_NUMBA:
     _q_is_order2_c = numba.njit(cache=True, nogil=True, inline="always")(_q_is_order2)
     _band_rms_c = numba.njit(cache=True, nogil=True)(_band_rms)
     _metrics_c = _metrics_kernel = numba.njit(cache=True, nogil=True)(_metrics_loop)
+    _metrics_pair_c = numba.njit(cache=True, nogil=True)(_metrics_pair)
     _filtfilt4_c = numba.njit(cache=True, nogil=True)(_filtfilt4_order2)
     _filtfilt_lanes_c = numba.njit(cache=True, nogil=True)(_filtfilt16_order2)
     _fused_inputs_c = numba.njit(cache=True, nogil=True)(_fused_inputs)
