@@ -72,6 +72,18 @@ def _worst(ref, x, w, diff):
     return w
 
 
+def _worst_row(ref, pos, volt, r, worst_e, worst_u):
+    """Trial ``r``'s worst |ref - position| and |voltage| over both axes (``_worst``) into
+    ``worst_e[r]`` and ``worst_u[r]``."""
+    we = 0.0
+    wu = 0.0
+    for a in range(2):
+        we = _worst_c(ref[a], pos[r, a], we, True)
+        wu = _worst_c(volt[r, a], volt[r, a], wu, False)
+    worst_e[r] = we
+    worst_u[r] = wu
+
+
 def _band_rms(x, dft, bins, out):
     """The RMS of ``x`` (the window, ``n`` samples) in each band (``out (nbands,)``) from a
     direct DFT of the bins the bands hold (``bins (2, nbins)``: bin k, its band), folded: the
@@ -122,13 +134,7 @@ def _metrics_loop(ref, pos, meas, volt, eps_t, eps_m, lo, hi, rms_t, max_t, wors
     _window_stats_kernel(eps_t, 0, eps_t.shape[1], rms_t, max_t)
     _window_stats_kernel(eps_m, lo, hi, rms_m, max_m)
     for r in range(pos.shape[0]):
-        we = 0.0
-        wu = 0.0
-        for a in range(2):
-            we = _worst_c(ref[a], pos[r, a], we, True)
-            wu = _worst_c(volt[r, a], volt[r, a], wu, False)
-        worst_e[r] = we
-        worst_u[r] = wu
+        _worst_row_c(ref, pos, volt, r, worst_e, worst_u)
         if r < meas.shape[0]:
             for a in range(2):
                 st = 0.0
@@ -189,13 +195,7 @@ def _metrics_pair(ref, pos, meas, volt, eps_t, eps_m, lo, hi, rms_t, max_t, wors
     trk_m[0, 0] = min(np.sqrt(qx / width), cap) if np.isfinite(qx) else cap
     trk_m[0, 1] = min(np.sqrt(qy / width), cap) if np.isfinite(qy) else cap
     for r in range(2):
-        we = 0.0
-        wu = 0.0
-        for a in range(2):
-            we = _worst_c(ref[a], pos[r, a], we, True)
-            wu = _worst_c(volt[r, a], volt[r, a], wu, False)
-        worst_e[r] = we
-        worst_u[r] = wu
+        _worst_row_c(ref, pos, volt, r, worst_e, worst_u)
 
 
 def _filtfilt4_order2(b, a, zi, bb, ba, bzi, p, x, ext, out):
@@ -641,6 +641,7 @@ if HAVE_NUMBA:
     from ..simulate import _trial_kernel as _trial_c
 
     _worst_c = numba.njit(cache=True, nogil=True, inline="always")(_worst)
+    _worst_row_c = numba.njit(cache=True, nogil=True, inline="always")(_worst_row)
     _q_is_order2_c = numba.njit(cache=True, nogil=True, inline="always")(_q_is_order2)
     _band_rms_c = numba.njit(cache=True, nogil=True)(_band_rms)
     _metrics_c = _metrics_kernel = numba.njit(cache=True, nogil=True)(_metrics_loop)
@@ -671,6 +672,7 @@ if HAVE_NUMBA:
 else:  # pragma: no cover
     HAVE_LANES = False
     _worst_c = _worst
+    _worst_row_c = _worst_row
     _q_is_order2_c = _q_is_order2
     _metrics_kernel = _metrics_loop
     fused_step = finish_step = clip_actions = None
