@@ -16,10 +16,13 @@ step in one more call: divergence flags, observation, result fields and history 
 ``_collect``, ``_write`` and ``_record`` in NumPy). The engine's reference path
 (``StageEngine(..., fast=False)``) makes the separate calls; the tests hold the two to 1e-12.
 
-For plants of 4 states per axis the threads take the runs in groups of ``GROUP_RUNS`` (4): the
+For plants of 4 states per axis the threads take the runs in groups of ``GROUP_RUNS`` (4),
+claimed one at a time from both ends of the batch (``_fused_parallel_loop``: a slowed thread
+does fewer groups, and each thread keeps its runs' state in its cache from step to step): the
 group's 8 trials run as two vectors of 8 lanes (``simulate._trial_lanes_loop``), its 16 Q
 filter rows likewise (``_filtfilt16_order2``), and the windows' contour errors and the worst
-values 8 samples at a time (``lanes.Lanes8``). Each lane does the scalar kernel's operations in
+values 8 samples at a time (``lanes.Lanes8``); its window metrics in one loop
+(``_metrics_pair``). Each lane does the scalar kernel's operations in
 its order, so the numbers are the scalar kernels' bit for bit (tests); a last group of fewer
 runs fills its free lanes with copies whose results are dropped. A batch of fewer than
 ``PARALLEL_MIN_RUNS`` runs (a single environment) stays on the scalar kernels.
