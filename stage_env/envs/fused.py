@@ -131,7 +131,8 @@ def _metrics_loop(ref, pos, meas, volt, eps_t, eps_m, lo, hi, rms_t, max_t, wors
     """All window metrics of a batch in one call (values capped at METRIC_CAP, a non-finite
     sample gives the cap). Rows of pos / volt / eps_t: every trial (agent runs first); rows of
     meas / eps_m: the agent's runs. Contour RMS and max are ``simulate``'s window kernel. Used by
-    the engine's reference path for a batch and by ``_fused_run`` for one run's two trials."""
+    the engine's reference path; the fused step takes its one-run twin ``_metrics_pair`` (the
+    tests hold the two equal bit for bit)."""
     cap = METRIC_CAP
     width = hi - lo
     _window_stats_kernel(eps_t, 0, eps_t.shape[1], rms_t, max_t)
@@ -353,7 +354,7 @@ def _fused_outputs(j, ref, path_kind, pcx, pcy, psize, lo, hi, idx, was, base_wa
     we = np.empty(2)
     wu = np.empty(2)
     _metrics_pair_c(ref, y, meas, volt, eps_w, eps_m, lo, hi, rt, mt, we, wu, rms_m[j:j + 1],
-               max_m[j:j + 1], trk[j:j + 1], trk_m[j:j + 1])
+                    max_m[j:j + 1], trk[j:j + 1], trk_m[j:j + 1])
     for t in range(2):
         row = j + t * k
         rms_t[row] = rt[t]
@@ -647,7 +648,7 @@ if HAVE_NUMBA:
     _worst_row_c = numba.njit(cache=True, nogil=True, inline="always")(_worst_row)
     _q_is_order2_c = numba.njit(cache=True, nogil=True, inline="always")(_q_is_order2)
     _band_rms_c = numba.njit(cache=True, nogil=True)(_band_rms)
-    _metrics_c = _metrics_kernel = numba.njit(cache=True, nogil=True)(_metrics_loop)
+    _metrics_kernel = numba.njit(cache=True, nogil=True)(_metrics_loop)
     _metrics_pair_c = numba.njit(cache=True, nogil=True)(_metrics_pair)
     _filtfilt4_c = numba.njit(cache=True, nogil=True)(_filtfilt4_order2)
     _filtfilt_lanes_c = numba.njit(cache=True, nogil=True)(_filtfilt16_order2)
