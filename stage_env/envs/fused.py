@@ -247,7 +247,9 @@ def _filtfilt16_order2(coef, p, x, ext, out):
     filter ``coef[:, i]`` = (b0, b1, b2, a1, a2, zi0, zi1), all with pad length ``p``: the rows
     as two vectors of 8 lanes (``lanes.Lanes8``), each lane with the arithmetic of
     ``_filtfilt4_order2`` in its order, so the same numbers bit for bit (``ext``: scratch
-    (16, N + 2 p)). Writes ``out (16, N)``."""
+    (16, N + 2 p), holding the forward pass). Writes ``out (16, N)``: the backward pass's samples
+    between the two paddings, as they come (storing the whole backward pass into ``ext`` and
+    copying it out afterwards took 1.2-1.6x as long)."""
     n = x.shape[1]
     ln = n + 2 * p
     for r in range(16):
@@ -257,23 +259,29 @@ def _filtfilt16_order2(coef, p, x, ext, out):
     b0a, b1a, b2a, a1a, a2a = load8(lo[0]), load8(lo[1]), load8(lo[2]), load8(lo[3]), load8(lo[4])
     b0b, b1b, b2b, a1b, a2b = load8(hi[0]), load8(hi[1]), load8(hi[2]), load8(hi[3]), load8(hi[4])
     zia0, zia1, zib0, zib1 = load8(lo[5]), load8(lo[6]), load8(hi[5]), load8(hi[6])
-    for direction in range(2):
-        start = ln - 1 if direction == 1 else 0
-        sa = column8(ea, start)
-        sb = column8(eb, start)
-        za0, za1 = zia0 * sa, zia1 * sa
-        zb0, zb1 = zib0 * sb, zib1 * sb
-        for j in range(ln):
-            k = ln - 1 - j if direction == 1 else j
-            xa = column8(ea, k)
-            xb = column8(eb, k)
-            ya, za0, za1 = _biquad_c(b0a, b1a, b2a, a1a, a2a, xa, za0, za1)
-            yb, zb0, zb1 = _biquad_c(b0b, b1b, b2b, a1b, a2b, xb, zb0, zb1)
-            store_column8(ea, k, ya)
-            store_column8(eb, k, yb)
-    for r in range(16):
-        for k in range(n):
-            out[r, k] = ext[r, p + k]
+    # forward over the padded rows, in place
+    sa = column8(ea, 0)
+    sb = column8(eb, 0)
+    za0, za1 = zia0 * sa, zia1 * sa
+    zb0, zb1 = zib0 * sb, zib1 * sb
+    for k in range(ln):
+        ya, za0, za1 = _biquad_c(b0a, b1a, b2a, a1a, a2a, column8(ea, k), za0, za1)
+        yb, zb0, zb1 = _biquad_c(b0b, b1b, b2b, a1b, a2b, column8(eb, k), zb0, zb1)
+        store_column8(ea, k, ya)
+        store_column8(eb, k, yb)
+    # backward: the samples between the paddings go straight to out (the rest is not kept)
+    oa, ob = out[0:8], out[8:16]
+    sa = column8(ea, ln - 1)
+    sb = column8(eb, ln - 1)
+    za0, za1 = zia0 * sa, zia1 * sa
+    zb0, zb1 = zib0 * sb, zib1 * sb
+    for j in range(ln):
+        k = ln - 1 - j
+        ya, za0, za1 = _biquad_c(b0a, b1a, b2a, a1a, a2a, column8(ea, k), za0, za1)
+        yb, zb0, zb1 = _biquad_c(b0b, b1b, b2b, a1b, a2b, column8(eb, k), zb0, zb1)
+        if p <= k < p + n:
+            store_column8(oa, k - p, ya)
+            store_column8(ob, k - p, yb)
 
 
 def _q_is_order2(q_order, bqzi, bqpad):
