@@ -345,8 +345,12 @@ def _fused_outputs(j, ref, path_kind, pcx, pcy, psize, lo, hi, idx, was, base_wa
     for a in range(2):
         for t in range(n + 1):
             meas[0, a, t] = y[0, a, t] + noise[a, t]
-    eps_m = np.empty((1, n + 1))
-    dir_m = np.empty((1, 2, n + 1))
+    if was[j]:  # a frozen run keeps its state: its contour errors go to scratch
+        eps_m = np.empty((1, n + 1))
+        dir_m = np.empty((1, 2, n + 1))
+    else:  # straight into the learning state (rows r), which the next update reads
+        eps_m = eps[r:r + 1]
+        dir_m = direction[r:r + 1]
     near = np.empty((2, 2, n + 1))
     eps_w = np.empty((2, width))
     dir_w = np.empty((2, 2, width))
@@ -376,13 +380,10 @@ def _fused_outputs(j, ref, path_kind, pcx, pcy, psize, lo, hi, idx, was, base_wa
         for s in range(n):
             u[r, a, s] = uff[0, a, s]
             u_base[r, a, s] = uff[1, a, s]
-    if not was[j]:
-        for s in range(n + 1):
-            eps[r, s] = eps_m[0, s]
+    if not was[j]:  # (its eps and direction are written above)
         for a in range(2):
             for s in range(n + 1):
                 e[r, a, s] = ref[a, s] - meas[0, a, s]
-                direction[r, a, s] = dir_m[0, a, s]
             for s in range(width):
                 last_pos[r, a, s] = y[0, a, lo + s]
     if not base_was[j]:
