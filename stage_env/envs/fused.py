@@ -294,21 +294,26 @@ def _fused_inputs(j, scheme, g, q_order, fs, g_base, bqb, bqa, bqzi, bqpad, was,
                   pcg, meas_std, dist_std, u, u_base, e, eps, direction,
                   e_base, idx, uff, noise, dist, v, qb, qa, qzi, filt):
     """The inputs of run ``idx[j]``'s two trials (agent row 0, baseline row 1): the learning
-    updates (``v (2, 2, N)``, zeroed here) and the agent's Q filter (``qb``, ``qa (1, order + 1)``,
-    ``qzi (1, order)``), the updates Q filtered into ``uff (2, 2, N)`` if ``filt`` (else the
-    caller filters), and the gauge noise and disturbance both trials share (common random
-    numbers: ``noise (2, N + 1)``; ``dist (2, N)``, left alone when there is none)."""
+    updates (``v (2, 2, N)``, written here; zeros for a frozen run) and the agent's Q filter
+    (``qb``, ``qa (1, order + 1)``, ``qzi (1, order)``), the updates Q filtered into
+    ``uff (2, 2, N)`` if ``filt`` (else the caller filters), and the gauge noise and disturbance
+    both trials share (common random numbers: ``noise (2, N + 1)``; ``dist (2, N)``, left alone
+    when there is none)."""
     n = uff.shape[2]
     qpad = 3 * (q_order + 1)
     pmax = max(qpad, bqpad)
     r = idx[j]
     # this run's Q filter (scipy.signal.butter and lfilter_zi, compiled)
     _butter_c(g[j, 4:5], q_order, fs, qb, qa, qzi)
-    v[:] = 0.0
     # --- learning update and Q filter: agent (v[0]), baseline (v[1]); zero when frozen -----
-    if not was[j]:
+    # (an update writes every sample of its row)
+    if was[j]:
+        v[0] = 0.0
+    else:
         _update_row_c(scheme, g[j], u[r], e[r], eps[r], direction[r], v[0])
-    if not base_was[j]:
+    if base_was[j]:
+        v[1] = 0.0
+    else:
         _update_row_c(0, g_base, u_base[r], e_base[r], eps[r], direction[r], v[1])
     if filt and _q_is_order2_c(q_order, bqzi, bqpad):
         ext4 = np.empty((4, n + 2 * qpad))
@@ -439,7 +444,7 @@ def _fused_group(gi, A, B, C, cpl, c0, c1, ulim, hyst, x0, uf0, ref, path_kind, 
     uff = np.empty((2 * GROUP_RUNS, 2, n))
     noise = np.empty((GROUP_RUNS, 2, n + 1))  # one row per run: agent and baseline share it
     dist = np.empty((GROUP_RUNS, 2, n))  # written only when there is a disturbance
-    # the group's runs' rows are zeroed in _fused_inputs; a short group's other rows here
+    # the group's runs' rows are written in _fused_inputs; a short group's other rows zero here
     v = np.empty((2 * GROUP_RUNS, 2, n)) if m == GROUP_RUNS else np.zeros((2 * GROUP_RUNS, 2, n))
     qb = np.empty((GROUP_RUNS, q_order + 1))
     qa = np.empty((GROUP_RUNS, q_order + 1))
