@@ -456,18 +456,22 @@ class StageEngine:
         divergence judged); ``raw``: ``_run_fused``'s outputs."""
         rms_t, max_t, worst_e, worst_u, sat, rms_m, max_m, trk, trk_m, bands = raw
         res = self.last if self.last is not None else self._result_template()
-        args = (
-            idx, rms_t, worst_e, worst_u, sat, max_t, rms_m, max_m, trk, trk_m, bands,
-            np.ascontiguousarray(actions, dtype=np.float64), starting, DIVERGENCE_LIMIT_UM,
-            DIVERGENCE_LIMIT_V, LOG_FLOOR_UM, float(self.noise_floor_um), self.iterations_per_run,
-            OBS_CLIP, self.diverged, self.base_diverged, self.iteration, self.prev_action, self.u,
-            self.u_base, self._hist, self._hist_len, res.obs, res.diverged, res.saturated,
-            res.contour_rms_um, res.contour_max_um, res.contour_rms_measured_um,
-            res.tracking_rms_um, res.baseline_contour_rms_um, res.iteration,
-        )
-        if not finish_step(*args):  # a history full: nothing written yet
+        actions = np.ascontiguousarray(actions, dtype=np.float64)
+
+        def finish() -> bool:
+            return finish_step(
+                idx, rms_t, worst_e, worst_u, sat, max_t, rms_m, max_m, trk, trk_m, bands,
+                actions, starting, DIVERGENCE_LIMIT_UM, DIVERGENCE_LIMIT_V, LOG_FLOOR_UM,
+                float(self.noise_floor_um), self.iterations_per_run, OBS_CLIP, self.diverged,
+                self.base_diverged, self.iteration, self.prev_action, self.u, self.u_base,
+                self._hist, self._hist_len, res.obs, res.diverged, res.saturated,
+                res.contour_rms_um, res.contour_max_um, res.contour_rms_measured_um,
+                res.tracking_rms_um, res.baseline_contour_rms_um, res.iteration,
+            )
+
+        if not finish():  # a history full: nothing written yet; grown, the call reads the new one
             self._grow_history()
-            finish_step(*args[:25], self._hist, *args[26:])
+            finish()
         res.reward[idx] = 0.0 if starting else self._reward(rms_t[: len(idx)], rms_t[len(idx):])
         self.last = res
         return res
