@@ -178,9 +178,12 @@ def test_unresolved_radius_falls_back_to_the_bound(monkeypatch):
     assert cert["rho_bound"] == res["rho_bound"]
 
 
-def test_huge_problems_bound_the_radius_first(monkeypatch):
+@pytest.mark.parametrize("power", [4, 1])
+def test_huge_problems_bound_the_radius_first(monkeypatch, power):
     """Above ``ARPACK_HUGE`` unknowns the radius comes from the weighted-norm bound, without
-    Arnoldi, where the bound certifies; Arnoldi still runs where it does not."""
+    Arnoldi, where the bound certifies; Arnoldi still runs where it does not. Both Arnoldi
+    routes are taken in turn (on M^4, and on M, where the residual check on M^4 fails: which
+    one runs depends on rounding, so on the BLAS kernel)."""
     import stage_env.lifted as lifted
 
     sim = Simulator(make_task("circle", periods=3))
@@ -188,9 +191,9 @@ def test_huge_problems_bound_the_radius_first(monkeypatch):
     calls = []
     real = lifted._rho_matrix_free
 
-    def counted(ls):
+    def counted(ls, power_asked=lifted.RHO_POWER):  # the real signature: (ls, power)
         calls.append(ls.phi)
-        return real(ls)
+        return real(ls, min(power, power_asked))
 
     monkeypatch.setattr(lifted, "_rho_matrix_free", counted)
     monkeypatch.setattr(lifted, "ARPACK_HUGE", 2 * sim.n - 1)
