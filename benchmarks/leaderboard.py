@@ -42,6 +42,10 @@ PAPER_SCHEMES = ("pi", "ilc", "ilc+ccilc", "ilc+nlccilc")
 TUNERS = ("random", "cvxpy", "casadi", "optuna", "rl")
 TUNED_SCHEME = "ilc+nlccilc"
 ITERATIONS = 30
+#: what a method's budget counts (the ``trials`` column counts simulated trials for every method)
+BUDGET_COUNTS = {m: "simulated trials" for m in ("random", "cvxpy", "casadi", "optuna")} | {
+    "rl": "environment steps (each simulates an agent trial and a baseline trial, and each run "
+          "its PI-only first trial)"}
 #: fixed mismatched plants (TOML [truth] overrides on the nominal model)
 PLANTS = {
     "gain+15%": {"preset": "nominal", "gain_scale_x": 1.15, "gain_scale_y": 1.15},
@@ -65,19 +69,23 @@ def cell_name(task: str, method: str, seed: int) -> str:
 
 
 def tune_job(task: str, method: str, budget: int | None = None,
-             policy_dir: str | None = None) -> dict:
+             policy_dir: str | None = None, options: dict | None = None) -> dict:
     """Tune ``method`` once on ``task`` (tuning seed 0, nominal model); never raises. ``rl``
     writes its policy to ``policy_dir`` (a path every worker can read), and its cells run the
-    policy in the loop."""
+    policy in the loop; ``options`` go to the tuner's constructor.
+
+    A killed job leaves no result and runs again on resume: the other tuners from the start
+    (the same seed gives the same gains), ``rl`` from its last checkpoint, which gives the
+    uninterrupted training's policy bit for bit (``tuning.rl.train``)."""
     from tuning import get_tuner
 
     out: dict = {"task": task, "method": method}
     try:
         if method == "rl":  # an interrupted training resumes from its last checkpoint
             resume = policy_dir is not None and (Path(policy_dir) / "checkpoints" / "latest.json").is_file()
-            tuner = get_tuner(method, out=policy_dir, resume=resume)
+            tuner = get_tuner(method, out=policy_dir, resume=resume, **(options or {}))
         else:
-            tuner = get_tuner(method)
+            tuner = get_tuner(method, **(options or {}))
         g = tuner.tune(task, TUNED_SCHEME, budget=budget, seed=0)
         out["gains"] = g.to_dict()
         if method == "rl":
@@ -113,6 +121,7 @@ def run_cell(task: str, method: str, seed: int, tuned: dict | None = None,
             gains = GainSet.from_dict(tuned["gains"])
             cert, tune_s, trials = (gains.tuning["certificate"], gains.tuning["wall_time_s"],
                                     gains.tuning["trials_used"])
+            out["budget"] = gains.tuning["budget_trials"]
         policy = None
         if tuned is not None and tuned.get("policy_dir"):  # rl: the policy in the loop
             from tuning.rl.policy import load_policy, rollout
@@ -163,8 +172,13 @@ def run_leaderboard(tasks=QUICK["tasks"], methods=PAPER_SCHEMES + TUNERS, seeds:
                     out_dir: str | Path = "leaderboard-out", executor: str = "local",
                     address: str | None = None, budgets: dict | None = None,
                     iterations: int = ITERATIONS, plants: dict | None = None,
-                    workers: int | None = None, progress: bool = False) -> dict:
-    """Run (or resume) every cell, then aggregate; returns the leaderboard document."""
+                    workers: int | None = None, progress: bool = False,
+                    tuner_options: dict | None = None) -> dict:
+    """Run (or resume) every cell, then aggregate; returns the leaderboard document.
+
+    ``tuner_options``: method -> keyword arguments of its tuner (for example ``{"rl":
+    {"n_envs": 8}}``). A killed run resumed with the same arguments gives the same table,
+    the timing fields aside (see ``tune_job``)."""
     from tqdm import tqdm
 
     if isinstance(seeds, bool) or not isinstance(seeds, int) or seeds < 1:
@@ -189,7 +203,8 @@ def run_leaderboard(tasks=QUICK["tasks"], methods=PAPER_SCHEMES + TUNERS, seeds:
         return out / "tuned" / cell_name(t, m, "tuned")
 
     jobs = [(t, m, budgets.get(m),
-             str((out / "tuned" / f"{Path(t).stem}__rl_policy").resolve()) if m == "rl" else None)
+             str((out / "tuned" / f"{Path(t).stem}__rl_policy").resolve()) if m == "rl" else None,
+             (tuner_options or {}).get(m))
             for t, m in tuners if not tuned_path(t, m).exists()]
     todo = [c for c in _cells(tasks, methods, seeds) if not (out / "cells" / cell_name(*c)).exists()]
     bar = tqdm(total=len(jobs) + len(todo), desc="leaderboard", disable=not progress, file=sys.stderr)
@@ -311,6 +326,14 @@ def _one_thread(fn, *args):
     return fn(*args)
 
 
+def _budget(row: dict) -> str:
+    """The budget cell: the number and what it counts (steps for ``rl``, trials otherwise)."""
+    b = row.get("budget")
+    if b is None:
+        return ""
+    return f"{b:,} steps" if row["method"] == "rl" else f"{b:,} trials"
+
+
 def _iterations_to_10pct(hist: list[float]) -> int:
     final = hist[-1]
     for i in range(len(hist)):
@@ -345,6 +368,7 @@ def aggregate(cells: list[dict], tasks: list[str], methods: list[str]) -> dict:
                     norm2=float(np.mean(norms)) if norms else None,
                     tuning_time_s=float(np.mean([c["tuning_time_s"] for c in ok])),
                     trials_used=float(np.mean([c["trials_used"] for c in ok])),
+                    budget=ok[0].get("budget"), budget_counts=BUDGET_COUNTS.get(m, ""),
                     history_um=list(np.mean([c["history_um"] for c in ok], axis=0)),
                 )
             rows.append(row)
@@ -395,8 +419,8 @@ def write_outputs(doc: dict, cells: list[dict], out: Path) -> None:
                      f"{'n/a' if w is None else format(1e3 * w, '.1f')} |")
     lines += ["", "## Per task", "",
               "| task | method | RMS (nm) | std | max (nm) | / floor | it. to 10 % | worst plant (nm) "
-              "| divergences | failed | rho | norm2 | tuning (s) | trials |",
-              "|---|---|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|"]
+              "| divergences | failed | rho | norm2 | tuning (s) | budget | trials |",
+              "|---|---|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|"]
 
     def f(v, fmt):
         return "n/a" if v is None else format(v, fmt)
@@ -404,7 +428,7 @@ def write_outputs(doc: dict, cells: list[dict], out: Path) -> None:
     for r in doc["rows"]:
         if "contour_rms_um" not in r:
             lines.append(f"| {r['task']} | {r['method']} | failed |" + " |" * 6
-                         + f" {r['failed']} |" + " |" * 4)
+                         + f" {r['failed']} |" + " |" * 5)
             continue
         lines.append(
             f"| {r['task']} | {r['method']} | {1e3 * r['contour_rms_um']:.2f} | "
@@ -412,7 +436,10 @@ def write_outputs(doc: dict, cells: list[dict], out: Path) -> None:
             f"{r['ratio_to_floor']:.1f} | {r['iterations_to_10pct']:.1f} | "
             f"{1e3 * r['worst_plant_rms_um']:.1f} | {r['divergences']} | {r['failed']} | "
             f"{f(r['rho'], '.4f')} | {f(r['norm2'], '.4f')} | {r['tuning_time_s']:.1f} | "
-            f"{r['trials_used']:.0f} |")
+            f"{_budget(r)} | {r['trials_used']:.0f} |")
+    lines += ["", "Budget: " + "; ".join(f"{m}: {what}" for m, what in BUDGET_COUNTS.items()
+                                        if m in doc["methods"])
+              + ". Trials: the simulated trials each tuner used while tuning."]
     errors = [c for c in cells if "error" in c]
     if errors:
         lines += ["", "## Failed cells", ""]

@@ -1,6 +1,7 @@
 """The leaderboard: ranking rule, resume, failing cells, the Dask executor."""
 
 import json
+from pathlib import Path
 
 import pytest
 
@@ -94,3 +95,104 @@ def test_bad_leaderboard_input(tmp_path):
         run_leaderboard(["circle-200hz"], ["pi"], 1, tmp_path, executor="spark")
     with pytest.raises(ValueError, match="nowhere"):
         run_leaderboard(["nowhere"], ["pi"], 1, tmp_path)
+
+
+# --- a killed run resumes to the same table -------------------------------------------------------
+KILLABLE = {"tasks": ["circle-200hz"], "methods": ["pi", "random", "rl"], "seeds": 2,
+            "iterations": 3, "budgets": {"random": 200, "rl": 2048},  # rl: two rollouts of 1024
+            "plants": {"gain+15%": {"preset": "nominal", "gain_scale_x": 1.15}},
+            "tuner_options": {"rl": {"checkpoint_every": 1024}}}
+TIMING = {"wall_time_s", "tuning_time_s", "train_wall_time_s"}
+
+
+class _Killed(BaseException):
+    """A kill: not an ``Exception``, so neither a tuning job nor a cell records it and goes on."""
+
+
+def _untimed(doc):
+    if isinstance(doc, dict):
+        return {k: _untimed(v) for k, v in doc.items() if k not in TIMING}
+    if isinstance(doc, list):
+        return [_untimed(v) for v in doc]
+    return doc
+
+
+def _kill_on_call(monkeypatch, owner, name: str, at: int, before=None) -> None:
+    """Replace ``owner.name`` by a function that, on its ``at``-th call, runs ``before(*args)``
+    (if given) and is killed; the other calls go through."""
+    real = getattr(owner, name)
+    count = [0]
+
+    def wrapped(*args, **kwargs):
+        count[0] += 1
+        if count[0] == at:
+            if before is not None:
+                before(*args)
+            raise _Killed
+        return real(*args, **kwargs)
+
+    monkeypatch.setattr(owner, name, wrapped)
+
+
+@pytest.fixture(scope="module")
+def uninterrupted(tmp_path_factory):
+    out = tmp_path_factory.mktemp("lb") / "through"
+    return out, run_leaderboard(out_dir=out, workers=1, **KILLABLE)
+
+
+def _arm(point: str, m) -> None:
+    import benchmarks.leaderboard as lb
+    import tuning.base
+    from tuning.rl.vec_env import StageVecEnv
+
+    if point == "tuning":  # the random search's third candidate
+        _kill_on_call(m, tuning.base.Objective, "__call__", 3)
+    elif point == "rl-training":  # mid-way through the second rollout, after the checkpoint
+        _kill_on_call(m, StageVecEnv, "step_wait", 1024 // 16 + 10)
+    elif point == "between-cells":  # two cells written, the third not started
+        _kill_on_call(m, lb, "run_cell", 3)
+    else:  # "cell-write": the second cell's file half written, as a kill leaves it
+        def half_written(path, data):
+            path = Path(path)
+            path.with_name(f".{path.name}.tmp99999").write_text(str(data)[: len(str(data)) // 2])
+
+        real = lb.atomic_write
+        cells = [0]
+
+        def write(path, data):
+            if Path(path).parent.name == "cells":
+                cells[0] += 1
+                if cells[0] == 2:
+                    half_written(path, data)
+                    raise _Killed
+            return real(path, data)
+
+        m.setattr(lb, "atomic_write", write)
+
+
+@pytest.mark.parametrize("point", ["tuning", "rl-training", "between-cells", "cell-write"])
+def test_a_killed_leaderboard_resumes_to_the_uninterrupted_table(uninterrupted, tmp_path,
+                                                                  monkeypatch, point):
+    """Killed during a tuning job, during the RL training, between two cells and while a cell
+    is written, then run again with the same arguments: every field of the table and of every
+    cell equals the uninterrupted run's, the timing fields aside (the RL training resumes from
+    its checkpoint to the same policy, and counts the whole training's trials)."""
+    through, doc = uninterrupted
+    out = tmp_path / "killed"
+    with monkeypatch.context() as m:
+        _arm(point, m)
+        with pytest.raises(_Killed):
+            run_leaderboard(out_dir=out, workers=1, **KILLABLE)
+    if point == "rl-training":
+        assert json.loads((out / "tuned" / "circle-200hz__rl_policy" / "checkpoints"
+                           / "latest.json").read_text())["timesteps"] == 1024
+    resumed = run_leaderboard(out_dir=out, workers=1, **KILLABLE)
+    assert _untimed(resumed) == _untimed(doc)
+    for cell in sorted((through / "cells").glob("*.json")):
+        a = json.loads(cell.read_text())
+        b = json.loads((out / "cells" / cell.name).read_text())
+        assert _untimed(b) == _untimed(a), cell.name
+    rl = json.loads((out / "tuned" / cell_name("circle-200hz", "rl", "tuned")).read_text())
+    assert rl["gains"]["tuning"]["trials_used"] == json.loads(
+        (through / "tuned" / cell_name("circle-200hz", "rl", "tuned")).read_text()
+    )["gains"]["tuning"]["trials_used"]

@@ -146,15 +146,56 @@ def test_same_seed_same_policy(trained, tmp_path, monkeypatch):
         torch.testing.assert_close(a[k], b[k], rtol=0, atol=0)
 
 
-def test_resume_continues_from_the_last_checkpoint(trained, tmp_path):
+class _Killed(BaseException):
+    """A kill: not an ``Exception``, so nothing on the way records it and goes on."""
+
+
+def _kill_after(monkeypatch, calls: int) -> None:
+    """Make the ``calls + 1``-th ``StageVecEnv.step_wait`` (of any environment) a kill."""
+    real = StageVecEnv.step_wait
+    count = [0]
+
+    def step_wait(self):
+        count[0] += 1
+        if count[0] > calls:
+            raise _Killed
+        return real(self)
+
+    monkeypatch.setattr(StageVecEnv, "step_wait", step_wait)
+
+
+def test_a_killed_training_resumes_to_the_uninterrupted_policy(trained, tmp_path, monkeypatch):
+    """Killed in the middle of its second rollout, after the checkpoint at its first rollout
+    boundary past 1024 steps, then resumed: the same weights bit for bit as the training that
+    ran through (``trained``, the same seed), and the record counts the whole training."""
+    import torch
+
     out = tmp_path / "p"
-    shutil.copytree(trained[0], out)
+    with monkeypatch.context() as m:
+        _kill_after(m, 1024 // 16 + 10)
+        with pytest.raises(_Killed):
+            train(TASK, out, timesteps=STEPS, seed=0, checkpoint_every=1024)
     latest = json.loads((out / "checkpoints" / "latest.json").read_text())
-    assert latest["timesteps"] == STEPS and (out / "checkpoints" / latest["model"]).is_file()
-    rec = train(TASK, out, timesteps=STEPS + 1024, resume=True)
-    assert rec["resumed_from"] == STEPS and rec["timesteps"] == STEPS + 1024
+    assert latest["timesteps"] == 1024 and (out / "checkpoints" / latest["state"]).is_file()
+    assert not (out / "policy.pth").exists()
+    rec = train(TASK, out, timesteps=STEPS, seed=0, checkpoint_every=1024, resume=True)
+    a = torch.load(trained[0] / "policy.pth", weights_only=True)
+    b = torch.load(out / "policy.pth", weights_only=True)
+    for k in a:
+        torch.testing.assert_close(a[k], b[k], rtol=0, atol=0)
+    whole = trained[1].tuning["training"]
+    assert rec["resumed_from"] == 1024 and rec["timesteps"] == whole["timesteps"] == STEPS
+    assert rec["trials_simulated"] == whole["trials_simulated"]
+    assert rec["train_wall_time_s"] > 0
     with pytest.raises(ValueError, match="no checkpoint"):
         train(TASK, tmp_path / "empty", timesteps=1024, resume=True)
+
+
+def test_resume_beyond_the_first_budget_continues_the_training(trained, tmp_path):
+    out = tmp_path / "p"
+    shutil.copytree(trained[0], out)
+    rec = train(TASK, out, timesteps=STEPS + 1024, resume=True)
+    assert rec["resumed_from"] == STEPS and rec["timesteps"] == STEPS + 1024  # the end's checkpoint
 
 
 def test_evaluate_policy_cli_writes_table_and_png(trained, tmp_path, capsys):

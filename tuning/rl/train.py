@@ -3,9 +3,13 @@
 ``train(task, out, algo="ppo", ...)`` trains on the task's **nominal** model (a tuner never sees
 the truth plant) in the native vector environment (``StageVecEnv``), with the reward against
 the ILC baseline, observation normalisation (``VecNormalize``), an optional TensorBoard log, a
-progress bar, and a checkpoint every ``checkpoint_every`` steps written atomically to
-``out/checkpoints/`` (model, normalisation, and ``latest.json`` naming them, each written then
-renamed); ``resume=True`` continues from the last checkpoint.
+progress bar, and a checkpoint at the first rollout boundary after every ``checkpoint_every``
+steps, written atomically to ``out/checkpoints/`` (SB3's model file, a pickle of the rest of the
+training's state, and ``latest.json`` naming them, each written then renamed; see
+``save_checkpoint``). ``resume=True`` continues from the last checkpoint and gives the
+uninterrupted training's policy bit for bit on the same machine (the same random numbers in the
+same order: policy sampling, minibatch order, the environments' noise and run seeds); its record
+counts the whole training's steps, trials and wall time.
 
 Warm start: the policy's mean action starts at the task's default gains of the scheme (the
 last layer's bias is set to ``gains_to_action(defaults)``, its weights scaled down), so training
@@ -118,7 +122,8 @@ class _Checkpoint:
     """SB3 callback factory (kept here so that SB3 is imported on use only)."""
 
     @staticmethod
-    def make(out: Path, every: int, progress_total: int | None, deadline: float | None):
+    def make(out: Path, every: int, progress_total: int | None, deadline: float | None,
+             clock: _WallClock, base):
         from stable_baselines3.common.callbacks import BaseCallback
 
         class Checkpoint(BaseCallback):
@@ -135,12 +140,16 @@ class _Checkpoint:
                     self.bar = tqdm(total=progress_total, initial=self.num_timesteps,
                                     unit="step", desc="rl training", dynamic_ncols=True)
 
+            def _on_rollout_start(self) -> None:
+                # a rollout boundary: the previous update is done and no step of the next
+                # rollout is taken, so the checkpoint holds everything the rest reads
+                if self.num_timesteps >= self.next_at:
+                    save_checkpoint(self.model, out, base, clock.elapsed_s())
+                    self.next_at = (self.num_timesteps // every + 1) * every
+
             def _on_step(self) -> bool:
                 if self.bar is not None:
                     self.bar.update(self.model.num_timesteps - self.bar.n)
-                if self.num_timesteps >= self.next_at:
-                    save_checkpoint(self.model, out)
-                    self.next_at += every
                 return deadline is None or time.monotonic() < deadline
 
             def _on_training_end(self) -> None:
@@ -150,24 +159,107 @@ class _Checkpoint:
         return Checkpoint()
 
 
-def save_checkpoint(model, out: Path) -> None:
-    """Model and normalisation to ``out/checkpoints``, then ``latest.json`` (all atomic)."""
+class _WallClock:
+    """Wall time of a training across resumes: the time up to the checkpoint it resumed from
+    plus the time since this process started it."""
+
+    def __init__(self, before_s: float = 0.0) -> None:
+        self.before_s = before_s
+        self.t0 = time.perf_counter()
+
+    def elapsed_s(self) -> float:
+        return self.before_s + time.perf_counter() - self.t0
+
+
+def save_checkpoint(model, out: Path, base, wall_time_s: float) -> None:
+    """The training's whole state to ``out/checkpoints``, then ``latest.json`` naming it (each
+    file atomic; the newest two checkpoints are kept).
+
+    Taken at a rollout boundary, it holds what the rest of the training reads: SB3's model file
+    (weights, optimizer state, step counters, schedules, last observation) and a pickle of the
+    rest: the environments (``base``: learning states, noise-stream positions, run counters and
+    the trial count), the ``VecMonitor`` and ``VecNormalize`` statistics, the random states of
+    Python, NumPy, torch and the action space, the replay buffer of an off-policy algorithm and
+    the wall time so far. ``_restore`` puts them back, so that a resumed training draws the
+    same numbers as an uninterrupted one."""
+    import pickle
+    import random
+
+    import torch as th
+
     ck = Path(out) / "checkpoints"
     ck.mkdir(parents=True, exist_ok=True)
     steps = int(model.num_timesteps)
-    name = f"model_{steps}_steps.zip"
+    name, state_name = f"model_{steps}_steps.zip", f"state_{steps}_steps.pkl"
     atomic_write(ck / name, lambda p: model.save(str(p)) or _fix_zip(p))
+    monitor = model.get_env()
     vn = model.get_vec_normalize_env()
-    norm_name = None
-    if vn is not None:
-        norm_name = f"vecnormalize_{steps}_steps.pkl"
-        atomic_write(ck / norm_name, lambda p: vn.save(str(p)))
-    atomic_write_json(ck / "latest.json", {"timesteps": steps, "model": name, "vecnormalize": norm_name})
+    while hasattr(monitor, "venv") and not hasattr(monitor, "episode_returns"):
+        monitor = monitor.venv
+    state = {
+        "env": base,
+        "monitor": {k: getattr(monitor, k) for k in ("episode_returns", "episode_lengths",
+                                                       "episode_count")},
+        "vecnormalize": None if vn is None else {"rms": pickle.dumps(vn), "returns": vn.returns},
+        # SB3 draws its minibatch order from NumPy's global generator
+        "rng": {"python": random.getstate(), "numpy": np.random.get_state(),  # noqa: NPY002
+                "torch": th.get_rng_state(),
+                "action_space": model.action_space.np_random.bit_generator.state},
+        "model": {k: getattr(model, k, None) for k in _MODEL_STATE},
+        "replay_buffer": getattr(model, "replay_buffer", None),
+        "wall_time_s": wall_time_s,
+    }
+    atomic_write(ck / state_name, pickle.dumps(state, protocol=pickle.HIGHEST_PROTOCOL))
+    atomic_write_json(ck / "latest.json", {"timesteps": steps, "model": name, "state": state_name})
     models = sorted(ck.glob("model_*_steps.zip"), key=lambda q: int(q.stem.split("_")[1]))
     for old in models[:-2]:  # keep the newest two
         s = old.stem.split("_")[1]
         old.unlink(missing_ok=True)
-        (ck / f"vecnormalize_{s}_steps.pkl").unlink(missing_ok=True)
+        (ck / f"state_{s}_steps.pkl").unlink(missing_ok=True)
+
+
+#: the model's attributes that the next rollout reads and the checkpoint keeps beside SB3's file
+_MODEL_STATE = ("_last_obs", "_last_original_obs", "_last_episode_starts", "_episode_num",
+                "ep_info_buffer", "ep_success_buffer")
+
+
+def _restore(out: Path, cls, latest: dict):
+    """The model and environments of the checkpoint ``latest`` (see ``save_checkpoint``);
+    returns ``(model, env, base, wall_time_s)``."""
+    import pickle
+    import random
+
+    import torch as th
+    from stable_baselines3.common.vec_env import VecMonitor
+
+    ck = Path(out) / "checkpoints"
+    if "state" not in latest:
+        raise ValueError(f"--resume: {str(ck / 'latest.json')!r} names no training state (a "
+                         "checkpoint of an older format); train again without --resume")
+    state = pickle.loads((ck / latest["state"]).read_bytes())
+    base = state["env"]
+    env = VecMonitor(base)
+    for k, v in state["monitor"].items():
+        setattr(env, k, v)
+    if state["vecnormalize"] is not None:
+        vn = pickle.loads(state["vecnormalize"]["rms"])
+        vn.set_venv(env)
+        vn.returns = state["vecnormalize"]["returns"]
+        env = vn
+    # without an env at load, SB3 seeds nothing but the global generators, which are set below
+    model = cls.load(str(ck / latest["model"]), env=None, device="cpu")
+    model.set_env(env, force_reset=False)
+    for k, v in state["model"].items():
+        if hasattr(model, k):
+            setattr(model, k, v)
+    if state["replay_buffer"] is not None:
+        model.replay_buffer = state["replay_buffer"]
+    rng = state["rng"]
+    random.setstate(rng["python"])
+    np.random.set_state(rng["numpy"])  # noqa: NPY002 - SB3's minibatch order
+    th.set_rng_state(rng["torch"])
+    model.action_space.np_random.bit_generator.state = rng["action_space"]
+    return model, env, base, float(state["wall_time_s"])
 
 
 def _fix_zip(p) -> None:
@@ -204,7 +296,7 @@ def train(
     ``n_plants - 1`` perturbations of it (``training_plants``), ``n_envs`` runs split over them."""
     import torch as th
 
-    t0 = time.perf_counter()
+    clock = _WallClock()
     cfg: RLConfig = load_config(algo, "iteration", hyperparams)
     total = cfg.n_timesteps if timesteps is None else timesteps
     if isinstance(total, bool) or not isinstance(total, int) or total < 1:
@@ -223,7 +315,6 @@ def train(
     out.mkdir(parents=True, exist_ok=True)
     th.set_num_threads(1)
     plants = training_plants(min(n_plants, n), seed)
-    env, base = make_training_env(nominal, scheme, n, iterations_per_run, cfg.normalize, plants)
     cls = _algo_class(algo)
     ck = out / "checkpoints" / "latest.json"
     resumed_from = None
@@ -231,13 +322,14 @@ def train(
         if not ck.is_file():
             raise ValueError(f"--resume: no checkpoint in {str(out / 'checkpoints')!r}")
         latest = json.loads(ck.read_text())
-        if latest.get("vecnormalize"):
-            from stable_baselines3.common.vec_env import VecNormalize
-
-            env = VecNormalize.load(str(out / "checkpoints" / latest["vecnormalize"]), env.venv)
-        model = cls.load(str(out / "checkpoints" / latest["model"]), env=env, device="cpu")
+        model, env, base, before_s = _restore(out, cls, latest)
+        if base.num_envs != n:
+            raise ValueError(f"--resume: the checkpoint has {base.num_envs} environments, "
+                             f"this training {n}")
+        clock = _WallClock(before_s)
         resumed_from = int(latest["timesteps"])
     else:
+        env, base = make_training_env(nominal, scheme, n, iterations_per_run, cfg.normalize, plants)
         kwargs = dict(cfg.algo_kwargs)
         model = cls(cfg.policy, env, seed=TUNING_SEED_BASE + seed, device="cpu", verbose=0,
                     policy_kwargs=cfg.policy_kwargs,
@@ -253,9 +345,11 @@ def train(
 
         model.set_logger(Logger(folder=None, output_formats=[]))
     if left > 0:
-        cb = _Checkpoint.make(out, checkpoint_every, total if progress else None, deadline)
+        cb = _Checkpoint.make(out, checkpoint_every, total if progress else None, deadline, clock, base)
         model.learn(total_timesteps=left, callback=cb, reset_num_timesteps=resume is False,
                     tb_log_name=f"{algo}_{full.name}")
+        if int(model.num_timesteps) >= total:  # the end is a rollout boundary too
+            save_checkpoint(model, out, base, clock.elapsed_s())
     save_final(model, out)
     return {
         "algo": algo,
@@ -271,10 +365,11 @@ def train(
         "iterations_per_run": iterations_per_run,
         "training_plants": plants,
         "seed": seed,
-        "train_wall_time_s": time.perf_counter() - t0,
+        # the whole training, across resumes (the time lost between a checkpoint and a kill
+        # is not counted), and every trial it simulated
+        "train_wall_time_s": clock.elapsed_s(),
         "trials_simulated": int(base.trials),
-        "obs_norm": _obs_norm(model),
-    }
+    } | {"obs_norm": _obs_norm(model)}
 
 
 def _obs_norm(model) -> dict | None:
