@@ -195,11 +195,16 @@ def cmd_evaluate(args) -> int:
             "input_peak_v": [float(v) for v in fin["input_peak_v"].max(axis=0)],
         },
         "noise_floor_um": h.noise_floor_um,
-        "ratio_to_noise_floor": float(fin["contour_rms_um"].mean() / h.noise_floor_um)
-        if h.noise_floor_um > 0 else None,
         "diverged": bool(h.diverged.any()),
         "saturated": bool(m["saturated"].any()),
     }
+    out.update(h.judge())
+    # the ranked figure's ratio to the floor where the run reaches the horizon, else the final
+    # contour RMS's (``ratio_of`` says which)
+    ranked = "score_um" in out
+    figure = out["score_um"] if ranked else out["final"]["contour_rms_um"]
+    out["ratio_to_noise_floor"] = float(figure / h.noise_floor_um) if h.noise_floor_um > 0 else None
+    out["ratio_of"] = "score_um" if ranked else "final.contour_rms_um"
     if args.json:
         print(json.dumps(out))
         return 0
@@ -215,6 +220,14 @@ def cmd_evaluate(args) -> int:
     print(f"  noise floor           {h.noise_floor_um * 1e3:9.3f} nm   (achieved / floor = "
           f"{ratio:.1f})" if ratio is not None else "  noise floor           0 (no noise)")
     print(f"  diverged {out['diverged']}   saturated {out['saturated']}")
+    sc = out["score"]
+    if "score_um" in out:
+        print(f"  score (worst of iterations {sc['iteration']}-{sc['horizon']}, w = "
+              f"{sc['tracking_weight']:g})  {out['score_um'] * 1e3:.2f} nm   at {sc['iteration']}: "
+              f"{out['score_at_iteration_um'] * 1e3:.2f} nm   at {sc['horizon']}: "
+              f"{out['score_at_horizon_um'] * 1e3:.2f} nm   holds {out['holds']}")
+    else:
+        print(f"  score: {out['score_note']} (--iterations {sc['horizon']})")
     return 0
 
 

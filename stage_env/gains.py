@@ -1,9 +1,10 @@
 """The learning gain set: a small validated value type, JSON in and out.
 
-JSON layout (keys exactly these; ``kp`` and ``kd`` are ``[x, y]`` lists)::
+JSON layout (keys exactly these; ``kp``, ``kd`` and ``ki`` are ``[x, y]`` lists; ``ki`` may be
+left out, for ``[0, 0]``, the paper's PD law)::
 
-    {"kp": [8.0, 8.0], "kd": [4.0, 4.0], "kp_eps": 4.0, "kd_eps": 2.0, "alpha": 1.0,
-     "delta_um": 0.01, "q_cutoff_hz": 1500.0, "q_order": 2}
+    {"kp": [8.0, 8.0], "kd": [4.0, 4.0], "ki": [0.0, 0.0], "kp_eps": 4.0, "kd_eps": 2.0,
+     "alpha": 1.0, "delta_um": 0.01, "q_cutoff_hz": 1500.0, "q_order": 2}
 
 An optional ``"tuning"`` object (how the gains were obtained) is carried along unread.
 """
@@ -21,6 +22,8 @@ from .plant import FS_HZ
 
 _SCALARS = ("kp_eps", "kd_eps", "alpha", "delta_um", "q_cutoff_hz")
 KEYS = ("kp", "kd", *_SCALARS, "q_order")
+#: keys that a gain set's JSON may leave out, with the value they then take
+OPTIONAL = {"ki": [0.0, 0.0]}
 
 
 def _check(name: str, v: Any) -> float:
@@ -43,6 +46,13 @@ class GainSet:
     kp, kd : tuple of float (x, y)
         PD learning function ``L_e`` per axis, ``(L e)(k) = kp e(k+1) + kd (e(k+1) - e(k))``
         [V/um].
+    ki : tuple of float (x, y)
+        Integral term of ``L_e`` [V/(um s)], an extension of the paper's law (default 0, the
+        paper's PD law exactly): ``ki Ts sum_{j=1}^{k+1} e(j)`` is added to ``(L e)(k)``. With
+        integral PI feedback the process sensitivity P vanishes at DC with a phase of +90
+        degrees, so for every PD law ``|1 - L P| > 1`` at low frequencies and learning there only
+        moves the error toward the trial's end; ``L P -> ki / ki_feedback`` at DC with the
+        integral term, so learning contracts there too (README, "Default gains").
     kp_eps, kd_eps : float
         PD learning function ``L_eps`` of the contour error [V/um].
     alpha : float
@@ -57,6 +67,7 @@ class GainSet:
 
     kp: tuple[float, float] = (8.0, 8.0)
     kd: tuple[float, float] = (4.0, 4.0)
+    ki: tuple[float, float] = (0.0, 0.0)
     kp_eps: float = 4.0
     kd_eps: float = 2.0
     alpha: float = 1.0
@@ -66,7 +77,7 @@ class GainSet:
     tuning: dict | None = field(default=None, compare=False, repr=False)
 
     def __post_init__(self) -> None:
-        for name in ("kp", "kd"):
+        for name in ("kp", "kd", "ki"):
             v = getattr(self, name)
             if isinstance(v, int | float) and not isinstance(v, bool):
                 v = (v, v)
@@ -89,7 +100,7 @@ class GainSet:
         return replace(self, **changes)
 
     def to_dict(self) -> dict[str, Any]:
-        d: dict[str, Any] = {"kp": list(self.kp), "kd": list(self.kd)}
+        d: dict[str, Any] = {"kp": list(self.kp), "kd": list(self.kd), "ki": list(self.ki)}
         for name in (*_SCALARS, "q_order"):
             d[name] = getattr(self, name)
         if self.tuning is not None:
@@ -100,13 +111,14 @@ class GainSet:
     def from_dict(cls, d: dict[str, Any]) -> GainSet:
         if not isinstance(d, dict):
             raise ValueError(f"a gain set must be a JSON object, got {type(d).__name__}")
-        unknown = sorted(set(d) - set(KEYS) - {"tuning"})
+        unknown = sorted(set(d) - set(KEYS) - set(OPTIONAL) - {"tuning"})
         if unknown:
             raise ValueError(f"unknown gain key(s) {unknown}; expected {list(KEYS)}")
         missing = [k for k in KEYS if k not in d]
         if missing:
             raise ValueError(f"gain set is missing key(s) {missing}")
-        return cls(**{k: d[k] for k in KEYS}, tuning=d.get("tuning"))
+        return cls(**{k: d[k] for k in KEYS}, **{k: d.get(k, v) for k, v in OPTIONAL.items()},
+                   tuning=d.get("tuning"))
 
     def to_json(self, path: str | Path | None = None) -> str:
         text = json.dumps(self.to_dict(), indent=2) + "\n"

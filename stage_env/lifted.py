@@ -51,7 +51,7 @@ from scipy.sparse.linalg import ArpackNoConvergence, LinearOperator, eigs, eigsh
 
 from .feedback import closed_loop, markov_parameters
 from .gains import GainSet
-from .schemes import _biquad_c, _even_extend_c, check_scheme, q_filter
+from .schemes import TS_S, _biquad_c, _even_extend_c, check_scheme, q_filter
 from .simulate import Simulator
 from .tasks import Task
 
@@ -135,7 +135,7 @@ def _iir2_loop(b, a, zi, x, out, backward):
                 out[r, k] = yk
 
 
-def _matvec_loop(bp, ap, v, kp, kd, cc, kpe, kde, cphi, k, c, qb, qa, qzi, qpad, out):
+def _matvec_loop(bp, ap, v, kp, kd, ki_ts, cc, kpe, kde, cphi, k, c, qb, qa, qzi, qpad, out):
     """``LiftedSystem.matvec`` in one compiled call: the same operations in the same order, so
     the same numbers bit for bit (a test checks). ``bp, ap (2, m)``: the closed loops' lfilter
     coefficients; ``v, out (2, N)``; ``k, c (2, N)``; ``qb, qa (2, mq + 1)``, ``qzi (2, mq)``: Q
@@ -151,9 +151,17 @@ def _matvec_loop(bp, ap, v, kp, kd, cc, kpe, kde, cphi, k, c, qb, qa, qzi, qpad,
     w = np.empty((2, n))
     for a in range(2):
         g1 = kp[a] + kd[a]
-        w[a, 0] = v[a, 0] - (g1 * pv[a, 0] - kd[a] * 0.0)
-        for t in range(1, n):
-            w[a, t] = v[a, t] - (g1 * pv[a, t] - kd[a] * pv[a, t - 1])
+        if ki_ts[a] == 0.0:
+            w[a, 0] = v[a, 0] - (g1 * pv[a, 0] - kd[a] * 0.0)
+            for t in range(1, n):
+                w[a, t] = v[a, t] - (g1 * pv[a, t] - kd[a] * pv[a, t - 1])
+        else:  # the integral term (``LiftedSystem.pid``)
+            acc = 0.0
+            prev = 0.0
+            for t in range(n):
+                acc += pv[a, t]
+                w[a, t] = v[a, t] - ((g1 * pv[a, t] - kd[a] * prev) + ki_ts[a] * acc)
+                prev = pv[a, t]
     if cc:
         s = np.empty(n)
         for t in range(n):
@@ -177,7 +185,7 @@ def _matvec_loop(bp, ap, v, kp, kd, cc, kpe, kde, cphi, k, c, qb, qa, qzi, qpad,
             out[a, t] = qext[a, p + t]
 
 
-def _rmatvec_loop(bp, ap, w, kp, kd, cc, kpe, kde, cphi, k, c, qb, qa, g0, qpad, out):
+def _rmatvec_loop(bp, ap, w, kp, kd, ki_ts, cc, kpe, kde, cphi, k, c, qb, qa, g0, qpad, out):
     """``LiftedSystem.rmatvec`` in one compiled call: the operations of ``rmatvec_numpy`` in
     their order, except the two inner products of Q's adjoint with its zero-input response
     ``g0``, summed here in order rather than by BLAS (so equal to rounding, about 1e-16
@@ -223,6 +231,11 @@ def _rmatvec_loop(bp, ap, w, kp, kd, cc, kpe, kde, cphi, k, c, qb, qa, g0, qpad,
         for t in range(n - 1):
             g[r, t] = g1 * a[r, t] - kd[r] * a[r, t + 1]
         g[r, n - 1] = g1 * a[r, n - 1] - kd[r] * 0.0
+        if ki_ts[r] != 0.0:  # the integral term's adjoint: a sum from the end
+            acc = 0.0
+            for t in range(n - 1, -1, -1):
+                acc += a[r, t]
+                g[r, t] = g[r, t] + ki_ts[r] * acc
     if cc:
         tt = np.empty(n)
         for t in range(n):
@@ -287,6 +300,7 @@ class LiftedSystem:
         self.cc = self.scheme in ("ilc+ccilc", "ilc+nlccilc")
         self.kp = np.asarray(self.gains.kp, dtype=float)
         self.kd = np.asarray(self.gains.kd, dtype=float)
+        self.ki_ts = np.asarray(self.gains.ki, dtype=float) * TS_S
         # the compiled M v / M^T v (``_matvec_loop``, ``_rmatvec_loop``) need Numba, an
         # even-padded Q and closed loops of one lfilter width with a[0] = 1
         widths = {len(b) for b, _ in self.cl} | {len(a) for _, a in self.cl}
@@ -296,7 +310,7 @@ class LiftedSystem:
             g = self.gains
             self._bp = np.array([b for b, _ in self.cl], dtype=float)
             self._ap = np.array([a for _, a in self.cl], dtype=float)
-            self._gain_args = (self.kp, self.kd, self.cc, float(g.kp_eps), float(g.kd_eps),
+            self._gain_args = (self.kp, self.kd, self.ki_ts, self.cc, float(g.kp_eps), float(g.kd_eps),
                                1.0 + self.phi, np.ascontiguousarray(self.k),
                                np.ascontiguousarray(self.c))
             self._qb2, self._qa2 = np.tile(self.q.b, (2, 1)), np.tile(self.q.a, (2, 1))
@@ -319,6 +333,21 @@ class LiftedSystem:
     def pd_t(v: np.ndarray, kp, kd) -> np.ndarray:
         return (kp + kd) * v - kd * _shift_up(v)
 
+    def pid(self, v: np.ndarray) -> np.ndarray:
+        """L_e of both axes on lifted signals ``v (2, N)``: the PD terms and, where ``ki`` is
+        not 0, the integral term ``ki Ts cumsum(v)`` (``schemes.integral_lead``)."""
+        out = self.pd(v, self.kp[:, None], self.kd[:, None])
+        if self.ki_ts.any():
+            out = out + self.ki_ts[:, None] * np.cumsum(v, axis=-1)
+        return out
+
+    def pid_t(self, v: np.ndarray) -> np.ndarray:
+        """The adjoint of ``pid``."""
+        out = self.pd_t(v, self.kp[:, None], self.kd[:, None])
+        if self.ki_ts.any():
+            out = out + self.ki_ts[:, None] * np.cumsum(v[..., ::-1], axis=-1)[..., ::-1]
+        return out
+
     def matvec(self, v: np.ndarray) -> np.ndarray:
         """M v for v = [U_x; U_y] (length 2N): one compiled call (``_matvec_loop``) where Numba
         is installed and Q is even-padded, else ``matvec_numpy``; the same numbers."""
@@ -335,7 +364,7 @@ class LiftedSystem:
         n = self.n
         v = np.asarray(v, dtype=float).reshape(2, n)
         pv = np.stack([self.p(v[0], 0), self.p(v[1], 1)])
-        w = v - self.pd(pv, self.kp[:, None], self.kd[:, None])
+        w = v - self.pid(pv)
         if self.cc:
             s = self.pd(np.sum(self.k * pv, axis=0), self.gains.kp_eps, self.gains.kd_eps)
             w = w - (1.0 + self.phi) * self.c * s
@@ -357,7 +386,7 @@ class LiftedSystem:
         """M^T w by NumPy and SciPy filter calls (the reference of ``rmatvec``)."""
         n = self.n
         a = self.q.apply_adjoint(np.asarray(w, dtype=float).reshape(2, n))
-        g = self.pd_t(a, self.kp[:, None], self.kd[:, None])
+        g = self.pid_t(a)
         if self.cc:
             t = -(1.0 + self.phi) * np.sum(self.c * a, axis=0)
             s = self.pd_t(t, self.gains.kp_eps, self.gains.kd_eps)
@@ -378,16 +407,19 @@ class LiftedSystem:
         """Q's lifted matrix: the filter applied to identity columns (padding included)."""
         return self.q.apply(np.eye(self.n)).T
 
-    def L_dense(self, kp: float, kd: float) -> np.ndarray:
+    def L_dense(self, kp: float, kd: float, ki_ts: float = 0.0) -> np.ndarray:
         n = self.n
-        return (kp + kd) * np.eye(n) - kd * np.eye(n, k=-1)
+        out = (kp + kd) * np.eye(n) - kd * np.eye(n, k=-1)
+        if ki_ts:
+            out += ki_ts * np.tril(np.ones((n, n)))
+        return out
 
     def M_dense(self) -> np.ndarray:
         n = self.n
         Q = self.Q_dense()
         P = [self.P_dense(0), self.P_dense(1)]
         I = np.eye(n)
-        Le = [self.L_dense(self.kp[a], self.kd[a]) for a in range(2)]
+        Le = [self.L_dense(self.kp[a], self.kd[a], self.ki_ts[a]) for a in range(2)]
         M = np.zeros((2 * n, 2 * n))
         if self.scheme == "pi":
             return M
@@ -621,6 +653,8 @@ def _q_operator(ls: LiftedSystem) -> LinearOperator:
 def freq_bounds(ls: LiftedSystem, points: int = 4096) -> tuple[list[float], list[float]]:
     """Per-axis ``sup_w |Q (1 - L P)|`` for L = L_e, and for L = L_e + (1 + alpha) L_eps."""
     w = np.linspace(0.0, np.pi, points)
+    if ls.ki_ts.any():  # the integral term is singular at DC, where L P has a finite limit
+        w[0] = 1e-9
     qmag = ls.q.frequency_response(w)
     lead = np.exp(1j * w)
     g = ls.gains
@@ -629,6 +663,8 @@ def freq_bounds(ls: LiftedSystem, points: int = 4096) -> tuple[list[float], list
     for a in range(2):
         _, pw = signal.freqz(*ls.cl[a], worN=w)
         le = (ls.kp[a] + ls.kd[a]) * lead - ls.kd[a]
+        if ls.ki_ts[a]:
+            le = le + ls.ki_ts[a] * lead / (1.0 - np.exp(-1j * w))
         leps = ((g.kp_eps + g.kd_eps) * lead - g.kd_eps) if ls.cc else 0.0
         out.append(float(np.max(np.abs(qmag * (1 - le * pw)))))
         out_c.append(float(np.max(np.abs(qmag * (1 - (le + (1 + alpha) * leps) * pw)))))

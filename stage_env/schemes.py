@@ -23,6 +23,11 @@ from .plant import FS_HZ
 SCHEMES = ("pi", "ilc", "ilc+ccilc", "ilc+nlccilc")
 #: scheme codes of the compiled update (``_update_row``) and the fused engine step
 SCHEME_CODES = {"ilc": 0, "ilc+ccilc": 1, "ilc+nlccilc": 2}
+#: the sample time [s] of the learning function's integral term
+TS_S = 1.0 / FS_HZ
+#: entries of a gain row (``gain_row``): kp_x, kp_y, kd_x, kd_y, Q cutoff, kp_eps, kd_eps, alpha,
+#: delta, ki_x, ki_y; a row of the first 9 only has no integral term
+GAIN_ROW = 11
 
 
 def _iir_pass_loop(b, a, zi, x, out):
@@ -77,6 +82,18 @@ def pd_lead(e: np.ndarray, kp: np.ndarray | float, kd: np.ndarray | float) -> np
     ``e`` has N + 1 samples along the last axis; the result has N (k = 0 ... N - 1).
     """
     return (kp + kd) * e[..., 1:] - kd * e[..., :-1]
+
+
+def integral_lead(e: np.ndarray, ki: np.ndarray | float) -> np.ndarray:
+    """The learning function's integral term with one-sample lead: ``ki Ts sum_{j=1}^{k+1}
+    e(j)`` (``ki`` in V/(um s)); ``e`` has N + 1 samples, the result N."""
+    return (ki * TS_S) * np.cumsum(e[..., 1:], axis=-1)
+
+
+def gain_row(g: GainSet) -> np.ndarray:
+    """The gain set as the compiled update's row (``GAIN_ROW`` entries)."""
+    return np.array([*g.kp, *g.kd, g.q_cutoff_hz, g.kp_eps, g.kd_eps, g.alpha, g.delta_um, *g.ki],
+                    dtype=float)
 
 
 class ZeroPhaseLowpass:
@@ -367,10 +384,11 @@ def _filtfilt_rows_loop(b, a, zi, padlen, x, out):
 
 def _update_row(scheme, g, u, e, eps, direction, out):
     """SPEC Eqs. 5, 8, 10 for one run before Q: ``out (2, N)`` from ``u (2, N)``, ``e (2, N+1)``,
-    ``eps (N+1)``, ``direction (2, N+1)`` and the gain row ``g (9,)`` (kp_x, kp_y, kd_x, kd_y,
-    Q cutoff, kp_eps, kd_eps, alpha, delta); ``scheme``: 0 ``ilc``, 1 ``ilc+ccilc``, 2
-    ``ilc+nlccilc``. The operations of ``learning_update`` (and ``StageEngine._update``), in
-    their order, so the same numbers bit for bit. The nonlinear gain's samples (a division
+    ``eps (N+1)``, ``direction (2, N+1)`` and the gain row ``g`` (``GAIN_ROW``: kp_x, kp_y,
+    kd_x, kd_y, Q cutoff, kp_eps, kd_eps, alpha, delta, ki_x, ki_y; 9 entries: no integral
+    term); ``scheme``: 0 ``ilc``, 1 ``ilc+ccilc``, 2 ``ilc+nlccilc``. The operations of
+    ``learning_update`` (and ``StageEngine._update``), in their order, so the same numbers
+    bit for bit. The nonlinear gain's samples (a division
     each) go 8 at a time where the lanes exist (``_cc_lanes``, compiled): the same operations
     lane by lane, so the same numbers."""
     n = u.shape[1]
@@ -380,6 +398,12 @@ def _update_row(scheme, g, u, e, eps, direction, out):
         kpkd = kp + kd
         for j in range(n):
             out[a, j] = kpkd * e[a, j + 1] - kd * e[a, j] + u[a, j]
+        if g.shape[0] > 9 and g[9 + a] != 0.0:
+            ki_ts = g[9 + a] * TS_S
+            s = 0.0
+            for j in range(n):
+                s += e[a, j + 1]
+                out[a, j] += ki_ts * s
     if scheme == 0:
         return
     ckp = g[5]
@@ -543,8 +567,7 @@ def learning_update(
                 x = np.broadcast_to(x, (*lead, *x.shape[-m:]))
             return np.ascontiguousarray(x, dtype=float).reshape(-1, *x.shape[-m:])
 
-        g = np.array([*gains.kp, *gains.kd, gains.q_cutoff_hz, gains.kp_eps, gains.kd_eps,
-                      gains.alpha, gains.delta_um], dtype=float)
+        g = gain_row(gains)
         out = np.empty((int(np.prod(lead, dtype=np.int64)), 2, n))
         _learning_update_c(SCHEME_CODES[scheme], g, rows(u, 2), rows(e, 2), rows(eps, 1),
                            rows(direction, 2), q.b, q.a, q.zi, q.padlen, out)
@@ -552,6 +575,8 @@ def learning_update(
     kp = np.asarray(gains.kp)[:, None]
     kd = np.asarray(gains.kd)[:, None]
     v = u + pd_lead(e, kp, kd)
+    if any(gains.ki):
+        v = v + integral_lead(e, np.asarray(gains.ki)[:, None])
     if scheme != "ilc":
         s = pd_lead(eps, gains.kp_eps, gains.kd_eps)
         if scheme == "ilc+nlccilc":

@@ -22,6 +22,7 @@ from .feedback import closed_loop, markov_parameters
 from .gains import GainSet
 from .plant import FS_HZ, coupling_matrix, discretise_nominal, discretise_truth, equilibrium_state
 from .schemes import check_scheme, learning_update
+from .score import ScoreSpec, judge
 from .tasks import Task, load_task
 
 #: A run is declared diverged when a tracking error exceeds this [um] (the stage's stroke is
@@ -743,6 +744,7 @@ class RunHistory:
     noise_floor_um: float
     last: TrialRecord | None = None
     extra: dict = field(default_factory=dict)
+    score: ScoreSpec = field(default_factory=ScoreSpec)
 
     @property
     def diverged(self) -> np.ndarray:
@@ -750,6 +752,11 @@ class RunHistory:
 
     def final(self) -> dict[str, np.ndarray]:
         return {k: v[-1] for k, v in self.metrics.items()}
+
+    def judge(self, spec: ScoreSpec | None = None) -> dict:
+        """The score fields of these runs (``stage_env.score.judge``) under ``spec`` (default:
+        the task's ``[score]``)."""
+        return judge(self.metrics, spec or self.score)
 
 
 class LearningRun:
@@ -853,6 +860,7 @@ def learning_run(
         metrics={k: np.array(v) for k, v in hist.items()},
         noise_floor_um=noise_floor(sim),
         last=run.record,
+        score=task.score,
     )
 
 

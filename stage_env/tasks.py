@@ -28,6 +28,11 @@ A task is written as TOML (see ``stage_env/task_specs/*.toml`` for the named tas
     [gains.ilc]             # default gains per scheme (GainSet keys)
     kp = [8.0, 8.0]
     ...
+
+    [score]                 # how runs are scored (``stage_env.score``)
+    iteration = 30
+    horizon = 200
+    tracking_weight = 0.1
 """
 
 from __future__ import annotations
@@ -44,6 +49,7 @@ from .feedback import PIController
 from .gains import GainSet
 from .plant import NOMINAL_PRESETS, TRUTH_PRESETS, AxisModel, TruthPlant
 from .schemes import SCHEMES
+from .score import ScoreSpec
 from .trajectory import Circle, Lissajous, SampledPath, Square, Trajectory
 
 TRAJECTORY_KINDS = ("circle", "square", "lissajous", "samples")
@@ -52,7 +58,8 @@ _TRAJ_KEYS = {
     "phase_rad", "file", "periods", "measure_periods", "center_um",
 }
 _TRUTH_KEYS = {"preset"} | {f.name for f in fields(TruthPlant)}
-_SECTIONS = {"name", "description", "trajectory", "nominal", "truth", "noise", "feedback", "gains"}
+_SECTIONS = {"name", "description", "trajectory", "nominal", "truth", "noise", "feedback", "gains",
+             "score"}
 
 
 @dataclass(frozen=True)
@@ -95,16 +102,26 @@ class Task:
     noise: NoiseSpec
     feedback: PIController
     default_gains: dict[str, GainSet] = field(default_factory=dict)
+    score: ScoreSpec = field(default_factory=ScoreSpec)
     description: str = ""
     spec: dict = field(default_factory=dict, repr=False, compare=False)
+    #: designed default gains by scheme (``gains_for``), filled on first use
+    _designed: dict = field(default_factory=dict, init=False, repr=False, compare=False)
 
     def gains_for(self, scheme: str) -> GainSet:
-        """The task's default gains for ``scheme`` (the ``ilc+nlccilc`` set when not given)."""
+        """The task's default gains for ``scheme``: its ``[gains.<scheme>]`` table, else the gains
+        that ``stage_env.design.design_gains`` designs from the nominal model (computed once per
+        task; ``pi`` has no learning gains and gets the ``ilc`` set, unused)."""
         if scheme in self.default_gains:
             return self.default_gains[scheme]
-        if "ilc+nlccilc" in self.default_gains:
-            return self.default_gains["ilc+nlccilc"]
-        return GainSet()
+        key = "ilc" if scheme == "pi" else scheme
+        if key not in self._designed:
+            from .design import design_gains
+            from .simulate import Simulator
+
+            nominal = self.with_overrides(truth={"preset": "nominal"})
+            self._designed[key] = design_gains(Simulator(nominal), key, self.score.iteration)
+        return self._designed[key]
 
     def with_overrides(self, **sections: dict[str, Any]) -> Task:
         """A copy with TOML-style overrides, e.g. ``with_overrides(noise={"seed": 3})``."""
@@ -170,6 +187,10 @@ def task_from_dict(spec: dict, name: str = "custom", base: Path | None = None) -
     if unknown:
         raise ValueError(f"unknown section(s) in task spec: {', '.join(unknown)}")
     tr = _section(spec, "trajectory", _TRAJ_KEYS)
+    if base is not None and "file" in tr and not Path(tr["file"]).is_absolute():
+        # the spec keeps the resolved path, so that copies (``with_overrides``) find the file
+        tr = dict(tr, file=str(Path(base) / tr["file"]))
+        spec = dict(spec, trajectory=tr)
     traj = _trajectory(tr, base)
     periods = _int("trajectory", "periods", tr.get("periods", 5), 1)
     measure = _int("trajectory", "measure_periods", tr.get("measure_periods", 1), 1)
@@ -200,6 +221,7 @@ def task_from_dict(spec: dict, name: str = "custom", base: Path | None = None) -
 
     noise = NoiseSpec(**_section(spec, "noise", {"measurement_std_um", "disturbance_std_v", "seed"}))
     fb = PIController(**_section(spec, "feedback", {"kp", "ki", "form"}))
+    score = ScoreSpec.from_dict(_section(spec, "score", {"iteration", "horizon", "tracking_weight"}))
 
     gains_sec = spec.get("gains", {})
     if not isinstance(gains_sec, dict):
@@ -220,6 +242,7 @@ def task_from_dict(spec: dict, name: str = "custom", base: Path | None = None) -
         noise=noise,
         feedback=fb,
         default_gains=defaults,
+        score=score,
         description=str(spec.get("description", "")),
         spec=spec,
     )

@@ -91,8 +91,15 @@ def test_same_seed_same_numbers():
 
 
 def test_reward_is_zero_at_the_baseline_gains():
+    """The agent at the baseline's gains (its action; its integral gains ``ki``, not an action,
+    are the task's for the scheme, here made the baseline's) scores as the baseline."""
+    from stage_env.tasks import load_task
+
+    square = load_task("square")
+    same_ki = dict(square.gains_for("ilc+nlccilc").to_dict(), ki=list(square.gains_for("ilc").ki))
+    task = square.with_overrides(gains={"ilc+nlccilc": same_ki})
     for scheme in ("ilc", "ilc+nlccilc"):
-        env = gym.make("stage_env/FlexureStage-v0", scheme=scheme, task="square")
+        env = gym.make("stage_env/FlexureStage-v0", scheme=scheme, task=task)
         env.reset(seed=1)
         a = env.unwrapped.gains_to_action(env.unwrapped.baseline_gains)
         for _ in range(4):

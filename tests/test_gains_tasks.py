@@ -14,9 +14,14 @@ def test_gain_json_round_trip(tmp_path):
     g.to_json(p)
     d = json.loads(p.read_text())
     assert d["kp"] == [1.5, 2.5] and d["q_order"] == 3
-    assert set(d) == {"kp", "kd", "kp_eps", "kd_eps", "alpha", "delta_um", "q_cutoff_hz",
+    assert set(d) == {"kp", "kd", "ki", "kp_eps", "kd_eps", "alpha", "delta_um", "q_cutoff_hz",
                       "q_order"}
     assert GainSet.from_json(p) == g
+    # a file without the integral gains (the paper's PD law) reads as ki = [0, 0]
+    del d["ki"]
+    assert GainSet.from_dict(d) == g and g.ki == (0.0, 0.0)
+    gi = g.replace(ki=(500.0, 700.0))
+    assert GainSet.from_json(gi.to_json()) == gi
 
 
 @pytest.mark.parametrize(
@@ -24,6 +29,8 @@ def test_gain_json_round_trip(tmp_path):
     [
         ({"kp": [math.nan, 1.0]}, "finite"),
         ({"kd": [1.0, -1.0]}, ">= 0"),
+        ({"ki": [-5.0, 1.0]}, ">= 0"),
+        ({"ki": [math.inf, 1.0]}, "finite"),
         ({"alpha": -0.1}, ">= 0"),
         ({"q_cutoff_hz": 10000.0}, "Nyquist"),
         ({"q_cutoff_hz": 0.0}, "Nyquist"),

@@ -11,6 +11,8 @@ from stage_env.tasks import load_task
 
 GAINS = GainSet(kp=(2.0, 3.0), kd=(4.0, 2.0), kp_eps=1.0, kd_eps=1.5, alpha=0.8,
                 delta_um=0.005, q_cutoff_hz=1500.0, q_order=2)
+#: the same with the learning function's integral term (``GainSet.ki``)
+GAINS_I = GAINS.replace(ki=(800.0, 1200.0))
 
 
 @pytest.fixture(scope="module")
@@ -18,15 +20,17 @@ def sim():
     return Simulator(make_task("circle"))
 
 
+@pytest.mark.parametrize("gains", [GAINS, GAINS_I], ids=["pd", "pid"])
 @pytest.mark.parametrize("scheme", ["ilc", "ilc+ccilc"])
-def test_simulator_iteration_equals_lifted_map(sim, scheme):
-    """No noise, nominal truth, linear contour estimate: U_{i+1} = M U_i + D for 20+ iterations."""
+def test_simulator_iteration_equals_lifted_map(sim, scheme, gains):
+    """No noise, nominal truth, linear contour estimate: U_{i+1} = M U_i + D for 20+ iterations
+    (and so the lifted L is the simulator's, integral term included)."""
     run = LearningRun(sim, scheme, [0], contour="linear")
     us = []
     for _ in range(23):
-        run.step(GAINS)
+        run.step(gains)
         us.append(run.u[0].ravel().copy())
-    ls = LiftedSystem(sim, scheme, GAINS)
+    ls = LiftedSystem(sim, scheme, gains)
     assert not us[0].any()  # U_0 = 0: the PI-only first trial
     D = us[1]  # U_1 = M U_0 + D
     for i in range(1, 22):
@@ -52,11 +56,12 @@ def test_dense_blocks_match_filters(sim, rng):
     np.testing.assert_allclose(resp, ls.P_dense(0)[:, 10], atol=1e-12)
 
 
+@pytest.mark.parametrize("gains", [GAINS, GAINS_I], ids=["pd", "pid"])
 @pytest.mark.parametrize("scheme", SCHEMES)
-def test_matrix_free_agrees_with_dense(scheme):
+def test_matrix_free_agrees_with_dense(scheme, gains):
     sim = Simulator(make_task("circle", periods=3))
-    d = analyze(sim, scheme, GAINS, route="dense")
-    m = analyze(sim, scheme, GAINS, route="matrix-free")
+    d = analyze(sim, scheme, gains, route="dense")
+    m = analyze(sim, scheme, gains, route="matrix-free")
     for k in ("rho", "rho_upper_gain", "norm2", "norm2_robust"):
         assert m[k] == pytest.approx(d[k], rel=1e-6, abs=1e-12), k
     assert d["route"] == "dense" and m["route"] == "matrix-free"
@@ -208,10 +213,11 @@ def test_huge_problems_bound_the_radius_first(monkeypatch, power):
     assert calls and bad["rho"] > 1.0  # the bound could not certify: Arnoldi decided
 
 
+@pytest.mark.parametrize("gains", [GAINS, GAINS_I], ids=["pd", "pid"])
 @pytest.mark.parametrize("scheme", ["ilc", "ilc+nlccilc"])
-def test_compiled_rmatvec_is_the_transpose(sim, rng, scheme):
+def test_compiled_rmatvec_is_the_transpose(sim, rng, scheme, gains):
     """The compiled M^T v equals the NumPy one to rounding, and <M v, w> = <v, M^T w>."""
-    ls = LiftedSystem(sim, scheme, GAINS, 0.4)
+    ls = LiftedSystem(sim, scheme, gains, 0.4)
     v, w = rng.standard_normal((2, 2 * sim.n))
     np.testing.assert_allclose(ls.rmatvec(w), ls.rmatvec_numpy(w), rtol=1e-13, atol=1e-13)
     assert np.dot(ls.matvec(v), w) == pytest.approx(np.dot(v, ls.rmatvec(w)), rel=1e-12)
@@ -262,9 +268,14 @@ def test_robust_bound_covers_every_n(sim, rng):
 
 
 def test_freq_bound_is_one_at_dc_for_pd_learning(sim):
-    """The process sensitivity vanishes at DC (integral PI), so sup |Q (1 - L P)| >= 1."""
+    """The process sensitivity vanishes at DC (integral PI), so sup |Q (1 - L P)| >= 1 for PD
+    learning; the integral term gives L P -> ki / ki_feedback at DC, and with a small enough
+    ki and PD gains the bound is below 1 at every frequency."""
     res = analyze(sim, "ilc", GAINS)
     assert min(res["freq_bound"]) >= 1.0 - 1e-9
+    pid = GainSet(kp=(0.5, 0.5), kd=(0.0, 0.0), ki=(600.0, 600.0), kp_eps=0.0, kd_eps=0.0,
+                  alpha=0.0, delta_um=0.01, q_cutoff_hz=1000.0, q_order=2)
+    assert max(analyze(sim, "ilc", pid)["freq_bound"]) < 1.0
 
 
 def test_pi_scheme_has_zero_map(sim):
@@ -303,10 +314,11 @@ def test_two_row_recursion_is_lfilter_bit_for_bit(rng, order):
             np.testing.assert_array_equal(out[r], ref[::-1] if backward else ref)
 
 
+@pytest.mark.parametrize("gains", [GAINS, GAINS_I], ids=["pd", "pid"])
 @pytest.mark.parametrize("phi", [0.0, 0.7])
 @pytest.mark.parametrize("scheme", ["ilc", "ilc+ccilc", "ilc+nlccilc"])
-def test_compiled_matvec_is_the_numpy_one_bit_for_bit(sim, rng, scheme, phi):
-    ls = LiftedSystem(sim, scheme, GAINS, phi)
+def test_compiled_matvec_is_the_numpy_one_bit_for_bit(sim, rng, scheme, phi, gains):
+    ls = LiftedSystem(sim, scheme, gains, phi)
     assert ls._compiled  # the compiled route is the one in use
     v = rng.standard_normal(2 * sim.n)
     np.testing.assert_array_equal(ls.matvec(v), ls.matvec_numpy(v))

@@ -11,6 +11,7 @@ pytest.importorskip("stable_baselines3")
 
 from stage_env.cli import main  # noqa: E402
 from stage_env.envs.vector import FlexureStageVectorEnv  # noqa: E402
+from stage_env.schemes import GAIN_ROW  # noqa: E402
 from tuning import get_tuner  # noqa: E402
 from tuning.rl.config import load_config  # noqa: E402
 from tuning.rl.policy import MANIFEST_SCHEMA, load_policy, rollout, validate_manifest  # noqa: E402
@@ -215,7 +216,7 @@ def test_sac_trains_saves_and_loads_back(tmp_path):
     assert g.tuning["algo"] == "sac" and g.tuning["certificate"]["certified"]
     pol = load_policy(out)
     ro = rollout(pol, TASK, [0], iterations=2)
-    assert np.isfinite(ro.rms_um).all() and ro.gains.shape == (2, 1, 9)
+    assert np.isfinite(ro.rms_um).all() and ro.gains.shape == (2, 1, GAIN_ROW)
 
 
 def test_cli_trains_a_policy_directory(tmp_path, capsys):

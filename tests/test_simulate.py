@@ -69,7 +69,9 @@ def test_compiled_learning_update_equals_numpy_bit_for_bit(rng, scheme):
     eps = 0.02 * rng.standard_normal((4, n + 1))
     g = sim.task.gains_for("ilc+nlccilc")
     for gains, direction in ((g, rng.standard_normal((4, 2, n + 1))),
-                             (g.replace(delta_um=0.0), sim.normal)):
+                             (g.replace(delta_um=0.0), sim.normal),
+                             (g.replace(ki=(900.0, 0.0)), sim.normal),
+                             (g.replace(ki=(300.0, 1500.0)), rng.standard_normal((4, 2, n + 1)))):
         fast = learning_update(scheme, gains, u, e, eps, direction)
         ref = learning_update(scheme, gains, u, e, eps, direction, fast=False)
         np.testing.assert_array_equal(fast, ref)

@@ -36,6 +36,7 @@ class OptunaTuner(Tuner):
         obj = Objective(sim, scheme, budget, seeds=[TUNING_SEED_BASE + seed])
         d = action_dim(scheme)
         q_order = sim.task.gains_for(scheme).q_order
+        ki = sim.task.gains_for(scheme).ki  # not searched: the task's integral gains
         names = ACTION_NAMES[:d]
         study = optuna.create_study(direction="minimize",
                                     sampler=optuna.samplers.TPESampler(seed=seed))
@@ -45,7 +46,7 @@ class OptunaTuner(Tuner):
         def objective(trial) -> float:
             a = np.array([[trial.suggest_float(n, -1.0, 1.0) for n in names]])
             try:
-                return obj(array_to_gains(actions_to_array(a)[0], scheme, q_order))
+                return obj(array_to_gains(actions_to_array(a, ki)[0], scheme, q_order))
             except BudgetExhausted:
                 trial.study.stop()
                 raise optuna.TrialPruned() from None

@@ -54,7 +54,7 @@ from stage_env.envs.engine import ACTION_SCALES, action_dim, gains_to_action_vec
 from stage_env.feedback import closed_loop, markov_parameters
 from stage_env.gains import GainSet
 from stage_env.lifted import LiftedSystem
-from stage_env.schemes import ZeroPhaseLowpass
+from stage_env.schemes import TS_S, ZeroPhaseLowpass
 from stage_env.simulate import Simulator
 
 from .base import Budget, BudgetExhausted, Objective, Tuner, best_certified
@@ -141,12 +141,14 @@ class Surrogate:
         """RMS of the linear contour error over the measured period after the iterations.
 
         ``gains``: kp (2,), kd (2,), kp_eps, kd_eps, alpha, delta_um, q_cutoff_hz, as numbers
-        (``np_like=numpy``) or casadi expressions (``np_like=casadi``).
+        (``np_like=numpy``) or casadi expressions (``np_like=casadi``); ``ki`` (2,), numbers
+        (the integral term, not searched: the task's).
         """
         cc = self.scheme != "ilc"
         nl = self.scheme == "ilc+nlccilc"
         if np_like is np:
             const, mm, sumsqr = (lambda x: x), (lambda A, v: A @ v), (lambda v: float(v @ v))
+            cumsum = np.cumsum
 
             def shift(v):
                 return np.concatenate([[0.0], v[:-1]])
@@ -156,7 +158,7 @@ class Surrogate:
             # one MX constant node per matrix, shared by every product: a DM operand would be
             # copied into the graph at each of the 2 x 15 x 30 products (1000 x 1000 on a long
             # trial: 8 MB each, 15 GB in all)
-            mm, sumsqr = ca.mtimes, ca.sumsqr
+            mm, sumsqr, cumsum = ca.mtimes, ca.sumsqr, ca.cumsum
 
             def const(x):
                 return ca.MX(ca.DM(x))
@@ -182,6 +184,12 @@ class Surrogate:
         def pd(v, kp, kd):
             return (kp + kd) * v - kd * shift(v)
 
+        ki_ts = [k * TS_S for k in gains.get("ki", (0.0, 0.0))]
+
+        def pid(v, a):
+            out = pd(v, gains["kp"][a], gains["kd"][a])
+            return out + ki_ts[a] * cumsum(v) if ki_ts[a] else out
+
         U = [const(np.zeros(self.n)), const(np.zeros(self.n))]
         eps = None
         for it in range(self.iterations + 1):
@@ -196,7 +204,7 @@ class Surrogate:
                     dl = gains["delta_um"]
                     # the law scales the lead sample's gain: Phi(eps(k + 1)), smooth stand-in
                     s = s * (1.0 + gains["alpha"] * (1.0 - dl / np_like.sqrt(eps * eps + dl * dl)))
-            U = [q_apply(U[a] + pd(E[a], gains["kp"][a], gains["kd"][a]) + K[a] * s)
+            U = [q_apply(U[a] + pid(E[a], a) + K[a] * s)
                  for a in range(2)]
         w = eps[self.window.start : self.window.stop]
         return np_like.sqrt(sumsqr(w) / self.n_measure)
@@ -230,12 +238,14 @@ class CasadiTuner(Tuner):
         for ax, model in enumerate(sim.nominal_axes):
             _, p = signal.freqz(*closed_loop(model, sim.task.feedback)["process"], worN=w)
             zp, z1p = z * p, (z - 1) * p
+            ki_ts = gains.get("ki", (0.0, 0.0))[ax] * TS_S
+            lip = ki_ts * zp / (1.0 - 1.0 / z)  # the integral term's L P (fixed)
             for s in levels:
                 along = isinstance(s, float) and s == 0.0
                 kp = gains["kp"][ax] + (0.0 if along else s * gains["kp_eps"])
                 kd = gains["kd"][ax] + (0.0 if along else s * gains["kd_eps"])
-                re = kp * zp.real + kd * z1p.real
-                im = kp * zp.imag + kd * z1p.imag
+                re = kp * zp.real + kd * z1p.real + lip.real
+                im = kp * zp.imag + kd * z1p.imag + lip.imag
                 one = ca.sqrt((1.0 - re) ** 2 + im**2 + 1e-12)
                 lp = ca.sqrt(re**2 + im**2 + 1e-12)
                 out.append(qmag * (one + r * lp))
@@ -272,7 +282,8 @@ class CasadiTuner(Tuner):
         def gains_of(zz, lib):
             g = [_gain_of(zz[j], j, lib) for j in range(d)]
             out = {"kp": [g[0], g[1]], "kd": [g[2], g[3]], "q_cutoff_hz": g[4],
-                   "kp_eps": 0.0, "kd_eps": 0.0, "alpha": 0.0, "delta_um": start.delta_um}
+                   "kp_eps": 0.0, "kd_eps": 0.0, "alpha": 0.0, "delta_um": start.delta_um,
+                   "ki": list(start.ki)}
             if d >= 7:
                 out["kp_eps"], out["kd_eps"] = g[5], g[6]
             if d >= 9:
@@ -308,7 +319,7 @@ class CasadiTuner(Tuner):
         zopt = np.clip(np.asarray(sol["x"]).ravel(), -1.0, 1.0)
         gv = gains_of(zopt, np)
         tuned = GainSet(kp=(float(gv["kp"][0]), float(gv["kp"][1])),
-                        kd=(float(gv["kd"][0]), float(gv["kd"][1])),
+                        kd=(float(gv["kd"][0]), float(gv["kd"][1])), ki=start.ki,
                         kp_eps=float(gv["kp_eps"]), kd_eps=float(gv["kd_eps"]),
                         alpha=float(gv["alpha"]), delta_um=float(gv["delta_um"]),
                         q_cutoff_hz=float(gv["q_cutoff_hz"]), q_order=order)
@@ -334,7 +345,7 @@ class CasadiTuner(Tuner):
 def _as_dict(g: GainSet) -> dict:
     """A gain set in the surrogate's dict form."""
     return {"kp": list(g.kp), "kd": list(g.kd), "q_cutoff_hz": g.q_cutoff_hz, "kp_eps": g.kp_eps,
-            "kd_eps": g.kd_eps, "alpha": g.alpha, "delta_um": g.delta_um}
+            "kd_eps": g.kd_eps, "alpha": g.alpha, "delta_um": g.delta_um, "ki": list(g.ki)}
 
 
 def convex_starts(sim: Simulator, scheme: str, defaults: GainSet,

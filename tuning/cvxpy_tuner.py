@@ -193,6 +193,7 @@ class CvxpyTuner(Tuner):
         w_h, e0 = _harmonic_weights(sim)
         budget.charge(0)  # the PI-only trial above
         order = sim.task.gains_for(scheme).q_order
+        ki = sim.task.gains_for(scheme).ki
         nyq = sim.path.fs_hz / 2
         cutoffs = [c for c in Q_CUTOFFS_HZ if c < nyq]
         alphas = ALPHAS if scheme == "ilc+nlccilc" else (0.0,)
@@ -218,8 +219,10 @@ class CvxpyTuner(Tuner):
             for (ratio, scale), (value, fc, alpha, x0, status) in order_:
                 for delta in deltas:
                     xv = scale * x0
-                    g = GainSet(kp=(xv[0], xv[1]), kd=(xv[2], xv[3]), kp_eps=xv[4], kd_eps=xv[5],
-                                alpha=alpha, delta_um=delta, q_cutoff_hz=fc, q_order=order)
+                    # ki is not searched: the task's integral gains
+                    g = GainSet(kp=(xv[0], xv[1]), kd=(xv[2], xv[3]), ki=ki, kp_eps=xv[4],
+                                kd_eps=xv[5], alpha=alpha, delta_um=delta, q_cutoff_hz=fc,
+                                q_order=order)
                     solved.append({"q_cutoff_hz": fc, "alpha": alpha, "delta_um": delta,
                                    "cc_ratio": ratio, "scale": scale, "objective": value,
                                    "status": status})

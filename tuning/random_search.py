@@ -30,11 +30,12 @@ class RandomSearchTuner(Tuner):
         q_order = sim.task.gains_for(scheme).q_order
         d = action_dim(scheme)
         candidate = sim.task.gains_for(scheme)
+        ki = candidate.ki  # not searched: the task's integral gains
         try:
             while True:
                 obj(candidate)
                 a = rng.uniform(-1.0, 1.0, (1, d))
-                candidate = array_to_gains(actions_to_array(a)[0], scheme, q_order)
+                candidate = array_to_gains(actions_to_array(a, ki)[0], scheme, q_order)
         except BudgetExhausted:
             pass
         gains, extra = best_certified(sim, scheme, obj.ranked())

@@ -29,8 +29,9 @@ index  gain           unit         scale  knee s  range     schemes
                                                   1
 =====  =============  ===========  =====  ======  ========  =========================
 
-``d`` is 5 for ``ilc``, 7 for ``ilc+ccilc`` and 9 for ``ilc+nlccilc``; ``q_order`` is the task's
-(its default gains for the scheme).
+``d`` is 5 for ``ilc``, 7 for ``ilc+ccilc`` and 9 for ``ilc+nlccilc``; ``q_order`` and the
+integral learning gains ``ki`` (an extension of the paper's law, ``GainSet.ki``) are the task's
+(its default gains for the scheme), not part of the action.
 
 Observation
 -----------
@@ -63,11 +64,14 @@ from ..contour import contour_error
 from ..gains import GainSet
 from ..plant import FS_HZ
 from ..schemes import (
+    GAIN_ROW,
     SCHEME_CODES,
+    TS_S,
     butter_lowpass_batch,
     check_cutoffs,
     check_scheme,
     filtfilt_rows,
+    gain_row,
     nonlinear_gain,
 )
 from ..seeding import pcg64_spawn_array
@@ -92,6 +96,8 @@ from .fused import (
 
 #: Names of the action components, in order (the first ``d`` are used).
 ACTION_NAMES = ("kp_x", "kp_y", "kd_x", "kd_y", "q_cutoff_hz", "kp_eps", "kd_eps", "alpha", "delta_um")
+#: Names of a gain row's columns (``actions_to_array``): the actions', then the integral gains
+GAIN_NAMES = (*ACTION_NAMES, "ki_x", "ki_y")
 #: Scale, knee / low end, high end of each component (see the module docstring).
 ACTION_SCALES = (
     ("log1p", 0.01, 20.0), ("log1p", 0.01, 20.0), ("log1p", 0.01, 20.0), ("log1p", 0.01, 20.0),
@@ -121,25 +127,29 @@ _RATE = np.array([np.log1p(hi / lo) if kind == "log1p" else np.log(hi / lo)
                   for kind, lo, hi in ACTION_SCALES])
 
 
-def actions_to_array(actions: np.ndarray) -> np.ndarray:
-    """Physical gains ``(R, 9)`` (columns ``ACTION_NAMES``) of actions ``(R, d)`` in [-1, 1];
-    the components beyond d are 0 (delta_um: 0.01, unused)."""
+def actions_to_array(actions: np.ndarray, ki: tuple[float, float] = (0.0, 0.0)) -> np.ndarray:
+    """Gain rows ``(R, GAIN_ROW)`` (``schemes.gain_row``: the columns ``ACTION_NAMES``, then
+    ``ki_x, ki_y``) of actions ``(R, d)`` in [-1, 1]; the action components beyond d are 0
+    (delta_um: 0.01, unused); ``ki``: the integral learning gains of every row (not an action:
+    the task's default for the scheme)."""
     a = np.asarray(actions, dtype=float)
     d = a.shape[1]
-    out = np.zeros((a.shape[0], len(ACTION_NAMES)))
+    out = np.zeros((a.shape[0], GAIN_ROW))
     out[:, 8] = 0.01
+    out[:, 9:11] = ki
     x = 0.5 * (np.minimum(np.maximum(a, -1.0), 1.0) + 1.0) * _RATE[:d]
     out[:, :d] = _LO[:d] * np.where(_IS_LOG1P[:d], np.expm1(x), np.exp(x))
     return out
 
 
 def gains_to_array(g: GainSet) -> np.ndarray:
-    return np.array([g.kp[0], g.kp[1], g.kd[0], g.kd[1], g.q_cutoff_hz, g.kp_eps, g.kd_eps,
-                     g.alpha, g.delta_um])
+    """The gain row of ``g`` (``schemes.gain_row``)."""
+    return gain_row(g)
 
 
 def array_to_gains(row: np.ndarray, scheme: str, q_order: int) -> GainSet:
-    """The GainSet of one row of physical gains (unused terms of the scheme set to 0).
+    """The GainSet of one gain row (unused terms of the scheme set to 0; a row of 9 entries has
+    ``ki = 0``).
 
     Rows from ``actions_to_array`` are valid by construction (finite, >= 0, cutoff in
     100 ... 5000 Hz), so the value type's checks are skipped for them (this runs every step).
@@ -149,7 +159,8 @@ def array_to_gains(row: np.ndarray, scheme: str, q_order: int) -> GainSet:
     if scheme == "ilc+ccilc":
         alpha = 0.0
     g = object.__new__(GainSet)
-    for name, value in (("kp", (r[0], r[1])), ("kd", (r[2], r[3])), ("kp_eps", kp_eps),
+    ki = (r[9], r[10]) if len(r) > 9 else (0.0, 0.0)
+    for name, value in (("kp", (r[0], r[1])), ("kd", (r[2], r[3])), ("ki", ki), ("kp_eps", kp_eps),
                         ("kd_eps", kd_eps), ("alpha", alpha), ("delta_um", r[8]),
                         ("q_cutoff_hz", r[4]), ("q_order", int(q_order)), ("tuning", None)):
         object.__setattr__(g, name, value)
@@ -271,6 +282,8 @@ class StageEngine:
         self.q_order = self.task.gains_for(scheme).q_order
         self.baseline_gains = self.task.gains_for("ilc")
         self._base_row = gains_to_array(self.baseline_gains)
+        #: the agent's integral learning gains (the task's for the scheme; not an action)
+        self.ki = self.task.gains_for(scheme).ki
         self.noise_floor_um = noise_floor(sim)
         R, n = self.R, sim.n
         self.u = np.zeros((R, 2, n))
@@ -303,6 +316,7 @@ class StageEngine:
         kp_b, kd_b = np.asarray(self.baseline_gains.kp), np.asarray(self.baseline_gains.kd)
         self._base_kpkd = (kp_b + kd_b)[:, None]
         self._base_kd = kd_b[:, None]
+        self._base_ki_ts = np.asarray(self.baseline_gains.ki)[:, None] * TS_S
         self.obs_dim = OBS_BASE + self.d
         self._arange = np.arange(self.R)
         path = sim.path
@@ -320,9 +334,10 @@ class StageEngine:
             # words, (R, 2, 4) uint64 (stage_env.seeding.pcg64_spawn_array): the kernel draws
             # NumPy's numbers from them and writes them back
             self._pcg = np.zeros((R, 2, 4), dtype=np.uint64)
-            self._g_base = np.zeros(9)
+            self._g_base = np.zeros(GAIN_ROW)
             self._g_base[0:2] = kp_b
             self._g_base[2:4] = kd_b
+            self._g_base[9:11] = self.baseline_gains.ki
 
     # --- runs ----------------------------------------------------------------------------------
     def start(self, idx: np.ndarray, seeds: np.ndarray) -> StepResult:
@@ -353,7 +368,7 @@ class StageEngine:
             # zeros is exactly zero), for agent and baseline alike; it writes the new state
             for arr in (self._e, self._e_base, self._eps, self._dir):
                 arr[idx] = 0.0
-            g = np.zeros((k, len(ACTION_NAMES)))
+            g = np.zeros((k, GAIN_ROW))
             g[:, 4] = self.baseline_gains.q_cutoff_hz
             g[:, 8] = 1.0
             no = np.zeros(k, dtype=bool)
@@ -383,12 +398,12 @@ class StageEngine:
 
     def step(self, idx: np.ndarray, actions: np.ndarray, gains: np.ndarray | None = None) -> StepResult:
         """One learning iteration of runs ``idx`` with clipped actions ``(len(idx), d)``
-        (``gains``: their physical gains, ``actions_to_array(actions)``, if already known)."""
+        (``gains``: their gain rows, ``actions_to_array(actions, self.ki)``, if already known)."""
         idx = np.asarray(idx, dtype=np.int64)
         k = len(idx)
         # all runs (the usual case): slices, so that reads are views
         sel = slice(None) if k == self.R and (k == 1 or (idx == self._arange).all()) else idx
-        g = actions_to_array(actions) if gains is None else gains.copy()
+        g = actions_to_array(actions, self.ki) if gains is None else gains.copy()
         if self.scheme == "ilc":
             g[:, 5:8] = 0.0
         elif self.scheme == "ilc+ccilc":
@@ -580,6 +595,8 @@ class StageEngine:
         np.multiply(kp + kd, e[..., 1:], out=v)
         v -= kd * e[..., :-1]
         v += u
+        if g.shape[1] > 9 and (g[:, 9:11] != 0.0).any():  # the integral term (schemes.integral_lead)
+            v += (g[:, 9:11, None] * TS_S) * np.cumsum(e[..., 1:], axis=-1)
         if self.scheme != "ilc":
             with np.errstate(invalid="ignore", over="ignore"):  # diverged runs: zeroed below
                 s = (g[:, 5:6] + g[:, 6:7]) * eps[:, 1:] - g[:, 6:7] * eps[:, :-1]
@@ -590,6 +607,8 @@ class StageEngine:
         np.multiply(self._base_kpkd, e_base[..., 1:], out=vb)
         vb -= self._base_kd * e_base[..., :-1]
         vb += u_base
+        if any(self.baseline_gains.ki):
+            vb += self._base_ki_ts * np.cumsum(e_base[..., 1:], axis=-1)
         b, a, zi = butter_lowpass_batch(g[:, 4], self.q_order)
         m = self._q_width
         rows = 4 * k

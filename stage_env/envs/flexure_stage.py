@@ -171,7 +171,7 @@ class FlexureStageEnv(gym.Env):
     def action_to_gains(self, action) -> GainSet:
         """The physical gain set of an action (clipped to [-1, 1])."""
         a, _ = check_actions(action, 1, self.action_space.shape[0])
-        return array_to_gains(actions_to_array(a)[0], self.scheme, self.engine.q_order)
+        return array_to_gains(actions_to_array(a, self.engine.ki)[0], self.scheme, self.engine.q_order)
 
     def gains_to_action(self, gains: GainSet) -> np.ndarray:
         """The action that maps to ``gains`` (raises ``ValueError`` if a gain is out of range)."""
@@ -218,7 +218,7 @@ class FlexureStageEnv(gym.Env):
         if self.engine.last is None:
             raise RuntimeError("call reset() before step()")
         a, clipped = check_actions(action, 1, self.action_space.shape[0])
-        g = actions_to_array(a)
+        g = actions_to_array(a, self.engine.ki)
         self._last_gains = array_to_gains(g[0], self.scheme, self.engine.q_order)
         return self.engine.step(self._idx, a, g), bool(clipped[0])
 

@@ -20,8 +20,9 @@ from gymnasium.vector import AutoresetMode, VectorEnv
 from gymnasium.vector.utils import batch_space
 
 from ..gains import GainSet
+from ..schemes import GAIN_ROW
 from .engine import (
-    ACTION_NAMES,
+    GAIN_NAMES,
     OBS_CLIP,
     StageEngine,
     StepResult,
@@ -75,13 +76,13 @@ class FlexureStageVectorEnv(VectorEnv):
         self.baseline_gains: GainSet = self.engine.baseline_gains
         self._rngs: list[np.random.Generator] | None = None
         self._need_new_run = np.ones(num_envs, dtype=bool)
-        self._gains = np.zeros((num_envs, len(ACTION_NAMES)))
+        self._gains = np.zeros((num_envs, GAIN_ROW))
         self._all = np.arange(num_envs)
         self._noise_floor = np.full(num_envs, self.engine.noise_floor_um)
 
     def action_to_gains(self, action) -> GainSet:
         a, _ = check_actions(action, 1, self.single_action_space.shape[0])
-        return array_to_gains(actions_to_array(a)[0], self.scheme, self.engine.q_order)
+        return array_to_gains(actions_to_array(a, self.engine.ki)[0], self.scheme, self.engine.q_order)
 
     def gains_to_action(self, gains: GainSet) -> np.ndarray:
         return gains_to_action_vector(gains, self.scheme)
@@ -114,7 +115,7 @@ class FlexureStageVectorEnv(VectorEnv):
         if self._rngs is None:
             raise RuntimeError("call reset() before step()")
         a, clipped = check_actions(actions, self.num_envs, self.single_action_space.shape[0])
-        self._gains = actions_to_array(a)
+        self._gains = actions_to_array(a, self.engine.ki)
         res = self.engine.step(self._all, a, self._gains)
         obs = res.obs.copy()
         rewards = res.reward.copy()
@@ -164,7 +165,7 @@ class FlexureStageVectorEnv(VectorEnv):
         eng = self.engine
         R = self.num_envs
         info = {
-            "gains": dict(zip(ACTION_NAMES, self._gains.T.copy(), strict=True)),
+            "gains": dict(zip(GAIN_NAMES, self._gains.T.copy(), strict=True)),
             "contour_rms_um": res.contour_rms_um.copy(),
             "contour_max_um": res.contour_max_um.copy(),
             "contour_rms_measured_um": res.contour_rms_measured_um.copy(),

@@ -14,7 +14,7 @@ from typing import Any
 import numpy as np
 
 from stage_env.atomic import atomic_write, atomic_write_json
-from stage_env.envs.engine import ACTION_NAMES
+from stage_env.envs.engine import GAIN_NAMES
 from stage_env.gains import GainSet
 from stage_env.simulate import learning_run
 from stage_env.tasks import load_task
@@ -49,7 +49,7 @@ def evaluate_policy(directory: str | Path, task: str | None = None, seeds=EVAL_S
         "mean_reward": float(reward.mean()),
         "final_ratio_to_baseline": float(ro.rms_um[-1].mean() / ro.baseline_rms_um[-1].mean()),
         "diverged": int(ro.diverged.sum()),
-        "schedule_seed0": [dict(zip(ACTION_NAMES, map(float, g), strict=True)) for g in ro.gains[:, 0]],
+        "schedule_seed0": [dict(zip(GAIN_NAMES, map(float, g), strict=True)) for g in ro.gains[:, 0]],
     }
     gfile = Path(directory) / "gains.json"
     if static and gfile.is_file():

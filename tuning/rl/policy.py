@@ -25,6 +25,7 @@ import numpy as np
 
 from stage_env.envs.engine import StageEngine, actions_to_array, array_to_gains, make_task
 from stage_env.gains import GainSet
+from stage_env.schemes import GAIN_ROW
 from stage_env.tasks import Task
 
 from .config import ALGOS
@@ -198,7 +199,7 @@ def rollout(policy: Policy, task: Task | str, seeds, iterations: int | None = No
     rms = np.empty((K + 1, R))
     base = np.empty((K + 1, R))
     mx = np.empty((K + 1, R))
-    gains = np.empty((K, R, 9))
+    gains = np.empty((K, R, GAIN_ROW))
     rms[0], base[0], mx[0] = res.contour_rms_um, res.baseline_contour_rms_um, res.contour_max_um
     idx = np.arange(R)
     ipr = policy.manifest["iterations_per_run"]
@@ -206,7 +207,7 @@ def rollout(policy: Policy, task: Task | str, seeds, iterations: int | None = No
         if k >= ipr:  # beyond the trained horizon the observation's iteration index stays at 1
             obs[:, 9] = 1.0
         a = policy.act(obs)
-        g = actions_to_array(a)
+        g = actions_to_array(a, eng.ki)
         gains[k] = g
         res = eng.step(idx, a, g)
         obs = res.obs.copy()

@@ -1,0 +1,167 @@
+"""Default learning gains designed from a task's nominal model, with a robustness margin.
+
+A task file without a ``[gains.<scheme>]`` table gets the gains of this rule (``design_gains``);
+the named tasks' tables hold what the rule gives for them (a test checks), so every default has
+the same reason.
+
+The rule
+--------
+In the long-trial (frequency-domain) approximation of ILC with learning function L, Q filter Q
+and nominal process sensitivity P (feedforward to position through the PI loop), the error left
+after i trials at a harmonic w of the path is
+
+    e_i = e_inf + T^i (e_0 - e_inf),   T = Q (1 - L P),   e_inf = e_0 (1 - Q) / (1 - T),
+
+with e_0 the error of the PI-only trial. Among the candidates of ``CANDIDATES`` (PD gains and the
+integral term as multiples of the feedback's kp and ki, and Q cutoffs), the rule keeps those that
+converge monotonically for every plant of the uncertainty class below, with a margin,
+
+    |Q(w)| (|1 - L P(w)| + W(f) |L P(w)|) <= 1 - MARGIN    for every frequency,
+
+and returns the one whose predicted error after ``score.iteration`` trials (harmonics of the
+nominal PI-only trial, both axes), together with the gauge noise the learning feeds back
+(``sigma^2 mean_w |P Q L / (1 - T)|^2``), is least.
+
+The uncertainty class ``W(f)`` [assumed]: a relative plant error of ``R0 = 0.2`` at every
+frequency (gain within -15 % ... +20 % and poles within +-10 % per axis, coupling up to 2 %),
+plus the multiplicative error of one unmodelled unit-DC-gain mode of damping ``MODE_DAMPING``
+(0.01) at or above ``MODE_HZ`` (1.5 kHz) (the paper's model fits to about 100 Hz; a stage of this
+design has its first resonance near 2 kHz). The default gains must hold on every truth plant of
+that class.
+
+Why the integral term
+---------------------
+With integral PI feedback P vanishes at DC with a phase of +90 degrees (``P ~ (1 - z^-1) /
+(ki_fb Ts)``), so for every PD law ``|1 - L P| > 1`` at low frequencies: the monotone condition
+cannot hold there, and the learning of a finite trial converges (rho < 1) only because the
+low-frequency error travels, trial after trial, toward the trial's end and leaves it. That wave
+is why learning "climbs back": on ``circle-200hz`` (noise-free, truth = nominal) the paper's PD
+defaults reach 15 nm at iteration 20, 231 nm at 60 (the wave in the last period) and 16 nm at
+150. The integral term gives ``L P -> ki / ki_fb`` at DC, inside the unit circle, and the rule's
+gains satisfy the monotone condition at every frequency.
+
+For the cross-coupled schemes the rule splits the designed L between the axes and the contour
+error: ``L_e = L / (1 + CC_SHARE s)`` and ``L_eps = CC_SHARE L_pd / (1 + CC_SHARE s)``, with s
+the largest contour level (1 for ``ilc+ccilc``, ``1 + alpha`` for ``ilc+nlccilc``), so that
+across the path, where both act, the learning is the designed one, and along it a fraction.
+"""
+
+from __future__ import annotations
+
+import itertools
+from dataclasses import dataclass
+
+import numpy as np
+from scipy import signal
+
+from .feedback import closed_loop
+from .gains import GainSet
+
+#: relative plant error at every frequency [assumed]
+R0 = 0.2
+#: the lowest frequency of the unmodelled mode [Hz] and its damping [assumed]
+MODE_HZ = 1500.0
+MODE_DAMPING = 0.01
+#: the robust monotone condition's margin below 1
+MARGIN = 0.02
+#: the candidates: kp, kd as multiples of the feedback's kp; ki as a multiple of its ki; Q cutoff
+CANDIDATES = {
+    "kp": (0.5, 1.0, 2.0, 4.0),
+    "kd": (0.0, 2.0, 5.0),
+    "ki": (0.05, 0.1, 1.0 / 6.0, 1.0 / 3.0),
+    "q_cutoff_hz": (800.0, 1200.0, 1800.0),
+}
+#: the share of the designed PD learning given to the contour error (cross-coupled schemes)
+CC_SHARE = 0.25
+#: the nonlinear gain's height and threshold of the designed ``ilc+nlccilc`` gains
+ALPHA = 0.5
+DELTA_UM = 0.01
+Q_ORDER = 2
+#: frequency grid of the robust condition [rad/sample]
+_GRID = np.geomspace(1e-5, np.pi * 0.999, 1500)
+
+
+def uncertainty(f_hz: np.ndarray) -> np.ndarray:
+    """``W(f)``: the relative plant error the default gains must tolerate (see the module)."""
+    x = np.minimum(np.asarray(f_hz, dtype=float) / MODE_HZ, 1.0)
+    z = MODE_DAMPING
+    return R0 + np.abs((x**2 - 2j * z * x) / (1.0 - x**2 + 2j * z * x))
+
+
+@dataclass(frozen=True)
+class Design:
+    """The rule's choice: the gains and the numbers it was chosen by."""
+
+    gains: GainSet
+    robust_peak: float  # max_w |Q| (|1 - L P| + W |L P|)
+    predicted_um: float  # the predicted error (see the module docstring)
+    candidates: int  # how many candidates met the robust condition
+
+
+def _learning(w: np.ndarray, kp: float, kd: float, ki: float, fs_hz: float) -> np.ndarray:
+    z = np.exp(1j * w)
+    return (kp + kd) * z - kd + (ki / fs_hz) * z / (1.0 - 1.0 / z)
+
+
+def design_ilc(sim, iteration: int = 30) -> Design:
+    """The rule for plain ILC on ``sim``'s nominal model (a ``Simulator``)."""
+    fb = sim.task.feedback
+    fs = sim.path.fs_hz
+    rec = sim.trial(np.zeros((1, 2, sim.n)))
+    m = sim.measure
+    e = sim.reference[:, m] - rec.position[0][:, m]
+    spec = np.fft.rfft(e, axis=-1) / e.shape[-1]
+    w_h = 2 * np.pi * np.arange(spec.shape[-1]) / e.shape[-1]
+    keep = (w_h > 0) & (w_h < np.pi)
+    w_h, e0 = w_h[keep], spec[:, keep]
+    p_grid, p_h = [], []
+    for model in sim.nominal_axes:
+        pb, pa = closed_loop(model, fb)["process"]
+        p_grid.append(signal.freqz(pb, pa, worN=_GRID)[1])
+        p_h.append(signal.freqz(pb, pa, worN=w_h)[1])
+    wgt = uncertainty(_GRID * fs / (2 * np.pi))
+    sigma = sim.task.noise.measurement_std_um
+    best, n_ok = None, 0
+    for fq in CANDIDATES["q_cutoff_hz"]:
+        b, a = signal.butter(Q_ORDER, fq, fs=fs)
+        q_grid = np.abs(signal.freqz(b, a, worN=_GRID)[1]) ** 2
+        q_h = np.abs(signal.freqz(b, a, worN=w_h)[1]) ** 2
+        for kp_r, kd_r, ki_r in itertools.product(CANDIDATES["kp"], CANDIDATES["kd"], CANDIDATES["ki"]):
+            kp, kd, ki = kp_r * fb.kp, kd_r * fb.kp, ki_r * fb.ki
+            l_grid = _learning(_GRID, kp, kd, ki, fs)
+            l_h = _learning(w_h, kp, kd, ki, fs)
+            peak, err2 = 0.0, 0.0
+            for ax in range(2):
+                lp = l_grid * p_grid[ax]
+                peak = max(peak, float(np.max(q_grid * (np.abs(1 - lp) + wgt * np.abs(lp)))))
+                t_grid = q_grid * (1 - lp)
+                err2 += sigma**2 * float(np.mean(np.abs(p_grid[ax] * q_grid * l_grid / (1 - t_grid)) ** 2))
+                t_h = q_h * (1 - l_h * p_h[ax])
+                e_inf = e0[ax] * (1 - q_h) / (1 - t_h)
+                e_i = e_inf + t_h**iteration * (e0[ax] - e_inf)
+                err2 += 2.0 * float(np.sum(np.abs(e_i) ** 2))  # one-sided spectrum
+            if peak > 1.0 - MARGIN:
+                continue
+            n_ok += 1
+            pred = float(np.sqrt(err2))
+            if best is None or pred < best[0]:
+                best = (pred, peak, GainSet(kp=(kp, kp), kd=(kd, kd), ki=(ki, ki), kp_eps=0.0,
+                                            kd_eps=0.0, alpha=0.0, delta_um=DELTA_UM,
+                                            q_cutoff_hz=fq, q_order=Q_ORDER))
+    if best is None:
+        raise ValueError(f"task {sim.task.name!r}: no default-gain candidate meets the robust "
+                         "convergence condition; give [gains] in the task file")
+    return Design(best[2], best[1], best[0], n_ok)
+
+
+def design_gains(sim, scheme: str, iteration: int = 30) -> GainSet:
+    """The designed default gains of ``scheme`` (``ilc``, ``ilc+ccilc``, ``ilc+nlccilc``)."""
+    g = design_ilc(sim, iteration).gains
+    if scheme == "ilc":
+        return g
+    alpha = ALPHA if scheme == "ilc+nlccilc" else 0.0
+    s = 1.0 + alpha
+    f = 1.0 / (1.0 + CC_SHARE * s)
+    return g.replace(kp=tuple(f * v for v in g.kp), kd=tuple(f * v for v in g.kd),
+                     ki=tuple(f * v for v in g.ki), kp_eps=CC_SHARE * f * g.kp[0],
+                     kd_eps=CC_SHARE * f * g.kd[0], alpha=alpha)

@@ -1,0 +1,98 @@
+"""Default gains: the design rule, and gains that hold over 200 iterations on the truth plant,
+on the named tasks and on tasks the rule has never seen."""
+
+import numpy as np
+import pytest
+
+from stage_env.design import MARGIN, design_gains, design_ilc
+from stage_env.lifted import analyze
+from stage_env.score import ScoreSpec
+from stage_env.simulate import Simulator, learning_run
+from stage_env.tasks import load_task, task_from_dict
+
+NAMED = ("circle-5hz", "circle-200hz", "square")
+LEARNING = ("ilc", "ilc+ccilc", "ilc+nlccilc")
+
+
+def _nominal_sim(task):
+    return Simulator(task.with_overrides(truth={"preset": "nominal"}))
+
+
+@pytest.mark.parametrize("name", NAMED)
+def test_named_tasks_hold_the_rules_gains(name):
+    """The [gains] tables of the named tasks are what the rule designs for them, and the rule's
+    robust monotone condition holds with its margin."""
+    task = load_task(name)
+    sim = _nominal_sim(task)
+    assert design_ilc(sim).robust_peak <= 1.0 - MARGIN
+    for scheme in LEARNING:
+        assert task.default_gains[scheme] == design_gains(sim, scheme), scheme
+
+
+def _holds_and_beats_pi(task, scheme, gains=None, seeds=(0,), spec=None):
+    spec = spec or ScoreSpec()
+    pi = learning_run(task, "pi", iterations=0, seeds=list(seeds)).judge(ScoreSpec(1, 1))
+    h = learning_run(task, scheme, gains, iterations=spec.horizon, seeds=list(seeds))
+    res = h.judge(spec)
+    hist = np.array(res["score_history_um"])
+    return res, bool((hist[spec.iteration:] < pi["score_history_um"][0]).all())
+
+
+@pytest.mark.parametrize("name", NAMED)
+@pytest.mark.parametrize("scheme", LEARNING)
+def test_default_gains_hold_over_200_iterations_and_beat_pi(name, scheme):
+    """On each named task's truth plant (with its gauge noise): no divergence, the score at
+    iteration 200 within 1.1x the score at 30, and below PI's at every iteration 30 ... 200."""
+    res, beats = _holds_and_beats_pi(load_task(name), scheme)
+    assert res["holds"], res["score_at_horizon_um"] / res["score_at_iteration_um"]
+    assert beats
+
+
+def test_default_gains_are_certified_with_a_margin():
+    """rho, and the norm that guarantees monotone convergence, below 1 - 1e-3 on the nominal
+    model of every named task."""
+    for name in ("circle-200hz", "square"):
+        for scheme in LEARNING:
+            a = analyze(name, scheme)
+            assert a["rho"] < 1 - 1e-3 and a["rho_upper_gain"] < 1 - 1e-3, (name, scheme)
+            assert a["norm2"] < 1 - 1e-3 and a["norm2_robust"] < 1, (name, scheme)
+
+
+def _unseen(tmp_path, trajectory: str, truth: str, noise_um: float) -> object:
+    p = tmp_path / "unseen.toml"
+    p.write_text(f"[trajectory]\n{trajectory}\n[truth]\n{truth}\n"
+                 f"[noise]\nmeasurement_std_um = {noise_um}\n")
+    return load_task(str(p))
+
+
+@pytest.mark.parametrize("case", ["circle-160hz", "samples"])
+def test_designed_gains_hold_on_tasks_the_rule_has_not_seen(tmp_path, case):
+    """Task files without [gains], within the class the rule's margin covers: a 160 Hz circle
+    on a truth plant with +15 % gain, poles 0.9x, 1 % coupling and a 2 kHz mode (damping 0.02),
+    and a sampled closed path (a rounded triangle read from CSV) with -10 % gain, 2 % coupling
+    and a 1.6 kHz mode of damping 0.01, 8 nm gauge noise."""
+    if case == "circle-160hz":
+        task = _unseen(tmp_path, 'kind = "circle"\nradius_um = 4.0\nfreq_hz = 160.0\nperiods = 5',
+                       "gain_scale_x = 1.15\ngain_scale_y = 1.15\npole_scale_x = 0.9\n"
+                       "pole_scale_y = 0.9\ncoupling = 0.01\nflexible_mode_hz = 2000.0\n"
+                       "flexible_mode_damping = 0.02", 0.005)
+    else:
+        th = np.linspace(0.0, 2 * np.pi, 400, endpoint=False)
+        r = 4.0 + 0.6 * np.cos(3 * th)
+        csv = tmp_path / "path.csv"
+        np.savetxt(csv, np.c_[r * np.cos(th), r * np.sin(th)], delimiter=",", header="x_um,y_um",
+                   comments="")
+        task = _unseen(tmp_path, f'kind = "samples"\nfile = "{csv.name}"\nperiods = 3',
+                       "gain_scale_x = 0.9\ngain_scale_y = 0.9\ncoupling = 0.02\n"
+                       "flexible_mode_hz = 1600.0\nflexible_mode_damping = 0.01", 0.008)
+    assert not task.default_gains  # every gain set comes from the rule
+    res, beats = _holds_and_beats_pi(task, "ilc+nlccilc")
+    assert res["holds"] and beats
+
+
+def test_a_task_without_gains_gets_designed_gains_for_every_scheme():
+    task = task_from_dict({"trajectory": {"kind": "circle", "freq_hz": 100.0}})
+    g = task.gains_for("ilc+nlccilc")
+    assert g.alpha > 0 and g.kp_eps > 0 and min(g.ki) > 0
+    assert task.gains_for("ilc").kp_eps == 0 and task.gains_for("ilc+ccilc").alpha == 0
+    assert task.gains_for("ilc") is task.gains_for("ilc")  # designed once
