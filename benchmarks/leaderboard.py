@@ -8,16 +8,20 @@ Each tuner tunes once per task (tuning seed 0, nominal model; written to ``DIR/t
 also writes its policy to ``DIR/tuned/TASK__rl_policy/`` and its cells run that policy in the
 loop, choosing the gains every iteration, on every plant), the paper's schemes ``pi`` ...
 ``ilc+nlccilc`` use the task's default gains. A cell is (task, method, seed): those gains run
-``ITERATIONS`` learning iterations on the task's truth plant with evaluation seed ``seed`` (the
+the task's ``score.horizon`` learning iterations (200) on the task's truth plant with evaluation
+seed ``seed`` (the
 tuners' own seeds start at 10000, so it is unseen) and on every plant of ``PLANTS`` with the same
 noise (common random numbers: every method sees the same noise). The cell is written to
 ``DIR/cells/`` atomically (write, then rename); a run started again with the same ``--out`` skips
 the cells already there, and a cell that fails is recorded with its error.
 
-Ranking rule (stated in the output too): within each task, methods are ordered by mean true
-contour RMS after the last iteration on the truth plant; a method with any divergence (truth
-plant or mismatched plants, any seed) or any failed cell is placed after every method without.
-The overall order is by mean rank over the tasks, ties broken by the mean worst-case plant RMS.
+Ranking rule (stated in the output too): within each task, methods are ordered by the ranked
+score of ``stage_env.score`` (the worst per-trial score ``sqrt(contour^2 + w^2 tracking^2)``
+over iterations 30 ... 200 on the truth plant, mean over seeds); a method that diverges (truth
+plant or mismatched plants, any seed), fails a cell or does not hold (its score at iteration
+200 above 1.1x its score at 30 on the truth plant, any seed) is placed after every method that
+holds. The overall order is by mean rank over the tasks, ties broken by the mean worst score
+over the plants.
 """
 
 from __future__ import annotations
@@ -41,7 +45,6 @@ from stage_env.atomic import atomic_write
 PAPER_SCHEMES = ("pi", "ilc", "ilc+ccilc", "ilc+nlccilc")
 TUNERS = ("random", "cvxpy", "casadi", "optuna", "rl")
 TUNED_SCHEME = "ilc+nlccilc"
-ITERATIONS = 30
 #: what a method's budget counts (the ``trials`` column counts simulated trials for every method)
 BUDGET_COUNTS = {m: "simulated trials" for m in ("random", "cvxpy", "casadi", "optuna")} | {
     "rl": "environment steps (each simulates an agent trial and a baseline trial, and each run "
@@ -56,10 +59,13 @@ PLANTS = {
 QUICK = {"tasks": ("circle-200hz", "square"), "seeds": 3,
          "budgets": {"random": 200, "optuna": 200, "cvxpy": 600, "casadi": 100, "rl": 50_000}}
 RULE = (
-    "Within each task, methods are ordered by mean true contour RMS after the last iteration on "
-    "the truth plant; a method with any divergence (truth or mismatched plants, any seed) or a "
-    "failed cell comes after every method without. Overall order: mean rank over the tasks, "
-    "ties broken by the mean worst-case plant RMS."
+    "Within each task, methods are ordered by the ranked score (the worst per-trial score "
+    "sqrt(contour RMS^2 + w^2 tracking RMS^2), w = the task's tracking_weight (0.1), over "
+    "iterations score.iteration ... score.horizon (30 ... 200) on the truth plant, mean over "
+    "seeds); a method that diverges (truth or mismatched plants, any seed), fails a cell or "
+    "does not hold (score at the horizon above 1.1x the score at iteration 30, truth plant, any "
+    "seed) comes after every method that holds. Overall order: mean rank over the tasks, ties "
+    "broken by the mean worst score over the plants."
 )
 
 
@@ -96,19 +102,27 @@ def tune_job(task: str, method: str, budget: int | None = None,
 
 
 def run_cell(task: str, method: str, seed: int, tuned: dict | None = None,
-             iterations: int = ITERATIONS, plants: dict | None = None) -> dict:
+             iterations: int | None = None, plants: dict | None = None) -> dict:
     """Evaluate one cell (the paper's schemes: the task's default gains; a tuner: the gains of
-    its tuning job ``tuned``); never raises (errors are recorded)."""
+    its tuning job ``tuned``); never raises (errors are recorded).
+
+    ``iterations``: learning iterations of each run (default: the task's ``score.horizon``);
+    the cell is judged by ``stage_env.score.judge`` over iterations ``min(score.iteration, K)``
+    ... ``K``, on the truth plant and on every plant of ``plants``."""
     from stage_env.gains import GainSet
+    from stage_env.score import ScoreSpec, judge
     from stage_env.simulate import learning_run
     from stage_env.tasks import load_task
     from tuning import certify
 
     plants = PLANTS if plants is None else plants
-    out: dict = {"task": task, "method": method, "seed": seed, "iterations": iterations}
+    out: dict = {"task": task, "method": method, "seed": seed}
     t0 = time.perf_counter()
     try:
         t = load_task(task)
+        k = t.score.horizon if iterations is None else iterations
+        spec = ScoreSpec(min(t.score.iteration, k), k, t.score.tracking_weight)
+        out["iterations"] = k
         if method in PAPER_SCHEMES:
             scheme = method
             gains = t.gains_for(scheme)
@@ -129,24 +143,37 @@ def run_cell(task: str, method: str, seed: int, tuned: dict | None = None,
             policy = load_policy(tuned["policy_dir"])
 
         def run(truth):
-            """(history of true contour RMS, final max, diverged, noise floor) on one plant."""
+            """(metrics of one run, its final contour max, noise floor) on one plant."""
             if policy is not None:
-                ro = rollout(policy, t, [seed], iterations, truth=truth)
-                return ro.rms_um[:, 0], ro.max_um[-1, 0], bool(ro.diverged[0]), ro.noise_floor_um
+                ro = rollout(policy, t, [seed], k, truth=truth)
+                div = np.zeros((k + 1, 1), dtype=bool)
+                div[-1] = ro.diverged
+                met = {"contour_rms_um": ro.rms_um, "tracking_rms_um": ro.tracking_um,
+                       "diverged": div}
+                return met, ro.max_um[-1, 0], ro.noise_floor_um
             tt = t if truth is None else t.with_overrides(truth=truth)
-            h = learning_run(tt, scheme, gains, iterations, [seed])
-            return (h.metrics["contour_rms_um"][:, 0], h.final()["contour_max_um"][0],
-                    bool(h.diverged[0]), h.noise_floor_um)
+            h = learning_run(tt, scheme, gains, k, [seed])
+            return h.metrics, h.final()["contour_max_um"][0], h.noise_floor_um
 
-        hist, mx, div, floor = run(None)
+        met, mx, floor = run(None)
+        res = judge(met, spec)
         out.update(
             scheme=scheme,
-            gains={k: v for k, v in gains.to_dict().items() if k != "tuning"},
-            history_um=[float(v) for v in hist],
-            contour_rms_um=float(hist[-1]),
+            gains={key: v for key, v in gains.to_dict().items() if key != "tuning"},
+            history_um=[float(v) for v in met["contour_rms_um"][:, 0]],
+            score_history_um=res["score_history_um"],
+            score_um=res["score_um"],
+            score_at_iteration_um=res["score_at_iteration_um"],
+            score_at_horizon_um=res["score_at_horizon_um"],
+            contour_rms_at_iteration_um=res["contour_rms_at_iteration_um"],
+            contour_rms_um=res["contour_rms_at_horizon_um"],
+            tracking_rms_at_iteration_um=res["tracking_rms_at_iteration_um"],
+            tracking_rms_at_horizon_um=res["tracking_rms_at_horizon_um"],
+            holds=res["holds"],
+            score=res["score"],
             contour_max_um=float(mx),
             noise_floor_um=floor,
-            diverged=div,
+            diverged=bool(met["diverged"][-1, 0]),
             rho=cert.get("rho"), norm2=cert.get("norm2"),
             tuning_time_s=tune_s, trials_used=trials,
             plants={},
@@ -155,8 +182,11 @@ def run_cell(task: str, method: str, seed: int, tuned: dict | None = None,
             out["note"] = ("rl: the policy chooses the gains each iteration; rho/norm2 are its "
                            "static gain set's")
         for name, truth in plants.items():
-            hp, _, dp, _ = run(truth)
-            out["plants"][name] = {"contour_rms_um": float(hp[-1]), "diverged": dp}
+            mp, _, _ = run(truth)
+            rp = judge(mp, spec)
+            out["plants"][name] = {"score_um": rp["score_um"], "holds": rp["holds"],
+                                   "contour_rms_um": float(mp["contour_rms_um"][-1, 0]),
+                                   "diverged": bool(mp["diverged"][-1, 0])}
     except Exception as exc:  # noqa: BLE001 - a failing cell is recorded, the run goes on
         out["error"] = f"{type(exc).__name__}: {exc}"
         out["traceback"] = traceback.format_exc(limit=3)
@@ -171,7 +201,7 @@ def _cells(tasks, methods, seeds) -> list[tuple[str, str, int]]:
 def run_leaderboard(tasks=QUICK["tasks"], methods=PAPER_SCHEMES + TUNERS, seeds: int = 3,
                     out_dir: str | Path = "leaderboard-out", executor: str = "local",
                     address: str | None = None, budgets: dict | None = None,
-                    iterations: int = ITERATIONS, plants: dict | None = None,
+                    iterations: int | None = None, plants: dict | None = None,
                     workers: int | None = None, progress: bool = False,
                     tuner_options: dict | None = None) -> dict:
     """Run (or resume) every cell, then aggregate; returns the leaderboard document.
@@ -351,25 +381,41 @@ def aggregate(cells: list[dict], tasks: list[str], methods: list[str]) -> dict:
             ok = [c for c in cs if "error" not in c]
             row: dict = {"task": t, "method": m, "cells": len(cs), "failed": len(cs) - len(ok)}
             if ok:
-                rms = np.array([c["contour_rms_um"] for c in ok])
-                worst = [max([c["contour_rms_um"]] + [p["contour_rms_um"] for p in c["plants"].values()])
+                score = np.array([c["score_um"] for c in ok])
+                worst = [max([c["score_um"]] + [p["score_um"] for p in c["plants"].values()])
                          for c in ok]
                 div = sum(int(c["diverged"]) + sum(int(p["diverged"]) for p in c["plants"].values())
                           for c in ok)
                 rhos = [c["rho"] for c in ok if c.get("rho") is not None]
                 norms = [c["norm2"] for c in ok if c.get("norm2") is not None]
+
+                def mean(key, ok=ok):
+                    return float(np.mean([c[key] for c in ok]))
+
+                def mean_axes(key, ok=ok):
+                    return [float(v) for v in np.mean([c[key] for c in ok], axis=0)]
+
                 row.update(
-                    contour_rms_um=float(rms.mean()), contour_rms_std_um=float(rms.std()),
-                    contour_max_um=float(np.mean([c["contour_max_um"] for c in ok])),
-                    ratio_to_floor=float(rms.mean() / max(ok[0]["noise_floor_um"], 1e-12)),
+                    score_um=float(score.mean()), score_std_um=float(score.std()),
+                    score_at_iteration_um=mean("score_at_iteration_um"),
+                    score_at_horizon_um=mean("score_at_horizon_um"),
+                    contour_rms_at_iteration_um=mean("contour_rms_at_iteration_um"),
+                    contour_rms_um=mean("contour_rms_um"),
+                    tracking_rms_at_iteration_um=mean_axes("tracking_rms_at_iteration_um"),
+                    tracking_rms_at_horizon_um=mean_axes("tracking_rms_at_horizon_um"),
+                    contour_max_um=mean("contour_max_um"),
+                    ratio_to_floor=float(score.mean() / max(ok[0]["noise_floor_um"], 1e-12)),
+                    holds=all(c["holds"] for c in ok),
+                    plants_hold=all(p["holds"] for c in ok for p in c["plants"].values()),
                     iterations_to_10pct=float(np.mean([_iterations_to_10pct(c["history_um"]) for c in ok])),
-                    worst_plant_rms_um=float(np.mean(worst)), divergences=div,
+                    worst_plant_score_um=float(np.mean(worst)), divergences=div,
                     rho=float(np.mean(rhos)) if rhos else None,
                     norm2=float(np.mean(norms)) if norms else None,
-                    tuning_time_s=float(np.mean([c["tuning_time_s"] for c in ok])),
-                    trials_used=float(np.mean([c["trials_used"] for c in ok])),
+                    tuning_time_s=mean("tuning_time_s"),
+                    trials_used=mean("trials_used"),
                     budget=ok[0].get("budget"), budget_counts=BUDGET_COUNTS.get(m, ""),
                     history_um=list(np.mean([c["history_um"] for c in ok], axis=0)),
+                    score_history_um=list(np.mean([c["score_history_um"] for c in ok], axis=0)),
                 )
             rows.append(row)
     return {"rule": RULE, "tasks": tasks, "methods": methods, "rows": rows,
@@ -384,18 +430,19 @@ def rank(rows: list[dict], tasks: list[str], methods: list[str]) -> list[dict]:
         rs = [r for r in rows if r["task"] == t]
 
         def key(r):
-            bad = r["failed"] > 0 or r.get("divergences", 1) > 0 or "contour_rms_um" not in r
-            return (bad, r.get("contour_rms_um", np.inf))
+            bad = (r["failed"] > 0 or r.get("divergences", 1) > 0 or "score_um" not in r
+                   or not r.get("holds", False))
+            return (bad, r.get("score_um", np.inf))
 
         for i, r in enumerate(sorted(rs, key=key)):
             ranks[r["method"]].append(i + 1)
-            worst[r["method"]].append(r.get("worst_plant_rms_um", np.inf))
+            worst[r["method"]].append(r.get("worst_plant_score_um", np.inf))
     order = sorted(methods, key=lambda m: (np.mean(ranks[m]), np.mean(worst[m])))
     out = []
     for i, m in enumerate(order):
         w = float(np.mean(worst[m]))
         out.append({"place": i + 1, "method": m, "mean_rank": float(np.mean(ranks[m])),
-                    "mean_worst_plant_rms_um": w if np.isfinite(w) else None})
+                    "mean_worst_plant_score_um": w if np.isfinite(w) else None})
     return out
 
 
@@ -412,31 +459,43 @@ def write_outputs(doc: dict, cells: list[dict], out: Path) -> None:
              f"Machine: {platform.machine()}, {os.cpu_count()} cores, Python "
              f"{platform.python_version()}, NumPy {numpy.__version__}, SciPy {scipy.__version__}. "
              f"Mismatched plants: {', '.join(doc['plants'])}.", "", "## Ranking", "",
-             "| place | method | mean rank | mean worst-plant RMS (nm) |", "|---:|---|---:|---:|"]
+             "| place | method | mean rank | mean worst-plant score (nm) |", "|---:|---|---:|---:|"]
     for r in doc["ranking"]:
-        w = r["mean_worst_plant_rms_um"]
+        w = r["mean_worst_plant_score_um"]
         lines.append(f"| {r['place']} | {r['method']} | {r['mean_rank']:.2f} | "
                      f"{'n/a' if w is None else format(1e3 * w, '.1f')} |")
     lines += ["", "## Per task", "",
-              "| task | method | RMS (nm) | std | max (nm) | / floor | it. to 10 % | worst plant (nm) "
-              "| divergences | failed | rho | norm2 | tuning (s) | budget | trials |",
-              "|---|---|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|"]
+              "Score: the ranked figure (worst over the judged iterations). Contour and tracking "
+              "RMS (true, nm; tracking per axis x / y) at iteration 30 and at the horizon.", "",
+              "| task | method | score (nm) | std | contour @30 | contour @200 | tracking @30 "
+              "| tracking @200 | score / floor | holds | worst plant score (nm) | divergences "
+              "| failed | rho | norm2 | tuning (s) | budget | trials |",
+              "|---|---|---:|---:|---:|---:|---:|---:|---:|---|---:|---:|---:|---:|---:|---:|---:|---:|"]
 
     def f(v, fmt):
         return "n/a" if v is None else format(v, fmt)
 
+    def nm(v):
+        return f"{1e3 * v:.2f}"
+
+    def nm2(v):
+        return f"{1e3 * v[0]:.1f} / {1e3 * v[1]:.1f}"
+
     for r in doc["rows"]:
-        if "contour_rms_um" not in r:
-            lines.append(f"| {r['task']} | {r['method']} | failed |" + " |" * 6
+        if "score_um" not in r:
+            lines.append(f"| {r['task']} | {r['method']} | failed |" + " |" * 9
                          + f" {r['failed']} |" + " |" * 5)
             continue
+        holds = "yes" if r["holds"] else "no"
+        if r["holds"] and not r["plants_hold"]:
+            holds = "yes (not on every plant)"
         lines.append(
-            f"| {r['task']} | {r['method']} | {1e3 * r['contour_rms_um']:.2f} | "
-            f"{1e3 * r['contour_rms_std_um']:.2f} | {1e3 * r['contour_max_um']:.1f} | "
-            f"{r['ratio_to_floor']:.1f} | {r['iterations_to_10pct']:.1f} | "
-            f"{1e3 * r['worst_plant_rms_um']:.1f} | {r['divergences']} | {r['failed']} | "
-            f"{f(r['rho'], '.4f')} | {f(r['norm2'], '.4f')} | {r['tuning_time_s']:.1f} | "
-            f"{_budget(r)} | {r['trials_used']:.0f} |")
+            f"| {r['task']} | {r['method']} | {nm(r['score_um'])} | {nm(r['score_std_um'])} | "
+            f"{nm(r['contour_rms_at_iteration_um'])} | {nm(r['contour_rms_um'])} | "
+            f"{nm2(r['tracking_rms_at_iteration_um'])} | {nm2(r['tracking_rms_at_horizon_um'])} | "
+            f"{r['ratio_to_floor']:.1f} | {holds} | {1e3 * r['worst_plant_score_um']:.1f} | "
+            f"{r['divergences']} | {r['failed']} | {f(r['rho'], '.4f')} | {f(r['norm2'], '.4f')} | "
+            f"{r['tuning_time_s']:.1f} | {_budget(r)} | {r['trials_used']:.0f} |")
     lines += ["", "Budget: " + "; ".join(f"{m}: {what}" for m, what in BUDGET_COUNTS.items()
                                         if m in doc["methods"])
               + ". Trials: the simulated trials each tuner used while tuning."]
@@ -447,8 +506,9 @@ def write_outputs(doc: dict, cells: list[dict], out: Path) -> None:
     atomic_write(out / "leaderboard.md", "\n".join(lines) + "\n")
     atomic_write(out / "leaderboard.json", json.dumps(doc, indent=1))
     buf = io.StringIO()
-    keys = ["task", "method", "cells", "failed", "contour_rms_um", "contour_rms_std_um",
-            "contour_max_um", "ratio_to_floor", "iterations_to_10pct", "worst_plant_rms_um",
+    keys = ["task", "method", "cells", "failed", "score_um", "score_std_um", "score_at_iteration_um",
+            "score_at_horizon_um", "holds", "plants_hold", "contour_rms_at_iteration_um", "contour_rms_um",
+            "contour_max_um", "ratio_to_floor", "iterations_to_10pct", "worst_plant_score_um",
             "divergences", "rho", "norm2", "tuning_time_s", "trials_used"]
     w = csv.DictWriter(buf, fieldnames=keys, extrasaction="ignore")
     w.writeheader()
@@ -458,11 +518,11 @@ def write_outputs(doc: dict, cells: list[dict], out: Path) -> None:
     fig, axes = plt.subplots(1, len(tasks), figsize=(5.5 * len(tasks), 4), squeeze=False)
     for ax, t in zip(axes[0], tasks, strict=True):
         for r in doc["rows"]:
-            if r["task"] == t and "history_um" in r:
-                ax.semilogy(1e3 * np.maximum(np.array(r["history_um"]), 1e-9), label=r["method"])
+            if r["task"] == t and "score_history_um" in r:
+                ax.semilogy(1e3 * np.maximum(np.array(r["score_history_um"]), 1e-9), label=r["method"])
         ax.set_title(t)
         ax.set_xlabel("iteration")
-        ax.set_ylabel("true contour RMS (nm)")
+        ax.set_ylabel("score (nm): sqrt(contour^2 + w^2 tracking^2)")
     axes[0][0].legend(fontsize=7)
     fig.tight_layout()
     b = io.BytesIO()

@@ -1,8 +1,11 @@
 """The paper's experiments (SPEC section 5): PI, ILC, ILC & CCILC, ILC & nonlinear CCILC on
 ``circle-5hz``, ``circle-200hz`` and ``square``; tables, figures and a finding-by-finding check.
 
-Run with ``stage-ilc paper --out DIR`` (or ``python -m benchmarks.paper DIR``). Writes
-``paper.md``, ``paper.csv``, ``paper.json`` and PNG figures into DIR, each atomically.
+Run with ``stage-ilc paper --out DIR`` (or ``python -m benchmarks.paper DIR``). Every run goes
+on to the tasks' score horizon (200 iterations): the first table is the contour error at the
+paper's iteration count (30 by default), the second the score of ``stage_env.score`` over the
+whole horizon (whether the learning lasts and keeps its tracking). Writes ``paper.md``,
+``paper.csv``, ``paper.json`` and PNG figures into DIR, each atomically.
 """
 
 from __future__ import annotations
@@ -30,8 +33,9 @@ def _savefig(fig, path: Path) -> None:
     atomic_write(path, buf.getvalue())
 
 
-def run_experiments(iterations: int = 30, seeds=(0, 1, 2), progress: bool = False) -> dict:
-    """All runs; returns ``{task: {scheme: RunHistory}}``."""
+def run_experiments(iterations: int = 200, seeds=(0, 1, 2), progress: bool = False) -> dict:
+    """All runs, ``iterations`` learning iterations each; returns ``{task: {scheme:
+    RunHistory}}``."""
     from tqdm import tqdm
 
     combos = [(t, s) for t in TASKS for s in SCHEMES]
@@ -46,11 +50,12 @@ def run_experiments(iterations: int = 30, seeds=(0, 1, 2), progress: bool = Fals
     return out
 
 
-def rows(results: dict) -> list[dict]:
+def rows(results: dict, at: int | None = None) -> list[dict]:
+    """The contour error table after ``at`` learning iterations (default: the last)."""
     table = []
     for task, per in results.items():
         for scheme, h in per.items():
-            f = h.final()
+            f = h.final() if at is None else {k: v[at] for k, v in h.metrics.items()}
             table.append({
                 "task": task,
                 "scheme": scheme,
@@ -61,6 +66,28 @@ def rows(results: dict) -> list[dict]:
                 "noise_floor_nm": 1e3 * h.noise_floor_um,
                 "ratio_to_floor": float(f["contour_rms_um"].mean()) / h.noise_floor_um,
                 "diverged": bool(h.diverged.any()),
+            })
+    return table
+
+
+def score_rows(results: dict) -> list[dict]:
+    """The score of every run over its task's ``[score]`` window (``RunHistory.judge``)."""
+    table = []
+    for task, per in results.items():
+        for scheme, h in per.items():
+            j = h.judge()
+            if "score_um" not in j:
+                raise ValueError(f"{task}: {j['score_note']}")
+            table.append({
+                "task": task, "scheme": scheme,
+                "score_nm": 1e3 * j["score_um"],
+                "score_at_iteration_nm": 1e3 * j["score_at_iteration_um"],
+                "score_at_horizon_nm": 1e3 * j["score_at_horizon_um"],
+                "contour_rms_at_horizon_nm": 1e3 * j["contour_rms_at_horizon_um"],
+                "tracking_rms_at_horizon_nm": [1e3 * v for v in j["tracking_rms_at_horizon_um"]],
+                "ratio_to_floor": j["score_um"] / h.noise_floor_um,
+                "holds": j["holds"],
+                "iteration": j["score"]["iteration"], "horizon": j["score"]["horizon"],
             })
     return table
 
@@ -109,15 +136,12 @@ def findings(table: list[dict], results: dict | None = None) -> list[tuple[str, 
         if task == "circle-200hz":
             why = (
                 f"The ordering holds at iterations {when}. The cross-coupled term adds "
-                "learning gain along the path normal, so ILC & CCILC (and more so the nonlinear "
-                "gain, which raises that gain where the contour error is large) removes the "
-                "error faster in the first iterations, as the paper reports. Later the "
-                "last-period error of every scheme rises again and falls (a learning transient "
-                "that travels through the trial: it is there with truth = nominal and no noise "
-                "too, so it is not noise or model error) although norm2(M) < 1: the certificate "
-                "bounds the whole-trial input error ||u_i - u*||, which does fall monotonically, "
-                "not the contour error of the last period. The faster schemes reach that "
-                "transient sooner, so which one is ahead depends on the iteration you stop at."
+                "learning along the path normal, and the nonlinear gain more where the contour "
+                "error is large; with the default gains (stage_env/design.py) every scheme gives "
+                "the designed learning across the path and the cross-coupled ones a fraction of "
+                "it along the path, so they converge to about the same error, limited by the Q "
+                "filter that the robustness margin asks for: which one is ahead depends on the "
+                "iteration you stop at."
                 if not held else
                 f"The ordering holds at iterations {when}: the cross-coupled term adds learning "
                 "gain along the path normal, and the nonlinear gain more where the error is "
@@ -129,7 +153,8 @@ def findings(table: list[dict], results: dict | None = None) -> list[tuple[str, 
                 "of the two axes are large and of opposite effect on the contour; CCILC learns "
                 "along the path normal directly, and the nonlinear gain raises that learning "
                 "where the contour error is large (the corners)."
-                + ("" if held else " At the final iteration it does not: see the iteration plot.")
+                + ("" if held else " At the final iteration it does not: the schemes converge "
+                   "to about the same error (see the iteration plot).")
             )
         out.append((f"{label} ILC & nonlinear CCILC < ILC & CCILC < ILC", held, why))
     lo = [r[("circle-5hz", s)] for s in SCHEMES]
@@ -137,21 +162,20 @@ def findings(table: list[dict], results: dict | None = None) -> list[tuple[str, 
     out.append((
         "At 5 Hz the learning schemes bring little over PI",
         little,
-        "PI already tracks a 5 Hz circle to within a few nm (a few times the noise floor). "
-        "What remains is at low frequency, where a feedforward at the plant input barely "
-        "moves the stage (with integral PI the process sensitivity vanishes at DC, so "
-        "|1 - L P| = 1 there for any PD learning function and learning is slow), and the "
-        "contour error is mostly below the nonlinear gain's threshold delta, which leaves the "
-        "nonlinear gain little to do. Learning roughly halves the error by iteration 10, then "
-        "the learning transient described at 200 Hz brings it back to about PI's level or a "
-        "little above by iteration 30 (noise-free runs do the same, so it is not the noise)."
+        "PI already tracks a 5 Hz circle to within a few nm, and what remains is at low "
+        "frequency, where with integral PI the process sensitivity P vanishes at DC: for the "
+        "paper's PD learning function |1 - L P| >= 1 there, so PD learning cannot remove it."
         if little
-        else "Learning gave a large gain at 5 Hz.",
+        else "Not with the default gains: they have an integral term (an extension of the "
+        "paper's PD law, GainSet.ki), which makes L P -> ki / ki_feedback at DC, so learning "
+        "contracts at low frequencies too and takes the error close to the noise floor. The "
+        "paper's finding is what its PD law gives: with integral PI feedback, |1 - L P| >= 1 "
+        "at low frequencies for every PD gain.",
     ))
     return out
 
 
-def markdown(table: list[dict], found, iterations: int, seeds) -> str:
+def markdown(table: list[dict], found, iterations: int, seeds, scores: list[dict] | None = None) -> str:
     lines = [
         "# The paper's experiments, simulated",
         "",
@@ -171,6 +195,26 @@ def markdown(table: list[dict], found, iterations: int, seeds) -> str:
             f"{row['contour_max_measured_nm']:.2f} | {row['noise_floor_nm']:.3f} | "
             f"{row['ratio_to_floor']:.1f} |"
         )
+    if scores:
+        it, hz = scores[0]["iteration"], scores[0]["horizon"]
+        lines += [
+            "", f"## Over {hz} iterations: the score", "",
+            f"The ranked score of `stage_env.score` (the worst per-trial sqrt(contour RMS^2 + "
+            f"0.1^2 tracking RMS^2) over iterations {it} ... {hz}, true errors, mean over seeds), "
+            f"the score at {it} and at {hz}, the contour and tracking RMS at {hz} (tracking x / y), "
+            f"and whether the learning holds (score at {hz} at most 1.1x the score at {it}, no "
+            "divergence).", "",
+            f"| task | scheme | score (nm) | score @{it} (nm) | score @{hz} (nm) | contour @{hz} (nm) "
+            f"| tracking @{hz} (nm) | score / floor | holds |",
+            "|---|---|---:|---:|---:|---:|---:|---:|---|",
+        ]
+        for r in scores:
+            tx, ty = r["tracking_rms_at_horizon_nm"]
+            lines.append(
+                f"| {r['task']} | {LABELS[r['scheme']]} | {r['score_nm']:.2f} | "
+                f"{r['score_at_iteration_nm']:.2f} | {r['score_at_horizon_nm']:.2f} | "
+                f"{r['contour_rms_at_horizon_nm']:.2f} | {tx:.1f} / {ty:.1f} | "
+                f"{r['ratio_to_floor']:.1f} | {'yes' if r['holds'] else 'no'} |")
     lines += ["", "## The paper's findings, one by one", ""]
     for text, ok, why in found:
         lines.append(f"- **{text}**: {'reproduced' if ok else 'not reproduced'}. {why}")
@@ -226,8 +270,10 @@ def figures(results: dict, out: Path) -> list[Path]:
         for scheme, h in per.items():
             rms = 1e3 * h.metrics["contour_rms_um"].mean(axis=1)
             a.semilogy(rms, color=colors[scheme], label=LABELS[scheme])
+            a.semilogy(1e3 * np.array(h.judge()["score_history_um"]), color=colors[scheme],
+                       ls="--", lw=0.8)
         a.axhline(1e3 * h.noise_floor_um, color="k", ls=":", label="noise floor")
-        a.set_title(task)
+        a.set_title(f"{task} (dashed: score)")
         a.set_xlabel("iteration")
         a.set_ylabel("true contour RMS (nm)")
     np.atleast_1d(ax)[0].legend(fontsize=7)
@@ -239,21 +285,36 @@ def figures(results: dict, out: Path) -> list[Path]:
     return paths
 
 
+def _truncated(h, iterations: int):
+    """A view of a run history's first ``iterations`` learning iterations (for the findings,
+    which speak of the paper's iteration count)."""
+    import dataclasses
+
+    return dataclasses.replace(h, metrics={k: v[: iterations + 1] for k, v in h.metrics.items()})
+
+
 def run_paper(out_dir: str | Path = "paper-out", iterations: int = 30, seeds=(0, 1, 2),
               progress: bool = False) -> dict:
-    """Run everything and write the outputs; returns the table and findings."""
+    """Run everything and write the outputs; returns the tables and findings. ``iterations``:
+    the contour table's iteration count (the paper's view); every run goes on to its task's
+    score horizon."""
+    from stage_env.tasks import load_task
+
     out = Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)
-    results = run_experiments(iterations, seeds, progress)
-    table = rows(results)
-    found = findings(table, results)
-    atomic_write(out / "paper.md", markdown(table, found, iterations, seeds))
+    horizon = max([iterations] + [load_task(t).score.horizon for t in TASKS])
+    results = run_experiments(horizon, seeds, progress)
+    table = rows(results, at=iterations)
+    scores = score_rows(results)
+    found = findings(table, {t: {s: _truncated(h, iterations) for s, h in per.items()}
+                             for t, per in results.items()})
+    atomic_write(out / "paper.md", markdown(table, found, iterations, seeds, scores))
     buf = io.StringIO()
     w = csv.DictWriter(buf, fieldnames=list(table[0]))
     w.writeheader()
     w.writerows(table)
     atomic_write(out / "paper.csv", buf.getvalue())
-    doc = {"iterations": iterations, "seeds": list(seeds), "table": table,
+    doc = {"iterations": iterations, "seeds": list(seeds), "table": table, "score_table": scores,
            "findings": [{"finding": t, "reproduced": ok, "why": why} for t, ok, why in found]}
     atomic_write(out / "paper.json", json.dumps(doc, indent=2))
     figs = figures(results, out)

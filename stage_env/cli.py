@@ -114,6 +114,12 @@ def build_parser() -> argparse.ArgumentParser:
                     help="simulated trials the tuner may use (default: the method's; for rl: "
                          "training steps, as --timesteps)")
     tu.add_argument("--seed", type=_nonneg_int, default=0, help="default: 0")
+    tu.add_argument("--certificate", choices=("spectral", "monotone"), default="spectral",
+                    help="what the result must pass: spectral (rho and rho_upper_gain <= 1 - "
+                         "margin, default) or monotone (norm2 <= 1 - margin)")
+    tu.add_argument("--margin", type=float, default=1e-3,
+                    help="the certificate's margin below 1 (default 1e-3: below the numerical "
+                         "uncertainty of rho on long trials)")
     tu.add_argument("--out", required=True,
                     help="gain set JSON to write (with a 'tuning' record); for rl: the policy "
                          "directory (gains.json is written in it)")
@@ -146,7 +152,8 @@ def build_parser() -> argparse.ArgumentParser:
 
     pa = sub.add_parser("paper", help="reproduce the paper's experiments (tables and figures)")
     pa.add_argument("--out", default="paper-out", help="output folder (default: paper-out)")
-    pa.add_argument("--iterations", type=_nonneg_int, default=30, help="default: 30")
+    pa.add_argument("--iterations", type=_nonneg_int, default=30,
+                    help="the contour table's iteration (default: 30); runs go on to the score horizon")
     pa.add_argument("--seeds", type=_seeds, default=[0, 1, 2], help="default: 0,1,2")
     return p
 
@@ -313,7 +320,8 @@ def cmd_tune(args) -> int:
         tuner = get_tuner(args.method)
         budget = args.budget
     task = load_task(args.task)
-    gains = tuner.tune(task, args.scheme, budget=budget, seed=args.seed)
+    gains = tuner.tune(task, args.scheme, budget=budget, seed=args.seed,
+                       certificate=args.certificate, margin=args.margin)
     if args.method != "rl":
         gains.to_json(args.out)
     rec = gains.tuning

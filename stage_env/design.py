@@ -72,7 +72,7 @@ CANDIDATES = {
     "q_cutoff_hz": (800.0, 1200.0, 1800.0),
 }
 #: the share of the designed PD learning given to the contour error (cross-coupled schemes)
-CC_SHARE = 0.25
+CC_SHARE = 0.1
 #: the nonlinear gain's height and threshold of the designed ``ilc+nlccilc`` gains
 ALPHA = 0.5
 DELTA_UM = 0.01

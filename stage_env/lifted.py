@@ -671,13 +671,14 @@ def freq_bounds(ls: LiftedSystem, points: int = 4096) -> tuple[list[float], list
     return out, out_c
 
 
-def below_one(res: dict, key: str = "rho") -> bool:
+def below_one(res: dict, key: str = "rho", limit: float = 1.0) -> bool:
     """Whether ``res[key]`` (a spectral radius of ``analyze``'s result), or where ARPACK could
-    not resolve it its weighted-norm bound ``res[key + "_bound"]``, is below 1."""
+    not resolve it its weighted-norm bound ``res[key + "_bound"]``, is below 1 (or, with
+    ``limit < 1``, at most ``limit``)."""
     v = res.get(key)
     if v is None:
         v = res.get(key + "_bound")
-    return v is not None and v < 1.0
+    return v is not None and (v < 1.0 if limit >= 1.0 else v <= limit)
 
 
 def radius_text(res: dict, key: str, fmt: str = ".4f") -> str:

@@ -12,35 +12,26 @@ TINY = {"tasks": ["circle-200hz"], "methods": ["pi", "ilc", "random"], "seeds": 
         "plants": {"gain+15%": {"preset": "nominal", "gain_scale_x": 1.15}}}
 
 
+def _row(task, method, score, worst, divergences=0, holds=True, failed=0):
+    return {"task": task, "method": method, "failed": failed, "divergences": divergences,
+            "holds": holds, "score_um": score, "worst_plant_score_um": worst}
+
+
 def test_ranking_follows_the_stated_rule():
-    rows = [  # two tasks; b diverges on task 1, c failed on task 2
-        {"task": "t1", "method": "a", "failed": 0, "divergences": 0,
-         "contour_rms_um": 2.0, "worst_plant_rms_um": 3.0},
-        {"task": "t1", "method": "b", "failed": 0, "divergences": 1,
-         "contour_rms_um": 1.0, "worst_plant_rms_um": 9.0},
-        {"task": "t1", "method": "c", "failed": 0, "divergences": 0,
-         "contour_rms_um": 3.0, "worst_plant_rms_um": 4.0},
-        {"task": "t2", "method": "a", "failed": 0, "divergences": 0,
-         "contour_rms_um": 2.0, "worst_plant_rms_um": 3.0},
-        {"task": "t2", "method": "b", "failed": 0, "divergences": 0,
-         "contour_rms_um": 1.0, "worst_plant_rms_um": 2.0},
+    rows = [  # two tasks; b diverges on task 1, c failed on task 2, d does not hold on task 2
+        _row("t1", "a", 2.0, 3.0), _row("t1", "b", 1.0, 9.0, divergences=1),
+        _row("t1", "c", 3.0, 4.0), _row("t1", "d", 2.5, 2.5),
+        _row("t2", "a", 2.0, 3.0), _row("t2", "b", 1.0, 2.0),
         {"task": "t2", "method": "c", "failed": 1, "cells": 1},
+        _row("t2", "d", 0.5, 0.5, holds=False),
     ]
-    r = rank(rows, ["t1", "t2"], ["a", "b", "c"])
-    # t1: a (1), c (2), b (3, diverged); t2: b (1), a (2), c (3, failed)
-    assert [x["method"] for x in r] == ["a", "b", "c"]
-    assert [x["mean_rank"] for x in r] == [1.5, 2.0, 2.5]
-    # a tie in mean rank is broken by the worst-case plant RMS
-    rows2 = [dict(x) for x in rows[:3]]
-    rows2[1]["divergences"] = 0  # now t1: b, a, c
-    rows2 += [{"task": "t2", "method": "a", "failed": 0, "divergences": 0, "contour_rms_um": 1.0,
-               "worst_plant_rms_um": 1.0},
-              {"task": "t2", "method": "b", "failed": 0, "divergences": 0, "contour_rms_um": 2.0,
-               "worst_plant_rms_um": 2.0},
-              {"task": "t2", "method": "c", "failed": 0, "divergences": 0, "contour_rms_um": 3.0,
-               "worst_plant_rms_um": 3.0}]
-    r2 = rank(rows2, ["t1", "t2"], ["a", "b", "c"])
-    assert [x["method"] for x in r2] == ["a", "b", "c"]  # a and b both 1.5: a's worst is lower
+    r = rank(rows, ["t1", "t2"], ["a", "b", "c", "d"])
+    # t1: a (1), d (2), c (3), b (4, diverged); t2: b (1), a (2), then d (held not) and c
+    # (failed) after every method that holds, by score: d (3), c (4)
+    assert [x["method"] for x in r] == ["a", "d", "b", "c"]
+    assert [x["mean_rank"] for x in r] == [1.5, 2.5, 2.5, 3.5]
+    # the tie of d and b in mean rank is broken by the worst score over the plants: d's is lower
+    assert r[1]["mean_worst_plant_score_um"] < r[2]["mean_worst_plant_score_um"]
 
 
 def test_resume_skips_finished_cells_and_gives_the_same_table(tmp_path):
@@ -59,6 +50,10 @@ def test_resume_skips_finished_cells_and_gives_the_same_table(tmp_path):
     assert kept.stat().st_mtime_ns == mtime
     assert doc2["rows"] == doc1["rows"] and doc2["ranking"] == doc1["ranking"]
     assert (out / "leaderboard.md").read_text().count("| circle-200hz |") == 3
+    ilc = next(x for x in doc2["rows"] if x["method"] == "ilc")
+    for k in ("score_um", "score_at_iteration_um", "score_at_horizon_um", "holds",
+              "contour_rms_at_iteration_um", "tracking_rms_at_horizon_um", "ratio_to_floor"):
+        assert k in ilc, k
 
 
 @pytest.mark.parametrize("executor, workers", [("dask", 1), ("local", 2)])

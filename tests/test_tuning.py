@@ -205,3 +205,34 @@ def test_optuna_baseline_is_deterministic_and_within_budget():
     a = get_tuner("optuna").tune("circle-200hz", "ilc", budget=100, seed=1)
     b = get_tuner("optuna").tune("circle-200hz", "ilc", budget=100, seed=1)
     assert a == b and a.tuning["trials_used"] <= 100 and a.tuning["certificate"]["certified"]
+
+
+def test_certificate_has_a_margin_and_a_monotone_kind(capsys):
+    """``rho <= 1 - margin`` (spectral, the default) or ``norm2 <= 1 - margin`` (monotone): the
+    default ILC gains of circle-200hz (rho about 0.92, norm2 about 0.96) pass both with the
+    default margin, fail the spectral rule when the margin reaches past rho, and pass the
+    spectral but fail the monotone rule in between; bad rules are refused."""
+    from tuning.base import CertificateRule
+
+    g = nominal_task("circle-200hz").gains_for("ilc")
+    ref = analyze(Simulator(nominal_task("circle-200hz")), "ilc", g)
+    rho, n2 = ref["rho"], ref["norm2"]
+    assert rho < n2 < 1 - 1e-3
+    assert certify("circle-200hz", "ilc", g)["certified"]
+    assert certify("circle-200hz", "ilc", g, CertificateRule("monotone"))["certified"]
+    past_rho = 1 - rho + 1e-3
+    assert not certify("circle-200hz", "ilc", g, CertificateRule("spectral", past_rho))["certified"]
+    between = 1 - (rho + n2) / 2
+    cert = certify("circle-200hz", "ilc", g, CertificateRule("spectral", between))
+    assert cert["certified"] and cert["rule"] == {"kind": "spectral", "margin": between}
+    assert not certify("circle-200hz", "ilc", g, CertificateRule("monotone", between))["certified"]
+    assert len(cert["freq_bound"]) == 2
+    for bad in (("spectral", -0.1), ("spectral", 1.0), ("lyapunov", 0.01)):
+        with pytest.raises(ValueError):
+            CertificateRule(*bad)
+    from stage_env.cli import main
+
+    assert main(["tune", "circle-200hz", "--method", "default", "--margin", "1.5", "--out",
+                 "/dev/null"]) == 2
+    err = capsys.readouterr().err.strip()
+    assert "margin" in err and "\n" not in err

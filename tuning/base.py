@@ -5,10 +5,14 @@ nominal one (the task's noise levels are kept: a tuner may simulate, on the mode
 returned gain set carries a ``tuning`` record (method, scheme, task, budget, seed, wall time,
 simulated trials used, certificate) and round-trips through the core's gain-set JSON.
 
-Certificate rule (every tuner): a gain set is *certified* when the exact lifted analysis of the
-nominal model gives ``rho < 1`` and ``rho_upper_gain < 1`` (on long trials, where ARPACK cannot
-resolve a radius, its exponentially weighted norm bound ``lifted.rho_bound`` below 1 instead);
-``norm2`` and ``norm2_robust`` are reported beside them. A tuner that cannot certify its best
+Certificate rule (every tuner, ``CertificateRule``): a gain set is *certified* when the exact
+lifted analysis of the nominal model gives ``rho <= 1 - margin`` and ``rho_upper_gain <= 1 -
+margin`` (``kind="spectral"``, the default; on long trials, where ARPACK cannot resolve a radius,
+its exponentially weighted norm bound ``lifted.rho_bound`` instead), or ``norm2 <= 1 - margin``
+(``kind="monotone"``: the error of the whole trial falls at every iteration). Default margin
+1e-3: a radius within 1e-4 of 1 is below the numerical uncertainty of rho on long trials
+(benchmarks/README.md), so "below 1" alone certifies nothing there. ``norm2``, ``norm2_robust``
+and the frequency bound are reported beside them. A tuner that cannot certify its best
 candidate returns the best certified one it found, and says so in
 ``record["certificate"]["note"]``; if none is certified, it raises ``UncertifiedError`` (never
 returns an uncertified gain set silently).
@@ -17,7 +21,7 @@ returns an uncertified gain set silently).
 from __future__ import annotations
 
 import time
-from dataclasses import dataclass, field
+from dataclasses import asdict, dataclass, field
 from typing import Any
 
 import numpy as np
@@ -36,28 +40,57 @@ class UncertifiedError(RuntimeError):
     """No candidate of a tuner passed the certificate."""
 
 
+#: the default certificate margin below 1 (see the module docstring)
+CERT_MARGIN = 1e-3
+CERT_KINDS = ("spectral", "monotone")
+
+
+@dataclass(frozen=True)
+class CertificateRule:
+    """What ``certify`` requires: ``kind`` "spectral" (rho and rho_upper_gain at most ``1 -
+    margin``) or "monotone" (norm2 at most ``1 - margin``)."""
+
+    kind: str = "spectral"
+    margin: float = CERT_MARGIN
+
+    def __post_init__(self) -> None:
+        if self.kind not in CERT_KINDS:
+            raise ValueError(f"unknown certificate {self.kind!r}; choose {' or '.join(CERT_KINDS)}")
+        m = self.margin
+        if isinstance(m, bool) or not isinstance(m, int | float) or not np.isfinite(m) or not 0 <= m < 1:
+            raise ValueError(f"the certificate margin must be a number in [0, 1), got {m!r}")
+
+
 def nominal_task(task: Task | str) -> Task:
     """The task as a tuner sees it: truth plant = nominal model (noise kept)."""
     t = load_task(task)
     return t.with_overrides(truth={"preset": "nominal"})
 
 
-def certify(task: Task | str | Simulator, scheme: str, gains: GainSet) -> dict[str, Any]:
-    """Exact lifted analysis on the nominal model and the certificate verdict."""
+def certify(task: Task | str | Simulator, scheme: str, gains: GainSet,
+            rule: CertificateRule | None = None) -> dict[str, Any]:
+    """Exact lifted analysis on the nominal model and the certificate verdict under ``rule``
+    (default ``CertificateRule()``: spectral, margin 1e-3)."""
+    rule = rule or CertificateRule()
     sim = task if isinstance(task, Simulator) else Simulator(nominal_task(task))
     try:
         # the norms are reported for certified gain sets only (on long trials they cost more
         # than the verdict)
         a = analyze(sim, scheme, gains, norms="if_stable")
     except RuntimeError as exc:  # the eigenvalue solver could not resolve rho: not certified
-        return {"certified": False, "rho": None, "rho_upper_gain": None, "norm2": None,
-                "norm2_robust": None, "route": "matrix-free", "notes": [str(exc)]}
-    # rho < 1 at both ends of the nonlinear gain: the eigenvalue, or where ARPACK could not
-    # resolve it (long trials) the weighted-norm upper bound (``lifted.rho_bound``)
-    ok = below_one(a, "rho") and below_one(a, "rho_upper_gain")
+        return {"certified": False, "rule": asdict(rule), "rho": None, "rho_upper_gain": None,
+                "norm2": None, "norm2_robust": None, "route": "matrix-free", "notes": [str(exc)]}
+    # rho <= 1 - margin at both ends of the nonlinear gain: the eigenvalue, or where ARPACK could
+    # not resolve it (long trials) the weighted-norm upper bound (``lifted.rho_bound``)
+    limit = 1.0 - rule.margin
+    ok = below_one(a, "rho", limit) and below_one(a, "rho_upper_gain", limit)
+    if rule.kind == "monotone":
+        ok = ok and a["norm2"] is not None and a["norm2"] <= limit
     out = {
         "notes": a.get("notes", []),
         "certified": ok,
+        "rule": asdict(rule),
+        "freq_bound": a.get("freq_bound"),
         "rho": a["rho"],
         "rho_upper_gain": a["rho_upper_gain"],
         "norm2": a["norm2"],
@@ -136,9 +169,15 @@ class Tuner:
     name = "base"
     #: default budget in simulated trials
     default_budget = 2000
+    #: the certificate of the current ``tune`` call (what ``best_certified`` and ``certify``
+    #: inside ``_tune`` are given)
+    rule = CertificateRule()
 
     def tune(self, task: Task | str, scheme: str = "ilc+nlccilc", budget: int | None = None,
-             seed: int = 0) -> GainSet:
+             seed: int = 0, certificate: str = "spectral", margin: float = CERT_MARGIN) -> GainSet:
+        """Tune ``scheme``'s gains on ``task``'s nominal model; the result passes the
+        certificate ``certificate`` ("spectral" or "monotone") with ``margin``."""
+        self.rule = CertificateRule(certificate, margin)
         check_scheme(scheme)
         if scheme == "pi":
             raise ValueError("scheme 'pi' has no learning gains to tune")
@@ -150,10 +189,11 @@ class Tuner:
         sim = Simulator(nominal_task(full))
         gains, extra = self._tune(sim, scheme, b, seed)
         # a tuner that certified its result already passes the certificate on (one analysis)
-        cert = extra.pop("certificate", None) or certify(sim, scheme, gains)
+        cert = extra.pop("certificate", None) or certify(sim, scheme, gains, self.rule)
         if not cert["certified"]:
             raise UncertifiedError(
-                f"{self.name}: the gain set it found is not certified (rho = {cert['rho']}, "
+                f"{self.name}: the gain set it found is not certified ({self.rule.kind}, margin "
+                f"{self.rule.margin:g}: rho = {cert['rho']}, norm2 = {cert['norm2']}, "
                 f"rho_upper_gain = {cert['rho_upper_gain']}; {'; '.join(cert.get('notes', []))})"
             )
         record = {
@@ -174,10 +214,11 @@ class Tuner:
 
 
 def best_certified(sim: Simulator, scheme: str, ranked: list[tuple[GainSet, float]],
-                   limit: int = 10) -> tuple[GainSet, dict]:
-    """The best-scoring candidate that passes the certificate (trying at most ``limit``)."""
+                   limit: int = 10, rule: CertificateRule | None = None) -> tuple[GainSet, dict]:
+    """The best-scoring candidate that passes the certificate ``rule`` (trying at most
+    ``limit``)."""
     for i, (g, score) in enumerate(sorted(ranked, key=lambda gs: gs[1])[:limit]):
-        cert = certify(sim, scheme, g)
+        cert = certify(sim, scheme, g, rule)
         if cert["certified"]:
             note = "" if i == 0 else f"the {i} better-scoring candidate(s) were not certified"
             return g, {"objective_um": score, "note": note, "certificate": cert}

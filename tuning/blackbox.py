@@ -52,6 +52,6 @@ class OptunaTuner(Tuner):
                 raise optuna.TrialPruned() from None
 
         study.optimize(objective, n_trials=budget.trials, catch=())
-        gains, extra = best_certified(sim, scheme, obj.ranked())
+        gains, extra = best_certified(sim, scheme, obj.ranked(), rule=self.rule)
         extra["candidates"] = len(obj.evaluations)
         return gains, extra

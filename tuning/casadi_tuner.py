@@ -329,7 +329,7 @@ class CasadiTuner(Tuner):
                 obj(g)
         except BudgetExhausted:
             pass
-        gains, extra = best_certified(sim, scheme, obj.ranked())
+        gains, extra = best_certified(sim, scheme, obj.ranked(), rule=self.rule)
         extra.update(
             ipopt={"status": stats["return_status"], "iterations": int(stats["iter_count"]),
                    "surrogate_nm_start": float(sur.objective(gains_of(z0, np)) * 1e3),

@@ -229,7 +229,7 @@ class CvxpyTuner(Tuner):
                     obj(g)
         except BudgetExhausted:
             pass
-        gains, extra = best_certified(sim, scheme, obj.ranked())
+        gains, extra = best_certified(sim, scheme, obj.ranked(), rule=self.rule)
         i = [g for g, _ in obj.evaluations].index(gains)
         extra.update(candidates=len(obj.evaluations), convex=solved[i],
                      margin={"robust_fraction": self.robust_fraction, "mode_hz": self.mode_hz,

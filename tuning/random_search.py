@@ -38,6 +38,6 @@ class RandomSearchTuner(Tuner):
                 candidate = array_to_gains(actions_to_array(a, ki)[0], scheme, q_order)
         except BudgetExhausted:
             pass
-        gains, extra = best_certified(sim, scheme, obj.ranked())
+        gains, extra = best_certified(sim, scheme, obj.ranked(), rule=self.rule)
         extra["candidates"] = len(obj.evaluations)
         return gains, extra

@@ -64,9 +64,10 @@ class FlexureStageEnv(gym.Env):
     | 7   | alpha         | 1    | log1p (s = 0.01) | 0 ... 10 |
     | 8   | delta_um      | um   | log   | 1e-4 ... 1     |
 
-    ``q_order`` is the task's. The mapping is exposed as ``env.unwrapped.action_to_gains(a)``
-    and ``env.unwrapped.gains_to_action(g)``; the baseline's gain set is
-    ``env.unwrapped.baseline_gains``. Actions outside [-1, 1] are clipped
+    ``q_order`` and the integral learning gains ``ki`` (``GainSet.ki``, an extension of the
+    paper's PD law) are the task's default gains' for the scheme, not actions. The mapping is
+    exposed as ``env.unwrapped.action_to_gains(a)`` and ``env.unwrapped.gains_to_action(g)``;
+    the baseline's gain set is ``env.unwrapped.baseline_gains``. Actions outside [-1, 1] are clipped
     (``info["action_clipped"]``); NaN or inf raise ``ValueError``.
 
     ## Observation Space

@@ -175,6 +175,8 @@ class Rollout:
     diverged: np.ndarray
     noise_floor_um: float
     seeds: list[int]
+    #: true tracking RMS per axis, (K + 1, R, 2) [um]
+    tracking_um: np.ndarray | None = None
 
     def schedule(self, run: int, scheme: str, q_order: int) -> list[GainSet]:
         return [array_to_gains(g, scheme, q_order) for g in self.gains[:, run]]
@@ -199,8 +201,10 @@ def rollout(policy: Policy, task: Task | str, seeds, iterations: int | None = No
     rms = np.empty((K + 1, R))
     base = np.empty((K + 1, R))
     mx = np.empty((K + 1, R))
+    trk = np.empty((K + 1, R, 2))
     gains = np.empty((K, R, GAIN_ROW))
     rms[0], base[0], mx[0] = res.contour_rms_um, res.baseline_contour_rms_um, res.contour_max_um
+    trk[0] = res.tracking_rms_um
     idx = np.arange(R)
     ipr = policy.manifest["iterations_per_run"]
     for k in range(K):
@@ -213,4 +217,5 @@ def rollout(policy: Policy, task: Task | str, seeds, iterations: int | None = No
         obs = res.obs.copy()
         rms[k + 1], base[k + 1], mx[k + 1] = (res.contour_rms_um, res.baseline_contour_rms_um,
                                               res.contour_max_um)
-    return Rollout(rms, base, mx, gains, eng.diverged.copy(), eng.noise_floor_um, seeds)
+        trk[k + 1] = res.tracking_rms_um
+    return Rollout(rms, base, mx, gains, eng.diverged.copy(), eng.noise_floor_um, seeds, trk)

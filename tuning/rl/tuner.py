@@ -78,12 +78,12 @@ class RLTuner(Tuner):
         # the schedule's final entry, else the warm start (the task's defaults): at most two
         # certificates (on long trials with rho near 1 each can take minutes)
         chosen, note = schedule[-1], ""
-        cert = certify(sim, scheme, chosen)
+        cert = certify(sim, scheme, chosen, self.rule)
         if not cert["certified"]:
             note = ("the schedule's final entry is not certified (rho = "
                     f"{cert.get('rho')}); returned the warm start, the task's default gains")
             chosen = task.gains_for(scheme)
-            cert = certify(sim, scheme, chosen)
+            cert = certify(sim, scheme, chosen, self.rule)
             if not cert["certified"]:
                 raise UncertifiedError("rl: neither the schedule's final entry nor the task's "
                                        "default gains are certified")
@@ -103,8 +103,9 @@ class RLTuner(Tuner):
         }
         return chosen, extra
 
-    def tune(self, task, scheme: str = "ilc+nlccilc", budget: int | None = None, seed: int = 0) -> GainSet:
-        g = super().tune(task, scheme, budget, seed)
+    def tune(self, task, scheme: str = "ilc+nlccilc", budget: int | None = None, seed: int = 0,
+             **certificate) -> GainSet:
+        g = super().tune(task, scheme, budget, seed, **certificate)
         out = Path(g.tuning["policy_dir"])
         g.to_json(out / "gains.json")
         return g
