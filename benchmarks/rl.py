@@ -66,7 +66,7 @@ def main(argv: list[str] | None = None) -> int:
         f"**{doc['mean_reward']:.3f}** (target > 0); true contour RMS after {doc['iterations']} "
         f"iterations **{pol[-1] * 1e3:.2f} nm** against the ILC baseline's {base[-1] * 1e3:.2f} nm: "
         f"ratio **{doc['final_ratio_to_baseline']:.3f}** (target <= 0.8); noise floor "
-        f"{doc['noise_floor_um'] * 1e3:.3f} nm; diverged runs {doc['diverged']}",
+        f"{doc['noise_floor_um'] * 1e3:.3f} nm; diverged runs {doc['diverged_runs']}",
         f"- best iteration of the policy: {pol[1:].min() * 1e3:.2f} nm at iteration "
         f"{int(np.argmin(pol[1:])) + 1}; of the baseline {base[1:].min() * 1e3:.2f} nm at "
         f"{int(np.argmin(base[1:])) + 1}",

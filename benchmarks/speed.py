@@ -12,7 +12,9 @@ table:
    baseline included), and learning iterations per second of the native vector environment with
    64 runs (each timing one whole 30-step run, its restart of all 64 runs included), against 64
    single environments stepped one after the other;
-4. ``rho`` + ``norm2`` of M for ``circle-200hz`` (N = 500 per axis): dense LAPACK against the
+4. scoring a gain set (``stage_env.score``): 200 learning iterations on 5 seeds of
+   ``circle-200hz``, the run and its judgement;
+5. ``rho`` + ``norm2`` of M for ``circle-200hz`` (N = 500 per axis): dense LAPACK against the
    matrix-free route; with ``--long`` also the matrix-free route on ``circle-5hz`` (N = 8000 per
    axis, where dense needs minutes).
 
@@ -31,7 +33,7 @@ import numpy as np
 
 from stage_env.gains import GainSet
 from stage_env.lifted import analyze
-from stage_env.simulate import LearningRun, Simulator
+from stage_env.simulate import LearningRun, Simulator, learning_run
 
 
 def _median_time(fn, repeats: int, inner: int = 1) -> float:
@@ -132,7 +134,13 @@ def main(argv=None) -> None:
                  f"{t_vec * 1e3:.2f} ms", f"{t_loop * 1e3:.2f} ms (64 single envs)",
                  f"{t_loop / t_vec:.1f}x", f"{64 / t_vec:,.0f} learning iterations/s"))
     sim = Simulator("circle-200hz")
-    g = GainSet(**{**sim.task.gains_for("ilc+nlccilc").to_dict(), "alpha": 0.0})
+    g_nl = sim.task.gains_for("ilc+nlccilc")
+    scoring = _median_time(lambda: learning_run(sim.task, "ilc+nlccilc", g_nl, 200, range(5),
+                                                sim=sim).judge(), max(3, r // 2))
+    rows.append(("scoring a gain set: 200 learning iterations x 5 seeds, circle-200hz, "
+                 "ilc+nlccilc (learning_run + judge)", f"{scoring:.3f} s", "", "",
+                 f"{1000 / scoring:,.0f} run-iterations/s"))
+    g = GainSet(**{**g_nl.to_dict(), "alpha": 0.0})
     dense = _median_time(lambda: analyze(sim, "ilc+ccilc", g, route="dense"), max(3, r // 2))
     mfree = _median_time(lambda: analyze(sim, "ilc+ccilc", g, route="matrix-free"), r)
     rows.append(("rho + norm2 of M, circle-200hz (1000 x 1000)", f"{mfree:.3f} s (matrix-free)",

@@ -1,6 +1,6 @@
 """Tuners side by side: each tunes on the nominal model (its own seeds), then every gain set is
-evaluated on the task's truth plant on seeds it never saw, and for 100 iterations on a
-robustness plant (15 % gain mismatch, a 2 kHz mode, 1 % coupling).
+scored (``stage_env.score``, over the task's 200 iterations) on the task's truth plant on seeds
+it never saw, and on a robustness plant (15 % gain mismatch, a 2 kHz mode, 1 % coupling).
 
 ``python -m benchmarks.tuners [--tasks circle-200hz,square] [--methods default,random,cvxpy]
 [--out DIR]`` prints a Markdown table and writes ``tuners.md`` / ``tuners.json`` into DIR
@@ -30,21 +30,23 @@ ROBUST_TRUTH = {"preset": "nominal", "gain_scale_x": 1.15, "gain_scale_y": 1.15,
 def run(tasks, methods, scheme="ilc+nlccilc", out: Path | None = None) -> list[dict]:
     rows = []
     for task in tasks:
-        ref = learning_run(task, scheme, None, 30, EVAL_SEEDS).final()["contour_rms_um"].mean()
+        t = load_task(task)
+        k = t.score.horizon
+        ref = learning_run(t, scheme, None, k, EVAL_SEEDS).judge()
         for method in methods:
             print(f"tuning {task} with {method} ...", file=sys.stderr, flush=True)
             g = get_tuner(method).tune(task, scheme, seed=0)
-            h = learning_run(task, scheme, g, 30, EVAL_SEEDS)
-            rms = float(h.final()["contour_rms_um"].mean())
-            rob = learning_run(load_task(task).with_overrides(truth=ROBUST_TRUTH), scheme, g, 100,
-                               [0])
+            j = learning_run(t, scheme, g, k, EVAL_SEEDS).judge()
+            rob = learning_run(t.with_overrides(truth=ROBUST_TRUTH), scheme, g, k, [0]).judge()
             rec = g.tuning
             rows.append({
-                "task": task, "method": method, "contour_rms_nm": 1e3 * rms,
-                "ratio_to_default": rms / float(ref),
-                "diverged": bool(h.diverged.any()),
-                "robust_100_diverged": bool(rob.diverged.any()),
-                "robust_100_final_nm": 1e3 * float(rob.final()["contour_rms_um"][0]),
+                "task": task, "method": method, "score_nm": 1e3 * j["score_um"],
+                "ratio_to_default": j["score_um"] / ref["score_um"],
+                "contour_rms_at_iteration_nm": 1e3 * j["contour_rms_at_iteration_um"],
+                "contour_rms_at_horizon_nm": 1e3 * j["contour_rms_at_horizon_um"],
+                "tracking_rms_at_horizon_nm": [1e3 * v for v in j["tracking_rms_at_horizon_um"]],
+                "holds": j["holds"],
+                "robust_score_nm": 1e3 * rob["score_um"], "robust_holds": rob["holds"],
                 "wall_time_s": rec["wall_time_s"], "trials_used": rec["trials_used"],
                 "rho": rec["certificate"]["rho"], "norm2": rec["certificate"]["norm2"],
                 # where ARPACK could not resolve rho (long trials): its weighted-norm bound
@@ -52,23 +54,27 @@ def run(tasks, methods, scheme="ilc+nlccilc", out: Path | None = None) -> list[d
                 "gains": {k: v for k, v in g.to_dict().items() if k != "tuning"},
             })
     lines = [
-        f"Scheme `{scheme}`; true contour RMS after 30 iterations on the truth plant, mean over "
-        f"seeds {list(EVAL_SEEDS)} (unseen by the tuners); ratio to the task's default gains; "
-        "robustness plant: 100 iterations, seed 0. Machine: "
-        f"{platform.machine()}, {os.cpu_count()} cores.",
+        f"Scheme `{scheme}`; the score of `stage_env.score` (worst per-trial score over "
+        "iterations 30 ... 200) on the truth plant, mean over "
+        f"seeds {list(EVAL_SEEDS)} (unseen by the tuners); ratio to the task's default gains' "
+        "score; contour RMS at 30 and 200 and tracking RMS at 200 (x / y); whether it holds; the "
+        "robustness plant (15 % gain, a 2 kHz mode, 1 % coupling): score over 200 iterations, "
+        f"seed 0. Machine: {platform.machine()}, {os.cpu_count()} cores.",
         "",
-        "| task | method | contour RMS (nm) | / default | diverged | robust 100 it. (nm) | "
-        "robust diverged | tuning time (s) | trials | rho | norm2 |",
-        "|---|---|---:|---:|---|---:|---|---:|---:|---:|---:|",
+        "| task | method | score (nm) | / default | contour @30 (nm) | contour @200 (nm) | "
+        "tracking @200 (nm) | holds | robust score (nm) | robust holds | tuning time (s) | "
+        "trials | rho | norm2 |",
+        "|---|---|---:|---:|---:|---:|---:|---|---:|---|---:|---:|---:|---:|",
     ]
     for r in rows:
         n2 = "n/a" if r["norm2"] is None else f"{r['norm2']:.4f}"
         rho = radius_text(r, "rho")
+        tx, ty = r["tracking_rms_at_horizon_nm"]
         lines.append(
-            f"| {r['task']} | {r['method']} | {r['contour_rms_nm']:.2f} | "
-            f"{r['ratio_to_default']:.2f} | {r['diverged']} | {r['robust_100_final_nm']:.1f} | "
-            f"{r['robust_100_diverged']} | {r['wall_time_s']:.1f} | {r['trials_used']} | "
-            f"{rho} | {n2} |"
+            f"| {r['task']} | {r['method']} | {r['score_nm']:.2f} | {r['ratio_to_default']:.2f} | "
+            f"{r['contour_rms_at_iteration_nm']:.2f} | {r['contour_rms_at_horizon_nm']:.2f} | "
+            f"{tx:.1f} / {ty:.1f} | {r['holds']} | {r['robust_score_nm']:.1f} | "
+            f"{r['robust_holds']} | {r['wall_time_s']:.1f} | {r['trials_used']} | {rho} | {n2} |"
         )
     text = "\n".join(lines) + "\n"
     print(text)

@@ -258,7 +258,7 @@ def _evaluate_policy(args) -> int:
     if "static_rms_um" in doc:
         print(f"  static gain set       {doc['static_rms_um'][-1] * 1e3:9.2f} nm (gains.json as fixed gains)")
     print(f"  noise floor           {doc['noise_floor_um'] * 1e3:9.3f} nm")
-    print(f"  mean reward {doc['mean_reward']:.3f}   diverged runs {doc['diverged']}")
+    print(f"  mean reward {doc['mean_reward']:.3f}   diverged runs {doc['diverged_runs']}")
     if args.report:
         print(f"  wrote {args.report}/rl_eval.md, .csv, .json, .png")
     return 0

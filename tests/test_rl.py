@@ -210,6 +210,22 @@ def test_evaluate_policy_cli_writes_table_and_png(trained, tmp_path, capsys):
         assert (rep / f"rl_eval.{ext}").stat().st_size > 0
 
 
+def test_evaluate_policy_json_has_the_keys_of_evaluate_scheme(trained, capsys):
+    """One script reads both: every top-level key of ``evaluate --scheme S --json`` (and the
+    contour and tracking keys of its ``final``) is in ``evaluate --policy DIR --json``."""
+    argv = ["--seeds", "0", "--iterations", "3", "--json"]
+    assert main(["evaluate", TASK, "--scheme", "ilc+nlccilc", *argv]) == 0
+    scheme = json.loads(capsys.readouterr().out)
+    assert main(["evaluate", TASK, "--policy", str(trained[0]), *argv]) == 0
+    policy = json.loads(capsys.readouterr().out)
+    missing = set(scheme) - set(policy)
+    assert not missing, missing
+    for k in ("contour_rms_um", "contour_max_um", "tracking_rms_um"):
+        assert type(policy["final"][k]) is type(scheme["final"][k]), k
+    assert policy["history"][-1] == pytest.approx(policy["final"]["contour_rms_um"])
+    assert isinstance(policy["diverged"], bool) and "needs 200" in policy["score_note"]
+
+
 def test_sac_trains_saves_and_loads_back(tmp_path):
     out = tmp_path / "sac"
     g = get_tuner("rl", out=out, algo="sac", n_envs=4).tune(TASK, budget=256, seed=1)

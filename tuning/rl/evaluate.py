@@ -16,6 +16,7 @@ import numpy as np
 from stage_env.atomic import atomic_write, atomic_write_json
 from stage_env.envs.engine import GAIN_NAMES
 from stage_env.gains import GainSet
+from stage_env.score import judge
 from stage_env.simulate import learning_run
 from stage_env.tasks import load_task
 
@@ -35,12 +36,24 @@ def evaluate_policy(directory: str | Path, task: str | None = None, seeds=EVAL_S
     t = load_task(task or pol.manifest["task"])
     ro = rollout(pol, t, seeds, iterations, truth=truth)
     reward = np.log(ro.baseline_rms_um[1:] / ro.rms_um[1:])
+    k = int(ro.rms_um.shape[0] - 1)
+    div = np.zeros(ro.rms_um.shape, dtype=bool)
+    div[-1] = ro.diverged
+    met = {"contour_rms_um": ro.rms_um, "tracking_rms_um": ro.tracking_um, "diverged": div}
     doc: dict[str, Any] = {
         "task": t.name,
         "scheme": pol.scheme,
         "policy_dir": str(directory),
         "seeds": list(ro.seeds),
-        "iterations": int(ro.rms_um.shape[0] - 1),
+        "iterations": k,
+        # the keys of ``stage-ilc evaluate --scheme S --json``, so that one script reads both
+        "history": ro.rms_um.mean(axis=1).tolist(),
+        "final": {"contour_rms_um": float(ro.rms_um[-1].mean()),
+                  "contour_max_um": float(ro.max_um[-1].mean()),
+                  "tracking_rms_um": ro.tracking_um[-1].mean(axis=0).tolist()},
+        "diverged": bool(ro.diverged.any()),
+        "diverged_runs": int(ro.diverged.sum()),
+        "saturated": bool(ro.saturated.any()),
         "policy_rms_um": ro.rms_um.mean(axis=1).tolist(),
         "baseline_rms_um": ro.baseline_rms_um.mean(axis=1).tolist(),
         "policy_max_um": ro.max_um.mean(axis=1).tolist(),
@@ -48,15 +61,21 @@ def evaluate_policy(directory: str | Path, task: str | None = None, seeds=EVAL_S
         "reward_per_iteration": reward.mean(axis=1).tolist(),
         "mean_reward": float(reward.mean()),
         "final_ratio_to_baseline": float(ro.rms_um[-1].mean() / ro.baseline_rms_um[-1].mean()),
-        "diverged": int(ro.diverged.sum()),
         "schedule_seed0": [dict(zip(GAIN_NAMES, map(float, g), strict=True)) for g in ro.gains[:, 0]],
     }
+    doc.update(judge(met, t.score))
+    ranked = "score_um" in doc
+    figure = doc["score_um"] if ranked else doc["final"]["contour_rms_um"]
+    floor = ro.noise_floor_um
+    doc["ratio_to_noise_floor"] = float(figure / floor) if floor > 0 else None
+    doc["ratio_of"] = "score_um" if ranked else "final.contour_rms_um"
     gfile = Path(directory) / "gains.json"
     if static and gfile.is_file():
         g = GainSet.from_json(gfile)
         h = learning_run(t.with_overrides(truth=truth) if truth else t, pol.scheme, g,
                          iterations=doc["iterations"], seeds=list(ro.seeds))
         doc["static_rms_um"] = h.metrics["contour_rms_um"].mean(axis=1).tolist()
+        doc["gains"] = {key: v for key, v in g.to_dict().items() if key != "tuning"}
     return doc
 
 
@@ -77,7 +96,7 @@ def write_report(doc: dict[str, Any], out: str | Path, stem: str = "rl_eval") ->
           f"Mean reward {doc['mean_reward']:.3f}; true contour RMS after {K} iterations "
           f"{doc['policy_rms_um'][-1] * 1e3:.2f} nm against the ILC baseline's "
           f"{doc['baseline_rms_um'][-1] * 1e3:.2f} nm (ratio {doc['final_ratio_to_baseline']:.3f}); "
-          f"noise floor {doc['noise_floor_um'] * 1e3:.3f} nm; diverged runs {doc['diverged']}.", "",
+          f"noise floor {doc['noise_floor_um'] * 1e3:.3f} nm; diverged runs {doc['diverged_runs']}.", "",
           "| iteration | policy (nm) | ILC baseline (nm) |" + (" static gains (nm) |" if has_static else "")
           + " reward |",
           "|---:|---:|---:|" + ("---:|" if has_static else "") + "---:|"]

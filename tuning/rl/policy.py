@@ -177,6 +177,8 @@ class Rollout:
     seeds: list[int]
     #: true tracking RMS per axis, (K + 1, R, 2) [um]
     tracking_um: np.ndarray | None = None
+    #: whether the voltage limit clipped any trial of each run, (R,)
+    saturated: np.ndarray | None = None
 
     def schedule(self, run: int, scheme: str, q_order: int) -> list[GainSet]:
         return [array_to_gains(g, scheme, q_order) for g in self.gains[:, run]]
@@ -205,6 +207,7 @@ def rollout(policy: Policy, task: Task | str, seeds, iterations: int | None = No
     gains = np.empty((K, R, GAIN_ROW))
     rms[0], base[0], mx[0] = res.contour_rms_um, res.baseline_contour_rms_um, res.contour_max_um
     trk[0] = res.tracking_rms_um
+    sat = res.saturated.copy()
     idx = np.arange(R)
     ipr = policy.manifest["iterations_per_run"]
     for k in range(K):
@@ -218,4 +221,5 @@ def rollout(policy: Policy, task: Task | str, seeds, iterations: int | None = No
         rms[k + 1], base[k + 1], mx[k + 1] = (res.contour_rms_um, res.baseline_contour_rms_um,
                                               res.contour_max_um)
         trk[k + 1] = res.tracking_rms_um
-    return Rollout(rms, base, mx, gains, eng.diverged.copy(), eng.noise_floor_um, seeds, trk)
+        sat |= res.saturated
+    return Rollout(rms, base, mx, gains, eng.diverged.copy(), eng.noise_floor_um, seeds, trk, sat)
