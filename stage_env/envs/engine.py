@@ -74,6 +74,7 @@ from ..schemes import (
     gain_row,
     nonlinear_gain,
 )
+from ..score import trial_score
 from ..seeding import pcg64_spawn_array
 from ..simulate import (
     DIVERGENCE_LIMIT_UM,
@@ -242,6 +243,10 @@ class StepResult:
     tracking_rms_um: np.ndarray
     baseline_contour_rms_um: np.ndarray
     iteration: np.ndarray
+    #: the baseline's true tracking RMS (R, 2), and the score of agent and baseline (R,) [um]
+    baseline_tracking_rms_um: np.ndarray
+    score_um: np.ndarray
+    baseline_score_um: np.ndarray
 
 
 class StageEngine:
@@ -257,7 +262,8 @@ class StageEngine:
     num_runs : int
     iterations_per_run : int
     reward : {"baseline", "contour"}
-        ``baseline``: ``log(baseline true contour RMS / agent true contour RMS)``;
+        ``baseline``: ``log(baseline score / agent score)``, the per-trial score of
+        ``stage_env.score`` (true contour and tracking RMS, the task's tracking weight);
         ``contour``: ``-log(agent true contour RMS / 1 um)``.
     fast : bool
         Advance a step in one compiled, threaded call (``fused.fused_step``; default, for circle
@@ -382,6 +388,7 @@ class StageEngine:
             lo, hi = self._lohi
             eps_true = contour_error(sim.path, pos[..., lo:hi]).eps
             met, _, _ = self._metrics(pos, meas, rec.voltage, rec.saturated, eps_true, ce.eps)
+            met["baseline_tracking_rms_um"] = met["tracking_rms_um"]  # the same trial
             e = sim.reference - meas
             self._e[idx] = e
             self._e_base[idx] = e
@@ -425,6 +432,7 @@ class StageEngine:
                 met[key][was] = getattr(prev, key)[idx[was]]
         if base_was.any() and prev is not None:
             base_rms[base_was] = prev.baseline_contour_rms_um[idx[base_was]]
+            met["baseline_tracking_rms_um"][base_was] = prev.baseline_tracking_rms_um[idx[base_was]]
         div = was | met["diverged"]
         base_div = base_was | base_div
         self.diverged[sel] = div
@@ -487,9 +495,20 @@ class StageEngine:
         if not finish():  # a history full: nothing written yet; grown, the call reads the new one
             self._grow_history()
             finish()
-        res.reward[idx] = 0.0 if starting else self._reward(rms_t[: len(idx)], rms_t[len(idx):])
+        k = len(idx)
+        self._scores(res, idx, rms_t[:k], trk[:k], rms_t[k:], trk[k:])
+        res.reward[idx] = 0.0 if starting else self._reward(
+            res.score_um[idx], res.baseline_score_um[idx], rms_t[:k])
         self.last = res
         return res
+
+    def _scores(self, res: StepResult, idx, rms, trk, base_rms, base_trk) -> None:
+        """The baseline's tracking and both scores (``stage_env.score.trial_score``) into
+        ``res`` (rows ``idx``)."""
+        w = self.task.score.tracking_weight
+        res.baseline_tracking_rms_um[idx] = base_trk
+        res.score_um[idx] = trial_score(rms, trk, w)
+        res.baseline_score_um[idx] = trial_score(base_rms, base_trk, w)
 
     def _run_fused(self, idx, g, was, base_was) -> tuple[np.ndarray, ...]:
         """``fused_step`` on runs ``idx``: its raw outputs (rows :k the agent's, k: the
@@ -502,7 +521,7 @@ class StageEngine:
         rms_t, max_t, worst_e, worst_u = (np.empty(2 * k) for _ in range(4))
         sat = np.empty(2 * k, dtype=np.bool_)
         rms_m, max_m = np.empty(k), np.empty(k)
-        trk, trk_m = np.empty((k, 2)), np.empty((k, 2))
+        trk, trk_m = np.empty((2 * k, 2)), np.empty((k, 2))  # trk: agent rows, then baseline
         bands = np.empty((k, len(BANDS_HZ)))
         nz = self.task.noise
         kind, cx, cy, size = self._path
@@ -519,8 +538,9 @@ class StageEngine:
 
     def _collect(self, rms_t, max_t, worst_e, worst_u, sat, rms_m, max_m, trk, trk_m, bands
                  ) -> tuple[dict, np.ndarray, np.ndarray]:
-        """The metrics dict of the agent's k trials (rows :k of the 2k-row arrays), and the
-        baseline's true contour RMS and divergence flags (rows k:)."""
+        """The metrics dict of the agent's k trials (rows :k of the 2k-row arrays; with the
+        baseline's true tracking RMS, rows k:), and the baseline's true contour RMS and
+        divergence flags (rows k:)."""
         k = rms_m.shape[0]
         diverged = ~((worst_e <= DIVERGENCE_LIMIT_UM) & (worst_u <= DIVERGENCE_LIMIT_V))
         out = {
@@ -528,7 +548,8 @@ class StageEngine:
             "contour_max_um": max_t[:k],
             "contour_rms_measured_um": rms_m,
             "contour_max_measured_um": max_m,
-            "tracking_rms_um": trk,
+            "tracking_rms_um": trk[:k],
+            "baseline_tracking_rms_um": trk[k:],
             "tracking_rms_measured_um": trk_m,
             "saturated": np.asarray(sat[:k], dtype=bool).copy(),
             "diverged": diverged[:k],
@@ -640,7 +661,7 @@ class StageEngine:
         rows = pos.shape[0]
         rms_t, max_t, worst_e, worst_u = (np.empty(rows) for _ in range(4))
         rms_m, max_m = np.empty(k), np.empty(k)
-        trk, trk_m = np.empty((k, 2)), np.empty((k, 2))
+        trk, trk_m = np.empty((rows, 2)), np.empty((k, 2))
         _metrics_kernel(self.sim.reference, np.ascontiguousarray(pos), np.ascontiguousarray(meas),
                         np.ascontiguousarray(volt), np.ascontiguousarray(eps_true_w),
                         np.ascontiguousarray(eps_meas), lo, hi, rms_t, max_t, worst_e, worst_u,
@@ -667,18 +688,21 @@ class StageEngine:
             diverged=np.zeros(R, dtype=bool), saturated=np.zeros(R, dtype=bool),
             contour_rms_um=z.copy(), contour_max_um=z.copy(), contour_rms_measured_um=z.copy(),
             tracking_rms_um=np.zeros((R, 2)), baseline_contour_rms_um=z.copy(),
-            iteration=np.zeros(R, dtype=np.int64),
+            iteration=np.zeros(R, dtype=np.int64), baseline_tracking_rms_um=np.zeros((R, 2)),
+            score_um=z.copy(), baseline_score_um=z.copy(),
         )
 
-    def _reward(self, rms: np.ndarray, base_rms: np.ndarray) -> np.ndarray:
-        """The reward of the agent's true contour RMS ``rms`` [um] beside its baseline's."""
+    def _reward(self, score: np.ndarray, base_score: np.ndarray, rms: np.ndarray) -> np.ndarray:
+        """The reward of the agent's score [um] beside its baseline's (``baseline``), or of its
+        true contour RMS ``rms`` [um] alone (``contour``)."""
         if self.reward_mode == "baseline":
-            return np.log(np.maximum(base_rms, LOG_FLOOR_UM) / np.maximum(rms, LOG_FLOOR_UM))
+            return np.log(np.maximum(base_score, LOG_FLOOR_UM) / np.maximum(score, LOG_FLOOR_UM))
         return -np.log(np.maximum(rms, LOG_FLOOR_UM))
 
     def _write(self, res: StepResult, idx, met, base_rms, div) -> None:
         rms = met["contour_rms_um"]
-        res.reward[idx] = self._reward(rms, base_rms)
+        self._scores(res, idx, rms, met["tracking_rms_um"], base_rms, met["baseline_tracking_rms_um"])
+        res.reward[idx] = self._reward(res.score_um[idx], res.baseline_score_um[idx], rms)
         res.diverged[idx] = div
         res.saturated[idx] = met["saturated"]
         res.contour_rms_um[idx] = rms

@@ -1,4 +1,4 @@
-"""``stage_env/FlexureStage-v0``: one episode is one learning iteration."""
+"""``stage_env/FlexureStage-v1``: one episode is one learning iteration."""
 
 from __future__ import annotations
 
@@ -91,10 +91,12 @@ class FlexureStageEnv(gym.Env):
     ``reward="baseline"`` (default): a baseline learning run (plain ``ilc`` with the task's
     default ``ilc`` gains) advances in lockstep with the agent's run and sees the same gauge
     noise and disturbance (common random numbers); the reward is
-    ``log(baseline true contour RMS / agent true contour RMS)`` at the same iteration: 0 is "as
-    good as ILC", positive is better. ``reward="contour"``: ``-log(agent true contour RMS /
-    1 um)``. The true contour RMS is the simulator's (distance of the true position to the path
-    over the measurement window), capped at 1e6 um, so rewards are finite.
+    ``log(baseline score / agent score)`` at the same iteration, with the per-trial score of
+    ``stage_env.score``: ``sqrt(contour RMS^2 + w^2 tracking RMS^2)`` of the true errors over
+    the measurement window, w the task's ``score.tracking_weight`` (0.1), so that gains which
+    make the contour error small by giving up the timing along the path are not rewarded. 0 is
+    "as good as ILC", positive is better. ``reward="contour"``: ``-log(agent true contour RMS /
+    1 um)``. Every figure is capped at 1e6 um, so rewards are finite.
 
     ## Starting State
 
@@ -111,7 +113,7 @@ class FlexureStageEnv(gym.Env):
     ## Arguments
 
     ```python
-    gymnasium.make("stage_env/FlexureStage-v0", task="circle-200hz", scheme="ilc+nlccilc",
+    gymnasium.make("stage_env/FlexureStage-v1", task="circle-200hz", scheme="ilc+nlccilc",
                    iterations_per_run=30, reward="baseline", render_mode=None,
                    measurement_std_um=None, disturbance_std_v=None, truth=None)
     ```
@@ -128,12 +130,16 @@ class FlexureStageEnv(gym.Env):
     ## Info
 
     ``gains`` (the physical gain set used, as a dict), ``contour_rms_um``, ``contour_max_um``
-    (true), ``contour_rms_measured_um``, ``tracking_rms_um`` [x, y], ``baseline_contour_rms_um``,
-    ``noise_floor_um``, ``iteration``, ``run_seed``, ``saturated``, ``diverged``,
-    ``action_clipped``, ``new_run`` (reset only).
+    (true), ``contour_rms_measured_um``, ``tracking_rms_um`` [x, y] (true), ``score_um``,
+    ``baseline_contour_rms_um``, ``baseline_score_um``, ``noise_floor_um``, ``iteration``,
+    ``run_seed``, ``saturated``, ``diverged``, ``action_clipped``, ``new_run`` (reset only).
 
     ## Version History
 
+    * v1: the default reward is the ratio of the baseline's score to the agent's
+      (``stage_env.score``: contour and tracking error) instead of their contour RMS; ``info``
+      adds ``score_um`` and ``baseline_score_um``; the integral learning gains ``ki`` of the
+      task's default gains act in the agent's and the baseline's updates.
     * v0: Initial version.
     """
 
@@ -231,7 +237,9 @@ class FlexureStageEnv(gym.Env):
             "contour_max_um": float(res.contour_max_um[0]),
             "contour_rms_measured_um": float(res.contour_rms_measured_um[0]),
             "tracking_rms_um": res.tracking_rms_um[0].tolist(),
+            "score_um": float(res.score_um[0]),
             "baseline_contour_rms_um": float(res.baseline_contour_rms_um[0]),
+            "baseline_score_um": float(res.baseline_score_um[0]),
             "noise_floor_um": eng.noise_floor_um,
             "iteration": int(res.iteration[0]),
             "run_seed": int(eng.seeds[0]),

@@ -129,43 +129,45 @@ def _band_rms(x, dft, bins, out):
 def _metrics_loop(ref, pos, meas, volt, eps_t, eps_m, lo, hi, rms_t, max_t, worst_e, worst_u,
                   rms_m, max_m, trk, trk_m):
     """All window metrics of a batch in one call (values capped at METRIC_CAP, a non-finite
-    sample gives the cap). Rows of pos / volt / eps_t: every trial (agent runs first); rows of
-    meas / eps_m: the agent's runs. Contour RMS and max are ``simulate``'s window kernel. Used by
-    the engine's reference path; the fused step takes its one-run twin ``_metrics_pair`` (the
-    tests hold the two equal bit for bit)."""
+    sample gives the cap). Rows of pos / volt / eps_t / trk: every trial (agent runs first);
+    rows of meas / eps_m / trk_m: the agent's runs. Contour RMS and max are ``simulate``'s
+    window kernel. Used by the engine's reference path; the fused step takes its one-run twin
+    ``_metrics_pair`` (the tests hold the two equal bit for bit)."""
     cap = METRIC_CAP
     width = hi - lo
     _window_stats_kernel(eps_t, 0, eps_t.shape[1], rms_t, max_t)
     _window_stats_kernel(eps_m, lo, hi, rms_m, max_m)
     for r in range(pos.shape[0]):
         _worst_row_c(ref, pos, volt, r, worst_e, worst_u)
-        if r < meas.shape[0]:
-            for a in range(2):
-                st = 0.0
-                sm = 0.0
-                for j in range(lo, hi):
-                    dt = ref[a, j] - pos[r, a, j]
+        agent = r < meas.shape[0]
+        for a in range(2):
+            st = 0.0
+            sm = 0.0
+            for j in range(lo, hi):
+                dt = ref[a, j] - pos[r, a, j]
+                st += dt * dt
+                if agent:
                     dm = ref[a, j] - meas[r, a, j]
-                    st += dt * dt
                     sm += dm * dm
-                trk[r, a] = min(np.sqrt(st / width), cap) if np.isfinite(st) else cap
+            trk[r, a] = min(np.sqrt(st / width), cap) if np.isfinite(st) else cap
+            if agent:
                 trk_m[r, a] = min(np.sqrt(sm / width), cap) if np.isfinite(sm) else cap
 
 
 def _metrics_pair(ref, pos, meas, volt, eps_t, eps_m, lo, hi, rms_t, max_t, worst_e, worst_u,
                   rms_m, max_m, trk, trk_m):
     """``_metrics_loop`` for one run's two trials (rows of pos / volt / eps_t: agent, baseline;
-    one row of meas / eps_m: the agent's), the same numbers bit for bit: the seven window sums
-    (contour error of both trials and the measured one, tracking error of two axes true and
-    measured) run in one loop over the window, each in its own order (seven independent
-    chains instead of seven loops, each bound by its additions' latency); maxima do not depend
-    on the order, and a non-finite sample still gives the cap."""
+    one row of meas / eps_m / trk_m: the agent's; ``trk (2, 2)``: both trials'), the same
+    numbers bit for bit: the nine window sums (contour error of both trials and the measured
+    one, tracking error of two axes of both trials and measured) run in one loop over the window,
+    each in its own order (independent chains instead of one loop each, bound by its additions'
+    latency); maxima do not depend on the order, and a non-finite sample still gives the cap."""
     cap = METRIC_CAP
     width = hi - lo
     st0 = st1 = sm = 0.0
     mt0 = mt1 = mm = 0.0
     bt0 = bt1 = bm = False
-    tx = ty = qx = qy = 0.0
+    tx = ty = qx = qy = bx = by = 0.0
     for k in range(width):
         v0 = eps_t[0, k]
         v1 = eps_t[1, k]
@@ -188,6 +190,10 @@ def _metrics_pair(ref, pos, meas, volt, eps_t, eps_m, lo, hi, rms_t, max_t, wors
         qx += ex * ex
         ty += dy * dy
         qy += ey * ey
+        fx = ref[0, j] - pos[1, 0, j]
+        fy = ref[1, j] - pos[1, 1, j]
+        bx += fx * fx
+        by += fy * fy
     rms_t[0] = cap if bt0 else min(np.sqrt(st0 / width), cap)
     max_t[0] = cap if bt0 else min(mt0, cap)
     rms_t[1] = cap if bt1 else min(np.sqrt(st1 / width), cap)
@@ -196,6 +202,8 @@ def _metrics_pair(ref, pos, meas, volt, eps_t, eps_m, lo, hi, rms_t, max_t, wors
     max_m[0] = cap if bm else min(mm, cap)
     trk[0, 0] = min(np.sqrt(tx / width), cap) if np.isfinite(tx) else cap
     trk[0, 1] = min(np.sqrt(ty / width), cap) if np.isfinite(ty) else cap
+    trk[1, 0] = min(np.sqrt(bx / width), cap) if np.isfinite(bx) else cap
+    trk[1, 1] = min(np.sqrt(by / width), cap) if np.isfinite(by) else cap
     trk_m[0, 0] = min(np.sqrt(qx / width), cap) if np.isfinite(qx) else cap
     trk_m[0, 1] = min(np.sqrt(qy / width), cap) if np.isfinite(qy) else cap
     for r in range(2):
@@ -370,10 +378,13 @@ def _fused_outputs(j, ref, path_kind, pcx, pcy, psize, lo, hi, idx, was, base_wa
     mt = np.empty(2)
     we = np.empty(2)
     wu = np.empty(2)
+    tk = np.empty((2, 2))
     _metrics_pair_c(ref, y, meas, volt, eps_w, eps_m, lo, hi, rt, mt, we, wu, rms_m[j:j + 1],
-                    max_m[j:j + 1], trk[j:j + 1], trk_m[j:j + 1])
+                    max_m[j:j + 1], tk, trk_m[j:j + 1])
     for t in range(2):
         row = j + t * k
+        trk[row, 0] = tk[t, 0]
+        trk[row, 1] = tk[t, 1]
         rms_t[row] = rt[t]
         max_t[row] = mt[t]
         worst_e[row] = we[t]

@@ -1,8 +1,8 @@
 """Native vector environments: all runs of the batch in one engine call per step.
 
-``gymnasium.make_vec("stage_env/FlexureStage-v0", num_envs=64,
+``gymnasium.make_vec("stage_env/FlexureStage-v1", num_envs=64,
 vectorization_mode="vector_entry_point", task=...)`` returns a ``FlexureStageVectorEnv``
-(``FlexureStageRun-v0``: a ``FlexureStageRunVectorEnv``). Sub-environment i behaves exactly as a
+(``FlexureStageRun-v1``: a ``FlexureStageRunVectorEnv``). Sub-environment i behaves exactly as a
 single environment reset with seed ``seed + i`` (same numbers, same order), and resets itself in
 the same step where its episode ends (``AutoresetMode.SAME_STEP``): the step's own observation and
 info are then in ``infos["final_obs"]`` and ``infos["final_info"]``, as Gymnasium's
@@ -36,7 +36,7 @@ from .engine import (
 
 
 class FlexureStageVectorEnv(VectorEnv):
-    """``num_envs`` independent ``FlexureStage-v0`` environments, batched (see the module
+    """``num_envs`` independent ``FlexureStage-v1`` environments, batched (see the module
     docstring and ``FlexureStageEnv`` for the contract). ``render_mode`` must be ``None``."""
 
     metadata = {"autoreset_mode": AutoresetMode.SAME_STEP, "render_modes": []}
@@ -141,7 +141,7 @@ class FlexureStageVectorEnv(VectorEnv):
         infos["new_run"] = restart.copy()
         infos["_new_run"] = done.copy()
         final_obs = np.empty(self.num_envs, dtype=object)
-        if done.all():  # FlexureStage-v0: every step (rows of obs, as SyncVectorEnv's arrays)
+        if done.all():  # FlexureStage-v1: every step (rows of obs, as SyncVectorEnv's arrays)
             final_obs[:] = list(obs)
             new_obs = res.obs.copy()
         else:
@@ -170,7 +170,9 @@ class FlexureStageVectorEnv(VectorEnv):
             "contour_max_um": res.contour_max_um.copy(),
             "contour_rms_measured_um": res.contour_rms_measured_um.copy(),
             "tracking_rms_um": res.tracking_rms_um.copy(),
+            "score_um": res.score_um.copy(),
             "baseline_contour_rms_um": res.baseline_contour_rms_um.copy(),
+            "baseline_score_um": res.baseline_score_um.copy(),
             "noise_floor_um": self._noise_floor.copy(),
             "iteration": res.iteration.copy(),
             "run_seed": eng.seeds.copy(),
@@ -184,7 +186,7 @@ class FlexureStageVectorEnv(VectorEnv):
 
 
 class FlexureStageRunVectorEnv(FlexureStageVectorEnv):
-    """``num_envs`` independent ``FlexureStageRun-v0`` environments, batched: every reset of a
+    """``num_envs`` independent ``FlexureStageRun-v1`` environments, batched: every reset of a
     sub-environment starts a new run; a finished run (diverged or ``iterations_per_run`` steps)
     restarts in the same step."""
 

@@ -3,8 +3,8 @@
 ``StageVecEnv`` exposes ``stage_env``'s ``FlexureStageVectorEnv`` (all runs of the batch in one
 engine call per step) with SB3's vector API: ``step_wait`` returns ``(obs, rewards, dones,
 infos)`` with one info dict per environment, ``infos[i]["terminal_observation"]`` when episode i
-ended (every step of ``FlexureStage-v0``) and ``"TimeLimit.truncated"`` when it was cut by
-``iterations_per_run`` (``FlexureStageRun-v0``). The native env resets finished episodes in the
+ended (every step of ``FlexureStage-v1``) and ``"TimeLimit.truncated"`` when it was cut by
+``iterations_per_run`` (``FlexureStageRun-v1``). The native env resets finished episodes in the
 same step, which is SB3's convention too. Sub-environment i is seeded with ``seed + i``.
 
 It also counts the simulated trials (agent trials, baseline trials and the PI-only first trial
@@ -21,14 +21,14 @@ from stable_baselines3.common.vec_env.base_vec_env import VecEnv
 from stage_env.envs.vector import FlexureStageRunVectorEnv, FlexureStageVectorEnv
 
 #: info entries copied into SB3's per-environment info dicts
-INFO_KEYS = ("contour_rms_um", "contour_max_um", "contour_rms_measured_um",
-             "baseline_contour_rms_um", "noise_floor_um", "iteration", "diverged", "saturated",
-             "action_clipped")
+INFO_KEYS = ("contour_rms_um", "contour_max_um", "contour_rms_measured_um", "score_um",
+             "baseline_contour_rms_um", "baseline_score_um", "noise_floor_um", "iteration",
+             "diverged", "saturated", "action_clipped")
 
 
 class StageVecEnv(VecEnv):
-    """SB3 ``VecEnv`` of ``num_envs`` runs of ``stage_env/FlexureStage-v0`` (``episode="iteration"``)
-    or ``FlexureStageRun-v0`` (``episode="run"``); ``env_kwargs`` go to the environment
+    """SB3 ``VecEnv`` of ``num_envs`` runs of ``stage_env/FlexureStage-v1`` (``episode="iteration"``)
+    or ``FlexureStageRun-v1`` (``episode="run"``); ``env_kwargs`` go to the environment
     (``task``, ``scheme``, ``iterations_per_run``, ``reward``, noise overrides).
 
     ``plants``: a list of truth-plant overrides (TOML ``[truth]`` dicts); the runs are split
