@@ -6,7 +6,7 @@ VENV   ?= .venv
 PY     := $(VENV)/bin/python
 TORCH  ?= 2.13.0
 
-.PHONY: paper test lint speed tuners leaderboard clean
+.PHONY: paper test lint speed tuners leaderboard clean clean-cache
 
 $(VENV)/.core: pyproject.toml
 	$(PYTHON) -m venv $(VENV)
@@ -38,5 +38,9 @@ tuners: $(VENV)/.installed
 leaderboard: $(VENV)/.installed
 	$(VENV)/bin/stage-ilc leaderboard --quick --out leaderboard-out
 
-clean:
+clean: clean-cache
 	rm -rf $(VENV) paper-out tuners-out leaderboard-out .pytest_cache
+
+# Numba's caches of the compiled kernels (see README, Development)
+clean-cache:
+	find stage_env tuning benchmarks \( -name '*.nbi' -o -name '*.nbc' \) -delete
