@@ -171,6 +171,7 @@ def cmd_tasks(args) -> int:
 
 
 def cmd_evaluate(args) -> int:
+    from .score import floor_ratio
     from .simulate import Simulator, learning_run
     from .tasks import load_task
 
@@ -206,12 +207,7 @@ def cmd_evaluate(args) -> int:
         "saturated": bool(m["saturated"].any()),
     }
     out.update(h.judge())
-    # the ranked figure's ratio to the floor where the run reaches the horizon, else the final
-    # contour RMS's (``ratio_of`` says which)
-    ranked = "score_um" in out
-    figure = out["score_um"] if ranked else out["final"]["contour_rms_um"]
-    out["ratio_to_noise_floor"] = float(figure / h.noise_floor_um) if h.noise_floor_um > 0 else None
-    out["ratio_of"] = "score_um" if ranked else "final.contour_rms_um"
+    out.update(floor_ratio(out, h.noise_floor_um))
     if args.json:
         print(json.dumps(out))
         return 0

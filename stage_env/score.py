@@ -164,3 +164,13 @@ def judge(metrics: dict[str, np.ndarray], spec: ScoreSpec) -> dict[str, Any]:
         holds=bool(not diverged and at_h <= HOLD_RATIO * at_it),
     )
     return out
+
+
+def floor_ratio(doc: dict[str, Any], noise_floor_um: float) -> dict[str, Any]:
+    """``ratio_to_noise_floor`` and ``ratio_of`` of an evaluation document (``evaluate --json``'s
+    layout): the ranked figure's ratio to the noise floor where ``doc`` has one (``score_um``),
+    else the final contour RMS's (``final.contour_rms_um``); None without noise."""
+    ranked = "score_um" in doc
+    figure = doc["score_um"] if ranked else doc["final"]["contour_rms_um"]
+    return {"ratio_to_noise_floor": float(figure / noise_floor_um) if noise_floor_um > 0 else None,
+            "ratio_of": "score_um" if ranked else "final.contour_rms_um"}

@@ -16,7 +16,7 @@ import numpy as np
 from stage_env.atomic import atomic_write, atomic_write_json
 from stage_env.envs.engine import GAIN_NAMES
 from stage_env.gains import GainSet
-from stage_env.score import judge
+from stage_env.score import floor_ratio, judge
 from stage_env.simulate import learning_run
 from stage_env.tasks import load_task
 
@@ -64,11 +64,7 @@ def evaluate_policy(directory: str | Path, task: str | None = None, seeds=EVAL_S
         "schedule_seed0": [dict(zip(GAIN_NAMES, map(float, g), strict=True)) for g in ro.gains[:, 0]],
     }
     doc.update(judge(met, t.score))
-    ranked = "score_um" in doc
-    figure = doc["score_um"] if ranked else doc["final"]["contour_rms_um"]
-    floor = ro.noise_floor_um
-    doc["ratio_to_noise_floor"] = float(figure / floor) if floor > 0 else None
-    doc["ratio_of"] = "score_um" if ranked else "final.contour_rms_um"
+    doc.update(floor_ratio(doc, ro.noise_floor_um))
     gfile = Path(directory) / "gains.json"
     if static and gfile.is_file():
         g = GainSet.from_json(gfile)
