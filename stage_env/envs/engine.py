@@ -66,12 +66,12 @@ from ..plant import FS_HZ
 from ..schemes import (
     GAIN_ROW,
     SCHEME_CODES,
-    TS_S,
     butter_lowpass_batch,
     check_cutoffs,
     check_scheme,
     filtfilt_rows,
     gain_row,
+    integral_lead,
     nonlinear_gain,
 )
 from ..score import trial_score
@@ -287,6 +287,7 @@ class StageEngine:
         self.R = int(num_runs)
         self.q_order = self.task.gains_for(scheme).q_order
         self.baseline_gains = self.task.gains_for("ilc")
+        #: the baseline's gain row (the fused step's plain-ILC update reads kp, kd and ki)
         self._base_row = gains_to_array(self.baseline_gains)
         #: the agent's integral learning gains (the task's for the scheme; not an action)
         self.ki = self.task.gains_for(scheme).ki
@@ -322,7 +323,6 @@ class StageEngine:
         kp_b, kd_b = np.asarray(self.baseline_gains.kp), np.asarray(self.baseline_gains.kd)
         self._base_kpkd = (kp_b + kd_b)[:, None]
         self._base_kd = kd_b[:, None]
-        self._base_ki_ts = np.asarray(self.baseline_gains.ki)[:, None] * TS_S
         self.obs_dim = OBS_BASE + self.d
         self._arange = np.arange(self.R)
         path = sim.path
@@ -340,10 +340,6 @@ class StageEngine:
             # words, (R, 2, 4) uint64 (stage_env.seeding.pcg64_spawn_array): the kernel draws
             # NumPy's numbers from them and writes them back
             self._pcg = np.zeros((R, 2, 4), dtype=np.uint64)
-            self._g_base = np.zeros(GAIN_ROW)
-            self._g_base[0:2] = kp_b
-            self._g_base[2:4] = kd_b
-            self._g_base[9:11] = self.baseline_gains.ki
 
     # --- runs ----------------------------------------------------------------------------------
     def start(self, idx: np.ndarray, seeds: np.ndarray) -> StepResult:
@@ -528,7 +524,7 @@ class StageEngine:
         fused_step(
             sim._A, sim._B, sim._C, sim._cpl, sim._c0, sim._c1, sim._ulim, sim._hyst, sim._x0,
             sim._uf0, sim.reference, kind, cx, cy, size, lo, hi, idx, SCHEME_CODES[self.scheme],
-            np.ascontiguousarray(g), self.q_order, float(FS_HZ), self._g_base, bq[0], aq[0],
+            np.ascontiguousarray(g), self.q_order, float(FS_HZ), self._base_row, bq[0], aq[0],
             zq[0], 3 * (self.baseline_gains.q_order + 1), was, base_was, self._pcg,
             float(nz.measurement_std_um), float(nz.disturbance_std_v), self.u,
             self.u_base, self._e, self._eps, self._dir, self._e_base, self.last_position, rms_t,
@@ -616,8 +612,8 @@ class StageEngine:
         np.multiply(kp + kd, e[..., 1:], out=v)
         v -= kd * e[..., :-1]
         v += u
-        if g.shape[1] > 9 and (g[:, 9:11] != 0.0).any():  # the integral term (schemes.integral_lead)
-            v += (g[:, 9:11, None] * TS_S) * np.cumsum(e[..., 1:], axis=-1)
+        if g.shape[1] > 9 and (g[:, 9:11] != 0.0).any():  # the integral term
+            v += integral_lead(e, g[:, 9:11, None])
         if self.scheme != "ilc":
             with np.errstate(invalid="ignore", over="ignore"):  # diverged runs: zeroed below
                 s = (g[:, 5:6] + g[:, 6:7]) * eps[:, 1:] - g[:, 6:7] * eps[:, :-1]
@@ -629,7 +625,7 @@ class StageEngine:
         vb -= self._base_kd * e_base[..., :-1]
         vb += u_base
         if any(self.baseline_gains.ki):
-            vb += self._base_ki_ts * np.cumsum(e_base[..., 1:], axis=-1)
+            vb += integral_lead(e_base, np.asarray(self.baseline_gains.ki)[:, None])
         b, a, zi = butter_lowpass_batch(g[:, 4], self.q_order)
         m = self._q_width
         rows = 4 * k
