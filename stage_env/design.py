@@ -56,6 +56,7 @@ from scipy import signal
 
 from .feedback import closed_loop
 from .gains import GainSet
+from .schemes import learning_response
 
 #: relative plant error at every frequency [assumed]
 R0 = 0.2
@@ -98,11 +99,6 @@ class Design:
     candidates: int  # how many candidates met the robust condition
 
 
-def _learning(w: np.ndarray, kp: float, kd: float, ki: float, fs_hz: float) -> np.ndarray:
-    z = np.exp(1j * w)
-    return (kp + kd) * z - kd + (ki / fs_hz) * z / (1.0 - 1.0 / z)
-
-
 def design_ilc(sim, iteration: int = 30) -> Design:
     """The rule for plain ILC on ``sim``'s nominal model (a ``Simulator``)."""
     fb = sim.task.feedback
@@ -128,8 +124,8 @@ def design_ilc(sim, iteration: int = 30) -> Design:
         q_h = np.abs(signal.freqz(b, a, worN=w_h)[1]) ** 2
         for kp_r, kd_r, ki_r in itertools.product(CANDIDATES["kp"], CANDIDATES["kd"], CANDIDATES["ki"]):
             kp, kd, ki = kp_r * fb.kp, kd_r * fb.kp, ki_r * fb.ki
-            l_grid = _learning(_GRID, kp, kd, ki, fs)
-            l_h = _learning(w_h, kp, kd, ki, fs)
+            l_grid = learning_response(_GRID, kp, kd, ki)
+            l_h = learning_response(w_h, kp, kd, ki)
             peak, err2 = 0.0, 0.0
             for ax in range(2):
                 lp = l_grid * p_grid[ax]

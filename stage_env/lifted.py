@@ -51,7 +51,7 @@ from scipy.sparse.linalg import ArpackNoConvergence, LinearOperator, eigs, eigsh
 
 from .feedback import closed_loop, markov_parameters
 from .gains import GainSet
-from .schemes import TS_S, _biquad_c, _even_extend_c, check_scheme, q_filter
+from .schemes import TS_S, _biquad_c, _even_extend_c, check_scheme, learning_response, q_filter
 from .simulate import Simulator
 from .tasks import Task
 
@@ -656,16 +656,13 @@ def freq_bounds(ls: LiftedSystem, points: int = 4096) -> tuple[list[float], list
     if ls.ki_ts.any():  # the integral term is singular at DC, where L P has a finite limit
         w[0] = 1e-9
     qmag = ls.q.frequency_response(w)
-    lead = np.exp(1j * w)
     g = ls.gains
     out, out_c = [], []
     alpha = g.alpha if ls.scheme == "ilc+nlccilc" else 0.0
     for a in range(2):
         _, pw = signal.freqz(*ls.cl[a], worN=w)
-        le = (ls.kp[a] + ls.kd[a]) * lead - ls.kd[a]
-        if ls.ki_ts[a]:
-            le = le + ls.ki_ts[a] * lead / (1.0 - np.exp(-1j * w))
-        leps = ((g.kp_eps + g.kd_eps) * lead - g.kd_eps) if ls.cc else 0.0
+        le = learning_response(w, ls.kp[a], ls.kd[a], g.ki[a])
+        leps = learning_response(w, g.kp_eps, g.kd_eps) if ls.cc else 0.0
         out.append(float(np.max(np.abs(qmag * (1 - le * pw)))))
         out_c.append(float(np.max(np.abs(qmag * (1 - (le + (1 + alpha) * leps) * pw)))))
     return out, out_c

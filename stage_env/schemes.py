@@ -90,6 +90,17 @@ def integral_lead(e: np.ndarray, ki: np.ndarray | float) -> np.ndarray:
     return (ki * TS_S) * np.cumsum(e[..., 1:], axis=-1)
 
 
+def learning_response(w_rad: np.ndarray, kp: float, kd: float, ki: float = 0.0) -> np.ndarray:
+    """The frequency response of ``pd_lead`` + ``integral_lead``, ``L(e^jw) = (kp + kd) z - kd
+    + ki Ts z / (1 - z^-1)`` with ``z = e^jw`` (``w_rad`` in rad/sample; the integral term is
+    singular at w = 0)."""
+    z = np.exp(1j * np.asarray(w_rad, dtype=float))
+    out = (kp + kd) * z - kd
+    if ki:
+        out = out + (ki * TS_S) * z / (1.0 - 1.0 / z)
+    return out
+
+
 def gain_row(g: GainSet) -> np.ndarray:
     """The gain set as the compiled update's row (``GAIN_ROW`` entries)."""
     return np.array([*g.kp, *g.kd, g.q_cutoff_hz, g.kp_eps, g.kd_eps, g.alpha, g.delta_um, *g.ki],
