@@ -78,8 +78,27 @@ CC_SHARE = 0.1
 ALPHA = 0.5
 DELTA_UM = 0.01
 Q_ORDER = 2
-#: frequency grid of the robust condition [rad/sample]
-_GRID = np.geomspace(1e-5, np.pi * 0.999, 1500)
+#: frequency grid of the robust condition [rad/sample] (``robust_grid`` adds the mode frequency)
+GRID_RAD = np.geomspace(1e-5, np.pi * 0.999, 1500)
+
+
+def robust_grid(fs_hz: float) -> np.ndarray:
+    """The frequencies the robust condition is checked at [rad/sample]: ``GRID_RAD`` and
+    ``MODE_HZ`` itself, where ``W`` reaches its peak and ``|Q L P|`` is largest beyond it (the
+    condition's maximum there is a spike that a grid not holding that point misses)."""
+    w_mode = 2 * np.pi * MODE_HZ / fs_hz
+    return np.sort(np.append(GRID_RAD, w_mode)) if w_mode < np.pi else GRID_RAD
+
+
+def condition_grid(fs_hz: float, step: int) -> np.ndarray:
+    """A subset of ``robust_grid`` for optimisers that impose the robust condition: every
+    ``step``-th point, and every point from 0.6 to 1.1 x ``MODE_HZ``, where ``W`` rises steeply
+    to its peak (a subset that skips those misses the condition's maximum there)."""
+    grid = robust_grid(fs_hz)
+    f = grid * fs_hz / (2 * np.pi)
+    keep = (np.arange(len(grid)) % step == 0) | ((f >= 0.6 * MODE_HZ) & (f <= 1.1 * MODE_HZ))
+    keep[-1] = True
+    return grid[keep]
 
 
 def uncertainty(f_hz: np.ndarray) -> np.ndarray:
@@ -99,6 +118,45 @@ class Design:
     candidates: int  # how many candidates met the robust condition
 
 
+def contour_levels(scheme: str, alpha: float) -> tuple[float, ...]:
+    """The levels s of the contour learning that a scheme's condition is checked at: 0 (along
+    the path, ``L_e`` alone), and for the cross-coupled schemes 1 and ``1 + alpha`` (across it,
+    ``L_e + s L_eps``, at both ends of the nonlinear gain)."""
+    if scheme == "ilc":
+        return (0.0,)
+    return (0.0, 1.0) if scheme == "ilc+ccilc" or alpha == 0.0 else (0.0, 1.0, 1.0 + alpha)
+
+
+def robust_peak(sim, scheme: str, gains: GainSet) -> float:
+    """``max_w |Q| (|1 - L P| + W |L P|)`` of ``gains`` on ``sim``'s nominal model (a
+    ``Simulator``), over both axes and the scheme's ``contour_levels``: the rule's robust
+    monotone condition (see the module docstring) holds when this is at most ``1 - MARGIN``.
+    The tuners keep to the same condition, so that what they return holds on the same class of
+    truth plants as the defaults."""
+    fs = sim.path.fs_hz
+    b, a = signal.butter(gains.q_order, gains.q_cutoff_hz, fs=fs)
+    grid = robust_grid(fs)
+    q = np.abs(signal.freqz(b, a, worN=grid)[1]) ** 2
+    wgt = uncertainty(grid * fs / (2 * np.pi))
+    peak = 0.0
+    for ax, p in enumerate(process_response(sim, grid)):
+        for s in contour_levels(scheme, gains.alpha):
+            kp = gains.kp[ax] + s * gains.kp_eps
+            kd = gains.kd[ax] + s * gains.kd_eps
+            lp = learning_response(grid, kp, kd, gains.ki[ax]) * p
+            peak = max(peak, float(np.max(q * (np.abs(1 - lp) + wgt * np.abs(lp)))))
+    return peak
+
+
+def process_response(sim, w_rad: np.ndarray) -> list[np.ndarray]:
+    """The nominal process sensitivity P of each axis at ``w_rad`` [rad/sample]."""
+    out = []
+    for model in sim.nominal_axes:
+        pb, pa = closed_loop(model, sim.task.feedback)["process"]
+        out.append(signal.freqz(pb, pa, worN=w_rad)[1])
+    return out
+
+
 def design_ilc(sim, iteration: int = 30) -> Design:
     """The rule for plain ILC on ``sim``'s nominal model (a ``Simulator``)."""
     fb = sim.task.feedback
@@ -110,21 +168,18 @@ def design_ilc(sim, iteration: int = 30) -> Design:
     w_h = 2 * np.pi * np.arange(spec.shape[-1]) / e.shape[-1]
     keep = (w_h > 0) & (w_h < np.pi)
     w_h, e0 = w_h[keep], spec[:, keep]
-    p_grid, p_h = [], []
-    for model in sim.nominal_axes:
-        pb, pa = closed_loop(model, fb)["process"]
-        p_grid.append(signal.freqz(pb, pa, worN=_GRID)[1])
-        p_h.append(signal.freqz(pb, pa, worN=w_h)[1])
-    wgt = uncertainty(_GRID * fs / (2 * np.pi))
+    grid = robust_grid(fs)
+    p_grid, p_h = process_response(sim, grid), process_response(sim, w_h)
+    wgt = uncertainty(grid * fs / (2 * np.pi))
     sigma = sim.task.noise.measurement_std_um
     best, n_ok = None, 0
     for fq in CANDIDATES["q_cutoff_hz"]:
         b, a = signal.butter(Q_ORDER, fq, fs=fs)
-        q_grid = np.abs(signal.freqz(b, a, worN=_GRID)[1]) ** 2
+        q_grid = np.abs(signal.freqz(b, a, worN=grid)[1]) ** 2
         q_h = np.abs(signal.freqz(b, a, worN=w_h)[1]) ** 2
         for kp_r, kd_r, ki_r in itertools.product(CANDIDATES["kp"], CANDIDATES["kd"], CANDIDATES["ki"]):
             kp, kd, ki = kp_r * fb.kp, kd_r * fb.kp, ki_r * fb.ki
-            l_grid = learning_response(_GRID, kp, kd, ki)
+            l_grid = learning_response(grid, kp, kd, ki)
             l_h = learning_response(w_h, kp, kd, ki)
             peak, err2 = 0.0, 0.0
             for ax in range(2):

@@ -11,7 +11,7 @@ from scipy import signal
 from stage_env.feedback import closed_loop
 from stage_env.gains import GainSet
 from stage_env.lifted import analyze
-from stage_env.simulate import Simulator
+from stage_env.simulate import Simulator, learning_run
 from tuning import get_tuner
 from tuning.base import UncertifiedError, best_certified, certify, nominal_task
 from tuning.cvxpy_tuner import CvxpyTuner, _harmonic_weights
@@ -45,45 +45,86 @@ def test_uncertifiable_candidates_are_reported_not_returned():
     assert g == ok and "not certified" in extra["note"]
 
 
-@pytest.mark.parametrize("ratio", [1.0, float("inf")])
-def test_convex_program_meets_its_constraints_on_a_finer_grid(ratio):
+@pytest.mark.parametrize("ratio", [0.2, 1.0])
+def test_convex_program_meets_the_robust_condition_on_a_finer_grid(ratio):
+    """The SOCP imposes the default-gain rule's condition on a subset of the rule's grid; its
+    solution meets it on the rule's full grid (what ``Objective`` checks) and, up to 1e-3, on a
+    grid of 20,000 frequencies."""
+    from stage_env.design import MARGIN, robust_peak, uncertainty
+
     sim = Simulator(nominal_task("circle-200hz"))
-    tuner = CvxpyTuner()
     w_h, e0 = _harmonic_weights(sim)
-    x, _, status = tuner._solve(sim, "ilc+ccilc", 1200.0, 0.0, 2, w_h, e0, cc_ratio=ratio)
+    x, _, status = CvxpyTuner()._solve(sim, "ilc+ccilc", 1200.0, 0.0, 2, w_h, e0, cc_ratio=ratio)
     assert status.startswith("optimal") and np.all(x >= -1e-9)
-    if np.isinf(ratio):  # contour-only learning: no L_e, all learning through the contour error
-        assert np.all(x[:4] == 0) and x[4:].min() > 0.01
-    else:
-        assert x[:4].max() > 0.01 and x[4] == pytest.approx((x[0] + x[1]) / 2, rel=1e-6, abs=1e-8)
+    assert x[:4].max() > 0.01 and min(x[6:]) > 1.0  # PD gains and an integral term
+    assert x[4] == pytest.approx(ratio * (x[0] + x[1]) / 2, rel=1e-6, abs=1e-8)
+    g = GainSet(kp=(x[0], x[1]), kd=(x[2], x[3]), ki=(x[6], x[7]), kp_eps=x[4], kd_eps=x[5],
+                alpha=0.0, delta_um=0.01, q_cutoff_hz=1200.0, q_order=2)
+    assert robust_peak(sim, "ilc+ccilc", g) <= 1 - MARGIN
     fs = sim.path.fs_hz
-    w = np.geomspace(2 * np.pi * 300.0 / fs, np.pi * 0.999, 5000)
-    _, h = signal.freqz(*signal.butter(2, 1200.0, fs=fs), worN=w)
-    q = np.abs(h) ** 2
-    r = tuner.uncertainty(w * fs / (2 * np.pi))
+    w = np.geomspace(1e-5, np.pi * 0.999, 20_000)
+    q = np.abs(signal.freqz(*signal.butter(2, 1200.0, fs=fs), worN=w)[1]) ** 2
+    r = uncertainty(w * fs / (2 * np.pi))
     z = np.exp(1j * w)
     worst = 0.0
     for ax, model in enumerate(sim.nominal_axes):
         _, p = signal.freqz(*closed_loop(model, sim.task.feedback)["process"], worN=w)
         for s in (0.0, 1.0):
-            lp = ((x[ax] + s * x[4]) * z + (x[2 + ax] + s * x[5]) * (z - 1)) * p
+            lp = ((x[ax] + s * x[4]) * z + (x[2 + ax] + s * x[5]) * (z - 1)
+                  + x[6 + ax] * 5e-5 * z / (1 - 1 / z)) * p
             worst = max(worst, float(np.max(q * (np.abs(1 - lp) + r * np.abs(lp)))))
-    assert worst <= 1.0 + 1e-3
+    assert worst <= 1 - MARGIN + 1e-3
+
+
+def test_contour_only_learning_cannot_meet_the_robust_condition():
+    """Contour-only learning (L_e = 0) learns nothing along the path: the program has no
+    solution, and such a gain set is rejected unsimulated by every tuner's objective."""
+    from tuning.base import Budget, Objective
+
+    sim = Simulator(nominal_task("circle-200hz"))
+    w_h, e0 = _harmonic_weights(sim)
+    x, _, status = CvxpyTuner()._solve(sim, "ilc+ccilc", 1200.0, 0.0, 2, w_h, e0,
+                                       cc_ratio=float("inf"))
+    assert x is None and "infeasible" in status
+    contour_only = sim.task.gains_for("ilc+ccilc").replace(kp=(0.0, 0.0), kd=(0.0, 0.0),
+                                                           ki=(0.0, 0.0), kp_eps=4.0)
+    obj = Objective(sim, "ilc+ccilc", Budget(1000), seeds=[0])
+    assert obj(contour_only) == float("inf") and obj.rejected == 1 and obj.budget.used == 0
+    assert np.isfinite(obj(sim.task.gains_for("ilc+ccilc"))) and obj.budget.used == 201
+
+
+def test_the_objective_is_the_tasks_score_over_its_horizon():
+    from tuning.base import NOT_HOLDING_PENALTY_UM, Budget, Objective
+
+    sim = Simulator(nominal_task("circle-200hz"))
+    g = sim.task.gains_for("ilc")
+    obj = Objective(sim, "ilc", Budget(1000), seeds=[7])
+    ref = learning_run(sim.task, "ilc", g, iterations=200, seeds=[7]).judge()
+    assert ref["holds"] and obj(g) == pytest.approx(ref["score_um"], rel=1e-12)
+    # a gain set that does not hold ranks after every one that does
+    weak = g.replace(ki=(0.0, 0.0))  # the paper's PD law: the error travels and returns
+    ref = learning_run(sim.task, "ilc", weak, iterations=200, seeds=[7]).judge()
+    if obj.feasible(weak):
+        assert obj(weak) == pytest.approx(
+            ref["score_um"] + (0 if ref["holds"] else NOT_HOLDING_PENALTY_UM), rel=1e-12)
+    else:
+        assert obj(weak) == float("inf")
 
 
 def test_random_search_is_deterministic_and_within_budget():
-    a = get_tuner("random").tune("circle-200hz", "ilc", budget=100, seed=3)
-    b = get_tuner("random").tune("circle-200hz", "ilc", budget=100, seed=3)
+    a = get_tuner("random").tune("circle-200hz", "ilc", budget=3 * 201, seed=3)
+    b = get_tuner("random").tune("circle-200hz", "ilc", budget=3 * 201, seed=3)
     assert a == b
     rec = a.tuning
-    assert rec["trials_used"] <= 100 and rec["candidates"] == 3
+    assert rec["trials_used"] <= 3 * 201 and rec["candidates"] == 3
     assert rec["certificate"]["certified"] and rec["method"] == "random"
+    assert rec["certificate"]["robust_peak"] <= 0.98
 
 
 def test_cvxpy_tuner_returns_a_certified_record(tmp_path):
-    g = get_tuner("cvxpy").tune("circle-200hz", "ilc+nlccilc", budget=200, seed=0)
+    g = get_tuner("cvxpy").tune("circle-200hz", "ilc+nlccilc", budget=3 * 201 + 1, seed=0)
     rec = g.tuning
-    assert rec["certificate"]["certified"] and rec["trials_used"] <= 200
+    assert rec["certificate"]["certified"] and rec["trials_used"] <= 3 * 201 + 1
     assert rec["convex"]["status"].startswith("optimal")
     path = tmp_path / "g.json"
     g.to_json(path)
@@ -130,21 +171,26 @@ def test_casadi_surrogate_and_its_gradient_match_the_simulator(periods):
     from tuning.casadi_tuner import Surrogate
 
     task = nominal_task("circle-200hz").with_overrides(trajectory={"periods": periods})
-    sur = Surrogate(Simulator(task), "ilc+ccilc", iterations=8)
+    sur = Surrogate(Simulator(task), "ilc+ccilc", iterations=8, tracking_weight=0.0)
     fc = float(sur.q_grid[9])
     g = GainSet(kp=(1.5, 1.5), kd=(3.0, 3.0), kp_eps=0.5, kd_eps=2.0, alpha=0.0, delta_um=0.01,
                 q_cutoff_hz=fc, q_order=2)
 
-    def simulated(gs):  # the simulator's linear contour RMS after 8 iterations, no noise
+    def simulated(gs, w=0.0):  # the simulator's linear-contour score after 8 iterations
         run = LearningRun(sur.sim, "ilc+ccilc", [0], contour="linear")
         for _ in range(9):
             run.step(gs)
-        _, eps, _ = sur.sim.errors(run.record, "linear")
-        return float(np.sqrt(np.mean(eps[0][sur.sim.measure] ** 2)))
+        e, eps, _ = sur.sim.errors(run.record, "linear")
+        m = sur.sim.measure
+        return float(np.sqrt(np.mean(eps[0][m] ** 2) + w**2 * np.mean(e[0][:, m] ** 2) * 2))
 
     d = {"kp": list(g.kp), "kd": list(g.kd), "kp_eps": 0.5, "kd_eps": 2.0, "alpha": 0.0,
          "delta_um": 0.01, "q_cutoff_hz": fc}
     assert sur.objective(d) == pytest.approx(simulated(g), rel=1e-5)
+    # with the score's tracking term (w = 0.1): sqrt(contour^2 + w^2 (rms_x^2 + rms_y^2))
+    sur_w = Surrogate(Simulator(task), "ilc+ccilc", iterations=8, tracking_weight=0.1)
+    assert sur_w.objective(d) == pytest.approx(simulated(g, 0.1), rel=1e-5)
+    assert sur_w.objective(d) > 1.01 * sur.objective(d)
     x = ca.MX.sym("x", 2)
     dx = {**d, "kp": [x[0], 1.5], "kd_eps": x[1]}
     f = sur.objective(dx, ca)
@@ -187,7 +233,7 @@ def test_casadi_long_trial_surrogate_matches_the_simulator_on_its_stretch():
         noise={"measurement_std_um": 0.0, "disturbance_std_v": 0.0})
     sim = Simulator(task)
     assert sim.n_period > MAX_SURROGATE_SAMPLES
-    sur = Surrogate(sim, "ilc+ccilc", iterations=30)
+    sur = Surrogate(sim, "ilc+ccilc", iterations=30, tracking_weight=0.0)
     assert sur.long_trial and sur.n == MAX_SURROGATE_SAMPLES
     g = task.gains_for("ilc+ccilc").replace(q_cutoff_hz=float(sur.q_grid[7]))
     # the PD law to 1e-3; with the integral term the learned input carries more of the
@@ -202,9 +248,9 @@ def test_casadi_long_trial_surrogate_matches_the_simulator_on_its_stretch():
 
 
 def test_optuna_baseline_is_deterministic_and_within_budget():
-    a = get_tuner("optuna").tune("circle-200hz", "ilc", budget=100, seed=1)
-    b = get_tuner("optuna").tune("circle-200hz", "ilc", budget=100, seed=1)
-    assert a == b and a.tuning["trials_used"] <= 100 and a.tuning["certificate"]["certified"]
+    a = get_tuner("optuna").tune("circle-200hz", "ilc", budget=2 * 201, seed=1)
+    b = get_tuner("optuna").tune("circle-200hz", "ilc", budget=2 * 201, seed=1)
+    assert a == b and a.tuning["trials_used"] <= 2 * 201 and a.tuning["certificate"]["certified"]
 
 
 def test_certificate_has_a_margin_and_a_monotone_kind(capsys):

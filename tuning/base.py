@@ -1,9 +1,17 @@
 """The one interface of every tuner: task + scheme + budget + seed -> gain set + record.
 
 A tuner sees only the task's **nominal** model: ``nominal_task`` replaces the truth plant by the
-nominal one (the task's noise levels are kept: a tuner may simulate, on the model it has). The
-returned gain set carries a ``tuning`` record (method, scheme, task, budget, seed, wall time,
-simulated trials used, certificate) and round-trips through the core's gain-set JSON.
+nominal one (the task's noise levels are kept: a tuner may simulate, on the model it has).
+
+What every tuner optimises (``Objective``): the task's score (``stage_env.score``: the worst
+per-trial ``sqrt(contour^2 + w^2 tracking^2)`` over iterations 30 ... 200, a candidate that does
+not hold ranking after every one that does), over the search box of ``search_to_gains`` (the
+environments' action box and the integral gain ``ki``), among the candidates that meet the
+default-gain rule's robust monotone condition (``stage_env.design.robust_peak``): what a tuner
+returns must hold on the same class of truth plants as the defaults, and it is judged on the
+truth plant, which it never sees. The returned gain set carries a ``tuning`` record (method,
+scheme, task, budget, seed, wall time, simulated trials used, certificate) and round-trips
+through the core's gain-set JSON.
 
 Certificate rule (every tuner, ``CertificateRule``): a gain set is *certified* when the exact
 lifted analysis of the nominal model gives ``rho <= 1 - margin`` and ``rho_upper_gain <= 1 -
@@ -26,14 +34,18 @@ from typing import Any
 
 import numpy as np
 
+from stage_env.design import MARGIN, robust_peak
+from stage_env.envs.engine import (
+    action_dim,
+    actions_to_array,
+    array_to_gains,
+    gains_to_action_vector,
+)
 from stage_env.gains import GainSet
 from stage_env.lifted import analyze, below_one
 from stage_env.schemes import check_scheme
 from stage_env.simulate import Simulator, learning_run
 from stage_env.tasks import Task, load_task
-
-#: Learning iterations of the runs that tuners evaluate (and the leaderboard scores).
-EVAL_ITERATIONS = 30
 
 
 class UncertifiedError(RuntimeError):
@@ -96,6 +108,8 @@ def certify(task: Task | str | Simulator, scheme: str, gains: GainSet,
         "norm2": a["norm2"],
         "norm2_robust": a["norm2_robust"],
         "route": a["route"],
+        # the default-gain rule's robust monotone condition (design.robust_peak), reported
+        "robust_peak": robust_peak(sim, scheme, gains),
     }
     for k in ("rho_bound", "rho_upper_gain_bound"):
         if k in a:
@@ -125,25 +139,84 @@ class Budget:
         self.used += (iterations + 1) * runs
 
 
+#: the tuners' search coordinate of the integral learning gain (one for both axes): ``ki`` as a
+#: multiple of the feedback's ki, on the action map's log1p scale (knee 0.005, top 2); the
+#: coordinate -1 is ki = 0 (the paper's PD law), the design rule's candidates (0.05 ... 1/3) lie
+#: inside, and the robust condition at DC (``L P -> ki / ki_feedback``, ``|1 - r| + 0.2 r <=
+#: 0.98``) allows up to 1.65
+KI_SCALE = ("log1p", 0.005, 2.0)
+#: added to the score of a candidate that does not hold on the nominal model (1 mm), so that
+#: every candidate that holds ranks before it
+NOT_HOLDING_PENALTY_UM = 1.0e3
+
+
+def search_dim(scheme: str) -> int:
+    """Coordinates of the tuners' search box: the environments' action, then the integral gain."""
+    return action_dim(scheme) + 1
+
+
+def search_to_gains(z: np.ndarray, scheme: str, sim: Simulator) -> GainSet:
+    """The gain set of a point ``z`` (shape ``(search_dim(scheme),)``, in [-1, 1]) of the
+    search box: the action map of ``stage_env.envs.engine``, and ``ki`` on ``KI_SCALE``."""
+    z = np.clip(np.asarray(z, dtype=float), -1.0, 1.0)
+    _, lo, hi = KI_SCALE
+    ki = sim.task.feedback.ki * lo * np.expm1(0.5 * (z[-1] + 1.0) * np.log1p(hi / lo))
+    q_order = sim.task.gains_for(scheme).q_order
+    return array_to_gains(actions_to_array(z[None, :-1], (ki, ki))[0], scheme, q_order)
+
+
+def gains_to_search(g: GainSet, scheme: str, sim: Simulator) -> np.ndarray:
+    """The search-box point of ``g`` (its mean ki of the two axes); raises if a gain is out of
+    range."""
+    _, lo, hi = KI_SCALE
+    r = float(np.mean(g.ki)) / sim.task.feedback.ki if sim.task.feedback.ki else 0.0
+    if not 0.0 <= r <= hi * (1 + 1e-12):
+        raise ValueError(f"ki = {np.mean(g.ki):g} is outside the search range [0, "
+                         f"{hi * sim.task.feedback.ki:g}]")
+    t = np.log1p(r / lo) / np.log1p(hi / lo)
+    return np.append(gains_to_action_vector(g, scheme).astype(float), 2.0 * t - 1.0)
+
+
 @dataclass
 class Objective:
-    """Mean true contour RMS after ``iterations`` learning iterations on the nominal model,
-    over ``seeds`` (the tuner's own seeds), charged to ``budget``; diverged runs score the cap."""
+    """The score of a gain set on the nominal model, charged to ``budget``.
+
+    The score is the task's (``stage_env.score``): the worst per-trial score
+    ``sqrt(contour^2 + w^2 tracking^2)`` over iterations ``score.iteration ... score.horizon``
+    of a learning run of ``score.horizon`` iterations, mean over ``seeds`` (the tuner's own).
+    A candidate that does not hold on the nominal model (``holds`` false, a divergence
+    included) scores ``NOT_HOLDING_PENALTY_UM`` more. A candidate that breaks the robust
+    monotone condition of the default-gain rule (``design.robust_peak > 1 - design.MARGIN``:
+    it would not hold on every truth plant of the class the defaults are made for) is not
+    simulated, costs nothing, is not kept, and scores ``inf``.
+    """
 
     sim: Simulator
     scheme: str
     budget: Budget
     seeds: list[int]
-    iterations: int = EVAL_ITERATIONS
     evaluations: list[tuple[GainSet, float]] = field(default_factory=list)
+    rejected: int = 0
+
+    @property
+    def iterations(self) -> int:
+        return self.sim.task.score.horizon
+
+    def feasible(self, gains: GainSet) -> bool:
+        """Whether ``gains`` meet the robust monotone condition (``design.robust_peak``)."""
+        return robust_peak(self.sim, self.scheme, gains) <= 1.0 - MARGIN
 
     def __call__(self, gains: GainSet) -> float:
+        if not self.feasible(gains):
+            self.rejected += 1
+            return float("inf")
         if not self.budget.can_afford(self.iterations, len(self.seeds)):
             raise BudgetExhausted
         self.budget.charge(self.iterations, len(self.seeds))
         h = learning_run(self.sim.task, self.scheme, gains, iterations=self.iterations,
                          seeds=self.seeds, sim=self.sim)
-        score = float(np.mean(h.final()["contour_rms_um"]))
+        j = h.judge()
+        score = float(j["score_um"]) + (0.0 if j["holds"] else NOT_HOLDING_PENALTY_UM)
         self.evaluations.append((gains, score))
         return score
 
@@ -151,8 +224,11 @@ class Objective:
         """The evaluations so far; raises ``ValueError`` if the budget allowed none."""
         if not self.evaluations:
             need = (self.iterations + 1) * len(self.seeds)
-            raise ValueError(f"budget of {self.budget.trials} trials is too small for one "
-                             f"evaluation ({need} trials)")
+            what = (f"{self.rejected} candidate(s) broke the robust condition and none met it"
+                    if self.rejected and self.budget.can_afford(self.iterations, len(self.seeds))
+                    else f"budget of {self.budget.trials} trials is too small for one "
+                         f"evaluation ({need} trials)")
+            raise ValueError(what)
         return self.evaluations
 
 

@@ -48,29 +48,41 @@ ends the list); the best certified one is returned.
 from __future__ import annotations
 
 import numpy as np
-from scipy import linalg, signal
+from scipy import linalg
 
-from stage_env.envs.engine import ACTION_SCALES, action_dim, gains_to_action_vector
-from stage_env.feedback import closed_loop, markov_parameters
+from stage_env.design import MARGIN, condition_grid, process_response, uncertainty
+from stage_env.envs.engine import ACTION_SCALES
+from stage_env.feedback import markov_parameters
 from stage_env.gains import GainSet
 from stage_env.lifted import LiftedSystem
 from stage_env.schemes import TS_S, ZeroPhaseLowpass
 from stage_env.simulate import Simulator
 
-from .base import Budget, BudgetExhausted, Objective, Tuner, best_certified
-from .cvxpy_tuner import HARD_FROM_HZ, CvxpyTuner
+from .base import (
+    KI_SCALE,
+    Budget,
+    BudgetExhausted,
+    Objective,
+    Tuner,
+    best_certified,
+    gains_to_search,
+    search_dim,
+)
+from .cvxpy_tuner import CvxpyTuner
 from .random_search import TUNING_SEED_BASE
 
 Q_GRID_HZ = tuple(np.geomspace(100.0, 5000.0, 15))
-CONSTRAINT_POINTS = 80
+#: the constraint's frequencies: every CONSTRAINT_STEP-th of the rule's grid, all near the mode
+CONSTRAINT_STEP = 12
 #: the dense lifted surrogate is limited to this many samples per axis (longer periods: the
 #: long-trial route, the trial's first MAX_SURROGATE_SAMPLES samples)
 MAX_SURROGATE_SAMPLES = 1000
 #: surrogates longer than this (samples per axis) get ``max_iter_large`` IPOPT iterations
 LARGE_SURROGATE = 400
-#: CC ratios (CCILC gains / L_e) of the convex starts on the long-trial route (short trials:
-#: contour-only, ratio inf)
-LONG_TRIAL_CC_RATIOS = (1.0, 5.0)
+#: CC ratios (CCILC gains / L_e's PD gains) of the convex starts of the cross-coupled schemes
+START_CC_RATIOS = (0.2, 1.0, 5.0)
+#: the sampled constraint is imposed this far inside the rule's margin
+CONSTRAINT_SLACK = 2e-3
 
 
 def _gain_of(z, j, np_like):
@@ -87,7 +99,10 @@ class Surrogate:
     """The lifted surrogate of a scheme's learning run on a (shortened) nominal trial."""
 
     def __init__(self, sim: Simulator, scheme: str, iterations: int = 30, surrogate_periods: int = 2,
-                 order: int = 2, q_grid_hz=Q_GRID_HZ) -> None:
+                 order: int = 2, q_grid_hz=Q_GRID_HZ, tracking_weight: float | None = None) -> None:
+        #: ``w`` of the score (default: the task's ``score.tracking_weight``)
+        self.tracking_weight = (sim.task.score.tracking_weight if tracking_weight is None
+                                else float(tracking_weight))
         self.long_trial = sim.n_period > MAX_SURROGATE_SAMPLES
         quiet = {"measurement_std_um": 0.0, "disturbance_std_v": 0.0}
         if self.long_trial:
@@ -138,11 +153,11 @@ class Surrogate:
         return [wj / total for wj in w]
 
     def objective(self, gains: dict, np_like=np):
-        """RMS of the linear contour error over the measured period after the iterations.
+        """The score of the trial after the iterations, ``sqrt(contour^2 + w^2 tracking^2)``
+        (``stage_env.score``) with the linear contour error, over the measured period.
 
-        ``gains``: kp (2,), kd (2,), kp_eps, kd_eps, alpha, delta_um, q_cutoff_hz, as numbers
-        (``np_like=numpy``) or casadi expressions (``np_like=casadi``); ``ki`` (2,), numbers
-        (the integral term, not searched: the task's).
+        ``gains``: kp (2,), kd (2,), ki (2,), kp_eps, kd_eps, alpha, delta_um, q_cutoff_hz, as
+        numbers (``np_like=numpy``) or casadi expressions (``np_like=casadi``).
         """
         cc = self.scheme != "ilc"
         nl = self.scheme == "ilc+nlccilc"
@@ -188,10 +203,12 @@ class Surrogate:
 
         def pid(v, a):
             out = pd(v, gains["kp"][a], gains["kd"][a])
-            return out + ki_ts[a] * cumsum(v) if ki_ts[a] else out
+            if isinstance(ki_ts[a], int | float) and ki_ts[a] == 0.0:
+                return out
+            return out + ki_ts[a] * cumsum(v)
 
         U = [const(np.zeros(self.n)), const(np.zeros(self.n))]
-        eps = None
+        eps = E = None
         for it in range(self.iterations + 1):
             E = [E0[a] - mm(P[a], U[a]) for a in range(2)]
             eps = K[0] * E[0] + K[1] * E[1]
@@ -206,15 +223,19 @@ class Surrogate:
                     s = s * (1.0 + gains["alpha"] * (1.0 - dl / np_like.sqrt(eps * eps + dl * dl)))
             U = [q_apply(U[a] + pid(E[a], a) + K[a] * s)
                  for a in range(2)]
-        w = eps[self.window.start : self.window.stop]
-        return np_like.sqrt(sumsqr(w) / self.n_measure)
+        win = slice(self.window.start, self.window.stop)
+        total = sumsqr(eps[win])
+        if self.tracking_weight:
+            total = total + self.tracking_weight**2 * (sumsqr(E[0][win]) + sumsqr(E[1][win]))
+        return np_like.sqrt(total / self.n_measure)
 
 
 class CasadiTuner(Tuner):
     """IPOPT on the lifted surrogate (see the module docstring)."""
 
     name = "casadi"
-    default_budget = 200
+    #: 20 scored candidates of 201 trials (a 200-iteration run)
+    default_budget = 4020
 
     def __init__(self, warm_start: GainSet | None = None, max_iter: int = 60,
                  max_iter_large: int = 10, max_cpu_s: float = 600.0) -> None:
@@ -224,28 +245,27 @@ class CasadiTuner(Tuner):
         self.max_cpu_s = max_cpu_s
 
     def _constraints(self, sim: Simulator, gains: dict, levels, ca):
-        """Robust per-frequency condition of the cvxpy tuner, smooth in every gain and f_Q."""
+        """The default-gain rule's robust monotone condition (``stage_env.design``) on a subset
+        of its grid (``design.condition_grid``), smooth in every gain and f_Q."""
         fs = sim.path.fs_hz
-        w = np.geomspace(2 * np.pi * max(HARD_FROM_HZ, fs / sim.n_period) / fs, np.pi * 0.999,
-                         CONSTRAINT_POINTS)
-        r = CvxpyTuner().uncertainty(w * fs / (2 * np.pi))
+        w = condition_grid(fs, CONSTRAINT_STEP)
+        r = uncertainty(w * fs / (2 * np.pi))
         order = sim.task.gains_for(self._scheme).q_order
         tw = np.tan(w / 2)
         tc = ca.tan(np.pi * gains["q_cutoff_hz"] / fs)
         qmag = 1.0 / (1.0 + (tw / tc) ** (2 * order))  # |H|^2 of the digital Butterworth
         z = np.exp(1j * w)
         out = []
-        for ax, model in enumerate(sim.nominal_axes):
-            _, p = signal.freqz(*closed_loop(model, sim.task.feedback)["process"], worN=w)
+        for ax, p in enumerate(process_response(sim, w)):
             zp, z1p = z * p, (z - 1) * p
-            ki_ts = gains.get("ki", (0.0, 0.0))[ax] * TS_S
-            lip = ki_ts * zp / (1.0 - 1.0 / z)  # the integral term's L P (fixed)
+            zip_ = TS_S * z / (1.0 - 1.0 / z) * p  # the integral term's L P per unit ki
             for s in levels:
                 along = isinstance(s, float) and s == 0.0
                 kp = gains["kp"][ax] + (0.0 if along else s * gains["kp_eps"])
                 kd = gains["kd"][ax] + (0.0 if along else s * gains["kd_eps"])
-                re = kp * zp.real + kd * z1p.real + lip.real
-                im = kp * zp.imag + kd * z1p.imag + lip.imag
+                ki = gains["ki"][ax]
+                re = kp * zp.real + kd * z1p.real + ki * zip_.real
+                im = kp * zp.imag + kd * z1p.imag + ki * zip_.imag
                 one = ca.sqrt((1.0 - re) ** 2 + im**2 + 1e-12)
                 lp = ca.sqrt(re**2 + im**2 + 1e-12)
                 out.append(qmag * (one + r * lp))
@@ -255,20 +275,17 @@ class CasadiTuner(Tuner):
         import casadi as ca
 
         self._scheme = scheme
-        d = action_dim(scheme)
+        d = search_dim(scheme)
         defaults = sim.task.gains_for(scheme)
         order = defaults.q_order
         sur = Surrogate(sim, scheme, order=order)
-        # starts: the given one, else the defaults and (CCILC schemes) the convex solutions at
-        # the cvxpy tuner's Q cutoffs (contour-only; CC ratios 1 and 5 on long trials); IPOPT
-        # starts from the one the surrogate scores best, and the starts are scored by simulation
-        # in the surrogate's order
+        # starts: the given one, else the defaults and the convex solutions of the cvxpy tuner
+        # at its Q cutoffs (CC ratios 0.2, 1 and 5 for the cross-coupled schemes); IPOPT starts
+        # from the one the surrogate scores best, and the starts are scored by simulation in the
+        # surrogate's order
         named = [("given", self.warm_start)] if self.warm_start is not None else [("defaults", defaults)]
-        if self.warm_start is None and scheme != "ilc":
-            # long trials: contour-only learning leaves the error along the path unlearned, so
-            # M keeps eigenvalues next to Q's (rho within ~1e-6 of 1), which no analysis of a
-            # 16,000-unknown M resolves: start from the convex programs with some L_e instead
-            ratios = LONG_TRIAL_CC_RATIOS if sur.long_trial else (float("inf"),)
+        if self.warm_start is None:
+            ratios = (0.0,) if scheme == "ilc" else START_CC_RATIOS
             named += convex_starts(sim, scheme, defaults, ratios)
         starts = [g for _, g in named]
         start_nm = [float(sur.objective(_as_dict(g)) * 1e3) for g in starts]
@@ -278,15 +295,18 @@ class CasadiTuner(Tuner):
         names = [named[i][0] for i in rank]
         start = starts[0]
         z = ca.MX.sym("z", d)
+        fb_ki = sim.task.feedback.ki
 
         def gains_of(zz, lib):
-            g = [_gain_of(zz[j], j, lib) for j in range(d)]
+            g = [_gain_of(zz[j], j, lib) for j in range(d - 1)]
+            _, lo, hi = KI_SCALE
+            ki = fb_ki * lo * (lib.exp(0.5 * (zz[d - 1] + 1.0) * np.log1p(hi / lo)) - 1.0)
             out = {"kp": [g[0], g[1]], "kd": [g[2], g[3]], "q_cutoff_hz": g[4],
                    "kp_eps": 0.0, "kd_eps": 0.0, "alpha": 0.0, "delta_um": start.delta_um,
-                   "ki": list(start.ki)}
-            if d >= 7:
+                   "ki": [ki, ki]}
+            if d >= 8:
                 out["kp_eps"], out["kd_eps"] = g[5], g[6]
-            if d >= 9:
+            if d >= 10:
                 out["alpha"], out["delta_um"] = g[7], g[8]
             return out
 
@@ -313,13 +333,17 @@ class CasadiTuner(Tuner):
             "ipopt.hessian_approximation": "limited-memory",
             "ipopt.max_cpu_time": self.max_cpu_s,
         })
-        z0 = gains_to_action_vector(start, scheme).astype(float)
-        sol = solver(x0=z0, lbx=-np.ones(d), ubx=np.ones(d), lbg=-np.inf, ubg=1.0)
+        z0 = gains_to_search(start, scheme, sim)
+        # the sampled condition a little inside the rule's margin, so that the rule's own check
+        # on its full grid (Objective.feasible) passes
+        sol = solver(x0=z0, lbx=-np.ones(d), ubx=np.ones(d), lbg=-np.inf,
+                     ubg=1.0 - MARGIN - CONSTRAINT_SLACK)
         stats = solver.stats()
         zopt = np.clip(np.asarray(sol["x"]).ravel(), -1.0, 1.0)
         gv = gains_of(zopt, np)
         tuned = GainSet(kp=(float(gv["kp"][0]), float(gv["kp"][1])),
-                        kd=(float(gv["kd"][0]), float(gv["kd"][1])), ki=start.ki,
+                        kd=(float(gv["kd"][0]), float(gv["kd"][1])),
+                        ki=(float(gv["ki"][0]), float(gv["ki"][1])),
                         kp_eps=float(gv["kp_eps"]), kd_eps=float(gv["kd_eps"]),
                         alpha=float(gv["alpha"]), delta_um=float(gv["delta_um"]),
                         q_cutoff_hz=float(gv["q_cutoff_hz"]), q_order=order)
@@ -336,6 +360,7 @@ class CasadiTuner(Tuner):
                    "surrogate_nm_opt": float(sol["f"])},
             starts={n: v for n, v in zip(names, start_nm, strict=True)},
             start=names[starts.index(start)],
+            candidates=len(obj.evaluations), rejected=obj.rejected,
             returned="ipopt" if gains == tuned else
             f"start ({names[next(i for i, g in enumerate(starts) if g == gains)]})",
         )
@@ -349,10 +374,10 @@ def _as_dict(g: GainSet) -> dict:
 
 
 def convex_starts(sim: Simulator, scheme: str, defaults: GainSet,
-                  ratios=(float("inf"),)) -> list[tuple[str, GainSet]]:
-    """The ``cvxpy`` tuner's convex program at each of its Q cutoffs and CC ratios (``inf``:
-    contour-only learning, L_e = 0), with the defaults' alpha and delta: one SOCP each, no
-    simulation. Returns (name, gain set) pairs."""
+                  ratios=(0.0,)) -> list[tuple[str, GainSet]]:
+    """The ``cvxpy`` tuner's convex program at each of its Q cutoffs and CC ratios, with the
+    defaults' alpha and delta: one SOCP each, no simulation; infeasible programs are left out.
+    Returns (name, gain set) pairs."""
     from .cvxpy_tuner import Q_CUTOFFS_HZ, _harmonic_weights
 
     w_h, e0 = _harmonic_weights(sim)
@@ -363,9 +388,11 @@ def convex_starts(sim: Simulator, scheme: str, defaults: GainSet,
             if fc >= sim.path.fs_hz / 2:
                 continue
             x, _, _ = CvxpyTuner()._solve(sim, scheme, fc, alpha, defaults.q_order, w_h, e0, ratio)
-            name = (f"convex contour-only, Q {fc:.0f} Hz" if np.isinf(ratio)
-                    else f"convex CC ratio {ratio:g}, Q {fc:.0f} Hz")
+            if x is None:
+                continue
+            name = f"convex CC ratio {ratio:g}, Q {fc:.0f} Hz"
             out.append((name, defaults.replace(kp=(float(x[0]), float(x[1])),
                                                kd=(float(x[2]), float(x[3])), kp_eps=float(x[4]),
-                                               kd_eps=float(x[5]), q_cutoff_hz=fc)))
+                                               kd_eps=float(x[5]), ki=(float(x[6]), float(x[7])),
+                                               q_cutoff_hz=fc)))
     return out

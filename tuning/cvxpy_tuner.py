@@ -1,5 +1,6 @@
-"""``cvxpy``: learning gains from a convex program over the PD gains, Q cutoff, alpha and delta
-searched in an outer loop scored by simulation on the nominal model.
+"""``cvxpy``: learning gains from a convex program over the PD gains and the integral gain, with
+the Q cutoff, alpha and a scaling searched in an outer loop scored by simulation on the nominal
+model.
 
 What is convex
 --------------
@@ -7,41 +8,38 @@ For a fixed Q filter and a fixed nonlinear-gain level N = (1 + s) I, the per-fre
 error-contraction factor of each axis,
 
     T_{a,s}(w) = Q(w) (1 - (L_e,a(w) + s L_eps(w)) P_a(w)),
-    L(w) = kp e^{jw} + kd (e^{jw} - 1)        (the PD law with one-sample lead),
+    L_e,a(w) = kp_a e^{jw} + kd_a (e^{jw} - 1) + ki_a Ts e^{jw} / (1 - e^{-jw}),
+    L_eps(w) = kp_eps e^{jw} + kd_eps (e^{jw} - 1),
 
-is *affine* in the PD gains ``x = (kp_x, kp_y, kd_x, kd_y, kp_eps, kd_eps)``. Hence
+is *affine* in the gains ``x = (kp_x, kp_y, kd_x, kd_y, kp_eps, kd_eps, ki_x, ki_y)``. Hence
 
 - the objective, ``sum_a sum_h |E0_a(w_h)|^2 |T_{a,s}(w_h)|^2`` over the harmonics w_h of the
   trajectory (weighted by the PI-only error spectrum E0 of the nominal model) and over the
   contour levels s (0: along the path, 1 and 1 + alpha: across it, where CCILC and the nonlinear
   gain act), is a convex quadratic: the error left after one learning iteration;
-- the robust monotonic-convergence condition
-  ``|Q(w)| (|1 - L P_a(w)| + r(f) |L P_a(w)|) <= 1``, which holds for every multiplicative plant
-  error of relative size up to ``r(f)``, is a set of second-order-cone constraints on a frequency
-  grid. The uncertainty weight is ``r(f) = r0 + |P_mode(f) / P(f) - 1|`` with ``r0 = 0.2`` (a
-  15 % gain mismatch and 1 % coupling, with room) and the multiplicative error of the worst
-  lightly damped mode (damping 0.02, resonant peak about 25) at or above ``mode_hz = 2000`` Hz
-  (the model fits only up to about 100 Hz; a stage of this design has its first resonance near
-  2 kHz). This is the tuner's margin: it is what keeps gains tuned on the nominal model from
-  diverging on a truth plant with 15 % gain mismatch, a 2 kHz mode and 1 % coupling. It is
-  imposed from 300 Hz (or the trajectory's fundamental, if higher) to Nyquist: below that no PD
-  law can meet it with integral PI feedback (P(DC) = 0 puts the phase of L P near +90 degrees at
-  low frequency, so |1 - L P| > 1 there for any gains), and the finite-trial lifted certificate
-  (below) is what covers those frequencies. Zero gains satisfy every constraint (|Q| <= 1), so
-  the program is always feasible, and so is any scaled-down solution.
+- the default-gain rule's robust monotone condition (``stage_env.design``),
+  ``|Q(w)| (|1 - L P_a(w)| + W(f) |L P_a(w)|) <= 1 - MARGIN`` at every contour level on the
+  rule's frequency grid, which holds for every plant of the uncertainty class ``W(f)`` (gain
+  -15 % ... +20 %, poles +-10 %, coupling up to 2 %, one unmodelled mode of damping 0.01 at or
+  above 1.5 kHz), is a set of second-order-cone constraints. The integral term makes it
+  feasible at low frequencies (with integral PI feedback P(DC) = 0, and no PD law meets it
+  there). Whatever the tuner returns therefore holds on the same class of truth plants as the
+  defaults.
 
-The program (Clarabel, else SCS) is solved for every outer candidate (Q cutoff x alpha x the
-ratio of the CCILC gains to L_e, an equality constraint, or L_e = 0 for contour-only learning);
-each solution, scaled by each of ``SCALES`` (delta: the task's), is scored by a learning run of
-``EVAL_ITERATIONS`` iterations on the nominal model (charged to the budget), the families
-(ratio x scale) in turn so that a small budget scores each, and the best certified one is
-returned.
+The program (Clarabel) is solved for every outer candidate (Q cutoff x alpha x the ratio of the
+CCILC gains to L_e's PD gains, an equality constraint); an infeasible candidate, or one the
+solver fails on, is skipped. Each solution, scaled by each of ``SCALES`` (less gain feeds back
+less gauge noise; a scaled solution is kept only where it still meets the condition), is scored by the tuners'
+objective (``tuning.base.Objective``: the task's score over 200 iterations on the nominal
+model, charged to the budget), the families (ratio x scale) in turn so that a small budget
+scores each, and the best certified one is returned.
 
 What the certificate means
 --------------------------
 The frequency conditions are an infinite-trial approximation. The returned gains are certified
-afterwards by the exact lifted analysis of the finite trial on the nominal model (``rho < 1`` and
-``rho_upper_gain < 1``, with ``norm2`` and ``norm2_robust`` reported): see ``tuning.base``.
+afterwards by the exact lifted analysis of the finite trial on the nominal model (``rho`` and
+``rho_upper_gain`` at most 1 - margin, with ``norm2`` and ``norm2_robust`` reported): see
+``tuning.base``.
 """
 
 from __future__ import annotations
@@ -52,32 +50,30 @@ from itertools import product
 import numpy as np
 from scipy import signal
 
-from stage_env.feedback import closed_loop
+from stage_env.design import MARGIN, condition_grid, contour_levels, process_response, uncertainty
 from stage_env.gains import GainSet
+from stage_env.schemes import TS_S
 from stage_env.simulate import Simulator
 
-from .base import Budget, BudgetExhausted, Objective, Tuner, best_certified
+from .base import KI_SCALE, Budget, BudgetExhausted, Objective, Tuner, best_certified
 from .random_search import TUNING_SEED_BASE
 
-#: upper bounds of the PD gains (the environments' action ranges) [V/um]
+#: upper bounds of the gains: the environments' action ranges for the PD gains [V/um], and the
+#: tuners' search range of ki (``tuning.base.KI_SCALE``: 2 x the feedback's ki) [V/(um s)]
 GAIN_MAX = (20.0, 20.0, 20.0, 20.0, 50.0, 50.0)
 Q_CUTOFFS_HZ = (800.0, 1200.0, 1800.0, 2500.0)
 ALPHAS = (0.5, 1.0)
-#: ratio of the CCILC gains to the mean L_e gains, fixed per outer candidate: the per-axis
-#: frequency model sees only the sum L_e + L_eps across the path, not how to split it, while the
-#: split matters on paths with corners (CCILC acts on the contour error directly). ``inf``:
-#: contour-only learning (L_e = 0, all learning through the contour error), the family the RL
-#: tuner's policy settles in after its first iterations (benchmarks/README.md#rl-tuner)
-CC_RATIOS = (0.0, 1.0, 5.0, float("inf"))
-#: scalings of each convex solution tried by simulation: a scaled-down solution stays feasible
-#: (the constraint set is convex and contains zero gains), and less gain often learns better
-#: over a fixed number of iterations than the one-iteration optimum
-SCALES = (1.0, 0.3, 0.1)
-ROBUST_FRACTION = 0.2
-#: the robust condition is imposed from this frequency (or the trajectory's fundamental, if
-#: higher) to Nyquist [Hz]
-HARD_FROM_HZ = 300.0
-GRID_POINTS = 600
+#: ratio of the CCILC gains to the mean PD gains of L_e, fixed per outer candidate: the per-axis
+#: frequency model sees only the sum L_e + s L_eps across the path, not how to split it, while
+#: the split matters on paths with corners (CCILC acts on the contour error directly).
+#: Contour-only learning (L_e = 0) cannot meet the condition: along the path it learns nothing
+CC_RATIOS = (0.0, 0.2, 1.0, 5.0)
+#: scalings of each convex solution tried by simulation: less gain often learns better over a
+#: noisy horizon than the one-iteration optimum
+SCALES = (1.0, 0.6, 0.3)
+#: the condition is imposed on every GRID_STEP-th frequency of the rule's grid, and on all of
+#: them near the mode (``design.condition_grid``)
+GRID_STEP = 8
 
 
 def _harmonic_weights(sim: Simulator) -> tuple[np.ndarray, np.ndarray]:
@@ -94,144 +90,118 @@ def _harmonic_weights(sim: Simulator) -> tuple[np.ndarray, np.ndarray]:
 
 
 class CvxpyTuner(Tuner):
-    """Convex PD gains (SOCP per outer candidate) + an outer search over Q cutoff, alpha, delta.
-
-    Parameters
-    ----------
-    robust_fraction : float
-        r0, the relative plant error tolerated at every frequency (default 0.2).
-    mode_hz, mode_peak : float
-        The lowest flexible mode frequency and resonant peak the margin covers (2000 Hz, 25).
-    """
+    """Convex gains (an SOCP per outer candidate) + an outer search over Q cutoff, alpha and a
+    scaling (see the module docstring)."""
 
     name = "cvxpy"
-    default_budget = 2500
-
-    def __init__(self, robust_fraction: float = ROBUST_FRACTION, mode_hz: float = 2000.0,
-                 mode_peak: float = 25.0) -> None:
-        self.robust_fraction = robust_fraction
-        self.mode_hz = mode_hz
-        self.mode_peak = mode_peak
-
-    def uncertainty(self, f_hz: np.ndarray) -> np.ndarray:
-        """The relative plant error r(f) the convergence condition tolerates: ``r0`` plus the
-        multiplicative error ``|P_mode / P - 1|`` of the worst unit-DC-gain mode of damping
-        ``1 / (2 mode_peak)`` at or above ``mode_hz`` (the mode at ``mode_hz`` below it, a mode
-        right at f, so the full peak, from it on)."""
-        x = np.minimum(np.asarray(f_hz, dtype=float) / self.mode_hz, 1.0)
-        zeta = 1.0 / (2.0 * self.mode_peak)
-        mode_err = np.abs((x**2 - 2j * zeta * x) / (1.0 - x**2 + 2j * zeta * x))
-        return self.robust_fraction + mode_err
+    #: 50 scored candidates of 201 trials (a 200-iteration run), and the PI-only trial
+    default_budget = 10_100
 
     def _solve(self, sim: Simulator, scheme: str, cutoff_hz: float, alpha: float,
                order: int, w_h: np.ndarray, e0: np.ndarray, cc_ratio: float = 0.0
-               ) -> tuple[np.ndarray, float, str]:
+               ) -> tuple[np.ndarray | None, float, str]:
+        """The program for one outer candidate: gains ``x`` (8, the order of the module
+        docstring; None when infeasible), the objective's value and the solver's status."""
         import cvxpy as cp
 
         cc = scheme != "ilc"
-        levels = [0.0] if not cc else ([0.0, 1.0] if scheme == "ilc+ccilc" else [0.0, 1.0, 1.0 + alpha])
+        levels = contour_levels(scheme, alpha)
         fs = sim.path.fs_hz
-        w_min = 2 * np.pi * max(HARD_FROM_HZ, 1.0 / (sim.n_period / fs)) / fs
-        grid = np.geomspace(w_min, np.pi * 0.999, GRID_POINTS)
-        b, a = signal.butter(order, cutoff_hz, fs=fs)
-        x = cp.Variable(6, nonneg=True)
+        ki_max = sim.task.feedback.ki * KI_SCALE[2]
+        x = cp.Variable(8, nonneg=True)
         obj_terms = []
-        cons = [x <= np.array(GAIN_MAX)]
+        cons = [x[:6] <= np.array(GAIN_MAX), x[6:] <= ki_max]
         if not cc:
-            cons.append(x[4:] == 0)
-        elif np.isinf(cc_ratio):
+            cons.append(x[4:6] == 0)
+        elif np.isinf(cc_ratio):  # contour-only learning (L_e = 0): infeasible, see CC_RATIOS
             cons.append(x[:4] == 0)
+            cons.append(x[6:] == 0)
         else:
             cons += [x[4] == cc_ratio * (x[0] + x[1]) / 2, x[5] == cc_ratio * (x[2] + x[3]) / 2]
-        for ax, model in enumerate(sim.nominal_axes):
-            pb, pa = closed_loop(model, sim.task.feedback)["process"]
-            for w, weight, is_obj in ((w_h, e0[ax], True), (grid, None, False)):
-                _, h = signal.freqz(b, a, worN=w)
-                qm = np.abs(h) ** 2
-                _, p = signal.freqz(pb, pa, worN=w)
-                z = np.exp(1j * w)
-                base = np.stack([z * p, (z - 1) * p], axis=1)  # (G, 2) multiplies (kp, kd)
-                for s in levels:
-                    # L P as an affine map of x (complex, G x 6)
-                    lp = np.zeros((len(w), 6), dtype=complex)
-                    lp[:, ax] = base[:, 0]
-                    lp[:, 2 + ax] = base[:, 1]
-                    if s:
-                        lp[:, 4] = s * base[:, 0]
-                        lp[:, 5] = s * base[:, 1]
-                    re_t = qm[:, None] * -lp.real
-                    im_t = qm[:, None] * -lp.imag
+        b, a = signal.butter(order, cutoff_hz, fs=fs)
+        limit = 1.0 - MARGIN - 1e-3  # so that the full grid's check (design.robust_peak) passes
+        grid = condition_grid(fs, GRID_STEP)
+        for w, is_obj in ((w_h, True), (grid, False)):
+            qm = np.abs(signal.freqz(b, a, worN=w)[1]) ** 2
+            z = np.exp(1j * w)
+            r = uncertainty(w * fs / (2 * np.pi))
+            for ax, p in enumerate(process_response(sim, w)):
+                for s_lvl in levels:
+                    # L P as an affine map of x (complex, G x 8)
+                    lp = np.zeros((len(w), 8), dtype=complex)
+                    lp[:, ax] = z * p
+                    lp[:, 2 + ax] = (z - 1) * p
+                    lp[:, 6 + ax] = TS_S * z / (1.0 - 1.0 / z) * p
+                    if s_lvl:
+                        lp[:, 4] = s_lvl * z * p
+                        lp[:, 5] = s_lvl * (z - 1) * p
                     if is_obj:
-                        t_re = qm + re_t @ x
-                        t_im = im_t @ x
+                        t_re = qm - (qm[:, None] * lp.real) @ x
+                        t_im = -(qm[:, None] * lp.imag) @ x
                         # across the path (s = 1) is what the contour error sees
-                        wt = 1.0 if (s == 1.0 or not cc) else 0.1
-                        obj_terms.append(wt * weight @ (cp.square(t_re) + cp.square(t_im)))
+                        wt = 1.0 if (s_lvl == 1.0 or not cc) else 0.1
+                        obj_terms.append(wt * e0[ax] @ (cp.square(t_re) + cp.square(t_im)))
                     else:
                         one_minus = cp.vstack([1.0 - lp.real @ x, -(lp.imag @ x)])
                         lpv = cp.vstack([lp.real @ x, lp.imag @ x])
-                        r = self.uncertainty(w * fs / (2 * np.pi))
-                        cons.append(
-                            cp.multiply(qm, cp.norm(one_minus, axis=0)
-                                        + cp.multiply(r, cp.norm(lpv, axis=0))) <= 1.0
-                        )
+                        cons.append(cp.multiply(qm, cp.norm(one_minus, axis=0)
+                                                + cp.multiply(r, cp.norm(lpv, axis=0))) <= limit)
         scale = 1.0 / max(float(np.sum(e0)), 1e-30)
-        objective = scale * cp.sum(cp.hstack(obj_terms))
-        prob = cp.Problem(cp.Minimize(objective), cons)
-        for solver in ("CLARABEL", "SCS"):
-            try:
-                with warnings.catch_warnings():  # "optimal_inaccurate" is recorded instead
-                    warnings.simplefilter("ignore", UserWarning)
-                    prob.solve(solver=solver)
-            except cp.error.SolverError:
-                continue
-            if prob.status in ("optimal", "optimal_inaccurate") and x.value is not None:
-                return np.clip(np.asarray(x.value), 0.0, None), float(prob.value), prob.status
-        raise RuntimeError(f"cvxpy could not solve the gain program (status {prob.status})")
+        prob = cp.Problem(cp.Minimize(scale * cp.sum(cp.hstack(obj_terms))), cons)
+        try:
+            with warnings.catch_warnings():  # "optimal_inaccurate" is recorded instead
+                warnings.simplefilter("ignore", UserWarning)
+                prob.solve(solver="CLARABEL")
+        except cp.error.SolverError as exc:  # numerical trouble: the candidate is skipped
+            return None, float("inf"), f"solver error ({str(exc).splitlines()[0]})"
+        if prob.status in ("optimal", "optimal_inaccurate") and x.value is not None:
+            return np.clip(np.asarray(x.value), 0.0, None), float(prob.value), prob.status
+        return None, float("inf"), str(prob.status)
 
     def _tune(self, sim: Simulator, scheme: str, budget: Budget, seed: int) -> tuple[GainSet, dict]:
         w_h, e0 = _harmonic_weights(sim)
         budget.charge(0)  # the PI-only trial above
-        order = sim.task.gains_for(scheme).q_order
-        ki = sim.task.gains_for(scheme).ki
+        defaults = sim.task.gains_for(scheme)
+        order = defaults.q_order
         nyq = sim.path.fs_hz / 2
         cutoffs = [c for c in Q_CUTOFFS_HZ if c < nyq]
         alphas = ALPHAS if scheme == "ilc+nlccilc" else (0.0,)
-        deltas = (sim.task.gains_for(scheme).delta_um,)
         ratios = CC_RATIOS if scheme != "ilc" else (0.0,)
         obj = Objective(sim, scheme, budget, seeds=[TUNING_SEED_BASE + seed])
         # every convex program first (cheap), then the simulations, visiting the families
         # (CC ratio x scale) in turn and, within each, the solutions by convex objective, so that
         # a small budget still scores every family
         groups: dict[tuple[float, float], list] = {}
+        infeasible = 0
         for ratio in ratios:
             sols = []
             for fc, alpha in product(cutoffs, alphas):
                 x0, value, status = self._solve(sim, scheme, fc, alpha, order, w_h, e0, ratio)
+                if x0 is None:
+                    infeasible += 1
+                    continue
                 sols.append((value, fc, alpha, x0, status))
             sols.sort(key=lambda t: t[0])
             for scale in SCALES:
                 groups[(ratio, scale)] = sols
-        order_ = [(key, sol) for j in range(len(cutoffs) * len(alphas))
+        longest = max((len(v) for v in groups.values()), default=0)
+        visits = [(key, sol) for j in range(longest)
                   for key, sols in groups.items() for sol in sols[j:j + 1]]
-        solved = []
+        scored = {}
         try:
-            for (ratio, scale), (value, fc, alpha, x0, status) in order_:
-                for delta in deltas:
-                    xv = scale * x0
-                    # ki is not searched: the task's integral gains
-                    g = GainSet(kp=(xv[0], xv[1]), kd=(xv[2], xv[3]), ki=ki, kp_eps=xv[4],
-                                kd_eps=xv[5], alpha=alpha, delta_um=delta, q_cutoff_hz=fc,
-                                q_order=order)
-                    solved.append({"q_cutoff_hz": fc, "alpha": alpha, "delta_um": delta,
-                                   "cc_ratio": ratio, "scale": scale, "objective": value,
-                                   "status": status})
-                    obj(g)
+            for (ratio, scale), (value, fc, alpha, x0, status) in visits:
+                xv = scale * x0
+                g = GainSet(kp=(xv[0], xv[1]), kd=(xv[2], xv[3]), ki=(xv[6], xv[7]),
+                            kp_eps=xv[4], kd_eps=xv[5], alpha=alpha, delta_um=defaults.delta_um,
+                            q_cutoff_hz=fc, q_order=order)
+                if np.isfinite(obj(g)):
+                    scored[len(obj.evaluations) - 1] = {
+                        "q_cutoff_hz": fc, "alpha": alpha, "cc_ratio": ratio, "scale": scale,
+                        "objective": value, "status": status}
         except BudgetExhausted:
             pass
         gains, extra = best_certified(sim, scheme, obj.ranked(), rule=self.rule)
         i = [g for g, _ in obj.evaluations].index(gains)
-        extra.update(candidates=len(obj.evaluations), convex=solved[i],
-                     margin={"robust_fraction": self.robust_fraction, "mode_hz": self.mode_hz,
-                             "mode_peak": self.mode_peak})
+        extra.update(candidates=len(obj.evaluations), rejected=obj.rejected,
+                     infeasible_programs=infeasible, convex=scored[i])
         return gains, extra
