@@ -4,8 +4,17 @@
 Run with ``stage-ilc paper --out DIR`` (or ``python -m benchmarks.paper DIR``). Every run goes
 on to the tasks' score horizon (200 iterations): the first table is the contour error at the
 paper's iteration count (30 by default), the second the score of ``stage_env.score`` over the
-whole horizon (whether the learning lasts and keeps its tracking). Writes ``paper.md``,
-``paper.csv``, ``paper.json`` and PNG figures into DIR, each atomically.
+whole horizon (whether the learning lasts and keeps its tracking).
+
+The paper compares its schemes with gains chosen by hand. So that a verdict says something about
+the schemes rather than about their gains, every learning scheme is also **tuned alike**: the same
+tuner (``cvxpy`` by default: deterministic, and about 10 s a task and scheme), the same budget and
+the same objective (the score of ``stage_env.score`` on the nominal model), and the findings are
+checked both for the default and for the tuned-alike gains. Each tuned gain set is written to
+``DIR/tuned/TASK__SCHEME.json`` as soon as it is found and read back on the next run, so an
+interrupted run loses no tuning.
+
+Writes ``paper.md``, ``paper.csv``, ``paper.json`` and PNG figures into DIR, each atomically.
 """
 
 from __future__ import annotations
@@ -33,9 +42,10 @@ def _savefig(fig, path: Path) -> None:
     atomic_write(path, buf.getvalue())
 
 
-def run_experiments(iterations: int = 200, seeds=(0, 1, 2), progress: bool = False) -> dict:
+def run_experiments(iterations: int = 200, seeds=(0, 1, 2), progress: bool = False,
+                    gains: dict | None = None) -> dict:
     """All runs, ``iterations`` learning iterations each; returns ``{task: {scheme:
-    RunHistory}}``."""
+    RunHistory}}``. ``gains``: ``{(task, scheme): GainSet}`` in place of the defaults."""
     from tqdm import tqdm
 
     combos = [(t, s) for t in TASKS for s in SCHEMES]
@@ -45,9 +55,41 @@ def run_experiments(iterations: int = 200, seeds=(0, 1, 2), progress: bool = Fal
     for task, scheme in bar:
         bar.set_postfix_str(f"{task} {scheme}")
         out.setdefault(task, {})[scheme] = learning_run(
-            task, scheme, iterations=iterations, seeds=list(seeds), sim=sims[task]
+            task, scheme, (gains or {}).get((task, scheme)), iterations=iterations,
+            seeds=list(seeds), sim=sims[task]
         )
     return out
+
+
+def tune_alike(out: Path, method: str = "cvxpy", budget: int | None = None,
+               progress: bool = False) -> dict:
+    """Every learning scheme of every task tuned by ``method`` with the same ``budget`` (the
+    tuner's default) and seed 0; returns ``{(task, scheme): GainSet}``. Each result is written
+    to ``out/tuned/TASK__SCHEME.json`` (atomically) and reused when it is there for the same
+    method and budget."""
+    from tqdm import tqdm
+
+    from stage_env.gains import GainSet
+    from tuning import get_tuner
+
+    folder = out / "tuned"
+    folder.mkdir(parents=True, exist_ok=True)
+    found = {}
+    combos = [(t, s) for t in TASKS for s in SCHEMES if s != "pi"]
+    bar = tqdm(combos, desc=f"tuning ({method})", disable=not progress, file=sys.stderr)
+    for task, scheme in bar:
+        bar.set_postfix_str(f"{task} {scheme}")
+        path = folder / f"{task}__{scheme}.json"
+        if path.is_file():
+            g = GainSet.from_json(path)
+            rec = g.tuning or {}
+            if rec.get("method") == method and (budget is None or rec.get("budget_trials") == budget):
+                found[(task, scheme)] = g
+                continue
+        g = get_tuner(method).tune(task, scheme, budget=budget, seed=0)
+        g.to_json(path)
+        found[(task, scheme)] = g
+    return found
 
 
 def rows(results: dict, at: int | None = None) -> list[dict]:
@@ -175,15 +217,25 @@ def findings(table: list[dict], results: dict | None = None) -> list[tuple[str, 
     return out
 
 
-def markdown(table: list[dict], found, iterations: int, seeds, scores: list[dict] | None = None) -> str:
+def _score_table(scores: list[dict]) -> list[str]:
+    it, hz = scores[0]["iteration"], scores[0]["horizon"]
     lines = [
-        "# The paper's experiments, simulated",
-        "",
-        f"True and measured contour error after {iterations} learning iterations, mean over "
-        f"seeds {list(seeds)}, over the last period of each trial, on the `paper-stage` truth "
-        "plant (1 % coupling, Bouc-Wen hysteresis, 2 kHz mode, 5 nm gauge noise). Produced by "
-        "`stage-ilc paper`.",
-        "",
+        f"| task | scheme | score (nm) | score @{it} (nm) | score @{hz} (nm) | contour @{hz} (nm) "
+        f"| tracking @{hz} (nm) | score / floor | holds |",
+        "|---|---|---:|---:|---:|---:|---:|---:|---|",
+    ]
+    for r in scores:
+        tx, ty = r["tracking_rms_at_horizon_nm"]
+        lines.append(
+            f"| {r['task']} | {LABELS[r['scheme']]} | {r['score_nm']:.2f} | "
+            f"{r['score_at_iteration_nm']:.2f} | {r['score_at_horizon_nm']:.2f} | "
+            f"{r['contour_rms_at_horizon_nm']:.2f} | {tx:.1f} / {ty:.1f} | "
+            f"{r['ratio_to_floor']:.1f} | {'yes' if r['holds'] else 'no'} |")
+    return lines
+
+
+def _contour_table(table: list[dict]) -> list[str]:
+    lines = [
         "| task | scheme | RMS true (nm) | max true (nm) | RMS measured (nm) | max measured (nm) "
         "| noise floor (nm) | RMS / floor |",
         "|---|---|---:|---:|---:|---:|---:|---:|",
@@ -195,6 +247,21 @@ def markdown(table: list[dict], found, iterations: int, seeds, scores: list[dict
             f"{row['contour_max_measured_nm']:.2f} | {row['noise_floor_nm']:.3f} | "
             f"{row['ratio_to_floor']:.1f} |"
         )
+    return lines
+
+
+def markdown(table: list[dict], found, iterations: int, seeds, scores: list[dict] | None = None,
+             tuned: dict | None = None) -> str:
+    lines = [
+        "# The paper's experiments, simulated",
+        "",
+        f"True and measured contour error after {iterations} learning iterations, mean over "
+        f"seeds {list(seeds)}, over the last period of each trial, on the `paper-stage` truth "
+        "plant (1 % coupling, Bouc-Wen hysteresis, 2 kHz mode, 5 nm gauge noise). Produced by "
+        "`stage-ilc paper`.",
+        "",
+    ]
+    lines += _contour_table(table)
     if scores:
         it, hz = scores[0]["iteration"], scores[0]["horizon"]
         lines += [
@@ -204,20 +271,27 @@ def markdown(table: list[dict], found, iterations: int, seeds, scores: list[dict
             f"the score at {it} and at {hz}, the contour and tracking RMS at {hz} (tracking x / y), "
             f"and whether the learning holds (score at {hz} at most 1.1x the score at {it}, no "
             "divergence).", "",
-            f"| task | scheme | score (nm) | score @{it} (nm) | score @{hz} (nm) | contour @{hz} (nm) "
-            f"| tracking @{hz} (nm) | score / floor | holds |",
-            "|---|---|---:|---:|---:|---:|---:|---:|---|",
         ]
-        for r in scores:
-            tx, ty = r["tracking_rms_at_horizon_nm"]
-            lines.append(
-                f"| {r['task']} | {LABELS[r['scheme']]} | {r['score_nm']:.2f} | "
-                f"{r['score_at_iteration_nm']:.2f} | {r['score_at_horizon_nm']:.2f} | "
-                f"{r['contour_rms_at_horizon_nm']:.2f} | {tx:.1f} / {ty:.1f} | "
-                f"{r['ratio_to_floor']:.1f} | {'yes' if r['holds'] else 'no'} |")
+        lines += _score_table(scores)
     lines += ["", "## The paper's findings, one by one", ""]
+    if tuned:
+        lines += ["With the default gains:", ""]
     for text, ok, why in found:
         lines.append(f"- **{text}**: {'reproduced' if ok else 'not reproduced'}. {why}")
+    if tuned:
+        lines += ["", "With the tuned-alike gains (below):", ""]
+        lines += [f"- **{text}**: {'reproduced' if ok else 'not reproduced'}."
+                  for text, ok, _ in tuned["found"]]
+        lines += [
+            "", f"## Tuned alike: every scheme tuned by `{tuned['method']}`", "",
+            f"Each learning scheme's gains tuned by the `{tuned['method']}` tuner with the same "
+            f"budget ({tuned['budget']}) and seed, on the nominal model, for the score of "
+            "`stage_env.score`, within the default-gain rule's robust condition; then run on the "
+            f"truth plant as above. Contour error after {iterations} iterations:", "",
+        ]
+        lines += _contour_table(tuned["table"])
+        lines += ["", "The score:", ""]
+        lines += _score_table(tuned["scores"])
     return "\n".join(lines) + "\n"
 
 
@@ -294,21 +368,36 @@ def _truncated(h, iterations: int):
 
 
 def run_paper(out_dir: str | Path = "paper-out", iterations: int = 30, seeds=(0, 1, 2),
-              progress: bool = False) -> dict:
+              progress: bool = False, tuner: str | None = "cvxpy",
+              tuner_budget: int | None = None) -> dict:
     """Run everything and write the outputs; returns the tables and findings. ``iterations``:
     the contour table's iteration count (the paper's view); every run goes on to its task's
-    score horizon."""
+    score horizon. ``tuner``: the method that tunes every scheme alike (None: no tuned-alike
+    runs); ``tuner_budget``: its budget (default: the tuner's)."""
     from stage_env.tasks import load_task
 
     out = Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)
     horizon = max([iterations] + [load_task(t).score.horizon for t in TASKS])
-    results = run_experiments(horizon, seeds, progress)
-    table = rows(results, at=iterations)
-    scores = score_rows(results)
-    found = findings(table, {t: {s: _truncated(h, iterations) for s, h in per.items()}
-                             for t, per in results.items()})
-    atomic_write(out / "paper.md", markdown(table, found, iterations, seeds, scores))
+
+    def evaluate(gains=None):
+        results = run_experiments(horizon, seeds, progress, gains)
+        table = rows(results, at=iterations)
+        found = findings(table, {t: {s: _truncated(h, iterations) for s, h in per.items()}
+                                 for t, per in results.items()})
+        return results, table, score_rows(results), found
+
+    results, table, scores, found = evaluate()
+    tuned = None
+    if tuner is not None:
+        gains = tune_alike(out, tuner, tuner_budget, progress)
+        _, t_table, t_scores, t_found = evaluate(gains)
+        budgets = sorted({g.tuning["budget_trials"] for g in gains.values()})
+        tuned = {"method": tuner, "budget": f"{budgets[0]} simulated trials" if len(budgets) == 1
+                 else f"{budgets} simulated trials", "table": t_table, "scores": t_scores,
+                 "found": t_found,
+                 "gains": {f"{t}__{s}": g.to_dict() for (t, s), g in gains.items()}}
+    atomic_write(out / "paper.md", markdown(table, found, iterations, seeds, scores, tuned))
     buf = io.StringIO()
     w = csv.DictWriter(buf, fieldnames=list(table[0]))
     w.writeheader()
@@ -316,6 +405,11 @@ def run_paper(out_dir: str | Path = "paper-out", iterations: int = 30, seeds=(0,
     atomic_write(out / "paper.csv", buf.getvalue())
     doc = {"iterations": iterations, "seeds": list(seeds), "table": table, "score_table": scores,
            "findings": [{"finding": t, "reproduced": ok, "why": why} for t, ok, why in found]}
+    if tuned is not None:
+        doc["tuned_alike"] = {
+            "method": tuned["method"], "budget": tuned["budget"], "table": tuned["table"],
+            "score_table": tuned["scores"], "gains": tuned["gains"],
+            "findings": [{"finding": t, "reproduced": ok} for t, ok, _ in tuned["found"]]}
     atomic_write(out / "paper.json", json.dumps(doc, indent=2))
     figs = figures(results, out)
     if progress:

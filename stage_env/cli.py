@@ -155,6 +155,13 @@ def build_parser() -> argparse.ArgumentParser:
     pa.add_argument("--iterations", type=_nonneg_int, default=30,
                     help="the contour table's iteration (default: 30); runs go on to the score horizon")
     pa.add_argument("--seeds", type=_seeds, default=[0, 1, 2], help="default: 0,1,2")
+    pa.add_argument("--tuner", choices=("cvxpy", "casadi", "random", "optuna", "none"),
+                    default="cvxpy",
+                    help="the tuner of the tuned-alike table: every scheme tuned by it with the same "
+                         "budget (default: cvxpy, deterministic and about 10 s a task and scheme; "
+                         "none: no such table)")
+    pa.add_argument("--tuner-budget", type=_pos_int, default=None,
+                    help="its budget in simulated trials (default: the tuner's)")
     return p
 
 
@@ -351,7 +358,8 @@ def cmd_leaderboard(args) -> int:
 def cmd_paper(args) -> int:
     from benchmarks.paper import run_paper
 
-    run_paper(args.out, iterations=args.iterations, seeds=args.seeds, progress=True)
+    run_paper(args.out, iterations=args.iterations, seeds=args.seeds, progress=True,
+              tuner=None if args.tuner == "none" else args.tuner, tuner_budget=args.tuner_budget)
     return 0
 
 

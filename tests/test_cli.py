@@ -120,9 +120,47 @@ def test_console_script_has_no_traceback():
 def test_paper_writes_outputs(tmp_path):
     from benchmarks.paper import run_paper
 
-    doc = run_paper(tmp_path, iterations=2, seeds=(0,))
+    doc = run_paper(tmp_path, iterations=2, seeds=(0,), tuner=None)
     for f in ("paper.md", "paper.csv", "paper.json", "paper_circle-200hz.png",
               "paper_iterations.png"):
         assert (tmp_path / f).stat().st_size > 0
-    assert len(doc["table"]) == 12 and len(doc["findings"]) == 4
+    assert len(doc["table"]) == 12 and len(doc["findings"]) == 4 and "tuned_alike" not in doc
     assert not list(tmp_path.glob("*.tmp"))
+
+
+def test_paper_tuned_alike_table(tmp_path, monkeypatch):
+    """The tuned-alike runs: every scheme's gains from one tuner, the tables and the findings
+    for them beside the defaults'. Tuned here to the defaults (a stand-in tuner that returns
+    them), so the two score tables must agree."""
+    import benchmarks.paper as paper
+
+    def defaults(out, method, budget, progress):
+        from stage_env.tasks import load_task
+
+        return {(t, s): load_task(t).gains_for(s).replace(
+                    tuning={"method": method, "budget_trials": 1})
+                for t in paper.TASKS for s in ("ilc", "ilc+ccilc", "ilc+nlccilc")}
+
+    monkeypatch.setattr(paper, "tune_alike", defaults)
+    doc = paper.run_paper(tmp_path, iterations=2, seeds=(0,), tuner="random")
+    tuned = doc["tuned_alike"]
+    assert len(tuned["table"]) == 12 and len(tuned["findings"]) == 4 and len(tuned["gains"]) == 9
+    assert tuned["score_table"] == doc["score_table"] and tuned["method"] == "random"
+    assert "Tuned alike" in (tmp_path / "paper.md").read_text()
+
+
+def test_tune_alike_writes_each_result_and_reads_it_back(tmp_path, monkeypatch):
+    import benchmarks.paper as paper
+
+    monkeypatch.setattr(paper, "TASKS", ("circle-200hz",))
+    found = paper.tune_alike(tmp_path, "random", 201)
+    assert set(found) == {("circle-200hz", s) for s in ("ilc", "ilc+ccilc", "ilc+nlccilc")}
+    files = sorted((tmp_path / "tuned").glob("*.json"))
+    assert len(files) == 3 and not list(tmp_path.glob("**/*.tmp"))
+    stamps = [f.stat().st_mtime_ns for f in files]
+    # an interrupted or repeated run reads them back instead of tuning again
+    again = paper.tune_alike(tmp_path, "random", 201)
+    assert [f.stat().st_mtime_ns for f in files] == stamps and again == found
+    # another budget is tuned again
+    paper.tune_alike(tmp_path, "random", 402)
+    assert [f.stat().st_mtime_ns for f in files] != stamps

@@ -27,22 +27,23 @@ trials.
 
 For a linear scheme (alpha = 0) on a cutoff of the grid the surrogate is the simulator's own
 iteration on the nominal model (the lifted map is exact), which the tests check together with its
-gradient. Decision variables are the environments' action coordinates (the same log-scaled box
-as ``random`` and ``optuna``), so every gain stays in its range. The objective is the RMS of the
-linear contour error over the measured period after the last iteration. Constraints: the robust
-per-frequency condition of the ``cvxpy`` tuner (same uncertainty weight, so the same margin
-against a 2 kHz mode and 15 % gain mismatch), now smooth in all gains and in f_Q (the Butterworth
-magnitude is analytic in the cutoff). Starts: a given gain set (e.g. the ``cvxpy`` result), else
-the task's default gains and, for the CCILC schemes, the convex program of the ``cvxpy`` tuner
-for contour-only learning (L_e = 0) at each of its Q cutoffs with the defaults' alpha (one SOCP
-each, no simulation; on the long-trial route its CC ratios 1 and 5 instead, since contour-only
-gains cannot be certified on a long trial: rho lies within ~1e-6 of 1 there); IPOPT (L-BFGS, at
-most ``max_iter`` iterations, 60, or ``max_iter_large``, 10, on surrogates of more than 400
-samples per axis such as square's and the long trials': an iteration cap, so that the result
-does not depend on the machine's speed; ``max_cpu_s``, 600 s, is only a safety net) starts
-from the one the surrogate scores best. The IPOPT result and then the starts, in the surrogate's
-order, are each scored by a learning run on the nominal model (charged to the budget, which
-ends the list); the best certified one is returned.
+gradient. Decision variables are the tuners' search coordinates (``tuning.base.search_to_gains``:
+the environments' log-scaled action box and the integral gain, as ``random`` and ``optuna``), so
+every gain stays in its range. The objective is the score of ``stage_env.score`` of the trial
+after the last iteration, ``sqrt(contour^2 + w^2 tracking^2)`` with the linear contour error, over
+the measured period. Constraints: the default-gain rule's robust monotone condition
+(``stage_env.design``, the same as the ``cvxpy`` tuner's), smooth in all gains and in f_Q (the
+Butterworth magnitude is analytic in the cutoff). Starts: a given gain set (e.g. the ``cvxpy``
+result), else the task's default gains and the convex program of the ``cvxpy`` tuner at each of
+its Q cutoffs and CC ratios 0.2, 1 and 5 with the defaults' alpha (one SOCP each, no
+simulation); IPOPT (L-BFGS, at most ``max_iter`` iterations, 300, or ``max_iter_large``, 10, on
+surrogates of more than 400 samples per axis such as square's and the long trials': an iteration
+cap, so that the result does not depend on the machine's speed; ``max_cpu_s``, 600 s, is only a
+safety net) starts from the one the surrogate scores best. An iterate that breaks the condition
+(IPOPT stopped at its cap) is pulled back along the segment from the start to the nearest point
+that meets it. The IPOPT result and then the starts, in the surrogate's order, are each scored by
+the tuners' objective (``tuning.base.Objective``, charged to the budget, which ends the list);
+the best certified one is returned.
 """
 
 from __future__ import annotations
@@ -83,6 +84,8 @@ LARGE_SURROGATE = 400
 START_CC_RATIOS = (0.2, 1.0, 5.0)
 #: the sampled constraint is imposed this far inside the rule's margin
 CONSTRAINT_SLACK = 2e-3
+#: bisection steps of the feasibility restoration of an IPOPT iterate (see ``_tune``)
+RESTORE_STEPS = 12
 
 
 def _gain_of(z, j, np_like):
@@ -237,7 +240,7 @@ class CasadiTuner(Tuner):
     #: 20 scored candidates of 201 trials (a 200-iteration run)
     default_budget = 4020
 
-    def __init__(self, warm_start: GainSet | None = None, max_iter: int = 60,
+    def __init__(self, warm_start: GainSet | None = None, max_iter: int = 300,
                  max_iter_large: int = 10, max_cpu_s: float = 600.0) -> None:
         self.warm_start = warm_start
         self.max_iter = max_iter
@@ -340,14 +343,27 @@ class CasadiTuner(Tuner):
                      ubg=1.0 - MARGIN - CONSTRAINT_SLACK)
         stats = solver.stats()
         zopt = np.clip(np.asarray(sol["x"]).ravel(), -1.0, 1.0)
-        gv = gains_of(zopt, np)
-        tuned = GainSet(kp=(float(gv["kp"][0]), float(gv["kp"][1])),
-                        kd=(float(gv["kd"][0]), float(gv["kd"][1])),
-                        ki=(float(gv["ki"][0]), float(gv["ki"][1])),
-                        kp_eps=float(gv["kp_eps"]), kd_eps=float(gv["kd_eps"]),
-                        alpha=float(gv["alpha"]), delta_um=float(gv["delta_um"]),
-                        q_cutoff_hz=float(gv["q_cutoff_hz"]), q_order=order)
+
+        def gainset(zz):
+            gv = gains_of(zz, np)
+            return GainSet(kp=(float(gv["kp"][0]), float(gv["kp"][1])),
+                           kd=(float(gv["kd"][0]), float(gv["kd"][1])),
+                           ki=(float(gv["ki"][0]), float(gv["ki"][1])),
+                           kp_eps=float(gv["kp_eps"]), kd_eps=float(gv["kd_eps"]),
+                           alpha=float(gv["alpha"]), delta_um=float(gv["delta_um"]),
+                           q_cutoff_hz=float(gv["q_cutoff_hz"]), q_order=order)
+
         obj = Objective(sim, scheme, budget, seeds=[TUNING_SEED_BASE + seed])
+        # IPOPT may stop at its iteration cap on an iterate that breaks the condition: the point
+        # nearest to it on the segment from the start that meets it (bisection; the start does)
+        step = 1.0
+        if not obj.feasible(gainset(zopt)) and obj.feasible(gainset(z0)):
+            lo, hi = 0.0, 1.0
+            for _ in range(RESTORE_STEPS):
+                mid = 0.5 * (lo + hi)
+                lo, hi = (mid, hi) if obj.feasible(gainset(z0 + mid * (zopt - z0))) else (lo, mid)
+            step = lo
+        tuned = gainset(z0 + step * (zopt - z0))
         try:
             for g in (tuned, *starts):
                 obj(g)
@@ -356,6 +372,7 @@ class CasadiTuner(Tuner):
         gains, extra = best_certified(sim, scheme, obj.ranked(), rule=self.rule)
         extra.update(
             ipopt={"status": stats["return_status"], "iterations": int(stats["iter_count"]),
+                   "restored_step": step,
                    "surrogate_nm_start": float(sur.objective(gains_of(z0, np)) * 1e3),
                    "surrogate_nm_opt": float(sol["f"])},
             starts={n: v for n, v in zip(names, start_nm, strict=True)},

@@ -28,11 +28,11 @@ is *affine* in the gains ``x = (kp_x, kp_y, kd_x, kd_y, kp_eps, kd_eps, ki_x, ki
 
 The program (Clarabel) is solved for every outer candidate (Q cutoff x alpha x the ratio of the
 CCILC gains to L_e's PD gains, an equality constraint); an infeasible candidate, or one the
-solver fails on, is skipped. Each solution, scaled by each of ``SCALES`` (less gain feeds back
-less gauge noise; a scaled solution is kept only where it still meets the condition), is scored by the tuners'
-objective (``tuning.base.Objective``: the task's score over 200 iterations on the nominal
-model, charged to the budget), the families (ratio x scale) in turn so that a small budget
-scores each, and the best certified one is returned.
+solver fails on, is skipped. The task's default gains and then each solution, scaled by each of
+``SCALES`` (less gain feeds back less gauge noise; a scaled solution is kept only where it still
+meets the condition), are scored by the tuners' objective (``tuning.base.Objective``: the task's
+score over 200 iterations on the nominal model, charged to the budget), the families (ratio x
+scale) in turn so that a small budget scores each, and the best certified one is returned.
 
 What the certificate means
 --------------------------
@@ -189,6 +189,12 @@ class CvxpyTuner(Tuner):
                   for key, sols in groups.items() for sol in sols[j:j + 1]]
         scored = {}
         try:
+            # the task's default gains first, as every tuner: what it returns is never worse on
+            # the nominal model than what it was given
+            obj(defaults)
+            scored[0] = {"q_cutoff_hz": defaults.q_cutoff_hz, "alpha": defaults.alpha,
+                         "cc_ratio": None, "scale": None, "objective": None,
+                         "status": "the task's default gains"}
             for (ratio, scale), (value, fc, alpha, x0, status) in visits:
                 xv = scale * x0
                 g = GainSet(kp=(xv[0], xv[1]), kd=(xv[2], xv[3]), ki=(xv[6], xv[7]),
