@@ -56,7 +56,7 @@ from scipy import signal
 
 from .feedback import closed_loop
 from .gains import GainSet
-from .schemes import learning_response
+from .schemes import TS_S, gain_row, learning_response
 
 #: relative plant error at every frequency [assumed]
 R0 = 0.2
@@ -127,25 +127,61 @@ def contour_levels(scheme: str, alpha: float) -> tuple[float, ...]:
     return (0.0, 1.0) if scheme == "ilc+ccilc" or alpha == 0.0 else (0.0, 1.0, 1.0 + alpha)
 
 
+class RobustCondition:
+    """The robust monotone condition of one nominal model, for many gain sets at once.
+
+    ``peaks(rows, scheme, q_order)`` gives ``max_w |Q| (|1 - L P| + W |L P|)`` over
+    ``robust_grid``, both axes and the scheme's ``contour_levels``, for gain rows ``(R,
+    GAIN_ROW)`` (``schemes.gain_row``): the condition holds where it is at most ``1 - MARGIN``.
+    ``|Q|`` is the zero-phase filter's ``|H|^2`` of the digital Butterworth low-pass,
+    ``1 / (1 + (tan(w/2) / tan(pi f_c / f_s))^(2 n))`` (what ``scipy.signal.butter`` designs).
+
+    Parameters
+    ----------
+    sim : Simulator
+        Its nominal axes, feedback and sample rate are read.
+    """
+
+    def __init__(self, sim) -> None:
+        self.fs_hz = float(sim.path.fs_hz)
+        self.grid = robust_grid(self.fs_hz)
+        self.weight = uncertainty(self.grid * self.fs_hz / (2 * np.pi))
+        self.tan_half = np.tan(self.grid / 2)
+        z = np.exp(1j * self.grid)
+        p = np.array(process_response(sim, self.grid))  # (2, G)
+        # L P = kp (z P) + kd ((z - 1) P) + ki (Ts z / (1 - z^-1) P), per axis: (2, 3, G)
+        self.basis = np.stack([z * p, (z - 1) * p, TS_S * z / (1.0 - 1.0 / z) * p], axis=1)
+
+    def peaks(self, rows: np.ndarray, scheme: str, q_order: int) -> np.ndarray:
+        """The condition's peak of each gain row, shape ``(R,)``."""
+        rows = np.atleast_2d(np.asarray(rows, dtype=float))
+        tc = np.tan(np.pi * rows[:, 4] / self.fs_hz)
+        q = 1.0 / (1.0 + (self.tan_half[None, :] / tc[:, None]) ** (2 * q_order))  # (R, G)
+        if scheme == "ilc":
+            levels = np.zeros((len(rows), 1))
+        elif scheme == "ilc+ccilc":
+            levels = np.tile([0.0, 1.0], (len(rows), 1))
+        else:
+            levels = np.stack([np.zeros(len(rows)), np.ones(len(rows)), 1.0 + rows[:, 7]], axis=1)
+        peak = np.zeros(len(rows))
+        for ax in range(2):
+            kp = rows[:, ax, None] + levels * rows[:, 5, None]  # (R, L)
+            kd = rows[:, 2 + ax, None] + levels * rows[:, 6, None]
+            ki = np.broadcast_to(rows[:, 9 + ax, None], kp.shape)
+            b = self.basis[ax]
+            lp = (kp[..., None] * b[0] + kd[..., None] * b[1] + ki[..., None] * b[2])  # (R, L, G)
+            c = q[:, None, :] * (np.abs(1.0 - lp) + self.weight * np.abs(lp))
+            peak = np.maximum(peak, c.max(axis=(1, 2)))
+        return peak
+
+
 def robust_peak(sim, scheme: str, gains: GainSet) -> float:
     """``max_w |Q| (|1 - L P| + W |L P|)`` of ``gains`` on ``sim``'s nominal model (a
-    ``Simulator``), over both axes and the scheme's ``contour_levels``: the rule's robust
-    monotone condition (see the module docstring) holds when this is at most ``1 - MARGIN``.
-    The tuners keep to the same condition, so that what they return holds on the same class of
-    truth plants as the defaults."""
-    fs = sim.path.fs_hz
-    b, a = signal.butter(gains.q_order, gains.q_cutoff_hz, fs=fs)
-    grid = robust_grid(fs)
-    q = np.abs(signal.freqz(b, a, worN=grid)[1]) ** 2
-    wgt = uncertainty(grid * fs / (2 * np.pi))
-    peak = 0.0
-    for ax, p in enumerate(process_response(sim, grid)):
-        for s in contour_levels(scheme, gains.alpha):
-            kp = gains.kp[ax] + s * gains.kp_eps
-            kd = gains.kd[ax] + s * gains.kd_eps
-            lp = learning_response(grid, kp, kd, gains.ki[ax]) * p
-            peak = max(peak, float(np.max(q * (np.abs(1 - lp) + wgt * np.abs(lp)))))
-    return peak
+    ``Simulator``), over both axes and the scheme's ``contour_levels`` (``RobustCondition``):
+    the rule's robust monotone condition (see the module docstring) holds when this is at most
+    ``1 - MARGIN``. The tuners keep to the same condition, so that what they return holds on
+    the same class of truth plants as the defaults."""
+    return float(RobustCondition(sim).peaks(gain_row(gains), scheme, gains.q_order)[0])
 
 
 def process_response(sim, w_rad: np.ndarray) -> list[np.ndarray]:

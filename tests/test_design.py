@@ -96,3 +96,32 @@ def test_a_task_without_gains_gets_designed_gains_for_every_scheme():
     assert g.alpha > 0 and g.kp_eps > 0 and min(g.ki) > 0
     assert task.gains_for("ilc").kp_eps == 0 and task.gains_for("ilc+ccilc").alpha == 0
     assert task.gains_for("ilc") is task.gains_for("ilc")  # designed once
+
+
+def test_robust_condition_of_many_gain_sets_equals_scipys_filter_response():
+    """``RobustCondition`` (the analytic |H|^2 of the digital Butterworth, all gain sets at
+    once) against the condition written with ``scipy.signal.butter`` and ``freqz`` per gain
+    set, on random gain sets of every scheme."""
+    from scipy import signal
+
+    from stage_env.design import RobustCondition, contour_levels, process_response, robust_grid, uncertainty
+    from stage_env.schemes import gain_row, learning_response
+    from tuning.base import nominal_task, search_dim, search_to_gains
+
+    sim = Simulator(nominal_task("square"))
+    cond = RobustCondition(sim)
+    fs = sim.path.fs_hz
+    grid = robust_grid(fs)
+    wgt = uncertainty(grid * fs / (2 * np.pi))
+    p_axes = process_response(sim, grid)
+    rng = np.random.default_rng(3)
+    for scheme in LEARNING:
+        gs = [search_to_gains(rng.uniform(-1, 1, search_dim(scheme)), scheme, sim) for _ in range(8)]
+        fast = cond.peaks(np.array([gain_row(g) for g in gs]), scheme, 2)
+        for g, got in zip(gs, fast, strict=True):
+            q = np.abs(signal.freqz(*signal.butter(2, g.q_cutoff_hz, fs=fs), worN=grid)[1]) ** 2
+            ref = max(float(np.max(q * (np.abs(1 - lp) + wgt * np.abs(lp))))
+                      for ax, p in enumerate(p_axes) for s in contour_levels(scheme, g.alpha)
+                      for lp in [learning_response(grid, g.kp[ax] + s * g.kp_eps,
+                                                   g.kd[ax] + s * g.kd_eps, g.ki[ax]) * p])
+            assert got == pytest.approx(ref, rel=1e-10)

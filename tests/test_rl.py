@@ -306,3 +306,39 @@ def test_leaderboard_rl_cell_runs_the_policy(trained):
     ro = rollout(pol, TASK, [0], iterations=3)
     assert cell["history_um"] == pytest.approx(ro.rms_um[:, 0].tolist())
     assert set(cell["plants"]) == {"gain+15%"} and "policy" in cell["note"]
+
+
+def test_shield_moves_every_action_into_the_robust_condition():
+    """Random actions through the shield: each result meets the robust condition on the
+    nominal model (the defaults' action at worst), and an action that met it is left as it
+    was."""
+    from stage_env.design import MARGIN
+    from stage_env.envs.engine import action_dim
+    from stage_env.tasks import load_task
+    from tuning.rl.shield import Shield
+
+    shield = Shield(load_task(TASK), "ilc+nlccilc")
+    a = np.random.default_rng(0).uniform(-1, 1, (64, action_dim("ilc+nlccilc")))
+    before = shield.peaks(a)
+    assert (before > 1 - MARGIN).any() and (before <= 1 - MARGIN).any()  # both kinds drawn
+    safe, kept = shield(a)
+    assert np.all(shield.peaks(safe) <= 1 - MARGIN)
+    ok = before <= 1 - MARGIN
+    np.testing.assert_array_equal(safe[ok], a[ok])
+    assert np.all(kept[ok] == 1.0) and np.all(kept[~ok] < 1.0)
+
+
+def test_trained_policy_runs_behind_the_shield(trained):
+    """The RL tuner trains and runs its policy behind the shield: every gain set of its
+    schedule, beyond the trained 30 iterations too, meets the robust condition."""
+    from stage_env.design import MARGIN, RobustCondition
+    from stage_env.simulate import Simulator
+    from tuning.base import nominal_task
+
+    out, _ = trained
+    pol = load_policy(out)
+    assert pol.manifest["shield"] is True
+    ro = rollout(pol, TASK, [5], iterations=60)
+    cond = RobustCondition(Simulator(nominal_task(TASK)))
+    peaks = cond.peaks(ro.gains[:, 0, :], "ilc+nlccilc", 2)
+    assert peaks.shape == (60,) and np.all(peaks <= 1 - MARGIN)

@@ -46,6 +46,7 @@ MANIFEST_SCHEMA: dict[str, Any] = {
         "task": {"type": "string"},
         "scheme": {"enum": ["ilc", "ilc+ccilc", "ilc+nlccilc"]},
         "iterations_per_run": {"type": "integer", "minimum": 1},
+        "shield": {"type": "boolean"},
         "obs_dim": {"type": "integer", "minimum": 1},
         "action_dim": {"type": "integer", "minimum": 1},
         "policy_kwargs": {"type": "string"},
@@ -210,10 +211,17 @@ def rollout(policy: Policy, task: Task | str, seeds, iterations: int | None = No
     sat = res.saturated.copy()
     idx = np.arange(R)
     ipr = policy.manifest["iterations_per_run"]
+    shield = None
+    if policy.manifest.get("shield"):  # the policy was trained behind the shield: so it runs
+        from .shield import Shield
+
+        shield = Shield(eng.task, scheme)
     for k in range(K):
         if k >= ipr:  # beyond the trained horizon the observation's iteration index stays at 1
             obs[:, 9] = 1.0
         a = policy.act(obs)
+        if shield is not None:
+            a = shield(a)[0]
         g = actions_to_array(a, eng.ki)
         gains[k] = g
         res = eng.step(idx, a, g)

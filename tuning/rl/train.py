@@ -41,6 +41,10 @@ from .config import RLConfig, load_config
 
 #: default steps between checkpoints
 CHECKPOINT_EVERY = 20_000
+#: the agent's actions pass through the robust-condition shield (``tuning.rl.shield``) in
+#: training and in the loop, so that its gains hold on the class of truth plants the defaults and
+#: every other tuner's result hold on, over any number of iterations
+SHIELD = True
 
 #: The uncertainty the RL tuner trains against (domain randomisation) [assumed]: plant 0 is the
 #: nominal model; every other training plant is the nominal model with these perturbations,
@@ -96,7 +100,7 @@ def make_training_env(task: Task, scheme: str, n_envs: int, iterations_per_run: 
     from .vec_env import StageVecEnv
 
     base = StageVecEnv(n_envs, episode=episode, plants=plants, task=task, scheme=scheme,
-                       iterations_per_run=iterations_per_run)
+                       iterations_per_run=iterations_per_run, shield=SHIELD)
     env = VecMonitor(base)
     if normalize is not None:
         env = VecNormalize(env, **{"norm_reward": False, **normalize})
@@ -369,6 +373,8 @@ def train(
         # is not counted), and every trial it simulated
         "train_wall_time_s": clock.elapsed_s(),
         "trials_simulated": int(base.trials),
+        "shield": SHIELD,
+        "shielded_actions": int(base.shielded),
     } | {"obs_norm": _obs_norm(model)}
 
 

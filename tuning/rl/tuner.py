@@ -124,6 +124,7 @@ def write_manifest(out: Path, task_name: str, scheme: str, rec: dict, policy_kwa
         "task": task_name,
         "scheme": scheme,
         "iterations_per_run": rec["iterations_per_run"],
+        "shield": bool(rec.get("shield", False)),
         "obs_dim": 10 + action_dim(scheme),
         "action_dim": action_dim(scheme),
         "action_names": list(ACTION_NAMES),

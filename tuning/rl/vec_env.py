@@ -34,10 +34,14 @@ class StageVecEnv(VecEnv):
     ``plants``: a list of truth-plant overrides (TOML ``[truth]`` dicts); the runs are split
     evenly over them (run i on plant ``i * len(plants) // num_envs``), one native batched
     environment per plant. Default: one plant, the task's truth (``env_kwargs["truth"]``).
+
+    ``shield``: pass every action through ``tuning.rl.shield.Shield`` (the robust condition on
+    the task's nominal model) before it reaches the environments; ``shielded`` counts the
+    actions it moved.
     """
 
     def __init__(self, num_envs: int, episode: str = "iteration", plants: list[dict] | None = None,
-                 **env_kwargs: Any) -> None:
+                 shield: bool = False, **env_kwargs: Any) -> None:
         if episode not in ("iteration", "run"):
             raise ValueError(f"episode must be 'iteration' or 'run', got {episode!r}")
         cls = FlexureStageVectorEnv if episode == "iteration" else FlexureStageRunVectorEnv
@@ -53,6 +57,14 @@ class StageVecEnv(VecEnv):
         super().__init__(num_envs, first.single_observation_space, first.single_action_space)
         self._actions: np.ndarray | None = None
         self.trials = 0
+        self.shielded = 0
+        self.shield = None
+        if shield:
+            from stage_env.tasks import load_task
+
+            from .shield import Shield
+
+            self.shield = Shield(load_task(env_kwargs["task"]), first.scheme)
 
     @property
     def venv(self):
@@ -73,6 +85,9 @@ class StageVecEnv(VecEnv):
 
     def step_async(self, actions: np.ndarray) -> None:
         self._actions = np.asarray(actions, dtype=np.float64).reshape(self.num_envs, -1)
+        if self.shield is not None:
+            self._actions, kept = self.shield(self._actions)
+            self.shielded += int(np.sum(kept < 1.0))
 
     def step_wait(self):
         obs = np.empty((self.num_envs,) + self.observation_space.shape, dtype=np.float32)

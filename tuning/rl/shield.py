@@ -1,0 +1,69 @@
+"""The RL tuner's safety layer: every gain set the agent applies meets the default-gain rule's
+robust monotone condition (``stage_env.design``), as every other tuner's result does.
+
+An action whose gains break the condition on the nominal model is moved toward the action of the
+task's default gains (which meet it) to the first of ``STEPS`` that meets it (the defaults
+themselves at worst). Under the rule's long-trial approximation the condition bounds the error
+contraction of every iteration by ``1 - MARGIN`` at every frequency, for every plant of the
+uncertainty class, whatever gains the next iteration uses: so a schedule of shielded gains holds
+over any number of iterations, while a policy trained on 30-iteration runs may do anything
+beyond them unshielded. The shield reads only the nominal model.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+from stage_env.design import MARGIN, RobustCondition
+from stage_env.envs.engine import actions_to_array, gains_to_action_vector
+from stage_env.simulate import Simulator
+from stage_env.tasks import Task
+
+#: the fractions of the way from the defaults' action to the agent's that are tried, largest first
+STEPS = (0.75, 0.5, 0.25, 0.0)
+
+
+class Shield:
+    """``shield(actions) -> (safe_actions, fraction)`` for ``scheme`` on ``task``'s nominal model.
+
+    Parameters
+    ----------
+    task : Task
+        The task (its nominal model and default gains are read; the truth plant is not).
+    scheme : str
+        A learning scheme.
+    """
+
+    def __init__(self, task: Task, scheme: str) -> None:
+        nominal = task.with_overrides(truth={"preset": "nominal"})
+        self.scheme = scheme
+        defaults = task.gains_for(scheme)
+        self.ki = defaults.ki
+        self.q_order = defaults.q_order
+        self.base = gains_to_action_vector(defaults, scheme).astype(float)
+        self.condition = RobustCondition(Simulator(nominal))
+        self.limit = 1.0 - MARGIN
+        if self.peaks(self.base[None])[0] > self.limit:
+            raise ValueError(f"task {task.name!r}: the default gains of {scheme!r} do not meet "
+                             "the robust condition, so they cannot anchor the shield")
+
+    def peaks(self, actions: np.ndarray) -> np.ndarray:
+        """The condition's peak of each action's gains, shape ``(R,)``."""
+        return self.condition.peaks(actions_to_array(actions, self.ki), self.scheme, self.q_order)
+
+    def __call__(self, actions: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """Shielded actions ``(R, d)`` and the fraction of the way to each agent's action kept
+        (1: the action met the condition)."""
+        a = np.clip(np.asarray(actions, dtype=float), -1.0, 1.0)
+        out = a.copy()
+        kept = np.ones(len(a))
+        bad = np.flatnonzero(self.peaks(a) > self.limit)
+        for t in STEPS:
+            if not len(bad):
+                break
+            trial = self.base + t * (a[bad] - self.base)
+            ok = self.peaks(trial) <= self.limit if t > 0 else np.ones(len(bad), dtype=bool)
+            out[bad[ok]] = trial[ok]
+            kept[bad[ok]] = t
+            bad = bad[~ok]
+        return out, kept
