@@ -57,7 +57,9 @@ PLANTS = {
     "hyst+vlimit": {"preset": "nominal", "hysteresis": True, "voltage_limit_v": 150.0},
 }
 QUICK = {"tasks": ("circle-200hz", "square"), "seeds": 3,
-         "budgets": {"random": 200, "optuna": 200, "cvxpy": 600, "casadi": 100, "rl": 50_000}}
+         # simulated trials; a scored candidate costs 201 (a 200-iteration run): 20 candidates of
+         # random and optuna, 10 of cvxpy (+ its PI-only trial), 4 of casadi; rl: steps
+         "budgets": {"random": 4020, "optuna": 4020, "cvxpy": 2011, "casadi": 804, "rl": 50_000}}
 RULE = (
     "Within each task, methods are ordered by the ranked score (the worst per-trial score "
     "sqrt(contour RMS^2 + w^2 tracking RMS^2), w = the task's tracking_weight (0.1), over "

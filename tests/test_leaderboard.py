@@ -94,7 +94,7 @@ def test_bad_leaderboard_input(tmp_path):
 
 # --- a killed run resumes to the same table -------------------------------------------------------
 KILLABLE = {"tasks": ["circle-200hz"], "methods": ["pi", "random", "rl"], "seeds": 2,
-            "iterations": 3, "budgets": {"random": 200, "rl": 2048},  # rl: two rollouts of 1024
+            "iterations": 3, "budgets": {"random": 4 * 201, "rl": 2048},  # rl: two rollouts of 1024
             "plants": {"gain+15%": {"preset": "nominal", "gain_scale_x": 1.15}},
             "tuner_options": {"rl": {"checkpoint_every": 1024}}}
 TIMING = {"wall_time_s", "tuning_time_s", "train_wall_time_s"}

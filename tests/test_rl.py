@@ -106,7 +106,7 @@ def test_short_training_loads_back_and_is_certified(trained):
     rec = g.tuning
     assert rec["method"] == "rl" and rec["certificate"]["certified"]
     assert rec["timesteps"] >= STEPS and rec["trials_used"] > 2 * STEPS
-    assert len(rec["schedule"]) == 30
+    assert len(rec["schedule"]) == rec["training"]["iterations_per_run"] == 200  # the horizon
     # the static gain set is the schedule's final (certified) entry
     assert rec["schedule"][-1]["kp"] == list(g.kp) or rec["note"]
     doc = json.loads((out / "policy.json").read_text())
@@ -330,7 +330,7 @@ def test_shield_moves_every_action_into_the_robust_condition():
 
 def test_trained_policy_runs_behind_the_shield(trained):
     """The RL tuner trains and runs its policy behind the shield: every gain set of its
-    schedule, beyond the trained 30 iterations too, meets the robust condition."""
+    schedule, beyond its training runs too, meets the robust condition."""
     from stage_env.design import MARGIN, RobustCondition
     from stage_env.simulate import Simulator
     from tuning.base import nominal_task
@@ -338,7 +338,23 @@ def test_trained_policy_runs_behind_the_shield(trained):
     out, _ = trained
     pol = load_policy(out)
     assert pol.manifest["shield"] is True
-    ro = rollout(pol, TASK, [5], iterations=60)
+    ro = rollout(pol, TASK, [5], iterations=260)
     cond = RobustCondition(Simulator(nominal_task(TASK)))
     peaks = cond.peaks(ro.gains[:, 0, :], "ilc+nlccilc", 2)
-    assert peaks.shape == (60,) and np.all(peaks <= 1 - MARGIN)
+    assert peaks.shape == (260,) and np.all(peaks <= 1 - MARGIN)
+
+
+def test_shielded_policy_holds_over_200_iterations_on_a_plant_of_the_class(trained):
+    from stage_env.score import judge
+    from stage_env.tasks import load_task
+
+    out, _ = trained
+    # a plant of the class the defaults hold on too (tests/test_design.py)
+    truth = {"gain_scale_x": 1.15, "gain_scale_y": 1.15, "pole_scale_x": 0.9,
+             "pole_scale_y": 0.9, "coupling": 0.01, "flexible_mode_hz": 2000.0,
+             "flexible_mode_damping": 0.02}
+    ro = rollout(load_policy(out), TASK, [0, 1], iterations=200, truth=truth)
+    j = judge({"contour_rms_um": ro.rms_um, "tracking_rms_um": ro.tracking_um,
+               "diverged": np.zeros_like(ro.rms_um, dtype=bool) | ro.diverged[None, :]},
+              load_task(TASK).score)
+    assert not ro.diverged.any() and j["holds"], j

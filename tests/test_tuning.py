@@ -125,7 +125,9 @@ def test_cvxpy_tuner_returns_a_certified_record(tmp_path):
     g = get_tuner("cvxpy").tune("circle-200hz", "ilc+nlccilc", budget=3 * 201 + 1, seed=0)
     rec = g.tuning
     assert rec["certificate"]["certified"] and rec["trials_used"] <= 3 * 201 + 1
-    assert rec["convex"]["status"].startswith("optimal")
+    # the defaults are its first candidate; whichever won, it is recorded
+    assert rec["convex"]["status"].startswith("optimal") or rec["convex"]["status"] == (
+        "the task's default gains")
     path = tmp_path / "g.json"
     g.to_json(path)
     back = GainSet.from_json(path)
@@ -282,3 +284,35 @@ def test_certificate_has_a_margin_and_a_monotone_kind(capsys):
                  "/dev/null"]) == 2
     err = capsys.readouterr().err.strip()
     assert "margin" in err and "\n" not in err
+
+
+UNSEEN = {  # a task no tuner or default was made for, its truth plant within the class
+    "trajectory": {"kind": "circle", "radius_um": 4.0, "freq_hz": 160.0, "periods": 5},
+    "truth": {"gain_scale_x": 1.15, "gain_scale_y": 0.9, "pole_scale_x": 0.92,
+              "pole_scale_y": 1.08, "coupling": 0.015, "flexible_mode_hz": 1700.0,
+              "flexible_mode_damping": 0.01},
+    "noise": {"measurement_std_um": 0.008},
+}
+
+
+@pytest.mark.parametrize(("method", "budget", "options"), [
+    ("random", 4 * 201, {}), ("optuna", 4 * 201, {}), ("cvxpy", 4 * 201 + 1, {}),
+    ("casadi", 3 * 201, {"max_iter": 15}),
+])
+def test_every_tuners_result_holds_on_a_task_it_has_not_seen(tmp_path, method, budget, options):
+    """Tuned on the nominal model of a task the project has never seen, judged on its truth
+    plant (+15 % / -10 % gain, poles +-8 %, 1.5 % coupling, a 1.7 kHz mode of damping 0.01, 8 nm
+    gauge noise): the result meets the robust condition, is certified with the margin, and
+    holds over 200 iterations without diverging."""
+    from stage_env.design import MARGIN
+    from stage_env.tasks import task_from_dict
+
+    task = task_from_dict(UNSEEN, name="unseen-160hz")
+    g = get_tuner(method, **options).tune(task, "ilc+nlccilc", budget=budget, seed=0)
+    cert = g.tuning["certificate"]
+    assert cert["certified"] and cert["robust_peak"] <= 1 - MARGIN
+    assert cert["rho"] is None or cert["rho"] <= 1 - 1e-3
+    j = learning_run(task, "ilc+nlccilc", g, iterations=200, seeds=[0, 1]).judge()
+    assert j["holds"], j
+    pi = learning_run(task, "pi", iterations=200, seeds=[0, 1]).judge()
+    assert j["score_um"] < 0.25 * pi["score_um"]  # and learning still pays

@@ -283,7 +283,7 @@ def train(
     seed: int = 0,
     resume: bool = False,
     n_envs: int | None = None,
-    iterations_per_run: int = 30,
+    iterations_per_run: int | None = None,
     tensorboard: str | Path | None = None,
     progress: bool = False,
     hyperparams: str | Path | None = None,
@@ -297,7 +297,10 @@ def train(
 
     ``timesteps`` defaults to the YAML's ``n_timesteps``; ``max_minutes`` stops training early
     (the record says so). The tuner sees only ``nominal_task(task)``: the nominal model and
-    ``n_plants - 1`` perturbations of it (``training_plants``), ``n_envs`` runs split over them."""
+    ``n_plants - 1`` perturbations of it (``training_plants``), ``n_envs`` runs split over them.
+    ``iterations_per_run`` defaults to the task's ``score.horizon`` (200): the agent learns
+    over the iterations it is judged on, not only the first 30, so a schedule that dips at 30
+    and climbs back after it earns less reward than one that stays down."""
     import torch as th
 
     clock = _WallClock()
@@ -315,6 +318,8 @@ def train(
             raise ValueError("--tensorboard needs the tensorboard package: pip install tensorboard") from None
     full = load_task(task)
     nominal = nominal_task(full)
+    if iterations_per_run is None:
+        iterations_per_run = full.score.horizon
     out = Path(out)
     out.mkdir(parents=True, exist_ok=True)
     th.set_num_threads(1)
