@@ -49,6 +49,16 @@ def _nonneg_int(text: str) -> int:
     return v
 
 
+def _budgets(text: str) -> dict[str, int]:
+    out = {}
+    for part in text.split(","):
+        name, sep, value = part.partition("=")
+        if not sep or not name.strip():
+            raise argparse.ArgumentTypeError(f"expected METHOD=N,..., got {text!r}")
+        out[name.strip()] = _pos_int(value.strip())
+    return out
+
+
 def _pos_int(text: str) -> int:
     v = _nonneg_int(text)
     if v < 1:
@@ -146,6 +156,9 @@ def build_parser() -> argparse.ArgumentParser:
                          "casadi,optuna,rl)")
     lb.add_argument("--seeds", type=_pos_int, default=3, help="evaluation seeds 0 ... N-1 (default 3)")
     lb.add_argument("--quick", action="store_true", help="small tuner budgets (about 15 min)")
+    lb.add_argument("--budgets", type=_budgets, default=None,
+                    help="METHOD=N,... budgets of some tuners (simulated trials; rl: steps), over "
+                         "the tuners' defaults or --quick's")
     lb.add_argument("--out", default="leaderboard-out", help="output folder (resumes if it exists)")
     lb.add_argument("--executor", choices=("local", "dask"), default="local")
     lb.add_argument("--address", default=None, help="Dask scheduler address (default: a LocalCluster)")
@@ -347,8 +360,13 @@ def cmd_leaderboard(args) -> int:
 
     tasks = args.tasks.split(",") if args.tasks else list(QUICK["tasks"])
     methods = args.methods.split(",") if args.methods else list(PAPER_SCHEMES + TUNERS)
+    budgets = dict(QUICK["budgets"]) if args.quick else {}
+    budgets.update(args.budgets or {})
+    unknown = sorted(set(budgets) - set(TUNERS))
+    if unknown:
+        raise ValueError(f"--budgets: {', '.join(unknown)} is not a tuner; choose from {', '.join(TUNERS)}")
     doc = run_leaderboard(tasks, methods, args.seeds, args.out, args.executor, args.address,
-                          budgets=QUICK["budgets"] if args.quick else None, progress=True)
+                          budgets=budgets or None, progress=True)
     for r in doc["ranking"]:
         print(f"{r['place']:2d}. {r['method']:12s} mean rank {r['mean_rank']:.2f}")
     print(f"wrote {args.out}/leaderboard.md, .csv, .json and figures")

@@ -59,6 +59,10 @@ def test_analyze_json(capsys):
         (["evaluate", "circle-200hz", "--seeds", "a,b"], "--seeds"),
         (["evaluate", "circle-200hz", "--iterations", "-3"], ">= 0"),
         (["analyze", "circle-200hz", "--gains", "/nonexistent.json"], "does not exist"),
+        (["leaderboard", "--budgets", "rl"], "METHOD=N"),
+        (["leaderboard", "--budgets", "rl=-5"], "--budgets"),
+        (["leaderboard", "--budgets", "lqr=100"], "lqr is not a tuner"),
+        (["paper", "--tuner", "lqr"], "--tuner"),
     ],
 )
 def test_errors_are_one_line(capsys, argv, match):
