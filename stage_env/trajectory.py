@@ -4,6 +4,13 @@ Every path is periodic and traversed counter-clockwise where it has an inside. T
 trial of ``periods`` periods has ``periods * period_samples + 1`` samples, k = 0 ... N (the stage
 starts at rest at sample 0; the input has N samples, the lifted output is samples 1 ... N).
 
+A period need not be a whole number of samples (a 150 Hz circle at 20 kHz: 133.33): the
+reference follows the path's exact frequency, and ``period_samples``, the length of a period in
+the trial and of the measurement window, is the period rounded to whole samples (``period_exact``
+holds the exact value); the trial repeats exactly from trial to trial either way. Only a period
+shorter than 4 samples, or a Lissajous figure whose frequencies have no common period of at most
+``MAX_PERIOD_S``, is refused.
+
 Each path gives:
 
 - ``reference(periods)``: positions ``(2, N + 1)`` in um;
@@ -15,7 +22,7 @@ from __future__ import annotations
 
 from dataclasses import dataclass
 from fractions import Fraction
-from math import lcm
+from math import gcd
 from pathlib import Path
 
 import numpy as np
@@ -23,17 +30,39 @@ from scipy.spatial import cKDTree
 
 from .plant import FS_HZ
 
+#: the longest common period of a Lissajous figure's two frequencies [s]
+MAX_PERIOD_S = 10.0
 
-def _samples_per_period(freq_hz: float, fs_hz: float, what: str) -> int:
-    if not np.isfinite(freq_hz) or freq_hz <= 0:
+
+def _samples_per_period(freq_hz: float, fs_hz: float, what: str) -> float:
+    """The exact samples per period ``fs / f`` (may be fractional), at least 4."""
+    if isinstance(freq_hz, bool) or not isinstance(freq_hz, int | float) or not np.isfinite(freq_hz) \
+            or freq_hz <= 0:
         raise ValueError(f"{what} must be finite and > 0 Hz, got {freq_hz!r}")
     n = fs_hz / freq_hz
-    if abs(n - round(n)) > 1e-9 * n or round(n) < 4:
-        raise ValueError(
-            f"{what} = {freq_hz:g} Hz must divide the sample rate {fs_hz:g} Hz into a whole "
-            "number (>= 4) of samples per period"
-        )
+    if n < 4 - 1e-9:
+        raise ValueError(f"{what} = {freq_hz:g} Hz gives {n:.3g} samples per period at the sample "
+                         f"rate {fs_hz:g} Hz; a period needs at least 4")
+    return float(n)
+
+
+def _whole(n: float) -> int:
+    """A period's length in whole samples (the nearest; an exact one stays exact)."""
     return int(round(n))
+
+
+def common_frequency_hz(fx_hz: float, fy_hz: float) -> float:
+    """The largest frequency both ``fx_hz`` and ``fy_hz`` are whole multiples of (their common
+    period's inverse), taking each as the nearest fraction with a denominator of at most 1000;
+    raises when that common period exceeds ``MAX_PERIOD_S``."""
+    a = Fraction(fx_hz).limit_denominator(1000)
+    b = Fraction(fy_hz).limit_denominator(1000)
+    g = Fraction(gcd(a.numerator * b.denominator, b.numerator * a.denominator),
+                 a.denominator * b.denominator)
+    if g == 0 or 1 / g > MAX_PERIOD_S:
+        raise ValueError(f"trajectory.freq_x_hz = {fx_hz:g} Hz and freq_y_hz = {fy_hz:g} Hz have "
+                         f"no common period of at most {MAX_PERIOD_S:g} s")
+    return float(g)
 
 
 class Trajectory:
@@ -42,8 +71,15 @@ class Trajectory:
     fs_hz: float = FS_HZ
 
     @property
-    def period_samples(self) -> int:  # pragma: no cover - abstract
+    def period_exact(self) -> float:  # pragma: no cover - abstract
+        """Samples per period, exactly (may be fractional)."""
         raise NotImplementedError
+
+    @property
+    def period_samples(self) -> int:
+        """Samples per period in the trial and the measurement window: ``period_exact``
+        rounded."""
+        return _whole(self.period_exact)
 
     def positions(self, k: np.ndarray) -> np.ndarray:  # pragma: no cover - abstract
         """Reference position ``(2, len(k))`` at sample indices ``k``."""
@@ -89,11 +125,11 @@ class Circle(Trajectory):
         _samples_per_period(self.freq_hz, self.fs_hz, "trajectory.freq_hz")
 
     @property
-    def period_samples(self) -> int:
+    def period_exact(self) -> float:
         return _samples_per_period(self.freq_hz, self.fs_hz, "trajectory.freq_hz")
 
     def positions(self, k: np.ndarray) -> np.ndarray:
-        ph = 2 * np.pi * np.asarray(k) / self.period_samples
+        ph = 2 * np.pi * np.asarray(k) / self.period_exact
         c = np.asarray(self.center_um, dtype=float)[:, None]
         return c + self.radius_um * np.stack([np.cos(ph), np.sin(ph)])
 
@@ -123,13 +159,13 @@ class Square(Trajectory):
         _samples_per_period(self.freq_hz, self.fs_hz, "trajectory.freq_hz")
 
     @property
-    def period_samples(self) -> int:
+    def period_exact(self) -> float:
         return _samples_per_period(self.freq_hz, self.fs_hz, "trajectory.freq_hz")
 
     def positions(self, k: np.ndarray) -> np.ndarray:
         h = self.side_um / 2
         corners = np.array([[h, -h], [h, h], [-h, h], [-h, -h], [h, -h]])
-        s = (np.asarray(k) / self.period_samples + 0.125) % 1.0 * 4.0
+        s = (np.asarray(k) / self.period_exact + 0.125) % 1.0 * 4.0
         i = np.minimum(np.floor(s).astype(int), 3)
         fr = (s - i)[:, None]
         p = corners[i] + (corners[i + 1] - corners[i]) * fr
@@ -219,21 +255,21 @@ class Lissajous(Polyline):
         for name, v in (("amp_x_um", amp_x_um), ("amp_y_um", amp_y_um)):
             if not np.isfinite(v) or v <= 0:
                 raise ValueError(f"trajectory.{name} must be > 0, got {v!r}")
-        nx = _samples_per_period(freq_x_hz, self.fs_hz, "trajectory.freq_x_hz")
-        ny = _samples_per_period(freq_y_hz, self.fs_hz, "trajectory.freq_y_hz")
+        _samples_per_period(freq_x_hz, self.fs_hz, "trajectory.freq_x_hz")
+        _samples_per_period(freq_y_hz, self.fs_hz, "trajectory.freq_y_hz")
         if not np.isfinite(phase_rad):
             raise ValueError(f"trajectory.phase_rad must be finite, got {phase_rad!r}")
         self.amp_x_um, self.amp_y_um = float(amp_x_um), float(amp_y_um)
         self.freq_x_hz, self.freq_y_hz = float(freq_x_hz), float(freq_y_hz)
         self.phase_rad = float(phase_rad)
         self.center_um = tuple(float(c) for c in center_um)
-        self._n = lcm(nx, ny)
-        ratio = Fraction(self._n, 1) / vertices
-        dense_k = np.arange(vertices) * float(ratio)
+        # the common period: a whole number of periods of each axis
+        self._n = self.fs_hz / common_frequency_hz(self.freq_x_hz, self.freq_y_hz)
+        dense_k = np.arange(vertices) * (self._n / vertices)
         super().__init__(self.positions(dense_k).T)
 
     @property
-    def period_samples(self) -> int:
+    def period_exact(self) -> float:
         return self._n
 
     def positions(self, k: np.ndarray) -> np.ndarray:
@@ -279,8 +315,8 @@ class SampledPath(Polyline):
         return cls(data)
 
     @property
-    def period_samples(self) -> int:
-        return len(self._samples)
+    def period_exact(self) -> float:
+        return float(len(self._samples))
 
     def positions(self, k: np.ndarray) -> np.ndarray:
         return self._samples[np.asarray(k) % len(self._samples)].T

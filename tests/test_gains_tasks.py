@@ -1,6 +1,7 @@
 import json
 import math
 
+import numpy as np
 import pytest
 
 from stage_env.gains import GainSet
@@ -105,7 +106,9 @@ def test_toml_file(tmp_path):
         ({"trajectory": {"radius": 5}}, r"unknown key\(s\) in \[trajectory\]: radius"),
         ({"trajectory": {"periods": 0}}, "periods"),
         ({"trajectory": {"radius_um": -1.0}}, "radius_um"),
-        ({"trajectory": {"freq_hz": 333.0}}, "whole"),
+        ({"trajectory": {"freq_hz": 6000.0}}, "at least 4"),
+        ({"trajectory": {"kind": "lissajous", "freq_x_hz": 100.0, "freq_y_hz": 100.0007}},
+         "no common period"),
         ({"trajectory": {"periods": 2, "measure_periods": 3}}, "measure_periods"),
         ({"truth": {"preset": "mars"}}, "truth.preset"),
         ({"truth": {"coupling": "big"}}, "truth.coupling"),
@@ -124,3 +127,30 @@ def test_bad_task_specs(spec, match):
 def test_unknown_task_name():
     with pytest.raises(ValueError, match="unknown task 'circle-9hz'"):
         load_task("circle-9hz")
+
+
+def test_a_period_need_not_be_a_whole_number_of_samples():
+    """A 150 Hz circle at 20 kHz (133.33 samples a period): the reference follows the exact
+    frequency, a period in the trial and the window is 133 samples, and the task runs."""
+    from stage_env.simulate import learning_run
+
+    task = task_from_dict({"trajectory": {"kind": "circle", "freq_hz": 150.0, "periods": 3}})
+    path = task.trajectory
+    assert path.period_exact == pytest.approx(20000 / 150) and path.period_samples == 133
+    ref = path.reference(3)
+    assert ref.shape == (2, 3 * 133 + 1)
+    k = np.arange(ref.shape[1])
+    np.testing.assert_allclose(ref[0], 5.0 * np.cos(2 * np.pi * 150.0 * k / 20000), atol=1e-12)
+    h = learning_run(task, "ilc", iterations=5, seeds=[0])
+    assert h.metrics["contour_rms_um"][-1, 0] < 0.5 * h.metrics["contour_rms_um"][0, 0]
+
+
+def test_a_lissajous_figure_of_any_two_frequencies_with_a_common_period():
+    """60 / 40 Hz: neither divides 20 kHz into whole samples, their common period is 1/20 s
+    (1000 samples), and the path closes on it."""
+    task = task_from_dict({"trajectory": {"kind": "lissajous", "freq_x_hz": 60.0,
+                                          "freq_y_hz": 40.0, "periods": 2}})
+    path = task.trajectory
+    assert path.period_samples == 1000 and path.period_exact == pytest.approx(1000.0)
+    np.testing.assert_allclose(path.positions(np.array([0, 1000, 2000])),
+                               path.positions(np.array([0, 0, 0])), atol=1e-12)
