@@ -10,7 +10,12 @@ A task is written as TOML (see ``stage_env/task_specs/*.toml`` for the named tas
     measure_periods = 1     # steady-state periods at the end of the trial used for metrics
 
     [nominal]
-    preset = "paper"        # the identified models of SPEC section 1
+    preset = "paper"        # the identified models of SPEC section 1, or one table per axis:
+    # [nominal.x]           # x'' + theta2 x' + theta1 x = theta0 u (u in V, x in um)
+    # theta0 = 1.5e6        # [um / (V s^2)]
+    # theta1 = 1.0e7        # [1 / s^2]
+    # theta2 = 9.5e3        # [1 / s]
+    # [nominal.y]           # (as written by ``stage-ilc identify``)
 
     [truth]
     preset = "paper-stage"  # or "nominal"; any TruthPlant field overrides the preset
@@ -143,6 +148,47 @@ def _section(spec: dict, name: str, allowed: set[str]) -> dict:
     return sec
 
 
+#: the keys of a per-axis nominal model table (the paper's second-order form)
+_AXIS_KEYS = ("theta0", "theta1", "theta2")
+
+
+def _nominal(nom: dict) -> tuple[AxisModel, AxisModel]:
+    """The nominal axis models of a ``[nominal]`` section: a preset, or ``[nominal.x]`` and
+    ``[nominal.y]`` tables of the second-order form."""
+    axes = [a for a in ("x", "y") if a in nom]
+    if not axes:
+        preset = nom.get("preset", "paper")
+        if preset not in NOMINAL_PRESETS:
+            raise ValueError(f"nominal.preset must be one of {sorted(NOMINAL_PRESETS)}, got {preset!r}")
+        return NOMINAL_PRESETS[preset]
+    if "preset" in nom:
+        raise ValueError("[nominal]: give either preset or the tables [nominal.x] and [nominal.y]")
+    if len(axes) != 2:
+        raise ValueError("[nominal]: give both [nominal.x] and [nominal.y]")
+    out = []
+    for a in ("x", "y"):
+        tab = nom[a]
+        if not isinstance(tab, dict):
+            raise ValueError(f"[nominal.{a}] must be a table")
+        if {"num", "den"} & set(tab) or {"A", "B", "C", "D"} & set(tab):
+            raise ValueError(f"[nominal.{a}]: only the second-order form (theta0, theta1, theta2) "
+                             "is supported; transfer-function and state-space models are not yet")
+        unknown = sorted(set(tab) - set(_AXIS_KEYS))
+        missing = [k for k in _AXIS_KEYS if k not in tab]
+        if unknown or missing:
+            raise ValueError(f"[nominal.{a}] needs theta0, theta1 and theta2"
+                             + (f"; unknown: {', '.join(unknown)}" if unknown else ""))
+        for k in _AXIS_KEYS:
+            v = tab[k]
+            if isinstance(v, bool) or not isinstance(v, int | float):
+                raise ValueError(f"nominal.{a}.{k} must be a number, got {v!r}")
+        try:
+            out.append(AxisModel(*(float(tab[k]) for k in _AXIS_KEYS)))
+        except ValueError as exc:
+            raise ValueError(f"nominal.{a}: {exc}") from None
+    return out[0], out[1]
+
+
 def _int(sec: str, key: str, v: Any, minimum: int) -> int:
     if isinstance(v, bool) or not isinstance(v, int | float) or v != int(v) or v < minimum:
         raise ValueError(f"{sec}.{key} must be a whole number >= {minimum}, got {v!r}")
@@ -199,10 +245,7 @@ def task_from_dict(spec: dict, name: str = "custom", base: Path | None = None) -
             f"trajectory.measure_periods ({measure}) must not exceed periods ({periods})"
         )
 
-    nom = _section(spec, "nominal", {"preset"})
-    nom_preset = nom.get("preset", "paper")
-    if nom_preset not in NOMINAL_PRESETS:
-        raise ValueError(f"nominal.preset must be one of {sorted(NOMINAL_PRESETS)}, got {nom_preset!r}")
+    nominal = _nominal(_section(spec, "nominal", {"preset", "x", "y"}))
 
     t = dict(_section(spec, "truth", _TRUTH_KEYS))
     t_preset = t.pop("preset", "nominal")
@@ -237,7 +280,7 @@ def task_from_dict(spec: dict, name: str = "custom", base: Path | None = None) -
         trajectory=traj,
         periods=periods,
         measure_periods=measure,
-        nominal=NOMINAL_PRESETS[nom_preset],
+        nominal=nominal,
         truth=truth,
         noise=noise,
         feedback=fb,

@@ -154,3 +154,43 @@ def test_a_lissajous_figure_of_any_two_frequencies_with_a_common_period():
     assert path.period_samples == 1000 and path.period_exact == pytest.approx(1000.0)
     np.testing.assert_allclose(path.positions(np.array([0, 1000, 2000])),
                                path.positions(np.array([0, 0, 0])), atol=1e-12)
+
+
+def test_nominal_model_per_axis_in_the_task_file(tmp_path):
+    """``[nominal.x]`` / ``[nominal.y]`` in the paper's form: the paper's own numbers give the
+    paper preset's model, and another stage's numbers another model that the simulator,
+    the design rule and the tuners' nominal view all use."""
+    from stage_env.plant import NOMINAL_PRESETS
+    from tuning.base import nominal_task
+
+    px, py = NOMINAL_PRESETS["paper"]
+    same = task_from_dict({"nominal": {
+        "x": {"theta0": px.theta0, "theta1": px.theta1, "theta2": px.theta2},
+        "y": {"theta0": py.theta0, "theta1": py.theta1, "theta2": py.theta2}}})
+    assert same.nominal == (px, py)
+    other = task_from_dict({"nominal": {
+        "x": {"theta0": 2.0e6, "theta1": 1.2e7, "theta2": 8.0e3},
+        "y": {"theta0": 1.0e6, "theta1": 0.8e7, "theta2": 1.1e4}}})
+    assert other.nominal[0].theta0 == 2.0e6 and nominal_task(other).nominal == other.nominal
+    from stage_env.simulate import Simulator
+
+    a_other, a_same = Simulator(other).nominal_axes[0], Simulator(same).nominal_axes[0]
+    assert not np.allclose(a_other.A, a_same.A)  # the simulator discretises this model
+    assert other.gains_for("ilc").q_cutoff_hz > 0  # and the rule designs gains for it
+
+
+@pytest.mark.parametrize(("nominal", "match"), [
+    ({"preset": "paper", "x": {"theta0": 1.0, "theta1": 1.0, "theta2": 1.0}}, "either preset"),
+    ({"x": {"theta0": 1.0, "theta1": 1.0, "theta2": 1.0}}, "both"),
+    ({"x": {"theta0": 1.0, "theta1": 1.0}, "y": {"theta0": 1.0, "theta1": 1.0, "theta2": 1.0}},
+     "needs theta0, theta1 and theta2"),
+    ({"x": {"theta0": -1.0, "theta1": 1.0, "theta2": 1.0},
+      "y": {"theta0": 1.0, "theta1": 1.0, "theta2": 1.0}}, "nominal.x"),
+    ({"x": {"num": [1.0], "den": [1.0, 1.0]}, "y": {"theta0": 1.0, "theta1": 1.0, "theta2": 1.0}},
+     "second-order form"),
+    ({"x": {"theta0": "big", "theta1": 1.0, "theta2": 1.0},
+      "y": {"theta0": 1.0, "theta1": 1.0, "theta2": 1.0}}, "must be a number"),
+])
+def test_bad_nominal_tables(nominal, match):
+    with pytest.raises(ValueError, match=match):
+        task_from_dict({"nominal": nominal})
