@@ -49,6 +49,16 @@ def _nonneg_int(text: str) -> int:
     return v
 
 
+def _band(text: str) -> tuple[float, float]:
+    try:
+        lo, hi = (float(v) for v in text.split(","))
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected LO,HI in Hz, got {text!r}") from None
+    if not (np.isfinite(lo) and np.isfinite(hi) and 0 < lo < hi):
+        raise argparse.ArgumentTypeError(f"expected 0 < LO < HI, got {text!r}")
+    return lo, hi
+
+
 def _budgets(text: str) -> dict[str, int]:
     out = {}
     for part in text.split(","):
@@ -162,6 +172,19 @@ def build_parser() -> argparse.ArgumentParser:
     lb.add_argument("--out", default="leaderboard-out", help="output folder (resumes if it exists)")
     lb.add_argument("--executor", choices=("local", "dask"), default="local")
     lb.add_argument("--address", default=None, help="Dask scheduler address (default: a LocalCluster)")
+
+    idf = sub.add_parser("identify", help="fit each axis's model from a measured frequency "
+                                          "response or swept-sine record (CSV)")
+    idf.add_argument("data", help="CSV: freq_hz,x_re,x_im,y_re,y_im or freq_hz,x_mag,x_phase_deg,"
+                                  "y_mag,y_phase_deg (um/V), or t_s,u_x_v,u_y_v,x_um,y_um")
+    idf.add_argument("--out", required=True, help="TOML file to write the [nominal] section to")
+    idf.add_argument("--band", type=_band, default=(1.0, 100.0),
+                     help="LO,HI fit band in Hz (default 1,100: where the paper's second-order "
+                          "model holds)")
+    idf.add_argument("--order", type=_pos_int, default=2,
+                     help="model order (default 2: theta0, theta1, theta2; others as num, den)")
+    idf.add_argument("--plot", default=None,
+                     help="Bode PNG of data against fit (default: next to --out, .png)")
 
     pa = sub.add_parser("paper", help="reproduce the paper's experiments (tables and figures)")
     pa.add_argument("--out", default="paper-out", help="output folder (default: paper-out)")
@@ -373,6 +396,30 @@ def cmd_leaderboard(args) -> int:
     return 0
 
 
+def cmd_identify(args) -> int:
+    from pathlib import Path
+
+    from .atomic import atomic_write
+    from .identify import bode_png, fit_axis, nominal_toml, read_data
+
+    f, h = read_data(args.data)
+    fits = tuple(fit_axis(f, h[a], args.band, args.order) for a in range(2))
+    for name, fit in zip(("x", "y"), fits, strict=True):
+        if len(fit.den) == 3:
+            t0, t1, t2 = fit.theta()
+            what = f"theta0 {t0:.6g}, theta1 {t1:.6g}, theta2 {t2:.6g}"
+        else:
+            what = f"num {fit.num.tolist()}, den {[float(f'{v:.6g}') for v in fit.den]}"
+        print(f"{name}: {what}; fit error {fit.fit_error:.2%} RMS over {fit.points} frequencies "
+              f"in {args.band[0]:g}-{args.band[1]:g} Hz")
+    out = Path(args.out)
+    atomic_write(out, nominal_toml(fits))
+    plot = Path(args.plot) if args.plot else out.with_suffix(".png")
+    atomic_write(plot, bode_png(f, h, fits, args.band))
+    print(f"wrote {out} and {plot}")
+    return 0
+
+
 def cmd_paper(args) -> int:
     from benchmarks.paper import run_paper
 
@@ -384,7 +431,8 @@ def cmd_paper(args) -> int:
 def main(argv: list[str] | None = None) -> int:
     args = build_parser().parse_args(argv)
     handlers = {"tasks": cmd_tasks, "evaluate": cmd_evaluate, "analyze": cmd_analyze,
-                "tune": cmd_tune, "leaderboard": cmd_leaderboard, "paper": cmd_paper}
+                "tune": cmd_tune, "leaderboard": cmd_leaderboard, "paper": cmd_paper,
+                "identify": cmd_identify}
     try:
         with warnings.catch_warnings(), np.errstate(all="ignore"):
             warnings.simplefilter("ignore", RuntimeWarning)
