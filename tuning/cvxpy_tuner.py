@@ -94,7 +94,7 @@ class CvxpyTuner(Tuner):
     scaling (see the module docstring)."""
 
     name = "cvxpy"
-    #: 50 scored candidates of 201 trials (a 200-iteration run), and the PI-only trial
+    #: 50 scored candidates of 201 trials (a 200-iteration run), with room for the PI-only trial
     default_budget = 10_100
 
     def _solve(self, sim: Simulator, scheme: str, cutoff_hz: float, alpha: float,
