@@ -186,6 +186,16 @@ def build_parser() -> argparse.ArgumentParser:
     idf.add_argument("--plot", default=None,
                      help="Bode PNG of data against fit (default: next to --out, .png)")
 
+    le = sub.add_parser("learn", help="the ILC update for a real stage: one measured trial in, "
+                                      "the next trial's feedforward out")
+    le.add_argument("task")
+    le.add_argument("--scheme", default="ilc+nlccilc")
+    le.add_argument("--gains", default=None, help="gain-set JSON (default: the task's gains)")
+    le.add_argument("--state", required=True, help="the learning state's folder")
+    what = le.add_mutually_exclusive_group(required=True)
+    what.add_argument("--init", action="store_true", help="start a state (the first input is zero)")
+    what.add_argument("--trial", help="CSV of the measured trial: x_um,y_um, one row per sample")
+
     pa = sub.add_parser("paper", help="reproduce the paper's experiments (tables and figures)")
     pa.add_argument("--out", default="paper-out", help="output folder (default: paper-out)")
     pa.add_argument("--iterations", type=_nonneg_int, default=30,
@@ -420,6 +430,21 @@ def cmd_identify(args) -> int:
     return 0
 
 
+def cmd_learn(args) -> int:
+    from .learn import LearningState
+    from .tasks import load_task
+
+    task = load_task(args.task)
+    st = LearningState(args.state, task, args.scheme, _gains(args, task, args.scheme))
+    doc = st.init() if args.init else st.apply(args.trial)
+    last = doc["history"][-1] if doc["history"] else None
+    note = "" if last is None else (
+        f"; trial {last['iteration']}: measured contour RMS {last['contour_rms_measured_um'] * 1e3:.2f} nm, "
+        "tracking RMS " + ", ".join(f"{v * 1e3:.2f}" for v in last["tracking_rms_measured_um"]) + " nm")
+    print(f"iteration {doc['iteration']}{note}; wrote {st.folder / 'next_input.csv'}")
+    return 0
+
+
 def cmd_paper(args) -> int:
     from benchmarks.paper import run_paper
 
@@ -432,7 +457,7 @@ def main(argv: list[str] | None = None) -> int:
     args = build_parser().parse_args(argv)
     handlers = {"tasks": cmd_tasks, "evaluate": cmd_evaluate, "analyze": cmd_analyze,
                 "tune": cmd_tune, "leaderboard": cmd_leaderboard, "paper": cmd_paper,
-                "identify": cmd_identify}
+                "identify": cmd_identify, "learn": cmd_learn}
     try:
         with warnings.catch_warnings(), np.errstate(all="ignore"):
             warnings.simplefilter("ignore", RuntimeWarning)
