@@ -2,7 +2,9 @@
 
 A task is written as TOML (see ``stage_env/task_specs/*.toml`` for the named tasks)::
 
-    [trajectory]            # kind = circle | square | lissajous | samples
+    [trajectory]            # kind = circle | square | lissajous | samples (file = "path.csv";
+                            # with period_s = 0.05 and resample = "time" | "arc" its rows are
+                            # one period at any spacing, resampled to the sample rate)
     kind = "circle"
     radius_um = 5.0
     freq_hz = 200.0
@@ -60,7 +62,7 @@ from .trajectory import Circle, Lissajous, SampledPath, Square, Trajectory
 TRAJECTORY_KINDS = ("circle", "square", "lissajous", "samples")
 _TRAJ_KEYS = {
     "kind", "radius_um", "side_um", "freq_hz", "amp_x_um", "amp_y_um", "freq_x_hz", "freq_y_hz",
-    "phase_rad", "file", "periods", "measure_periods", "center_um",
+    "phase_rad", "file", "periods", "measure_periods", "center_um", "period_s", "resample",
 }
 _TRUTH_KEYS = {"preset"} | {f.name for f in fields(TruthPlant)}
 _SECTIONS = {"name", "description", "trajectory", "nominal", "truth", "noise", "feedback", "gains",
@@ -206,7 +208,7 @@ def _trajectory(sec: dict, base: Path | None) -> Trajectory:
     if kind not in TRAJECTORY_KINDS:
         raise ValueError(f"trajectory.kind must be one of {TRAJECTORY_KINDS}, got {kind!r}")
     f = {k: _float("trajectory", k, v) for k, v in sec.items()
-         if k not in {"kind", "file", "periods", "measure_periods", "center_um"}}
+         if k not in {"kind", "file", "periods", "measure_periods", "center_um", "resample"}}
     center = tuple(sec.get("center_um", (0.0, 0.0)))
     if len(center) != 2:
         raise ValueError("trajectory.center_um must be [x, y]")
@@ -224,7 +226,9 @@ def _trajectory(sec: dict, base: Path | None) -> Trajectory:
     p = Path(sec["file"])
     if not p.is_absolute() and base is not None:
         p = base / p
-    return SampledPath.from_csv(p)
+    if "resample" in sec and "period_s" not in sec:
+        raise ValueError("trajectory.resample needs trajectory.period_s (how long one period takes)")
+    return SampledPath.from_csv(p, f.get("period_s"), sec.get("resample", "time"))
 
 
 def task_from_dict(spec: dict, name: str = "custom", base: Path | None = None) -> Task:

@@ -297,8 +297,33 @@ class SampledPath(Polyline):
         self._samples = np.asarray(samples_um, dtype=float)
 
     @classmethod
-    def from_csv(cls, path: str | Path) -> SampledPath:
-        """Read a CSV with header ``x_um,y_um`` and one row per sample."""
+    def resampled(cls, points_um: np.ndarray, samples: int, along: str = "time") -> SampledPath:
+        """The closed path through ``points_um`` ``(n, 2)`` (one period, the last point joined
+        to the first) at ``samples`` samples a period, linearly interpolated: ``along="time"``
+        takes the points as equally spaced in time, ``"arc"`` runs the path at constant speed
+        (equal arc length between samples)."""
+        pts = np.asarray(points_um, dtype=float)
+        if along not in ("time", "arc"):
+            raise ValueError(f"trajectory.resample must be 'time' or 'arc', got {along!r}")
+        if samples < 4:
+            raise ValueError(f"a period of {samples} samples is too short; it needs at least 4")
+        closed = np.vstack([pts, pts[:1]])
+        if along == "time":
+            knots = np.arange(len(closed)) / len(pts)
+        else:
+            seg = np.hypot(*np.diff(closed, axis=0).T)
+            if not np.all(seg > 0):
+                raise ValueError("trajectory.resample = 'arc' needs distinct consecutive points")
+            knots = np.concatenate([[0.0], np.cumsum(seg)]) / seg.sum()
+        t = np.arange(samples) / samples
+        return cls(np.stack([np.interp(t, knots, closed[:, a]) for a in range(2)], axis=1))
+
+    @classmethod
+    def from_csv(cls, path: str | Path, period_s: float | None = None,
+                 resample: str = "time") -> SampledPath:
+        """Read a CSV with header ``x_um,y_um``: one row per sample at the sample rate, or, with
+        ``period_s``, one period of points at any spacing, resampled (``resampled``) to
+        ``round(period_s * fs)`` samples along time or arc length."""
         path = Path(path)
         if not path.is_file():
             raise ValueError(f"trajectory.file {str(path)!r} does not exist")
@@ -312,7 +337,13 @@ class SampledPath(Polyline):
                 raise ValueError(f"{path}: not numeric CSV ({exc})") from None
         if data.shape[1] != 2:
             raise ValueError(f"{path}: expected 2 columns, got {data.shape[1]}")
-        return cls(data)
+        if not np.all(np.isfinite(data)):
+            raise ValueError(f"{path}: NaN or infinite values")
+        if period_s is None:
+            return cls(data)
+        if not np.isfinite(period_s) or period_s <= 0:
+            raise ValueError(f"trajectory.period_s must be finite and > 0 s, got {period_s!r}")
+        return cls.resampled(data, int(round(period_s * cls.fs_hz)), resample)
 
     @property
     def period_exact(self) -> float:

@@ -194,3 +194,34 @@ def test_nominal_model_per_axis_in_the_task_file(tmp_path):
 def test_bad_nominal_tables(nominal, match):
     with pytest.raises(ValueError, match=match):
         task_from_dict({"nominal": nominal})
+
+
+@pytest.mark.parametrize("along", ["time", "arc"])
+def test_a_sampled_path_at_another_spacing_is_resampled(tmp_path, along):
+    """40 points of a 4 um circle, one period of 0.02 s: resampled to 400 samples along time
+    (the points equally spaced in time) or arc length (constant speed); both stay on the
+    polygon through the points and the task runs."""
+    from stage_env.simulate import learning_run
+
+    th = np.linspace(0, 2 * np.pi, 40, endpoint=False)
+    (tmp_path / "p.csv").write_text("x_um,y_um\n" + "".join(
+        f"{float(4 * np.cos(a))!r},{float(4 * np.sin(a))!r}\n" for a in th))
+    (tmp_path / "t.toml").write_text('[trajectory]\nkind = "samples"\nfile = "p.csv"\n'
+                                     f'period_s = 0.02\nresample = "{along}"\nperiods = 3\n')
+    task = load_task(str(tmp_path / "t.toml"))
+    path = task.trajectory
+    assert path.period_samples == 400
+    ref = path.reference(1)
+    r = np.hypot(*ref)
+    assert r.max() <= 4 + 1e-12 and r.min() >= 4 * np.cos(np.pi / 40) - 1e-12
+    np.testing.assert_allclose(ref[:, ::10].T[:40], np.c_[4 * np.cos(th), 4 * np.sin(th)], atol=1e-9)
+    h = learning_run(task, "ilc", iterations=30, seeds=[0])
+    assert h.metrics["contour_rms_um"][-1, 0] < 0.2 * h.metrics["contour_rms_um"][0, 0]
+
+
+def test_resample_without_a_period_is_refused(tmp_path):
+    (tmp_path / "p.csv").write_text("x_um,y_um\n0,0\n1,0\n1,1\n0,1\n")
+    (tmp_path / "t.toml").write_text('[trajectory]\nkind = "samples"\nfile = "p.csv"\n'
+                                     'resample = "arc"\n')
+    with pytest.raises(ValueError, match="needs trajectory.period_s"):
+        load_task(str(tmp_path / "t.toml"))
