@@ -1,0 +1,126 @@
+"""Norm-optimal ILC (Amann, Owens and Rogers) and its cross-coupled form (after Barton and
+Alleyne), on the nominal lifted model, matrix-free.
+
+The lifted model of a trial is the nominal closed-loop process sensitivity P of each axis (the
+map from the learned feedforward to the position, through the PI loop), lower-triangular
+Toeplitz: ``e_{i+1} = e_i - P (u_{i+1} - u_i)`` on samples 1 ... N, with ``u`` on samples
+0 ... N-1 (``stage_env.lifted``'s convention).
+
+``noilc`` (per axis): ``u_{i+1} = u_i + du`` with ``du`` minimising
+
+    w_e ||e_i - P du||^2 + w_du ||du||^2 + w_u ||u_i + du||^2,
+
+that is ``(w_e P^T P + (w_du + w_u) I) du = w_e P^T e_i - w_u u_i``.
+
+``ccnoilc`` (both axes at once): the contour error of the next trial linearised with this
+trial's contour direction ``C = (C_x, C_y)`` per sample (as CCILC does), ``eps_{i+1} ~ C_x
+e_x,i+1 + C_y e_y,i+1``, and ``du = (du_x, du_y)`` minimising
+
+    w_c ||eps_{i+1}||^2 + w_x ||e_x,i+1||^2 + w_y ||e_y,i+1||^2 + w_du ||du||^2 (+ w_u ||u + du||^2),
+
+whose normal equations couple the axes through ``w_c P_x^T C_x C_y P_y``; with ``w_c = 0`` they
+are two ``noilc`` problems.
+
+Both are solved by conjugate gradients (``scipy.sparse.linalg.cg``) on the normal equations
+(symmetric positive definite for ``w_du + w_u > 0``), with ``P`` and ``P^T`` applied by
+filtering (``scipy.signal.lfilter``; ``P^T = J P J`` for the reversal J): no lifted matrix is
+formed, and the cost is linear in the trial length per CG step.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+from scipy import signal
+from scipy.sparse.linalg import LinearOperator, cg
+
+#: relative residual at which conjugate gradients stop
+CG_RTOL = 1e-12
+
+
+@dataclass(frozen=True)
+class NormOptimalWeights:
+    """Scalar weights of the norm-optimal costs (see the module docstring).
+
+    ``w_e`` (``noilc``'s error weight), ``w_c``, ``w_x``, ``w_y`` (``ccnoilc``'s), ``w_du``
+    (input change) and ``w_u`` (input size); all finite and >= 0, with ``w_du + w_u > 0``.
+    """
+
+    w_e: float = 1.0
+    w_du: float = 0.1
+    w_u: float = 0.0
+    w_c: float = 1.0
+    w_x: float = 0.1
+    w_y: float = 0.1
+
+    def __post_init__(self) -> None:
+        for name in ("w_e", "w_du", "w_u", "w_c", "w_x", "w_y"):
+            v = getattr(self, name)
+            if isinstance(v, bool) or not isinstance(v, int | float) or not np.isfinite(v) or v < 0:
+                raise ValueError(f"weight {name} must be a finite number >= 0, got {v!r}")
+        if self.w_du + self.w_u <= 0:
+            raise ValueError("w_du + w_u must be > 0 (the normal equations are singular otherwise)")
+
+
+class Process:
+    """The lifted process sensitivity ``P`` (N x N) of one axis as an operator.
+
+    Parameters
+    ----------
+    b, a : array
+        The discrete closed-loop process sensitivity in powers of z^-1 (``b[0] == 0``).
+    n : int
+        Samples of the learned input (N).
+    """
+
+    def __init__(self, b: np.ndarray, a: np.ndarray, n: int) -> None:
+        self.b, self.a, self.n = np.asarray(b, float), np.asarray(a, float), int(n)
+
+    def __call__(self, u: np.ndarray) -> np.ndarray:
+        """``P u``: the output on samples 1 ... N of the input on samples 0 ... N-1."""
+        return signal.lfilter(self.b, self.a, np.append(u, 0.0))[1:]
+
+    def adjoint(self, v: np.ndarray) -> np.ndarray:
+        """``P^T v`` (P is Toeplitz: ``P^T = J P J``)."""
+        return self(v[::-1])[::-1]
+
+    def dense(self) -> np.ndarray:
+        """The N x N matrix (for tests and short trials)."""
+        return np.column_stack([self(col) for col in np.eye(self.n)])
+
+
+def _solve(apply, rhs: np.ndarray) -> np.ndarray:
+    n = rhs.size
+    op = LinearOperator((n, n), matvec=apply, dtype=float)
+    x, info = cg(op, rhs, rtol=CG_RTOL, atol=0.0, maxiter=10 * n)
+    if info != 0:
+        raise RuntimeError(f"conjugate gradients did not converge ({info} iterations)")
+    return x
+
+
+def noilc_update(p: Process, u: np.ndarray, e: np.ndarray, w: NormOptimalWeights) -> np.ndarray:
+    """``u_{i+1}`` of one axis from this trial's input ``u`` (N,) and error ``e`` (N,) on
+    samples 1 ... N."""
+    reg = w.w_du + w.w_u
+    rhs = w.w_e * p.adjoint(e) - w.w_u * u
+    return u + _solve(lambda x: w.w_e * p.adjoint(p(x)) + reg * x, rhs)
+
+
+def ccnoilc_update(px: Process, py: Process, u: np.ndarray, e: np.ndarray, c: np.ndarray,
+                   w: NormOptimalWeights) -> np.ndarray:
+    """``u_{i+1}`` ``(2, N)`` from this trial's input ``u`` (2, N), error ``e`` (2, N) and
+    contour direction ``c`` (2, N), all on samples 1 ... N (``u`` on 0 ... N-1)."""
+    n = u.shape[-1]
+    reg = w.w_du + w.w_u
+    eps = c[0] * e[0] + c[1] * e[1]
+    rhs = np.concatenate([px.adjoint(w.w_x * e[0] + w.w_c * c[0] * eps),
+                          py.adjoint(w.w_y * e[1] + w.w_c * c[1] * eps)]) - w.w_u * u.ravel()
+
+    def apply(x):
+        yx, yy = px(x[:n]), py(x[n:])
+        lin = c[0] * yx + c[1] * yy
+        return np.concatenate([px.adjoint(w.w_x * yx + w.w_c * c[0] * lin),
+                               py.adjoint(w.w_y * yy + w.w_c * c[1] * lin)]) + reg * x
+
+    return u + _solve(apply, rhs).reshape(2, n)
