@@ -34,7 +34,7 @@ from typing import Any
 
 import numpy as np
 
-from stage_env.design import MARGIN, robust_peak
+from stage_env.design import MARGIN, RobustCondition, robust_peak
 from stage_env.envs.engine import (
     action_dim,
     actions_to_array,
@@ -43,7 +43,7 @@ from stage_env.envs.engine import (
 )
 from stage_env.gains import GainSet
 from stage_env.lifted import analyze, below_one
-from stage_env.schemes import check_scheme
+from stage_env.schemes import check_scheme, gain_row
 from stage_env.simulate import Simulator, learning_run
 from stage_env.tasks import Task, load_task
 
@@ -202,9 +202,14 @@ class Objective:
     def iterations(self) -> int:
         return self.sim.task.score.horizon
 
+    def __post_init__(self) -> None:
+        # the condition's frequency responses of the nominal model, once per objective
+        self._condition = RobustCondition(self.sim)
+
     def feasible(self, gains: GainSet) -> bool:
         """Whether ``gains`` meet the robust monotone condition (``design.robust_peak``)."""
-        return robust_peak(self.sim, self.scheme, gains) <= 1.0 - MARGIN
+        peak = self._condition.peaks(gain_row(gains), self.scheme, gains.q_order)[0]
+        return bool(peak <= 1.0 - MARGIN)
 
     def __call__(self, gains: GainSet) -> float:
         if not self.feasible(gains):
