@@ -102,6 +102,41 @@ def env_times(repeats: int) -> tuple[float, float, float]:
     return t_single, t_vec, t_loop
 
 
+def noilc_rows(repeats: int) -> list[tuple[str, ...]]:
+    """One ``noilc`` update (both axes) and one ``ccnoilc`` update, default weights, on
+    ``circle-200hz`` (500 samples per axis; ``noilc`` against the dense lifted solve of the same
+    normal equations with their Cholesky factor precomputed) and ``circle-5hz`` (8000)."""
+    return _noilc_rows("circle-200hz", repeats, dense=True) + _noilc_rows("circle-5hz", repeats)
+
+
+def _noilc_rows(task: str, repeats: int, dense: bool = False) -> list[tuple[str, ...]]:
+    from stage_env.feedback import closed_loop
+    from stage_env.noilc import NormOptimalWeights, Process, ccnoilc_update, noilc_update
+
+    w = NormOptimalWeights()
+    sim = Simulator(task)
+    ps = [Process(*closed_loop(ax, sim.task.feedback)["process"], sim.n) for ax in sim.nominal_axes]
+    e = 0.01 * np.random.default_rng(0).standard_normal((2, sim.n))
+    u = np.zeros((2, sim.n))
+    ang = 2 * np.pi * np.arange(sim.n) / sim.n_period
+    c = np.stack([np.cos(ang), np.sin(ang)])
+    t_no = _median_time(lambda: [noilc_update(p, u[a], e[a], w) for a, p in enumerate(ps)], repeats)
+    t_cc = _median_time(lambda: ccnoilc_update(ps[0], ps[1], u, e, c, w), repeats)
+    base, ratio = "", ""
+    if dense:  # the normal matrix's Cholesky factor computed once (P and the weights are fixed)
+        from scipy.linalg import cho_factor, cho_solve
+
+        mats = [p.dense() for p in ps]
+        facs = [cho_factor(w.w_e * m.T @ m + w.w_du * np.eye(sim.n)) for m in mats]
+        t_d = _median_time(lambda: [cho_solve(f, w.w_e * m.T @ e[a])
+                                    for a, (f, m) in enumerate(zip(facs, mats, strict=True))], repeats)
+        base, ratio = f"{t_d * 1e3:.2f} ms (dense, Cholesky factor precomputed)", f"{t_d / t_no:.1f}x"
+    return [(f"noilc update, {task} ({sim.n} samples per axis, both axes)",
+             f"{t_no * 1e3:.2f} ms (CG, matrix-free)", base, ratio, ""),
+            (f"ccnoilc update, {task} ({sim.n} samples per axis)",
+             f"{t_cc * 1e3:.2f} ms (CG, matrix-free)", "", "", "")]
+
+
 def main(argv=None) -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--repeats", type=int, default=7)
@@ -145,6 +180,7 @@ def main(argv=None) -> None:
     mfree = _median_time(lambda: analyze(sim, "ilc+ccilc", g, route="matrix-free"), r)
     rows.append(("rho + norm2 of M, circle-200hz (1000 x 1000)", f"{mfree:.3f} s (matrix-free)",
                  f"{dense:.3f} s (dense LAPACK)", f"{dense / mfree:.1f}x", ""))
+    rows += noilc_rows(r)
     if args.long:
         sim5 = Simulator("circle-5hz")
         g5 = GainSet(**{**sim5.task.gains_for("ilc+nlccilc").to_dict(), "alpha": 0.0})
