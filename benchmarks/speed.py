@@ -16,7 +16,9 @@ table:
    ``circle-200hz``, the run and its judgement;
 5. ``rho`` + ``norm2`` of M for ``circle-200hz`` (N = 500 per axis): dense LAPACK against the
    matrix-free route; with ``--long`` also the matrix-free route on ``circle-5hz`` (N = 8000 per
-   axis, where dense needs minutes).
+   axis, where dense needs minutes);
+6. one ``noilc`` and one ``ccnoilc`` update (``stage_env.noilc``) on ``circle-200hz``, ``noilc``
+   against the dense solve with its Cholesky factor precomputed, and on ``circle-5hz``.
 
 Each figure is the median of ``repeats`` timings (default 7) after one warm-up call.
 """
