@@ -57,6 +57,64 @@ class AxisModel:
         return np.array([self.theta0]), np.array([1.0, self.theta2, self.theta1])
 
 
+@dataclass(frozen=True)
+class LinearAxisModel:
+    """Any strictly proper, stable linear axis model, um per V, as a continuous state space
+    ``x' = A x + B u``, ``y = C x`` (``from_tf`` for a transfer function ``num / den`` in
+    descending powers of s, through ``scipy.signal.tf2ss``).
+
+    Parameters
+    ----------
+    A : tuple of tuples, (n, n)
+    B, C : tuple, (n,)
+    """
+
+    A: tuple[tuple[float, ...], ...]
+    B: tuple[float, ...]
+    C: tuple[float, ...]
+
+    def __post_init__(self) -> None:
+        A, B, C = self.matrices()
+        n = A.shape[0]
+        if A.shape != (n, n) or B.shape != (n,) or C.shape != (n,) or n < 1:
+            raise ValueError(f"A must be n x n and B, C of length n, got {A.shape}, {B.shape}, "
+                             f"{C.shape}")
+        if not (np.all(np.isfinite(A)) and np.all(np.isfinite(B)) and np.all(np.isfinite(C))):
+            raise ValueError("the model's coefficients must be finite")
+        if np.any(np.linalg.eigvals(A).real >= 0):
+            raise ValueError("the model must be stable (every pole in the left half-plane)")
+
+    @classmethod
+    def from_tf(cls, num, den) -> LinearAxisModel:
+        """The model of ``num / den`` (descending powers of s; strictly proper)."""
+        num = np.trim_zeros(np.atleast_1d(np.asarray(num, dtype=float)), "f")
+        den = np.atleast_1d(np.asarray(den, dtype=float))
+        if len(den) < 2 or den[0] == 0 or len(num) == 0 or len(num) >= len(den):
+            raise ValueError("num / den must be strictly proper (fewer numerator coefficients "
+                             "than denominator ones), with den[0] != 0")
+        A, B, C, _ = signal.tf2ss(num, den)
+        return cls.from_matrices(A, B.ravel(), C.ravel())
+
+    @classmethod
+    def from_matrices(cls, A, B, C) -> LinearAxisModel:
+        A = np.atleast_2d(np.asarray(A, dtype=float))
+        return cls(tuple(tuple(float(v) for v in row) for row in A),
+                   tuple(float(v) for v in np.ravel(B)), tuple(float(v) for v in np.ravel(C)))
+
+    def matrices(self) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        return np.array(self.A, dtype=float), np.array(self.B, dtype=float), np.array(self.C, dtype=float)
+
+    @property
+    def dc_gain_um_per_v(self) -> float:
+        A, B, C = self.matrices()
+        return float(-C @ np.linalg.solve(A, B))
+
+    def tf(self) -> tuple[np.ndarray, np.ndarray]:
+        A, B, C = self.matrices()
+        num, den = signal.ss2tf(A, B[:, None], C[None, :], np.zeros((1, 1)))
+        return np.trim_zeros(num.ravel(), "f"), den
+
+
 #: Y axis, paper Eq. (4).
 NOMINAL_Y = AxisModel(theta0=1.937e6, theta1=1.296e7, theta2=1.254e4)
 #: X axis: theta0, theta2 from paper Eq. (3); theta1 = 1.034e7 [assumed] (SPEC section 1): the
@@ -177,7 +235,7 @@ class DiscreteAxis:
 
 
 def axis_state_space(
-    model: AxisModel,
+    model: AxisModel | LinearAxisModel,
     gain_scale: float = 1.0,
     pole_scale: float = 1.0,
     flexible_mode_hz: float | None = None,
@@ -185,26 +243,34 @@ def axis_state_space(
 ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """Continuous state space (A, B, C) of one axis, optionally with a flexible mode.
 
-    States are ``[position, velocity]`` of the rigid model (position in um), followed by the
-    mode's ``[v, v']`` when a mode is present (the mode filters the input voltage).
+    ``pole_scale`` p gives ``G(s / p)`` (every pole and zero times p, the DC gain kept) and
+    ``gain_scale`` multiplies the DC gain. States are ``[position, velocity]`` of the paper's
+    second-order model (``AxisModel``; the states of ``LinearAxisModel`` are its own), followed
+    by the mode's ``[v, v']`` when a mode is present (the mode filters the input voltage).
     """
-    t1 = model.theta1 * pole_scale**2
-    t2 = model.theta2 * pole_scale
-    t0 = model.theta0 * pole_scale**2 * gain_scale
-    A = np.array([[0.0, 1.0], [-t1, -t2]])
-    B = np.array([0.0, t0])
-    C = np.array([1.0, 0.0])
+    if isinstance(model, AxisModel):  # theta0 p^2 g / (s^2 + theta2 p s + theta1 p^2)
+        t1 = model.theta1 * pole_scale**2
+        t2 = model.theta2 * pole_scale
+        t0 = model.theta0 * pole_scale**2 * gain_scale
+        A = np.array([[0.0, 1.0], [-t1, -t2]])
+        B = np.array([0.0, t0])
+        C = np.array([1.0, 0.0])
+    else:  # G(s / p) = C (s / p - A)^-1 B = C (s - p A)^-1 (p B)
+        A, B, C = model.matrices()
+        A = A * pole_scale
+        B = B * (pole_scale * gain_scale)
     if flexible_mode_hz is None:
         return A, B, C
+    n = A.shape[0]
     w = 2 * np.pi * flexible_mode_hz
     Am = np.array([[0.0, 1.0], [-(w**2), -2 * flexible_mode_damping * w]])
     Bm = np.array([0.0, w**2])
     Cm = np.array([1.0, 0.0])
-    As = np.zeros((4, 4))
+    As = np.zeros((n + 2, n + 2))
     As[:2, :2] = Am
     As[2:, 2:] = A
     As[2:, :2] = np.outer(B, Cm)
-    Bs = np.concatenate([Bm, np.zeros(2)])
+    Bs = np.concatenate([Bm, np.zeros(n)])
     Cs = np.concatenate([np.zeros(2), C])
     return As, Bs, Cs
 
@@ -218,7 +284,8 @@ def c2d(A: np.ndarray, B: np.ndarray, C: np.ndarray, fs_hz: float = FS_HZ) -> Di
 
 
 def discretise_nominal(
-    models: tuple[AxisModel, AxisModel] = (NOMINAL_X, NOMINAL_Y), fs_hz: float = FS_HZ
+    models: tuple[AxisModel | LinearAxisModel, AxisModel | LinearAxisModel] = (NOMINAL_X, NOMINAL_Y),
+    fs_hz: float = FS_HZ
 ) -> tuple[DiscreteAxis, DiscreteAxis]:
     """ZOH models of the nominal X and Y axes."""
     return tuple(c2d(*axis_state_space(m), fs_hz=fs_hz) for m in models)  # type: ignore[return-value]
@@ -226,7 +293,7 @@ def discretise_nominal(
 
 def discretise_truth(
     truth: TruthPlant,
-    models: tuple[AxisModel, AxisModel] = (NOMINAL_X, NOMINAL_Y),
+    models: tuple[AxisModel | LinearAxisModel, AxisModel | LinearAxisModel] = (NOMINAL_X, NOMINAL_Y),
     fs_hz: float = FS_HZ,
 ) -> tuple[DiscreteAxis, DiscreteAxis]:
     """ZOH models of the truth plant's linear dynamics (mismatch and flexible mode)."""

@@ -17,7 +17,10 @@ A task is written as TOML (see ``stage_env/task_specs/*.toml`` for the named tas
     # theta0 = 1.5e6        # [um / (V s^2)]
     # theta1 = 1.0e7        # [1 / s^2]
     # theta2 = 9.5e3        # [1 / s]
-    # [nominal.y]           # (as written by ``stage-ilc identify``)
+    # [nominal.y]           # (as written by ``stage-ilc identify``), or per axis
+    # num = [2.0e10]        # a transfer function, um/V, descending powers of s,
+    # den = [1.0, 1.3e4, 1.3e7, 1.0e10]
+    # A = [[...]]; B = [...]; C = [...]; D = [0.0]   # or a state space
 
     [truth]
     preset = "paper-stage"  # or "nominal"; any TruthPlant field overrides the preset
@@ -54,7 +57,7 @@ import numpy as np
 
 from .feedback import PIController
 from .gains import GainSet
-from .plant import NOMINAL_PRESETS, TRUTH_PRESETS, AxisModel, TruthPlant
+from .plant import NOMINAL_PRESETS, TRUTH_PRESETS, AxisModel, LinearAxisModel, TruthPlant
 from .schemes import SCHEMES
 from .score import ScoreSpec
 from .trajectory import Circle, Lissajous, SampledPath, Square, Trajectory
@@ -104,7 +107,7 @@ class Task:
     trajectory: Trajectory
     periods: int
     measure_periods: int
-    nominal: tuple[AxisModel, AxisModel]
+    nominal: tuple[AxisModel | LinearAxisModel, AxisModel | LinearAxisModel]
     truth: TruthPlant
     noise: NoiseSpec
     feedback: PIController
@@ -154,9 +157,11 @@ def _section(spec: dict, name: str, allowed: set[str]) -> dict:
 _AXIS_KEYS = ("theta0", "theta1", "theta2")
 
 
-def _nominal(nom: dict) -> tuple[AxisModel, AxisModel]:
+def _nominal(nom: dict) -> tuple[AxisModel | LinearAxisModel, AxisModel | LinearAxisModel]:
     """The nominal axis models of a ``[nominal]`` section: a preset, or ``[nominal.x]`` and
-    ``[nominal.y]`` tables of the second-order form."""
+    ``[nominal.y]`` tables, each in one of three forms: the paper's (theta0, theta1, theta2), a
+    continuous transfer function (num, den: descending powers of s, strictly proper), or a
+    continuous state space (A, B, C, and D = 0)."""
     axes = [a for a in ("x", "y") if a in nom]
     if not axes:
         preset = nom.get("preset", "paper")
@@ -167,28 +172,48 @@ def _nominal(nom: dict) -> tuple[AxisModel, AxisModel]:
         raise ValueError("[nominal]: give either preset or the tables [nominal.x] and [nominal.y]")
     if len(axes) != 2:
         raise ValueError("[nominal]: give both [nominal.x] and [nominal.y]")
-    out = []
-    for a in ("x", "y"):
-        tab = nom[a]
-        if not isinstance(tab, dict):
-            raise ValueError(f"[nominal.{a}] must be a table")
-        if {"num", "den"} & set(tab) or {"A", "B", "C", "D"} & set(tab):
-            raise ValueError(f"[nominal.{a}]: only the second-order form (theta0, theta1, theta2) "
-                             "is supported; transfer-function and state-space models are not yet")
-        unknown = sorted(set(tab) - set(_AXIS_KEYS))
-        missing = [k for k in _AXIS_KEYS if k not in tab]
-        if unknown or missing:
-            raise ValueError(f"[nominal.{a}] needs theta0, theta1 and theta2"
-                             + (f"; unknown: {', '.join(unknown)}" if unknown else ""))
-        for k in _AXIS_KEYS:
-            v = tab[k]
-            if isinstance(v, bool) or not isinstance(v, int | float):
-                raise ValueError(f"nominal.{a}.{k} must be a number, got {v!r}")
-        try:
-            out.append(AxisModel(*(float(tab[k]) for k in _AXIS_KEYS)))
-        except ValueError as exc:
-            raise ValueError(f"nominal.{a}: {exc}") from None
-    return out[0], out[1]
+    return _axis_model(nom["x"], "x"), _axis_model(nom["y"], "y")
+
+
+def _numbers(v: Any, what: str) -> np.ndarray:
+    arr = np.asarray(v, dtype=object)
+    flat = arr.ravel().tolist() if arr.ndim else [v]
+    if not flat or any(isinstance(x, bool) or not isinstance(x, int | float) for x in flat):
+        raise ValueError(f"{what} must be a number or an array of numbers, got {v!r}")
+    out = np.asarray(v, dtype=float)
+    if not np.all(np.isfinite(out)):
+        raise ValueError(f"{what} must be finite, got {v!r}")
+    return out
+
+
+def _axis_model(tab: Any, a: str) -> AxisModel | LinearAxisModel:
+    """One axis's model from its ``[nominal.<a>]`` table: exactly one of the three forms."""
+    if not isinstance(tab, dict):
+        raise ValueError(f"[nominal.{a}] must be a table")
+    forms = {"theta": set(_AXIS_KEYS), "tf": {"num", "den"}, "ss": {"A", "B", "C", "D"}}
+    given = [f for f, keys in forms.items() if keys & set(tab)]
+    if len(given) != 1:
+        raise ValueError(f"[nominal.{a}] needs exactly one of: theta0, theta1, theta2 (the paper's "
+                         "form); num, den (a transfer function); A, B, C, D (a state space)")
+    form = given[0]
+    keys = forms[form] - ({"D"} if form == "ss" else set())
+    unknown = sorted(set(tab) - forms[form])
+    missing = sorted(keys - set(tab))
+    if unknown or missing:
+        raise ValueError(f"[nominal.{a}]: " + "; ".join(
+            ([f"missing {', '.join(missing)}"] if missing else [])
+            + ([f"unknown {', '.join(unknown)}"] if unknown else [])))
+    vals = {k: _numbers(tab[k], f"nominal.{a}.{k}") for k in tab}
+    try:
+        if form == "theta":
+            return AxisModel(*(float(vals[k]) for k in _AXIS_KEYS))
+        if form == "tf":
+            return LinearAxisModel.from_tf(vals["num"], vals["den"])
+        if "D" in vals and np.any(vals["D"] != 0):
+            raise ValueError("D must be 0 (a strictly proper model)")
+        return LinearAxisModel.from_matrices(vals["A"], vals["B"], vals["C"])
+    except ValueError as exc:
+        raise ValueError(f"nominal.{a}: {exc}") from None
 
 
 def _int(sec: str, key: str, v: Any, minimum: int) -> int:

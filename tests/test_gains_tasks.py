@@ -183,11 +183,21 @@ def test_nominal_model_per_axis_in_the_task_file(tmp_path):
     ({"preset": "paper", "x": {"theta0": 1.0, "theta1": 1.0, "theta2": 1.0}}, "either preset"),
     ({"x": {"theta0": 1.0, "theta1": 1.0, "theta2": 1.0}}, "both"),
     ({"x": {"theta0": 1.0, "theta1": 1.0}, "y": {"theta0": 1.0, "theta1": 1.0, "theta2": 1.0}},
-     "needs theta0, theta1 and theta2"),
+     "missing theta2"),
     ({"x": {"theta0": -1.0, "theta1": 1.0, "theta2": 1.0},
       "y": {"theta0": 1.0, "theta1": 1.0, "theta2": 1.0}}, "nominal.x"),
-    ({"x": {"num": [1.0], "den": [1.0, 1.0]}, "y": {"theta0": 1.0, "theta1": 1.0, "theta2": 1.0}},
-     "second-order form"),
+    ({"x": {"num": [1.0], "theta0": 1.0}, "y": {"theta0": 1.0, "theta1": 1.0, "theta2": 1.0}},
+     "exactly one of"),
+    ({"x": {"num": [1.0, 0.0], "den": [1.0, 1.0]}, "y": {"theta0": 1.0, "theta1": 1.0, "theta2": 1.0}},
+     "strictly proper"),
+    ({"x": {"num": [1.0], "den": [1.0, -1.0]}, "y": {"theta0": 1.0, "theta1": 1.0, "theta2": 1.0}},
+     "stable"),
+    ({"x": {"A": [[-1.0]], "B": [1.0], "C": [1.0], "D": [1.0]},
+      "y": {"theta0": 1.0, "theta1": 1.0, "theta2": 1.0}}, "D must be 0"),
+    ({"x": {"A": [[-1.0, 0.0]], "B": [1.0], "C": [1.0]},
+      "y": {"theta0": 1.0, "theta1": 1.0, "theta2": 1.0}}, "n x n"),
+    ({"x": {"num": [float("nan")], "den": [1.0, 1.0]},
+      "y": {"theta0": 1.0, "theta1": 1.0, "theta2": 1.0}}, "finite"),
     ({"x": {"theta0": "big", "theta1": 1.0, "theta2": 1.0},
       "y": {"theta0": 1.0, "theta1": 1.0, "theta2": 1.0}}, "must be a number"),
 ])
@@ -225,3 +235,71 @@ def test_resample_without_a_period_is_refused(tmp_path):
                                      'resample = "arc"\n')
     with pytest.raises(ValueError, match="needs trajectory.period_s"):
         load_task(str(tmp_path / "t.toml"))
+
+
+THIRD_ORDER = {  # the paper's y axis with an amplifier pole at 2 kHz, as a transfer function
+    "num": [1.937e6 * 2 * math.pi * 2000.0],
+    "den": np.polymul([1.0, 2 * math.pi * 2000.0], [1.0, 1.254e4, 1.296e7]).tolist(),
+}
+
+
+def test_a_transfer_function_and_a_state_space_model_are_the_same_axis():
+    """The same third-order axis as ``num / den`` and as ``A, B, C``: the same discretised
+    response, and the paper's second-order form through ``LinearAxisModel`` gives the theta
+    form's (the scalings of the truth plant included)."""
+    from scipy import signal
+
+    from stage_env.plant import AxisModel, LinearAxisModel, axis_state_space, c2d
+    from stage_env.simulate import Simulator
+
+    A, B, C, _ = signal.tf2ss(THIRD_ORDER["num"], THIRD_ORDER["den"])
+    t_tf = task_from_dict({"nominal": {"x": THIRD_ORDER, "y": THIRD_ORDER}})
+    t_ss = task_from_dict({"nominal": {"x": {"A": A.tolist(), "B": B.ravel().tolist(),
+                                             "C": C.ravel().tolist(), "D": [0.0]},
+                                       "y": THIRD_ORDER}})
+    h = [np.convolve(Simulator(t).nominal_axes[0].tf()[0], [1.0])[:6] for t in (t_tf, t_ss)]
+    np.testing.assert_allclose(h[0], h[1], rtol=1e-9, atol=1e-12)
+    theta = AxisModel(1.5e6, 1.0e7, 9.0e3)
+    lin = LinearAxisModel.from_tf([1.5e6], [1.0, 9.0e3, 1.0e7])
+    for args in ((1.0, 1.0, None), (1.15, 0.9, 2000.0)):
+        a = c2d(*axis_state_space(theta, *args))
+        b = c2d(*axis_state_space(lin, *args))
+        fa, fb = (signal.dlti(*d.tf(), dt=5e-5).freqresp(np.geomspace(1, 6e4, 50))[1] for d in (a, b))
+        np.testing.assert_allclose(fa, fb, rtol=1e-7)
+
+
+def test_a_third_order_task_runs_through_every_command(tmp_path, capsys):
+    """A third-order nominal model (and truth plant with a mode): evaluate, analyze, tune
+    with cvxpy, the environment and a leaderboard cell."""
+    import gymnasium as gym
+
+    import stage_env  # noqa: F401 (registers the environments)
+    from benchmarks.leaderboard import run_cell
+    from stage_env.cli import main
+
+    lines = ["[trajectory]", 'kind = "circle"', "freq_hz = 150.0", "periods = 4",
+             "[nominal.x]", f"num = {THIRD_ORDER['num']}", f"den = {THIRD_ORDER['den']}",
+             "[nominal.y]", f"num = {THIRD_ORDER['num']}", f"den = {THIRD_ORDER['den']}",
+             "[truth]", 'preset = "nominal"', "gain_scale_x = 1.1", "coupling = 0.01",
+             "flexible_mode_hz = 2500.0"]
+    path = tmp_path / "third.toml"
+    path.write_text("\n".join(lines) + "\n")
+    assert main(["evaluate", str(path), "--scheme", "ilc", "--iterations", "200", "--seeds", "0",
+                 "--json"]) == 0
+    doc = json.loads(capsys.readouterr().out)
+    assert doc["holds"] and not doc["diverged"] and doc["score_um"] < 0.2 * doc["history"][0]
+    assert main(["analyze", str(path), "--scheme", "ilc", "--json"]) == 0
+    a = json.loads(capsys.readouterr().out)
+    assert a["rho"] < 1
+    g = tmp_path / "g.json"
+    assert main(["tune", str(path), "--method", "cvxpy", "--scheme", "ilc", "--budget", "603",
+                 "--out", str(g)]) == 0
+    capsys.readouterr()
+    env = gym.make("stage_env/FlexureStage-v1", task=str(path))
+    obs, _ = env.reset(seed=0)
+    obs, r, *_ = env.step(env.action_space.sample())
+    assert np.all(np.isfinite(obs)) and np.isfinite(r)
+    cell = run_cell(str(path), "ilc", 0, None, None, {"gain+15%": {"preset": "nominal",
+                                                                    "gain_scale_x": 1.15}})
+    assert "error" not in cell, cell.get("error")
+    assert cell["iterations"] == 200 and cell["plants"]["gain+15%"]["holds"]

@@ -88,6 +88,14 @@ def test_magnitude_and_phase_columns_and_a_third_order_fit(tmp_path):
     fit = fit_axis(ff, h[0], (1.0, 1000.0), 3)
     np.testing.assert_allclose(fit.den, den, rtol=1e-6)
     assert fit.fit_error < 1e-8
+    # written as num, den, which a task reads as its nominal model
+    from stage_env.identify import nominal_toml
+
+    task_file = tmp_path / "t.toml"
+    task_file.write_text(nominal_toml((fit, fit)) + '[trajectory]\nkind = "circle"\nfreq_hz = 100.0\n')
+    model = load_task(str(task_file)).nominal[0]
+    num, den_back = model.tf()
+    np.testing.assert_allclose(den_back, den, rtol=1e-6)
 
 
 @pytest.mark.parametrize(("content", "args", "match"), [
