@@ -762,7 +762,9 @@ class RunHistory:
 class LearningRun:
     """A batch of learning runs (one per seed) advanced one iteration at a time.
 
-    This is the state machine the Gymnasium environments and ``learning_run`` share.
+    The state machine behind ``learning_run`` (the CLI, the tuners, the paper) and
+    ``stage-ilc learn``'s tests; the Gymnasium environments run their own batched engine
+    (``stage_env.envs.engine.StageEngine``), held to this one by tests.
     """
 
     def __init__(self, sim: Simulator, scheme: str, seeds, contour: str = "exact") -> None:
