@@ -258,6 +258,10 @@ def cmd_evaluate(args) -> int:
         "noise_floor_um": h.noise_floor_um,
         "diverged": bool(h.diverged.any()),
         "saturated": bool(m["saturated"].any()),
+        # a period in the trial and the window, in whole samples, and the path's exact period
+        "samples_per_period": sim.n_period,
+        "period_exact_samples": float(sim.path.period_exact),
+        "trial_samples": sim.n,
     }
     out.update(h.judge())
     out.update(floor_ratio(out, h.noise_floor_um))
@@ -266,6 +270,9 @@ def cmd_evaluate(args) -> int:
         return 0
     f = out["final"]
     print(f"{task.name}  {args.scheme}  {args.iterations} iterations  seeds {args.seeds}")
+    if out["period_exact_samples"] != out["samples_per_period"]:
+        print(f"  a period is {out['period_exact_samples']:.4g} samples: the trial ({sim.n} "
+              f"samples) and the window use {sim.n_period} a period")
     print(f"  true contour error    RMS {f['contour_rms_um'] * 1e3:9.2f} nm   max "
           f"{f['contour_max_um'] * 1e3:9.2f} nm")
     print(f"  measured contour err  RMS {f['contour_rms_measured_um'] * 1e3:9.2f} nm   max "

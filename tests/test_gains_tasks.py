@@ -288,6 +288,9 @@ def test_a_third_order_task_runs_through_every_command(tmp_path, capsys):
                  "--json"]) == 0
     doc = json.loads(capsys.readouterr().out)
     assert doc["holds"] and not doc["diverged"] and doc["score_um"] < 0.2 * doc["history"][0]
+    # the 150 Hz period is stated: 133.33 samples, 133 in the trial and the window
+    assert doc["samples_per_period"] == 133 and doc["trial_samples"] == 4 * 133
+    assert doc["period_exact_samples"] == pytest.approx(20000 / 150)
     assert main(["analyze", str(path), "--scheme", "ilc", "--json"]) == 0
     a = json.loads(capsys.readouterr().out)
     assert a["rho"] < 1
