@@ -56,7 +56,7 @@ from scipy import signal
 
 from .feedback import closed_loop
 from .gains import GainSet
-from .schemes import TS_S, gain_row, learning_response
+from .schemes import gain_row, learning_response
 
 #: relative plant error at every frequency [assumed]
 R0 = 0.2
@@ -150,7 +150,8 @@ class RobustCondition:
         z = np.exp(1j * self.grid)
         p = np.array(process_response(sim, self.grid))  # (2, G)
         # L P = kp (z P) + kd ((z - 1) P) + ki (Ts z / (1 - z^-1) P), per axis: (2, 3, G)
-        self.basis = np.stack([z * p, (z - 1) * p, TS_S * z / (1.0 - 1.0 / z) * p], axis=1)
+        ts = 1.0 / self.fs_hz
+        self.basis = np.stack([z * p, (z - 1) * p, ts * z / (1.0 - 1.0 / z) * p], axis=1)
 
     def peaks(self, rows: np.ndarray, scheme: str, q_order: int) -> np.ndarray:
         """The condition's peak of each gain row, shape ``(R,)``."""
@@ -215,8 +216,8 @@ def design_ilc(sim, iteration: int = 30) -> Design:
         q_h = np.abs(signal.freqz(b, a, worN=w_h)[1]) ** 2
         for kp_r, kd_r, ki_r in itertools.product(CANDIDATES["kp"], CANDIDATES["kd"], CANDIDATES["ki"]):
             kp, kd, ki = kp_r * fb.kp, kd_r * fb.kp, ki_r * fb.ki
-            l_grid = learning_response(grid, kp, kd, ki)
-            l_h = learning_response(w_h, kp, kd, ki)
+            l_grid = learning_response(grid, kp, kd, ki, sim.ts_s)
+            l_h = learning_response(w_h, kp, kd, ki, sim.ts_s)
             peak, err2 = 0.0, 0.0
             for ax in range(2):
                 lp = l_grid * p_grid[ax]

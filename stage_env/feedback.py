@@ -37,11 +37,15 @@ class PIController:
     form : str
         Discretisation of the integrator: ``"backward"`` (default), ``"forward"`` or
         ``"tustin"``.
+    fs_hz : float
+        Sample rate of the controller, the simulation and the learning [Hz] (default 20000, the
+        paper's identification rate).
     """
 
     kp: float = 1.0
     ki: float = 6000.0
     form: str = "backward"
+    fs_hz: float = FS_HZ
 
     def __post_init__(self) -> None:
         if not np.isfinite(self.kp) or self.kp < 0:
@@ -50,17 +54,26 @@ class PIController:
             raise ValueError(f"feedback.ki must be finite and >= 0, got {self.ki!r}")
         if self.form not in PI_FORMS:
             raise ValueError(f"feedback.form must be one of {PI_FORMS}, got {self.form!r}")
+        f = self.fs_hz
+        if isinstance(f, bool) or not isinstance(f, int | float) or not np.isfinite(f) or f <= 0:
+            raise ValueError(f"feedback.fs_hz must be a finite number > 0, got {f!r}")
 
-    def coefficients(self, fs_hz: float = FS_HZ) -> tuple[float, float]:
-        """``(c0, c1)`` of ``u(k) = u(k-1) + c0 e(k) + c1 e(k-1)``."""
-        ts = 1.0 / fs_hz
+    @property
+    def ts_s(self) -> float:
+        """The sample time ``1 / fs_hz`` [s]."""
+        return 1.0 / self.fs_hz
+
+    def coefficients(self, fs_hz: float | None = None) -> tuple[float, float]:
+        """``(c0, c1)`` of ``u(k) = u(k-1) + c0 e(k) + c1 e(k-1)`` (at ``fs_hz``, default the
+        controller's)."""
+        ts = 1.0 / (self.fs_hz if fs_hz is None else fs_hz)
         if self.form == "backward":
             return self.kp + self.ki * ts, -self.kp
         if self.form == "forward":
             return self.kp, self.ki * ts - self.kp
         return self.kp + self.ki * ts / 2, self.ki * ts / 2 - self.kp
 
-    def tf(self, fs_hz: float = FS_HZ) -> tuple[np.ndarray, np.ndarray]:
+    def tf(self, fs_hz: float | None = None) -> tuple[np.ndarray, np.ndarray]:
         """``(num, den)`` of C in powers of z^-1."""
         c0, c1 = self.coefficients(fs_hz)
         return np.array([c0, c1]), np.array([1.0, -1.0])
@@ -71,8 +84,8 @@ def _padd(p: np.ndarray, q: np.ndarray) -> np.ndarray:
     return np.pad(p, (0, n - len(p))) + np.pad(q, (0, n - len(q)))
 
 
-def closed_loop(axis: DiscreteAxis, pi: PIController, fs_hz: float = FS_HZ) -> dict:
-    """Closed-loop maps of one axis with PI feedback.
+def closed_loop(axis: DiscreteAxis, pi: PIController, fs_hz: float | None = None) -> dict:
+    """Closed-loop maps of one axis with PI feedback (at ``fs_hz``, default the controller's).
 
     Returns
     -------

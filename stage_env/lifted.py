@@ -51,7 +51,7 @@ from scipy.sparse.linalg import ArpackNoConvergence, LinearOperator, eigs, eigsh
 
 from .feedback import closed_loop, markov_parameters
 from .gains import GainSet
-from .schemes import TS_S, _biquad_c, _even_extend_c, check_scheme, learning_response, q_filter
+from .schemes import _biquad_c, _even_extend_c, check_scheme, learning_response, q_filter
 from .simulate import Simulator
 from .tasks import Task
 
@@ -294,13 +294,13 @@ class LiftedSystem:
         check_scheme(self.scheme)
         self.n = self.sim.n
         self.cl = [closed_loop(ax, self.sim.task.feedback)["process"] for ax in self.sim.nominal_axes]
-        self.q = q_filter(self.gains.q_cutoff_hz, self.gains.q_order)
+        self.q = q_filter(self.gains.q_cutoff_hz, self.gains.q_order, self.sim.fs_hz)
         self.k = self.sim.normal[:, 1:]  # lifted index i <-> sample i + 1
         self.c = self.k
         self.cc = self.scheme in ("ilc+ccilc", "ilc+nlccilc")
         self.kp = np.asarray(self.gains.kp, dtype=float)
         self.kd = np.asarray(self.gains.kd, dtype=float)
-        self.ki_ts = np.asarray(self.gains.ki, dtype=float) * TS_S
+        self.ki_ts = np.asarray(self.gains.ki, dtype=float) * self.sim.ts_s
         # the compiled M v / M^T v (``_matvec_loop``, ``_rmatvec_loop``) need Numba, an
         # even-padded Q and closed loops of one lfilter width with a[0] = 1
         widths = {len(b) for b, _ in self.cl} | {len(a) for _, a in self.cl}
@@ -661,7 +661,7 @@ def freq_bounds(ls: LiftedSystem, points: int = 4096) -> tuple[list[float], list
     alpha = g.alpha if ls.scheme == "ilc+nlccilc" else 0.0
     for a in range(2):
         _, pw = signal.freqz(*ls.cl[a], worN=w)
-        le = learning_response(w, ls.kp[a], ls.kd[a], g.ki[a])
+        le = learning_response(w, ls.kp[a], ls.kd[a], g.ki[a], ls.sim.ts_s)
         leps = learning_response(w, g.kp_eps, g.kd_eps) if ls.cc else 0.0
         out.append(float(np.max(np.abs(qmag * (1 - le * pw)))))
         out_c.append(float(np.max(np.abs(qmag * (1 - (le + (1 + alpha) * leps) * pw)))))

@@ -84,20 +84,22 @@ def pd_lead(e: np.ndarray, kp: np.ndarray | float, kd: np.ndarray | float) -> np
     return (kp + kd) * e[..., 1:] - kd * e[..., :-1]
 
 
-def integral_lead(e: np.ndarray, ki: np.ndarray | float) -> np.ndarray:
+def integral_lead(e: np.ndarray, ki: np.ndarray | float, ts_s: float = TS_S) -> np.ndarray:
     """The learning function's integral term with one-sample lead: ``ki Ts sum_{j=1}^{k+1}
-    e(j)`` (``ki`` in V/(um s)); ``e`` has N + 1 samples, the result N."""
-    return (ki * TS_S) * np.cumsum(e[..., 1:], axis=-1)
+    e(j)`` (``ki`` in V/(um s), ``Ts = ts_s`` the sample time); ``e`` has N + 1 samples, the
+    result N."""
+    return (ki * ts_s) * np.cumsum(e[..., 1:], axis=-1)
 
 
-def learning_response(w_rad: np.ndarray, kp: float, kd: float, ki: float = 0.0) -> np.ndarray:
+def learning_response(w_rad: np.ndarray, kp: float, kd: float, ki: float = 0.0,
+                      ts_s: float = TS_S) -> np.ndarray:
     """The frequency response of ``pd_lead`` + ``integral_lead``, ``L(e^jw) = (kp + kd) z - kd
     + ki Ts z / (1 - z^-1)`` with ``z = e^jw`` (``w_rad`` in rad/sample; the integral term is
     singular at w = 0)."""
     z = np.exp(1j * np.asarray(w_rad, dtype=float))
     out = (kp + kd) * z - kd
     if ki:
-        out = out + (ki * TS_S) * z / (1.0 - 1.0 / z)
+        out = out + (ki * ts_s) * z / (1.0 - 1.0 / z)
     return out
 
 
@@ -393,7 +395,7 @@ def _filtfilt_rows_loop(b, a, zi, padlen, x, out):
         _filtfilt_row_c(b[r], a[r], zi[r], padlen[r], x[r], ext, z, out[r])
 
 
-def _update_row(scheme, g, u, e, eps, direction, out):
+def _update_row(scheme, g, u, e, eps, direction, ts, out):
     """SPEC Eqs. 5, 8, 10 for one run before Q: ``out (2, N)`` from ``u (2, N)``, ``e (2, N+1)``,
     ``eps (N+1)``, ``direction (2, N+1)`` and the gain row ``g`` (``GAIN_ROW``: kp_x, kp_y,
     kd_x, kd_y, Q cutoff, kp_eps, kd_eps, alpha, delta, ki_x, ki_y; 9 entries: no integral
@@ -410,7 +412,7 @@ def _update_row(scheme, g, u, e, eps, direction, out):
         for j in range(n):
             out[a, j] = kpkd * e[a, j + 1] - kd * e[a, j] + u[a, j]
         if g.shape[0] > 9 and g[9 + a] != 0.0:
-            ki_ts = g[9 + a] * TS_S
+            ki_ts = g[9 + a] * ts
             s = 0.0
             for j in range(n):
                 s += e[a, j + 1]
@@ -457,7 +459,7 @@ def _cc_lanes_loop(cc, ckd, alpha, delta, eps, direction, out, full):
         store8_at(x1, j, load8_at(x1, j) + load8_at(d1, j + 1) * s)
 
 
-def _learning_update_loop(scheme, g, u, e, eps, direction, b, a, zi, p, out):
+def _learning_update_loop(scheme, g, u, e, eps, direction, ts, b, a, zi, p, out):
     """``learning_update`` of every run (rows of u (R, 2, N) ...) with one gain row ``g`` and
     one Q filter (b, a, zi, pad length p): ``_update_row``, then ``_filtfilt_row`` per axis."""
     n = u.shape[2]
@@ -465,7 +467,7 @@ def _learning_update_loop(scheme, g, u, e, eps, direction, b, a, zi, p, out):
     ext = np.empty(n + 2 * p)
     z = np.empty(zi.shape[0])
     for r in range(u.shape[0]):
-        _update_row_c(scheme, g, u[r], e[r], eps[r], direction[r], v)
+        _update_row_c(scheme, g, u[r], e[r], eps[r], direction[r], ts, v)
         for ax in range(2):
             _filtfilt_row_c(b, a, zi, p, v[ax], ext, z, out[r, ax])
 
@@ -537,6 +539,7 @@ def learning_update(
     eps: np.ndarray,
     direction: np.ndarray,
     fast: bool = True,
+    fs_hz: float = FS_HZ,
 ) -> np.ndarray:
     """The next trial's learned input (SPEC Eqs. 5, 7, 8, 10).
 
@@ -556,6 +559,8 @@ def learning_update(
     fast : bool
         One compiled call (default, where Numba is installed) or the NumPy operations (the
         reference path); the same numbers.
+    fs_hz : float
+        The sample rate (the Q filter's cutoff and the integral term's sample time).
 
     Returns
     -------
@@ -565,7 +570,8 @@ def learning_update(
     check_scheme(scheme)
     if scheme == "pi":
         return np.zeros_like(u)
-    q = q_filter(gains.q_cutoff_hz, gains.q_order)
+    q = q_filter(gains.q_cutoff_hz, gains.q_order, fs_hz)
+    ts = 1.0 / fs_hz
     if fast and _learning_update_c is not None and u.ndim in (2, 3) and u.shape[-1] > q.padlen \
             and q.padtype == "even":
         # one compiled call: the same operations in the same order (bit for bit)
@@ -581,13 +587,13 @@ def learning_update(
         g = gain_row(gains)
         out = np.empty((int(np.prod(lead, dtype=np.int64)), 2, n))
         _learning_update_c(SCHEME_CODES[scheme], g, rows(u, 2), rows(e, 2), rows(eps, 1),
-                           rows(direction, 2), q.b, q.a, q.zi, q.padlen, out)
+                           rows(direction, 2), ts, q.b, q.a, q.zi, q.padlen, out)
         return out.reshape(u.shape)
     kp = np.asarray(gains.kp)[:, None]
     kd = np.asarray(gains.kd)[:, None]
     v = u + pd_lead(e, kp, kd)
     if any(gains.ki):
-        v = v + integral_lead(e, np.asarray(gains.ki)[:, None])
+        v = v + integral_lead(e, np.asarray(gains.ki)[:, None], ts)
     if scheme != "ilc":
         s = pd_lead(eps, gains.kp_eps, gains.kd_eps)
         if scheme == "ilc+nlccilc":

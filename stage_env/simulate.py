@@ -20,7 +20,7 @@ import numpy as np
 from .contour import ContourError, contour_error, linear_contour_error
 from .feedback import closed_loop, markov_parameters
 from .gains import GainSet
-from .plant import FS_HZ, coupling_matrix, discretise_nominal, discretise_truth, equilibrium_state
+from .plant import coupling_matrix, discretise_nominal, discretise_truth, equilibrium_state
 from .schemes import check_scheme, learning_update
 from .score import ScoreSpec, judge
 from .tasks import Task, load_task
@@ -491,6 +491,9 @@ class Simulator:
         self.task = task = load_task(task)
         self.fast = fast
         self.path = task.trajectory
+        #: the sample rate and time of the trial, the feedback and the learning
+        self.fs_hz = task.fs_hz
+        self.ts_s = 1.0 / self.fs_hz
         self.n_period = self.path.period_samples
         self.n = task.periods * self.n_period
         self.n_measure = task.measure_periods * self.n_period
@@ -499,12 +502,12 @@ class Simulator:
         self.normal = self.path.reference_normal(task.periods)
         self.measure = slice(self.n - self.n_measure, self.n)
         truth = task.truth
-        axes = discretise_truth(truth, task.nominal)
+        axes = discretise_truth(truth, task.nominal, self.fs_hz)
         self._A = np.ascontiguousarray(np.stack([ax.A for ax in axes]))
         self._B = np.ascontiguousarray(np.stack([ax.B for ax in axes]))
         self._C = np.ascontiguousarray(np.stack([ax.C for ax in axes]))
         self._cpl = coupling_matrix(truth)
-        c0, c1 = task.feedback.coefficients(FS_HZ)
+        c0, c1 = task.feedback.coefficients()
         self._c0 = np.array([c0, c0])
         self._c1 = np.array([c1, c1])
         self._ulim = np.inf if truth.voltage_limit_v is None else float(truth.voltage_limit_v)
@@ -518,7 +521,7 @@ class Simulator:
         self._uf0 = np.array([q0[0] / dc[0], q0[1] / dc[1]])
         self._x0 = np.stack([equilibrium_state(ax, v) for ax, v in zip(axes, self._uf0, strict=True)])
         self.truth_axes = axes
-        self.nominal_axes = discretise_nominal(task.nominal)
+        self.nominal_axes = discretise_nominal(task.nominal, self.fs_hz)
 
     # --- noise ---------------------------------------------------------------------------------
     def rngs(self, seeds) -> list[NoiseStream]:
@@ -787,11 +790,13 @@ class LearningRun:
             e, eps, c = sim.errors(self.record, self.contour)
             if isinstance(gains, list):
                 u = np.stack([
-                    learning_update(self.scheme, g, self.u[i], e[i], eps[i], c[i], fast=sim.fast)
+                    learning_update(self.scheme, g, self.u[i], e[i], eps[i], c[i], fast=sim.fast,
+                                    fs_hz=sim.fs_hz)
                     for i, g in enumerate(gains)
                 ])
             else:
-                u = learning_update(self.scheme, gains, self.u, e, eps, c, fast=sim.fast)
+                u = learning_update(self.scheme, gains, self.u, e, eps, c, fast=sim.fast,
+                                    fs_hz=sim.fs_hz)
             if self.diverged.any():
                 u[self.diverged] = 0.0
             self.u = u

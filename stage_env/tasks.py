@@ -34,6 +34,7 @@ A task is written as TOML (see ``stage_env/task_specs/*.toml`` for the named tas
     kp = 1.0
     ki = 6000.0
     form = "backward"
+    fs_hz = 20000.0         # the controller's sample rate (simulation and learning too)
 
     [gains.ilc]             # default gains per scheme (GainSet keys)
     kp = [8.0, 8.0]
@@ -117,6 +118,11 @@ class Task:
     spec: dict = field(default_factory=dict, repr=False, compare=False)
     #: designed default gains by scheme (``gains_for``), filled on first use
     _designed: dict = field(default_factory=dict, init=False, repr=False, compare=False)
+
+    @property
+    def fs_hz(self) -> float:
+        """The sample rate of the task [Hz] (``[feedback] fs_hz``)."""
+        return self.feedback.fs_hz
 
     def gains_for(self, scheme: str) -> GainSet:
         """The task's default gains for ``scheme``: its ``[gains.<scheme>]`` table, else the gains
@@ -228,7 +234,7 @@ def _float(sec: str, key: str, v: Any) -> float:
     return float(v)
 
 
-def _trajectory(sec: dict, base: Path | None) -> Trajectory:
+def _trajectory(sec: dict, base: Path | None, fs_hz: float) -> Trajectory:
     kind = sec.get("kind", "circle")
     if kind not in TRAJECTORY_KINDS:
         raise ValueError(f"trajectory.kind must be one of {TRAJECTORY_KINDS}, got {kind!r}")
@@ -238,13 +244,13 @@ def _trajectory(sec: dict, base: Path | None) -> Trajectory:
     if len(center) != 2:
         raise ValueError("trajectory.center_um must be [x, y]")
     if kind == "circle":
-        return Circle(f.get("radius_um", 5.0), f.get("freq_hz", 200.0), center)
+        return Circle(f.get("radius_um", 5.0), f.get("freq_hz", 200.0), center, fs_hz)
     if kind == "square":
-        return Square(f.get("side_um", 10.0), f.get("freq_hz", 20.0), center)
+        return Square(f.get("side_um", 10.0), f.get("freq_hz", 20.0), center, fs_hz)
     if kind == "lissajous":
         return Lissajous(
             f.get("amp_x_um", 5.0), f.get("amp_y_um", 5.0), f.get("freq_x_hz", 100.0),
-            f.get("freq_y_hz", 200.0), f.get("phase_rad", np.pi / 2), center,
+            f.get("freq_y_hz", 200.0), f.get("phase_rad", np.pi / 2), center, fs_hz=fs_hz,
         )
     if "file" not in sec:
         raise ValueError("trajectory.kind = 'samples' needs trajectory.file (a CSV of x_um,y_um)")
@@ -253,7 +259,7 @@ def _trajectory(sec: dict, base: Path | None) -> Trajectory:
         p = base / p
     if "resample" in sec and "period_s" not in sec:
         raise ValueError("trajectory.resample needs trajectory.period_s (how long one period takes)")
-    return SampledPath.from_csv(p, f.get("period_s"), sec.get("resample", "time"))
+    return SampledPath.from_csv(p, f.get("period_s"), sec.get("resample", "time"), fs_hz)
 
 
 def task_from_dict(spec: dict, name: str = "custom", base: Path | None = None) -> Task:
@@ -266,7 +272,8 @@ def task_from_dict(spec: dict, name: str = "custom", base: Path | None = None) -
         # the spec keeps the resolved path, so that copies (``with_overrides``) find the file
         tr = dict(tr, file=str(Path(base) / tr["file"]))
         spec = dict(spec, trajectory=tr)
-    traj = _trajectory(tr, base)
+    fb = PIController(**_section(spec, "feedback", {"kp", "ki", "form", "fs_hz"}))
+    traj = _trajectory(tr, base, fb.fs_hz)
     periods = _int("trajectory", "periods", tr.get("periods", 5), 1)
     measure = _int("trajectory", "measure_periods", tr.get("measure_periods", 1), 1)
     if measure > periods:
@@ -290,9 +297,11 @@ def task_from_dict(spec: dict, name: str = "custom", base: Path | None = None) -
         if k in t and t[k] in (0, 0.0, "none"):
             t[k] = None
     truth = TRUTH_PRESETS[t_preset].replace(**t)
+    if truth.flexible_mode_hz is not None and not truth.flexible_mode_hz < fb.fs_hz / 2:
+        raise ValueError(f"truth.flexible_mode_hz must be below Nyquist ({fb.fs_hz / 2:g} Hz), "
+                         f"got {truth.flexible_mode_hz!r}")
 
     noise = NoiseSpec(**_section(spec, "noise", {"measurement_std_um", "disturbance_std_v", "seed"}))
-    fb = PIController(**_section(spec, "feedback", {"kp", "ki", "form"}))
     score = ScoreSpec.from_dict(_section(spec, "score", {"iteration", "horizon", "tracking_weight"}))
 
     gains_sec = spec.get("gains", {})

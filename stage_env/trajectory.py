@@ -118,6 +118,7 @@ class Circle(Trajectory):
     radius_um: float = 5.0
     freq_hz: float = 200.0
     center_um: tuple[float, float] = (0.0, 0.0)
+    fs_hz: float = FS_HZ
 
     def __post_init__(self) -> None:
         if not np.isfinite(self.radius_um) or self.radius_um <= 0:
@@ -152,6 +153,7 @@ class Square(Trajectory):
     side_um: float = 10.0
     freq_hz: float = 20.0
     center_um: tuple[float, float] = (0.0, 0.0)
+    fs_hz: float = FS_HZ
 
     def __post_init__(self) -> None:
         if not np.isfinite(self.side_um) or self.side_um <= 0:
@@ -251,7 +253,9 @@ class Lissajous(Polyline):
         phase_rad: float = np.pi / 2,
         center_um: tuple[float, float] = (0.0, 0.0),
         vertices: int = 20000,
+        fs_hz: float = FS_HZ,
     ) -> None:
+        self.fs_hz = float(fs_hz)
         for name, v in (("amp_x_um", amp_x_um), ("amp_y_um", amp_y_um)):
             if not np.isfinite(v) or v <= 0:
                 raise ValueError(f"trajectory.{name} must be > 0, got {v!r}")
@@ -292,12 +296,14 @@ class SampledPath(Polyline):
         ``(x_um, y_um)`` per sample; the path closes from the last sample to the first.
     """
 
-    def __init__(self, samples_um: np.ndarray) -> None:
+    def __init__(self, samples_um: np.ndarray, fs_hz: float = FS_HZ) -> None:
         super().__init__(samples_um)
         self._samples = np.asarray(samples_um, dtype=float)
+        self.fs_hz = float(fs_hz)
 
     @classmethod
-    def resampled(cls, points_um: np.ndarray, samples: int, along: str = "time") -> SampledPath:
+    def resampled(cls, points_um: np.ndarray, samples: int, along: str = "time",
+                  fs_hz: float = FS_HZ) -> SampledPath:
         """The closed path through ``points_um`` ``(n, 2)`` (one period, the last point joined
         to the first) at ``samples`` samples a period, linearly interpolated: ``along="time"``
         takes the points as equally spaced in time, ``"arc"`` runs the path at constant speed
@@ -316,11 +322,11 @@ class SampledPath(Polyline):
                 raise ValueError("trajectory.resample = 'arc' needs distinct consecutive points")
             knots = np.concatenate([[0.0], np.cumsum(seg)]) / seg.sum()
         t = np.arange(samples) / samples
-        return cls(np.stack([np.interp(t, knots, closed[:, a]) for a in range(2)], axis=1))
+        return cls(np.stack([np.interp(t, knots, closed[:, a]) for a in range(2)], axis=1), fs_hz)
 
     @classmethod
     def from_csv(cls, path: str | Path, period_s: float | None = None,
-                 resample: str = "time") -> SampledPath:
+                 resample: str = "time", fs_hz: float = FS_HZ) -> SampledPath:
         """Read a CSV with header ``x_um,y_um``: one row per sample at the sample rate, or, with
         ``period_s``, one period of points at any spacing, resampled (``resampled``) to
         ``round(period_s * fs)`` samples along time or arc length."""
@@ -340,10 +346,10 @@ class SampledPath(Polyline):
         if not np.all(np.isfinite(data)):
             raise ValueError(f"{path}: NaN or infinite values")
         if period_s is None:
-            return cls(data)
+            return cls(data, fs_hz)
         if not np.isfinite(period_s) or period_s <= 0:
             raise ValueError(f"trajectory.period_s must be finite and > 0 s, got {period_s!r}")
-        return cls.resampled(data, int(round(period_s * cls.fs_hz)), resample)
+        return cls.resampled(data, int(round(period_s * fs_hz)), resample, fs_hz)
 
     @property
     def period_exact(self) -> float:

@@ -97,9 +97,9 @@ def test_vector_lane_nonlinear_gain_equals_the_scalar_loop_bit_for_bit(rng, monk
         eps[:6] = (np.nan, np.inf, -np.inf, 0.0, -0.0, 0.01)
         direction[1, 3] = np.nan
         outs = [np.empty((2, n)), np.empty((2, n))]
-        schemes._update_row_c(2, g, u, e, eps, direction, outs[0])
+        schemes._update_row_c(2, g, u, e, eps, direction, schemes.TS_S, outs[0])
         monkeypatch.setattr(schemes, "_cc_lanes", None)
-        schemes._update_row(2, g, u, e, eps, direction, outs[1])  # Python: the scalar loop
+        schemes._update_row(2, g, u, e, eps, direction, schemes.TS_S, outs[1])  # the scalar loop
         monkeypatch.undo()
         np.testing.assert_array_equal(outs[0], outs[1])  # NaN where NaN, the bits elsewhere
         np.testing.assert_array_equal(np.signbit(outs[0]), np.signbit(outs[1]))

@@ -36,6 +36,7 @@ import numpy as np
 
 from stage_env.design import MARGIN, RobustCondition, robust_peak
 from stage_env.envs.engine import (
+    Q_MAX_NYQUIST_FRACTION,
     action_dim,
     actions_to_array,
     array_to_gains,
@@ -162,7 +163,9 @@ def search_to_gains(z: np.ndarray, scheme: str, sim: Simulator) -> GainSet:
     _, lo, hi = KI_SCALE
     ki = sim.task.feedback.ki * lo * np.expm1(0.5 * (z[-1] + 1.0) * np.log1p(hi / lo))
     q_order = sim.task.gains_for(scheme).q_order
-    return array_to_gains(actions_to_array(z[None, :-1], (ki, ki))[0], scheme, q_order)
+    row = actions_to_array(z[None, :-1], (ki, ki))[0]
+    row[4] = min(row[4], Q_MAX_NYQUIST_FRACTION * sim.fs_hz)  # below Nyquist (as the engine)
+    return array_to_gains(row, scheme, q_order)
 
 
 def gains_to_search(g: GainSet, scheme: str, sim: Simulator) -> np.ndarray:

@@ -52,11 +52,11 @@ import numpy as np
 from scipy import linalg
 
 from stage_env.design import MARGIN, condition_grid, process_response, uncertainty
-from stage_env.envs.engine import ACTION_SCALES
+from stage_env.envs.engine import ACTION_SCALES, Q_MAX_NYQUIST_FRACTION
 from stage_env.feedback import markov_parameters
 from stage_env.gains import GainSet
 from stage_env.lifted import LiftedSystem
-from stage_env.schemes import TS_S, ZeroPhaseLowpass
+from stage_env.schemes import ZeroPhaseLowpass
 from stage_env.simulate import Simulator
 
 from .base import (
@@ -131,8 +131,9 @@ class Surrogate:
         self.K = ls.k[:, :n]  # (2, N), lifted index i <-> sample i + 1
         rec = self.sim.trial(np.zeros((1, 2, self.sim.n)))
         self.E0 = (self.sim.reference - rec.position[0])[:, 1 : n + 1]  # e(1) ... e(n)
-        self.q_grid = np.asarray(q_grid_hz, dtype=float)
-        self.Qs = [ZeroPhaseLowpass(fc, order).apply(np.eye(n)).T for fc in self.q_grid]
+        q_grid = np.asarray(q_grid_hz, dtype=float)
+        self.q_grid = q_grid[q_grid < Q_MAX_NYQUIST_FRACTION * self.sim.fs_hz]  # below Nyquist
+        self.Qs = [ZeroPhaseLowpass(fc, order, self.sim.fs_hz).apply(np.eye(n)).T for fc in self.q_grid]
         if self.long_trial:
             self.window = slice(0, n)
             self.n_measure = n + 1  # samples 0 ... n (e(0) = 0)
@@ -202,7 +203,7 @@ class Surrogate:
         def pd(v, kp, kd):
             return (kp + kd) * v - kd * shift(v)
 
-        ki_ts = [k * TS_S for k in gains.get("ki", (0.0, 0.0))]
+        ki_ts = [k * self.sim.ts_s for k in gains.get("ki", (0.0, 0.0))]
 
         def pid(v, a):
             out = pd(v, gains["kp"][a], gains["kd"][a])
@@ -261,7 +262,7 @@ class CasadiTuner(Tuner):
         out = []
         for ax, p in enumerate(process_response(sim, w)):
             zp, z1p = z * p, (z - 1) * p
-            zip_ = TS_S * z / (1.0 - 1.0 / z) * p  # the integral term's L P per unit ki
+            zip_ = sim.ts_s * z / (1.0 - 1.0 / z) * p  # the integral term's L P per unit ki
             for s in levels:
                 along = isinstance(s, float) and s == 0.0
                 kp = gains["kp"][ax] + (0.0 if along else s * gains["kp_eps"])
@@ -339,7 +340,11 @@ class CasadiTuner(Tuner):
         z0 = gains_to_search(start, scheme, sim)
         # the sampled condition a little inside the rule's margin, so that the rule's own check
         # on its full grid (Objective.feasible) passes
-        sol = solver(x0=z0, lbx=-np.ones(d), ubx=np.ones(d), lbg=-np.inf,
+        ubx = np.ones(d)
+        _, q_lo, q_hi = ACTION_SCALES[4]  # the cutoff's coordinate: at most the surrogate's top
+        ubx[4] = min(1.0, 2.0 * np.log(sur.q_grid[-1] / q_lo) / np.log(q_hi / q_lo) - 1.0)
+        z0 = np.minimum(z0, ubx)
+        sol = solver(x0=z0, lbx=-np.ones(d), ubx=ubx, lbg=-np.inf,
                      ubg=1.0 - MARGIN - CONSTRAINT_SLACK)
         stats = solver.stats()
         zopt = np.clip(np.asarray(sol["x"]).ravel(), -1.0, 1.0)

@@ -52,7 +52,6 @@ from scipy import signal
 
 from stage_env.design import MARGIN, condition_grid, contour_levels, process_response, uncertainty
 from stage_env.gains import GainSet
-from stage_env.schemes import TS_S
 from stage_env.simulate import Simulator
 
 from .base import KI_SCALE, Budget, BudgetExhausted, Objective, Tuner, best_certified
@@ -131,7 +130,7 @@ class CvxpyTuner(Tuner):
                     lp = np.zeros((len(w), 8), dtype=complex)
                     lp[:, ax] = z * p
                     lp[:, 2 + ax] = (z - 1) * p
-                    lp[:, 6 + ax] = TS_S * z / (1.0 - 1.0 / z) * p
+                    lp[:, 6 + ax] = sim.ts_s * z / (1.0 - 1.0 / z) * p
                     if s_lvl:
                         lp[:, 4] = s_lvl * z * p
                         lp[:, 5] = s_lvl * (z - 1) * p

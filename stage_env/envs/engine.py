@@ -62,7 +62,6 @@ import numpy as np
 
 from ..contour import contour_error
 from ..gains import GainSet
-from ..plant import FS_HZ
 from ..schemes import (
     GAIN_ROW,
     SCHEME_CODES,
@@ -106,6 +105,8 @@ ACTION_SCALES = (
     ("log", 1.0e-4, 1.0),
 )
 ACTION_DIMS = {"ilc": 5, "ilc+ccilc": 7, "ilc+nlccilc": 9}
+#: the highest Q cutoff the engine applies, as a fraction of the sample rate (see ``step``)
+Q_MAX_NYQUIST_FRACTION = 0.45
 BANDS_HZ = ((0.0, 500.0), (500.0, 1500.0), (1500.0, 4000.0), (4000.0, 10000.0))
 OBS_BASE = 10
 #: The observation's band features (log10 of the measured contour error's RMS in BANDS_HZ).
@@ -318,7 +319,7 @@ class StageEngine:
         self._band_weights, self._dft, self._bins = band_tables(m.stop - m.start, sim.path.fs_hz)
         self._lohi = (m.start, m.stop)
         self._base_q = butter_lowpass_batch(np.array([self.baseline_gains.q_cutoff_hz]),
-                                            self.baseline_gains.q_order)
+                                            self.baseline_gains.q_order, sim.fs_hz)
         self._q_width = max(self.q_order, self.baseline_gains.q_order)
         kp_b, kd_b = np.asarray(self.baseline_gains.kp), np.asarray(self.baseline_gains.kd)
         self._base_kpkd = (kp_b + kd_b)[:, None]
@@ -411,6 +412,9 @@ class StageEngine:
             g[:, 5:8] = 0.0
         elif self.scheme == "ilc+ccilc":
             g[:, 7] = 0.0
+        # the action map's cutoffs reach 5 kHz; at sample rates below 11.1 kHz the top of that
+        # range is held at 0.45 fs, below Nyquist (at 20 kHz nothing changes)
+        np.minimum(g[:, 4], Q_MAX_NYQUIST_FRACTION * self.sim.fs_hz, out=g[:, 4])
         was = self.diverged[sel].copy()
         base_was = self.base_diverged[sel].copy()
         if self.fast and not was.any() and not base_was.any():
@@ -512,7 +516,7 @@ class StageEngine:
         sim = self.sim
         k = len(idx)
         lo, hi = self._lohi
-        check_cutoffs(g[:, 4])
+        check_cutoffs(g[:, 4], sim.fs_hz)
         bq, aq, zq = self._base_q
         rms_t, max_t, worst_e, worst_u = (np.empty(2 * k) for _ in range(4))
         sat = np.empty(2 * k, dtype=np.bool_)
@@ -524,7 +528,7 @@ class StageEngine:
         fused_step(
             sim._A, sim._B, sim._C, sim._cpl, sim._c0, sim._c1, sim._ulim, sim._hyst, sim._x0,
             sim._uf0, sim.reference, kind, cx, cy, size, lo, hi, idx, SCHEME_CODES[self.scheme],
-            np.ascontiguousarray(g), self.q_order, float(FS_HZ), self._base_row, bq[0], aq[0],
+            np.ascontiguousarray(g), self.q_order, float(sim.fs_hz), self._base_row, bq[0], aq[0],
             zq[0], 3 * (self.baseline_gains.q_order + 1), was, base_was, self._pcg,
             float(nz.measurement_std_um), float(nz.disturbance_std_v), self.u,
             self.u_base, self._e, self._eps, self._dir, self._e_base, self.last_position, rms_t,
@@ -613,7 +617,7 @@ class StageEngine:
         v -= kd * e[..., :-1]
         v += u
         if g.shape[1] > 9 and (g[:, 9:11] != 0.0).any():  # the integral term
-            v += integral_lead(e, g[:, 9:11, None])
+            v += integral_lead(e, g[:, 9:11, None], self.sim.ts_s)
         if self.scheme != "ilc":
             with np.errstate(invalid="ignore", over="ignore"):  # diverged runs: zeroed below
                 s = (g[:, 5:6] + g[:, 6:7]) * eps[:, 1:] - g[:, 6:7] * eps[:, :-1]
@@ -625,8 +629,9 @@ class StageEngine:
         vb -= self._base_kd * e_base[..., :-1]
         vb += u_base
         if any(self.baseline_gains.ki):
-            vb += integral_lead(e_base, np.asarray(self.baseline_gains.ki)[:, None])
-        b, a, zi = butter_lowpass_batch(g[:, 4], self.q_order)
+            vb += integral_lead(e_base, np.asarray(self.baseline_gains.ki)[:, None],
+                                self.sim.ts_s)
+        b, a, zi = butter_lowpass_batch(g[:, 4], self.q_order, self.sim.fs_hz)
         m = self._q_width
         rows = 4 * k
         bb = np.zeros((rows, m + 1))

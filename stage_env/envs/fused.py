@@ -318,11 +318,11 @@ def _fused_inputs(j, scheme, g, q_order, fs, g_base, bqb, bqa, bqzi, bqpad, was,
     if was[j]:
         v[0] = 0.0
     else:
-        _update_row_c(scheme, g[j], u[r], e[r], eps[r], direction[r], v[0])
+        _update_row_c(scheme, g[j], u[r], e[r], eps[r], direction[r], 1.0 / fs, v[0])
     if base_was[j]:
         v[1] = 0.0
     else:
-        _update_row_c(0, g_base, u_base[r], e_base[r], eps[r], direction[r], v[1])
+        _update_row_c(0, g_base, u_base[r], e_base[r], eps[r], direction[r], 1.0 / fs, v[1])
     if filt and _q_is_order2_c(q_order, bqzi, bqpad):
         ext4 = np.empty((4, n + 2 * qpad))
         _filtfilt4_c(qb[0], qa[0], qzi[0], bqb, bqa, bqzi, qpad, v.reshape(4, n), ext4,
