@@ -306,3 +306,104 @@ def test_a_third_order_task_runs_through_every_command(tmp_path, capsys):
                                                                     "gain_scale_x": 1.15}})
     assert "error" not in cell, cell.get("error")
     assert cell["iterations"] == 200 and cell["plants"]["gain+15%"]["holds"]
+
+
+FOURTH_ORDER = {  # the paper's x axis with a 3 kHz resonance of damping 0.1, as a state space
+    "num": [1.546e6 * (2 * math.pi * 3000.0) ** 2],
+    "den": np.polymul([1.0, 2 * 0.1 * 2 * math.pi * 3000.0, (2 * math.pi * 3000.0) ** 2],
+                      [1.0, 9.463e3, 1.034e7]).tolist(),
+}
+
+
+def test_a_fourth_order_task_at_10_khz_runs_through_every_command(tmp_path, capsys):
+    """``[feedback] fs_hz = 10000`` and a fourth-order nominal model (a state space on x, a
+    transfer function on y), a 60 / 40 Hz Lissajous figure: the discretisation, the PI and the
+    learning run at 10 kHz, and evaluate (it learns and holds), analyze, tune with cvxpy, the
+    environment and a leaderboard cell run on it."""
+    import gymnasium as gym
+    from scipy import signal
+
+    import stage_env  # noqa: F401 (registers the environments)
+    from benchmarks.leaderboard import run_cell
+    from stage_env.cli import main
+    from stage_env.simulate import Simulator
+
+    A, B, C, _ = signal.tf2ss(FOURTH_ORDER["num"], FOURTH_ORDER["den"])
+    fmt = lambda v: json.dumps(np.asarray(v).tolist())  # noqa: E731
+    lines = ["[feedback]", "fs_hz = 10000.0",
+             "[trajectory]", 'kind = "lissajous"', "freq_x_hz = 60.0", "freq_y_hz = 40.0",
+             "periods = 3",
+             "[nominal.x]", f"A = {fmt(A)}", f"B = {fmt(B.ravel())}", f"C = {fmt(C.ravel())}",
+             "D = [0.0]",
+             "[nominal.y]", f"num = {fmt(FOURTH_ORDER['num'])}", f"den = {fmt(FOURTH_ORDER['den'])}",
+             "[truth]", 'preset = "nominal"', "gain_scale_y = 1.1", "coupling = 0.01"]
+    path = tmp_path / "fourth.toml"
+    path.write_text("\n".join(lines) + "\n")
+    task = load_task(str(path))
+    sim = Simulator(task)
+    assert task.fs_hz == 10000.0 and sim.n_period == 500 and sim.truth_axes[0].order == 4
+    # the PI at 10 kHz: c0 = kp + ki / fs
+    assert sim._c0[0] == pytest.approx(task.feedback.kp + task.feedback.ki / 10000.0)
+    assert main(["evaluate", str(path), "--scheme", "ilc+nlccilc", "--iterations", "200",
+                 "--seeds", "0", "--json"]) == 0
+    doc = json.loads(capsys.readouterr().out)
+    assert doc["holds"] and not doc["diverged"] and doc["score_um"] < 0.2 * doc["history"][0]
+    assert main(["analyze", str(path), "--scheme", "ilc", "--json"]) == 0
+    assert json.loads(capsys.readouterr().out)["rho"] < 1
+    g = tmp_path / "g.json"
+    assert main(["tune", str(path), "--method", "cvxpy", "--scheme", "ilc", "--budget", "603",
+                 "--out", str(g)]) == 0
+    capsys.readouterr()
+    env = gym.make("stage_env/FlexureStage-v1", task=str(path))
+    env.reset(seed=0)
+    a = np.ones(env.action_space.shape, dtype=np.float32)  # the Q cutoff at its top: 5 kHz
+    obs, r, *_ = env.step(a)
+    assert np.all(np.isfinite(obs)) and np.isfinite(r)
+    cell = run_cell(str(path), "ilc", 0, None, None, {})
+    assert "error" not in cell, cell.get("error")
+
+
+def test_a_sampled_path_at_another_spacing_runs_through_every_command(tmp_path, capsys):
+    """A rounded triangle of 90 points, one period of 12.5 ms resampled along arc length."""
+    import gymnasium as gym
+
+    import stage_env  # noqa: F401 (registers the environments)
+    from benchmarks.leaderboard import run_cell
+    from stage_env.cli import main
+
+    th = np.linspace(0, 2 * np.pi, 90, endpoint=False)
+    r = 4.0 + 0.5 * np.cos(3 * th)
+    (tmp_path / "tri.csv").write_text("x_um,y_um\n" + "".join(
+        f"{float(a)!r},{float(b)!r}\n" for a, b in zip(r * np.cos(th), r * np.sin(th), strict=True)))
+    path = tmp_path / "tri.toml"
+    path.write_text('[trajectory]\nkind = "samples"\nfile = "tri.csv"\nperiod_s = 0.0125\n'
+                    'resample = "arc"\nperiods = 4\n[truth]\npreset = "nominal"\ncoupling = 0.01\n')
+    assert load_task(str(path)).trajectory.period_samples == 250
+    assert main(["evaluate", str(path), "--scheme", "ilc+ccilc", "--iterations", "200",
+                 "--seeds", "0", "--json"]) == 0
+    doc = json.loads(capsys.readouterr().out)
+    assert not doc["diverged"] and doc["score_um"] < 0.2 * doc["history"][0]
+    assert main(["analyze", str(path), "--scheme", "ilc", "--json"]) == 0
+    assert json.loads(capsys.readouterr().out)["rho"] < 1
+    assert main(["tune", str(path), "--method", "cvxpy", "--scheme", "ilc", "--budget", "603",
+                 "--out", str(tmp_path / "g.json")]) == 0
+    capsys.readouterr()
+    env = gym.make("stage_env/FlexureStage-v1", task=str(path))
+    env.reset(seed=0)
+    obs, rew, *_ = env.step(env.action_space.sample())
+    assert np.all(np.isfinite(obs)) and np.isfinite(rew)
+    cell = run_cell(str(path), "ilc", 0, None, None, {})
+    assert "error" not in cell, cell.get("error")
+
+
+@pytest.mark.parametrize(("feedback", "match"), [
+    ({"fs_hz": 0.0}, "fs_hz"), ({"fs_hz": "fast"}, "fs_hz"), ({"fs_hz": float("inf")}, "fs_hz"),
+])
+def test_bad_sample_rates(feedback, match):
+    with pytest.raises(ValueError, match=match):
+        task_from_dict({"feedback": feedback})
+
+
+def test_a_mode_at_or_above_the_tasks_nyquist_is_refused():
+    with pytest.raises(ValueError, match="below Nyquist"):
+        task_from_dict({"feedback": {"fs_hz": 8000.0}, "truth": {"flexible_mode_hz": 4500.0}})
