@@ -359,6 +359,12 @@ def test_a_fourth_order_task_at_10_khz_runs_through_every_command(tmp_path, caps
     a = np.ones(env.action_space.shape, dtype=np.float32)  # the Q cutoff at its top: 5 kHz
     obs, r, *_ = env.step(a)
     assert np.all(np.isfinite(obs)) and np.isfinite(r)
+    from stage_env.envs.vector import FlexureStageVectorEnv
+
+    venv = FlexureStageVectorEnv(num_envs=4, task=str(path))
+    venv.reset(seed=1)
+    obs, r, *_ = venv.step(np.ones((4, *env.action_space.shape), dtype=np.float32))
+    assert obs.shape[0] == 4 and np.all(np.isfinite(obs)) and np.all(np.isfinite(r))
     cell = run_cell(str(path), "ilc", 0, None, None, {})
     assert "error" not in cell, cell.get("error")
 
