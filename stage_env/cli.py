@@ -258,10 +258,7 @@ def cmd_evaluate(args) -> int:
         "noise_floor_um": h.noise_floor_um,
         "diverged": bool(h.diverged.any()),
         "saturated": bool(m["saturated"].any()),
-        # a period in the trial and the window, in whole samples, and the path's exact period
-        "samples_per_period": sim.n_period,
-        "period_exact_samples": float(sim.path.period_exact),
-        "trial_samples": sim.n,
+        **sim.period_fields(),
     }
     out.update(h.judge())
     out.update(floor_ratio(out, h.noise_floor_um))

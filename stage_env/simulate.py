@@ -523,6 +523,13 @@ class Simulator:
         self.truth_axes = axes
         self.nominal_axes = discretise_nominal(task.nominal, self.fs_hz)
 
+    def period_fields(self) -> dict:
+        """The trial's length as ``evaluate --json`` states it: ``samples_per_period`` (a period
+        in the trial and the window, whole samples), ``period_exact_samples`` (the path's exact
+        period) and ``trial_samples``."""
+        return {"samples_per_period": self.n_period,
+                "period_exact_samples": float(self.path.period_exact), "trial_samples": self.n}
+
     # --- noise ---------------------------------------------------------------------------------
     def rngs(self, seeds) -> list[NoiseStream]:
         """One noise stream per seed; iteration i's draw is the i-th of the stream."""

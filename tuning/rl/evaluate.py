@@ -17,7 +17,7 @@ from stage_env.atomic import atomic_write, atomic_write_json
 from stage_env.envs.engine import GAIN_NAMES
 from stage_env.gains import GainSet
 from stage_env.score import floor_ratio, judge
-from stage_env.simulate import learning_run
+from stage_env.simulate import Simulator, learning_run
 from stage_env.tasks import load_task
 
 from .policy import load_policy, rollout
@@ -54,6 +54,7 @@ def evaluate_policy(directory: str | Path, task: str | None = None, seeds=EVAL_S
         "diverged": bool(ro.diverged.any()),
         "diverged_runs": int(ro.diverged.sum()),
         "saturated": bool(ro.saturated.any()),
+        **Simulator(t).period_fields(),
         "policy_rms_um": ro.rms_um.mean(axis=1).tolist(),
         "baseline_rms_um": ro.baseline_rms_um.mean(axis=1).tolist(),
         "policy_max_um": ro.max_um.mean(axis=1).tolist(),
