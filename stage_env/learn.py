@@ -37,6 +37,7 @@ from .gains import GainSet
 from .schemes import check_scheme, learning_update
 from .simulate import Simulator
 from .tasks import Task
+from .trajectory import read_xy_csv
 
 FORMAT = "stage-ilc-learning-state"
 VERSION = 1
@@ -150,18 +151,8 @@ class LearningState:
 
 def read_trial(path: str | Path, samples: int) -> np.ndarray:
     """The gauge readings ``(2, samples)`` [um] of a trial CSV with header ``x_um,y_um``."""
-    path = Path(path)
-    with path.open() as fh:
-        header = fh.readline().strip().replace(" ", "")
-        if header != "x_um,y_um":
-            raise ValueError(f"{path}: first line must be 'x_um,y_um', got {header!r}")
-        try:
-            data = np.loadtxt(fh, delimiter=",", ndmin=2)
-        except ValueError as exc:
-            raise ValueError(f"{path}: not numeric CSV ({exc})") from None
+    data = read_xy_csv(path)
     if data.shape != (samples, 2):
         raise ValueError(f"{path}: the task's trial has {samples} samples of x_um, y_um; got "
-                         f"{data.shape[0]} rows of {data.shape[1] if data.ndim == 2 else 0}")
-    if not np.all(np.isfinite(data)):
-        raise ValueError(f"{path}: NaN or infinite samples")
+                         f"{data.shape[0]} rows")
     return np.ascontiguousarray(data.T)

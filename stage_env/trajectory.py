@@ -65,6 +65,26 @@ def common_frequency_hz(fx_hz: float, fy_hz: float) -> float:
     return float(g)
 
 
+def read_xy_csv(path: str | Path) -> np.ndarray:
+    """The rows ``(n, 2)`` [um] of a CSV file with the header ``x_um,y_um`` (a sampled path, a
+    measured trial); raises ``ValueError`` with one line for another header, text, a third
+    column, NaN or infinite values."""
+    path = Path(path)
+    with path.open() as fh:
+        header = fh.readline().strip().replace(" ", "")
+        if header != "x_um,y_um":
+            raise ValueError(f"{path}: first line must be 'x_um,y_um', got {header!r}")
+        try:
+            data = np.loadtxt(fh, delimiter=",", ndmin=2)
+        except ValueError as exc:
+            raise ValueError(f"{path}: not numeric CSV ({exc})") from None
+    if data.size and data.shape[1] != 2:
+        raise ValueError(f"{path}: expected 2 columns, got {data.shape[1]}")
+    if not np.all(np.isfinite(data)):
+        raise ValueError(f"{path}: NaN or infinite values")
+    return data.reshape(-1, 2)
+
+
 class Trajectory:
     """Base class of closed reference paths (positions in um)."""
 
@@ -333,18 +353,7 @@ class SampledPath(Polyline):
         path = Path(path)
         if not path.is_file():
             raise ValueError(f"trajectory.file {str(path)!r} does not exist")
-        with path.open() as fh:
-            header = fh.readline().strip().replace(" ", "")
-            if header != "x_um,y_um":
-                raise ValueError(f"{path}: first line must be 'x_um,y_um', got {header!r}")
-            try:
-                data = np.loadtxt(fh, delimiter=",", ndmin=2)
-            except ValueError as exc:
-                raise ValueError(f"{path}: not numeric CSV ({exc})") from None
-        if data.shape[1] != 2:
-            raise ValueError(f"{path}: expected 2 columns, got {data.shape[1]}")
-        if not np.all(np.isfinite(data)):
-            raise ValueError(f"{path}: NaN or infinite values")
+        data = read_xy_csv(path)
         if period_s is None:
             return cls(data, fs_hz)
         if not np.isfinite(period_s) or period_s <= 0:
