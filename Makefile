@@ -1,6 +1,7 @@
 # Two entry points (see README): `make paper` and `make test`. Both create .venv on first use.
-# `paper` installs the core only (numpy, scipy, numba, gymnasium, matplotlib, tqdm); `test`
-# adds the test, RL and tuner dependencies (torch first, pinned to the CPU build).
+# `paper` installs the core (numpy, scipy, numba, gymnasium, matplotlib, tqdm) and the optimizer
+# tuners (cvxpy, casadi, optuna: its tuned-alike table); `test` adds the test and RL dependencies
+# (torch first, pinned to the CPU build).
 PYTHON ?= python3
 VENV   ?= .venv
 PY     := $(VENV)/bin/python
@@ -14,13 +15,17 @@ $(VENV)/.core: pyproject.toml
 	$(PY) -m pip install -q -e .
 	touch $@
 
+$(VENV)/.tune: $(VENV)/.core
+	$(PY) -m pip install -q -e ".[tune]"
+	touch $@
+
 $(VENV)/.installed: $(VENV)/.core
 	# the CPU build of torch (a plain `torch` can pull a multi-GB CUDA build)
 	$(PY) -m pip install -q "torch==$(TORCH)"
 	$(PY) -m pip install -q -e ".[dev]"
 	touch $@
 
-paper: $(VENV)/.core
+paper: $(VENV)/.tune
 	$(VENV)/bin/stage-ilc paper --out paper-out
 
 lint: $(VENV)/.installed

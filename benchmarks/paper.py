@@ -72,6 +72,12 @@ def tune_alike(out: Path, method: str = "cvxpy", budget: int | None = None,
     from stage_env.gains import GainSet
     from tuning import get_tuner
 
+    try:
+        __import__({"cvxpy": "cvxpy", "casadi": "casadi", "optuna": "optuna"}.get(method, "numpy"))
+    except ImportError:
+        raise ValueError(f"the tuned-alike table needs the {method!r} tuner: pip install -e "
+                         "'.[tune]' (or --tuner none)") from None
+
     folder = out / "tuned"
     folder.mkdir(parents=True, exist_ok=True)
     found = {}
