@@ -207,35 +207,36 @@ def design_ilc(sim, iteration: int = 30) -> Design:
     w_h, e0 = w_h[keep], spec[:, keep]
     grid = robust_grid(fs)
     p_grid, p_h = process_response(sim, grid), process_response(sim, w_h)
-    wgt = uncertainty(grid * fs / (2 * np.pi))
     sigma = sim.task.noise.measurement_std_um
+    # the robust condition of every candidate at once (the condition the tuners keep to too)
+    cands = [GainSet(kp=(kp_r * fb.kp,) * 2, kd=(kd_r * fb.kp,) * 2, ki=(ki_r * fb.ki,) * 2,
+                     kp_eps=0.0, kd_eps=0.0, alpha=0.0, delta_um=DELTA_UM, q_cutoff_hz=fq,
+                     q_order=Q_ORDER)
+             for fq in CANDIDATES["q_cutoff_hz"]
+             for kp_r, kd_r, ki_r in itertools.product(CANDIDATES["kp"], CANDIDATES["kd"],
+                                                       CANDIDATES["ki"])]
+    peaks = RobustCondition(sim).peaks(np.array([gain_row(g) for g in cands]), "ilc", Q_ORDER)
     best, n_ok = None, 0
-    for fq in CANDIDATES["q_cutoff_hz"]:
-        b, a = signal.butter(Q_ORDER, fq, fs=fs)
+    for g, peak in zip(cands, peaks, strict=True):
+        if peak > 1.0 - MARGIN:
+            continue
+        n_ok += 1
+        b, a = signal.butter(Q_ORDER, g.q_cutoff_hz, fs=fs)
         q_grid = np.abs(signal.freqz(b, a, worN=grid)[1]) ** 2
         q_h = np.abs(signal.freqz(b, a, worN=w_h)[1]) ** 2
-        for kp_r, kd_r, ki_r in itertools.product(CANDIDATES["kp"], CANDIDATES["kd"], CANDIDATES["ki"]):
-            kp, kd, ki = kp_r * fb.kp, kd_r * fb.kp, ki_r * fb.ki
-            l_grid = learning_response(grid, kp, kd, ki, sim.ts_s)
-            l_h = learning_response(w_h, kp, kd, ki, sim.ts_s)
-            peak, err2 = 0.0, 0.0
-            for ax in range(2):
-                lp = l_grid * p_grid[ax]
-                peak = max(peak, float(np.max(q_grid * (np.abs(1 - lp) + wgt * np.abs(lp)))))
-                t_grid = q_grid * (1 - lp)
-                err2 += sigma**2 * float(np.mean(np.abs(p_grid[ax] * q_grid * l_grid / (1 - t_grid)) ** 2))
-                t_h = q_h * (1 - l_h * p_h[ax])
-                e_inf = e0[ax] * (1 - q_h) / (1 - t_h)
-                e_i = e_inf + t_h**iteration * (e0[ax] - e_inf)
-                err2 += 2.0 * float(np.sum(np.abs(e_i) ** 2))  # one-sided spectrum
-            if peak > 1.0 - MARGIN:
-                continue
-            n_ok += 1
-            pred = float(np.sqrt(err2))
-            if best is None or pred < best[0]:
-                best = (pred, peak, GainSet(kp=(kp, kp), kd=(kd, kd), ki=(ki, ki), kp_eps=0.0,
-                                            kd_eps=0.0, alpha=0.0, delta_um=DELTA_UM,
-                                            q_cutoff_hz=fq, q_order=Q_ORDER))
+        l_grid = learning_response(grid, g.kp[0], g.kd[0], g.ki[0], sim.ts_s)
+        l_h = learning_response(w_h, g.kp[0], g.kd[0], g.ki[0], sim.ts_s)
+        err2 = 0.0
+        for ax in range(2):
+            t_grid = q_grid * (1 - l_grid * p_grid[ax])
+            err2 += sigma**2 * float(np.mean(np.abs(p_grid[ax] * q_grid * l_grid / (1 - t_grid)) ** 2))
+            t_h = q_h * (1 - l_h * p_h[ax])
+            e_inf = e0[ax] * (1 - q_h) / (1 - t_h)
+            e_i = e_inf + t_h**iteration * (e0[ax] - e_inf)
+            err2 += 2.0 * float(np.sum(np.abs(e_i) ** 2))  # one-sided spectrum
+        pred = float(np.sqrt(err2))
+        if best is None or pred < best[0]:
+            best = (pred, float(peak), g)
     if best is None:
         raise ValueError(f"task {sim.task.name!r}: no default-gain candidate meets the robust "
                          "convergence condition; give [gains] in the task file")
