@@ -4,10 +4,10 @@
 table:
 
 1. one learning iteration of ``circle-200hz`` (trial + metrics + update, 1 run): compiled kernels
-   against the NumPy reference recursion;
+   against the plain references (NumPy update, scalar trial recursion, NumPy nearest point);
 2. learning iterations with 64 runs per call, per run-iteration, against 64 single-run calls;
    the engine behind the environments (agent and ILC baseline trial per run), 1 and 64 runs:
-   the fused kernel against the reference path of separate batch calls;
+   the fused compiled step against the plain references by separate batch calls;
 3. ``FlexureStage-v1`` on ``circle-200hz``: steps per second of the single environment (ILC
    baseline included), and learning iterations per second of the native vector environment with
    64 runs (each timing one whole 30-step run, its restart of all 64 runs included), against 64
@@ -59,7 +59,7 @@ def iteration_time(fast: bool, runs: int, repeats: int, inner: int) -> float:
 
 def engine_time(fast: bool, runs: int, repeats: int, inner: int) -> float:
     """Seconds per ``StageEngine.step`` (``ilc+nlccilc`` at the default gains, ``runs`` agent runs
-    and their ``runs`` ILC baseline runs): the fused kernel or the reference path."""
+    and their ``runs`` ILC baseline runs): the fused step or the plain references."""
     from stage_env.envs.engine import StageEngine, gains_to_action_vector
 
     eng = StageEngine("circle-200hz", "ilc+nlccilc", runs, 10**9, fast=fast)
@@ -149,7 +149,7 @@ def main(argv=None) -> None:
     fast1 = iteration_time(True, 1, r, 200)
     ref1 = iteration_time(False, 1, r, 5)
     rows.append(("one learning iteration, circle-200hz, 1 run", f"{fast1 * 1e3:.3f} ms",
-                 f"{ref1 * 1e3:.2f} ms (NumPy reference)", f"{ref1 / fast1:.0f}x",
+                 f"{ref1 * 1e3:.2f} ms (plain references)", f"{ref1 / fast1:.0f}x",
                  f"{1 / fast1:,.0f} iterations/s"))
     fast64 = iteration_time(True, 64, r, 20)
     rows.append(("learning iteration, circle-200hz, 64 runs per call", f"{fast64 * 1e3:.2f} ms",
@@ -161,7 +161,7 @@ def main(argv=None) -> None:
         rows.append((f"engine step, circle-200hz, {runs} run{'s' if runs > 1 else ''} (agent + ILC "
                      "baseline trial each, update, metrics, observation)",
                      f"{fused * 1e3:.3f} ms (fused kernel)",
-                     f"{ref * 1e3:.3f} ms (separate batch calls)", f"{ref / fused:.1f}x",
+                     f"{ref * 1e3:.3f} ms (plain references)", f"{ref / fused:.1f}x",
                      f"{runs / fused:,.0f} agent iterations/s"))
     t_single, t_vec, t_loop = env_times(r)
     rows.append(("FlexureStage-v1, circle-200hz, 1 env: step + reset (baseline included)",

@@ -9,7 +9,7 @@ registers, four SSE2 registers: LLVM splits it for the machine).
 Every operation is IEEE double arithmetic lane by lane, with no fast-math flags: ``a + b``,
 ``a - b``, ``a * b`` and ``a / b`` of two ``Lanes8`` give in each lane exactly what the scalar
 operation gives, so a kernel that performs a scalar kernel's operations in its order gives the
-same numbers bit for bit (the tests check this against ``simulate._trial4_loop`` and the other
+same numbers bit for bit (the tests check this against ``trial._trial_general_loop`` and the other
 scalar kernels).
 
 Operations (all inside ``numba.njit`` code only):

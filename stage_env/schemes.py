@@ -109,10 +109,32 @@ def gain_row(g: GainSet) -> np.ndarray:
                     dtype=float)
 
 
+def array_to_gains(row: np.ndarray, scheme: str, q_order: int) -> GainSet:
+    """The GainSet of one gain row (unused terms of the scheme set to 0; a row of 9 entries has
+    ``ki = 0``).
+
+    Rows from ``envs.engine.actions_to_array`` and ``gain_row`` are valid by construction
+    (finite, >= 0, cutoff in range), so the value type's checks are skipped for them.
+    """
+    r = row.tolist()
+    kp_eps, kd_eps, alpha = (r[5], r[6], r[7]) if scheme != "ilc" else (0.0, 0.0, 0.0)
+    if scheme == "ilc+ccilc":
+        alpha = 0.0
+    g = object.__new__(GainSet)
+    ki = (r[9], r[10]) if len(r) > 9 else (0.0, 0.0)
+    for name, value in (("kp", (r[0], r[1])), ("kd", (r[2], r[3])), ("ki", ki), ("kp_eps", kp_eps),
+                        ("kd_eps", kd_eps), ("alpha", alpha), ("delta_um", r[8]),
+                        ("q_cutoff_hz", r[4]), ("q_order", int(q_order)), ("tuning", None)):
+        object.__setattr__(g, name, value)
+    return g
+
+
 class ZeroPhaseLowpass:
     """Zero-phase Butterworth low-pass Q, run forward and backward.
 
-    Exactly ``scipy.signal.filtfilt(b, a, x, padtype=padtype)`` (``padlen = 3 * max(len(a),
+    Exactly ``scipy.signal.filtfilt(b, a, x, padtype=padtype)`` with ``b, a =
+    scipy.signal.butter(order, cutoff_hz, fs=fs_hz)`` (``butter_lowpass_batch``, equal to
+    rounding) (``padlen = 3 * max(len(a),
     len(b))``, initial states ``lfilter_zi`` scaled by the first sample of each pass), written as
     a chain of linear maps so that the adjoint (``apply_adjoint``, needed by the matrix-free
     analysis) is exact too.
@@ -140,9 +162,11 @@ class ZeroPhaseLowpass:
             raise ValueError(f"padtype must be 'even' or 'odd', got {padtype!r}")
         self.padtype = padtype
         self.cutoff_hz, self.order, self.fs_hz = float(cutoff_hz), int(order), fs_hz
-        self.b, self.a = signal.butter(self.order, self.cutoff_hz, fs=fs_hz)
+        # the one Butterworth design of the package (SciPy's butter and lfilter_zi, compiled:
+        # every learning path filters with the same coefficients)
+        b, a, zi = butter_lowpass_batch(np.array([self.cutoff_hz]), self.order, fs_hz)
+        self.b, self.a, self.zi = b[0], a[0], zi[0]
         self.padlen = 3 * max(len(self.a), len(self.b))
-        self.zi = signal.lfilter_zi(self.b, self.a)
 
     def _ext(self, x: np.ndarray) -> np.ndarray:
         p = self.padlen

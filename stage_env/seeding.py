@@ -289,3 +289,16 @@ try:  # pragma: no cover - exercised implicitly
 except ImportError:  # pragma: no cover
     pcg64_standard_normal = _spawn_words = None
     HAVE_PCG64_KERNEL = False
+
+
+class NoiseStream:
+    """The noise of one seed: independent generators for gauge noise and disturbance
+    (``SeedSequence(seed).spawn(2)``)."""
+
+    __slots__ = ("seed", "measurement", "disturbance")
+
+    def __init__(self, seed: int) -> None:
+        self.seed = int(seed)
+        meas, dist = np.random.SeedSequence(self.seed).spawn(2)
+        self.measurement = np.random.Generator(np.random.PCG64(meas))
+        self.disturbance = np.random.Generator(np.random.PCG64(dist))

@@ -290,7 +290,10 @@ def test_batched_butterworth_and_filtfilt_match_scipy():
             np.testing.assert_allclose(zi[i], signal.lfilter_zi(bb, aa), rtol=1e-7, atol=1e-10)
             ref = signal.filtfilt(bb, aa, x[i], padtype="even")
             np.testing.assert_allclose(y[i], ref, rtol=0, atol=1e-9)
-            np.testing.assert_allclose(ZeroPhaseLowpass(f, order).apply(x[i]), ref, atol=1e-12)
+            # the lifted Q: the same design (the compiled port), the same filter to rounding
+            q = ZeroPhaseLowpass(f, order)
+            np.testing.assert_array_equal(q.b, b[i])
+            np.testing.assert_allclose(q.apply(x[i]), y[i], rtol=0, atol=1e-12)
 
 
 def test_readme_random_agent_runs_as_written():
@@ -356,10 +359,21 @@ def test_fused_engine_step_equals_the_reference_path(task, scheme):
                 x[:, OBS_BANDS] = y[:, OBS_BANDS]
             np.testing.assert_allclose(x, y, rtol=1e-12, atol=1e-12 * _finite_max(y),
                                        err_msg=f"{name} at iteration {it}")
-        for name in ("u", "u_base", "_e", "_eps", "_dir", "_e_base", "last_position"):
-            x, y = (getattr(e, name) for e in engines)
+        np.testing.assert_array_equal(*(e.core.flags for e in engines))
+        # a diverged run's state is its divergent trial's (rounding grown to 1e-10 there): the
+        # runs that learn on are compared; a frozen run's learned input is zero on both paths.
+        # The direction divides by a contour error that passes through zero (the reference
+        # path's nearest point is NumPy's formula): compared as eps * direction, the vector to
+        # the nearest point
+        live = ~engines[0].core.flags[0]
+        for name in ("u", "e", "eps", "direction", "u_base", "e_base", "last_pos"):
+            x, y = (getattr(e.core.state, name)[live] for e in engines)
+            if name == "direction":
+                x, y = (v * e.core.state.eps[live][:, None] for v, e in zip((x, y), engines, strict=True))
             np.testing.assert_allclose(x, y, rtol=1e-12, atol=1e-12 * _finite_max(y),
                                        err_msg=f"state {name} at iteration {it}")
+        for e in engines:
+            assert not e.core.state.u[~live].any()
     if scheme == "ilc+nlccilc":
         assert engines[0].diverged[2], "the test meant run 2 to diverge"
 
@@ -394,12 +408,11 @@ def test_kernel_band_rms_equals_numpy_fft_bands(rng, width):
     FFT: equal to rounding on noisy rows, on a pure tone in each band, and on rows with NaN,
     +-inf and values beyond METRIC_CAP (counted as the cap; the bands stay finite), for even and
     odd windows."""
-    from stage_env.envs import fused
-    from stage_env.envs.engine import BANDS_HZ, band_tables
-    from stage_env.simulate import METRIC_CAP
+    from stage_env.envs.engine import BANDS_HZ
+    from stage_env.metrics import METRIC_CAP, _band_rms_c, band_tables
 
     fs = 20_000.0 if width != 7 else 15_000.0
-    weights, dft, bins = band_tables(width, fs)
+    weights, dft, bins = band_tables(width, fs, BANDS_HZ)
     t = np.arange(width) / fs
     tones = [f for f in (200.0, 1000.0, 2000.0, 6000.0) if (f * width / fs) % 1 == 0]
     rows = [1e-3 * rng.standard_normal(width) + 2e-3, 0.5 + 1e-6 * rng.standard_normal(width)]
@@ -413,7 +426,7 @@ def test_kernel_band_rms_equals_numpy_fft_bands(rng, width):
     want = np.minimum(np.sqrt(power @ weights) / width, METRIC_CAP)
     got = np.empty_like(want)
     for i, row in enumerate(x):
-        fused._band_rms_c(row, dft, bins, got[i])
+        _band_rms_c(row, dft, bins, got[i])
     scale = want.max(axis=1, keepdims=True)
     assert (np.abs(got - want) <= 1e-12 * scale).all(), np.abs(got - want) / scale
     assert np.isfinite(got).all() and (got <= METRIC_CAP).all()
@@ -425,34 +438,34 @@ def test_kernel_band_rms_equals_numpy_fft_bands(rng, width):
 
 
 def test_vector_lane_q_filter_and_worst_values_equal_the_scalar_ones_bit_for_bit(rng):
-    """The fused step's 8-lane pieces against the scalar kernels they replace: the zero-phase Q
-    filter of 16 rows (4 runs' agent and baseline rows, each run its own cutoff) against
-    ``_filtfilt4_order2`` run by run, and the worst |error| / |voltage| of a row (NaN and inf
-    counting as inf, a tail of n % 8 samples) against the scalar loop."""
+    """The fused step's 8-lane pieces against the scalar kernels they stand for: the zero-phase
+    Q filter of 16 rows (4 runs' agent and baseline rows, each run its own cutoff) against
+    ``schemes._filtfilt_row`` row by row, and the worst |error| / |voltage| of a row (NaN and
+    inf counting as inf, a tail of n % 8 samples) against a plain loop."""
     from scipy import signal
 
-    from stage_env.envs import fused
+    from stage_env.fused import _filtfilt16_c
+    from stage_env.metrics import _worst_c
+    from stage_env.schemes import _filtfilt_row_c
 
     n, p = 203, 9
     x = rng.standard_normal((16, n))
     coef = np.empty((7, 16))
     filters = []
     for run, cutoff in enumerate((900.0, 1500.0, 2500.0, 4000.0)):
-        pair = []
-        for wn in (cutoff, 1200.0):  # agent, baseline
-            b, a = signal.butter(2, wn, fs=20000.0)
-            pair.append((b, a, signal.lfilter_zi(b, a)))
-        filters.append(pair)
         for row in range(4):
-            b, a, zi = pair[row // 2]
+            b, a = signal.butter(2, cutoff if row < 2 else 1200.0, fs=20000.0)  # agent, baseline
+            zi = signal.lfilter_zi(b, a)
+            filters.append((b, a, zi))
             coef[:, 4 * run + row] = (*b, a[1], a[2], *zi)
     out = np.empty((16, n))
-    fused._filtfilt_lanes_c(coef, p, x, np.empty((16, n + 2 * p)), out)
-    for run, ((b, a, zi), (bb, ba, bzi)) in enumerate(filters):
-        ref = np.empty((4, n))
-        fused._filtfilt4_c(b, a, zi, bb, ba, bzi, p, x[4 * run:4 * run + 4].copy(),
-                           np.empty((4, n + 2 * p)), ref)
-        np.testing.assert_array_equal(out[4 * run:4 * run + 4], ref)
+    _filtfilt16_c(coef, p, x, np.empty((16, n + 2 * p)), out)
+    for row, (b, a, zi) in enumerate(filters):
+        ref = np.empty(n)
+        _filtfilt_row_c(b, a, zi, p, x[row].copy(), np.empty(n + 2 * p), np.empty(2), ref)
+        np.testing.assert_array_equal(out[row], ref)
+        np.testing.assert_allclose(ref, signal.filtfilt(b, a, x[row], padtype="even", padlen=p),
+                                   rtol=0, atol=1e-12)
 
     def worst_reference(ref_row, row, diff):
         w = 0.0
@@ -468,42 +481,53 @@ def test_vector_lane_q_filter_and_worst_values_equal_the_scalar_ones_bit_for_bit
         if bad is not None:
             row[rng.integers(203)] = bad
         for diff in (True, False):
-            assert fused._worst_c(ref_row, row, 0.0, diff) == worst_reference(ref_row, row, diff)
+            assert _worst_c(ref_row, row, 0.0, diff) == worst_reference(ref_row, row, diff)
 
 
-def test_one_run_window_metrics_equal_the_batch_kernel_bit_for_bit(rng):
-    """The fused step's metrics of one run's two trials (``_metrics_pair``: the window sums in
-    one loop) against the batch metrics kernel (``_metrics_loop``, which the reference path
-    uses): every output the same bits, with NaN, inf and values beyond the cap in the window
-    and outside it; the window metrics finite always."""
-    from stage_env.envs import fused
-    from stage_env.simulate import METRIC_CAP
+def test_window_metrics_are_numpys_and_capped(rng):
+    """The one window-metrics routine (``metrics.metrics_rows``) against NumPy's RMS and max on
+    the window, per trial and measured, and the caps: a NaN, inf or huge sample in a window
+    gives ``METRIC_CAP``, never NaN; the worst values (whole trial) count NaN as inf."""
+    from stage_env.metrics import METRIC_CAP, metrics_rows
+    from stage_env.records import Outputs, Path
 
     n, lo, hi = 203, 150, 203
-    ref = rng.standard_normal((2, n))
-    for case in range(4):
-        pos = ref + 0.01 * rng.standard_normal((2, 2, n))
-        meas = pos[:1] + 0.001 * rng.standard_normal((1, 2, n))
-        volt = 5.0 * rng.standard_normal((2, 2, n - 1))
-        eps_t = 0.01 * rng.standard_normal((2, hi - lo))
-        eps_m = 0.01 * rng.standard_normal((1, n))
+    ref = rng.standard_normal((2, n + 1))
+    path = Path(ref, -1, 0.0, 0.0, 0.0, lo, hi, np.zeros((2, 0, 0)), np.zeros((2, 0), np.int64))
+
+    def rms(x):
+        return np.sqrt(np.mean(x**2, axis=-1))
+
+    for case in range(3):
+        pos = ref + 0.01 * rng.standard_normal((2, 2, n + 1))
+        meas = pos[:1] + 0.001 * rng.standard_normal((1, 2, n + 1))
+        volt = 5.0 * rng.standard_normal((2, 2, n))
+        eps_w = 0.01 * rng.standard_normal((2, hi - lo))
+        eps_m = 0.01 * rng.standard_normal((1, n + 1))
         if case == 1:
-            eps_t[1, 7], eps_m[0, lo + 3], meas[0, 1, lo + 9] = np.nan, np.inf, -np.inf
+            eps_w[1, 7], eps_m[0, lo + 3], volt[0, 1, lo + 9] = np.nan, np.inf, -np.inf
         elif case == 2:
-            pos[0, 0, lo + 4], eps_m[0, 10], volt[1, 0, 2] = np.nan, np.nan, np.inf
-        elif case == 3:
-            eps_t[0, :] = 3.0 * METRIC_CAP
-            pos[0, 1, hi - 1] = 2.0 * METRIC_CAP
-            pos[1, 0, lo + 2] = np.nan  # the baseline's tracking error too
-        outs = []
-        for kernel in (fused._metrics_pair_c, fused._metrics_kernel):
-            o = [np.empty(2) for _ in range(4)] + [np.empty(1), np.empty(1), np.empty((2, 2)),
-                                                   np.empty((1, 2))]  # trk: both trials
-            kernel(ref, pos, meas, volt, eps_t, eps_m, lo, hi, *o)
-            outs.append(o)
-        for i, (a, b) in enumerate(zip(*outs, strict=True)):
-            np.testing.assert_array_equal(a, b)
-            assert i in (2, 3) or np.isfinite(a).all()  # worst values: NaN counts as inf
+            pos[0, 0, lo + 4], pos[1, 1, 3], volt[1, 0, 2] = np.nan, 3 * METRIC_CAP, np.inf
+        out = Outputs.empty(2, 1, 0)
+        metrics_rows(path, pos, meas, volt, eps_w, eps_m, out)
+        fields = [getattr(out, f) for f in ("rms_t", "max_t", "trk", "rms_m", "max_m", "trk_m",
+                                            "u_rms", "u_max")]
+        assert all(np.isfinite(f).all() and (f <= METRIC_CAP).all() for f in fields)
+        with np.errstate(invalid="ignore", over="ignore"):
+            want_trk = rms(ref[:, lo:hi] - pos[..., lo:hi])
+            want = {"rms_t": rms(eps_w), "max_t": np.abs(eps_w).max(axis=-1), "trk": want_trk,
+                    "rms_m": rms(eps_m[:, lo:hi]), "max_m": np.abs(eps_m[:, lo:hi]).max(axis=-1),
+                    "trk_m": rms(ref[:, lo:hi] - meas[..., lo:hi]),
+                    "u_rms": rms(volt[:1, :, lo:hi]), "u_max": np.abs(volt[:1, :, lo:hi]).max(-1),
+                    "worst_e": np.abs(ref - pos).max(axis=(1, 2)),
+                    "worst_u": np.abs(volt).max(axis=(1, 2))}
+        for name, w in want.items():
+            w = np.where(np.isfinite(w), np.minimum(w, METRIC_CAP), METRIC_CAP)
+            got = getattr(out, name)
+            if name.startswith("worst"):
+                w = np.where(np.isfinite(want[name]), want[name], np.inf)
+                got = np.where(np.isnan(got), np.inf, got)
+            np.testing.assert_allclose(got, w, rtol=1e-12, err_msg=f"{name}, case {case}")
 
 
 def test_reward_is_the_score_against_the_baseline():

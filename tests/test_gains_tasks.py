@@ -343,7 +343,7 @@ def test_a_fourth_order_task_at_10_khz_runs_through_every_command(tmp_path, caps
     sim = Simulator(task)
     assert task.fs_hz == 10000.0 and sim.n_period == 500 and sim.truth_axes[0].order == 4
     # the PI at 10 kHz: c0 = kp + ki / fs
-    assert sim._c0[0] == pytest.approx(task.feedback.kp + task.feedback.ki / 10000.0)
+    assert sim.plant.c0[0] == pytest.approx(task.feedback.kp + task.feedback.ki / 10000.0)
     assert main(["evaluate", str(path), "--scheme", "ilc+nlccilc", "--iterations", "200",
                  "--seeds", "0", "--json"]) == 0
     doc = json.loads(capsys.readouterr().out)

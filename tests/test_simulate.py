@@ -3,6 +3,7 @@ import pytest
 from conftest import make_task
 
 from stage_env.gains import GainSet
+from stage_env.records import TrialIO
 from stage_env.simulate import LearningRun, Simulator, learning_run, noise_floor
 from stage_env.tasks import load_task
 
@@ -13,8 +14,7 @@ def _run_trial_kernels(sim, kernels, uff, noise, dist):
     outs = []
     for kernel in kernels:
         y, u, sat = np.empty((runs, 2, sim.n + 1)), np.empty((runs, 2, sim.n)), np.zeros(runs, bool)
-        kernel(sim._A, sim._B, sim._C, sim._cpl, sim._c0, sim._c1, sim._ulim, sim._hyst, sim._x0,
-               sim._uf0, sim.reference, uff, noise, dist, y, u, sat)
+        kernel(sim.plant, sim.reference, TrialIO(uff, noise, dist, y, u, sat))
         outs.append((y, u, sat))
     return outs
 
@@ -35,16 +35,16 @@ def test_fast_kernel_equals_reference_on_paper_stage(rng):
 
 
 def test_four_state_kernel_equals_the_general_kernel_bit_for_bit(rng):
-    """The register kernel for 4 states per axis (runs in pairs, a lone last run) against the
-    general per-state loop: the same numbers exactly, with saturation, hysteresis and
-    disturbance; and the threaded batch path against one call."""
-    from stage_env.simulate import _trial_general_c, _trial_kernel
+    """The compiled trial path for 4 states per axis (8-trial vector blocks, a last block of
+    one trial padded) against the general per-state loop: the same numbers exactly, with
+    saturation, hysteresis and disturbance; and the threaded batch path against one call."""
+    from stage_env.trial import _trial_general_c, _trial_kernel
 
     task = load_task("circle-200hz").with_overrides(
         truth={"voltage_limit_v": 45.0}, noise={"disturbance_std_v": 0.01}
     )
     sim = Simulator(task)
-    assert sim._A.shape[1] == 4
+    assert sim.plant.A.shape[1] == 4
     runs = 9
     uff = rng.standard_normal((runs, 2, sim.n)) * np.linspace(0.0, 10.0, runs)[:, None, None]
     noise, dist = sim.draw_noise(sim.rngs(range(runs)))
@@ -194,13 +194,10 @@ def test_bad_feedforward_shape():
 
 @pytest.mark.parametrize("hysteresis", [True, False])
 def test_vector_lane_trial_kernel_equals_the_scalar_kernel_bit_for_bit(rng, hysteresis):
-    """``_trial_lanes_loop`` (8 trials as two 8-lane vectors) against the scalar register kernel:
+    """``_trial_lanes_loop`` (8 trials as two 8-lane vectors) against the scalar general kernel:
     the same bits in positions, voltages and saturation flags, with and without hysteresis,
     and where a feedforward holds NaN and inf (a diverged run's signals)."""
-    from stage_env.simulate import HAVE_LANES, LANE_TRIALS, _trial4_c, _trial_lanes_c
-
-    if not HAVE_LANES:
-        pytest.skip("no vector lanes (Numba missing)")
+    from stage_env.trial import LANE_TRIALS, _trial_general_c, _trial_lanes_c
     task = load_task("circle-200hz").with_overrides(
         truth={"voltage_limit_v": 40.0, "hysteresis": hysteresis},
         noise={"disturbance_std_v": 0.01},
@@ -211,7 +208,8 @@ def test_vector_lane_trial_kernel_equals_the_scalar_kernel_bit_for_bit(rng, hyst
     uff[3, 1, 40] = np.nan
     uff[5, 0, 200:] = np.inf
     noise, dist = sim.draw_noise(sim.rngs(range(runs)))
-    outs = _run_trial_kernels(sim, (_trial_lanes_c, _trial4_c), uff, noise, dist)
+    outs = _run_trial_kernels(sim, (lambda p, r, io: _trial_lanes_c(p, r, io, False), _trial_general_c),
+                              uff, noise, dist)
     for a, b in zip(*outs, strict=True):
         np.testing.assert_array_equal(a, b)  # NaN where NaN, bit for bit elsewhere
     assert np.isnan(outs[0][0][3]).any() and outs[0][2].any() and not outs[0][2].all()

@@ -1,0 +1,311 @@
+"""The learning engine: a batch of learning runs of one scheme on one task, each with an optional
+lockstep ILC baseline run that sees the same noise, advanced one learning iteration at a time.
+
+Every client runs on it: ``simulate.LearningRun`` / ``learning_run`` (the CLI, the tuners'
+objectives, the paper, the leaderboard) and ``envs.engine.StageEngine`` (the Gymnasium
+environments, the RL rollouts). One learning iteration of run r:
+
+1. the next input from run r's last trial (``schemes._update_row``, the scheme's law, through
+   its zero-phase Q filter), and likewise for its baseline with the task's ``ilc`` gains;
+2. the gauge noise and disturbance of the trial, drawn from run r's PCG64 streams
+   (``seeding``: NumPy's numbers for ``SeedSequence(seed).spawn(2)``), shared by both trials;
+3. the trials (``trial``: truth plant, PI, saturation, hysteresis);
+4. the contour error of the measured positions (kept for the next update) and of the true ones
+   over the measurement window (``contour``), and the window metrics (``metrics``);
+5. divergence: a run whose worst tracking error or voltage passes the limits is frozen, its
+   learned input zero, its metrics those of the trial it diverged in.
+
+Two paths give these numbers: the fused compiled step (``fused.fused_step``: circles and
+squares, the exact contour error; one call per step, the runs over threads) and the batch path
+(any path and contour estimate: the same pieces, batch by batch). With ``Simulator(fast=False)``
+the batch path runs the plain references instead (NumPy update and noise generators, the
+scalar trial recursion, the NumPy nearest point); the tests hold the paths together.
+
+Where a piece lives (and where a new one is added): a scheme's law in ``schemes._update_row``
+(and ``schemes.learning_update``, its NumPy reference); a path kind in ``trajectory`` (its
+``nearest``) and, for the fused path, a nearest-point kernel in ``contour`` with its code in
+``fused._run_outputs``; a plant order needs nothing (the general trial kernel takes any; 4
+states per axis take the vector kernel); a metric in ``metrics`` and ``records.Outputs``.
+"""
+
+from __future__ import annotations
+
+import numba
+import numpy as np
+
+from .contour import contour_error, linear_contour_error
+from .fused import HAVE_FUSED, PATH_CIRCLE, PATH_SQUARE, _group_q_c, _run_inputs_c, fused_step
+from .gains import GainSet
+from .metrics import DIVERGENCE_LIMIT_UM, DIVERGENCE_LIMIT_V, band_tables, metrics_rows
+from .records import Batch, Laws, Noise, Outputs, Path, State, TrialIO
+from .schemes import (
+    GAIN_ROW,
+    SCHEME_CODES,
+    array_to_gains,
+    butter_lowpass_batch,
+    check_cutoffs,
+    check_scheme,
+    gain_row,
+    learning_update,
+)
+from .seeding import NoiseStream, pcg64_spawn_array
+from .trajectory import Circle, Square
+from .trial import run_trials
+
+CONTOURS = ("exact", "linear")
+
+
+def _path_record(sim, bands_hz) -> tuple[Path, np.ndarray]:
+    """The engine's ``records.Path`` of ``sim``'s path and window (kind -1: no compiled
+    nearest-point kernel), and the band weights of ``bands_hz`` over the window."""
+    lo, hi = sim.measure.start, sim.measure.stop
+    weights, dft, bins = band_tables(hi - lo, sim.fs_hz, bands_hz)
+    path = sim.path
+    if isinstance(path, Circle):
+        geo = (PATH_CIRCLE, float(path.center_um[0]), float(path.center_um[1]), float(path.radius_um))
+    elif isinstance(path, Square):
+        geo = (PATH_SQUARE, float(path.center_um[0]), float(path.center_um[1]), path.side_um / 2)
+    else:
+        geo = (-1, 0.0, 0.0, 0.0)
+    return Path(sim.reference, *geo, lo, hi, dft, bins), weights
+
+
+class LearningEngine:
+    """``num_runs`` learning runs of ``scheme`` on ``sim``'s task, with a lockstep baseline.
+
+    Parameters
+    ----------
+    sim : simulate.Simulator
+        The task's plant, path and window; ``sim.fast = False`` selects the plain references.
+    scheme : {"pi", "ilc", "ilc+ccilc", "ilc+nlccilc"}
+    num_runs : int
+        R, the rows of the state.
+    baseline : GainSet, optional
+        ``ilc`` gains of a baseline run beside each run (common noise); none by default.
+    contour : {"exact", "linear"}
+        Contour error the learning law reads (metrics always use the exact one).
+    bands_hz : sequence of (lo, hi), optional
+        Bands of the measured contour error's RMS feature (``Outputs.bands``).
+    keep_trials : bool
+        Keep the agent's last whole trial (``State.position``, ``State.voltage``).
+
+    Attributes
+    ----------
+    state : records.State
+    noise : records.Noise
+    flags : ndarray (2, R) bool
+        Frozen (diverged) runs: row 0 the agent's, row 1 the baseline's.
+    """
+
+    def __init__(self, sim, scheme: str, num_runs: int, baseline: GainSet | None = None,
+                 contour: str = "exact", bands_hz=(), keep_trials: bool = False) -> None:
+        if contour not in CONTOURS:
+            raise ValueError(f"contour must be 'exact' or 'linear', got {contour!r}")
+        self.sim = sim
+        self.scheme = check_scheme(scheme)
+        self.code = SCHEME_CODES.get(scheme, -1)
+        self.contour = contour
+        self.R = R = int(num_runs)
+        n = sim.n
+        self.path, self.band_weights = _path_record(sim, bands_hz)
+        self.fast = bool(sim.fast) and HAVE_FUSED and self.path.kind >= 0 and contour == "exact"
+        self.paired = baseline is not None
+        rb = R if self.paired else 0
+        rt = R if keep_trials else 0
+        width = self.path.hi - self.path.lo
+        self.state = State(np.zeros((R, 2, n)), np.zeros((R, 2, n + 1)), np.zeros((R, n + 1)),
+                           np.zeros((R, 2, n + 1)), np.zeros((rb, 2, n)), np.zeros((rb, 2, n + 1)),
+                           np.zeros((R, 2, width)), np.zeros((rt, 2, n + 1)), np.zeros((rt, 2, n)))
+        nz = sim.task.noise
+        self.noise = Noise(np.zeros((R, 2, 4), dtype=np.uint64), float(nz.measurement_std_um),
+                           float(nz.disturbance_std_v))
+        self._streams: list[NoiseStream | None] = [None] * R
+        self.flags = np.zeros((2, R), dtype=bool)
+        tp = 2 if self.paired else 1
+        self._held = Outputs.empty(tp * R, R, self.band_weights.shape[1])
+        base = baseline if baseline is not None else sim.task.gains_for("ilc")
+        self.baseline = baseline
+        bq, aq, zq = butter_lowpass_batch(np.array([base.q_cutoff_hz]), base.q_order, sim.fs_hz)
+        self._base = (gain_row(base), bq[0], aq[0], zq[0], 3 * (base.q_order + 1))
+        self._start_cutoff = float(base.q_cutoff_hz)
+
+    @property
+    def nbands(self) -> int:
+        return self.band_weights.shape[1]
+
+    def start(self, idx: np.ndarray, seeds) -> Outputs:
+        """Start runs ``idx`` with noise seeds ``seeds`` (the state zeroed, the flags cleared)
+        and simulate their PI-only first trial (agent and baseline alike)."""
+        idx = np.asarray(idx, dtype=np.int64)
+        seeds = [int(s) for s in seeds]
+        if len(seeds) != len(idx):
+            raise ValueError(f"start got {len(seeds)} seeds for {len(idx)} runs")
+        self.noise.pcg[idx] = pcg64_spawn_array(seeds)
+        if not self.sim.fast:
+            for i, s in zip(idx.tolist(), seeds, strict=True):
+                self._streams[i] = NoiseStream(s)
+        for arr in self.state:
+            if arr.shape[0]:
+                arr[idx] = 0.0
+        self.flags[:, idx] = False
+        g = np.zeros((len(idx), GAIN_ROW))
+        g[:, 4] = self._start_cutoff
+        return self._advance(idx, g, -1, 2)
+
+    def step(self, idx: np.ndarray, g: np.ndarray, q_order: int) -> Outputs:
+        """One learning iteration of runs ``idx`` with gain rows ``g (len(idx), GAIN_ROW)``
+        (``schemes.gain_row``) and Q order ``q_order``."""
+        idx = np.asarray(idx, dtype=np.int64)
+        g = np.ascontiguousarray(g, dtype=float)
+        check_cutoffs(g[:, 4], self.sim.fs_hz)
+        return self._advance(idx, g, self.code, int(q_order))
+
+    def _advance(self, idx, g, code, q_order) -> Outputs:
+        k = len(idx)
+        tp = 2 if self.paired else 1
+        batch = Batch(idx, self.flags[0, idx], self.flags[1, idx])
+        laws = Laws(code, g, q_order, float(self.sim.fs_hz), self.paired, *self._base)
+        out = Outputs.empty(tp * k, k, self.nbands)
+        if self.fast:
+            fused_step(self.sim.plant, self.path, laws, self.noise, self.state, batch, out)
+        else:
+            self._batch_step(laws, batch, out)
+        _settle(batch, out, self.flags, self.state, self._held)
+        return out
+
+    # --- the batch path --------------------------------------------------------------------
+    def _batch_step(self, laws: Laws, batch: Batch, out: Outputs) -> None:
+        """The step by separate batch calls: inputs, trials, contour errors, metrics, state."""
+        sim, st = self.sim, self.state
+        idx = batch.idx
+        k = len(idx)
+        tp = 2 if laws.paired else 1
+        n = sim.n
+        lo, hi = self.path.lo, self.path.hi
+        uff = np.empty((tp * k, 2, n))
+        nz = np.empty((k, 2, n + 1))
+        dz = np.zeros((k, 2, n))
+        if sim.fast:
+            _batch_inputs(laws, self.noise, st, batch, uff, nz, dz)
+        else:
+            self._reference_inputs(laws, batch, uff, nz, dz)
+        noise = np.concatenate([nz] * tp)
+        dist = np.concatenate([dz] * tp) if self.noise.dist_std > 0 else np.zeros((0, 2, n))
+        y = np.empty((tp * k, 2, n + 1))
+        volt = np.empty((tp * k, 2, n))
+        run_trials(sim.plant, sim.reference, TrialIO(uff, noise, dist, y, volt, out.sat), sim.fast)
+        meas = y[:k] + nz
+        ce = contour_error(sim.path, meas, fast=sim.fast)
+        eps_w = contour_error(sim.path, y[..., lo:hi], fast=sim.fast).eps
+        metrics_rows(self.path, y, meas, volt, np.ascontiguousarray(eps_w), ce.eps, out)
+        st.u[idx] = uff[:k]
+        e = sim.reference - meas
+        if self.contour == "linear":
+            eps, direction = linear_contour_error(sim.normal, e), np.broadcast_to(sim.normal, e.shape)
+        else:
+            eps, direction = ce.eps, ce.direction
+        keep = ~batch.was
+        rows = idx[keep]
+        st.e[rows] = e[keep]
+        st.eps[rows] = eps[keep]
+        st.direction[rows] = direction[keep]
+        st.last_pos[rows] = y[:k][keep][..., lo:hi]
+        if st.position.shape[0]:
+            st.position[rows] = y[:k][keep]
+            st.voltage[rows] = volt[:k][keep]
+        if laws.paired:
+            st.u_base[idx] = uff[k:]
+            kb = ~batch.base_was
+            st.e_base[idx[kb]] = (sim.reference - (y[k:] + nz))[kb]
+
+    def _reference_inputs(self, laws: Laws, batch: Batch, uff, nz, dz) -> None:
+        """The batch path's inputs by the plain references: ``schemes.learning_update``'s NumPy
+        operations (SciPy's Butterworth Q) and NumPy's generators for the noise."""
+        st, sim = self.state, self.sim
+        idx = batch.idx
+        k = len(idx)
+        for j, r in enumerate(idx.tolist()):
+            if batch.was[j] or laws.scheme < 0:
+                uff[j] = 0.0
+            else:
+                gains = array_to_gains(laws.g[j], self.scheme, laws.q_order)
+                uff[j] = learning_update(self.scheme, gains, st.u[r], st.e[r], st.eps[r],
+                                         st.direction[r], fast=False, fs_hz=sim.fs_hz)
+        if laws.paired:
+            uff[k:] = learning_update("ilc", self.baseline, st.u_base[idx], st.e_base[idx],
+                                      st.eps[idx], st.direction[idx], fast=False, fs_hz=sim.fs_hz)
+            uff[k:][batch.base_was] = 0.0
+        nz[:], d = sim.draw_noise([self._streams[r] for r in idx.tolist()])
+        dz[:] = d
+
+
+def _batch_inputs_loop(laws, noise, state, batch, uff, nz, dz):
+    """The inputs of every run of ``batch`` (``fused._run_inputs``: update, Q, noise), row by
+    row, for the batch path: ``uff (T, 2, N)`` agent rows ``j``, baseline rows ``k + j``."""
+    k = batch.idx.shape[0]
+    tp = 2 if laws.paired else 1
+    n = uff.shape[2]
+    v = np.empty((tp, 2, n))
+    u2 = np.empty((tp, 2, n))
+    q = np.zeros((1, 3, laws.q_order + 1))
+    for j in range(k):
+        _run_inputs_c(j, laws, noise, state, batch, v, q[0], nz[j], dz[j])
+        _group_q_c(laws, 1, tp, q, v, u2, False)
+        for t in range(tp):
+            uff[j + t * k] = u2[t]
+
+
+def _settle_loop(batch, out, flags, state, held):
+    """Divergence after a step: a trial whose worst |tracking error| or |voltage| passes
+    ``DIVERGENCE_LIMIT_UM`` / ``DIVERGENCE_LIMIT_V`` (or is not finite) freezes its run (flag
+    set, learned input zeroed) and its metrics are kept in ``held`` (rows of the state: agent
+    r, baseline R + r); a run frozen before the step reports those kept metrics."""
+    k = batch.idx.shape[0]
+    R = flags.shape[1]
+    tp = out.rms_t.shape[0] // k if k else 1
+    for j in range(k):
+        r = batch.idx[j]
+        for t in range(tp):
+            row = j + t * k
+            hrow = r + t * R
+            was = batch.was[j] if t == 0 else batch.base_was[j]
+            if was:
+                _copy_trial(held, hrow, out, row)
+                if t == 0:
+                    _copy_run(held, r, out, j)
+            elif not (out.worst_e[row] <= DIVERGENCE_LIMIT_UM
+                      and out.worst_u[row] <= DIVERGENCE_LIMIT_V):
+                flags[t, r] = True
+                if t == 0:
+                    state.u[r] = 0.0
+                else:
+                    state.u_base[r] = 0.0
+                _copy_trial(out, row, held, hrow)
+                if t == 0:
+                    _copy_run(out, j, held, r)
+
+
+def _copy_trial(src, i, dst, o):
+    """A trial's row ``i`` of ``src`` into row ``o`` of ``dst`` (``records.Outputs``)."""
+    dst.rms_t[o] = src.rms_t[i]
+    dst.max_t[o] = src.max_t[i]
+    dst.worst_e[o] = src.worst_e[i]
+    dst.worst_u[o] = src.worst_u[i]
+    dst.sat[o] = src.sat[i]
+    dst.trk[o] = src.trk[i]
+
+
+def _copy_run(src, i, dst, o):
+    """A run's measured row ``i`` of ``src`` into row ``o`` of ``dst``."""
+    dst.rms_m[o] = src.rms_m[i]
+    dst.max_m[o] = src.max_m[i]
+    dst.trk_m[o] = src.trk_m[i]
+    dst.u_rms[o] = src.u_rms[i]
+    dst.u_max[o] = src.u_max[i]
+    dst.bands[o] = src.bands[i]
+
+
+_copy_trial = numba.njit(cache=True, nogil=True, inline="always")(_copy_trial)
+_copy_run = numba.njit(cache=True, nogil=True, inline="always")(_copy_run)
+_settle = numba.njit(cache=True, nogil=True)(_settle_loop)
+_batch_inputs = numba.njit(cache=True, nogil=True)(_batch_inputs_loop)

@@ -1,0 +1,318 @@
+"""The learning engine's step in one compiled call: learning update, Q filter, noise, the
+trials, contour errors and window metrics of every run, the runs spread over threads.
+
+``fused_step(plant, path, laws, noise, state, batch, out)`` (the records of
+``stage_env.records``) does what ``LearningEngine``'s batch path does by separate calls, with the
+same arithmetic in the same order, run by run: the update of each run's learned input
+(``schemes._update_row``; and of its lockstep ILC baseline's where ``laws.paired``) and its
+zero-phase Q filter (``schemes._filtfilt_row``; 8 rows at a time for second-order Q), the gauge
+noise and disturbance drawn from the run's own PCG64 state words
+(``seeding.pcg64_standard_normal``: NumPy's numbers; agent and baseline share them), the
+trials (``simulate._trial_loop``), the exact contour error of the agent's measured positions
+(the next update reads it) and of the true positions over the window, the window metrics
+(``_trial_metrics``) and the measured contour error's band RMS (``_band_rms``).
+
+The runs go in groups of one block of ``simulate.LANE_TRIALS`` (8) trials: 4 runs with their
+baselines, or 8 runs. Threads claim groups one at a time from both ends of the batch
+(``_fused_parallel_loop``). A last group of fewer runs fills its free trials with copies whose
+results are dropped (eight lanes cost what two scalar trials cost). The tests hold this path to
+the batch path.
+
+Path kinds: ``PATH_CIRCLE`` and ``PATH_SQUARE`` have a compiled nearest-point kernel; an engine
+on another path takes the batch path (the nearest point by ``Trajectory.nearest``).
+"""
+
+from __future__ import annotations
+
+import numba
+import numpy as np
+
+from .contour import _circle_kernel as _circle_c
+from .contour import _circle_lanes_kernel as _circle_lanes_c
+from .contour import _square_kernel as _square_c
+from .lanes import column8, fetch_add, load8, store_column8
+from .metrics import _band_rms_c, _measured_metrics_c, _trial_metrics_c
+from .records import TrialIO
+from .schemes import _biquad_c, _butter_rows, _even_extend_c, _filtfilt_row_c, _update_row_c
+from .seeding import HAVE_PCG64_KERNEL
+from .seeding import pcg64_standard_normal as _normal_c
+from .trial import LANE_TRIALS, _trial_general_c, _trial_lanes_c
+
+#: Path kinds the fused kernel knows.
+PATH_CIRCLE = 0
+PATH_SQUARE = 1
+#: Batches of at least this many runs are spread over threads.
+PARALLEL_MIN_RUNS = 4
+
+_inline = numba.njit(cache=True, nogil=True, inline="always")
+_compiled = numba.njit(cache=True, nogil=True)
+
+
+def _filtfilt16_order2(coef, p, x, ext, out):
+    """``schemes._filtfilt_row`` of the 16 rows of ``x (16, N)`` for second-order filters, row
+    ``i`` with ``coef[:, i]`` = (b0, b1, b2, a1, a2, zi0, zi1), all with pad length ``p``: the
+    rows as two vectors of 8 lanes, each lane with the arithmetic of ``_filtfilt_row`` in its
+    order, so the same numbers bit for bit (``ext``: scratch (16, N + 2 p)). Writes
+    ``out (16, N)``: the backward pass's samples between the two paddings, as they come."""
+    n = x.shape[1]
+    ln = n + 2 * p
+    for r in range(16):
+        _even_extend_c(x[r], p, ext[r])
+    ea, eb = ext[0:8], ext[8:16]
+    lo, hi = coef[:, 0:8], coef[:, 8:16]
+    b0a, b1a, b2a, a1a, a2a = load8(lo[0]), load8(lo[1]), load8(lo[2]), load8(lo[3]), load8(lo[4])
+    b0b, b1b, b2b, a1b, a2b = load8(hi[0]), load8(hi[1]), load8(hi[2]), load8(hi[3]), load8(hi[4])
+    zia0, zia1, zib0, zib1 = load8(lo[5]), load8(lo[6]), load8(hi[5]), load8(hi[6])
+    sa = column8(ea, 0)
+    sb = column8(eb, 0)
+    za0, za1 = zia0 * sa, zia1 * sa
+    zb0, zb1 = zib0 * sb, zib1 * sb
+    for k in range(ln):  # forward over the padded rows, in place
+        ya, za0, za1 = _biquad_c(b0a, b1a, b2a, a1a, a2a, column8(ea, k), za0, za1)
+        yb, zb0, zb1 = _biquad_c(b0b, b1b, b2b, a1b, a2b, column8(eb, k), zb0, zb1)
+        store_column8(ea, k, ya)
+        store_column8(eb, k, yb)
+    oa, ob = out[0:8], out[8:16]
+    sa = column8(ea, ln - 1)
+    sb = column8(eb, ln - 1)
+    za0, za1 = zia0 * sa, zia1 * sa
+    zb0, zb1 = zib0 * sb, zib1 * sb
+    for j in range(ln):  # backward: the samples between the paddings go straight to out
+        k = ln - 1 - j
+        ya, za0, za1 = _biquad_c(b0a, b1a, b2a, a1a, a2a, column8(ea, k), za0, za1)
+        yb, zb0, zb1 = _biquad_c(b0b, b1b, b2b, a1b, a2b, column8(eb, k), zb0, zb1)
+        if p <= k < p + n:
+            store_column8(oa, k - p, ya)
+            store_column8(ob, k - p, yb)
+
+
+def _run_inputs(j, laws, noise, state, batch, v, q, nz, dz):
+    """Run ``batch.idx[j]``'s updates before Q into ``v (tp, 2, N)`` (agent row 0, baseline row
+    1 where paired; zeros for a frozen run), its Q filter into ``q (3, order + 1)`` (b, a, zi),
+    and its gauge noise ``nz (2, N + 1)`` and disturbance ``dz (2, N)`` (left alone when there
+    is none), which agent and baseline share."""
+    r = batch.idx[j]
+    order = laws.q_order
+    _butter_rows(laws.g[j, 4:5], order, laws.fs, q[0:1], q[1:2], q[2:3, :order])
+    ts = 1.0 / laws.fs
+    if batch.was[j] or laws.scheme < 0:
+        v[0] = 0.0
+    else:
+        _update_row_c(laws.scheme, laws.g[j], state.u[r], state.e[r], state.eps[r],
+                      state.direction[r], ts, v[0])
+    if laws.paired:
+        if batch.base_was[j]:
+            v[1] = 0.0
+        else:
+            _update_row_c(0, laws.g_base, state.u_base[r], state.e_base[r], state.eps[r],
+                          state.direction[r], ts, v[1])
+    if noise.meas_std > 0.0:
+        _normal_c(noise.pcg[r, 0], nz, noise.meas_std)
+    else:
+        nz[:] = 0.0
+    if noise.dist_std > 0.0:
+        _normal_c(noise.pcg[r, 1], dz, noise.dist_std)
+
+
+def _group_q(laws, m, tp, q, v, uff, lanes):
+    """The zero-phase Q filter of the updates ``v (tp m, 2, N)`` of ``m`` runs into ``uff``:
+    trial row ``t`` of run ``t // tp`` with the run's Q (``q (runs, 3, order + 1)``) or, for a
+    baseline row, the baseline's; with ``lanes`` (a group of 8 trial rows) all 16 rows at once
+    when every filter is second order (``_filtfilt16_order2``), else row by row."""
+    n = v.shape[2]
+    order = laws.q_order
+    pad = 3 * (order + 1)
+    if lanes and order == 2 and (not laws.paired or (laws.bqzi.shape[0] == 2
+                                                      and laws.bqpad == pad)):
+        coef = np.empty((7, 16))
+        for c in range(16):
+            trial = c // 2
+            run = min(trial // tp, m - 1)
+            base = tp == 2 and trial % 2 == 1
+            for i in range(3):
+                coef[i, c] = laws.bqb[i] if base else q[run, 0, i]
+            for i in range(2):
+                coef[3 + i, c] = laws.bqa[i + 1] if base else q[run, 1, i + 1]
+                coef[5 + i, c] = laws.bqzi[i] if base else q[run, 2, i]
+        ext = np.empty((16, n + 2 * pad))
+        _filtfilt16_c(coef, pad, v.reshape(16, n), ext, uff.reshape(16, n))
+        return
+    pmax = max(pad, laws.bqpad)
+    ext = np.empty(n + 2 * pmax)
+    z = np.empty(max(order, laws.bqzi.shape[0]))
+    for trial in range(tp * m):
+        run = trial // tp
+        for a in range(2):
+            if tp == 2 and trial % 2 == 1:
+                _filtfilt_row_c(laws.bqb, laws.bqa, laws.bqzi, laws.bqpad, v[trial, a], ext, z,
+                                uff[trial, a])
+            else:
+                _filtfilt_row_c(q[run, 0], q[run, 1], q[run, 2, :order], pad, v[trial, a], ext,
+                                z, uff[trial, a])
+
+
+def _run_outputs(j, path, laws, state, batch, io, nz, out):
+    """Run ``batch.idx[j]``'s contour errors, metrics and next learning state from its trials
+    ``io`` (``records.TrialIO`` of its ``tp`` trials, agent first; ``nz (2, N + 1)``: the gauge
+    noise they share). Metrics rows: ``j`` for the agent, ``k + j`` for its baseline."""
+    k = batch.idx.shape[0]
+    r = batch.idx[j]
+    lo, hi = path.lo, path.hi
+    ref = path.ref
+    y = io.y
+    tp = y.shape[0]
+    n = io.uff.shape[2]
+    width = hi - lo
+    meas = np.empty((1, 2, n + 1))
+    for a in range(2):
+        for t in range(n + 1):
+            meas[0, a, t] = y[0, a, t] + nz[a, t]
+    frozen = batch.was[j]
+    if frozen:  # a frozen run keeps its state: its contour errors go to scratch
+        eps_m = np.empty((1, n + 1))
+        dir_m = np.empty((1, 2, n + 1))
+    else:  # straight into the learning state, which the next update reads
+        eps_m = state.eps[r:r + 1]
+        dir_m = state.direction[r:r + 1]
+    near = np.empty((tp, 2, n + 1))
+    eps_w = np.empty((tp, width))
+    dir_w = np.empty((tp, 2, width))
+    if path.kind == PATH_CIRCLE:
+        _circle_c(path.cx, path.cy, path.size, meas, eps_m, dir_m, near[:1])
+        _circle_lanes_c(path.cx, path.cy, path.size, y[:, :, lo:hi], eps_w, dir_w,
+                        near[:, :, :width])
+    else:
+        _square_c(path.cx, path.cy, path.size, meas, eps_m, dir_m, near[:1])
+        _square_c(path.cx, path.cy, path.size, y[:, :, lo:hi], eps_w, dir_w, near[:, :, :width])
+    for t in range(tp):
+        row = j + t * k
+        _trial_metrics_c(ref, y[t], eps_w[t], io.u[t], lo, hi, row, out)
+        out.sat[row] = io.sat[t]
+    _measured_metrics_c(ref, meas[0], eps_m[0], io.u[0], lo, hi, j, out)
+    if path.bins.shape[1] > 0:
+        _band_rms_c(eps_m[0, lo:hi], path.dft, path.bins, out.bands[j])
+    for a in range(2):
+        for s in range(n):
+            state.u[r, a, s] = io.uff[0, a, s]
+            if tp == 2:
+                state.u_base[r, a, s] = io.uff[1, a, s]
+    if not frozen:
+        for a in range(2):
+            for s in range(n + 1):
+                state.e[r, a, s] = ref[a, s] - meas[0, a, s]
+            for s in range(width):
+                state.last_pos[r, a, s] = y[0, a, lo + s]
+        if state.position.shape[0] > 0:
+            state.position[r] = y[0]
+            state.voltage[r] = io.u[0]
+    if tp == 2 and not batch.base_was[j]:
+        for a in range(2):
+            for s in range(n + 1):
+                state.e_base[r, a, s] = ref[a, s] - (y[1, a, s] + nz[a, s])
+
+
+def _fused_group(gi, plant, path, laws, noise, state, batch, out):
+    """Group ``gi`` of the fused step: ``LANE_TRIALS // tp`` runs (``tp`` = 2 trials per run
+    with a baseline, else 1), their trials in one call of the 8-trial vector kernel
+    (``simulate._trial_lanes_loop``; for plants of another state size the general kernel).
+    A last group of fewer runs fills its free trial rows with copies of its first trial."""
+    k = batch.idx.shape[0]
+    n = state.u.shape[2]
+    tp = 2 if laws.paired else 1
+    per = LANE_TRIALS // tp
+    j0 = per * gi
+    m = min(per, k - j0)
+    has_dist = noise.dist_std > 0.0
+    uff = np.empty((LANE_TRIALS, 2, n))
+    v = np.empty((LANE_TRIALS, 2, n)) if m == per else np.zeros((LANE_TRIALS, 2, n))
+    nz = np.empty((per, 2, n + 1))  # one row per run: agent and baseline share it
+    dz = np.empty((per if has_dist else 0, 2, n))
+    dscratch = np.empty((2, n))
+    q = np.zeros((per, 3, laws.q_order + 1))
+    for t in range(m):
+        _run_inputs_c(j0 + t, laws, noise, state, batch, v[tp * t:tp * t + tp], q[t], nz[t],
+                      dz[t] if has_dist else dscratch)
+    _group_q_c(laws, m, tp, q, v, uff, True)
+    for t in range(tp * m, LANE_TRIALS):
+        uff[t] = uff[0]
+    for t in range(m, per):
+        nz[t] = nz[0]
+        if has_dist:
+            dz[t] = dz[0]
+    y = np.empty((LANE_TRIALS, 2, n + 1))
+    volt = np.empty((LANE_TRIALS, 2, n))
+    sat = np.zeros(LANE_TRIALS, dtype=np.bool_)
+    if plant.A.shape[1] == 4:
+        _trial_lanes_c(plant, path.ref, TrialIO(uff, nz, dz, y, volt, sat), tp == 2)
+    else:  # one noise row per trial for the general kernel
+        nt = np.empty((tp * m, 2, n + 1))
+        dt = np.empty((tp * m if has_dist else 0, 2, n))
+        for t in range(tp * m):
+            nt[t] = nz[t // tp]
+            if has_dist:
+                dt[t] = dz[t // tp]
+        _trial_general_c(plant, path.ref, TrialIO(uff[:tp * m], nt, dt, y[:tp * m],
+                                                  volt[:tp * m], sat[:tp * m]))
+    for t in range(m):
+        s = tp * t
+        io = TrialIO(uff[s:s + tp], nz[t:t + 1], dz, y[s:s + tp], volt[s:s + tp], sat[s:s + tp])
+        _run_outputs_c(j0 + t, path, laws, state, batch, io, nz[t], out)
+
+
+def _fused_serial_loop(plant, path, laws, noise, state, batch, out):
+    """The fused step, group after group on the calling thread."""
+    per = LANE_TRIALS // (2 if laws.paired else 1)
+    for gi in range((batch.idx.shape[0] + per - 1) // per):
+        _fused_group_c(gi, plant, path, laws, noise, state, batch, out)
+
+
+def _fused_parallel_loop(nthreads, counter, plant, path, laws, noise, state, batch, out):
+    """The fused step, the groups spread over Numba's threads.
+
+    The groups are handed out dynamically, from both ends: each of ``nthreads`` threads claims
+    one group at a time (``counter (3,) int64``: claims so far, next group from the front, one
+    past the next from the back; ``lanes.fetch_add``), the even threads from the front and the
+    odd ones from the back. A thread that the machine slows down (a shared VM's vCPU taken
+    away for a while) then does fewer groups instead of holding up the step; when the threads
+    keep pace, each takes the same runs as in the last step, whose learning state is still in
+    its core's cache. Each group reads and writes only its own runs' rows, so the numbers do
+    not depend on which thread took it."""
+    per = LANE_TRIALS // (2 if laws.paired else 1)
+    ngroups = (batch.idx.shape[0] + per - 1) // per
+    counter[0] = 0
+    counter[1] = 0
+    counter[2] = ngroups
+    for w in numba.prange(min(nthreads, ngroups)):
+        while fetch_add(counter[0:1], 1) < ngroups:
+            if w % 2 == 0:
+                gi = fetch_add(counter[1:2], 1)
+            else:
+                gi = fetch_add(counter[2:3], -1) - 1
+            _fused_group_c(gi, plant, path, laws, noise, state, batch, out)
+
+
+_filtfilt16_c = _compiled(_filtfilt16_order2)
+_run_inputs_c = _compiled(_run_inputs)
+_group_q_c = _compiled(_group_q)
+_run_outputs_c = _compiled(_run_outputs)
+_fused_group_c = _compiled(_fused_group)
+# two functions, not one compiled twice: Numba's cache keys a function by its source, so a
+# parallel and a serial build of one function would share (and overwrite) one entry
+_fused_parallel = numba.njit(cache=True, nogil=True, parallel=True)(_fused_parallel_loop)
+_fused_serial = _compiled(_fused_serial_loop)
+
+
+def fused_step(plant, path, laws, noise, state, batch, out) -> None:
+    """One learning iteration of the runs of ``batch`` in one compiled call (the records of
+    ``stage_env.records``; writes ``state`` rows ``batch.idx``, ``noise.pcg`` and ``out``).
+    Batches of fewer than ``PARALLEL_MIN_RUNS`` runs stay on the calling thread (waking the
+    thread pool costs more than it saves)."""
+    if batch.idx.shape[0] < PARALLEL_MIN_RUNS:
+        _fused_serial(plant, path, laws, noise, state, batch, out)
+    else:
+        _fused_parallel(numba.get_num_threads(), np.empty(3, dtype=np.int64), plant, path, laws,
+                        noise, state, batch, out)
+
+
+#: Whether the fused step can run (a Numba whose PCG64 tables the noise kernel reads).
+HAVE_FUSED = bool(HAVE_PCG64_KERNEL)

@@ -1,0 +1,170 @@
+"""The named records that carry the learning engine's state through its kernels.
+
+Each record is a ``NamedTuple`` of arrays and scalars, so the same object is read by plain
+Python and passed whole to Numba-compiled kernels (Numba types a named tuple field by field; a
+field read costs what a positional argument costs). A kernel's signature names the records it
+reads and the ones it writes; no kernel takes more than about ten parameters.
+
+Shapes: ``R`` runs of the engine, ``k`` runs of one step (rows ``Batch.idx`` of the state),
+``T`` trials of one step (``k``, or ``2 k`` with a lockstep baseline: agent rows ``0 ... k - 1``,
+baseline rows ``k ... 2 k - 1``), ``N`` input samples of a trial (positions have ``N + 1``),
+``W`` samples of the measurement window, ``ns`` states per axis.
+"""
+
+from __future__ import annotations
+
+from typing import NamedTuple
+
+import numpy as np
+
+
+class Plant(NamedTuple):
+    """The truth plant of both axes in closed loop with the PI feedback, at rest at the start.
+
+    ``A (2, ns, ns)``, ``B (2, ns)``, ``C (2, ns)``: the discrete axes; ``cpl (2, 2)``: output
+    coupling; ``c0, c1 (2,)``: PI coefficients (``f_k = f_(k-1) + c0 e_k + c1 e_(k-1)``);
+    ``ulim``: |voltage| limit [V] (inf: none); ``hyst (4,)``: Bouc-Wen on (1.0 / 0.0), a, b, g;
+    ``x0 (2, ns)``: initial state; ``uf0 (2,)``: initial PI output [V].
+    """
+
+    A: np.ndarray
+    B: np.ndarray
+    C: np.ndarray
+    cpl: np.ndarray
+    c0: np.ndarray
+    c1: np.ndarray
+    ulim: float
+    hyst: np.ndarray
+    x0: np.ndarray
+    uf0: np.ndarray
+
+
+class TrialIO(NamedTuple):
+    """One batch of trials: inputs ``uff (T, 2, N)`` [V], gauge noise ``noise (T, 2, N + 1)``
+    [um] and input disturbance ``dist (T, 2, N)`` [V] (no rows: none), and what the trial
+    writes: positions ``y (T, 2, N + 1)`` [um], voltages ``u (T, 2, N)`` [V] and saturation
+    flags ``sat (T,)``."""
+
+    uff: np.ndarray
+    noise: np.ndarray
+    dist: np.ndarray
+    y: np.ndarray
+    u: np.ndarray
+    sat: np.ndarray
+
+
+class Path(NamedTuple):
+    """The reference and what the compiled contour error and metrics need of the path.
+
+    ``ref (2, N + 1)`` [um]; ``kind``: ``PATH_CIRCLE`` or ``PATH_SQUARE`` (``fused``);
+    ``cx, cy`` its centre, ``size`` its radius or half side [um]; ``lo, hi``: the measurement
+    window (samples ``lo ... hi - 1``); ``dft (2, (W - 1) // 2, nbins)`` and ``bins (2, nbins)``:
+    the band-feature tables (``engine.band_tables``; no bins: no band features).
+    """
+
+    ref: np.ndarray
+    kind: int
+    cx: float
+    cy: float
+    size: float
+    lo: int
+    hi: int
+    dft: np.ndarray
+    bins: np.ndarray
+
+
+class Laws(NamedTuple):
+    """The learning laws of one step.
+
+    ``scheme``: the agent's scheme code (``schemes.SCHEME_CODES``); ``g (k, GAIN_ROW)``: its gain
+    row per run (column 4 the Q cutoff); ``q_order``: its Q order; ``fs``: the sample rate [Hz];
+    ``paired``: a lockstep ``ilc`` baseline runs beside each agent run, with the gain row
+    ``g_base (GAIN_ROW,)`` and the Q filter ``bqb, bqa (order + 1,)``, ``bqzi (order,)``, pad
+    length ``bqpad``.
+    """
+
+    scheme: int
+    g: np.ndarray
+    q_order: int
+    fs: float
+    paired: bool
+    g_base: np.ndarray
+    bqb: np.ndarray
+    bqa: np.ndarray
+    bqzi: np.ndarray
+    bqpad: int
+
+
+class Noise(NamedTuple):
+    """Each run's noise: ``pcg (R, 2, 4) uint64``, the PCG64 state words of its gauge-noise and
+    disturbance streams (``seeding.pcg64_spawn_array``; the kernels draw NumPy's numbers from
+    them and write them back), and the two standard deviations [um], [V]."""
+
+    pcg: np.ndarray
+    meas_std: float
+    dist_std: float
+
+
+class State(NamedTuple):
+    """The learning state of every run, read by the next update and written by the step.
+
+    ``u (R, 2, N)``: the last trial's learned input [V]; ``e (R, 2, N + 1)``: its measured
+    tracking error [um]; ``eps (R, N + 1)`` and ``direction (R, 2, N + 1)``: its measured
+    contour error and direction; ``u_base``, ``e_base``: the baseline's (no rows unless paired);
+    ``last_pos (R, 2, W)``: the agent's true position over the window [um]; ``position
+    (R, 2, N + 1)`` [um] and ``voltage (R, 2, N)`` [V]: its last whole trial (no rows unless
+    the engine keeps trials).
+    """
+
+    u: np.ndarray
+    e: np.ndarray
+    eps: np.ndarray
+    direction: np.ndarray
+    u_base: np.ndarray
+    e_base: np.ndarray
+    last_pos: np.ndarray
+    position: np.ndarray
+    voltage: np.ndarray
+
+
+class Batch(NamedTuple):
+    """The runs of one step: ``idx (k,) int64`` (rows of the state) and which of them are frozen
+    (diverged before the step): ``was (k,)`` the agent's, ``base_was (k,)`` the baseline's. A
+    frozen run's trial is simulated with a zero input and its learning state is kept."""
+
+    idx: np.ndarray
+    was: np.ndarray
+    base_was: np.ndarray
+
+
+class Outputs(NamedTuple):
+    """What one step measures, per trial (rows ``T``: agent rows, then baseline rows) or per run
+    (rows ``k``, the agent's): window metrics, capped at ``METRIC_CAP`` and never NaN.
+
+    ``rms_t, max_t (T,)``: true contour RMS and max [um]; ``worst_e, worst_u (T,)``: largest
+    |tracking error| [um] and |voltage| [V] over the whole trial (NaN and inf count as inf);
+    ``sat (T,)``; ``trk (T, 2)``: true tracking RMS per axis [um]; ``rms_m, max_m (k,)``: the
+    measured contour RMS and max; ``trk_m (k, 2)``: measured tracking RMS; ``u_rms, u_max
+    (k, 2)``: the voltage's RMS and peak [V]; ``bands (k, nbands)``: the measured contour
+    error's RMS per band [um].
+    """
+
+    rms_t: np.ndarray
+    max_t: np.ndarray
+    worst_e: np.ndarray
+    worst_u: np.ndarray
+    sat: np.ndarray
+    trk: np.ndarray
+    rms_m: np.ndarray
+    max_m: np.ndarray
+    trk_m: np.ndarray
+    u_rms: np.ndarray
+    u_max: np.ndarray
+    bands: np.ndarray
+
+    @classmethod
+    def empty(cls, trials: int, runs: int, nbands: int) -> Outputs:
+        z = np.empty
+        return cls(z(trials), z(trials), z(trials), z(trials), np.zeros(trials, dtype=np.bool_),
+                   z((trials, 2)), z(runs), z(runs), z((runs, 2)), z((runs, 2)), z((runs, 2)),
+                   z((runs, nbands)))
