@@ -94,8 +94,13 @@ def linear_contour_error(normal: np.ndarray, tracking_error: np.ndarray) -> np.n
     return np.einsum("...in,in->...n", tracking_error, normal)
 
 
-def _finish(px, py, qx, qy, nx, ny, out_eps, out_dir, out_near, r, k):
-    """Sign, direction and nearest point of point p with nearest point q and left normal n."""
+def _finish(p, q, nrm, out, r, k):
+    """Sign, direction and nearest point of point ``p = (px, py)`` with nearest point ``q`` and
+    left normal ``nrm``, written at (r, k) of ``out = (eps, direction, nearest)``."""
+    px, py = p
+    qx, qy = q
+    nx, ny = nrm
+    out_eps, out_dir, out_near = out
     vx = qx - px
     vy = qy - py
     dist = np.sqrt(vx * vx + vy * vy)
@@ -125,8 +130,8 @@ def _circle_point(cx, cy, radius, pts, out_eps, out_dir, out_near, r, k):
     else:
         ux = 1.0
         uy = 0.0
-    _finish_c(px, py, cx + radius * ux, cy + radius * uy, -ux, -uy, out_eps, out_dir, out_near,
-              r, k)
+    _finish_c((px, py), (cx + radius * ux, cy + radius * uy), (-ux, -uy),
+              (out_eps, out_dir, out_near), r, k)
 
 
 def _circle_loop(cx, cy, radius, pts, out_eps, out_dir, out_near):
@@ -204,7 +209,8 @@ def _square_loop(cx, cy, h, pts, out_eps, out_dir, out_near):
             nx = -np.sign(qx) if _isclose_c(abs(qx), h) else 0.0
             ny = -np.sign(qy) if _isclose_c(abs(qy), h) else 0.0
             nn = np.sqrt(nx * nx + ny * ny)
-            _finish_c(px, py, qx + cx, qy + cy, nx / nn, ny / nn, out_eps, out_dir, out_near, r, k)
+            _finish_c((px, py), (qx + cx, qy + cy), (nx / nn, ny / nn), (out_eps, out_dir, out_near),
+                      r, k)
 
 
 try:  # pragma: no cover - exercised implicitly

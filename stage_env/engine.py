@@ -34,9 +34,17 @@ import numba
 import numpy as np
 
 from .contour import contour_error, linear_contour_error
-from .fused import HAVE_FUSED, PATH_CIRCLE, PATH_SQUARE, _group_q_c, _run_inputs_c, fused_step
+from .fused import (
+    HAVE_FUSED,
+    PATH_CIRCLE,
+    PATH_SQUARE,
+    _group_q_c,
+    _run_inputs_c,
+    fused_step,
+    settle,
+)
 from .gains import GainSet
-from .metrics import DIVERGENCE_LIMIT_UM, DIVERGENCE_LIMIT_V, band_tables, metrics_rows
+from .metrics import band_tables, metrics_rows
 from .records import Batch, Laws, Noise, Outputs, Path, State, TrialIO
 from .schemes import (
     GAIN_ROW,
@@ -152,25 +160,29 @@ class LearningEngine:
         g[:, 4] = self._start_cutoff
         return self._advance(idx, g, -1, 2)
 
-    def step(self, idx: np.ndarray, g: np.ndarray, q_order: int) -> Outputs:
+    def step(self, idx: np.ndarray, g: np.ndarray, q_order: int, out: Outputs | None = None
+             ) -> Outputs:
         """One learning iteration of runs ``idx`` with gain rows ``g (len(idx), GAIN_ROW)``
-        (``schemes.gain_row``) and Q order ``q_order``."""
+        (``schemes.gain_row``) and Q order ``q_order``; ``out``: the outputs of an earlier step
+        of as many runs to write over (a caller that copies them out), else new ones."""
         idx = np.asarray(idx, dtype=np.int64)
         g = np.ascontiguousarray(g, dtype=float)
         check_cutoffs(g[:, 4], self.sim.fs_hz)
-        return self._advance(idx, g, self.code, int(q_order))
+        return self._advance(idx, g, self.code, int(q_order), out)
 
-    def _advance(self, idx, g, code, q_order) -> Outputs:
+    def _advance(self, idx, g, code, q_order, out=None) -> Outputs:
         k = len(idx)
         tp = 2 if self.paired else 1
         batch = Batch(idx, self.flags[0, idx], self.flags[1, idx])
         laws = Laws(code, g, q_order, float(self.sim.fs_hz), self.paired, *self._base)
-        out = Outputs.empty(tp * k, k, self.nbands)
+        if out is None or out.rms_m.shape[0] != k:
+            out = Outputs.empty(tp * k, k, self.nbands)
         if self.fast:
-            fused_step(self.sim.plant, self.path, laws, self.noise, self.state, batch, out)
+            fused_step(self.sim.plant, self.path, laws, self.noise, self.state, batch, out,
+                       self._held, self.flags)
         else:
             self._batch_step(laws, batch, out)
-        _settle(batch, out, self.flags, self.state, self._held)
+            settle(batch, out, self.flags, self.state, self._held)
         return out
 
     # --- the batch path --------------------------------------------------------------------
@@ -255,57 +267,4 @@ def _batch_inputs_loop(laws, noise, state, batch, uff, nz, dz):
             uff[j + t * k] = u2[t]
 
 
-def _settle_loop(batch, out, flags, state, held):
-    """Divergence after a step: a trial whose worst |tracking error| or |voltage| passes
-    ``DIVERGENCE_LIMIT_UM`` / ``DIVERGENCE_LIMIT_V`` (or is not finite) freezes its run (flag
-    set, learned input zeroed) and its metrics are kept in ``held`` (rows of the state: agent
-    r, baseline R + r); a run frozen before the step reports those kept metrics."""
-    k = batch.idx.shape[0]
-    R = flags.shape[1]
-    tp = out.rms_t.shape[0] // k if k else 1
-    for j in range(k):
-        r = batch.idx[j]
-        for t in range(tp):
-            row = j + t * k
-            hrow = r + t * R
-            was = batch.was[j] if t == 0 else batch.base_was[j]
-            if was:
-                _copy_trial(held, hrow, out, row)
-                if t == 0:
-                    _copy_run(held, r, out, j)
-            elif not (out.worst_e[row] <= DIVERGENCE_LIMIT_UM
-                      and out.worst_u[row] <= DIVERGENCE_LIMIT_V):
-                flags[t, r] = True
-                if t == 0:
-                    state.u[r] = 0.0
-                else:
-                    state.u_base[r] = 0.0
-                _copy_trial(out, row, held, hrow)
-                if t == 0:
-                    _copy_run(out, j, held, r)
-
-
-def _copy_trial(src, i, dst, o):
-    """A trial's row ``i`` of ``src`` into row ``o`` of ``dst`` (``records.Outputs``)."""
-    dst.rms_t[o] = src.rms_t[i]
-    dst.max_t[o] = src.max_t[i]
-    dst.worst_e[o] = src.worst_e[i]
-    dst.worst_u[o] = src.worst_u[i]
-    dst.sat[o] = src.sat[i]
-    dst.trk[o] = src.trk[i]
-
-
-def _copy_run(src, i, dst, o):
-    """A run's measured row ``i`` of ``src`` into row ``o`` of ``dst``."""
-    dst.rms_m[o] = src.rms_m[i]
-    dst.max_m[o] = src.max_m[i]
-    dst.trk_m[o] = src.trk_m[i]
-    dst.u_rms[o] = src.u_rms[i]
-    dst.u_max[o] = src.u_max[i]
-    dst.bands[o] = src.bands[i]
-
-
-_copy_trial = numba.njit(cache=True, nogil=True, inline="always")(_copy_trial)
-_copy_run = numba.njit(cache=True, nogil=True, inline="always")(_copy_run)
-_settle = numba.njit(cache=True, nogil=True)(_settle_loop)
 _batch_inputs = numba.njit(cache=True, nogil=True)(_batch_inputs_loop)

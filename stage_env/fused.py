@@ -31,7 +31,13 @@ from .contour import _circle_kernel as _circle_c
 from .contour import _circle_lanes_kernel as _circle_lanes_c
 from .contour import _square_kernel as _square_c
 from .lanes import column8, fetch_add, load8, store_column8
-from .metrics import _band_rms_c, _measured_metrics_c, _trial_metrics_c
+from .metrics import (
+    DIVERGENCE_LIMIT_UM,
+    DIVERGENCE_LIMIT_V,
+    _band_rms_c,
+    _measured_metrics_c,
+    _trial_metrics_c,
+)
 from .records import TrialIO
 from .schemes import _biquad_c, _butter_rows, _even_extend_c, _filtfilt_row_c, _update_row_c
 from .seeding import HAVE_PCG64_KERNEL
@@ -211,6 +217,56 @@ def _run_outputs(j, path, laws, state, batch, io, nz, out):
                 state.e_base[r, a, s] = ref[a, s] - (y[1, a, s] + nz[a, s])
 
 
+def _settle_loop(batch, out, flags, state, held):
+    """Divergence after a step: a trial whose worst |tracking error| or |voltage| passes
+    ``DIVERGENCE_LIMIT_UM`` / ``DIVERGENCE_LIMIT_V`` (or is not finite) freezes its run (flag
+    set, learned input zeroed) and its metrics are kept in ``held`` (rows of the state: agent
+    r, baseline R + r); a run frozen before the step reports those kept metrics."""
+    k = batch.idx.shape[0]
+    R = flags.shape[1]
+    tp = out.rms_t.shape[0] // k if k else 1
+    for j in range(k):
+        r = batch.idx[j]
+        for t in range(tp):
+            row = j + t * k
+            hrow = r + t * R
+            was = batch.was[j] if t == 0 else batch.base_was[j]
+            if was:
+                _copy_trial(held, hrow, out, row)
+                if t == 0:
+                    _copy_run(held, r, out, j)
+            elif not (out.worst_e[row] <= DIVERGENCE_LIMIT_UM
+                      and out.worst_u[row] <= DIVERGENCE_LIMIT_V):
+                flags[t, r] = True
+                if t == 0:
+                    state.u[r] = 0.0
+                else:
+                    state.u_base[r] = 0.0
+                _copy_trial(out, row, held, hrow)
+                if t == 0:
+                    _copy_run(out, j, held, r)
+
+
+def _copy_trial(src, i, dst, o):
+    """A trial's row ``i`` of ``src`` into row ``o`` of ``dst`` (``records.Outputs``)."""
+    dst.rms_t[o] = src.rms_t[i]
+    dst.max_t[o] = src.max_t[i]
+    dst.worst_e[o] = src.worst_e[i]
+    dst.worst_u[o] = src.worst_u[i]
+    dst.sat[o] = src.sat[i]
+    dst.trk[o] = src.trk[i]
+
+
+def _copy_run(src, i, dst, o):
+    """A run's measured row ``i`` of ``src`` into row ``o`` of ``dst``."""
+    dst.rms_m[o] = src.rms_m[i]
+    dst.max_m[o] = src.max_m[i]
+    dst.trk_m[o] = src.trk_m[i]
+    dst.u_rms[o] = src.u_rms[i]
+    dst.u_max[o] = src.u_max[i]
+    dst.bands[o] = src.bands[i]
+
+
 def _fused_group(gi, plant, path, laws, noise, state, batch, out):
     """Group ``gi`` of the fused step: ``LANE_TRIALS // tp`` runs (``tp`` = 2 trials per run
     with a baseline, else 1), their trials in one call of the 8-trial vector kernel
@@ -224,7 +280,8 @@ def _fused_group(gi, plant, path, laws, noise, state, batch, out):
     m = min(per, k - j0)
     has_dist = noise.dist_std > 0.0
     uff = np.empty((LANE_TRIALS, 2, n))
-    v = np.empty((LANE_TRIALS, 2, n)) if m == per else np.zeros((LANE_TRIALS, 2, n))
+    v = np.empty((LANE_TRIALS, 2, n))
+    v[tp * m:] = 0.0  # a short group's free rows (filtered, then replaced by copies)
     nz = np.empty((per, 2, n + 1))  # one row per run: agent and baseline share it
     dz = np.empty((per if has_dist else 0, 2, n))
     dscratch = np.empty((2, n))
@@ -259,28 +316,28 @@ def _fused_group(gi, plant, path, laws, noise, state, batch, out):
         _run_outputs_c(j0 + t, path, laws, state, batch, io, nz[t], out)
 
 
-def _fused_serial_loop(plant, path, laws, noise, state, batch, out):
-    """The fused step, group after group on the calling thread."""
+def _fused_serial_loop(plant, path, laws, noise, state, batch, out, held, flags):
+    """The fused step, group after group on the calling thread, then ``settle``."""
     per = LANE_TRIALS // (2 if laws.paired else 1)
     for gi in range((batch.idx.shape[0] + per - 1) // per):
         _fused_group_c(gi, plant, path, laws, noise, state, batch, out)
+    _settle_c(batch, out, flags, state, held)
 
 
-def _fused_parallel_loop(nthreads, counter, plant, path, laws, noise, state, batch, out):
+def _fused_parallel_loop(nthreads, plant, path, laws, noise, state, batch, out, held, flags):
     """The fused step, the groups spread over Numba's threads.
 
     The groups are handed out dynamically, from both ends: each of ``nthreads`` threads claims
-    one group at a time (``counter (3,) int64``: claims so far, next group from the front, one
+    one group at a time (a counter of three: claims so far, next group from the front, one
     past the next from the back; ``lanes.fetch_add``), the even threads from the front and the
     odd ones from the back. A thread that the machine slows down (a shared VM's vCPU taken
     away for a while) then does fewer groups instead of holding up the step; when the threads
     keep pace, each takes the same runs as in the last step, whose learning state is still in
     its core's cache. Each group reads and writes only its own runs' rows, so the numbers do
-    not depend on which thread took it."""
+    not depend on which thread took it. Then ``settle``."""
     per = LANE_TRIALS // (2 if laws.paired else 1)
     ngroups = (batch.idx.shape[0] + per - 1) // per
-    counter[0] = 0
-    counter[1] = 0
+    counter = np.zeros(3, dtype=np.int64)
     counter[2] = ngroups
     for w in numba.prange(min(nthreads, ngroups)):
         while fetch_add(counter[0:1], 1) < ngroups:
@@ -289,6 +346,7 @@ def _fused_parallel_loop(nthreads, counter, plant, path, laws, noise, state, bat
             else:
                 gi = fetch_add(counter[2:3], -1) - 1
             _fused_group_c(gi, plant, path, laws, noise, state, batch, out)
+    _settle_c(batch, out, flags, state, held)
 
 
 _filtfilt16_c = _compiled(_filtfilt16_order2)
@@ -296,22 +354,30 @@ _run_inputs_c = _compiled(_run_inputs)
 _group_q_c = _compiled(_group_q)
 _run_outputs_c = _compiled(_run_outputs)
 _fused_group_c = _compiled(_fused_group)
+_copy_trial = _inline(_copy_trial)
+_copy_run = _inline(_copy_run)
+_settle_c = _compiled(_settle_loop)
+#: ``settle(batch, out, flags, state, held)``: a step's divergence judgement (``_settle_loop``)
+settle = _settle_c
 # two functions, not one compiled twice: Numba's cache keys a function by its source, so a
 # parallel and a serial build of one function would share (and overwrite) one entry
 _fused_parallel = numba.njit(cache=True, nogil=True, parallel=True)(_fused_parallel_loop)
 _fused_serial = _compiled(_fused_serial_loop)
 
 
-def fused_step(plant, path, laws, noise, state, batch, out) -> None:
+def fused_step(plant, path, laws, noise, state, batch, out, held, flags) -> None:
     """One learning iteration of the runs of ``batch`` in one compiled call (the records of
-    ``stage_env.records``; writes ``state`` rows ``batch.idx``, ``noise.pcg`` and ``out``).
-    Batches of fewer than ``PARALLEL_MIN_RUNS`` runs stay on the calling thread (waking the
-    thread pool costs more than it saves)."""
-    if batch.idx.shape[0] < PARALLEL_MIN_RUNS:
-        _fused_serial(plant, path, laws, noise, state, batch, out)
+    ``stage_env.records``; writes ``state`` rows ``batch.idx``, ``noise.pcg``, ``out`` and,
+    through ``settle``, ``flags`` and ``held``). A batch of one group, or of fewer than
+    ``PARALLEL_MIN_RUNS`` runs, stays on the calling thread (waking the thread pool costs
+    more than it saves)."""
+    per = LANE_TRIALS // (2 if laws.paired else 1)
+    k = batch.idx.shape[0]
+    if k < PARALLEL_MIN_RUNS or k <= per:
+        _fused_serial(plant, path, laws, noise, state, batch, out, held, flags)
     else:
-        _fused_parallel(numba.get_num_threads(), np.empty(3, dtype=np.int64), plant, path, laws,
-                        noise, state, batch, out)
+        _fused_parallel(numba.get_num_threads(), plant, path, laws, noise, state, batch, out, held,
+                        flags)
 
 
 #: Whether the fused step can run (a Numba whose PCG64 tables the noise kernel reads).

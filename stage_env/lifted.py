@@ -135,11 +135,16 @@ def _iir2_loop(b, a, zi, x, out, backward):
                 out[r, k] = yk
 
 
-def _matvec_loop(bp, ap, v, kp, kd, ki_ts, cc, kpe, kde, cphi, k, c, qb, qa, qzi, qpad, out):
+def _matvec_loop(loop, gains, q, v, out):
     """``LiftedSystem.matvec`` in one compiled call: the same operations in the same order, so
-    the same numbers bit for bit (a test checks). ``bp, ap (2, m)``: the closed loops' lfilter
-    coefficients; ``v, out (2, N)``; ``k, c (2, N)``; ``qb, qa (2, mq + 1)``, ``qzi (2, mq)``: Q
-    (the same filter on both rows), even-padded by ``qpad``."""
+    the same numbers bit for bit (a test checks). ``loop = (bp, ap)``, ``(2, m)``: the closed
+    loops' lfilter coefficients; ``gains = (kp, kd, ki_ts, cc, kpe, kde, cphi, k, c)``: the
+    learning gains per axis, whether cross-coupled, its gains and nonlinear factor, and the
+    directions ``k, c (2, N)``; ``q = (qb, qa, qzi, qpad)``: Q (``qb, qa (2, mq + 1)``, ``qzi
+    (2, mq)``, the same filter on both rows), even-padded by ``qpad``; ``v, out (2, N)``."""
+    bp, ap = loop
+    kp, kd, ki_ts, cc, kpe, kde, cphi, k, c = gains
+    qb, qa, qzi, qpad = q
     n = v.shape[1]
     ext = np.empty((2, n + 1))
     for a in range(2):
@@ -185,12 +190,16 @@ def _matvec_loop(bp, ap, v, kp, kd, ki_ts, cc, kpe, kde, cphi, k, c, qb, qa, qzi
             out[a, t] = qext[a, p + t]
 
 
-def _rmatvec_loop(bp, ap, w, kp, kd, ki_ts, cc, kpe, kde, cphi, k, c, qb, qa, g0, qpad, out):
+def _rmatvec_loop(loop, gains, q, w, out):
     """``LiftedSystem.rmatvec`` in one compiled call: the operations of ``rmatvec_numpy`` in
     their order, except the two inner products of Q's adjoint with its zero-input response
     ``g0``, summed here in order rather than by BLAS (so equal to rounding, about 1e-16
     relative, not necessarily bit for bit; M^T enters only the norms and the weighted-norm
-    bound, never Arnoldi's radius). ``w, out (2, N)``; the rest as ``_matvec_loop``."""
+    bound, never Arnoldi's radius). ``w, out (2, N)``; ``q = (qb, qa, g0, qpad)``; the rest as
+    ``_matvec_loop``."""
+    bp, ap = loop
+    kp, kd, ki_ts, cc, kpe, kde, cphi, k, c = gains
+    qb, qa, g0, qpad = q
     n = w.shape[1]
     p = qpad
     ln = n + 2 * p
@@ -355,8 +364,8 @@ class LiftedSystem:
             return self.matvec_numpy(v)
         out = np.empty((2, self.n))
         v = np.ascontiguousarray(np.asarray(v, dtype=float).reshape(2, self.n))
-        _matvec_c(self._bp, self._ap, v, *self._gain_args, self._qb2, self._qa2, self._qzi2,
-                  self.q.padlen, out)
+        _matvec_c((self._bp, self._ap), self._gain_args,
+                  (self._qb2, self._qa2, self._qzi2, self.q.padlen), v, out)
         return out.ravel()
 
     def matvec_numpy(self, v: np.ndarray) -> np.ndarray:
@@ -378,8 +387,8 @@ class LiftedSystem:
         out = np.empty((2, self.n))
         w = np.ascontiguousarray(np.asarray(w, dtype=float).reshape(2, self.n))
         g0 = self.q._zero_input_response(self.n + 2 * self.q.padlen)
-        _rmatvec_c(self._bp, self._ap, w, *self._gain_args, self._qb2, self._qa2, g0,
-                   self.q.padlen, out)
+        _rmatvec_c((self._bp, self._ap), self._gain_args, (self._qb2, self._qa2, g0, self.q.padlen),
+                   w, out)
         return out.ravel()
 
     def rmatvec_numpy(self, w: np.ndarray) -> np.ndarray:

@@ -483,9 +483,12 @@ def _cc_lanes_loop(cc, ckd, alpha, delta, eps, direction, out, full):
         store8_at(x1, j, load8_at(x1, j) + load8_at(d1, j + 1) * s)
 
 
-def _learning_update_loop(scheme, g, u, e, eps, direction, ts, b, a, zi, p, out):
-    """``learning_update`` of every run (rows of u (R, 2, N) ...) with one gain row ``g`` and
-    one Q filter (b, a, zi, pad length p): ``_update_row``, then ``_filtfilt_row`` per axis."""
+def _learning_update_loop(scheme, g, rows, ts, qf, out):
+    """``learning_update`` of every run (``rows = (u, e, eps, direction)``, each with a leading
+    axis of runs) with one gain row ``g`` and one Q filter ``qf = (b, a, zi, pad length p)``:
+    ``_update_row``, then ``_filtfilt_row`` per axis."""
+    u, e, eps, direction = rows
+    b, a, zi, p = qf
     n = u.shape[2]
     v = np.empty((2, n))
     ext = np.empty(n + 2 * p)
@@ -610,8 +613,9 @@ def learning_update(
 
         g = gain_row(gains)
         out = np.empty((int(np.prod(lead, dtype=np.int64)), 2, n))
-        _learning_update_c(SCHEME_CODES[scheme], g, rows(u, 2), rows(e, 2), rows(eps, 1),
-                           rows(direction, 2), ts, q.b, q.a, q.zi, q.padlen, out)
+        _learning_update_c(SCHEME_CODES[scheme], g,
+                           (rows(u, 2), rows(e, 2), rows(eps, 1), rows(direction, 2)), ts,
+                           (q.b, q.a, q.zi, q.padlen), out)
         return out.reshape(u.shape)
     kp = np.asarray(gains.kp)[:, None]
     kd = np.asarray(gains.kd)[:, None]

@@ -209,13 +209,17 @@ def _lanes_output(out, x0, x1, x2, x3):
     return own * q + cross * swap_pairs8(q)
 
 
-def _lanes_advance(cst, hy, x, f, ep, h, vp, flags, p, rk, nk, uffk, dk):
+def _lanes_advance(cst, hy, x, s, p, inputs):
     """One sample of 8 lanes: the general kernel's operations for one axis in its order (PI,
-    feedforward, saturation, hysteresis, disturbance, state update); ``x``: the state
-    (x0, x1, x2, x3); the saturation flag is kept as a lane of ``flags``."""
+    feedforward, saturation, hysteresis, disturbance, state update). ``x``: the state
+    (x0, x1, x2, x3); ``s``: (PI output, last error, hysteresis, last input, saturation flags as
+    lanes); ``p``: the position; ``inputs``: (reference, noise, feedforward, disturbance).
+    Returns the new ``x``, the new ``s`` and the input applied."""
     (a00, a01, a02, a03, a10, a11, a12, a13, a20, a21, a22, a23, a30, a31, a32, a33,
      b0, b1, b2, b3, g0, g1, hi, lo, h1, h2, h3) = cst
     x0, x1, x2, x3 = x
+    f, ep, h, vp, flags = s
+    rk, nk, uffk, dk = inputs
     e = rk - (p + nk)
     f = f + g0 * e + g1 * ep
     uk = f + uffk
@@ -232,7 +236,7 @@ def _lanes_advance(cst, hy, x, f, ep, h, vp, flags, p, rk, nk, uffk, dk):
     n1 = b1 * veff + a10 * x0 + a11 * x1 + a12 * x2 + a13 * x3
     n2 = b2 * veff + a20 * x0 + a21 * x1 + a22 * x2 + a23 * x3
     n3 = b3 * veff + a30 * x0 + a31 * x1 + a32 * x2 + a33 * x3
-    return (n0, n1, n2, n3), f, e, h, vp, flags, uk
+    return (n0, n1, n2, n3), (f, e, h, vp, flags), uk
 
 
 def _trial_lanes_loop(plant, ref, io, paired):
@@ -253,10 +257,10 @@ def _trial_lanes_loop(plant, ref, io, paired):
     hy = plant.hyst[0] != 0.0
     cst, out, start = _lanes_constants_c(plant)
     uf0, zero, s0, s1, s2, s3 = start
-    fa = fb = vpa = vpb = uf0
     xa = (s0, s1, s2, s3)
     xb = (s0, s1, s2, s3)
-    epa = epb = ha = hb = flaga = flagb = zero
+    sa = (uf0, zero, zero, uf0, zero)  # PI output, last error, hysteresis, last input, flags
+    sb = (uf0, zero, zero, uf0, zero)
     ya, yb, ua, ub, wa, wb = y[0:4], y[4:8], u[0:4], u[4:8], uff[0:4], uff[4:8]
     half = 2 if paired else 4  # noise rows per vector
     na, nb = noise[0:half], noise[half:2 * half]
@@ -278,12 +282,11 @@ def _trial_lanes_loop(plant, ref, io, paired):
             nka, nkb = rows8(na, k), rows8(nb, k)
             dka = rows8(da, k) if has_dist else zero
             dkb = rows8(db, k) if has_dist else zero
-        xa, fa, epa, ha, vpa, flaga, uka = _lanes_advance_c(
-            cst, hy, xa, fa, epa, ha, vpa, flaga, pa, rk, nka, rows8(wa, k), dka)
-        xb, fb, epb, hb, vpb, flagb, ukb = _lanes_advance_c(
-            cst, hy, xb, fb, epb, hb, vpb, flagb, pb, rk, nkb, rows8(wb, k), dkb)
+        xa, sa, uka = _lanes_advance_c(cst, hy, xa, sa, pa, (rk, nka, rows8(wa, k), dka))
+        xb, sb, ukb = _lanes_advance_c(cst, hy, xb, sb, pb, (rk, nkb, rows8(wb, k), dkb))
         store_rows8(ua, k, uka)
         store_rows8(ub, k, ukb)
+    flaga, flagb = sa[4], sb[4]
     for t in range(4):
         sat[t] = lane(flaga, 2 * t) != 0.0 or lane(flaga, 2 * t + 1) != 0.0
         sat[4 + t] = lane(flagb, 2 * t) != 0.0 or lane(flagb, 2 * t + 1) != 0.0

@@ -64,7 +64,6 @@ import numpy as np
 from ..engine import LearningEngine
 from ..gains import GainSet
 from ..schemes import GAIN_ROW, array_to_gains, check_scheme, gain_row  # noqa: F401 - re-exported
-from ..score import trial_score
 from ..simulate import Simulator, noise_floor
 from ..tasks import Task, load_task
 
@@ -249,7 +248,10 @@ class StageEngine:
         self.tally = Tally(np.zeros(R, dtype=np.int64), np.zeros((R, self.d)),
                            np.zeros((R, 32, 2)), np.zeros(R, dtype=np.int64))
         self.last: StepResult | None = None
-        self._scale = np.array([max(self.noise_floor_um, LOG_FLOOR_UM), iterations_per_run])
+        #: (noise floor [um], iterations per run, the score's tracking weight) for _finish_loop
+        self._scale = np.array([max(self.noise_floor_um, LOG_FLOOR_UM), iterations_per_run,
+                                self.task.score.tracking_weight])
+        self._outs: dict = {}
 
     @property
     def iteration(self) -> np.ndarray:
@@ -271,10 +273,9 @@ class StageEngine:
         idx = np.asarray(idx, dtype=np.int64)
         out = self.core.start(idx, seeds)
         self.seeds[idx] = [int(s) for s in seeds]
-        self.tally.iteration[idx] = 0
-        self.tally.prev_action[idx] = 0.0
+        self.tally.iteration[idx] = -1  # _finish counts the trial: 0
         self.tally.hist_len[idx] = 0
-        return self._finish(idx, out, True)
+        return self._finish(idx, out, np.zeros((len(idx), self.d)), True)
 
     def step(self, idx: np.ndarray, actions: np.ndarray, gains: np.ndarray | None = None) -> StepResult:
         """One learning iteration of runs ``idx`` with clipped actions ``(len(idx), d)``
@@ -288,30 +289,28 @@ class StageEngine:
         # the action map's cutoffs reach 5 kHz; at sample rates below 11.1 kHz the top of that
         # range is held at 0.45 fs, below Nyquist (at 20 kHz nothing changes)
         np.minimum(g[:, 4], Q_MAX_NYQUIST_FRACTION * self.sim.fs_hz, out=g[:, 4])
-        out = self.core.step(idx, g, self.q_order)
-        self.tally.iteration[idx] += 1
-        self.tally.prev_action[idx] = actions
-        return self._finish(idx, out, False)
+        # the outputs of the last step of as many runs are written over (_finish copies them)
+        out = self.core.step(idx, g, self.q_order, self._outs.get(len(idx)))
+        self._outs[len(idx)] = out
+        return self._finish(idx, out, actions, False)
 
     def history(self, run: int) -> np.ndarray:
         """``(iterations so far + 1, 2)``: true contour RMS [um] of run ``run``'s agent and of its
         ILC baseline at each iteration of its current run (row 0: the PI-only first trial)."""
         return self.tally.hist[run, : self.tally.hist_len[run]].copy()
 
-    def _finish(self, idx: np.ndarray, out, starting: bool) -> StepResult:
-        """The result of runs ``idx`` from the step's outputs (``records.Outputs``): the result
-        fields, the observation and the history in one compiled call (``_finish_loop``), then
-        the scores and the reward (0 at a run's PI-only first trial)."""
+    def _finish(self, idx: np.ndarray, out, actions: np.ndarray, starting: bool) -> StepResult:
+        """The result of runs ``idx`` from the step's outputs (``records.Outputs``): the count,
+        the action kept, the result fields and scores, the observation and the history in one
+        compiled call (``_finish_loop``), then the reward (0 at a run's PI-only first trial)."""
         res = self.last if self.last is not None else StepResult.zeros(self.R, self.obs_dim)
-        if not _finish(idx, out, self.core.flags, self.tally, self._scale, res):
+        actions = np.ascontiguousarray(actions, dtype=np.float64)
+        if not _finish(idx, out, self.core.flags, self.tally, self._scale, res, actions):
             grown = np.zeros((self.R, 2 * self.tally.hist.shape[1], 2))  # a history is full
             grown[:, : self.tally.hist.shape[1]] = self.tally.hist
             self.tally = self.tally._replace(hist=grown)
-            _finish(idx, out, self.core.flags, self.tally, self._scale, res)
+            _finish(idx, out, self.core.flags, self.tally, self._scale, res, actions)
         k = len(idx)
-        w = self.task.score.tracking_weight
-        res.score_um[idx] = trial_score(out.rms_t[:k], out.trk[:k], w)
-        res.baseline_score_um[idx] = trial_score(out.rms_t[k:], out.trk[k:], w)
         res.reward[idx] = 0.0 if starting else self._reward(
             res.score_um[idx], res.baseline_score_um[idx], out.rms_t[:k])
         self.last = res
@@ -325,21 +324,35 @@ class StageEngine:
         return -np.log(np.maximum(rms, LOG_FLOOR_UM))
 
 
-def _finish_loop(idx, out, flags, tally, scale, res):
-    """The result fields, observation (``OBS_*``; the module docstring) and history of runs
-    ``idx`` from a step's outputs ``out`` (rows j: run ``idx[j]``'s agent, k + j: its baseline);
-    ``scale``: (noise floor [um], iterations per run). Returns False, having changed nothing,
-    when a run's history has no room left (the caller grows it and calls again). The reward
-    stays with NumPy (Numba's ``log`` can differ from it in the last bit)."""
+def _finish_loop(idx, out, flags, tally, scale, res, actions):
+    """The iteration count, the action kept (``actions (k, d)``), the result fields with both
+    scores (``score.trial_score``'s operations), the observation (``OBS_*``; the module
+    docstring) and the history of runs ``idx`` from a step's outputs ``out`` (rows j: run
+    ``idx[j]``'s agent, k + j: its baseline); ``scale``: (noise floor [um], iterations per run,
+    tracking weight). Returns False, having changed nothing, when a run's history has no room
+    left (the caller grows it and calls again). The reward stays with NumPy (Numba's ``log``
+    can differ from it in the last bit)."""
     k = idx.shape[0]
     hist, hist_len = tally.hist, tally.hist_len
     for j in range(k):
         if hist_len[idx[j]] >= hist.shape[1]:
             return False
     d = tally.prev_action.shape[1]
+    w = scale[2]
     feat = np.empty(OBS_BASE - 1)
     for j in range(k):
         r = idx[j]
+        tally.iteration[r] += 1
+        for c in range(d):
+            tally.prev_action[r, c] = actions[j, c]
+        for t in range(2):
+            row = j + t * k
+            tr = np.sqrt(out.trk[row, 0] ** 2 + out.trk[row, 1] ** 2)
+            score = np.sqrt(out.rms_t[row] ** 2 + w**2 * tr**2)
+            if t == 0:
+                res.score_um[r] = score
+            else:
+                res.baseline_score_um[r] = score
         res.diverged[r] = flags[0, r]
         res.saturated[r] = out.sat[j]
         res.contour_rms_um[r] = out.rms_t[j]
