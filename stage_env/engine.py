@@ -129,6 +129,7 @@ class LearningEngine:
                            float(nz.disturbance_std_v))
         self._streams: list[NoiseStream | None] = [None] * R
         self.flags = np.zeros((2, R), dtype=bool)
+        self._all = np.arange(R)
         tp = 2 if self.paired else 1
         self._held = Outputs.empty(tp * R, R, self.band_weights.shape[1])
         base = baseline if baseline is not None else sim.task.gains_for("ilc")
@@ -173,7 +174,10 @@ class LearningEngine:
     def _advance(self, idx, g, code, q_order, out=None) -> Outputs:
         k = len(idx)
         tp = 2 if self.paired else 1
-        batch = Batch(idx, self.flags[0, idx], self.flags[1, idx])
+        if k == self.R and (k == 1 or (idx == self._all).all()):  # every run: views, no copies
+            batch = Batch(idx, self.flags[0], self.flags[1])
+        else:
+            batch = Batch(idx, self.flags[0, idx], self.flags[1, idx])
         laws = Laws(code, g, q_order, float(self.sim.fs_hz), self.paired, *self._base)
         if out is None or out.rms_m.shape[0] != k:
             out = Outputs.empty(tp * k, k, self.nbands)

@@ -156,8 +156,8 @@ def _band_rms(x, dft, bins, out):
 
 _worst_c = _inline(_worst)
 _rms_c = _inline(_rms)
-_trial_metrics_c = _compiled(_trial_metrics)
-_measured_metrics_c = _compiled(_measured_metrics)
+_trial_metrics_c = _inline(_trial_metrics)
+_measured_metrics_c = _inline(_measured_metrics)
 _band_rms_c = _compiled(_band_rms)
 
 

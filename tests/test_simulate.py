@@ -266,3 +266,40 @@ def test_compiled_pcg64_normals_are_numpys(seed):
         st = gen.bit_generator.state["state"]
         assert (int(row[0]) << 64 | int(row[1])) == st["state"]
         assert (int(row[2]) << 64 | int(row[3])) == st["inc"]
+
+
+@pytest.mark.parametrize("task, scheme", [("circle-200hz", "ilc+nlccilc"), ("square", "ilc+ccilc"),
+                                          ("lissajous", "ilc+nlccilc")])
+def test_one_engine_three_paths_give_the_same_learning_runs(task, scheme):
+    """The learning engine's fused step (circles and squares), its batch path of compiled
+    pieces and its plain references (``Simulator(fast=False)``: NumPy update and generators,
+    the scalar trial recursion, NumPy's nearest point) give the same learning runs: every
+    metric of every iteration to 1e-10 relative, with disturbance, a run
+    with its own gain set, and one that diverges and is frozen (its metrics those of the
+    trial it diverged in, its input zero)."""
+    from stage_env.engine import LearningEngine
+    from stage_env.tasks import task_from_dict
+
+    t = task_from_dict({"trajectory": {"kind": "lissajous", "amp_x_um": 4.0, "amp_y_um": 3.0,
+                                       "freq_x_hz": 100.0, "freq_y_hz": 200.0, "periods": 3}}
+                       ) if task == "lissajous" else load_task(task)
+    t = t.with_overrides(noise={"disturbance_std_v": 0.01})
+    sims = [Simulator(t), Simulator(t), Simulator(t, fast=False)]
+    g = t.gains_for(scheme)
+    wild = GainSet(**{**g.to_dict(), "kp": (20.0, 20.0), "kd": (20.0, 20.0), "kp_eps": 50.0,
+                      "kd_eps": 50.0, "q_cutoff_hz": 5000.0})
+    gains = [g, g, wild, g]
+    runs = [LearningRun(sim, scheme, [3, 4, 5, 6]) for sim in sims]
+    runs[1].engine.fast = False  # the batch path with the compiled pieces
+    assert [r.engine.fast for r in runs] == [task != "lissajous", False, False]
+    hist = [[r.step(gains) for _ in range(12)] for r in runs]
+    for a, b in ((0, 2), (1, 2)):
+        for it, (ma, mb) in enumerate(zip(hist[a], hist[b], strict=True)):
+            for key in ma:
+                np.testing.assert_allclose(ma[key], mb[key], rtol=1e-10, atol=1e-14,
+                                           err_msg=f"{key} at iteration {it}, paths {a}, {b}")
+    assert hist[0][-1]["diverged"].tolist() == [False, False, True, False]
+    frozen = [h["contour_rms_um"][2] for h in hist[0] if h["diverged"][2]]
+    assert len(frozen) >= 2 and len(set(frozen)) == 1
+    assert not runs[0].u[2].any()
+    assert isinstance(runs[0].engine, LearningEngine)
