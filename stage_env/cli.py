@@ -13,8 +13,8 @@ import warnings
 
 import numpy as np
 
-from .gains import GainSet
-from .schemes import SCHEMES
+from .gains import GainSet, NormOptimalWeights
+from .schemes import ALL_SCHEMES, NORM_OPTIMAL
 
 
 class _Parser(argparse.ArgumentParser):
@@ -87,8 +87,8 @@ def _timesteps(text: str) -> int:
 
 
 def _scheme(text: str) -> str:
-    if text not in SCHEMES:
-        raise argparse.ArgumentTypeError(f"unknown scheme {text!r}; choose one of {', '.join(SCHEMES)}")
+    if text not in ALL_SCHEMES:
+        raise argparse.ArgumentTypeError(f"unknown scheme {text!r}; choose one of {', '.join(ALL_SCHEMES)}")
     return text
 
 
@@ -211,8 +211,12 @@ def build_parser() -> argparse.ArgumentParser:
     return p
 
 
-def _gains(args, task, scheme) -> GainSet:
-    return GainSet.from_json(args.gains) if args.gains else task.gains_for(scheme)
+def _gains(args, task, scheme) -> GainSet | NormOptimalWeights:
+    """``--gains`` (a gain set, or for the norm-optimal schemes their weights), else the task's
+    defaults for the scheme."""
+    if not args.gains:
+        return task.gains_for(scheme)
+    return (NormOptimalWeights if scheme in NORM_OPTIMAL else GainSet).from_json(args.gains)
 
 
 def cmd_tasks(args) -> int:
@@ -317,12 +321,35 @@ def _evaluate_policy(args) -> int:
     return 0
 
 
+def _analyze_norm_optimal(args, task, weights) -> int:
+    """``analyze`` of a norm-optimal law: its input map's contraction per frequency on the
+    nominal model and under the default-gain rule's uncertainty class (``design``)."""
+    from .design import MARGIN, norm_optimal_holds, norm_optimal_peaks
+    from .simulate import Simulator
+
+    sim = Simulator(task.with_overrides(truth={"preset": "nominal"}))
+    peaks = norm_optimal_peaks(sim, args.scheme, weights)
+    res = {"task": task.name, "scheme": args.scheme, "weights": weights.to_dict(), **peaks,
+           "robust_monotone": norm_optimal_holds(peaks)}
+    if args.json:
+        print(json.dumps(res))
+        return 0
+    print(f"{task.name}  {args.scheme}  (long-trial approximation, from the window's fundamental up)")
+    print(f"  contraction on the nominal model  {peaks['contraction']:.6f}")
+    print(f"  robust peak (uncertainty class)   {peaks['robust_peak']:.6f}  (rule: <= {1 - MARGIN:g})")
+    print(f"  robust peak, all frequencies      {peaks['robust_peak_all']:.6f}  (rule: <= 1)")
+    print(f"  robust monotone                   {res['robust_monotone']}")
+    return 0
+
+
 def cmd_analyze(args) -> int:
     from .lifted import analyze
     from .tasks import load_task
 
     task = load_task(args.task)
     gains = _gains(args, task, args.scheme)
+    if args.scheme in NORM_OPTIMAL:
+        return _analyze_norm_optimal(args, task, gains)
     res = analyze(task, args.scheme, gains, route=args.route)
     res = {"task": task.name, "scheme": args.scheme, **res}
     if args.json:

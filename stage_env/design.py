@@ -55,7 +55,7 @@ import numpy as np
 from scipy import signal
 
 from .feedback import closed_loop
-from .gains import GainSet
+from .gains import GainSet, NormOptimalWeights
 from .schemes import gain_row, learning_response
 
 #: relative plant error at every frequency [assumed]
@@ -194,17 +194,46 @@ def process_response(sim, w_rad: np.ndarray) -> list[np.ndarray]:
     return out
 
 
-def design_ilc(sim, iteration: int = 30) -> Design:
-    """The rule for plain ILC on ``sim``'s nominal model (a ``Simulator``)."""
-    fb = sim.task.feedback
-    fs = sim.path.fs_hz
+def _pi_harmonics(sim) -> tuple[np.ndarray, np.ndarray]:
+    """The harmonics ``w_h`` [rad/sample] (0 < w < pi) of the nominal PI-only trial's error over
+    the window and their amplitudes ``e0 (2, H)``."""
     rec = sim.trial(np.zeros((1, 2, sim.n)))
     m = sim.measure
     e = sim.reference[:, m] - rec.position[0][:, m]
     spec = np.fft.rfft(e, axis=-1) / e.shape[-1]
     w_h = 2 * np.pi * np.arange(spec.shape[-1]) / e.shape[-1]
     keep = (w_h > 0) & (w_h < np.pi)
-    w_h, e0 = w_h[keep], spec[:, keep]
+    return w_h[keep], spec[:, keep]
+
+
+def _q_response(cutoff_hz: float, fs_hz: float, w_rad: np.ndarray) -> np.ndarray:
+    """``|H|^2`` of the zero-phase Butterworth Q (order ``Q_ORDER``) at ``w_rad``."""
+    b, a = signal.butter(Q_ORDER, cutoff_hz, fs=fs_hz)
+    return np.abs(signal.freqz(b, a, worN=w_rad)[1]) ** 2
+
+
+def predicted_error(e0: np.ndarray, q: tuple, lp: list, sigma: float, iteration: int) -> float:
+    """The rule's predicted error (module docstring) after ``iteration`` trials: the PI-only
+    harmonics ``e0 (2, H)`` through ``T = Q (1 - L P)``, and the gauge noise ``sigma`` the
+    learning feeds back; ``q = (Q at the harmonics, Q on robust_grid)``, ``lp``: per axis
+    ``(L P at the harmonics, L P on robust_grid)``."""
+    q_h, q_grid = q
+    err2 = 0.0
+    for ax, (lp_h, lp_grid) in enumerate(lp):
+        t_grid = q_grid * (1 - lp_grid)
+        err2 += sigma**2 * float(np.mean(np.abs(q_grid * lp_grid / (1 - t_grid)) ** 2))
+        t_h = q_h * (1 - lp_h)
+        e_inf = e0[ax] * (1 - q_h) / (1 - t_h)
+        e_i = e_inf + t_h**iteration * (e0[ax] - e_inf)
+        err2 += 2.0 * float(np.sum(np.abs(e_i) ** 2))  # one-sided spectrum
+    return float(np.sqrt(err2))
+
+
+def design_ilc(sim, iteration: int = 30) -> Design:
+    """The rule for plain ILC on ``sim``'s nominal model (a ``Simulator``)."""
+    fb = sim.task.feedback
+    fs = sim.path.fs_hz
+    w_h, e0 = _pi_harmonics(sim)
     grid = robust_grid(fs)
     p_grid, p_h = process_response(sim, grid), process_response(sim, w_h)
     sigma = sim.task.noise.measurement_std_um
@@ -221,20 +250,11 @@ def design_ilc(sim, iteration: int = 30) -> Design:
         if peak > 1.0 - MARGIN:
             continue
         n_ok += 1
-        b, a = signal.butter(Q_ORDER, g.q_cutoff_hz, fs=fs)
-        q_grid = np.abs(signal.freqz(b, a, worN=grid)[1]) ** 2
-        q_h = np.abs(signal.freqz(b, a, worN=w_h)[1]) ** 2
+        q_grid, q_h = (_q_response(g.q_cutoff_hz, fs, w) for w in (grid, w_h))
         l_grid = learning_response(grid, g.kp[0], g.kd[0], g.ki[0], sim.ts_s)
         l_h = learning_response(w_h, g.kp[0], g.kd[0], g.ki[0], sim.ts_s)
-        err2 = 0.0
-        for ax in range(2):
-            t_grid = q_grid * (1 - l_grid * p_grid[ax])
-            err2 += sigma**2 * float(np.mean(np.abs(p_grid[ax] * q_grid * l_grid / (1 - t_grid)) ** 2))
-            t_h = q_h * (1 - l_h * p_h[ax])
-            e_inf = e0[ax] * (1 - q_h) / (1 - t_h)
-            e_i = e_inf + t_h**iteration * (e0[ax] - e_inf)
-            err2 += 2.0 * float(np.sum(np.abs(e_i) ** 2))  # one-sided spectrum
-        pred = float(np.sqrt(err2))
+        pred = predicted_error(e0, (q_h, q_grid), [(l_h * p_h[ax], l_grid * p_grid[ax])
+                                                   for ax in range(2)], sigma, iteration)
         if best is None or pred < best[0]:
             best = (pred, float(peak), g)
     if best is None:
@@ -254,3 +274,91 @@ def design_gains(sim, scheme: str, iteration: int = 30) -> GainSet:
     return g.replace(kp=tuple(f * v for v in g.kp), kd=tuple(f * v for v in g.kd),
                      ki=tuple(f * v for v in g.ki), kp_eps=CC_SHARE * f * g.kp[0],
                      kd_eps=CC_SHARE * f * g.kd[0], alpha=alpha)
+
+
+#: the norm-optimal rule's candidates: the input-change weight (error weight 1) and Q cutoffs
+NO_CANDIDATES = {"w_du": (1e-6, 1e-5, 1e-4, 1e-3, 1e-2, 1e-1), "q_cutoff_hz": (500.0, 800.0, 1200.0)}
+
+
+def norm_optimal_gain(w: NormOptimalWeights, p: np.ndarray, error_weight: float) -> np.ndarray:
+    """``L P`` of the norm-optimal law in the long-trial approximation, per frequency: the
+    real ``w |P|^2 / (w |P|^2 + w_du + w_u)`` for an error weight ``w`` (``P`` at those
+    frequencies)."""
+    a = error_weight * np.abs(p) ** 2
+    return a / (a + w.w_du + w.w_u)
+
+
+def error_weights(scheme: str, w: NormOptimalWeights) -> tuple[float, ...]:
+    """The error weights a norm-optimal scheme's condition is checked at: ``w_e`` for
+    ``noilc``; for ``ccnoilc`` each axis's weight along the path and across it (``w_x``,
+    ``w_y``, ``w_x + w_c``, ``w_y + w_c``; between them the condition's value is monotone)."""
+    if scheme == "noilc":
+        return (w.w_e,)
+    return (w.w_x, w.w_y, w.w_x + w.w_c, w.w_y + w.w_c)
+
+
+def norm_optimal_peaks(sim, scheme: str, w: NormOptimalWeights) -> dict[str, float]:
+    """The peaks of a norm-optimal law's input map per frequency, over ``robust_grid`` and both
+    axes: ``|Q| (w_du + W a) / (a + w_du + w_u)`` with ``a = w_e |P|^2`` (with ``W = 0`` the
+    nominal contraction factor).
+
+    With integral PI feedback ``P`` vanishes at DC, so every norm-optimal law's factor tends to
+    1 there (the PI integrator leaves no DC error to learn); the condition is therefore read on
+    the window's harmonics, from its fundamental ``2 pi / n_measure`` up (``contraction``,
+    ``robust_peak``: at most ``1 - MARGIN`` for the rule), and no frequency may grow at all
+    (``robust_peak_all`` at most 1). Without Q the factor is at least 1 wherever ``W >= 1``, as
+    at the unmodelled mode: the textbook law is not robust to it."""
+    fs = sim.path.fs_hz
+    grid = robust_grid(fs)
+    q = _q_response(w.q_cutoff_hz, fs, grid) if w.q_cutoff_hz > 0 else np.ones_like(grid)
+    weight = uncertainty(grid * fs / (2 * np.pi))
+    band = grid >= 2 * np.pi / sim.n_measure * (1 - 1e-9)
+    out = {"contraction": 0.0, "robust_peak": 0.0, "robust_peak_all": 0.0}
+    for p in process_response(sim, grid):
+        for we in error_weights(scheme, w):
+            a = we * np.abs(p) ** 2
+            den = a + w.w_du + w.w_u
+            nominal = q * w.w_du / den
+            robust = q * (w.w_du + weight * a) / den
+            out["contraction"] = max(out["contraction"], float(nominal[band].max()))
+            out["robust_peak"] = max(out["robust_peak"], float(robust[band].max()))
+            out["robust_peak_all"] = max(out["robust_peak_all"], float(robust.max()))
+    return out
+
+
+def norm_optimal_holds(peaks: dict[str, float]) -> bool:
+    """The norm-optimal rule's robust condition (``norm_optimal_peaks``)."""
+    return peaks["robust_peak"] <= 1.0 - MARGIN and peaks["robust_peak_all"] <= 1.0 + 1e-12
+
+
+def design_weights(sim, scheme: str, iteration: int = 30) -> NormOptimalWeights:
+    """The designed default weights of ``noilc`` / ``ccnoilc``: among ``NO_CANDIDATES`` (error
+    weight 1), those whose robust condition (``norm_optimal_peaks``) holds with the margin, the
+    one of least predicted error (``predicted_error``, the same prediction as the PD rule's;
+    ``norm_optimal_holds``).
+    ``ccnoilc`` splits the designed error weight as the PD rule splits its gains: ``w_x = w_y =
+    1 / (1 + CC_SHARE)`` along the path, ``w_c = CC_SHARE / (1 + CC_SHARE)`` more across it."""
+    fs = sim.path.fs_hz
+    w_h, e0 = _pi_harmonics(sim)
+    grid = robust_grid(fs)
+    p_grid, p_h = process_response(sim, grid), process_response(sim, w_h)
+    sigma = sim.task.noise.measurement_std_um
+    share = CC_SHARE if scheme == "ccnoilc" else 0.0
+    best = None
+    for w_du in NO_CANDIDATES["w_du"]:
+        for fq in NO_CANDIDATES["q_cutoff_hz"]:
+            w = NormOptimalWeights(w_e=1.0, w_du=w_du, w_c=share / (1 + share),
+                                   w_x=1.0 / (1 + share), w_y=1.0 / (1 + share), q_cutoff_hz=fq,
+                                   q_order=Q_ORDER)
+            if not norm_optimal_holds(norm_optimal_peaks(sim, scheme, w)):
+                continue
+            q = (_q_response(fq, fs, w_h), _q_response(fq, fs, grid))
+            lp = [(norm_optimal_gain(w, p_h[ax], 1.0), norm_optimal_gain(w, p_grid[ax], 1.0))
+                  for ax in range(2)]
+            pred = predicted_error(e0, q, lp, sigma, iteration)
+            if best is None or pred < best[0]:
+                best = (pred, w)
+    if best is None:
+        raise ValueError(f"task {sim.task.name!r}: no norm-optimal candidate meets the robust "
+                         "convergence condition; give [gains.noilc] weights in the task file")
+    return best[1]

@@ -34,6 +34,7 @@ import numba
 import numpy as np
 
 from .contour import contour_error, linear_contour_error
+from .feedback import closed_loop
 from .fused import (
     HAVE_FUSED,
     PATH_CIRCLE,
@@ -43,11 +44,13 @@ from .fused import (
     fused_step,
     settle,
 )
-from .gains import GainSet
+from .gains import GainSet, NormOptimalWeights
 from .metrics import band_tables, metrics_rows
+from .noilc import Process, ccnoilc_update, noilc_update
 from .records import Batch, Laws, Noise, Outputs, Path, State, TrialIO
 from .schemes import (
     GAIN_ROW,
+    NORM_OPTIMAL,
     SCHEME_CODES,
     array_to_gains,
     butter_lowpass_batch,
@@ -55,6 +58,7 @@ from .schemes import (
     check_scheme,
     gain_row,
     learning_update,
+    q_filter,
 )
 from .seeding import NoiseStream, pcg64_spawn_array
 from .trajectory import Circle, Square
@@ -111,12 +115,18 @@ class LearningEngine:
             raise ValueError(f"contour must be 'exact' or 'linear', got {contour!r}")
         self.sim = sim
         self.scheme = check_scheme(scheme)
+        #: the norm-optimal laws (``noilc``): solved in Python on the batch path
+        self.norm_optimal = scheme in NORM_OPTIMAL
         self.code = SCHEME_CODES.get(scheme, -1)
         self.contour = contour
         self.R = R = int(num_runs)
         n = sim.n
         self.path, self.band_weights = _path_record(sim, bands_hz)
-        self.fast = bool(sim.fast) and HAVE_FUSED and self.path.kind >= 0 and contour == "exact"
+        self.fast = (bool(sim.fast) and HAVE_FUSED and self.path.kind >= 0 and contour == "exact"
+                     and not self.norm_optimal)
+        if self.norm_optimal:  # the lifted nominal process sensitivity of each axis
+            self._processes = [Process(*closed_loop(ax, sim.task.feedback)["process"], n)
+                               for ax in sim.nominal_axes]
         self.paired = baseline is not None
         rb = R if self.paired else 0
         rt = R if keep_trials else 0
@@ -137,6 +147,7 @@ class LearningEngine:
         bq, aq, zq = butter_lowpass_batch(np.array([base.q_cutoff_hz]), base.q_order, sim.fs_hz)
         self._base = (gain_row(base), bq[0], aq[0], zq[0], 3 * (base.q_order + 1))
         self._start_cutoff = float(base.q_cutoff_hz)
+        self._weights: list[NormOptimalWeights] | None = None
 
     @property
     def nbands(self) -> int:
@@ -159,15 +170,24 @@ class LearningEngine:
         self.flags[:, idx] = False
         g = np.zeros((len(idx), GAIN_ROW))
         g[:, 4] = self._start_cutoff
+        self._weights = None  # the PI-only trial: no learning law
         return self._advance(idx, g, -1, 2)
 
     def step(self, idx: np.ndarray, g: np.ndarray, q_order: int, out: Outputs | None = None
              ) -> Outputs:
         """One learning iteration of runs ``idx`` with gain rows ``g (len(idx), GAIN_ROW)``
-        (``schemes.gain_row``) and Q order ``q_order``; ``out``: the outputs of an earlier step
-        of as many runs to write over (a caller that copies them out), else new ones."""
+        (``schemes.gain_row``) and Q order ``q_order`` (for the norm-optimal schemes: weight
+        rows ``(len(idx), 6)``, ``NormOptimalWeights.row``, and no Q); ``out``: the outputs of
+        an earlier step of as many runs to write over (a caller that copies them out), else
+        new ones."""
         idx = np.asarray(idx, dtype=np.int64)
         g = np.ascontiguousarray(g, dtype=float)
+        if self.norm_optimal:
+            self._weights = [NormOptimalWeights(*row[:7], q_order=int(row[7]))  # validated
+                             for row in g.tolist()]
+            g = np.zeros((len(idx), GAIN_ROW))
+            g[:, 4] = self._start_cutoff  # (the agent's PD update is not used)
+            return self._advance(idx, g, -1, 2, out)
         check_cutoffs(g[:, 4], self.sim.fs_hz)
         return self._advance(idx, g, self.code, int(q_order), out)
 
@@ -205,6 +225,8 @@ class LearningEngine:
             _batch_inputs(laws, self.noise, st, batch, uff, nz, dz)
         else:
             self._reference_inputs(laws, batch, uff, nz, dz)
+        if self.norm_optimal and self._weights is not None:
+            self._norm_optimal_inputs(batch, uff)
         noise = np.concatenate([nz] * tp)
         dist = np.concatenate([dz] * tp) if self.noise.dist_std > 0 else np.zeros((0, 2, n))
         y = np.empty((tp * k, 2, n + 1))
@@ -233,6 +255,25 @@ class LearningEngine:
             st.u_base[idx] = uff[k:]
             kb = ~batch.base_was
             st.e_base[idx[kb]] = (sim.reference - (y[k:] + nz))[kb]
+
+    def _norm_optimal_inputs(self, batch: Batch, uff) -> None:
+        """The agent rows of ``uff`` by the norm-optimal law (``stage_env.noilc``) of each run
+        that is not frozen, from its last trial's measured error and contour direction
+        (samples 1 ... N) on the nominal lifted model, with its weights."""
+        st = self.state
+        px, py = self._processes
+        for j, r in enumerate(batch.idx.tolist()):
+            if batch.was[j]:
+                continue
+            w = self._weights[j]
+            e = st.e[r][:, 1:]
+            if self.scheme == "noilc":
+                uff[j, 0] = noilc_update(px, st.u[r, 0], e[0], w)
+                uff[j, 1] = noilc_update(py, st.u[r, 1], e[1], w)
+            else:
+                uff[j] = ccnoilc_update(px, py, st.u[r], e, st.direction[r][:, 1:], w)
+            if w.q_cutoff_hz > 0:
+                uff[j] = q_filter(w.q_cutoff_hz, w.q_order, self.sim.fs_hz).apply(uff[j])
 
     def _reference_inputs(self, laws: Laws, batch: Batch, uff, nz, dz) -> None:
         """The batch path's inputs by the plain references: ``schemes.learning_update``'s NumPy

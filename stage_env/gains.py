@@ -18,6 +18,8 @@ from dataclasses import dataclass, field, replace
 from pathlib import Path
 from typing import Any
 
+import numpy as np
+
 from .plant import FS_HZ
 
 _SCALARS = ("kp_eps", "kd_eps", "alpha", "delta_um", "q_cutoff_hz")
@@ -121,26 +123,99 @@ class GainSet:
                    tuning=d.get("tuning"))
 
     def to_json(self, path: str | Path | None = None) -> str:
-        text = json.dumps(self.to_dict(), indent=2) + "\n"
-        if path is not None:
-            from .atomic import atomic_write
-
-            atomic_write(path, text)
-        return text
+        return _write_json(self.to_dict(), path)
 
     @classmethod
     def from_json(cls, path_or_text: str | Path) -> GainSet:
         """Read a gain set from a JSON file path (or a JSON string starting with ``{``)."""
-        s = str(path_or_text)
-        if s.lstrip().startswith("{"):
-            text = s
-        else:
-            p = Path(s)
-            if not p.is_file():
-                raise ValueError(f"gains file {s!r} does not exist")
-            text = p.read_text()
-        try:
-            d = json.loads(text)
-        except json.JSONDecodeError as exc:
-            raise ValueError(f"gains file {s!r} is not valid JSON ({exc.msg})") from None
-        return cls.from_dict(d)
+        return cls.from_dict(_read_json(path_or_text))
+
+
+def _write_json(d: dict[str, Any], path: str | Path | None) -> str:
+    text = json.dumps(d, indent=2) + "\n"
+    if path is not None:
+        from .atomic import atomic_write
+
+        atomic_write(path, text)
+    return text
+
+
+def _read_json(path_or_text: str | Path) -> Any:
+    """The JSON object of a file path (or of a JSON string starting with ``{``)."""
+    s = str(path_or_text)
+    if s.lstrip().startswith("{"):
+        text = s
+    else:
+        p = Path(s)
+        if not p.is_file():
+            raise ValueError(f"gains file {s!r} does not exist")
+        text = p.read_text()
+    try:
+        return json.loads(text)
+    except json.JSONDecodeError as exc:
+        raise ValueError(f"gains file {s!r} is not valid JSON ({exc.msg})") from None
+
+
+#: The norm-optimal weights' names, in the learning engine's row order.
+WEIGHT_KEYS = ("w_e", "w_du", "w_u", "w_c", "w_x", "w_y", "q_cutoff_hz", "q_order")
+
+
+@dataclass(frozen=True)
+class NormOptimalWeights:
+    """Scalar weights of the norm-optimal costs (``stage_env.noilc``'s module docstring), and
+    the zero-phase Q filter the updated input passes through.
+
+    ``w_e`` (``noilc``'s error weight), ``w_c``, ``w_x``, ``w_y`` (``ccnoilc``'s), ``w_du``
+    (input change) and ``w_u`` (input size) [1/um^2, 1/V^2]; all finite and >= 0, with
+    ``w_du + w_u > 0``. ``q_cutoff_hz``: the Q filter's cutoff (0: no Q, the textbook law,
+    which is not robust to an unmodelled mode; ``stage_env.noilc``), ``q_order`` its order.
+    """
+
+    w_e: float = 1.0
+    w_du: float = 0.1
+    w_u: float = 0.0
+    w_c: float = 1.0
+    w_x: float = 0.1
+    w_y: float = 0.1
+    q_cutoff_hz: float = 0.0
+    q_order: int = 2
+
+    def __post_init__(self) -> None:
+        for name in WEIGHT_KEYS[:7]:
+            v = getattr(self, name)
+            if isinstance(v, bool) or not isinstance(v, int | float) or not np.isfinite(v) or v < 0:
+                raise ValueError(f"weight {name} must be a finite number >= 0, got {v!r}")
+            object.__setattr__(self, name, float(v))
+        q = self.q_order
+        if isinstance(q, bool) or not isinstance(q, int | float) or q != int(q) or not 1 <= q <= 8:
+            raise ValueError(f"weight q_order must be a whole number in 1 ... 8, got {q!r}")
+        object.__setattr__(self, "q_order", int(q))
+        if self.w_du + self.w_u <= 0:
+            raise ValueError("w_du + w_u must be > 0 (the normal equations are singular otherwise)")
+        if self.w_e + self.w_c + self.w_x + self.w_y <= 0:
+            raise ValueError("every error weight is 0: the law learns nothing")
+
+    def to_dict(self) -> dict[str, Any]:
+        return {k: getattr(self, k) for k in WEIGHT_KEYS}
+
+    @classmethod
+    def from_dict(cls, d: dict[str, Any]) -> NormOptimalWeights:
+        if not isinstance(d, dict):
+            raise ValueError(f"norm-optimal weights must be a JSON object, got {type(d).__name__}")
+        unknown = sorted(set(d) - set(WEIGHT_KEYS) - {"tuning"})
+        if unknown:
+            raise ValueError(f"unknown weight key(s) {unknown}; expected some of {list(WEIGHT_KEYS)}")
+        return cls(**{k: d[k] for k in WEIGHT_KEYS if k in d})
+
+    def to_json(self, path: str | Path | None = None) -> str:
+        return _write_json(self.to_dict(), path)
+
+    @classmethod
+    def from_json(cls, path_or_text: str | Path) -> NormOptimalWeights:
+        """Read weights from a JSON file path (or a JSON string starting with ``{``)."""
+        return cls.from_dict(_read_json(path_or_text))
+
+    def row(self) -> np.ndarray:
+        """The weights as the learning engine's row (``WEIGHT_KEYS`` order)."""
+        return np.array([getattr(self, k) for k in WEIGHT_KEYS])
+

@@ -23,44 +23,24 @@ are two ``noilc`` problems.
 
 Both are solved by conjugate gradients (``scipy.sparse.linalg.cg``) on the normal equations
 (symmetric positive definite for ``w_du + w_u > 0``), with ``P`` and ``P^T`` applied by
-filtering (``scipy.signal.lfilter``; ``P^T = J P J`` for the reversal J): no lifted matrix is
-formed, and the cost is linear in the trial length per CG step.
+filtering (``scipy.signal.lfilter``; ``P^T = J P J`` for the reversal J) and preconditioned by
+the equations' circulant approximation inverted by FFT (small ``w_du`` makes them
+ill-conditioned; the preconditioner keeps the iterations few): no lifted matrix is formed, and
+the cost is about linear in the trial length per CG step.
 """
 
 from __future__ import annotations
-
-from dataclasses import dataclass
 
 import numpy as np
 from scipy import signal
 from scipy.sparse.linalg import LinearOperator, cg
 
+from .gains import NormOptimalWeights
+
+__all__ = ["NormOptimalWeights", "Process", "ccnoilc_update", "noilc_update"]
+
 #: relative residual at which conjugate gradients stop
 CG_RTOL = 1e-12
-
-
-@dataclass(frozen=True)
-class NormOptimalWeights:
-    """Scalar weights of the norm-optimal costs (see the module docstring).
-
-    ``w_e`` (``noilc``'s error weight), ``w_c``, ``w_x``, ``w_y`` (``ccnoilc``'s), ``w_du``
-    (input change) and ``w_u`` (input size); all finite and >= 0, with ``w_du + w_u > 0``.
-    """
-
-    w_e: float = 1.0
-    w_du: float = 0.1
-    w_u: float = 0.0
-    w_c: float = 1.0
-    w_x: float = 0.1
-    w_y: float = 0.1
-
-    def __post_init__(self) -> None:
-        for name in ("w_e", "w_du", "w_u", "w_c", "w_x", "w_y"):
-            v = getattr(self, name)
-            if isinstance(v, bool) or not isinstance(v, int | float) or not np.isfinite(v) or v < 0:
-                raise ValueError(f"weight {name} must be a finite number >= 0, got {v!r}")
-        if self.w_du + self.w_u <= 0:
-            raise ValueError("w_du + w_u must be > 0 (the normal equations are singular otherwise)")
 
 
 class Process:
@@ -85,15 +65,35 @@ class Process:
         """``P^T v`` (P is Toeplitz: ``P^T = J P J``)."""
         return self(v[::-1])[::-1]
 
+    @property
+    def gain2(self) -> np.ndarray:
+        """``|P|^2`` at the ``rfft`` bins of an ``N``-sample signal (the circulant approximation
+        of P, for the preconditioner)."""
+        if not hasattr(self, "_gain2"):
+            w = 2 * np.pi * np.fft.rfftfreq(self.n)
+            self._gain2 = np.abs(signal.freqz(self.b, self.a, worN=w)[1]) ** 2
+        return self._gain2
+
     def dense(self) -> np.ndarray:
         """The N x N matrix (for tests and short trials)."""
         return np.column_stack([self(col) for col in np.eye(self.n)])
 
 
-def _solve(apply, rhs: np.ndarray) -> np.ndarray:
+def _circulant_inverse(diag: list[np.ndarray], n: int):
+    """The preconditioner of the normal equations: their circulant approximation inverted per
+    axis by FFT (``diag``: per axis the approximation's spectrum ``w |P|^2 + w_du + w_u`` at the
+    ``rfft`` bins of ``n`` samples; Chan's preconditioner for Toeplitz systems)."""
+    def apply(x):
+        parts = [np.fft.irfft(np.fft.rfft(x[i * n:(i + 1) * n]) / d, n) for i, d in enumerate(diag)]
+        return np.concatenate(parts)
+
+    return LinearOperator((n * len(diag), n * len(diag)), matvec=apply, dtype=float)
+
+
+def _solve(apply, rhs: np.ndarray, precond=None) -> np.ndarray:
     n = rhs.size
     op = LinearOperator((n, n), matvec=apply, dtype=float)
-    x, info = cg(op, rhs, rtol=CG_RTOL, atol=0.0, maxiter=10 * n)
+    x, info = cg(op, rhs, rtol=CG_RTOL, atol=0.0, maxiter=10 * n, M=precond)
     if info != 0:
         raise RuntimeError(f"conjugate gradients did not converge ({info} iterations)")
     return x
@@ -104,7 +104,8 @@ def noilc_update(p: Process, u: np.ndarray, e: np.ndarray, w: NormOptimalWeights
     samples 1 ... N."""
     reg = w.w_du + w.w_u
     rhs = w.w_e * p.adjoint(e) - w.w_u * u
-    return u + _solve(lambda x: w.w_e * p.adjoint(p(x)) + reg * x, rhs)
+    pre = _circulant_inverse([w.w_e * p.gain2 + reg], p.n)
+    return u + _solve(lambda x: w.w_e * p.adjoint(p(x)) + reg * x, rhs, pre)
 
 
 def ccnoilc_update(px: Process, py: Process, u: np.ndarray, e: np.ndarray, c: np.ndarray,
@@ -123,4 +124,6 @@ def ccnoilc_update(px: Process, py: Process, u: np.ndarray, e: np.ndarray, c: np
         return np.concatenate([px.adjoint(w.w_x * yx + w.w_c * c[0] * lin),
                                py.adjoint(w.w_y * yy + w.w_c * c[1] * lin)]) + reg * x
 
-    return u + _solve(apply, rhs).reshape(2, n)
+    pre = _circulant_inverse([(w.w_x + w.w_c * float(np.mean(c[0] ** 2))) * px.gain2 + reg,
+                              (w.w_y + w.w_c * float(np.mean(c[1] ** 2))) * py.gain2 + reg], n)
+    return u + _solve(apply, rhs, pre).reshape(2, n)

@@ -21,6 +21,10 @@ from .gains import GainSet
 from .plant import FS_HZ
 
 SCHEMES = ("pi", "ilc", "ilc+ccilc", "ilc+nlccilc")
+#: the reference laws beside the paper's: norm-optimal ILC and its cross-coupled form
+#: (``stage_env.noilc``; their parameters are ``gains.NormOptimalWeights``)
+NORM_OPTIMAL = ("noilc", "ccnoilc")
+ALL_SCHEMES = SCHEMES + NORM_OPTIMAL
 #: scheme codes of the compiled update (``_update_row``) and the fused engine step
 SCHEME_CODES = {"ilc": 0, "ilc+ccilc": 1, "ilc+nlccilc": 2}
 #: the sample time [s] of the learning function's integral term
@@ -57,8 +61,9 @@ except ImportError:  # pragma: no cover
 
 
 def check_scheme(scheme: str) -> str:
-    if scheme not in SCHEMES:
-        raise ValueError(f"unknown scheme {scheme!r}; choose one of {', '.join(SCHEMES)}")
+    """``scheme`` if it is one of ``ALL_SCHEMES``, else ``ValueError`` naming them."""
+    if scheme not in ALL_SCHEMES:
+        raise ValueError(f"unknown scheme {scheme!r}; choose one of {', '.join(ALL_SCHEMES)}")
     return scheme
 
 
@@ -597,6 +602,8 @@ def learning_update(
     check_scheme(scheme)
     if scheme == "pi":
         return np.zeros_like(u)
+    if scheme in NORM_OPTIMAL:
+        raise ValueError(f"{scheme} is a norm-optimal law (stage_env.noilc), not a PD-type update")
     q = q_filter(gains.q_cutoff_hz, gains.q_order, fs_hz)
     ts = 1.0 / fs_hz
     if fast and _learning_update_c is not None and u.ndim in (2, 3) and u.shape[-1] > q.padlen \

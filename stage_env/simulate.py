@@ -26,7 +26,7 @@ from .gains import GainSet
 from .metrics import DIVERGENCE_LIMIT_UM, DIVERGENCE_LIMIT_V, METRIC_CAP, metrics_rows  # noqa: F401
 from .plant import coupling_matrix, discretise_nominal, discretise_truth, equilibrium_state
 from .records import Outputs, Path, Plant, TrialIO
-from .schemes import check_scheme, gain_row
+from .schemes import NORM_OPTIMAL, check_scheme, gain_row
 from .score import ScoreSpec, judge
 from .seeding import NoiseStream
 from .tasks import Task, load_task
@@ -304,6 +304,12 @@ class LearningRun:
             if self.scheme == "pi" or gains is None:
                 gains = self.sim.task.gains_for("ilc" if self.scheme == "pi" else self.scheme)
             many = isinstance(gains, list)
+            if self.scheme in NORM_OPTIMAL:
+                rows = np.stack([w.row() for w in gains]) if many else np.tile(gains.row(), (k, 1))
+                out = eng.step(self._idx, rows, 0)
+                self.iteration += 1
+                self._sat = out.sat[:k].copy()
+                return metrics_dict(out, k, eng.flags[0].copy())
             rows = np.stack([gain_row(g) for g in gains]) if many else np.tile(gain_row(gains), (k, 1))
             orders = {g.q_order for g in gains} if many else {gains.q_order}
             if len(orders) != 1:

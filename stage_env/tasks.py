@@ -57,9 +57,9 @@ from typing import Any
 import numpy as np
 
 from .feedback import PIController
-from .gains import GainSet
+from .gains import GainSet, NormOptimalWeights
 from .plant import NOMINAL_PRESETS, TRUTH_PRESETS, AxisModel, LinearAxisModel, TruthPlant
-from .schemes import SCHEMES
+from .schemes import NORM_OPTIMAL, SCHEMES
 from .score import ScoreSpec
 from .trajectory import Circle, Lissajous, SampledPath, Square, Trajectory
 
@@ -124,12 +124,22 @@ class Task:
         """The sample rate of the task [Hz] (``[feedback] fs_hz``)."""
         return self.feedback.fs_hz
 
-    def gains_for(self, scheme: str) -> GainSet:
+    def gains_for(self, scheme: str) -> GainSet | NormOptimalWeights:
         """The task's default gains for ``scheme``: its ``[gains.<scheme>]`` table, else the gains
         that ``stage_env.design.design_gains`` designs from the nominal model (computed once per
-        task; ``pi`` has no learning gains and gets the ``ilc`` set, unused)."""
+        task; ``pi`` has no learning gains and gets the ``ilc`` set, unused); for the
+        norm-optimal schemes the weights of ``stage_env.design.design_weights``."""
         if scheme in self.default_gains:
             return self.default_gains[scheme]
+        if scheme in NORM_OPTIMAL:
+            if scheme not in self._designed:
+                from .design import design_weights
+                from .simulate import Simulator
+
+                nominal = self.with_overrides(truth={"preset": "nominal"})
+                self._designed[scheme] = design_weights(Simulator(nominal), scheme,
+                                                        self.score.iteration)
+            return self._designed[scheme]
         key = "ilc" if scheme == "pi" else scheme
         if key not in self._designed:
             from .design import design_gains

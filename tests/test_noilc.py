@@ -77,3 +77,58 @@ def test_noilc_error_decreases_at_every_iteration_on_the_nominal_model():
 def test_bad_weights(kwargs, match):
     with pytest.raises(ValueError, match=match):
         NormOptimalWeights(**kwargs)
+
+
+def test_norm_optimal_schemes_learn_on_the_truth_plant_and_the_textbook_law_does_not_last():
+    """Through the learning engine on ``circle-200hz``'s truth plant with its noise: the designed
+    weights (``design.design_weights``: a zero-phase Q, within the robust condition) hold over
+    200 iterations and end at a fraction of the PI-only error; the textbook law (no Q) with a
+    small input-change weight, which the robust condition refuses at the unmodelled mode,
+    diverges on that plant."""
+    from stage_env.design import norm_optimal_holds, norm_optimal_peaks
+    from stage_env.simulate import learning_run
+
+    task = load_task("circle-200hz")
+    sim = Simulator(task.with_overrides(truth={"preset": "nominal"}))
+    for scheme in ("noilc", "ccnoilc"):
+        w = task.gains_for(scheme)
+        assert w.q_cutoff_hz > 0 and norm_optimal_holds(norm_optimal_peaks(sim, scheme, w))
+        h = learning_run(task, scheme, w, iterations=200, seeds=[0])
+        c = h.metrics["contour_rms_um"][:, 0]
+        assert h.judge()["holds"] and not h.diverged.any()
+        assert c[200] < 0.05 * c[0]
+    textbook = NormOptimalWeights(w_du=0.01)
+    peaks = norm_optimal_peaks(sim, "noilc", textbook)
+    assert not norm_optimal_holds(peaks) and peaks["robust_peak"] > 1.0
+    assert learning_run(task, "noilc", textbook, iterations=200, seeds=[0]).diverged.all()
+
+
+def test_ccnoilc_without_contour_weight_is_noilc_through_the_engine_on_every_path():
+    """``ccnoilc`` with ``w_c = 0`` and ``w_x = w_y = w_e`` learns what ``noilc`` learns, and the
+    compiled pieces and the plain references (``Simulator(fast=False)``) give the same runs."""
+    from stage_env.simulate import learning_run
+
+    task = load_task("square")
+    w = task.gains_for("noilc")
+    cc = NormOptimalWeights(**{**w.to_dict(), "w_c": 0.0, "w_x": w.w_e, "w_y": w.w_e})
+    runs = [learning_run(task, s, g, iterations=6, seeds=[1, 2], sim=Simulator(task, fast=f))
+            for s, g, f in (("noilc", w, True), ("ccnoilc", cc, True), ("noilc", w, False))]
+    for other in runs[1:]:
+        for key in ("contour_rms_um", "tracking_rms_um", "input_rms_v"):
+            np.testing.assert_allclose(other.metrics[key], runs[0].metrics[key], rtol=1e-9)
+
+
+@pytest.mark.parametrize("weights, message", [
+    ('{"w_e": -1}', "w_e must be a finite number >= 0"),
+    ('{"w_du": NaN}', "w_du must be a finite number >= 0"),
+    ('{"w_e": 0, "w_c": 0, "w_x": 0, "w_y": 0}', "every error weight is 0"),
+    ('{"w_du": 0, "w_u": 0}', "w_du + w_u must be > 0"),
+    ('{"w_q": 1}', "unknown weight key"),
+])
+def test_bad_weights_give_one_line_and_exit_2(capsys, weights, message):
+    from stage_env.cli import main
+
+    assert main(["evaluate", "circle-200hz", "--scheme", "noilc", "--iterations", "1",
+                 "--gains", weights]) == 2
+    err = capsys.readouterr().err.strip()
+    assert message in err and len(err.splitlines()) == 1
