@@ -43,6 +43,10 @@ import numpy as np
 from stage_env.atomic import atomic_write
 
 PAPER_SCHEMES = ("pi", "ilc", "ilc+ccilc", "ilc+nlccilc")
+#: the reference laws beside the paper's (``stage_env.noilc``), with their designed weights
+REFERENCE_LAWS = ("noilc", "ccnoilc")
+#: the methods that are a scheme at its task's defaults (no tuning job)
+SCHEME_METHODS = PAPER_SCHEMES + REFERENCE_LAWS
 TUNERS = ("random", "cvxpy", "casadi", "optuna", "rl")
 TUNED_SCHEME = "ilc+nlccilc"
 #: what a method's budget counts (the ``trials`` column counts simulated trials for every method)
@@ -125,7 +129,7 @@ def run_cell(task: str, method: str, seed: int, tuned: dict | None = None,
         k = t.score.horizon if iterations is None else iterations
         spec = ScoreSpec(min(t.score.iteration, k), k, t.score.tracking_weight)
         out["iterations"] = k
-        if method in PAPER_SCHEMES:
+        if method in SCHEME_METHODS:
             scheme = method
             gains = t.gains_for(scheme)
             cert = certify(t, scheme, gains) if scheme != "pi" else {"rho": 0.0, "norm2": 0.0}
@@ -200,7 +204,7 @@ def _cells(tasks, methods, seeds) -> list[tuple[str, str, int]]:
     return [(t, m, s) for t in tasks for m in methods for s in range(seeds)]
 
 
-def run_leaderboard(tasks=QUICK["tasks"], methods=PAPER_SCHEMES + TUNERS, seeds: int = 3,
+def run_leaderboard(tasks=QUICK["tasks"], methods=SCHEME_METHODS + TUNERS, seeds: int = 3,
                     out_dir: str | Path = "leaderboard-out", executor: str = "local",
                     address: str | None = None, budgets: dict | None = None,
                     iterations: int | None = None, plants: dict | None = None,
@@ -215,7 +219,7 @@ def run_leaderboard(tasks=QUICK["tasks"], methods=PAPER_SCHEMES + TUNERS, seeds:
 
     if isinstance(seeds, bool) or not isinstance(seeds, int) or seeds < 1:
         raise ValueError(f"--seeds must be a whole number >= 1, got {seeds!r}")
-    known = set(PAPER_SCHEMES) | set(TUNERS)
+    known = set(SCHEME_METHODS) | set(TUNERS)
     for m in methods:
         if m not in known:
             raise ValueError(f"unknown method {m!r}; choose from {', '.join(sorted(known))}")
@@ -229,7 +233,7 @@ def run_leaderboard(tasks=QUICK["tasks"], methods=PAPER_SCHEMES + TUNERS, seeds:
     (out / "cells").mkdir(parents=True, exist_ok=True)
     (out / "tuned").mkdir(parents=True, exist_ok=True)
     budgets = budgets or {}
-    tuners = [(t, m) for t in tasks for m in methods if m not in PAPER_SCHEMES]
+    tuners = [(t, m) for t in tasks for m in methods if m not in SCHEME_METHODS]
 
     def tuned_path(t, m):
         return out / "tuned" / cell_name(t, m, "tuned")
@@ -242,7 +246,7 @@ def run_leaderboard(tasks=QUICK["tasks"], methods=PAPER_SCHEMES + TUNERS, seeds:
     bar = tqdm(total=len(jobs) + len(todo), desc="leaderboard", disable=not progress, file=sys.stderr)
 
     def cell_args(t, m, sd):
-        tuned = json.loads(tuned_path(t, m).read_text()) if m not in PAPER_SCHEMES else None
+        tuned = json.loads(tuned_path(t, m).read_text()) if m not in SCHEME_METHODS else None
         return (t, m, sd, tuned, iterations, plants)
 
     waiting = {(t, m) for t, m, *_ in jobs}  # methods whose cells wait for their tuning job

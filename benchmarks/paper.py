@@ -29,11 +29,12 @@ import numpy as np
 
 from stage_env.atomic import atomic_write
 from stage_env.contour import contour_error
-from stage_env.schemes import SCHEMES
+from stage_env.schemes import NORM_OPTIMAL, SCHEMES
 from stage_env.simulate import Simulator, learning_run
 
 TASKS = ("circle-5hz", "circle-200hz", "square")
-LABELS = {"pi": "PI", "ilc": "ILC", "ilc+ccilc": "ILC & CCILC", "ilc+nlccilc": "ILC & nonlinear CCILC"}
+LABELS = {"pi": "PI", "ilc": "ILC", "ilc+ccilc": "ILC & CCILC", "ilc+nlccilc": "ILC & nonlinear CCILC",
+          "noilc": "norm-optimal ILC (reference)", "ccnoilc": "cross-coupled NO-ILC (reference)"}
 
 
 def _savefig(fig, path: Path) -> None:
@@ -43,12 +44,13 @@ def _savefig(fig, path: Path) -> None:
 
 
 def run_experiments(iterations: int = 200, seeds=(0, 1, 2), progress: bool = False,
-                    gains: dict | None = None) -> dict:
-    """All runs, ``iterations`` learning iterations each; returns ``{task: {scheme:
-    RunHistory}}``. ``gains``: ``{(task, scheme): GainSet}`` in place of the defaults."""
+                    gains: dict | None = None, schemes=SCHEMES + NORM_OPTIMAL) -> dict:
+    """All runs of ``schemes`` (default: the paper's four and the two reference laws),
+    ``iterations`` learning iterations each; returns ``{task: {scheme: RunHistory}}``.
+    ``gains``: ``{(task, scheme): GainSet}`` in place of the defaults."""
     from tqdm import tqdm
 
-    combos = [(t, s) for t in TASKS for s in SCHEMES]
+    combos = [(t, s) for t in TASKS for s in schemes]
     out: dict = {}
     sims = {t: Simulator(t) for t in TASKS}
     bar = tqdm(combos, desc="paper", disable=not progress, file=sys.stderr)
@@ -309,7 +311,7 @@ def figures(results: dict, out: Path) -> list[Path]:
 
     paths = []
     colors = {"pi": "tab:gray", "ilc": "tab:blue", "ilc+ccilc": "tab:orange",
-              "ilc+nlccilc": "tab:green"}
+              "ilc+nlccilc": "tab:green", "noilc": "tab:purple", "ccnoilc": "tab:brown"}
     for task, per in results.items():
         sim = Simulator(task)
         m = sim.measure
@@ -386,8 +388,8 @@ def run_paper(out_dir: str | Path = "paper-out", iterations: int = 30, seeds=(0,
     out.mkdir(parents=True, exist_ok=True)
     horizon = max([iterations] + [load_task(t).score.horizon for t in TASKS])
 
-    def evaluate(gains=None):
-        results = run_experiments(horizon, seeds, progress, gains)
+    def evaluate(gains=None, schemes=SCHEMES + NORM_OPTIMAL):
+        results = run_experiments(horizon, seeds, progress, gains, schemes)
         table = rows(results, at=iterations)
         found = findings(table, {t: {s: _truncated(h, iterations) for s, h in per.items()}
                                  for t, per in results.items()})
@@ -397,7 +399,7 @@ def run_paper(out_dir: str | Path = "paper-out", iterations: int = 30, seeds=(0,
     tuned = None
     if tuner is not None:
         gains = tune_alike(out, tuner, tuner_budget, progress)
-        _, t_table, t_scores, t_found = evaluate(gains)
+        _, t_table, t_scores, t_found = evaluate(gains, SCHEMES)  # the tuners tune the PD laws
         budgets = sorted({g.tuning["budget_trials"] for g in gains.values()})
         tuned = {"method": tuner, "budget": f"{budgets[0]} simulated trials" if len(budgets) == 1
                  else f"{budgets} simulated trials", "table": t_table, "scores": t_scores,

@@ -162,8 +162,8 @@ def build_parser() -> argparse.ArgumentParser:
     lb.add_argument("--tasks", default=None,
                     help="comma-separated (default: circle-200hz,square)")
     lb.add_argument("--methods", default=None,
-                    help="comma-separated (default: pi,ilc,ilc+ccilc,ilc+nlccilc,random,cvxpy,"
-                         "casadi,optuna,rl)")
+                    help="comma-separated (default: pi,ilc,ilc+ccilc,ilc+nlccilc,noilc,ccnoilc,"
+                         "random,cvxpy,casadi,optuna,rl)")
     lb.add_argument("--seeds", type=_pos_int, default=3, help="evaluation seeds 0 ... N-1 (default 3)")
     lb.add_argument("--quick", action="store_true", help="small tuner budgets (about 15 min)")
     lb.add_argument("--budgets", type=_budgets, default=None,
@@ -420,10 +420,10 @@ def cmd_tune(args) -> int:
 
 
 def cmd_leaderboard(args) -> int:
-    from benchmarks.leaderboard import PAPER_SCHEMES, QUICK, TUNERS, run_leaderboard
+    from benchmarks.leaderboard import QUICK, SCHEME_METHODS, TUNERS, run_leaderboard
 
     tasks = args.tasks.split(",") if args.tasks else list(QUICK["tasks"])
-    methods = args.methods.split(",") if args.methods else list(PAPER_SCHEMES + TUNERS)
+    methods = args.methods.split(",") if args.methods else list(SCHEME_METHODS + TUNERS)
     budgets = dict(QUICK["budgets"]) if args.quick else {}
     budgets.update(args.budgets or {})
     unknown = sorted(set(budgets) - set(TUNERS))

@@ -128,7 +128,8 @@ def test_paper_writes_outputs(tmp_path):
     for f in ("paper.md", "paper.csv", "paper.json", "paper_circle-200hz.png",
               "paper_iterations.png"):
         assert (tmp_path / f).stat().st_size > 0
-    assert len(doc["table"]) == 12 and len(doc["findings"]) == 4 and "tuned_alike" not in doc
+    # 3 tasks x (the paper's 4 schemes + the 2 reference laws)
+    assert len(doc["table"]) == 18 and len(doc["findings"]) == 4 and "tuned_alike" not in doc
     assert not list(tmp_path.glob("*.tmp"))
 
 
@@ -149,7 +150,9 @@ def test_paper_tuned_alike_table(tmp_path, monkeypatch):
     doc = paper.run_paper(tmp_path, iterations=2, seeds=(0,), tuner="random")
     tuned = doc["tuned_alike"]
     assert len(tuned["table"]) == 12 and len(tuned["findings"]) == 4 and len(tuned["gains"]) == 9
-    assert tuned["score_table"] == doc["score_table"] and tuned["method"] == "random"
+    # the defaults' table holds the reference laws too; the tuned-alike one the paper's schemes
+    paper_rows = [r for r in doc["score_table"] if r["scheme"] in paper.SCHEMES]
+    assert tuned["score_table"] == paper_rows and tuned["method"] == "random"
     assert "Tuned alike" in (tmp_path / "paper.md").read_text()
 
 

@@ -132,3 +132,17 @@ def test_bad_weights_give_one_line_and_exit_2(capsys, weights, message):
                  "--gains", weights]) == 2
     err = capsys.readouterr().err.strip()
     assert message in err and len(err.splitlines()) == 1
+
+
+def test_a_leaderboard_cell_of_a_reference_law_and_its_paper_rows():
+    """``noilc`` is a leaderboard method (a scheme at its designed weights, no tuning job) and
+    the paper's experiments run both reference laws beside the paper's schemes; their
+    certificate is the norm-optimal factor, not a lifted PD ``rho``."""
+    from benchmarks.leaderboard import SCHEME_METHODS, run_cell
+    from benchmarks.paper import LABELS
+
+    assert {"noilc", "ccnoilc"} <= set(SCHEME_METHODS) and {"noilc", "ccnoilc"} <= set(LABELS)
+    cell = run_cell("square", "noilc", 0, None, 6, {})
+    assert "error" not in cell, cell.get("error")
+    assert cell["scheme"] == "noilc" and cell["gains"]["q_cutoff_hz"] > 0
+    assert cell["rho"] is None and np.isfinite(cell["score_um"])

@@ -34,7 +34,7 @@ from typing import Any
 
 import numpy as np
 
-from stage_env.design import MARGIN, RobustCondition, robust_peak
+from stage_env.design import MARGIN, RobustCondition, norm_optimal_holds, norm_optimal_peaks, robust_peak
 from stage_env.envs.engine import (
     Q_MAX_NYQUIST_FRACTION,
     action_dim,
@@ -44,7 +44,7 @@ from stage_env.envs.engine import (
 )
 from stage_env.gains import GainSet
 from stage_env.lifted import analyze, below_one
-from stage_env.schemes import check_scheme, gain_row
+from stage_env.schemes import NORM_OPTIMAL, check_scheme, gain_row
 from stage_env.simulate import Simulator, learning_run
 from stage_env.tasks import Task, load_task
 
@@ -86,6 +86,13 @@ def certify(task: Task | str | Simulator, scheme: str, gains: GainSet,
     (default ``CertificateRule()``: spectral, margin 1e-3)."""
     rule = rule or CertificateRule()
     sim = task if isinstance(task, Simulator) else Simulator(nominal_task(task))
+    if scheme in NORM_OPTIMAL:  # no lifted M of the PD form: the norm-optimal law's own peaks
+        peaks = norm_optimal_peaks(sim, scheme, gains)
+        return {"certified": norm_optimal_holds(peaks), "rule": "design.norm_optimal_holds",
+                "rho": None, "rho_upper_gain": None, "norm2": None, "norm2_robust": None,
+                "route": "frequency", **peaks,
+                "notes": ["norm-optimal law: contraction of its input map per frequency "
+                          "(long-trial approximation, design.norm_optimal_peaks)"]}
     try:
         # the norms are reported for certified gain sets only (on long trials they cost more
         # than the verdict)

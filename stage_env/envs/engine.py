@@ -63,7 +63,7 @@ import numpy as np
 
 from ..engine import LearningEngine
 from ..gains import GainSet
-from ..schemes import GAIN_ROW, array_to_gains, check_scheme, gain_row  # noqa: F401 - re-exported
+from ..schemes import GAIN_ROW, NORM_OPTIMAL, array_to_gains, check_scheme, gain_row  # noqa: F401
 from ..simulate import Simulator, noise_floor
 from ..tasks import Task, load_task
 
@@ -91,6 +91,9 @@ REWARDS = ("baseline", "contour")
 
 def action_dim(scheme: str) -> int:
     check_scheme(scheme)
+    if scheme in NORM_OPTIMAL:
+        raise ValueError(f"scheme {scheme!r} is a norm-optimal law: its weights are neither an "
+                         f"action nor tuned yet; choose one of {list(ACTION_DIMS)}")
     if scheme not in ACTION_DIMS:
         raise ValueError(f"scheme {scheme!r} has no learning gains; choose one of {list(ACTION_DIMS)}")
     return ACTION_DIMS[scheme]
