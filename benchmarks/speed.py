@@ -17,8 +17,9 @@ table:
 5. ``rho`` + ``norm2`` of M for ``circle-200hz`` (N = 500 per axis): dense LAPACK against the
    matrix-free route; with ``--long`` also the matrix-free route on ``circle-5hz`` (N = 8000 per
    axis, where dense needs minutes);
-6. one ``noilc`` and one ``ccnoilc`` update (``stage_env.noilc``) on ``circle-200hz``, ``noilc``
-   against the dense solve with its Cholesky factor precomputed, and on ``circle-5hz``.
+6. one ``noilc`` and one ``ccnoilc`` update (``stage_env.noilc``, the designed weights) on
+   ``circle-200hz``, ``noilc`` against the dense solve with its Cholesky factor precomputed, on
+   ``circle-5hz`` and on a 1 s trial (20000 samples per axis).
 
 Each figure is the median of ``repeats`` timings (default 7) after one warm-up call.
 """
@@ -105,31 +106,37 @@ def env_times(repeats: int) -> tuple[float, float, float]:
 
 
 def noilc_rows(repeats: int) -> list[tuple[str, ...]]:
-    """One ``noilc`` update (both axes) and one ``ccnoilc`` update, default weights, on
-    ``circle-200hz`` (500 samples per axis; ``noilc`` against the dense lifted solve of the same
-    normal equations with their Cholesky factor precomputed) and ``circle-5hz`` (8000)."""
-    return _noilc_rows("circle-200hz", repeats, dense=True) + _noilc_rows("circle-5hz", repeats)
+    """One ``noilc`` update (both axes) and one ``ccnoilc`` update, each task's designed
+    weights (what runs by default), on ``circle-200hz`` (500 samples per axis; ``noilc``
+    against the dense lifted solve of the same normal equations with their Cholesky factor
+    precomputed), ``circle-5hz`` (8000) and a 1 s trial of it (5 periods, 20000)."""
+    from stage_env.tasks import load_task
+
+    one_s = load_task("circle-5hz").with_overrides(trajectory={"periods": 5})
+    return (_noilc_rows("circle-200hz", repeats, dense=True) + _noilc_rows("circle-5hz", repeats)
+            + _noilc_rows(one_s, repeats))
 
 
-def _noilc_rows(task: str, repeats: int, dense: bool = False) -> list[tuple[str, ...]]:
+def _noilc_rows(task, repeats: int, dense: bool = False) -> list[tuple[str, ...]]:
     from stage_env.feedback import closed_loop
-    from stage_env.noilc import NormOptimalWeights, Process, ccnoilc_update, noilc_update
+    from stage_env.noilc import Process, ccnoilc_update, noilc_update
 
-    w = NormOptimalWeights()
     sim = Simulator(task)
+    w, wc = sim.task.gains_for("noilc"), sim.task.gains_for("ccnoilc")
+    task = sim.task.name if sim.n != 20000 else "circle-5hz, 1 s trial"
     ps = [Process(*closed_loop(ax, sim.task.feedback)["process"], sim.n) for ax in sim.nominal_axes]
     e = 0.01 * np.random.default_rng(0).standard_normal((2, sim.n))
     u = np.zeros((2, sim.n))
     ang = 2 * np.pi * np.arange(sim.n) / sim.n_period
     c = np.stack([np.cos(ang), np.sin(ang)])
     t_no = _median_time(lambda: [noilc_update(p, u[a], e[a], w) for a, p in enumerate(ps)], repeats)
-    t_cc = _median_time(lambda: ccnoilc_update(ps[0], ps[1], u, e, c, w), repeats)
+    t_cc = _median_time(lambda: ccnoilc_update(ps[0], ps[1], u, e, c, wc), repeats)
     base, ratio = "", ""
     if dense:  # the normal matrix's Cholesky factor computed once (P and the weights are fixed)
         from scipy.linalg import cho_factor, cho_solve
 
         mats = [p.dense() for p in ps]
-        facs = [cho_factor(w.w_e * m.T @ m + w.w_du * np.eye(sim.n)) for m in mats]
+        facs = [cho_factor(w.w_e * m.T @ m + (w.w_du + w.w_u) * np.eye(sim.n)) for m in mats]
         t_d = _median_time(lambda: [cho_solve(f, w.w_e * m.T @ e[a])
                                     for a, (f, m) in enumerate(zip(facs, mats, strict=True))], repeats)
         base, ratio = f"{t_d * 1e3:.2f} ms (dense, Cholesky factor precomputed)", f"{t_d / t_no:.1f}x"

@@ -36,6 +36,7 @@ from scipy import signal
 from scipy.sparse.linalg import LinearOperator, cg
 
 from .gains import NormOptimalWeights
+from .schemes import _iir2_c, _iir_pass
 
 __all__ = ["NormOptimalWeights", "Process", "ccnoilc_update", "noilc_update"]
 
@@ -56,10 +57,20 @@ class Process:
 
     def __init__(self, b: np.ndarray, a: np.ndarray, n: int) -> None:
         self.b, self.a, self.n = np.asarray(b, float), np.asarray(a, float), int(n)
+        m = max(self.a.size, self.b.size)
+        # the compiled lfilter's form (``schemes._iir_pass_loop``): a[0] = 1, b as long as a
+        self._b = np.zeros(m)
+        self._b[:self.b.size] = self.b / self.a[0]
+        self._a = np.zeros(m)
+        self._a[:self.a.size] = self.a / self.a[0]
+        self._zi = np.zeros(m - 1)
 
     def __call__(self, u: np.ndarray) -> np.ndarray:
         """``P u``: the output on samples 1 ... N of the input on samples 0 ... N-1."""
-        return signal.lfilter(self.b, self.a, np.append(u, 0.0))[1:]
+        x = np.zeros((1, self.n + 1))
+        x[0, :self.n] = u
+        _iir_pass(self._b, self._a, self._zi, x, x)
+        return x[0, 1:]
 
     def adjoint(self, v: np.ndarray) -> np.ndarray:
         """``P^T v`` (P is Toeplitz: ``P^T = J P J``)."""
@@ -79,15 +90,58 @@ class Process:
         return np.column_stack([self(col) for col in np.eye(self.n)])
 
 
+def _pair_coefficients(px: Process, py: Process):
+    """The two axes' filters as rows ``(2, m + 1)`` of one order (b padded with zeros), for the
+    compiled two-row filter ``lifted._iir2_loop``; None where the orders differ."""
+    m = max(px.a.size, px.b.size, py.a.size, py.b.size)
+    if px.a.size != py.a.size:
+        return None
+    b = np.zeros((2, m))
+    a = np.zeros((2, m))
+    for r, p in enumerate((px, py)):
+        b[r, :p.b.size] = p.b
+        a[r, :p.a.size] = p.a
+    return b / a[:, :1], a / a[:, :1]
+
+
+def _pair(px: Process, py: Process):
+    """``(P x, P^T v)`` of both axes at once (rows of ``(2, N)``): one compiled call each where
+    the axes' filters have one order, else ``Process``' own filtering per axis."""
+    coef = _pair_coefficients(px, py)
+    n = px.n
+    if coef is None:
+        return (lambda x: np.stack([px(x[0]), py(x[1])]),
+                lambda v: np.stack([px.adjoint(v[0]), py.adjoint(v[1])]))
+    b, a = coef
+    zi = np.zeros((2, b.shape[1] - 1))
+
+    def forward(x):
+        ext = np.zeros((2, n + 1))
+        ext[:, :n] = x
+        _iir2_c(b, a, zi, ext, ext, False)
+        return ext[:, 1:]
+
+    def adjoint(v):  # P^T = J P J: the filter run backward over (0, v)
+        ext = np.zeros((2, n + 1))
+        ext[:, 1:] = v
+        _iir2_c(b, a, zi, ext, ext, True)
+        return ext[:, :n]
+
+    return forward, adjoint
+
+
 def _circulant_inverse(diag: list[np.ndarray], n: int):
     """The preconditioner of the normal equations: their circulant approximation inverted per
     axis by FFT (``diag``: per axis the approximation's spectrum ``w |P|^2 + w_du + w_u`` at the
-    ``rfft`` bins of ``n`` samples; Chan's preconditioner for Toeplitz systems)."""
-    def apply(x):
-        parts = [np.fft.irfft(np.fft.rfft(x[i * n:(i + 1) * n]) / d, n) for i, d in enumerate(diag)]
-        return np.concatenate(parts)
+    ``rfft`` bins of ``n`` samples; Chan's preconditioner for Toeplitz systems), all axes in one
+    FFT pair."""
+    inv = 1.0 / np.stack(diag)
+    k = len(diag)
 
-    return LinearOperator((n * len(diag), n * len(diag)), matvec=apply, dtype=float)
+    def apply(x):
+        return np.fft.irfft(np.fft.rfft(x.reshape(k, n), axis=-1) * inv, n, axis=-1).ravel()
+
+    return LinearOperator((n * k, n * k), matvec=apply, dtype=float)
 
 
 def _solve(apply, rhs: np.ndarray, precond=None) -> np.ndarray:
@@ -113,16 +167,16 @@ def ccnoilc_update(px: Process, py: Process, u: np.ndarray, e: np.ndarray, c: np
     """``u_{i+1}`` ``(2, N)`` from this trial's input ``u`` (2, N), error ``e`` (2, N) and
     contour direction ``c`` (2, N), all on samples 1 ... N (``u`` on 0 ... N-1)."""
     n = u.shape[-1]
+    fwd, adj = _pair(px, py)
     reg = w.w_du + w.w_u
+    we = np.array([[w.w_x], [w.w_y]])
     eps = c[0] * e[0] + c[1] * e[1]
-    rhs = np.concatenate([px.adjoint(w.w_x * e[0] + w.w_c * c[0] * eps),
-                          py.adjoint(w.w_y * e[1] + w.w_c * c[1] * eps)]) - w.w_u * u.ravel()
+    rhs = (adj(we * e + w.w_c * c * eps) - w.w_u * u).ravel()
 
     def apply(x):
-        yx, yy = px(x[:n]), py(x[n:])
-        lin = c[0] * yx + c[1] * yy
-        return np.concatenate([px.adjoint(w.w_x * yx + w.w_c * c[0] * lin),
-                               py.adjoint(w.w_y * yy + w.w_c * c[1] * lin)]) + reg * x
+        y = fwd(x.reshape(2, n))
+        lin = c[0] * y[0] + c[1] * y[1]
+        return adj(we * y + w.w_c * c * lin).ravel() + reg * x
 
     pre = _circulant_inverse([(w.w_x + w.w_c * float(np.mean(c[0] ** 2))) * px.gain2 + reg,
                               (w.w_y + w.w_c * float(np.mean(c[1] ** 2))) * py.gain2 + reg], n)

@@ -529,6 +529,66 @@ except ImportError:  # pragma: no cover
     _learning_update_c = None
 
 
+def _iir2_loop(b, a, zi, x, out, backward):
+    """lfilter (direct form II transposed, a[0] = 1) of the two rows of ``x (2, L)`` at once, row
+    r with ``b[r], a[r]`` from the state ``zi[r] * x[r, first]``, run forward or (``backward``)
+    from the last sample to the first; writes ``out`` (may be ``x``). The two recursions are
+    interleaved (two independent dependency chains, about twice the speed of one row after the
+    other), each with the arithmetic of ``schemes._iir_pass_loop``, so the same numbers."""
+    ln = x.shape[1]
+    m = b.shape[1] - 1
+    f = ln - 1 if backward else 0
+    if m == 2:
+        p0, p1, p2, q1, q2 = b[0, 0], b[0, 1], b[0, 2], a[0, 1], a[0, 2]
+        r0, r1, r2, s1, s2 = b[1, 0], b[1, 1], b[1, 2], a[1, 1], a[1, 2]
+        u0, u1 = zi[0, 0] * x[0, f], zi[0, 1] * x[0, f]
+        w0, w1 = zi[1, 0] * x[1, f], zi[1, 1] * x[1, f]
+        for j in range(ln):
+            k = ln - 1 - j if backward else j
+            xa = x[0, k]
+            xb = x[1, k]
+            ya, u0, u1 = _biquad_c(p0, p1, p2, q1, q2, xa, u0, u1)
+            yb, w0, w1 = _biquad_c(r0, r1, r2, s1, s2, xb, w0, w1)
+            out[0, k] = ya
+            out[1, k] = yb
+    elif m == 3:
+        p0, p1, p2, p3, q1, q2, q3 = b[0, 0], b[0, 1], b[0, 2], b[0, 3], a[0, 1], a[0, 2], a[0, 3]
+        r0, r1, r2, r3, s1, s2, s3 = b[1, 0], b[1, 1], b[1, 2], b[1, 3], a[1, 1], a[1, 2], a[1, 3]
+        u0, u1, u2 = zi[0, 0] * x[0, f], zi[0, 1] * x[0, f], zi[0, 2] * x[0, f]
+        w0, w1, w2 = zi[1, 0] * x[1, f], zi[1, 1] * x[1, f], zi[1, 2] * x[1, f]
+        for j in range(ln):
+            k = ln - 1 - j if backward else j
+            xa = x[0, k]
+            xb = x[1, k]
+            ya = p0 * xa + u0
+            yb = r0 * xb + w0
+            u0 = p1 * xa + u1 - q1 * ya
+            w0 = r1 * xb + w1 - s1 * yb
+            u1 = p2 * xa + u2 - q2 * ya
+            w1 = r2 * xb + w2 - s2 * yb
+            u2 = p3 * xa - q3 * ya
+            w2 = r3 * xb - s3 * yb
+            out[0, k] = ya
+            out[1, k] = yb
+    else:
+        z = np.empty(m)
+        for r in range(2):
+            x0 = x[r, f]
+            for i in range(m):
+                z[i] = zi[r, i] * x0
+            for j in range(ln):
+                k = ln - 1 - j if backward else j
+                xk = x[r, k]
+                yk = b[r, 0] * xk + z[0]
+                for i in range(m - 1):
+                    z[i] = b[r, i + 1] * xk + z[i + 1] - a[r, i + 1] * yk
+                z[m - 1] = b[r, m] * xk - a[r, m] * yk
+                out[r, k] = yk
+
+
+_iir2_c = numba.njit(cache=True, nogil=True)(_iir2_loop)
+
+
 def filtfilt_rows(
     b: np.ndarray, a: np.ndarray, zi: np.ndarray, x: np.ndarray, padlen: np.ndarray | None = None
 ) -> np.ndarray:
