@@ -54,21 +54,26 @@ def _rms(s, width, bad):
     return min(np.sqrt(s / width), METRIC_CAP)
 
 
+def _rms_max(x, lo, hi):
+    """RMS and max |x| of ``x[lo:hi]``, capped at ``METRIC_CAP``; a non-finite sample gives the
+    cap for both."""
+    s = 0.0
+    mx = 0.0
+    bad = False
+    for t in range(lo, hi):
+        v = x[t]
+        bad = bad or not np.isfinite(v)
+        s += v * v
+        mx = max(mx, abs(v))
+    return _rms_c(s, hi - lo, bad), (METRIC_CAP if bad else min(mx, METRIC_CAP))
+
+
 def _trial_metrics(ref, pos, eps_w, volt, lo, hi, row, out):
     """Trial ``row``'s true window metrics into ``out`` (``records.Outputs``): contour RMS and
     max of ``eps_w (W,)``, tracking RMS per axis of ``pos (2, N + 1)`` over samples
     ``lo ... hi - 1``, and the worst |tracking error| and |voltage| over the whole trial."""
     width = hi - lo
-    s = 0.0
-    mx = 0.0
-    bad = False
-    for t in range(width):
-        v = eps_w[t]
-        bad = bad or not np.isfinite(v)
-        s += v * v
-        mx = max(mx, abs(v))
-    out.rms_t[row] = _rms_c(s, width, bad)
-    out.max_t[row] = METRIC_CAP if bad else min(mx, METRIC_CAP)
+    out.rms_t[row], out.max_t[row] = _rms_max_c(eps_w, 0, width)
     we = 0.0
     wu = 0.0
     for a in range(2):
@@ -88,16 +93,7 @@ def _measured_metrics(ref, meas, eps_m, volt, lo, hi, j, out):
     contour error ``eps_m (N + 1,)``, tracking RMS of ``meas (2, N + 1)`` per axis, and the RMS and
     peak of the voltage ``volt (2, N)``."""
     width = hi - lo
-    s = 0.0
-    mx = 0.0
-    bad = False
-    for t in range(lo, hi):
-        v = eps_m[t]
-        bad = bad or not np.isfinite(v)
-        s += v * v
-        mx = max(mx, abs(v))
-    out.rms_m[j] = _rms_c(s, width, bad)
-    out.max_m[j] = METRIC_CAP if bad else min(mx, METRIC_CAP)
+    out.rms_m[j], out.max_m[j] = _rms_max_c(eps_m, lo, hi)
     for a in range(2):
         sm = 0.0
         su = 0.0
@@ -156,6 +152,7 @@ def _band_rms(x, dft, bins, out):
 
 _worst_c = _inline(_worst)
 _rms_c = _inline(_rms)
+_rms_max_c = _inline(_rms_max)
 _trial_metrics_c = _inline(_trial_metrics)
 _measured_metrics_c = _inline(_measured_metrics)
 _band_rms_c = _compiled(_band_rms)
