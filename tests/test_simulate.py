@@ -303,3 +303,23 @@ def test_one_engine_three_paths_give_the_same_learning_runs(task, scheme):
     assert len(frozen) >= 2 and len(set(frozen)) == 1
     assert not runs[0].u[2].any()
     assert isinstance(runs[0].engine, LearningEngine)
+
+
+def test_no_function_of_the_package_takes_more_than_ten_parameters():
+    """The engine's state travels as named records (``stage_env.records``): no function or
+    kernel of ``stage_env`` takes more than ten parameters (``self`` not counted)."""
+    import ast
+    from pathlib import Path
+
+    import stage_env
+
+    long = []
+    for path in Path(stage_env.__file__).parent.rglob("*.py"):
+        for node in ast.walk(ast.parse(path.read_text())):
+            if isinstance(node, ast.FunctionDef | ast.AsyncFunctionDef):
+                a = node.args
+                names = [x.arg for x in a.posonlyargs + a.args + a.kwonlyargs]
+                n = len(names) - (names[:1] in (["self"], ["cls"])) + (a.vararg is not None)
+                if n > 10:
+                    long.append(f"{path.name}:{node.name} ({n})")
+    assert not long, long
