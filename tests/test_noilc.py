@@ -146,3 +146,39 @@ def test_a_leaderboard_cell_of_a_reference_law_and_its_paper_rows():
     assert "error" not in cell, cell.get("error")
     assert cell["scheme"] == "noilc" and cell["gains"]["q_cutoff_hz"] > 0
     assert cell["rho"] is None and np.isfinite(cell["score_um"])
+
+
+@pytest.mark.parametrize("scheme", ["noilc", "ccnoilc"])
+def test_environments_take_the_reference_laws_weights_as_actions(scheme):
+    """``FlexureStage-v1`` with ``scheme="noilc"|"ccnoilc"``: Gymnasium's and
+    stable-baselines3's checkers pass; the action is the weights on log scales (round trip);
+    stepping at the designed weights' action learns what ``learning_run`` learns with those
+    weights and that run's noise; the vector environment steps them too."""
+    import gymnasium as gym
+    from gymnasium.utils.env_checker import check_env
+    from stable_baselines3.common.env_checker import check_env as sb3_check_env
+
+    from stage_env.simulate import learning_run
+
+    env = gym.make("stage_env/FlexureStage-v1", task="square", scheme=scheme, iterations_per_run=3)
+    check_env(env.unwrapped, skip_render_check=True)
+    sb3_check_env(env.unwrapped, warn=True)
+    u = env.unwrapped
+    w = load_task("square").gains_for(scheme)
+    if scheme == "ccnoilc":  # the action's error weights: w_x = w_y = 1, w_c an action
+        w = NormOptimalWeights(**{**w.to_dict(), "w_x": 1.0, "w_y": 1.0})
+    a = u.gains_to_action(w)
+    assert a.shape == (2 if scheme == "noilc" else 3,)
+    back = u.action_to_gains(a)
+    assert back.w_du == pytest.approx(w.w_du, rel=1e-9) and back.q_cutoff_hz == pytest.approx(800.0)
+    _, info = env.reset(seed=3)
+    rms = [env.step(a)[4]["contour_rms_um"] for _ in range(3)]
+    h = learning_run("square", scheme, back, iterations=3, seeds=[info["run_seed"]])
+    np.testing.assert_allclose(rms, h.metrics["contour_rms_um"][1:, 0], rtol=1e-9)
+    venv = gym.make_vec("stage_env/FlexureStage-v1", num_envs=2, vectorization_mode="vector_entry_point",
+                        task="square", scheme=scheme, iterations_per_run=3)
+    obs, _ = venv.reset(seed=0)
+    obs, r, term, trunc, infos = venv.step(np.tile(a, (2, 1)))
+    assert np.isfinite(obs).all() and np.isfinite(r).all()
+    with pytest.raises(ValueError, match="outside the action range"):
+        u.gains_to_action(NormOptimalWeights(w_du=10.0))

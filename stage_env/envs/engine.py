@@ -33,6 +33,17 @@ index  gain           unit         scale  knee s  range     schemes
 integral learning gains ``ki`` (an extension of the paper's law, ``GainSet.ki``) are the task's
 (its default gains for the scheme), not part of the action.
 
+The norm-optimal reference laws (``stage_env.noilc``) take their weights as the action
+(``NO_ACTION_SCALES``; error weights ``w_e = w_x = w_y = 1``, ``w_u = 0``, Q order 2):
+
+=====  =============  =====  ======  ============  =================
+index  weight         scale  knee s  range         schemes
+=====  =============  =====  ======  ============  =================
+0      w_du           log            1e-6 ... 1    noilc, ccnoilc
+1      w_c            log1p  0.01    0 ... 10      ccnoilc
+last   q_cutoff_hz    log            100 ... 5000  noilc, ccnoilc
+=====  =============  =====  ======  ============  =================
+
 Observation
 -----------
 Features of the last trial, from what a real stage would measure (the gauge readings), over the
@@ -62,7 +73,7 @@ import numba
 import numpy as np
 
 from ..engine import LearningEngine
-from ..gains import GainSet
+from ..gains import WEIGHT_KEYS, GainSet, NormOptimalWeights
 from ..schemes import GAIN_ROW, NORM_OPTIMAL, array_to_gains, check_scheme, gain_row  # noqa: F401
 from ..simulate import Simulator, noise_floor
 from ..tasks import Task, load_task
@@ -89,14 +100,69 @@ LOG_FLOOR_UM = 1.0e-8
 REWARDS = ("baseline", "contour")
 
 
+#: the norm-optimal schemes' actions: (weight, scale, knee / low end, high end)
+NO_ACTION_SCALES = {
+    "noilc": (("w_du", "log", 1e-6, 1.0), ("q_cutoff_hz", "log", 100.0, 5000.0)),
+    "ccnoilc": (("w_du", "log", 1e-6, 1.0), ("w_c", "log1p", 0.01, 10.0),
+                ("q_cutoff_hz", "log", 100.0, 5000.0)),
+}
+
+
 def action_dim(scheme: str) -> int:
     check_scheme(scheme)
     if scheme in NORM_OPTIMAL:
-        raise ValueError(f"scheme {scheme!r} is a norm-optimal law: its weights are neither an "
-                         f"action nor tuned yet; choose one of {list(ACTION_DIMS)}")
+        return len(NO_ACTION_SCALES[scheme])
     if scheme not in ACTION_DIMS:
-        raise ValueError(f"scheme {scheme!r} has no learning gains; choose one of {list(ACTION_DIMS)}")
+        raise ValueError(f"scheme {scheme!r} has no learning gains; choose one of "
+                         f"{list(ACTION_DIMS) + list(NORM_OPTIMAL)}")
     return ACTION_DIMS[scheme]
+
+
+def _to_value(kind: str, lo: float, hi: float, a: np.ndarray) -> np.ndarray:
+    """The value of actions ``a`` in [-1, 1] on one scale (module docstring)."""
+    t = 0.5 * (np.minimum(np.maximum(a, -1.0), 1.0) + 1.0)
+    return lo * np.expm1(t * np.log1p(hi / lo)) if kind == "log1p" else lo * (hi / lo) ** t
+
+
+def _to_action(kind: str, lo: float, hi: float, v: float, name: str) -> float:
+    """The action of value ``v`` on one scale; raises if ``v`` is outside its range."""
+    low = 0.0 if kind == "log1p" else lo
+    if not low <= v <= hi * (1 + 1e-12):
+        raise ValueError(f"{name} = {v:g} is outside the action range [{low:g}, {hi:g}]")
+    t = np.log1p(v / lo) / np.log1p(hi / lo) if kind == "log1p" else np.log(v / lo) / np.log(hi / lo)
+    return float(np.clip(2.0 * t - 1.0, -1.0, 1.0))
+
+
+def actions_to_rows(actions: np.ndarray, scheme: str, ki=(0.0, 0.0)) -> np.ndarray:
+    """The learning engine's parameter rows of actions ``(R, d)``: gain rows
+    (``actions_to_array``) for the PD-type schemes, weight rows (``NormOptimalWeights.row``)
+    for the norm-optimal ones."""
+    if scheme not in NORM_OPTIMAL:
+        return actions_to_array(actions, ki)
+    a = np.asarray(actions, dtype=float)
+    vals = {name: _to_value(kind, lo, hi, a[:, j])
+            for j, (name, kind, lo, hi) in enumerate(NO_ACTION_SCALES[scheme])}
+    base = NormOptimalWeights(w_e=1.0, w_c=0.0, w_x=1.0, w_y=1.0, q_order=2).row()
+    rows = np.tile(base, (a.shape[0], 1))
+    for name, v in vals.items():
+        rows[:, WEIGHT_KEYS.index(name)] = v
+    return rows
+
+
+def row_to_params(row: np.ndarray, scheme: str, q_order: int) -> GainSet | NormOptimalWeights:
+    """The gain set (``array_to_gains``) or the weights of one parameter row."""
+    if scheme not in NORM_OPTIMAL:
+        return array_to_gains(row, scheme, q_order)
+    return NormOptimalWeights(*row[:7].tolist(), q_order=int(row[7]))
+
+
+def params_to_action(p: GainSet | NormOptimalWeights, scheme: str) -> np.ndarray:
+    """The action (float32, shape (d,)) that maps to a gain set (``gains_to_action_vector``) or
+    to norm-optimal weights; raises if a value is out of range."""
+    if scheme not in NORM_OPTIMAL:
+        return gains_to_action_vector(p, scheme)
+    return np.array([_to_action(kind, lo, hi, getattr(p, name), f"weight {name}")
+                     for name, kind, lo, hi in NO_ACTION_SCALES[scheme]], dtype=np.float32)
 
 
 _LO = np.array([lo for _, lo, _ in ACTION_SCALES])
@@ -213,7 +279,7 @@ class StageEngine:
     Parameters
     ----------
     task : Task or str
-    scheme : {"ilc", "ilc+ccilc", "ilc+nlccilc"}
+    scheme : {"ilc", "ilc+ccilc", "ilc+nlccilc", "noilc", "ccnoilc"}
     num_runs : int
     iterations_per_run : int
     reward : {"baseline", "contour"}
@@ -239,10 +305,11 @@ class StageEngine:
             raise ValueError(f"iterations_per_run must be a whole number >= 1, got {iterations_per_run!r}")
         self.iterations_per_run = iterations_per_run
         self.R = R = int(num_runs)
-        self.q_order = self.task.gains_for(scheme).q_order
+        defaults = self.task.gains_for(scheme)
+        self.q_order = defaults.q_order
         self.baseline_gains = self.task.gains_for("ilc")
         #: the agent's integral learning gains (the task's for the scheme; not an action)
-        self.ki = self.task.gains_for(scheme).ki
+        self.ki = getattr(defaults, "ki", (0.0, 0.0))
         self.noise_floor_um = noise_floor(sim)
         self.core = LearningEngine(sim, scheme, R, baseline=self.baseline_gains, bands_hz=BANDS_HZ)
         self.fast = self.core.fast
@@ -284,6 +351,13 @@ class StageEngine:
         """One learning iteration of runs ``idx`` with clipped actions ``(len(idx), d)``
         (``gains``: their gain rows, ``actions_to_array(actions, self.ki)``, if already known)."""
         idx = np.asarray(idx, dtype=np.int64)
+        if self.core.norm_optimal:  # weight rows; the Q cutoff held below Nyquist as for PD
+            rows = actions_to_rows(actions, self.scheme) if gains is None else gains.copy()
+            q = WEIGHT_KEYS.index("q_cutoff_hz")
+            np.minimum(rows[:, q], Q_MAX_NYQUIST_FRACTION * self.sim.fs_hz, out=rows[:, q])
+            out = self.core.step(idx, rows, 0, self._outs.get(len(idx)))
+            self._outs[len(idx)] = out
+            return self._finish(idx, out, actions, False)
         g = actions_to_array(actions, self.ki) if gains is None else gains.copy()
         if self.scheme == "ilc":
             g[:, 5:8] = 0.0

@@ -14,11 +14,11 @@ from .engine import (
     StageEngine,
     StepResult,
     action_dim,
-    actions_to_array,
-    array_to_gains,
+    actions_to_rows,
     check_actions,
-    gains_to_action_vector,
     make_task,
+    params_to_action,
+    row_to_params,
 )
 from .render import render_frame
 
@@ -119,7 +119,9 @@ class FlexureStageEnv(gym.Env):
     ```
 
     - ``task``: a registered task name or a TOML spec path (default ``"circle-200hz"``).
-    - ``scheme``: ``"ilc"``, ``"ilc+ccilc"`` or ``"ilc+nlccilc"`` (default).
+    - ``scheme``: ``"ilc"``, ``"ilc+ccilc"`` or ``"ilc+nlccilc"`` (default), or a reference
+      law, ``"noilc"`` or ``"ccnoilc"`` (the action is then its weights, on log scales:
+      ``envs.engine.NO_ACTION_SCALES``; ``gains`` in ``info`` are the weights).
     - ``iterations_per_run``: learning iterations per run (default 30).
     - ``reward``: ``"baseline"`` (default) or ``"contour"``.
     - ``render_mode``: ``None`` or ``"rgb_array"``.
@@ -136,6 +138,9 @@ class FlexureStageEnv(gym.Env):
 
     ## Version History
 
+    * v1 also takes the reference laws ``scheme="noilc"`` and ``"ccnoilc"`` (their weights as
+      the action; the baseline stays ``ilc``); the PD-type schemes' spaces, reward and
+      dynamics are unchanged.
     * v1: the default reward is the ratio of the baseline's score to the agent's
       (``stage_env.score``: contour and tracking error) instead of their contour RMS; ``info``
       adds ``score_um`` and ``baseline_score_um``; the integral learning gains ``ki`` of the
@@ -178,11 +183,12 @@ class FlexureStageEnv(gym.Env):
     def action_to_gains(self, action) -> GainSet:
         """The physical gain set of an action (clipped to [-1, 1])."""
         a, _ = check_actions(action, 1, self.action_space.shape[0])
-        return array_to_gains(actions_to_array(a, self.engine.ki)[0], self.scheme, self.engine.q_order)
+        return row_to_params(actions_to_rows(a, self.scheme, self.engine.ki)[0], self.scheme,
+                             self.engine.q_order)
 
     def gains_to_action(self, gains: GainSet) -> np.ndarray:
         """The action that maps to ``gains`` (raises ``ValueError`` if a gain is out of range)."""
-        return gains_to_action_vector(gains, self.scheme)
+        return params_to_action(gains, self.scheme)
 
     # --- Gymnasium API ---------------------------------------------------------------------------
     def reset(self, *, seed: int | None = None, options: dict[str, Any] | None = None):
@@ -225,8 +231,8 @@ class FlexureStageEnv(gym.Env):
         if self.engine.last is None:
             raise RuntimeError("call reset() before step()")
         a, clipped = check_actions(action, 1, self.action_space.shape[0])
-        g = actions_to_array(a, self.engine.ki)
-        self._last_gains = array_to_gains(g[0], self.scheme, self.engine.q_order)
+        g = actions_to_rows(a, self.scheme, self.engine.ki)
+        self._last_gains = row_to_params(g[0], self.scheme, self.engine.q_order)
         return self.engine.step(self._idx, a, g), bool(clipped[0])
 
     def _info(self, res: StepResult, action_clipped: bool) -> dict[str, Any]:

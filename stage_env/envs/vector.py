@@ -19,19 +19,19 @@ from gymnasium.utils import seeding
 from gymnasium.vector import AutoresetMode, VectorEnv
 from gymnasium.vector.utils import batch_space
 
-from ..gains import GainSet
-from ..schemes import GAIN_ROW
+from ..gains import WEIGHT_KEYS, GainSet
+from ..schemes import NORM_OPTIMAL
 from .engine import (
     GAIN_NAMES,
     OBS_CLIP,
     StageEngine,
     StepResult,
     action_dim,
-    actions_to_array,
-    array_to_gains,
+    actions_to_rows,
     check_actions,
-    gains_to_action_vector,
     make_task,
+    params_to_action,
+    row_to_params,
 )
 
 
@@ -76,16 +76,18 @@ class FlexureStageVectorEnv(VectorEnv):
         self.baseline_gains: GainSet = self.engine.baseline_gains
         self._rngs: list[np.random.Generator] | None = None
         self._need_new_run = np.ones(num_envs, dtype=bool)
-        self._gains = np.zeros((num_envs, GAIN_ROW))
+        self._gain_names = WEIGHT_KEYS if scheme in NORM_OPTIMAL else GAIN_NAMES
+        self._gains = np.zeros((num_envs, len(self._gain_names)))
         self._all = np.arange(num_envs)
         self._noise_floor = np.full(num_envs, self.engine.noise_floor_um)
 
     def action_to_gains(self, action) -> GainSet:
         a, _ = check_actions(action, 1, self.single_action_space.shape[0])
-        return array_to_gains(actions_to_array(a, self.engine.ki)[0], self.scheme, self.engine.q_order)
+        return row_to_params(actions_to_rows(a, self.scheme, self.engine.ki)[0], self.scheme,
+                             self.engine.q_order)
 
     def gains_to_action(self, gains: GainSet) -> np.ndarray:
-        return gains_to_action_vector(gains, self.scheme)
+        return params_to_action(gains, self.scheme)
 
     # --- API -----------------------------------------------------------------------------------
     def reset(self, *, seed: int | list[int | None] | None = None, options: dict[str, Any] | None = None):
@@ -115,7 +117,7 @@ class FlexureStageVectorEnv(VectorEnv):
         if self._rngs is None:
             raise RuntimeError("call reset() before step()")
         a, clipped = check_actions(actions, self.num_envs, self.single_action_space.shape[0])
-        self._gains = actions_to_array(a, self.engine.ki)
+        self._gains = actions_to_rows(a, self.scheme, self.engine.ki)
         res = self.engine.step(self._all, a, self._gains)
         obs = res.obs.copy()
         rewards = res.reward.copy()
@@ -165,7 +167,7 @@ class FlexureStageVectorEnv(VectorEnv):
         eng = self.engine
         R = self.num_envs
         info = {
-            "gains": dict(zip(GAIN_NAMES, self._gains.T.copy(), strict=True)),
+            "gains": dict(zip(self._gain_names, self._gains.T.copy(), strict=True)),
             "contour_rms_um": res.contour_rms_um.copy(),
             "contour_max_um": res.contour_max_um.copy(),
             "contour_rms_measured_um": res.contour_rms_measured_um.copy(),
