@@ -89,7 +89,7 @@ class LearningEngine:
     ----------
     sim : simulate.Simulator
         The task's plant, path and window; ``sim.fast = False`` selects the plain references.
-    scheme : {"pi", "ilc", "ilc+ccilc", "ilc+nlccilc"}
+    scheme : {"pi", "ilc", "ilc+ccilc", "ilc+nlccilc", "noilc", "ccnoilc"}
     num_runs : int
         R, the rows of the state.
     baseline : GainSet, optional
@@ -168,16 +168,15 @@ class LearningEngine:
             if arr.shape[0]:
                 arr[idx] = 0.0
         self.flags[:, idx] = False
-        g = np.zeros((len(idx), GAIN_ROW))
-        g[:, 4] = self._start_cutoff
         self._weights = None  # the PI-only trial: no learning law
-        return self._advance(idx, g, -1, 2)
+        return self._advance(idx, self._no_pd_rows(len(idx)), -1, 2)
 
     def step(self, idx: np.ndarray, g: np.ndarray, q_order: int, out: Outputs | None = None
              ) -> Outputs:
         """One learning iteration of runs ``idx`` with gain rows ``g (len(idx), GAIN_ROW)``
         (``schemes.gain_row``) and Q order ``q_order`` (for the norm-optimal schemes: weight
-        rows ``(len(idx), 6)``, ``NormOptimalWeights.row``, and no Q); ``out``: the outputs of
+        rows ``(len(idx), len(WEIGHT_KEYS))``, ``NormOptimalWeights.row``, their Q in the row);
+        ``out``: the outputs of
         an earlier step of as many runs to write over (a caller that copies them out), else
         new ones."""
         idx = np.asarray(idx, dtype=np.int64)
@@ -185,11 +184,16 @@ class LearningEngine:
         if self.norm_optimal:
             self._weights = [NormOptimalWeights(*row[:7], q_order=int(row[7]))  # validated
                              for row in g.tolist()]
-            g = np.zeros((len(idx), GAIN_ROW))
-            g[:, 4] = self._start_cutoff  # (the agent's PD update is not used)
-            return self._advance(idx, g, -1, 2, out)
+            return self._advance(idx, self._no_pd_rows(len(idx)), -1, 2, out)
         check_cutoffs(g[:, 4], self.sim.fs_hz)
         return self._advance(idx, g, self.code, int(q_order), out)
+
+    def _no_pd_rows(self, k: int) -> np.ndarray:
+        """Gain rows for steps whose agent has no PD update (scheme code -1: the PI-only trial,
+        the norm-optimal laws): zeros, with a valid Q cutoff for the unused Q design."""
+        g = np.zeros((k, GAIN_ROW))
+        g[:, 4] = self._start_cutoff
+        return g
 
     def _advance(self, idx, g, code, q_order, out=None) -> Outputs:
         k = len(idx)
@@ -277,7 +281,7 @@ class LearningEngine:
 
     def _reference_inputs(self, laws: Laws, batch: Batch, uff, nz, dz) -> None:
         """The batch path's inputs by the plain references: ``schemes.learning_update``'s NumPy
-        operations (SciPy's Butterworth Q) and NumPy's generators for the noise."""
+        operations and NumPy's generators for the noise."""
         st, sim = self.state, self.sim
         idx = batch.idx
         k = len(idx)

@@ -28,6 +28,13 @@ KEYS = ("kp", "kd", *_SCALARS, "q_order")
 OPTIONAL = {"ki": [0.0, 0.0]}
 
 
+def _check_order(what: str, q: Any) -> int:
+    """The Q filter's order ``q`` as an int; ``ValueError`` unless a whole number in 1 ... 8."""
+    if isinstance(q, bool) or not isinstance(q, int | float) or q != int(q) or not 1 <= q <= 8:
+        raise ValueError(f"{what} q_order must be a whole number in 1 ... 8, got {q!r}")
+    return int(q)
+
+
 def _check(name: str, v: Any) -> float:
     if isinstance(v, bool) or not isinstance(v, int | float):
         raise ValueError(f"gain {name} must be a number, got {v!r}")
@@ -93,10 +100,7 @@ class GainSet:
                 f"gain q_cutoff_hz must lie in (0, {FS_HZ / 2:g}) Hz (below Nyquist), "
                 f"got {self.q_cutoff_hz!r}"
             )
-        q = self.q_order
-        if isinstance(q, bool) or not isinstance(q, int | float) or q != int(q) or not 1 <= q <= 8:
-            raise ValueError(f"gain q_order must be a whole number in 1 ... 8, got {q!r}")
-        object.__setattr__(self, "q_order", int(q))
+        object.__setattr__(self, "q_order", _check_order("gain", self.q_order))
 
     def replace(self, **changes: Any) -> GainSet:
         return replace(self, **changes)
@@ -186,10 +190,7 @@ class NormOptimalWeights:
             if isinstance(v, bool) or not isinstance(v, int | float) or not np.isfinite(v) or v < 0:
                 raise ValueError(f"weight {name} must be a finite number >= 0, got {v!r}")
             object.__setattr__(self, name, float(v))
-        q = self.q_order
-        if isinstance(q, bool) or not isinstance(q, int | float) or q != int(q) or not 1 <= q <= 8:
-            raise ValueError(f"weight q_order must be a whole number in 1 ... 8, got {q!r}")
-        object.__setattr__(self, "q_order", int(q))
+        object.__setattr__(self, "q_order", _check_order("weight", self.q_order))
         if self.w_du + self.w_u <= 0:
             raise ValueError("w_du + w_u must be > 0 (the normal equations are singular otherwise)")
         if self.w_e + self.w_c + self.w_x + self.w_y <= 0:

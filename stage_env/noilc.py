@@ -31,6 +31,8 @@ the cost is about linear in the trial length per CG step.
 
 from __future__ import annotations
 
+from functools import cached_property
+
 import numpy as np
 from scipy import signal
 from scipy.sparse.linalg import LinearOperator, cg
@@ -76,14 +78,12 @@ class Process:
         """``P^T v`` (P is Toeplitz: ``P^T = J P J``)."""
         return self(v[::-1])[::-1]
 
-    @property
+    @cached_property
     def gain2(self) -> np.ndarray:
         """``|P|^2`` at the ``rfft`` bins of an ``N``-sample signal (the circulant approximation
         of P, for the preconditioner)."""
-        if not hasattr(self, "_gain2"):
-            w = 2 * np.pi * np.fft.rfftfreq(self.n)
-            self._gain2 = np.abs(signal.freqz(self.b, self.a, worN=w)[1]) ** 2
-        return self._gain2
+        w = 2 * np.pi * np.fft.rfftfreq(self.n)
+        return np.abs(signal.freqz(self.b, self.a, worN=w)[1]) ** 2
 
     def dense(self) -> np.ndarray:
         """The N x N matrix (for tests and short trials)."""
@@ -93,15 +93,9 @@ class Process:
 def _pair_coefficients(px: Process, py: Process):
     """The two axes' filters as rows ``(2, m + 1)`` of one order (b padded with zeros), for the
     compiled two-row filter ``lifted._iir2_loop``; None where the orders differ."""
-    m = max(px.a.size, px.b.size, py.a.size, py.b.size)
-    if px.a.size != py.a.size:
+    if px._a.size != py._a.size:
         return None
-    b = np.zeros((2, m))
-    a = np.zeros((2, m))
-    for r, p in enumerate((px, py)):
-        b[r, :p.b.size] = p.b
-        a[r, :p.a.size] = p.a
-    return b / a[:, :1], a / a[:, :1]
+    return np.stack([px._b, py._b]), np.stack([px._a, py._a])
 
 
 def _pair(px: Process, py: Process):

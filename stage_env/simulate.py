@@ -22,7 +22,7 @@ import numpy as np
 from .contour import ContourError, contour_error, linear_contour_error
 from .engine import LearningEngine
 from .feedback import closed_loop, markov_parameters
-from .gains import GainSet
+from .gains import GainSet, NormOptimalWeights
 from .metrics import DIVERGENCE_LIMIT_UM, DIVERGENCE_LIMIT_V, METRIC_CAP, metrics_rows  # noqa: F401
 from .plant import coupling_matrix, discretise_nominal, discretise_truth, equilibrium_state
 from .records import Outputs, Path, Plant, TrialIO
@@ -304,17 +304,15 @@ class LearningRun:
             if self.scheme == "pi" or gains is None:
                 gains = self.sim.task.gains_for("ilc" if self.scheme == "pi" else self.scheme)
             many = isinstance(gains, list)
-            if self.scheme in NORM_OPTIMAL:
-                rows = np.stack([w.row() for w in gains]) if many else np.tile(gains.row(), (k, 1))
-                out = eng.step(self._idx, rows, 0)
-                self.iteration += 1
-                self._sat = out.sat[:k].copy()
-                return metrics_dict(out, k, eng.flags[0].copy())
-            rows = np.stack([gain_row(g) for g in gains]) if many else np.tile(gain_row(gains), (k, 1))
-            orders = {g.q_order for g in gains} if many else {gains.q_order}
-            if len(orders) != 1:
-                raise ValueError(f"the gain sets of one step must share q_order, got {sorted(orders)}")
-            out = eng.step(self._idx, rows, orders.pop())
+            sets = gains if many else [gains]
+            if self.scheme in NORM_OPTIMAL:  # each weight row holds its own Q
+                rows, q_order = np.stack([w.row() for w in sets]), 0
+            else:
+                orders = {g.q_order for g in sets}
+                if len(orders) != 1:
+                    raise ValueError(f"the gain sets of one step must share q_order, got {sorted(orders)}")
+                rows, q_order = np.stack([gain_row(g) for g in sets]), orders.pop()
+            out = eng.step(self._idx, rows if many else np.tile(rows, (k, 1)), q_order)
         self.iteration += 1
         self._sat = out.sat[:k].copy()
         return metrics_dict(out, k, eng.flags[0].copy())
@@ -323,7 +321,7 @@ class LearningRun:
 def learning_run(
     task: Task | str,
     scheme: str,
-    gains: GainSet | None = None,
+    gains: GainSet | NormOptimalWeights | None = None,
     iterations: int = 30,
     seeds=(0,),
     contour: str = "exact",
@@ -335,9 +333,9 @@ def learning_run(
     Parameters
     ----------
     task : Task or str
-    scheme : {"pi", "ilc", "ilc+ccilc", "ilc+nlccilc"}
-    gains : GainSet, optional
-        Default: the task's default gains for the scheme.
+    scheme : {"pi", "ilc", "ilc+ccilc", "ilc+nlccilc", "noilc", "ccnoilc"}
+    gains : GainSet or NormOptimalWeights, optional
+        Default: the task's default gains (the norm-optimal schemes: weights) for the scheme.
     iterations : int
         Learning updates after the PI-only first trial (default 30).
     seeds : sequence of int

@@ -131,22 +131,14 @@ class Task:
         norm-optimal schemes the weights of ``stage_env.design.design_weights``."""
         if scheme in self.default_gains:
             return self.default_gains[scheme]
-        if scheme in NORM_OPTIMAL:
-            if scheme not in self._designed:
-                from .design import design_weights
-                from .simulate import Simulator
-
-                nominal = self.with_overrides(truth={"preset": "nominal"})
-                self._designed[scheme] = design_weights(Simulator(nominal), scheme,
-                                                        self.score.iteration)
-            return self._designed[scheme]
         key = "ilc" if scheme == "pi" else scheme
         if key not in self._designed:
-            from .design import design_gains
+            from .design import design_gains, design_weights
             from .simulate import Simulator
 
+            design = design_weights if key in NORM_OPTIMAL else design_gains
             nominal = self.with_overrides(truth={"preset": "nominal"})
-            self._designed[key] = design_gains(Simulator(nominal), key, self.score.iteration)
+            self._designed[key] = design(Simulator(nominal), key, self.score.iteration)
         return self._designed[key]
 
     def with_overrides(self, **sections: dict[str, Any]) -> Task:
