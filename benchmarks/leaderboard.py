@@ -49,8 +49,19 @@ REFERENCE_LAWS = ("noilc", "ccnoilc")
 SCHEME_METHODS = PAPER_SCHEMES + REFERENCE_LAWS
 TUNERS = ("random", "cvxpy", "casadi", "optuna", "rl")
 TUNED_SCHEME = "ilc+nlccilc"
+#: the tuners of the reference laws' weights (``tuning.base.WEIGHT_METHODS`` that search)
+WEIGHT_TUNERS = ("random", "optuna")
+#: the tuned reference laws: method ``SCHEME-TUNER`` (``noilc-random``, ...) is ``TUNER``'s
+#: weights for ``SCHEME``, tuned as every tuner tunes (nominal model, tuning seed 0)
+TUNED_REFERENCES = tuple(f"{s}-{t}" for s in REFERENCE_LAWS for t in WEIGHT_TUNERS)
+#: every method that has a tuning job: method -> (tuner, scheme)
+TUNED_METHODS = {m: (m, TUNED_SCHEME) for m in TUNERS} | {
+    f"{s}-{t}": (t, s) for s in REFERENCE_LAWS for t in WEIGHT_TUNERS}
+#: every method, in the leaderboard's default order
+ALL_METHODS = SCHEME_METHODS + TUNERS + TUNED_REFERENCES
 #: what a method's budget counts (the ``trials`` column counts simulated trials for every method)
-BUDGET_COUNTS = {m: "simulated trials" for m in ("random", "cvxpy", "casadi", "optuna")} | {
+BUDGET_COUNTS = {m: "simulated trials" for m in ("random", "cvxpy", "casadi", "optuna",
+                                                 *TUNED_REFERENCES)} | {
     "rl": "environment steps (each simulates an agent trial and a baseline trial, and each run "
           "its PI-only first trial)"}
 #: fixed mismatched plants (TOML [truth] overrides on the nominal model)
@@ -82,7 +93,8 @@ def cell_name(task: str, method: str, seed: int) -> str:
 
 def tune_job(task: str, method: str, budget: int | None = None,
              policy_dir: str | None = None, options: dict | None = None) -> dict:
-    """Tune ``method`` once on ``task`` (tuning seed 0, nominal model); never raises. ``rl``
+    """Tune ``method`` once on ``task`` (tuning seed 0, nominal model; ``TUNED_METHODS``: its
+    tuner and scheme); never raises. ``rl``
     writes its policy to ``policy_dir`` (a path every worker can read), and its cells run the
     policy in the loop; ``options`` go to the tuner's constructor.
 
@@ -93,12 +105,14 @@ def tune_job(task: str, method: str, budget: int | None = None,
 
     out: dict = {"task": task, "method": method}
     try:
+        name, scheme = TUNED_METHODS[method]
         if method == "rl":  # an interrupted training resumes from its last checkpoint
             resume = policy_dir is not None and (Path(policy_dir) / "checkpoints" / "latest.json").is_file()
             tuner = get_tuner(method, out=policy_dir, resume=resume, **(options or {}))
         else:
-            tuner = get_tuner(method, **(options or {}))
-        g = tuner.tune(task, TUNED_SCHEME, budget=budget, seed=0)
+            tuner = get_tuner(name, **(options or {}))
+        g = tuner.tune(task, scheme, budget=budget, seed=0)
+        out["scheme"] = scheme
         out["gains"] = g.to_dict()
         if method == "rl":
             out["policy_dir"] = str(policy_dir)
@@ -115,7 +129,7 @@ def run_cell(task: str, method: str, seed: int, tuned: dict | None = None,
     ``iterations``: learning iterations of each run (default: the task's ``score.horizon``);
     the cell is judged by ``stage_env.score.judge`` over iterations ``min(score.iteration, K)``
     ... ``K``, on the truth plant and on every plant of ``plants``."""
-    from stage_env.gains import GainSet
+    from stage_env.gains import GainSet, NormOptimalWeights
     from stage_env.score import ScoreSpec, judge
     from stage_env.simulate import learning_run
     from stage_env.tasks import load_task
@@ -137,8 +151,9 @@ def run_cell(task: str, method: str, seed: int, tuned: dict | None = None,
         else:
             if tuned is None or "error" in tuned:
                 raise RuntimeError((tuned or {}).get("error", "no tuning result"))
-            scheme = TUNED_SCHEME
-            gains = GainSet.from_dict(tuned["gains"])
+            scheme = tuned.get("scheme", TUNED_SCHEME)
+            params = NormOptimalWeights if scheme in REFERENCE_LAWS else GainSet
+            gains = params.from_dict(tuned["gains"])
             cert, tune_s, trials = (gains.tuning["certificate"], gains.tuning["wall_time_s"],
                                     gains.tuning["trials_used"])
             out["budget"] = gains.tuning["budget_trials"]
@@ -204,7 +219,7 @@ def _cells(tasks, methods, seeds) -> list[tuple[str, str, int]]:
     return [(t, m, s) for t in tasks for m in methods for s in range(seeds)]
 
 
-def run_leaderboard(tasks=QUICK["tasks"], methods=SCHEME_METHODS + TUNERS, seeds: int = 3,
+def run_leaderboard(tasks=QUICK["tasks"], methods=ALL_METHODS, seeds: int = 3,
                     out_dir: str | Path = "leaderboard-out", executor: str = "local",
                     address: str | None = None, budgets: dict | None = None,
                     iterations: int | None = None, plants: dict | None = None,
@@ -212,14 +227,15 @@ def run_leaderboard(tasks=QUICK["tasks"], methods=SCHEME_METHODS + TUNERS, seeds
                     tuner_options: dict | None = None) -> dict:
     """Run (or resume) every cell, then aggregate; returns the leaderboard document.
 
-    ``tuner_options``: method -> keyword arguments of its tuner (for example ``{"rl":
+    ``budgets``: method (or tuner: ``random`` also budgets ``noilc-random``) -> simulated
+    trials. ``tuner_options``: method -> keyword arguments of its tuner (for example ``{"rl":
     {"n_envs": 8}}``). A killed run resumed with the same arguments gives the same table,
     the timing fields aside (see ``tune_job``)."""
     from tqdm import tqdm
 
     if isinstance(seeds, bool) or not isinstance(seeds, int) or seeds < 1:
         raise ValueError(f"--seeds must be a whole number >= 1, got {seeds!r}")
-    known = set(SCHEME_METHODS) | set(TUNERS)
+    known = set(ALL_METHODS)
     for m in methods:
         if m not in known:
             raise ValueError(f"unknown method {m!r}; choose from {', '.join(sorted(known))}")
@@ -238,7 +254,7 @@ def run_leaderboard(tasks=QUICK["tasks"], methods=SCHEME_METHODS + TUNERS, seeds
     def tuned_path(t, m):
         return out / "tuned" / cell_name(t, m, "tuned")
 
-    jobs = [(t, m, budgets.get(m),
+    jobs = [(t, m, budgets.get(m, budgets.get(TUNED_METHODS[m][0])),
              str((out / "tuned" / f"{Path(t).stem}__rl_policy").resolve()) if m == "rl" else None,
              (tuner_options or {}).get(m))
             for t, m in tuners if not tuned_path(t, m).exists()]

@@ -10,9 +10,10 @@ The paper compares its schemes with gains chosen by hand. So that a verdict says
 the schemes rather than about their gains, every learning scheme is also **tuned alike**: the same
 tuner (``cvxpy`` by default: deterministic, and about 10 s a task and scheme), the same budget and
 the same objective (the score of ``stage_env.score`` on the nominal model), and the findings are
-checked both for the default and for the tuned-alike gains. Each tuned gain set is written to
-``DIR/tuned/TASK__SCHEME.json`` as soon as it is found and read back on the next run, so an
-interrupted run loses no tuning.
+checked both for the default and for the tuned-alike gains. The reference laws' weights are
+tuned by the same tuner where it tunes them (``random``, ``optuna``), else by ``random``. Each
+tuned gain set is written to ``DIR/tuned/TASK__SCHEME.json`` as soon as it is found and read
+back on the next run, so an interrupted run loses no tuning.
 
 Writes ``paper.md``, ``paper.csv``, ``paper.json`` and PNG figures into DIR, each atomically.
 """
@@ -63,15 +64,25 @@ def run_experiments(iterations: int = 200, seeds=(0, 1, 2), progress: bool = Fal
     return out
 
 
+def weight_tuner(method: str) -> str:
+    """The tuner of the reference laws' weights beside ``method``: ``method`` itself where it
+    tunes them (``tuning.base.WEIGHT_METHODS``), else ``random`` (the convex and the nonlinear
+    tuner are built on the PD-type law's form)."""
+    from tuning.base import WEIGHT_METHODS
+
+    return method if method in WEIGHT_METHODS else "random"
+
+
 def tune_alike(out: Path, method: str = "cvxpy", budget: int | None = None,
                progress: bool = False) -> dict:
-    """Every learning scheme of every task tuned by ``method`` with the same ``budget`` (the
-    tuner's default) and seed 0; returns ``{(task, scheme): GainSet}``. Each result is written
-    to ``out/tuned/TASK__SCHEME.json`` (atomically) and reused when it is there for the same
+    """Every learning scheme of every task tuned by ``method`` (the reference laws' weights by
+    ``weight_tuner(method)``) with the same ``budget`` (the tuner's default) and seed 0; returns
+    ``{(task, scheme): GainSet | NormOptimalWeights}``. Each result is written to
+    ``out/tuned/TASK__SCHEME.json`` (atomically) and reused when it is there for the same
     method and budget."""
     from tqdm import tqdm
 
-    from stage_env.gains import GainSet
+    from stage_env.gains import GainSet, NormOptimalWeights
     from tuning import get_tuner
 
     try:
@@ -83,18 +94,19 @@ def tune_alike(out: Path, method: str = "cvxpy", budget: int | None = None,
     folder = out / "tuned"
     folder.mkdir(parents=True, exist_ok=True)
     found = {}
-    combos = [(t, s) for t in TASKS for s in SCHEMES if s != "pi"]
+    combos = [(t, s) for t in TASKS for s in SCHEMES + NORM_OPTIMAL if s != "pi"]
     bar = tqdm(combos, desc=f"tuning ({method})", disable=not progress, file=sys.stderr)
     for task, scheme in bar:
         bar.set_postfix_str(f"{task} {scheme}")
         path = folder / f"{task}__{scheme}.json"
+        by = weight_tuner(method) if scheme in NORM_OPTIMAL else method
         if path.is_file():
-            g = GainSet.from_json(path)
+            g = (NormOptimalWeights if scheme in NORM_OPTIMAL else GainSet).from_json(path)
             rec = g.tuning or {}
-            if rec.get("method") == method and (budget is None or rec.get("budget_trials") == budget):
+            if rec.get("method") == by and (budget is None or rec.get("budget_trials") == budget):
                 found[(task, scheme)] = g
                 continue
-        g = get_tuner(method).tune(task, scheme, budget=budget, seed=0)
+        g = get_tuner(by).tune(task, scheme, budget=budget, seed=0)
         g.to_json(path)
         found[(task, scheme)] = g
     return found
@@ -294,7 +306,9 @@ def markdown(table: list[dict], found, iterations: int, seeds, scores: list[dict
             "", f"## Tuned alike: every scheme tuned by `{tuned['method']}`", "",
             f"Each learning scheme's gains tuned by the `{tuned['method']}` tuner with the same "
             f"budget ({tuned['budget']}) and seed, on the nominal model, for the score of "
-            "`stage_env.score`, within the default-gain rule's robust condition; then run on the "
+            "`stage_env.score`, within the default-gain rule's robust condition (the reference "
+            f"laws' weights by `{tuned['weights_method']}`, within theirs: "
+            "`design.norm_optimal_holds`); then run on the "
             f"truth plant as above. Contour error after {iterations} iterations:", "",
         ]
         lines += _contour_table(tuned["table"])
@@ -399,9 +413,10 @@ def run_paper(out_dir: str | Path = "paper-out", iterations: int = 30, seeds=(0,
     tuned = None
     if tuner is not None:
         gains = tune_alike(out, tuner, tuner_budget, progress)
-        _, t_table, t_scores, t_found = evaluate(gains, SCHEMES)  # the tuners tune the PD laws
+        _, t_table, t_scores, t_found = evaluate(gains)
         budgets = sorted({g.tuning["budget_trials"] for g in gains.values()})
-        tuned = {"method": tuner, "budget": f"{budgets[0]} simulated trials" if len(budgets) == 1
+        tuned = {"method": tuner, "weights_method": weight_tuner(tuner),
+                 "budget": f"{budgets[0]} simulated trials" if len(budgets) == 1
                  else f"{budgets} simulated trials", "table": t_table, "scores": t_scores,
                  "found": t_found,
                  "gains": {f"{t}__{s}": g.to_dict() for (t, s), g in gains.items()}}
@@ -415,7 +430,8 @@ def run_paper(out_dir: str | Path = "paper-out", iterations: int = 30, seeds=(0,
            "findings": [{"finding": t, "reproduced": ok, "why": why} for t, ok, why in found]}
     if tuned is not None:
         doc["tuned_alike"] = {
-            "method": tuned["method"], "budget": tuned["budget"], "table": tuned["table"],
+            "method": tuned["method"], "weights_method": tuned["weights_method"],
+            "budget": tuned["budget"], "table": tuned["table"],
             "score_table": tuned["scores"], "gains": tuned["gains"],
             "findings": [{"finding": t, "reproduced": ok} for t, ok, _ in tuned["found"]]}
     atomic_write(out / "paper.json", json.dumps(doc, indent=2))

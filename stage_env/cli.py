@@ -120,7 +120,8 @@ def build_parser() -> argparse.ArgumentParser:
 
     tu = sub.add_parser(
         "tune", help="tune the learning gains on the task's nominal model",
-        description="Tune the learning gains on the task's nominal model. --method rl trains a "
+        description="Tune the learning gains on the task's nominal model (for --scheme noilc or "
+                    "ccnoilc the norm-optimal weights, by default, random or optuna). --method rl trains a "
                     "stable-baselines3 agent and writes a policy directory. SAFETY: its model.zip "
                     "and vecnormalize.pkl contain pickles, and loading a pickle from an untrusted "
                     "source runs its code; stage-ilc loads them only from the directory you name "
@@ -163,7 +164,9 @@ def build_parser() -> argparse.ArgumentParser:
                     help="comma-separated (default: circle-200hz,square)")
     lb.add_argument("--methods", default=None,
                     help="comma-separated (default: pi,ilc,ilc+ccilc,ilc+nlccilc,noilc,ccnoilc,"
-                         "random,cvxpy,casadi,optuna,rl)")
+                         "random,cvxpy,casadi,optuna,rl,noilc-random,noilc-optuna,"
+                         "ccnoilc-random,ccnoilc-optuna: SCHEME-TUNER is TUNER's weights of a "
+                         "norm-optimal law)")
     lb.add_argument("--seeds", type=_pos_int, default=3, help="evaluation seeds 0 ... N-1 (default 3)")
     lb.add_argument("--quick", action="store_true", help="small tuner budgets (about 15 min)")
     lb.add_argument("--budgets", type=_budgets, default=None,
@@ -409,10 +412,15 @@ def cmd_tune(args) -> int:
     def f(v):
         return "n/a" if v is None else f"{v:.4f}"
 
+    if "robust_peak_all" in cert:  # the norm-optimal laws: their factors per frequency
+        verdict = (f"contraction {f(cert['contraction'])}, robust_peak {f(cert['robust_peak'])}, "
+                   f"robust_peak_all {f(cert['robust_peak_all'])}")
+    else:
+        verdict = (f"rho {radius_text(cert, 'rho')}, rho_upper_gain "
+                   f"{radius_text(cert, 'rho_upper_gain')}, norm2 {f(cert['norm2'])}, norm2_robust "
+                   f"{f(cert['norm2_robust'])}")
     print(f"{task.name}  {args.scheme}  method {args.method}: {rec['trials_used']} trials, "
-          f"{rec['wall_time_s']:.1f} s; rho {radius_text(cert, 'rho')}, rho_upper_gain "
-          f"{radius_text(cert, 'rho_upper_gain')}, norm2 {f(cert['norm2'])}, norm2_robust "
-          f"{f(cert['norm2_robust'])}; wrote {args.out}")
+          f"{rec['wall_time_s']:.1f} s; {verdict}; wrote {args.out}")
     if args.method == "rl":
         print(f"  policy (model, normalisation, schedule) in {args.out}; run it in the loop with "
               f"`stage-ilc evaluate {task.name} --policy {args.out}`")
@@ -420,15 +428,16 @@ def cmd_tune(args) -> int:
 
 
 def cmd_leaderboard(args) -> int:
-    from benchmarks.leaderboard import QUICK, SCHEME_METHODS, TUNERS, run_leaderboard
+    from benchmarks.leaderboard import ALL_METHODS, QUICK, TUNED_METHODS, run_leaderboard
 
     tasks = args.tasks.split(",") if args.tasks else list(QUICK["tasks"])
-    methods = args.methods.split(",") if args.methods else list(SCHEME_METHODS + TUNERS)
+    methods = args.methods.split(",") if args.methods else list(ALL_METHODS)
     budgets = dict(QUICK["budgets"]) if args.quick else {}
     budgets.update(args.budgets or {})
-    unknown = sorted(set(budgets) - set(TUNERS))
+    unknown = sorted(set(budgets) - set(TUNED_METHODS))
     if unknown:
-        raise ValueError(f"--budgets: {', '.join(unknown)} is not a tuner; choose from {', '.join(TUNERS)}")
+        raise ValueError(f"--budgets: {', '.join(unknown)} is not a tuned method; choose from "
+                         f"{', '.join(TUNED_METHODS)}")
     doc = run_leaderboard(tasks, methods, args.seeds, args.out, args.executor, args.address,
                           budgets=budgets or None, progress=True)
     for r in doc["ranking"]:

@@ -336,8 +336,10 @@ def design_weights(sim, scheme: str, iteration: int = 30) -> NormOptimalWeights:
     weight 1), those whose robust condition (``norm_optimal_peaks``) holds with the margin, the
     one of least predicted error (``predicted_error``, the same prediction as the PD rule's;
     ``norm_optimal_holds``).
-    ``ccnoilc`` splits the designed error weight as the PD rule splits its gains: ``w_x = w_y =
-    1 / (1 + CC_SHARE)`` along the path, ``w_c = CC_SHARE / (1 + CC_SHARE)`` more across it."""
+    ``ccnoilc`` weights the error as the PD rule splits its gains: ``w_x = w_y = 1`` along the
+    path and ``w_c = CC_SHARE`` more across it (the cost's minimiser does not change when every
+    weight is scaled, so error weights of 1 lose nothing; they are the environments' action
+    manifold, ``envs.engine.NO_ACTION_SCALES``)."""
     fs = sim.path.fs_hz
     w_h, e0 = _pi_harmonics(sim)
     grid = robust_grid(fs)
@@ -347,9 +349,8 @@ def design_weights(sim, scheme: str, iteration: int = 30) -> NormOptimalWeights:
     best = None
     for w_du in NO_CANDIDATES["w_du"]:
         for fq in NO_CANDIDATES["q_cutoff_hz"]:
-            w = NormOptimalWeights(w_e=1.0, w_du=w_du, w_c=share / (1 + share),
-                                   w_x=1.0 / (1 + share), w_y=1.0 / (1 + share), q_cutoff_hz=fq,
-                                   q_order=Q_ORDER)
+            w = NormOptimalWeights(w_e=1.0, w_du=w_du, w_c=share, w_x=1.0, w_y=1.0,
+                                   q_cutoff_hz=fq, q_order=Q_ORDER)
             if not norm_optimal_holds(norm_optimal_peaks(sim, scheme, w)):
                 continue
             q = (_q_response(fq, fs, w_h), _q_response(fq, fs, grid))

@@ -1,12 +1,13 @@
 """The learning engine: a batch of learning runs of one scheme on one task, each with an optional
-lockstep ILC baseline run that sees the same noise, advanced one learning iteration at a time.
+lockstep baseline run (``ilc``, or a norm-optimal law) that sees the same noise, advanced one
+learning iteration at a time.
 
 Every client runs on it: ``simulate.LearningRun`` / ``learning_run`` (the CLI, the tuners'
 objectives, the paper, the leaderboard) and ``envs.engine.StageEngine`` (the Gymnasium
 environments, the RL rollouts). One learning iteration of run r:
 
 1. the next input from run r's last trial (``schemes._update_row``, the scheme's law, through
-   its zero-phase Q filter), and likewise for its baseline with the task's ``ilc`` gains;
+   its zero-phase Q filter), and likewise for its baseline with the baseline's law and gains;
 2. the gauge noise and disturbance of the trial, drawn from run r's PCG64 streams
    (``seeding``: NumPy's numbers for ``SeedSequence(seed).spawn(2)``), shared by both trials;
 3. the trials (``trial``: truth plant, PI, saturation, hysteresis);
@@ -65,6 +66,8 @@ from .trajectory import Circle, Square
 from .trial import run_trials
 
 CONTOURS = ("exact", "linear")
+#: the laws a baseline run may follow
+BASELINE_SCHEMES = ("ilc", *NORM_OPTIMAL)
 
 
 def _path_record(sim, bands_hz) -> tuple[Path, np.ndarray]:
@@ -92,8 +95,11 @@ class LearningEngine:
     scheme : {"pi", "ilc", "ilc+ccilc", "ilc+nlccilc", "noilc", "ccnoilc"}
     num_runs : int
         R, the rows of the state.
-    baseline : GainSet, optional
-        ``ilc`` gains of a baseline run beside each run (common noise); none by default.
+    baseline : GainSet or NormOptimalWeights, optional
+        Gains of a baseline run beside each run (common noise) under ``baseline_scheme``;
+        none by default.
+    baseline_scheme : {"ilc", "noilc", "ccnoilc"}
+        The baseline's law (default ``ilc``; a norm-optimal baseline runs on the batch path).
     contour : {"exact", "linear"}
         Contour error the learning law reads (metrics always use the exact one).
     bands_hz : sequence of (lo, hi), optional
@@ -109,10 +115,22 @@ class LearningEngine:
         Frozen (diverged) runs: row 0 the agent's, row 1 the baseline's.
     """
 
-    def __init__(self, sim, scheme: str, num_runs: int, baseline: GainSet | None = None,
-                 contour: str = "exact", bands_hz=(), keep_trials: bool = False) -> None:
+    def __init__(self, sim, scheme: str, num_runs: int,
+                 baseline: GainSet | NormOptimalWeights | None = None, contour: str = "exact",
+                 bands_hz=(), keep_trials: bool = False, baseline_scheme: str = "ilc") -> None:
         if contour not in CONTOURS:
             raise ValueError(f"contour must be 'exact' or 'linear', got {contour!r}")
+        if baseline_scheme not in BASELINE_SCHEMES:
+            raise ValueError(f"unknown baseline scheme {baseline_scheme!r}; choose one of "
+                             f"{', '.join(BASELINE_SCHEMES)}")
+        self.baseline_scheme = baseline_scheme
+        #: the norm-optimal baseline's weights (None: an ``ilc`` baseline, or none)
+        self._base_weights = baseline if baseline_scheme in NORM_OPTIMAL else None
+        if baseline is not None and not isinstance(
+                baseline, NormOptimalWeights if self._base_weights is not None else GainSet):
+            raise ValueError(f"a {baseline_scheme} baseline needs "
+                             f"{'NormOptimalWeights' if self._base_weights is not None else 'a GainSet'}"
+                             f", got {type(baseline).__name__}")
         self.sim = sim
         self.scheme = check_scheme(scheme)
         #: the norm-optimal laws (``noilc``): solved in Python on the batch path
@@ -123,8 +141,9 @@ class LearningEngine:
         n = sim.n
         self.path, self.band_weights = _path_record(sim, bands_hz)
         self.fast = (bool(sim.fast) and HAVE_FUSED and self.path.kind >= 0 and contour == "exact"
-                     and not self.norm_optimal)
-        if self.norm_optimal:  # the lifted nominal process sensitivity of each axis
+                     and not self.norm_optimal and self._base_weights is None)
+        if self.norm_optimal or self._base_weights is not None:  # the lifted nominal process
+            # sensitivity of each axis
             self._processes = [Process(*closed_loop(ax, sim.task.feedback)["process"], n)
                                for ax in sim.nominal_axes]
         self.paired = baseline is not None
@@ -142,8 +161,15 @@ class LearningEngine:
         self._all = np.arange(R)
         tp = 2 if self.paired else 1
         self._held = Outputs.empty(tp * R, R, self.band_weights.shape[1])
-        base = baseline if baseline is not None else sim.task.gains_for("ilc")
+        # the PD baseline's row (a norm-optimal baseline's inputs replace what it gives)
+        base = baseline if baseline is not None and self._base_weights is None \
+            else sim.task.gains_for("ilc")
         self.baseline = baseline
+        self._base_gains = base
+        #: the ``ccnoilc`` baseline's contour direction of its last measured trial
+        self._base_direction = (np.zeros((R, 2, n + 1)) if self.paired
+                                and baseline_scheme == "ccnoilc" else None)
+        self._learning = False  # whether the last step was a learning iteration (not PI-only)
         bq, aq, zq = butter_lowpass_batch(np.array([base.q_cutoff_hz]), base.q_order, sim.fs_hz)
         self._base = (gain_row(base), bq[0], aq[0], zq[0], 3 * (base.q_order + 1))
         self._start_cutoff = float(base.q_cutoff_hz)
@@ -167,8 +193,11 @@ class LearningEngine:
         for arr in self.state:
             if arr.shape[0]:
                 arr[idx] = 0.0
+        if self._base_direction is not None:
+            self._base_direction[idx] = 0.0
         self.flags[:, idx] = False
         self._weights = None  # the PI-only trial: no learning law
+        self._learning = False
         return self._advance(idx, self._no_pd_rows(len(idx)), -1, 2)
 
     def step(self, idx: np.ndarray, g: np.ndarray, q_order: int, out: Outputs | None = None
@@ -181,6 +210,7 @@ class LearningEngine:
         new ones."""
         idx = np.asarray(idx, dtype=np.int64)
         g = np.ascontiguousarray(g, dtype=float)
+        self._learning = True
         if self.norm_optimal:
             self._weights = [NormOptimalWeights(*row[:7], q_order=int(row[7]))  # validated
                              for row in g.tolist()]
@@ -231,6 +261,8 @@ class LearningEngine:
             self._reference_inputs(laws, batch, uff, nz, dz)
         if self.norm_optimal and self._weights is not None:
             self._norm_optimal_inputs(batch, uff)
+        if laws.paired and self._base_weights is not None and self._learning:
+            self._norm_optimal_baseline(batch, uff[k:])
         noise = np.concatenate([nz] * tp)
         dist = np.concatenate([dz] * tp) if self.noise.dist_std > 0 else np.zeros((0, 2, n))
         y = np.empty((tp * k, 2, n + 1))
@@ -258,7 +290,14 @@ class LearningEngine:
         if laws.paired:
             st.u_base[idx] = uff[k:]
             kb = ~batch.base_was
-            st.e_base[idx[kb]] = (sim.reference - (y[k:] + nz))[kb]
+            meas_base = y[k:] + nz
+            st.e_base[idx[kb]] = (sim.reference - meas_base)[kb]
+            if self._base_direction is not None:
+                if self.contour == "linear":
+                    self._base_direction[idx[kb]] = sim.normal
+                else:
+                    d_base = contour_error(sim.path, meas_base, fast=sim.fast).direction
+                    self._base_direction[idx[kb]] = d_base[kb]
 
     def _norm_optimal_inputs(self, batch: Batch, uff) -> None:
         """The agent rows of ``uff`` by the norm-optimal law (``stage_env.noilc``) of each run
@@ -279,6 +318,25 @@ class LearningEngine:
             if w.q_cutoff_hz > 0:
                 uff[j] = q_filter(w.q_cutoff_hz, w.q_order, self.sim.fs_hz).apply(uff[j])
 
+    def _norm_optimal_baseline(self, batch: Batch, ub) -> None:
+        """The baseline rows ``ub`` by the norm-optimal baseline law (``baseline_scheme``) of
+        each run whose baseline is not frozen, from its last trial (as ``_norm_optimal_inputs``)."""
+        st, w = self.state, self._base_weights
+        px, py = self._processes
+        q = q_filter(w.q_cutoff_hz, w.q_order, self.sim.fs_hz) if w.q_cutoff_hz > 0 else None
+        for j, r in enumerate(batch.idx.tolist()):
+            if batch.base_was[j]:
+                ub[j] = 0.0
+                continue
+            e = st.e_base[r][:, 1:]
+            if self.baseline_scheme == "noilc":
+                ub[j, 0] = noilc_update(px, st.u_base[r, 0], e[0], w)
+                ub[j, 1] = noilc_update(py, st.u_base[r, 1], e[1], w)
+            else:
+                ub[j] = ccnoilc_update(px, py, st.u_base[r], e, self._base_direction[r][:, 1:], w)
+            if q is not None:
+                ub[j] = q.apply(ub[j])
+
     def _reference_inputs(self, laws: Laws, batch: Batch, uff, nz, dz) -> None:
         """The batch path's inputs by the plain references: ``schemes.learning_update``'s NumPy
         operations and NumPy's generators for the noise."""
@@ -293,7 +351,7 @@ class LearningEngine:
                 uff[j] = learning_update(self.scheme, gains, st.u[r], st.e[r], st.eps[r],
                                          st.direction[r], fast=False, fs_hz=sim.fs_hz)
         if laws.paired:
-            uff[k:] = learning_update("ilc", self.baseline, st.u_base[idx], st.e_base[idx],
+            uff[k:] = learning_update("ilc", self._base_gains, st.u_base[idx], st.e_base[idx],
                                       st.eps[idx], st.direction[idx], fast=False, fs_hz=sim.fs_hz)
             uff[k:][batch.base_was] = 0.0
         nz[:], d = sim.draw_noise([self._streams[r] for r in idx.tolist()])

@@ -183,6 +183,7 @@ class NormOptimalWeights:
     w_y: float = 0.1
     q_cutoff_hz: float = 0.0
     q_order: int = 2
+    tuning: dict | None = field(default=None, compare=False, repr=False)
 
     def __post_init__(self) -> None:
         for name in WEIGHT_KEYS[:7]:
@@ -196,8 +197,14 @@ class NormOptimalWeights:
         if self.w_e + self.w_c + self.w_x + self.w_y <= 0:
             raise ValueError("every error weight is 0: the law learns nothing")
 
+    def replace(self, **changes: Any) -> NormOptimalWeights:
+        return replace(self, **changes)
+
     def to_dict(self) -> dict[str, Any]:
-        return {k: getattr(self, k) for k in WEIGHT_KEYS}
+        d: dict[str, Any] = {k: getattr(self, k) for k in WEIGHT_KEYS}
+        if self.tuning is not None:
+            d["tuning"] = deepcopy(self.tuning)
+        return d
 
     @classmethod
     def from_dict(cls, d: dict[str, Any]) -> NormOptimalWeights:
@@ -206,7 +213,7 @@ class NormOptimalWeights:
         unknown = sorted(set(d) - set(WEIGHT_KEYS) - {"tuning"})
         if unknown:
             raise ValueError(f"unknown weight key(s) {unknown}; expected some of {list(WEIGHT_KEYS)}")
-        return cls(**{k: d[k] for k in WEIGHT_KEYS if k in d})
+        return cls(**{k: d[k] for k in WEIGHT_KEYS if k in d}, tuning=d.get("tuning"))
 
     def to_json(self, path: str | Path | None = None) -> str:
         return _write_json(self.to_dict(), path)

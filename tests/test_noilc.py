@@ -164,9 +164,7 @@ def test_environments_take_the_reference_laws_weights_as_actions(scheme):
     check_env(env.unwrapped, skip_render_check=True)
     sb3_check_env(env.unwrapped, warn=True)
     u = env.unwrapped
-    w = load_task("square").gains_for(scheme)
-    if scheme == "ccnoilc":  # the action's error weights: w_x = w_y = 1, w_c an action
-        w = NormOptimalWeights(**{**w.to_dict(), "w_x": 1.0, "w_y": 1.0})
+    w = load_task("square").gains_for(scheme)  # designed on the action's error weights (1)
     a = u.gains_to_action(w)
     assert a.shape == (2 if scheme == "noilc" else 3,)
     back = u.action_to_gains(a)
@@ -182,3 +180,92 @@ def test_environments_take_the_reference_laws_weights_as_actions(scheme):
     assert np.isfinite(obs).all() and np.isfinite(r).all()
     with pytest.raises(ValueError, match="outside the action range"):
         u.gains_to_action(NormOptimalWeights(w_du=10.0))
+
+
+@pytest.mark.parametrize("baseline", ["noilc", "ccnoilc"])
+def test_a_norm_optimal_law_is_the_rewards_baseline(baseline):
+    """``baseline="noilc"|"ccnoilc"``: the lockstep baseline run learns what ``learning_run``
+    learns with that law's designed weights and the run's noise, the reward is the log ratio of
+    the two scores, and Gymnasium's checker passes; an unknown baseline is one clear error."""
+    import gymnasium as gym
+    from gymnasium.utils.env_checker import check_env
+
+    from stage_env.simulate import learning_run
+
+    env = gym.make("stage_env/FlexureStage-v1", task="square", scheme="ilc", baseline=baseline,
+                   iterations_per_run=4)
+    check_env(env.unwrapped, skip_render_check=True)
+    u = env.unwrapped
+    assert u.baseline_gains == load_task("square").gains_for(baseline)
+    _, info = env.reset(seed=5)
+    a = u.gains_to_action(load_task("square").gains_for("ilc"))
+    infos = []
+    for _ in range(4):
+        _, r, *_, i = env.step(a)
+        infos.append((r, i))
+        env.reset()
+    seed = info["run_seed"]
+    h = learning_run("square", baseline, u.baseline_gains, iterations=4, seeds=[seed])
+    np.testing.assert_allclose([i["baseline_contour_rms_um"] for _, i in infos],
+                               h.metrics["contour_rms_um"][1:, 0], rtol=1e-9)
+    r, i = infos[-1]
+    assert r == pytest.approx(np.log(i["baseline_score_um"] / i["score_um"]), rel=1e-9)
+    track = h.metrics["tracking_rms_um"][:, 0]
+    assert np.all(track[-1] < 0.5 * track[0])  # it learns
+    with pytest.raises(ValueError, match="unknown baseline"):
+        gym.make("stage_env/FlexureStage-v1", task="square", baseline="pd")
+
+
+@pytest.mark.parametrize("scheme", ["noilc", "ccnoilc"])
+def test_random_and_optuna_tune_the_weights_within_the_robust_condition(scheme, tmp_path):
+    """The weight tuners search the environments' action box of the weights, keep to the
+    norm-optimal robust condition (``design.norm_optimal_holds``), start from the designed
+    weights (so they never score worse on the tuning objective), and the result round-trips
+    through JSON with its record; the same seed gives the same weights."""
+    from stage_env.design import norm_optimal_holds, norm_optimal_peaks
+    from tuning import get_tuner
+    from tuning.base import gains_to_search, nominal_task
+
+    sim = Simulator(nominal_task("square"))
+    for method in ("random", "optuna"):
+        w = get_tuner(method).tune("square", scheme, budget=201 * 4, seed=1)
+        rec = w.tuning
+        assert isinstance(w, NormOptimalWeights) and rec["scheme"] == scheme
+        assert rec["certificate"]["certified"] and norm_optimal_holds(norm_optimal_peaks(sim, scheme, w))
+        assert rec["trials_used"] <= 201 * 4 and rec["candidates"] >= 1
+        z = gains_to_search(w, scheme, sim)  # inside the box: the action of the weights
+        assert z.shape == ((2,) if scheme == "noilc" else (3,)) and np.all(np.abs(z) <= 1)
+        back = NormOptimalWeights.from_json(w.to_json(tmp_path / "w.json"))
+        assert back == w and back.tuning["method"] == method
+    again = get_tuner("optuna").tune("square", scheme, budget=201 * 4, seed=1)
+    assert again == w
+
+
+def test_the_pd_form_tuners_refuse_the_weights_in_one_line(capsys, tmp_path):
+    """cvxpy, casadi and rl are built on the PD-type law's form: asked for the norm-optimal
+    weights they say so and name the tuners that do (the CLI: one line, exit 2)."""
+    from stage_env.cli import main
+    from tuning import get_tuner
+
+    with pytest.raises(ValueError, match="random, optuna"):
+        get_tuner("cvxpy").tune("square", "noilc")
+    assert main(["tune", "square", "--method", "casadi", "--scheme", "ccnoilc",
+                 "--out", str(tmp_path / "w.json")]) == 2
+    err = capsys.readouterr().err.strip()
+    assert "PD-type" in err and len(err.splitlines()) == 1
+    assert not (tmp_path / "w.json").exists()
+
+
+def test_a_leaderboard_method_of_tuned_weights():
+    """``noilc-random`` is a leaderboard method: random's weights for ``noilc``, tuned once and
+    evaluated like every tuner's (on the truth plant, its record carried along)."""
+    from benchmarks.leaderboard import ALL_METHODS, TUNED_METHODS, run_cell, tune_job
+
+    assert {"noilc-random", "ccnoilc-optuna"} <= set(ALL_METHODS)
+    assert TUNED_METHODS["ccnoilc-optuna"] == ("optuna", "ccnoilc")
+    job = tune_job("square", "noilc-random", budget=201 * 2)
+    assert "error" not in job, job.get("error")
+    assert job["scheme"] == "noilc" and job["gains"]["tuning"]["method"] == "random"
+    cell = run_cell("square", "noilc-random", 0, job, 6, {})
+    assert "error" not in cell, cell.get("error")
+    assert cell["scheme"] == "noilc" and cell["budget"] == 201 * 2 and np.isfinite(cell["score_um"])

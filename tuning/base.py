@@ -39,10 +39,13 @@ from stage_env.envs.engine import (
     Q_MAX_NYQUIST_FRACTION,
     action_dim,
     actions_to_array,
+    actions_to_rows,
     array_to_gains,
     gains_to_action_vector,
+    params_to_action,
+    row_to_params,
 )
-from stage_env.gains import GainSet
+from stage_env.gains import WEIGHT_KEYS, GainSet, NormOptimalWeights
 from stage_env.lifted import analyze, below_one
 from stage_env.schemes import NORM_OPTIMAL, check_scheme, gain_row
 from stage_env.simulate import Simulator, learning_run
@@ -159,14 +162,22 @@ NOT_HOLDING_PENALTY_UM = 1.0e3
 
 
 def search_dim(scheme: str) -> int:
-    """Coordinates of the tuners' search box: the environments' action, then the integral gain."""
-    return action_dim(scheme) + 1
+    """Coordinates of the tuners' search box: the environments' action, then (PD-type schemes)
+    the integral gain."""
+    return action_dim(scheme) + (0 if scheme in NORM_OPTIMAL else 1)
 
 
-def search_to_gains(z: np.ndarray, scheme: str, sim: Simulator) -> GainSet:
+def search_to_gains(z: np.ndarray, scheme: str, sim: Simulator) -> GainSet | NormOptimalWeights:
     """The gain set of a point ``z`` (shape ``(search_dim(scheme),)``, in [-1, 1]) of the
-    search box: the action map of ``stage_env.envs.engine``, and ``ki`` on ``KI_SCALE``."""
+    search box: the action map of ``stage_env.envs.engine``, and ``ki`` on ``KI_SCALE``; for
+    the norm-optimal schemes the weights of the action (``envs.engine.NO_ACTION_SCALES``)."""
     z = np.clip(np.asarray(z, dtype=float), -1.0, 1.0)
+    if scheme in NORM_OPTIMAL:
+        row = actions_to_rows(z[None], scheme)[0]
+        q = WEIGHT_KEYS.index("q_cutoff_hz")
+        row[q] = min(row[q], Q_MAX_NYQUIST_FRACTION * sim.fs_hz)
+        row[WEIGHT_KEYS.index("q_order")] = sim.task.gains_for(scheme).q_order
+        return row_to_params(row, scheme, int(row[-1]))
     _, lo, hi = KI_SCALE
     ki = sim.task.feedback.ki * lo * np.expm1(0.5 * (z[-1] + 1.0) * np.log1p(hi / lo))
     q_order = sim.task.gains_for(scheme).q_order
@@ -175,9 +186,15 @@ def search_to_gains(z: np.ndarray, scheme: str, sim: Simulator) -> GainSet:
     return array_to_gains(row, scheme, q_order)
 
 
-def gains_to_search(g: GainSet, scheme: str, sim: Simulator) -> np.ndarray:
+def gains_to_search(g: GainSet | NormOptimalWeights, scheme: str, sim: Simulator) -> np.ndarray:
     """The search-box point of ``g`` (its mean ki of the two axes); raises if a gain is out of
-    range."""
+    range (or, for norm-optimal weights, if their error weights are not the action's 1)."""
+    if scheme in NORM_OPTIMAL:
+        fixed = ("w_e",) if scheme == "noilc" else ("w_x", "w_y")
+        if any(getattr(g, k) != 1.0 for k in fixed) or g.w_u != 0.0:
+            raise ValueError(f"weights {g} are off the search box (error weights "
+                             f"{', '.join(fixed)} 1, w_u 0)")
+        return params_to_action(g, scheme).astype(float)
     _, lo, hi = KI_SCALE
     r = float(np.mean(g.ki)) / sim.task.feedback.ki if sim.task.feedback.ki else 0.0
     if not 0.0 <= r <= hi * (1 + 1e-12):
@@ -214,14 +231,17 @@ class Objective:
 
     def __post_init__(self) -> None:
         # the condition's frequency responses of the nominal model, once per objective
-        self._condition = RobustCondition(self.sim)
+        self._condition = None if self.scheme in NORM_OPTIMAL else RobustCondition(self.sim)
 
-    def feasible(self, gains: GainSet) -> bool:
-        """Whether ``gains`` meet the robust monotone condition (``design.robust_peak``)."""
+    def feasible(self, gains: GainSet | NormOptimalWeights) -> bool:
+        """Whether ``gains`` meet the robust monotone condition (``design.robust_peak``; for
+        norm-optimal weights ``design.norm_optimal_holds``)."""
+        if self._condition is None:
+            return norm_optimal_holds(norm_optimal_peaks(self.sim, self.scheme, gains))
         peak = self._condition.peaks(gain_row(gains), self.scheme, gains.q_order)[0]
         return bool(peak <= 1.0 - MARGIN)
 
-    def __call__(self, gains: GainSet) -> float:
+    def __call__(self, gains: GainSet | NormOptimalWeights) -> float:
         if not self.feasible(gains):
             self.rejected += 1
             return float("inf")
@@ -247,6 +267,11 @@ class Objective:
         return self.evaluations
 
 
+#: the registered methods whose tuners tune the norm-optimal weights too (``Tuner.tunes_weights``;
+#: the convex, the nonlinear and the RL tuner are built on the PD-type law's form)
+WEIGHT_METHODS = ("default", "random", "optuna")
+
+
 class BudgetExhausted(Exception):
     """Raised by ``Objective`` when the next evaluation would exceed the budget."""
 
@@ -260,6 +285,8 @@ class Tuner:
     name = "base"
     #: default budget in simulated trials
     default_budget = 2000
+    #: whether the tuner also tunes the norm-optimal schemes' weights (``schemes.NORM_OPTIMAL``)
+    tunes_weights = False
     #: the certificate of the current ``tune`` call (what ``best_certified`` and ``certify``
     #: inside ``_tune`` are given)
     rule = CertificateRule()
@@ -272,6 +299,10 @@ class Tuner:
         check_scheme(scheme)
         if scheme == "pi":
             raise ValueError("scheme 'pi' has no learning gains to tune")
+        if scheme in NORM_OPTIMAL and not self.tunes_weights:
+            raise ValueError(f"method {self.name!r} tunes the PD-type schemes' gains only; the "
+                             f"norm-optimal weights of {scheme!r} are tuned by "
+                             f"{', '.join(WEIGHT_METHODS)}")
         if isinstance(seed, bool) or not isinstance(seed, int) or seed < 0:
             raise ValueError(f"seed must be a whole number >= 0, got {seed!r}")
         b = Budget(self.default_budget if budget is None else budget)

@@ -35,6 +35,7 @@ class OptunaTuner(Tuner):
     is given a value of 1e9 um (TPE learns to avoid it) at no cost in the budget."""
 
     name = "optuna"
+    tunes_weights = True
     #: 100 scored candidates of 201 trials, as ``random``
     default_budget = 20_100
 

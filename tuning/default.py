@@ -12,6 +12,7 @@ class DefaultTuner(Tuner):
     """Returns the task's default gain set for the scheme; spends no trials."""
 
     name = "default"
+    tunes_weights = True
     default_budget = 1
 
     def _tune(self, sim: Simulator, scheme: str, budget: Budget, seed: int) -> tuple[GainSet, dict]:

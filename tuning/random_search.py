@@ -27,6 +27,7 @@ class RandomSearchTuner(Tuner):
     is spent; returns the best certified candidate."""
 
     name = "random"
+    tunes_weights = True
     #: 100 scored candidates of 201 trials (a 200-iteration run)
     default_budget = 20_100
 

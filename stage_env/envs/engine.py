@@ -1,5 +1,6 @@
-"""The batched engine behind the Gymnasium environments: R agent learning runs and their R ILC
-baseline runs, advanced in lockstep with common random numbers.
+"""The batched engine behind the Gymnasium environments: R agent learning runs and their R
+baseline runs (``ilc`` by default, or a norm-optimal law), advanced in lockstep with common
+random numbers.
 
 One engine serves the single environments (R = 1) and the native vector environments (R =
 ``num_envs``), so both compute exactly the same arithmetic row by row.
@@ -72,7 +73,7 @@ from typing import NamedTuple
 import numba
 import numpy as np
 
-from ..engine import LearningEngine
+from ..engine import BASELINE_SCHEMES, LearningEngine
 from ..gains import WEIGHT_KEYS, GainSet, NormOptimalWeights
 from ..schemes import GAIN_ROW, NORM_OPTIMAL, array_to_gains, check_scheme, gain_row  # noqa: F401
 from ..simulate import Simulator, noise_floor
@@ -269,7 +270,8 @@ class Tally(NamedTuple):
 
 
 class StageEngine:
-    """R agent runs of ``scheme`` and R baseline runs of ``ilc`` with the task's default gains:
+    """R agent runs of ``scheme`` and R baseline runs of ``baseline`` (``ilc`` by default) with
+    the task's default gains:
     the environments' view of the learning engine (``stage_env.engine.LearningEngine`` with a
     lockstep baseline), which adds the action map, the observation, the reward and the history.
 
@@ -289,10 +291,13 @@ class StageEngine:
     fast : bool
         The learning engine's fused compiled step where the path has one (default) or its
         plain references (``False``); the same numbers to 1e-12.
+    baseline : {"ilc", "noilc", "ccnoilc"}
+        The baseline run's law, with the task's default gains or designed weights for it
+        (default ``ilc``).
     """
 
     def __init__(self, task: Task | str, scheme: str, num_runs: int, iterations_per_run: int,
-                 reward: str = "baseline", fast: bool = True) -> None:
+                 reward: str = "baseline", fast: bool = True, baseline: str = "ilc") -> None:
         self.sim = sim = Simulator(task, fast=fast)
         self.task = sim.task
         self.scheme = scheme
@@ -307,11 +312,15 @@ class StageEngine:
         self.R = R = int(num_runs)
         defaults = self.task.gains_for(scheme)
         self.q_order = defaults.q_order
-        self.baseline_gains = self.task.gains_for("ilc")
+        if baseline not in BASELINE_SCHEMES:
+            raise ValueError(f"unknown baseline {baseline!r}; choose one of {', '.join(BASELINE_SCHEMES)}")
+        self.baseline = baseline
+        self.baseline_gains = self.task.gains_for(baseline)
         #: the agent's integral learning gains (the task's for the scheme; not an action)
         self.ki = getattr(defaults, "ki", (0.0, 0.0))
         self.noise_floor_um = noise_floor(sim)
-        self.core = LearningEngine(sim, scheme, R, baseline=self.baseline_gains, bands_hz=BANDS_HZ)
+        self.core = LearningEngine(sim, scheme, R, baseline=self.baseline_gains, bands_hz=BANDS_HZ,
+                                   baseline_scheme=baseline)
         self.fast = self.core.fast
         self.obs_dim = OBS_BASE + self.d
         self.seeds = np.zeros(R, dtype=np.int64)
@@ -373,7 +382,7 @@ class StageEngine:
 
     def history(self, run: int) -> np.ndarray:
         """``(iterations so far + 1, 2)``: true contour RMS [um] of run ``run``'s agent and of its
-        ILC baseline at each iteration of its current run (row 0: the PI-only first trial)."""
+        baseline at each iteration of its current run (row 0: the PI-only first trial)."""
         return self.tally.hist[run, : self.tally.hist_len[run]].copy()
 
     def _finish(self, idx: np.ndarray, out, actions: np.ndarray, starting: bool) -> StepResult:

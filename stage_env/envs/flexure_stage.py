@@ -88,14 +88,15 @@ class FlexureStageEnv(gym.Env):
 
     ## Rewards
 
-    ``reward="baseline"`` (default): a baseline learning run (plain ``ilc`` with the task's
-    default ``ilc`` gains) advances in lockstep with the agent's run and sees the same gauge
+    ``reward="baseline"`` (default): a baseline learning run (``baseline``: plain ``ilc`` with
+    the task's default ``ilc`` gains by default, or a norm-optimal law with its designed
+    weights) advances in lockstep with the agent's run and sees the same gauge
     noise and disturbance (common random numbers); the reward is
     ``log(baseline score / agent score)`` at the same iteration, with the per-trial score of
     ``stage_env.score``: ``sqrt(contour RMS^2 + w^2 tracking RMS^2)`` of the true errors over
     the measurement window, w the task's ``score.tracking_weight`` (0.1), so that gains which
     make the contour error small by giving up the timing along the path are not rewarded. 0 is
-    "as good as ILC", positive is better. ``reward="contour"``: ``-log(agent true contour RMS /
+    "as good as the baseline", positive is better. ``reward="contour"``: ``-log(agent true contour RMS /
     1 um)``. Every figure is capped at 1e6 um, so rewards are finite.
 
     ## Starting State
@@ -115,7 +116,8 @@ class FlexureStageEnv(gym.Env):
     ```python
     gymnasium.make("stage_env/FlexureStage-v1", task="circle-200hz", scheme="ilc+nlccilc",
                    iterations_per_run=30, reward="baseline", render_mode=None,
-                   measurement_std_um=None, disturbance_std_v=None, truth=None)
+                   measurement_std_um=None, disturbance_std_v=None, truth=None,
+                   baseline="ilc")
     ```
 
     - ``task``: a registered task name or a TOML spec path (default ``"circle-200hz"``).
@@ -128,6 +130,9 @@ class FlexureStageEnv(gym.Env):
     - ``measurement_std_um``, ``disturbance_std_v``: noise overrides (default: the task's).
     - ``truth``: a dict of truth-plant overrides (TOML ``[truth]`` keys, e.g.
       ``{"gain_scale_x": 1.15}`` or ``{"preset": "nominal"}``).
+    - ``baseline``: the reward's baseline law, ``"ilc"`` (default: the paper's ILC with the
+      task's default gains), ``"noilc"`` or ``"ccnoilc"`` (norm-optimal ILC with the task's
+      designed weights, ``Task.gains_for``: the model-based reference to beat).
 
     ## Info
 
@@ -139,7 +144,8 @@ class FlexureStageEnv(gym.Env):
     ## Version History
 
     * v1 also takes the reference laws ``scheme="noilc"`` and ``"ccnoilc"`` (their weights as
-      the action; the baseline stays ``ilc``); the PD-type schemes' spaces, reward and
+      the action) and ``baseline="noilc"`` or ``"ccnoilc"`` (the reward against a
+      norm-optimal run); with the defaults (``baseline="ilc"``) the spaces, reward and
       dynamics are unchanged.
     * v1: the default reward is the ratio of the baseline's score to the agent's
       (``stage_env.score``: contour and tracking error) instead of their contour RMS; ``info``
@@ -160,6 +166,7 @@ class FlexureStageEnv(gym.Env):
         measurement_std_um: float | None = None,
         disturbance_std_v: float | None = None,
         truth: dict | None = None,
+        baseline: str = "ilc",
     ) -> None:
         if render_mode is not None and render_mode not in self.metadata["render_modes"]:
             raise ValueError(f"unknown render_mode {render_mode!r}; choose None or 'rgb_array'")
@@ -167,7 +174,7 @@ class FlexureStageEnv(gym.Env):
         d = action_dim(scheme)
         self.engine = StageEngine(
             make_task(task, measurement_std_um, disturbance_std_v, truth), scheme, 1,
-            iterations_per_run, reward,
+            iterations_per_run, reward, baseline=baseline,
         )
         self.scheme = scheme
         self.iterations_per_run = iterations_per_run

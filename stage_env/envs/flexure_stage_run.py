@@ -12,7 +12,7 @@ class FlexureStageRunEnv(FlexureStageEnv):
     ## Description
 
     The dynamics of ``stage_env/FlexureStage-v1`` (see its documentation: the stage, the
-    learning laws, the spaces, the reward against the ILC baseline and the info keys are the
+    learning laws, the spaces, the reward against the baseline and the info keys are the
     same), with **one episode = one learning run** and **one step = one learning iteration**,
     for research on credit assignment across iterations.
 
@@ -27,9 +27,9 @@ class FlexureStageRunEnv(FlexureStageEnv):
 
     ## Rewards
 
-    As ``FlexureStage-v1``, per iteration: by default ``log(baseline true contour RMS / agent
-    true contour RMS)`` at the same iteration, so the return of a run is the sum over its
-    iterations.
+    As ``FlexureStage-v1``, per iteration: by default ``log(baseline score / agent score)`` at
+    the same iteration (``stage_env.score``'s per-trial score), so the return of a run is the
+    sum over its iterations.
 
     ## Starting State
 
@@ -45,7 +45,7 @@ class FlexureStageRunEnv(FlexureStageEnv):
     ## Arguments
 
     As ``FlexureStage-v1``: ``task``, ``scheme``, ``iterations_per_run``, ``reward``,
-    ``render_mode``, ``measurement_std_um``, ``disturbance_std_v``, ``truth``.
+    ``render_mode``, ``measurement_std_um``, ``disturbance_std_v``, ``truth``, ``baseline``.
 
     ## Version History
 

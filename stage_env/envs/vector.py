@@ -53,6 +53,7 @@ class FlexureStageVectorEnv(VectorEnv):
         measurement_std_um: float | None = None,
         disturbance_std_v: float | None = None,
         truth: dict | None = None,
+        baseline: str = "ilc",
     ) -> None:
         if isinstance(num_envs, bool) or not isinstance(num_envs, int) or num_envs < 1:
             raise ValueError(f"num_envs must be a whole number >= 1, got {num_envs!r}")
@@ -65,7 +66,7 @@ class FlexureStageVectorEnv(VectorEnv):
         self.iterations_per_run = iterations_per_run
         self.engine = StageEngine(
             make_task(task, measurement_std_um, disturbance_std_v, truth), scheme, num_envs,
-            iterations_per_run, reward,
+            iterations_per_run, reward, baseline=baseline,
         )
         self.single_action_space = spaces.Box(-1.0, 1.0, (d,), dtype=np.float32)
         self.single_observation_space = spaces.Box(
