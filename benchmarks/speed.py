@@ -141,9 +141,9 @@ def _noilc_rows(task, repeats: int, dense: bool = False) -> list[tuple[str, ...]
                                     for a, (f, m) in enumerate(zip(facs, mats, strict=True))], repeats)
         base, ratio = f"{t_d * 1e3:.2f} ms (dense, Cholesky factor precomputed)", f"{t_d / t_no:.1f}x"
     return [(f"noilc update, {task} ({sim.n} samples per axis, both axes)",
-             f"{t_no * 1e3:.2f} ms (CG, matrix-free)", base, ratio, ""),
+             f"{t_no * 1e3:.2f} ms (two-sweep Riccati)", base, ratio, ""),
             (f"ccnoilc update, {task} ({sim.n} samples per axis)",
-             f"{t_cc * 1e3:.2f} ms (CG, matrix-free)", "", "", "")]
+             f"{t_cc * 1e3:.2f} ms (two-sweep Riccati)", "", "", "")]
 
 
 def main(argv=None) -> None:

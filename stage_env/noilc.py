@@ -21,33 +21,30 @@ e_x,i+1 + C_y e_y,i+1``, and ``du = (du_x, du_y)`` minimising
 whose normal equations couple the axes through ``w_c P_x^T C_x C_y P_y``; with ``w_c = 0`` they
 are two ``noilc`` problems.
 
-Both are solved by conjugate gradients (``scipy.sparse.linalg.cg``) on the normal equations
-(symmetric positive definite for ``w_du + w_u > 0``), with ``P`` and ``P^T`` applied by
-filtering (``scipy.signal.lfilter``; ``P^T = J P J`` for the reversal J) and preconditioned by
-the equations' circulant approximation inverted by FFT (small ``w_du`` makes them
-ill-conditioned; the preconditioner keeps the iterations few): no lifted matrix is formed, and
-the cost is about linear in the trial length per CG step.
+Both are solved exactly by the two-sweep (Riccati) form of norm-optimal ILC: the update is
+the finite-horizon LQ tracking problem on the model's state space (``x_{t+1} = A x_t + B du_t``,
+output ``C x_t`` at sample t, ``x_0 = 0``) with the output-error weight of each sample (``w_e``;
+for ``ccnoilc`` the 2 x 2 matrix ``diag(w_x, w_y) + w_c c_t c_t^T`` of that sample's contour
+direction), so a backward sweep (the Riccati matrix, its feedback gain and the adjoint of the
+error) and a forward sweep (the model driven by the optimal input change) give it, in one
+compiled call whose cost is linear in the trial length (``_lq_sweep``). No lifted matrix is
+formed; ``Process.dense`` is for the tests, which hold the sweep to the dense lifted solution.
 """
 
 from __future__ import annotations
 
-from functools import cached_property
-
+import numba
 import numpy as np
 from scipy import signal
-from scipy.sparse.linalg import LinearOperator, cg
 
 from .gains import NormOptimalWeights
-from .schemes import _iir2_c, _iir_pass
+from .schemes import _iir_pass
 
 __all__ = ["NormOptimalWeights", "Process", "ccnoilc_update", "noilc_update"]
 
-#: relative residual at which conjugate gradients stop
-CG_RTOL = 1e-12
-
-
 class Process:
-    """The lifted process sensitivity ``P`` (N x N) of one axis as an operator.
+    """The lifted process sensitivity ``P`` (N x N) of one axis as an operator, and its state
+    space for the sweeps.
 
     Parameters
     ----------
@@ -66,6 +63,13 @@ class Process:
         self._a = np.zeros(m)
         self._a[:self.a.size] = self.a / self.a[0]
         self._zi = np.zeros(m - 1)
+        if self._b[0] != 0.0:
+            raise ValueError("the process sensitivity must be strictly proper (b[0] == 0)")
+        #: ``(A, B, C)``: ``x_{t+1} = A x_t + B u_t``, ``y_t = C x_t`` (controllable canonical
+        #: form; no feedthrough, as ``b[0] == 0``)
+        # b[1:] and a in descending powers of z are the same transfer function
+        a_ss, b_ss, c_ss, _ = signal.tf2ss(self._b[1:], self._a)
+        self.ss = (np.ascontiguousarray(a_ss), np.ascontiguousarray(b_ss), np.ascontiguousarray(c_ss))
 
     def __call__(self, u: np.ndarray) -> np.ndarray:
         """``P u``: the output on samples 1 ... N of the input on samples 0 ... N-1."""
@@ -78,82 +82,163 @@ class Process:
         """``P^T v`` (P is Toeplitz: ``P^T = J P J``)."""
         return self(v[::-1])[::-1]
 
-    @cached_property
-    def gain2(self) -> np.ndarray:
-        """``|P|^2`` at the ``rfft`` bins of an ``N``-sample signal (the circulant approximation
-        of P, for the preconditioner)."""
-        w = 2 * np.pi * np.fft.rfftfreq(self.n)
-        return np.abs(signal.freqz(self.b, self.a, worN=w)[1]) ** 2
-
     def dense(self) -> np.ndarray:
         """The N x N matrix (for tests and short trials)."""
         return np.column_stack([self(col) for col in np.eye(self.n)])
 
 
-def _pair_coefficients(px: Process, py: Process):
-    """The two axes' filters as rows ``(2, m + 1)`` of one order (b padded with zeros), for the
-    compiled two-row filter ``lifted._iir2_loop``; None where the orders differ."""
-    if px._a.size != py._a.size:
-        return None
-    return np.stack([px._b, py._b]), np.stack([px._a, py._a])
+def _block_diagonal(px: Process, py: Process):
+    """The two axes' state spaces as one (``A``, ``B`` (nx, 2), ``C`` (2, nx))."""
+    (ax, bx, cx), (ay, by, cy) = px.ss, py.ss
+    nx, ny = ax.shape[0], ay.shape[0]
+    a = np.zeros((nx + ny, nx + ny))
+    a[:nx, :nx], a[nx:, nx:] = ax, ay
+    b = np.zeros((nx + ny, 2))
+    b[:nx, 0], b[nx:, 1] = bx[:, 0], by[:, 0]
+    c = np.zeros((2, nx + ny))
+    c[0, :nx], c[1, nx:] = cx[0], cy[0]
+    return a, b, c
 
 
-def _pair(px: Process, py: Process):
-    """``(P x, P^T v)`` of both axes at once (rows of ``(2, N)``): one compiled call each where
-    the axes' filters have one order, else ``Process``' own filtering per axis."""
-    coef = _pair_coefficients(px, py)
-    n = px.n
-    if coef is None:
-        return (lambda x: np.stack([px(x[0]), py(x[1])]),
-                lambda v: np.stack([px.adjoint(v[0]), py.adjoint(v[1])]))
-    b, a = coef
-    zi = np.zeros((2, b.shape[1] - 1))
+def _lq_sweep_loop(a, b, c, w, reg, w_u, u, r, du):
+    """The input change ``du (m, N)`` minimising ``sum_t (r_t - y_t)^T W_t (r_t - y_t) + reg
+    |du_t|^2 + 2 w_u u_t^T du_t`` (``reg = w_du + w_u``; the norm-optimal cost less its
+    constant) for the model ``x_{t+1} = A x_t + B du_t``, ``y_t = C x_t``, ``x_0 = 0``; ``r``
+    and ``w (N, m, m)`` on samples 1 ... N (column / row t - 1), ``u`` and ``du`` on 0 ... N-1;
+    ``m`` is 1 or 2.
 
-    def forward(x):
-        ext = np.zeros((2, n + 1))
-        ext[:, :n] = x
-        _iir2_c(b, a, zi, ext, ext, False)
-        return ext[:, 1:]
+    Backward: the Riccati matrix ``S_t`` and adjoint ``s_t`` of the cost-to-go ``x^T S x - 2
+    s^T x``, the gain ``K_t = G^-1 B^T S A`` and feedforward ``k_t = G^-1 (B^T s - w_u u_t)``
+    with ``G = reg I + B^T S B``; forward: ``du_t = k_t - K_t x_t``. Written out in loops: the
+    matrices are a few states wide."""
+    n = r.shape[1]
+    nx = a.shape[0]
+    m = b.shape[1]
+    gain = np.empty((n, m, nx))
+    ff = np.empty((n, m))
+    S = np.zeros((nx, nx))
+    s = np.zeros(nx)
+    sa = np.empty((nx, nx))  # S A
+    sb = np.empty((nx, m))  # S B
+    bsa = np.empty((m, nx))  # B^T S A
+    g = np.empty((m, m))
+    ginv = np.empty((m, m))
+    q = np.empty(m)
+    cw = np.empty((nx, m))  # C^T W_t
+    s_new = np.empty((nx, nx))
+    v_new = np.empty(nx)
+    for t in range(n, -1, -1):
+        if t < n:  # choose du_t against the cost-to-go from t + 1 (S, s)
+            for i in range(nx):
+                for j in range(nx):
+                    acc = 0.0
+                    for k in range(nx):
+                        acc += S[i, k] * a[k, j]
+                    sa[i, j] = acc
+                for j in range(m):
+                    acc = 0.0
+                    for k in range(nx):
+                        acc += S[i, k] * b[k, j]
+                    sb[i, j] = acc
+            for i in range(m):
+                for j in range(nx):
+                    acc = 0.0
+                    for k in range(nx):
+                        acc += b[k, i] * sa[k, j]
+                    bsa[i, j] = acc
+                for j in range(m):
+                    acc = reg if i == j else 0.0
+                    for k in range(nx):
+                        acc += b[k, i] * sb[k, j]
+                    g[i, j] = acc
+                acc = -w_u * u[i, t]
+                for k in range(nx):
+                    acc += b[k, i] * s[k]
+                q[i] = acc
+            if m == 1:
+                ginv[0, 0] = 1.0 / g[0, 0]
+            else:
+                det = g[0, 0] * g[1, 1] - g[0, 1] * g[1, 0]
+                ginv[0, 0], ginv[1, 1] = g[1, 1] / det, g[0, 0] / det
+                ginv[0, 1], ginv[1, 0] = -g[0, 1] / det, -g[1, 0] / det
+            for i in range(m):
+                for j in range(nx):
+                    acc = 0.0
+                    for k in range(m):
+                        acc += ginv[i, k] * bsa[k, j]
+                    gain[t, i, j] = acc
+                acc = 0.0
+                for k in range(m):
+                    acc += ginv[i, k] * q[k]
+                ff[t, i] = acc
+            # S_t = A^T S A - (B^T S A)^T K, s_t = A^T s - K^T q
+            for i in range(nx):
+                for j in range(nx):
+                    acc = 0.0
+                    for k in range(nx):
+                        acc += a[k, i] * sa[k, j]
+                    for k in range(m):
+                        acc -= bsa[k, i] * gain[t, k, j]
+                    s_new[i, j] = acc
+                acc = 0.0
+                for k in range(nx):
+                    acc += a[k, i] * s[k]
+                for k in range(m):
+                    acc -= gain[t, k, i] * q[k]
+                v_new[i] = acc
+            for i in range(nx):
+                s[i] = v_new[i]
+                for j in range(i, nx):
+                    S[i, j] = S[j, i] = 0.5 * (s_new[i, j] + s_new[j, i])
+        if t >= 1:  # the error's cost at sample t: C^T W_t C and C^T W_t r_t
+            for i in range(nx):
+                for j in range(m):
+                    acc = 0.0
+                    for k in range(m):
+                        acc += c[k, i] * w[t - 1, k, j]
+                    cw[i, j] = acc
+            for i in range(nx):
+                for j in range(nx):
+                    acc = 0.0
+                    for k in range(m):
+                        acc += cw[i, k] * c[k, j]
+                    S[i, j] += acc
+                acc = 0.0
+                for k in range(m):
+                    acc += cw[i, k] * r[k, t - 1]
+                s[i] += acc
+    x = np.zeros(nx)
+    x2 = np.empty(nx)
+    d = np.empty(m)
+    for t in range(n):
+        for i in range(m):
+            acc = ff[t, i]
+            for k in range(nx):
+                acc -= gain[t, i, k] * x[k]
+            d[i] = acc
+            du[i, t] = acc
+        for i in range(nx):
+            acc = 0.0
+            for k in range(nx):
+                acc += a[i, k] * x[k]
+            for k in range(m):
+                acc += b[i, k] * d[k]
+            x2[i] = acc
+        x[:] = x2
 
-    def adjoint(v):  # P^T = J P J: the filter run backward over (0, v)
-        ext = np.zeros((2, n + 1))
-        ext[:, 1:] = v
-        _iir2_c(b, a, zi, ext, ext, True)
-        return ext[:, :n]
 
-    return forward, adjoint
-
-
-def _circulant_inverse(diag: list[np.ndarray], n: int):
-    """The preconditioner of the normal equations: their circulant approximation inverted per
-    axis by FFT (``diag``: per axis the approximation's spectrum ``w |P|^2 + w_du + w_u`` at the
-    ``rfft`` bins of ``n`` samples; Chan's preconditioner for Toeplitz systems), all axes in one
-    FFT pair."""
-    inv = 1.0 / np.stack(diag)
-    k = len(diag)
-
-    def apply(x):
-        return np.fft.irfft(np.fft.rfft(x.reshape(k, n), axis=-1) * inv, n, axis=-1).ravel()
-
-    return LinearOperator((n * k, n * k), matvec=apply, dtype=float)
-
-
-def _solve(apply, rhs: np.ndarray, precond=None) -> np.ndarray:
-    n = rhs.size
-    op = LinearOperator((n, n), matvec=apply, dtype=float)
-    x, info = cg(op, rhs, rtol=CG_RTOL, atol=0.0, maxiter=10 * n, M=precond)
-    if info != 0:
-        raise RuntimeError(f"conjugate gradients did not converge ({info} iterations)")
-    return x
+_lq_sweep = numba.njit(cache=True, nogil=True)(_lq_sweep_loop)
 
 
 def noilc_update(p: Process, u: np.ndarray, e: np.ndarray, w: NormOptimalWeights) -> np.ndarray:
     """``u_{i+1}`` of one axis from this trial's input ``u`` (N,) and error ``e`` (N,) on
     samples 1 ... N."""
-    reg = w.w_du + w.w_u
-    rhs = w.w_e * p.adjoint(e) - w.w_u * u
-    pre = _circulant_inverse([w.w_e * p.gain2 + reg], p.n)
-    return u + _solve(lambda x: w.w_e * p.adjoint(p(x)) + reg * x, rhs, pre)
+    n = u.shape[-1]
+    du = np.empty((1, n))
+    _lq_sweep(*p.ss, np.full((n, 1, 1), w.w_e), w.w_du + w.w_u, w.w_u,
+              np.ascontiguousarray(u, dtype=float).reshape(1, n),
+              np.ascontiguousarray(e, dtype=float).reshape(1, n), du)
+    return u + du[0]
 
 
 def ccnoilc_update(px: Process, py: Process, u: np.ndarray, e: np.ndarray, c: np.ndarray,
@@ -161,17 +246,11 @@ def ccnoilc_update(px: Process, py: Process, u: np.ndarray, e: np.ndarray, c: np
     """``u_{i+1}`` ``(2, N)`` from this trial's input ``u`` (2, N), error ``e`` (2, N) and
     contour direction ``c`` (2, N), all on samples 1 ... N (``u`` on 0 ... N-1)."""
     n = u.shape[-1]
-    fwd, adj = _pair(px, py)
-    reg = w.w_du + w.w_u
-    we = np.array([[w.w_x], [w.w_y]])
-    eps = c[0] * e[0] + c[1] * e[1]
-    rhs = (adj(we * e + w.w_c * c * eps) - w.w_u * u).ravel()
-
-    def apply(x):
-        y = fwd(x.reshape(2, n))
-        lin = c[0] * y[0] + c[1] * y[1]
-        return adj(we * y + w.w_c * c * lin).ravel() + reg * x
-
-    pre = _circulant_inverse([(w.w_x + w.w_c * float(np.mean(c[0] ** 2))) * px.gain2 + reg,
-                              (w.w_y + w.w_c * float(np.mean(c[1] ** 2))) * py.gain2 + reg], n)
-    return u + _solve(apply, rhs, pre).reshape(2, n)
+    c = np.asarray(c, dtype=float)
+    weight = w.w_c * np.einsum("it,jt->tij", c, c)  # W_t = diag(w_x, w_y) + w_c c_t c_t^T
+    weight[:, 0, 0] += w.w_x
+    weight[:, 1, 1] += w.w_y
+    du = np.empty((2, n))
+    _lq_sweep(*_block_diagonal(px, py), weight, w.w_du + w.w_u, w.w_u,
+              np.ascontiguousarray(u, dtype=float), np.ascontiguousarray(e, dtype=float), du)
+    return u + du
