@@ -436,7 +436,7 @@ def cmd_leaderboard(args) -> int:
     budgets.update(args.budgets or {})
     unknown = sorted(set(budgets) - set(TUNED_METHODS))
     if unknown:
-        raise ValueError(f"--budgets: {', '.join(unknown)} is not a tuned method; choose from "
+        raise ValueError(f"--budgets: {', '.join(unknown)} is not a tuner; choose from "
                          f"{', '.join(TUNED_METHODS)}")
     doc = run_leaderboard(tasks, methods, args.seeds, args.out, args.executor, args.address,
                           budgets=budgets or None, progress=True)

@@ -134,9 +134,9 @@ def test_paper_writes_outputs(tmp_path):
 
 
 def test_paper_tuned_alike_table(tmp_path, monkeypatch):
-    """The tuned-alike runs: every scheme's gains from one tuner, the tables and the findings
-    for them beside the defaults'. Tuned here to the defaults (a stand-in tuner that returns
-    them), so the two score tables must agree."""
+    """The tuned-alike runs: every scheme's gains (and the reference laws' weights) from the
+    tuners, the tables and the findings for them beside the defaults'. Tuned here to the
+    defaults (a stand-in tuner that returns them), so the two score tables must agree."""
     import benchmarks.paper as paper
 
     def defaults(out, method, budget, progress):
@@ -144,15 +144,14 @@ def test_paper_tuned_alike_table(tmp_path, monkeypatch):
 
         return {(t, s): load_task(t).gains_for(s).replace(
                     tuning={"method": method, "budget_trials": 1})
-                for t in paper.TASKS for s in ("ilc", "ilc+ccilc", "ilc+nlccilc")}
+                for t in paper.TASKS for s in ("ilc", "ilc+ccilc", "ilc+nlccilc", "noilc", "ccnoilc")}
 
     monkeypatch.setattr(paper, "tune_alike", defaults)
     doc = paper.run_paper(tmp_path, iterations=2, seeds=(0,), tuner="random")
     tuned = doc["tuned_alike"]
-    assert len(tuned["table"]) == 12 and len(tuned["findings"]) == 4 and len(tuned["gains"]) == 9
-    # the defaults' table holds the reference laws too; the tuned-alike one the paper's schemes
-    paper_rows = [r for r in doc["score_table"] if r["scheme"] in paper.SCHEMES]
-    assert tuned["score_table"] == paper_rows and tuned["method"] == "random"
+    assert len(tuned["table"]) == 18 and len(tuned["findings"]) == 4 and len(tuned["gains"]) == 15
+    assert tuned["score_table"] == doc["score_table"] and tuned["method"] == "random"
+    assert tuned["weights_method"] == "random"
     assert "Tuned alike" in (tmp_path / "paper.md").read_text()
 
 
@@ -161,9 +160,11 @@ def test_tune_alike_writes_each_result_and_reads_it_back(tmp_path, monkeypatch):
 
     monkeypatch.setattr(paper, "TASKS", ("circle-200hz",))
     found = paper.tune_alike(tmp_path, "random", 201)
-    assert set(found) == {("circle-200hz", s) for s in ("ilc", "ilc+ccilc", "ilc+nlccilc")}
+    schemes = ("ilc", "ilc+ccilc", "ilc+nlccilc", "noilc", "ccnoilc")
+    assert set(found) == {("circle-200hz", s) for s in schemes}
+    assert found[("circle-200hz", "ccnoilc")].tuning["scheme"] == "ccnoilc"
     files = sorted((tmp_path / "tuned").glob("*.json"))
-    assert len(files) == 3 and not list(tmp_path.glob("**/*.tmp"))
+    assert len(files) == 5 and not list(tmp_path.glob("**/*.tmp"))
     stamps = [f.stat().st_mtime_ns for f in files]
     # an interrupted or repeated run reads them back instead of tuning again
     again = paper.tune_alike(tmp_path, "random", 201)
