@@ -276,8 +276,12 @@ def design_gains(sim, scheme: str, iteration: int = 30) -> GainSet:
                      kd_eps=CC_SHARE * f * g.kd[0], alpha=alpha)
 
 
-#: the norm-optimal rule's candidates: the input-change weight (error weight 1) and Q cutoffs
-NO_CANDIDATES = {"w_du": (1e-6, 1e-5, 1e-4, 1e-3, 1e-2, 1e-1), "q_cutoff_hz": (500.0, 800.0, 1200.0)}
+#: the norm-optimal rule's candidates: the input-change weight (error weight 1) and Q cutoffs;
+#: the cutoffs reach down to 150 Hz because a slow path's error lies in its low harmonics, where
+#: a low cutoff keeps the gauge noise out of the learned input (``circle-5hz``'s tuners find
+#: about 150 Hz, docs/leaderboard_full), and up to 1200 Hz, below the unmodelled mode's band
+NO_CANDIDATES = {"w_du": (1e-6, 1e-5, 1e-4, 1e-3, 1e-2, 1e-1),
+                 "q_cutoff_hz": (150.0, 250.0, 400.0, 600.0, 800.0, 1200.0)}
 
 
 def norm_optimal_gain(w: NormOptimalWeights, p: np.ndarray, error_weight: float) -> np.ndarray:
