@@ -150,8 +150,13 @@ def main(argv=None) -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--repeats", type=int, default=7)
     ap.add_argument("--long", action="store_true", help="also time the matrix-free route on circle-5hz")
+    ap.add_argument("--only", choices=("all", "noilc"), default="all",
+                    help="noilc: only the norm-optimal updates (item 6)")
     args = ap.parse_args(argv)
     r = args.repeats
+    if args.only == "noilc":
+        _print_table(noilc_rows(r), r)
+        return
     rows = []
     fast1 = iteration_time(True, 1, r, 200)
     ref1 = iteration_time(False, 1, r, 5)
@@ -196,8 +201,12 @@ def main(argv=None) -> None:
         m5 = _median_time(lambda: analyze(sim5, "ilc+ccilc", g5, route="matrix-free"), 1)
         rows.append(("rho + norm2 of M, circle-5hz (16000 x 16000)", f"{m5:.2f} s (matrix-free)",
                      "dense: not run (minutes, 2 GB)", "", ""))
+    _print_table(rows, r)
+
+
+def _print_table(rows: list[tuple[str, ...]], repeats: int) -> None:
     print(f"machine: {platform.processor() or platform.machine()}, {os.cpu_count()} cores, "
-          f"Python {platform.python_version()}, NumPy {np.__version__}; median of {r} runs\n")
+          f"Python {platform.python_version()}, NumPy {np.__version__}; median of {repeats} runs\n")
     print("| what | this code | baseline | ratio | rate |")
     print("|---|---|---|---|---|")
     for row in rows:
