@@ -328,16 +328,24 @@ def _analyze_norm_optimal(args, task, weights) -> int:
     """``analyze`` of a norm-optimal law: its input map's contraction per frequency on the
     nominal model and under the default-gain rule's uncertainty class (``design``)."""
     from .design import MARGIN, norm_optimal_holds, norm_optimal_peaks
+    from .noilc import DENSE_MAX, nominal_factors
     from .simulate import Simulator
 
     sim = Simulator(task.with_overrides(truth={"preset": "nominal"}))
     peaks = norm_optimal_peaks(sim, args.scheme, weights)
+    exact = nominal_factors(sim, args.scheme, weights)
     res = {"task": task.name, "scheme": args.scheme, "weights": weights.to_dict(), **peaks,
-           "robust_monotone": norm_optimal_holds(peaks)}
+           "robust_monotone": norm_optimal_holds(peaks), **exact}
     if args.json:
         print(json.dumps(res))
         return 0
-    print(f"{task.name}  {args.scheme}  (long-trial approximation, from the window's fundamental up)")
+    print(f"{task.name}  {args.scheme}")
+    if exact["norm2_lifted"] is None:
+        print(f"  lifted input map: not formed above {DENSE_MAX} samples per axis ({sim.n})")
+    else:
+        print(f"  lifted input map, nominal: norm2 {exact['norm2_lifted']:.6f}, rho "
+              f"{exact['rho_lifted']:.6f}  (finite trial, exact)")
+    print("  per frequency (long-trial approximation, from the window's fundamental up):")
     print(f"  contraction on the nominal model  {peaks['contraction']:.6f}")
     print(f"  robust peak (uncertainty class)   {peaks['robust_peak']:.6f}  (rule: <= {1 - MARGIN:g})")
     print(f"  robust peak, all frequencies      {peaks['robust_peak_all']:.6f}  (rule: <= 1)")

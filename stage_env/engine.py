@@ -35,7 +35,6 @@ import numba
 import numpy as np
 
 from .contour import contour_error, linear_contour_error
-from .feedback import closed_loop
 from .fused import (
     HAVE_FUSED,
     PATH_CIRCLE,
@@ -47,7 +46,7 @@ from .fused import (
 )
 from .gains import GainSet, NormOptimalWeights
 from .metrics import band_tables, metrics_rows
-from .noilc import Process, ccnoilc_update, noilc_update
+from .noilc import ccnoilc_update, noilc_update, nominal_processes
 from .records import Batch, Laws, Noise, Outputs, Path, State, TrialIO
 from .schemes import (
     GAIN_ROW,
@@ -142,10 +141,8 @@ class LearningEngine:
         self.path, self.band_weights = _path_record(sim, bands_hz)
         self.fast = (bool(sim.fast) and HAVE_FUSED and self.path.kind >= 0 and contour == "exact"
                      and not self.norm_optimal and self._base_weights is None)
-        if self.norm_optimal or self._base_weights is not None:  # the lifted nominal process
-            # sensitivity of each axis
-            self._processes = [Process(*closed_loop(ax, sim.task.feedback)["process"], n)
-                               for ax in sim.nominal_axes]
+        if self.norm_optimal or self._base_weights is not None:
+            self._processes = nominal_processes(sim)
         self.paired = baseline is not None
         rb = R if self.paired else 0
         rt = R if keep_trials else 0

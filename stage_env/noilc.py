@@ -37,10 +37,12 @@ import numba
 import numpy as np
 from scipy import signal
 
+from .feedback import closed_loop
 from .gains import NormOptimalWeights
-from .schemes import _iir_pass
+from .schemes import _iir_pass, q_filter
 
-__all__ = ["NormOptimalWeights", "Process", "ccnoilc_update", "noilc_update"]
+__all__ = ["NormOptimalWeights", "Process", "ccnoilc_update", "input_map", "lifted_factors",
+           "nominal_factors", "nominal_processes", "noilc_update"]
 
 class Process:
     """The lifted process sensitivity ``P`` (N x N) of one axis as an operator, and its state
@@ -254,3 +256,59 @@ def ccnoilc_update(px: Process, py: Process, u: np.ndarray, e: np.ndarray, c: np
     _lq_sweep(*_block_diagonal(px, py), weight, w.w_du + w.w_u, w.w_u,
               np.ascontiguousarray(u, dtype=float), np.ascontiguousarray(e, dtype=float), du)
     return u + du
+
+
+#: the longest trial (samples per axis) whose lifted input map ``lifted_factors`` forms
+#: densely (as ``lifted.analyze``'s dense route: an eigenvalue problem of 2N x 2N at most)
+DENSE_MAX = 1000
+
+
+def input_map(px: Process, py: Process, scheme: str, w: NormOptimalWeights, q=None,
+              direction: np.ndarray | None = None) -> list[np.ndarray]:
+    """The nominal lifted map of the learned input from trial to trial, ``u_{i+1} = T u_i +
+    const``, as dense matrices: per axis ``T = Q w_du G^-1`` (N x N) for ``noilc``, one 2N x 2N
+    for ``ccnoilc`` with the contour direction ``direction`` (2, N) on samples 1 ... N (the
+    reference's). ``G`` is the normal equations' matrix (module docstring); ``w_du G^-1 x`` is
+    the update of input ``x`` from the error ``-P x`` it causes, so each column is one sweep.
+    ``q``: the zero-phase Q filter (``schemes.ZeroPhaseLowpass``), or None."""
+    n = px.n
+    eye = np.eye(n)
+    if scheme == "noilc":
+        maps = [np.column_stack([noilc_update(p, col, -p(col), w) for col in eye]) for p in (px, py)]
+        return [q.apply(m.T).T if q is not None else m for m in maps]
+    cols = []
+    for k in range(2 * n):
+        x = np.zeros((2, n))
+        x.flat[k] = 1.0
+        cols.append(ccnoilc_update(px, py, x, -np.stack([px(x[0]), py(x[1])]), direction, w))
+    s = np.stack(cols, axis=-1)  # (2, N, 2N): axis, sample, column
+    if q is not None:
+        s = q.apply(s.transpose(0, 2, 1)).transpose(0, 2, 1)
+    return [s.reshape(2 * n, 2 * n)]
+
+
+def lifted_factors(px: Process, py: Process, scheme: str, w: NormOptimalWeights, q=None,
+                   direction: np.ndarray | None = None) -> dict[str, float | None]:
+    """The exact finite-trial factors of ``input_map`` on the nominal model: ``norm2_lifted``
+    (its largest singular value: below 1, the learned input converges monotonically in the
+    2-norm) and ``rho_lifted`` (its spectral radius: below 1, it converges), the largest over
+    the axes; both None above ``DENSE_MAX`` samples per axis."""
+    if px.n > DENSE_MAX:
+        return {"norm2_lifted": None, "rho_lifted": None}
+    maps = input_map(px, py, scheme, w, q, direction)
+    return {"norm2_lifted": max(float(np.linalg.norm(m, 2)) for m in maps),
+            "rho_lifted": max(float(np.abs(np.linalg.eigvals(m)).max()) for m in maps)}
+
+
+def nominal_processes(sim) -> tuple[Process, Process]:
+    """The lifted nominal process sensitivity of each axis of ``sim``'s task (its PI loop)."""
+    px, py = (Process(*closed_loop(ax, sim.task.feedback)["process"], sim.n)
+              for ax in sim.nominal_axes)
+    return px, py
+
+
+def nominal_factors(sim, scheme: str, w: NormOptimalWeights) -> dict[str, float | None]:
+    """``lifted_factors`` of ``sim``'s nominal model with ``w``'s Q filter and, for ``ccnoilc``,
+    the reference's contour direction."""
+    q = q_filter(w.q_cutoff_hz, w.q_order, sim.fs_hz) if w.q_cutoff_hz > 0 else None
+    return lifted_factors(*nominal_processes(sim), scheme, w, q, sim.normal[:, 1:])

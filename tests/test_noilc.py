@@ -269,3 +269,31 @@ def test_a_leaderboard_method_of_tuned_weights():
     cell = run_cell("square", "noilc-random", 0, job, 6, {})
     assert "error" not in cell, cell.get("error")
     assert cell["scheme"] == "noilc" and cell["budget"] == 201 * 2 and np.isfinite(cell["score_um"])
+
+
+def test_the_lifted_input_map_has_its_known_factors():
+    """Without Q the nominal input map of ``noilc`` is ``w_du (w_e P^T P + w_du I)^-1``: its
+    norm and radius are ``w_du / (w_e s_min^2 + w_du)`` with s_min P's smallest singular value
+    (below 1: monotone, but near 1 where P is small); ``ccnoilc`` without contour weight has
+    the same; with Q the map is ``Q`` times it, and ``certify`` reports its factors."""
+    from stage_env.noilc import input_map, lifted_factors
+    from stage_env.schemes import q_filter
+
+    sim, (px, py) = _processes(periods=1)
+    w = NormOptimalWeights(w_e=2.0, w_du=0.05)
+    s_min = min(np.linalg.svd(p.dense(), compute_uv=False).min() for p in (px, py))
+    known = w.w_du / (w.w_e * s_min ** 2 + w.w_du)
+    got = lifted_factors(px, py, "noilc", w)
+    assert got["norm2_lifted"] == pytest.approx(known, rel=1e-9)
+    assert got["rho_lifted"] == pytest.approx(known, rel=1e-9)
+    cc = NormOptimalWeights(w_c=0.0, w_x=2.0, w_y=2.0, w_du=0.05)
+    got_cc = lifted_factors(px, py, "ccnoilc", cc, None, sim.normal[:, 1:])
+    assert got_cc["norm2_lifted"] == pytest.approx(known, rel=1e-9)
+    q = q_filter(1000.0, 2, sim.fs_hz)
+    (t,) = input_map(px, py, "noilc", w, q)[:1]
+    s = w.w_du * np.linalg.inv(w.w_e * px.dense().T @ px.dense() + w.w_du * np.eye(sim.n))
+    np.testing.assert_allclose(t, q.apply(s.T).T, atol=1e-10)
+    from tuning import certify
+
+    cert = certify(sim, "noilc", sim.task.gains_for("noilc"))
+    assert cert["certified"] and 0 < cert["rho"] <= cert["norm2"] + 1e-12 < 1

@@ -47,6 +47,7 @@ from stage_env.envs.engine import (
 )
 from stage_env.gains import WEIGHT_KEYS, GainSet, NormOptimalWeights
 from stage_env.lifted import analyze, below_one
+from stage_env.noilc import DENSE_MAX, nominal_factors
 from stage_env.schemes import NORM_OPTIMAL, check_scheme, gain_row
 from stage_env.simulate import Simulator, learning_run
 from stage_env.tasks import Task, load_task
@@ -89,13 +90,18 @@ def certify(task: Task | str | Simulator, scheme: str, gains: GainSet,
     (default ``CertificateRule()``: spectral, margin 1e-3)."""
     rule = rule or CertificateRule()
     sim = task if isinstance(task, Simulator) else Simulator(nominal_task(task))
-    if scheme in NORM_OPTIMAL:  # no lifted M of the PD form: the norm-optimal law's own peaks
+    if scheme in NORM_OPTIMAL:  # no lifted M of the PD form: the norm-optimal law's own map
         peaks = norm_optimal_peaks(sim, scheme, gains)
-        return {"certified": norm_optimal_holds(peaks), "rule": "design.norm_optimal_holds",
-                "rho": None, "rho_upper_gain": None, "norm2": None, "norm2_robust": None,
-                "route": "frequency", **peaks,
-                "notes": ["norm-optimal law: contraction of its input map per frequency "
-                          "(long-trial approximation, design.norm_optimal_peaks)"]}
+        exact = nominal_factors(sim, scheme, gains)  # its lifted input map (short trials)
+        rho = exact["rho_lifted"]
+        ok = norm_optimal_holds(peaks) and (rho is None or rho <= 1.0 - rule.margin)
+        return {"certified": ok, "rule": "design.norm_optimal_holds",
+                "rho": rho, "rho_upper_gain": None, "norm2": exact["norm2_lifted"],
+                "norm2_robust": None, "route": "frequency", **peaks,
+                "notes": ["norm-optimal law: the robust condition on its input map's factor per "
+                          "frequency (long-trial approximation, design.norm_optimal_peaks); rho "
+                          "and norm2: its lifted input map on the nominal model (noilc."
+                          f"lifted_factors, up to {DENSE_MAX} samples per axis)"]}
     try:
         # the norms are reported for certified gain sets only (on long trials they cost more
         # than the verdict)
