@@ -46,7 +46,7 @@ from .fused import (
 )
 from .gains import GainSet, NormOptimalWeights
 from .metrics import band_tables, metrics_rows
-from .noilc import ccnoilc_update, noilc_update, nominal_processes
+from .noilc import nominal_processes, norm_optimal_update
 from .records import Batch, Laws, Noise, Outputs, Path, State, TrialIO
 from .schemes import (
     GAIN_ROW,
@@ -58,7 +58,6 @@ from .schemes import (
     check_scheme,
     gain_row,
     learning_update,
-    q_filter,
 )
 from .seeding import NoiseStream, pcg64_spawn_array
 from .trajectory import Circle, Square
@@ -297,42 +296,24 @@ class LearningEngine:
                     self._base_direction[idx[kb]] = d_base[kb]
 
     def _norm_optimal_inputs(self, batch: Batch, uff) -> None:
-        """The agent rows of ``uff`` by the norm-optimal law (``stage_env.noilc``) of each run
-        that is not frozen, from its last trial's measured error and contour direction
+        """The agent rows of ``uff`` by the norm-optimal law (``noilc.norm_optimal_update``) of
+        each run that is not frozen, from its last trial's measured error and contour direction
         (samples 1 ... N) on the nominal lifted model, with its weights."""
         st = self.state
-        px, py = self._processes
         for j, r in enumerate(batch.idx.tolist()):
-            if batch.was[j]:
-                continue
-            w = self._weights[j]
-            e = st.e[r][:, 1:]
-            if self.scheme == "noilc":
-                uff[j, 0] = noilc_update(px, st.u[r, 0], e[0], w)
-                uff[j, 1] = noilc_update(py, st.u[r, 1], e[1], w)
-            else:
-                uff[j] = ccnoilc_update(px, py, st.u[r], e, st.direction[r][:, 1:], w)
-            if w.q_cutoff_hz > 0:
-                uff[j] = q_filter(w.q_cutoff_hz, w.q_order, self.sim.fs_hz).apply(uff[j])
+            if not batch.was[j]:
+                uff[j] = norm_optimal_update(self.scheme, self._processes, st.u[r], st.e[r][:, 1:],
+                                             st.direction[r][:, 1:], self._weights[j], self.sim.fs_hz)
 
     def _norm_optimal_baseline(self, batch: Batch, ub) -> None:
         """The baseline rows ``ub`` by the norm-optimal baseline law (``baseline_scheme``) of
         each run whose baseline is not frozen, from its last trial (as ``_norm_optimal_inputs``)."""
-        st, w = self.state, self._base_weights
-        px, py = self._processes
-        q = q_filter(w.q_cutoff_hz, w.q_order, self.sim.fs_hz) if w.q_cutoff_hz > 0 else None
+        st = self.state
         for j, r in enumerate(batch.idx.tolist()):
-            if batch.base_was[j]:
-                ub[j] = 0.0
-                continue
-            e = st.e_base[r][:, 1:]
-            if self.baseline_scheme == "noilc":
-                ub[j, 0] = noilc_update(px, st.u_base[r, 0], e[0], w)
-                ub[j, 1] = noilc_update(py, st.u_base[r, 1], e[1], w)
-            else:
-                ub[j] = ccnoilc_update(px, py, st.u_base[r], e, self._base_direction[r][:, 1:], w)
-            if q is not None:
-                ub[j] = q.apply(ub[j])
+            direction = None if self._base_direction is None else self._base_direction[r][:, 1:]
+            ub[j] = 0.0 if batch.base_was[j] else norm_optimal_update(
+                self.baseline_scheme, self._processes, st.u_base[r], st.e_base[r][:, 1:],
+                direction, self._base_weights, self.sim.fs_hz)
 
     def _reference_inputs(self, laws: Laws, batch: Batch, uff, nz, dz) -> None:
         """The batch path's inputs by the plain references: ``schemes.learning_update``'s NumPy

@@ -42,7 +42,7 @@ from .gains import NormOptimalWeights
 from .schemes import _iir_pass, q_filter
 
 __all__ = ["NormOptimalWeights", "Process", "ccnoilc_update", "input_map", "lifted_factors",
-           "nominal_factors", "nominal_processes", "noilc_update"]
+           "nominal_factors", "nominal_processes", "noilc_update", "norm_optimal_update"]
 
 class Process:
     """The lifted process sensitivity ``P`` (N x N) of one axis as an operator, and its state
@@ -256,6 +256,20 @@ def ccnoilc_update(px: Process, py: Process, u: np.ndarray, e: np.ndarray, c: np
     _lq_sweep(*_block_diagonal(px, py), weight, w.w_du + w.w_u, w.w_u,
               np.ascontiguousarray(u, dtype=float), np.ascontiguousarray(e, dtype=float), du)
     return u + du
+
+
+def norm_optimal_update(scheme: str, processes: tuple[Process, Process], u: np.ndarray,
+                        e: np.ndarray, direction: np.ndarray | None, w: NormOptimalWeights,
+                        fs_hz: float) -> np.ndarray:
+    """The next learned input ``(2, N)`` of ``scheme`` ("noilc": ``noilc_update`` per axis,
+    "ccnoilc": ``ccnoilc_update`` with the contour direction ``direction``) from this trial's
+    input ``u`` and error ``e`` (samples 1 ... N), through ``w``'s zero-phase Q filter."""
+    px, py = processes
+    if scheme == "noilc":
+        nxt = np.stack([noilc_update(px, u[0], e[0], w), noilc_update(py, u[1], e[1], w)])
+    else:
+        nxt = ccnoilc_update(px, py, u, e, direction, w)
+    return q_filter(w.q_cutoff_hz, w.q_order, fs_hz).apply(nxt) if w.q_cutoff_hz > 0 else nxt
 
 
 #: the longest trial (samples per axis) whose lifted input map ``lifted_factors`` forms
