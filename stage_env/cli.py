@@ -121,9 +121,9 @@ def build_parser() -> argparse.ArgumentParser:
     tu = sub.add_parser(
         "tune", help="tune the learning gains on the task's nominal model",
         description="Tune the learning gains on the task's nominal model (for --scheme noilc or "
-                    "ccnoilc the norm-optimal weights, by default, random or optuna). --method rl trains a "
-                    "stable-baselines3 agent and writes a policy directory. SAFETY: its model.zip "
-                    "and vecnormalize.pkl contain pickles, and loading a pickle from an untrusted "
+                    "ccnoilc the norm-optimal weights, by default, random, optuna or rl). --method "
+                    "rl trains a stable-baselines3 agent and writes a policy directory. SAFETY: its "
+                    "model.zip and vecnormalize.pkl contain pickles, and loading a pickle from an untrusted "
                     "source runs its code; stage-ilc loads them only from the directory you name "
                     "(--resume), and `evaluate --policy` reads only the weights (policy.pth, "
                     "weights_only) after checking the manifest's schema and SHA-256 sums.")

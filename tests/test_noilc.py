@@ -242,7 +242,7 @@ def test_random_and_optuna_tune_the_weights_within_the_robust_condition(scheme, 
 
 
 def test_the_pd_form_tuners_refuse_the_weights_in_one_line(capsys, tmp_path):
-    """cvxpy, casadi and rl are built on the PD-type law's form: asked for the norm-optimal
+    """cvxpy and casadi are built on the PD-type law's form: asked for the norm-optimal
     weights they say so and name the tuners that do (the CLI: one line, exit 2)."""
     from stage_env.cli import main
     from tuning import get_tuner

@@ -358,3 +358,29 @@ def test_shielded_policy_holds_over_200_iterations_on_a_plant_of_the_class(train
                "diverged": np.zeros_like(ro.rms_um, dtype=bool) | ro.diverged[None, :]},
               load_task(TASK).score)
     assert not ro.diverged.any() and j["holds"], j
+
+
+def test_the_rl_tuner_tunes_the_norm_optimal_weights(tmp_path):
+    """``rl`` on ``scheme="ccnoilc"``: the agent's actions are the weights, behind a shield of
+    the norm-optimal robust condition; the result is certified weights with a schedule of
+    weights, and the policy runs in the loop beside the ILC baseline."""
+    from stage_env.design import MARGIN, norm_optimal_holds, norm_optimal_peaks
+    from stage_env.gains import NormOptimalWeights
+    from stage_env.simulate import Simulator
+    from stage_env.tasks import load_task
+    from tuning.base import nominal_task
+    from tuning.rl.shield import Shield
+
+    shield = Shield(load_task(TASK), "ccnoilc")
+    a = np.random.default_rng(1).uniform(-1, 1, (32, 3))
+    before = shield.peaks(a)
+    assert (before > 1 - MARGIN).any() and (before <= 1 - MARGIN).any()
+    assert np.all(shield.peaks(shield(a)[0]) <= 1 - MARGIN)
+    out = tmp_path / "policy"
+    w = get_tuner("rl", out=out, n_envs=4).tune(TASK, "ccnoilc", budget=256, seed=0)
+    assert isinstance(w, NormOptimalWeights) and w.tuning["certificate"]["certified"]
+    assert norm_optimal_holds(norm_optimal_peaks(Simulator(nominal_task(TASK)), "ccnoilc", w))
+    assert all(set(g) >= {"w_du", "w_c", "q_cutoff_hz"} for g in w.tuning["schedule"])
+    assert NormOptimalWeights.from_json(out / "gains.json") == w
+    ro = rollout(load_policy(out), TASK, [0], iterations=3)
+    assert ro.gains.shape == (3, 1, 8) and np.isfinite(ro.rms_um).all()

@@ -274,8 +274,8 @@ class Objective:
 
 
 #: the registered methods whose tuners tune the norm-optimal weights too (``Tuner.tunes_weights``;
-#: the convex, the nonlinear and the RL tuner are built on the PD-type law's form)
-WEIGHT_METHODS = ("default", "random", "optuna")
+#: the convex and the nonlinear tuner are built on the PD-type law's form)
+WEIGHT_METHODS = ("default", "random", "optuna", "rl")
 
 
 class BudgetExhausted(Exception):

@@ -23,9 +23,9 @@ from typing import Any
 
 import numpy as np
 
-from stage_env.envs.engine import StageEngine, actions_to_array, array_to_gains, make_task
-from stage_env.gains import GainSet
-from stage_env.schemes import GAIN_ROW
+from stage_env.envs.engine import StageEngine, actions_to_rows, make_task, row_to_params
+from stage_env.gains import WEIGHT_KEYS, GainSet, NormOptimalWeights
+from stage_env.schemes import GAIN_ROW, NORM_OPTIMAL
 from stage_env.tasks import Task
 
 from .config import ALGOS
@@ -44,7 +44,7 @@ MANIFEST_SCHEMA: dict[str, Any] = {
         "algo": {"enum": list(ALGOS)},
         "env_id": {"type": "string"},
         "task": {"type": "string"},
-        "scheme": {"enum": ["ilc", "ilc+ccilc", "ilc+nlccilc"]},
+        "scheme": {"enum": ["ilc", "ilc+ccilc", "ilc+nlccilc", "noilc", "ccnoilc"]},
         "iterations_per_run": {"type": "integer", "minimum": 1},
         "shield": {"type": "boolean"},
         "obs_dim": {"type": "integer", "minimum": 1},
@@ -181,8 +181,8 @@ class Rollout:
     #: whether the voltage limit clipped any trial of each run, (R,)
     saturated: np.ndarray | None = None
 
-    def schedule(self, run: int, scheme: str, q_order: int) -> list[GainSet]:
-        return [array_to_gains(g, scheme, q_order) for g in self.gains[:, run]]
+    def schedule(self, run: int, scheme: str, q_order: int) -> list[GainSet | NormOptimalWeights]:
+        return [row_to_params(g, scheme, q_order) for g in self.gains[:, run]]
 
 
 def rollout(policy: Policy, task: Task | str, seeds, iterations: int | None = None,
@@ -205,7 +205,7 @@ def rollout(policy: Policy, task: Task | str, seeds, iterations: int | None = No
     base = np.empty((K + 1, R))
     mx = np.empty((K + 1, R))
     trk = np.empty((K + 1, R, 2))
-    gains = np.empty((K, R, GAIN_ROW))
+    gains = np.empty((K, R, len(WEIGHT_KEYS) if scheme in NORM_OPTIMAL else GAIN_ROW))
     rms[0], base[0], mx[0] = res.contour_rms_um, res.baseline_contour_rms_um, res.contour_max_um
     trk[0] = res.tracking_rms_um
     sat = res.saturated.copy()
@@ -222,7 +222,7 @@ def rollout(policy: Policy, task: Task | str, seeds, iterations: int | None = No
         a = policy.act(obs)
         if shield is not None:
             a = shield(a)[0]
-        g = actions_to_array(a, eng.ki)
+        g = actions_to_rows(a, scheme, eng.ki)
         gains[k] = g
         res = eng.step(idx, a, g)
         obs = res.obs.copy()

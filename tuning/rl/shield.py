@@ -1,5 +1,6 @@
 """The RL tuner's safety layer: every gain set the agent applies meets the default-gain rule's
-robust monotone condition (``stage_env.design``), as every other tuner's result does.
+robust monotone condition (``stage_env.design``), as every other tuner's result does (for the
+norm-optimal schemes, every weight set meets ``design.norm_optimal_holds``).
 
 An action whose gains break the condition on the nominal model is moved toward the action of the
 task's default gains (which meet it) to the first of ``STEPS`` that meets it (the defaults
@@ -14,8 +15,16 @@ from __future__ import annotations
 
 import numpy as np
 
-from stage_env.design import MARGIN, RobustCondition
-from stage_env.envs.engine import actions_to_array, gains_to_action_vector
+from stage_env.design import MARGIN, RobustCondition, norm_optimal_peaks
+from stage_env.envs.engine import (
+    Q_MAX_NYQUIST_FRACTION,
+    actions_to_array,
+    actions_to_rows,
+    params_to_action,
+    row_to_params,
+)
+from stage_env.gains import WEIGHT_KEYS
+from stage_env.schemes import NORM_OPTIMAL
 from stage_env.simulate import Simulator
 from stage_env.tasks import Task
 
@@ -38,18 +47,29 @@ class Shield:
         nominal = task.with_overrides(truth={"preset": "nominal"})
         self.scheme = scheme
         defaults = task.gains_for(scheme)
-        self.ki = defaults.ki
+        self.ki = getattr(defaults, "ki", (0.0, 0.0))
         self.q_order = defaults.q_order
-        self.base = gains_to_action_vector(defaults, scheme).astype(float)
-        self.condition = RobustCondition(Simulator(nominal))
+        self.base = params_to_action(defaults, scheme).astype(float)
+        self.sim = Simulator(nominal)
+        self.condition = None if scheme in NORM_OPTIMAL else RobustCondition(self.sim)
         self.limit = 1.0 - MARGIN
         if self.peaks(self.base[None])[0] > self.limit:
             raise ValueError(f"task {task.name!r}: the default gains of {scheme!r} do not meet "
                              "the robust condition, so they cannot anchor the shield")
 
     def peaks(self, actions: np.ndarray) -> np.ndarray:
-        """The condition's peak of each action's gains, shape ``(R,)``."""
-        return self.condition.peaks(actions_to_array(actions, self.ki), self.scheme, self.q_order)
+        """The condition's peak of each action's gains, shape ``(R,)`` (norm-optimal weights:
+        ``robust_peak``, or inf where a frequency grows, ``robust_peak_all`` above 1)."""
+        if self.condition is not None:
+            return self.condition.peaks(actions_to_array(actions, self.ki), self.scheme, self.q_order)
+        rows = actions_to_rows(actions, self.scheme)
+        q = WEIGHT_KEYS.index("q_cutoff_hz")
+        np.minimum(rows[:, q], Q_MAX_NYQUIST_FRACTION * self.sim.fs_hz, out=rows[:, q])
+        out = np.empty(len(rows))
+        for i, row in enumerate(rows):
+            p = norm_optimal_peaks(self.sim, self.scheme, row_to_params(row, self.scheme, self.q_order))
+            out[i] = p["robust_peak"] if p["robust_peak_all"] <= 1.0 + 1e-12 else np.inf
+        return out
 
     def __call__(self, actions: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """Shielded actions ``(R, d)`` and the fraction of the way to each agent's action kept

@@ -46,6 +46,7 @@ class RLTuner(Tuner):
     """
 
     name = "rl"
+    tunes_weights = True
 
     def __init__(self, out: str | Path | None = None, algo: str = "ppo", resume: bool = False,
                  n_envs: int | None = None, tensorboard: str | Path | None = None,
