@@ -53,10 +53,10 @@ TUNED_SCHEME = "ilc+nlccilc"
 WEIGHT_TUNERS = ("random", "optuna")
 #: the tuned reference laws: method ``SCHEME-TUNER`` (``noilc-random``, ...) is ``TUNER``'s
 #: weights for ``SCHEME``, tuned as every tuner tunes (nominal model, tuning seed 0)
-TUNED_REFERENCES = tuple(f"{s}-{t}" for s in REFERENCE_LAWS for t in WEIGHT_TUNERS)
+_TUNED_REFERENCES = {f"{s}-{t}": (t, s) for s in REFERENCE_LAWS for t in WEIGHT_TUNERS}
+TUNED_REFERENCES = tuple(_TUNED_REFERENCES)
 #: every method that has a tuning job: method -> (tuner, scheme)
-TUNED_METHODS = {m: (m, TUNED_SCHEME) for m in TUNERS} | {
-    f"{s}-{t}": (t, s) for s in REFERENCE_LAWS for t in WEIGHT_TUNERS}
+TUNED_METHODS = {m: (m, TUNED_SCHEME) for m in TUNERS} | _TUNED_REFERENCES
 #: every method, in the leaderboard's default order
 ALL_METHODS = SCHEME_METHODS + TUNERS + TUNED_REFERENCES
 #: what a method's budget counts (the ``trials`` column counts simulated trials for every method)
@@ -129,7 +129,7 @@ def run_cell(task: str, method: str, seed: int, tuned: dict | None = None,
     ``iterations``: learning iterations of each run (default: the task's ``score.horizon``);
     the cell is judged by ``stage_env.score.judge`` over iterations ``min(score.iteration, K)``
     ... ``K``, on the truth plant and on every plant of ``plants``."""
-    from stage_env.gains import GainSet, NormOptimalWeights
+    from stage_env.schemes import params_type
     from stage_env.score import ScoreSpec, judge
     from stage_env.simulate import learning_run
     from stage_env.tasks import load_task
@@ -152,8 +152,7 @@ def run_cell(task: str, method: str, seed: int, tuned: dict | None = None,
             if tuned is None or "error" in tuned:
                 raise RuntimeError((tuned or {}).get("error", "no tuning result"))
             scheme = tuned.get("scheme", TUNED_SCHEME)
-            params = NormOptimalWeights if scheme in REFERENCE_LAWS else GainSet
-            gains = params.from_dict(tuned["gains"])
+            gains = params_type(scheme).from_dict(tuned["gains"])
             cert, tune_s, trials = (gains.tuning["certificate"], gains.tuning["wall_time_s"],
                                     gains.tuning["trials_used"])
             out["budget"] = gains.tuning["budget_trials"]

@@ -30,7 +30,7 @@ import numpy as np
 
 from stage_env.atomic import atomic_write
 from stage_env.contour import contour_error
-from stage_env.schemes import NORM_OPTIMAL, SCHEMES
+from stage_env.schemes import NORM_OPTIMAL, SCHEMES, params_type
 from stage_env.simulate import Simulator, learning_run
 
 TASKS = ("circle-5hz", "circle-200hz", "square")
@@ -82,7 +82,6 @@ def tune_alike(out: Path, method: str = "cvxpy", budget: int | None = None,
     method and budget."""
     from tqdm import tqdm
 
-    from stage_env.gains import GainSet, NormOptimalWeights
     from tuning import get_tuner
 
     try:
@@ -101,7 +100,7 @@ def tune_alike(out: Path, method: str = "cvxpy", budget: int | None = None,
         path = folder / f"{task}__{scheme}.json"
         by = weight_tuner(method) if scheme in NORM_OPTIMAL else method
         if path.is_file():
-            g = (NormOptimalWeights if scheme in NORM_OPTIMAL else GainSet).from_json(path)
+            g = params_type(scheme).from_json(path)
             rec = g.tuning or {}
             if rec.get("method") == by and (budget is None or rec.get("budget_trials") == budget):
                 found[(task, scheme)] = g

@@ -14,7 +14,7 @@ import warnings
 import numpy as np
 
 from .gains import GainSet, NormOptimalWeights
-from .schemes import ALL_SCHEMES, NORM_OPTIMAL
+from .schemes import ALL_SCHEMES, NORM_OPTIMAL, params_type
 
 
 class _Parser(argparse.ArgumentParser):
@@ -219,7 +219,7 @@ def _gains(args, task, scheme) -> GainSet | NormOptimalWeights:
     defaults for the scheme."""
     if not args.gains:
         return task.gains_for(scheme)
-    return (NormOptimalWeights if scheme in NORM_OPTIMAL else GainSet).from_json(args.gains)
+    return params_type(scheme).from_json(args.gains)
 
 
 def cmd_tasks(args) -> int:

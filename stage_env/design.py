@@ -330,9 +330,16 @@ def norm_optimal_peaks(sim, scheme: str, w: NormOptimalWeights) -> dict[str, flo
     return out
 
 
+def norm_optimal_peak(peaks: dict[str, float]) -> float:
+    """The one figure of ``norm_optimal_peaks`` that the rule bounds by ``1 - MARGIN``: the
+    robust peak from the window's fundamental up, or inf where any frequency grows
+    (``robust_peak_all`` above 1)."""
+    return peaks["robust_peak"] if peaks["robust_peak_all"] <= 1.0 + 1e-12 else float("inf")
+
+
 def norm_optimal_holds(peaks: dict[str, float]) -> bool:
     """The norm-optimal rule's robust condition (``norm_optimal_peaks``)."""
-    return peaks["robust_peak"] <= 1.0 - MARGIN and peaks["robust_peak_all"] <= 1.0 + 1e-12
+    return norm_optimal_peak(peaks) <= 1.0 - MARGIN
 
 
 def design_weights(sim, scheme: str, iteration: int = 30) -> NormOptimalWeights:

@@ -17,7 +17,7 @@ from functools import lru_cache
 import numpy as np
 from scipy import signal
 
-from .gains import GainSet
+from .gains import GainSet, NormOptimalWeights
 from .plant import FS_HZ
 
 SCHEMES = ("pi", "ilc", "ilc+ccilc", "ilc+nlccilc")
@@ -112,6 +112,12 @@ def gain_row(g: GainSet) -> np.ndarray:
     """The gain set as the compiled update's row (``GAIN_ROW`` entries)."""
     return np.array([*g.kp, *g.kd, g.q_cutoff_hz, g.kp_eps, g.kd_eps, g.alpha, g.delta_um, *g.ki],
                     dtype=float)
+
+
+def params_type(scheme: str) -> type:
+    """The parameter record of ``scheme``: ``NormOptimalWeights`` for the norm-optimal laws,
+    else ``GainSet`` (read one with ``params_type(scheme).from_json`` / ``from_dict``)."""
+    return NormOptimalWeights if scheme in NORM_OPTIMAL else GainSet
 
 
 def array_to_gains(row: np.ndarray, scheme: str, q_order: int) -> GainSet:

@@ -36,11 +36,11 @@ import numpy as np
 
 from stage_env.design import MARGIN, RobustCondition, norm_optimal_holds, norm_optimal_peaks, robust_peak
 from stage_env.envs.engine import (
-    Q_MAX_NYQUIST_FRACTION,
     action_dim,
     actions_to_array,
     actions_to_rows,
     array_to_gains,
+    cap_cutoffs,
     gains_to_action_vector,
     params_to_action,
     row_to_params,
@@ -179,16 +179,13 @@ def search_to_gains(z: np.ndarray, scheme: str, sim: Simulator) -> GainSet | Nor
     the norm-optimal schemes the weights of the action (``envs.engine.NO_ACTION_SCALES``)."""
     z = np.clip(np.asarray(z, dtype=float), -1.0, 1.0)
     if scheme in NORM_OPTIMAL:
-        row = actions_to_rows(z[None], scheme)[0]
-        q = WEIGHT_KEYS.index("q_cutoff_hz")
-        row[q] = min(row[q], Q_MAX_NYQUIST_FRACTION * sim.fs_hz)
+        row = cap_cutoffs(actions_to_rows(z[None], scheme), scheme, sim.fs_hz)[0]
         row[WEIGHT_KEYS.index("q_order")] = sim.task.gains_for(scheme).q_order
         return row_to_params(row, scheme, int(row[-1]))
     _, lo, hi = KI_SCALE
     ki = sim.task.feedback.ki * lo * np.expm1(0.5 * (z[-1] + 1.0) * np.log1p(hi / lo))
     q_order = sim.task.gains_for(scheme).q_order
-    row = actions_to_array(z[None, :-1], (ki, ki))[0]
-    row[4] = min(row[4], Q_MAX_NYQUIST_FRACTION * sim.fs_hz)  # below Nyquist (as the engine)
+    row = cap_cutoffs(actions_to_array(z[None, :-1], (ki, ki)), scheme, sim.fs_hz)[0]
     return array_to_gains(row, scheme, q_order)
 
 

@@ -150,6 +150,16 @@ def actions_to_rows(actions: np.ndarray, scheme: str, ki=(0.0, 0.0)) -> np.ndarr
     return rows
 
 
+def cap_cutoffs(rows: np.ndarray, scheme: str, fs_hz: float) -> np.ndarray:
+    """Hold the Q cutoff of parameter rows ``(R, width)`` (``actions_to_rows``) at most
+    ``Q_MAX_NYQUIST_FRACTION * fs_hz``, in place: the action map's cutoffs reach 5 kHz, and at
+    sample rates below 11.1 kHz the top of that range would pass Nyquist (at 20 kHz nothing
+    changes). Returns ``rows``."""
+    q = WEIGHT_KEYS.index("q_cutoff_hz") if scheme in NORM_OPTIMAL else 4
+    np.minimum(rows[:, q], Q_MAX_NYQUIST_FRACTION * fs_hz, out=rows[:, q])
+    return rows
+
+
 def row_to_params(row: np.ndarray, scheme: str, q_order: int) -> GainSet | NormOptimalWeights:
     """The gain set (``array_to_gains``) or the weights of one parameter row."""
     if scheme not in NORM_OPTIMAL:
@@ -360,10 +370,9 @@ class StageEngine:
         """One learning iteration of runs ``idx`` with clipped actions ``(len(idx), d)``
         (``gains``: their gain rows, ``actions_to_array(actions, self.ki)``, if already known)."""
         idx = np.asarray(idx, dtype=np.int64)
-        if self.core.norm_optimal:  # weight rows; the Q cutoff held below Nyquist as for PD
+        if self.core.norm_optimal:  # weight rows
             rows = actions_to_rows(actions, self.scheme) if gains is None else gains.copy()
-            q = WEIGHT_KEYS.index("q_cutoff_hz")
-            np.minimum(rows[:, q], Q_MAX_NYQUIST_FRACTION * self.sim.fs_hz, out=rows[:, q])
+            cap_cutoffs(rows, self.scheme, self.sim.fs_hz)
             out = self.core.step(idx, rows, 0, self._outs.get(len(idx)))
             self._outs[len(idx)] = out
             return self._finish(idx, out, actions, False)
@@ -372,9 +381,7 @@ class StageEngine:
             g[:, 5:8] = 0.0
         elif self.scheme == "ilc+ccilc":
             g[:, 7] = 0.0
-        # the action map's cutoffs reach 5 kHz; at sample rates below 11.1 kHz the top of that
-        # range is held at 0.45 fs, below Nyquist (at 20 kHz nothing changes)
-        np.minimum(g[:, 4], Q_MAX_NYQUIST_FRACTION * self.sim.fs_hz, out=g[:, 4])
+        cap_cutoffs(g, self.scheme, self.sim.fs_hz)
         # the outputs of the last step of as many runs are written over (_finish copies them)
         out = self.core.step(idx, g, self.q_order, self._outs.get(len(idx)))
         self._outs[len(idx)] = out

@@ -15,8 +15,8 @@ import numpy as np
 
 from stage_env.atomic import atomic_write, atomic_write_json
 from stage_env.envs.engine import GAIN_NAMES
-from stage_env.gains import WEIGHT_KEYS, GainSet, NormOptimalWeights
-from stage_env.schemes import NORM_OPTIMAL
+from stage_env.gains import WEIGHT_KEYS
+from stage_env.schemes import NORM_OPTIMAL, params_type
 from stage_env.score import floor_ratio, judge
 from stage_env.simulate import Simulator, learning_run
 from stage_env.tasks import load_task
@@ -70,7 +70,7 @@ def evaluate_policy(directory: str | Path, task: str | None = None, seeds=EVAL_S
     doc.update(floor_ratio(doc, ro.noise_floor_um))
     gfile = Path(directory) / "gains.json"
     if static and gfile.is_file():
-        g = (NormOptimalWeights if pol.scheme in NORM_OPTIMAL else GainSet).from_json(gfile)
+        g = params_type(pol.scheme).from_json(gfile)
         h = learning_run(t.with_overrides(truth=truth) if truth else t, pol.scheme, g,
                          iterations=doc["iterations"], seeds=list(ro.seeds))
         doc["static_rms_um"] = h.metrics["contour_rms_um"].mean(axis=1).tolist()

@@ -15,15 +15,14 @@ from __future__ import annotations
 
 import numpy as np
 
-from stage_env.design import MARGIN, RobustCondition, norm_optimal_peaks
+from stage_env.design import MARGIN, RobustCondition, norm_optimal_peak, norm_optimal_peaks
 from stage_env.envs.engine import (
-    Q_MAX_NYQUIST_FRACTION,
     actions_to_array,
     actions_to_rows,
+    cap_cutoffs,
     params_to_action,
     row_to_params,
 )
-from stage_env.gains import WEIGHT_KEYS
 from stage_env.schemes import NORM_OPTIMAL
 from stage_env.simulate import Simulator
 from stage_env.tasks import Task
@@ -62,14 +61,9 @@ class Shield:
         ``robust_peak``, or inf where a frequency grows, ``robust_peak_all`` above 1)."""
         if self.condition is not None:
             return self.condition.peaks(actions_to_array(actions, self.ki), self.scheme, self.q_order)
-        rows = actions_to_rows(actions, self.scheme)
-        q = WEIGHT_KEYS.index("q_cutoff_hz")
-        np.minimum(rows[:, q], Q_MAX_NYQUIST_FRACTION * self.sim.fs_hz, out=rows[:, q])
-        out = np.empty(len(rows))
-        for i, row in enumerate(rows):
-            p = norm_optimal_peaks(self.sim, self.scheme, row_to_params(row, self.scheme, self.q_order))
-            out[i] = p["robust_peak"] if p["robust_peak_all"] <= 1.0 + 1e-12 else np.inf
-        return out
+        rows = cap_cutoffs(actions_to_rows(actions, self.scheme), self.scheme, self.sim.fs_hz)
+        return np.array([norm_optimal_peak(norm_optimal_peaks(
+            self.sim, self.scheme, row_to_params(row, self.scheme, self.q_order))) for row in rows])
 
     def __call__(self, actions: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """Shielded actions ``(R, d)`` and the fraction of the way to each agent's action kept
