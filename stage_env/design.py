@@ -66,17 +66,29 @@ MODE_DAMPING = 0.01
 #: the robust monotone condition's margin below 1
 MARGIN = 0.02
 #: the candidates: kp, kd as multiples of the feedback's kp; ki as a multiple of its ki; Q cutoff
+#: and Q order (a fourth-order Q is flatter in its passband and steeper beyond it: on
+#: ``circle-200hz`` it holds the robust condition with its cutoff at 600-800 Hz, where a
+#: second-order Q needs 1200 Hz and leaves 5-10x the error)
 CANDIDATES = {
     "kp": (0.5, 1.0, 2.0, 4.0),
     "kd": (0.0, 2.0, 5.0),
     "ki": (0.05, 0.1, 1.0 / 6.0, 1.0 / 3.0),
-    "q_cutoff_hz": (800.0, 1200.0, 1800.0),
+    "q_cutoff_hz": (600.0, 800.0, 1200.0, 1800.0),
+    "q_order": (2, 4),
 }
+#: how many of the best-predicted candidates the rule simulates on the nominal model (with the
+#: task's gauge noise, ``score.horizon`` iterations) before it chooses: the frequency-domain
+#: prediction does not see the start-of-trial transient that the integral term carries along the
+#: trial, trial after trial (a wave that crosses the window some 20-60 iterations in and sets the
+#: ranked score); on ``circle-200hz`` the ten best-predicted candidates hold the best simulated
+#: ones, whose ranked scores differ by 4x
+SIMULATED = 8
 #: the share of the designed PD learning given to the contour error (cross-coupled schemes)
 CC_SHARE = 0.1
 #: the nonlinear gain's height and threshold of the designed ``ilc+nlccilc`` gains
 ALPHA = 0.5
 DELTA_UM = 0.01
+#: the norm-optimal rule's Q order
 Q_ORDER = 2
 #: frequency grid of the robust condition [rad/sample] (``robust_grid`` adds the mode frequency)
 GRID_RAD = np.geomspace(1e-5, np.pi * 0.999, 1500)
@@ -116,6 +128,7 @@ class Design:
     robust_peak: float  # max_w |Q| (|1 - L P| + W |L P|)
     predicted_um: float  # the predicted error (see the module docstring)
     candidates: int  # how many candidates met the robust condition
+    simulated_um: float = float("nan")  # its ranked score on the nominal model (simulated_score)
 
 
 def contour_levels(scheme: str, alpha: float) -> tuple[float, ...]:
@@ -206,9 +219,10 @@ def _pi_harmonics(sim) -> tuple[np.ndarray, np.ndarray]:
     return w_h[keep], spec[:, keep]
 
 
-def _q_response(cutoff_hz: float, fs_hz: float, w_rad: np.ndarray) -> np.ndarray:
-    """``|H|^2`` of the zero-phase Butterworth Q (order ``Q_ORDER``) at ``w_rad``."""
-    b, a = signal.butter(Q_ORDER, cutoff_hz, fs=fs_hz)
+def _q_response(cutoff_hz: float, fs_hz: float, w_rad: np.ndarray, order: int = Q_ORDER
+                ) -> np.ndarray:
+    """``|H|^2`` of the zero-phase Butterworth Q of ``order`` at ``w_rad``."""
+    b, a = signal.butter(order, cutoff_hz, fs=fs_hz)
     return np.abs(signal.freqz(b, a, worN=w_rad)[1]) ** 2
 
 
@@ -229,38 +243,64 @@ def predicted_error(e0: np.ndarray, q: tuple, lp: list, sigma: float, iteration:
     return float(np.sqrt(err2))
 
 
+def simulated_score(sim, scheme: str, params) -> float:
+    """The ranked score (``score.judge``: the worst trial from ``score.iteration`` to
+    ``score.horizon``) of ``params`` on ``sim``'s nominal model, as the truth plant, with the
+    task's gauge noise (seed 0): what the rule can know of the transient before it chooses (inf
+    where the run diverges)."""
+    from .simulate import Simulator, learning_run
+
+    nominal = Simulator(sim.task.with_overrides(truth={"preset": "nominal"}))
+    h = learning_run(nominal.task, scheme, params, iterations=sim.task.score.horizon, seeds=[0],
+                     sim=nominal)
+    j = h.judge()
+    return float("inf") if bool(h.diverged.any()) else float(j["score_um"])
+
+
 def design_ilc(sim, iteration: int = 30) -> Design:
-    """The rule for plain ILC on ``sim``'s nominal model (a ``Simulator``)."""
+    """The rule for plain ILC on ``sim``'s nominal model (a ``Simulator``): the candidates that
+    meet the robust condition, ranked by the predicted error after ``iteration`` trials; of the
+    ``SIMULATED`` best, the one of least ``simulated_score``."""
     fb = sim.task.feedback
     fs = sim.path.fs_hz
     w_h, e0 = _pi_harmonics(sim)
     grid = robust_grid(fs)
     p_grid, p_h = process_response(sim, grid), process_response(sim, w_h)
     sigma = sim.task.noise.measurement_std_um
-    # the robust condition of every candidate at once (the condition the tuners keep to too)
-    cands = [GainSet(kp=(kp_r * fb.kp,) * 2, kd=(kd_r * fb.kp,) * 2, ki=(ki_r * fb.ki,) * 2,
-                     kp_eps=0.0, kd_eps=0.0, alpha=0.0, delta_um=DELTA_UM, q_cutoff_hz=fq,
-                     q_order=Q_ORDER)
-             for fq in CANDIDATES["q_cutoff_hz"]
-             for kp_r, kd_r, ki_r in itertools.product(CANDIDATES["kp"], CANDIDATES["kd"],
-                                                       CANDIDATES["ki"])]
-    peaks = RobustCondition(sim).peaks(np.array([gain_row(g) for g in cands]), "ilc", Q_ORDER)
-    best, n_ok = None, 0
-    for g, peak in zip(cands, peaks, strict=True):
-        if peak > 1.0 - MARGIN:
+    condition = RobustCondition(sim)  # the condition the tuners keep to too
+    ranked, n_ok = [], 0
+    for order in CANDIDATES["q_order"]:
+        cands = [GainSet(kp=(kp_r * fb.kp,) * 2, kd=(kd_r * fb.kp,) * 2, ki=(ki_r * fb.ki,) * 2,
+                         kp_eps=0.0, kd_eps=0.0, alpha=0.0, delta_um=DELTA_UM, q_cutoff_hz=fq,
+                         q_order=order)
+                 for fq in CANDIDATES["q_cutoff_hz"] if fq < 0.45 * fs
+                 for kp_r, kd_r, ki_r in itertools.product(CANDIDATES["kp"], CANDIDATES["kd"],
+                                                           CANDIDATES["ki"])]
+        if not cands:
             continue
-        n_ok += 1
-        q_grid, q_h = (_q_response(g.q_cutoff_hz, fs, w) for w in (grid, w_h))
-        l_grid = learning_response(grid, g.kp[0], g.kd[0], g.ki[0], sim.ts_s)
-        l_h = learning_response(w_h, g.kp[0], g.kd[0], g.ki[0], sim.ts_s)
-        pred = predicted_error(e0, (q_h, q_grid), [(l_h * p_h[ax], l_grid * p_grid[ax])
-                                                   for ax in range(2)], sigma, iteration)
-        if best is None or pred < best[0]:
-            best = (pred, float(peak), g)
-    if best is None:
+        peaks = condition.peaks(np.array([gain_row(g) for g in cands]), "ilc", order)
+        for g, peak in zip(cands, peaks, strict=True):
+            if peak > 1.0 - MARGIN:
+                continue
+            n_ok += 1
+            q_grid, q_h = (_q_response(g.q_cutoff_hz, fs, w, order) for w in (grid, w_h))
+            l_grid = learning_response(grid, g.kp[0], g.kd[0], g.ki[0], sim.ts_s)
+            l_h = learning_response(w_h, g.kp[0], g.kd[0], g.ki[0], sim.ts_s)
+            pred = predicted_error(e0, (q_h, q_grid), [(l_h * p_h[ax], l_grid * p_grid[ax])
+                                                       for ax in range(2)], sigma, iteration)
+            ranked.append((pred, float(peak), g))
+    if not ranked:
         raise ValueError(f"task {sim.task.name!r}: no default-gain candidate meets the robust "
                          "convergence condition; give [gains] in the task file")
-    return Design(best[2], best[1], best[0], n_ok)
+    ranked.sort(key=lambda r: r[0])
+    best = None
+    for pred, peak, g in ranked[:SIMULATED]:
+        score = simulated_score(sim, "ilc", g)
+        if best is None or score < best[0]:
+            best = (score, pred, peak, g)
+    if not np.isfinite(best[0]):  # every simulated candidate diverged: the prediction's best
+        best = (best[0], *ranked[0])
+    return Design(best[3], best[2], best[1], n_ok, best[0])
 
 
 def design_gains(sim, scheme: str, iteration: int = 30) -> GainSet:
@@ -314,7 +354,8 @@ def norm_optimal_peaks(sim, scheme: str, w: NormOptimalWeights) -> dict[str, flo
     at the unmodelled mode: the textbook law is not robust to it."""
     fs = sim.path.fs_hz
     grid = robust_grid(fs)
-    q = _q_response(w.q_cutoff_hz, fs, grid) if w.q_cutoff_hz > 0 else np.ones_like(grid)
+    q = (_q_response(w.q_cutoff_hz, fs, grid, w.q_order) if w.q_cutoff_hz > 0
+         else np.ones_like(grid))
     weight = uncertainty(grid * fs / (2 * np.pi))
     band = grid >= 2 * np.pi / sim.n_measure * (1 - 1e-9)
     out = {"contraction": 0.0, "robust_peak": 0.0, "robust_peak_all": 0.0}

@@ -47,14 +47,13 @@ from .fused import (
 from .gains import GainSet, NormOptimalWeights
 from .metrics import band_tables, metrics_rows
 from .noilc import nominal_processes, norm_optimal_update
+from .qfilter import check_cutoffs, q_filter
 from .records import Batch, Laws, Noise, Outputs, Path, State, TrialIO
 from .schemes import (
     GAIN_ROW,
     NORM_OPTIMAL,
     SCHEME_CODES,
     array_to_gains,
-    butter_lowpass_batch,
-    check_cutoffs,
     check_scheme,
     gain_row,
     learning_update,
@@ -157,17 +156,19 @@ class LearningEngine:
         self._all = np.arange(R)
         tp = 2 if self.paired else 1
         self._held = Outputs.empty(tp * R, R, self.band_weights.shape[1])
-        # the PD baseline's row (a norm-optimal baseline's inputs replace what it gives)
+        # the PD baseline's row; without one (or with a norm-optimal baseline, whose inputs
+        # replace what the row gives) a placeholder that no trial uses: the design rule runs
+        # engines without a baseline, so it must not need the task's defaults
         base = baseline if baseline is not None and self._base_weights is None \
-            else sim.task.gains_for("ilc")
+            else GainSet(q_cutoff_hz=min(1000.0, 0.4 * sim.fs_hz), q_order=2)
         self.baseline = baseline
         self._base_gains = base
         #: the ``ccnoilc`` baseline's contour direction of its last measured trial
         self._base_direction = (np.zeros((R, 2, n + 1)) if self.paired
                                 and baseline_scheme == "ccnoilc" else None)
         self._learning = False  # whether the last step was a learning iteration (not PI-only)
-        bq, aq, zq = butter_lowpass_batch(np.array([base.q_cutoff_hz]), base.q_order, sim.fs_hz)
-        self._base = (gain_row(base), bq[0], aq[0], zq[0], 3 * (base.q_order + 1))
+        bq = q_filter(base.q_cutoff_hz, base.q_order, sim.fs_hz, sim.q_period)
+        self._base = (gain_row(base), bq.b, bq.a, bq.zi, bq.ends)
         self._start_cutoff = float(base.q_cutoff_hz)
         self._weights: list[NormOptimalWeights] | None = None
 
@@ -228,7 +229,8 @@ class LearningEngine:
             batch = Batch(idx, self.flags[0], self.flags[1])
         else:
             batch = Batch(idx, self.flags[0, idx], self.flags[1, idx])
-        laws = Laws(code, g, q_order, float(self.sim.fs_hz), self.paired, *self._base)
+        laws = Laws(code, g, q_order, float(self.sim.fs_hz), self.sim.q_period, self.paired,
+                    *self._base)
         if out is None or out.rms_m.shape[0] != k:
             out = Outputs.empty(tp * k, k, self.nbands)
         if self.fast:
@@ -303,7 +305,8 @@ class LearningEngine:
         for j, r in enumerate(batch.idx.tolist()):
             if not batch.was[j]:
                 uff[j] = norm_optimal_update(self.scheme, self._processes, st.u[r], st.e[r][:, 1:],
-                                             st.direction[r][:, 1:], self._weights[j], self.sim.fs_hz)
+                                             st.direction[r][:, 1:], self._weights[j], self.sim.fs_hz,
+                                             self.sim.q_period)
 
     def _norm_optimal_baseline(self, batch: Batch, ub) -> None:
         """The baseline rows ``ub`` by the norm-optimal baseline law (``baseline_scheme``) of
@@ -313,7 +316,7 @@ class LearningEngine:
             direction = None if self._base_direction is None else self._base_direction[r][:, 1:]
             ub[j] = 0.0 if batch.base_was[j] else norm_optimal_update(
                 self.baseline_scheme, self._processes, st.u_base[r], st.e_base[r][:, 1:],
-                direction, self._base_weights, self.sim.fs_hz)
+                direction, self._base_weights, self.sim.fs_hz, self.sim.q_period)
 
     def _reference_inputs(self, laws: Laws, batch: Batch, uff, nz, dz) -> None:
         """The batch path's inputs by the plain references: ``schemes.learning_update``'s NumPy
@@ -327,10 +330,12 @@ class LearningEngine:
             else:
                 gains = array_to_gains(laws.g[j], self.scheme, laws.q_order)
                 uff[j] = learning_update(self.scheme, gains, st.u[r], st.e[r], st.eps[r],
-                                         st.direction[r], fast=False, fs_hz=sim.fs_hz)
+                                         st.direction[r], fast=False, fs_hz=sim.fs_hz,
+                                         period=sim.q_period)
         if laws.paired:
             uff[k:] = learning_update("ilc", self._base_gains, st.u_base[idx], st.e_base[idx],
-                                      st.eps[idx], st.direction[idx], fast=False, fs_hz=sim.fs_hz)
+                                      st.eps[idx], st.direction[idx], fast=False, fs_hz=sim.fs_hz,
+                                      period=sim.q_period)
             uff[k:][batch.base_was] = 0.0
         nz[:], d = sim.draw_noise([self._streams[r] for r in idx.tolist()])
         dz[:] = d
@@ -347,7 +352,7 @@ def _batch_inputs_loop(laws, noise, state, batch, uff, nz, dz):
     q = np.zeros((1, 3, laws.q_order + 1))
     for j in range(k):
         _run_inputs_c(j, laws, noise, state, batch, v, q[0], nz[j], dz[j])
-        _group_q_c(laws, 1, tp, q, v, u2, False)
+        _group_q_c(laws, j, 1, tp, q, v, u2, False)
         for t in range(tp):
             uff[j + t * k] = u2[t]
 

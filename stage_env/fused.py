@@ -4,15 +4,15 @@ trials, contour errors and window metrics of every run, the runs spread over thr
 ``fused_step(plant, path, laws, noise, state, batch, out)`` (the records of
 ``stage_env.records``) does what ``LearningEngine``'s batch path does by separate calls, with the
 same arithmetic in the same order, run by run: the update of each run's learned input
-(``schemes._update_row``; and of its lockstep ILC baseline's where ``laws.paired``) and its
-zero-phase Q filter (``schemes._filtfilt_row``; 8 rows at a time for second-order Q), the gauge
+(``schemes.update_row``; and of its lockstep ILC baseline's where ``laws.paired``) and its
+zero-phase Q filter (``qfilter.filtfilt_row``; 8 rows at a time for second-order Q), the gauge
 noise and disturbance drawn from the run's own PCG64 state words
 (``seeding.pcg64_standard_normal``: NumPy's numbers; agent and baseline share them), the
-trials (``simulate._trial_loop``), the exact contour error of the agent's measured positions
+trials (``trial._trial_loop``), the exact contour error of the agent's measured positions
 (the next update reads it) and of the true positions over the window, the window metrics
 (``_trial_metrics``) and the measured contour error's band RMS (``_band_rms``).
 
-The runs go in groups of one block of ``simulate.LANE_TRIALS`` (8) trials: 4 runs with their
+The runs go in groups of one block of ``trial.LANE_TRIALS`` (8) trials: 4 runs with their
 baselines, or 8 runs. Threads claim groups one at a time from both ends of the batch
 (``_fused_parallel_loop``). A last group of fewer runs fills its free trials with copies whose
 results are dropped (eight lanes cost what two scalar trials cost). The tests hold this path to
@@ -30,7 +30,7 @@ import numpy as np
 from .contour import _circle_kernel as _circle_c
 from .contour import _circle_lanes_kernel as _circle_lanes_c
 from .contour import _square_kernel as _square_c
-from .lanes import column8, fetch_add, load8, store_column8
+from .lanes import column8, fetch_add, load8, select_ge8, splat8, store_column8
 from .metrics import (
     DIVERGENCE_LIMIT_UM,
     DIVERGENCE_LIMIT_V,
@@ -38,8 +38,9 @@ from .metrics import (
     _measured_metrics_c,
     _trial_metrics_c,
 )
+from .qfilter import biquad, butter_rows, extend, filtfilt_row, pad_length, tail_length
 from .records import TrialIO
-from .schemes import _biquad_c, _butter_rows, _even_extend_c, _filtfilt_row_c, _update_row_c
+from .schemes import update_row
 from .seeding import HAVE_PCG64_KERNEL
 from .seeding import pcg64_standard_normal as _normal_c
 from .trial import LANE_TRIALS, _trial_general_c, _trial_lanes_c
@@ -54,16 +55,25 @@ _inline = numba.njit(cache=True, nogil=True, inline="always")
 _compiled = numba.njit(cache=True, nogil=True)
 
 
-def _filtfilt16_order2(coef, p, x, ext, out):
-    """``schemes._filtfilt_row`` of the 16 rows of ``x (16, N)`` for second-order filters, row
-    ``i`` with ``coef[:, i]`` = (b0, b1, b2, a1, a2, zi0, zi1), all with pad length ``p``: the
-    rows as two vectors of 8 lanes, each lane with the arithmetic of ``_filtfilt_row`` in its
-    order, so the same numbers bit for bit (``ext``: scratch (16, N + 2 p)). Writes
-    ``out (16, N)``: the backward pass's samples between the two paddings, as they come."""
+def _filtfilt16_order2(coef, left, tails, period, x, ext, out):
+    """``qfilter.filtfilt_row`` of the 16 rows of ``x (16, N)`` for second-order filters, row
+    ``i`` with ``coef[:, i]`` = (b0, b1, b2, a1, a2, zi0, zi1) and the extension ``(left,
+    tails[i], period)``: the rows as two vectors of 8 lanes, each lane with the arithmetic of
+    ``filtfilt_row`` in its order, so the same numbers bit for bit (``ext``: scratch (16, N +
+    left + max(tails))). Every row is extended to the longest tail (the periodic extension of a
+    shorter one is the same samples, and a mirrored end has one length for all); a lane's
+    backward pass starts where its own extension ends. Writes ``out (16, N)``: the backward
+    pass's samples of the trial, as they come."""
     n = x.shape[1]
-    ln = n + 2 * p
+    longest = 0
     for r in range(16):
-        _even_extend_c(x[r], p, ext[r])
+        if tails[r] > longest:
+            longest = tails[r]
+    ln = n + left + longest
+    starts = np.empty(16)
+    for r in range(16):
+        extend(x[r], (left, longest, period), ext[r])
+        starts[r] = float(left + n + tails[r] - 1)
     ea, eb = ext[0:8], ext[8:16]
     lo, hi = coef[:, 0:8], coef[:, 8:16]
     b0a, b1a, b2a, a1a, a2a = load8(lo[0]), load8(lo[1]), load8(lo[2]), load8(lo[3]), load8(lo[4])
@@ -73,23 +83,27 @@ def _filtfilt16_order2(coef, p, x, ext, out):
     sb = column8(eb, 0)
     za0, za1 = zia0 * sa, zia1 * sa
     zb0, zb1 = zib0 * sb, zib1 * sb
-    for k in range(ln):  # forward over the padded rows, in place
-        ya, za0, za1 = _biquad_c(b0a, b1a, b2a, a1a, a2a, column8(ea, k), za0, za1)
-        yb, zb0, zb1 = _biquad_c(b0b, b1b, b2b, a1b, a2b, column8(eb, k), zb0, zb1)
+    for k in range(ln):  # forward over the extended rows, in place
+        ya, za0, za1 = biquad(b0a, b1a, b2a, a1a, a2a, column8(ea, k), za0, za1)
+        yb, zb0, zb1 = biquad(b0b, b1b, b2b, a1b, a2b, column8(eb, k), zb0, zb1)
         store_column8(ea, k, ya)
         store_column8(eb, k, yb)
     oa, ob = out[0:8], out[8:16]
-    sa = column8(ea, ln - 1)
-    sb = column8(eb, ln - 1)
-    za0, za1 = zia0 * sa, zia1 * sa
-    zb0, zb1 = zib0 * sb, zib1 * sb
-    for j in range(ln):  # backward: the samples between the paddings go straight to out
+    st_a, st_b = load8(starts[0:8]), load8(starts[8:16])
+    for j in range(ln):  # backward: each lane (re)starts from zi * x until its own start
         k = ln - 1 - j
-        ya, za0, za1 = _biquad_c(b0a, b1a, b2a, a1a, a2a, column8(ea, k), za0, za1)
-        yb, zb0, zb1 = _biquad_c(b0b, b1b, b2b, a1b, a2b, column8(eb, k), zb0, zb1)
-        if p <= k < p + n:
-            store_column8(oa, k - p, ya)
-            store_column8(ob, k - p, yb)
+        kv = splat8(float(k))
+        sa = column8(ea, k)
+        sb = column8(eb, k)
+        za0 = select_ge8(kv, st_a, zia0 * sa, za0)
+        za1 = select_ge8(kv, st_a, zia1 * sa, za1)
+        zb0 = select_ge8(kv, st_b, zib0 * sb, zb0)
+        zb1 = select_ge8(kv, st_b, zib1 * sb, zb1)
+        ya, za0, za1 = biquad(b0a, b1a, b2a, a1a, a2a, sa, za0, za1)
+        yb, zb0, zb1 = biquad(b0b, b1b, b2b, a1b, a2b, sb, zb0, zb1)
+        if left <= k < left + n:
+            store_column8(oa, k - left, ya)
+            store_column8(ob, k - left, yb)
 
 
 def _run_inputs(j, laws, noise, state, batch, v, q, nz, dz):
@@ -99,18 +113,18 @@ def _run_inputs(j, laws, noise, state, batch, v, q, nz, dz):
     is none), which agent and baseline share."""
     r = batch.idx[j]
     order = laws.q_order
-    _butter_rows(laws.g[j, 4:5], order, laws.fs, q[0:1], q[1:2], q[2:3, :order])
+    butter_rows(laws.g[j, 4:5], order, laws.fs, q[0:1], q[1:2], q[2:3, :order])
     ts = 1.0 / laws.fs
     if batch.was[j] or laws.scheme < 0:
         v[0] = 0.0
     else:
-        _update_row_c(laws.scheme, laws.g[j], state.u[r], state.e[r], state.eps[r],
+        update_row(laws.scheme, laws.g[j], state.u[r], state.e[r], state.eps[r],
                       state.direction[r], ts, v[0])
     if laws.paired:
         if batch.base_was[j]:
             v[1] = 0.0
         else:
-            _update_row_c(0, laws.g_base, state.u_base[r], state.e_base[r], state.eps[r],
+            update_row(0, laws.g_base, state.u_base[r], state.e_base[r], state.eps[r],
                           state.direction[r], ts, v[1])
     if noise.meas_std > 0.0:
         _normal_c(noise.pcg[r, 0], nz, noise.meas_std)
@@ -120,41 +134,55 @@ def _run_inputs(j, laws, noise, state, batch, v, q, nz, dz):
         _normal_c(noise.pcg[r, 1], dz, noise.dist_std)
 
 
-def _group_q(laws, m, tp, q, v, uff, lanes):
-    """The zero-phase Q filter of the updates ``v (tp m, 2, N)`` of ``m`` runs into ``uff``:
-    trial row ``t`` of run ``t // tp`` with the run's Q (``q (runs, 3, order + 1)``) or, for a
-    baseline row, the baseline's; with ``lanes`` (a group of 8 trial rows) all 16 rows at once
-    when every filter is second order (``_filtfilt16_order2``), else row by row."""
+def _group_q(laws, j0, m, tp, q, v, uff, lanes):
+    """The zero-phase Q filter of the updates ``v (tp m, 2, N)`` of runs ``j0 ... j0 + m - 1``
+    into ``uff``: trial row ``t`` of run ``t // tp`` with the run's Q (``q (runs, 3, order +
+    1)``, the extension of its cutoff, ``qfilter.q_ends``) or, for a baseline row, the
+    baseline's; with ``lanes`` (a group of 8 trial rows) all 16 rows at once when every filter
+    is second order (``_filtfilt16_order2``), else row by row."""
     n = v.shape[2]
     order = laws.q_order
-    pad = 3 * (order + 1)
+    left = pad_length(order)
+    period = laws.period
+    tails = np.empty(m, dtype=np.int64)
+    for run in range(m):
+        tails[run] = tail_length(laws.g[j0 + run, 4], order, laws.fs) if period > 0 else left
     if lanes and order == 2 and (not laws.paired or (laws.bqzi.shape[0] == 2
-                                                      and laws.bqpad == pad)):
+                                                      and laws.bqends[0] == left)):
         coef = np.empty((7, 16))
+        rows_tail = np.empty(16, dtype=np.int64)
         for c in range(16):
             trial = c // 2
             run = min(trial // tp, m - 1)
             base = tp == 2 and trial % 2 == 1
+            rows_tail[c] = laws.bqends[1] if base else tails[run]
             for i in range(3):
                 coef[i, c] = laws.bqb[i] if base else q[run, 0, i]
             for i in range(2):
                 coef[3 + i, c] = laws.bqa[i + 1] if base else q[run, 1, i + 1]
                 coef[5 + i, c] = laws.bqzi[i] if base else q[run, 2, i]
-        ext = np.empty((16, n + 2 * pad))
-        _filtfilt16_c(coef, pad, v.reshape(16, n), ext, uff.reshape(16, n))
+        longest = 0
+        for c in range(16):
+            if rows_tail[c] > longest:
+                longest = rows_tail[c]
+        ext = np.empty((16, n + left + longest))
+        _filtfilt16_c(coef, left, rows_tail, period, v.reshape(16, n), ext, uff.reshape(16, n))
         return
-    pmax = max(pad, laws.bqpad)
-    ext = np.empty(n + 2 * pmax)
+    longest = laws.bqends[0] + laws.bqends[1]
+    for run in range(m):
+        if left + tails[run] > longest:
+            longest = left + tails[run]
+    ext = np.empty(n + longest)
     z = np.empty(max(order, laws.bqzi.shape[0]))
     for trial in range(tp * m):
         run = trial // tp
         for a in range(2):
             if tp == 2 and trial % 2 == 1:
-                _filtfilt_row_c(laws.bqb, laws.bqa, laws.bqzi, laws.bqpad, v[trial, a], ext, z,
-                                uff[trial, a])
+                filtfilt_row(laws.bqb, laws.bqa, laws.bqzi, laws.bqends, v[trial, a], ext, z,
+                             uff[trial, a])
             else:
-                _filtfilt_row_c(q[run, 0], q[run, 1], q[run, 2, :order], pad, v[trial, a], ext,
-                                z, uff[trial, a])
+                filtfilt_row(q[run, 0], q[run, 1], q[run, 2, :order], (left, tails[run], period),
+                             v[trial, a], ext, z, uff[trial, a])
 
 
 def _run_outputs(j, path, laws, state, batch, io, nz, out):
@@ -270,7 +298,7 @@ def _copy_run(src, i, dst, o):
 def _fused_group(gi, plant, path, laws, noise, state, batch, out):
     """Group ``gi`` of the fused step: ``LANE_TRIALS // tp`` runs (``tp`` = 2 trials per run
     with a baseline, else 1), their trials in one call of the 8-trial vector kernel
-    (``simulate._trial_lanes_loop``; for plants of another state size the general kernel).
+    (``trial._trial_lanes_loop``; for plants of another state size the general kernel).
     A last group of fewer runs fills its free trial rows with copies of its first trial."""
     k = batch.idx.shape[0]
     n = state.u.shape[2]
@@ -289,7 +317,7 @@ def _fused_group(gi, plant, path, laws, noise, state, batch, out):
     for t in range(m):
         _run_inputs_c(j0 + t, laws, noise, state, batch, v[tp * t:tp * t + tp], q[t], nz[t],
                       dz[t] if has_dist else dscratch)
-    _group_q_c(laws, m, tp, q, v, uff, True)
+    _group_q_c(laws, j0, m, tp, q, v, uff, True)
     for t in range(tp * m, LANE_TRIALS):
         uff[t] = uff[0]
     for t in range(m, per):

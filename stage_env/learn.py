@@ -134,7 +134,8 @@ class LearningState:
         e = self.sim.reference - measured
         ce = contour_error(self.sim.path, measured[None])
         u_next = learning_update(self.scheme, self.gains, u[None], e[None], ce.eps,
-                                 ce.direction, fast=self.sim.fast, fs_hz=self.sim.fs_hz)[0]
+                                 ce.direction, fast=self.sim.fast, fs_hz=self.sim.fs_hz,
+                                 period=self.sim.q_period)[0]
         if not np.all(np.isfinite(u_next)):
             raise ValueError("the update gave non-finite inputs; the state is left as it was")
         m = self.sim.measure

@@ -51,7 +51,8 @@ from scipy.sparse.linalg import ArpackNoConvergence, LinearOperator, eigs, eigsh
 
 from .feedback import closed_loop, markov_parameters
 from .gains import GainSet
-from .schemes import _even_extend_c, _iir2_c, check_scheme, learning_response, q_filter
+from .qfilter import extend, extend_adjoint, iir_rows, q_filter
+from .schemes import check_scheme, learning_response
 from .simulate import Simulator
 from .tasks import Task
 
@@ -83,18 +84,19 @@ def _matvec_loop(loop, gains, q, v, out):
     the same numbers bit for bit (a test checks). ``loop = (bp, ap)``, ``(2, m)``: the closed
     loops' lfilter coefficients; ``gains = (kp, kd, ki_ts, cc, kpe, kde, cphi, k, c)``: the
     learning gains per axis, whether cross-coupled, its gains and nonlinear factor, and the
-    directions ``k, c (2, N)``; ``q = (qb, qa, qzi, qpad)``: Q (``qb, qa (2, mq + 1)``, ``qzi
-    (2, mq)``, the same filter on both rows), even-padded by ``qpad``; ``v, out (2, N)``."""
+    directions ``k, c (2, N)``; ``q = (qb, qa, qzi, ends)``: Q (``qb, qa (2, mq + 1)``, ``qzi
+    (2, mq)``, the same filter on both rows) and its extension (``qfilter.q_ends``); ``v, out
+    (2, N)``."""
     bp, ap = loop
     kp, kd, ki_ts, cc, kpe, kde, cphi, k, c = gains
-    qb, qa, qzi, qpad = q
+    qb, qa, qzi, ends = q
     n = v.shape[1]
     ext = np.empty((2, n + 1))
     for a in range(2):
         for t in range(n):
             ext[a, t] = v[a, t]
         ext[a, n] = 0.0
-    _iir2_c(bp, ap, np.zeros((2, bp.shape[1] - 1)), ext, ext, False)
+    iir_rows(bp, ap, np.zeros((2, bp.shape[1] - 1)), ext, ext, False)
     pv = ext[:, 1:]
     w = np.empty((2, n))
     for a in range(2):
@@ -121,16 +123,16 @@ def _matvec_loop(loop, gains, q, v, out):
             prev = s[t]
             for a in range(2):
                 w[a, t] = w[a, t] - cphi * c[a, t] * st
-    # Q: even extension, forward pass, backward pass, trim (``schemes._filtfilt_row``)
-    p = qpad
-    qext = np.empty((2, n + 2 * p))
+    # Q: extension, forward pass, backward pass, trim (``qfilter.filtfilt_row``)
+    left = ends[0]
+    qext = np.empty((2, n + ends[0] + ends[1]))
     for a in range(2):
-        _even_extend_c(w[a], p, qext[a])
-    _iir2_c(qb, qa, qzi, qext, qext, False)
-    _iir2_c(qb, qa, qzi, qext, qext, True)
+        extend(w[a], ends, qext[a])
+    iir_rows(qb, qa, qzi, qext, qext, False)
+    iir_rows(qb, qa, qzi, qext, qext, True)
     for a in range(2):
         for t in range(n):
-            out[a, t] = qext[a, p + t]
+            out[a, t] = qext[a, left + t]
 
 
 def _rmatvec_loop(loop, gains, q, w, out):
@@ -138,27 +140,27 @@ def _rmatvec_loop(loop, gains, q, w, out):
     their order, except the two inner products of Q's adjoint with its zero-input response
     ``g0``, summed here in order rather than by BLAS (so equal to rounding, about 1e-16
     relative, not necessarily bit for bit; M^T enters only the norms and the weighted-norm
-    bound, never Arnoldi's radius). ``w, out (2, N)``; ``q = (qb, qa, g0, qpad)``; the rest as
+    bound, never Arnoldi's radius). ``w, out (2, N)``; ``q = (qb, qa, g0, ends)``; the rest as
     ``_matvec_loop``."""
     bp, ap = loop
     kp, kd, ki_ts, cc, kpe, kde, cphi, k, c = gains
-    qb, qa, g0, qpad = q
+    qb, qa, g0, ends = q
     n = w.shape[1]
-    p = qpad
-    ln = n + 2 * p
+    left = ends[0]
+    ln = n + ends[0] + ends[1]
     ng = g0.shape[0]
     zq = np.zeros((2, qb.shape[1] - 1))
     z = np.zeros((2, ln))
     for r in range(2):
         for t in range(n):
-            z[r, p + t] = w[r, t]
+            z[r, left + t] = w[r, t]
     # first adjoint pass (on the reversed padded rows, reversed back): a forward lfilter from
     # rest, plus the zero-input response's inner product at the last sample
     acc = np.zeros(2)
     for r in range(2):
         for j in range(ng):
             acc[r] += z[r, ln - 1 - j] * g0[j]
-    _iir2_c(qb, qa, zq, z, z, False)
+    iir_rows(qb, qa, zq, z, z, False)
     for r in range(2):
         z[r, ln - 1] += acc[r]
     # second adjoint pass: a backward lfilter from rest, plus the inner product at sample 0
@@ -166,17 +168,11 @@ def _rmatvec_loop(loop, gains, q, w, out):
         acc[r] = 0.0
         for j in range(ng):
             acc[r] += z[r, j] * g0[j]
-    _iir2_c(qb, qa, zq, z, z, True)
+    iir_rows(qb, qa, zq, z, z, True)
     a = np.empty((2, n))
     for r in range(2):
         z[r, 0] += acc[r]
-        # the even extension's adjoint
-        for t in range(n):
-            a[r, t] = z[r, p + t]
-        for t in range(p):
-            a[r, p - t] += z[r, t]
-        for t in range(p):
-            a[r, n - 2 - t] += z[r, p + n + t]
+        extend_adjoint(z[r], ends, a[r])
     g = np.empty((2, n))
     for r in range(2):
         g1 = kp[r] + kd[r]
@@ -203,7 +199,7 @@ def _rmatvec_loop(loop, gains, q, w, out):
         for t in range(n):
             ext[r, t] = g[r, n - 1 - t]
         ext[r, n] = 0.0
-    _iir2_c(bp, ap, np.zeros((2, bp.shape[1] - 1)), ext, ext, False)
+    iir_rows(bp, ap, np.zeros((2, bp.shape[1] - 1)), ext, ext, False)
     for r in range(2):
         for t in range(n):
             out[r, t] = a[r, t] - ext[r, n - t]
@@ -246,17 +242,18 @@ class LiftedSystem:
         check_scheme(self.scheme)
         self.n = self.sim.n
         self.cl = [closed_loop(ax, self.sim.task.feedback)["process"] for ax in self.sim.nominal_axes]
-        self.q = q_filter(self.gains.q_cutoff_hz, self.gains.q_order, self.sim.fs_hz)
+        self.q = q_filter(self.gains.q_cutoff_hz, self.gains.q_order, self.sim.fs_hz,
+                          self.sim.q_period)
         self.k = self.sim.normal[:, 1:]  # lifted index i <-> sample i + 1
         self.c = self.k
         self.cc = self.scheme in ("ilc+ccilc", "ilc+nlccilc")
         self.kp = np.asarray(self.gains.kp, dtype=float)
         self.kd = np.asarray(self.gains.kd, dtype=float)
         self.ki_ts = np.asarray(self.gains.ki, dtype=float) * self.sim.ts_s
-        # the compiled M v / M^T v (``_matvec_loop``, ``_rmatvec_loop``) need Numba, an
-        # even-padded Q and closed loops of one lfilter width with a[0] = 1
+        # the compiled M v / M^T v (``_matvec_loop``, ``_rmatvec_loop``) need an even-padded
+        # Q and closed loops of one lfilter width with a[0] = 1
         widths = {len(b) for b, _ in self.cl} | {len(a) for _, a in self.cl}
-        self._compiled = (_matvec_c is not None and self.q.padtype == "even" and len(widths) == 1
+        self._compiled = (self.q.padtype == "even" and len(widths) == 1
                           and all(a[0] == 1.0 for _, a in self.cl))
         if self._compiled:
             g = self.gains
@@ -308,7 +305,7 @@ class LiftedSystem:
         out = np.empty((2, self.n))
         v = np.ascontiguousarray(np.asarray(v, dtype=float).reshape(2, self.n))
         _matvec_c((self._bp, self._ap), self._gain_args,
-                  (self._qb2, self._qa2, self._qzi2, self.q.padlen), v, out)
+                  (self._qb2, self._qa2, self._qzi2, self.q.ends), v, out)
         return out.ravel()
 
     def matvec_numpy(self, v: np.ndarray) -> np.ndarray:
@@ -329,8 +326,8 @@ class LiftedSystem:
             return self.rmatvec_numpy(w)
         out = np.empty((2, self.n))
         w = np.ascontiguousarray(np.asarray(w, dtype=float).reshape(2, self.n))
-        g0 = self.q._zero_input_response(self.n + 2 * self.q.padlen)
-        _rmatvec_c((self._bp, self._ap), self._gain_args, (self._qb2, self._qa2, g0, self.q.padlen),
+        g0 = self.q.zero_input_response(self.n + self.q.extended)
+        _rmatvec_c((self._bp, self._ap), self._gain_args, (self._qb2, self._qa2, g0, self.q.ends),
                    w, out)
         return out.ravel()
 

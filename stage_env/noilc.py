@@ -39,7 +39,7 @@ from scipy import signal
 
 from .feedback import closed_loop
 from .gains import NormOptimalWeights
-from .schemes import _iir_pass, q_filter
+from .qfilter import iir_rows, q_filter
 
 __all__ = ["NormOptimalWeights", "Process", "ccnoilc_update", "input_map", "lifted_factors",
            "nominal_factors", "nominal_processes", "noilc_update", "norm_optimal_update"]
@@ -59,12 +59,12 @@ class Process:
     def __init__(self, b: np.ndarray, a: np.ndarray, n: int) -> None:
         self.b, self.a, self.n = np.asarray(b, float), np.asarray(a, float), int(n)
         m = max(self.a.size, self.b.size)
-        # the compiled lfilter's form (``schemes._iir_pass_loop``): a[0] = 1, b as long as a
+        # the compiled lfilter's form (``qfilter.iir_rows``): a[0] = 1, b as long as a
         self._b = np.zeros(m)
         self._b[:self.b.size] = self.b / self.a[0]
         self._a = np.zeros(m)
         self._a[:self.a.size] = self.a / self.a[0]
-        self._zi = np.zeros(m - 1)
+        self._zi = np.zeros((1, m - 1))
         if self._b[0] != 0.0:
             raise ValueError("the process sensitivity must be strictly proper (b[0] == 0)")
         #: ``(A, B, C)``: ``x_{t+1} = A x_t + B u_t``, ``y_t = C x_t`` (controllable canonical
@@ -77,7 +77,7 @@ class Process:
         """``P u``: the output on samples 1 ... N of the input on samples 0 ... N-1."""
         x = np.zeros((1, self.n + 1))
         x[0, :self.n] = u
-        _iir_pass(self._b, self._a, self._zi, x, x)
+        iir_rows(self._b[None], self._a[None], self._zi, x, x, False)
         return x[0, 1:]
 
     def adjoint(self, v: np.ndarray) -> np.ndarray:
@@ -260,16 +260,18 @@ def ccnoilc_update(px: Process, py: Process, u: np.ndarray, e: np.ndarray, c: np
 
 def norm_optimal_update(scheme: str, processes: tuple[Process, Process], u: np.ndarray,
                         e: np.ndarray, direction: np.ndarray | None, w: NormOptimalWeights,
-                        fs_hz: float) -> np.ndarray:
+                        fs_hz: float, period: int) -> np.ndarray:
     """The next learned input ``(2, N)`` of ``scheme`` ("noilc": ``noilc_update`` per axis,
     "ccnoilc": ``ccnoilc_update`` with the contour direction ``direction``) from this trial's
-    input ``u`` and error ``e`` (samples 1 ... N), through ``w``'s zero-phase Q filter."""
+    input ``u`` and error ``e`` (samples 1 ... N), through ``w``'s zero-phase Q filter (the
+    trial's end extended by the path's ``period`` in samples, ``qfilter``)."""
     px, py = processes
     if scheme == "noilc":
         nxt = np.stack([noilc_update(px, u[0], e[0], w), noilc_update(py, u[1], e[1], w)])
     else:
         nxt = ccnoilc_update(px, py, u, e, direction, w)
-    return q_filter(w.q_cutoff_hz, w.q_order, fs_hz).apply(nxt) if w.q_cutoff_hz > 0 else nxt
+    return (q_filter(w.q_cutoff_hz, w.q_order, fs_hz, period).apply(nxt) if w.q_cutoff_hz > 0
+            else nxt)
 
 
 #: the longest trial (samples per axis) whose lifted input map ``lifted_factors`` forms
@@ -284,7 +286,7 @@ def input_map(px: Process, py: Process, scheme: str, w: NormOptimalWeights, q=No
     for ``ccnoilc`` with the contour direction ``direction`` (2, N) on samples 1 ... N (the
     reference's). ``G`` is the normal equations' matrix (module docstring); ``w_du G^-1 x`` is
     the update of input ``x`` from the error ``-P x`` it causes, so each column is one sweep.
-    ``q``: the zero-phase Q filter (``schemes.ZeroPhaseLowpass``), or None."""
+    ``q``: the zero-phase Q filter (``qfilter.ZeroPhaseLowpass``), or None."""
     n = px.n
     eye = np.eye(n)
     if scheme == "noilc":
@@ -324,5 +326,5 @@ def nominal_processes(sim) -> tuple[Process, Process]:
 def nominal_factors(sim, scheme: str, w: NormOptimalWeights) -> dict[str, float | None]:
     """``lifted_factors`` of ``sim``'s nominal model with ``w``'s Q filter and, for ``ccnoilc``,
     the reference's contour direction."""
-    q = q_filter(w.q_cutoff_hz, w.q_order, sim.fs_hz) if w.q_cutoff_hz > 0 else None
+    q = q_filter(w.q_cutoff_hz, w.q_order, sim.fs_hz, sim.q_period) if w.q_cutoff_hz > 0 else None
     return lifted_factors(*nominal_processes(sim), scheme, w, q, sim.normal[:, 1:])

@@ -78,21 +78,23 @@ class Laws(NamedTuple):
 
     ``scheme``: the agent's scheme code (``schemes.SCHEME_CODES``); ``g (k, GAIN_ROW)``: its gain
     row per run (column 4 the Q cutoff); ``q_order``: its Q order; ``fs``: the sample rate [Hz];
-    ``paired``: a lockstep ``ilc`` baseline runs beside each agent run, with the gain row
-    ``g_base (GAIN_ROW,)`` and the Q filter ``bqb, bqa (order + 1,)``, ``bqzi (order,)``, pad
-    length ``bqpad``.
+    ``period``: the path's period in samples, by which Q extends the trial's end
+    (``qfilter.q_ends``); ``paired``: a lockstep ``ilc`` baseline runs beside each agent run,
+    with the gain row ``g_base (GAIN_ROW,)`` and the Q filter ``bqb, bqa (order + 1,)``,
+    ``bqzi (order,)`` and extension ``bqends`` (left, right, period).
     """
 
     scheme: int
     g: np.ndarray
     q_order: int
     fs: float
+    period: int
     paired: bool
     g_base: np.ndarray
     bqb: np.ndarray
     bqa: np.ndarray
     bqzi: np.ndarray
-    bqpad: int
+    bqends: tuple
 
 
 class Noise(NamedTuple):

@@ -76,6 +76,8 @@ class Simulator:
         self.n_period = self.path.period_samples
         self.n = task.periods * self.n_period
         self.n_measure = task.measure_periods * self.n_period
+        #: the path's exact period [samples], by which Q extends the trial's end (``qfilter``)
+        self.q_period = float(self.path.period_exact)
         #: reference (2, N + 1) and its left normal (K_x, K_y) (2, N + 1)
         self.reference = self.path.reference(task.periods)
         self.normal = self.path.reference_normal(task.periods)

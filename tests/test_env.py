@@ -12,7 +12,7 @@ from gymnasium.utils.env_checker import check_env
 from scipy import signal
 
 import stage_env  # noqa: F401 - registers the environments
-from stage_env.schemes import ZeroPhaseLowpass, butter_lowpass_batch, filtfilt_rows
+from stage_env.qfilter import ZeroPhaseLowpass, butter_lowpass_batch, filtfilt_rows
 from stage_env.simulate import learning_run
 
 IDS = ["stage_env/FlexureStage-v1", "stage_env/FlexureStageRun-v1"]
@@ -446,7 +446,7 @@ def test_vector_lane_q_filter_and_worst_values_equal_the_scalar_ones_bit_for_bit
 
     from stage_env.fused import _filtfilt16_c
     from stage_env.metrics import _worst_c
-    from stage_env.schemes import _filtfilt_row_c
+    from stage_env.qfilter import filtfilt_row as _filtfilt_row_c
 
     n, p = 203, 9
     x = rng.standard_normal((16, n))

@@ -285,7 +285,7 @@ def test_pi_scheme_has_zero_map(sim):
 
 @pytest.mark.parametrize("padtype", ["even", "odd"])
 def test_q_filter_is_scipy_filtfilt_with_exact_adjoint(padtype, rng):
-    from stage_env.schemes import ZeroPhaseLowpass
+    from stage_env.qfilter import ZeroPhaseLowpass
 
     q = ZeroPhaseLowpass(800.0, 3, padtype=padtype)
     x = rng.standard_normal((3, 2, 300))
@@ -299,7 +299,7 @@ def test_q_filter_is_scipy_filtfilt_with_exact_adjoint(padtype, rng):
 def test_two_row_recursion_is_lfilter_bit_for_bit(rng, order):
     """``lifted._iir2_loop`` (both rows interleaved; orders 2 and 3 unrolled, others generic)
     is SciPy's lfilter row by row, forward and backward, from ``zi * first sample``."""
-    from stage_env.lifted import _iir2_c
+    from stage_env.qfilter import iir_rows as _iir2_c
 
     b = np.stack([signal.butter(order, f, fs=20000.0)[0] for f in (900.0, 2500.0)])
     a = np.stack([signal.butter(order, f, fs=20000.0)[1] for f in (900.0, 2500.0)])
@@ -327,14 +327,14 @@ def test_compiled_matvec_is_the_numpy_one_bit_for_bit(sim, rng, scheme, phi, gai
 def test_q_adjoint_pass_on_a_long_trial_is_the_lfilter_formula(rng):
     """The compiled adjoint pass equals the SciPy formula bit for bit on 20,000 samples, where
     the zero-input response decays into subnormals (cut off, with nothing lost)."""
-    from stage_env.schemes import ZeroPhaseLowpass
+    from stage_env.qfilter import ZeroPhaseLowpass
 
     q = ZeroPhaseLowpass(1000.0, 2)
     w = rng.standard_normal((2, 20000))
     full = signal.lfilter(q.b, q.a, np.zeros(w.shape[-1]), zi=q.zi)[0]
     expected = signal.lfilter(q.b, q.a, w[..., ::-1], axis=-1)[..., ::-1].copy()
     expected[..., 0] += w @ full
-    g = q._zero_input_response(w.shape[-1])
+    g = q.zero_input_response(w.shape[-1])
     assert 0 < g.shape[0] < w.shape[-1]  # the subnormal tail is cut
     assert abs(g[-1]) >= 1e-250
     assert np.all(np.abs(full[g.shape[0]:]) < 1e-250)
@@ -342,7 +342,7 @@ def test_q_adjoint_pass_on_a_long_trial_is_the_lfilter_formula(rng):
 
 
 def test_even_padding_keeps_q_nearly_non_expansive():
-    from stage_env.schemes import ZeroPhaseLowpass
+    from stage_env.qfilter import ZeroPhaseLowpass
 
     eye = np.eye(500)
     even = np.linalg.norm(ZeroPhaseLowpass(500.0, 2).apply(eye), 2)

@@ -277,7 +277,7 @@ def test_the_lifted_input_map_has_its_known_factors():
     (below 1: monotone, but near 1 where P is small); ``ccnoilc`` without contour weight has
     the same; with Q the map is ``Q`` times it, and ``certify`` reports its factors."""
     from stage_env.noilc import input_map, lifted_factors
-    from stage_env.schemes import q_filter
+    from stage_env.qfilter import q_filter
 
     sim, (px, py) = _processes(periods=1)
     w = NormOptimalWeights(w_e=2.0, w_du=0.05)

@@ -56,7 +56,7 @@ from stage_env.envs.engine import ACTION_SCALES, Q_MAX_NYQUIST_FRACTION
 from stage_env.feedback import markov_parameters
 from stage_env.gains import GainSet
 from stage_env.lifted import LiftedSystem
-from stage_env.schemes import ZeroPhaseLowpass
+from stage_env.qfilter import ZeroPhaseLowpass
 from stage_env.simulate import Simulator
 
 from .base import (
@@ -133,7 +133,11 @@ class Surrogate:
         self.E0 = (self.sim.reference - rec.position[0])[:, 1 : n + 1]  # e(1) ... e(n)
         q_grid = np.asarray(q_grid_hz, dtype=float)
         self.q_grid = q_grid[q_grid < Q_MAX_NYQUIST_FRACTION * self.sim.fs_hz]  # below Nyquist
-        self.Qs = [ZeroPhaseLowpass(fc, order, self.sim.fs_hz).apply(np.eye(n)).T for fc in self.q_grid]
+        # Q as the law runs it: the end extended by the path's period (qfilter); the long-trial
+        # route's first samples hold less than a period, so its end is mirrored
+        period = 0 if self.long_trial else self.sim.q_period
+        self.Qs = [ZeroPhaseLowpass(fc, order, self.sim.fs_hz, period=period).apply(np.eye(n)).T
+                   for fc in self.q_grid]
         if self.long_trial:
             self.window = slice(0, n)
             self.n_measure = n + 1  # samples 0 ... n (e(0) = 0)
