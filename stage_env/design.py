@@ -243,24 +243,27 @@ def predicted_error(e0: np.ndarray, q: tuple, lp: list, sigma: float, iteration:
     return float(np.sqrt(err2))
 
 
-def simulated_score(sim, scheme: str, params) -> float:
-    """The ranked score (``score.judge``: the worst trial from ``score.iteration`` to
-    ``score.horizon``) of ``params`` on ``sim``'s nominal model, as the truth plant, with the
-    task's gauge noise (seed 0): what the rule can know of the transient before it chooses (inf
-    where the run diverges)."""
+def simulated_score(sim, scheme: str, params) -> tuple[bool, float]:
+    """Whether ``params`` fail to hold and their ranked score (``score.judge``: the worst trial
+    from ``score.iteration`` to ``score.horizon``) on ``sim``'s nominal model, as the truth
+    plant, with the task's gauge noise (seed 0): what the rule can know of the transient before
+    it chooses. Sorting by it puts the candidates that hold first (a diverged run: ``(True,
+    inf)``)."""
     from .simulate import Simulator, learning_run
 
     nominal = Simulator(sim.task.with_overrides(truth={"preset": "nominal"}))
     h = learning_run(nominal.task, scheme, params, iterations=sim.task.score.horizon, seeds=[0],
                      sim=nominal)
     j = h.judge()
-    return float("inf") if bool(h.diverged.any()) else float(j["score_um"])
+    if bool(h.diverged.any()):
+        return (True, float("inf"))
+    return (not j["holds"], float(j["score_um"]))
 
 
 def design_ilc(sim, iteration: int = 30) -> Design:
     """The rule for plain ILC on ``sim``'s nominal model (a ``Simulator``): the candidates that
     meet the robust condition, ranked by the predicted error after ``iteration`` trials; of the
-    ``SIMULATED`` best, the one of least ``simulated_score``."""
+    ``SIMULATED`` best, the one of least ``simulated_score`` (those that hold first)."""
     fb = sim.task.feedback
     fs = sim.path.fs_hz
     w_h, e0 = _pi_harmonics(sim)
@@ -293,14 +296,9 @@ def design_ilc(sim, iteration: int = 30) -> Design:
         raise ValueError(f"task {sim.task.name!r}: no default-gain candidate meets the robust "
                          "convergence condition; give [gains] in the task file")
     ranked.sort(key=lambda r: r[0])
-    best = None
-    for pred, peak, g in ranked[:SIMULATED]:
-        score = simulated_score(sim, "ilc", g)
-        if best is None or score < best[0]:
-            best = (score, pred, peak, g)
-    if not np.isfinite(best[0]):  # every simulated candidate diverged: the prediction's best
-        best = (best[0], *ranked[0])
-    return Design(best[3], best[2], best[1], n_ok, best[0])
+    best = min(((simulated_score(sim, "ilc", g), pred, peak, g) for pred, peak, g in
+                ranked[:SIMULATED]), key=lambda r: (r[0], r[1]))
+    return Design(best[3], best[2], best[1], n_ok, best[0][1])
 
 
 def design_gains(sim, scheme: str, iteration: int = 30) -> GainSet:
@@ -321,7 +319,8 @@ def design_gains(sim, scheme: str, iteration: int = 30) -> GainSet:
 #: a low cutoff keeps the gauge noise out of the learned input (``circle-5hz``'s tuners find
 #: about 150 Hz, docs/leaderboard_full), and up to 1200 Hz, below the unmodelled mode's band
 NO_CANDIDATES = {"w_du": (1e-6, 1e-5, 1e-4, 1e-3, 1e-2, 1e-1),
-                 "q_cutoff_hz": (150.0, 250.0, 400.0, 600.0, 800.0, 1200.0)}
+                 "q_cutoff_hz": (150.0, 250.0, 400.0, 600.0, 800.0, 1200.0),
+                 "q_order": (2, 4)}
 
 
 def norm_optimal_gain(w: NormOptimalWeights, p: np.ndarray, error_weight: float) -> np.ndarray:
@@ -385,9 +384,9 @@ def norm_optimal_holds(peaks: dict[str, float]) -> bool:
 
 def design_weights(sim, scheme: str, iteration: int = 30) -> NormOptimalWeights:
     """The designed default weights of ``noilc`` / ``ccnoilc``: among ``NO_CANDIDATES`` (error
-    weight 1), those whose robust condition (``norm_optimal_peaks``) holds with the margin, the
-    one of least predicted error (``predicted_error``, the same prediction as the PD rule's;
-    ``norm_optimal_holds``).
+    weight 1), those whose robust condition (``norm_optimal_peaks``) holds with the margin
+    (``norm_optimal_holds``), ranked by predicted error (``predicted_error``, the same prediction
+    as the PD rule's); of the ``SIMULATED`` best, the one of least ``simulated_score``.
     ``ccnoilc`` weights the error as the PD rule splits its gains: ``w_x = w_y = 1`` along the
     path and ``w_c = CC_SHARE`` more across it (the cost's minimiser does not change when every
     weight is scaled, so error weights of 1 lose nothing; they are the environments' action
@@ -398,20 +397,21 @@ def design_weights(sim, scheme: str, iteration: int = 30) -> NormOptimalWeights:
     p_grid, p_h = process_response(sim, grid), process_response(sim, w_h)
     sigma = sim.task.noise.measurement_std_um
     share = CC_SHARE if scheme == "ccnoilc" else 0.0
-    best = None
-    for w_du in NO_CANDIDATES["w_du"]:
-        for fq in NO_CANDIDATES["q_cutoff_hz"]:
-            w = NormOptimalWeights(w_e=1.0, w_du=w_du, w_c=share, w_x=1.0, w_y=1.0,
-                                   q_cutoff_hz=fq, q_order=Q_ORDER)
-            if not norm_optimal_holds(norm_optimal_peaks(sim, scheme, w)):
-                continue
-            q = (_q_response(fq, fs, w_h), _q_response(fq, fs, grid))
-            lp = [(norm_optimal_gain(w, p_h[ax], 1.0), norm_optimal_gain(w, p_grid[ax], 1.0))
-                  for ax in range(2)]
-            pred = predicted_error(e0, q, lp, sigma, iteration)
-            if best is None or pred < best[0]:
-                best = (pred, w)
-    if best is None:
+    ranked = []
+    for order in NO_CANDIDATES["q_order"]:
+        for w_du in NO_CANDIDATES["w_du"]:
+            for fq in NO_CANDIDATES["q_cutoff_hz"]:
+                w = NormOptimalWeights(w_e=1.0, w_du=w_du, w_c=share, w_x=1.0, w_y=1.0,
+                                       q_cutoff_hz=fq, q_order=order)
+                if fq >= 0.45 * fs or not norm_optimal_holds(norm_optimal_peaks(sim, scheme, w)):
+                    continue
+                q = (_q_response(fq, fs, w_h, order), _q_response(fq, fs, grid, order))
+                lp = [(norm_optimal_gain(w, p_h[ax], 1.0), norm_optimal_gain(w, p_grid[ax], 1.0))
+                      for ax in range(2)]
+                ranked.append((predicted_error(e0, q, lp, sigma, iteration), w))
+    if not ranked:
         raise ValueError(f"task {sim.task.name!r}: no norm-optimal candidate meets the robust "
                          "convergence condition; give [gains.noilc] weights in the task file")
-    return best[1]
+    ranked.sort(key=lambda r: r[0])
+    return min(((simulated_score(sim, scheme, w), i, w) for i, (_, w) in
+                enumerate(ranked[:SIMULATED])), key=lambda r: (r[0], r[1]))[2]

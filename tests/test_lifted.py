@@ -41,8 +41,9 @@ def test_simulator_iteration_equals_lifted_map(sim, scheme, gains):
 def test_dense_blocks_match_filters(sim, rng):
     ls = LiftedSystem(sim, "ilc+nlccilc", GAINS, phi=0.4)
     v = rng.standard_normal(sim.n)
-    np.testing.assert_allclose(ls.Q_dense() @ v, signal.filtfilt(ls.q.b, ls.q.a, v, padtype="even"),
-                               atol=1e-12)
+    # the law's Q (the trial's end extended by the path's period, test_qfilter), column by column
+    np.testing.assert_allclose(ls.Q_dense() @ v, ls.q.apply(v), atol=1e-12)
+    assert ls.q.ends[2] == sim.q_period
     w = rng.standard_normal(2 * sim.n)
     x = rng.standard_normal(2 * sim.n)
     M = ls.M_dense()
