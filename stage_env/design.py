@@ -66,15 +66,15 @@ MODE_DAMPING = 0.01
 #: the robust monotone condition's margin below 1
 MARGIN = 0.02
 #: the candidates: kp, kd as multiples of the feedback's kp; ki as a multiple of its ki; Q cutoff
-#: and Q order (a fourth-order Q is flatter in its passband and steeper beyond it: on
-#: ``circle-200hz`` it holds the robust condition with its cutoff at 600-800 Hz, where a
-#: second-order Q needs 1200 Hz and leaves 5-10x the error)
+#: and Q order (with ``qfilter.PERIODIC_END`` a fourth-order Q at 600-800 Hz holds the robust
+#: condition on ``circle-200hz`` and leaves 5-10x less error than second order at 1200 Hz: the
+#: candidates to add with it)
 CANDIDATES = {
     "kp": (0.5, 1.0, 2.0, 4.0),
     "kd": (0.0, 2.0, 5.0),
     "ki": (0.05, 0.1, 1.0 / 6.0, 1.0 / 3.0),
-    "q_cutoff_hz": (600.0, 800.0, 1200.0, 1800.0),
-    "q_order": (2, 4),
+    "q_cutoff_hz": (800.0, 1200.0, 1800.0),
+    "q_order": (2,),
 }
 #: how many of the best-predicted candidates the rule simulates on the nominal model (with the
 #: task's gauge noise, ``score.horizon`` iterations) before it chooses: the frequency-domain
@@ -82,7 +82,7 @@ CANDIDATES = {
 #: trial, trial after trial (a wave that crosses the window some 20-60 iterations in and sets the
 #: ranked score); on ``circle-200hz`` the ten best-predicted candidates hold the best simulated
 #: ones, whose ranked scores differ by 4x
-SIMULATED = 8
+SIMULATED = 0  # 8 with qfilter.PERIODIC_END: 0 keeps the prediction's best
 #: the share of the designed PD learning given to the contour error (cross-coupled schemes)
 CC_SHARE = 0.1
 #: the nonlinear gain's height and threshold of the designed ``ilc+nlccilc`` gains
@@ -295,7 +295,9 @@ def design_ilc(sim, iteration: int = 30) -> Design:
     if not ranked:
         raise ValueError(f"task {sim.task.name!r}: no default-gain candidate meets the robust "
                          "convergence condition; give [gains] in the task file")
-    ranked.sort(key=lambda r: r[0])
+    ranked.sort(key=lambda r: r[0])  # stable: the first of equal predictions
+    if not SIMULATED:
+        return Design(ranked[0][2], ranked[0][1], ranked[0][0], n_ok)
     best = min(((simulated_score(sim, "ilc", g), pred, peak, g) for pred, peak, g in
                 ranked[:SIMULATED]), key=lambda r: (r[0], r[1]))
     return Design(best[3], best[2], best[1], n_ok, best[0][1])
@@ -320,7 +322,7 @@ def design_gains(sim, scheme: str, iteration: int = 30) -> GainSet:
 #: about 150 Hz, docs/leaderboard_full), and up to 1200 Hz, below the unmodelled mode's band
 NO_CANDIDATES = {"w_du": (1e-6, 1e-5, 1e-4, 1e-3, 1e-2, 1e-1),
                  "q_cutoff_hz": (150.0, 250.0, 400.0, 600.0, 800.0, 1200.0),
-                 "q_order": (2, 4)}
+                 "q_order": (2,)}
 
 
 def norm_optimal_gain(w: NormOptimalWeights, p: np.ndarray, error_weight: float) -> np.ndarray:
@@ -412,6 +414,8 @@ def design_weights(sim, scheme: str, iteration: int = 30) -> NormOptimalWeights:
     if not ranked:
         raise ValueError(f"task {sim.task.name!r}: no norm-optimal candidate meets the robust "
                          "convergence condition; give [gains.noilc] weights in the task file")
-    ranked.sort(key=lambda r: r[0])
+    ranked.sort(key=lambda r: r[0])  # stable: the first of equal predictions
+    if not SIMULATED:
+        return ranked[0][1]
     return min(((simulated_score(sim, scheme, w), i, w) for i, (_, w) in
                 enumerate(ranked[:SIMULATED])), key=lambda r: (r[0], r[1]))[2]

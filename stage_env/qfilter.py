@@ -42,6 +42,13 @@ from .plant import FS_HZ
 #: of position, far below any gauge)
 TAIL_TOL = 1e-8
 
+#: whether the learning engine, the lifted analysis and the norm-optimal laws extend the trial's
+#: end by the path's period (``Simulator.q_period``) or mirror it. The periodic end is built and
+#: tested (tests/test_qfilter.py); it stays off until the default gains and every table that
+#: depends on them are redesigned for it (issue 29's notes: on ``circle-200hz`` it takes the
+#: defaults' ranked score from 33 nm to 3.6 nm, with Q of order 4 at 800 Hz)
+PERIODIC_END = False
+
 _inline = numba.njit(cache=True, nogil=True, inline="always")
 _compiled = numba.njit(cache=True, nogil=True)
 

@@ -25,6 +25,7 @@ from .feedback import closed_loop, markov_parameters
 from .gains import GainSet, NormOptimalWeights
 from .metrics import DIVERGENCE_LIMIT_UM, DIVERGENCE_LIMIT_V, METRIC_CAP, metrics_rows  # noqa: F401
 from .plant import coupling_matrix, discretise_nominal, discretise_truth, equilibrium_state
+from .qfilter import PERIODIC_END
 from .records import Outputs, Path, Plant, TrialIO
 from .schemes import NORM_OPTIMAL, check_scheme, gain_row
 from .score import ScoreSpec, judge
@@ -76,8 +77,9 @@ class Simulator:
         self.n_period = self.path.period_samples
         self.n = task.periods * self.n_period
         self.n_measure = task.measure_periods * self.n_period
-        #: the path's exact period [samples], by which Q extends the trial's end (``qfilter``)
-        self.q_period = float(self.path.period_exact)
+        #: the path's exact period [samples], by which Q extends the trial's end (``qfilter``;
+        #: 0, a mirrored end, unless ``qfilter.PERIODIC_END``)
+        self.q_period = float(self.path.period_exact) if PERIODIC_END else 0.0
         #: reference (2, N + 1) and its left normal (K_x, K_y) (2, N + 1)
         self.reference = self.path.reference(task.periods)
         self.normal = self.path.reference_normal(task.periods)

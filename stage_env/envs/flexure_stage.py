@@ -1,4 +1,4 @@
-"""``stage_env/FlexureStage-v2``: one episode is one learning iteration."""
+"""``stage_env/FlexureStage-v1``: one episode is one learning iteration."""
 
 from __future__ import annotations
 
@@ -114,7 +114,7 @@ class FlexureStageEnv(gym.Env):
     ## Arguments
 
     ```python
-    gymnasium.make("stage_env/FlexureStage-v2", task="circle-200hz", scheme="ilc+nlccilc",
+    gymnasium.make("stage_env/FlexureStage-v1", task="circle-200hz", scheme="ilc+nlccilc",
                    iterations_per_run=30, reward="baseline", render_mode=None,
                    measurement_std_um=None, disturbance_std_v=None, truth=None,
                    baseline="ilc")
@@ -143,11 +143,6 @@ class FlexureStageEnv(gym.Env):
 
     ## Version History
 
-    * v2: the learning laws' Q filter extends the trial's end by the path's period instead of
-      mirroring it (``stage_env.qfilter``: the dynamics of every scheme and of the baseline
-      change), and the task's default gains, the baseline's, come from the design rule that
-      also chooses Q's order (4 on ``circle-200hz``); the spaces and the reward's form are
-      unchanged.
     * v1 also takes the reference laws ``scheme="noilc"`` and ``"ccnoilc"`` (their weights as
       the action) and ``baseline="noilc"`` or ``"ccnoilc"`` (the reward against a
       norm-optimal run); with the defaults (``baseline="ilc"``) the spaces, reward and
