@@ -168,7 +168,7 @@ class LearningEngine:
                                 and baseline_scheme == "ccnoilc" else None)
         self._learning = False  # whether the last step was a learning iteration (not PI-only)
         bq = q_filter(base.q_cutoff_hz, base.q_order, sim.fs_hz, sim.q_period)
-        self._base = (gain_row(base), bq.b, bq.a, bq.zi, bq.ends)
+        self._base = (gain_row(base), bq.b, bq.a, bq.zi, np.array(bq.ends, dtype=float))
         self._start_cutoff = float(base.q_cutoff_hz)
         self._weights: list[NormOptimalWeights] | None = None
 

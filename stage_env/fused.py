@@ -155,7 +155,7 @@ def _group_q(laws, j0, m, tp, q, v, uff, lanes):
             trial = c // 2
             run = min(trial // tp, m - 1)
             base = tp == 2 and trial % 2 == 1
-            rows_tail[c] = laws.bqends[1] if base else tails[run]
+            rows_tail[c] = int(laws.bqends[1]) if base else tails[run]
             for i in range(3):
                 coef[i, c] = laws.bqb[i] if base else q[run, 0, i]
             for i in range(2):
@@ -168,7 +168,8 @@ def _group_q(laws, j0, m, tp, q, v, uff, lanes):
         ext = np.empty((16, n + left + longest))
         _filtfilt16_c(coef, left, rows_tail, period, v.reshape(16, n), ext, uff.reshape(16, n))
         return
-    longest = laws.bqends[0] + laws.bqends[1]
+    base_ends = (int(laws.bqends[0]), int(laws.bqends[1]), laws.bqends[2])
+    longest = base_ends[0] + base_ends[1]
     for run in range(m):
         if left + tails[run] > longest:
             longest = left + tails[run]
@@ -178,7 +179,7 @@ def _group_q(laws, j0, m, tp, q, v, uff, lanes):
         run = trial // tp
         for a in range(2):
             if tp == 2 and trial % 2 == 1:
-                filtfilt_row(laws.bqb, laws.bqa, laws.bqzi, laws.bqends, v[trial, a], ext, z,
+                filtfilt_row(laws.bqb, laws.bqa, laws.bqzi, base_ends, v[trial, a], ext, z,
                              uff[trial, a])
             else:
                 filtfilt_row(q[run, 0], q[run, 1], q[run, 2, :order], (left, tails[run], period),

@@ -81,7 +81,8 @@ class Laws(NamedTuple):
     ``period``: the path's period in samples, by which Q extends the trial's end
     (``qfilter.q_ends``); ``paired``: a lockstep ``ilc`` baseline runs beside each agent run,
     with the gain row ``g_base (GAIN_ROW,)`` and the Q filter ``bqb, bqa (order + 1,)``,
-    ``bqzi (order,)`` and extension ``bqends`` (left, right, period).
+    ``bqzi (order,)`` and extension ``bqends (3,)`` (left, right, period, as floats: a
+    parallel kernel takes no tuple fields).
     """
 
     scheme: int
@@ -94,7 +95,7 @@ class Laws(NamedTuple):
     bqb: np.ndarray
     bqa: np.ndarray
     bqzi: np.ndarray
-    bqends: tuple
+    bqends: np.ndarray
 
 
 class Noise(NamedTuple):
