@@ -56,6 +56,7 @@ from scipy import signal
 
 from .feedback import closed_loop
 from .gains import GainSet, NormOptimalWeights
+from .qfilter import Q_MAX_NYQUIST_FRACTION
 from .schemes import gain_row, learning_response
 
 #: relative plant error at every frequency [assumed]
@@ -128,7 +129,6 @@ class Design:
     robust_peak: float  # max_w |Q| (|1 - L P| + W |L P|)
     predicted_um: float  # the predicted error (see the module docstring)
     candidates: int  # how many candidates met the robust condition
-    simulated_um: float = float("nan")  # its ranked score on the nominal model (simulated_score)
 
 
 def contour_levels(scheme: str, alpha: float) -> tuple[float, ...]:
@@ -243,21 +243,33 @@ def predicted_error(e0: np.ndarray, q: tuple, lp: list, sigma: float, iteration:
     return float(np.sqrt(err2))
 
 
-def simulated_score(sim, scheme: str, params) -> tuple[bool, float]:
+def simulated_score(nominal, scheme: str, params) -> tuple[bool, float]:
     """Whether ``params`` fail to hold and their ranked score (``score.judge``: the worst trial
-    from ``score.iteration`` to ``score.horizon``) on ``sim``'s nominal model, as the truth
-    plant, with the task's gauge noise (seed 0): what the rule can know of the transient before
-    it chooses. Sorting by it puts the candidates that hold first (a diverged run: ``(True,
-    inf)``)."""
-    from .simulate import Simulator, learning_run
+    from ``score.iteration`` to ``score.horizon``) on ``nominal``, a ``Simulator`` whose truth
+    plant is the task's nominal model, with the task's gauge noise (seed 0): what the rule can
+    know of the transient before it chooses. Sorting by it puts the candidates that hold first
+    (a diverged run: ``(True, inf)``)."""
+    from .simulate import learning_run
 
-    nominal = Simulator(sim.task.with_overrides(truth={"preset": "nominal"}))
-    h = learning_run(nominal.task, scheme, params, iterations=sim.task.score.horizon, seeds=[0],
-                     sim=nominal)
-    j = h.judge()
+    h = learning_run(nominal.task, scheme, params, iterations=nominal.task.score.horizon,
+                     seeds=[0], sim=nominal)
     if bool(h.diverged.any()):
         return (True, float("inf"))
+    j = h.judge()
     return (not j["holds"], float(j["score_um"]))
+
+
+def _choose(sim, scheme: str, ranked: list) -> int:
+    """The index of the rule's choice in ``ranked`` (candidates sorted by predicted error, their
+    parameters last in each entry): the first without ``SIMULATED``, else the one of least
+    ``simulated_score`` among the ``SIMULATED`` first (the earlier of equals)."""
+    if not SIMULATED:
+        return 0
+    from .simulate import Simulator
+
+    nominal = Simulator(sim.task.with_overrides(truth={"preset": "nominal"}))
+    scores = [simulated_score(nominal, scheme, entry[-1]) for entry in ranked[:SIMULATED]]
+    return min(range(len(scores)), key=lambda i: (scores[i], i))
 
 
 def design_ilc(sim, iteration: int = 30) -> Design:
@@ -276,7 +288,7 @@ def design_ilc(sim, iteration: int = 30) -> Design:
         cands = [GainSet(kp=(kp_r * fb.kp,) * 2, kd=(kd_r * fb.kp,) * 2, ki=(ki_r * fb.ki,) * 2,
                          kp_eps=0.0, kd_eps=0.0, alpha=0.0, delta_um=DELTA_UM, q_cutoff_hz=fq,
                          q_order=order)
-                 for fq in CANDIDATES["q_cutoff_hz"] if fq < 0.45 * fs
+                 for fq in CANDIDATES["q_cutoff_hz"] if fq < Q_MAX_NYQUIST_FRACTION * fs
                  for kp_r, kd_r, ki_r in itertools.product(CANDIDATES["kp"], CANDIDATES["kd"],
                                                            CANDIDATES["ki"])]
         if not cands:
@@ -296,11 +308,8 @@ def design_ilc(sim, iteration: int = 30) -> Design:
         raise ValueError(f"task {sim.task.name!r}: no default-gain candidate meets the robust "
                          "convergence condition; give [gains] in the task file")
     ranked.sort(key=lambda r: r[0])  # stable: the first of equal predictions
-    if not SIMULATED:
-        return Design(ranked[0][2], ranked[0][1], ranked[0][0], n_ok)
-    best = min(((simulated_score(sim, "ilc", g), pred, peak, g) for pred, peak, g in
-                ranked[:SIMULATED]), key=lambda r: (r[0], r[1]))
-    return Design(best[3], best[2], best[1], n_ok, best[0][1])
+    pred, peak, g = ranked[_choose(sim, "ilc", ranked)]
+    return Design(g, peak, pred, n_ok)
 
 
 def design_gains(sim, scheme: str, iteration: int = 30) -> GainSet:
@@ -405,7 +414,8 @@ def design_weights(sim, scheme: str, iteration: int = 30) -> NormOptimalWeights:
             for fq in NO_CANDIDATES["q_cutoff_hz"]:
                 w = NormOptimalWeights(w_e=1.0, w_du=w_du, w_c=share, w_x=1.0, w_y=1.0,
                                        q_cutoff_hz=fq, q_order=order)
-                if fq >= 0.45 * fs or not norm_optimal_holds(norm_optimal_peaks(sim, scheme, w)):
+                if fq >= Q_MAX_NYQUIST_FRACTION * fs or not norm_optimal_holds(
+                        norm_optimal_peaks(sim, scheme, w)):
                     continue
                 q = (_q_response(fq, fs, w_h, order), _q_response(fq, fs, grid, order))
                 lp = [(norm_optimal_gain(w, p_h[ax], 1.0), norm_optimal_gain(w, p_grid[ax], 1.0))
@@ -415,7 +425,4 @@ def design_weights(sim, scheme: str, iteration: int = 30) -> NormOptimalWeights:
         raise ValueError(f"task {sim.task.name!r}: no norm-optimal candidate meets the robust "
                          "convergence condition; give [gains.noilc] weights in the task file")
     ranked.sort(key=lambda r: r[0])  # stable: the first of equal predictions
-    if not SIMULATED:
-        return ranked[0][1]
-    return min(((simulated_score(sim, scheme, w), i, w) for i, (_, w) in
-                enumerate(ranked[:SIMULATED])), key=lambda r: (r[0], r[1]))[2]
+    return ranked[_choose(sim, scheme, ranked)][1]

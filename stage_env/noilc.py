@@ -260,7 +260,7 @@ def ccnoilc_update(px: Process, py: Process, u: np.ndarray, e: np.ndarray, c: np
 
 def norm_optimal_update(scheme: str, processes: tuple[Process, Process], u: np.ndarray,
                         e: np.ndarray, direction: np.ndarray | None, w: NormOptimalWeights,
-                        fs_hz: float, period: int) -> np.ndarray:
+                        fs_hz: float, period: float) -> np.ndarray:
     """The next learned input ``(2, N)`` of ``scheme`` ("noilc": ``noilc_update`` per axis,
     "ccnoilc": ``ccnoilc_update`` with the contour direction ``direction``) from this trial's
     input ``u`` and error ``e`` (samples 1 ... N), through ``w``'s zero-phase Q filter (the

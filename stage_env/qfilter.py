@@ -49,6 +49,10 @@ TAIL_TOL = 1e-8
 #: defaults' ranked score from 33 nm to 3.6 nm, with Q of order 4 at 800 Hz)
 PERIODIC_END = False
 
+#: the highest Q cutoff the laws apply, as a fraction of the sample rate (the environments cap
+#: their action there, ``envs.engine.cap_cutoffs``; the design rules and tuners search below it)
+Q_MAX_NYQUIST_FRACTION = 0.45
+
 _inline = numba.njit(cache=True, nogil=True, inline="always")
 _compiled = numba.njit(cache=True, nogil=True)
 
@@ -115,6 +119,17 @@ def _tail_point_loop(n, j, period):
 
 
 tail_point = _inline(_tail_point_loop)
+
+
+def check_length(n: int, ends) -> None:
+    """Raise ``ValueError`` unless a trial of ``n`` samples can carry the extension ``ends``:
+    longer than the mirrored part before it (and after it, where the end is mirrored), at least
+    the four samples of the interpolation, and at least one period (to half a sample)."""
+    left, right, period = ends
+    if n <= max(left, 3) or (not period and n <= right + 1):
+        raise ValueError(f"a trial of {n} samples is too short for Q's extension {tuple(ends)}")
+    if period > n + 0.5:
+        raise ValueError(f"a trial of {n} samples is shorter than its period {period:g}")
 
 
 def _extend_loop(x, ends, ext):
@@ -299,9 +314,8 @@ def filtfilt_rows(b: np.ndarray, a: np.ndarray, zi: np.ndarray, x: np.ndarray,
         p = int(pad_length(b.shape[1] - 1))
         ends = np.tile([p, p, 0], (rows, 1))
     ends = np.ascontiguousarray(ends, dtype=float)
-    if (ends[:, 0] >= n).any() or ((ends[:, 2] == 0) & (ends[:, 1] >= n - 1)).any() \
-            or (ends[:, 2] > n + 0.5).any() or n < 4:
-        raise ValueError(f"rows of {n} samples are too short for the extension {ends.max(axis=0)}")
+    for row in ends:
+        check_length(n, row)
     out = np.empty_like(x)
     _filtfilt_rows(np.ascontiguousarray(b), np.ascontiguousarray(a), np.ascontiguousarray(zi),
                    ends, x, out)
@@ -335,7 +349,7 @@ class ZeroPhaseLowpass:
     """
 
     def __init__(self, cutoff_hz: float, order: int, fs_hz: float = FS_HZ,
-                 padtype: str = "even", period: int = 0) -> None:
+                 padtype: str = "even", period: float = 0.0) -> None:
         if padtype not in ("even", "odd"):
             raise ValueError(f"padtype must be 'even' or 'odd', got {padtype!r}")
         if padtype == "odd" and period:
@@ -353,7 +367,7 @@ class ZeroPhaseLowpass:
         return self.ends[0] + self.ends[1]
 
     def _ext(self, x: np.ndarray) -> np.ndarray:
-        left, right, period = self.ends
+        left, right, _ = self.ends
         n = x.shape[-1]
         if self.padtype == "even":  # the kernels' extension (``extend``), row by row
             flat = np.ascontiguousarray(x, dtype=float).reshape(-1, n)
@@ -366,7 +380,7 @@ class ZeroPhaseLowpass:
         return np.concatenate([head, x, tail], axis=-1)
 
     def _ext_adjoint(self, w: np.ndarray, n: int) -> np.ndarray:
-        left, right, period = self.ends
+        left, right, _ = self.ends
         if self.padtype == "even":
             flat = np.ascontiguousarray(w, dtype=float).reshape(-1, w.shape[-1])
             out = np.empty((flat.shape[0], n))
@@ -414,10 +428,7 @@ class ZeroPhaseLowpass:
     def apply(self, x: np.ndarray) -> np.ndarray:
         """Filter along the last axis (longer than the mirrored extension; at least a period)."""
         n = x.shape[-1]
-        if n <= max(self.ends[0], 3) or (not self.period and n <= self.ends[1] + 1):
-            raise ValueError(f"a trial of {n} samples is too short for Q's extension {self.ends}")
-        if self.period > n + 0.5:
-            raise ValueError(f"a trial of {n} samples is shorter than its period {self.period:g}")
+        check_length(n, self.ends)
         y = self._pass(self._ext(x))
         y = self._pass(y[..., ::-1])[..., ::-1]
         return y[..., self.ends[0]: self.ends[0] + n]

@@ -89,7 +89,7 @@ class Laws(NamedTuple):
     g: np.ndarray
     q_order: int
     fs: float
-    period: int
+    period: float
     paired: bool
     g_base: np.ndarray
     bqb: np.ndarray

@@ -18,7 +18,7 @@ import numpy as np
 from .gains import GainSet, NormOptimalWeights
 from .lanes import abs8, load8_at, select_gt8, splat8, store8_at
 from .plant import FS_HZ
-from .qfilter import filtfilt_row, q_filter
+from .qfilter import check_length, filtfilt_row, q_filter
 
 SCHEMES = ("pi", "ilc", "ilc+ccilc", "ilc+nlccilc")
 #: the reference laws beside the paper's: norm-optimal ILC and its cross-coupled form
@@ -144,7 +144,7 @@ def _update_row(scheme, g, u, e, eps, direction, ts, out):
     alpha = g[7]
     delta = g[8]
     full = 0
-    if scheme == 2 and delta > 0.0:
+    if scheme == 2 and delta > 0.0 and _cc_lanes is not None:  # None: the scalar loop alone
         full = n - n % 8
         _cc_lanes(cc, ckd, alpha, delta, eps, direction, out, full)
     for j in range(full, n):
@@ -209,7 +209,7 @@ def learning_update(
     direction: np.ndarray,
     fast: bool = True,
     fs_hz: float = FS_HZ,
-    period: int = 0,
+    period: float = 0.0,
 ) -> np.ndarray:
     """The next trial's learned input (SPEC Eqs. 5, 7, 8, 10).
 
@@ -231,7 +231,7 @@ def learning_update(
         numbers.
     fs_hz : float
         The sample rate (the Q filter's cutoff and the integral term's sample time).
-    period : int
+    period : float
         The path's period in samples: Q extends the trial's end by it (``qfilter``; 0 mirrors
         the end).
 
@@ -245,11 +245,11 @@ def learning_update(
         return np.zeros_like(u)
     if scheme in NORM_OPTIMAL:
         raise ValueError(f"{scheme} is a norm-optimal law (stage_env.noilc), not a PD-type update")
-    q = q_filter(gains.q_cutoff_hz, gains.q_order, fs_hz, int(period))
+    q = q_filter(gains.q_cutoff_hz, gains.q_order, fs_hz, float(period))
     ts = 1.0 / fs_hz
     if fast and u.ndim in (2, 3):
         # one compiled call: the same operations in the same order (bit for bit)
-        q.apply(np.zeros(u.shape[-1]))  # the trial's length checked against the extension
+        check_length(u.shape[-1], q.ends)
         lead = u.shape[:-2]
         n = u.shape[-1]
 

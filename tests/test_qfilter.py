@@ -126,3 +126,19 @@ def test_fractional_period_continues_the_path(rng):
     np.testing.assert_allclose(ext[left + n:], x[n: n + q.ends[1]], rtol=0, atol=2e-5)
     whole = ZeroPhaseLowpass(800.0, 4, period=111.0)._ext(x[:n])
     np.testing.assert_array_equal(whole[left + n: left + n + 111], x[n - 111: n])
+
+
+def test_fractional_period_is_the_same_in_the_compiled_and_reference_updates(rng):
+    """The learning update's compiled call and its NumPy reference extend by the same
+    (fractional) period."""
+    n, period = 555, 20000.0 / 180.0
+    g = GainSet(kp=(2.0, 2.0), kd=(5.0, 5.0), ki=(600.0, 600.0), kp_eps=0.2, kd_eps=0.4,
+                alpha=0.5, delta_um=0.01, q_cutoff_hz=800.0, q_order=4)
+    u, e, direction = rng.standard_normal((2, n)), rng.standard_normal((2, n + 1)), \
+        rng.standard_normal((2, n + 1))
+    eps = rng.standard_normal(n + 1)
+    fast = learning_update("ilc+nlccilc", g, u, e, eps, direction, fast=True, period=period)
+    ref = learning_update("ilc+nlccilc", g, u, e, eps, direction, fast=False, period=period)
+    whole = learning_update("ilc+nlccilc", g, u, e, eps, direction, fast=True, period=111.0)
+    np.testing.assert_allclose(fast, ref, rtol=0, atol=1e-10)
+    assert np.abs(fast - whole).max() > 1e-6  # the fraction is not rounded away

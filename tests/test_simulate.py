@@ -87,8 +87,6 @@ def test_vector_lane_nonlinear_gain_equals_the_scalar_loop_bit_for_bit(rng, monk
     on lengths with and without a tail of n % 8 samples and shorter than 8."""
     from stage_env import schemes
 
-    if schemes._cc_lanes is None:
-        pytest.skip("no vector lanes in this llvmlite")
     g = np.array([0.3, 0.4, 0.05, 0.06, 800.0, 0.7, 0.08, 2.5, 0.01])
     for n in (500, 203, 7):
         u, e = rng.standard_normal((2, n)), rng.standard_normal((2, n + 1))
@@ -97,7 +95,7 @@ def test_vector_lane_nonlinear_gain_equals_the_scalar_loop_bit_for_bit(rng, monk
         eps[:6] = (np.nan, np.inf, -np.inf, 0.0, -0.0, 0.01)
         direction[1, 3] = np.nan
         outs = [np.empty((2, n)), np.empty((2, n))]
-        schemes._update_row_c(2, g, u, e, eps, direction, schemes.TS_S, outs[0])
+        schemes.update_row(2, g, u, e, eps, direction, schemes.TS_S, outs[0])
         monkeypatch.setattr(schemes, "_cc_lanes", None)
         schemes._update_row(2, g, u, e, eps, direction, schemes.TS_S, outs[1])  # the scalar loop
         monkeypatch.undo()

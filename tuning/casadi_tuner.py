@@ -52,11 +52,11 @@ import numpy as np
 from scipy import linalg
 
 from stage_env.design import MARGIN, condition_grid, process_response, uncertainty
-from stage_env.envs.engine import ACTION_SCALES, Q_MAX_NYQUIST_FRACTION
+from stage_env.envs.engine import ACTION_SCALES
 from stage_env.feedback import markov_parameters
 from stage_env.gains import GainSet
 from stage_env.lifted import LiftedSystem
-from stage_env.qfilter import ZeroPhaseLowpass
+from stage_env.qfilter import Q_MAX_NYQUIST_FRACTION, ZeroPhaseLowpass
 from stage_env.simulate import Simulator
 
 from .base import (

@@ -75,6 +75,7 @@ import numpy as np
 
 from ..engine import BASELINE_SCHEMES, LearningEngine
 from ..gains import WEIGHT_KEYS, GainSet, NormOptimalWeights
+from ..qfilter import Q_MAX_NYQUIST_FRACTION
 from ..schemes import GAIN_ROW, NORM_OPTIMAL, array_to_gains, check_scheme, gain_row  # noqa: F401
 from ..simulate import Simulator, noise_floor
 from ..tasks import Task, load_task
@@ -90,8 +91,6 @@ ACTION_SCALES = (
     ("log", 1.0e-4, 1.0),
 )
 ACTION_DIMS = {"ilc": 5, "ilc+ccilc": 7, "ilc+nlccilc": 9}
-#: the highest Q cutoff the engine applies, as a fraction of the sample rate (see ``step``)
-Q_MAX_NYQUIST_FRACTION = 0.45
 BANDS_HZ = ((0.0, 500.0), (500.0, 1500.0), (1500.0, 4000.0), (4000.0, 10000.0))
 OBS_BASE = 10
 #: The observation's band features (log10 of the measured contour error's RMS in BANDS_HZ).
