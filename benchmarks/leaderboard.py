@@ -176,7 +176,7 @@ def run_cell(task: str, method: str, seed: int, tuned: dict | None = None,
             return h.metrics, h.final()["contour_max_um"][0], h.noise_floor_um
 
         met, mx, floor = run(None)
-        res = judge(met, spec)
+        res = judge(met, spec, floor)
         out.update(
             scheme=scheme,
             gains={key: v for key, v in gains.to_dict().items() if key != "tuning"},
@@ -202,8 +202,8 @@ def run_cell(task: str, method: str, seed: int, tuned: dict | None = None,
             out["note"] = ("rl: the policy chooses the gains each iteration; rho/norm2 are its "
                            "static gain set's")
         for name, truth in plants.items():
-            mp, _, _ = run(truth)
-            rp = judge(mp, spec)
+            mp, _, floor_p = run(truth)
+            rp = judge(mp, spec, floor_p)
             out["plants"][name] = {"score_um": rp["score_um"], "holds": rp["holds"],
                                    "contour_rms_um": float(mp["contour_rms_um"][-1, 0]),
                                    "diverged": bool(mp["diverged"][-1, 0])}

@@ -331,7 +331,7 @@ def _analyze_norm_optimal(args, task, weights) -> int:
     from .noilc import DENSE_MAX, nominal_factors
     from .simulate import Simulator
 
-    sim = Simulator(task.with_overrides(truth={"preset": "nominal"}))
+    sim = Simulator(task.with_nominal_truth())
     peaks = norm_optimal_peaks(sim, args.scheme, weights)
     exact = nominal_factors(sim, args.scheme, weights)
     res = {"task": task.name, "scheme": args.scheme, "weights": weights.to_dict(), **peaks,

@@ -49,6 +49,7 @@ across the path, where both act, the learning is the designed one, and along it 
 from __future__ import annotations
 
 import itertools
+import json
 from dataclasses import dataclass
 
 import numpy as np
@@ -74,8 +75,8 @@ CANDIDATES = {
     "kp": (0.5, 1.0, 2.0, 4.0),
     "kd": (0.0, 2.0, 5.0),
     "ki": (0.05, 0.1, 1.0 / 6.0, 1.0 / 3.0),
-    "q_cutoff_hz": (800.0, 1200.0, 1800.0),
-    "q_order": (2,),
+    "q_cutoff_hz": (600.0, 800.0, 1200.0, 1800.0),
+    "q_order": (2, 4),
 }
 #: how many of the best-predicted candidates the rule simulates on the nominal model (with the
 #: task's gauge noise, ``score.horizon`` iterations) before it chooses: the frequency-domain
@@ -83,7 +84,7 @@ CANDIDATES = {
 #: trial, trial after trial (a wave that crosses the window some 20-60 iterations in and sets the
 #: ranked score); on ``circle-200hz`` the ten best-predicted candidates hold the best simulated
 #: ones, whose ranked scores differ by 4x
-SIMULATED = 0  # 8 with qfilter.PERIODIC_END: 0 keeps the prediction's best
+SIMULATED = 8
 #: the share of the designed PD learning given to the contour error (cross-coupled schemes)
 CC_SHARE = 0.1
 #: the nonlinear gain's height and threshold of the designed ``ilc+nlccilc`` gains
@@ -267,7 +268,7 @@ def _choose(sim, scheme: str, ranked: list) -> int:
         return 0
     from .simulate import Simulator
 
-    nominal = Simulator(sim.task.with_overrides(truth={"preset": "nominal"}))
+    nominal = Simulator(sim.task.with_nominal_truth())
     scores = [simulated_score(nominal, scheme, entry[-1]) for entry in ranked[:SIMULATED]]
     return min(range(len(scores)), key=lambda i: (scores[i], i))
 
@@ -314,7 +315,12 @@ def design_ilc(sim, iteration: int = 30) -> Design:
 
 def design_gains(sim, scheme: str, iteration: int = 30) -> GainSet:
     """The designed default gains of ``scheme`` (``ilc``, ``ilc+ccilc``, ``ilc+nlccilc``)."""
-    g = design_ilc(sim, iteration).gains
+    return split_gains(design_ilc(sim, iteration).gains, scheme)
+
+
+def split_gains(g: GainSet, scheme: str) -> GainSet:
+    """The designed ``ilc`` gains ``g`` as the gains of ``scheme``: for the cross-coupled schemes
+    ``CC_SHARE`` of the PD learning goes to the contour error (see the module's docstring)."""
     if scheme == "ilc":
         return g
     alpha = ALPHA if scheme == "ilc+nlccilc" else 0.0
@@ -325,13 +331,41 @@ def design_gains(sim, scheme: str, iteration: int = 30) -> GainSet:
                      kd_eps=CC_SHARE * f * g.kd[0], alpha=alpha)
 
 
+#: the designs of ``designed_defaults`` in this process, by (nominal task, rule, ranking iteration)
+DESIGNED: dict[tuple[str, str, int], GainSet | NormOptimalWeights] = {}
+
+
+def designed_defaults(task, scheme: str) -> GainSet | NormOptimalWeights:
+    """The design rule's default parameters of ``scheme`` for ``task`` (a ``Task``): the gains of
+    ``design_ilc`` (split by ``split_gains``), or the weights of ``design_weights`` for the
+    norm-optimal schemes, designed on the task's nominal model (``Task.with_nominal_truth``) and
+    ranked at ``task.score.iteration``.
+
+    A design simulates its best candidates, seconds of work, so each is kept in ``DESIGNED``,
+    keyed on the nominal task's spec (its ``[gains]`` tables and description aside): every copy
+    of a task that differs only in its truth plant or in its tables shares one design.
+    """
+    from .schemes import NORM_OPTIMAL
+    from .simulate import Simulator
+
+    nominal = task.with_nominal_truth()
+    spec = {k: v for k, v in nominal.spec.items() if k not in ("gains", "description")}
+    rule = scheme if scheme in NORM_OPTIMAL else "ilc"
+    key = (json.dumps(spec, sort_keys=True, default=repr), rule, task.score.iteration)
+    if key not in DESIGNED:
+        sim = Simulator(nominal)
+        DESIGNED[key] = (design_weights(sim, rule, key[2]) if rule in NORM_OPTIMAL
+                         else design_ilc(sim, key[2]).gains)
+    return DESIGNED[key] if rule in NORM_OPTIMAL else split_gains(DESIGNED[key], scheme)
+
+
 #: the norm-optimal rule's candidates: the input-change weight (error weight 1) and Q cutoffs;
 #: the cutoffs reach down to 150 Hz because a slow path's error lies in its low harmonics, where
 #: a low cutoff keeps the gauge noise out of the learned input (``circle-5hz``'s tuners find
 #: about 150 Hz, docs/leaderboard_full), and up to 1200 Hz, below the unmodelled mode's band
 NO_CANDIDATES = {"w_du": (1e-6, 1e-5, 1e-4, 1e-3, 1e-2, 1e-1),
                  "q_cutoff_hz": (150.0, 250.0, 400.0, 600.0, 800.0, 1200.0),
-                 "q_order": (2,)}
+                 "q_order": (2, 4)}
 
 
 def norm_optimal_gain(w: NormOptimalWeights, p: np.ndarray, error_weight: float) -> np.ndarray:

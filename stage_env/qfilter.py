@@ -47,7 +47,7 @@ TAIL_TOL = 1e-8
 #: tested (tests/test_qfilter.py); it stays off until the default gains and every table that
 #: depends on them are redesigned for it (issue 29's notes: on ``circle-200hz`` it takes the
 #: defaults' ranked score from 33 nm to 3.6 nm, with Q of order 4 at 800 Hz)
-PERIODIC_END = False
+PERIODIC_END = True
 
 #: the highest Q cutoff the laws apply, as a fraction of the sample rate (the environments cap
 #: their action there, ``envs.engine.cap_cutoffs``; the design rules and tuners search below it)

@@ -22,7 +22,9 @@ A run is judged over iterations ``iteration`` ... ``horizon`` (defaults 30 and 2
 learns, and whether it lasts, since an ILC runs for hundreds of trials on a real machine): the
 **ranked figure** ``score_um`` is the worst per-trial score over that window, mean over seeds.
 ``holds`` is true when no run diverged and the mean score at the horizon is at most
-``HOLD_RATIO`` (1.1) times the mean score at ``iteration``.
+``HOLD_RATIO`` (1.1) times the mean score at ``iteration``, or at most ``HOLD_FLOOR`` (2) times
+the noise floor (where the caller gives it): an error that near the gauges' floor is noise, not
+a climb.
 
 A task spec sets the three in its ``[score]`` section::
 
@@ -42,6 +44,11 @@ import numpy as np
 #: the score at the horizon may exceed the score at ``iteration`` by at most 10 % for a run to
 #: hold: noise moves a 5-seed mean by a few per cent, a climbing error by far more
 HOLD_RATIO = 1.1
+#: a score at the horizon within this many noise floors holds whatever the score at
+#: ``iteration`` was: at the floor one seed's per-trial score moves by tens of per cent from
+#: trial to trial (12 seeds of a task at 1.7x the floor: the score at 200 is 0.33-1.55x the
+#: score at 30 with gains whose error does not climb), so the ratio alone would call noise a climb
+HOLD_FLOOR = 2.0
 
 
 @dataclass(frozen=True)
@@ -114,7 +121,8 @@ def trial_score(contour_rms_um: np.ndarray, tracking_rms_axes_um: np.ndarray,
     return np.sqrt(c**2 + tracking_weight**2 * tracking_rms(tracking_rms_axes_um) ** 2)
 
 
-def judge(metrics: dict[str, np.ndarray], spec: ScoreSpec) -> dict[str, Any]:
+def judge(metrics: dict[str, np.ndarray], spec: ScoreSpec, noise_floor_um: float = 0.0
+          ) -> dict[str, Any]:
     """The score fields of a run history.
 
     Parameters
@@ -124,6 +132,9 @@ def judge(metrics: dict[str, np.ndarray], spec: ScoreSpec) -> dict[str, Any]:
         of shape ``(K + 1, R, 2)``, ``diverged`` of shape ``(K + 1, R)``; entry i is the trial
         after i learning updates.
     spec : ScoreSpec
+    noise_floor_um : float
+        The runs' noise floor [um] (``simulate.noise_floor``); 0 (the default) judges ``holds``
+        by the ratio alone.
 
     Returns
     -------
@@ -161,7 +172,7 @@ def judge(metrics: dict[str, np.ndarray], spec: ScoreSpec) -> dict[str, Any]:
         tracking_rms_at_iteration_um=t[lo].mean(axis=0).tolist(),
         tracking_rms_at_horizon_um=t[hi].mean(axis=0).tolist(),
         worst_iteration=int(lo + np.argmax(window.mean(axis=1))),
-        holds=bool(not diverged and at_h <= HOLD_RATIO * at_it),
+        holds=bool(not diverged and at_h <= max(HOLD_RATIO * at_it, HOLD_FLOOR * noise_floor_um)),
     )
     return out
 

@@ -262,8 +262,8 @@ class RunHistory:
 
     def judge(self, spec: ScoreSpec | None = None) -> dict:
         """The score fields of these runs (``stage_env.score.judge``) under ``spec`` (default:
-        the task's ``[score]``)."""
-        return judge(self.metrics, spec or self.score)
+        the task's ``[score]``; ``holds`` knows these runs' noise floor)."""
+        return judge(self.metrics, spec or self.score, self.noise_floor_um)
 
 
 class LearningRun:

@@ -59,7 +59,7 @@ import numpy as np
 from .feedback import PIController
 from .gains import GainSet, NormOptimalWeights
 from .plant import NOMINAL_PRESETS, TRUTH_PRESETS, AxisModel, LinearAxisModel, TruthPlant
-from .schemes import NORM_OPTIMAL, SCHEMES
+from .schemes import SCHEMES
 from .score import ScoreSpec
 from .trajectory import Circle, Lissajous, SampledPath, Square, Trajectory
 
@@ -116,8 +116,6 @@ class Task:
     score: ScoreSpec = field(default_factory=ScoreSpec)
     description: str = ""
     spec: dict = field(default_factory=dict, repr=False, compare=False)
-    #: designed default gains by scheme (``gains_for``), filled on first use
-    _designed: dict = field(default_factory=dict, init=False, repr=False, compare=False)
 
     @property
     def fs_hz(self) -> float:
@@ -125,21 +123,22 @@ class Task:
         return self.feedback.fs_hz
 
     def gains_for(self, scheme: str) -> GainSet | NormOptimalWeights:
-        """The task's default gains for ``scheme``: its ``[gains.<scheme>]`` table, else the gains
-        that ``stage_env.design.design_gains`` designs from the nominal model (computed once per
-        task; ``pi`` has no learning gains and gets the ``ilc`` set, unused); for the
-        norm-optimal schemes the weights of ``stage_env.design.design_weights``."""
+        """The task's default gains for ``scheme``: its ``[gains.<scheme>]`` table, else what
+        ``stage_env.design.designed_defaults`` designs from the nominal model (cached there, per
+        nominal task; ``pi`` has no learning gains and gets the ``ilc`` set, unused)."""
         if scheme in self.default_gains:
             return self.default_gains[scheme]
-        key = "ilc" if scheme == "pi" else scheme
-        if key not in self._designed:
-            from .design import design_gains, design_weights
-            from .simulate import Simulator
+        from .design import designed_defaults
 
-            design = design_weights if key in NORM_OPTIMAL else design_gains
-            nominal = self.with_overrides(truth={"preset": "nominal"})
-            self._designed[key] = design(Simulator(nominal), key, self.score.iteration)
-        return self._designed[key]
+        return designed_defaults(self, "ilc" if scheme == "pi" else scheme)
+
+    def with_nominal_truth(self) -> Task:
+        """A copy whose truth plant is the nominal model itself: the ``[truth]`` section replaced
+        by ``preset = "nominal"`` (its other keys dropped, unlike ``with_overrides``, which
+        would keep them); what the design rule and the tuners simulate."""
+        spec = {k: dict(v) if isinstance(v, dict) else v for k, v in self.spec.items()}
+        spec["truth"] = {"preset": "nominal"}
+        return task_from_dict(spec, name=self.name)
 
     def with_overrides(self, **sections: dict[str, Any]) -> Task:
         """A copy with TOML-style overrides, e.g. ``with_overrides(noise={"seed": 3})``."""

@@ -15,7 +15,7 @@ import stage_env  # noqa: F401 - registers the environments
 from stage_env.qfilter import ZeroPhaseLowpass, butter_lowpass_batch, filtfilt_rows
 from stage_env.simulate import learning_run
 
-IDS = ["stage_env/FlexureStage-v1", "stage_env/FlexureStageRun-v1"]
+IDS = ["stage_env/FlexureStage-v2", "stage_env/FlexureStageRun-v2"]
 
 
 @pytest.mark.parametrize("env_id", IDS)
@@ -39,7 +39,7 @@ def test_gymnasium_and_sb3_checkers_pass_without_warnings(env_id):
 
 def test_make_by_module_prefix_without_prior_import():
     code = (
-        "import gymnasium as gym; env = gym.make('stage_env:FlexureStage-v1'); "
+        "import gymnasium as gym; env = gym.make('stage_env:FlexureStage-v2'); "
         "o, i = env.reset(seed=0); print(o.shape)"
     )
     out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=300)
@@ -48,7 +48,7 @@ def test_make_by_module_prefix_without_prior_import():
 
 
 def test_one_episode_is_one_iteration_and_state_carries_over():
-    env = gym.make("stage_env/FlexureStage-v1", iterations_per_run=3)
+    env = gym.make("stage_env/FlexureStage-v2", iterations_per_run=3)
     base = env.unwrapped.baseline_gains
     obs, info = env.reset(seed=7)
     assert info["iteration"] == 0 and info["new_run"]
@@ -76,7 +76,7 @@ def test_one_episode_is_one_iteration_and_state_carries_over():
 
 def test_same_seed_same_numbers():
     def play(seed):
-        env = gym.make("stage_env/FlexureStage-v1", iterations_per_run=4)
+        env = gym.make("stage_env/FlexureStage-v2", iterations_per_run=4)
         rng = np.random.default_rng(0)
         obs, _ = env.reset(seed=seed)
         out = [obs]
@@ -99,7 +99,7 @@ def test_reward_is_zero_at_the_baseline_gains():
     same_ki = dict(square.gains_for("ilc+nlccilc").to_dict(), ki=list(square.gains_for("ilc").ki))
     task = square.with_overrides(gains={"ilc+nlccilc": same_ki})
     for scheme in ("ilc", "ilc+nlccilc"):
-        env = gym.make("stage_env/FlexureStage-v1", scheme=scheme, task=task)
+        env = gym.make("stage_env/FlexureStage-v2", scheme=scheme, task=task)
         env.reset(seed=1)
         a = env.unwrapped.gains_to_action(env.unwrapped.baseline_gains)
         for _ in range(4):
@@ -167,7 +167,7 @@ def test_compiled_action_check_clips_as_numpy_and_names_bad_values(rng):
 
 
 def test_bad_input_is_named():
-    env = gym.make("stage_env/FlexureStage-v1")
+    env = gym.make("stage_env/FlexureStage-v2")
     env.reset(seed=0)
     bad = np.zeros(9, dtype=np.float32)
     bad[3] = np.nan
@@ -180,21 +180,21 @@ def test_bad_input_is_named():
     _, r, _, _, info = env.unwrapped.step(np.full(9, 3.0))
     assert info["action_clipped"] and np.isfinite(r)
     with pytest.raises(ValueError, match="nope"):
-        gym.make("stage_env/FlexureStage-v1", task="nope")
+        gym.make("stage_env/FlexureStage-v2", task="nope")
     with pytest.raises(ValueError, match="scheme"):
-        gym.make("stage_env/FlexureStage-v1", scheme="pid")
+        gym.make("stage_env/FlexureStage-v2", scheme="pid")
     with pytest.raises(ValueError, match="scheme"):
-        gym.make("stage_env/FlexureStage-v1", scheme="pi")
+        gym.make("stage_env/FlexureStage-v2", scheme="pi")
     with pytest.raises(TypeError, match="colour"):
-        gym.make("stage_env/FlexureStage-v1", colour="red")
+        gym.make("stage_env/FlexureStage-v2", colour="red")
     with pytest.raises(ValueError, match="reward"):
-        gym.make("stage_env/FlexureStage-v1", reward="speed")
+        gym.make("stage_env/FlexureStage-v2", reward="speed")
     with pytest.warns(UserWarning, match="render_mode"), pytest.raises(ValueError, match="render_mode"):
-        gym.make("stage_env/FlexureStage-v1", render_mode="ansi")
+        gym.make("stage_env/FlexureStage-v2", render_mode="ansi")
     with pytest.raises(ValueError, match="gain_scale_x"):
-        gym.make("stage_env/FlexureStage-v1", truth={"gain_scale_x": -1.0})
+        gym.make("stage_env/FlexureStage-v2", truth={"gain_scale_x": -1.0})
     with pytest.raises(ValueError, match="iterations_per_run"):
-        gym.make("stage_env/FlexureStage-v1", iterations_per_run=0)
+        gym.make("stage_env/FlexureStage-v2", iterations_per_run=0)
     with pytest.raises(ValueError, match="option"):
         env.reset(options={"restart": True})
     with pytest.raises(ValueError, match="outside the action range"):
@@ -212,7 +212,7 @@ def test_divergence_ends_the_run_with_finite_numbers():
             assert env.observation_space.contains(obs)
             if info["diverged"]:
                 break
-            if env_id.endswith("Run-v1"):
+            if env_id.endswith("Run-v2"):
                 assert not term
             else:
                 env.reset()
@@ -222,13 +222,13 @@ def test_divergence_ends_the_run_with_finite_numbers():
 
 
 def test_vector_env_restart_of_one_run_leaves_the_others_observation():
-    """FlexureStage-v1 ends every episode each step; when one sub-environment's run diverges
+    """FlexureStage-v2 ends every episode each step; when one sub-environment's run diverges
     and restarts, the others continue their runs, so their next observation is the step's own
     (a regression: it used to be zeros), and it equals the single environment's."""
     n = 3
-    venv = gym.make_vec("stage_env/FlexureStage-v1", num_envs=n, vectorization_mode="vector_entry_point",
+    venv = gym.make_vec("stage_env/FlexureStage-v2", num_envs=n, vectorization_mode="vector_entry_point",
                         task="circle-200hz", scheme="ilc")
-    single = gym.make("stage_env/FlexureStage-v1", task="circle-200hz", scheme="ilc")
+    single = gym.make("stage_env/FlexureStage-v2", task="circle-200hz", scheme="ilc")
     venv.reset(seed=0)
     single.reset(seed=1)  # sub-environment 1 is a single env reset with seed 0 + 1
     base = venv.unwrapped.gains_to_action(venv.unwrapped.engine.baseline_gains)
@@ -247,7 +247,7 @@ def test_vector_env_restart_of_one_run_leaves_the_others_observation():
 
 
 def test_run_env_truncates_after_iterations_per_run():
-    env = gym.make("stage_env/FlexureStageRun-v1", iterations_per_run=4)
+    env = gym.make("stage_env/FlexureStageRun-v2", iterations_per_run=4)
     env.reset(seed=0)
     a = env.unwrapped.gains_to_action(env.unwrapped.baseline_gains)
     flags = [env.step(a)[2:4] for _ in range(4)]
@@ -255,7 +255,7 @@ def test_run_env_truncates_after_iterations_per_run():
 
 
 def test_render_rgb_array():
-    env = gym.make("stage_env/FlexureStage-v1", render_mode="rgb_array", task="square")
+    env = gym.make("stage_env/FlexureStage-v2", render_mode="rgb_array", task="square")
     env.reset(seed=0)
     env.step(env.action_space.sample())
     img = env.render()
@@ -264,7 +264,7 @@ def test_render_rgb_array():
 
 
 def test_action_mapping_round_trip():
-    env = gym.make("stage_env/FlexureStage-v1").unwrapped
+    env = gym.make("stage_env/FlexureStage-v2").unwrapped
     rng = np.random.default_rng(0)
     for _ in range(20):
         a = rng.uniform(-1, 1, 9).astype(np.float32)
@@ -320,8 +320,11 @@ def _finite_max(y: np.ndarray) -> float:
 )
 def test_fused_engine_step_equals_the_reference_path(task, scheme):
     """The one-call engine step (``fused_step``) against the separate batch calls: the same
-    numbers to 1e-12 in every output and every piece of learning state, through subsets of runs
-    and a run that diverges (and is then frozen)."""
+    numbers to 1e-11 (relative to the largest) in every output and every piece of learning state,
+    through subsets of runs and a run that diverges (and is then frozen). Both paths round
+    differently; gains drawn around the designed ones (ki 600, a fourth-order Q at 800 Hz) carry
+    that rounding to 2e-12 within two iterations, whichever end Q extends."""
+    tol = 1e-11
     from stage_env.envs.engine import OBS_BANDS, StageEngine, gains_to_action_vector
     from stage_env.tasks import load_task
 
@@ -357,7 +360,7 @@ def test_fused_engine_step_equals_the_reference_path(task, scheme):
                 assert (np.abs(xb - yb) <= 3e-6 * yb + 1e-12 * scale).all(), \
                     f"band features at iteration {it}: {xb} vs {yb}"
                 x[:, OBS_BANDS] = y[:, OBS_BANDS]
-            np.testing.assert_allclose(x, y, rtol=1e-12, atol=1e-12 * _finite_max(y),
+            np.testing.assert_allclose(x, y, rtol=tol, atol=tol * _finite_max(y),
                                        err_msg=f"{name} at iteration {it}")
         np.testing.assert_array_equal(*(e.core.flags for e in engines))
         # a diverged run's state is its divergent trial's (rounding grown to 1e-10 there): the
@@ -370,7 +373,7 @@ def test_fused_engine_step_equals_the_reference_path(task, scheme):
             x, y = (getattr(e.core.state, name)[live] for e in engines)
             if name == "direction":
                 x, y = (v * e.core.state.eps[live][:, None] for v, e in zip((x, y), engines, strict=True))
-            np.testing.assert_allclose(x, y, rtol=1e-12, atol=1e-12 * _finite_max(y),
+            np.testing.assert_allclose(x, y, rtol=tol, atol=tol * _finite_max(y),
                                        err_msg=f"state {name} at iteration {it}")
         for e in engines:
             assert not e.core.state.u[~live].any()
@@ -549,7 +552,7 @@ def test_reward_is_the_score_against_the_baseline():
     below the baseline."""
     from stage_env.score import trial_score
 
-    env = gym.make("stage_env/FlexureStage-v1", task="circle-200hz")
+    env = gym.make("stage_env/FlexureStage-v2", task="circle-200hz")
     env.reset(seed=3)
     g = env.unwrapped.baseline_gains.replace(kp=(0.0, 0.0), kd=(0.0, 0.0), kp_eps=4.0,
                                              kd_eps=10.0, alpha=0.5)

@@ -31,12 +31,12 @@ def test_learn_driven_by_the_simulator_gives_its_inputs(tmp_path):
     for i in range(30):
         met = run.step(gains)  # trial i, with the input the simulator formed from trial i - 1
         measured_rms.append(float(met["contour_rms_measured_um"][0]))
-        np.testing.assert_allclose(st.input(st.read()), run.u[0], rtol=0, atol=1e-12)
+        np.testing.assert_allclose(st.input(st.read()), run.u[0], rtol=0, atol=1e-12 * np.abs(run.u[0]).max())
         _write_trial(tmp_path / "trial.csv", run.record.measured[0])
         doc = st.apply(tmp_path / "trial.csv")
         assert doc["iteration"] == i + 1
     run.step(gains)  # forms the next input from trial 29
-    np.testing.assert_allclose(st.input(st.read()), run.u[0], rtol=0, atol=1e-12)
+    np.testing.assert_allclose(st.input(st.read()), run.u[0], rtol=0, atol=1e-12 * np.abs(run.u[0]).max())
     nxt = np.loadtxt(tmp_path / "state" / "next_input.csv", delimiter=",", skiprows=1).T
     np.testing.assert_array_equal(nxt, st.input(st.read()))
     hist = st.read()["history"]

@@ -12,7 +12,7 @@ from stage_env.gains import GainSet
 from stage_env.lifted import LiftedSystem
 from stage_env.qfilter import ZeroPhaseLowpass, q_ends, tail_length
 from stage_env.schemes import learning_update
-from stage_env.simulate import Simulator
+from stage_env.simulate import LearningRun, Simulator
 
 
 def _reference(x, b, a, period):
@@ -109,6 +109,25 @@ def test_lifted_map_is_the_law_that_runs(rng, scheme):
                               period=sim.q_period)
         np.testing.assert_allclose(ls.matvec(v.ravel()), law.ravel(), rtol=0, atol=1e-10)
     np.testing.assert_allclose(ls.M_dense() @ v.ravel(), ls.matvec(v.ravel()), atol=1e-10)
+
+
+def test_nominal_180hz_circle_converges_to_the_end_of_the_trial():
+    """The default ``ilc`` gains (the design rule's) on a 180 Hz circle, nominal model as the
+    truth, no noise: at iteration 200 the contour RMS is at most 2 nm, and the last period's
+    error is within 1.5x of the period before it (the trial's end holds no edge of Q)."""
+    task = make_task("circle", freq_hz=180.0, periods=5)
+    sim = Simulator(task)
+    g = task.gains_for("ilc")
+    run = LearningRun(sim, "ilc", [0])
+    for _ in range(201):
+        m = run.step(g)
+    assert m["contour_rms_um"][0] <= 2e-3
+    pos = run.record.position[0]
+    n_p = sim.n_period
+    e = sim.reference - pos
+    last = np.sqrt(np.mean(np.sum(e[:, -n_p:] ** 2, axis=0)))
+    before = np.sqrt(np.mean(np.sum(e[:, -2 * n_p:-n_p] ** 2, axis=0)))
+    assert last <= 1.5 * before
 
 
 def test_fractional_period_continues_the_path(rng):

@@ -64,6 +64,12 @@ def test_judged_over_the_window_and_holds():
     assert edge["holds"]
     diverged = judge(_history([9.0, 5.0, 3.0, 1.0, 1.0, 1.0, 1.0], diverged_at=5), spec)
     assert not diverged["holds"]
+    # at the noise floor: within HOLD_FLOOR floors at the horizon holds; above it, the ratio
+    # decides; a divergence never holds
+    assert judge(_history([9.0, 5.0, 3.0, 1.0, 1.2, 1.5, 2.0]), spec, 1.0)["holds"]
+    assert not judge(_history([9.0, 5.0, 3.0, 1.0, 1.2, 1.5, 2.01]), spec, 1.0)["holds"]
+    assert not judge(_history([9.0, 5.0, 3.0, 1.0, 1.0, 1.0, 1.0], diverged_at=5), spec,
+                     1.0)["holds"]
     short = judge(_history([9.0, 5.0, 3.0]), spec)
     assert "score_um" not in short and "needs 6" in short["score_note"]
     # the tracking term: w^2 t^2 under the root

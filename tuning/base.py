@@ -45,7 +45,7 @@ from stage_env.envs.engine import (
     params_to_action,
     row_to_params,
 )
-from stage_env.gains import WEIGHT_KEYS, GainSet, NormOptimalWeights
+from stage_env.gains import GainSet, NormOptimalWeights
 from stage_env.lifted import analyze, below_one
 from stage_env.noilc import DENSE_MAX, nominal_factors
 from stage_env.schemes import NORM_OPTIMAL, check_scheme, gain_row
@@ -81,7 +81,7 @@ class CertificateRule:
 def nominal_task(task: Task | str) -> Task:
     """The task as a tuner sees it: truth plant = nominal model (noise kept)."""
     t = load_task(task)
-    return t.with_overrides(truth={"preset": "nominal"})
+    return t.with_nominal_truth()
 
 
 def certify(task: Task | str | Simulator, scheme: str, gains: GainSet,
@@ -179,9 +179,9 @@ def search_to_gains(z: np.ndarray, scheme: str, sim: Simulator) -> GainSet | Nor
     the norm-optimal schemes the weights of the action (``envs.engine.NO_ACTION_SCALES``)."""
     z = np.clip(np.asarray(z, dtype=float), -1.0, 1.0)
     if scheme in NORM_OPTIMAL:
-        row = cap_cutoffs(actions_to_rows(z[None], scheme), scheme, sim.fs_hz)[0]
-        row[WEIGHT_KEYS.index("q_order")] = sim.task.gains_for(scheme).q_order
-        return row_to_params(row, scheme, int(row[-1]))
+        q_order = sim.task.gains_for(scheme).q_order
+        row = cap_cutoffs(actions_to_rows(z[None], scheme, q_order=q_order), scheme, sim.fs_hz)[0]
+        return row_to_params(row, scheme, q_order)
     _, lo, hi = KI_SCALE
     ki = sim.task.feedback.ki * lo * np.expm1(0.5 * (z[-1] + 1.0) * np.log1p(hi / lo))
     q_order = sim.task.gains_for(scheme).q_order

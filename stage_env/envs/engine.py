@@ -133,16 +133,17 @@ def _to_action(kind: str, lo: float, hi: float, v: float, name: str) -> float:
     return float(np.clip(2.0 * t - 1.0, -1.0, 1.0))
 
 
-def actions_to_rows(actions: np.ndarray, scheme: str, ki=(0.0, 0.0)) -> np.ndarray:
+def actions_to_rows(actions: np.ndarray, scheme: str, ki=(0.0, 0.0), q_order: int = 2) -> np.ndarray:
     """The learning engine's parameter rows of actions ``(R, d)``: gain rows
-    (``actions_to_array``) for the PD-type schemes, weight rows (``NormOptimalWeights.row``)
-    for the norm-optimal ones."""
+    (``actions_to_array``, with the law's fixed integral gains ``ki``) for the PD-type schemes,
+    weight rows (``NormOptimalWeights.row``, with the law's fixed Q order ``q_order``) for the
+    norm-optimal ones."""
     if scheme not in NORM_OPTIMAL:
         return actions_to_array(actions, ki)
     a = np.asarray(actions, dtype=float)
     vals = {name: _to_value(kind, lo, hi, a[:, j])
             for j, (name, kind, lo, hi) in enumerate(NO_ACTION_SCALES[scheme])}
-    base = NormOptimalWeights(w_e=1.0, w_c=0.0, w_x=1.0, w_y=1.0, q_order=2).row()
+    base = NormOptimalWeights(w_e=1.0, w_c=0.0, w_x=1.0, w_y=1.0, q_order=q_order).row()
     rows = np.tile(base, (a.shape[0], 1))
     for name, v in vals.items():
         rows[:, WEIGHT_KEYS.index(name)] = v
@@ -370,7 +371,8 @@ class StageEngine:
         (``gains``: their gain rows, ``actions_to_array(actions, self.ki)``, if already known)."""
         idx = np.asarray(idx, dtype=np.int64)
         if self.core.norm_optimal:  # weight rows
-            rows = actions_to_rows(actions, self.scheme) if gains is None else gains.copy()
+            rows = (actions_to_rows(actions, self.scheme, q_order=self.q_order) if gains is None
+                    else gains.copy())
             cap_cutoffs(rows, self.scheme, self.sim.fs_hz)
             out = self.core.step(idx, rows, 0, self._outs.get(len(idx)))
             self._outs[len(idx)] = out

@@ -1,4 +1,4 @@
-"""``stage_env/FlexureStage-v1``: one episode is one learning iteration."""
+"""``stage_env/FlexureStage-v2``: one episode is one learning iteration."""
 
 from __future__ import annotations
 
@@ -114,7 +114,7 @@ class FlexureStageEnv(gym.Env):
     ## Arguments
 
     ```python
-    gymnasium.make("stage_env/FlexureStage-v1", task="circle-200hz", scheme="ilc+nlccilc",
+    gymnasium.make("stage_env/FlexureStage-v2", task="circle-200hz", scheme="ilc+nlccilc",
                    iterations_per_run=30, reward="baseline", render_mode=None,
                    measurement_std_um=None, disturbance_std_v=None, truth=None,
                    baseline="ilc")
@@ -143,6 +143,11 @@ class FlexureStageEnv(gym.Env):
 
     ## Version History
 
+    * v2: the learning laws' Q filter extends the trial's end by the path's period instead of
+      mirroring it (``stage_env.qfilter``: the dynamics of every scheme and of the baseline
+      change), and the task's default gains, the baseline's, come from the design rule that
+      also chooses Q's order (4 on ``circle-200hz``); the spaces and the reward's form are
+      unchanged.
     * v1 also takes the reference laws ``scheme="noilc"`` and ``"ccnoilc"`` (their weights as
       the action) and ``baseline="noilc"`` or ``"ccnoilc"`` (the reward against a
       norm-optimal run); with the defaults (``baseline="ilc"``) the spaces, reward and
@@ -190,8 +195,9 @@ class FlexureStageEnv(gym.Env):
     def action_to_gains(self, action) -> GainSet:
         """The physical gain set of an action (clipped to [-1, 1])."""
         a, _ = check_actions(action, 1, self.action_space.shape[0])
-        return row_to_params(actions_to_rows(a, self.scheme, self.engine.ki)[0], self.scheme,
-                             self.engine.q_order)
+        eng = self.engine
+        return row_to_params(actions_to_rows(a, self.scheme, eng.ki, eng.q_order)[0], self.scheme,
+                             eng.q_order)
 
     def gains_to_action(self, gains: GainSet) -> np.ndarray:
         """The action that maps to ``gains`` (raises ``ValueError`` if a gain is out of range)."""
@@ -238,7 +244,7 @@ class FlexureStageEnv(gym.Env):
         if self.engine.last is None:
             raise RuntimeError("call reset() before step()")
         a, clipped = check_actions(action, 1, self.action_space.shape[0])
-        g = actions_to_rows(a, self.scheme, self.engine.ki)
+        g = actions_to_rows(a, self.scheme, self.engine.ki, self.engine.q_order)
         self._last_gains = row_to_params(g[0], self.scheme, self.engine.q_order)
         return self.engine.step(self._idx, a, g), bool(clipped[0])
 

@@ -1,8 +1,8 @@
 """Native vector environments: all runs of the batch in one engine call per step.
 
-``gymnasium.make_vec("stage_env/FlexureStage-v1", num_envs=64,
+``gymnasium.make_vec("stage_env/FlexureStage-v2", num_envs=64,
 vectorization_mode="vector_entry_point", task=...)`` returns a ``FlexureStageVectorEnv``
-(``FlexureStageRun-v1``: a ``FlexureStageRunVectorEnv``). Sub-environment i behaves exactly as a
+(``FlexureStageRun-v2``: a ``FlexureStageRunVectorEnv``). Sub-environment i behaves exactly as a
 single environment reset with seed ``seed + i`` (same numbers, same order), and resets itself in
 the same step where its episode ends (``AutoresetMode.SAME_STEP``): the step's own observation and
 info are then in ``infos["final_obs"]`` and ``infos["final_info"]``, as Gymnasium's
@@ -36,7 +36,7 @@ from .engine import (
 
 
 class FlexureStageVectorEnv(VectorEnv):
-    """``num_envs`` independent ``FlexureStage-v1`` environments, batched (see the module
+    """``num_envs`` independent ``FlexureStage-v2`` environments, batched (see the module
     docstring and ``FlexureStageEnv`` for the contract). ``render_mode`` must be ``None``."""
 
     metadata = {"autoreset_mode": AutoresetMode.SAME_STEP, "render_modes": []}
@@ -84,8 +84,9 @@ class FlexureStageVectorEnv(VectorEnv):
 
     def action_to_gains(self, action) -> GainSet:
         a, _ = check_actions(action, 1, self.single_action_space.shape[0])
-        return row_to_params(actions_to_rows(a, self.scheme, self.engine.ki)[0], self.scheme,
-                             self.engine.q_order)
+        eng = self.engine
+        return row_to_params(actions_to_rows(a, self.scheme, eng.ki, eng.q_order)[0], self.scheme,
+                             eng.q_order)
 
     def gains_to_action(self, gains: GainSet) -> np.ndarray:
         return params_to_action(gains, self.scheme)
@@ -118,7 +119,7 @@ class FlexureStageVectorEnv(VectorEnv):
         if self._rngs is None:
             raise RuntimeError("call reset() before step()")
         a, clipped = check_actions(actions, self.num_envs, self.single_action_space.shape[0])
-        self._gains = actions_to_rows(a, self.scheme, self.engine.ki)
+        self._gains = actions_to_rows(a, self.scheme, self.engine.ki, self.engine.q_order)
         res = self.engine.step(self._all, a, self._gains)
         obs = res.obs.copy()
         rewards = res.reward.copy()
@@ -144,7 +145,7 @@ class FlexureStageVectorEnv(VectorEnv):
         infos["new_run"] = restart.copy()
         infos["_new_run"] = done.copy()
         final_obs = np.empty(self.num_envs, dtype=object)
-        if done.all():  # FlexureStage-v1: every step (rows of obs, as SyncVectorEnv's arrays)
+        if done.all():  # FlexureStage-v2: every step (rows of obs, as SyncVectorEnv's arrays)
             final_obs[:] = list(obs)
             new_obs = res.obs.copy()
         else:
@@ -189,7 +190,7 @@ class FlexureStageVectorEnv(VectorEnv):
 
 
 class FlexureStageRunVectorEnv(FlexureStageVectorEnv):
-    """``num_envs`` independent ``FlexureStageRun-v1`` environments, batched: every reset of a
+    """``num_envs`` independent ``FlexureStageRun-v2`` environments, batched: every reset of a
     sub-environment starts a new run; a finished run (diverged or ``iterations_per_run`` steps)
     restarts in the same step."""
 

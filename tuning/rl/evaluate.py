@@ -66,7 +66,7 @@ def evaluate_policy(directory: str | Path, task: str | None = None, seeds=EVAL_S
         "schedule_seed0": [dict(zip(WEIGHT_KEYS if pol.scheme in NORM_OPTIMAL else GAIN_NAMES,
                                     map(float, g), strict=True)) for g in ro.gains[:, 0]],
     }
-    doc.update(judge(met, t.score))
+    doc.update(judge(met, t.score, ro.noise_floor_um))
     doc.update(floor_ratio(doc, ro.noise_floor_um))
     gfile = Path(directory) / "gains.json"
     if static and gfile.is_file():

@@ -222,7 +222,7 @@ def rollout(policy: Policy, task: Task | str, seeds, iterations: int | None = No
         a = policy.act(obs)
         if shield is not None:
             a = shield(a)[0]
-        g = actions_to_rows(a, scheme, eng.ki)
+        g = actions_to_rows(a, scheme, eng.ki, eng.q_order)
         gains[k] = g
         res = eng.step(idx, a, g)
         obs = res.obs.copy()

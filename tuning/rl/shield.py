@@ -43,7 +43,7 @@ class Shield:
     """
 
     def __init__(self, task: Task, scheme: str) -> None:
-        nominal = task.with_overrides(truth={"preset": "nominal"})
+        nominal = task.with_nominal_truth()
         self.scheme = scheme
         defaults = task.gains_for(scheme)
         self.ki = getattr(defaults, "ki", (0.0, 0.0))
@@ -61,7 +61,8 @@ class Shield:
         ``robust_peak``, or inf where a frequency grows, ``robust_peak_all`` above 1)."""
         if self.condition is not None:
             return self.condition.peaks(actions_to_array(actions, self.ki), self.scheme, self.q_order)
-        rows = cap_cutoffs(actions_to_rows(actions, self.scheme), self.scheme, self.sim.fs_hz)
+        rows = cap_cutoffs(actions_to_rows(actions, self.scheme, q_order=self.q_order), self.scheme,
+                           self.sim.fs_hz)
         return np.array([norm_optimal_peak(norm_optimal_peaks(
             self.sim, self.scheme, row_to_params(row, self.scheme, self.q_order))) for row in rows])
 
