@@ -17,20 +17,22 @@ import difflib
 from pathlib import Path
 
 from stage_env.atomic import atomic_write
-from stage_env.design import design_gains
+from stage_env.design import design_gains, design_weights
 from stage_env.simulate import Simulator
 from stage_env.tasks import load_task
 
 SPECS = Path(__file__).resolve().parents[1] / "stage_env" / "task_specs"
 NAMED = ("circle-200hz", "circle-5hz", "square")
 SCHEMES = ("ilc", "ilc+ccilc", "ilc+nlccilc")
+WEIGHTS = ("noilc", "ccnoilc")
 MARKER = "# Default gains per scheme"
 HEADER = """# Default gains per scheme: what the design rule gives for this task (stage_env/design.py:
 # PD gains, an integral term, a Q cutoff and order that converge monotonically with a margin for
 # every truth plant of its uncertainty class, ranked by the error predicted after 30 trials, the
 # best-predicted simulated on the nominal model; a test checks that these tables equal the rule's
 # output; python -m benchmarks.default_tables --write regenerates them). They hold over 200
-# iterations on the task's truth plant (README, 'Default gains').
+# iterations on the task's truth plant (README, 'Default gains'). The reference laws' weights
+# (noilc, ccnoilc) are design_weights' (README, 'Reference laws').
 """
 
 
@@ -47,9 +49,10 @@ def tables(name: str) -> str:
     task = load_task(name)
     sim = Simulator(task.with_nominal_truth())
     out = [HEADER]
-    for scheme in SCHEMES:
+    for scheme in SCHEMES + WEIGHTS:
         out.append(f'\n[gains."{scheme}"]\n')
-        for key, v in design_gains(sim, scheme).to_dict().items():
+        params = (design_weights(sim, scheme) if scheme in WEIGHTS else design_gains(sim, scheme))
+        for key, v in params.to_dict().items():
             if key == "tuning":
                 continue
             out.append(f"{key} = {_value(v)}\n")

@@ -59,7 +59,7 @@ import numpy as np
 from .feedback import PIController
 from .gains import GainSet, NormOptimalWeights
 from .plant import NOMINAL_PRESETS, TRUTH_PRESETS, AxisModel, LinearAxisModel, TruthPlant
-from .schemes import SCHEMES
+from .schemes import NORM_OPTIMAL, SCHEMES
 from .score import ScoreSpec
 from .trajectory import Circle, Lissajous, SampledPath, Square, Trajectory
 
@@ -112,7 +112,7 @@ class Task:
     truth: TruthPlant
     noise: NoiseSpec
     feedback: PIController
-    default_gains: dict[str, GainSet] = field(default_factory=dict)
+    default_gains: dict[str, GainSet | NormOptimalWeights] = field(default_factory=dict)
     score: ScoreSpec = field(default_factory=ScoreSpec)
     description: str = ""
     spec: dict = field(default_factory=dict, repr=False, compare=False)
@@ -308,11 +308,14 @@ def task_from_dict(spec: dict, name: str = "custom", base: Path | None = None) -
     gains_sec = spec.get("gains", {})
     if not isinstance(gains_sec, dict):
         raise ValueError("[gains] must be a table of per-scheme tables")
-    defaults: dict[str, GainSet] = {}
+    defaults: dict[str, GainSet | NormOptimalWeights] = {}
     for scheme, g in gains_sec.items():
-        if scheme not in SCHEMES or scheme == "pi":
+        if scheme in NORM_OPTIMAL:  # the reference laws' weights
+            defaults[scheme] = NormOptimalWeights.from_dict(g)
+        elif scheme in SCHEMES and scheme != "pi":
+            defaults[scheme] = GainSet.from_dict(g)
+        else:
             raise ValueError(f"unknown scheme {scheme!r} in [gains]")
-        defaults[scheme] = GainSet.from_dict(g)
 
     return Task(
         name=str(spec.get("name", name)),

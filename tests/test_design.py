@@ -4,7 +4,7 @@ on the named tasks and on tasks the rule has never seen."""
 import numpy as np
 import pytest
 
-from stage_env.design import MARGIN, design_gains, design_ilc
+from stage_env.design import MARGIN, design_gains, design_ilc, design_weights
 from stage_env.lifted import analyze
 from stage_env.score import ScoreSpec
 from stage_env.simulate import Simulator, learning_run
@@ -20,13 +20,16 @@ def _nominal_sim(task):
 
 @pytest.mark.parametrize("name", NAMED)
 def test_named_tasks_hold_the_rules_gains(name):
-    """The [gains] tables of the named tasks are what the rule designs for them, and the rule's
-    robust monotone condition holds with its margin."""
+    """The [gains] tables of the named tasks are what the rules design for them (the PD gains'
+    and the reference laws' weights), and the PD rule's robust monotone condition holds with its
+    margin."""
     task = load_task(name)
     sim = _nominal_sim(task)
     assert design_ilc(sim).robust_peak <= 1.0 - MARGIN
     for scheme in LEARNING:
         assert task.default_gains[scheme] == design_gains(sim, scheme), scheme
+    for scheme in ("noilc", "ccnoilc"):
+        assert task.default_gains[scheme] == design_weights(sim, scheme), scheme
 
 
 def _holds_and_beats_pi(task, scheme, gains=None, seeds=(0,), spec=None):
