@@ -319,6 +319,21 @@ def coupling_matrix(truth: TruthPlant) -> np.ndarray:
     return np.array([[1.0, c], [c, 1.0]])
 
 
+def padded(axis: DiscreteAxis, order: int) -> DiscreteAxis:
+    """``axis`` with ``order - axis.order`` states added that start at 0, are driven by nothing
+    and seen by nothing (``A`` block-diagonal with zeros, ``B`` and ``C`` zero there): the same
+    input-output map at the order of the other axis, so two axes of different orders share one
+    stacked state space."""
+    k = order - axis.order
+    if k < 0:
+        raise ValueError(f"cannot pad an axis of order {axis.order} to {order}")
+    if k == 0:
+        return axis
+    A = np.zeros((order, order))
+    A[: axis.order, : axis.order] = axis.A
+    return DiscreteAxis(A, np.concatenate([axis.B, np.zeros(k)]), np.concatenate([axis.C, np.zeros(k)]))
+
+
 def equilibrium_state(axis: DiscreteAxis, voltage_v: float) -> np.ndarray:
     """Discrete state at rest under a constant input ``voltage_v``: ``x = (I - A)^-1 B u``."""
     return np.linalg.solve(np.eye(axis.order) - axis.A, axis.B * voltage_v)

@@ -24,7 +24,7 @@ from .engine import LearningEngine
 from .feedback import closed_loop, markov_parameters
 from .gains import GainSet, NormOptimalWeights
 from .metrics import DIVERGENCE_LIMIT_UM, DIVERGENCE_LIMIT_V, METRIC_CAP, metrics_rows  # noqa: F401
-from .plant import coupling_matrix, discretise_nominal, discretise_truth, equilibrium_state
+from .plant import coupling_matrix, discretise_nominal, discretise_truth, equilibrium_state, padded
 from .qfilter import PERIODIC_END
 from .records import Outputs, Path, Plant, TrialIO
 from .schemes import NORM_OPTIMAL, check_scheme, gain_row
@@ -86,6 +86,10 @@ class Simulator:
         self.measure = slice(self.n - self.n_measure, self.n)
         truth = task.truth
         axes = discretise_truth(truth, task.nominal, self.fs_hz)
+        # axes of different orders (one with an extra pole) share the kernels' stacked state
+        # space: the lower-order axis gets states that stay 0 (plant.padded)
+        order = max(ax.order for ax in axes)
+        axes = tuple(padded(ax, order) for ax in axes)
         cpl = coupling_matrix(truth)
         c0, c1 = task.feedback.coefficients()
         # At rest at the start point: solve the coupling for the axis outputs, then each axis.

@@ -268,9 +268,12 @@ def test_a_transfer_function_and_a_state_space_model_are_the_same_axis():
         np.testing.assert_allclose(fa, fb, rtol=1e-7)
 
 
-def test_a_third_order_task_runs_through_every_command(tmp_path, capsys):
-    """A third-order nominal model (and truth plant with a mode): evaluate, analyze, tune
-    with cvxpy, the environment and a leaderboard cell."""
+@pytest.mark.parametrize("x_axis", ["third", "mixed"])
+def test_a_third_order_task_runs_through_every_command(tmp_path, capsys, x_axis):
+    """A third-order nominal model (and truth plant with a mode), on both axes or on y beside
+    the paper's second-order x axis (axes of different orders share the kernels' state space,
+    the lower-order one padded with states that stay 0): evaluate, analyze, tune with cvxpy,
+    the environment, its vector form and a leaderboard cell."""
     import gymnasium as gym
 
     import stage_env  # noqa: F401 (registers the environments)
@@ -278,7 +281,9 @@ def test_a_third_order_task_runs_through_every_command(tmp_path, capsys):
     from stage_env.cli import main
 
     lines = ["[trajectory]", 'kind = "circle"', "freq_hz = 150.0", "periods = 4",
-             "[nominal.x]", f"num = {THIRD_ORDER['num']}", f"den = {THIRD_ORDER['den']}",
+             *(["[nominal.x]", f"num = {THIRD_ORDER['num']}", f"den = {THIRD_ORDER['den']}"]
+               if x_axis == "third" else
+               ["[nominal.x]", "theta0 = 1546000.0", "theta1 = 10340000.0", "theta2 = 9463.0"]),
              "[nominal.y]", f"num = {THIRD_ORDER['num']}", f"den = {THIRD_ORDER['den']}",
              "[truth]", 'preset = "nominal"', "gain_scale_x = 1.1", "coupling = 0.01",
              "flexible_mode_hz = 2500.0"]
@@ -302,6 +307,11 @@ def test_a_third_order_task_runs_through_every_command(tmp_path, capsys):
     obs, _ = env.reset(seed=0)
     obs, r, *_ = env.step(env.action_space.sample())
     assert np.all(np.isfinite(obs)) and np.isfinite(r)
+    venv = gym.make_vec("stage_env/FlexureStage-v2", num_envs=2, task=str(path),
+                        vectorization_mode="vector_entry_point")
+    venv.reset(seed=0)
+    obs, r, *_ = venv.step(np.zeros((2, venv.single_action_space.shape[0]), dtype=np.float32))
+    assert np.all(np.isfinite(obs)) and np.all(np.isfinite(r))
     cell = run_cell(str(path), "ilc", 0, None, None, {"gain+15%": {"preset": "nominal",
                                                                     "gain_scale_x": 1.15}})
     assert "error" not in cell, cell.get("error")
