@@ -123,12 +123,33 @@ class Trajectory:
         """Unit left normal of the reference at each sample ``(2, N + 1)`` (Koren's K_x, K_y).
 
         The tangent is the central difference of the periodic reference, so on a circle it is
-        exact and at a square's corner it is the bisector.
+        exact and at a square's corner it is the bisector. Where the reference stops (a
+        Lissajous figure whose axes turn at the same instant: the central difference is 0), the
+        one-sided difference forward, else backward, gives the line the path turns back along;
+        at a dwell (no motion on either side) the normal of the last sample that moves.
         """
         k = np.arange(int(periods) * self.period_samples + 1)
+        here = self.positions(k)
         t = self.positions(k + 1) - self.positions(k - 1)
-        t /= np.linalg.norm(t, axis=0, keepdims=True)
+        for other in (self.positions(k + 1) - here, here - self.positions(k - 1)):
+            still = _still(t)
+            t[:, still] = other[:, still]
+        still = _still(t)
+        if still.all():
+            raise ValueError("the path does not move")
+        if still.any():  # a dwell: the last moving sample's direction (cyclically)
+            moving = np.flatnonzero(~still)
+            last = np.searchsorted(moving, np.arange(t.shape[1]), side="right") - 1
+            t = t[:, moving[last]]  # index -1 (before the first move) wraps to the last one
+        t = t / np.linalg.norm(t, axis=0, keepdims=True)
         return np.stack([-t[1], t[0]])
+
+
+def _still(t: np.ndarray) -> np.ndarray:
+    """Samples whose difference vectors ``t (2, n)`` are zero to rounding (relative to the
+    largest)."""
+    size = np.linalg.norm(t, axis=0)
+    return size <= 1e-12 * max(float(size.max()), 1e-300)
 
 
 @dataclass(frozen=True)
@@ -253,6 +274,9 @@ class Polyline(Trajectory):
         at_end = tj >= 1.0
         tang[at_start] += self._t[(seg_i[at_start] - 1) % m]
         tang[at_end] += self._t[(seg_i[at_end] + 1) % m]
+        # at a vertex where the path turns back on itself the two tangents cancel: the segment's
+        back = np.linalg.norm(tang, axis=1) < 1e-9
+        tang[back] = self._t[seg_i[back]]
         tang /= np.linalg.norm(tang, axis=1, keepdims=True)
         return p.T, np.stack([-tang[:, 1], tang[:, 0]])
 

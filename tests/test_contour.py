@@ -110,3 +110,33 @@ def test_vector_lane_circle_kernel_equals_the_scalar_kernel_bit_for_bit(rng):
         for a, b in zip(*outs, strict=True):
             np.testing.assert_array_equal(a, b)
             np.testing.assert_array_equal(np.signbit(a), np.signbit(b))
+
+
+def test_a_path_that_stops_has_finite_normals_and_a_finite_cross_coupled_analysis():
+    """A 150/100 Hz Lissajous figure of phase pi/4 stops where both axes turn at the same
+    instant (the central difference is 0 there, and the path turns back along a line): the
+    reference normal is a unit vector at every sample, the contour direction of points near the
+    turn is finite, and the lifted analysis of the cross-coupled law (whose operator carries the
+    normal) gives finite radii below 1 with no ARPACK note."""
+    from stage_env.lifted import analyze
+    from stage_env.tasks import task_from_dict
+
+    path = Lissajous(freq_x_hz=150.0, freq_y_hz=100.0, phase_rad=np.pi / 4)
+    k = path.reference_normal(2)
+    np.testing.assert_allclose(np.linalg.norm(k, axis=0), 1.0, rtol=1e-12)
+    ref = path.reference(2)
+    stops = np.flatnonzero(np.linalg.norm(np.roll(ref, -1, 1) - np.roll(ref, 1, 1), axis=0) < 1e-9)
+    assert len(stops) >= 2  # the figure does stop
+    # there the normal is across the line the path turns back along, not rounding's direction
+    step = np.roll(ref, -1, 1)[:, stops] - ref[:, stops]
+    cos = np.abs(np.sum(k[:, stops] * step, axis=0)) / np.linalg.norm(step, axis=0)
+    assert cos.max() < 1e-6, cos
+    near = ref[:, stops] + 1e-3 * k[:, stops]
+    ce = contour_error(path, near)
+    assert np.all(np.isfinite(ce.direction)) and np.all(np.isfinite(ce.eps))
+    task = task_from_dict({"trajectory": {"kind": "lissajous", "freq_x_hz": 150.0, "freq_y_hz": 100.0,
+                                          "phase_rad": np.pi / 4, "periods": 1}})
+    a = analyze(task, "ilc+nlccilc")
+    assert not a.get("notes"), a.get("notes")
+    for key in ("rho", "rho_upper_gain", "norm2", "norm2_robust"):
+        assert np.isfinite(a[key]) and a[key] < 1.0, (key, a[key])
