@@ -31,8 +31,11 @@ paper: $(VENV)/.tune
 lint: $(VENV)/.installed
 	$(VENV)/bin/ruff check .
 
+# the suite on two worker processes (pytest-xdist): the machine's two cores
+TEST_WORKERS ?= 2
+
 test: $(VENV)/.installed lint
-	$(PY) -m pytest -q
+	$(PY) -m pytest -q -n $(TEST_WORKERS)
 
 speed: $(VENV)/.installed
 	$(PY) -m benchmarks.speed
