@@ -136,13 +136,17 @@ class Task:
         """A copy whose truth plant is the nominal model itself: the ``[truth]`` section replaced
         by ``preset = "nominal"`` (its other keys dropped, unlike ``with_overrides``, which
         would keep them); what the design rule and the tuners simulate."""
-        spec = {k: dict(v) if isinstance(v, dict) else v for k, v in self.spec.items()}
+        spec = self._spec_copy()
         spec["truth"] = {"preset": "nominal"}
         return task_from_dict(spec, name=self.name)
 
+    def _spec_copy(self) -> dict:
+        """The spec with each section copied, to change without touching this task's."""
+        return {k: dict(v) if isinstance(v, dict) else v for k, v in self.spec.items()}
+
     def with_overrides(self, **sections: dict[str, Any]) -> Task:
         """A copy with TOML-style overrides, e.g. ``with_overrides(noise={"seed": 3})``."""
-        spec = {k: dict(v) if isinstance(v, dict) else v for k, v in self.spec.items()}
+        spec = self._spec_copy()
         for sec, vals in sections.items():
             if sec not in _SECTIONS:
                 raise ValueError(f"unknown task section {sec!r}")

@@ -4,7 +4,7 @@ on the named tasks and on tasks the rule has never seen."""
 import numpy as np
 import pytest
 
-from stage_env.design import MARGIN, design_gains, design_ilc, design_weights
+from stage_env.design import MARGIN, design_ilc, design_weights, split_gains
 from stage_env.lifted import analyze
 from stage_env.score import ScoreSpec
 from stage_env.simulate import Simulator, learning_run
@@ -25,9 +25,10 @@ def test_named_tasks_hold_the_rules_gains(name):
     margin."""
     task = load_task(name)
     sim = _nominal_sim(task)
-    assert design_ilc(sim).robust_peak <= 1.0 - MARGIN
+    design = design_ilc(sim)  # what design_gains splits for each scheme, designed once here
+    assert design.robust_peak <= 1.0 - MARGIN
     for scheme in LEARNING:
-        assert task.default_gains[scheme] == design_gains(sim, scheme), scheme
+        assert task.default_gains[scheme] == split_gains(design.gains, scheme), scheme
     for scheme in ("noilc", "ccnoilc"):
         assert task.default_gains[scheme] == design_weights(sim, scheme), scheme
 
