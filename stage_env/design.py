@@ -69,11 +69,16 @@ MODE_DAMPING = 0.01
 MARGIN = 0.02
 #: the candidates: kp, kd as multiples of the feedback's kp; ki as a multiple of its ki; Q cutoff
 #: and Q order (with ``qfilter.PERIODIC_END`` a fourth-order Q at 600-800 Hz holds the robust
-#: condition on ``circle-200hz`` and leaves 5-10x less error than second order at 1200 Hz: the
-#: candidates to add with it)
+#: condition on ``circle-200hz`` and leaves 5-10x less error than second order at 1200 Hz). kd
+#: reaches 24 because the process sensitivity rolls off like a second-order plant above the
+#: loop's crossover: a large derivative term keeps ``L P`` near 1 up to Q's cutoff, and the
+#: fourth-order Q's steep edge keeps ``|Q| W |L P|`` small at the unmodelled mode. The rule
+#: chooses kd 12-16 on the named tasks (interior points: 24 passes the condition and loses),
+#: which halves the ranked score on ``square`` against kd <= 5 (truth plant, seeds 101-103:
+#: 9.2 -> 5.0 nm) and lowers it by a quarter on ``circle-200hz`` (3.6 -> 2.6 nm)
 CANDIDATES = {
     "kp": (0.5, 1.0, 2.0, 4.0),
-    "kd": (0.0, 2.0, 5.0),
+    "kd": (0.0, 2.0, 5.0, 8.0, 12.0, 16.0, 24.0),
     "ki": (0.05, 0.1, 1.0 / 6.0, 1.0 / 3.0),
     "q_cutoff_hz": (600.0, 800.0, 1200.0, 1800.0),
     "q_order": (2, 4),
