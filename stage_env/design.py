@@ -87,9 +87,10 @@ CANDIDATES = {
 #: task's gauge noise, ``score.horizon`` iterations) before it chooses: the frequency-domain
 #: prediction does not see the start-of-trial transient that the integral term carries along the
 #: trial, trial after trial (a wave that crosses the window some 20-60 iterations in and sets the
-#: ranked score); on ``circle-200hz`` the ten best-predicted candidates hold the best simulated
-#: ones, whose ranked scores differ by 4x
-SIMULATED = 8
+#: ranked score), nor a first learned trial worse than PI's (on ``circle-200hz`` 6 of the 8
+#: best-predicted gain sets score up to 1.6x the PI trial in their first iterations; with 16
+#: the rule finds one that does not, and of a better ranked score: 2.54 nm on the truth plant)
+SIMULATED = 16
 #: the share of the designed PD learning given to the contour error (cross-coupled schemes)
 CC_SHARE = 0.1
 #: the nonlinear gain's height and threshold of the designed ``ilc+nlccilc`` gains
@@ -249,26 +250,30 @@ def predicted_error(e0: np.ndarray, q: tuple, lp: list, sigma: float, iteration:
     return float(np.sqrt(err2))
 
 
-def simulated_score(nominal, scheme: str, params) -> tuple[bool, float]:
-    """Whether ``params`` fail to hold and their ranked score (``score.judge``: the worst trial
-    from ``score.iteration`` to ``score.horizon``) on ``nominal``, a ``Simulator`` whose truth
-    plant is the task's nominal model, with the task's gauge noise (seed 0): what the rule can
-    know of the transient before it chooses. Sorting by it puts the candidates that hold first
-    (a diverged run: ``(True, inf)``)."""
+def simulated_score(nominal, scheme: str, params) -> tuple[bool, bool, float]:
+    """Whether ``params`` fail to hold, whether a trial after the first scores worse than the
+    PI-only first trial (``score.judge``'s history: learning that leaves the stage worse than no
+    learning, for a while), and their ranked score (the worst trial from ``score.iteration`` to
+    ``score.horizon``) on ``nominal``, a ``Simulator`` whose truth plant is the task's nominal
+    model, with the task's gauge noise (seed 0): what the rule can know of the transient before
+    it chooses. Sorting by it puts the candidates that hold first, and of those the ones that
+    never do worse than PI (a diverged run: ``(True, True, inf)``)."""
     from .simulate import learning_run
 
     h = learning_run(nominal.task, scheme, params, iterations=nominal.task.score.horizon,
                      seeds=[0], sim=nominal)
     if bool(h.diverged.any()):
-        return (True, float("inf"))
+        return (True, True, float("inf"))
     j = h.judge()
-    return (not j["holds"], float(j["score_um"]))
+    history = np.asarray(j["score_history_um"])
+    return (not j["holds"], bool(history[1:].max() > history[0]), float(j["score_um"]))
 
 
 def _choose(sim, scheme: str, ranked: list) -> int:
     """The index of the rule's choice in ``ranked`` (candidates sorted by predicted error, their
     parameters last in each entry): the first without ``SIMULATED``, else the one of least
-    ``simulated_score`` among the ``SIMULATED`` first (the earlier of equals)."""
+    ``simulated_score`` among the ``SIMULATED`` first (those that hold and never score worse
+    than the PI trial first; the earlier of equals)."""
     if not SIMULATED:
         return 0
     from .simulate import Simulator
@@ -281,7 +286,8 @@ def _choose(sim, scheme: str, ranked: list) -> int:
 def design_ilc(sim, iteration: int = 30) -> Design:
     """The rule for plain ILC on ``sim``'s nominal model (a ``Simulator``): the candidates that
     meet the robust condition, ranked by the predicted error after ``iteration`` trials; of the
-    ``SIMULATED`` best, the one of least ``simulated_score`` (those that hold first)."""
+    ``SIMULATED`` best, the one of least ``simulated_score`` (those that hold and never score
+    worse than the PI trial first)."""
     fb = sim.task.feedback
     fs = sim.path.fs_hz
     w_h, e0 = _pi_harmonics(sim)

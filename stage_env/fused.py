@@ -5,7 +5,7 @@ trials, contour errors and window metrics of every run, the runs spread over thr
 ``stage_env.records``) does what ``LearningEngine``'s batch path does by separate calls, with the
 same arithmetic in the same order, run by run: the update of each run's learned input
 (``schemes.update_row``; and of its lockstep ILC baseline's where ``laws.paired``) and its
-zero-phase Q filter (``qfilter.filtfilt_row``; 8 rows at a time for second-order Q), the gauge
+zero-phase Q filter (``qfilter.filtfilt_row``; 8 rows at a time for Q of order 2 or 4), the gauge
 noise and disturbance drawn from the run's own PCG64 state words
 (``seeding.pcg64_standard_normal``: NumPy's numbers; agent and baseline share them), the
 trials (``trial._trial_loop``), the exact contour error of the agent's measured positions
@@ -38,7 +38,7 @@ from .metrics import (
     _measured_metrics_c,
     _trial_metrics_c,
 )
-from .qfilter import biquad, butter_rows, extend, filtfilt_row, pad_length, tail_length
+from .qfilter import biquad, butter_rows, extend, filtfilt_row, pad_length, quartic, tail_length
 from .records import TrialIO
 from .schemes import update_row
 from .seeding import HAVE_PCG64_KERNEL
@@ -50,20 +50,25 @@ PATH_CIRCLE = 0
 PATH_SQUARE = 1
 #: Batches of at least this many runs are spread over threads.
 PARALLEL_MIN_RUNS = 4
+#: The 8-lane Q filter runs all 16 rows of a group, real or not, at the cost of about 5-6 rows
+#: one by one (n = 500, a periodic tail: 123 us against 23 us a row for order 4, 90 against 15
+#: for order 2): a group with fewer trials than this filters its rows one by one.
+LANE_Q_MIN_TRIALS = 3
 
 _inline = numba.njit(cache=True, nogil=True, inline="always")
 _compiled = numba.njit(cache=True, nogil=True)
 
 
-def _filtfilt16_order2(coef, left, tails, period, x, ext, out):
-    """``qfilter.filtfilt_row`` of the 16 rows of ``x (16, N)`` for second-order filters, row
-    ``i`` with ``coef[:, i]`` = (b0, b1, b2, a1, a2, zi0, zi1) and the extension ``(left,
-    tails[i], period)``: the rows as two vectors of 8 lanes, each lane with the arithmetic of
-    ``filtfilt_row`` in its order, so the same numbers bit for bit (``ext``: scratch (16, N +
-    left + max(tails))). Every row is extended to the longest tail (the periodic extension of a
-    shorter one is the same samples, and a mirrored end has one length for all); a lane's
-    backward pass starts where its own extension ends. Writes ``out (16, N)``: the backward
-    pass's samples of the trial, as they come."""
+def _filtfilt16(coef, order, left, tails, period, x, ext, out):
+    """``qfilter.filtfilt_row`` of the 16 rows of ``x (16, N)`` for filters of ``order`` 2 or 4,
+    row ``i`` with ``coef[:, i]`` = (b0 ... b_order, a1 ... a_order, zi0 ... zi_order-1) and the
+    extension ``(left, tails[i], period)``: the rows as two vectors of 8 lanes, each lane with
+    the arithmetic of ``filtfilt_row`` in its order (``qfilter.biquad``, ``qfilter.quartic``),
+    so the same numbers bit for bit (``ext``: scratch (16, N + left + max(tails))). Every row
+    is extended to the longest tail (the periodic extension of a shorter one is the same
+    samples, and a mirrored end has one length for all); a lane's backward pass starts where its
+    own extension ends. Writes ``out (16, N)``: the backward pass's samples of the trial, as
+    they come."""
     n = x.shape[1]
     longest = 0
     for r in range(16):
@@ -74,18 +79,42 @@ def _filtfilt16_order2(coef, left, tails, period, x, ext, out):
     for r in range(16):
         extend(x[r], (left, longest, period), ext[r])
         starts[r] = float(left + n + tails[r] - 1)
+    four = order == 4
     ea, eb = ext[0:8], ext[8:16]
     lo, hi = coef[:, 0:8], coef[:, 8:16]
-    b0a, b1a, b2a, a1a, a2a = load8(lo[0]), load8(lo[1]), load8(lo[2]), load8(lo[3]), load8(lo[4])
-    b0b, b1b, b2b, a1b, a2b = load8(hi[0]), load8(hi[1]), load8(hi[2]), load8(hi[3]), load8(hi[4])
-    zia0, zia1, zib0, zib1 = load8(lo[5]), load8(lo[6]), load8(hi[5]), load8(hi[6])
+    m = order
+    # per lane vector (rows 0-7: a, 8-15: b) the numerator (m + 1), a1 ... am and zi (m); order
+    # 2 keeps its numbers in the first three, two and two entries of the order-4 tuples (the
+    # rest zero, unused)
+    zero = splat8(0.0)
+    ba = (load8(lo[0]), load8(lo[1]), load8(lo[2]), zero, zero)
+    bb = (load8(hi[0]), load8(hi[1]), load8(hi[2]), zero, zero)
+    aa = (load8(lo[m + 1]), load8(lo[m + 2]), zero, zero)
+    ab = (load8(hi[m + 1]), load8(hi[m + 2]), zero, zero)
+    ia = (load8(lo[2 * m + 1]), load8(lo[2 * m + 2]), zero, zero)
+    ib = (load8(hi[2 * m + 1]), load8(hi[2 * m + 2]), zero, zero)
+    if four:
+        ba = (ba[0], ba[1], ba[2], load8(lo[3]), load8(lo[4]))
+        bb = (bb[0], bb[1], bb[2], load8(hi[3]), load8(hi[4]))
+        aa = (aa[0], aa[1], load8(lo[m + 3]), load8(lo[m + 4]))
+        ab = (ab[0], ab[1], load8(hi[m + 3]), load8(hi[m + 4]))
+        ia = (ia[0], ia[1], load8(lo[2 * m + 3]), load8(lo[2 * m + 4]))
+        ib = (ib[0], ib[1], load8(hi[2 * m + 3]), load8(hi[2 * m + 4]))
     sa = column8(ea, 0)
     sb = column8(eb, 0)
-    za0, za1 = zia0 * sa, zia1 * sa
-    zb0, zb1 = zib0 * sb, zib1 * sb
+    za = (ia[0] * sa, ia[1] * sa, ia[2] * sa, ia[3] * sa)
+    zb = (ib[0] * sb, ib[1] * sb, ib[2] * sb, ib[3] * sb)
     for k in range(ln):  # forward over the extended rows, in place
-        ya, za0, za1 = biquad(b0a, b1a, b2a, a1a, a2a, column8(ea, k), za0, za1)
-        yb, zb0, zb1 = biquad(b0b, b1b, b2b, a1b, a2b, column8(eb, k), zb0, zb1)
+        sa = column8(ea, k)
+        sb = column8(eb, k)
+        if four:
+            ya, za = quartic(ba, aa, sa, za)
+            yb, zb = quartic(bb, ab, sb, zb)
+        else:
+            ya, za0, za1 = biquad(ba[0], ba[1], ba[2], aa[0], aa[1], sa, za[0], za[1])
+            yb, zb0, zb1 = biquad(bb[0], bb[1], bb[2], ab[0], ab[1], sb, zb[0], zb[1])
+            za = (za0, za1, za[2], za[3])
+            zb = (zb0, zb1, zb[2], zb[3])
         store_column8(ea, k, ya)
         store_column8(eb, k, yb)
     oa, ob = out[0:8], out[8:16]
@@ -95,12 +124,18 @@ def _filtfilt16_order2(coef, left, tails, period, x, ext, out):
         kv = splat8(float(k))
         sa = column8(ea, k)
         sb = column8(eb, k)
-        za0 = select_ge8(kv, st_a, zia0 * sa, za0)
-        za1 = select_ge8(kv, st_a, zia1 * sa, za1)
-        zb0 = select_ge8(kv, st_b, zib0 * sb, zb0)
-        zb1 = select_ge8(kv, st_b, zib1 * sb, zb1)
-        ya, za0, za1 = biquad(b0a, b1a, b2a, a1a, a2a, sa, za0, za1)
-        yb, zb0, zb1 = biquad(b0b, b1b, b2b, a1b, a2b, sb, zb0, zb1)
+        za = (select_ge8(kv, st_a, ia[0] * sa, za[0]), select_ge8(kv, st_a, ia[1] * sa, za[1]),
+              select_ge8(kv, st_a, ia[2] * sa, za[2]), select_ge8(kv, st_a, ia[3] * sa, za[3]))
+        zb = (select_ge8(kv, st_b, ib[0] * sb, zb[0]), select_ge8(kv, st_b, ib[1] * sb, zb[1]),
+              select_ge8(kv, st_b, ib[2] * sb, zb[2]), select_ge8(kv, st_b, ib[3] * sb, zb[3]))
+        if four:
+            ya, za = quartic(ba, aa, sa, za)
+            yb, zb = quartic(bb, ab, sb, zb)
+        else:
+            ya, za0, za1 = biquad(ba[0], ba[1], ba[2], aa[0], aa[1], sa, za[0], za[1])
+            yb, zb0, zb1 = biquad(bb[0], bb[1], bb[2], ab[0], ab[1], sb, zb[0], zb[1])
+            za = (za0, za1, za[2], za[3])
+            zb = (zb0, zb1, zb[2], zb[3])
         if left <= k < left + n:
             store_column8(oa, k - left, ya)
             store_column8(ob, k - left, yb)
@@ -139,7 +174,8 @@ def _group_q(laws, j0, m, tp, q, v, uff, lanes):
     into ``uff``: trial row ``t`` of run ``t // tp`` with the run's Q (``q (runs, 3, order +
     1)``, the extension of its cutoff, ``qfilter.q_ends``) or, for a baseline row, the
     baseline's; with ``lanes`` (a group of 8 trial rows) all 16 rows at once when every filter
-    is second order (``_filtfilt16_order2``), else row by row."""
+    is of order 2 or 4 (``_filtfilt16``) and the group has ``LANE_Q_MIN_TRIALS`` real trials,
+    else row by row."""
     n = v.shape[2]
     order = laws.q_order
     left = pad_length(order)
@@ -147,26 +183,26 @@ def _group_q(laws, j0, m, tp, q, v, uff, lanes):
     tails = np.empty(m, dtype=np.int64)
     for run in range(m):
         tails[run] = tail_length(laws.g[j0 + run, 4], order, laws.fs) if period > 0 else left
-    if lanes and order == 2 and (not laws.paired or (laws.bqzi.shape[0] == 2
-                                                      and laws.bqends[0] == left)):
-        coef = np.empty((7, 16))
+    if (lanes and tp * m >= LANE_Q_MIN_TRIALS and order in (2, 4)
+            and (not laws.paired or (laws.bqzi.shape[0] == order and laws.bqends[0] == left))):
+        coef = np.empty((3 * order + 1, 16))
         rows_tail = np.empty(16, dtype=np.int64)
         for c in range(16):
             trial = c // 2
             run = min(trial // tp, m - 1)
             base = tp == 2 and trial % 2 == 1
             rows_tail[c] = int(laws.bqends[1]) if base else tails[run]
-            for i in range(3):
+            for i in range(order + 1):
                 coef[i, c] = laws.bqb[i] if base else q[run, 0, i]
-            for i in range(2):
-                coef[3 + i, c] = laws.bqa[i + 1] if base else q[run, 1, i + 1]
-                coef[5 + i, c] = laws.bqzi[i] if base else q[run, 2, i]
+            for i in range(order):
+                coef[order + 1 + i, c] = laws.bqa[i + 1] if base else q[run, 1, i + 1]
+                coef[2 * order + 1 + i, c] = laws.bqzi[i] if base else q[run, 2, i]
         longest = 0
         for c in range(16):
             if rows_tail[c] > longest:
                 longest = rows_tail[c]
         ext = np.empty((16, n + left + longest))
-        _filtfilt16_c(coef, left, rows_tail, period, v.reshape(16, n), ext, uff.reshape(16, n))
+        _filtfilt16_c(coef, order, left, rows_tail, period, v.reshape(16, n), ext, uff.reshape(16, n))
         return
     base_ends = (int(laws.bqends[0]), int(laws.bqends[1]), laws.bqends[2])
     longest = base_ends[0] + base_ends[1]
@@ -378,7 +414,7 @@ def _fused_parallel_loop(nthreads, plant, path, laws, noise, state, batch, out, 
     _settle_c(batch, out, flags, state, held)
 
 
-_filtfilt16_c = _compiled(_filtfilt16_order2)
+_filtfilt16_c = _compiled(_filtfilt16)
 _run_inputs_c = _compiled(_run_inputs)
 _group_q_c = _compiled(_group_q)
 _run_outputs_c = _compiled(_run_outputs)

@@ -35,7 +35,8 @@ Numbers returned by ``analyze`` (plain floats, or None where not computed or not
 Routes: ``dense`` forms M and calls LAPACK (small N); ``matrix-free`` applies M and M^T as
 filters (O(N) each) and uses ARPACK (scipy.sparse.linalg ``eigs`` on ``M^RHO_POWER`` for the
 radius, ``eigsh`` on Gram operators for the norms), with a residual check. ``route="auto"``
-picks dense for N <= 1000 samples per axis. Above ``ARPACK_HUGE``
+picks dense for N <= 100 samples per axis, matrix-free with the dense route as its fallback
+(where ARPACK leaves a number unresolved) up to 1000, matrix-free above. Above ``ARPACK_HUGE``
 unknowns (2N > 32,000: trials longer than 0.8 s) the matrix-free route bounds the radius first
 (``rho_bound``) and runs Arnoldi only where the bound does not certify; its norms are computed to
 ``ARPACK_TOL_HUGE`` (1e-6).
@@ -56,7 +57,14 @@ from .schemes import check_scheme, learning_response
 from .simulate import Simulator
 from .tasks import Task
 
+#: ``route="auto"``: the dense route up to ``DENSE_ONLY_SAMPLES`` samples per axis (M of 200 x
+#: 200 costs milliseconds); up to ``DENSE_MAX_SAMPLES`` the matrix-free one, with the dense one
+#: where ARPACK leaves a number unresolved (on circle-200hz, 500 samples, the dense eigenvalues
+#: of M take 1.2 s each and Arnoldi 0.1 s, to 1e-14); above, matrix-free only
+DENSE_ONLY_SAMPLES = 100
 DENSE_MAX_SAMPLES = 1000
+#: the note of a lazy result (``norms="if_stable"``) whose radius fails: not a failure of ARPACK
+LAZY_NOTE = "norms not computed"
 ARPACK_TOL = 1e-10
 #: above this dimension of M, ``rho`` and the norms are computed to ARPACK_TOL_LARGE (the
 #: norms' Gram operators have clustered tops too: ||Q|| has many singular values near 1); for
@@ -661,10 +669,18 @@ def analyze(
     sim = task if isinstance(task, Simulator) else Simulator(task)
     check_scheme(scheme)
     gains = gains or sim.task.gains_for(scheme)
-    if route == "auto":
-        route = "dense" if sim.n <= DENSE_MAX_SAMPLES else "matrix-free"
-    if route not in ("dense", "matrix-free"):
+    if route not in ("auto", "dense", "matrix-free"):
         raise ValueError(f"route must be 'auto', 'dense' or 'matrix-free', got {route!r}")
+    if route == "auto":
+        if sim.n <= DENSE_ONLY_SAMPLES:
+            route = "dense"
+        elif sim.n > DENSE_MAX_SAMPLES:
+            route = "matrix-free"
+        else:  # matrix-free unless ARPACK leaves a number unresolved: then the exact one
+            res = analyze(sim, scheme, gains, "matrix-free", norms)
+            if not [n for n in res.get("notes", []) if not n.startswith(LAZY_NOTE)]:
+                return res
+            route = "dense"
     ls = LiftedSystem(sim, scheme, gains)
     alpha = gains.alpha if scheme == "ilc+nlccilc" else 0.0
     fb, fbc = freq_bounds(ls)
@@ -732,7 +748,7 @@ def analyze(
         stable = below_one(out, "rho") and below_one(out, "rho_upper_gain")
         if lazy and not stable:
             out["norm2"] = out["norm2_robust"] = None
-            out["notes"] = notes + ["norms not computed: the spectral radius condition fails"]
+            out["notes"] = notes + [LAZY_NOTE + ": the spectral radius condition fails"]
             return out
 
         def norm_or_none(op, what, k=None):

@@ -21,10 +21,12 @@ A trial of one period extends from its own start. The extension is linear, so th
 
 Kernels (compiled with Numba; each with its plain-Python loop beside it, ``*_loop``, which the
 tests hold it to): ``extend`` / ``extend_adjoint`` (the extension; ``tail_point``, where it
-reads), ``biquad`` (one sample of a second-order section), ``iir_rows`` (lfilter of rows,
-forward or backward, any order: the one IIR recursion), ``filtfilt_row`` (one row, the whole
-zero-phase filter), ``butter_rows`` (``scipy.signal.butter`` and ``lfilter_zi`` for many
-cutoffs) and ``tail_length``.
+reads), ``biquad`` and ``quartic`` (one sample of a second- and a fourth-order filter, the
+steps of ``iir_rows`` for those orders, written generically so that the fused step's 8-lane
+filter runs them on vectors), ``iir_rows`` (lfilter of rows, forward or backward, any order:
+the one IIR recursion), ``filtfilt_row`` (one row, the whole zero-phase filter),
+``butter_rows`` (``scipy.signal.butter`` and ``lfilter_zi`` for many cutoffs) and
+``tail_length``.
 """
 
 from __future__ import annotations
@@ -185,6 +187,19 @@ def _biquad_loop(b0, b1, b2, a1, a2, x, z0, z1):
 biquad = _inline(_biquad_loop)
 
 
+def _quartic_loop(b, a, x, z):
+    """One sample of a fourth-order filter in direct form II transposed (a0 = 1): numerator
+    ``b = (b0, ..., b4)``, denominator ``a = (a1, ..., a4)``, input ``x``, state ``z = (z0, ...,
+    z3)``; returns ``(y, z')`` with the arithmetic of ``iir_rows`` for order 4, in its order.
+    Generic like ``biquad``."""
+    y = b[0] * x + z[0]
+    return y, (b[1] * x + z[1] - a[0] * y, b[2] * x + z[2] - a[1] * y,
+               b[3] * x + z[3] - a[2] * y, b[4] * x - a[3] * y)
+
+
+quartic = _inline(_quartic_loop)
+
+
 def _iir_rows_loop(b, a, zi, x, out, backward):
     """lfilter (direct form II transposed, a[0] = 1) of each row of ``x (R, L)``, row r with
     ``b[r], a[r]`` from the state ``zi[r] * x[r, first]`` (zeros: from rest), run forward or
@@ -258,6 +273,19 @@ def _filtfilt_row_loop(b, a, zi, ends, x, ext, z, out):
     for direction in range(2):
         start = ln - 1 if direction == 1 else 0
         x0 = ext[start]
+        if m == 4:  # the same steps with the state in registers (about 2x faster)
+            num, den = (b[0], b[1], b[2], b[3], b[4]), (a[1], a[2], a[3], a[4])
+            s4 = (zi[0] * x0, zi[1] * x0, zi[2] * x0, zi[3] * x0)
+            for j in range(ln):
+                k = ln - 1 - j if direction == 1 else j
+                ext[k], s4 = quartic(num, den, ext[k], s4)
+            continue
+        if m == 2:
+            z0, z1 = zi[0] * x0, zi[1] * x0
+            for j in range(ln):
+                k = ln - 1 - j if direction == 1 else j
+                ext[k], z0, z1 = biquad(b[0], b[1], b[2], a[1], a[2], ext[k], z0, z1)
+            continue
         for i in range(m):
             z[i] = zi[i] * x0
         for j in range(ln):

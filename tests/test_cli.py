@@ -48,7 +48,7 @@ def test_analyze_json(capsys):
     assert code == 0
     for k in ("rho", "rho_upper_gain", "norm2", "norm2_robust", "freq_bound", "size"):
         assert k in d
-    assert d["size"] == 1000 and d["route"] == "dense"
+    assert d["size"] == 1000 and d["route"] == "matrix-free"  # auto: Arnoldi resolved it
 
 
 @pytest.mark.parametrize(

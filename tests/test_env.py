@@ -15,7 +15,7 @@ import stage_env  # noqa: F401 - registers the environments
 from stage_env.qfilter import ZeroPhaseLowpass, butter_lowpass_batch, filtfilt_rows
 from stage_env.simulate import learning_run
 
-IDS = ["stage_env/FlexureStage-v2", "stage_env/FlexureStageRun-v2"]
+IDS = ["stage_env/FlexureStage-v3", "stage_env/FlexureStageRun-v3"]
 
 
 @pytest.mark.parametrize("env_id", IDS)
@@ -39,7 +39,7 @@ def test_gymnasium_and_sb3_checkers_pass_without_warnings(env_id):
 
 def test_make_by_module_prefix_without_prior_import():
     code = (
-        "import gymnasium as gym; env = gym.make('stage_env:FlexureStage-v2'); "
+        "import gymnasium as gym; env = gym.make('stage_env:FlexureStage-v3'); "
         "o, i = env.reset(seed=0); print(o.shape)"
     )
     out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=300)
@@ -48,7 +48,7 @@ def test_make_by_module_prefix_without_prior_import():
 
 
 def test_one_episode_is_one_iteration_and_state_carries_over():
-    env = gym.make("stage_env/FlexureStage-v2", iterations_per_run=3)
+    env = gym.make("stage_env/FlexureStage-v3", iterations_per_run=3)
     base = env.unwrapped.baseline_gains
     obs, info = env.reset(seed=7)
     assert info["iteration"] == 0 and info["new_run"]
@@ -76,7 +76,7 @@ def test_one_episode_is_one_iteration_and_state_carries_over():
 
 def test_same_seed_same_numbers():
     def play(seed):
-        env = gym.make("stage_env/FlexureStage-v2", iterations_per_run=4)
+        env = gym.make("stage_env/FlexureStage-v3", iterations_per_run=4)
         rng = np.random.default_rng(0)
         obs, _ = env.reset(seed=seed)
         out = [obs]
@@ -99,7 +99,7 @@ def test_reward_is_zero_at_the_baseline_gains():
     same_ki = dict(square.gains_for("ilc+nlccilc").to_dict(), ki=list(square.gains_for("ilc").ki))
     task = square.with_overrides(gains={"ilc+nlccilc": same_ki})
     for scheme in ("ilc", "ilc+nlccilc"):
-        env = gym.make("stage_env/FlexureStage-v2", scheme=scheme, task=task)
+        env = gym.make("stage_env/FlexureStage-v3", scheme=scheme, task=task)
         env.reset(seed=1)
         a = env.unwrapped.gains_to_action(env.unwrapped.baseline_gains)
         for _ in range(4):
@@ -167,7 +167,7 @@ def test_compiled_action_check_clips_as_numpy_and_names_bad_values(rng):
 
 
 def test_bad_input_is_named():
-    env = gym.make("stage_env/FlexureStage-v2")
+    env = gym.make("stage_env/FlexureStage-v3")
     env.reset(seed=0)
     bad = np.zeros(9, dtype=np.float32)
     bad[3] = np.nan
@@ -180,21 +180,21 @@ def test_bad_input_is_named():
     _, r, _, _, info = env.unwrapped.step(np.full(9, 3.0))
     assert info["action_clipped"] and np.isfinite(r)
     with pytest.raises(ValueError, match="nope"):
-        gym.make("stage_env/FlexureStage-v2", task="nope")
+        gym.make("stage_env/FlexureStage-v3", task="nope")
     with pytest.raises(ValueError, match="scheme"):
-        gym.make("stage_env/FlexureStage-v2", scheme="pid")
+        gym.make("stage_env/FlexureStage-v3", scheme="pid")
     with pytest.raises(ValueError, match="scheme"):
-        gym.make("stage_env/FlexureStage-v2", scheme="pi")
+        gym.make("stage_env/FlexureStage-v3", scheme="pi")
     with pytest.raises(TypeError, match="colour"):
-        gym.make("stage_env/FlexureStage-v2", colour="red")
+        gym.make("stage_env/FlexureStage-v3", colour="red")
     with pytest.raises(ValueError, match="reward"):
-        gym.make("stage_env/FlexureStage-v2", reward="speed")
+        gym.make("stage_env/FlexureStage-v3", reward="speed")
     with pytest.warns(UserWarning, match="render_mode"), pytest.raises(ValueError, match="render_mode"):
-        gym.make("stage_env/FlexureStage-v2", render_mode="ansi")
+        gym.make("stage_env/FlexureStage-v3", render_mode="ansi")
     with pytest.raises(ValueError, match="gain_scale_x"):
-        gym.make("stage_env/FlexureStage-v2", truth={"gain_scale_x": -1.0})
+        gym.make("stage_env/FlexureStage-v3", truth={"gain_scale_x": -1.0})
     with pytest.raises(ValueError, match="iterations_per_run"):
-        gym.make("stage_env/FlexureStage-v2", iterations_per_run=0)
+        gym.make("stage_env/FlexureStage-v3", iterations_per_run=0)
     with pytest.raises(ValueError, match="option"):
         env.reset(options={"restart": True})
     with pytest.raises(ValueError, match="outside the action range"):
@@ -212,7 +212,7 @@ def test_divergence_ends_the_run_with_finite_numbers():
             assert env.observation_space.contains(obs)
             if info["diverged"]:
                 break
-            if env_id.endswith("Run-v2"):
+            if env_id.endswith("Run-v3"):
                 assert not term
             else:
                 env.reset()
@@ -222,13 +222,13 @@ def test_divergence_ends_the_run_with_finite_numbers():
 
 
 def test_vector_env_restart_of_one_run_leaves_the_others_observation():
-    """FlexureStage-v2 ends every episode each step; when one sub-environment's run diverges
+    """FlexureStage-v3 ends every episode each step; when one sub-environment's run diverges
     and restarts, the others continue their runs, so their next observation is the step's own
     (a regression: it used to be zeros), and it equals the single environment's."""
     n = 3
-    venv = gym.make_vec("stage_env/FlexureStage-v2", num_envs=n, vectorization_mode="vector_entry_point",
+    venv = gym.make_vec("stage_env/FlexureStage-v3", num_envs=n, vectorization_mode="vector_entry_point",
                         task="circle-200hz", scheme="ilc")
-    single = gym.make("stage_env/FlexureStage-v2", task="circle-200hz", scheme="ilc")
+    single = gym.make("stage_env/FlexureStage-v3", task="circle-200hz", scheme="ilc")
     venv.reset(seed=0)
     single.reset(seed=1)  # sub-environment 1 is a single env reset with seed 0 + 1
     base = venv.unwrapped.gains_to_action(venv.unwrapped.engine.baseline_gains)
@@ -247,7 +247,7 @@ def test_vector_env_restart_of_one_run_leaves_the_others_observation():
 
 
 def test_run_env_truncates_after_iterations_per_run():
-    env = gym.make("stage_env/FlexureStageRun-v2", iterations_per_run=4)
+    env = gym.make("stage_env/FlexureStageRun-v3", iterations_per_run=4)
     env.reset(seed=0)
     a = env.unwrapped.gains_to_action(env.unwrapped.baseline_gains)
     flags = [env.step(a)[2:4] for _ in range(4)]
@@ -255,7 +255,7 @@ def test_run_env_truncates_after_iterations_per_run():
 
 
 def test_render_rgb_array():
-    env = gym.make("stage_env/FlexureStage-v2", render_mode="rgb_array", task="square")
+    env = gym.make("stage_env/FlexureStage-v3", render_mode="rgb_array", task="square")
     env.reset(seed=0)
     env.step(env.action_space.sample())
     img = env.render()
@@ -264,7 +264,7 @@ def test_render_rgb_array():
 
 
 def test_action_mapping_round_trip():
-    env = gym.make("stage_env/FlexureStage-v2").unwrapped
+    env = gym.make("stage_env/FlexureStage-v3").unwrapped
     rng = np.random.default_rng(0)
     for _ in range(20):
         a = rng.uniform(-1, 1, 9).astype(np.float32)
@@ -274,7 +274,7 @@ def test_action_mapping_round_trip():
     assert lo.kp == (0.0, 0.0) and lo.kp_eps == 0.0 and lo.alpha == 0.0
     assert lo.q_cutoff_hz == pytest.approx(100.0) and lo.delta_um == pytest.approx(1e-4)
     hi = env.action_to_gains(np.ones(9))
-    assert hi.kp == pytest.approx((20.0, 20.0)) and hi.q_cutoff_hz == pytest.approx(5000.0)
+    assert hi.kp == pytest.approx((50.0, 50.0)) and hi.q_cutoff_hz == pytest.approx(5000.0)
 
 
 def test_batched_butterworth_and_filtfilt_match_scipy():
@@ -367,13 +367,17 @@ def test_fused_engine_step_equals_the_reference_path(task, scheme):
         # runs that learn on are compared; a frozen run's learned input is zero on both paths.
         # The direction divides by a contour error that passes through zero (the reference
         # path's nearest point is NumPy's formula): compared as eps * direction, the vector to
-        # the nearest point
+        # the nearest point, whose derivative by the position is r / |p| on a circle: a run that
+        # the drawn gains (up to kd 50) swing through the circle's centre carries the 1e-11 of
+        # its positions to some 2e-10 of the largest there, so it is compared to 1e-9
         live = ~engines[0].core.flags[0]
         for name in ("u", "e", "eps", "direction", "u_base", "e_base", "last_pos"):
             x, y = (getattr(e.core.state, name)[live] for e in engines)
+            t = tol
             if name == "direction":
                 x, y = (v * e.core.state.eps[live][:, None] for v, e in zip((x, y), engines, strict=True))
-            np.testing.assert_allclose(x, y, rtol=tol, atol=tol * _finite_max(y),
+                t = 1e-9
+            np.testing.assert_allclose(x, y, rtol=t, atol=t * _finite_max(y),
                                        err_msg=f"state {name} at iteration {it}")
         for e in engines:
             assert not e.core.state.u[~live].any()
@@ -401,8 +405,10 @@ def test_engine_history_grows_past_its_first_capacity_on_both_paths():
         assert fast.shape == (iterations + 1, 2)
         np.testing.assert_allclose(fast, ref, rtol=1e-12)
         np.testing.assert_array_equal(fast[:, 0], np.array(seen[0])[:, run])
-        # the agent runs the baseline's gains (through the action's round trip): close to it
-        np.testing.assert_allclose(fast[:, 0], fast[:, 1], rtol=1e-6)
+        # the agent runs the baseline's gains (through the float32 action's round trip, a
+        # relative gain error of some 3e-7 over the log1p range 0 ... 50, which 40 iterations
+        # of the designed kd 16 carry to about 1e-6 of a 6 nm contour RMS): close to it
+        np.testing.assert_allclose(fast[:, 0], fast[:, 1], rtol=5e-6)
 
 
 @pytest.mark.parametrize("width", [100, 99, 7])
@@ -440,10 +446,12 @@ def test_kernel_band_rms_equals_numpy_fft_bands(rng, width):
         assert np.delete(got[2 + i], band).max() < 1e-12
 
 
-def test_vector_lane_q_filter_and_worst_values_equal_the_scalar_ones_bit_for_bit(rng):
+@pytest.mark.parametrize("order", [2, 4])
+def test_vector_lane_q_filter_and_worst_values_equal_the_scalar_ones_bit_for_bit(rng, order):
     """The fused step's 8-lane pieces against the scalar kernels they stand for: the zero-phase
     Q filter of 16 rows (4 runs' agent and baseline rows, each run its own cutoff, so its own
-    tail on a periodic end) against ``qfilter.filtfilt_row`` row by row, and the worst |error|
+    tail on a periodic end; Q of order 2 and 4) against ``qfilter.filtfilt_row`` row by row,
+    and the worst |error|
     / |voltage| of a row (NaN and inf counting as inf, a tail of n % 8 samples) against a plain
     loop."""
     from scipy import signal
@@ -453,29 +461,29 @@ def test_vector_lane_q_filter_and_worst_values_equal_the_scalar_ones_bit_for_bit
     from stage_env.qfilter import filtfilt_row as _filtfilt_row_c
     from stage_env.qfilter import tail_length
 
-    n, p, period = 203, 9, 50.5
+    n, p, period = 203, 3 * (order + 1), 50.5
     x = rng.standard_normal((16, n))
     for ends_kind in ("mirrored", "periodic"):
-        coef = np.empty((7, 16))
+        coef = np.empty((3 * order + 1, 16))
         tails = np.empty(16, dtype=np.int64)
         filters = []
         for run, cutoff in enumerate((900.0, 1500.0, 2500.0, 4000.0)):
             for row in range(4):
                 fc = cutoff if row < 2 else 1200.0  # agent, baseline
-                b, a = signal.butter(2, fc, fs=20000.0)
+                b, a = signal.butter(order, fc, fs=20000.0)
                 zi = signal.lfilter_zi(b, a)
-                tail = p if ends_kind == "mirrored" else tail_length(fc, 2, 20000.0)
+                tail = p if ends_kind == "mirrored" else tail_length(fc, order, 20000.0)
                 per = 0.0 if ends_kind == "mirrored" else period
                 filters.append((b, a, zi, (p, tail, per)))
                 tails[4 * run + row] = tail
-                coef[:, 4 * run + row] = (*b, a[1], a[2], *zi)
+                coef[:, 4 * run + row] = (*b, *a[1:], *zi)
         out = np.empty((16, n))
         per = 0.0 if ends_kind == "mirrored" else period
-        _filtfilt16_c(coef, p, tails, per, x, np.empty((16, n + p + tails.max())), out)
+        _filtfilt16_c(coef, order, p, tails, per, x, np.empty((16, n + p + tails.max())), out)
         for row, (b, a, zi, ends) in enumerate(filters):
             ref = np.empty(n)
-            _filtfilt_row_c(b, a, zi, ends, x[row].copy(), np.empty(n + p + ends[1]), np.empty(2),
-                            ref)
+            _filtfilt_row_c(b, a, zi, ends, x[row].copy(), np.empty(n + p + ends[1]),
+                            np.empty(order), ref)
             np.testing.assert_array_equal(out[row], ref)
             if ends_kind == "mirrored":
                 np.testing.assert_allclose(
@@ -552,7 +560,7 @@ def test_reward_is_the_score_against_the_baseline():
     below the baseline."""
     from stage_env.score import trial_score
 
-    env = gym.make("stage_env/FlexureStage-v2", task="circle-200hz")
+    env = gym.make("stage_env/FlexureStage-v3", task="circle-200hz")
     env.reset(seed=3)
     g = env.unwrapped.baseline_gains.replace(kp=(0.0, 0.0), kd=(0.0, 0.0), kp_eps=4.0,
                                              kd_eps=10.0, alpha=0.5)

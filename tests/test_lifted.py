@@ -242,12 +242,26 @@ def test_lazy_norms_give_the_verdict_and_skip_the_norms_when_it_fails():
     assert certify(sim, "ilc+nlccilc", wild)["certified"] is False
 
 
-def test_route_selection():
+def test_route_selection(monkeypatch):
+    """``auto``: dense for short trials, matrix-free for long ones, and between them
+    matrix-free with the dense route where ARPACK leaves a radius unresolved."""
+    from stage_env import lifted
+
     small = Simulator(make_task("circle", periods=1))
+    mid = Simulator(make_task("circle", periods=3))
     big = Simulator(make_task("circle", freq_hz=10.0, periods=1))
-    assert small.n <= DENSE_MAX_SAMPLES < big.n
+    assert small.n <= lifted.DENSE_ONLY_SAMPLES < mid.n <= DENSE_MAX_SAMPLES < big.n
     assert analyze(small, "ilc", GAINS)["route"] == "dense"
+    assert analyze(mid, "ilc", GAINS)["route"] == "matrix-free"
     assert analyze(big, "ilc", GAINS)["route"] == "matrix-free"
+
+    def no_convergence(lsys):
+        raise RuntimeError("ARPACK did not converge")
+
+    monkeypatch.setattr(lifted, "_rho_matrix_free", no_convergence)
+    res = analyze(mid, "ilc+nlccilc", GAINS)
+    assert res["route"] == "dense" and "notes" not in res
+    assert res["rho"] == pytest.approx(analyze(mid, "ilc+nlccilc", GAINS, route="dense")["rho"])
 
 
 def test_robust_bound_covers_every_n(sim, rng):

@@ -44,7 +44,7 @@ def _one_line_error(capsys, argv):
 @pytest.mark.parametrize("algo", ["ppo", "sac"])
 def test_zoo_layout_hyperparams_load(algo):
     cfg = load_config(algo)
-    assert cfg.env_id == "stage_env/FlexureStage-v2"
+    assert cfg.env_id == "stage_env/FlexureStage-v3"
     assert cfg.n_envs >= 1 and cfg.n_timesteps >= 1 and cfg.normalize == {"norm_obs": True,
                                                                           "norm_reward": False}
     assert "net_arch" in cfg.policy_kwargs and "n_envs" not in cfg.algo_kwargs
@@ -54,7 +54,7 @@ def test_hyperparams_reject_code_and_unknown_algorithm(tmp_path):
     with pytest.raises(ValueError, match="unknown algorithm"):
         load_config("dqn")
     bad = tmp_path / "ppo.yml"
-    bad.write_text("stage_env/FlexureStage-v2:\n  policy_kwargs: \"__import__('os').system('x')\"\n")
+    bad.write_text("stage_env/FlexureStage-v3:\n  policy_kwargs: \"__import__('os').system('x')\"\n")
     with pytest.raises(ValueError, match="policy_kwargs"):
         load_config("ppo", path=bad)
     bad.write_text("other-env: {}\n")
@@ -339,8 +339,9 @@ def test_trained_policy_runs_behind_the_shield(trained):
     pol = load_policy(out)
     assert pol.manifest["shield"] is True
     ro = rollout(pol, TASK, [5], iterations=260)
-    cond = RobustCondition(Simulator(nominal_task(TASK)))
-    peaks = cond.peaks(ro.gains[:, 0, :], "ilc+nlccilc", 2)
+    nominal = nominal_task(TASK)
+    cond = RobustCondition(Simulator(nominal))
+    peaks = cond.peaks(ro.gains[:, 0, :], "ilc+nlccilc", nominal.gains_for("ilc+nlccilc").q_order)
     assert peaks.shape == (260,) and np.all(peaks <= 1 - MARGIN)
 
 

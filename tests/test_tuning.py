@@ -12,6 +12,7 @@ from stage_env.feedback import closed_loop
 from stage_env.gains import GainSet
 from stage_env.lifted import analyze
 from stage_env.simulate import Simulator, learning_run
+from stage_env.tasks import load_task
 from tuning import get_tuner
 from tuning.base import UncertifiedError, best_certified, certify, nominal_task
 from tuning.cvxpy_tuner import CvxpyTuner, _harmonic_weights
@@ -144,10 +145,11 @@ def test_cli_tune_writes_gains_that_evaluate_reads(tmp_path):
     r = _cli("tune", "circle-200hz", "--method", "default", "--scheme", "ilc", "--out", str(out))
     assert r.returncode == 0, r.stderr
     d = json.loads(out.read_text())
-    assert d["tuning"]["certificate"]["certified"] and d["kp"] == [2.0, 2.0]
+    defaults = load_task("circle-200hz").gains_for("ilc")
+    assert d["tuning"]["certificate"]["certified"] and d["kp"] == list(defaults.kp)
     r = _cli("evaluate", "circle-200hz", "--scheme", "ilc", "--gains", str(out), "--iterations",
              "1", "--seeds", "0", "--json")
-    assert r.returncode == 0 and json.loads(r.stdout)["gains"]["kp"] == [2.0, 2.0]
+    assert r.returncode == 0 and json.loads(r.stdout)["gains"]["kp"] == list(defaults.kp)
 
 
 @pytest.mark.parametrize(("args", "needle"), [

@@ -1,9 +1,9 @@
 """Gymnasium environments of the flexure stage (registered on ``import stage_env``).
 
-- ``stage_env/FlexureStage-v2`` (alias ``FlexureStage-v2``, so ``gymnasium.make(
-  "stage_env:FlexureStage-v2")`` works without a prior import): one episode = one learning
+- ``stage_env/FlexureStage-v3`` (alias ``FlexureStage-v3``, so ``gymnasium.make(
+  "stage_env:FlexureStage-v3")`` works without a prior import): one episode = one learning
   iteration (``FlexureStageEnv``).
-- ``stage_env/FlexureStageRun-v2`` (alias ``FlexureStageRun-v2``): one episode = one learning
+- ``stage_env/FlexureStageRun-v3`` (alias ``FlexureStageRun-v3``): one episode = one learning
   run, one step = one learning iteration (``FlexureStageRunEnv``).
 
 Both have a native vector entry point (``FlexureStageVectorEnv``,

@@ -17,10 +17,10 @@ The action is a vector in [-1, 1]^d; component j maps to a physical gain by one 
 =====  =============  ===========  =====  ======  ========  =========================
 index  gain           unit         scale  knee s  range     schemes
 =====  =============  ===========  =====  ======  ========  =========================
-0      kp (x)         V/um         log1p  0.01    0 ... 20  all
-1      kp (y)         V/um         log1p  0.01    0 ... 20  all
-2      kd (x)         V/um         log1p  0.01    0 ... 20  all
-3      kd (y)         V/um         log1p  0.01    0 ... 20  all
+0      kp (x)         V/um         log1p  0.01    0 ... 50  all
+1      kp (y)         V/um         log1p  0.01    0 ... 50  all
+2      kd (x)         V/um         log1p  0.01    0 ... 50  all
+3      kd (y)         V/um         log1p  0.01    0 ... 50  all
 4      q_cutoff_hz    Hz           log            100 ...   all
                                                   5000
 5      kp_eps         V/um         log1p  0.01    0 ... 50  ilc+ccilc, ilc+nlccilc
@@ -86,7 +86,7 @@ ACTION_NAMES = ("kp_x", "kp_y", "kd_x", "kd_y", "q_cutoff_hz", "kp_eps", "kd_eps
 GAIN_NAMES = (*ACTION_NAMES, "ki_x", "ki_y")
 #: Scale, knee / low end, high end of each component (see the module docstring).
 ACTION_SCALES = (
-    ("log1p", 0.01, 20.0), ("log1p", 0.01, 20.0), ("log1p", 0.01, 20.0), ("log1p", 0.01, 20.0),
+    ("log1p", 0.01, 50.0), ("log1p", 0.01, 50.0), ("log1p", 0.01, 50.0), ("log1p", 0.01, 50.0),
     ("log", 100.0, 5000.0), ("log1p", 0.01, 50.0), ("log1p", 0.01, 50.0), ("log1p", 0.01, 10.0),
     ("log", 1.0e-4, 1.0),
 )

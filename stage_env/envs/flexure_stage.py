@@ -1,4 +1,4 @@
-"""``stage_env/FlexureStage-v2``: one episode is one learning iteration."""
+"""``stage_env/FlexureStage-v3``: one episode is one learning iteration."""
 
 from __future__ import annotations
 
@@ -54,10 +54,10 @@ class FlexureStageEnv(gym.Env):
 
     | Num | Gain          | Unit | Scale | Range          |
     |-----|---------------|------|-------|----------------|
-    | 0   | kp (x)        | V/um | log1p (s = 0.01) | 0 ... 20 |
-    | 1   | kp (y)        | V/um | log1p (s = 0.01) | 0 ... 20 |
-    | 2   | kd (x)        | V/um | log1p (s = 0.01) | 0 ... 20 |
-    | 3   | kd (y)        | V/um | log1p (s = 0.01) | 0 ... 20 |
+    | 0   | kp (x)        | V/um | log1p (s = 0.01) | 0 ... 50 |
+    | 1   | kp (y)        | V/um | log1p (s = 0.01) | 0 ... 50 |
+    | 2   | kd (x)        | V/um | log1p (s = 0.01) | 0 ... 50 |
+    | 3   | kd (y)        | V/um | log1p (s = 0.01) | 0 ... 50 |
     | 4   | q_cutoff_hz   | Hz   | log   | 100 ... 5000   |
     | 5   | kp_eps        | V/um | log1p (s = 0.01) | 0 ... 50 |
     | 6   | kd_eps        | V/um | log1p (s = 0.01) | 0 ... 50 |
@@ -114,7 +114,7 @@ class FlexureStageEnv(gym.Env):
     ## Arguments
 
     ```python
-    gymnasium.make("stage_env/FlexureStage-v2", task="circle-200hz", scheme="ilc+nlccilc",
+    gymnasium.make("stage_env/FlexureStage-v3", task="circle-200hz", scheme="ilc+nlccilc",
                    iterations_per_run=30, reward="baseline", render_mode=None,
                    measurement_std_um=None, disturbance_std_v=None, truth=None,
                    baseline="ilc")
@@ -143,6 +143,11 @@ class FlexureStageEnv(gym.Env):
 
     ## Version History
 
+    * v3: the design rule's derivative gains reach 24 times the feedback's kp (kd 12-16 on the
+      named tasks), so the baseline's default gains change (``circle-200hz``: kp 4, kd 16,
+      ki 1000; ``square``: kp 1, kd 16), and the kp and kd actions span 0 ... 50 (were
+      0 ... 20) so that they hold the defaults; the spaces' shapes and the reward's form are
+      unchanged.
     * v2: the learning laws' Q filter extends the trial's end by the path's period instead of
       mirroring it (``stage_env.qfilter``: the dynamics of every scheme and of the baseline
       change), and the task's default gains, the baseline's, come from the design rule that

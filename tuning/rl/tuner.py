@@ -32,7 +32,7 @@ from .train import train
 
 
 class RLTuner(Tuner):
-    """Stable-baselines3 agent on ``stage_env/FlexureStage-v2`` (see the module docstring).
+    """Stable-baselines3 agent on ``stage_env/FlexureStage-v3`` (see the module docstring).
 
     Parameters
     ----------
