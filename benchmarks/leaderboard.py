@@ -317,7 +317,8 @@ class _Executor:
             # spawn, not fork: the parent may have started Numba's OpenMP threads, which a
             # forked child must not inherit
             self.pool = ProcessPoolExecutor(max_workers=self.workers,
-                                            mp_context=multiprocessing.get_context("spawn"))
+                                            mp_context=multiprocessing.get_context("spawn"),
+                                            initializer=_end_with_parent, initargs=(os.getpid(),))
         elif self.kind == "dask":
             from distributed import Client, LocalCluster
 
@@ -358,14 +359,40 @@ class _Executor:
                 tag, fn, args = self._queue.popleft()
                 yield tag, fn(*args)
 
-    def __exit__(self, *exc):
+    def __exit__(self, exc_type, *exc):
         if self.pool is not None:
-            self.pool.shutdown()
+            if exc_type is None:
+                self.pool.shutdown()
+            else:  # interrupted: the running jobs are not waited for (their cells are not kept)
+                workers = list((self.pool._processes or {}).values())
+                self.pool.shutdown(wait=False, cancel_futures=True)
+                for w in workers:
+                    w.terminate()
         if self.client is not None:
             self.client.close()
         if self.cluster is not None:
             self.cluster.close()
         return False
+
+
+#: how often a pool worker checks that the process that started it still runs [s]
+PARENT_POLL_S = 1.0
+
+
+def _end_with_parent(parent_pid: int) -> None:
+    """A pool worker's initializer: a thread that ends the worker (``os._exit``) once its parent
+    ``parent_pid`` has gone (the worker is then re-parented), so that a leaderboard killed
+    outright (SIGKILL, a closed terminal, a cluster's time limit) leaves no worker running on:
+    the pool's own clean-up runs only when the parent can run it."""
+    import threading
+
+    def watch() -> None:
+        while True:
+            time.sleep(PARENT_POLL_S)
+            if os.getppid() != parent_pid:
+                os._exit(1)
+
+    threading.Thread(target=watch, name="end-with-parent", daemon=True).start()
 
 
 def _one_thread(fn, *args):

@@ -1,6 +1,12 @@
-"""The leaderboard: ranking rule, resume, failing cells, the Dask executor."""
+"""The leaderboard: ranking rule, resume, failing cells, the Dask executor, workers that end
+with their parent."""
 
 import json
+import os
+import signal
+import subprocess
+import sys
+import time
 from pathlib import Path
 
 import pytest
@@ -191,3 +197,45 @@ def test_a_killed_leaderboard_resumes_to_the_uninterrupted_table(uninterrupted, 
     assert rl["gains"]["tuning"]["trials_used"] == json.loads(
         (through / "tuned" / cell_name("circle-200hz", "rl", "tuned")).read_text()
     )["gains"]["tuning"]["trials_used"]
+
+
+def _running(pid: int) -> bool:
+    """Whether process ``pid`` runs (a zombie, ended and not yet reaped, does not)."""
+    try:
+        with open(f"/proc/{pid}/stat") as f:
+            return f.read().rsplit(")", 1)[1].split()[0] != "Z"
+    except FileNotFoundError:
+        return False
+
+
+@pytest.mark.skipif(not sys.platform.startswith("linux"), reason="reads /proc")
+def test_a_killed_leaderboard_parent_leaves_no_worker_running(tmp_path):
+    """The local executor's workers, busy with long jobs, end within seconds of their parent
+    being killed outright (SIGKILL: no clean-up of its own runs)."""
+    script = tmp_path / "parent.py"
+    script.write_text(
+        "import time\n"
+        "from benchmarks.leaderboard import _Executor\n"
+        "if __name__ == '__main__':  # the spawned workers import this file\n"
+        "    with _Executor('local', None, 2, 2) as ex:\n"
+        "        ex.add('a', time.sleep, (300,))\n"
+        "        ex.add('b', time.sleep, (300,))\n"
+        "        time.sleep(1.0)\n"
+        "        print(' '.join(str(p) for p in ex.pool._processes), flush=True)\n"
+        "        for _ in ex.results():\n"
+        "            pass\n")
+    root = Path(__file__).resolve().parents[1]
+    parent = subprocess.Popen([sys.executable, str(script)], cwd=root, stdout=subprocess.PIPE,
+                              text=True, env={**os.environ, "PYTHONPATH": str(root)})
+    try:
+        pids = [int(p) for p in parent.stdout.readline().split()]
+        assert len(pids) == 2 and all(_running(p) for p in pids)
+        parent.send_signal(signal.SIGKILL)
+        parent.wait(timeout=30)
+        deadline = time.monotonic() + 20.0
+        while any(_running(p) for p in pids) and time.monotonic() < deadline:
+            time.sleep(0.2)
+        assert not any(_running(p) for p in pids), "workers outlived their killed parent"
+    finally:
+        if parent.poll() is None:
+            parent.kill()
