@@ -18,9 +18,11 @@ converge monotonically for every plant of the uncertainty class below, with a ma
 
     |Q(w)| (|1 - L P(w)| + W(f) |L P(w)|) <= 1 - MARGIN    for every frequency,
 
-and returns the one whose predicted error after ``score.iteration`` trials (harmonics of the
+and ranks them by their predicted error after ``score.iteration`` trials (harmonics of the
 nominal PI-only trial, both axes), together with the gauge noise the learning feeds back
-(``sigma^2 mean_w |P Q L / (1 - T)|^2``), is least.
+(``sigma^2 mean_w |P Q L / (1 - T)|^2``). The ``SIMULATED`` best-predicted are run on the
+nominal model (``simulated_score``), and the rule returns the one of least ranked score among
+those that hold and never score worse than the PI-only trial.
 
 The uncertainty class ``W(f)`` [assumed]: a relative plant error of ``R0 = 0.2`` at every
 frequency (gain within -15 % ... +20 % and poles within +-10 % per axis, coupling up to 2 %),

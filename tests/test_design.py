@@ -33,21 +33,25 @@ def test_named_tasks_hold_the_rules_gains(name):
         assert task.default_gains[scheme] == design_weights(sim, scheme), scheme
 
 
-def _holds_and_beats_pi(task, scheme, gains=None, seeds=(0,), spec=None):
+def _holds_and_beats_pi(task, scheme, gains=None, seeds=(0,), spec=None, first=None):
+    """The judged run, and whether every trial from ``first`` (default: the score's
+    iteration) to the horizon scores below the PI-only trial."""
     spec = spec or ScoreSpec()
+    first = spec.iteration if first is None else first
     pi = learning_run(task, "pi", iterations=0, seeds=list(seeds)).judge(ScoreSpec(1, 1))
     h = learning_run(task, scheme, gains, iterations=spec.horizon, seeds=list(seeds))
     res = h.judge(spec)
     hist = np.array(res["score_history_um"])
-    return res, bool((hist[spec.iteration:] < pi["score_history_um"][0]).all())
+    return res, bool((hist[first:] < pi["score_history_um"][0]).all())
 
 
 @pytest.mark.parametrize("name", NAMED)
 @pytest.mark.parametrize("scheme", LEARNING)
 def test_default_gains_hold_over_200_iterations_and_beat_pi(name, scheme):
     """On each named task's truth plant (with its gauge noise): no divergence, the score at
-    iteration 200 within 1.1x the score at 30, and below PI's at every iteration 30 ... 200."""
-    res, beats = _holds_and_beats_pi(load_task(name), scheme)
+    iteration 200 within 1.1x the score at 30, and below PI's at every iteration 1 ... 200 (the
+    rule prefers gains whose trials never score worse than PI's on the nominal model)."""
+    res, beats = _holds_and_beats_pi(load_task(name), scheme, first=1)
     assert res["holds"], res["score_at_horizon_um"] / res["score_at_iteration_um"]
     assert beats
 
@@ -74,7 +78,8 @@ def test_designed_gains_hold_on_tasks_the_rule_has_not_seen(tmp_path, case):
     """Task files without [gains], within the class the rule's margin covers: a 160 Hz circle
     on a truth plant with +15 % gain, poles 0.9x, 1 % coupling and a 2 kHz mode (damping 0.02),
     and a sampled closed path (a rounded triangle read from CSV) with -10 % gain, 2 % coupling
-    and a 1.6 kHz mode of damping 0.01, 8 nm gauge noise."""
+    and a 1.6 kHz mode of damping 0.01, 8 nm gauge noise: the designed gains hold and every
+    trial after the first scores below the PI trial."""
     if case == "circle-160hz":
         task = _unseen(tmp_path, 'kind = "circle"\nradius_um = 4.0\nfreq_hz = 160.0\nperiods = 5',
                        "gain_scale_x = 1.15\ngain_scale_y = 1.15\npole_scale_x = 0.9\n"
@@ -90,7 +95,7 @@ def test_designed_gains_hold_on_tasks_the_rule_has_not_seen(tmp_path, case):
                        "gain_scale_x = 0.9\ngain_scale_y = 0.9\ncoupling = 0.02\n"
                        "flexible_mode_hz = 1600.0\nflexible_mode_damping = 0.01", 0.008)
     assert not task.default_gains  # every gain set comes from the rule
-    res, beats = _holds_and_beats_pi(task, "ilc+nlccilc")
+    res, beats = _holds_and_beats_pi(task, "ilc+nlccilc", first=1)
     assert res["holds"] and beats
 
 
