@@ -59,6 +59,24 @@ _inline = numba.njit(cache=True, nogil=True, inline="always")
 _compiled = numba.njit(cache=True, nogil=True)
 
 
+def _lane_pair_loop(four, filters, sa, sb, za, zb):
+    """One sample of the two lane vectors' filters (``_filtfilt16``): ``filters = (numerator a,
+    denominator a, numerator b, denominator b)`` as order-4 tuples (order 2 in their first
+    entries), inputs ``sa``, ``sb``, states ``za``, ``zb`` (4 each); returns ``(ya, yb, za',
+    zb')`` by ``qfilter.quartic`` or, for order 2, ``qfilter.biquad``."""
+    ba, aa, bb, ab = filters
+    if four:
+        ya, za = quartic(ba, aa, sa, za)
+        yb, zb = quartic(bb, ab, sb, zb)
+        return ya, yb, za, zb
+    ya, za0, za1 = biquad(ba[0], ba[1], ba[2], aa[0], aa[1], sa, za[0], za[1])
+    yb, zb0, zb1 = biquad(bb[0], bb[1], bb[2], ab[0], ab[1], sb, zb[0], zb[1])
+    return ya, yb, (za0, za1, za[2], za[3]), (zb0, zb1, zb[2], zb[3])
+
+
+_lane_pair = _inline(_lane_pair_loop)
+
+
 def _filtfilt16(coef, order, left, tails, period, x, ext, out):
     """``qfilter.filtfilt_row`` of the 16 rows of ``x (16, N)`` for filters of ``order`` 2 or 4,
     row ``i`` with ``coef[:, i]`` = (b0 ... b_order, a1 ... a_order, zi0 ... zi_order-1) and the
@@ -107,14 +125,7 @@ def _filtfilt16(coef, order, left, tails, period, x, ext, out):
     for k in range(ln):  # forward over the extended rows, in place
         sa = column8(ea, k)
         sb = column8(eb, k)
-        if four:
-            ya, za = quartic(ba, aa, sa, za)
-            yb, zb = quartic(bb, ab, sb, zb)
-        else:
-            ya, za0, za1 = biquad(ba[0], ba[1], ba[2], aa[0], aa[1], sa, za[0], za[1])
-            yb, zb0, zb1 = biquad(bb[0], bb[1], bb[2], ab[0], ab[1], sb, zb[0], zb[1])
-            za = (za0, za1, za[2], za[3])
-            zb = (zb0, zb1, zb[2], zb[3])
+        ya, yb, za, zb = _lane_pair(four, (ba, aa, bb, ab), sa, sb, za, zb)
         store_column8(ea, k, ya)
         store_column8(eb, k, yb)
     oa, ob = out[0:8], out[8:16]
@@ -128,14 +139,7 @@ def _filtfilt16(coef, order, left, tails, period, x, ext, out):
               select_ge8(kv, st_a, ia[2] * sa, za[2]), select_ge8(kv, st_a, ia[3] * sa, za[3]))
         zb = (select_ge8(kv, st_b, ib[0] * sb, zb[0]), select_ge8(kv, st_b, ib[1] * sb, zb[1]),
               select_ge8(kv, st_b, ib[2] * sb, zb[2]), select_ge8(kv, st_b, ib[3] * sb, zb[3]))
-        if four:
-            ya, za = quartic(ba, aa, sa, za)
-            yb, zb = quartic(bb, ab, sb, zb)
-        else:
-            ya, za0, za1 = biquad(ba[0], ba[1], ba[2], aa[0], aa[1], sa, za[0], za[1])
-            yb, zb0, zb1 = biquad(bb[0], bb[1], bb[2], ab[0], ab[1], sb, zb[0], zb[1])
-            za = (za0, za1, za[2], za[3])
-            zb = (zb0, zb1, zb[2], zb[3])
+        ya, yb, za, zb = _lane_pair(four, (ba, aa, bb, ab), sa, sb, za, zb)
         if left <= k < left + n:
             store_column8(oa, k - left, ya)
             store_column8(ob, k - left, yb)
