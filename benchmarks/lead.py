@@ -40,6 +40,9 @@ def lead_table(name: str) -> list[dict]:
     p_grid, p_h = design.process_response(sim, grid), design.process_response(sim, w_h)
     weight = design.uncertainty(grid * fs / (2 * np.pi))
     sigma = task.noise.measurement_std_um
+    q_of = {(fq, order): (design._q_response(fq, fs, grid, order),
+                          design._q_response(fq, fs, w_h, order))
+            for fq in CUTOFFS_HZ for order in design.CANDIDATES["q_order"]}
     rows = []
     for lead in LEADS:
         ok = []
@@ -54,8 +57,7 @@ def lead_table(name: str) -> list[dict]:
                 z = np.exp(1j * w)
                 return ((kp + kd) * z - kd) * z ** (lead - 1) + ki * ts * z / (1 - 1 / z)
 
-            q_grid = design._q_response(fq, fs, grid, order)
-            q_h = design._q_response(fq, fs, w_h, order)
+            q_grid, q_h = q_of[(fq, order)]
             l_grid, l_h = learning(grid), learning(w_h)
             peak = max(float(np.max(q_grid * (np.abs(1 - l_grid * p) + weight * np.abs(l_grid * p))))
                        for p in p_grid)

@@ -308,11 +308,14 @@ def design_ilc(sim, iteration: int = 30) -> Design:
         if not cands:
             continue
         peaks = condition.peaks(np.array([gain_row(g) for g in cands]), "ilc", order)
+        # Q's response per cutoff, once (the candidates of a cutoff share it)
+        q_of = {fq: (_q_response(fq, fs, grid, order), _q_response(fq, fs, w_h, order))
+                for fq in {g.q_cutoff_hz for g in cands}}
         for g, peak in zip(cands, peaks, strict=True):
             if peak > 1.0 - MARGIN:
                 continue
             n_ok += 1
-            q_grid, q_h = (_q_response(g.q_cutoff_hz, fs, w, order) for w in (grid, w_h))
+            q_grid, q_h = q_of[g.q_cutoff_hz]
             l_grid = learning_response(grid, g.kp[0], g.kd[0], g.ki[0], sim.ts_s)
             l_h = learning_response(w_h, g.kp[0], g.kd[0], g.ki[0], sim.ts_s)
             pred = predicted_error(e0, (q_h, q_grid), [(l_h * p_h[ax], l_grid * p_grid[ax])
