@@ -18,7 +18,7 @@ from pathlib import Path
 
 from stage_env.atomic import atomic_write
 from stage_env.design import design_ilc, design_weights, split_gains
-from stage_env.simulate import Simulator
+from stage_env.model import Model
 from stage_env.tasks import load_task
 
 SPECS = Path(__file__).resolve().parents[1] / "stage_env" / "task_specs"
@@ -47,12 +47,12 @@ def _value(v) -> str:
 def tables(name: str) -> str:
     """The TOML text of task ``name``'s designed tables, the header comment first."""
     task = load_task(name)
-    sim = Simulator(task.with_nominal_truth())
-    designed = design_ilc(sim).gains  # one design, split for each PD-type scheme
+    model = Model.of(task.with_nominal_truth())
+    designed = design_ilc(model).gains  # one design, split for each PD-type scheme
     out = [HEADER]
     for scheme in SCHEMES + WEIGHTS:
         out.append(f'\n[gains."{scheme}"]\n')
-        params = (design_weights(sim, scheme) if scheme in WEIGHTS else split_gains(designed, scheme))
+        params = (design_weights(model, scheme) if scheme in WEIGHTS else split_gains(designed, scheme))
         for key, v in params.to_dict().items():
             if key == "tuning":
                 continue

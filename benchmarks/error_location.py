@@ -18,6 +18,7 @@ import argparse
 import numpy as np
 
 from stage_env.contour import contour_error
+from stage_env.design import default_params
 from stage_env.simulate import LearningRun, Simulator
 from stage_env.tasks import load_task
 
@@ -29,7 +30,7 @@ def locate(task_name: str, scheme: str, seed: int, at: list[int]) -> list[dict]:
     period), ``mean_nm``, ``harmonics_nm`` (1 ... ``HARMONICS``) and ``rest_nm``."""
     task = load_task(task_name)
     sim = Simulator(task)
-    params = task.gains_for(scheme)
+    params = default_params(task, scheme)
     run = LearningRun(sim, scheme, [seed])
     n_p, lo, hi = sim.n_period, sim.measure.start, sim.measure.stop
     out = []

@@ -12,6 +12,7 @@ import time
 
 import numpy as np
 
+from stage_env.design import default_params
 from stage_env.lifted import analyze
 from stage_env.simulate import LearningRun, Simulator
 from stage_env.tasks import load_task
@@ -21,7 +22,7 @@ def main() -> None:
     out = {}
     task = load_task("circle-200hz")
     sim = Simulator(task)
-    g = task.gains_for("ilc")
+    g = default_params(task, "ilc")
     run = LearningRun(sim, "ilc", [0])
     for _ in range(20):
         run.step(g)

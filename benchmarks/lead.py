@@ -33,11 +33,12 @@ KD = (0.0, 2.0, 5.0, 8.0, 12.0, 16.0, 24.0, 32.0)
 def lead_table(name: str) -> list[dict]:
     """One row per lead for task ``name`` (see the module)."""
     task = load_task(name)
-    sim = Simulator(task.with_nominal_truth())
-    fb, fs, ts = task.feedback, sim.path.fs_hz, sim.ts_s
-    w_h, e0 = design._pi_harmonics(sim)
+    nominal = Simulator(task.with_nominal_truth())
+    model = nominal.model
+    fb, fs, ts = task.feedback, model.fs_hz, model.ts_s
+    w_h, e0 = design.pi_harmonics(model, nominal)
     grid = design.robust_grid(fs)
-    p_grid, p_h = design.process_response(sim, grid), design.process_response(sim, w_h)
+    p_grid, p_h = design.process_response(model, grid), design.process_response(model, w_h)
     weight = design.uncertainty(grid * fs / (2 * np.pi))
     sigma = task.noise.measurement_std_um
     q_of = {(fq, order): (design._q_response(fq, fs, grid, order),

@@ -41,6 +41,7 @@ from pathlib import Path
 import numpy as np
 
 from stage_env.atomic import atomic_write
+from stage_env.design import default_params
 
 PAPER_SCHEMES = ("pi", "ilc", "ilc+ccilc", "ilc+nlccilc")
 #: the reference laws beside the paper's (``stage_env.noilc``), with their designed weights
@@ -129,9 +130,9 @@ def run_cell(task: str, method: str, seed: int, tuned: dict | None = None,
     ``iterations``: learning iterations of each run (default: the task's ``score.horizon``);
     the cell is judged by ``stage_env.score.judge`` over iterations ``min(score.iteration, K)``
     ... ``K``, on the truth plant and on every plant of ``plants``."""
+    from stage_env.runs import learning_run
     from stage_env.schemes import params_type
     from stage_env.score import ScoreSpec, judge
-    from stage_env.simulate import learning_run
     from stage_env.tasks import load_task
     from tuning import certify
 
@@ -145,7 +146,7 @@ def run_cell(task: str, method: str, seed: int, tuned: dict | None = None,
         out["iterations"] = k
         if method in SCHEME_METHODS:
             scheme = method
-            gains = t.gains_for(scheme)
+            gains = default_params(t, scheme)
             cert = certify(t, scheme, gains) if scheme != "pi" else {"rho": 0.0, "norm2": 0.0}
             tune_s, trials = 0.0, 0
         else:

@@ -21,6 +21,7 @@ import time
 
 import numpy as np
 
+from stage_env.design import default_params
 from stage_env.lifted import LiftedSystem, analyze, radius_text
 from stage_env.plant import FS_HZ
 from stage_env.simulate import Simulator
@@ -42,7 +43,7 @@ def main(argv=None) -> None:
     sim = _sim(a.samples)
     for route in ["matrix-free"] + (["dense"] if a.dense else []):
         t0 = time.perf_counter()
-        r = analyze(sim, "ilc", route=route)
+        r = analyze(sim.model, "ilc", route=route)
         print(f"N = {sim.n} per axis, {route}: {time.perf_counter() - t0:.1f} s, "
               f"rho = {radius_text(r, 'rho', '.10f')}, norm2 = {radius_text(r, 'norm2', '.12f')}",
               flush=True)
@@ -52,7 +53,7 @@ def main(argv=None) -> None:
         rng = np.random.default_rng(0)
         for n in (1000, 2000):
             s = _sim(n)
-            M = LiftedSystem(s, "ilc", s.task.gains_for("ilc")).M_dense()
+            M = LiftedSystem(s.model, "ilc", default_params(s.task, "ilc")).M_dense()
             r0 = np.abs(np.linalg.eigvals(M)).max()
             rs = []
             for _ in range(3):
@@ -78,7 +79,7 @@ def random_gains(count: int, samples: int = 600) -> None:
     for _ in range(count):
         g = array_to_gains(actions_to_array(rng.uniform(-1, 1, (1, 8)))[0], "ilc+nlccilc", 2)
         for scheme in ("ilc", "ilc+ccilc"):
-            ls = LiftedSystem(s, scheme, g)
+            ls = LiftedSystem(s.model, scheme, g)
             t0 = time.perf_counter()
             d = float(np.abs(np.linalg.eigvals(ls.M_dense())).max())
             t1 = time.perf_counter()

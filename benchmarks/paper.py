@@ -12,8 +12,11 @@ tuner (``cvxpy`` by default: deterministic, and about 10 s a task and scheme), t
 the same objective (the score of ``stage_env.score`` on the nominal model), and the findings are
 checked both for the default and for the tuned-alike gains. The reference laws' weights are
 tuned by the same tuner where it tunes them (``random``, ``optuna``), else by ``random``. Each
-tuned gain set is written to ``DIR/tuned/TASK__SCHEME.json`` as soon as it is found and read
-back on the next run, so an interrupted run loses no tuning.
+tuned gain set is written to ``DIR/tuned/TASK__SCHEME.json`` as soon as it is found, with the key
+it was made for (``reuse_key``: task, scheme, tuner, budget, seed and a digest of the code), and
+read back on the next run, or from the generated copy's ``docs/paper/tuned/``, when the key is the
+same: an interrupted run loses no tuning, and a fresh clone shows the tables without tuning
+again. ``retune`` tunes afresh.
 
 Writes ``paper.md``, ``paper.csv``, ``paper.json`` and PNG figures into DIR, each atomically.
 """
@@ -21,6 +24,7 @@ Writes ``paper.md``, ``paper.csv``, ``paper.json`` and PNG figures into DIR, eac
 from __future__ import annotations
 
 import csv
+import hashlib
 import io
 import json
 import sys
@@ -30,8 +34,9 @@ import numpy as np
 
 from stage_env.atomic import atomic_write
 from stage_env.contour import contour_error
+from stage_env.runs import learning_run
 from stage_env.schemes import NORM_OPTIMAL, SCHEMES, params_type
-from stage_env.simulate import Simulator, learning_run
+from stage_env.simulate import Simulator
 
 TASKS = ("circle-5hz", "circle-200hz", "square")
 LABELS = {"pi": "PI", "ilc": "ILC", "ilc+ccilc": "ILC & CCILC", "ilc+nlccilc": "ILC & nonlinear CCILC",
@@ -73,13 +78,46 @@ def weight_tuner(method: str) -> str:
     return method if method in WEIGHT_METHODS else "random"
 
 
+#: where a generated copy of the paper keeps its tuned sets (reused by ``tune_alike``)
+DOCS_TUNED = Path(__file__).resolve().parents[1] / "docs" / "paper" / "tuned"
+#: the sources that shape a tuned set: the core and the tuners (their command lines aside)
+CODE_GLOBS = ("stage_env/*.py", "stage_env/envs/*.py", "tuning/*.py")
+CODE_EXCLUDED = ("stage_env/cli.py", "tuning/cli.py")
+
+
+def code_digest() -> str:
+    """SHA-256 (first 16 hex digits) of the sources in ``CODE_GLOBS`` (``CODE_EXCLUDED``
+    aside), by relative path and content: a tuned set made by other code is not reused."""
+    root = Path(__file__).resolve().parents[1]
+    h = hashlib.sha256()
+    files = sorted({f for g in CODE_GLOBS for f in root.glob(g)} - {root / e for e in CODE_EXCLUDED})
+    for f in files:
+        h.update(f.relative_to(root).as_posix().encode() + b"\0" + f.read_bytes() + b"\0")
+    return h.hexdigest()[:16]
+
+
+def reuse_key(task: str, scheme: str, method: str, budget: int, digest: str) -> dict:
+    """What a tuned set must have been made for to be reused: the task (its spec's content),
+    the scheme, the tuner, its budget, the seed (0) and the code (``code_digest``)."""
+    from stage_env.tasks import load_task
+
+    spec = json.dumps(load_task(task).spec, sort_keys=True, default=repr)
+    return {"task": task, "task_spec": hashlib.sha256(spec.encode()).hexdigest()[:16],
+            "scheme": scheme, "method": method, "budget_trials": int(budget), "seed": 0,
+            "code": digest}
+
+
 def tune_alike(out: Path, method: str = "cvxpy", budget: int | None = None,
-               progress: bool = False) -> dict:
+               progress: bool = False, retune: bool = False) -> dict:
     """Every learning scheme of every task tuned by ``method`` (the reference laws' weights by
     ``weight_tuner(method)``) with the same ``budget`` (the tuner's default) and seed 0; returns
-    ``{(task, scheme): GainSet | NormOptimalWeights}``. Each result is written to
-    ``out/tuned/TASK__SCHEME.json`` (atomically) and reused when it is there for the same
-    method and budget."""
+    ``{(task, scheme): GainSet | NormOptimalWeights}``.
+
+    Each result is written to ``out/tuned/TASK__SCHEME.json`` (atomically) with its
+    ``reuse_key`` in its ``tuning`` record, and reused (unless ``retune``) where
+    ``out/tuned/`` or ``DOCS_TUNED`` holds one of the same key: the same task, scheme, tuner,
+    budget, seed and code, so the same numbers.
+    """
     from tqdm import tqdm
 
     from tuning import get_tuner
@@ -92,23 +130,36 @@ def tune_alike(out: Path, method: str = "cvxpy", budget: int | None = None,
 
     folder = out / "tuned"
     folder.mkdir(parents=True, exist_ok=True)
+    digest = code_digest()
     found = {}
     combos = [(t, s) for t in TASKS for s in SCHEMES + NORM_OPTIMAL if s != "pi"]
     bar = tqdm(combos, desc=f"tuning ({method})", disable=not progress, file=sys.stderr)
     for task, scheme in bar:
         bar.set_postfix_str(f"{task} {scheme}")
-        path = folder / f"{task}__{scheme}.json"
+        name = f"{task}__{scheme}.json"
         by = weight_tuner(method) if scheme in NORM_OPTIMAL else method
-        if path.is_file():
-            g = params_type(scheme).from_json(path)
-            rec = g.tuning or {}
-            if rec.get("method") == by and (budget is None or rec.get("budget_trials") == budget):
-                found[(task, scheme)] = g
-                continue
-        g = get_tuner(by).tune(task, scheme, budget=budget, seed=0)
-        g.to_json(path)
+        tuner = get_tuner(by)
+        key = reuse_key(task, scheme, by, tuner.default_budget if budget is None else budget,
+                        digest)
+        g, source = (None, None) if retune else _reusable(
+            scheme, key, (folder / name, DOCS_TUNED / name))
+        if g is None:
+            g = tuner.tune(task, scheme, budget=budget, seed=0)
+            g = g.replace(tuning={**g.tuning, "reuse_key": key})
+        if source != folder / name:
+            g.to_json(folder / name)
         found[(task, scheme)] = g
     return found
+
+
+def _reusable(scheme: str, key: dict, paths) -> tuple[object | None, Path | None]:
+    """The first tuned set among ``paths`` made for ``key`` and its path, else ``(None, None)``."""
+    for path in paths:
+        if path.is_file():
+            g = params_type(scheme).from_json(path)
+            if (g.tuning or {}).get("reuse_key") == key:
+                return g, path
+    return None, None
 
 
 def rows(results: dict, at: int | None = None) -> list[dict]:
@@ -390,11 +441,12 @@ def _truncated(h, iterations: int):
 
 def run_paper(out_dir: str | Path = "paper-out", iterations: int = 30, seeds=(0, 1, 2),
               progress: bool = False, tuner: str | None = "cvxpy",
-              tuner_budget: int | None = None) -> dict:
+              tuner_budget: int | None = None, retune: bool = False) -> dict:
     """Run everything and write the outputs; returns the tables and findings. ``iterations``:
     the contour table's iteration count (the paper's view); every run goes on to its task's
     score horizon. ``tuner``: the method that tunes every scheme alike (None: no tuned-alike
-    runs); ``tuner_budget``: its budget (default: the tuner's)."""
+    runs); ``tuner_budget``: its budget (default: the tuner's); ``retune``: tune even where a
+    tuned set of the same key is there (``tune_alike``)."""
     from stage_env.tasks import load_task
 
     out = Path(out_dir)
@@ -411,7 +463,7 @@ def run_paper(out_dir: str | Path = "paper-out", iterations: int = 30, seeds=(0,
     results, table, scores, found = evaluate()
     tuned = None
     if tuner is not None:
-        gains = tune_alike(out, tuner, tuner_budget, progress)
+        gains = tune_alike(out, tuner, tuner_budget, progress, retune)
         _, t_table, t_scores, t_found = evaluate(gains)
         budgets = sorted({g.tuning["budget_trials"] for g in gains.values()})
         tuned = {"method": tuner, "weights_method": weight_tuner(tuner),

@@ -34,9 +34,11 @@ import time
 
 import numpy as np
 
+from stage_env.design import default_params
 from stage_env.gains import GainSet
 from stage_env.lifted import analyze
-from stage_env.simulate import LearningRun, Simulator, learning_run
+from stage_env.runs import learning_run
+from stage_env.simulate import LearningRun, Simulator
 
 
 def _median_time(fn, repeats: int, inner: int = 1) -> float:
@@ -53,7 +55,7 @@ def _median_time(fn, repeats: int, inner: int = 1) -> float:
 def iteration_time(fast: bool, runs: int, repeats: int, inner: int) -> float:
     sim = Simulator("circle-200hz", fast=fast)
     run = LearningRun(sim, "ilc+nlccilc", range(runs))
-    g = sim.task.gains_for("ilc+nlccilc")
+    g = default_params(sim.task, "ilc+nlccilc")
     run.step(g)
     return _median_time(lambda: run.step(g), repeats, inner)
 
@@ -64,7 +66,7 @@ def engine_time(fast: bool, runs: int, repeats: int, inner: int) -> float:
     from stage_env.envs.engine import StageEngine, gains_to_action_vector
 
     eng = StageEngine("circle-200hz", "ilc+nlccilc", runs, 10**9, fast=fast)
-    a = np.tile(gains_to_action_vector(eng.task.gains_for("ilc+nlccilc"), "ilc+nlccilc"), (runs, 1))
+    a = np.tile(gains_to_action_vector(default_params(eng.task, "ilc+nlccilc"), "ilc+nlccilc"), (runs, 1))
     idx = np.arange(runs)
     eng.start(idx, idx)
     return _median_time(lambda: eng.step(idx, a), repeats, inner)
@@ -122,7 +124,7 @@ def _noilc_rows(task, repeats: int, dense: bool = False) -> list[tuple[str, ...]
     from stage_env.noilc import Process, ccnoilc_update, noilc_update
 
     sim = Simulator(task)
-    w, wc = sim.task.gains_for("noilc"), sim.task.gains_for("ccnoilc")
+    w, wc = default_params(sim.task, "noilc"), default_params(sim.task, "ccnoilc")
     task = sim.task.name if sim.n != 20000 else "circle-5hz, 1 s trial"
     ps = [Process(*closed_loop(ax, sim.task.feedback)["process"], sim.n) for ax in sim.nominal_axes]
     e = 0.01 * np.random.default_rng(0).standard_normal((2, sim.n))
@@ -183,22 +185,22 @@ def main(argv=None) -> None:
                  f"{t_vec * 1e3:.2f} ms", f"{t_loop * 1e3:.2f} ms (64 single envs)",
                  f"{t_loop / t_vec:.1f}x", f"{64 / t_vec:,.0f} learning iterations/s"))
     sim = Simulator("circle-200hz")
-    g_nl = sim.task.gains_for("ilc+nlccilc")
+    g_nl = default_params(sim.task, "ilc+nlccilc")
     scoring = _median_time(lambda: learning_run(sim.task, "ilc+nlccilc", g_nl, 200, range(5),
                                                 sim=sim).judge(), max(3, r // 2))
     rows.append(("scoring a gain set: 200 learning iterations x 5 seeds, circle-200hz, "
                  "ilc+nlccilc (learning_run + judge)", f"{scoring:.3f} s", "", "",
                  f"{1000 / scoring:,.0f} run-iterations/s"))
     g = GainSet(**{**g_nl.to_dict(), "alpha": 0.0})
-    dense = _median_time(lambda: analyze(sim, "ilc+ccilc", g, route="dense"), max(3, r // 2))
-    mfree = _median_time(lambda: analyze(sim, "ilc+ccilc", g, route="matrix-free"), r)
+    dense = _median_time(lambda: analyze(sim.model, "ilc+ccilc", g, route="dense"), max(3, r // 2))
+    mfree = _median_time(lambda: analyze(sim.model, "ilc+ccilc", g, route="matrix-free"), r)
     rows.append(("rho + norm2 of M, circle-200hz (1000 x 1000)", f"{mfree:.3f} s (matrix-free)",
                  f"{dense:.3f} s (dense LAPACK)", f"{dense / mfree:.1f}x", ""))
     rows += noilc_rows(r)
     if args.long:
         sim5 = Simulator("circle-5hz")
-        g5 = GainSet(**{**sim5.task.gains_for("ilc+nlccilc").to_dict(), "alpha": 0.0})
-        m5 = _median_time(lambda: analyze(sim5, "ilc+ccilc", g5, route="matrix-free"), 1)
+        g5 = GainSet(**{**default_params(sim5.task, "ilc+nlccilc").to_dict(), "alpha": 0.0})
+        m5 = _median_time(lambda: analyze(sim5.model, "ilc+ccilc", g5, route="matrix-free"), 1)
         rows.append(("rho + norm2 of M, circle-5hz (16000 x 16000)", f"{m5:.2f} s (matrix-free)",
                      "dense: not run (minutes, 2 GB)", "", ""))
     _print_table(rows, r)

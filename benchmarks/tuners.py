@@ -18,7 +18,7 @@ from pathlib import Path
 
 from stage_env.atomic import atomic_write
 from stage_env.lifted import radius_text
-from stage_env.simulate import learning_run
+from stage_env.runs import learning_run
 from stage_env.tasks import load_task
 from tuning import get_tuner
 

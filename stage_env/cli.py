@@ -1,5 +1,8 @@
 """``stage-ilc``: the command line (thin: parse, call the library, print).
 
+The core's commands live here; ``tuning`` and ``benchmarks`` add theirs through the entry-point
+group ``COMMAND_GROUP`` (``tuning.cli``, ``benchmarks.cli``).
+
 Every error exits with status 2 and one line ``stage-ilc: error: ...`` on stderr, never a
 traceback.
 """
@@ -10,9 +13,12 @@ import argparse
 import json
 import sys
 import warnings
+from collections.abc import Callable
+from importlib.metadata import entry_points
 
 import numpy as np
 
+from .design import default_params
 from .gains import GainSet, NormOptimalWeights
 from .schemes import ALL_SCHEMES, NORM_OPTIMAL, params_type
 
@@ -27,7 +33,7 @@ def _fail(message: str) -> int:
     return 2
 
 
-def _seeds(text: str) -> list[int]:
+def seeds_arg(text: str) -> list[int]:
     try:
         seeds = [int(s) for s in text.split(",") if s.strip() != ""]
     except ValueError:
@@ -39,7 +45,7 @@ def _seeds(text: str) -> list[int]:
     return seeds
 
 
-def _nonneg_int(text: str) -> int:
+def nonneg_int(text: str) -> int:
     try:
         v = int(text)
     except ValueError:
@@ -59,40 +65,21 @@ def _band(text: str) -> tuple[float, float]:
     return lo, hi
 
 
-def _budgets(text: str) -> dict[str, int]:
-    out = {}
-    for part in text.split(","):
-        name, sep, value = part.partition("=")
-        if not sep or not name.strip():
-            raise argparse.ArgumentTypeError(f"expected METHOD=N,..., got {text!r}")
-        out[name.strip()] = _pos_int(value.strip())
-    return out
-
-
-def _pos_int(text: str) -> int:
-    v = _nonneg_int(text)
+def pos_int(text: str) -> int:
+    v = nonneg_int(text)
     if v < 1:
         raise argparse.ArgumentTypeError(f"expected a whole number >= 1, got {v}")
     return v
 
 
-def _timesteps(text: str) -> int:
-    try:
-        v = int(float(text))
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"--timesteps must be a whole number, got {text!r}") from None
-    if v < 1:
-        raise argparse.ArgumentTypeError(f"--timesteps must be >= 1, got {text!r}")
-    return v
-
-
-def _scheme(text: str) -> str:
+def scheme_arg(text: str) -> str:
     if text not in ALL_SCHEMES:
         raise argparse.ArgumentTypeError(f"unknown scheme {text!r}; choose one of {', '.join(ALL_SCHEMES)}")
     return text
 
 
-def build_parser() -> argparse.ArgumentParser:
+def core_parser() -> tuple[argparse.ArgumentParser, argparse._SubParsersAction]:
+    """The parser of the core commands, and its subparsers (for ``COMMAND_GROUP``'s commands)."""
     p = _Parser(prog="stage-ilc", description="ILC / CCILC on a two-axis flexure micro-motion stage")
     sub = p.add_subparsers(dest="command", required=True, parser_class=_Parser)
 
@@ -100,81 +87,19 @@ def build_parser() -> argparse.ArgumentParser:
 
     ev = sub.add_parser("evaluate", help="run learning iterations and report contour errors")
     ev.add_argument("task", help="registered task name or path to a TOML task spec")
-    ev.add_argument("--scheme", type=_scheme, default="ilc+nlccilc", help="default: ilc+nlccilc")
+    ev.add_argument("--scheme", type=scheme_arg, default="ilc+nlccilc", help="default: ilc+nlccilc")
     ev.add_argument("--gains", help="gain set JSON (default: the task's defaults for the scheme)")
-    ev.add_argument("--policy", metavar="DIR",
-                    help="an RL tuner's policy directory: run the policy in the loop beside the ILC "
-                         "baseline (only load directories you trust: see `stage-ilc tune --help`)")
-    ev.add_argument("--report", metavar="DIR", help="with --policy: write the table and PNG to DIR")
-    ev.add_argument("--iterations", type=_nonneg_int, default=30, help="default: 30")
-    ev.add_argument("--seeds", type=_seeds, default=[0, 1, 2], help="default: 0,1,2")
+    ev.add_argument("--iterations", type=nonneg_int, default=30, help="default: 30")
+    ev.add_argument("--seeds", type=seeds_arg, default=[0, 1, 2], help="default: 0,1,2")
     ev.add_argument("--json", action="store_true", help="print one JSON object")
 
     an = sub.add_parser("analyze", help="convergence numbers of the lifted system")
     an.add_argument("task")
-    an.add_argument("--scheme", type=_scheme, default="ilc+nlccilc", help="default: ilc+nlccilc")
+    an.add_argument("--scheme", type=scheme_arg, default="ilc+nlccilc", help="default: ilc+nlccilc")
     an.add_argument("--gains")
     an.add_argument("--route", choices=("auto", "dense", "matrix-free"), default="auto",
                     help="auto: dense up to 1000 samples per axis, matrix-free above")
     an.add_argument("--json", action="store_true")
-
-    tu = sub.add_parser(
-        "tune", help="tune the learning gains on the task's nominal model",
-        description="Tune the learning gains on the task's nominal model (for --scheme noilc or "
-                    "ccnoilc the norm-optimal weights, by default, random, optuna or rl). --method "
-                    "rl trains a stable-baselines3 agent and writes a policy directory. SAFETY: its "
-                    "model.zip and vecnormalize.pkl contain pickles, and loading a pickle from an untrusted "
-                    "source runs its code; stage-ilc loads them only from the directory you name "
-                    "(--resume), and `evaluate --policy` reads only the weights (policy.pth, "
-                    "weights_only) after checking the manifest's schema and SHA-256 sums.")
-    tu.add_argument("task")
-    tu.add_argument("--method", required=True,
-                    help="default, random, cvxpy, casadi, optuna or rl (see `tuning.METHODS`)")
-    tu.add_argument("--scheme", type=_scheme, default="ilc+nlccilc", help="default: ilc+nlccilc")
-    tu.add_argument("--budget", type=_pos_int, default=None,
-                    help="simulated trials the tuner may use (default: the method's; for rl: "
-                         "training steps, as --timesteps)")
-    tu.add_argument("--seed", type=_nonneg_int, default=0, help="default: 0")
-    tu.add_argument("--certificate", choices=("spectral", "monotone"), default="spectral",
-                    help="what the result must pass: spectral (rho and rho_upper_gain <= 1 - "
-                         "margin, default) or monotone (norm2 <= 1 - margin)")
-    tu.add_argument("--margin", type=float, default=1e-3,
-                    help="the certificate's margin below 1 (default 1e-3: below the numerical "
-                         "uncertainty of rho on long trials)")
-    tu.add_argument("--out", required=True,
-                    help="gain set JSON to write (with a 'tuning' record); for rl: the policy "
-                         "directory (gains.json is written in it)")
-    rl = tu.add_argument_group("rl method")
-    rl.add_argument("--algo", default="ppo", help="ppo (default) or sac")
-    rl.add_argument("--timesteps", type=_timesteps, default=None,
-                    help="training steps (default: n_timesteps of the algorithm's YAML)")
-    rl.add_argument("--resume", action="store_true",
-                    help="continue from the last checkpoint in --out (loads its pickles)")
-    rl.add_argument("--n-envs", type=_pos_int, default=None, help="parallel runs (default: the YAML's)")
-    rl.add_argument("--hyperparams", default=None, metavar="YAML",
-                    help="hyperparameter file in the RL Zoo layout (default: tuning/rl/hyperparams/ALGO.yml)")
-    rl.add_argument("--tensorboard", default=None, metavar="DIR",
-                    help="TensorBoard log folder (needs the tensorboard package)")
-    rl.add_argument("--checkpoint-every", type=_pos_int, default=None, metavar="STEPS",
-                    help="steps between checkpoints in OUT/checkpoints (default 20000)")
-    rl.add_argument("--max-minutes", type=float, default=None, help="stop training after this long")
-
-    lb = sub.add_parser("leaderboard", help="rank tuners: tasks x methods x seeds, resumable")
-    lb.add_argument("--tasks", default=None,
-                    help="comma-separated (default: circle-200hz,square)")
-    lb.add_argument("--methods", default=None,
-                    help="comma-separated (default: pi,ilc,ilc+ccilc,ilc+nlccilc,noilc,ccnoilc,"
-                         "random,cvxpy,casadi,optuna,rl,noilc-random,noilc-optuna,"
-                         "ccnoilc-random,ccnoilc-optuna: SCHEME-TUNER is TUNER's weights of a "
-                         "norm-optimal law)")
-    lb.add_argument("--seeds", type=_pos_int, default=3, help="evaluation seeds 0 ... N-1 (default 3)")
-    lb.add_argument("--quick", action="store_true", help="small tuner budgets (about 15 min)")
-    lb.add_argument("--budgets", type=_budgets, default=None,
-                    help="METHOD=N,... budgets of some tuners (simulated trials; rl: steps), over "
-                         "the tuners' defaults or --quick's")
-    lb.add_argument("--out", default="leaderboard-out", help="output folder (resumes if it exists)")
-    lb.add_argument("--executor", choices=("local", "dask"), default="local")
-    lb.add_argument("--address", default=None, help="Dask scheduler address (default: a LocalCluster)")
 
     idf = sub.add_parser("identify", help="fit each axis's model from a measured frequency "
                                           "response or swept-sine record (CSV)")
@@ -184,7 +109,7 @@ def build_parser() -> argparse.ArgumentParser:
     idf.add_argument("--band", type=_band, default=(1.0, 100.0),
                      help="LO,HI fit band in Hz (default 1,100: where the paper's second-order "
                           "model holds)")
-    idf.add_argument("--order", type=_pos_int, default=2,
+    idf.add_argument("--order", type=pos_int, default=2,
                      help="model order (default 2: theta0, theta1, theta2; others as num, den)")
     idf.add_argument("--plot", default=None,
                      help="Bode PNG of data against fit (default: next to --out, .png)")
@@ -199,26 +124,14 @@ def build_parser() -> argparse.ArgumentParser:
     what.add_argument("--init", action="store_true", help="start a state (the first input is zero)")
     what.add_argument("--trial", help="CSV of the measured trial: x_um,y_um, one row per sample")
 
-    pa = sub.add_parser("paper", help="reproduce the paper's experiments (tables and figures)")
-    pa.add_argument("--out", default="paper-out", help="output folder (default: paper-out)")
-    pa.add_argument("--iterations", type=_nonneg_int, default=30,
-                    help="the contour table's iteration (default: 30); runs go on to the score horizon")
-    pa.add_argument("--seeds", type=_seeds, default=[0, 1, 2], help="default: 0,1,2")
-    pa.add_argument("--tuner", choices=("cvxpy", "casadi", "random", "optuna", "none"),
-                    default="cvxpy",
-                    help="the tuner of the tuned-alike table: every scheme tuned by it with the same "
-                         "budget (default: cvxpy, deterministic and about 10 s a task and scheme; "
-                         "none: no such table)")
-    pa.add_argument("--tuner-budget", type=_pos_int, default=None,
-                    help="its budget in simulated trials (default: the tuner's)")
-    return p
+    return p, sub
 
 
 def _gains(args, task, scheme) -> GainSet | NormOptimalWeights:
     """``--gains`` (a gain set, or for the norm-optimal schemes their weights), else the task's
     defaults for the scheme."""
     if not args.gains:
-        return task.gains_for(scheme)
+        return default_params(task, scheme)
     return params_type(scheme).from_json(args.gains)
 
 
@@ -231,14 +144,11 @@ def cmd_tasks(args) -> int:
 
 
 def cmd_evaluate(args) -> int:
+    from .runs import learning_run
     from .score import floor_ratio
-    from .simulate import Simulator, learning_run
+    from .simulate import Simulator
     from .tasks import load_task
 
-    if args.policy:
-        return _evaluate_policy(args)
-    if args.report:
-        raise ValueError("--report needs --policy")
     task = load_task(args.task)
     gains = _gains(args, task, args.scheme)
     sim = Simulator(task)
@@ -298,42 +208,16 @@ def cmd_evaluate(args) -> int:
     return 0
 
 
-def _evaluate_policy(args) -> int:
-    from tuning.rl.evaluate import evaluate_policy, write_report
-
-    if args.gains:
-        raise ValueError("give either --gains or --policy, not both")
-    if args.iterations < 1:
-        raise ValueError("--iterations must be >= 1 with --policy")
-    doc = evaluate_policy(args.policy, args.task, args.seeds, args.iterations)
-    if args.report:
-        write_report(doc, args.report)
-    if args.json:
-        print(json.dumps(doc))
-        return 0
-    K = doc["iterations"]
-    print(f"{doc['task']}  RL policy {args.policy} ({doc['scheme']})  {K} iterations  seeds {doc['seeds']}")
-    print(f"  true contour RMS      policy {doc['policy_rms_um'][-1] * 1e3:9.2f} nm   ILC baseline "
-          f"{doc['baseline_rms_um'][-1] * 1e3:9.2f} nm   ratio {doc['final_ratio_to_baseline']:.3f}")
-    if "static_rms_um" in doc:
-        print(f"  static gain set       {doc['static_rms_um'][-1] * 1e3:9.2f} nm (gains.json as fixed gains)")
-    print(f"  noise floor           {doc['noise_floor_um'] * 1e3:9.3f} nm")
-    print(f"  mean reward {doc['mean_reward']:.3f}   diverged runs {doc['diverged_runs']}")
-    if args.report:
-        print(f"  wrote {args.report}/rl_eval.md, .csv, .json, .png")
-    return 0
-
-
 def _analyze_norm_optimal(args, task, weights) -> int:
     """``analyze`` of a norm-optimal law: its input map's contraction per frequency on the
     nominal model and under the default-gain rule's uncertainty class (``design``)."""
     from .design import MARGIN, norm_optimal_holds, norm_optimal_peaks
+    from .model import Model
     from .noilc import DENSE_MAX, nominal_factors
-    from .simulate import Simulator
 
-    sim = Simulator(task.with_nominal_truth())
-    peaks = norm_optimal_peaks(sim, args.scheme, weights)
-    exact = nominal_factors(sim, args.scheme, weights)
+    model = Model.of(task.with_nominal_truth())
+    peaks = norm_optimal_peaks(model, args.scheme, weights)
+    exact = nominal_factors(model, args.scheme, weights)
     res = {"task": task.name, "scheme": args.scheme, "weights": weights.to_dict(), **peaks,
            "robust_monotone": norm_optimal_holds(peaks), **exact}
     if args.json:
@@ -341,7 +225,7 @@ def _analyze_norm_optimal(args, task, weights) -> int:
         return 0
     print(f"{task.name}  {args.scheme}")
     if exact["norm2_lifted"] is None:
-        print(f"  lifted input map: not formed above {DENSE_MAX} samples per axis ({sim.n})")
+        print(f"  lifted input map: not formed above {DENSE_MAX} samples per axis ({model.n})")
     else:
         print(f"  lifted input map, nominal: norm2 {exact['norm2_lifted']:.6f}, rho "
               f"{exact['rho_lifted']:.6f}  (finite trial, exact)")
@@ -385,75 +269,6 @@ def cmd_analyze(args) -> int:
     return 0
 
 
-def cmd_tune(args) -> int:
-    from tuning import get_tuner
-
-    from .lifted import radius_text
-    from .tasks import load_task
-
-    rl_opts = (args.algo != "ppo", args.timesteps is not None, args.resume, args.n_envs is not None,
-               args.hyperparams is not None, args.tensorboard is not None, args.max_minutes is not None,
-               args.checkpoint_every is not None)
-    if args.method == "rl":
-        if args.timesteps is not None and args.budget is not None and args.timesteps != args.budget:
-            raise ValueError("--timesteps and --budget disagree; give one")
-        if args.max_minutes is not None and not args.max_minutes > 0:
-            raise ValueError(f"--max-minutes must be > 0, got {args.max_minutes}")
-        tuner = get_tuner("rl", out=args.out, algo=args.algo, resume=args.resume, n_envs=args.n_envs,
-                          tensorboard=args.tensorboard, progress=sys.stderr.isatty(),
-                          hyperparams=args.hyperparams, max_minutes=args.max_minutes,
-                          checkpoint_every=args.checkpoint_every)
-        budget = args.timesteps if args.timesteps is not None else args.budget
-    else:
-        if any(rl_opts):
-            raise ValueError("--algo, --timesteps, --resume, --n-envs, --hyperparams, --tensorboard, "
-                             "--checkpoint-every and --max-minutes are options of --method rl")
-        tuner = get_tuner(args.method)
-        budget = args.budget
-    task = load_task(args.task)
-    gains = tuner.tune(task, args.scheme, budget=budget, seed=args.seed,
-                       certificate=args.certificate, margin=args.margin)
-    if args.method != "rl":
-        gains.to_json(args.out)
-    rec = gains.tuning
-    cert = rec["certificate"]
-    def f(v):
-        return "n/a" if v is None else f"{v:.4f}"
-
-    if "robust_peak_all" in cert:  # the norm-optimal laws: their factors per frequency
-        verdict = (f"contraction {f(cert['contraction'])}, robust_peak {f(cert['robust_peak'])}, "
-                   f"robust_peak_all {f(cert['robust_peak_all'])}")
-    else:
-        verdict = (f"rho {radius_text(cert, 'rho')}, rho_upper_gain "
-                   f"{radius_text(cert, 'rho_upper_gain')}, norm2 {f(cert['norm2'])}, norm2_robust "
-                   f"{f(cert['norm2_robust'])}")
-    print(f"{task.name}  {args.scheme}  method {args.method}: {rec['trials_used']} trials, "
-          f"{rec['wall_time_s']:.1f} s; {verdict}; wrote {args.out}")
-    if args.method == "rl":
-        print(f"  policy (model, normalisation, schedule) in {args.out}; run it in the loop with "
-              f"`stage-ilc evaluate {task.name} --policy {args.out}`")
-    return 0
-
-
-def cmd_leaderboard(args) -> int:
-    from benchmarks.leaderboard import ALL_METHODS, QUICK, TUNED_METHODS, run_leaderboard
-
-    tasks = args.tasks.split(",") if args.tasks else list(QUICK["tasks"])
-    methods = args.methods.split(",") if args.methods else list(ALL_METHODS)
-    budgets = dict(QUICK["budgets"]) if args.quick else {}
-    budgets.update(args.budgets or {})
-    unknown = sorted(set(budgets) - set(TUNED_METHODS))
-    if unknown:
-        raise ValueError(f"--budgets: {', '.join(unknown)} is not a tuner; choose from "
-                         f"{', '.join(TUNED_METHODS)}")
-    doc = run_leaderboard(tasks, methods, args.seeds, args.out, args.executor, args.address,
-                          budgets=budgets or None, progress=True)
-    for r in doc["ranking"]:
-        print(f"{r['place']:2d}. {r['method']:12s} mean rank {r['mean_rank']:.2f}")
-    print(f"wrote {args.out}/leaderboard.md, .csv, .json and figures")
-    return 0
-
-
 def cmd_identify(args) -> int:
     from pathlib import Path
 
@@ -493,19 +308,30 @@ def cmd_learn(args) -> int:
     return 0
 
 
-def cmd_paper(args) -> int:
-    from benchmarks.paper import run_paper
+#: the entry-point group through which the packages above the core (``tuning``: ``tune`` and
+#: ``evaluate --policy``; ``benchmarks``: ``leaderboard`` and ``paper``) add their commands, so
+#: that the core never imports its clients; each entry point is a function ``register(sub,
+#: handlers)`` that adds its subparsers to ``sub`` and its handlers to ``handlers``
+COMMAND_GROUP = "stage_ilc.commands"
 
-    run_paper(args.out, iterations=args.iterations, seeds=args.seeds, progress=True,
-              tuner=None if args.tuner == "none" else args.tuner, tuner_budget=args.tuner_budget)
-    return 0
+CORE_HANDLERS: dict[str, Callable[[argparse.Namespace], int]] = {
+    "tasks": cmd_tasks, "evaluate": cmd_evaluate, "analyze": cmd_analyze,
+    "identify": cmd_identify, "learn": cmd_learn}
+
+
+def build_parser() -> tuple[argparse.ArgumentParser, dict[str, Callable[[argparse.Namespace], int]]]:
+    """The parser of the core commands and of every installed ``COMMAND_GROUP`` entry point,
+    and the handler of each command."""
+    p, sub = core_parser()
+    handlers = dict(CORE_HANDLERS)
+    for ep in sorted(entry_points(group=COMMAND_GROUP), key=lambda e: e.name):
+        ep.load()(sub, handlers)
+    return p, handlers
 
 
 def main(argv: list[str] | None = None) -> int:
-    args = build_parser().parse_args(argv)
-    handlers = {"tasks": cmd_tasks, "evaluate": cmd_evaluate, "analyze": cmd_analyze,
-                "tune": cmd_tune, "leaderboard": cmd_leaderboard, "paper": cmd_paper,
-                "identify": cmd_identify, "learn": cmd_learn}
+    parser, handlers = build_parser()
+    args = parser.parse_args(argv)
     try:
         with warnings.catch_warnings(), np.errstate(all="ignore"):
             warnings.simplefilter("ignore", RuntimeWarning)

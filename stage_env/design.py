@@ -59,8 +59,11 @@ from scipy import signal
 
 from .feedback import closed_loop
 from .gains import GainSet, NormOptimalWeights
+from .model import Model
 from .qfilter import Q_MAX_NYQUIST_FRACTION
-from .schemes import gain_row, learning_response
+from .schemes import NORM_OPTIMAL, gain_row, learning_response
+from .simulate import LearningRun, Simulator
+from .tasks import Task
 
 #: relative plant error at every frequency [assumed]
 R0 = 0.2
@@ -160,17 +163,17 @@ class RobustCondition:
 
     Parameters
     ----------
-    sim : Simulator
+    model : Model
         Its nominal axes, feedback and sample rate are read.
     """
 
-    def __init__(self, sim) -> None:
-        self.fs_hz = float(sim.path.fs_hz)
+    def __init__(self, model: Model) -> None:
+        self.fs_hz = float(model.fs_hz)
         self.grid = robust_grid(self.fs_hz)
         self.weight = uncertainty(self.grid * self.fs_hz / (2 * np.pi))
         self.tan_half = np.tan(self.grid / 2)
         z = np.exp(1j * self.grid)
-        p = np.array(process_response(sim, self.grid))  # (2, G)
+        p = np.array(process_response(model, self.grid))  # (2, G)
         # L P = kp (z P) + kd ((z - 1) P) + ki (Ts z / (1 - z^-1) P), per axis: (2, 3, G)
         ts = 1.0 / self.fs_hz
         self.basis = np.stack([z * p, (z - 1) * p, ts * z / (1.0 - 1.0 / z) * p], axis=1)
@@ -198,30 +201,31 @@ class RobustCondition:
         return peak
 
 
-def robust_peak(sim, scheme: str, gains: GainSet) -> float:
-    """``max_w |Q| (|1 - L P| + W |L P|)`` of ``gains`` on ``sim``'s nominal model (a
-    ``Simulator``), over both axes and the scheme's ``contour_levels`` (``RobustCondition``):
+def robust_peak(model: Model, scheme: str, gains: GainSet) -> float:
+    """``max_w |Q| (|1 - L P| + W |L P|)`` of ``gains`` on ``model``'s nominal axes, over both
+    axes and the scheme's ``contour_levels`` (``RobustCondition``):
     the rule's robust monotone condition (see the module docstring) holds when this is at most
     ``1 - MARGIN``. The tuners keep to the same condition, so that what they return holds on
     the same class of truth plants as the defaults."""
-    return float(RobustCondition(sim).peaks(gain_row(gains), scheme, gains.q_order)[0])
+    return float(RobustCondition(model).peaks(gain_row(gains), scheme, gains.q_order)[0])
 
 
-def process_response(sim, w_rad: np.ndarray) -> list[np.ndarray]:
+def process_response(model: Model, w_rad: np.ndarray) -> list[np.ndarray]:
     """The nominal process sensitivity P of each axis at ``w_rad`` [rad/sample]."""
     out = []
-    for model in sim.nominal_axes:
-        pb, pa = closed_loop(model, sim.task.feedback)["process"]
+    for axis in model.nominal_axes:
+        pb, pa = closed_loop(axis, model.feedback)["process"]
         out.append(signal.freqz(pb, pa, worN=w_rad)[1])
     return out
 
 
-def _pi_harmonics(sim) -> tuple[np.ndarray, np.ndarray]:
-    """The harmonics ``w_h`` [rad/sample] (0 < w < pi) of the nominal PI-only trial's error over
-    the window and their amplitudes ``e0 (2, H)``."""
-    rec = sim.trial(np.zeros((1, 2, sim.n)))
-    m = sim.measure
-    e = sim.reference[:, m] - rec.position[0][:, m]
+def pi_harmonics(model: Model, nominal: Simulator) -> tuple[np.ndarray, np.ndarray]:
+    """The harmonics ``w_h`` [rad/sample] (0 < w < pi) of the PI-only trial's error over
+    ``model``'s window, simulated on ``nominal`` (its nominal model), and their amplitudes
+    ``e0 (2, H)``."""
+    rec = nominal.trial(np.zeros((1, 2, model.n)))
+    m = model.measure
+    e = model.reference[:, m] - rec.position[0][:, m]
     spec = np.fft.rfft(e, axis=-1) / e.shape[-1]
     w_h = 2 * np.pi * np.arange(spec.shape[-1]) / e.shape[-1]
     keep = (w_h > 0) & (w_h < np.pi)
@@ -260,10 +264,7 @@ def simulated_score(nominal, scheme: str, params) -> tuple[bool, bool, float]:
     model, with the task's gauge noise (seed 0): what the rule can know of the transient before
     it chooses. Sorting by it puts the candidates that hold first, and of those the ones that
     never do worse than PI (a diverged run: ``(True, True, inf)``)."""
-    from .simulate import learning_run
-
-    h = learning_run(nominal.task, scheme, params, iterations=nominal.task.score.horizon,
-                     seeds=[0], sim=nominal)
+    h = LearningRun(nominal, scheme, [0]).history(params, nominal.task.score.horizon)
     if bool(h.diverged.any()):
         return (True, True, float("inf"))
     j = h.judge()
@@ -271,32 +272,31 @@ def simulated_score(nominal, scheme: str, params) -> tuple[bool, bool, float]:
     return (not j["holds"], bool(history[1:].max() > history[0]), float(j["score_um"]))
 
 
-def _choose(sim, scheme: str, ranked: list) -> int:
+def _choose(nominal: Simulator, scheme: str, ranked: list) -> int:
     """The index of the rule's choice in ``ranked`` (candidates sorted by predicted error, their
     parameters last in each entry): the first without ``SIMULATED``, else the one of least
     ``simulated_score`` among the ``SIMULATED`` first (those that hold and never score worse
-    than the PI trial first; the earlier of equals)."""
+    than the PI trial first; the earlier of equals), simulated on ``nominal`` (a simulator of
+    the nominal model)."""
     if not SIMULATED:
         return 0
-    from .simulate import Simulator
-
-    nominal = Simulator(sim.task.with_nominal_truth())
     scores = [simulated_score(nominal, scheme, entry[-1]) for entry in ranked[:SIMULATED]]
     return min(range(len(scores)), key=lambda i: (scores[i], i))
 
 
-def design_ilc(sim, iteration: int = 30) -> Design:
-    """The rule for plain ILC on ``sim``'s nominal model (a ``Simulator``): the candidates that
-    meet the robust condition, ranked by the predicted error after ``iteration`` trials; of the
-    ``SIMULATED`` best, the one of least ``simulated_score`` (those that hold and never score
-    worse than the PI trial first)."""
-    fb = sim.task.feedback
-    fs = sim.path.fs_hz
-    w_h, e0 = _pi_harmonics(sim)
+def design_ilc(model: Model, iteration: int = 30) -> Design:
+    """The rule for plain ILC on ``model``'s nominal axes: the candidates that meet the robust
+    condition, ranked by the predicted error after ``iteration`` trials; of the ``SIMULATED``
+    best, the one of least ``simulated_score`` on the nominal model (those that hold and never
+    score worse than the PI trial first)."""
+    fb = model.feedback
+    fs = model.fs_hz
+    nominal = Simulator(model.task.with_nominal_truth())
+    w_h, e0 = pi_harmonics(model, nominal)
     grid = robust_grid(fs)
-    p_grid, p_h = process_response(sim, grid), process_response(sim, w_h)
-    sigma = sim.task.noise.measurement_std_um
-    condition = RobustCondition(sim)  # the condition the tuners keep to too
+    p_grid, p_h = process_response(model, grid), process_response(model, w_h)
+    sigma = model.task.noise.measurement_std_um
+    condition = RobustCondition(model)  # the condition the tuners keep to too
     ranked, n_ok = [], 0
     for order in CANDIDATES["q_order"]:
         cands = [GainSet(kp=(kp_r * fb.kp,) * 2, kd=(kd_r * fb.kp,) * 2, ki=(ki_r * fb.ki,) * 2,
@@ -316,22 +316,22 @@ def design_ilc(sim, iteration: int = 30) -> Design:
                 continue
             n_ok += 1
             q_grid, q_h = q_of[g.q_cutoff_hz]
-            l_grid = learning_response(grid, g.kp[0], g.kd[0], g.ki[0], sim.ts_s)
-            l_h = learning_response(w_h, g.kp[0], g.kd[0], g.ki[0], sim.ts_s)
+            l_grid = learning_response(grid, g.kp[0], g.kd[0], g.ki[0], model.ts_s)
+            l_h = learning_response(w_h, g.kp[0], g.kd[0], g.ki[0], model.ts_s)
             pred = predicted_error(e0, (q_h, q_grid), [(l_h * p_h[ax], l_grid * p_grid[ax])
                                                        for ax in range(2)], sigma, iteration)
             ranked.append((pred, float(peak), g))
     if not ranked:
-        raise ValueError(f"task {sim.task.name!r}: no default-gain candidate meets the robust "
+        raise ValueError(f"task {model.task.name!r}: no default-gain candidate meets the robust "
                          "convergence condition; give [gains] in the task file")
     ranked.sort(key=lambda r: r[0])  # stable: the first of equal predictions
-    pred, peak, g = ranked[_choose(sim, "ilc", ranked)]
+    pred, peak, g = ranked[_choose(nominal, "ilc", ranked)]
     return Design(g, peak, pred, n_ok)
 
 
-def design_gains(sim, scheme: str, iteration: int = 30) -> GainSet:
+def design_gains(model: Model, scheme: str, iteration: int = 30) -> GainSet:
     """The designed default gains of ``scheme`` (``ilc``, ``ilc+ccilc``, ``ilc+nlccilc``)."""
-    return split_gains(design_ilc(sim, iteration).gains, scheme)
+    return split_gains(design_ilc(model, iteration).gains, scheme)
 
 
 def split_gains(g: GainSet, scheme: str) -> GainSet:
@@ -351,7 +351,16 @@ def split_gains(g: GainSet, scheme: str) -> GainSet:
 DESIGNED: dict[tuple[str, str, int], GainSet | NormOptimalWeights] = {}
 
 
-def designed_defaults(task, scheme: str) -> GainSet | NormOptimalWeights:
+def default_params(task: Task, scheme: str) -> GainSet | NormOptimalWeights:
+    """The default parameters of ``scheme`` on ``task``: the task's ``[gains.<scheme>]`` table
+    (``Task.default_gains``), else what ``designed_defaults`` designs from its nominal model
+    (``pi`` has no learning gains and gets the ``ilc`` set, unused)."""
+    if scheme in task.default_gains:
+        return task.default_gains[scheme]
+    return designed_defaults(task, "ilc" if scheme == "pi" else scheme)
+
+
+def designed_defaults(task: Task, scheme: str) -> GainSet | NormOptimalWeights:
     """The design rule's default parameters of ``scheme`` for ``task`` (a ``Task``): the gains of
     ``design_ilc`` (split by ``split_gains``), or the weights of ``design_weights`` for the
     norm-optimal schemes, designed on the task's nominal model (``Task.with_nominal_truth``) and
@@ -361,17 +370,14 @@ def designed_defaults(task, scheme: str) -> GainSet | NormOptimalWeights:
     keyed on the nominal task's spec (its ``[gains]`` tables and description aside): every copy
     of a task that differs only in its truth plant or in its tables shares one design.
     """
-    from .schemes import NORM_OPTIMAL
-    from .simulate import Simulator
-
     nominal = task.with_nominal_truth()
     spec = {k: v for k, v in nominal.spec.items() if k not in ("gains", "description")}
     rule = scheme if scheme in NORM_OPTIMAL else "ilc"
     key = (json.dumps(spec, sort_keys=True, default=repr), rule, task.score.iteration)
     if key not in DESIGNED:
-        sim = Simulator(nominal)
-        DESIGNED[key] = (design_weights(sim, rule, key[2]) if rule in NORM_OPTIMAL
-                         else design_ilc(sim, key[2]).gains)
+        model = Model.of(nominal)
+        DESIGNED[key] = (design_weights(model, rule, key[2]) if rule in NORM_OPTIMAL
+                         else design_ilc(model, key[2]).gains)
     return DESIGNED[key] if rule in NORM_OPTIMAL else split_gains(DESIGNED[key], scheme)
 
 
@@ -401,7 +407,7 @@ def error_weights(scheme: str, w: NormOptimalWeights) -> tuple[float, ...]:
     return (w.w_x, w.w_y, w.w_x + w.w_c, w.w_y + w.w_c)
 
 
-def norm_optimal_peaks(sim, scheme: str, w: NormOptimalWeights) -> dict[str, float]:
+def norm_optimal_peaks(model: Model, scheme: str, w: NormOptimalWeights) -> dict[str, float]:
     """The peaks of a norm-optimal law's input map per frequency, over ``robust_grid`` and both
     axes: ``|Q| (w_du + W a) / (a + w_du + w_u)`` with ``a = w_e |P|^2`` (with ``W = 0`` the
     nominal contraction factor).
@@ -412,14 +418,14 @@ def norm_optimal_peaks(sim, scheme: str, w: NormOptimalWeights) -> dict[str, flo
     ``robust_peak``: at most ``1 - MARGIN`` for the rule), and no frequency may grow at all
     (``robust_peak_all`` at most 1). Without Q the factor is at least 1 wherever ``W >= 1``, as
     at the unmodelled mode: the textbook law is not robust to it."""
-    fs = sim.path.fs_hz
+    fs = model.fs_hz
     grid = robust_grid(fs)
     q = (_q_response(w.q_cutoff_hz, fs, grid, w.q_order) if w.q_cutoff_hz > 0
          else np.ones_like(grid))
     weight = uncertainty(grid * fs / (2 * np.pi))
-    band = grid >= 2 * np.pi / sim.n_measure * (1 - 1e-9)
+    band = grid >= 2 * np.pi / model.n_measure * (1 - 1e-9)
     out = {"contraction": 0.0, "robust_peak": 0.0, "robust_peak_all": 0.0}
-    for p in process_response(sim, grid):
+    for p in process_response(model, grid):
         for we in error_weights(scheme, w):
             a = we * np.abs(p) ** 2
             den = a + w.w_du + w.w_u
@@ -443,7 +449,7 @@ def norm_optimal_holds(peaks: dict[str, float]) -> bool:
     return norm_optimal_peak(peaks) <= 1.0 - MARGIN
 
 
-def design_weights(sim, scheme: str, iteration: int = 30) -> NormOptimalWeights:
+def design_weights(model: Model, scheme: str, iteration: int = 30) -> NormOptimalWeights:
     """The designed default weights of ``noilc`` / ``ccnoilc``: among ``NO_CANDIDATES`` (error
     weight 1), those whose robust condition (``norm_optimal_peaks``) holds with the margin
     (``norm_optimal_holds``), ranked by predicted error (``predicted_error``, the same prediction
@@ -452,11 +458,12 @@ def design_weights(sim, scheme: str, iteration: int = 30) -> NormOptimalWeights:
     path and ``w_c = CC_SHARE`` more across it (the cost's minimiser does not change when every
     weight is scaled, so error weights of 1 lose nothing; they are the environments' action
     manifold, ``envs.engine.NO_ACTION_SCALES``)."""
-    fs = sim.path.fs_hz
-    w_h, e0 = _pi_harmonics(sim)
+    fs = model.fs_hz
+    nominal = Simulator(model.task.with_nominal_truth())
+    w_h, e0 = pi_harmonics(model, nominal)
     grid = robust_grid(fs)
-    p_grid, p_h = process_response(sim, grid), process_response(sim, w_h)
-    sigma = sim.task.noise.measurement_std_um
+    p_grid, p_h = process_response(model, grid), process_response(model, w_h)
+    sigma = model.task.noise.measurement_std_um
     share = CC_SHARE if scheme == "ccnoilc" else 0.0
     ranked = []
     for order in NO_CANDIDATES["q_order"]:
@@ -465,14 +472,14 @@ def design_weights(sim, scheme: str, iteration: int = 30) -> NormOptimalWeights:
                 w = NormOptimalWeights(w_e=1.0, w_du=w_du, w_c=share, w_x=1.0, w_y=1.0,
                                        q_cutoff_hz=fq, q_order=order)
                 if fq >= Q_MAX_NYQUIST_FRACTION * fs or not norm_optimal_holds(
-                        norm_optimal_peaks(sim, scheme, w)):
+                        norm_optimal_peaks(model, scheme, w)):
                     continue
                 q = (_q_response(fq, fs, w_h, order), _q_response(fq, fs, grid, order))
                 lp = [(norm_optimal_gain(w, p_h[ax], 1.0), norm_optimal_gain(w, p_grid[ax], 1.0))
                       for ax in range(2)]
                 ranked.append((predicted_error(e0, q, lp, sigma, iteration), w))
     if not ranked:
-        raise ValueError(f"task {sim.task.name!r}: no norm-optimal candidate meets the robust "
+        raise ValueError(f"task {model.task.name!r}: no norm-optimal candidate meets the robust "
                          "convergence condition; give [gains.noilc] weights in the task file")
     ranked.sort(key=lambda r: r[0])  # stable: the first of equal predictions
-    return ranked[_choose(sim, scheme, ranked)][1]
+    return ranked[_choose(nominal, scheme, ranked)][1]

@@ -82,6 +82,12 @@ def _path_record(sim, bands_hz) -> tuple[Path, np.ndarray]:
     return Path(sim.reference, *geo, lo, hi, dft, bins), weights
 
 
+def placeholder_gains(fs_hz: float) -> GainSet:
+    """A gain set that no trial uses (the ``pi`` scheme's, a missing baseline's): valid at the
+    sample rate ``fs_hz``, so that the engine never needs a task's defaults."""
+    return GainSet(q_cutoff_hz=min(1000.0, 0.4 * fs_hz), q_order=2)
+
+
 class LearningEngine:
     """``num_runs`` learning runs of ``scheme`` on ``sim``'s task, with a lockstep baseline.
 
@@ -140,7 +146,7 @@ class LearningEngine:
         self.fast = (bool(sim.fast) and HAVE_FUSED and self.path.kind >= 0 and contour == "exact"
                      and not self.norm_optimal and self._base_weights is None)
         if self.norm_optimal or self._base_weights is not None:
-            self._processes = nominal_processes(sim)
+            self._processes = nominal_processes(sim.model)
         self.paired = baseline is not None
         rb = R if self.paired else 0
         rt = R if keep_trials else 0
@@ -160,7 +166,7 @@ class LearningEngine:
         # replace what the row gives) a placeholder that no trial uses: the design rule runs
         # engines without a baseline, so it must not need the task's defaults
         base = baseline if baseline is not None and self._base_weights is None \
-            else GainSet(q_cutoff_hz=min(1000.0, 0.4 * sim.fs_hz), q_order=2)
+            else placeholder_gains(sim.fs_hz)
         self.baseline = baseline
         self._base_gains = base
         #: the ``ccnoilc`` baseline's contour direction of its last measured trial

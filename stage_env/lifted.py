@@ -50,11 +50,12 @@ import numpy as np
 from scipy import linalg, signal
 from scipy.sparse.linalg import ArpackNoConvergence, LinearOperator, eigs, eigsh
 
+from .design import default_params
 from .feedback import closed_loop, markov_parameters
 from .gains import GainSet
+from .model import Model
 from .qfilter import extend, extend_adjoint, iir_rows, q_filter
 from .schemes import check_scheme, learning_response
-from .simulate import Simulator
 from .tasks import Task
 
 #: ``route="auto"``: the dense route up to ``DENSE_ONLY_SAMPLES`` samples per axis (M of 200 x
@@ -233,7 +234,7 @@ class LiftedSystem:
 
     Parameters
     ----------
-    sim : Simulator
+    model : Model
         Supplies the trial length, the reference normal and the nominal axes.
     scheme : str
     gains : GainSet
@@ -241,23 +242,23 @@ class LiftedSystem:
         N = (1 + phi) I (0 for N = I).
     """
 
-    sim: Simulator
+    model: Model
     scheme: str
     gains: GainSet
     phi: float = 0.0
 
     def __post_init__(self) -> None:
         check_scheme(self.scheme)
-        self.n = self.sim.n
-        self.cl = [closed_loop(ax, self.sim.task.feedback)["process"] for ax in self.sim.nominal_axes]
-        self.q = q_filter(self.gains.q_cutoff_hz, self.gains.q_order, self.sim.fs_hz,
-                          self.sim.q_period)
-        self.k = self.sim.normal[:, 1:]  # lifted index i <-> sample i + 1
+        self.n = self.model.n
+        self.cl = [closed_loop(ax, self.model.feedback)["process"] for ax in self.model.nominal_axes]
+        self.q = q_filter(self.gains.q_cutoff_hz, self.gains.q_order, self.model.fs_hz,
+                          self.model.q_period)
+        self.k = self.model.normal[:, 1:]  # lifted index i <-> sample i + 1
         self.c = self.k
         self.cc = self.scheme in ("ilc+ccilc", "ilc+nlccilc")
         self.kp = np.asarray(self.gains.kp, dtype=float)
         self.kd = np.asarray(self.gains.kd, dtype=float)
-        self.ki_ts = np.asarray(self.gains.ki, dtype=float) * self.sim.ts_s
+        self.ki_ts = np.asarray(self.gains.ki, dtype=float) * self.model.ts_s
         # the compiled M v / M^T v (``_matvec_loop``, ``_rmatvec_loop``) need an even-padded
         # Q and closed loops of one lfilter width with a[0] = 1
         widths = {len(b) for b, _ in self.cl} | {len(a) for _, a in self.cl}
@@ -401,7 +402,7 @@ except ImportError:  # pragma: no cover
 
 
 def _with_phi(ls: LiftedSystem, phi: float) -> LiftedSystem:
-    return LiftedSystem(ls.sim, ls.scheme, ls.gains, phi)
+    return LiftedSystem(ls.model, ls.scheme, ls.gains, phi)
 
 
 def _v0(n: int) -> np.ndarray:
@@ -617,7 +618,7 @@ def freq_bounds(ls: LiftedSystem, points: int = 4096) -> tuple[list[float], list
     alpha = g.alpha if ls.scheme == "ilc+nlccilc" else 0.0
     for a in range(2):
         _, pw = signal.freqz(*ls.cl[a], worN=w)
-        le = learning_response(w, ls.kp[a], ls.kd[a], g.ki[a], ls.sim.ts_s)
+        le = learning_response(w, ls.kp[a], ls.kd[a], g.ki[a], ls.model.ts_s)
         leps = learning_response(w, g.kp_eps, g.kd_eps) if ls.cc else 0.0
         out.append(float(np.max(np.abs(qmag * (1 - le * pw)))))
         out_c.append(float(np.max(np.abs(qmag * (1 - (le + (1 + alpha) * leps) * pw)))))
@@ -644,7 +645,7 @@ def radius_text(res: dict, key: str, fmt: str = ".4f") -> str:
 
 
 def analyze(
-    task: Task | str | Simulator,
+    task: Model | Task | str,
     scheme: str = "ilc+nlccilc",
     gains: GainSet | None = None,
     route: str = "auto",
@@ -654,6 +655,10 @@ def analyze(
 
     Parameters
     ----------
+    task : Model, Task or str
+        The task's model (``Model.of`` of a task, a registered name or a TOML path).
+    gains : GainSet, optional
+        Default: the scheme's defaults (``design.default_params``).
     norms : bool or "if_stable"
         Compute ``norm2`` and ``norm2_robust`` (default ``True``). ``"if_stable"``, matrix-free
         route: only when ``rho < 1`` and ``rho_upper_gain < 1`` (else None; ``rho_upper_gain`` is
@@ -666,25 +671,25 @@ def analyze(
         ``rho``, ``rho_upper_gain``, ``norm2``, ``norm2_robust``, ``freq_bound`` [x, y],
         ``freq_bound_contour`` [x, y], ``size`` (the dimension 2N of M), ``route``.
     """
-    sim = task if isinstance(task, Simulator) else Simulator(task)
+    model = Model.of(task)
     check_scheme(scheme)
-    gains = gains or sim.task.gains_for(scheme)
+    gains = gains or default_params(model.task, scheme)
     if route not in ("auto", "dense", "matrix-free"):
         raise ValueError(f"route must be 'auto', 'dense' or 'matrix-free', got {route!r}")
     if route == "auto":
-        if sim.n <= DENSE_ONLY_SAMPLES:
+        if model.n <= DENSE_ONLY_SAMPLES:
             route = "dense"
-        elif sim.n > DENSE_MAX_SAMPLES:
+        elif model.n > DENSE_MAX_SAMPLES:
             route = "matrix-free"
         else:  # matrix-free unless ARPACK leaves a number unresolved: then the exact one
-            res = analyze(sim, scheme, gains, "matrix-free", norms)
+            res = analyze(model, scheme, gains, "matrix-free", norms)
             if not [n for n in res.get("notes", []) if not n.startswith(LAZY_NOTE)]:
                 return res
             route = "dense"
-    ls = LiftedSystem(sim, scheme, gains)
+    ls = LiftedSystem(model, scheme, gains)
     alpha = gains.alpha if scheme == "ilc+nlccilc" else 0.0
     fb, fbc = freq_bounds(ls)
-    out: dict = {"size": 2 * sim.n, "route": route, "freq_bound": fb, "freq_bound_contour": fbc}
+    out: dict = {"size": 2 * model.n, "route": route, "freq_bound": fb, "freq_bound_contour": fbc}
     if scheme == "pi":
         out.update(rho=0.0, rho_upper_gain=0.0, norm2=0.0, norm2_robust=0.0)
         return out
@@ -699,7 +704,7 @@ def analyze(
             out["rho_upper_gain"] = float(np.max(np.abs(np.linalg.eigvals(Mh))))
             nm = float(np.linalg.norm(mid.M_dense(), 2))
             qn = float(np.linalg.norm(ls.Q_dense(), 2))
-            B = np.column_stack([_b_operator(ls).matvec(e) for e in np.eye(2 * sim.n)])
+            B = np.column_stack([_b_operator(ls).matvec(e) for e in np.eye(2 * model.n)])
             bn = float(np.linalg.norm(B, 2))
             out["norm2_robust"] = nm + alpha / 2 * qn * bn
     else:
@@ -723,7 +728,7 @@ def analyze(
                              f"||D M D^-1||_2 = {b:.6f} (D = diag({gamma}^t))")
 
             pre = None
-            if 2 * sim.n > ARPACK_HUGE:
+            if 2 * model.n > ARPACK_HUGE:
                 pre = rho_bound(lsys)
                 if pre[1] is not None and pre[0] < 1.0:
                     bounded(pre, f"not computed by Arnoldi above {ARPACK_HUGE} unknowns (it "
@@ -755,7 +760,7 @@ def analyze(
             # a norm that ARPACK cannot resolve is reported as None with a note, not guessed;
             # every factor with M's settings
             try:
-                return _norm2_matrix_free(op, 2 * sim.n, k)
+                return _norm2_matrix_free(op, 2 * model.n, k)
             except RuntimeError as exc:
                 notes.append(f"{what}: {exc}")
                 return None

@@ -39,6 +39,7 @@ from scipy import signal
 
 from .feedback import closed_loop
 from .gains import NormOptimalWeights
+from .model import Model
 from .qfilter import iir_rows, q_filter
 
 __all__ = ["NormOptimalWeights", "Process", "ccnoilc_update", "input_map", "lifted_factors",
@@ -316,15 +317,15 @@ def lifted_factors(px: Process, py: Process, scheme: str, w: NormOptimalWeights,
             "rho_lifted": max(float(np.abs(np.linalg.eigvals(m)).max()) for m in maps)}
 
 
-def nominal_processes(sim) -> tuple[Process, Process]:
-    """The lifted nominal process sensitivity of each axis of ``sim``'s task (its PI loop)."""
-    px, py = (Process(*closed_loop(ax, sim.task.feedback)["process"], sim.n)
-              for ax in sim.nominal_axes)
+def nominal_processes(model: Model) -> tuple[Process, Process]:
+    """The lifted nominal process sensitivity of each axis of ``model`` (its PI loop)."""
+    px, py = (Process(*closed_loop(ax, model.feedback)["process"], model.n)
+              for ax in model.nominal_axes)
     return px, py
 
 
-def nominal_factors(sim, scheme: str, w: NormOptimalWeights) -> dict[str, float | None]:
-    """``lifted_factors`` of ``sim``'s nominal model with ``w``'s Q filter and, for ``ccnoilc``,
+def nominal_factors(model: Model, scheme: str, w: NormOptimalWeights) -> dict[str, float | None]:
+    """``lifted_factors`` of ``model``'s nominal axes with ``w``'s Q filter and, for ``ccnoilc``,
     the reference's contour direction."""
-    q = q_filter(w.q_cutoff_hz, w.q_order, sim.fs_hz, sim.q_period) if w.q_cutoff_hz > 0 else None
-    return lifted_factors(*nominal_processes(sim), scheme, w, q, sim.normal[:, 1:])
+    q = q_filter(w.q_cutoff_hz, w.q_order, model.fs_hz, model.q_period) if w.q_cutoff_hz > 0 else None
+    return lifted_factors(*nominal_processes(model), scheme, w, q, model.normal[:, 1:])

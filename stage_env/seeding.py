@@ -1,6 +1,6 @@
 """NumPy's seeding of a noise stream, for many seeds at once.
 
-A ``simulate.NoiseStream(seed)`` seeds its two ``PCG64`` generators with the children of
+A ``NoiseStream(seed)`` seeds its two ``PCG64`` generators with the children of
 ``numpy.random.SeedSequence(seed).spawn(2)``. Made one by one, that takes about 20 us per stream
 in NumPy's objects, which is most of the cost of starting 64 runs of the vector environment
 (every 30 steps). ``pcg64_spawn_states`` computes the same generator states for a batch of
@@ -100,8 +100,6 @@ def pcg64_spawn_array(seeds) -> np.ndarray:
             return out
         meas, dist = _spawn_states_python(seeds)
     else:  # rare: NoiseStream's own seeding, the definition the fast path reproduces
-        from .simulate import NoiseStream
-
         streams = [NoiseStream(v) for v in seeds]
         meas = [st.measurement.bit_generator.state for st in streams]
         dist = [st.disturbance.bit_generator.state for st in streams]

@@ -20,12 +20,12 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from .contour import ContourError, contour_error, linear_contour_error
-from .engine import LearningEngine
+from .engine import LearningEngine, placeholder_gains
 from .feedback import closed_loop, markov_parameters
 from .gains import GainSet, NormOptimalWeights
 from .metrics import DIVERGENCE_LIMIT_UM, DIVERGENCE_LIMIT_V, METRIC_CAP, metrics_rows  # noqa: F401
-from .plant import coupling_matrix, discretise_nominal, discretise_truth, equilibrium_state, padded
-from .qfilter import PERIODIC_END
+from .model import Model
+from .plant import coupling_matrix, discretise_truth, equilibrium_state, padded
 from .records import Outputs, Path, Plant, TrialIO
 from .schemes import NORM_OPTIMAL, check_scheme, gain_row
 from .score import ScoreSpec, judge
@@ -70,20 +70,18 @@ class Simulator:
     def __init__(self, task: Task | str, fast: bool = True) -> None:
         self.task = task = load_task(task)
         self.fast = fast
-        self.path = task.trajectory
+        #: what the analyses read of the task (``model.Model``); the fields below are its own
+        self.model = m = Model.of(task)
+        self.path = m.path
         #: the sample rate and time of the trial, the feedback and the learning
-        self.fs_hz = task.fs_hz
-        self.ts_s = 1.0 / self.fs_hz
-        self.n_period = self.path.period_samples
-        self.n = task.periods * self.n_period
-        self.n_measure = task.measure_periods * self.n_period
+        self.fs_hz, self.ts_s = m.fs_hz, m.ts_s
+        self.n_period, self.n, self.n_measure = m.n_period, m.n, m.n_measure
         #: the path's exact period [samples], by which Q extends the trial's end (``qfilter``;
         #: 0, a mirrored end, unless ``qfilter.PERIODIC_END``)
-        self.q_period = float(self.path.period_exact) if PERIODIC_END else 0.0
+        self.q_period = m.q_period
         #: reference (2, N + 1) and its left normal (K_x, K_y) (2, N + 1)
-        self.reference = self.path.reference(task.periods)
-        self.normal = self.path.reference_normal(task.periods)
-        self.measure = slice(self.n - self.n_measure, self.n)
+        self.reference, self.normal = m.reference, m.normal
+        self.measure = m.measure
         truth = task.truth
         axes = discretise_truth(truth, task.nominal, self.fs_hz)
         # axes of different orders (one with an extra pole) share the kernels' stacked state
@@ -109,7 +107,7 @@ class Simulator:
             uf0=uf0,
         )
         self.truth_axes = axes
-        self.nominal_axes = discretise_nominal(task.nominal, self.fs_hz)
+        self.nominal_axes = m.nominal_axes
 
     def period_fields(self) -> dict:
         """The trial's length as ``evaluate --json`` states it: ``samples_per_period`` (a period
@@ -302,15 +300,18 @@ class LearningRun:
                            st.u.copy(), self._sat.copy())
 
     def step(self, gains: GainSet | list[GainSet] | None = None) -> dict[str, np.ndarray]:
-        """Form this trial's input from the previous trial (with ``gains``; ignored on the first,
-        PI-only trial and for ``pi``), simulate it, and return its metrics."""
+        """Form this trial's input from the previous trial (with ``gains``, one set or one per
+        run; ignored on the first, PI-only trial and for ``pi``), simulate it, and return its
+        metrics."""
         eng = self.engine
         k = len(self._idx)
         if self.iteration < 0:
             out = eng.start(self._idx, self.seeds)
         else:
-            if self.scheme == "pi" or gains is None:
-                gains = self.sim.task.gains_for("ilc" if self.scheme == "pi" else self.scheme)
+            if self.scheme == "pi":
+                gains = placeholder_gains(self.sim.fs_hz)
+            elif gains is None:
+                raise ValueError(f"a {self.scheme} learning iteration needs its gains")
             many = isinstance(gains, list)
             sets = gains if many else [gains]
             if self.scheme in NORM_OPTIMAL:  # each weight row holds its own Q
@@ -326,59 +327,35 @@ class LearningRun:
         return metrics_dict(out, k, eng.flags[0].copy())
 
 
-def learning_run(
-    task: Task | str,
-    scheme: str,
-    gains: GainSet | NormOptimalWeights | None = None,
-    iterations: int = 30,
-    seeds=(0,),
-    contour: str = "exact",
-    sim: Simulator | None = None,
-    progress: bool = False,
-) -> RunHistory:
-    """Run ``iterations`` learning iterations of ``scheme`` on ``task`` for each seed.
+    def history(self, gains: GainSet | NormOptimalWeights | None, iterations: int,
+                progress: bool = False) -> RunHistory:
+        """Run the PI-only trial and ``iterations`` learning iterations with ``gains`` (a fresh
+        run: ``iteration`` -1), and return their ``RunHistory``."""
+        if isinstance(iterations, bool) or not isinstance(iterations, int) or iterations < 0:
+            raise ValueError(f"iterations must be a whole number >= 0, got {iterations!r}")
+        if self.iteration >= 0:
+            raise ValueError("history runs a fresh LearningRun; this one has stepped already")
+        task = self.sim.task
+        hist: dict[str, list] = {}
+        it = range(iterations + 1)
+        if progress:
+            from tqdm import tqdm
 
-    Parameters
-    ----------
-    task : Task or str
-    scheme : {"pi", "ilc", "ilc+ccilc", "ilc+nlccilc", "noilc", "ccnoilc"}
-    gains : GainSet or NormOptimalWeights, optional
-        Default: the task's default gains (the norm-optimal schemes: weights) for the scheme.
-    iterations : int
-        Learning updates after the PI-only first trial (default 30).
-    seeds : sequence of int
-        One run per seed; run i's noise at iteration j is the same for every scheme and gain
-        set (common random numbers).
-    contour : {"exact", "linear"}
-        Contour error used by the learning law (metrics always use the exact one).
-    """
-    sim = sim or Simulator(task)
-    task = sim.task
-    if isinstance(iterations, bool) or not isinstance(iterations, int) or iterations < 0:
-        raise ValueError(f"iterations must be a whole number >= 0, got {iterations!r}")
-    gains = gains or task.gains_for(scheme)
-    run = LearningRun(sim, scheme, seeds, contour)
-    hist: dict[str, list] = {}
-    it = range(iterations + 1)
-    if progress:
-        from tqdm import tqdm
-
-        it = tqdm(it, desc=f"{task.name} {scheme}", leave=False)
-    for _ in it:
-        met = run.step(gains)
-        for k, v in met.items():
-            hist.setdefault(k, []).append(v)
-    return RunHistory(
-        task=task.name,
-        scheme=scheme,
-        gains=gains,
-        seeds=run.seeds,
-        metrics={k: np.array(v) for k, v in hist.items()},
-        noise_floor_um=noise_floor(sim),
-        last=run.record,
-        score=task.score,
-    )
-
+            it = tqdm(it, desc=f"{task.name} {self.scheme}", leave=False)
+        for _ in it:
+            met = self.step(gains)
+            for k, v in met.items():
+                hist.setdefault(k, []).append(v)
+        return RunHistory(
+            task=task.name,
+            scheme=self.scheme,
+            gains=gains if gains is not None else placeholder_gains(self.sim.fs_hz),
+            seeds=self.seeds,
+            metrics={k: np.array(v) for k, v in hist.items()},
+            noise_floor_um=noise_floor(self.sim),
+            last=self.record,
+            score=task.score,
+        )
 
 def noise_floor(sim: Simulator | Task | str, horizon: int = 20000) -> float:
     """RMS true contour error that measurement noise and disturbance alone produce [um].

@@ -122,16 +122,6 @@ class Task:
         """The sample rate of the task [Hz] (``[feedback] fs_hz``)."""
         return self.feedback.fs_hz
 
-    def gains_for(self, scheme: str) -> GainSet | NormOptimalWeights:
-        """The task's default gains for ``scheme``: its ``[gains.<scheme>]`` table, else what
-        ``stage_env.design.designed_defaults`` designs from the nominal model (cached there, per
-        nominal task; ``pi`` has no learning gains and gets the ``ilc`` set, unused)."""
-        if scheme in self.default_gains:
-            return self.default_gains[scheme]
-        from .design import designed_defaults
-
-        return designed_defaults(self, "ilc" if scheme == "pi" else scheme)
-
     def with_nominal_truth(self) -> Task:
         """A copy whose truth plant is the nominal model itself: the ``[truth]`` section replaced
         by ``preset = "nominal"`` (its other keys dropped, unlike ``with_overrides``, which

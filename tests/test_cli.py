@@ -5,6 +5,7 @@ import sys
 import pytest
 
 from stage_env.cli import main
+from stage_env.design import default_params
 
 
 def run(capsys, *argv):
@@ -139,10 +140,10 @@ def test_paper_tuned_alike_table(tmp_path, monkeypatch):
     defaults (a stand-in tuner that returns them), so the two score tables must agree."""
     import benchmarks.paper as paper
 
-    def defaults(out, method, budget, progress):
+    def defaults(out, method, budget, progress, retune=False):
         from stage_env.tasks import load_task
 
-        return {(t, s): load_task(t).gains_for(s).replace(
+        return {(t, s): default_params(load_task(t), s).replace(
                     tuning={"method": method, "budget_trials": 1})
                 for t in paper.TASKS for s in ("ilc", "ilc+ccilc", "ilc+nlccilc", "noilc", "ccnoilc")}
 
@@ -172,3 +173,31 @@ def test_tune_alike_writes_each_result_and_reads_it_back(tmp_path, monkeypatch):
     # another budget is tuned again
     paper.tune_alike(tmp_path, "random", 402)
     assert [f.stat().st_mtime_ns for f in files] != stamps
+
+
+def test_tune_alike_reuses_a_generated_copy_made_by_the_same_code(tmp_path, monkeypatch):
+    import benchmarks.paper as paper
+    import tuning
+
+    monkeypatch.setattr(paper, "TASKS", ("circle-200hz",))
+    made = paper.tune_alike(tmp_path / "docs", "random", 201)
+    monkeypatch.setattr(paper, "DOCS_TUNED", tmp_path / "docs" / "tuned")
+
+    class NoTuning:
+        default_budget = 201
+
+        def tune(self, *args, **kwargs):
+            raise AssertionError("tuned although a set of the same key was there")
+
+    real = tuning.get_tuner
+    monkeypatch.setattr(tuning, "get_tuner", lambda name, **kw: NoTuning())
+    # a fresh output folder takes the generated copy's sets, and keeps them as its own
+    again = paper.tune_alike(tmp_path / "fresh", "random", 201)
+    assert again == made and len(list((tmp_path / "fresh" / "tuned").glob("*.json"))) == 5
+    # other code, or --retune, tunes afresh
+    with pytest.raises(AssertionError, match="tuned although"):
+        paper.tune_alike(tmp_path / "fresh", "random", 201, retune=True)
+    monkeypatch.setattr(paper, "code_digest", lambda: "0" * 16)
+    with pytest.raises(AssertionError, match="tuned although"):
+        paper.tune_alike(tmp_path / "other", "random", 201)
+    monkeypatch.setattr(tuning, "get_tuner", real)

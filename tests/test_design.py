@@ -4,10 +4,11 @@ on the named tasks and on tasks the rule has never seen."""
 import numpy as np
 import pytest
 
-from stage_env.design import MARGIN, design_ilc, design_weights, split_gains
+from stage_env.design import MARGIN, default_params, design_ilc, design_weights, split_gains
 from stage_env.lifted import analyze
+from stage_env.runs import learning_run
 from stage_env.score import ScoreSpec
-from stage_env.simulate import Simulator, learning_run
+from stage_env.simulate import Simulator
 from stage_env.tasks import load_task, task_from_dict
 
 NAMED = ("circle-5hz", "circle-200hz", "square")
@@ -25,12 +26,12 @@ def test_named_tasks_hold_the_rules_gains(name):
     margin."""
     task = load_task(name)
     sim = _nominal_sim(task)
-    design = design_ilc(sim)  # what design_gains splits for each scheme, designed once here
+    design = design_ilc(sim.model)  # what design_gains splits for each scheme, designed once here
     assert design.robust_peak <= 1.0 - MARGIN
     for scheme in LEARNING:
         assert task.default_gains[scheme] == split_gains(design.gains, scheme), scheme
     for scheme in ("noilc", "ccnoilc"):
-        assert task.default_gains[scheme] == design_weights(sim, scheme), scheme
+        assert task.default_gains[scheme] == design_weights(sim.model, scheme), scheme
 
 
 def _holds_and_beats_pi(task, scheme, gains=None, seeds=(0,), spec=None, first=None):
@@ -101,10 +102,10 @@ def test_designed_gains_hold_on_tasks_the_rule_has_not_seen(tmp_path, case):
 
 def test_a_task_without_gains_gets_designed_gains_for_every_scheme():
     task = task_from_dict({"trajectory": {"kind": "circle", "freq_hz": 100.0}})
-    g = task.gains_for("ilc+nlccilc")
+    g = default_params(task, "ilc+nlccilc")
     assert g.alpha > 0 and g.kp_eps > 0 and min(g.ki) > 0
-    assert task.gains_for("ilc").kp_eps == 0 and task.gains_for("ilc+ccilc").alpha == 0
-    assert task.gains_for("ilc") is task.gains_for("ilc")  # designed once
+    assert default_params(task, "ilc").kp_eps == 0 and default_params(task, "ilc+ccilc").alpha == 0
+    assert default_params(task, "ilc") is default_params(task, "ilc")  # designed once
 
 
 def test_robust_condition_of_many_gain_sets_equals_scipys_filter_response():
@@ -118,14 +119,14 @@ def test_robust_condition_of_many_gain_sets_equals_scipys_filter_response():
     from tuning.base import nominal_task, search_dim, search_to_gains
 
     sim = Simulator(nominal_task("square"))
-    cond = RobustCondition(sim)
+    cond = RobustCondition(sim.model)
     fs = sim.path.fs_hz
     grid = robust_grid(fs)
     wgt = uncertainty(grid * fs / (2 * np.pi))
-    p_axes = process_response(sim, grid)
+    p_axes = process_response(sim.model, grid)
     rng = np.random.default_rng(3)
     for scheme in LEARNING:
-        gs = [search_to_gains(rng.uniform(-1, 1, search_dim(scheme)), scheme, sim) for _ in range(8)]
+        gs = [search_to_gains(rng.uniform(-1, 1, search_dim(scheme)), scheme, sim.model) for _ in range(8)]
         fast = cond.peaks(np.array([gain_row(g) for g in gs]), scheme, 2)
         for g, got in zip(gs, fast, strict=True):
             q = np.abs(signal.freqz(*signal.butter(2, g.q_cutoff_hz, fs=fs), worN=grid)[1]) ** 2

@@ -12,8 +12,9 @@ from gymnasium.utils.env_checker import check_env
 from scipy import signal
 
 import stage_env  # noqa: F401 - registers the environments
+from stage_env.design import default_params
 from stage_env.qfilter import ZeroPhaseLowpass, butter_lowpass_batch, filtfilt_rows
-from stage_env.simulate import learning_run
+from stage_env.runs import learning_run
 
 IDS = ["stage_env/FlexureStage-v3", "stage_env/FlexureStageRun-v3"]
 
@@ -96,7 +97,7 @@ def test_reward_is_zero_at_the_baseline_gains():
     from stage_env.tasks import load_task
 
     square = load_task("square")
-    same_ki = dict(square.gains_for("ilc+nlccilc").to_dict(), ki=list(square.gains_for("ilc").ki))
+    same_ki = dict(default_params(square, "ilc+nlccilc").to_dict(), ki=list(default_params(square, "ilc").ki))
     task = square.with_overrides(gains={"ilc+nlccilc": same_ki})
     for scheme in ("ilc", "ilc+nlccilc"):
         env = gym.make("stage_env/FlexureStage-v3", scheme=scheme, task=task)
@@ -335,7 +336,7 @@ def test_fused_engine_step_equals_the_reference_path(task, scheme):
     engines = [StageEngine(task, scheme, R, 30, fast=f) for f in (True, False)]
     assert [e.fast for e in engines] == [True, False]
     rng = np.random.default_rng(1)
-    base = gains_to_action_vector(engines[0].task.gains_for(scheme), scheme)
+    base = gains_to_action_vector(default_params(engines[0].task, scheme), scheme)
     for e in engines:
         e.start(np.arange(R), np.arange(R) + 40)
     for it in range(8):
@@ -394,7 +395,7 @@ def test_engine_history_grows_past_its_first_capacity_on_both_paths():
 
     R, iterations = 4, 40
     engines = [StageEngine("circle-200hz", "ilc", R, iterations, fast=f) for f in (True, False)]
-    action = gains_to_action_vector(engines[0].task.gains_for("ilc"), "ilc")
+    action = gains_to_action_vector(default_params(engines[0].task, "ilc"), "ilc")
     seen = [[], []]
     for e, rows in zip(engines, seen, strict=True):
         rows.append(e.start(np.arange(R), np.arange(R) + 3).contour_rms_um.copy())

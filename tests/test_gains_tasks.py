@@ -4,6 +4,7 @@ import math
 import numpy as np
 import pytest
 
+from stage_env.design import default_params
 from stage_env.gains import GainSet
 from stage_env.tasks import load_task, registered_tasks, task_from_dict
 
@@ -132,7 +133,7 @@ def test_unknown_task_name():
 def test_a_period_need_not_be_a_whole_number_of_samples():
     """A 150 Hz circle at 20 kHz (133.33 samples a period): the reference follows the exact
     frequency, a period in the trial and the window is 133 samples, and the task runs."""
-    from stage_env.simulate import learning_run
+    from stage_env.runs import learning_run
 
     task = task_from_dict({"trajectory": {"kind": "circle", "freq_hz": 150.0, "periods": 3}})
     path = task.trajectory
@@ -176,7 +177,7 @@ def test_nominal_model_per_axis_in_the_task_file(tmp_path):
 
     a_other, a_same = Simulator(other).nominal_axes[0], Simulator(same).nominal_axes[0]
     assert not np.allclose(a_other.A, a_same.A)  # the simulator discretises this model
-    assert other.gains_for("ilc").q_cutoff_hz > 0  # and the rule designs gains for it
+    assert default_params(other, "ilc").q_cutoff_hz > 0  # and the rule designs gains for it
 
 
 @pytest.mark.parametrize(("nominal", "match"), [
@@ -211,7 +212,7 @@ def test_a_sampled_path_at_another_spacing_is_resampled(tmp_path, along):
     """40 points of a 4 um circle, one period of 0.02 s: resampled to 400 samples along time
     (the points equally spaced in time) or arc length (constant speed); both stay on the
     polygon through the points and the task runs."""
-    from stage_env.simulate import learning_run
+    from stage_env.runs import learning_run
 
     th = np.linspace(0, 2 * np.pi, 40, endpoint=False)
     (tmp_path / "p.csv").write_text("x_um,y_um\n" + "".join(

@@ -8,6 +8,7 @@ import pytest
 
 import stage_env.learn as learn_mod
 from stage_env.cli import main
+from stage_env.design import default_params
 from stage_env.learn import LearningState
 from stage_env.simulate import LearningRun, Simulator
 from stage_env.tasks import load_task
@@ -24,7 +25,7 @@ def test_learn_driven_by_the_simulator_gives_its_inputs(tmp_path):
     task = load_task(TASK)
     sim = Simulator(task)
     run = LearningRun(sim, SCHEME, [3])
-    gains = task.gains_for(SCHEME)
+    gains = default_params(task, SCHEME)
     st = LearningState(tmp_path / "state", task, SCHEME, gains)
     st.init()
     measured_rms = []
@@ -52,7 +53,7 @@ def test_learn_survives_a_kill_between_any_two_writes(tmp_path, monkeypatch, kil
     task = load_task(TASK)
     sim = Simulator(task)
     run = LearningRun(sim, SCHEME, [0])
-    gains = task.gains_for(SCHEME)
+    gains = default_params(task, SCHEME)
     run.step(gains)
     _write_trial(tmp_path / "trial.csv", run.record.measured[0])
     ref = LearningState(tmp_path / "ref", task, SCHEME, gains)
@@ -118,7 +119,7 @@ def test_bad_learn_input_is_one_line_and_leaves_the_state(tmp_path, capsys):
     assert "another task" in _one_line(capsys, ["learn", "square", "--scheme", "ilc", "--state",
                                                  str(state), "--trial", str(good)])
     g = tmp_path / "g.json"
-    load_task(TASK).gains_for("ilc").replace(kp=(1.0, 1.0)).to_json(g)
+    default_params(load_task(TASK), "ilc").replace(kp=(1.0, 1.0)).to_json(g)
     assert "another gains" in _one_line(capsys, ["learn", TASK, "--scheme", "ilc", "--gains",
                                                   str(g), "--state", str(state), "--trial", str(good)])
     assert "--init" in _one_line(capsys, ["learn", TASK, "--scheme", "ilc", "--state",

@@ -3,6 +3,7 @@ import pytest
 from conftest import make_task
 from scipy import signal
 
+from stage_env.design import default_params
 from stage_env.gains import GainSet
 from stage_env.lifted import DENSE_MAX_SAMPLES, LiftedSystem, analyze
 from stage_env.schemes import SCHEMES
@@ -30,7 +31,7 @@ def test_simulator_iteration_equals_lifted_map(sim, scheme, gains):
     for _ in range(23):
         run.step(gains)
         us.append(run.u[0].ravel().copy())
-    ls = LiftedSystem(sim, scheme, gains)
+    ls = LiftedSystem(sim.model, scheme, gains)
     assert not us[0].any()  # U_0 = 0: the PI-only first trial
     D = us[1]  # U_1 = M U_0 + D
     for i in range(1, 22):
@@ -39,7 +40,7 @@ def test_simulator_iteration_equals_lifted_map(sim, scheme, gains):
 
 
 def test_dense_blocks_match_filters(sim, rng):
-    ls = LiftedSystem(sim, "ilc+nlccilc", GAINS, phi=0.4)
+    ls = LiftedSystem(sim.model, "ilc+nlccilc", GAINS, phi=0.4)
     v = rng.standard_normal(sim.n)
     # the law's Q (the trial's end extended by the path's period, test_qfilter), column by column
     np.testing.assert_allclose(ls.Q_dense() @ v, ls.q.apply(v), atol=1e-12)
@@ -61,8 +62,8 @@ def test_dense_blocks_match_filters(sim, rng):
 @pytest.mark.parametrize("scheme", SCHEMES)
 def test_matrix_free_agrees_with_dense(scheme, gains):
     sim = Simulator(make_task("circle", periods=3))
-    d = analyze(sim, scheme, gains, route="dense")
-    m = analyze(sim, scheme, gains, route="matrix-free")
+    d = analyze(sim.model, scheme, gains, route="dense")
+    m = analyze(sim.model, scheme, gains, route="matrix-free")
     for k in ("rho", "rho_upper_gain", "norm2", "norm2_robust"):
         assert m[k] == pytest.approx(d[k], rel=1e-6, abs=1e-12), k
     assert d["route"] == "dense" and m["route"] == "matrix-free"
@@ -73,8 +74,8 @@ def test_matrix_free_agrees_with_dense_at_a_medium_size():
     their conditioning (about 1e-4 at this size; a 1e-15 perturbation of M moves the dense
     radius that much, benchmarks/README.md), and always on the same side of 1."""
     sim = Simulator(make_task("circle", periods=6))
-    d = analyze(sim, "ilc+nlccilc", GAINS, route="dense")
-    m = analyze(sim, "ilc+nlccilc", GAINS, route="matrix-free")
+    d = analyze(sim.model, "ilc+nlccilc", GAINS, route="dense")
+    m = analyze(sim.model, "ilc+nlccilc", GAINS, route="matrix-free")
     for k in ("norm2", "norm2_robust"):
         assert m[k] == pytest.approx(d[k], rel=1e-9), k
     for k in ("rho", "rho_upper_gain"):
@@ -89,7 +90,7 @@ def test_radius_by_arnoldi_on_a_power_of_m_is_the_dense_radius(power):
     from stage_env.lifted import _rho_matrix_free
 
     sim = Simulator(make_task("circle", periods=3))
-    ls = LiftedSystem(sim, "ilc+ccilc", GAINS)
+    ls = LiftedSystem(sim.model, "ilc+ccilc", GAINS)
     dense = np.max(np.abs(np.linalg.eigvals(ls.M_dense())))
     assert _rho_matrix_free(ls, power) == pytest.approx(dense, rel=1e-8)
 
@@ -100,7 +101,7 @@ def test_radius_with_a_wrong_eigenvector_is_refused(monkeypatch):
     import stage_env.lifted as lifted
 
     sim = Simulator(make_task("circle", periods=3))
-    ls = LiftedSystem(sim, "ilc", GAINS)
+    ls = LiftedSystem(sim.model, "ilc", GAINS)
     real = lifted.eigs
 
     def wrong(*args, **kw):
@@ -110,7 +111,7 @@ def test_radius_with_a_wrong_eigenvector_is_refused(monkeypatch):
     monkeypatch.setattr(lifted, "eigs", wrong)
     with pytest.raises(RuntimeError, match="residual"):
         lifted._rho_matrix_free(ls)
-    res = analyze(sim, "ilc", GAINS, route="matrix-free")
+    res = analyze(sim.model, "ilc", GAINS, route="matrix-free")
     assert res["rho"] is None and res["rho_bound"] is not None
     assert any("residual" in n for n in res["notes"])
 
@@ -147,7 +148,7 @@ def test_weighted_norm_matches_dense_and_bounds_rho(scheme):
     from stage_env.lifted import _norm2_matrix_free, _weighted, rho_bound
 
     sim = Simulator(make_task("circle", periods=3))
-    ls = LiftedSystem(sim, scheme, GAINS)
+    ls = LiftedSystem(sim.model, scheme, GAINS)
     M = ls.M_dense()
     t = np.tile(np.arange(sim.n), 2)
     for gamma in (0.999, 0.99, 0.95):  # 0.95: D spans 7 decades over the 300 samples
@@ -166,19 +167,19 @@ def test_unresolved_radius_falls_back_to_the_bound(monkeypatch):
     from tuning.base import certify
 
     sim = Simulator(make_task("circle", periods=3))
-    exact = analyze(sim, "ilc+nlccilc", GAINS, route="dense")
+    exact = analyze(sim.model, "ilc+nlccilc", GAINS, route="dense")
 
     def fail(ls):
         raise RuntimeError("ARPACK did not converge on rho (test)")
 
     monkeypatch.setattr(lifted, "_rho_matrix_free", fail)
     monkeypatch.setattr(lifted, "DENSE_MAX_SAMPLES", 0)  # certify's "auto" route: matrix-free
-    res = analyze(sim, "ilc+nlccilc", GAINS, route="matrix-free", norms="if_stable")
+    res = analyze(sim.model, "ilc+nlccilc", GAINS, route="matrix-free", norms="if_stable")
     assert res["rho"] is None and res["rho_upper_gain"] is None
     assert exact["rho"] <= res["rho_bound"] * (1 + 1e-9)
     assert exact["rho_upper_gain"] <= res["rho_upper_gain_bound"] * (1 + 1e-9)
     assert any("weighted norm" in n for n in res["notes"])
-    cert = certify(sim, "ilc+nlccilc", GAINS)
+    cert = certify(sim.model, "ilc+nlccilc", GAINS)
     assert cert["rho"] is None
     assert cert["certified"] == (res["rho_bound"] < 1 and res["rho_upper_gain_bound"] < 1)
     assert cert["rho_bound"] == res["rho_bound"]
@@ -193,7 +194,7 @@ def test_huge_problems_bound_the_radius_first(monkeypatch, power):
     import stage_env.lifted as lifted
 
     sim = Simulator(make_task("circle", periods=3))
-    exact = analyze(sim, "ilc+nlccilc", GAINS, route="dense")
+    exact = analyze(sim.model, "ilc+nlccilc", GAINS, route="dense")
     calls = []
     real = lifted._rho_matrix_free
 
@@ -203,14 +204,14 @@ def test_huge_problems_bound_the_radius_first(monkeypatch, power):
 
     monkeypatch.setattr(lifted, "_rho_matrix_free", counted)
     monkeypatch.setattr(lifted, "ARPACK_HUGE", 2 * sim.n - 1)
-    res = analyze(sim, "ilc+nlccilc", GAINS, route="matrix-free")
+    res = analyze(sim.model, "ilc+nlccilc", GAINS, route="matrix-free")
     assert calls == [] and res["rho"] is None and res["rho_upper_gain"] is None
     assert exact["rho"] <= res["rho_bound"] < 1.0
     assert exact["rho_upper_gain"] <= res["rho_upper_gain_bound"] < 1.0
     assert any("not computed by Arnoldi" in n for n in res["notes"])
     assert res["norm2"] == pytest.approx(exact["norm2"], rel=1e-6)  # ARPACK_TOL_HUGE
     wild = GAINS.replace(kp=(200.0, 200.0), kd=(0.0, 0.0), q_cutoff_hz=9000.0)
-    bad = analyze(sim, "ilc+nlccilc", wild, route="matrix-free", norms="if_stable")
+    bad = analyze(sim.model, "ilc+nlccilc", wild, route="matrix-free", norms="if_stable")
     assert calls and bad["rho"] > 1.0  # the bound could not certify: Arnoldi decided
 
 
@@ -218,7 +219,7 @@ def test_huge_problems_bound_the_radius_first(monkeypatch, power):
 @pytest.mark.parametrize("scheme", ["ilc", "ilc+nlccilc"])
 def test_compiled_rmatvec_is_the_transpose(sim, rng, scheme, gains):
     """The compiled M^T v equals the NumPy one to rounding, and <M v, w> = <v, M^T w>."""
-    ls = LiftedSystem(sim, scheme, gains, 0.4)
+    ls = LiftedSystem(sim.model, scheme, gains, 0.4)
     v, w = rng.standard_normal((2, 2 * sim.n))
     np.testing.assert_allclose(ls.rmatvec(w), ls.rmatvec_numpy(w), rtol=1e-13, atol=1e-13)
     assert np.dot(ls.matvec(v), w) == pytest.approx(np.dot(v, ls.rmatvec(w)), rel=1e-12)
@@ -228,18 +229,18 @@ def test_lazy_norms_give_the_verdict_and_skip_the_norms_when_it_fails():
     """``norms="if_stable"`` (what certificates use): the same radii, and the norms only for a
     gain set whose radii pass; a diverging set gets neither norm nor the upper-gain radius."""
     sim = Simulator(make_task("circle", periods=3))
-    full = analyze(sim, "ilc+nlccilc", GAINS, route="matrix-free")
-    lazy = analyze(sim, "ilc+nlccilc", GAINS, route="matrix-free", norms="if_stable")
+    full = analyze(sim.model, "ilc+nlccilc", GAINS, route="matrix-free")
+    lazy = analyze(sim.model, "ilc+nlccilc", GAINS, route="matrix-free", norms="if_stable")
     assert full["rho"] < 1.0 and full["rho_upper_gain"] < 1.0
     for k in ("rho", "rho_upper_gain", "norm2", "norm2_robust"):
         assert lazy[k] == full[k], k
     wild = GAINS.replace(kp=(200.0, 200.0), kd=(0.0, 0.0), q_cutoff_hz=9000.0)
-    bad = analyze(sim, "ilc+nlccilc", wild, route="matrix-free", norms="if_stable")
+    bad = analyze(sim.model, "ilc+nlccilc", wild, route="matrix-free", norms="if_stable")
     assert bad["rho"] > 1.0
     assert bad["rho_upper_gain"] is None and bad["norm2"] is None and bad["norm2_robust"] is None
     from tuning.base import certify
 
-    assert certify(sim, "ilc+nlccilc", wild)["certified"] is False
+    assert certify(sim.model, "ilc+nlccilc", wild)["certified"] is False
 
 
 def test_route_selection(monkeypatch):
@@ -251,31 +252,31 @@ def test_route_selection(monkeypatch):
     mid = Simulator(make_task("circle", periods=3))
     big = Simulator(make_task("circle", freq_hz=10.0, periods=1))
     assert small.n <= lifted.DENSE_ONLY_SAMPLES < mid.n <= DENSE_MAX_SAMPLES < big.n
-    assert analyze(small, "ilc", GAINS)["route"] == "dense"
-    assert analyze(mid, "ilc", GAINS)["route"] == "matrix-free"
-    assert analyze(big, "ilc", GAINS)["route"] == "matrix-free"
+    assert analyze(small.model, "ilc", GAINS)["route"] == "dense"
+    assert analyze(mid.model, "ilc", GAINS)["route"] == "matrix-free"
+    assert analyze(big.model, "ilc", GAINS)["route"] == "matrix-free"
 
     def no_convergence(lsys):
         raise RuntimeError("ARPACK did not converge")
 
     monkeypatch.setattr(lifted, "_rho_matrix_free", no_convergence)
-    res = analyze(mid, "ilc+nlccilc", GAINS)
+    res = analyze(mid.model, "ilc+nlccilc", GAINS)
     assert res["route"] == "dense" and "notes" not in res
-    assert res["rho"] == pytest.approx(analyze(mid, "ilc+nlccilc", GAINS, route="dense")["rho"])
+    assert res["rho"] == pytest.approx(analyze(mid.model, "ilc+nlccilc", GAINS, route="dense")["rho"])
 
 
 def test_robust_bound_covers_every_n(sim, rng):
     sim3 = Simulator(make_task("circle", periods=2))
-    res = analyze(sim3, "ilc+nlccilc", GAINS, route="dense")
+    res = analyze(sim3.model, "ilc+nlccilc", GAINS, route="dense")
     assert res["norm2_robust"] >= res["norm2"]
-    base = LiftedSystem(sim3, "ilc+nlccilc", GAINS)
-    A = LiftedSystem(sim3, "ilc+nlccilc", GAINS.replace(kp_eps=0.0, kd_eps=0.0)).M_dense()
+    base = LiftedSystem(sim3.model, "ilc+nlccilc", GAINS)
+    A = LiftedSystem(sim3.model, "ilc+nlccilc", GAINS.replace(kp_eps=0.0, kd_eps=0.0)).M_dense()
     B = base.M_dense() - A  # = -Q C L_eps K P at N = I
     for _ in range(5):
         phi = rng.uniform(0, GAINS.alpha, sim3.n)
         nvec = np.concatenate([1 + phi, 1 + phi])
         # M(N) = A + Q N Q^-1 B is not how N enters; build it from the definition instead
-        ls = LiftedSystem(sim3, "ilc+nlccilc", GAINS)
+        ls = LiftedSystem(sim3.model, "ilc+nlccilc", GAINS)
         Q = ls.Q_dense()
         inner = np.linalg.lstsq(np.kron(np.eye(2), Q), B, rcond=None)[0]
         MN = A + np.kron(np.eye(2), Q) @ (nvec[:, None] * inner)
@@ -286,15 +287,15 @@ def test_freq_bound_is_one_at_dc_for_pd_learning(sim):
     """The process sensitivity vanishes at DC (integral PI), so sup |Q (1 - L P)| >= 1 for PD
     learning; the integral term gives L P -> ki / ki_feedback at DC, and with a small enough
     ki and PD gains the bound is below 1 at every frequency."""
-    res = analyze(sim, "ilc", GAINS)
+    res = analyze(sim.model, "ilc", GAINS)
     assert min(res["freq_bound"]) >= 1.0 - 1e-9
     pid = GainSet(kp=(0.5, 0.5), kd=(0.0, 0.0), ki=(600.0, 600.0), kp_eps=0.0, kd_eps=0.0,
                   alpha=0.0, delta_um=0.01, q_cutoff_hz=1000.0, q_order=2)
-    assert max(analyze(sim, "ilc", pid)["freq_bound"]) < 1.0
+    assert max(analyze(sim.model, "ilc", pid)["freq_bound"]) < 1.0
 
 
 def test_pi_scheme_has_zero_map(sim):
-    res = analyze(sim, "pi", GAINS)
+    res = analyze(sim.model, "pi", GAINS)
     assert res["rho"] == 0.0 and res["norm2"] == 0.0
 
 
@@ -333,7 +334,7 @@ def test_two_row_recursion_is_lfilter_bit_for_bit(rng, order):
 @pytest.mark.parametrize("phi", [0.0, 0.7])
 @pytest.mark.parametrize("scheme", ["ilc", "ilc+ccilc", "ilc+nlccilc"])
 def test_compiled_matvec_is_the_numpy_one_bit_for_bit(sim, rng, scheme, phi, gains):
-    ls = LiftedSystem(sim, scheme, gains, phi)
+    ls = LiftedSystem(sim.model, scheme, gains, phi)
     assert ls._compiled  # the compiled route is the one in use
     v = rng.standard_normal(2 * sim.n)
     np.testing.assert_array_equal(ls.matvec(v), ls.matvec_numpy(v))
@@ -371,7 +372,7 @@ def test_norm2_below_one_gives_monotone_input_error():
     task = load_task("circle-200hz").with_overrides(
         truth={"preset": "nominal"}, noise={"measurement_std_um": 0.0}
     )
-    gains = task.gains_for("ilc")
+    gains = default_params(task, "ilc")
     assert analyze(task, "ilc", gains)["norm2"] < 1
     run = LearningRun(Simulator(task), "ilc", [0])
     us = []

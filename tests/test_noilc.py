@@ -5,6 +5,7 @@ weight, bad weights."""
 import numpy as np
 import pytest
 
+from stage_env.design import default_params
 from stage_env.feedback import closed_loop
 from stage_env.noilc import NormOptimalWeights, Process, ccnoilc_update, noilc_update
 from stage_env.simulate import Simulator
@@ -86,19 +87,19 @@ def test_norm_optimal_schemes_learn_on_the_truth_plant_and_the_textbook_law_does
     small input-change weight, which the robust condition refuses at the unmodelled mode,
     diverges on that plant."""
     from stage_env.design import norm_optimal_holds, norm_optimal_peaks
-    from stage_env.simulate import learning_run
+    from stage_env.runs import learning_run
 
     task = load_task("circle-200hz")
     sim = Simulator(task.with_overrides(truth={"preset": "nominal"}))
     for scheme in ("noilc", "ccnoilc"):
-        w = task.gains_for(scheme)
-        assert w.q_cutoff_hz > 0 and norm_optimal_holds(norm_optimal_peaks(sim, scheme, w))
+        w = default_params(task, scheme)
+        assert w.q_cutoff_hz > 0 and norm_optimal_holds(norm_optimal_peaks(sim.model, scheme, w))
         h = learning_run(task, scheme, w, iterations=200, seeds=[0])
         c = h.metrics["contour_rms_um"][:, 0]
         assert h.judge()["holds"] and not h.diverged.any()
         assert c[200] < 0.05 * c[0]
     textbook = NormOptimalWeights(w_du=0.01)
-    peaks = norm_optimal_peaks(sim, "noilc", textbook)
+    peaks = norm_optimal_peaks(sim.model, "noilc", textbook)
     assert not norm_optimal_holds(peaks) and peaks["robust_peak"] > 1.0
     assert learning_run(task, "noilc", textbook, iterations=200, seeds=[0]).diverged.all()
 
@@ -106,10 +107,10 @@ def test_norm_optimal_schemes_learn_on_the_truth_plant_and_the_textbook_law_does
 def test_ccnoilc_without_contour_weight_is_noilc_through_the_engine_on_every_path():
     """``ccnoilc`` with ``w_c = 0`` and ``w_x = w_y = w_e`` learns what ``noilc`` learns, and the
     compiled pieces and the plain references (``Simulator(fast=False)``) give the same runs."""
-    from stage_env.simulate import learning_run
+    from stage_env.runs import learning_run
 
     task = load_task("square")
-    w = task.gains_for("noilc")
+    w = default_params(task, "noilc")
     cc = NormOptimalWeights(**{**w.to_dict(), "w_c": 0.0, "w_x": w.w_e, "w_y": w.w_e})
     runs = [learning_run(task, s, g, iterations=6, seeds=[1, 2], sim=Simulator(task, fast=f))
             for s, g, f in (("noilc", w, True), ("ccnoilc", cc, True), ("noilc", w, False))]
@@ -158,13 +159,13 @@ def test_environments_take_the_reference_laws_weights_as_actions(scheme):
     from gymnasium.utils.env_checker import check_env
     from stable_baselines3.common.env_checker import check_env as sb3_check_env
 
-    from stage_env.simulate import learning_run
+    from stage_env.runs import learning_run
 
     env = gym.make("stage_env/FlexureStage-v3", task="square", scheme=scheme, iterations_per_run=3)
     check_env(env.unwrapped, skip_render_check=True)
     sb3_check_env(env.unwrapped, warn=True)
     u = env.unwrapped
-    w = load_task("square").gains_for(scheme)  # designed on the action's error weights (1)
+    w = default_params(load_task("square"), scheme)  # designed on the action's error weights (1)
     a = u.gains_to_action(w)
     assert a.shape == (2 if scheme == "noilc" else 3,)
     back = u.action_to_gains(a)
@@ -192,15 +193,15 @@ def test_a_norm_optimal_law_is_the_rewards_baseline(baseline):
     import gymnasium as gym
     from gymnasium.utils.env_checker import check_env
 
-    from stage_env.simulate import learning_run
+    from stage_env.runs import learning_run
 
     env = gym.make("stage_env/FlexureStage-v3", task="square", scheme="ilc", baseline=baseline,
                    iterations_per_run=4)
     check_env(env.unwrapped, skip_render_check=True)
     u = env.unwrapped
-    assert u.baseline_gains == load_task("square").gains_for(baseline)
+    assert u.baseline_gains == default_params(load_task("square"), baseline)
     _, info = env.reset(seed=5)
-    a = u.gains_to_action(load_task("square").gains_for("ilc"))
+    a = u.gains_to_action(default_params(load_task("square"), "ilc"))
     infos = []
     for _ in range(4):
         _, r, *_, i = env.step(a)
@@ -233,9 +234,10 @@ def test_random_and_optuna_tune_the_weights_within_the_robust_condition(scheme, 
         w = get_tuner(method).tune("square", scheme, budget=201 * 4, seed=1)
         rec = w.tuning
         assert isinstance(w, NormOptimalWeights) and rec["scheme"] == scheme
-        assert rec["certificate"]["certified"] and norm_optimal_holds(norm_optimal_peaks(sim, scheme, w))
+        assert rec["certificate"]["certified"]
+        assert norm_optimal_holds(norm_optimal_peaks(sim.model, scheme, w))
         assert rec["trials_used"] <= 201 * 4 and rec["candidates"] >= 1
-        z = gains_to_search(w, scheme, sim)  # inside the box: the action of the weights
+        z = gains_to_search(w, scheme, sim.model)  # inside the box: the action of the weights
         assert z.shape == ((2,) if scheme == "noilc" else (3,)) and np.all(np.abs(z) <= 1)
         back = NormOptimalWeights.from_json(w.to_json(tmp_path / "w.json"))
         assert back == w and back.tuning["method"] == method
@@ -297,5 +299,5 @@ def test_the_lifted_input_map_has_its_known_factors():
     np.testing.assert_allclose(t, q.apply(s.T).T, atol=1e-10)
     from tuning import certify
 
-    cert = certify(sim, "noilc", sim.task.gains_for("noilc"))
+    cert = certify(sim.model, "noilc", default_params(sim.task, "noilc"))
     assert cert["certified"] and 0 < cert["rho"] <= cert["norm2"] + 1e-12 < 1

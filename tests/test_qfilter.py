@@ -8,6 +8,7 @@ from conftest import make_task
 from scipy import signal
 
 from stage_env import qfilter
+from stage_env.design import default_params
 from stage_env.gains import GainSet
 from stage_env.lifted import LiftedSystem
 from stage_env.qfilter import ZeroPhaseLowpass, q_ends, tail_length
@@ -98,7 +99,7 @@ def test_lifted_map_is_the_law_that_runs(rng, scheme):
     sim = Simulator(make_task("circle"))
     g = GainSet(kp=(2.0, 1.5), kd=(5.0, 4.0), ki=(600.0, 400.0), kp_eps=0.3, kd_eps=0.5,
                 alpha=0.0, delta_um=0.01, q_cutoff_hz=800.0, q_order=4)
-    ls = LiftedSystem(sim, scheme, g)
+    ls = LiftedSystem(sim.model, scheme, g)
     assert ls.q.ends[2] == sim.q_period
     v = rng.standard_normal((2, sim.n))
     e = np.zeros((2, sim.n + 1))
@@ -117,7 +118,7 @@ def test_nominal_180hz_circle_converges_to_the_end_of_the_trial():
     error is within 1.5x of the period before it (the trial's end holds no edge of Q)."""
     task = make_task("circle", freq_hz=180.0, periods=5)
     sim = Simulator(task)
-    g = task.gains_for("ilc")
+    g = default_params(task, "ilc")
     run = LearningRun(sim, "ilc", [0])
     for _ in range(201):
         m = run.step(g)

@@ -10,6 +10,7 @@ import pytest
 pytest.importorskip("stable_baselines3")
 
 from stage_env.cli import main  # noqa: E402
+from stage_env.design import default_params
 from stage_env.envs.vector import FlexureStageVectorEnv  # noqa: E402
 from stage_env.schemes import GAIN_ROW  # noqa: E402
 from tuning import get_tuner  # noqa: E402
@@ -120,7 +121,7 @@ def test_short_training_loads_back_and_is_certified(trained):
 
 
 def test_rollout_baseline_is_plain_ilc_on_the_same_noise(trained):
-    from stage_env.simulate import learning_run
+    from stage_env.runs import learning_run
 
     pol = load_policy(trained[0])
     ro = rollout(pol, TASK, [7], iterations=3)
@@ -340,8 +341,8 @@ def test_trained_policy_runs_behind_the_shield(trained):
     assert pol.manifest["shield"] is True
     ro = rollout(pol, TASK, [5], iterations=260)
     nominal = nominal_task(TASK)
-    cond = RobustCondition(Simulator(nominal))
-    peaks = cond.peaks(ro.gains[:, 0, :], "ilc+nlccilc", nominal.gains_for("ilc+nlccilc").q_order)
+    cond = RobustCondition(Simulator(nominal).model)
+    peaks = cond.peaks(ro.gains[:, 0, :], "ilc+nlccilc", default_params(nominal, "ilc+nlccilc").q_order)
     assert peaks.shape == (260,) and np.all(peaks <= 1 - MARGIN)
 
 
@@ -380,7 +381,7 @@ def test_the_rl_tuner_tunes_the_norm_optimal_weights(tmp_path):
     out = tmp_path / "policy"
     w = get_tuner("rl", out=out, n_envs=4).tune(TASK, "ccnoilc", budget=256, seed=0)
     assert isinstance(w, NormOptimalWeights) and w.tuning["certificate"]["certified"]
-    assert norm_optimal_holds(norm_optimal_peaks(Simulator(nominal_task(TASK)), "ccnoilc", w))
+    assert norm_optimal_holds(norm_optimal_peaks(Simulator(nominal_task(TASK)).model, "ccnoilc", w))
     assert all(set(g) >= {"w_du", "w_c", "q_cutoff_hz"} for g in w.tuning["schedule"])
     assert NormOptimalWeights.from_json(out / "gains.json") == w
     ro = rollout(load_policy(out), TASK, [0], iterations=3)

@@ -6,8 +6,10 @@ import numpy as np
 import pytest
 
 from stage_env.cli import main
+from stage_env.design import default_params
+from stage_env.runs import learning_run
 from stage_env.score import HOLD_RATIO, ScoreSpec, judge, trial_score
-from stage_env.simulate import Simulator, TrialRecord, learning_run
+from stage_env.simulate import Simulator, TrialRecord
 from stage_env.tasks import load_task
 
 
@@ -84,7 +86,7 @@ def test_contour_only_gains_score_far_worse_than_plain_ilc():
     task = load_task("circle-200hz")
     spec = ScoreSpec(iteration=30, horizon=30)
     ilc = learning_run(task, "ilc", iterations=30, seeds=[0]).judge(spec)
-    g = task.gains_for("ilc+nlccilc").replace(kp=(0.0, 0.0), kd=(0.0, 0.0), kp_eps=4.0, kd_eps=10.0)
+    g = default_params(task, "ilc+nlccilc").replace(kp=(0.0, 0.0), kd=(0.0, 0.0), kp_eps=4.0, kd_eps=10.0)
     cc = learning_run(task, "ilc+nlccilc", g, iterations=30, seeds=[0])
     only = cc.judge(spec)
     assert cc.final()["tracking_rms_um"].min() > 1.0  # um: far behind along the path
@@ -96,7 +98,7 @@ def test_a_run_whose_error_rises_after_iteration_30_does_not_hold():
     800 Hz): the low-frequency error travels toward the trial's end and the score at iteration
     200 is far above the score at 30, which ``holds`` says."""
     task = load_task("square")
-    g = task.gains_for("ilc").replace(kp=(0.5, 0.5), kd=(0.0, 0.0), ki=(0.0, 0.0),
+    g = default_params(task, "ilc").replace(kp=(0.5, 0.5), kd=(0.0, 0.0), ki=(0.0, 0.0),
                                       q_cutoff_hz=800.0)
     h = learning_run(task, "ilc", g, iterations=200, seeds=[0])
     res = h.judge(ScoreSpec())

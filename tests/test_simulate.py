@@ -2,9 +2,11 @@ import numpy as np
 import pytest
 from conftest import make_task
 
+from stage_env.design import default_params
 from stage_env.gains import GainSet
 from stage_env.records import TrialIO
-from stage_env.simulate import LearningRun, Simulator, learning_run, noise_floor
+from stage_env.runs import learning_run
+from stage_env.simulate import LearningRun, Simulator, noise_floor
 from stage_env.tasks import load_task
 
 
@@ -67,7 +69,7 @@ def test_compiled_learning_update_equals_numpy_bit_for_bit(rng, scheme):
     n = sim.n
     u, e = rng.standard_normal((4, 2, n)), rng.standard_normal((4, 2, n + 1))
     eps = 0.02 * rng.standard_normal((4, n + 1))
-    g = sim.task.gains_for("ilc+nlccilc")
+    g = default_params(sim.task, "ilc+nlccilc")
     for gains, direction in ((g, rng.standard_normal((4, 2, n + 1))),
                              (g.replace(delta_um=0.0), sim.normal),
                              (g.replace(ki=(900.0, 0.0)), sim.normal),
@@ -283,7 +285,7 @@ def test_one_engine_three_paths_give_the_same_learning_runs(task, scheme):
                        ) if task == "lissajous" else load_task(task)
     t = t.with_overrides(noise={"disturbance_std_v": 0.01})
     sims = [Simulator(t), Simulator(t), Simulator(t, fast=False)]
-    g = t.gains_for(scheme)
+    g = default_params(t, scheme)
     wild = GainSet(**{**g.to_dict(), "kp": (20.0, 20.0), "kd": (20.0, 20.0), "kp_eps": 50.0,
                       "kd_eps": 50.0, "q_cutoff_hz": 5000.0})
     gains = [g, g, wild, g]

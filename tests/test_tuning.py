@@ -8,10 +8,12 @@ import numpy as np
 import pytest
 from scipy import signal
 
+from stage_env.design import default_params
 from stage_env.feedback import closed_loop
 from stage_env.gains import GainSet
 from stage_env.lifted import analyze
-from stage_env.simulate import Simulator, learning_run
+from stage_env.runs import learning_run
+from stage_env.simulate import Simulator
 from stage_env.tasks import load_task
 from tuning import get_tuner
 from tuning.base import UncertifiedError, best_certified, certify, nominal_task
@@ -27,7 +29,7 @@ def test_certificate_is_the_exact_analysis_of_the_nominal_model():
     g = GainSet(kp=(1.0, 1.0), kd=(2.0, 2.0), kp_eps=0.5, kd_eps=1.0, alpha=0.5, delta_um=0.01,
                 q_cutoff_hz=1200.0, q_order=2)
     cert = certify("circle-200hz", "ilc+nlccilc", g)
-    ref = analyze(Simulator(nominal_task("circle-200hz")), "ilc+nlccilc", g)
+    ref = analyze(Simulator(nominal_task("circle-200hz")).model, "ilc+nlccilc", g)
     for k in ("rho", "rho_upper_gain", "norm2", "norm2_robust"):
         assert cert[k] == pytest.approx(ref[k], rel=1e-12)
     assert cert["certified"] == (ref["rho"] < 1 and ref["rho_upper_gain"] < 1)
@@ -37,12 +39,12 @@ def test_uncertifiable_candidates_are_reported_not_returned():
     sim = Simulator(nominal_task("circle-200hz"))
     wild = GainSet(kp=(2000.0, 2000.0), kd=(0.0, 0.0), kp_eps=0.0, kd_eps=0.0, alpha=0.0,
                    delta_um=0.01, q_cutoff_hz=5000.0, q_order=2)
-    assert not certify(sim, "ilc", wild)["certified"]
+    assert not certify(sim.model, "ilc", wild)["certified"]
     with pytest.raises(UncertifiedError):
-        best_certified(sim, "ilc", [(wild, 0.0)])
+        best_certified(sim.model, "ilc", [(wild, 0.0)])
     # a certified candidate behind a better-scoring uncertified one is returned, with a note
-    ok = sim.task.gains_for("ilc")
-    g, extra = best_certified(sim, "ilc", [(wild, 0.0), (ok, 1.0)])
+    ok = default_params(sim.task, "ilc")
+    g, extra = best_certified(sim.model, "ilc", [(wild, 0.0), (ok, 1.0)])
     assert g == ok and "not certified" in extra["note"]
 
 
@@ -55,13 +57,13 @@ def test_convex_program_meets_the_robust_condition_on_a_finer_grid(ratio):
 
     sim = Simulator(nominal_task("circle-200hz"))
     w_h, e0 = _harmonic_weights(sim)
-    x, _, status = CvxpyTuner()._solve(sim, "ilc+ccilc", 1200.0, 0.0, 2, w_h, e0, cc_ratio=ratio)
+    x, _, status = CvxpyTuner()._solve(sim.model, "ilc+ccilc", 1200.0, 0.0, 2, w_h, e0, cc_ratio=ratio)
     assert status.startswith("optimal") and np.all(x >= -1e-9)
     assert x[:4].max() > 0.01 and min(x[6:]) > 1.0  # PD gains and an integral term
     assert x[4] == pytest.approx(ratio * (x[0] + x[1]) / 2, rel=1e-6, abs=1e-8)
     g = GainSet(kp=(x[0], x[1]), kd=(x[2], x[3]), ki=(x[6], x[7]), kp_eps=x[4], kd_eps=x[5],
                 alpha=0.0, delta_um=0.01, q_cutoff_hz=1200.0, q_order=2)
-    assert robust_peak(sim, "ilc+ccilc", g) <= 1 - MARGIN
+    assert robust_peak(sim.model, "ilc+ccilc", g) <= 1 - MARGIN
     fs = sim.path.fs_hz
     w = np.geomspace(1e-5, np.pi * 0.999, 20_000)
     q = np.abs(signal.freqz(*signal.butter(2, 1200.0, fs=fs), worN=w)[1]) ** 2
@@ -84,21 +86,21 @@ def test_contour_only_learning_cannot_meet_the_robust_condition():
 
     sim = Simulator(nominal_task("circle-200hz"))
     w_h, e0 = _harmonic_weights(sim)
-    x, _, status = CvxpyTuner()._solve(sim, "ilc+ccilc", 1200.0, 0.0, 2, w_h, e0,
+    x, _, status = CvxpyTuner()._solve(sim.model, "ilc+ccilc", 1200.0, 0.0, 2, w_h, e0,
                                        cc_ratio=float("inf"))
     assert x is None and "infeasible" in status
-    contour_only = sim.task.gains_for("ilc+ccilc").replace(kp=(0.0, 0.0), kd=(0.0, 0.0),
+    contour_only = default_params(sim.task, "ilc+ccilc").replace(kp=(0.0, 0.0), kd=(0.0, 0.0),
                                                            ki=(0.0, 0.0), kp_eps=4.0)
     obj = Objective(sim, "ilc+ccilc", Budget(1000), seeds=[0])
     assert obj(contour_only) == float("inf") and obj.rejected == 1 and obj.budget.used == 0
-    assert np.isfinite(obj(sim.task.gains_for("ilc+ccilc"))) and obj.budget.used == 201
+    assert np.isfinite(obj(default_params(sim.task, "ilc+ccilc"))) and obj.budget.used == 201
 
 
 def test_the_objective_is_the_tasks_score_over_its_horizon():
     from tuning.base import NOT_HOLDING_PENALTY_UM, Budget, Objective
 
     sim = Simulator(nominal_task("circle-200hz"))
-    g = sim.task.gains_for("ilc")
+    g = default_params(sim.task, "ilc")
     obj = Objective(sim, "ilc", Budget(1000), seeds=[7])
     ref = learning_run(sim.task, "ilc", g, iterations=200, seeds=[7]).judge()
     assert ref["holds"] and obj(g) == pytest.approx(ref["score_um"], rel=1e-12)
@@ -145,7 +147,7 @@ def test_cli_tune_writes_gains_that_evaluate_reads(tmp_path):
     r = _cli("tune", "circle-200hz", "--method", "default", "--scheme", "ilc", "--out", str(out))
     assert r.returncode == 0, r.stderr
     d = json.loads(out.read_text())
-    defaults = load_task("circle-200hz").gains_for("ilc")
+    defaults = default_params(load_task("circle-200hz"), "ilc")
     assert d["tuning"]["certificate"]["certified"] and d["kp"] == list(defaults.kp)
     r = _cli("evaluate", "circle-200hz", "--scheme", "ilc", "--gains", str(out), "--iterations",
              "1", "--seeds", "0", "--json")
@@ -175,7 +177,7 @@ def test_casadi_surrogate_and_its_gradient_match_the_simulator(periods):
     from tuning.casadi_tuner import Surrogate
 
     task = nominal_task("circle-200hz").with_overrides(trajectory={"periods": periods})
-    sur = Surrogate(Simulator(task), "ilc+ccilc", iterations=8, tracking_weight=0.0)
+    sur = Surrogate(Simulator(task).model, "ilc+ccilc", iterations=8, tracking_weight=0.0)
     fc = float(sur.q_grid[9])
     g = GainSet(kp=(1.5, 1.5), kd=(3.0, 3.0), kp_eps=0.5, kd_eps=2.0, alpha=0.0, delta_um=0.01,
                 q_cutoff_hz=fc, q_order=2)
@@ -192,7 +194,7 @@ def test_casadi_surrogate_and_its_gradient_match_the_simulator(periods):
          "delta_um": 0.01, "q_cutoff_hz": fc}
     assert sur.objective(d) == pytest.approx(simulated(g), rel=1e-5)
     # with the score's tracking term (w = 0.1): sqrt(contour^2 + w^2 (rms_x^2 + rms_y^2))
-    sur_w = Surrogate(Simulator(task), "ilc+ccilc", iterations=8, tracking_weight=0.1)
+    sur_w = Surrogate(Simulator(task).model, "ilc+ccilc", iterations=8, tracking_weight=0.1)
     assert sur_w.objective(d) == pytest.approx(simulated(g, 0.1), rel=1e-5)
     assert sur_w.objective(d) > 1.01 * sur.objective(d)
     x = ca.MX.sym("x", 2)
@@ -214,8 +216,8 @@ def test_casadi_surrogate_graph_holds_each_matrix_once():
     from tuning.casadi_tuner import Surrogate, _as_dict
 
     task = nominal_task("circle-200hz").with_overrides(trajectory={"periods": 2})
-    sur = Surrogate(Simulator(task), "ilc+nlccilc", iterations=6)
-    g = _as_dict(task.gains_for("ilc+nlccilc"))
+    sur = Surrogate(Simulator(task).model, "ilc+nlccilc", iterations=6)
+    g = _as_dict(default_params(task, "ilc+nlccilc"))
     x = ca.MX.sym("x")
     f = sur.objective({**g, "kp_eps": x}, ca)
     size = len(ca.Function("J", [x], [f]).serialize())
@@ -237,9 +239,9 @@ def test_casadi_long_trial_surrogate_matches_the_simulator_on_its_stretch():
         noise={"measurement_std_um": 0.0, "disturbance_std_v": 0.0})
     sim = Simulator(task)
     assert sim.n_period > MAX_SURROGATE_SAMPLES
-    sur = Surrogate(sim, "ilc+ccilc", iterations=30, tracking_weight=0.0)
+    sur = Surrogate(sim.model, "ilc+ccilc", iterations=30, tracking_weight=0.0)
     assert sur.long_trial and sur.n == MAX_SURROGATE_SAMPLES
-    g = task.gains_for("ilc+ccilc").replace(q_cutoff_hz=float(sur.q_grid[7]))
+    g = default_params(task, "ilc+ccilc").replace(q_cutoff_hz=float(sur.q_grid[7]))
     # the PD law to 1e-3; with the integral term the learned input carries more of the
     # trial's later error back across the cut through Q's backward pass: to 10 %
     for gains, rel in ((g.replace(ki=(0.0, 0.0)), 1e-3), (g, 0.1)):
@@ -264,8 +266,8 @@ def test_certificate_has_a_margin_and_a_monotone_kind(capsys):
     spectral but fail the monotone rule in between; bad rules are refused."""
     from tuning.base import CertificateRule
 
-    g = nominal_task("circle-200hz").gains_for("ilc")
-    ref = analyze(Simulator(nominal_task("circle-200hz")), "ilc", g)
+    g = default_params(nominal_task("circle-200hz"), "ilc")
+    ref = analyze(Simulator(nominal_task("circle-200hz")).model, "ilc", g)
     rho, n2 = ref["rho"], ref["norm2"]
     assert rho < n2 < 1 - 1e-3
     assert certify("circle-200hz", "ilc", g)["certified"]

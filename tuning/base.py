@@ -34,7 +34,14 @@ from typing import Any
 
 import numpy as np
 
-from stage_env.design import MARGIN, RobustCondition, norm_optimal_holds, norm_optimal_peaks, robust_peak
+from stage_env.design import (
+    MARGIN,
+    RobustCondition,
+    default_params,
+    norm_optimal_holds,
+    norm_optimal_peaks,
+    robust_peak,
+)
 from stage_env.envs.engine import (
     action_dim,
     actions_to_array,
@@ -47,9 +54,10 @@ from stage_env.envs.engine import (
 )
 from stage_env.gains import GainSet, NormOptimalWeights
 from stage_env.lifted import analyze, below_one
+from stage_env.model import Model
 from stage_env.noilc import DENSE_MAX, nominal_factors
 from stage_env.schemes import NORM_OPTIMAL, check_scheme, gain_row
-from stage_env.simulate import Simulator, learning_run
+from stage_env.simulate import LearningRun, Simulator
 from stage_env.tasks import Task, load_task
 
 
@@ -84,15 +92,16 @@ def nominal_task(task: Task | str) -> Task:
     return t.with_nominal_truth()
 
 
-def certify(task: Task | str | Simulator, scheme: str, gains: GainSet,
+def certify(task: Model | Task | str, scheme: str, gains: GainSet,
             rule: CertificateRule | None = None) -> dict[str, Any]:
-    """Exact lifted analysis on the nominal model and the certificate verdict under ``rule``
-    (default ``CertificateRule()``: spectral, margin 1e-3)."""
+    """Exact lifted analysis on the nominal model (of a ``Model``, or of a task's
+    ``nominal_task``) and the certificate verdict under ``rule`` (default ``CertificateRule()``:
+    spectral, margin 1e-3)."""
     rule = rule or CertificateRule()
-    sim = task if isinstance(task, Simulator) else Simulator(nominal_task(task))
+    model = task if isinstance(task, Model) else Model.of(nominal_task(task))
     if scheme in NORM_OPTIMAL:  # no lifted M of the PD form: the norm-optimal law's own map
-        peaks = norm_optimal_peaks(sim, scheme, gains)
-        exact = nominal_factors(sim, scheme, gains)  # its lifted input map (short trials)
+        peaks = norm_optimal_peaks(model, scheme, gains)
+        exact = nominal_factors(model, scheme, gains)  # its lifted input map (short trials)
         rho = exact["rho_lifted"]
         ok = norm_optimal_holds(peaks) and (rho is None or rho <= 1.0 - rule.margin)
         return {"certified": ok, "rule": "design.norm_optimal_holds",
@@ -105,7 +114,7 @@ def certify(task: Task | str | Simulator, scheme: str, gains: GainSet,
     try:
         # the norms are reported for certified gain sets only (on long trials they cost more
         # than the verdict)
-        a = analyze(sim, scheme, gains, norms="if_stable")
+        a = analyze(model, scheme, gains, norms="if_stable")
     except RuntimeError as exc:  # the eigenvalue solver could not resolve rho: not certified
         return {"certified": False, "rule": asdict(rule), "rho": None, "rho_upper_gain": None,
                 "norm2": None, "norm2_robust": None, "route": "matrix-free", "notes": [str(exc)]}
@@ -126,7 +135,7 @@ def certify(task: Task | str | Simulator, scheme: str, gains: GainSet,
         "norm2_robust": a["norm2_robust"],
         "route": a["route"],
         # the default-gain rule's robust monotone condition (design.robust_peak), reported
-        "robust_peak": robust_peak(sim, scheme, gains),
+        "robust_peak": robust_peak(model, scheme, gains),
     }
     for k in ("rho_bound", "rho_upper_gain_bound"):
         if k in a:
@@ -173,23 +182,23 @@ def search_dim(scheme: str) -> int:
     return action_dim(scheme) + (0 if scheme in NORM_OPTIMAL else 1)
 
 
-def search_to_gains(z: np.ndarray, scheme: str, sim: Simulator) -> GainSet | NormOptimalWeights:
+def search_to_gains(z: np.ndarray, scheme: str, model: Model) -> GainSet | NormOptimalWeights:
     """The gain set of a point ``z`` (shape ``(search_dim(scheme),)``, in [-1, 1]) of the
     search box: the action map of ``stage_env.envs.engine``, and ``ki`` on ``KI_SCALE``; for
     the norm-optimal schemes the weights of the action (``envs.engine.NO_ACTION_SCALES``)."""
     z = np.clip(np.asarray(z, dtype=float), -1.0, 1.0)
     if scheme in NORM_OPTIMAL:
-        q_order = sim.task.gains_for(scheme).q_order
-        row = cap_cutoffs(actions_to_rows(z[None], scheme, q_order=q_order), scheme, sim.fs_hz)[0]
+        q_order = default_params(model.task, scheme).q_order
+        row = cap_cutoffs(actions_to_rows(z[None], scheme, q_order=q_order), scheme, model.fs_hz)[0]
         return row_to_params(row, scheme, q_order)
     _, lo, hi = KI_SCALE
-    ki = sim.task.feedback.ki * lo * np.expm1(0.5 * (z[-1] + 1.0) * np.log1p(hi / lo))
-    q_order = sim.task.gains_for(scheme).q_order
-    row = cap_cutoffs(actions_to_array(z[None, :-1], (ki, ki)), scheme, sim.fs_hz)[0]
+    ki = model.feedback.ki * lo * np.expm1(0.5 * (z[-1] + 1.0) * np.log1p(hi / lo))
+    q_order = default_params(model.task, scheme).q_order
+    row = cap_cutoffs(actions_to_array(z[None, :-1], (ki, ki)), scheme, model.fs_hz)[0]
     return array_to_gains(row, scheme, q_order)
 
 
-def gains_to_search(g: GainSet | NormOptimalWeights, scheme: str, sim: Simulator) -> np.ndarray:
+def gains_to_search(g: GainSet | NormOptimalWeights, scheme: str, model: Model) -> np.ndarray:
     """The search-box point of ``g`` (its mean ki of the two axes); raises if a gain is out of
     range (or, for norm-optimal weights, if their error weights are not the action's 1)."""
     if scheme in NORM_OPTIMAL:
@@ -199,10 +208,10 @@ def gains_to_search(g: GainSet | NormOptimalWeights, scheme: str, sim: Simulator
                              f"{', '.join(fixed)} 1, w_u 0)")
         return params_to_action(g, scheme).astype(float)
     _, lo, hi = KI_SCALE
-    r = float(np.mean(g.ki)) / sim.task.feedback.ki if sim.task.feedback.ki else 0.0
+    r = float(np.mean(g.ki)) / model.feedback.ki if model.feedback.ki else 0.0
     if not 0.0 <= r <= hi * (1 + 1e-12):
         raise ValueError(f"ki = {np.mean(g.ki):g} is outside the search range [0, "
-                         f"{hi * sim.task.feedback.ki:g}]")
+                         f"{hi * model.feedback.ki:g}]")
     t = np.log1p(r / lo) / np.log1p(hi / lo)
     return np.append(gains_to_action_vector(g, scheme).astype(float), 2.0 * t - 1.0)
 
@@ -230,17 +239,17 @@ class Objective:
 
     @property
     def iterations(self) -> int:
-        return self.sim.task.score.horizon
+        return self.sim.model.task.score.horizon
 
     def __post_init__(self) -> None:
         # the condition's frequency responses of the nominal model, once per objective
-        self._condition = None if self.scheme in NORM_OPTIMAL else RobustCondition(self.sim)
+        self._condition = None if self.scheme in NORM_OPTIMAL else RobustCondition(self.sim.model)
 
     def feasible(self, gains: GainSet | NormOptimalWeights) -> bool:
         """Whether ``gains`` meet the robust monotone condition (``design.robust_peak``; for
         norm-optimal weights ``design.norm_optimal_holds``)."""
         if self._condition is None:
-            return norm_optimal_holds(norm_optimal_peaks(self.sim, self.scheme, gains))
+            return norm_optimal_holds(norm_optimal_peaks(self.sim.model, self.scheme, gains))
         peak = self._condition.peaks(gain_row(gains), self.scheme, gains.q_order)[0]
         return bool(peak <= 1.0 - MARGIN)
 
@@ -251,8 +260,7 @@ class Objective:
         if not self.budget.can_afford(self.iterations, len(self.seeds)):
             raise BudgetExhausted
         self.budget.charge(self.iterations, len(self.seeds))
-        h = learning_run(self.sim.task, self.scheme, gains, iterations=self.iterations,
-                         seeds=self.seeds, sim=self.sim)
+        h = LearningRun(self.sim, self.scheme, self.seeds).history(gains, self.iterations)
         j = h.judge()
         score = float(j["score_um"]) + (0.0 if j["holds"] else NOT_HOLDING_PENALTY_UM)
         self.evaluations.append((gains, score))
@@ -314,7 +322,7 @@ class Tuner:
         sim = Simulator(nominal_task(full))
         gains, extra = self._tune(sim, scheme, b, seed)
         # a tuner that certified its result already passes the certificate on (one analysis)
-        cert = extra.pop("certificate", None) or certify(sim, scheme, gains, self.rule)
+        cert = extra.pop("certificate", None) or certify(sim.model, scheme, gains, self.rule)
         if not cert["certified"]:
             raise UncertifiedError(
                 f"{self.name}: the gain set it found is not certified ({self.rule.kind}, margin "
@@ -338,12 +346,12 @@ class Tuner:
         raise NotImplementedError
 
 
-def best_certified(sim: Simulator, scheme: str, ranked: list[tuple[GainSet, float]],
+def best_certified(model: Model, scheme: str, ranked: list[tuple[GainSet, float]],
                    limit: int = 10, rule: CertificateRule | None = None) -> tuple[GainSet, dict]:
     """The best-scoring candidate that passes the certificate ``rule`` (trying at most
     ``limit``)."""
     for i, (g, score) in enumerate(sorted(ranked, key=lambda gs: gs[1])[:limit]):
-        cert = certify(sim, scheme, g, rule)
+        cert = certify(model, scheme, g, rule)
         if cert["certified"]:
             note = "" if i == 0 else f"the {i} better-scoring candidate(s) were not certified"
             return g, {"objective_um": score, "note": note, "certificate": cert}

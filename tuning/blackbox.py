@@ -9,6 +9,7 @@ from __future__ import annotations
 
 import numpy as np
 
+from stage_env.design import default_params
 from stage_env.gains import GainSet
 from stage_env.simulate import Simulator
 
@@ -47,13 +48,13 @@ class OptunaTuner(Tuner):
         names = [f"z{j}" for j in range(search_dim(scheme))]
         study = optuna.create_study(direction="minimize",
                                     sampler=optuna.samplers.TPESampler(seed=seed))
-        default = gains_to_search(sim.task.gains_for(scheme), scheme, sim)
+        default = gains_to_search(default_params(sim.model.task, scheme), scheme, sim.model)
         study.enqueue_trial({n: float(v) for n, v in zip(names, default, strict=True)})
 
         def objective(trial) -> float:
             z = np.array([trial.suggest_float(n, -1.0, 1.0) for n in names])
             try:
-                value = obj(search_to_gains(z, scheme, sim))
+                value = obj(search_to_gains(z, scheme, sim.model))
             except BudgetExhausted:
                 trial.study.stop()
                 raise optuna.TrialPruned() from None
@@ -62,6 +63,6 @@ class OptunaTuner(Tuner):
         per = (obj.iterations + 1) * len(obj.seeds)
         study.optimize(objective, n_trials=MAX_TRIALS_PER_CANDIDATE * max(1, budget.trials // per),
                        catch=())
-        gains, extra = best_certified(sim, scheme, obj.ranked(), rule=self.rule)
+        gains, extra = best_certified(sim.model, scheme, obj.ranked(), rule=self.rule)
         extra.update(candidates=len(obj.evaluations), rejected=obj.rejected)
         return gains, extra

@@ -51,11 +51,12 @@ from __future__ import annotations
 import numpy as np
 from scipy import linalg
 
-from stage_env.design import MARGIN, condition_grid, process_response, uncertainty
+from stage_env.design import MARGIN, condition_grid, default_params, process_response, uncertainty
 from stage_env.envs.engine import ACTION_SCALES
 from stage_env.feedback import markov_parameters
 from stage_env.gains import GainSet
 from stage_env.lifted import LiftedSystem
+from stage_env.model import Model
 from stage_env.qfilter import Q_MAX_NYQUIST_FRACTION, ZeroPhaseLowpass
 from stage_env.simulate import Simulator
 
@@ -101,48 +102,50 @@ def _gain_of(z, j, np_like):
 class Surrogate:
     """The lifted surrogate of a scheme's learning run on a (shortened) nominal trial."""
 
-    def __init__(self, sim: Simulator, scheme: str, iterations: int = 30, surrogate_periods: int = 2,
+    def __init__(self, model: Model, scheme: str, iterations: int = 30, surrogate_periods: int = 2,
                  order: int = 2, q_grid_hz=Q_GRID_HZ, tracking_weight: float | None = None) -> None:
         #: ``w`` of the score (default: the task's ``score.tracking_weight``)
-        self.tracking_weight = (sim.task.score.tracking_weight if tracking_weight is None
+        self.tracking_weight = (model.task.score.tracking_weight if tracking_weight is None
                                 else float(tracking_weight))
-        self.long_trial = sim.n_period > MAX_SURROGATE_SAMPLES
+        self.long_trial = model.n_period > MAX_SURROGATE_SAMPLES
         quiet = {"measurement_std_um": 0.0, "disturbance_std_v": 0.0}
         if self.long_trial:
             # the long-trial route: the first MAX_SURROGATE_SAMPLES samples of the trial, all
             # measured (see the module docstring)
-            task = sim.task.with_overrides(noise=quiet)
+            task = model.task.with_overrides(noise=quiet)
         else:
-            periods = max(1, min(sim.task.periods, surrogate_periods,
-                                 MAX_SURROGATE_SAMPLES // sim.n_period))
-            task = sim.task.with_overrides(trajectory={"periods": periods, "measure_periods": 1},
+            periods = max(1, min(model.task.periods, surrogate_periods,
+                                 MAX_SURROGATE_SAMPLES // model.n_period))
+            task = model.task.with_overrides(trajectory={"periods": periods, "measure_periods": 1},
                                            noise=quiet)
+        #: the (shortened, noise-free) nominal trial the surrogate is formed on, and its model
         self.sim = Simulator(task)
+        self.model = sm = self.sim.model
         self.scheme = scheme
         self.iterations = iterations
         self.order = order
-        g0 = task.gains_for(scheme)
-        ls = LiftedSystem(self.sim, scheme, g0)
-        n = MAX_SURROGATE_SAMPLES if self.long_trial else self.sim.n
+        g0 = default_params(task, scheme)
+        ls = LiftedSystem(sm, scheme, g0)
+        n = MAX_SURROGATE_SAMPLES if self.long_trial else sm.n
         self.n = n
         # P is lower-triangular Toeplitz: its leading n x n block is P of a trial of n samples
         h = [markov_parameters(*cl, n + 1) for cl in ls.cl]
         self.P = [linalg.toeplitz(hh[1:], np.zeros(n)) for hh in h]
         self.K = ls.k[:, :n]  # (2, N), lifted index i <-> sample i + 1
-        rec = self.sim.trial(np.zeros((1, 2, self.sim.n)))
-        self.E0 = (self.sim.reference - rec.position[0])[:, 1 : n + 1]  # e(1) ... e(n)
+        rec = self.sim.trial(np.zeros((1, 2, sm.n)))
+        self.E0 = (sm.reference - rec.position[0])[:, 1 : n + 1]  # e(1) ... e(n)
         q_grid = np.asarray(q_grid_hz, dtype=float)
-        self.q_grid = q_grid[q_grid < Q_MAX_NYQUIST_FRACTION * self.sim.fs_hz]  # below Nyquist
+        self.q_grid = q_grid[q_grid < Q_MAX_NYQUIST_FRACTION * sm.fs_hz]  # below Nyquist
         # Q as the law runs it: the end extended by the path's period (qfilter); the long-trial
         # route's first samples hold less than a period, so its end is mirrored
-        period = 0 if self.long_trial else self.sim.q_period
-        self.Qs = [ZeroPhaseLowpass(fc, order, self.sim.fs_hz, period=period).apply(np.eye(n)).T
+        period = 0 if self.long_trial else sm.q_period
+        self.Qs = [ZeroPhaseLowpass(fc, order, sm.fs_hz, period=period).apply(np.eye(n)).T
                    for fc in self.q_grid]
         if self.long_trial:
             self.window = slice(0, n)
             self.n_measure = n + 1  # samples 0 ... n (e(0) = 0)
         else:
-            m = self.sim.measure
+            m = sm.measure
             # lifted index i is sample i + 1 (sample 0 is the initial condition, not in the
             # lifted vector), so samples max(start, 1) ... stop - 1 are lifted (start - 1) ...
             # (stop - 2); a one-period surrogate (square: 1000 samples per period) measures
@@ -207,7 +210,7 @@ class Surrogate:
         def pd(v, kp, kd):
             return (kp + kd) * v - kd * shift(v)
 
-        ki_ts = [k * self.sim.ts_s for k in gains.get("ki", (0.0, 0.0))]
+        ki_ts = [k * self.model.ts_s for k in gains.get("ki", (0.0, 0.0))]
 
         def pid(v, a):
             out = pd(v, gains["kp"][a], gains["kd"][a])
@@ -252,21 +255,21 @@ class CasadiTuner(Tuner):
         self.max_iter_large = max_iter_large
         self.max_cpu_s = max_cpu_s
 
-    def _constraints(self, sim: Simulator, gains: dict, levels, ca):
+    def _constraints(self, model: Model, gains: dict, levels, ca):
         """The default-gain rule's robust monotone condition (``stage_env.design``) on a subset
         of its grid (``design.condition_grid``), smooth in every gain and f_Q."""
-        fs = sim.path.fs_hz
+        fs = model.fs_hz
         w = condition_grid(fs, CONSTRAINT_STEP)
         r = uncertainty(w * fs / (2 * np.pi))
-        order = sim.task.gains_for(self._scheme).q_order
+        order = default_params(model.task, self._scheme).q_order
         tw = np.tan(w / 2)
         tc = ca.tan(np.pi * gains["q_cutoff_hz"] / fs)
         qmag = 1.0 / (1.0 + (tw / tc) ** (2 * order))  # |H|^2 of the digital Butterworth
         z = np.exp(1j * w)
         out = []
-        for ax, p in enumerate(process_response(sim, w)):
+        for ax, p in enumerate(process_response(model, w)):
             zp, z1p = z * p, (z - 1) * p
-            zip_ = sim.ts_s * z / (1.0 - 1.0 / z) * p  # the integral term's L P per unit ki
+            zip_ = model.ts_s * z / (1.0 - 1.0 / z) * p  # the integral term's L P per unit ki
             for s in levels:
                 along = isinstance(s, float) and s == 0.0
                 kp = gains["kp"][ax] + (0.0 if along else s * gains["kp_eps"])
@@ -284,9 +287,10 @@ class CasadiTuner(Tuner):
 
         self._scheme = scheme
         d = search_dim(scheme)
-        defaults = sim.task.gains_for(scheme)
+        model = sim.model
+        defaults = default_params(model.task, scheme)
         order = defaults.q_order
-        sur = Surrogate(sim, scheme, order=order)
+        sur = Surrogate(model, scheme, order=order)
         # starts: the given one, else the defaults and the convex solutions of the cvxpy tuner
         # at its Q cutoffs (CC ratios 0.2, 1 and 5 for the cross-coupled schemes); IPOPT starts
         # from the one the surrogate scores best, and the starts are scored by simulation in the
@@ -303,7 +307,7 @@ class CasadiTuner(Tuner):
         names = [named[i][0] for i in rank]
         start = starts[0]
         z = ca.MX.sym("z", d)
-        fb_ki = sim.task.feedback.ki
+        fb_ki = model.feedback.ki
 
         def gains_of(zz, lib):
             g = [_gain_of(zz[j], j, lib) for j in range(d - 1)]
@@ -327,7 +331,7 @@ class CasadiTuner(Tuner):
         for s in levels:
             if s is None:
                 s = 1.0 + gz["alpha"]
-            cons.append(self._constraints(sim, gz, [s], ca))
+            cons.append(self._constraints(model, gz, [s], ca))
         gcon = ca.vertcat(*cons)
         nlp = {"x": z, "f": f, "g": gcon}
         # an iteration cap, not a time cap, ends IPOPT, so that the result does not depend on
@@ -341,7 +345,7 @@ class CasadiTuner(Tuner):
             "ipopt.hessian_approximation": "limited-memory",
             "ipopt.max_cpu_time": self.max_cpu_s,
         })
-        z0 = gains_to_search(start, scheme, sim)
+        z0 = gains_to_search(start, scheme, model)
         # the sampled condition a little inside the rule's margin, so that the rule's own check
         # on its full grid (Objective.feasible) passes
         ubx = np.ones(d)
@@ -378,7 +382,7 @@ class CasadiTuner(Tuner):
                 obj(g)
         except BudgetExhausted:
             pass
-        gains, extra = best_certified(sim, scheme, obj.ranked(), rule=self.rule)
+        gains, extra = best_certified(model, scheme, obj.ranked(), rule=self.rule)
         extra.update(
             ipopt={"status": stats["return_status"], "iterations": int(stats["iter_count"]),
                    "restored_step": step,
@@ -399,21 +403,22 @@ def _as_dict(g: GainSet) -> dict:
             "kd_eps": g.kd_eps, "alpha": g.alpha, "delta_um": g.delta_um, "ki": list(g.ki)}
 
 
-def convex_starts(sim: Simulator, scheme: str, defaults: GainSet,
+def convex_starts(nominal: Simulator, scheme: str, defaults: GainSet,
                   ratios=(0.0,)) -> list[tuple[str, GainSet]]:
     """The ``cvxpy`` tuner's convex program at each of its Q cutoffs and CC ratios, with the
     defaults' alpha and delta: one SOCP each, no simulation; infeasible programs are left out.
-    Returns (name, gain set) pairs."""
+    Returns (name, gain set) pairs; ``nominal`` simulates the PI-only trial on the nominal
+    model."""
     from .cvxpy_tuner import Q_CUTOFFS_HZ, _harmonic_weights
 
-    w_h, e0 = _harmonic_weights(sim)
+    w_h, e0 = _harmonic_weights(nominal)
     alpha = defaults.alpha if scheme == "ilc+nlccilc" else 0.0
     out = []
     for ratio in ratios:
         for fc in Q_CUTOFFS_HZ:
-            if fc >= sim.path.fs_hz / 2:
+            if fc >= nominal.model.fs_hz / 2:
                 continue
-            x, _, _ = CvxpyTuner()._solve(sim, scheme, fc, alpha, defaults.q_order, w_h, e0, ratio)
+            x, _, _ = CvxpyTuner()._solve(nominal.model, scheme, fc, alpha, defaults.q_order, w_h, e0, ratio)
             if x is None:
                 continue
             name = f"convex CC ratio {ratio:g}, Q {fc:.0f} Hz"

@@ -50,8 +50,17 @@ from itertools import product
 import numpy as np
 from scipy import signal
 
-from stage_env.design import MARGIN, condition_grid, contour_levels, process_response, uncertainty
+from stage_env.design import (
+    MARGIN,
+    condition_grid,
+    contour_levels,
+    default_params,
+    pi_harmonics,
+    process_response,
+    uncertainty,
+)
 from stage_env.gains import GainSet
+from stage_env.model import Model
 from stage_env.simulate import Simulator
 
 from .base import KI_SCALE, Budget, BudgetExhausted, Objective, Tuner, best_certified
@@ -75,17 +84,11 @@ SCALES = (1.0, 0.6, 0.3)
 GRID_STEP = 8
 
 
-def _harmonic_weights(sim: Simulator) -> tuple[np.ndarray, np.ndarray]:
+def _harmonic_weights(nominal: Simulator) -> tuple[np.ndarray, np.ndarray]:
     """Harmonic frequencies [rad/sample] and |E0|^2 per axis of the noise-free PI-only trial on
-    the nominal model (the repeating error learning has to remove)."""
-    rec = sim.trial(np.zeros((1, 2, sim.n)))
-    m = sim.measure
-    e = sim.reference[:, m] - rec.position[0][:, m]
-    n = e.shape[-1]
-    spec = np.fft.rfft(e, axis=-1) / n
-    w = 2 * np.pi * np.arange(spec.shape[-1]) / n
-    keep = (w > 0) & (w < np.pi)
-    return w[keep], np.abs(spec[:, keep]) ** 2
+    the nominal model (the repeating error learning has to remove; ``design.pi_harmonics``)."""
+    w, e0 = pi_harmonics(nominal.model, nominal)
+    return w, np.abs(e0) ** 2
 
 
 class CvxpyTuner(Tuner):
@@ -96,7 +99,7 @@ class CvxpyTuner(Tuner):
     #: 50 scored candidates of 201 trials (a 200-iteration run), with room for the PI-only trial
     default_budget = 10_100
 
-    def _solve(self, sim: Simulator, scheme: str, cutoff_hz: float, alpha: float,
+    def _solve(self, model: Model, scheme: str, cutoff_hz: float, alpha: float,
                order: int, w_h: np.ndarray, e0: np.ndarray, cc_ratio: float = 0.0
                ) -> tuple[np.ndarray | None, float, str]:
         """The program for one outer candidate: gains ``x`` (8, the order of the module
@@ -105,8 +108,8 @@ class CvxpyTuner(Tuner):
 
         cc = scheme != "ilc"
         levels = contour_levels(scheme, alpha)
-        fs = sim.path.fs_hz
-        ki_max = sim.task.feedback.ki * KI_SCALE[2]
+        fs = model.fs_hz
+        ki_max = model.feedback.ki * KI_SCALE[2]
         x = cp.Variable(8, nonneg=True)
         obj_terms = []
         cons = [x[:6] <= np.array(GAIN_MAX), x[6:] <= ki_max]
@@ -124,13 +127,13 @@ class CvxpyTuner(Tuner):
             qm = np.abs(signal.freqz(b, a, worN=w)[1]) ** 2
             z = np.exp(1j * w)
             r = uncertainty(w * fs / (2 * np.pi))
-            for ax, p in enumerate(process_response(sim, w)):
+            for ax, p in enumerate(process_response(model, w)):
                 for s_lvl in levels:
                     # L P as an affine map of x (complex, G x 8)
                     lp = np.zeros((len(w), 8), dtype=complex)
                     lp[:, ax] = z * p
                     lp[:, 2 + ax] = (z - 1) * p
-                    lp[:, 6 + ax] = sim.ts_s * z / (1.0 - 1.0 / z) * p
+                    lp[:, 6 + ax] = model.ts_s * z / (1.0 - 1.0 / z) * p
                     if s_lvl:
                         lp[:, 4] = s_lvl * z * p
                         lp[:, 5] = s_lvl * (z - 1) * p
@@ -160,9 +163,9 @@ class CvxpyTuner(Tuner):
     def _tune(self, sim: Simulator, scheme: str, budget: Budget, seed: int) -> tuple[GainSet, dict]:
         w_h, e0 = _harmonic_weights(sim)
         budget.charge(0)  # the PI-only trial above
-        defaults = sim.task.gains_for(scheme)
+        defaults = default_params(sim.model.task, scheme)
         order = defaults.q_order
-        nyq = sim.path.fs_hz / 2
+        nyq = sim.model.fs_hz / 2
         cutoffs = [c for c in Q_CUTOFFS_HZ if c < nyq]
         alphas = ALPHAS if scheme == "ilc+nlccilc" else (0.0,)
         ratios = CC_RATIOS if scheme != "ilc" else (0.0,)
@@ -175,7 +178,7 @@ class CvxpyTuner(Tuner):
         for ratio in ratios:
             sols = []
             for fc, alpha in product(cutoffs, alphas):
-                x0, value, status = self._solve(sim, scheme, fc, alpha, order, w_h, e0, ratio)
+                x0, value, status = self._solve(sim.model, scheme, fc, alpha, order, w_h, e0, ratio)
                 if x0 is None:
                     infeasible += 1
                     continue
@@ -205,7 +208,7 @@ class CvxpyTuner(Tuner):
                         "objective": value, "status": status}
         except BudgetExhausted:
             pass
-        gains, extra = best_certified(sim, scheme, obj.ranked(), rule=self.rule)
+        gains, extra = best_certified(sim.model, scheme, obj.ranked(), rule=self.rule)
         i = [g for g, _ in obj.evaluations].index(gains)
         extra.update(candidates=len(obj.evaluations), rejected=obj.rejected,
                      infeasible_programs=infeasible, convex=scored[i])

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+from stage_env.design import default_params
 from stage_env.gains import GainSet
 from stage_env.simulate import Simulator
 
@@ -16,4 +17,4 @@ class DefaultTuner(Tuner):
     default_budget = 1
 
     def _tune(self, sim: Simulator, scheme: str, budget: Budget, seed: int) -> tuple[GainSet, dict]:
-        return sim.task.gains_for(scheme), {}
+        return default_params(sim.model.task, scheme), {}

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import numpy as np
 
+from stage_env.design import default_params
 from stage_env.gains import GainSet
 from stage_env.simulate import Simulator
 
@@ -35,14 +36,14 @@ class RandomSearchTuner(Tuner):
         rng = np.random.default_rng(seed)
         obj = Objective(sim, scheme, budget, seeds=[TUNING_SEED_BASE + seed])
         d = search_dim(scheme)
-        candidate = sim.task.gains_for(scheme)
+        candidate = default_params(sim.model.task, scheme)
         misses = 0
         try:
             while misses < MAX_REJECTIONS:
                 misses = misses + 1 if np.isinf(obj(candidate)) else 0
-                candidate = search_to_gains(rng.uniform(-1.0, 1.0, d), scheme, sim)
+                candidate = search_to_gains(rng.uniform(-1.0, 1.0, d), scheme, sim.model)
         except BudgetExhausted:
             pass
-        gains, extra = best_certified(sim, scheme, obj.ranked(), rule=self.rule)
+        gains, extra = best_certified(sim.model, scheme, obj.ranked(), rule=self.rule)
         extra.update(candidates=len(obj.evaluations), rejected=obj.rejected)
         return gains, extra

@@ -73,6 +73,7 @@ from typing import NamedTuple
 import numba
 import numpy as np
 
+from ..design import default_params
 from ..engine import BASELINE_SCHEMES, LearningEngine
 from ..gains import WEIGHT_KEYS, GainSet, NormOptimalWeights
 from ..qfilter import Q_MAX_NYQUIST_FRACTION
@@ -320,12 +321,12 @@ class StageEngine:
             raise ValueError(f"iterations_per_run must be a whole number >= 1, got {iterations_per_run!r}")
         self.iterations_per_run = iterations_per_run
         self.R = R = int(num_runs)
-        defaults = self.task.gains_for(scheme)
+        defaults = default_params(self.task, scheme)
         self.q_order = defaults.q_order
         if baseline not in BASELINE_SCHEMES:
             raise ValueError(f"unknown baseline {baseline!r}; choose one of {', '.join(BASELINE_SCHEMES)}")
         self.baseline = baseline
-        self.baseline_gains = self.task.gains_for(baseline)
+        self.baseline_gains = default_params(self.task, baseline)
         #: the agent's integral learning gains (the task's for the scheme; not an action)
         self.ki = getattr(defaults, "ki", (0.0, 0.0))
         self.noise_floor_um = noise_floor(sim)

@@ -132,7 +132,7 @@ class FlexureStageEnv(gym.Env):
       ``{"gain_scale_x": 1.15}`` or ``{"preset": "nominal"}``).
     - ``baseline``: the reward's baseline law, ``"ilc"`` (default: the paper's ILC with the
       task's default gains), ``"noilc"`` or ``"ccnoilc"`` (norm-optimal ILC with the task's
-      designed weights, ``Task.gains_for``: the model-based reference to beat).
+      designed weights, ``design.default_params``: the model-based reference to beat).
 
     ## Info
 

@@ -15,7 +15,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from stage_env.design import MARGIN, RobustCondition, norm_optimal_peak, norm_optimal_peaks
+from stage_env.design import MARGIN, RobustCondition, default_params, norm_optimal_peak, norm_optimal_peaks
 from stage_env.envs.engine import (
     actions_to_array,
     actions_to_rows,
@@ -23,8 +23,8 @@ from stage_env.envs.engine import (
     params_to_action,
     row_to_params,
 )
+from stage_env.model import Model
 from stage_env.schemes import NORM_OPTIMAL
-from stage_env.simulate import Simulator
 from stage_env.tasks import Task
 
 #: the fractions of the way from the defaults' action to the agent's that are tried, largest first
@@ -45,12 +45,12 @@ class Shield:
     def __init__(self, task: Task, scheme: str) -> None:
         nominal = task.with_nominal_truth()
         self.scheme = scheme
-        defaults = task.gains_for(scheme)
+        defaults = default_params(task, scheme)
         self.ki = getattr(defaults, "ki", (0.0, 0.0))
         self.q_order = defaults.q_order
         self.base = params_to_action(defaults, scheme).astype(float)
-        self.sim = Simulator(nominal)
-        self.condition = None if scheme in NORM_OPTIMAL else RobustCondition(self.sim)
+        self.model = Model.of(nominal)
+        self.condition = None if scheme in NORM_OPTIMAL else RobustCondition(self.model)
         self.limit = 1.0 - MARGIN
         if self.peaks(self.base[None])[0] > self.limit:
             raise ValueError(f"task {task.name!r}: the default gains of {scheme!r} do not meet "
@@ -62,9 +62,9 @@ class Shield:
         if self.condition is not None:
             return self.condition.peaks(actions_to_array(actions, self.ki), self.scheme, self.q_order)
         rows = cap_cutoffs(actions_to_rows(actions, self.scheme, q_order=self.q_order), self.scheme,
-                           self.sim.fs_hz)
+                           self.model.fs_hz)
         return np.array([norm_optimal_peak(norm_optimal_peaks(
-            self.sim, self.scheme, row_to_params(row, self.scheme, self.q_order))) for row in rows])
+            self.model, self.scheme, row_to_params(row, self.scheme, self.q_order))) for row in rows])
 
     def __call__(self, actions: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """Shielded actions ``(R, d)`` and the fraction of the way to each agent's action kept

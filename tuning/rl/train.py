@@ -32,6 +32,7 @@ from typing import Any
 import numpy as np
 
 from stage_env.atomic import atomic_write, atomic_write_json
+from stage_env.design import default_params
 from stage_env.envs.engine import params_to_action
 from stage_env.tasks import Task, load_task
 
@@ -344,7 +345,7 @@ def train(
                     policy_kwargs=cfg.policy_kwargs,
                     tensorboard_log=str(tensorboard) if tensorboard else None, **kwargs)
         if warm_start:
-            a0 = params_to_action(full.gains_for(scheme), scheme)
+            a0 = params_to_action(default_params(full, scheme), scheme)
             _warm_start(model, algo, a0)
     left = total - int(model.num_timesteps)
     deadline = None if max_minutes is None else time.monotonic() + 60.0 * max_minutes

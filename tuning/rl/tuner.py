@@ -20,6 +20,7 @@ from pathlib import Path
 from typing import Any
 
 from stage_env.atomic import atomic_write_json
+from stage_env.design import default_params
 from stage_env.envs.engine import ACTION_NAMES, action_dim
 from stage_env.gains import GainSet
 from stage_env.simulate import Simulator
@@ -66,7 +67,7 @@ class RLTuner(Tuner):
 
     def _tune(self, sim: Simulator, scheme: str, budget: Budget, seed: int) -> tuple[GainSet, dict]:
         out = Path(self.out) if self.out is not None else Path(tempfile.mkdtemp(prefix="stage-rl-"))
-        task = sim.task  # nominal: truth = nominal model
+        task = sim.model.task  # nominal: truth = nominal model
         rec = train(task, out, algo=self.algo, scheme=scheme, timesteps=budget.trials, seed=seed,
                     **self.opts)
         budget.used = rec["trials_simulated"]
@@ -74,17 +75,17 @@ class RLTuner(Tuner):
         pol = load_policy(out)
         ro = rollout(pol, task, [TUNING_SEED_BASE + seed])
         budget.used += (ro.gains.shape[0] * 2 + 1)
-        q_order = task.gains_for(scheme).q_order
+        q_order = default_params(task, scheme).q_order
         schedule = ro.schedule(0, scheme, q_order)
         # the schedule's final entry, else the warm start (the task's defaults): at most two
         # certificates (on long trials with rho near 1 each can take minutes)
         chosen, note = schedule[-1], ""
-        cert = certify(sim, scheme, chosen, self.rule)
+        cert = certify(sim.model, scheme, chosen, self.rule)
         if not cert["certified"]:
             note = ("the schedule's final entry is not certified (rho = "
                     f"{cert.get('rho')}); returned the warm start, the task's default gains")
-            chosen = task.gains_for(scheme)
-            cert = certify(sim, scheme, chosen, self.rule)
+            chosen = default_params(task, scheme)
+            cert = certify(sim.model, scheme, chosen, self.rule)
             if not cert["certified"]:
                 raise UncertifiedError("rl: neither the schedule's final entry nor the task's "
                                        "default gains are certified")
