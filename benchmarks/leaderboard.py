@@ -130,8 +130,8 @@ def run_cell(task: str, method: str, seed: int, tuned: dict | None = None,
     ``iterations``: learning iterations of each run (default: the task's ``score.horizon``);
     the cell is judged by ``stage_env.score.judge`` over iterations ``min(score.iteration, K)``
     ... ``K``, on the truth plant and on every plant of ``plants``."""
+    from stage_env.params import params_type
     from stage_env.runs import learning_run
-    from stage_env.schemes import params_type
     from stage_env.score import ScoreSpec, judge
     from stage_env.tasks import load_task
     from tuning import certify

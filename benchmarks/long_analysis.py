@@ -70,7 +70,7 @@ def main(argv=None) -> None:
 def random_gains(count: int, samples: int = 600) -> None:
     """Matrix-free against dense radius on ``count`` random gain sets (see the module doc)."""
     from stage_env import lifted
-    from stage_env.envs.engine import actions_to_array, array_to_gains
+    from stage_env.params import actions_to_array, array_to_gains
 
     s = _sim(samples)
     rng = np.random.default_rng(1)

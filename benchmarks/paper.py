@@ -34,8 +34,8 @@ import numpy as np
 
 from stage_env.atomic import atomic_write
 from stage_env.contour import contour_error
+from stage_env.params import NORM_OPTIMAL, SCHEMES, params_type
 from stage_env.runs import learning_run
-from stage_env.schemes import NORM_OPTIMAL, SCHEMES, params_type
 from stage_env.simulate import Simulator
 
 TASKS = ("circle-5hz", "circle-200hz", "square")

@@ -61,11 +61,12 @@ def iteration_time(fast: bool, runs: int, repeats: int, inner: int) -> float:
 
 
 def engine_time(fast: bool, runs: int, repeats: int, inner: int) -> float:
-    """Seconds per ``StageEngine.step`` (``ilc+nlccilc`` at the default gains, ``runs`` agent runs
+    """Seconds per ``EnvBatch.step`` (``ilc+nlccilc`` at the default gains, ``runs`` agent runs
     and their ``runs`` ILC baseline runs): the fused step or the plain references."""
-    from stage_env.envs.engine import StageEngine, gains_to_action_vector
+    from stage_env.envs.batch import EnvBatch
+    from stage_env.params import gains_to_action_vector
 
-    eng = StageEngine("circle-200hz", "ilc+nlccilc", runs, 10**9, fast=fast)
+    eng = EnvBatch("circle-200hz", "ilc+nlccilc", runs, 10**9, fast=fast)
     a = np.tile(gains_to_action_vector(default_params(eng.task, "ilc+nlccilc"), "ilc+nlccilc"), (runs, 1))
     idx = np.arange(runs)
     eng.start(idx, idx)

@@ -20,7 +20,7 @@ import numpy as np
 
 from .design import default_params
 from .gains import GainSet, NormOptimalWeights
-from .schemes import ALL_SCHEMES, NORM_OPTIMAL, params_type
+from .params import ALL_SCHEMES, NORM_OPTIMAL, params_type
 
 
 class _Parser(argparse.ArgumentParser):

@@ -11,8 +11,10 @@ from __future__ import annotations
 
 from dataclasses import dataclass
 
+import numba
 import numpy as np
 
+from .lanes import load8_at, neg8, select_ge8, select_gt8, splat8, sqrt8, store8_at
 from .trajectory import Circle, Square, Trajectory
 
 
@@ -45,16 +47,16 @@ def contour_error(path: Trajectory, points: np.ndarray, fast: bool = True) -> Co
     pts = np.asarray(points, dtype=float)
     if pts.ndim < 2 or pts.shape[-2] != 2:
         raise ValueError(f"points must have shape (..., 2, n), got {pts.shape}")
-    if _HAVE_NUMBA and isinstance(path, Circle | Square) and fast:
+    if isinstance(path, Circle | Square) and fast:
         flat = np.ascontiguousarray(pts.reshape(-1, 2, pts.shape[-1]))
         eps = np.empty((flat.shape[0], flat.shape[2]))
         direction = np.empty_like(flat)
         nearest = np.empty_like(flat)
         if isinstance(path, Circle):
-            _circle_kernel(path.center_um[0], path.center_um[1], path.radius_um, flat, eps,
+            circle_kernel(path.center_um[0], path.center_um[1], path.radius_um, flat, eps,
                            direction, nearest)
         else:
-            _square_kernel(path.center_um[0], path.center_um[1], path.side_um / 2, flat, eps,
+            square_kernel(path.center_um[0], path.center_um[1], path.side_um / 2, flat, eps,
                            direction, nearest)
         return ContourError(eps.reshape(pts.shape[:-2] + pts.shape[-1:]),
                             direction.reshape(pts.shape), nearest.reshape(pts.shape))
@@ -213,22 +215,11 @@ def _square_loop(cx, cy, h, pts, out_eps, out_dir, out_near):
                       r, k)
 
 
-try:  # pragma: no cover - exercised implicitly
-    import numba
-
-    _finish_c = numba.njit(cache=True, inline="always")(_finish)
-    _isclose_c = numba.njit(cache=True, inline="always")(_isclose)
-    _circle_point_c = numba.njit(cache=True, inline="always")(_circle_point)
-    _circle_kernel = numba.njit(cache=True, nogil=True)(_circle_loop)
-    try:
-        from .lanes import load8_at, neg8, select_ge8, select_gt8, splat8, sqrt8, store8_at
-
-        # for strided points (a window of a longer record), which LLVM does not vectorise by
-        # itself: twice as fast there; on contiguous rows the plain loop is as fast
-        _circle_lanes_kernel = numba.njit(cache=True, nogil=True)(_circle_lanes_loop)
-    except ImportError:  # pragma: no cover - an llvmlite without vector types
-        _circle_lanes_kernel = _circle_kernel
-    _square_kernel = numba.njit(cache=True, nogil=True)(_square_loop)
-    _HAVE_NUMBA = True
-except ImportError:  # pragma: no cover
-    _HAVE_NUMBA = False
+_finish_c = numba.njit(cache=True, inline="always")(_finish)
+_isclose_c = numba.njit(cache=True, inline="always")(_isclose)
+_circle_point_c = numba.njit(cache=True, inline="always")(_circle_point)
+circle_kernel = numba.njit(cache=True, nogil=True)(_circle_loop)
+# for strided points (a window of a longer record), which LLVM does not vectorise by itself:
+# twice as fast there; on contiguous rows the plain loop is as fast
+circle_lanes_kernel = numba.njit(cache=True, nogil=True)(_circle_lanes_loop)
+square_kernel = numba.njit(cache=True, nogil=True)(_square_loop)

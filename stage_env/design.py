@@ -60,8 +60,9 @@ from scipy import signal
 from .feedback import closed_loop
 from .gains import GainSet, NormOptimalWeights
 from .model import Model
+from .params import COL, NORM_OPTIMAL, gain_row
 from .qfilter import Q_MAX_NYQUIST_FRACTION
-from .schemes import NORM_OPTIMAL, gain_row, learning_response
+from .schemes import learning_response
 from .simulate import LearningRun, Simulator
 from .tasks import Task
 
@@ -157,7 +158,7 @@ class RobustCondition:
 
     ``peaks(rows, scheme, q_order)`` gives ``max_w |Q| (|1 - L P| + W |L P|)`` over
     ``robust_grid``, both axes and the scheme's ``contour_levels``, for gain rows ``(R,
-    GAIN_ROW)`` (``schemes.gain_row``): the condition holds where it is at most ``1 - MARGIN``.
+    GAIN_ROW)`` (``params.gain_row``): the condition holds where it is at most ``1 - MARGIN``.
     ``|Q|`` is the zero-phase filter's ``|H|^2`` of the digital Butterworth low-pass,
     ``1 / (1 + (tan(w/2) / tan(pi f_c / f_s))^(2 n))`` (what ``scipy.signal.butter`` designs).
 
@@ -181,19 +182,19 @@ class RobustCondition:
     def peaks(self, rows: np.ndarray, scheme: str, q_order: int) -> np.ndarray:
         """The condition's peak of each gain row, shape ``(R,)``."""
         rows = np.atleast_2d(np.asarray(rows, dtype=float))
-        tc = np.tan(np.pi * rows[:, 4] / self.fs_hz)
+        tc = np.tan(np.pi * rows[:, COL["q_cutoff_hz"]] / self.fs_hz)
         q = 1.0 / (1.0 + (self.tan_half[None, :] / tc[:, None]) ** (2 * q_order))  # (R, G)
         if scheme == "ilc":
             levels = np.zeros((len(rows), 1))
         elif scheme == "ilc+ccilc":
             levels = np.tile([0.0, 1.0], (len(rows), 1))
         else:
-            levels = np.stack([np.zeros(len(rows)), np.ones(len(rows)), 1.0 + rows[:, 7]], axis=1)
+            levels = np.stack([np.zeros(len(rows)), np.ones(len(rows)), 1.0 + rows[:, COL["alpha"]]], axis=1)
         peak = np.zeros(len(rows))
         for ax in range(2):
-            kp = rows[:, ax, None] + levels * rows[:, 5, None]  # (R, L)
-            kd = rows[:, 2 + ax, None] + levels * rows[:, 6, None]
-            ki = np.broadcast_to(rows[:, 9 + ax, None], kp.shape)
+            kp = rows[:, COL["kp_x"] + ax, None] + levels * rows[:, COL["kp_eps"], None]  # (R, L)
+            kd = rows[:, COL["kd_x"] + ax, None] + levels * rows[:, COL["kd_eps"], None]
+            ki = np.broadcast_to(rows[:, COL["ki_x"] + ax, None], kp.shape)
             b = self.basis[ax]
             lp = (kp[..., None] * b[0] + kd[..., None] * b[1] + ki[..., None] * b[2])  # (R, L, G)
             c = q[:, None, :] * (np.abs(1.0 - lp) + self.weight * np.abs(lp))
@@ -457,7 +458,7 @@ def design_weights(model: Model, scheme: str, iteration: int = 30) -> NormOptima
     ``ccnoilc`` weights the error as the PD rule splits its gains: ``w_x = w_y = 1`` along the
     path and ``w_c = CC_SHARE`` more across it (the cost's minimiser does not change when every
     weight is scaled, so error weights of 1 lose nothing; they are the environments' action
-    manifold, ``envs.engine.NO_ACTION_SCALES``)."""
+    manifold, ``params.NO_ACTION_SCALES``)."""
     fs = model.fs_hz
     nominal = Simulator(model.task.with_nominal_truth())
     w_h, e0 = pi_harmonics(model, nominal)

@@ -3,7 +3,7 @@ lockstep baseline run (``ilc``, or a norm-optimal law) that sees the same noise,
 learning iteration at a time.
 
 Every client runs on it: ``simulate.LearningRun`` / ``learning_run`` (the CLI, the tuners'
-objectives, the paper, the leaderboard) and ``envs.engine.StageEngine`` (the Gymnasium
+objectives, the paper, the leaderboard) and ``envs.batch.EnvBatch`` (the Gymnasium
 environments, the RL rollouts). One learning iteration of run r:
 
 1. the next input from run r's last trial (``schemes._update_row``, the scheme's law, through
@@ -31,6 +31,8 @@ states per axis take the vector kernel); a metric in ``metrics`` and ``records.O
 
 from __future__ import annotations
 
+from dataclasses import dataclass
+
 import numba
 import numpy as np
 
@@ -39,25 +41,18 @@ from .fused import (
     HAVE_FUSED,
     PATH_CIRCLE,
     PATH_SQUARE,
-    _group_q_c,
-    _run_inputs_c,
     fused_step,
+    group_q_kernel,
+    run_inputs_kernel,
     settle,
 )
 from .gains import GainSet, NormOptimalWeights
 from .metrics import band_tables, metrics_rows
 from .noilc import nominal_processes, norm_optimal_update
+from .params import GAIN_ROW, NORM_OPTIMAL, Q_CUTOFF_HZ, SCHEME_CODES, array_to_gains, check_scheme, gain_row
 from .qfilter import check_cutoffs, q_filter
 from .records import Batch, Laws, Noise, Outputs, Path, State, TrialIO
-from .schemes import (
-    GAIN_ROW,
-    NORM_OPTIMAL,
-    SCHEME_CODES,
-    array_to_gains,
-    check_scheme,
-    gain_row,
-    learning_update,
-)
+from .schemes import learning_update
 from .seeding import NoiseStream, pcg64_spawn_array
 from .trajectory import Circle, Square
 from .trial import run_trials
@@ -88,6 +83,52 @@ def placeholder_gains(fs_hz: float) -> GainSet:
     return GainSet(q_cutoff_hz=min(1000.0, 0.4 * fs_hz), q_order=2)
 
 
+@dataclass(frozen=True, eq=False)
+class BaselineLaw:
+    """The lockstep baseline's law: the second law of the engine's records.
+
+    Attributes
+    ----------
+    scheme : {"ilc", "noilc", "ccnoilc"}
+        The baseline's law.
+    params : GainSet or NormOptimalWeights or None
+        Its parameters (None: no baseline).
+    gains : GainSet
+        The PD-type law's gains that the step's records carry (``laws_fields``): the
+        baseline's for an ``ilc`` baseline, else ``placeholder_gains`` (a norm-optimal
+        baseline's inputs replace what they give; the design rule runs engines without a
+        baseline, so they must not need the task's defaults).
+    laws_fields : tuple
+        ``records.Laws``' baseline fields: ``gain_row(gains)`` and its Q's ``b``, ``a``, ``zi``
+        and ``ends``.
+    direction : (R, 2, N + 1) array or None
+        ``ccnoilc``'s contour direction of its last measured trial (else None).
+    """
+
+    scheme: str
+    params: GainSet | NormOptimalWeights | None
+    gains: GainSet
+    laws_fields: tuple
+    direction: np.ndarray | None
+
+    @property
+    def weights(self) -> NormOptimalWeights | None:
+        """A norm-optimal baseline's weights (None: an ``ilc`` baseline, or none)."""
+        return self.params if self.scheme in NORM_OPTIMAL else None
+
+    @classmethod
+    def of(cls, scheme: str, params, sim, runs: int) -> BaselineLaw:
+        """The law of a ``scheme`` baseline with ``params`` (None: none) for ``runs`` runs on
+        ``sim``."""
+        gains = params if params is not None and scheme not in NORM_OPTIMAL \
+            else placeholder_gains(sim.fs_hz)
+        q = q_filter(gains.q_cutoff_hz, gains.q_order, sim.fs_hz, sim.q_period)
+        direction = (np.zeros((runs, 2, sim.n + 1)) if params is not None and scheme == "ccnoilc"
+                     else None)
+        return cls(scheme, params, gains,
+                   (gain_row(gains), q.b, q.a, q.zi, np.array(q.ends, dtype=float)), direction)
+
+
 class LearningEngine:
     """``num_runs`` learning runs of ``scheme`` on ``sim``'s task, with a lockstep baseline.
 
@@ -106,7 +147,7 @@ class LearningEngine:
     contour : {"exact", "linear"}
         Contour error the learning law reads (metrics always use the exact one).
     bands_hz : sequence of (lo, hi), optional
-        Bands of the measured contour error's RMS feature (``Outputs.bands``).
+        Bands of the measured contour error's RMS feature (``Outputs.band_rms_um``).
     keep_trials : bool
         Keep the agent's last whole trial (``State.position``, ``State.voltage``).
 
@@ -126,13 +167,10 @@ class LearningEngine:
         if baseline_scheme not in BASELINE_SCHEMES:
             raise ValueError(f"unknown baseline scheme {baseline_scheme!r}; choose one of "
                              f"{', '.join(BASELINE_SCHEMES)}")
-        self.baseline_scheme = baseline_scheme
-        #: the norm-optimal baseline's weights (None: an ``ilc`` baseline, or none)
-        self._base_weights = baseline if baseline_scheme in NORM_OPTIMAL else None
-        if baseline is not None and not isinstance(
-                baseline, NormOptimalWeights if self._base_weights is not None else GainSet):
+        want = NormOptimalWeights if baseline_scheme in NORM_OPTIMAL else GainSet
+        if baseline is not None and not isinstance(baseline, want):
             raise ValueError(f"a {baseline_scheme} baseline needs "
-                             f"{'NormOptimalWeights' if self._base_weights is not None else 'a GainSet'}"
+                             f"{'NormOptimalWeights' if want is NormOptimalWeights else 'a GainSet'}"
                              f", got {type(baseline).__name__}")
         self.sim = sim
         self.scheme = check_scheme(scheme)
@@ -143,9 +181,13 @@ class LearningEngine:
         self.R = R = int(num_runs)
         n = sim.n
         self.path, self.band_weights = _path_record(sim, bands_hz)
-        self.fast = (bool(sim.fast) and HAVE_FUSED and self.path.kind >= 0 and contour == "exact"
-                     and not self.norm_optimal and self._base_weights is None)
-        if self.norm_optimal or self._base_weights is not None:
+        #: whether a step is one fused compiled call (``fused.fused_step``; circles and squares,
+        #: exact contour, PD-type laws); else the batch path over the pieces (compiled or not, as
+        #: ``sim.fast`` says)
+        self.fused = (bool(sim.fast) and HAVE_FUSED and self.path.kind >= 0 and contour == "exact"
+                     and not self.norm_optimal and not (baseline is not None
+                                                         and baseline_scheme in NORM_OPTIMAL))
+        if self.norm_optimal or (baseline is not None and baseline_scheme in NORM_OPTIMAL):
             self._processes = nominal_processes(sim.model)
         self.paired = baseline is not None
         rb = R if self.paired else 0
@@ -160,23 +202,21 @@ class LearningEngine:
         self._streams: list[NoiseStream | None] = [None] * R
         self.flags = np.zeros((2, R), dtype=bool)
         self._all = np.arange(R)
-        tp = 2 if self.paired else 1
-        self._held = Outputs.empty(tp * R, R, self.band_weights.shape[1])
-        # the PD baseline's row; without one (or with a norm-optimal baseline, whose inputs
-        # replace what the row gives) a placeholder that no trial uses: the design rule runs
-        # engines without a baseline, so it must not need the task's defaults
-        base = baseline if baseline is not None and self._base_weights is None \
-            else placeholder_gains(sim.fs_hz)
-        self.baseline = baseline
-        self._base_gains = base
-        #: the ``ccnoilc`` baseline's contour direction of its last measured trial
-        self._base_direction = (np.zeros((R, 2, n + 1)) if self.paired
-                                and baseline_scheme == "ccnoilc" else None)
+        trials_per_run = 2 if self.paired else 1
+        self._held = Outputs.empty(trials_per_run * R, R, self.band_weights.shape[1])
+        #: the baseline's law, the second law of the engine's records
+        self.base = BaselineLaw.of(baseline_scheme, baseline, sim, R)
         self._learning = False  # whether the last step was a learning iteration (not PI-only)
-        bq = q_filter(base.q_cutoff_hz, base.q_order, sim.fs_hz, sim.q_period)
-        self._base = (gain_row(base), bq.b, bq.a, bq.zi, np.array(bq.ends, dtype=float))
-        self._start_cutoff = float(base.q_cutoff_hz)
         self._weights: list[NormOptimalWeights] | None = None
+
+    @property
+    def baseline(self) -> GainSet | NormOptimalWeights | None:
+        """The baseline's parameters (None: no baseline)."""
+        return self.base.params
+
+    @property
+    def baseline_scheme(self) -> str:
+        return self.base.scheme
 
     @property
     def nbands(self) -> int:
@@ -196,8 +236,8 @@ class LearningEngine:
         for arr in self.state:
             if arr.shape[0]:
                 arr[idx] = 0.0
-        if self._base_direction is not None:
-            self._base_direction[idx] = 0.0
+        if self.base.direction is not None:
+            self.base.direction[idx] = 0.0
         self.flags[:, idx] = False
         self._weights = None  # the PI-only trial: no learning law
         self._learning = False
@@ -206,7 +246,7 @@ class LearningEngine:
     def step(self, idx: np.ndarray, g: np.ndarray, q_order: int, out: Outputs | None = None
              ) -> Outputs:
         """One learning iteration of runs ``idx`` with gain rows ``g (len(idx), GAIN_ROW)``
-        (``schemes.gain_row``) and Q order ``q_order`` (for the norm-optimal schemes: weight
+        (``params.gain_row``) and Q order ``q_order`` (for the norm-optimal schemes: weight
         rows ``(len(idx), len(WEIGHT_KEYS))``, ``NormOptimalWeights.row``, their Q in the row);
         ``out``: the outputs of
         an earlier step of as many runs to write over (a caller that copies them out), else
@@ -218,28 +258,28 @@ class LearningEngine:
             self._weights = [NormOptimalWeights(*row[:7], q_order=int(row[7]))  # validated
                              for row in g.tolist()]
             return self._advance(idx, self._no_pd_rows(len(idx)), -1, 2, out)
-        check_cutoffs(g[:, 4], self.sim.fs_hz)
+        check_cutoffs(g[:, Q_CUTOFF_HZ], self.sim.fs_hz)
         return self._advance(idx, g, self.code, int(q_order), out)
 
     def _no_pd_rows(self, k: int) -> np.ndarray:
         """Gain rows for steps whose agent has no PD update (scheme code -1: the PI-only trial,
         the norm-optimal laws): zeros, with a valid Q cutoff for the unused Q design."""
         g = np.zeros((k, GAIN_ROW))
-        g[:, 4] = self._start_cutoff
+        g[:, Q_CUTOFF_HZ] = self.base.gains.q_cutoff_hz
         return g
 
     def _advance(self, idx, g, code, q_order, out=None) -> Outputs:
         k = len(idx)
-        tp = 2 if self.paired else 1
+        trials_per_run = 2 if self.paired else 1
         if k == self.R and (k == 1 or (idx == self._all).all()):  # every run: views, no copies
             batch = Batch(idx, self.flags[0], self.flags[1])
         else:
             batch = Batch(idx, self.flags[0, idx], self.flags[1, idx])
         laws = Laws(code, g, q_order, float(self.sim.fs_hz), self.sim.q_period, self.paired,
-                    *self._base)
-        if out is None or out.rms_m.shape[0] != k:
-            out = Outputs.empty(tp * k, k, self.nbands)
-        if self.fast:
+                    *self.base.laws_fields)
+        if out is None or out.contour_rms_measured_um.shape[0] != k:
+            out = Outputs.empty(trials_per_run * k, k, self.nbands)
+        if self.fused:
             fused_step(self.sim.plant, self.path, laws, self.noise, self.state, batch, out,
                        self._held, self.flags)
         else:
@@ -253,10 +293,10 @@ class LearningEngine:
         sim, st = self.sim, self.state
         idx = batch.idx
         k = len(idx)
-        tp = 2 if laws.paired else 1
+        trials_per_run = 2 if laws.paired else 1
         n = sim.n
         lo, hi = self.path.lo, self.path.hi
-        uff = np.empty((tp * k, 2, n))
+        uff = np.empty((trials_per_run * k, 2, n))
         nz = np.empty((k, 2, n + 1))
         dz = np.zeros((k, 2, n))
         if sim.fast:
@@ -265,13 +305,13 @@ class LearningEngine:
             self._reference_inputs(laws, batch, uff, nz, dz)
         if self.norm_optimal and self._weights is not None:
             self._norm_optimal_inputs(batch, uff)
-        if laws.paired and self._base_weights is not None and self._learning:
+        if laws.paired and self.base.weights is not None and self._learning:
             self._norm_optimal_baseline(batch, uff[k:])
-        noise = np.concatenate([nz] * tp)
-        dist = np.concatenate([dz] * tp) if self.noise.dist_std > 0 else np.zeros((0, 2, n))
-        y = np.empty((tp * k, 2, n + 1))
-        volt = np.empty((tp * k, 2, n))
-        run_trials(sim.plant, sim.reference, TrialIO(uff, noise, dist, y, volt, out.sat), sim.fast)
+        noise = np.concatenate([nz] * trials_per_run)
+        dist = np.concatenate([dz] * trials_per_run) if self.noise.dist_std > 0 else np.zeros((0, 2, n))
+        y = np.empty((trials_per_run * k, 2, n + 1))
+        volt = np.empty((trials_per_run * k, 2, n))
+        run_trials(sim.plant, sim.reference, TrialIO(uff, noise, dist, y, volt, out.saturated), sim.fast)
         meas = y[:k] + nz
         ce = contour_error(sim.path, meas, fast=sim.fast)
         eps_w = contour_error(sim.path, y[..., lo:hi], fast=sim.fast).eps
@@ -282,7 +322,7 @@ class LearningEngine:
             eps, direction = linear_contour_error(sim.normal, e), np.broadcast_to(sim.normal, e.shape)
         else:
             eps, direction = ce.eps, ce.direction
-        keep = ~batch.was
+        keep = ~batch.frozen
         rows = idx[keep]
         st.e[rows] = e[keep]
         st.eps[rows] = eps[keep]
@@ -293,15 +333,15 @@ class LearningEngine:
             st.voltage[rows] = volt[:k][keep]
         if laws.paired:
             st.u_base[idx] = uff[k:]
-            kb = ~batch.base_was
+            kb = ~batch.baseline_frozen
             meas_base = y[k:] + nz
             st.e_base[idx[kb]] = (sim.reference - meas_base)[kb]
-            if self._base_direction is not None:
+            if self.base.direction is not None:
                 if self.contour == "linear":
-                    self._base_direction[idx[kb]] = sim.normal
+                    self.base.direction[idx[kb]] = sim.normal
                 else:
                     d_base = contour_error(sim.path, meas_base, fast=sim.fast).direction
-                    self._base_direction[idx[kb]] = d_base[kb]
+                    self.base.direction[idx[kb]] = d_base[kb]
 
     def _norm_optimal_inputs(self, batch: Batch, uff) -> None:
         """The agent rows of ``uff`` by the norm-optimal law (``noilc.norm_optimal_update``) of
@@ -309,7 +349,7 @@ class LearningEngine:
         (samples 1 ... N) on the nominal lifted model, with its weights."""
         st = self.state
         for j, r in enumerate(batch.idx.tolist()):
-            if not batch.was[j]:
+            if not batch.frozen[j]:
                 uff[j] = norm_optimal_update(self.scheme, self._processes, st.u[r], st.e[r][:, 1:],
                                              st.direction[r][:, 1:], self._weights[j], self.sim.fs_hz,
                                              self.sim.q_period)
@@ -319,10 +359,10 @@ class LearningEngine:
         each run whose baseline is not frozen, from its last trial (as ``_norm_optimal_inputs``)."""
         st = self.state
         for j, r in enumerate(batch.idx.tolist()):
-            direction = None if self._base_direction is None else self._base_direction[r][:, 1:]
-            ub[j] = 0.0 if batch.base_was[j] else norm_optimal_update(
+            direction = None if self.base.direction is None else self.base.direction[r][:, 1:]
+            ub[j] = 0.0 if batch.baseline_frozen[j] else norm_optimal_update(
                 self.baseline_scheme, self._processes, st.u_base[r], st.e_base[r][:, 1:],
-                direction, self._base_weights, self.sim.fs_hz, self.sim.q_period)
+                direction, self.base.weights, self.sim.fs_hz, self.sim.q_period)
 
     def _reference_inputs(self, laws: Laws, batch: Batch, uff, nz, dz) -> None:
         """The batch path's inputs by the plain references: ``schemes.learning_update``'s NumPy
@@ -331,7 +371,7 @@ class LearningEngine:
         idx = batch.idx
         k = len(idx)
         for j, r in enumerate(idx.tolist()):
-            if batch.was[j] or laws.scheme < 0:
+            if batch.frozen[j] or laws.scheme < 0:
                 uff[j] = 0.0
             else:
                 gains = array_to_gains(laws.g[j], self.scheme, laws.q_order)
@@ -339,10 +379,10 @@ class LearningEngine:
                                          st.direction[r], fast=False, fs_hz=sim.fs_hz,
                                          period=sim.q_period)
         if laws.paired:
-            uff[k:] = learning_update("ilc", self._base_gains, st.u_base[idx], st.e_base[idx],
+            uff[k:] = learning_update("ilc", self.base.gains, st.u_base[idx], st.e_base[idx],
                                       st.eps[idx], st.direction[idx], fast=False, fs_hz=sim.fs_hz,
                                       period=sim.q_period)
-            uff[k:][batch.base_was] = 0.0
+            uff[k:][batch.baseline_frozen] = 0.0
         nz[:], d = sim.draw_noise([self._streams[r] for r in idx.tolist()])
         dz[:] = d
 
@@ -351,15 +391,15 @@ def _batch_inputs_loop(laws, noise, state, batch, uff, nz, dz):
     """The inputs of every run of ``batch`` (``fused._run_inputs``: update, Q, noise), row by
     row, for the batch path: ``uff (T, 2, N)`` agent rows ``j``, baseline rows ``k + j``."""
     k = batch.idx.shape[0]
-    tp = 2 if laws.paired else 1
+    trials_per_run = 2 if laws.paired else 1
     n = uff.shape[2]
-    v = np.empty((tp, 2, n))
-    u2 = np.empty((tp, 2, n))
+    v = np.empty((trials_per_run, 2, n))
+    u2 = np.empty((trials_per_run, 2, n))
     q = np.zeros((1, 3, laws.q_order + 1))
     for j in range(k):
-        _run_inputs_c(j, laws, noise, state, batch, v, q[0], nz[j], dz[j])
-        _group_q_c(laws, j, 1, tp, q, v, u2, False)
-        for t in range(tp):
+        run_inputs_kernel(j, laws, noise, state, batch, v, q[0], nz[j], dz[j])
+        group_q_kernel(laws, j, 1, trials_per_run, q, v, u2, False)
+        for t in range(trials_per_run):
             uff[j + t * k] = u2[t]
 
 

@@ -27,23 +27,21 @@ from __future__ import annotations
 import numba
 import numpy as np
 
-from .contour import _circle_kernel as _circle_c
-from .contour import _circle_lanes_kernel as _circle_lanes_c
-from .contour import _square_kernel as _square_c
+from .contour import circle_kernel, circle_lanes_kernel, square_kernel
 from .lanes import column8, fetch_add, load8, select_ge8, splat8, store_column8
 from .metrics import (
     DIVERGENCE_LIMIT_UM,
     DIVERGENCE_LIMIT_V,
-    _band_rms_c,
-    _measured_metrics_c,
-    _trial_metrics_c,
+    band_rms_kernel,
+    measured_metrics_kernel,
+    trial_metrics_kernel,
 )
+from .params import Q_CUTOFF_HZ
 from .qfilter import biquad, butter_rows, extend, filtfilt_row, pad_length, quartic, tail_length
 from .records import TrialIO
 from .schemes import update_row
-from .seeding import HAVE_PCG64_KERNEL
-from .seeding import pcg64_standard_normal as _normal_c
-from .trial import LANE_TRIALS, _trial_general_c, _trial_lanes_c
+from .seeding import HAVE_PCG64_KERNEL, pcg64_standard_normal
+from .trial import LANE_TRIALS, trial_general_kernel, trial_lanes_kernel
 
 #: Path kinds the fused kernel knows.
 PATH_CIRCLE = 0
@@ -152,25 +150,25 @@ def _run_inputs(j, laws, noise, state, batch, v, q, nz, dz):
     is none), which agent and baseline share."""
     r = batch.idx[j]
     order = laws.q_order
-    butter_rows(laws.g[j, 4:5], order, laws.fs, q[0:1], q[1:2], q[2:3, :order])
+    butter_rows(laws.g[j, Q_CUTOFF_HZ:Q_CUTOFF_HZ + 1], order, laws.fs, q[0:1], q[1:2], q[2:3, :order])
     ts = 1.0 / laws.fs
-    if batch.was[j] or laws.scheme < 0:
+    if batch.frozen[j] or laws.scheme < 0:
         v[0] = 0.0
     else:
         update_row(laws.scheme, laws.g[j], state.u[r], state.e[r], state.eps[r],
                       state.direction[r], ts, v[0])
     if laws.paired:
-        if batch.base_was[j]:
+        if batch.baseline_frozen[j]:
             v[1] = 0.0
         else:
             update_row(0, laws.g_base, state.u_base[r], state.e_base[r], state.eps[r],
                           state.direction[r], ts, v[1])
     if noise.meas_std > 0.0:
-        _normal_c(noise.pcg[r, 0], nz, noise.meas_std)
+        pcg64_standard_normal(noise.pcg[r, 0], nz, noise.meas_std)
     else:
         nz[:] = 0.0
     if noise.dist_std > 0.0:
-        _normal_c(noise.pcg[r, 1], dz, noise.dist_std)
+        pcg64_standard_normal(noise.pcg[r, 1], dz, noise.dist_std)
 
 
 def _group_q(laws, j0, m, tp, q, v, uff, lanes):
@@ -186,21 +184,21 @@ def _group_q(laws, j0, m, tp, q, v, uff, lanes):
     period = laws.period
     tails = np.empty(m, dtype=np.int64)
     for run in range(m):
-        tails[run] = tail_length(laws.g[j0 + run, 4], order, laws.fs) if period > 0 else left
+        tails[run] = tail_length(laws.g[j0 + run, Q_CUTOFF_HZ], order, laws.fs) if period > 0 else left
     if (lanes and tp * m >= LANE_Q_MIN_TRIALS and order in (2, 4)
-            and (not laws.paired or (laws.bqzi.shape[0] == order and laws.bqends[0] == left))):
+            and (not laws.paired or (laws.base_qzi.shape[0] == order and laws.base_qends[0] == left))):
         coef = np.empty((3 * order + 1, 16))
         rows_tail = np.empty(16, dtype=np.int64)
         for c in range(16):
             trial = c // 2
             run = min(trial // tp, m - 1)
             base = tp == 2 and trial % 2 == 1
-            rows_tail[c] = int(laws.bqends[1]) if base else tails[run]
+            rows_tail[c] = int(laws.base_qends[1]) if base else tails[run]
             for i in range(order + 1):
-                coef[i, c] = laws.bqb[i] if base else q[run, 0, i]
+                coef[i, c] = laws.base_qb[i] if base else q[run, 0, i]
             for i in range(order):
-                coef[order + 1 + i, c] = laws.bqa[i + 1] if base else q[run, 1, i + 1]
-                coef[2 * order + 1 + i, c] = laws.bqzi[i] if base else q[run, 2, i]
+                coef[order + 1 + i, c] = laws.base_qa[i + 1] if base else q[run, 1, i + 1]
+                coef[2 * order + 1 + i, c] = laws.base_qzi[i] if base else q[run, 2, i]
         longest = 0
         for c in range(16):
             if rows_tail[c] > longest:
@@ -208,18 +206,18 @@ def _group_q(laws, j0, m, tp, q, v, uff, lanes):
         ext = np.empty((16, n + left + longest))
         _filtfilt16_c(coef, order, left, rows_tail, period, v.reshape(16, n), ext, uff.reshape(16, n))
         return
-    base_ends = (int(laws.bqends[0]), int(laws.bqends[1]), laws.bqends[2])
+    base_ends = (int(laws.base_qends[0]), int(laws.base_qends[1]), laws.base_qends[2])
     longest = base_ends[0] + base_ends[1]
     for run in range(m):
         if left + tails[run] > longest:
             longest = left + tails[run]
     ext = np.empty(n + longest)
-    z = np.empty(max(order, laws.bqzi.shape[0]))
+    z = np.empty(max(order, laws.base_qzi.shape[0]))
     for trial in range(tp * m):
         run = trial // tp
         for a in range(2):
             if tp == 2 and trial % 2 == 1:
-                filtfilt_row(laws.bqb, laws.bqa, laws.bqzi, base_ends, v[trial, a], ext, z,
+                filtfilt_row(laws.base_qb, laws.base_qa, laws.base_qzi, base_ends, v[trial, a], ext, z,
                              uff[trial, a])
             else:
                 filtfilt_row(q[run, 0], q[run, 1], q[run, 2, :order], (left, tails[run], period),
@@ -242,7 +240,7 @@ def _run_outputs(j, path, laws, state, batch, io, nz, out):
     for a in range(2):
         for t in range(n + 1):
             meas[0, a, t] = y[0, a, t] + nz[a, t]
-    frozen = batch.was[j]
+    frozen = batch.frozen[j]
     if frozen:  # a frozen run keeps its state: its contour errors go to scratch
         eps_m = np.empty((1, n + 1))
         dir_m = np.empty((1, 2, n + 1))
@@ -253,19 +251,19 @@ def _run_outputs(j, path, laws, state, batch, io, nz, out):
     eps_w = np.empty((tp, width))
     dir_w = np.empty((tp, 2, width))
     if path.kind == PATH_CIRCLE:
-        _circle_c(path.cx, path.cy, path.size, meas, eps_m, dir_m, near[:1])
-        _circle_lanes_c(path.cx, path.cy, path.size, y[:, :, lo:hi], eps_w, dir_w,
+        circle_kernel(path.cx, path.cy, path.size, meas, eps_m, dir_m, near[:1])
+        circle_lanes_kernel(path.cx, path.cy, path.size, y[:, :, lo:hi], eps_w, dir_w,
                         near[:, :, :width])
     else:
-        _square_c(path.cx, path.cy, path.size, meas, eps_m, dir_m, near[:1])
-        _square_c(path.cx, path.cy, path.size, y[:, :, lo:hi], eps_w, dir_w, near[:, :, :width])
+        square_kernel(path.cx, path.cy, path.size, meas, eps_m, dir_m, near[:1])
+        square_kernel(path.cx, path.cy, path.size, y[:, :, lo:hi], eps_w, dir_w, near[:, :, :width])
     for t in range(tp):
         row = j + t * k
-        _trial_metrics_c(ref, y[t], eps_w[t], io.u[t], lo, hi, row, out)
-        out.sat[row] = io.sat[t]
-    _measured_metrics_c(ref, meas[0], eps_m[0], io.u[0], lo, hi, j, out)
+        trial_metrics_kernel(ref, y[t], eps_w[t], io.u[t], lo, hi, row, out)
+        out.saturated[row] = io.saturated[t]
+    measured_metrics_kernel(ref, meas[0], eps_m[0], io.u[0], lo, hi, j, out)
     if path.bins.shape[1] > 0:
-        _band_rms_c(eps_m[0, lo:hi], path.dft, path.bins, out.bands[j])
+        band_rms_kernel(eps_m[0, lo:hi], path.dft, path.bins, out.band_rms_um[j])
     for a in range(2):
         for s in range(n):
             state.u[r, a, s] = io.uff[0, a, s]
@@ -280,7 +278,7 @@ def _run_outputs(j, path, laws, state, batch, io, nz, out):
         if state.position.shape[0] > 0:
             state.position[r] = y[0]
             state.voltage[r] = io.u[0]
-    if tp == 2 and not batch.base_was[j]:
+    if tp == 2 and not batch.baseline_frozen[j]:
         for a in range(2):
             for s in range(n + 1):
                 state.e_base[r, a, s] = ref[a, s] - (y[1, a, s] + nz[a, s])
@@ -293,19 +291,19 @@ def _settle_loop(batch, out, flags, state, held):
     r, baseline R + r); a run frozen before the step reports those kept metrics."""
     k = batch.idx.shape[0]
     R = flags.shape[1]
-    tp = out.rms_t.shape[0] // k if k else 1
+    tp = out.contour_rms_um.shape[0] // k if k else 1
     for j in range(k):
         r = batch.idx[j]
         for t in range(tp):
             row = j + t * k
             hrow = r + t * R
-            was = batch.was[j] if t == 0 else batch.base_was[j]
+            was = batch.frozen[j] if t == 0 else batch.baseline_frozen[j]
             if was:
                 _copy_trial(held, hrow, out, row)
                 if t == 0:
                     _copy_run(held, r, out, j)
-            elif not (out.worst_e[row] <= DIVERGENCE_LIMIT_UM
-                      and out.worst_u[row] <= DIVERGENCE_LIMIT_V):
+            elif not (out.worst_tracking_um[row] <= DIVERGENCE_LIMIT_UM
+                      and out.worst_voltage_v[row] <= DIVERGENCE_LIMIT_V):
                 flags[t, r] = True
                 if t == 0:
                     state.u[r] = 0.0
@@ -318,22 +316,22 @@ def _settle_loop(batch, out, flags, state, held):
 
 def _copy_trial(src, i, dst, o):
     """A trial's row ``i`` of ``src`` into row ``o`` of ``dst`` (``records.Outputs``)."""
-    dst.rms_t[o] = src.rms_t[i]
-    dst.max_t[o] = src.max_t[i]
-    dst.worst_e[o] = src.worst_e[i]
-    dst.worst_u[o] = src.worst_u[i]
-    dst.sat[o] = src.sat[i]
-    dst.trk[o] = src.trk[i]
+    dst.contour_rms_um[o] = src.contour_rms_um[i]
+    dst.contour_max_um[o] = src.contour_max_um[i]
+    dst.worst_tracking_um[o] = src.worst_tracking_um[i]
+    dst.worst_voltage_v[o] = src.worst_voltage_v[i]
+    dst.saturated[o] = src.saturated[i]
+    dst.tracking_rms_um[o] = src.tracking_rms_um[i]
 
 
 def _copy_run(src, i, dst, o):
     """A run's measured row ``i`` of ``src`` into row ``o`` of ``dst``."""
-    dst.rms_m[o] = src.rms_m[i]
-    dst.max_m[o] = src.max_m[i]
-    dst.trk_m[o] = src.trk_m[i]
-    dst.u_rms[o] = src.u_rms[i]
-    dst.u_max[o] = src.u_max[i]
-    dst.bands[o] = src.bands[i]
+    dst.contour_rms_measured_um[o] = src.contour_rms_measured_um[i]
+    dst.contour_max_measured_um[o] = src.contour_max_measured_um[i]
+    dst.tracking_rms_measured_um[o] = src.tracking_rms_measured_um[i]
+    dst.input_rms_v[o] = src.input_rms_v[i]
+    dst.input_peak_v[o] = src.input_peak_v[i]
+    dst.band_rms_um[o] = src.band_rms_um[i]
 
 
 def _fused_group(gi, plant, path, laws, noise, state, batch, out):
@@ -356,9 +354,9 @@ def _fused_group(gi, plant, path, laws, noise, state, batch, out):
     dscratch = np.empty((2, n))
     q = np.zeros((per, 3, laws.q_order + 1))
     for t in range(m):
-        _run_inputs_c(j0 + t, laws, noise, state, batch, v[tp * t:tp * t + tp], q[t], nz[t],
+        run_inputs_kernel(j0 + t, laws, noise, state, batch, v[tp * t:tp * t + tp], q[t], nz[t],
                       dz[t] if has_dist else dscratch)
-    _group_q_c(laws, j0, m, tp, q, v, uff, True)
+    group_q_kernel(laws, j0, m, tp, q, v, uff, True)
     for t in range(tp * m, LANE_TRIALS):
         uff[t] = uff[0]
     for t in range(m, per):
@@ -369,7 +367,7 @@ def _fused_group(gi, plant, path, laws, noise, state, batch, out):
     volt = np.empty((LANE_TRIALS, 2, n))
     sat = np.zeros(LANE_TRIALS, dtype=np.bool_)
     if plant.A.shape[1] == 4:
-        _trial_lanes_c(plant, path.ref, TrialIO(uff, nz, dz, y, volt, sat), tp == 2)
+        trial_lanes_kernel(plant, path.ref, TrialIO(uff, nz, dz, y, volt, sat), tp == 2)
     else:  # one noise row per trial for the general kernel
         nt = np.empty((tp * m, 2, n + 1))
         dt = np.empty((tp * m if has_dist else 0, 2, n))
@@ -377,7 +375,7 @@ def _fused_group(gi, plant, path, laws, noise, state, batch, out):
             nt[t] = nz[t // tp]
             if has_dist:
                 dt[t] = dz[t // tp]
-        _trial_general_c(plant, path.ref, TrialIO(uff[:tp * m], nt, dt, y[:tp * m],
+        trial_general_kernel(plant, path.ref, TrialIO(uff[:tp * m], nt, dt, y[:tp * m],
                                                   volt[:tp * m], sat[:tp * m]))
     for t in range(m):
         s = tp * t
@@ -419,8 +417,8 @@ def _fused_parallel_loop(nthreads, plant, path, laws, noise, state, batch, out, 
 
 
 _filtfilt16_c = _compiled(_filtfilt16)
-_run_inputs_c = _compiled(_run_inputs)
-_group_q_c = _compiled(_group_q)
+run_inputs_kernel = _compiled(_run_inputs)
+group_q_kernel = _compiled(_group_q)
 _run_outputs_c = _compiled(_run_outputs)
 _fused_group_c = _compiled(_fused_group)
 _copy_trial = _inline(_copy_trial)

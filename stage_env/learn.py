@@ -34,7 +34,8 @@ import numpy as np
 from .atomic import atomic_write, atomic_write_json
 from .contour import contour_error
 from .gains import GainSet
-from .schemes import check_scheme, learning_update
+from .params import check_scheme
+from .schemes import learning_update
 from .simulate import Simulator
 from .tasks import Task
 from .trajectory import read_xy_csv

@@ -46,6 +46,7 @@ from __future__ import annotations
 
 from dataclasses import dataclass
 
+import numba
 import numpy as np
 from scipy import linalg, signal
 from scipy.sparse.linalg import ArpackNoConvergence, LinearOperator, eigs, eigsh
@@ -54,8 +55,9 @@ from .design import default_params
 from .feedback import closed_loop, markov_parameters
 from .gains import GainSet
 from .model import Model
+from .params import check_scheme
 from .qfilter import extend, extend_adjoint, iir_rows, q_filter
-from .schemes import check_scheme, learning_response
+from .schemes import learning_response
 from .tasks import Task
 
 #: ``route="auto"``: the dense route up to ``DENSE_ONLY_SAMPLES`` samples per axis (M of 200 x
@@ -392,13 +394,8 @@ class LiftedSystem:
         return M
 
 
-try:  # pragma: no cover - exercised implicitly
-    import numba
-
-    _matvec_c = numba.njit(cache=True, nogil=True)(_matvec_loop)
-    _rmatvec_c = numba.njit(cache=True, nogil=True)(_rmatvec_loop)
-except ImportError:  # pragma: no cover
-    _matvec_c = _rmatvec_c = None
+_matvec_c = numba.njit(cache=True, nogil=True)(_matvec_loop)
+_rmatvec_c = numba.njit(cache=True, nogil=True)(_rmatvec_loop)
 
 
 def _with_phi(ls: LiftedSystem, phi: float) -> LiftedSystem:

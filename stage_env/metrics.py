@@ -73,7 +73,7 @@ def _trial_metrics(ref, pos, eps_w, volt, lo, hi, row, out):
     max of ``eps_w (W,)``, tracking RMS per axis of ``pos (2, N + 1)`` over samples
     ``lo ... hi - 1``, and the worst |tracking error| and |voltage| over the whole trial."""
     width = hi - lo
-    out.rms_t[row], out.max_t[row] = _rms_max_c(eps_w, 0, width)
+    out.contour_rms_um[row], out.contour_max_um[row] = _rms_max_c(eps_w, 0, width)
     we = 0.0
     wu = 0.0
     for a in range(2):
@@ -81,11 +81,11 @@ def _trial_metrics(ref, pos, eps_w, volt, lo, hi, row, out):
         for j in range(lo, hi):
             d = ref[a, j] - pos[a, j]
             st += d * d
-        out.trk[row, a] = _rms_c(st, width, False)
+        out.tracking_rms_um[row, a] = _rms_c(st, width, False)
         we = _worst_c(ref[a], pos[a], we, True)
         wu = _worst_c(volt[a], volt[a], wu, False)
-    out.worst_e[row] = we
-    out.worst_u[row] = wu
+    out.worst_tracking_um[row] = we
+    out.worst_voltage_v[row] = wu
 
 
 def _measured_metrics(ref, meas, eps_m, volt, lo, hi, j, out):
@@ -93,7 +93,7 @@ def _measured_metrics(ref, meas, eps_m, volt, lo, hi, j, out):
     contour error ``eps_m (N + 1,)``, tracking RMS of ``meas (2, N + 1)`` per axis, and the RMS and
     peak of the voltage ``volt (2, N)``."""
     width = hi - lo
-    out.rms_m[j], out.max_m[j] = _rms_max_c(eps_m, lo, hi)
+    out.contour_rms_measured_um[j], out.contour_max_measured_um[j] = _rms_max_c(eps_m, lo, hi)
     for a in range(2):
         sm = 0.0
         su = 0.0
@@ -106,9 +106,9 @@ def _measured_metrics(ref, meas, eps_m, volt, lo, hi, j, out):
             bu = bu or not np.isfinite(w)
             su += w * w
             pu = max(pu, abs(w))
-        out.trk_m[j, a] = _rms_c(sm, width, False)
-        out.u_rms[j, a] = _rms_c(su, width, bu)
-        out.u_max[j, a] = METRIC_CAP if bu else min(pu, METRIC_CAP)
+        out.tracking_rms_measured_um[j, a] = _rms_c(sm, width, False)
+        out.input_rms_v[j, a] = _rms_c(su, width, bu)
+        out.input_peak_v[j, a] = METRIC_CAP if bu else min(pu, METRIC_CAP)
 
 
 def _band_rms(x, dft, bins, out):
@@ -153,9 +153,9 @@ def _band_rms(x, dft, bins, out):
 _worst_c = _inline(_worst)
 _rms_c = _inline(_rms)
 _rms_max_c = _inline(_rms_max)
-_trial_metrics_c = _inline(_trial_metrics)
-_measured_metrics_c = _inline(_measured_metrics)
-_band_rms_c = _compiled(_band_rms)
+trial_metrics_kernel = _inline(_trial_metrics)
+measured_metrics_kernel = _inline(_measured_metrics)
+band_rms_kernel = _compiled(_band_rms)
 
 
 def _metrics_rows(path, y, meas, volt, eps_w, eps_m, out):
@@ -164,11 +164,11 @@ def _metrics_rows(path, y, meas, volt, eps_w, eps_m, out):
     error over the window) and the measured ones of the first ``k`` (``meas (k, 2, N + 1)``,
     ``eps_m (k, N + 1)``), with their band RMS where ``path`` has band tables."""
     for row in range(y.shape[0]):
-        _trial_metrics_c(path.ref, y[row], eps_w[row], volt[row], path.lo, path.hi, row, out)
+        trial_metrics_kernel(path.ref, y[row], eps_w[row], volt[row], path.lo, path.hi, row, out)
     for j in range(meas.shape[0]):
-        _measured_metrics_c(path.ref, meas[j], eps_m[j], volt[j], path.lo, path.hi, j, out)
+        measured_metrics_kernel(path.ref, meas[j], eps_m[j], volt[j], path.lo, path.hi, j, out)
         if path.bins.shape[1] > 0:
-            _band_rms_c(eps_m[j, path.lo:path.hi], path.dft, path.bins, out.bands[j])
+            band_rms_kernel(eps_m[j, path.lo:path.hi], path.dft, path.bins, out.band_rms_um[j])
 
 
 metrics_rows = _compiled(_metrics_rows)

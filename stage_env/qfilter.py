@@ -52,7 +52,7 @@ TAIL_TOL = 1e-8
 PERIODIC_END = True
 
 #: the highest Q cutoff the laws apply, as a fraction of the sample rate (the environments cap
-#: their action there, ``envs.engine.cap_cutoffs``; the design rules and tuners search below it)
+#: their action there, ``params.cap_cutoffs``; the design rules and tuners search below it)
 Q_MAX_NYQUIST_FRACTION = 0.45
 
 _inline = numba.njit(cache=True, nogil=True, inline="always")

@@ -43,14 +43,14 @@ class TrialIO(NamedTuple):
     """One batch of trials: inputs ``uff (T, 2, N)`` [V], gauge noise ``noise (T, 2, N + 1)``
     [um] and input disturbance ``dist (T, 2, N)`` [V] (no rows: none), and what the trial
     writes: positions ``y (T, 2, N + 1)`` [um], voltages ``u (T, 2, N)`` [V] and saturation
-    flags ``sat (T,)``."""
+    flags ``saturated (T,)``."""
 
     uff: np.ndarray
     noise: np.ndarray
     dist: np.ndarray
     y: np.ndarray
     u: np.ndarray
-    sat: np.ndarray
+    saturated: np.ndarray
 
 
 class Path(NamedTuple):
@@ -59,7 +59,7 @@ class Path(NamedTuple):
     ``ref (2, N + 1)`` [um]; ``kind``: ``PATH_CIRCLE`` or ``PATH_SQUARE`` (``fused``);
     ``cx, cy`` its centre, ``size`` its radius or half side [um]; ``lo, hi``: the measurement
     window (samples ``lo ... hi - 1``); ``dft (2, (W - 1) // 2, nbins)`` and ``bins (2, nbins)``:
-    the band-feature tables (``engine.band_tables``; no bins: no band features).
+    the band-feature tables (``metrics.band_tables``; no bins: no band features).
     """
 
     ref: np.ndarray
@@ -76,13 +76,13 @@ class Path(NamedTuple):
 class Laws(NamedTuple):
     """The learning laws of one step.
 
-    ``scheme``: the agent's scheme code (``schemes.SCHEME_CODES``); ``g (k, GAIN_ROW)``: its gain
-    row per run (column 4 the Q cutoff); ``q_order``: its Q order; ``fs``: the sample rate [Hz];
-    ``period``: the path's period in samples, by which Q extends the trial's end
+    ``scheme``: the agent's scheme code (``params.SCHEME_CODES``); ``g (k, GAIN_ROW)``: its gain
+    row per run (``params.GAIN_COLUMNS``); ``q_order``: its Q order; ``fs``: the sample rate
+    [Hz]; ``period``: the path's period in samples, by which Q extends the trial's end
     (``qfilter.q_ends``); ``paired``: a lockstep ``ilc`` baseline runs beside each agent run,
-    with the gain row ``g_base (GAIN_ROW,)`` and the Q filter ``bqb, bqa (order + 1,)``,
-    ``bqzi (order,)`` and extension ``bqends (3,)`` (left, right, period, as floats: a
-    parallel kernel takes no tuple fields).
+    with the gain row ``g_base (GAIN_ROW,)`` and the Q filter ``base_qb, base_qa (order +
+    1,)``, ``base_qzi (order,)`` and extension ``base_qends (3,)`` (left, right, period, as
+    floats: a parallel kernel takes no tuple fields).
     """
 
     scheme: int
@@ -92,10 +92,10 @@ class Laws(NamedTuple):
     period: float
     paired: bool
     g_base: np.ndarray
-    bqb: np.ndarray
-    bqa: np.ndarray
-    bqzi: np.ndarray
-    bqends: np.ndarray
+    base_qb: np.ndarray
+    base_qa: np.ndarray
+    base_qzi: np.ndarray
+    base_qends: np.ndarray
 
 
 class Noise(NamedTuple):
@@ -132,38 +132,42 @@ class State(NamedTuple):
 
 class Batch(NamedTuple):
     """The runs of one step: ``idx (k,) int64`` (rows of the state) and which of them are frozen
-    (diverged before the step): ``was (k,)`` the agent's, ``base_was (k,)`` the baseline's. A
+    (diverged before the step): ``frozen (k,)`` the agent's, ``baseline_frozen (k,)`` the
+    baseline's. A
     frozen run's trial is simulated with a zero input and its learning state is kept."""
 
     idx: np.ndarray
-    was: np.ndarray
-    base_was: np.ndarray
+    frozen: np.ndarray
+    baseline_frozen: np.ndarray
 
 
 class Outputs(NamedTuple):
     """What one step measures, per trial (rows ``T``: agent rows, then baseline rows) or per run
     (rows ``k``, the agent's): window metrics, capped at ``METRIC_CAP`` and never NaN.
 
-    ``rms_t, max_t (T,)``: true contour RMS and max [um]; ``worst_e, worst_u (T,)``: largest
-    |tracking error| [um] and |voltage| [V] over the whole trial (NaN and inf count as inf);
-    ``sat (T,)``; ``trk (T, 2)``: true tracking RMS per axis [um]; ``rms_m, max_m (k,)``: the
-    measured contour RMS and max; ``trk_m (k, 2)``: measured tracking RMS; ``u_rms, u_max
-    (k, 2)``: the voltage's RMS and peak [V]; ``bands (k, nbands)``: the measured contour
-    error's RMS per band [um].
+    The names are those of the metrics everywhere (``learning_run``'s history, ``evaluate
+    --json``, the environments' ``info``): ``contour_rms_um, contour_max_um (T,)``: true contour
+    RMS and max; ``worst_tracking_um, worst_voltage_v (T,)``: largest |tracking error| [um] and
+    |voltage| [V] over the whole trial (NaN and inf count as inf); ``saturated (T,)``;
+    ``tracking_rms_um (T, 2)``: true tracking RMS per axis; ``contour_rms_measured_um,
+    contour_max_measured_um (k,)``: the measured contour RMS and max;
+    ``tracking_rms_measured_um (k, 2)``: measured tracking RMS; ``input_rms_v, input_peak_v
+    (k, 2)``: the voltage's RMS and peak; ``band_rms_um (k, nbands)``: the measured contour
+    error's RMS per band.
     """
 
-    rms_t: np.ndarray
-    max_t: np.ndarray
-    worst_e: np.ndarray
-    worst_u: np.ndarray
-    sat: np.ndarray
-    trk: np.ndarray
-    rms_m: np.ndarray
-    max_m: np.ndarray
-    trk_m: np.ndarray
-    u_rms: np.ndarray
-    u_max: np.ndarray
-    bands: np.ndarray
+    contour_rms_um: np.ndarray
+    contour_max_um: np.ndarray
+    worst_tracking_um: np.ndarray
+    worst_voltage_v: np.ndarray
+    saturated: np.ndarray
+    tracking_rms_um: np.ndarray
+    contour_rms_measured_um: np.ndarray
+    contour_max_measured_um: np.ndarray
+    tracking_rms_measured_um: np.ndarray
+    input_rms_v: np.ndarray
+    input_peak_v: np.ndarray
+    band_rms_um: np.ndarray
 
     @classmethod
     def empty(cls, trials: int, runs: int, nbands: int) -> Outputs:

@@ -15,32 +15,26 @@ from __future__ import annotations
 import numba
 import numpy as np
 
-from .gains import GainSet, NormOptimalWeights
+from .gains import GainSet
 from .lanes import abs8, load8_at, select_gt8, splat8, store8_at
+from .params import (
+    ALPHA,
+    DELTA_UM,
+    KD_EPS,
+    KD_X,
+    KI_X,
+    KP_EPS,
+    KP_X,
+    NORM_OPTIMAL,
+    SCHEME_CODES,
+    check_scheme,
+    gain_row,
+)
 from .plant import FS_HZ
 from .qfilter import check_length, filtfilt_row, q_filter
 
-SCHEMES = ("pi", "ilc", "ilc+ccilc", "ilc+nlccilc")
-#: the reference laws beside the paper's: norm-optimal ILC and its cross-coupled form
-#: (``stage_env.noilc``; their parameters are ``gains.NormOptimalWeights``)
-NORM_OPTIMAL = ("noilc", "ccnoilc")
-ALL_SCHEMES = SCHEMES + NORM_OPTIMAL
-#: scheme codes of the compiled update (``_update_row``) and the fused engine step
-SCHEME_CODES = {"ilc": 0, "ilc+ccilc": 1, "ilc+nlccilc": 2}
 #: the sample time [s] of the learning function's integral term
 TS_S = 1.0 / FS_HZ
-#: entries of a gain row (``gain_row``): kp_x, kp_y, kd_x, kd_y, Q cutoff, kp_eps, kd_eps, alpha,
-#: delta, ki_x, ki_y; a row of the first 9 only has no integral term
-GAIN_ROW = 11
-
-
-def check_scheme(scheme: str) -> str:
-    """``scheme`` if it is one of ``ALL_SCHEMES``, else ``ValueError`` naming them."""
-    if scheme not in ALL_SCHEMES:
-        raise ValueError(f"unknown scheme {scheme!r}; choose one of {', '.join(ALL_SCHEMES)}")
-    return scheme
-
-
 def nonlinear_gain(eps: np.ndarray, alpha, delta_um) -> np.ndarray:
     """``Phi(eps) = alpha (1 - delta / |eps|)`` for ``|eps| > delta``, else 0 (Eq. 10).
 
@@ -82,69 +76,38 @@ def learning_response(w_rad: np.ndarray, kp: float, kd: float, ki: float = 0.0,
     return out
 
 
-def gain_row(g: GainSet) -> np.ndarray:
-    """The gain set as the compiled update's row (``GAIN_ROW`` entries)."""
-    return np.array([*g.kp, *g.kd, g.q_cutoff_hz, g.kp_eps, g.kd_eps, g.alpha, g.delta_um, *g.ki],
-                    dtype=float)
-
-
-def params_type(scheme: str) -> type:
-    """The parameter record of ``scheme``: ``NormOptimalWeights`` for the norm-optimal laws,
-    else ``GainSet`` (read one with ``params_type(scheme).from_json`` / ``from_dict``)."""
-    return NormOptimalWeights if scheme in NORM_OPTIMAL else GainSet
-
-
-def array_to_gains(row: np.ndarray, scheme: str, q_order: int) -> GainSet:
-    """The GainSet of one gain row (unused terms of the scheme set to 0; a row of 9 entries has
-    ``ki = 0``).
-
-    Rows from ``envs.engine.actions_to_array`` and ``gain_row`` are valid by construction
-    (finite, >= 0, cutoff in range), so the value type's checks are skipped for them.
-    """
-    r = row.tolist()
-    kp_eps, kd_eps, alpha = (r[5], r[6], r[7]) if scheme != "ilc" else (0.0, 0.0, 0.0)
-    if scheme == "ilc+ccilc":
-        alpha = 0.0
-    g = object.__new__(GainSet)
-    ki = (r[9], r[10]) if len(r) > 9 else (0.0, 0.0)
-    for name, value in (("kp", (r[0], r[1])), ("kd", (r[2], r[3])), ("ki", ki), ("kp_eps", kp_eps),
-                        ("kd_eps", kd_eps), ("alpha", alpha), ("delta_um", r[8]),
-                        ("q_cutoff_hz", r[4]), ("q_order", int(q_order)), ("tuning", None)):
-        object.__setattr__(g, name, value)
-    return g
 
 
 def _update_row(scheme, g, u, e, eps, direction, ts, out):
     """SPEC Eqs. 5, 8, 10 for one run before Q: ``out (2, N)`` from ``u (2, N)``, ``e (2, N+1)``,
-    ``eps (N+1)``, ``direction (2, N+1)`` and the gain row ``g`` (``GAIN_ROW``: kp_x, kp_y,
-    kd_x, kd_y, Q cutoff, kp_eps, kd_eps, alpha, delta, ki_x, ki_y; 9 entries: no integral
-    term); ``scheme``: 0 ``ilc``, 1 ``ilc+ccilc``, 2 ``ilc+nlccilc``. The operations of
-    ``learning_update`` (and ``StageEngine._update``), in their order, so the same numbers
+    ``eps (N+1)``, ``direction (2, N+1)`` and the gain row ``g`` (``params.GAIN_COLUMNS``; 9
+    entries: no integral term); ``scheme``: 0 ``ilc``, 1 ``ilc+ccilc``, 2 ``ilc+nlccilc``. The operations of
+    ``learning_update`` (and ``EnvBatch._update``), in their order, so the same numbers
     bit for bit. The nonlinear gain's samples (a division
     each) go 8 at a time where the lanes exist (``_cc_lanes``, compiled): the same operations
     lane by lane, so the same numbers."""
     n = u.shape[1]
     for a in range(2):
-        kp = g[a]
-        kd = g[2 + a]
+        kp = g[KP_X + a]
+        kd = g[KD_X + a]
         kpkd = kp + kd
         for j in range(n):
             out[a, j] = kpkd * e[a, j + 1] - kd * e[a, j] + u[a, j]
-        if g.shape[0] > 9 and g[9 + a] != 0.0:
-            ki_ts = g[9 + a] * ts
+        if g.shape[0] > KI_X and g[KI_X + a] != 0.0:
+            ki_ts = g[KI_X + a] * ts
             s = 0.0
             for j in range(n):
                 s += e[a, j + 1]
                 out[a, j] += ki_ts * s
     if scheme == 0:
         return
-    ckp = g[5]
-    ckd = g[6]
+    ckp = g[KP_EPS]
+    ckd = g[KD_EPS]
     cc = ckp + ckd
-    alpha = g[7]
-    delta = g[8]
+    alpha = g[ALPHA]
+    delta = g[DELTA_UM]
     full = 0
-    if scheme == 2 and delta > 0.0 and _cc_lanes is not None:  # None: the scalar loop alone
+    if scheme == 2 and delta > 0.0 and _cc_lanes is not None:  # None: the scalar loop (a test)
         full = n - n % 8
         _cc_lanes(cc, ckd, alpha, delta, eps, direction, out, full)
     for j in range(full, n):

@@ -21,6 +21,7 @@ draw). The numbers and the final states are NumPy's bit for bit (tests).
 
 from __future__ import annotations
 
+import numba
 import numpy as np
 
 _INIT_A, _MULT_A = 0x43B0D7E5, 0x931E8875
@@ -75,14 +76,9 @@ def _seed_words_loop(seeds, children, out):
             out[j, i] = v ^ (v >> 16)
 
 
-try:  # pragma: no cover - exercised implicitly
-    import numba
-
-    _hashmix = numba.njit(cache=True, inline="always")(_hashmix)
-    _mix = numba.njit(cache=True, inline="always")(_mix)
-    _seed_words = numba.njit(cache=True, nogil=True)(_seed_words_loop)
-except ImportError:  # pragma: no cover
-    _seed_words = _seed_words_loop
+_hashmix = numba.njit(cache=True, inline="always")(_hashmix)
+_mix = numba.njit(cache=True, inline="always")(_mix)
+_seed_words = numba.njit(cache=True, nogil=True)(_seed_words_loop)
 
 
 def pcg64_spawn_array(seeds) -> np.ndarray:
@@ -241,6 +237,9 @@ def _standard_normal_fill(words, out, scale):
     words[1] = s_lo
 
 
+# The compiled draws use Numba's private ziggurat constants and an LLVM intrinsic; should a
+# Numba release move them, ``HAVE_PCG64_KERNEL`` is False and the engine takes its batch path
+# (NumPy's generators, the same numbers) instead of failing at import.
 try:  # pragma: no cover - exercised implicitly
     from llvmlite import ir as _ir
     from numba.core import types as _types

@@ -23,11 +23,11 @@ from .contour import ContourError, contour_error, linear_contour_error
 from .engine import LearningEngine, placeholder_gains
 from .feedback import closed_loop, markov_parameters
 from .gains import GainSet, NormOptimalWeights
-from .metrics import DIVERGENCE_LIMIT_UM, DIVERGENCE_LIMIT_V, METRIC_CAP, metrics_rows  # noqa: F401
+from .metrics import DIVERGENCE_LIMIT_UM, DIVERGENCE_LIMIT_V, metrics_rows
 from .model import Model
+from .params import NORM_OPTIMAL, check_scheme, gain_row
 from .plant import coupling_matrix, discretise_truth, equilibrium_state, padded
 from .records import Outputs, Path, Plant, TrialIO
-from .schemes import NORM_OPTIMAL, check_scheme, gain_row
 from .score import ScoreSpec, judge
 from .seeding import NoiseStream
 from .tasks import Task, load_task
@@ -215,8 +215,9 @@ class Simulator:
         metrics_rows(path, np.ascontiguousarray(rec.position), np.ascontiguousarray(rec.measured),
                      np.ascontiguousarray(rec.voltage), np.ascontiguousarray(eps_w),
                      rec.measured_contour.eps, out)
-        out.sat[:] = rec.saturated
-        judged = ~((out.worst_e <= DIVERGENCE_LIMIT_UM) & (out.worst_u <= DIVERGENCE_LIMIT_V))
+        out.saturated[:] = rec.saturated
+        judged = ~((out.worst_tracking_um <= DIVERGENCE_LIMIT_UM)
+                   & (out.worst_voltage_v <= DIVERGENCE_LIMIT_V))
         return metrics_dict(out, runs, judged)
 
 
@@ -224,15 +225,15 @@ def metrics_dict(out: Outputs, k: int, diverged: np.ndarray) -> dict[str, np.nda
     """The metrics of the first ``k`` trials of ``out`` (``records.Outputs``) by name, as
     ``learning_run``'s history keeps them, with the runs' ``diverged`` flags."""
     return {
-        "contour_rms_um": out.rms_t[:k],
-        "contour_max_um": out.max_t[:k],
-        "contour_rms_measured_um": out.rms_m,
-        "contour_max_measured_um": out.max_m,
-        "tracking_rms_um": out.trk[:k],
-        "input_rms_v": out.u_rms,
-        "input_peak_v": out.u_max,
+        "contour_rms_um": out.contour_rms_um[:k],
+        "contour_max_um": out.contour_max_um[:k],
+        "contour_rms_measured_um": out.contour_rms_measured_um,
+        "contour_max_measured_um": out.contour_max_measured_um,
+        "tracking_rms_um": out.tracking_rms_um[:k],
+        "input_rms_v": out.input_rms_v,
+        "input_peak_v": out.input_peak_v,
         "diverged": diverged,
-        "saturated": out.sat[:k].copy(),
+        "saturated": out.saturated[:k].copy(),
     }
 
 
@@ -323,7 +324,7 @@ class LearningRun:
                 rows, q_order = np.stack([gain_row(g) for g in sets]), orders.pop()
             out = eng.step(self._idx, rows if many else np.tile(rows, (k, 1)), q_order)
         self.iteration += 1
-        self._sat = out.sat[:k].copy()
+        self._sat = out.saturated[:k].copy()
         return metrics_dict(out, k, eng.flags[0].copy())
 
 

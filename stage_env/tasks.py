@@ -58,8 +58,8 @@ import numpy as np
 
 from .feedback import PIController
 from .gains import GainSet, NormOptimalWeights
+from .params import NORM_OPTIMAL, SCHEMES
 from .plant import NOMINAL_PRESETS, TRUTH_PRESETS, AxisModel, LinearAxisModel, TruthPlant
-from .schemes import NORM_OPTIMAL, SCHEMES
 from .score import ScoreSpec
 from .trajectory import Circle, Lissajous, SampledPath, Square, Trajectory
 

@@ -42,24 +42,24 @@ def _trial_loop(plant, ref, io):
     scalar trials cost), else ``_trial_general_loop``; the same numbers either way."""
     runs = io.uff.shape[0]
     if plant.A.shape[1] != 4:
-        _trial_general_c(plant, ref, io)
+        trial_general_kernel(plant, ref, io)
         return
     full = runs - runs % LANE_TRIALS
     for g in range(0, full, LANE_TRIALS):
-        _trial_lanes_c(plant, ref, _rows_c(io, g, g + LANE_TRIALS), False)
+        trial_lanes_kernel(plant, ref, _rows_c(io, g, g + LANE_TRIALS), False)
     if full < runs:
         block = _padded_c(io, full)
-        _trial_lanes_c(plant, ref, block, False)
+        trial_lanes_kernel(plant, ref, block, False)
         for t in range(runs - full):
             io.y[full + t] = block.y[t]
             io.u[full + t] = block.u[t]
-            io.sat[full + t] = block.sat[t]
+            io.saturated[full + t] = block.saturated[t]
 
 
 def _rows(io, lo, hi):
     """Trials ``lo ... hi - 1`` of ``io``, as views (a disturbance of no rows stays so)."""
     dist = io.dist[lo:hi] if io.dist.shape[0] > 0 else io.dist
-    return TrialIO(io.uff[lo:hi], io.noise[lo:hi], dist, io.y[lo:hi], io.u[lo:hi], io.sat[lo:hi])
+    return TrialIO(io.uff[lo:hi], io.noise[lo:hi], dist, io.y[lo:hi], io.u[lo:hi], io.saturated[lo:hi])
 
 
 def _padded(io, lo):
@@ -310,8 +310,8 @@ _lanes_output_c = _inline(_lanes_output)
 _lanes_advance_c = _inline(_lanes_advance)
 _rows_c = _inline(_rows)
 _padded_c = _njit(_padded)
-_trial_general_c = _njit(_trial_general_loop)
-_trial_lanes_c = _njit(_trial_lanes_loop)
+trial_general_kernel = _njit(_trial_general_loop)
+trial_lanes_kernel = _njit(_trial_lanes_loop)
 _trial_kernel = _njit(_trial_loop)
 _trial_parallel = numba.njit(cache=True, nogil=True, parallel=True)(_trial_chunks)
 #: Batches of at least this many trials are split over threads.
@@ -321,11 +321,11 @@ PARALLEL_MIN_RUNS = 8
 
 
 def run_trials(plant, ref: np.ndarray, io: TrialIO, fast: bool = True) -> None:
-    """Simulate the trials of ``io`` (writes ``io.y``, ``io.u``, ``io.sat``): the compiled
+    """Simulate the trials of ``io`` (writes ``io.y``, ``io.u``, ``io.saturated``): the compiled
     kernels, batches of ``PARALLEL_MIN_RUNS`` trials or more over threads (``fast``), or the
     plain reference recursion on one thread."""
     if not fast:
-        _trial_general_c(plant, ref, io)
+        trial_general_kernel(plant, ref, io)
     elif io.uff.shape[0] >= PARALLEL_MIN_RUNS:
         _trial_parallel(plant, ref, io, numba.get_num_threads())
     else:

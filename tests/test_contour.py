@@ -93,7 +93,7 @@ def test_vector_lane_circle_kernel_equals_the_scalar_kernel_bit_for_bit(rng):
     same bits in contour error, direction and nearest point, signs of zero included, on
     contiguous and strided points, through NaN, inf and the circle's centre, with a tail of
     n % 8 points."""
-    from stage_env.contour import _circle_kernel, _circle_lanes_kernel
+    from stage_env.contour import circle_kernel, circle_lanes_kernel
 
     pts = 5.0 * rng.standard_normal((3, 2, 203)) + np.array([1.0, -2.0])[None, :, None]
     pts[0, 0, 5] = np.nan
@@ -102,7 +102,7 @@ def test_vector_lane_circle_kernel_equals_the_scalar_kernel_bit_for_bit(rng):
     pts[0, :, 8] = (6.0, -2.0)  # on the circle: zero error
     for points in (pts, pts[:, :, 50:151]):
         outs = []
-        for kernel in (_circle_lanes_kernel, _circle_kernel):
+        for kernel in (circle_lanes_kernel, circle_kernel):
             m = points.shape[2]
             out = (np.empty((3, m)), np.empty((3, 2, m)), np.empty((3, 2, m)))
             kernel(1.0, -2.0, 5.0, points, *out)

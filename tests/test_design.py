@@ -115,8 +115,9 @@ def test_robust_condition_of_many_gain_sets_equals_scipys_filter_response():
     from scipy import signal
 
     from stage_env.design import RobustCondition, contour_levels, process_response, robust_grid, uncertainty
-    from stage_env.schemes import gain_row, learning_response
-    from tuning.base import nominal_task, search_dim, search_to_gains
+    from stage_env.params import gain_row, search_dim
+    from stage_env.schemes import learning_response
+    from tuning.base import nominal_task, search_to_gains
 
     sim = Simulator(nominal_task("square"))
     cond = RobustCondition(sim.model)

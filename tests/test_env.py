@@ -148,7 +148,7 @@ def test_compiled_action_check_clips_as_numpy_and_names_bad_values(rng):
     values (signs of zero included) and clipped rows, on float32 and float64 batches with
     components beyond, on and inside the bounds; a NaN or inf anywhere still raises the named
     error."""
-    from stage_env.envs.engine import check_actions
+    from stage_env.envs.batch import check_actions
 
     a = 1.5 * rng.standard_normal((64, 9))
     a[0, :4] = (-1.0, 1.0, -0.0, 0.0)
@@ -326,15 +326,16 @@ def test_fused_engine_step_equals_the_reference_path(task, scheme):
     differently; gains drawn around the designed ones (ki 600, a fourth-order Q at 800 Hz) carry
     that rounding to 2e-12 within two iterations, whichever end Q extends."""
     tol = 1e-11
-    from stage_env.envs.engine import OBS_BANDS, StageEngine, gains_to_action_vector
+    from stage_env.envs.batch import OBS_BANDS, EnvBatch
+    from stage_env.params import gains_to_action_vector
     from stage_env.tasks import load_task
 
     if task.endswith("+disturbance"):  # input disturbance drawn too, and a voltage limit
         task = load_task(task.split("+")[0]).with_overrides(
             noise={"disturbance_std_v": 0.02}, truth={"voltage_limit_v": 60.0})
     R = 6
-    engines = [StageEngine(task, scheme, R, 30, fast=f) for f in (True, False)]
-    assert [e.fast for e in engines] == [True, False]
+    engines = [EnvBatch(task, scheme, R, 30, fast=f) for f in (True, False)]
+    assert [e.fused for e in engines] == [True, False]
     rng = np.random.default_rng(1)
     base = gains_to_action_vector(default_params(engines[0].task, scheme), scheme)
     for e in engines:
@@ -391,10 +392,11 @@ def test_engine_history_grows_past_its_first_capacity_on_both_paths():
     no room, the engine grows the history and the step is written once; the history equals the
     reference path's (agent and baseline true contour RMS, the PI-only trial first) and the
     results' own contour RMS, row for row."""
-    from stage_env.envs.engine import StageEngine, gains_to_action_vector
+    from stage_env.envs.batch import EnvBatch
+    from stage_env.params import gains_to_action_vector
 
     R, iterations = 4, 40
-    engines = [StageEngine("circle-200hz", "ilc", R, iterations, fast=f) for f in (True, False)]
+    engines = [EnvBatch("circle-200hz", "ilc", R, iterations, fast=f) for f in (True, False)]
     action = gains_to_action_vector(default_params(engines[0].task, "ilc"), "ilc")
     seen = [[], []]
     for e, rows in zip(engines, seen, strict=True):
@@ -418,8 +420,8 @@ def test_kernel_band_rms_equals_numpy_fft_bands(rng, width):
     FFT: equal to rounding on noisy rows, on a pure tone in each band, and on rows with NaN,
     +-inf and values beyond METRIC_CAP (counted as the cap; the bands stay finite), for even and
     odd windows."""
-    from stage_env.envs.engine import BANDS_HZ
-    from stage_env.metrics import METRIC_CAP, _band_rms_c, band_tables
+    from stage_env.envs.batch import BANDS_HZ
+    from stage_env.metrics import METRIC_CAP, band_rms_kernel, band_tables
 
     fs = 20_000.0 if width != 7 else 15_000.0
     weights, dft, bins = band_tables(width, fs, BANDS_HZ)
@@ -436,7 +438,7 @@ def test_kernel_band_rms_equals_numpy_fft_bands(rng, width):
     want = np.minimum(np.sqrt(power @ weights) / width, METRIC_CAP)
     got = np.empty_like(want)
     for i, row in enumerate(x):
-        _band_rms_c(row, dft, bins, got[i])
+        band_rms_kernel(row, dft, bins, got[i])
     scale = want.max(axis=1, keepdims=True)
     assert (np.abs(got - want) <= 1e-12 * scale).all(), np.abs(got - want) / scale
     assert np.isfinite(got).all() and (got <= METRIC_CAP).all()
@@ -534,17 +536,20 @@ def test_window_metrics_are_numpys_and_capped(rng):
             pos[0, 0, lo + 4], pos[1, 1, 3], volt[1, 0, 2] = np.nan, 3 * METRIC_CAP, np.inf
         out = Outputs.empty(2, 1, 0)
         metrics_rows(path, pos, meas, volt, eps_w, eps_m, out)
-        fields = [getattr(out, f) for f in ("rms_t", "max_t", "trk", "rms_m", "max_m", "trk_m",
-                                            "u_rms", "u_max")]
+        fields = [getattr(out, f) for f in (
+            "contour_rms_um", "contour_max_um", "tracking_rms_um", "contour_rms_measured_um",
+            "contour_max_measured_um", "tracking_rms_measured_um", "input_rms_v", "input_peak_v")]
         assert all(np.isfinite(f).all() and (f <= METRIC_CAP).all() for f in fields)
         with np.errstate(invalid="ignore", over="ignore"):
             want_trk = rms(ref[:, lo:hi] - pos[..., lo:hi])
-            want = {"rms_t": rms(eps_w), "max_t": np.abs(eps_w).max(axis=-1), "trk": want_trk,
-                    "rms_m": rms(eps_m[:, lo:hi]), "max_m": np.abs(eps_m[:, lo:hi]).max(axis=-1),
-                    "trk_m": rms(ref[:, lo:hi] - meas[..., lo:hi]),
-                    "u_rms": rms(volt[:1, :, lo:hi]), "u_max": np.abs(volt[:1, :, lo:hi]).max(-1),
-                    "worst_e": np.abs(ref - pos).max(axis=(1, 2)),
-                    "worst_u": np.abs(volt).max(axis=(1, 2))}
+            want = {"contour_rms_um": rms(eps_w), "contour_max_um": np.abs(eps_w).max(axis=-1),
+                    "tracking_rms_um": want_trk, "contour_rms_measured_um": rms(eps_m[:, lo:hi]),
+                    "contour_max_measured_um": np.abs(eps_m[:, lo:hi]).max(axis=-1),
+                    "tracking_rms_measured_um": rms(ref[:, lo:hi] - meas[..., lo:hi]),
+                    "input_rms_v": rms(volt[:1, :, lo:hi]),
+                    "input_peak_v": np.abs(volt[:1, :, lo:hi]).max(-1),
+                    "worst_tracking_um": np.abs(ref - pos).max(axis=(1, 2)),
+                    "worst_voltage_v": np.abs(volt).max(axis=(1, 2))}
         for name, w in want.items():
             w = np.where(np.isfinite(w), np.minimum(w, METRIC_CAP), METRIC_CAP)
             got = getattr(out, name)

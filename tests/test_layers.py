@@ -21,7 +21,7 @@ PACKAGES = ("stage_env", "tuning", "benchmarks")
 STAGE_ENV_LAYERS = {
     "values": ("__init__", "plant", "trajectory", "gains", "score", "records", "atomic", "lanes",
                "seeding", "feedback", "identify"),
-    "kernels": ("qfilter", "trial", "contour", "metrics", "schemes"),
+    "kernels": ("qfilter", "params", "trial", "contour", "metrics", "schemes"),
     "tasks": ("tasks", "model"),
     "laws": ("noilc",),
     "engine": ("fused", "engine", "simulate"),
@@ -98,7 +98,7 @@ GRAPH = _graph()
 def test_the_graph_is_read():
     # the reader finds the arrows it must (a broken reader would pass every test below)
     assert "stage_env.simulate" in GRAPH["stage_env.design"]
-    assert "stage_env.engine" in GRAPH["stage_env.envs.engine"]
+    assert "stage_env.engine" in GRAPH["stage_env.envs.batch"]
     assert "stage_env.cli" in GRAPH["tuning.cli"]
     assert len(GRAPH) > 40
 

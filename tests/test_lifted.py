@@ -6,7 +6,7 @@ from scipy import signal
 from stage_env.design import default_params
 from stage_env.gains import GainSet
 from stage_env.lifted import DENSE_MAX_SAMPLES, LiftedSystem, analyze
-from stage_env.schemes import SCHEMES
+from stage_env.params import SCHEMES
 from stage_env.simulate import LearningRun, Simulator
 from stage_env.tasks import load_task
 

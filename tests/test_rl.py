@@ -12,7 +12,7 @@ pytest.importorskip("stable_baselines3")
 from stage_env.cli import main  # noqa: E402
 from stage_env.design import default_params
 from stage_env.envs.vector import FlexureStageVectorEnv  # noqa: E402
-from stage_env.schemes import GAIN_ROW  # noqa: E402
+from stage_env.params import GAIN_ROW  # noqa: F401
 from tuning import get_tuner  # noqa: E402
 from tuning.rl.config import load_config  # noqa: E402
 from tuning.rl.policy import MANIFEST_SCHEMA, load_policy, rollout, validate_manifest  # noqa: E402
@@ -314,7 +314,7 @@ def test_shield_moves_every_action_into_the_robust_condition():
     nominal model (the defaults' action at worst), and an action that met it is left as it
     was."""
     from stage_env.design import MARGIN
-    from stage_env.envs.engine import action_dim
+    from stage_env.params import action_dim
     from stage_env.tasks import load_task
     from tuning.rl.shield import Shield
 

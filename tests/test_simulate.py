@@ -40,7 +40,7 @@ def test_four_state_kernel_equals_the_general_kernel_bit_for_bit(rng):
     """The compiled trial path for 4 states per axis (8-trial vector blocks, a last block of
     one trial padded) against the general per-state loop: the same numbers exactly, with
     saturation, hysteresis and disturbance; and the threaded batch path against one call."""
-    from stage_env.trial import _trial_general_c, _trial_kernel
+    from stage_env.trial import _trial_kernel, trial_general_kernel
 
     task = load_task("circle-200hz").with_overrides(
         truth={"voltage_limit_v": 45.0}, noise={"disturbance_std_v": 0.01}
@@ -50,7 +50,7 @@ def test_four_state_kernel_equals_the_general_kernel_bit_for_bit(rng):
     runs = 9
     uff = rng.standard_normal((runs, 2, sim.n)) * np.linspace(0.0, 10.0, runs)[:, None, None]
     noise, dist = sim.draw_noise(sim.rngs(range(runs)))
-    outs = _run_trial_kernels(sim, (_trial_kernel, _trial_general_c), uff, noise, dist)
+    outs = _run_trial_kernels(sim, (_trial_kernel, trial_general_kernel), uff, noise, dist)
     for a, b in zip(*outs, strict=True):
         np.testing.assert_array_equal(a, b)
     assert outs[0][2].any() and not outs[0][2].all()
@@ -197,7 +197,7 @@ def test_vector_lane_trial_kernel_equals_the_scalar_kernel_bit_for_bit(rng, hyst
     """``_trial_lanes_loop`` (8 trials as two 8-lane vectors) against the scalar general kernel:
     the same bits in positions, voltages and saturation flags, with and without hysteresis,
     and where a feedforward holds NaN and inf (a diverged run's signals)."""
-    from stage_env.trial import LANE_TRIALS, _trial_general_c, _trial_lanes_c
+    from stage_env.trial import LANE_TRIALS, trial_general_kernel, trial_lanes_kernel
     task = load_task("circle-200hz").with_overrides(
         truth={"voltage_limit_v": 40.0, "hysteresis": hysteresis},
         noise={"disturbance_std_v": 0.01},
@@ -208,8 +208,11 @@ def test_vector_lane_trial_kernel_equals_the_scalar_kernel_bit_for_bit(rng, hyst
     uff[3, 1, 40] = np.nan
     uff[5, 0, 200:] = np.inf
     noise, dist = sim.draw_noise(sim.rngs(range(runs)))
-    outs = _run_trial_kernels(sim, (lambda p, r, io: _trial_lanes_c(p, r, io, False), _trial_general_c),
-                              uff, noise, dist)
+
+    def lanes(p, r, io):
+        return trial_lanes_kernel(p, r, io, False)
+
+    outs = _run_trial_kernels(sim, (lanes, trial_general_kernel), uff, noise, dist)
     for a, b in zip(*outs, strict=True):
         np.testing.assert_array_equal(a, b)  # NaN where NaN, bit for bit elsewhere
     assert np.isnan(outs[0][0][3]).any() and outs[0][2].any() and not outs[0][2].all()
@@ -290,8 +293,8 @@ def test_one_engine_three_paths_give_the_same_learning_runs(task, scheme):
                       "kd_eps": 50.0, "q_cutoff_hz": 5000.0})
     gains = [g, g, wild, g]
     runs = [LearningRun(sim, scheme, [3, 4, 5, 6]) for sim in sims]
-    runs[1].engine.fast = False  # the batch path with the compiled pieces
-    assert [r.engine.fast for r in runs] == [task != "lissajous", False, False]
+    runs[1].engine.fused = False  # the batch path with the compiled pieces
+    assert [r.engine.fused for r in runs] == [task != "lissajous", False, False]
     hist = [[r.step(gains) for _ in range(12)] for r in runs]
     for a, b in ((0, 2), (1, 2)):
         for it, (ma, mb) in enumerate(zip(hist[a], hist[b], strict=True)):

@@ -17,7 +17,7 @@ from stage_env.simulate import Simulator
 from stage_env.tasks import load_task
 from tuning import get_tuner
 from tuning.base import UncertifiedError, best_certified, certify, nominal_task
-from tuning.cvxpy_tuner import CvxpyTuner, _harmonic_weights
+from tuning.cvxpy_tuner import CvxpyTuner, harmonic_weights
 
 
 def test_tuner_never_sees_the_truth_plant():
@@ -56,7 +56,7 @@ def test_convex_program_meets_the_robust_condition_on_a_finer_grid(ratio):
     from stage_env.design import MARGIN, robust_peak, uncertainty
 
     sim = Simulator(nominal_task("circle-200hz"))
-    w_h, e0 = _harmonic_weights(sim)
+    w_h, e0 = harmonic_weights(sim)
     x, _, status = CvxpyTuner()._solve(sim.model, "ilc+ccilc", 1200.0, 0.0, 2, w_h, e0, cc_ratio=ratio)
     assert status.startswith("optimal") and np.all(x >= -1e-9)
     assert x[:4].max() > 0.01 and min(x[6:]) > 1.0  # PD gains and an integral term
@@ -85,7 +85,7 @@ def test_contour_only_learning_cannot_meet_the_robust_condition():
     from tuning.base import Budget, Objective
 
     sim = Simulator(nominal_task("circle-200hz"))
-    w_h, e0 = _harmonic_weights(sim)
+    w_h, e0 = harmonic_weights(sim)
     x, _, status = CvxpyTuner()._solve(sim.model, "ilc+ccilc", 1200.0, 0.0, 2, w_h, e0,
                                        cc_ratio=float("inf"))
     assert x is None and "infeasible" in status

@@ -42,21 +42,17 @@ from stage_env.design import (
     norm_optimal_peaks,
     robust_peak,
 )
-from stage_env.envs.engine import (
-    action_dim,
-    actions_to_array,
-    actions_to_rows,
-    array_to_gains,
-    cap_cutoffs,
-    gains_to_action_vector,
-    params_to_action,
-    row_to_params,
-)
 from stage_env.gains import GainSet, NormOptimalWeights
 from stage_env.lifted import analyze, below_one
 from stage_env.model import Model
 from stage_env.noilc import DENSE_MAX, nominal_factors
-from stage_env.schemes import NORM_OPTIMAL, check_scheme, gain_row
+from stage_env.params import (
+    NORM_OPTIMAL,
+    check_scheme,
+    gain_row,
+    params_to_search,
+    search_to_params,
+)
 from stage_env.simulate import LearningRun, Simulator
 from stage_env.tasks import Task, load_task
 
@@ -165,55 +161,23 @@ class Budget:
         self.used += (iterations + 1) * runs
 
 
-#: the tuners' search coordinate of the integral learning gain (one for both axes): ``ki`` as a
-#: multiple of the feedback's ki, on the action map's log1p scale (knee 0.005, top 2); the
-#: coordinate -1 is ki = 0 (the paper's PD law), the design rule's candidates (0.05 ... 1/3) lie
-#: inside, and the robust condition at DC (``L P -> ki / ki_feedback``, ``|1 - r| + 0.2 r <=
-#: 0.98``) allows up to 1.65
-KI_SCALE = ("log1p", 0.005, 2.0)
 #: added to the score of a candidate that does not hold on the nominal model (1 mm), so that
 #: every candidate that holds ranks before it
 NOT_HOLDING_PENALTY_UM = 1.0e3
 
 
-def search_dim(scheme: str) -> int:
-    """Coordinates of the tuners' search box: the environments' action, then (PD-type schemes)
-    the integral gain."""
-    return action_dim(scheme) + (0 if scheme in NORM_OPTIMAL else 1)
-
-
 def search_to_gains(z: np.ndarray, scheme: str, model: Model) -> GainSet | NormOptimalWeights:
-    """The gain set of a point ``z`` (shape ``(search_dim(scheme),)``, in [-1, 1]) of the
-    search box: the action map of ``stage_env.envs.engine``, and ``ki`` on ``KI_SCALE``; for
-    the norm-optimal schemes the weights of the action (``envs.engine.NO_ACTION_SCALES``)."""
-    z = np.clip(np.asarray(z, dtype=float), -1.0, 1.0)
-    if scheme in NORM_OPTIMAL:
-        q_order = default_params(model.task, scheme).q_order
-        row = cap_cutoffs(actions_to_rows(z[None], scheme, q_order=q_order), scheme, model.fs_hz)[0]
-        return row_to_params(row, scheme, q_order)
-    _, lo, hi = KI_SCALE
-    ki = model.feedback.ki * lo * np.expm1(0.5 * (z[-1] + 1.0) * np.log1p(hi / lo))
-    q_order = default_params(model.task, scheme).q_order
-    row = cap_cutoffs(actions_to_array(z[None, :-1], (ki, ki)), scheme, model.fs_hz)[0]
-    return array_to_gains(row, scheme, q_order)
+    """The gain set (norm-optimal schemes: the weights) of a point ``z`` (shape
+    ``(search_dim(scheme),)``, in [-1, 1]) of the search box (``params.search_to_params``), with
+    ``model``'s feedback ki and sample rate and the Q order of the scheme's defaults."""
+    return search_to_params(z, scheme, model.feedback.ki, model.fs_hz,
+                            default_params(model.task, scheme).q_order)
 
 
 def gains_to_search(g: GainSet | NormOptimalWeights, scheme: str, model: Model) -> np.ndarray:
-    """The search-box point of ``g`` (its mean ki of the two axes); raises if a gain is out of
-    range (or, for norm-optimal weights, if their error weights are not the action's 1)."""
-    if scheme in NORM_OPTIMAL:
-        fixed = ("w_e",) if scheme == "noilc" else ("w_x", "w_y")
-        if any(getattr(g, k) != 1.0 for k in fixed) or g.w_u != 0.0:
-            raise ValueError(f"weights {g} are off the search box (error weights "
-                             f"{', '.join(fixed)} 1, w_u 0)")
-        return params_to_action(g, scheme).astype(float)
-    _, lo, hi = KI_SCALE
-    r = float(np.mean(g.ki)) / model.feedback.ki if model.feedback.ki else 0.0
-    if not 0.0 <= r <= hi * (1 + 1e-12):
-        raise ValueError(f"ki = {np.mean(g.ki):g} is outside the search range [0, "
-                         f"{hi * model.feedback.ki:g}]")
-    t = np.log1p(r / lo) / np.log1p(hi / lo)
-    return np.append(gains_to_action_vector(g, scheme).astype(float), 2.0 * t - 1.0)
+    """The search-box point of ``g`` (``params.params_to_search``, with ``model``'s feedback
+    ki); raises if a value is out of range."""
+    return params_to_search(g, scheme, model.feedback.ki)
 
 
 @dataclass
@@ -296,7 +260,7 @@ class Tuner:
     name = "base"
     #: default budget in simulated trials
     default_budget = 2000
-    #: whether the tuner also tunes the norm-optimal schemes' weights (``schemes.NORM_OPTIMAL``)
+    #: whether the tuner also tunes the norm-optimal schemes' weights (``params.NORM_OPTIMAL``)
     tunes_weights = False
     #: the certificate of the current ``tune`` call (what ``best_certified`` and ``certify``
     #: inside ``_tune`` are given)

@@ -11,18 +11,18 @@ import numpy as np
 
 from stage_env.design import default_params
 from stage_env.gains import GainSet
+from stage_env.params import search_dim
 from stage_env.simulate import Simulator
-
-from .base import (
+from tuning.base import (
     Budget,
     BudgetExhausted,
     Objective,
     Tuner,
     best_certified,
     gains_to_search,
-    search_dim,
     search_to_gains,
 )
+
 from .random_search import TUNING_SEED_BASE
 
 #: trials of the study (scored or not) per scored candidate the budget allows, at most: TPE

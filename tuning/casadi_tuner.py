@@ -52,24 +52,15 @@ import numpy as np
 from scipy import linalg
 
 from stage_env.design import MARGIN, condition_grid, default_params, process_response, uncertainty
-from stage_env.envs.engine import ACTION_SCALES
 from stage_env.feedback import markov_parameters
 from stage_env.gains import GainSet
 from stage_env.lifted import LiftedSystem
 from stage_env.model import Model
+from stage_env.params import ACTION_SCALES, KI_SCALE, search_dim
 from stage_env.qfilter import Q_MAX_NYQUIST_FRACTION, ZeroPhaseLowpass
 from stage_env.simulate import Simulator
+from tuning.base import Budget, BudgetExhausted, Objective, Tuner, best_certified, gains_to_search
 
-from .base import (
-    KI_SCALE,
-    Budget,
-    BudgetExhausted,
-    Objective,
-    Tuner,
-    best_certified,
-    gains_to_search,
-    search_dim,
-)
 from .cvxpy_tuner import CvxpyTuner
 from .random_search import TUNING_SEED_BASE
 
@@ -90,7 +81,7 @@ RESTORE_STEPS = 12
 
 
 def _gain_of(z, j, np_like):
-    """Gain j of action coordinate z (the action map of ``stage_env.envs.engine``), written with
+    """Gain j of action coordinate z (the action map of ``stage_env.params``), written with
     the operations of ``np_like`` (numpy or casadi)."""
     kind, lo, hi = ACTION_SCALES[j]
     t = 0.5 * (z + 1.0)
@@ -409,9 +400,9 @@ def convex_starts(nominal: Simulator, scheme: str, defaults: GainSet,
     defaults' alpha and delta: one SOCP each, no simulation; infeasible programs are left out.
     Returns (name, gain set) pairs; ``nominal`` simulates the PI-only trial on the nominal
     model."""
-    from .cvxpy_tuner import Q_CUTOFFS_HZ, _harmonic_weights
+    from .cvxpy_tuner import Q_CUTOFFS_HZ, harmonic_weights
 
-    w_h, e0 = _harmonic_weights(nominal)
+    w_h, e0 = harmonic_weights(nominal)
     alpha = defaults.alpha if scheme == "ilc+nlccilc" else 0.0
     out = []
     for ratio in ratios:

@@ -61,13 +61,14 @@ from stage_env.design import (
 )
 from stage_env.gains import GainSet
 from stage_env.model import Model
+from stage_env.params import KI_SCALE
 from stage_env.simulate import Simulator
+from tuning.base import Budget, BudgetExhausted, Objective, Tuner, best_certified
 
-from .base import KI_SCALE, Budget, BudgetExhausted, Objective, Tuner, best_certified
 from .random_search import TUNING_SEED_BASE
 
 #: upper bounds of the gains: the environments' action ranges for the PD gains [V/um], and the
-#: tuners' search range of ki (``tuning.base.KI_SCALE``: 2 x the feedback's ki) [V/(um s)]
+#: tuners' search range of ki (``params.KI_SCALE``: 2 x the feedback's ki) [V/(um s)]
 GAIN_MAX = (20.0, 20.0, 20.0, 20.0, 50.0, 50.0)
 Q_CUTOFFS_HZ = (800.0, 1200.0, 1800.0, 2500.0)
 ALPHAS = (0.5, 1.0)
@@ -84,7 +85,7 @@ SCALES = (1.0, 0.6, 0.3)
 GRID_STEP = 8
 
 
-def _harmonic_weights(nominal: Simulator) -> tuple[np.ndarray, np.ndarray]:
+def harmonic_weights(nominal: Simulator) -> tuple[np.ndarray, np.ndarray]:
     """Harmonic frequencies [rad/sample] and |E0|^2 per axis of the noise-free PI-only trial on
     the nominal model (the repeating error learning has to remove; ``design.pi_harmonics``)."""
     w, e0 = pi_harmonics(nominal.model, nominal)
@@ -161,7 +162,7 @@ class CvxpyTuner(Tuner):
         return None, float("inf"), str(prob.status)
 
     def _tune(self, sim: Simulator, scheme: str, budget: Budget, seed: int) -> tuple[GainSet, dict]:
-        w_h, e0 = _harmonic_weights(sim)
+        w_h, e0 = harmonic_weights(sim)
         budget.charge(0)  # the PI-only trial above
         defaults = default_params(sim.model.task, scheme)
         order = defaults.q_order

@@ -5,8 +5,7 @@ from __future__ import annotations
 from stage_env.design import default_params
 from stage_env.gains import GainSet
 from stage_env.simulate import Simulator
-
-from .base import Budget, Tuner
+from tuning.base import Budget, Tuner
 
 
 class DefaultTuner(Tuner):

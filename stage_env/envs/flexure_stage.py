@@ -9,17 +9,8 @@ import numpy as np
 from gymnasium import spaces
 
 from ..gains import GainSet
-from .engine import (
-    OBS_CLIP,
-    StageEngine,
-    StepResult,
-    action_dim,
-    actions_to_rows,
-    check_actions,
-    make_task,
-    params_to_action,
-    row_to_params,
-)
+from ..params import action_dim, actions_to_rows, params_to_action, row_to_params
+from .batch import OBS_CLIP, EnvBatch, StepResult, check_actions, make_task
 from .render import render_frame
 
 
@@ -123,7 +114,7 @@ class FlexureStageEnv(gym.Env):
     - ``task``: a registered task name or a TOML spec path (default ``"circle-200hz"``).
     - ``scheme``: ``"ilc"``, ``"ilc+ccilc"`` or ``"ilc+nlccilc"`` (default), or a reference
       law, ``"noilc"`` or ``"ccnoilc"`` (the action is then its weights, on log scales:
-      ``envs.engine.NO_ACTION_SCALES``; ``gains`` in ``info`` are the weights).
+      ``params.NO_ACTION_SCALES``; ``gains`` in ``info`` are the weights).
     - ``iterations_per_run``: learning iterations per run (default 30).
     - ``reward``: ``"baseline"`` (default) or ``"contour"``.
     - ``render_mode``: ``None`` or ``"rgb_array"``.
@@ -182,7 +173,7 @@ class FlexureStageEnv(gym.Env):
             raise ValueError(f"unknown render_mode {render_mode!r}; choose None or 'rgb_array'")
         self.render_mode = render_mode
         d = action_dim(scheme)
-        self.engine = StageEngine(
+        self.engine = EnvBatch(
             make_task(task, measurement_std_um, disturbance_std_v, truth), scheme, 1,
             iterations_per_run, reward, baseline=baseline,
         )

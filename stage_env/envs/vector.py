@@ -20,19 +20,8 @@ from gymnasium.vector import AutoresetMode, VectorEnv
 from gymnasium.vector.utils import batch_space
 
 from ..gains import WEIGHT_KEYS, GainSet
-from ..schemes import NORM_OPTIMAL
-from .engine import (
-    GAIN_NAMES,
-    OBS_CLIP,
-    StageEngine,
-    StepResult,
-    action_dim,
-    actions_to_rows,
-    check_actions,
-    make_task,
-    params_to_action,
-    row_to_params,
-)
+from ..params import GAIN_NAMES, NORM_OPTIMAL, action_dim, actions_to_rows, params_to_action, row_to_params
+from .batch import OBS_CLIP, EnvBatch, StepResult, check_actions, make_task
 
 
 class FlexureStageVectorEnv(VectorEnv):
@@ -64,7 +53,7 @@ class FlexureStageVectorEnv(VectorEnv):
         self.render_mode = None
         self.scheme = scheme
         self.iterations_per_run = iterations_per_run
-        self.engine = StageEngine(
+        self.engine = EnvBatch(
             make_task(task, measurement_std_um, disturbance_std_v, truth), scheme, num_envs,
             iterations_per_run, reward, baseline=baseline,
         )

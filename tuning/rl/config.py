@@ -38,7 +38,7 @@ class RLConfig:
     policy_kwargs_text: str = "dict()"
 
 
-def _eval_dict(text: str, what: str) -> dict[str, Any]:
+def eval_dict(text: str, what: str) -> dict[str, Any]:
     import torch.nn as nn
 
     try:
@@ -86,12 +86,12 @@ def load_config(algo: str, episode: str = "iteration", path: str | Path | None =
     policy = str(entry.pop("policy", "MlpPolicy"))
     norm = entry.pop("normalize", False)
     if isinstance(norm, str):
-        norm = _eval_dict(norm, f"{p.name}: normalize")
+        norm = eval_dict(norm, f"{p.name}: normalize")
     normalize = ({} if norm is True else norm) if norm else None
     pk = entry.pop("policy_kwargs", "dict()")
     if not isinstance(pk, str):
         raise ValueError(f"{p.name}: policy_kwargs must be a string such as \"dict(net_arch=[64, 64])\"")
-    policy_kwargs = _eval_dict(pk, f"{p.name}: policy_kwargs")
+    policy_kwargs = eval_dict(pk, f"{p.name}: policy_kwargs")
     if n_envs < 1 or n_timesteps < 1:
         raise ValueError(f"{p.name}: n_envs and n_timesteps must be >= 1")
     return RLConfig(algo, env_id, n_envs, n_timesteps, policy, normalize, policy_kwargs, entry, str(p), pk)

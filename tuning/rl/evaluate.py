@@ -14,10 +14,9 @@ from typing import Any
 import numpy as np
 
 from stage_env.atomic import atomic_write, atomic_write_json
-from stage_env.envs.engine import GAIN_NAMES
 from stage_env.gains import WEIGHT_KEYS
+from stage_env.params import GAIN_NAMES, NORM_OPTIMAL, params_type
 from stage_env.runs import learning_run
-from stage_env.schemes import NORM_OPTIMAL, params_type
 from stage_env.score import floor_ratio, judge
 from stage_env.simulate import Simulator
 from stage_env.tasks import load_task

@@ -23,9 +23,9 @@ from typing import Any
 
 import numpy as np
 
-from stage_env.envs.engine import StageEngine, actions_to_rows, make_task, row_to_params
+from stage_env.envs.batch import EnvBatch, make_task
 from stage_env.gains import WEIGHT_KEYS, GainSet, NormOptimalWeights
-from stage_env.schemes import GAIN_ROW, NORM_OPTIMAL
+from stage_env.params import GAIN_ROW, NORM_OPTIMAL, actions_to_rows, row_to_params
 from stage_env.tasks import Task
 
 from .config import ALGOS
@@ -125,7 +125,7 @@ def load_policy(directory: str | Path) -> Policy:
     import torch as th
     from gymnasium import spaces
 
-    from .config import _eval_dict
+    from .config import eval_dict
 
     d = Path(directory)
     mf = d / "policy.json"
@@ -146,7 +146,7 @@ def load_policy(directory: str | Path) -> Policy:
             raise ValueError(f"{str(p)!r} does not match the SHA-256 in policy.json (corrupt or changed)")
     obs_space = spaces.Box(-10.0, 10.0, (doc["obs_dim"],), dtype=np.float32)
     act_space = spaces.Box(-1.0, 1.0, (doc["action_dim"],), dtype=np.float32)
-    kwargs = _eval_dict(doc["policy_kwargs"], "policy.json: policy_kwargs")
+    kwargs = eval_dict(doc["policy_kwargs"], "policy.json: policy_kwargs")
     if doc["algo"] == "ppo":
         from stable_baselines3.common.policies import ActorCriticPolicy as Net
     else:
@@ -166,7 +166,7 @@ def load_policy(directory: str | Path) -> Policy:
 class Rollout:
     """A policy run in the loop. ``rms_um`` and ``baseline_rms_um``: true contour RMS, shape
     ``(iterations + 1, R)`` (entry 0: the PI-only first trial); ``gains``: the physical gains the
-    policy chose, ``(iterations, R, 9)`` (``stage_env.envs.engine.ACTION_NAMES`` order);
+    policy chose, ``(iterations, R, 9)`` (``stage_env.params.ACTION_NAMES`` order);
     ``diverged``: ``(R,)``."""
 
     rms_um: np.ndarray
@@ -194,7 +194,7 @@ def rollout(policy: Policy, task: Task | str, seeds, iterations: int | None = No
     K = policy.manifest["iterations_per_run"] if iterations is None else iterations
     seeds = [int(s) for s in seeds]
     R = len(seeds)
-    eng = StageEngine(make_task(task, None, None, truth), scheme, R,
+    eng = EnvBatch(make_task(task, None, None, truth), scheme, R,
                       policy.manifest["iterations_per_run"], "baseline")
     if eng.obs_dim != policy.manifest["obs_dim"]:
         raise ValueError(f"the policy expects {policy.manifest['obs_dim']} observations, the "

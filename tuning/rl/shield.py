@@ -16,15 +16,15 @@ from __future__ import annotations
 import numpy as np
 
 from stage_env.design import MARGIN, RobustCondition, default_params, norm_optimal_peak, norm_optimal_peaks
-from stage_env.envs.engine import (
+from stage_env.model import Model
+from stage_env.params import (
+    NORM_OPTIMAL,
     actions_to_array,
     actions_to_rows,
     cap_cutoffs,
     params_to_action,
     row_to_params,
 )
-from stage_env.model import Model
-from stage_env.schemes import NORM_OPTIMAL
 from stage_env.tasks import Task
 
 #: the fractions of the way from the defaults' action to the agent's that are tried, largest first

@@ -2,48 +2,9 @@
 baseline runs (``ilc`` by default, or a norm-optimal law), advanced in lockstep with common
 random numbers.
 
-One engine serves the single environments (R = 1) and the native vector environments (R =
-``num_envs``), so both compute exactly the same arithmetic row by row.
-
-Action mapping
---------------
-The action is a vector in [-1, 1]^d; component j maps to a physical gain by one of two scales
-(t = (a + 1) / 2 in [0, 1]):
-
-- ``log1p`` (gains that may be zero): ``g = s ((1 + hi / s)^t - 1)``: a = -1 gives exactly 0,
-  a = 1 gives ``hi``; logarithmic above the knee ``s``, linear below it.
-- ``log``: ``g = lo (hi / lo)^t``.
-
-=====  =============  ===========  =====  ======  ========  =========================
-index  gain           unit         scale  knee s  range     schemes
-=====  =============  ===========  =====  ======  ========  =========================
-0      kp (x)         V/um         log1p  0.01    0 ... 50  all
-1      kp (y)         V/um         log1p  0.01    0 ... 50  all
-2      kd (x)         V/um         log1p  0.01    0 ... 50  all
-3      kd (y)         V/um         log1p  0.01    0 ... 50  all
-4      q_cutoff_hz    Hz           log            100 ...   all
-                                                  5000
-5      kp_eps         V/um         log1p  0.01    0 ... 50  ilc+ccilc, ilc+nlccilc
-6      kd_eps         V/um         log1p  0.01    0 ... 50  ilc+ccilc, ilc+nlccilc
-7      alpha          1            log1p  0.01    0 ... 10  ilc+nlccilc
-8      delta_um       um           log            1e-4 ...  ilc+nlccilc
-                                                  1
-=====  =============  ===========  =====  ======  ========  =========================
-
-``d`` is 5 for ``ilc``, 7 for ``ilc+ccilc`` and 9 for ``ilc+nlccilc``; ``q_order`` and the
-integral learning gains ``ki`` (an extension of the paper's law, ``GainSet.ki``) are the task's
-(its default gains for the scheme), not part of the action.
-
-The norm-optimal reference laws (``stage_env.noilc``) take their weights as the action
-(``NO_ACTION_SCALES``; error weights ``w_e = w_x = w_y = 1``, ``w_u = 0``, Q order 2):
-
-=====  =============  =====  ======  ============  =================
-index  weight         scale  knee s  range         schemes
-=====  =============  =====  ======  ============  =================
-0      w_du           log            1e-6 ... 1    noilc, ccnoilc
-1      w_c            log1p  0.01    0 ... 10      ccnoilc
-last   q_cutoff_hz    log            100 ... 5000  noilc, ccnoilc
-=====  =============  =====  ======  ============  =================
+One batch serves the single environments (R = 1) and the native vector environments (R =
+``num_envs``), so both compute exactly the same arithmetic row by row. The action map (actions
+to gain rows) is ``stage_env.params``'.
 
 Observation
 -----------
@@ -75,23 +36,17 @@ import numpy as np
 
 from ..design import default_params
 from ..engine import BASELINE_SCHEMES, LearningEngine
-from ..gains import WEIGHT_KEYS, GainSet, NormOptimalWeights
-from ..qfilter import Q_MAX_NYQUIST_FRACTION
-from ..schemes import GAIN_ROW, NORM_OPTIMAL, array_to_gains, check_scheme, gain_row  # noqa: F401
+from ..params import (
+    ALPHA,
+    KP_EPS,
+    action_dim,
+    actions_to_array,
+    actions_to_rows,
+    cap_cutoffs,
+)
 from ..simulate import Simulator, noise_floor
 from ..tasks import Task, load_task
 
-#: Names of the action components, in order (the first ``d`` are used).
-ACTION_NAMES = ("kp_x", "kp_y", "kd_x", "kd_y", "q_cutoff_hz", "kp_eps", "kd_eps", "alpha", "delta_um")
-#: Names of a gain row's columns (``actions_to_array``): the actions', then the integral gains
-GAIN_NAMES = (*ACTION_NAMES, "ki_x", "ki_y")
-#: Scale, knee / low end, high end of each component (see the module docstring).
-ACTION_SCALES = (
-    ("log1p", 0.01, 50.0), ("log1p", 0.01, 50.0), ("log1p", 0.01, 50.0), ("log1p", 0.01, 50.0),
-    ("log", 100.0, 5000.0), ("log1p", 0.01, 50.0), ("log1p", 0.01, 50.0), ("log1p", 0.01, 10.0),
-    ("log", 1.0e-4, 1.0),
-)
-ACTION_DIMS = {"ilc": 5, "ilc+ccilc": 7, "ilc+nlccilc": 9}
 BANDS_HZ = ((0.0, 500.0), (500.0, 1500.0), (1500.0, 4000.0), (4000.0, 10000.0))
 OBS_BASE = 10
 #: The observation's band features (log10 of the measured contour error's RMS in BANDS_HZ).
@@ -99,126 +54,6 @@ OBS_BANDS = slice(5, 9)
 OBS_CLIP = 10.0
 LOG_FLOOR_UM = 1.0e-8
 REWARDS = ("baseline", "contour")
-
-
-#: the norm-optimal schemes' actions: (weight, scale, knee / low end, high end)
-NO_ACTION_SCALES = {
-    "noilc": (("w_du", "log", 1e-6, 1.0), ("q_cutoff_hz", "log", 100.0, 5000.0)),
-    "ccnoilc": (("w_du", "log", 1e-6, 1.0), ("w_c", "log1p", 0.01, 10.0),
-                ("q_cutoff_hz", "log", 100.0, 5000.0)),
-}
-
-
-def action_dim(scheme: str) -> int:
-    check_scheme(scheme)
-    if scheme in NORM_OPTIMAL:
-        return len(NO_ACTION_SCALES[scheme])
-    if scheme not in ACTION_DIMS:
-        raise ValueError(f"scheme {scheme!r} has no learning gains; choose one of "
-                         f"{list(ACTION_DIMS) + list(NORM_OPTIMAL)}")
-    return ACTION_DIMS[scheme]
-
-
-def _to_value(kind: str, lo: float, hi: float, a: np.ndarray) -> np.ndarray:
-    """The value of actions ``a`` in [-1, 1] on one scale (module docstring)."""
-    t = 0.5 * (np.minimum(np.maximum(a, -1.0), 1.0) + 1.0)
-    return lo * np.expm1(t * np.log1p(hi / lo)) if kind == "log1p" else lo * (hi / lo) ** t
-
-
-def _to_action(kind: str, lo: float, hi: float, v: float, name: str) -> float:
-    """The action of value ``v`` on one scale; raises if ``v`` is outside its range."""
-    low = 0.0 if kind == "log1p" else lo
-    if not low <= v <= hi * (1 + 1e-12):
-        raise ValueError(f"{name} = {v:g} is outside the action range [{low:g}, {hi:g}]")
-    t = np.log1p(v / lo) / np.log1p(hi / lo) if kind == "log1p" else np.log(v / lo) / np.log(hi / lo)
-    return float(np.clip(2.0 * t - 1.0, -1.0, 1.0))
-
-
-def actions_to_rows(actions: np.ndarray, scheme: str, ki=(0.0, 0.0), q_order: int = 2) -> np.ndarray:
-    """The learning engine's parameter rows of actions ``(R, d)``: gain rows
-    (``actions_to_array``, with the law's fixed integral gains ``ki``) for the PD-type schemes,
-    weight rows (``NormOptimalWeights.row``, with the law's fixed Q order ``q_order``) for the
-    norm-optimal ones."""
-    if scheme not in NORM_OPTIMAL:
-        return actions_to_array(actions, ki)
-    a = np.asarray(actions, dtype=float)
-    vals = {name: _to_value(kind, lo, hi, a[:, j])
-            for j, (name, kind, lo, hi) in enumerate(NO_ACTION_SCALES[scheme])}
-    base = NormOptimalWeights(w_e=1.0, w_c=0.0, w_x=1.0, w_y=1.0, q_order=q_order).row()
-    rows = np.tile(base, (a.shape[0], 1))
-    for name, v in vals.items():
-        rows[:, WEIGHT_KEYS.index(name)] = v
-    return rows
-
-
-def cap_cutoffs(rows: np.ndarray, scheme: str, fs_hz: float) -> np.ndarray:
-    """Hold the Q cutoff of parameter rows ``(R, width)`` (``actions_to_rows``) at most
-    ``Q_MAX_NYQUIST_FRACTION * fs_hz``, in place: the action map's cutoffs reach 5 kHz, and at
-    sample rates below 11.1 kHz the top of that range would pass Nyquist (at 20 kHz nothing
-    changes). Returns ``rows``."""
-    q = WEIGHT_KEYS.index("q_cutoff_hz") if scheme in NORM_OPTIMAL else 4
-    np.minimum(rows[:, q], Q_MAX_NYQUIST_FRACTION * fs_hz, out=rows[:, q])
-    return rows
-
-
-def row_to_params(row: np.ndarray, scheme: str, q_order: int) -> GainSet | NormOptimalWeights:
-    """The gain set (``array_to_gains``) or the weights of one parameter row."""
-    if scheme not in NORM_OPTIMAL:
-        return array_to_gains(row, scheme, q_order)
-    return NormOptimalWeights(*row[:7].tolist(), q_order=int(row[7]))
-
-
-def params_to_action(p: GainSet | NormOptimalWeights, scheme: str) -> np.ndarray:
-    """The action (float32, shape (d,)) that maps to a gain set (``gains_to_action_vector``) or
-    to norm-optimal weights; raises if a value is out of range."""
-    if scheme not in NORM_OPTIMAL:
-        return gains_to_action_vector(p, scheme)
-    return np.array([_to_action(kind, lo, hi, getattr(p, name), f"weight {name}")
-                     for name, kind, lo, hi in NO_ACTION_SCALES[scheme]], dtype=np.float32)
-
-
-_LO = np.array([lo for _, lo, _ in ACTION_SCALES])
-_IS_LOG1P = np.array([kind == "log1p" for kind, _, _ in ACTION_SCALES])
-_RATE = np.array([np.log1p(hi / lo) if kind == "log1p" else np.log(hi / lo)
-                  for kind, lo, hi in ACTION_SCALES])
-
-
-def actions_to_array(actions: np.ndarray, ki: tuple[float, float] = (0.0, 0.0)) -> np.ndarray:
-    """Gain rows ``(R, GAIN_ROW)`` (``schemes.gain_row``: the columns ``ACTION_NAMES``, then
-    ``ki_x, ki_y``) of actions ``(R, d)`` in [-1, 1]; the action components beyond d are 0
-    (delta_um: 0.01, unused); ``ki``: the integral learning gains of every row (not an action:
-    the task's default for the scheme)."""
-    a = np.asarray(actions, dtype=float)
-    d = a.shape[1]
-    out = np.zeros((a.shape[0], GAIN_ROW))
-    out[:, 8] = 0.01
-    out[:, 9:11] = ki
-    x = 0.5 * (np.minimum(np.maximum(a, -1.0), 1.0) + 1.0) * _RATE[:d]
-    out[:, :d] = _LO[:d] * np.where(_IS_LOG1P[:d], np.expm1(x), np.exp(x))
-    return out
-
-
-def gains_to_array(g: GainSet) -> np.ndarray:
-    """The gain row of ``g`` (``schemes.gain_row``)."""
-    return gain_row(g)
-
-
-def gains_to_action_vector(g: GainSet, scheme: str) -> np.ndarray:
-    """The action (float32, shape (d,)) that maps to ``g``; raises if a gain is out of range."""
-    d = action_dim(scheme)
-    vals = gains_to_array(g)
-    out = np.empty(d)
-    for j in range(d):
-        kind, lo, hi = ACTION_SCALES[j]
-        v = vals[j]
-        low = 0.0 if kind == "log1p" else lo
-        if not low <= v <= hi * (1 + 1e-12):
-            raise ValueError(
-                f"gain {ACTION_NAMES[j]} = {v:g} is outside the action range [{low:g}, {hi:g}]"
-            )
-        t = np.log1p(v / lo) / np.log1p(hi / lo) if kind == "log1p" else np.log(v / lo) / np.log(hi / lo)
-        out[j] = 2.0 * t - 1.0
-    return np.clip(out, -1.0, 1.0).astype(np.float32)
 
 
 def check_actions(actions, num: int, d: int) -> tuple[np.ndarray, np.ndarray]:
@@ -280,7 +115,7 @@ class Tally(NamedTuple):
     hist_len: np.ndarray
 
 
-class StageEngine:
+class EnvBatch:
     """R agent runs of ``scheme`` and R baseline runs of ``baseline`` (``ilc`` by default) with
     the task's default gains:
     the environments' view of the learning engine (``stage_env.engine.LearningEngine`` with a
@@ -332,7 +167,7 @@ class StageEngine:
         self.noise_floor_um = noise_floor(sim)
         self.core = LearningEngine(sim, scheme, R, baseline=self.baseline_gains, bands_hz=BANDS_HZ,
                                    baseline_scheme=baseline)
-        self.fast = self.core.fast
+        self.fused = self.core.fused
         self.obs_dim = OBS_BASE + self.d
         self.seeds = np.zeros(R, dtype=np.int64)
         self.tally = Tally(np.zeros(R, dtype=np.int64), np.zeros((R, self.d)),
@@ -380,9 +215,9 @@ class StageEngine:
             return self._finish(idx, out, actions, False)
         g = actions_to_array(actions, self.ki) if gains is None else gains.copy()
         if self.scheme == "ilc":
-            g[:, 5:8] = 0.0
+            g[:, KP_EPS:ALPHA + 1] = 0.0  # kp_eps, kd_eps, alpha
         elif self.scheme == "ilc+ccilc":
-            g[:, 7] = 0.0
+            g[:, ALPHA] = 0.0
         cap_cutoffs(g, self.scheme, self.sim.fs_hz)
         # the outputs of the last step of as many runs are written over (_finish copies them)
         out = self.core.step(idx, g, self.q_order, self._outs.get(len(idx)))
@@ -407,7 +242,7 @@ class StageEngine:
             _finish(idx, out, self.core.flags, self.tally, self._scale, res, actions)
         k = len(idx)
         res.reward[idx] = 0.0 if starting else self._reward(
-            res.score_um[idx], res.baseline_score_um[idx], out.rms_t[:k])
+            res.score_um[idx], res.baseline_score_um[idx], out.contour_rms_um[:k])
         self.last = res
         return res
 
@@ -442,37 +277,37 @@ def _finish_loop(idx, out, flags, tally, scale, res, actions):
             tally.prev_action[r, c] = actions[j, c]
         for t in range(2):
             row = j + t * k
-            tr = np.sqrt(out.trk[row, 0] ** 2 + out.trk[row, 1] ** 2)
-            score = np.sqrt(out.rms_t[row] ** 2 + w**2 * tr**2)
+            tr = np.sqrt(out.tracking_rms_um[row, 0] ** 2 + out.tracking_rms_um[row, 1] ** 2)
+            score = np.sqrt(out.contour_rms_um[row] ** 2 + w**2 * tr**2)
             if t == 0:
                 res.score_um[r] = score
             else:
                 res.baseline_score_um[r] = score
         res.diverged[r] = flags[0, r]
-        res.saturated[r] = out.sat[j]
-        res.contour_rms_um[r] = out.rms_t[j]
-        res.contour_max_um[r] = out.max_t[j]
-        res.contour_rms_measured_um[r] = out.rms_m[j]
-        res.baseline_contour_rms_um[r] = out.rms_t[k + j]
+        res.saturated[r] = out.saturated[j]
+        res.contour_rms_um[r] = out.contour_rms_um[j]
+        res.contour_max_um[r] = out.contour_max_um[j]
+        res.contour_rms_measured_um[r] = out.contour_rms_measured_um[j]
+        res.baseline_contour_rms_um[r] = out.contour_rms_um[k + j]
         for a in range(2):
-            res.tracking_rms_um[r, a] = out.trk[j, a]
-            res.baseline_tracking_rms_um[r, a] = out.trk[k + j, a]
+            res.tracking_rms_um[r, a] = out.tracking_rms_um[j, a]
+            res.baseline_tracking_rms_um[r, a] = out.tracking_rms_um[k + j, a]
         res.iteration[r] = tally.iteration[r]
-        feat[0] = out.rms_m[j]
-        feat[1] = out.max_m[j]
-        feat[2] = out.trk_m[j, 0]
-        feat[3] = out.trk_m[j, 1]
-        feat[4] = out.rms_m[j] / scale[0]
+        feat[0] = out.contour_rms_measured_um[j]
+        feat[1] = out.contour_max_measured_um[j]
+        feat[2] = out.tracking_rms_measured_um[j, 0]
+        feat[3] = out.tracking_rms_measured_um[j, 1]
+        feat[4] = out.contour_rms_measured_um[j] / scale[0]
         for b in range(4):
-            feat[5 + b] = out.bands[j, b]
+            feat[5 + b] = out.band_rms_um[j, b]
         for c in range(OBS_BASE - 1):
             res.obs[r, c] = min(max(np.log10(max(feat[c], LOG_FLOOR_UM)), -OBS_CLIP), OBS_CLIP)
         res.obs[r, 9] = min(max(tally.iteration[r] / scale[1], -OBS_CLIP), OBS_CLIP)
         for c in range(d):
             res.obs[r, OBS_BASE + c] = min(max(tally.prev_action[r, c], -OBS_CLIP), OBS_CLIP)
         pos = hist_len[r]
-        hist[r, pos, 0] = out.rms_t[j]
-        hist[r, pos, 1] = out.rms_t[k + j]
+        hist[r, pos, 0] = out.contour_rms_um[j]
+        hist[r, pos, 1] = out.contour_rms_um[k + j]
         hist_len[r] = pos + 1
     return True
 
