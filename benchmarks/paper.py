@@ -1,4 +1,4 @@
-"""The paper's experiments (SPEC section 5): PI, ILC, ILC & CCILC, ILC & nonlinear CCILC on
+"""The paper's experiments: PI, ILC, ILC & CCILC, ILC & nonlinear CCILC on
 ``circle-5hz``, ``circle-200hz`` and ``square``; tables, figures and a finding-by-finding check.
 
 Run with ``stage-ilc paper --out DIR`` (or ``python -m benchmarks.paper DIR``). Every run goes
@@ -23,6 +23,7 @@ Writes ``paper.md``, ``paper.csv``, ``paper.json`` and PNG figures into DIR, eac
 
 from __future__ import annotations
 
+import ast
 import csv
 import hashlib
 import io
@@ -80,19 +81,69 @@ def weight_tuner(method: str) -> str:
 
 #: where a generated copy of the paper keeps its tuned sets (reused by ``tune_alike``)
 DOCS_TUNED = Path(__file__).resolve().parents[1] / "docs" / "paper" / "tuned"
-#: the sources that shape a tuned set: the core and the tuners (their command lines aside)
-CODE_GLOBS = ("stage_env/*.py", "stage_env/envs/*.py", "tuning/*.py")
-CODE_EXCLUDED = ("stage_env/cli.py", "tuning/cli.py")
+#: the modules a tuned set of the paper's tuners is made by, with all they import (``code_files``)
+CODE_ROOTS = ("tuning", "tuning.base", "tuning.default", "tuning.random_search",
+              "tuning.cvxpy_tuner", "tuning.casadi_tuner", "tuning.blackbox", "stage_env.runs")
+
+
+def _module_file(root: Path, name: str) -> Path | None:
+    """The source file of project module ``name`` (None if it is not one)."""
+    base = root.joinpath(*name.split("."))
+    for f in (base.with_suffix(".py"), base / "__init__.py"):
+        if f.is_file():
+            return f
+    return None
+
+
+def code_files() -> list[Path]:
+    """The project's source files that ``CODE_ROOTS`` import, directly or not, a function's
+    own imports included (read from their syntax trees)."""
+    root = Path(__file__).resolve().parents[1]
+    todo, seen = [n for n in CODE_ROOTS], {}
+    while todo:
+        name = todo.pop()
+        f = _module_file(root, name)
+        if f is None or f in seen.values():
+            continue
+        seen[name] = f
+        package = name if f.name == "__init__.py" else name.rpartition(".")[0]
+        todo += [name.rsplit(".", k)[0] for k in range(1, name.count(".") + 1)]  # its packages
+        for node in ast.walk(ast.parse(f.read_text())):
+            if isinstance(node, ast.Import):
+                todo += [a.name for a in node.names]
+            elif isinstance(node, ast.ImportFrom):
+                stem = node.module or ""
+                if node.level:
+                    parts = package.split(".")
+                    stem = ".".join(parts[: len(parts) - node.level + 1] + ([stem] if stem else []))
+                todo += [stem] + [f"{stem}.{a.name}" for a in node.names]
+            # a module named by string (tuning.METHODS' "module:Class")
+            elif isinstance(node, ast.Constant) and isinstance(node.value, str) \
+                    and ":" in node.value and node.value.split(":")[0] in CODE_ROOTS:
+                todo.append(node.value.split(":")[0])
+    return sorted(seen.values())
+
+
+def _code_text(f: Path) -> str:
+    """``f``'s syntax tree without its docstrings (comments are not in it): what runs."""
+    tree = ast.parse(f.read_text())
+    for node in ast.walk(tree):
+        if isinstance(node, ast.Module | ast.ClassDef | ast.FunctionDef | ast.AsyncFunctionDef) \
+                and node.body and isinstance(node.body[0], ast.Expr) \
+                and isinstance(node.body[0].value, ast.Constant) \
+                and isinstance(node.body[0].value.value, str):
+            node.body = node.body[1:] or [ast.Pass()]
+    return ast.dump(tree)
 
 
 def code_digest() -> str:
-    """SHA-256 (first 16 hex digits) of the sources in ``CODE_GLOBS`` (``CODE_EXCLUDED``
-    aside), by relative path and content: a tuned set made by other code is not reused."""
+    """SHA-256 (first 16 hex digits) of the code of ``code_files``, by relative path and
+    syntax tree without docstrings or comments: a tuned set made by other code is not reused,
+    and an edit of a docstring or of a module off the tuners' path changes nothing."""
     root = Path(__file__).resolve().parents[1]
     h = hashlib.sha256()
-    files = sorted({f for g in CODE_GLOBS for f in root.glob(g)} - {root / e for e in CODE_EXCLUDED})
-    for f in files:
-        h.update(f.relative_to(root).as_posix().encode() + b"\0" + f.read_bytes() + b"\0")
+    for f in code_files():
+        h.update(f.relative_to(root).as_posix().encode() + b"\0" + _code_text(f).encode() + b"\0")
     return h.hexdigest()[:16]
 
 

@@ -2,7 +2,7 @@
 
 Sign convention: ``eps > 0`` when the point lies on the right of the direction of travel, which
 for the counter-clockwise closed paths of this package is *outside* the contour. The direction
-``(C_x, C_y)`` is defined so that ``eps * C = p* - y`` (SPEC section 3: ``C_x = eps_x / eps``):
+``(C_x, C_y)`` is defined so that ``eps * C = p* - y`` (the paper's text after Eq. 9: ``C_x = eps_x / eps``):
 it is the unit vector from the point to its nearest point, times ``sign(eps)``; on a smooth
 stretch of path it is the left (for CCW paths: inward) normal, whichever side the point is on.
 """
@@ -84,7 +84,7 @@ def contour_error(path: Trajectory, points: np.ndarray, fast: bool = True) -> Co
 
 
 def linear_contour_error(normal: np.ndarray, tracking_error: np.ndarray) -> np.ndarray:
-    """Koren's estimate ``eps ~= K_x e_x + K_y e_y`` (SPEC Eq. 9).
+    """Koren's estimate ``eps ~= K_x e_x + K_y e_y`` (paper Eq. 9).
 
     Parameters
     ----------

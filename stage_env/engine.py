@@ -2,7 +2,7 @@
 lockstep baseline run (``ilc``, or a norm-optimal law) that sees the same noise, advanced one
 learning iteration at a time.
 
-Every client runs on it: ``simulate.LearningRun`` / ``learning_run`` (the CLI, the tuners'
+Every client runs on it: ``simulate.LearningRun`` / ``runs.learning_run`` (the CLI, the tuners'
 objectives, the paper, the leaderboard) and ``envs.batch.EnvBatch`` (the Gymnasium
 environments, the RL rollouts). One learning iteration of run r:
 
@@ -23,10 +23,12 @@ the batch path runs the plain references instead (NumPy update and noise generat
 scalar trial recursion, the NumPy nearest point); the tests hold the paths together.
 
 Where a piece lives (and where a new one is added): a scheme's law in ``schemes._update_row``
-(and ``schemes.learning_update``, its NumPy reference); a path kind in ``trajectory`` (its
+(and ``schemes.learning_update``, its NumPy reference), its name and parameter format in
+``params``; a path kind in ``trajectory`` (its
 ``nearest``) and, for the fused path, a nearest-point kernel in ``contour`` with its code in
 ``fused._run_outputs``; a plant order needs nothing (the general trial kernel takes any; 4
-states per axis take the vector kernel); a metric in ``metrics`` and ``records.Outputs``.
+states per axis take the vector kernel); a metric in ``metrics`` and ``records.Outputs`` (under
+the name it keeps to the JSON). The lockstep baseline is a law of its own (``BaselineLaw``).
 """
 
 from __future__ import annotations

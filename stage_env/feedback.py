@@ -31,9 +31,9 @@ class PIController:
     Parameters
     ----------
     kp : float
-        Proportional gain [V/um] (default 1.0, SPEC section 6).
+        Proportional gain [V/um] (default 1.0, the paper's stage).
     ki : float
-        Integral gain [V/(um s)] (default 6000, SPEC section 6).
+        Integral gain [V/(um s)] (default 6000, the paper's stage).
     form : str
         Discretisation of the integrator: ``"backward"`` (default), ``"forward"`` or
         ``"tustin"``.

@@ -48,7 +48,7 @@ def _check(name: str, v: Any) -> float:
 
 @dataclass(frozen=True)
 class GainSet:
-    """Learning gains of the ILC / CCILC update (SPEC section 3).
+    """Learning gains of the ILC / CCILC update (paper Eqs. 7, 8, 10).
 
     Parameters
     ----------

@@ -34,9 +34,9 @@ import numpy as np
 from .atomic import atomic_write, atomic_write_json
 from .contour import contour_error
 from .gains import GainSet
+from .model import Model
 from .params import check_scheme
 from .schemes import learning_update
-from .simulate import Simulator
 from .tasks import Task
 from .trajectory import read_xy_csv
 
@@ -67,7 +67,8 @@ class LearningState:
         check_scheme(self.scheme)
         if self.scheme == "pi":
             raise ValueError("scheme 'pi' does not learn")
-        self.sim = Simulator(self.task)
+        #: what the update reads of the task (its model; a real stage is not simulated)
+        self.model = Model.of(self.task)
 
     # --- files --------------------------------------------------------------------------------
     @property
@@ -114,9 +115,9 @@ class LearningState:
         self.folder.mkdir(parents=True, exist_ok=True)
         doc = {"format": FORMAT, "version": VERSION, "task": self.task.name,
                "task_digest": task_digest(self.task), "scheme": self.scheme,
-               "gains": self.gains.to_dict(), "iteration": 0, "samples": self.sim.n,
+               "gains": self.gains.to_dict(), "iteration": 0, "samples": self.model.n,
                "last_trial": None, "history": []}
-        self._commit(doc, np.zeros((2, self.sim.n)))
+        self._commit(doc, np.zeros((2, self.model.n)))
         return doc
 
     def apply(self, trial_csv: str | Path) -> dict:
@@ -130,16 +131,16 @@ class LearningState:
         if digest == doc["last_trial"]:  # the same trial again (a rerun after a kill)
             self.write_next_input(doc)
             return doc
-        measured = read_trial(trial_csv, self.sim.n + 1)
+        measured = read_trial(trial_csv, self.model.n + 1)
         u = self.input(doc)
-        e = self.sim.reference - measured
-        ce = contour_error(self.sim.path, measured[None])
+        e = self.model.reference - measured
+        ce = contour_error(self.model.path, measured[None])
         u_next = learning_update(self.scheme, self.gains, u[None], e[None], ce.eps,
-                                 ce.direction, fast=self.sim.fast, fs_hz=self.sim.fs_hz,
-                                 period=self.sim.q_period)[0]
+                                 ce.direction, fast=True, fs_hz=self.model.fs_hz,
+                                 period=self.model.q_period)[0]
         if not np.all(np.isfinite(u_next)):
             raise ValueError("the update gave non-finite inputs; the state is left as it was")
-        m = self.sim.measure
+        m = self.model.measure
         doc["history"].append({
             "iteration": doc["iteration"],
             "contour_rms_measured_um": float(np.sqrt(np.mean(ce.eps[0, m] ** 2))),

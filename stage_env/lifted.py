@@ -1,4 +1,4 @@
-"""The lifted system and the convergence numbers of a scheme with a gain set (SPEC section 4).
+"""The lifted system and the convergence numbers of a scheme with a gain set (paper section III.C).
 
 Lifted per axis (Eq. 12): ``R = P U + d`` with P the lower-triangular Toeplitz matrix of the
 Markov parameters p_1 ... p_N of the *nominal* closed-loop process sensitivity G / (1 + C G)

@@ -1,6 +1,6 @@
 """Axis models of the flexure stage: nominal identified models and the simulated truth plant.
 
-Each axis obeys (SPEC section 1, paper Eqs. 2-4)::
+Each axis obeys (paper Eqs. 2-4)::
 
     x'' + theta2 x' + theta1 x = theta0 u        (u in V, x in um)
 
@@ -16,7 +16,7 @@ from dataclasses import dataclass, field, replace
 import numpy as np
 from scipy import signal
 
-#: Sample rate of the controller and the simulator [Hz] (SPEC section 1, [assumed]: the
+#: Sample rate of the controller and the simulator [Hz] ([assumed]: the
 #: identification rate of the paper).
 FS_HZ: float = 20_000.0
 
@@ -117,7 +117,7 @@ class LinearAxisModel:
 
 #: Y axis, paper Eq. (4).
 NOMINAL_Y = AxisModel(theta0=1.937e6, theta1=1.296e7, theta2=1.254e4)
-#: X axis: theta0, theta2 from paper Eq. (3); theta1 = 1.034e7 [assumed] (SPEC section 1): the
+#: X axis: theta0, theta2 from paper Eq. (3); theta1 = 1.034e7 [assumed]: the
 #: same DC gain as Y (0.1495 um/V) to the table's four digits, the stage being symmetric.
 NOMINAL_X = AxisModel(theta0=1.546e6, theta1=1.034e7, theta2=9.463e3)
 

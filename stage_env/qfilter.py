@@ -1,5 +1,5 @@
 """The learning laws' Q filter: a zero-phase Butterworth low-pass run forward and backward over a
-finite trial, and the extension of the trial at its two ends (SPEC section 3).
+finite trial, and the extension of the trial at its two ends (README, Model and assumptions).
 
 The extension (``ends = (left, right, period)``, ``q_ends``)
 -------------------------------------------------------------

@@ -1,4 +1,5 @@
-"""The four control schemes of the paper and their learning laws (SPEC section 3).
+"""The four control schemes of the paper and their learning laws (paper Eqs. 5-10;
+README, Model and assumptions).
 
 - ``pi``: PI feedback alone (no learned input).
 - ``ilc``: ``u_{i+1} = Q(u_i + L_e e_i)`` (Eq. 5).
@@ -79,7 +80,7 @@ def learning_response(w_rad: np.ndarray, kp: float, kd: float, ki: float = 0.0,
 
 
 def _update_row(scheme, g, u, e, eps, direction, ts, out):
-    """SPEC Eqs. 5, 8, 10 for one run before Q: ``out (2, N)`` from ``u (2, N)``, ``e (2, N+1)``,
+    """Paper Eqs. 5, 8, 10 for one run before Q: ``out (2, N)`` from ``u (2, N)``, ``e (2, N+1)``,
     ``eps (N+1)``, ``direction (2, N+1)`` and the gain row ``g`` (``params.GAIN_COLUMNS``; 9
     entries: no integral term); ``scheme``: 0 ``ilc``, 1 ``ilc+ccilc``, 2 ``ilc+nlccilc``. The operations of
     ``learning_update`` (and ``EnvBatch._update``), in their order, so the same numbers
@@ -174,7 +175,7 @@ def learning_update(
     fs_hz: float = FS_HZ,
     period: float = 0.0,
 ) -> np.ndarray:
-    """The next trial's learned input (SPEC Eqs. 5, 7, 8, 10).
+    """The next trial's learned input (paper Eqs. 5, 7, 8, 10).
 
     Parameters
     ----------

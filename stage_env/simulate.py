@@ -5,7 +5,7 @@ voltage that keeps it there), runs ``periods`` periods with PI feedback plus the
 feedforward at the plant input, and records the true position, the measured position (true plus
 gauge noise) and the actuator voltage. Samples k = 0 ... N of position, k = 0 ... N - 1 of input.
 Metrics use the last ``measure_periods`` periods, samples N - n ... N - 1 (whole periods of
-the reference, the convention of SPEC section 6's known answers).
+the reference, the convention of the known answers in the README's Model and assumptions).
 
 ``Simulator`` holds a task's plant (``records.Plant``), path and window and simulates trials
 (``trial.run_trials``); ``LearningRun`` and ``learning_run`` are views of the learning engine

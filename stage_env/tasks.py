@@ -12,7 +12,7 @@ A task is written as TOML (see ``stage_env/task_specs/*.toml`` for the named tas
     measure_periods = 1     # steady-state periods at the end of the trial used for metrics
 
     [nominal]
-    preset = "paper"        # the identified models of SPEC section 1, or one table per axis:
+    preset = "paper"        # the paper's identified models (README), or one table per axis:
     # [nominal.x]           # x'' + theta2 x' + theta1 x = theta0 u (u in V, x in um)
     # theta0 = 1.5e6        # [um / (V s^2)]
     # theta1 = 1.0e7        # [1 / s^2]

@@ -83,7 +83,7 @@ def _padded(io, lo):
 
 def _trial_general_loop(plant, ref, io):
     """The closed-loop recursion for any state size, written scalar-wise: the plain reference
-    (SPEC section 2, sample by sample) and, compiled, the general path.
+    (sample by sample) and, compiled, the general path.
 
     Per sample k and axis: position ``p = cpl (C_x x_x, C_y x_y)``; PI on the measured error
     ``e = r - (p + noise)``; input ``u = PI + uff``, saturated at ``ulim``; Bouc-Wen hysteresis;

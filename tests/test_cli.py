@@ -1,6 +1,7 @@
 import json
 import subprocess
 import sys
+from pathlib import Path
 
 import pytest
 
@@ -201,3 +202,37 @@ def test_tune_alike_reuses_a_generated_copy_made_by_the_same_code(tmp_path, monk
     with pytest.raises(AssertionError, match="tuned although"):
         paper.tune_alike(tmp_path / "other", "random", 201)
     monkeypatch.setattr(tuning, "get_tuner", real)
+
+
+def test_the_code_digest_covers_every_module_the_tuned_sets_run():
+    """A tuned set is reused only for the same code: every project module that the paper's
+    tuners and runs import must be one ``benchmarks.paper.code_digest`` reads."""
+    import benchmarks.paper as paper
+
+    code = ("import sys, tuning, tuning.cvxpy_tuner, tuning.casadi_tuner, tuning.random_search, "
+            "tuning.blackbox, stage_env.runs, stage_env.lifted; "
+            "print('\\n'.join(m.__file__ for m in list(sys.modules.values()) "
+            "if getattr(m, '__file__', None)))")
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True)
+    root = Path(paper.__file__).resolve().parents[1]
+    used = {Path(f).resolve().relative_to(root).as_posix() for f in out.stdout.split()
+            if Path(f).resolve().is_relative_to(root)}
+    read = {f.relative_to(root).as_posix() for f in paper.code_files()}
+    assert {u for u in used if u.startswith(("stage_env/", "tuning/"))} <= read
+    assert "stage_env/engine.py" in used and "tuning/cvxpy_tuner.py" in used
+    # a docstring is not code; a module off the tuners' path is not read
+    assert "stage_env/cli.py" not in read and "stage_env/envs/batch.py" not in read
+
+
+def test_the_code_digest_reads_code_not_docstrings(tmp_path):
+    import ast
+
+    import benchmarks.paper as paper
+
+    a, b, c = tmp_path / "a.py", tmp_path / "b.py", tmp_path / "c.py"
+    a.write_text('"""One."""\n\ndef f(x):\n    """Doc."""\n    return x + 1  # note\n')
+    b.write_text('"""Two."""\n\ndef f(x):\n    """Other doc."""\n    return x + 1\n')
+    c.write_text('def f(x):\n    return x + 2\n')
+    text = [paper._code_text(f) for f in (a, b, c)]
+    assert text[0] == text[1] != text[2] and "Doc" not in text[0]
+    assert ast.parse(a.read_text())  # the file itself is untouched

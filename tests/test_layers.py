@@ -139,7 +139,8 @@ def test_no_modules_import_each_other_in_a_loop():
 
 
 #: the modules that analyse a task's model (design, lifted analysis, norm-optimal laws, tuners)
-ANALYSES = ("stage_env.design", "stage_env.lifted", "stage_env.noilc", "stage_env.model")
+ANALYSES = ("stage_env.design", "stage_env.lifted", "stage_env.noilc", "stage_env.model",
+            "stage_env.learn")
 
 
 def _model_fields() -> set[str]:
