@@ -58,7 +58,8 @@ Search box
 ----------
 The tuners search the action box and, for the PD-type schemes, one more coordinate: the
 integral gain ``ki`` (both axes) as a multiple of the feedback's ki on ``KI_SCALE``
-(``search_to_gains``, ``gains_to_search``).
+(``search_to_params``, ``params_to_search``; ``tuning.base.search_to_gains`` and
+``gains_to_search`` supply a task's values).
 """
 
 from __future__ import annotations
