@@ -183,13 +183,14 @@ class LearningEngine:
         self.R = R = int(num_runs)
         n = sim.n
         self.path, self.band_weights = _path_record(sim, bands_hz)
+        #: the baseline's law, the second law of the engine's records
+        self.base = BaselineLaw.of(baseline_scheme, baseline, sim, R)
         #: whether a step is one fused compiled call (``fused.fused_step``; circles and squares,
         #: exact contour, PD-type laws); else the batch path over the pieces (compiled or not, as
         #: ``sim.fast`` says)
         self.fused = (bool(sim.fast) and HAVE_FUSED and self.path.kind >= 0 and contour == "exact"
-                     and not self.norm_optimal and not (baseline is not None
-                                                         and baseline_scheme in NORM_OPTIMAL))
-        if self.norm_optimal or (baseline is not None and baseline_scheme in NORM_OPTIMAL):
+                      and not self.norm_optimal and self.base.weights is None)
+        if self.norm_optimal or self.base.weights is not None:
             self._processes = nominal_processes(sim.model)
         self.paired = baseline is not None
         rb = R if self.paired else 0
@@ -206,8 +207,6 @@ class LearningEngine:
         self._all = np.arange(R)
         trials_per_run = 2 if self.paired else 1
         self._held = Outputs.empty(trials_per_run * R, R, self.band_weights.shape[1])
-        #: the baseline's law, the second law of the engine's records
-        self.base = BaselineLaw.of(baseline_scheme, baseline, sim, R)
         self._learning = False  # whether the last step was a learning iteration (not PI-only)
         self._weights: list[NormOptimalWeights] | None = None
 

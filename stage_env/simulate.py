@@ -358,6 +358,7 @@ class LearningRun:
             score=task.score,
         )
 
+
 def noise_floor(sim: Simulator | Task | str, horizon: int = 20000) -> float:
     """RMS true contour error that measurement noise and disturbance alone produce [um].
 

@@ -7,7 +7,7 @@ record says how it was obtained. Methods: ``default``, ``random``, ``cvxpy``, ``
 
 from __future__ import annotations
 
-from tuning.base import Tuner, UncertifiedError, certify, nominal_task
+from .base import Tuner, UncertifiedError, certify, nominal_task
 
 #: method name -> "module:Class" (imported on use, so that optional dependencies stay optional)
 METHODS = {

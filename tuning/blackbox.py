@@ -13,7 +13,8 @@ from stage_env.design import default_params
 from stage_env.gains import GainSet
 from stage_env.params import search_dim
 from stage_env.simulate import Simulator
-from tuning.base import (
+
+from .base import (
     Budget,
     BudgetExhausted,
     Objective,
@@ -22,7 +23,6 @@ from tuning.base import (
     gains_to_search,
     search_to_gains,
 )
-
 from .random_search import TUNING_SEED_BASE
 
 #: trials of the study (scored or not) per scored candidate the budget allows, at most: TPE

@@ -59,8 +59,8 @@ from stage_env.model import Model
 from stage_env.params import ACTION_SCALES, KI_SCALE, search_dim
 from stage_env.qfilter import Q_MAX_NYQUIST_FRACTION, ZeroPhaseLowpass
 from stage_env.simulate import Simulator
-from tuning.base import Budget, BudgetExhausted, Objective, Tuner, best_certified, gains_to_search
 
+from .base import Budget, BudgetExhausted, Objective, Tuner, best_certified, gains_to_search
 from .cvxpy_tuner import CvxpyTuner
 from .random_search import TUNING_SEED_BASE
 

@@ -63,8 +63,8 @@ from stage_env.gains import GainSet
 from stage_env.model import Model
 from stage_env.params import KI_SCALE
 from stage_env.simulate import Simulator
-from tuning.base import Budget, BudgetExhausted, Objective, Tuner, best_certified
 
+from .base import Budget, BudgetExhausted, Objective, Tuner, best_certified
 from .random_search import TUNING_SEED_BASE
 
 #: upper bounds of the gains: the environments' action ranges for the PD gains [V/um], and the

@@ -5,7 +5,8 @@ from __future__ import annotations
 from stage_env.design import default_params
 from stage_env.gains import GainSet
 from stage_env.simulate import Simulator
-from tuning.base import Budget, Tuner
+
+from .base import Budget, Tuner
 
 
 class DefaultTuner(Tuner):

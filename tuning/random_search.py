@@ -8,7 +8,8 @@ from stage_env.design import default_params
 from stage_env.gains import GainSet
 from stage_env.params import search_dim
 from stage_env.simulate import Simulator
-from tuning.base import Budget, BudgetExhausted, Objective, Tuner, best_certified, search_to_gains
+
+from .base import Budget, BudgetExhausted, Objective, Tuner, best_certified, search_to_gains
 
 #: Seeds of the tuners' own evaluation runs start here (the leaderboard evaluates on seeds
 #: below it, which no tuner sees).

@@ -35,8 +35,8 @@ from stage_env.atomic import atomic_write, atomic_write_json
 from stage_env.design import default_params
 from stage_env.params import params_to_action
 from stage_env.tasks import Task, load_task
-from tuning.base import nominal_task
 
+from ..base import nominal_task
 from ..random_search import TUNING_SEED_BASE
 from .config import RLConfig, load_config
 

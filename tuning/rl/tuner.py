@@ -24,8 +24,8 @@ from stage_env.design import default_params
 from stage_env.gains import GainSet
 from stage_env.params import ACTION_NAMES, action_dim
 from stage_env.simulate import Simulator
-from tuning.base import Budget, Tuner, UncertifiedError, certify
 
+from ..base import Budget, Tuner, UncertifiedError, certify
 from ..random_search import TUNING_SEED_BASE
 from .config import load_config
 from .policy import FORMAT, FORMAT_VERSION, load_policy, rollout, sha256
