@@ -19,7 +19,9 @@ table:
    axis, where dense needs minutes);
 6. one ``noilc`` and one ``ccnoilc`` update (``stage_env.noilc``, the designed weights) on
    ``circle-200hz``, ``noilc`` against the dense solve with its Cholesky factor precomputed, on
-   ``circle-5hz`` and on a 1 s trial (20000 samples per axis).
+   ``circle-5hz`` and on a 1 s trial (20000 samples per axis);
+7. the cost per sample of one learning iteration on a Lissajous figure and a sampled path
+   (polylines: the compiled nearest point on their segments' grid) against ``circle-5hz``'s.
 
 Each figure is the median of ``repeats`` timings (default 7) after one warm-up call.
 """
@@ -149,16 +151,62 @@ def _noilc_rows(task, repeats: int, dense: bool = False) -> list[tuple[str, ...]
              f"{t_cc * 1e3:.2f} ms (two-sweep Riccati)", "", "", "")]
 
 
+def path_rows(repeats: int) -> list[tuple[str, ...]]:
+    """Item 7: the cost per sample of one learning iteration (``ilc+nlccilc``, 1 run, each
+    task's designed default gains, the mean of 20 steps after the first) on a 50/40 Hz
+    Lissajous figure (3 periods of 2000 samples) and a sampled path of 1000 points (a rounded
+    triangle, 3 periods), against ``circle-5hz`` (8000 samples): the polylines' compiled nearest
+    point against the circle's closed form. (A point's search costs more the further it is from
+    the path: with gains that learn less, the same steps cost up to twice as much.)"""
+    import tempfile
+    from pathlib import Path
+
+    from stage_env.tasks import load_task, task_from_dict
+
+    th = np.linspace(0.0, 2 * np.pi, 1000, endpoint=False)
+    r = 4.0 + 0.8 * np.cos(3 * th)
+    tasks = {"circle-5hz": load_task("circle-5hz")}
+    with tempfile.TemporaryDirectory() as d:
+        csv = Path(d) / "triangle.csv"
+        csv.write_text("x_um,y_um\n" + "".join(f"{float(x)!r},{float(y)!r}\n"
+                                               for x, y in zip(r * np.cos(th), r * np.sin(th), strict=True)))
+        tasks["a sampled path of 1000 points"] = task_from_dict(
+            {"trajectory": {"kind": "samples", "file": str(csv), "periods": 3}})
+    tasks["a 50/40 Hz Lissajous figure"] = task_from_dict(
+        {"trajectory": {"kind": "lissajous", "freq_x_hz": 50.0, "freq_y_hz": 40.0, "periods": 3}})
+    per_sample = {}
+    for name, task in tasks.items():
+        sim = Simulator(task)
+        g = default_params(task, "ilc+nlccilc")
+
+        def twenty(sim=sim, g=g):
+            run = LearningRun(sim, "ilc+nlccilc", [0])
+            run.step(g)
+            t0 = time.perf_counter()
+            for _ in range(20):
+                run.step(g)
+            return (time.perf_counter() - t0) / 20
+
+        twenty()
+        per_sample[name] = (statistics.median(twenty() for _ in range(max(3, repeats // 2))), sim.n)
+    base, n_base = per_sample.pop("circle-5hz")
+    return [(f"one learning iteration per sample, {name} ({n} samples a trial)",
+             f"{t / n * 1e6:.3f} us", f"{base / n_base * 1e6:.3f} us (circle-5hz, {n_base} samples)",
+             f"{t / n / (base / n_base):.2f}x", f"{t * 1e3:.2f} ms an iteration")
+            for name, (t, n) in per_sample.items()]
+
+
 def main(argv=None) -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--repeats", type=int, default=7)
     ap.add_argument("--long", action="store_true", help="also time the matrix-free route on circle-5hz")
-    ap.add_argument("--only", choices=("all", "noilc"), default="all",
-                    help="noilc: only the norm-optimal updates (item 6)")
+    ap.add_argument("--only", choices=("all", "noilc", "paths"), default="all",
+                    help="noilc: only the norm-optimal updates (item 6); paths: only the cost per "
+                         "sample on polylines (item 7)")
     args = ap.parse_args(argv)
     r = args.repeats
-    if args.only == "noilc":
-        _print_table(noilc_rows(r), r)
+    if args.only != "all":
+        _print_table(noilc_rows(r) if args.only == "noilc" else path_rows(r), r)
         return
     rows = []
     fast1 = iteration_time(True, 1, r, 200)
@@ -198,6 +246,7 @@ def main(argv=None) -> None:
     rows.append(("rho + norm2 of M, circle-200hz (1000 x 1000)", f"{mfree:.3f} s (matrix-free)",
                  f"{dense:.3f} s (dense LAPACK)", f"{dense / mfree:.1f}x", ""))
     rows += noilc_rows(r)
+    rows += path_rows(r)
     if args.long:
         sim5 = Simulator("circle-5hz")
         g5 = GainSet(**{**default_params(sim5.task, "ilc+nlccilc").to_dict(), "alpha": 0.0})

@@ -33,6 +33,18 @@ def _fail(message: str) -> int:
     return 2
 
 
+def load_noted(name: str):
+    """The task ``name`` (``tasks.load_task``), with what was done to its path's data on the way
+    in (``Trajectory.notes``: repeated points dropped or kept as dwells) printed on stderr, one
+    ``stage-ilc: note: ...`` line each."""
+    from .tasks import load_task
+
+    task = load_task(name)
+    for note in task.trajectory.notes:
+        print(f"stage-ilc: note: {note}", file=sys.stderr)
+    return task
+
+
 def seeds_arg(text: str) -> list[int]:
     try:
         seeds = [int(s) for s in text.split(",") if s.strip() != ""]
@@ -147,9 +159,8 @@ def cmd_evaluate(args) -> int:
     from .runs import learning_run
     from .score import floor_ratio
     from .simulate import Simulator
-    from .tasks import load_task
 
-    task = load_task(args.task)
+    task = load_noted(args.task)
     gains = _gains(args, task, args.scheme)
     sim = Simulator(task)
     h = learning_run(task, args.scheme, gains, args.iterations, args.seeds, sim=sim,
@@ -239,9 +250,8 @@ def _analyze_norm_optimal(args, task, weights) -> int:
 
 def cmd_analyze(args) -> int:
     from .lifted import analyze
-    from .tasks import load_task
 
-    task = load_task(args.task)
+    task = load_noted(args.task)
     gains = _gains(args, task, args.scheme)
     if args.scheme in NORM_OPTIMAL:
         return _analyze_norm_optimal(args, task, gains)
@@ -295,9 +305,8 @@ def cmd_identify(args) -> int:
 
 def cmd_learn(args) -> int:
     from .learn import LearningState
-    from .tasks import load_task
 
-    task = load_task(args.task)
+    task = load_noted(args.task)
     st = LearningState(args.state, task, args.scheme, _gains(args, task, args.scheme))
     doc = st.init() if args.init else st.apply(args.trial)
     last = doc["history"][-1] if doc["history"] else None

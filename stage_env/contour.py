@@ -15,7 +15,8 @@ import numba
 import numpy as np
 
 from .lanes import load8_at, neg8, select_ge8, select_gt8, splat8, sqrt8, store8_at
-from .trajectory import Circle, Square, Trajectory
+from .records import Segments
+from .trajectory import Circle, Polyline, Square, Trajectory
 
 
 @dataclass(frozen=True)
@@ -42,12 +43,13 @@ def contour_error(path: Trajectory, points: np.ndarray, fast: bool = True) -> Co
 
     The nearest point is searched on the whole path (not near the reference sample), vectorised
     over all points. For circles and squares a compiled kernel evaluates the closed-form nearest
-    point (``fast=False``: the NumPy path through ``path.nearest``, which it equals).
+    point, and for polylines (Lissajous figures, sampled paths) a compiled search of the
+    segments' grid (``fast=False``: the NumPy path through ``path.nearest``, which they equal).
     """
     pts = np.asarray(points, dtype=float)
     if pts.ndim < 2 or pts.shape[-2] != 2:
         raise ValueError(f"points must have shape (..., 2, n), got {pts.shape}")
-    if isinstance(path, Circle | Square) and fast:
+    if isinstance(path, Circle | Square | Polyline) and fast:
         flat = np.ascontiguousarray(pts.reshape(-1, 2, pts.shape[-1]))
         eps = np.empty((flat.shape[0], flat.shape[2]))
         direction = np.empty_like(flat)
@@ -55,6 +57,8 @@ def contour_error(path: Trajectory, points: np.ndarray, fast: bool = True) -> Co
         if isinstance(path, Circle):
             circle_kernel(path.center_um[0], path.center_um[1], path.radius_um, flat, eps,
                            direction, nearest)
+        elif isinstance(path, Polyline):
+            polyline_kernel(path.segments, flat, eps, direction, nearest)
         else:
             square_kernel(path.center_um[0], path.center_um[1], path.side_um / 2, flat, eps,
                            direction, nearest)
@@ -215,7 +219,135 @@ def _square_loop(cx, cy, h, pts, out_eps, out_dir, out_near):
                       r, k)
 
 
+def _segment_d2(g: Segments, i, px, py):
+    """Squared distance from ``(px, py)`` to segment ``i`` of ``g``, and the segment's
+    parameter ``t`` in [0, 1] of the nearest point (``Polyline.nearest``'s arithmetic)."""
+    ax = g.vertex[i, 0]
+    ay = g.vertex[i, 1]
+    sx = g.step[i, 0]
+    sy = g.step[i, 1]
+    t = ((px - ax) * sx + (py - ay) * sy) * g.inv_len2[i]
+    t = min(max(t, 0.0), 1.0)
+    dx = px - (ax + t * sx)
+    dy = py - (ay + t * sy)
+    return dx * dx + dy * dy, t
+
+
+def _scan_run(g: Segments, j, px, py, bi, best):
+    """The best ``(segment, squared distance)`` after run ``j`` of ``g``, from ``(bi, best)``
+    (ties: the lowest index); a run whose box is further than ``best`` is passed over."""
+    b = g.run_box[j]
+    dx = max(b[0] - px, 0.0, px - b[2])
+    dy = max(b[1] - py, 0.0, py - b[3])
+    if dx * dx + dy * dy > best:
+        return bi, best
+    first = j * g.run
+    for i in range(first, min(first + g.run, g.vertex.shape[0])):
+        d2, _ = _segment_d2_c(g, i, px, py)
+        if d2 < best or (d2 == best and i < bi):
+            best = d2
+            bi = i
+    return bi, best
+
+
+def _scan_cell(g: Segments, c, px, py, bi, best):
+    """``_scan_run`` over the runs listed in grid cell ``c``."""
+    for q in range(g.grid_start[c], g.grid_start[c + 1]):
+        bi, best = _scan_run_c(g, g.grid_runs[q], px, py, bi, best)
+    return bi, best
+
+
+def _nearest_segment(g: Segments, px, py):
+    """The segment of ``g`` nearest to the finite point ``(px, py)`` (ties: the lowest index).
+
+    The grid's cells are searched ring by ring around the point's cell (the runs of segments
+    they list, each passed over where its box is further than the best so far) until the best
+    squared distance is below that to every cell not searched yet, which proves it; a point
+    further from the grid than the grid's size scans every run."""
+    best = np.inf
+    bi = 0
+    nx = g.grid_nx
+    ny = g.grid_ny
+    fx = (px - g.grid_x0) / g.grid_cell
+    fy = (py - g.grid_y0) / g.grid_cell
+    if not (-nx <= fx <= 2 * nx and -ny <= fy <= 2 * ny):
+        for j in range(g.run_box.shape[0]):
+            bi, best = _scan_run_c(g, j, px, py, bi, best)
+        return bi
+    ix = int(np.floor(fx))
+    iy = int(np.floor(fy))
+    r = max(0, -ix, ix - (nx - 1), -iy, iy - (ny - 1))  # the first ring that meets the grid
+    while True:
+        if r == 0:
+            bi, best = _scan_cell_c(g, iy * nx + ix, px, py, bi, best)
+        else:
+            for jy in range(max(iy - r, 0), min(iy + r, ny - 1) + 1):
+                step = 1 if jy == iy - r or jy == iy + r else 2 * r
+                for jx in range(ix - r, ix + r + 1, step):
+                    if 0 <= jx < nx:
+                        bi, best = _scan_cell_c(g, jy * nx + jx, px, py, bi, best)
+        left = ix - r <= 0
+        right = ix + r >= nx - 1
+        low = iy - r <= 0
+        high = iy + r >= ny - 1
+        if left and right and low and high:
+            return bi
+        bound = np.inf  # the distance to the nearest cell not searched yet
+        if not left:
+            bound = min(bound, px - (g.grid_x0 + (ix - r) * g.grid_cell))
+        if not right:
+            bound = min(bound, g.grid_x0 + (ix + r + 1) * g.grid_cell - px)
+        if not low:
+            bound = min(bound, py - (g.grid_y0 + (iy - r) * g.grid_cell))
+        if not high:
+            bound = min(bound, g.grid_y0 + (iy + r + 1) * g.grid_cell - py)
+        if best < bound * bound:
+            return bi
+        r += 1
+
+
+def _polyline_loop(g, pts, out_eps, out_dir, out_near):
+    """The polyline's exact contour error of ``pts (M, 2, n)``, point by point: the nearest
+    segment (``_nearest_segment``), then ``Polyline.nearest``'s point and normal; a point that
+    is not finite gets NaN."""
+    m = g.vertex.shape[0]
+    for r in range(pts.shape[0]):
+        for k in range(pts.shape[2]):
+            px = pts[r, 0, k]
+            py = pts[r, 1, k]
+            if not (np.isfinite(px) and np.isfinite(py)):
+                out_eps[r, k] = np.nan
+                for a in range(2):
+                    out_dir[r, a, k] = np.nan
+                    out_near[r, a, k] = np.nan
+                continue
+            i = _nearest_segment_c(g, px, py)
+            _, t = _segment_d2_c(g, i, px, py)
+            tx = g.tangent[i, 0]
+            ty = g.tangent[i, 1]
+            if t <= 0.0:
+                tx += g.tangent[(i - 1) % m, 0]
+                ty += g.tangent[(i - 1) % m, 1]
+            if t >= 1.0:
+                tx += g.tangent[(i + 1) % m, 0]
+                ty += g.tangent[(i + 1) % m, 1]
+            size = np.sqrt(tx * tx + ty * ty)
+            if size < 1e-9:  # the path turns back on itself: the segment's own tangent
+                tx = g.tangent[i, 0]
+                ty = g.tangent[i, 1]
+                size = 1.0
+            tx /= size
+            ty /= size
+            q = (g.vertex[i, 0] + t * g.step[i, 0], g.vertex[i, 1] + t * g.step[i, 1])
+            _finish_c((px, py), q, (-ty, tx), (out_eps, out_dir, out_near), r, k)
+
+
 _finish_c = numba.njit(cache=True, inline="always")(_finish)
+_segment_d2_c = numba.njit(cache=True, inline="always")(_segment_d2)
+_scan_run_c = numba.njit(cache=True, inline="always")(_scan_run)
+_scan_cell_c = numba.njit(cache=True, inline="always")(_scan_cell)
+_nearest_segment_c = numba.njit(cache=True, inline="always")(_nearest_segment)
+polyline_kernel = numba.njit(cache=True, nogil=True)(_polyline_loop)
 _isclose_c = numba.njit(cache=True, inline="always")(_isclose)
 _circle_point_c = numba.njit(cache=True, inline="always")(_circle_point)
 circle_kernel = numba.njit(cache=True, nogil=True)(_circle_loop)

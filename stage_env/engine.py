@@ -16,8 +16,8 @@ environments, the RL rollouts). One learning iteration of run r:
 5. divergence: a run whose worst tracking error or voltage passes the limits is frozen, its
    learned input zero, its metrics those of the trial it diverged in.
 
-Two paths give these numbers: the fused compiled step (``fused.fused_step``: circles and
-squares, the exact contour error; one call per step, the runs over threads) and the batch path
+Two paths give these numbers: the fused compiled step (``fused.fused_step``: every path, the
+exact contour error; one call per step, the runs over threads) and the batch path
 (any path and contour estimate: the same pieces, batch by batch). With ``Simulator(fast=False)``
 the batch path runs the plain references instead (NumPy update and noise generators, the
 scalar trial recursion, the NumPy nearest point); the tests hold the paths together.
@@ -42,6 +42,7 @@ from .contour import contour_error, linear_contour_error
 from .fused import (
     HAVE_FUSED,
     PATH_CIRCLE,
+    PATH_POLYLINE,
     PATH_SQUARE,
     fused_step,
     group_q_kernel,
@@ -53,10 +54,10 @@ from .metrics import band_tables, metrics_rows
 from .noilc import nominal_processes, norm_optimal_update
 from .params import GAIN_ROW, NORM_OPTIMAL, Q_CUTOFF_HZ, SCHEME_CODES, array_to_gains, check_scheme, gain_row
 from .qfilter import check_cutoffs, q_filter
-from .records import Batch, Laws, Noise, Outputs, Path, State, TrialIO
+from .records import Batch, Laws, Noise, Outputs, Path, State, TrialIO, no_segments
 from .schemes import learning_update
 from .seeding import NoiseStream, pcg64_spawn_array
-from .trajectory import Circle, Square
+from .trajectory import Circle, Polyline, Square
 from .trial import run_trials
 
 CONTOURS = ("exact", "linear")
@@ -65,18 +66,21 @@ BASELINE_SCHEMES = ("ilc", *NORM_OPTIMAL)
 
 
 def _path_record(sim, bands_hz) -> tuple[Path, np.ndarray]:
-    """The engine's ``records.Path`` of ``sim``'s path and window (kind -1: no compiled
-    nearest-point kernel), and the band weights of ``bands_hz`` over the window."""
+    """The engine's ``records.Path`` of ``sim``'s path and window (kind -1: a path kind without
+    a compiled nearest-point kernel), and the band weights of ``bands_hz`` over the window."""
     lo, hi = sim.measure.start, sim.measure.stop
     weights, dft, bins = band_tables(hi - lo, sim.fs_hz, bands_hz)
     path = sim.path
+    segs = no_segments()
     if isinstance(path, Circle):
         geo = (PATH_CIRCLE, float(path.center_um[0]), float(path.center_um[1]), float(path.radius_um))
     elif isinstance(path, Square):
         geo = (PATH_SQUARE, float(path.center_um[0]), float(path.center_um[1]), path.side_um / 2)
+    elif isinstance(path, Polyline):
+        geo, segs = (PATH_POLYLINE, 0.0, 0.0, 0.0), path.segments
     else:
         geo = (-1, 0.0, 0.0, 0.0)
-    return Path(sim.reference, *geo, lo, hi, dft, bins), weights
+    return Path(sim.reference, *geo, *segs, lo, hi, dft, bins), weights
 
 
 def placeholder_gains(fs_hz: float) -> GainSet:
@@ -185,7 +189,7 @@ class LearningEngine:
         self.path, self.band_weights = _path_record(sim, bands_hz)
         #: the baseline's law, the second law of the engine's records
         self.base = BaselineLaw.of(baseline_scheme, baseline, sim, R)
-        #: whether a step is one fused compiled call (``fused.fused_step``; circles and squares,
+        #: whether a step is one fused compiled call (``fused.fused_step``; every path kind,
         #: exact contour, PD-type laws); else the batch path over the pieces (compiled or not, as
         #: ``sim.fast`` says)
         self.fused = (bool(sim.fast) and HAVE_FUSED and self.path.kind >= 0 and contour == "exact"

@@ -18,8 +18,8 @@ baselines, or 8 runs. Threads claim groups one at a time from both ends of the b
 results are dropped (eight lanes cost what two scalar trials cost). The tests hold this path to
 the batch path.
 
-Path kinds: ``PATH_CIRCLE`` and ``PATH_SQUARE`` have a compiled nearest-point kernel; an engine
-on another path takes the batch path (the nearest point by ``Trajectory.nearest``).
+Path kinds: ``PATH_CIRCLE``, ``PATH_SQUARE`` and ``PATH_POLYLINE`` (Lissajous figures, sampled
+paths), each with its compiled nearest-point kernel in ``contour``.
 """
 
 from __future__ import annotations
@@ -27,7 +27,7 @@ from __future__ import annotations
 import numba
 import numpy as np
 
-from .contour import circle_kernel, circle_lanes_kernel, square_kernel
+from .contour import circle_kernel, circle_lanes_kernel, polyline_kernel, square_kernel
 from .lanes import column8, fetch_add, load8, select_ge8, splat8, store_column8
 from .metrics import (
     DIVERGENCE_LIMIT_UM,
@@ -43,9 +43,11 @@ from .schemes import update_row
 from .seeding import HAVE_PCG64_KERNEL, pcg64_standard_normal
 from .trial import LANE_TRIALS, trial_general_kernel, trial_lanes_kernel
 
-#: Path kinds the fused kernel knows.
+#: Path kinds the fused kernel knows (every path of ``trajectory``: Lissajous figures and
+#: sampled paths are polylines).
 PATH_CIRCLE = 0
 PATH_SQUARE = 1
+PATH_POLYLINE = 2
 #: Batches of at least this many runs are spread over threads.
 PARALLEL_MIN_RUNS = 4
 #: The 8-lane Q filter runs all 16 rows of a group, real or not, at the cost of about 5-6 rows
@@ -254,6 +256,9 @@ def _run_outputs(j, path, laws, state, batch, io, nz, out):
         circle_kernel(path.cx, path.cy, path.size, meas, eps_m, dir_m, near[:1])
         circle_lanes_kernel(path.cx, path.cy, path.size, y[:, :, lo:hi], eps_w, dir_w,
                         near[:, :, :width])
+    elif path.kind == PATH_POLYLINE:
+        polyline_kernel(path, meas, eps_m, dir_m, near[:1])
+        polyline_kernel(path, y[:, :, lo:hi], eps_w, dir_w, near[:, :, :width])
     else:
         square_kernel(path.cx, path.cy, path.size, meas, eps_m, dir_m, near[:1])
         square_kernel(path.cx, path.cy, path.size, y[:, :, lo:hi], eps_w, dir_w, near[:, :, :width])

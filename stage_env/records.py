@@ -53,13 +53,51 @@ class TrialIO(NamedTuple):
     saturated: np.ndarray
 
 
+class Segments(NamedTuple):
+    """A closed polyline's segments, in runs of a few, and the grid that finds the nearest one.
+
+    Segment i runs from ``vertex[i]`` along ``step[i]`` to vertex i + 1 (cyclically) [um]
+    (``(m, 2)`` each); ``inv_len2 (m,)``: ``1 / |step_i|^2``; ``tangent (m, 2)``: unit tangents.
+    Run j holds the segments ``j * run ... (j + 1) * run - 1`` (those below m) within the box
+    ``run_box[j]`` (x min, y min, x max, y max). The grid: cells of side ``grid_cell`` [um] from
+    the corner ``(grid_x0, grid_y0)``, ``grid_nx`` by ``grid_ny``; cell ``iy * grid_nx + ix``
+    lists the runs whose box meets it, in ascending order, as ``grid_runs[grid_start[c]:
+    grid_start[c + 1]]``. A path without segments (a circle, a square) has ``m = 0`` and one
+    empty cell. ``Path`` carries the same fields under the same names (a parallel kernel takes
+    no record inside a record), so ``contour.polyline_kernel`` reads either.
+    """
+
+    vertex: np.ndarray
+    step: np.ndarray
+    inv_len2: np.ndarray
+    tangent: np.ndarray
+    run: int
+    run_box: np.ndarray
+    grid_x0: float
+    grid_y0: float
+    grid_cell: float
+    grid_nx: int
+    grid_ny: int
+    grid_start: np.ndarray
+    grid_runs: np.ndarray
+
+
+def no_segments() -> Segments:
+    """The ``Segments`` of a path that has none (typed like a polyline's, for the kernels)."""
+    empty = np.zeros((0, 2))
+    return Segments(empty, empty, np.zeros(0), empty, 1, np.zeros((0, 4)), 0.0, 0.0, 1.0, 1, 1,
+                    np.zeros(2, dtype=np.int64), np.zeros(0, dtype=np.int64))
+
+
 class Path(NamedTuple):
     """The reference and what the compiled contour error and metrics need of the path.
 
-    ``ref (2, N + 1)`` [um]; ``kind``: ``PATH_CIRCLE`` or ``PATH_SQUARE`` (``fused``);
-    ``cx, cy`` its centre, ``size`` its radius or half side [um]; ``lo, hi``: the measurement
-    window (samples ``lo ... hi - 1``); ``dft (2, (W - 1) // 2, nbins)`` and ``bins (2, nbins)``:
-    the band-feature tables (``metrics.band_tables``; no bins: no band features).
+    ``ref (2, N + 1)`` [um]; ``kind``: ``PATH_CIRCLE``, ``PATH_SQUARE`` or ``PATH_POLYLINE``
+    (``fused``); ``cx, cy`` its centre, ``size`` its radius or half side [um] (a circle, a
+    square); ``vertex ... grid_runs``: a polyline's ``Segments`` fields (``no_segments()``'s for
+    another path); ``lo, hi``: the measurement window (samples ``lo ... hi - 1``); ``dft (2,
+    (W - 1) // 2, nbins)`` and ``bins (2, nbins)``: the band-feature tables
+    (``metrics.band_tables``; no bins: no band features).
     """
 
     ref: np.ndarray
@@ -67,6 +105,19 @@ class Path(NamedTuple):
     cx: float
     cy: float
     size: float
+    vertex: np.ndarray
+    step: np.ndarray
+    inv_len2: np.ndarray
+    tangent: np.ndarray
+    run: int
+    run_box: np.ndarray
+    grid_x0: float
+    grid_y0: float
+    grid_cell: float
+    grid_nx: int
+    grid_ny: int
+    grid_start: np.ndarray
+    grid_runs: np.ndarray
     lo: int
     hi: int
     dft: np.ndarray

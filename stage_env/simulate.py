@@ -27,7 +27,7 @@ from .metrics import DIVERGENCE_LIMIT_UM, DIVERGENCE_LIMIT_V, metrics_rows
 from .model import Model
 from .params import NORM_OPTIMAL, check_scheme, gain_row
 from .plant import coupling_matrix, discretise_truth, equilibrium_state, padded
-from .records import Outputs, Path, Plant, TrialIO
+from .records import Outputs, Path, Plant, TrialIO, no_segments
 from .score import ScoreSpec, judge
 from .seeding import NoiseStream
 from .tasks import Task, load_task
@@ -210,7 +210,7 @@ class Simulator:
         rec.measured_contour = contour_error(self.path, rec.measured, fast=self.fast)
         eps_w = contour_error(self.path, rec.position[..., lo:hi], fast=self.fast).eps
         out = Outputs.empty(runs, runs, 0)
-        path = Path(self.reference, -1, 0.0, 0.0, 0.0, lo, hi, np.zeros((2, 0, 0)),
+        path = Path(self.reference, -1, 0.0, 0.0, 0.0, *no_segments(), lo, hi, np.zeros((2, 0, 0)),
                     np.zeros((2, 0), dtype=np.int64))
         metrics_rows(path, np.ascontiguousarray(rec.position), np.ascontiguousarray(rec.measured),
                      np.ascontiguousarray(rec.voltage), np.ascontiguousarray(eps_w),

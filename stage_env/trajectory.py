@@ -26,9 +26,9 @@ from math import gcd
 from pathlib import Path
 
 import numpy as np
-from scipy.spatial import cKDTree
 
 from .plant import FS_HZ
+from .records import Segments
 
 #: the longest common period of a Lissajous figure's two frequencies [s]
 MAX_PERIOD_S = 10.0
@@ -89,6 +89,8 @@ class Trajectory:
     """Base class of closed reference paths (positions in um)."""
 
     fs_hz: float = FS_HZ
+    #: what was done to the path's data on the way in (a line each; the commands print them)
+    notes: tuple[str, ...] = ()
 
     @property
     def period_exact(self) -> float:  # pragma: no cover - abstract
@@ -235,50 +237,104 @@ class Square(Trajectory):
         return p + c, n
 
 
-class Polyline(Trajectory):
-    """A closed polyline path: nearest point by a KD-tree over the vertices, then exact
-    projection onto the segments next to the ``k`` nearest vertices."""
+#: A polyline's segments are searched in runs of ``RUN_SEGMENTS`` consecutive ones, each with
+#: its box (a box is tested at the cost of about one segment); a grid cell is ``CELL_RUNS``
+#: median run boxes wide (a point near the path looks at one cell, or at the 8 around it when
+#: it is near the cell's edge), and at least the path's box over ``GRID_CELLS`` (a point far off
+#: the path searches ``(distance / cell)^2`` cells).
+RUN_SEGMENTS = 8
+CELL_RUNS = 4.0
+GRID_CELLS = 256
 
-    def __init__(self, vertices_um: np.ndarray, neighbours: int = 6) -> None:
+
+def polyline_segments(vertices_um: np.ndarray) -> Segments:
+    """The ``records.Segments`` of the closed polyline through ``vertices_um (m, 2)`` (distinct
+    consecutive vertices): its runs of segments and their grid."""
+    a = np.ascontiguousarray(vertices_um, dtype=float)
+    s = np.roll(a, -1, axis=0) - a
+    ss = s[:, 0] * s[:, 0] + s[:, 1] * s[:, 1]
+    t = s / np.sqrt(ss)[:, None]
+    m = len(a)
+    runs = -(-m // RUN_SEGMENTS)
+    ends = np.vstack([a, a + s])
+    idx = np.minimum(np.arange(runs * RUN_SEGMENTS), m - 1)  # the last run: its last segment again
+    lo = np.minimum(a, a + s)[idx].reshape(runs, RUN_SEGMENTS, 2).min(axis=1)
+    hi = np.maximum(a, a + s)[idx].reshape(runs, RUN_SEGMENTS, 2).max(axis=1)
+    x0, y0 = ends.min(axis=0)
+    extent = ends.max(axis=0) - (x0, y0)
+    cell = max(CELL_RUNS * float(np.median((hi - lo).max(axis=1))), float(extent.max()) / GRID_CELLS)
+    nx, ny = (int(e // cell) + 1 for e in extent)
+    first = np.clip(np.floor((lo - (x0, y0)) / cell).astype(np.int64), 0, (nx - 1, ny - 1))
+    last = np.clip(np.floor((hi - (x0, y0)) / cell).astype(np.int64), first, (nx - 1, ny - 1))
+    wide = last - first + 1
+    count = wide[:, 0] * wide[:, 1]
+    run = np.repeat(np.arange(runs), count)
+    local = np.arange(len(run)) - np.repeat(np.cumsum(count) - count, count)
+    cells = (first[run, 1] + local // wide[run, 0]) * nx + first[run, 0] + local % wide[run, 0]
+    order = np.argsort(cells, kind="stable")  # ascending runs within a cell
+    start = np.zeros(nx * ny + 1, dtype=np.int64)
+    np.cumsum(np.bincount(cells, minlength=nx * ny), out=start[1:])
+    return Segments(a, np.ascontiguousarray(s), 1.0 / ss, np.ascontiguousarray(t), RUN_SEGMENTS,
+                    np.ascontiguousarray(np.hstack([lo, hi])), float(x0), float(y0), float(cell),
+                    nx, ny, start, run[order].astype(np.int64))
+
+
+class Polyline(Trajectory):
+    """A closed polyline path and the exact nearest point on its segments.
+
+    A vertex equal to the one before it (a dwell of a sampled path) carries no geometry and is
+    merged with it; at least 2 distinct vertices remain (a path that does not move is refused).
+    The nearest point is the nearest of all segments' nearest points (ties: the first segment);
+    its normal is the segment's, or at a vertex that of the mean of the two tangents (where the
+    path turns back on itself: the segment's own). ``nearest`` is the NumPy reference, by brute
+    force over every segment; ``contour.polyline_kernel`` finds the same segment through the
+    grid of ``segments``' runs (``records.Segments``).
+    """
+
+    def __init__(self, vertices_um: np.ndarray) -> None:
         v = np.asarray(vertices_um, dtype=float)
         if v.ndim != 2 or v.shape[1] != 2 or len(v) < 3 or not np.all(np.isfinite(v)):
             raise ValueError("a path needs at least 3 finite (x_um, y_um) vertices")
-        self._v = v
-        self._seg = np.roll(v, -1, axis=0) - v
-        seg_len = np.linalg.norm(self._seg, axis=1)
-        if np.any(seg_len == 0):
-            raise ValueError("a path's consecutive vertices must differ")
-        self._t = self._seg / seg_len[:, None]
-        self._tree = cKDTree(v)
-        self._k = min(neighbours, len(v))
+        v = v[np.any(v != np.roll(v, 1, axis=0), axis=1)]  # a repeat of the vertex before: merged
+        if len(v) < 2:
+            raise ValueError("the path does not move (all its points are the same)")
+        self.segments = polyline_segments(v)
 
     def nearest(self, points: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-        m = len(self._v)
-        pts = points.T
-        _, idx = self._tree.query(pts, k=self._k)
-        idx = np.atleast_2d(idx.T).T if self._k == 1 else idx
-        cand = np.concatenate([idx, (idx - 1) % m], axis=1)  # segments starting there or before
-        a = self._v[cand]  # (n, c, 2)
-        s = self._seg[cand]
-        t = np.einsum("ncd,ncd->nc", pts[:, None, :] - a, s) / np.einsum("ncd,ncd->nc", s, s)
-        t = np.clip(t, 0.0, 1.0)
-        proj = a + t[..., None] * s
-        dist = np.linalg.norm(pts[:, None, :] - proj, axis=2)
-        j = np.argmin(dist, axis=1)
-        rows = np.arange(len(pts))
-        seg_i = cand[rows, j]
-        tj = t[rows, j]
-        p = proj[rows, j]
-        tang = self._t[seg_i].copy()
-        at_start = tj <= 0.0
-        at_end = tj >= 1.0
-        tang[at_start] += self._t[(seg_i[at_start] - 1) % m]
-        tang[at_end] += self._t[(seg_i[at_end] + 1) % m]
-        # at a vertex where the path turns back on itself the two tangents cancel: the segment's
-        back = np.linalg.norm(tang, axis=1) < 1e-9
-        tang[back] = self._t[seg_i[back]]
-        tang /= np.linalg.norm(tang, axis=1, keepdims=True)
-        return p.T, np.stack([-tang[:, 1], tang[:, 0]])
+        g = self.segments
+        pts = np.asarray(points, dtype=float)
+        n, m = pts.shape[1], len(g.vertex)
+        with np.errstate(invalid="ignore"):  # a point that is not finite: NaN, below
+            return self._nearest(g, pts, n, m)
+
+    @staticmethod
+    def _nearest(g: Segments, pts: np.ndarray, n: int, m: int) -> tuple[np.ndarray, np.ndarray]:
+        ax, ay, sx, sy = g.vertex[:, 0], g.vertex[:, 1], g.step[:, 0], g.step[:, 1]
+        seg_i = np.empty(n, dtype=np.int64)
+        chunk = max(1, (1 << 21) // m)
+        for lo in range(0, n, chunk):
+            px, py = pts[0, lo:lo + chunk, None], pts[1, lo:lo + chunk, None]
+            t = np.clip(((px - ax) * sx + (py - ay) * sy) * g.inv_len2, 0.0, 1.0)
+            dx, dy = px - (ax + t * sx), py - (ay + t * sy)
+            seg_i[lo:lo + chunk] = np.argmin(dx * dx + dy * dy, axis=1)
+        px, py = pts
+        t = np.clip(((px - ax[seg_i]) * sx[seg_i] + (py - ay[seg_i]) * sy[seg_i]) * g.inv_len2[seg_i],
+                    0.0, 1.0)
+        p = np.stack([ax[seg_i] + t * sx[seg_i], ay[seg_i] + t * sy[seg_i]])
+        tang = g.tangent[seg_i].copy()
+        at_start, at_end = t <= 0.0, t >= 1.0
+        tang[at_start] += g.tangent[(seg_i[at_start] - 1) % m]
+        tang[at_end] += g.tangent[(seg_i[at_end] + 1) % m]
+        size = np.sqrt(tang[:, 0] * tang[:, 0] + tang[:, 1] * tang[:, 1])
+        back = size < 1e-9  # the two tangents cancel: the segment's own
+        tang[back] = g.tangent[seg_i[back]]
+        size[back] = 1.0
+        tang /= size[:, None]
+        normal = np.stack([-tang[:, 1], tang[:, 0]])
+        lost = ~(np.isfinite(px) & np.isfinite(py))
+        p[:, lost] = np.nan
+        normal[:, lost] = np.nan
+        return p, normal
 
 
 class Lissajous(Polyline):
@@ -344,29 +400,45 @@ class SampledPath(Polyline):
         super().__init__(samples_um)
         self._samples = np.asarray(samples_um, dtype=float)
         self.fs_hz = float(fs_hz)
+        repeats = int(np.all(self._samples == np.roll(self._samples, 1, axis=0), axis=1).sum())
+        if repeats:
+            self.notes = (f"trajectory: {repeats} repeated sample(s) are dwells: the path stands "
+                          "still there",)
 
     @classmethod
     def resampled(cls, points_um: np.ndarray, samples: int, along: str = "time",
                   fs_hz: float = FS_HZ) -> SampledPath:
         """The closed path through ``points_um`` ``(n, 2)`` (one period, the last point joined
         to the first) at ``samples`` samples a period, linearly interpolated: ``along="time"``
-        takes the points as equally spaced in time, ``"arc"`` runs the path at constant speed
-        (equal arc length between samples)."""
+        takes the points as equally spaced in time (a point repeated is a dwell), ``"arc"`` runs
+        the path at constant speed (equal arc length between samples; a point repeated carries no
+        arc length and is dropped). What was done with repeated points is in ``notes``."""
         pts = np.asarray(points_um, dtype=float)
         if along not in ("time", "arc"):
             raise ValueError(f"trajectory.resample must be 'time' or 'arc', got {along!r}")
         if samples < 4:
             raise ValueError(f"a period of {samples} samples is too short; it needs at least 4")
+        repeats = np.all(pts == np.roll(pts, 1, axis=0), axis=1)  # a point equal to the one before
+        notes: tuple[str, ...] = ()
+        if along == "arc" and repeats.any():
+            pts = pts[~repeats]
+            notes = (f"trajectory: {int(repeats.sum())} repeated point(s) carry no arc length and "
+                     "were dropped (resample = 'arc'; 'time' would keep them as dwells)",)
+        elif repeats.any():
+            notes = (f"trajectory: {int(repeats.sum())} repeated point(s) are dwells: the path "
+                     "stands still there (resample = 'time')",)
+        if len(pts) < 2 or not np.any(pts != pts[0]):
+            raise ValueError("the path does not move (all its points are the same)")
         closed = np.vstack([pts, pts[:1]])
         if along == "time":
             knots = np.arange(len(closed)) / len(pts)
         else:
             seg = np.hypot(*np.diff(closed, axis=0).T)
-            if not np.all(seg > 0):
-                raise ValueError("trajectory.resample = 'arc' needs distinct consecutive points")
             knots = np.concatenate([[0.0], np.cumsum(seg)]) / seg.sum()
         t = np.arange(samples) / samples
-        return cls(np.stack([np.interp(t, knots, closed[:, a]) for a in range(2)], axis=1), fs_hz)
+        path = cls(np.stack([np.interp(t, knots, closed[:, a]) for a in range(2)], axis=1), fs_hz)
+        path.notes = notes
+        return path
 
     @classmethod
     def from_csv(cls, path: str | Path, period_s: float | None = None,

@@ -140,3 +140,83 @@ def test_a_path_that_stops_has_finite_normals_and_a_finite_cross_coupled_analysi
     assert not a.get("notes"), a.get("notes")
     for key in ("rho", "rho_upper_gain", "norm2", "norm2_robust"):
         assert np.isfinite(a[key]) and a[key] < 1.0, (key, a[key])
+
+
+def _polyline_cases():
+    """Polylines whose nearest segments are hard to find: a Lissajous figure that stops and
+    crosses itself, a sampled path with dwells and a vertex where it turns back on itself
+    (overlapping segments: ties in all but rounding), and an irregular polygon with one long edge
+    beside many short ones."""
+    rng = np.random.default_rng(7)
+    blob = np.c_[np.cos(t := np.sort(rng.uniform(0.3, 2 * np.pi, 300))), np.sin(t)]
+    return {
+        "lissajous": Lissajous(4.0, 3.0, 60.0, 40.0, np.pi / 4, vertices=3000),
+        "dwell and turn-back": SampledPath(np.array(
+            [[0, 0], [0, 0], [1, 0], [2, 0], [2, 0], [2, 0], [1, 0], [1, 1], [0, 1.0]])),
+        "long edge": SampledPath(np.vstack([blob, [[1.0, 0.0]]]) * 3.0),
+    }
+
+
+@pytest.mark.parametrize("case", ["lissajous", "dwell and turn-back", "long edge"])
+def test_compiled_polyline_nearest_point_equals_the_brute_force_reference(case):
+    """The compiled nearest point of a polyline (a grid search, ``contour.polyline_kernel``)
+    against ``Polyline.nearest`` (every segment, in NumPy): the same nearest points bit for bit,
+    and contour errors and directions to rounding, for points near the path, far off it, on
+    its vertices, and not finite."""
+    path = _polyline_cases()[case]
+    rng = np.random.default_rng(3)
+    ref = path.reference(1)
+    pts = [ref + s * rng.standard_normal(ref.shape) for s in (0.0, 1e-4, 1e-2, 0.3, 5.0)]
+    pts.append(1e6 * rng.standard_normal((2, 50)))
+    pts.append(path.segments.vertex.T.copy())  # on the vertices
+    pts = np.concatenate(pts, axis=1)
+    pts[0, 3], pts[1, 7], pts[0, 11] = np.nan, np.inf, -np.inf
+    a, b = contour_error(path, pts, fast=True), contour_error(path, pts, fast=False)
+    np.testing.assert_array_equal(a.nearest, b.nearest)
+    np.testing.assert_allclose(a.eps, b.eps, rtol=1e-12, atol=1e-15)
+    np.testing.assert_allclose(a.direction, b.direction, rtol=0, atol=1e-12)
+    finite = np.isfinite(pts).all(axis=0)
+    assert np.isfinite(a.eps[finite]).all() and np.isnan(a.eps[~finite]).all()
+    # the brute force is the true nearest: no point of any segment is closer
+    g = path.segments
+    t = np.linspace(0.0, 1.0, 9)
+    dense = (g.vertex[:, None, :] + t[None, :, None] * g.step[:, None, :]).reshape(-1, 2)
+    near = pts[:, finite][:, :400]
+    d_dense = np.min(np.hypot(near[0][:, None] - dense[:, 0], near[1][:, None] - dense[:, 1]), axis=1)
+    assert np.all(np.abs(b.eps[finite][:400]) <= d_dense + 1e-12)
+
+
+def test_a_sampled_path_with_repeated_points_dwells_or_drops_them(tmp_path, capsys):
+    """A repeated sample is a dwell: the reference stands still there, the geometry merges it,
+    and the path says so in its notes; resampled along arc length a repeated point carries no
+    arc length and is dropped (a note says that too); a path of one point does not move."""
+    from stage_env.tasks import load_task
+
+    square = np.array([[0, 0], [0, 0], [0, 0], [1, 0], [1, 1], [1, 1], [0, 1.0]])
+    dwell = SampledPath(square)
+    assert dwell.period_samples == 7 and len(dwell.segments.vertex) == 4
+    np.testing.assert_array_equal(dwell.reference(1)[:, :3], 0.0)
+    assert "3 repeated sample(s) are dwells" in dwell.notes[0]
+    assert not np.isnan(dwell.reference_normal(1)).any()
+    arc = SampledPath.resampled(square, 40, along="arc")
+    assert "3 repeated point(s)" in arc.notes[0] and "dropped" in arc.notes[0]
+    step = np.hypot(*np.diff(arc.reference(1), axis=1))
+    np.testing.assert_allclose(step, 0.1, rtol=1e-9)  # constant speed, no dwell
+    timed = SampledPath.resampled(square, 70, along="time")
+    assert "dwells" in timed.notes[0]
+    assert not np.hypot(*np.diff(timed.reference(1)[:, :21], axis=1)).any()  # 3 points of 10 samples
+    with pytest.raises(ValueError, match="does not move"):
+        SampledPath(np.ones((5, 2)))
+    with pytest.raises(ValueError, match="does not move"):
+        SampledPath.resampled(np.ones((5, 2)), 40, along="arc")
+    (tmp_path / "p.csv").write_text("x_um,y_um\n" + "".join(f"{x},{y}\n" for x, y in 4 * square))
+    (tmp_path / "t.toml").write_text('[trajectory]\nkind = "samples"\nfile = "p.csv"\n'
+                                     'period_s = 0.01\nresample = "arc"\nperiods = 2\n')
+    task = load_task(str(tmp_path / "t.toml"))
+    assert task.trajectory.period_samples == 200 and "dropped" in task.trajectory.notes[0]
+    from stage_env.cli import main
+
+    code = main(["evaluate", str(tmp_path / "t.toml"), "--scheme", "pi", "--iterations", "1",
+                 "--json"])
+    assert code == 0
+    assert "stage-ilc: note: trajectory: 3 repeated point(s)" in capsys.readouterr().err

@@ -515,11 +515,12 @@ def test_window_metrics_are_numpys_and_capped(rng):
     the window, per trial and measured, and the caps: a NaN, inf or huge sample in a window
     gives ``METRIC_CAP``, never NaN; the worst values (whole trial) count NaN as inf."""
     from stage_env.metrics import METRIC_CAP, metrics_rows
-    from stage_env.records import Outputs, Path
+    from stage_env.records import Outputs, Path, no_segments
 
     n, lo, hi = 203, 150, 203
     ref = rng.standard_normal((2, n + 1))
-    path = Path(ref, -1, 0.0, 0.0, 0.0, lo, hi, np.zeros((2, 0, 0)), np.zeros((2, 0), np.int64))
+    path = Path(ref, -1, 0.0, 0.0, 0.0, *no_segments(), lo, hi, np.zeros((2, 0, 0)),
+                np.zeros((2, 0), np.int64))
 
     def rms(x):
         return np.sqrt(np.mean(x**2, axis=-1))

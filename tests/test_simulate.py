@@ -274,7 +274,7 @@ def test_compiled_pcg64_normals_are_numpys(seed):
 @pytest.mark.parametrize("task, scheme", [("circle-200hz", "ilc+nlccilc"), ("square", "ilc+ccilc"),
                                           ("lissajous", "ilc+nlccilc")])
 def test_one_engine_three_paths_give_the_same_learning_runs(task, scheme):
-    """The learning engine's fused step (circles and squares), its batch path of compiled
+    """The learning engine's fused step (every path kind), its batch path of compiled
     pieces and its plain references (``Simulator(fast=False)``: NumPy update and generators,
     the scalar trial recursion, NumPy's nearest point) give the same learning runs: every
     metric of every iteration to 1e-10 relative, with disturbance, a run
@@ -294,7 +294,7 @@ def test_one_engine_three_paths_give_the_same_learning_runs(task, scheme):
     gains = [g, g, wild, g]
     runs = [LearningRun(sim, scheme, [3, 4, 5, 6]) for sim in sims]
     runs[1].engine.fused = False  # the batch path with the compiled pieces
-    assert [r.engine.fused for r in runs] == [task != "lissajous", False, False]
+    assert [r.engine.fused for r in runs] == [True, False, False]
     hist = [[r.step(gains) for _ in range(12)] for r in runs]
     for a, b in ((0, 2), (1, 2)):
         for it, (ma, mb) in enumerate(zip(hist[a], hist[b], strict=True)):

@@ -8,7 +8,7 @@ import json
 import sys
 from collections.abc import Callable
 
-from stage_env.cli import cmd_evaluate, nonneg_int, pos_int, scheme_arg
+from stage_env.cli import cmd_evaluate, load_noted, nonneg_int, pos_int, scheme_arg
 
 
 def _timesteps(text: str) -> int:
@@ -111,7 +111,6 @@ def _evaluate_policy(args) -> int:
 
 def cmd_tune(args) -> int:
     from stage_env.lifted import radius_text
-    from stage_env.tasks import load_task
 
     from . import get_tuner
 
@@ -134,7 +133,7 @@ def cmd_tune(args) -> int:
                              "--checkpoint-every and --max-minutes are options of --method rl")
         tuner = get_tuner(args.method)
         budget = args.budget
-    task = load_task(args.task)
+    task = load_noted(args.task)
     gains = tuner.tune(task, args.scheme, budget=budget, seed=args.seed,
                        certificate=args.certificate, margin=args.margin)
     if args.method != "rl":
