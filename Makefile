@@ -7,7 +7,7 @@ VENV   ?= .venv
 PY     := $(VENV)/bin/python
 TORCH  ?= 2.13.0
 
-.PHONY: paper test lint speed tuners leaderboard clean clean-cache
+.PHONY: paper test lint speed sweep tuners leaderboard clean clean-cache
 
 $(VENV)/.core: pyproject.toml
 	$(PYTHON) -m venv $(VENV)
@@ -40,6 +40,10 @@ test: $(VENV)/.installed lint
 speed: $(VENV)/.installed
 	$(PY) -m benchmarks.speed
 
+# the class sweep's long profile: 300 drawn tasks through every command (benchmarks/README)
+sweep: $(VENV)/.installed
+	$(PY) -m benchmarks.sweep --tasks 300 --out sweep-out
+
 tuners: $(VENV)/.installed
 	$(PY) -m benchmarks.tuners --methods default,random,cvxpy,casadi,optuna --out tuners-out
 
@@ -47,7 +51,7 @@ leaderboard: $(VENV)/.installed
 	$(VENV)/bin/stage-ilc leaderboard --quick --out leaderboard-out
 
 clean: clean-cache
-	rm -rf $(VENV) paper-out tuners-out leaderboard-out .pytest_cache
+	rm -rf $(VENV) paper-out sweep-out tuners-out leaderboard-out .pytest_cache
 
 # Numba's caches of the compiled kernels (see README, Development)
 clean-cache:

@@ -56,10 +56,10 @@ from typing import Any
 
 import numpy as np
 
-from .feedback import PIController
+from .feedback import PIController, closed_loop, is_stable
 from .gains import GainSet, NormOptimalWeights
 from .params import NORM_OPTIMAL, SCHEMES
-from .plant import NOMINAL_PRESETS, TRUTH_PRESETS, AxisModel, LinearAxisModel, TruthPlant
+from .plant import NOMINAL_PRESETS, TRUTH_PRESETS, AxisModel, LinearAxisModel, TruthPlant, discretise_nominal
 from .score import ScoreSpec
 from .trajectory import Circle, Lissajous, SampledPath, Square, Trajectory
 
@@ -69,6 +69,9 @@ _TRAJ_KEYS = {
     "phase_rad", "file", "periods", "measure_periods", "center_um", "period_s", "resample",
 }
 _TRUTH_KEYS = {"preset"} | {f.name for f in fields(TruthPlant)}
+#: the shortest trial: the Q filter's start pads 3 (order + 1) samples, mirrored, and the
+#: trial must be longer than that for every order a gain set may have (1 ... 8)
+MIN_TRIAL_SAMPLES = 3 * (8 + 1) + 1
 _SECTIONS = {"name", "description", "trajectory", "nominal", "truth", "noise", "feedback", "gains",
              "score"}
 
@@ -276,7 +279,18 @@ def task_from_dict(spec: dict, name: str = "custom", base: Path | None = None) -
             f"trajectory.measure_periods ({measure}) must not exceed periods ({periods})"
         )
 
+    if periods * traj.period_samples < MIN_TRIAL_SAMPLES:
+        raise ValueError(f"trajectory: a trial of {periods * traj.period_samples} samples ({periods} "
+                         f"period(s) of {traj.period_samples}) is too short; the learning law needs at "
+                         f"least {MIN_TRIAL_SAMPLES} (more periods, or a slower path)")
+
     nominal = _nominal(_section(spec, "nominal", {"preset", "x", "y"}))
+    for a, axis in zip("xy", discretise_nominal(nominal, fb.fs_hz), strict=True):
+        den = closed_loop(axis, fb)["process"][1]
+        if not is_stable(den):
+            raise ValueError(f"feedback: the PI (kp {fb.kp:g}, ki {fb.ki:g}) does not stabilise the "
+                             f"nominal {a} axis (a closed-loop pole at |z| = "
+                             f"{np.abs(np.roots(den)).max():.4f}); lower feedback.kp or feedback.ki")
 
     t = dict(_section(spec, "truth", _TRUTH_KEYS))
     t_preset = t.pop("preset", "nominal")

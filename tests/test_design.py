@@ -136,3 +136,44 @@ def test_robust_condition_of_many_gain_sets_equals_scipys_filter_response():
                       for lp in [learning_response(grid, g.kp[ax] + s * g.kp_eps,
                                                    g.kd[ax] + s * g.kd_eps, g.ki[ax]) * p])
             assert got == pytest.approx(ref, rel=1e-10)
+
+
+def test_w_covers_the_relative_error_of_p_on_the_box_it_is_documented_to():
+    """The design rule's ``W(f)`` against the relative error ``|P'/P - 1|`` of the closed-loop
+    process sensitivity ``P = G / (1 + C G)``, computed independently (scipy's ZOH of the paper's
+    continuous axes, the backward-Euler PI by hand) for the named tasks' stage: at most 1 at every
+    frequency at the corners of the gain and pole errors W covers (gain -9 ... +12 %, poles +-6 %
+    per axis) and at 40 plants drawn inside them. Beyond (gain +20 %, poles x1.1) the error near
+    the loop's crossover exceeds W by 1.5-1.8x, as the README says."""
+    import itertools
+
+    from scipy import signal
+
+    from stage_env.design import uncertainty
+
+    task = load_task("circle-200hz")
+    fs, ts = task.fs_hz, 1.0 / task.fs_hz
+    kp, ki = task.feedback.kp, task.feedback.ki
+    f = np.geomspace(1.0, 0.999 * fs / 2, 3000)
+    w = 2 * np.pi * f / fs
+    c = kp + ki * ts / (1 - np.exp(-1j * w))
+    weight = uncertainty(f)
+
+    def p(axis, gain=1.0, pole=1.0):
+        num = [gain * axis.theta0 * pole**2]
+        den = [1.0, axis.theta2 * pole, axis.theta1 * pole**2]
+        bd, ad, _ = signal.cont2discrete((num, den), ts, method="zoh")
+        g = signal.freqz(np.ravel(bd), ad, worN=w)[1]
+        return g / (1 + c * g)
+
+    def worst(axis, plants):
+        p0 = p(axis)
+        return max(float(np.max(np.abs(p(axis, **pl) / p0 - 1) / weight)) for pl in plants)
+
+    rng = np.random.default_rng(5)
+    box = [dict(gain=g, pole=q) for g, q in itertools.product((0.91, 1.0, 1.12), (0.94, 1.0, 1.06))]
+    box += [dict(gain=rng.uniform(0.91, 1.12), pole=rng.uniform(0.94, 1.06)) for _ in range(40)]
+    for axis in task.nominal:
+        assert worst(axis, box) <= 1.0
+        beyond = worst(axis, [dict(gain=1.2, pole=1.1)])
+        assert 1.5 < beyond < 1.8, beyond

@@ -118,6 +118,10 @@ def test_toml_file(tmp_path):
         ({"feedback": {"form": "euler"}}, "feedback.form"),
         ({"colour": {}}, "unknown section"),
         ({"gains": {"lqr": {}}}, "unknown scheme"),
+        # a trial shorter than the Q filter's mirrored start (3 (8 + 1) samples)
+        ({"trajectory": {"freq_hz": 2000.0, "periods": 2}}, r"trial of 20 samples .* at least 28"),
+        # a PI that does not stabilise the nominal loop: nothing can learn on it
+        ({"feedback": {"kp": 1000.0}}, r"does not stabilise the nominal x axis .*\|z\| = 1\.4"),
     ],
 )
 def test_bad_task_specs(spec, match):

@@ -1,0 +1,55 @@
+"""The class sweep's fast profile: a fixed draw of tasks from ``benchmarks.sweep.task_specs``
+(mixed model orders and forms, sample rates, perturbed truth plants, circles, squares,
+Lissajous figures that may stop, sampled paths with dwells), each run through the commands by
+``benchmarks.sweep.check_task``. The long profile (``make sweep``, 300 tasks, every scheme) is
+reported in benchmarks/README.md."""
+
+import json
+
+from hypothesis import HealthCheck, Phase, given, settings
+
+from benchmarks.sweep import FAST_SCHEMES, check_task, draw_specs, spec_id, table, task_specs
+
+#: drawn tasks of the fast profile (about 5 s each: two schemes, 60 iterations)
+FAST_TASKS = 16
+
+
+@settings(max_examples=FAST_TASKS, derandomize=True, database=None, deadline=None,
+          phases=[Phase.explicit, Phase.generate], suppress_health_check=list(HealthCheck))
+@given(task_specs())
+def test_drawn_tasks_run_through_every_command(drawn):
+    """Each drawn task builds or is refused with one line; on those that build, the designed
+    defaults of ``ilc`` and ``ilc+nlccilc`` run 60 iterations on the drawn truth plant with
+    finite metrics, ``analyze`` gives finite radii, the environment and its vector env step
+    with finite observations and rewards, one ``learn`` step gives a finite input, and no
+    LAPACK or ARPACK message reaches the console. (Whether the defaults hold, and stay below
+    the PI trial, is the long profile's count: benchmarks/README.md.)"""
+    spec, rows = drawn
+    rec = check_task(spec, rows, schemes=FAST_SCHEMES, iterations=60)
+    assert not rec["failures"], (rec["summary"], rec["failures"])
+    if rec["refused"] is not None:
+        assert "\n" not in rec["refused"] and rec["refused"]
+    else:
+        assert set(rec["holds"]) == set(FAST_SCHEMES)
+
+
+def test_the_draw_is_fixed_and_the_report_counts_what_it_holds():
+    """The long profile's draw is the same on every call (an interrupted sweep resumes on the
+    same tasks), covers every path kind and model form, and its report counts refusals by
+    reason, failures with their task, and the defaults that hold."""
+    a, b = draw_specs(40), draw_specs(40)
+    assert [spec_id(*d) for d in a] == [spec_id(*d) for d in b]
+    kinds = {s["trajectory"]["kind"] for s, _ in a}
+    assert kinds == {"circle", "square", "lissajous", "samples"}
+    forms = {next(iter(t)) for s, _ in a for t in s["nominal"].values()}
+    assert forms == {"theta0", "num", "A"}
+    assert any(len(s["nominal"]["x"].get("den", [0] * 3)) != len(s["nominal"]["y"].get("den", [0] * 3))
+               for s, _ in a)  # axes of different orders
+    json.dumps(a)  # a spec is plain data
+    recs = [{"id": "a", "summary": "s", "refused": "too short", "failures": [], "holds": {}, "beats_pi": {},
+             "worst_to_pi": {}},
+            {"id": "b", "summary": "t", "refused": None, "failures": ["ValueError: x (f.py:1)"],
+             "holds": {"ilc": True}, "beats_pi": {"ilc": False}, "worst_to_pi": {"ilc": 1.5}}]
+    text = table(recs)
+    assert "- refused: 1" in text and "1 x too short" in text and "- failed: 1" in text
+    assert "`b` t: ValueError: x (f.py:1)" in text and "| ilc | 1 | 1 (100.0 %) | 0 (0.0 %) |" in text
