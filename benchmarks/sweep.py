@@ -26,12 +26,13 @@ What is drawn (``task_specs``), the class the README documents:
 
 What is checked on each task (``check_task``): the task builds, or is refused with one line;
 then, for ``pi`` and every learning scheme, the designed defaults and a 200-iteration run on the
-truth plant (``evaluate``): finite metrics, the run holds (``score.judge``), and every trial
-after the first scores below the PI trial; ``analyze`` of each scheme (finite radii); the
-environment (reset, steps, the native vector env of 2 runs; finite observations and rewards);
-one ``learn`` step from a simulated trial; on every ``--tune-every``-th task, ``tune --method
-random`` with a small budget (certified, finite). No LAPACK or ARPACK message may reach the
-console (stdout and stderr are captured at the file descriptors).
+truth plant (``evaluate``, ``SEEDS`` seeds): finite metrics, the runs hold (``score.judge``),
+and every trial after the first scores below the PI trial (means over the seeds); ``analyze``
+of each scheme (finite radii); the environment (reset, steps, the native vector env of 2
+runs; finite observations and rewards); one ``learn`` step from a simulated trial; on every
+``--tune-every``-th task, ``tune --method random`` with a small budget (certified, finite). No
+LAPACK or ARPACK message may reach the console (stdout and stderr are captured at the file
+descriptors).
 """
 
 from __future__ import annotations
@@ -63,6 +64,18 @@ LEARNING = ("ilc", "ilc+ccilc", "ilc+nlccilc", "noilc", "ccnoilc")
 FAST_SCHEMES = ("ilc", "ilc+nlccilc")
 #: what a console line of a numerical library's complaint contains
 CONSOLE_ALARMS = ("LAPACK", "ARPACK", "DLASCL", "illegal value", "** On entry", "BLAS")
+#: runs per task (seeds ``noise.seed ... + SEEDS - 1``): ``holds`` and the PI comparison are
+#: judged on their mean, as ``evaluate`` judges its seeds (one seed's trial-to-trial noise near
+#: the gauges' floor moves its score by tens of per cent)
+SEEDS = 3
+#: where the PI loop "follows the path": its tracking RMS below this fraction of the path's RMS
+#: (per axis, about its mean), over at least ``MIN_PERIODS`` periods. Above it the PI stage
+#: barely moves, and stands near the path's start point, on the path: its contour error is
+#: small for no motion, and a learning law that moves the stage along (less tracking error) can
+#: score worse (the score weighs contour 10x tracking). A trial of one period from rest is all
+#: start transient
+FOLLOWS = 0.5
+MIN_PERIODS = 2
 #: the paper stage's PI per um/V of DC gain (kp 1 V/um, ki 6000 V/(um s) at 0.1495 um/V)
 PAPER_DC_UM_PER_V = 0.1495
 
@@ -183,19 +196,30 @@ def task_specs(draw) -> tuple[dict, list | None]:
     return spec, rows
 
 
+#: draws per task kept: Hypothesis varies one example a little into the next, so a sweep keeps
+#: the first draw of each ``summary`` (path, periods, sample rate, axes' forms) among this many
+DRAWS_PER_TASK = 4
+
+
 def draw_specs(count: int) -> list[tuple[dict, list | None]]:
     """``count`` task specs of ``task_specs``, the same ones on every call (a derandomised draw
-    with no example database)."""
+    with no example database): of ``DRAWS_PER_TASK * count`` draws, the first of each distinct
+    ``summary``, then (where too few are distinct) the others in the order drawn."""
     out: list = []
 
-    @settings(max_examples=count, derandomize=True, database=None, phases=[Phase.generate],
-              deadline=None, suppress_health_check=list(HealthCheck))
+    @settings(max_examples=DRAWS_PER_TASK * count, derandomize=True, database=None,
+              phases=[Phase.generate], deadline=None, suppress_health_check=list(HealthCheck))
     @given(task_specs())
     def collect(drawn):
         out.append(drawn)
 
     collect()
-    return out[:count]
+    seen, first, rest = set(), [], []
+    for spec, rows in out:
+        key = summary(spec, rows)
+        (rest if key in seen else first).append((spec, rows))
+        seen.add(key)
+    return (first + rest)[:count]
 
 
 def spec_id(spec: dict, rows: list | None) -> str:
@@ -295,10 +319,16 @@ def _check(spec, rows, folder: Path, rec: dict, tune: bool, schemes, iterations:
         return
     rec["notes"] = list(task.trajectory.notes)
     failures = rec["failures"]
-    seed = [int(spec["noise"]["seed"])]
+    seed = [int(spec["noise"]["seed"]) + k for k in range(SEEDS)]
     judge = ScoreSpec(iteration=min(30, iterations), horizon=iterations)
-    pi = learning_run(task, "pi", iterations=0, seeds=seed).judge(ScoreSpec(1, 1))
+    pi_run = learning_run(task, "pi", iterations=0, seeds=seed)
+    pi = pi_run.judge(ScoreSpec(1, 1))
     pi_score = pi["score_history_um"][0]
+    model = Model.of(task)
+    path_rms = model.reference[:, model.measure].std(axis=1)  # per axis, about its mean
+    pi_tracking = np.asarray(pi_run.metrics["tracking_rms_um"])[0].mean(axis=0)  # (2,), um
+    rec["pi_tracking_ratio"] = float(np.mean(pi_tracking / np.maximum(path_rms, 1e-12)))
+    rec["periods"] = int(spec["trajectory"]["periods"])
     _finite("evaluate pi", pi["score_history_um"], failures)
     for scheme in schemes:
         try:
@@ -373,22 +403,43 @@ def table(records: list[dict]) -> str:
     lines.append(f"- failed: {len(failed)}")
     lines += [f"  - `{r['id']}` {r['summary']}: {'; '.join(r['failures'])}" for r in failed]
     lines.append("")
-    lines.append("| scheme | ran | hold | every trial after the first below PI |")
-    lines.append("|---|---:|---:|---:|")
+    followed = [r for r in ran if _followed(r)]
+    lines.append(f"- tasks whose PI loop follows the path (PI tracking RMS below {FOLLOWS:g}x the "
+                 f"path's RMS, {MIN_PERIODS}+ periods): {len(followed)} of {len(ran)}")
+    lines.append("")
+    lines.append("| scheme | ran | hold | every trial after the first below PI | the same, where "
+                 "the PI loop follows the path |")
+    lines.append("|---|---:|---:|---:|---:|")
+
+    def share(n: int, of: int) -> str:
+        return f"{n} of {of} ({100 * n / of:.1f} %)" if of else "-"
+
     for s in LEARNING:
         got = [r for r in ran if s in r["holds"]]
         if got:
-            hold = sum(r["holds"][s] for r in got)
-            beat = sum(r["beats_pi"][s] for r in got)
-            lines.append(f"| {s} | {len(got)} | {hold} ({100 * hold / len(got):.1f} %) | "
-                         f"{beat} ({100 * beat / len(got):.1f} %) |")
-    miss = [(r, s) for r in ran for s in r["holds"] if not (r["holds"][s] and r["beats_pi"][s])]
+            fol = [r for r in got if _followed(r)]
+            lines.append(f"| {s} | {len(got)} | {share(sum(r['holds'][s] for r in got), len(got))} | "
+                         f"{share(sum(r['beats_pi'][s] for r in got), len(got))} | "
+                         f"{share(sum(r['beats_pi'][s] for r in fol), len(fol))} |")
+    miss = [(r, [s for s in r["holds"] if not r["holds"][s]]) for r in ran]
+    miss = [(r, s) for r, s in miss if s]
     if miss:
         lines.append("")
-        lines.append("Defaults that do not hold, or score a trial above the PI trial's:")
-        lines += [f"- `{r['id']}` {r['summary']}: {s} holds {r['holds'][s]}, worst trial "
-                  f"{r['worst_to_pi'][s]:.2f}x the PI trial" for r, s in miss]
+        lines.append("Defaults that do not hold:")
+        lines += [f"- `{r['id']}` {r['summary']}: {', '.join(s)}" for r, s in miss]
+    worse = [(r, [s for s in r["holds"] if not r["beats_pi"][s]]) for r in followed]
+    worse = [(r, s) for r, s in worse if s]
+    if worse:
+        lines.append("")
+        lines.append("Defaults with a trial above the PI trial's, where the PI loop follows the path:")
+        lines += [f"- `{r['id']}` {r['summary']} (PI tracking {r['pi_tracking_ratio']:.2f}x the "
+                  f"path's RMS): " + ", ".join(f"{s} {r['worst_to_pi'][s]:.2f}x" for s in s_)
+                  for r, s_ in worse]
     return "\n".join(lines) + "\n"
+
+
+def _followed(rec: dict) -> bool:
+    return rec.get("pi_tracking_ratio", np.inf) < FOLLOWS and rec.get("periods", 0) >= MIN_PERIODS
 
 
 def main(argv=None) -> int:

@@ -18,6 +18,12 @@ from .lanes import load8_at, neg8, select_ge8, select_gt8, splat8, sqrt8, store8
 from .records import Segments
 from .trajectory import Circle, Polyline, Square, Trajectory
 
+#: the rings of grid cells the nearest-segment search tries before it turns to the groups of
+#: runs (``_scan_groups``): a point within about 2 cells of the path is proven in them, and one
+#: further off would search ``(distance / cell)^2`` cells (a point 1 um off a Lissajous figure
+#: of 20,000 segments, cells of 0.03 um: some 4,000 cells, 40 us)
+RINGS = 2
+
 
 @dataclass(frozen=True)
 class ContourError:
@@ -257,13 +263,43 @@ def _scan_cell(g: Segments, c, px, py, bi, best):
     return bi, best
 
 
+def _box_d2(b, px, py):
+    """Squared distance from ``(px, py)`` to the box ``b`` (x min, y min, x max, y max)."""
+    dx = max(b[0] - px, 0.0, px - b[2])
+    dy = max(b[1] - py, 0.0, py - b[3])
+    return dx * dx + dy * dy
+
+
+def _scan_groups(g: Segments, px, py, bi, best):
+    """The segment nearest to ``(px, py)``, from ``(bi, best)``, over every group of runs: the
+    runs of the group of nearest box first (a near bound), then those of every group and run
+    whose box is not further than the best so far (ties: the lowest index, as ``_scan_run``)."""
+    groups = g.group_box.shape[0]
+    runs = g.run_box.shape[0]
+    near = 0
+    near_d2 = np.inf
+    for k in range(groups):
+        d2 = _box_d2_c(g.group_box[k], px, py)
+        if d2 < near_d2:
+            near_d2 = d2
+            near = k
+    for k in range(groups + 1):
+        q = near if k == 0 else k - 1
+        if k > 0 and (q == near or _box_d2_c(g.group_box[q], px, py) > best):
+            continue
+        for j in range(q * g.group, min((q + 1) * g.group, runs)):
+            bi, best = _scan_run_c(g, j, px, py, bi, best)
+    return bi
+
+
 def _nearest_segment(g: Segments, px, py):
     """The segment of ``g`` nearest to the finite point ``(px, py)`` (ties: the lowest index).
 
     The grid's cells are searched ring by ring around the point's cell (the runs of segments
     they list, each passed over where its box is further than the best so far) until the best
-    squared distance is below that to every cell not searched yet, which proves it; a point
-    further from the grid than the grid's size scans every run."""
+    squared distance is below that to every cell not searched yet, which proves it. A point
+    further from the grid than the grid's size, or not proven within ``RINGS`` rings, is found
+    by ``_scan_groups`` instead."""
     best = np.inf
     bi = 0
     nx = g.grid_nx
@@ -271,9 +307,7 @@ def _nearest_segment(g: Segments, px, py):
     fx = (px - g.grid_x0) / g.grid_cell
     fy = (py - g.grid_y0) / g.grid_cell
     if not (-nx <= fx <= 2 * nx and -ny <= fy <= 2 * ny):
-        for j in range(g.run_box.shape[0]):
-            bi, best = _scan_run_c(g, j, px, py, bi, best)
-        return bi
+        return _scan_groups_c(g, px, py, bi, best)
     ix = int(np.floor(fx))
     iy = int(np.floor(fy))
     r = max(0, -ix, ix - (nx - 1), -iy, iy - (ny - 1))  # the first ring that meets the grid
@@ -304,6 +338,8 @@ def _nearest_segment(g: Segments, px, py):
         if best < bound * bound:
             return bi
         r += 1
+        if r > RINGS:
+            return _scan_groups_c(g, px, py, bi, best)
 
 
 def _polyline_loop(g, pts, out_eps, out_dir, out_near):
@@ -346,6 +382,8 @@ _finish_c = numba.njit(cache=True, inline="always")(_finish)
 _segment_d2_c = numba.njit(cache=True, inline="always")(_segment_d2)
 _scan_run_c = numba.njit(cache=True, inline="always")(_scan_run)
 _scan_cell_c = numba.njit(cache=True, inline="always")(_scan_cell)
+_box_d2_c = numba.njit(cache=True, inline="always")(_box_d2)
+_scan_groups_c = numba.njit(cache=True)(_scan_groups)
 _nearest_segment_c = numba.njit(cache=True, inline="always")(_nearest_segment)
 polyline_kernel = numba.njit(cache=True, nogil=True)(_polyline_loop)
 _isclose_c = numba.njit(cache=True, inline="always")(_isclose)

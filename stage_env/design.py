@@ -22,7 +22,8 @@ and ranks them by their predicted error after ``score.iteration`` trials (harmon
 nominal PI-only trial, both axes), together with the gauge noise the learning feeds back
 (``sigma^2 mean_w |P Q L / (1 - T)|^2``). The ``SIMULATED`` best-predicted are run on the
 nominal model (``simulated_score``), and the rule returns the one of least ranked score among
-those that hold and never score worse than the PI-only trial.
+those that hold and never score worse than the PI-only trial; where none does, it widens the
+search to the lower Q cutoffs of ``FALLBACK_Q_CUTOFFS_HZ`` before it chooses.
 
 The uncertainty class ``W(f)`` [assumed]: a relative plant error of ``R0 = 0.2`` at every
 frequency (gain within -15 % ... +20 % and poles within +-10 % per axis, coupling up to 2 %),
@@ -97,6 +98,18 @@ CANDIDATES = {
 #: best-predicted gain sets score up to 1.6x the PI trial in their first iterations; with 16
 #: the rule finds one that does not, and of a better ranked score: 2.54 nm on the truth plant)
 SIMULATED = 16
+#: how many candidates, at most, the rule also simulates as their cross-coupled splits (the
+#: first ones that hold for plain ILC): the split's contour learning speeds the first
+#: iterations, and on a one-period trial at the class's corner the split's error dips at
+#: iteration 30 below where it settles (1.2x above it at 200), which ``holds`` calls a climb
+SPLITS_SIMULATED = 4
+#: the Q cutoffs [Hz] the rule adds where none of the ``SIMULATED`` best of ``CANDIDATES``
+#: both holds and stays below the PI trial on the nominal model: a stage sampled at 5 kHz, or a
+#: trial of one period from rest, leaves one candidate of 600-1800 Hz within the robust
+#: condition, whose error climbs after iteration 30; with a cutoff of 400 Hz it does not (the
+#: class sweep, benchmarks/README.md). Not in the main grid: on ``circle-5hz`` a 100 Hz cutoff
+#: would win the ranking, and the named tasks' tables are the main grid's choice
+FALLBACK_Q_CUTOFFS_HZ = (100.0, 150.0, 250.0, 400.0)
 #: the share of the designed PD learning given to the contour error (cross-coupled schemes)
 CC_SHARE = 0.1
 #: the nonlinear gain's height and threshold of the designed ``ilc+nlccilc`` gains
@@ -289,7 +302,11 @@ def design_ilc(model: Model, iteration: int = 30) -> Design:
     """The rule for plain ILC on ``model``'s nominal axes: the candidates that meet the robust
     condition, ranked by the predicted error after ``iteration`` trials; of the ``SIMULATED``
     best, the one of least ``simulated_score`` on the nominal model (those that hold and never
-    score worse than the PI trial first)."""
+    score worse than the PI trial first), whose cross-coupled splits (``split_gains``) do the
+    same (``_splits_pass``, for at most ``SPLITS_SIMULATED`` candidates). Where none of them
+    passes, the rule ranks the candidates of ``FALLBACK_Q_CUTOFFS_HZ`` too, simulates their
+    ``SIMULATED`` best, and chooses among all it simulated by the same order (the first by
+    ``simulated_score`` where none passes)."""
     fb = model.feedback
     fs = model.fs_hz
     nominal = Simulator(model.task.with_nominal_truth())
@@ -298,36 +315,69 @@ def design_ilc(model: Model, iteration: int = 30) -> Design:
     p_grid, p_h = process_response(model, grid), process_response(model, w_h)
     sigma = model.task.noise.measurement_std_um
     condition = RobustCondition(model)  # the condition the tuners keep to too
-    ranked, n_ok = [], 0
-    for order in CANDIDATES["q_order"]:
-        cands = [GainSet(kp=(kp_r * fb.kp,) * 2, kd=(kd_r * fb.kp,) * 2, ki=(ki_r * fb.ki,) * 2,
-                         kp_eps=0.0, kd_eps=0.0, alpha=0.0, delta_um=DELTA_UM, q_cutoff_hz=fq,
-                         q_order=order)
-                 for fq in CANDIDATES["q_cutoff_hz"] if fq < Q_MAX_NYQUIST_FRACTION * fs
-                 for kp_r, kd_r, ki_r in itertools.product(CANDIDATES["kp"], CANDIDATES["kd"],
-                                                           CANDIDATES["ki"])]
-        if not cands:
-            continue
-        peaks = condition.peaks(np.array([gain_row(g) for g in cands]), "ilc", order)
-        # Q's response per cutoff, once (the candidates of a cutoff share it)
-        q_of = {fq: (_q_response(fq, fs, grid, order), _q_response(fq, fs, w_h, order))
-                for fq in {g.q_cutoff_hz for g in cands}}
-        for g, peak in zip(cands, peaks, strict=True):
-            if peak > 1.0 - MARGIN:
+
+    def ranked_of(cutoffs: tuple[float, ...]) -> tuple[list, int]:
+        ranked, n_ok = [], 0
+        for order in CANDIDATES["q_order"]:
+            cands = [GainSet(kp=(kp_r * fb.kp,) * 2, kd=(kd_r * fb.kp,) * 2, ki=(ki_r * fb.ki,) * 2,
+                             kp_eps=0.0, kd_eps=0.0, alpha=0.0, delta_um=DELTA_UM, q_cutoff_hz=fq,
+                             q_order=order)
+                     for fq in cutoffs if fq < Q_MAX_NYQUIST_FRACTION * fs
+                     for kp_r, kd_r, ki_r in itertools.product(CANDIDATES["kp"], CANDIDATES["kd"],
+                                                               CANDIDATES["ki"])]
+            if not cands:
                 continue
-            n_ok += 1
-            q_grid, q_h = q_of[g.q_cutoff_hz]
-            l_grid = learning_response(grid, g.kp[0], g.kd[0], g.ki[0], model.ts_s)
-            l_h = learning_response(w_h, g.kp[0], g.kd[0], g.ki[0], model.ts_s)
-            pred = predicted_error(e0, (q_h, q_grid), [(l_h * p_h[ax], l_grid * p_grid[ax])
-                                                       for ax in range(2)], sigma, iteration)
-            ranked.append((pred, float(peak), g))
-    if not ranked:
+            peaks = condition.peaks(np.array([gain_row(g) for g in cands]), "ilc", order)
+            # Q's response per cutoff, once (the candidates of a cutoff share it)
+            q_of = {fq: (_q_response(fq, fs, grid, order), _q_response(fq, fs, w_h, order))
+                    for fq in {g.q_cutoff_hz for g in cands}}
+            for g, peak in zip(cands, peaks, strict=True):
+                if peak > 1.0 - MARGIN:
+                    continue
+                n_ok += 1
+                q_grid, q_h = q_of[g.q_cutoff_hz]
+                l_grid = learning_response(grid, g.kp[0], g.kd[0], g.ki[0], model.ts_s)
+                l_h = learning_response(w_h, g.kp[0], g.kd[0], g.ki[0], model.ts_s)
+                pred = predicted_error(e0, (q_h, q_grid), [(l_h * p_h[ax], l_grid * p_grid[ax])
+                                                           for ax in range(2)], sigma, iteration)
+                ranked.append((pred, float(peak), g))
+        ranked.sort(key=lambda r: r[0])  # stable: the first of equal predictions
+        return ranked, n_ok
+
+    simulated: list = []  # (simulated_score, index, entry), in the order the rule prefers
+    split_ok: dict[int, bool] = {}  # index -> whether its cross-coupled splits pass too
+    n_ok, choice = 0, None
+    for cutoffs in (CANDIDATES["q_cutoff_hz"], FALLBACK_Q_CUTOFFS_HZ):
+        ranked, n = ranked_of(cutoffs)
+        n_ok += n
+        simulated += [(simulated_score(nominal, "ilc", entry[-1]), len(simulated) + i, entry)
+                      for i, entry in enumerate(ranked[:SIMULATED])]
+        simulated.sort(key=lambda s: (s[0], s[1]))
+        for (fails, worse, _), i, entry in simulated:
+            if fails or worse or (i not in split_ok and len(split_ok) >= SPLITS_SIMULATED):
+                break  # the rest fail too (the order puts those that pass first)
+            if i not in split_ok:
+                split_ok[i] = _splits_pass(nominal, entry[-1])
+            if split_ok[i]:
+                choice = entry
+                break
+        if choice is not None:
+            break
+    if not simulated:
         raise ValueError(f"task {model.task.name!r}: no default-gain candidate meets the robust "
                          "convergence condition; give [gains] in the task file")
-    ranked.sort(key=lambda r: r[0])  # stable: the first of equal predictions
-    pred, peak, g = ranked[_choose(nominal, "ilc", ranked)]
+    pred, peak, g = choice if choice is not None else simulated[0][2]
     return Design(g, peak, pred, n_ok)
+
+
+def _splits_pass(nominal: Simulator, g: GainSet) -> bool:
+    """Whether the cross-coupled splits of ``g`` (``split_gains``) hold and never score worse
+    than the PI trial on ``nominal`` (``simulated_score``), as ``g`` does for plain ILC."""
+    for scheme in ("ilc+ccilc", "ilc+nlccilc"):
+        fails, worse, _ = simulated_score(nominal, scheme, split_gains(g, scheme))
+        if fails or worse:
+            return False
+    return True
 
 
 def design_gains(model: Model, scheme: str, iteration: int = 30) -> GainSet:

@@ -59,12 +59,14 @@ class Segments(NamedTuple):
     Segment i runs from ``vertex[i]`` along ``step[i]`` to vertex i + 1 (cyclically) [um]
     (``(m, 2)`` each); ``inv_len2 (m,)``: ``1 / |step_i|^2``; ``tangent (m, 2)``: unit tangents.
     Run j holds the segments ``j * run ... (j + 1) * run - 1`` (those below m) within the box
-    ``run_box[j]`` (x min, y min, x max, y max). The grid: cells of side ``grid_cell`` [um] from
-    the corner ``(grid_x0, grid_y0)``, ``grid_nx`` by ``grid_ny``; cell ``iy * grid_nx + ix``
-    lists the runs whose box meets it, in ascending order, as ``grid_runs[grid_start[c]:
-    grid_start[c + 1]]``. A path without segments (a circle, a square) has ``m = 0`` and one
-    empty cell. ``Path`` carries the same fields under the same names (a parallel kernel takes
-    no record inside a record), so ``contour.polyline_kernel`` reads either.
+    ``run_box[j]`` (x min, y min, x max, y max); group k holds the runs ``k * group ... (k + 1) *
+    group - 1`` within ``group_box[k]`` (the search far from the path, ``contour``). The grid:
+    cells of side ``grid_cell`` [um] from the corner ``(grid_x0, grid_y0)``, ``grid_nx`` by
+    ``grid_ny``; cell ``iy * grid_nx + ix`` lists the runs whose box meets it, in ascending
+    order, as ``grid_runs[grid_start[c]: grid_start[c + 1]]``. A path without segments (a
+    circle, a square) has ``m = 0`` and one empty cell. ``Path`` carries the same fields under
+    the same names (a parallel kernel takes no record inside a record), so
+    ``contour.polyline_kernel`` reads either.
     """
 
     vertex: np.ndarray
@@ -73,6 +75,8 @@ class Segments(NamedTuple):
     tangent: np.ndarray
     run: int
     run_box: np.ndarray
+    group: int
+    group_box: np.ndarray
     grid_x0: float
     grid_y0: float
     grid_cell: float
@@ -85,7 +89,8 @@ class Segments(NamedTuple):
 def no_segments() -> Segments:
     """The ``Segments`` of a path that has none (typed like a polyline's, for the kernels)."""
     empty = np.zeros((0, 2))
-    return Segments(empty, empty, np.zeros(0), empty, 1, np.zeros((0, 4)), 0.0, 0.0, 1.0, 1, 1,
+    return Segments(empty, empty, np.zeros(0), empty, 1, np.zeros((0, 4)), 1, np.zeros((0, 4)),
+                    0.0, 0.0, 1.0, 1, 1,
                     np.zeros(2, dtype=np.int64), np.zeros(0, dtype=np.int64))
 
 
@@ -111,6 +116,8 @@ class Path(NamedTuple):
     tangent: np.ndarray
     run: int
     run_box: np.ndarray
+    group: int
+    group_box: np.ndarray
     grid_x0: float
     grid_y0: float
     grid_cell: float

@@ -240,9 +240,12 @@ class Square(Trajectory):
 #: A polyline's segments are searched in runs of ``RUN_SEGMENTS`` consecutive ones, each with
 #: its box (a box is tested at the cost of about one segment); a grid cell is ``CELL_RUNS``
 #: median run boxes wide (a point near the path looks at one cell, or at the 8 around it when
-#: it is near the cell's edge), and at least the path's box over ``GRID_CELLS`` (a point far off
-#: the path searches ``(distance / cell)^2`` cells).
+#: it is near the cell's edge), and at least the path's box over ``GRID_CELLS`` (a point further
+#: off the path than ``contour.RINGS`` cells tests the boxes of groups of ``GROUP_RUNS`` runs).
 RUN_SEGMENTS = 8
+#: runs per group: a point far from the path tests the groups' boxes, then the runs of the
+#: groups near enough (a Lissajous figure of 20,000 segments: 157 groups)
+GROUP_RUNS = 16
 CELL_RUNS = 4.0
 GRID_CELLS = 256
 
@@ -274,8 +277,13 @@ def polyline_segments(vertices_um: np.ndarray) -> Segments:
     order = np.argsort(cells, kind="stable")  # ascending runs within a cell
     start = np.zeros(nx * ny + 1, dtype=np.int64)
     np.cumsum(np.bincount(cells, minlength=nx * ny), out=start[1:])
+    groups = -(-runs // GROUP_RUNS)
+    gidx = np.minimum(np.arange(groups * GROUP_RUNS), runs - 1)
+    glo = lo[gidx].reshape(groups, GROUP_RUNS, 2).min(axis=1)
+    ghi = hi[gidx].reshape(groups, GROUP_RUNS, 2).max(axis=1)
     return Segments(a, np.ascontiguousarray(s), 1.0 / ss, np.ascontiguousarray(t), RUN_SEGMENTS,
-                    np.ascontiguousarray(np.hstack([lo, hi])), float(x0), float(y0), float(cell),
+                    np.ascontiguousarray(np.hstack([lo, hi])), GROUP_RUNS,
+                    np.ascontiguousarray(np.hstack([glo, ghi])), float(x0), float(y0), float(cell),
                     nx, ny, start, run[order].astype(np.int64))
 
 

@@ -1,3 +1,5 @@
+import json
+
 import numpy as np
 import pytest
 
@@ -140,6 +142,27 @@ def test_a_path_that_stops_has_finite_normals_and_a_finite_cross_coupled_analysi
     assert not a.get("notes"), a.get("notes")
     for key in ("rho", "rho_upper_gain", "norm2", "norm2_robust"):
         assert np.isfinite(a[key]) and a[key] < 1.0, (key, a[key])
+
+
+def test_a_path_that_stops_is_tuned_by_the_convex_program_with_a_certificate(tmp_path, capfd):
+    """The same figure through ``tune --method cvxpy`` of the cross-coupled law: the convex
+    program's harmonics and the certificate's lifted analysis see the stopping reference; the
+    gains written are certified (finite radii below 1 - margin) and no numerical library
+    complains on the console."""
+    from stage_env.cli import main
+
+    path = tmp_path / "stops.toml"
+    path.write_text('[trajectory]\nkind = "lissajous"\nfreq_x_hz = 150.0\nfreq_y_hz = 100.0\n'
+                    f"phase_rad = {np.pi / 4!r}\nperiods = 1\n")
+    out = tmp_path / "g.json"
+    assert main(["tune", str(path), "--method", "cvxpy", "--scheme", "ilc+nlccilc", "--budget",
+                 "403", "--out", str(out)]) == 0
+    console = capfd.readouterr()  # at the file descriptors: LAPACK writes past sys.stdout
+    assert "LAPACK" not in console.err + console.out and "ARPACK" not in console.err + console.out
+    cert = json.loads(out.read_text())["tuning"]["certificate"]
+    assert cert["certified"], cert
+    for key in ("rho", "rho_upper_gain"):
+        assert np.isfinite(cert[key]) and cert[key] <= 0.98, (key, cert[key])
 
 
 def _polyline_cases():

@@ -104,6 +104,27 @@ def test_norm_optimal_schemes_learn_on_the_truth_plant_and_the_textbook_law_does
     assert learning_run(task, "noilc", textbook, iterations=200, seeds=[0]).diverged.all()
 
 
+def test_designed_weights_hold_on_a_160_hz_circle_at_the_class_edge():
+    """A task the rule never saw, at the class's edge: a 160 Hz circle, truth gain +15 % / -10 %,
+    poles x1.10 / x0.95, 1 % coupling, a 1987 Hz mode of damping 0.02, 8 nm gauges. The designed
+    weights of both reference laws hold over 200 iterations on unseen seeds (101-103) and end
+    below a hundredth of the PI trial's score."""
+    from stage_env.runs import learning_run
+    from stage_env.tasks import task_from_dict
+
+    task = task_from_dict({
+        "trajectory": {"kind": "circle", "freq_hz": 160.0, "periods": 5},
+        "truth": {"preset": "nominal", "gain_scale_x": 1.15, "gain_scale_y": 0.90,
+                  "pole_scale_x": 1.10, "pole_scale_y": 0.95, "coupling": 0.01,
+                  "flexible_mode_hz": 1987.0, "flexible_mode_damping": 0.02},
+        "noise": {"measurement_std_um": 0.008}})
+    for scheme in ("noilc", "ccnoilc"):
+        res = learning_run(task, scheme, iterations=200, seeds=[101, 102, 103]).judge()
+        hist = res["score_history_um"]
+        assert res["holds"], (scheme, res["score_at_iteration_um"], res["score_at_horizon_um"])
+        assert res["score_um"] < 0.01 * hist[0], (scheme, res["score_um"], hist[0])
+
+
 def test_ccnoilc_without_contour_weight_is_noilc_through_the_engine_on_every_path():
     """``ccnoilc`` with ``w_c = 0`` and ``w_x = w_y = w_e`` learns what ``noilc`` learns, and the
     compiled pieces and the plain references (``Simulator(fast=False)``) give the same runs."""
