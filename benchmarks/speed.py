@@ -36,6 +36,7 @@ import time
 
 import numpy as np
 
+from stage_env.contour import contour_error
 from stage_env.design import default_params
 from stage_env.gains import GainSet
 from stage_env.lifted import analyze
@@ -166,12 +167,12 @@ def path_rows(repeats: int) -> list[tuple[str, ...]]:
     th = np.linspace(0.0, 2 * np.pi, 1000, endpoint=False)
     r = 4.0 + 0.8 * np.cos(3 * th)
     tasks = {"circle-5hz": load_task("circle-5hz")}
-    with tempfile.TemporaryDirectory() as d:
-        csv = Path(d) / "triangle.csv"
-        csv.write_text("x_um,y_um\n" + "".join(f"{float(x)!r},{float(y)!r}\n"
-                                               for x, y in zip(r * np.cos(th), r * np.sin(th), strict=True)))
-        tasks["a sampled path of 1000 points"] = task_from_dict(
-            {"trajectory": {"kind": "samples", "file": str(csv), "periods": 3}})
+    tmp = tempfile.TemporaryDirectory()  # a task built from the file reads it again (its nominal copy)
+    csv = Path(tmp.name) / "triangle.csv"
+    csv.write_text("x_um,y_um\n" + "".join(f"{float(x)!r},{float(y)!r}\n"
+                                           for x, y in zip(r * np.cos(th), r * np.sin(th), strict=True)))
+    tasks["a sampled path of 1000 points"] = task_from_dict(
+        {"trajectory": {"kind": "samples", "file": str(csv), "periods": 3}})
     tasks["a 50/40 Hz Lissajous figure"] = task_from_dict(
         {"trajectory": {"kind": "lissajous", "freq_x_hz": 50.0, "freq_y_hz": 40.0, "periods": 3}})
     per_sample = {}
@@ -190,10 +191,31 @@ def path_rows(repeats: int) -> list[tuple[str, ...]]:
         twenty()
         per_sample[name] = (statistics.median(twenty() for _ in range(max(3, repeats // 2))), sim.n)
     base, n_base = per_sample.pop("circle-5hz")
-    return [(f"one learning iteration per sample, {name} ({n} samples a trial)",
+    rows = [(f"one learning iteration per sample, {name} ({n} samples a trial)",
              f"{t / n * 1e6:.3f} us", f"{base / n_base * 1e6:.3f} us (circle-5hz, {n_base} samples)",
              f"{t / n / (base / n_base):.2f}x", f"{t * 1e3:.2f} ms an iteration")
             for name, (t, n) in per_sample.items()]
+    # far off the path (a stage that does not follow it): the groups of runs, against brute force
+    path = tasks["a 50/40 Hz Lissajous figure"].trajectory
+    ref = path.reference(1)
+    pts = ref + np.random.default_rng(0).standard_normal(ref.shape)  # about 1 um off
+    times = {}
+    for fast in (True, False):
+        contour_error(path, pts, fast=fast)
+        times[fast] = statistics.median(_timed(lambda f=fast: contour_error(path, pts, fast=f))
+                                        for _ in range(max(3, repeats // 2))) / pts.shape[1]
+    rows.append((f"nearest point 1 um off the 50/40 Hz Lissajous figure ({len(path.segments.vertex)} "
+                 "segments), per point", f"{times[True] * 1e6:.2f} us (compiled search)",
+                 f"{times[False] * 1e6:.2f} us (NumPy, every segment)",
+                 f"{times[False] / times[True]:.1f}x", ""))
+    tmp.cleanup()
+    return rows
+
+
+def _timed(fn) -> float:
+    t0 = time.perf_counter()
+    fn()
+    return time.perf_counter() - t0
 
 
 def main(argv=None) -> None:
