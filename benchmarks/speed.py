@@ -199,23 +199,14 @@ def path_rows(repeats: int) -> list[tuple[str, ...]]:
     path = tasks["a 50/40 Hz Lissajous figure"].trajectory
     ref = path.reference(1)
     pts = ref + np.random.default_rng(0).standard_normal(ref.shape)  # about 1 um off
-    times = {}
-    for fast in (True, False):
-        contour_error(path, pts, fast=fast)
-        times[fast] = statistics.median(_timed(lambda f=fast: contour_error(path, pts, fast=f))
-                                        for _ in range(max(3, repeats // 2))) / pts.shape[1]
+    times = {fast: _median_time(lambda f=fast: contour_error(path, pts, fast=f), max(3, repeats // 2))
+             / pts.shape[1] for fast in (True, False)}
     rows.append((f"nearest point 1 um off the 50/40 Hz Lissajous figure ({len(path.segments.vertex)} "
                  "segments), per point", f"{times[True] * 1e6:.2f} us (compiled search)",
                  f"{times[False] * 1e6:.2f} us (NumPy, every segment)",
                  f"{times[False] / times[True]:.1f}x", ""))
     tmp.cleanup()
     return rows
-
-
-def _timed(fn) -> float:
-    t0 = time.perf_counter()
-    fn()
-    return time.perf_counter() - t0
 
 
 def main(argv=None) -> None:

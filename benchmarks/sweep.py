@@ -313,7 +313,7 @@ def _check(spec, rows, folder: Path, rec: dict, tune: bool, schemes, iterations:
         (folder / "path.csv").write_text("x_um,y_um\n" + "".join(f"{x!r},{y!r}\n" for x, y in rows))
     try:
         task = task_from_dict(spec, base=folder)
-        Model.of(task)
+        model = Model.of(task)
     except ValueError as exc:  # a documented refusal: one line
         rec["refused"] = str(exc).splitlines()[0]
         return
@@ -324,7 +324,6 @@ def _check(spec, rows, folder: Path, rec: dict, tune: bool, schemes, iterations:
     pi_run = learning_run(task, "pi", iterations=0, seeds=seed)
     pi = pi_run.judge(ScoreSpec(1, 1))
     pi_score = pi["score_history_um"][0]
-    model = Model.of(task)
     path_rms = model.reference[:, model.measure].std(axis=1)  # per axis, about its mean
     pi_tracking = np.asarray(pi_run.metrics["tracking_rms_um"])[0].mean(axis=0)  # (2,), um
     rec["pi_tracking_ratio"] = float(np.mean(pi_tracking / np.maximum(path_rms, 1e-12)))
