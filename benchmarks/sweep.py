@@ -65,9 +65,12 @@ FAST_SCHEMES = ("ilc", "ilc+nlccilc")
 #: what a console line of a numerical library's complaint contains
 CONSOLE_ALARMS = ("LAPACK", "ARPACK", "DLASCL", "illegal value", "** On entry", "BLAS")
 #: runs per task (seeds ``noise.seed ... + SEEDS - 1``): ``holds`` and the PI comparison are
-#: judged on their mean, as ``evaluate`` judges its seeds (one seed's trial-to-trial noise near
-#: the gauges' floor moves its score by tens of per cent)
-SEEDS = 3
+#: judged on their mean, as ``evaluate`` judges its seeds. One seed's trial-to-trial noise near
+#: the gauges' floor moves its score by tens of per cent: with 3 seeds, and with 5, the mean of
+#: a reference law that settles at 2.2x the floor by iteration 10 and stays there (8 and 16
+#: seeds: 3.9 nm from 10 to 200) still scores above 1.1x its score at 30 at 200. Seeds share a
+#: batched run, so 8 cost 10-20 % more than 3 on a task
+SEEDS = 8
 #: where the PI loop "follows the path": its tracking RMS below this fraction of the path's RMS
 #: (per axis, about its mean), over at least ``MIN_PERIODS`` periods. Above it the PI stage
 #: barely moves, and stands near the path's start point, on the path: its contour error is
@@ -201,6 +204,29 @@ def task_specs(draw) -> tuple[dict, list | None]:
 DRAWS_PER_TASK = 4
 
 
+@contextlib.contextmanager
+def _no_local_constants():
+    """Hypothesis (6.131+) mixes literals it reads from the imported modules of the project into
+    what it draws, so the same derandomised draw gives other tasks once another module of the
+    project is imported, or a constant in one is edited; the sweep's tasks must depend on its
+    strategy and seed alone, so its draw sees none of them."""
+    try:
+        from hypothesis.internal.conjecture import providers
+
+        real, cache = providers._get_local_constants, providers.CONSTANTS_CACHE.cache
+        empty = providers.Constants()
+    except (ImportError, AttributeError):  # another Hypothesis: nothing of this kind to hold
+        yield
+        return
+    providers._get_local_constants = lambda: empty
+    cache.clear()  # permitted constants cached with the project's literals in them
+    try:
+        yield
+    finally:
+        providers._get_local_constants = real
+        cache.clear()
+
+
 def draw_specs(count: int) -> list[tuple[dict, list | None]]:
     """``count`` task specs of ``task_specs``, the same ones on every call (a derandomised draw
     with no example database): of ``DRAWS_PER_TASK * count`` draws, the first of each distinct
@@ -213,7 +239,8 @@ def draw_specs(count: int) -> list[tuple[dict, list | None]]:
     def collect(drawn):
         out.append(drawn)
 
-    collect()
+    with _no_local_constants():
+        collect()
     seen, first, rest = set(), [], []
     for spec, rows in out:
         key = summary(spec, rows)
@@ -277,10 +304,12 @@ def check_task(spec: dict, rows: list | None, tune: bool = False, schemes=LEARNI
                iterations: int = 200) -> dict:
     """Run the commands on one drawn task; returns its record: ``id``, ``summary``,
     ``refused`` (the one-line reason, or None), ``failures`` (what went wrong, each a line),
-    ``holds`` and ``beats_pi`` per scheme, the worst score ratio to the PI trial, ``seconds``."""
+    ``holds`` and ``beats_pi`` per scheme, the worst score ratio to the PI trial and the ranked
+    score's (``score_um``, the worst trial from 30 to 200) ratio to it, ``seconds``."""
     t0 = time.perf_counter()
     rec = {"id": spec_id(spec, rows), "summary": summary(spec, rows), "refused": None,
-           "failures": [], "holds": {}, "beats_pi": {}, "worst_to_pi": {}, "notes": []}
+           "failures": [], "holds": {}, "beats_pi": {}, "worst_to_pi": {}, "score_to_pi": {},
+           "notes": []}
     with tempfile.TemporaryDirectory() as d, console_capture() as console:
         try:
             _check(spec, rows, Path(d), rec, tune, schemes, iterations)
@@ -341,6 +370,7 @@ def _check(spec, rows, folder: Path, rec: dict, tune: bool, schemes, iterations:
         rec["holds"][scheme] = bool(res["holds"])
         rec["beats_pi"][scheme] = bool(np.all(hist[1:] < pi_score))
         rec["worst_to_pi"][scheme] = float(hist[1:].max() / pi_score) if pi_score > 0 else None
+        rec["score_to_pi"][scheme] = float(res["score_um"] / pi_score) if pi_score > 0 else None
         if scheme in ("noilc", "ccnoilc"):
             peaks = norm_optimal_peaks(Model.of(task.with_nominal_truth()), scheme, g)
             _finite(f"analyze {scheme}", [peaks["robust_peak"], peaks["contraction"]], failures)

@@ -58,10 +58,11 @@ from dataclasses import dataclass
 import numpy as np
 from scipy import signal
 
-from .feedback import closed_loop
+from .feedback import closed_loop, is_stable
 from .gains import GainSet, NormOptimalWeights
 from .model import Model
 from .params import COL, NORM_OPTIMAL, gain_row
+from .plant import TruthPlant, discretise_truth
 from .qfilter import Q_MAX_NYQUIST_FRACTION
 from .schemes import learning_response
 from .simulate import LearningRun, Simulator
@@ -98,11 +99,23 @@ CANDIDATES = {
 #: best-predicted gain sets score up to 1.6x the PI trial in their first iterations; with 16
 #: the rule finds one that does not, and of a better ranked score: 2.54 nm on the truth plant)
 SIMULATED = 16
-#: how many candidates, at most, the rule also simulates as their cross-coupled splits (the
-#: first ones that hold for plain ILC): the split's contour learning speeds the first
-#: iterations, and on a one-period trial at the class's corner the split's error dips at
-#: iteration 30 below where it settles (1.2x above it at 200), which ``holds`` calls a climb
+#: how many candidates of each pass, at most, the rule also simulates as their cross-coupled
+#: splits and on ``CLASS_EDGES`` (the first ones that hold for plain ILC): the split's contour
+#: learning speeds the first iterations, and on a one-period trial at the class's corner the
+#: split's error dips at iteration 30 below where it settles (1.2x above it at 200), which
+#: ``holds`` calls a climb
 SPLITS_SIMULATED = 4
+#: the edges of the class (gain, pole scale of both axes; ``CORNER_COUPLING``) on which the rule's
+#: choice must hold too, simulated without gauge noise: the nominal model alone passes gains
+#: whose error, on a truth plant at the class's edge, dips at iteration 30 below where it settles
+#: (1.1-1.7x above it at 200; class sweep, benchmarks/README.md), a transient that neither the
+#: frequency-domain condition nor the nominal run shows. The corners and the middles of the
+#: edges: on a circle near the loop's crossover the worst plant is not always a corner
+CLASS_EDGES = tuple((g, p) for g in (0.85, 1.0, 1.2) for p in (0.9, 1.0, 1.1) if (g, p) != (1.0, 1.0))
+#: the PD schemes, whose gains the rule designs as one set and its splits
+LEARNING_PD = ("ilc", "ilc+ccilc", "ilc+nlccilc")
+#: the cross-axis coupling of ``CLASS_EDGES`` (the class's largest)
+CORNER_COUPLING = 0.02
 #: the Q cutoffs [Hz] the rule adds where none of the ``SIMULATED`` best of ``CANDIDATES``
 #: both holds and stays below the PI trial on the nominal model: a stage sampled at 5 kHz, or a
 #: trial of one period from rest, leaves one candidate of 600-1800 Hz within the robust
@@ -344,8 +357,9 @@ def design_ilc(model: Model, iteration: int = 30) -> Design:
         ranked.sort(key=lambda r: r[0])  # stable: the first of equal predictions
         return ranked, n_ok
 
+    edges = edge_simulators(model.task)
     simulated: list = []  # (simulated_score, index, entry), in the order the rule prefers
-    split_ok: dict[int, bool] = {}  # index -> whether its cross-coupled splits pass too
+    checked: dict[int, tuple[bool, bool]] = {}  # index -> (its splits pass, it holds on the edges)
     n_ok, choice = 0, None
     for cutoffs in (CANDIDATES["q_cutoff_hz"], FALLBACK_Q_CUTOFFS_HZ):
         ranked, n = ranked_of(cutoffs)
@@ -353,12 +367,18 @@ def design_ilc(model: Model, iteration: int = 30) -> Design:
         simulated += [(simulated_score(nominal, "ilc", entry[-1]), len(simulated) + i, entry)
                       for i, entry in enumerate(ranked[:SIMULATED])]
         simulated.sort(key=lambda s: (s[0], s[1]))
+        new_checks = 0
         for (fails, worse, _), i, entry in simulated:
-            if fails or worse or (i not in split_ok and len(split_ok) >= SPLITS_SIMULATED):
+            if fails or worse:
                 break  # the rest fail too (the order puts those that pass first)
-            if i not in split_ok:
-                split_ok[i] = _splits_pass(nominal, entry[-1])
-            if split_ok[i]:
+            if i not in checked:
+                if new_checks >= SPLITS_SIMULATED:
+                    break
+                new_checks += 1
+                splits = _splits_pass(nominal, entry[-1])
+                checked[i] = (splits, splits and all(
+                    _holds_on(edges, sch, split_gains(entry[-1], sch)) for sch in LEARNING_PD))
+            if checked[i][1]:
                 choice = entry
                 break
         if choice is not None:
@@ -366,8 +386,49 @@ def design_ilc(model: Model, iteration: int = 30) -> Design:
     if not simulated:
         raise ValueError(f"task {model.task.name!r}: no default-gain candidate meets the robust "
                          "convergence condition; give [gains] in the task file")
-    pred, peak, g = choice if choice is not None else simulated[0][2]
+    if choice is None:  # none holds on the class's edges: the first whose splits pass, else the
+        # first by simulated_score
+        passing = [entry for _, i, entry in simulated if checked.get(i, (False,))[0]]
+        choice = passing[0] if passing else simulated[0][2]
+    pred, peak, g = choice
     return Design(g, peak, pred, n_ok)
+
+
+def check_class_feedback(task: Task) -> None:
+    """Raise ``ValueError`` (one line, naming the edge) where ``task``'s PI does not stabilise an
+    axis at one of ``CLASS_EDGES``: no learning holds on a class whose feedback loop diverges in
+    it, so neither rule designs for it."""
+    fb = task.feedback
+    for gain, pole in CLASS_EDGES:
+        axes = discretise_truth(TruthPlant(gain_scale_x=gain, gain_scale_y=gain, pole_scale_x=pole,
+                                           pole_scale_y=pole), task.nominal, fb.fs_hz)
+        for a, axis in zip("xy", axes, strict=True):
+            den = closed_loop(axis, fb)["process"][1]
+            if not is_stable(den):
+                raise ValueError(
+                    f"task {task.name!r}: the PI (kp {fb.kp:g}, ki {fb.ki:g}) does not stabilise the "
+                    f"{a} axis at the class's edge (gain x{gain:g}, poles x{pole:g}: a closed-loop pole "
+                    f"at |z| = {np.max(np.abs(np.roots(den))):.4f}), so no default gains hold on the "
+                    "class; lower feedback.kp or feedback.ki, or give [gains] in the task file")
+
+
+def edge_simulators(task: Task) -> list[Simulator]:
+    """Simulators of ``task``'s nominal model perturbed to each of ``CLASS_EDGES`` (both axes,
+    ``CORNER_COUPLING``), without gauge noise or disturbance (``check_class_feedback`` first)."""
+    check_class_feedback(task)
+    out = []
+    for gain, pole in CLASS_EDGES:
+        truth = {"preset": "nominal", "gain_scale_x": gain, "gain_scale_y": gain,
+                 "pole_scale_x": pole, "pole_scale_y": pole, "coupling": CORNER_COUPLING}
+        out.append(Simulator(task.with_nominal_truth().with_overrides(
+            truth=truth, noise={"measurement_std_um": 0.0, "disturbance_std_v": 0.0})))
+    return out
+
+
+def _holds_on(sims: list[Simulator], scheme: str, params) -> bool:
+    """Whether ``scheme`` with ``params`` holds on every simulator of ``sims``
+    (``simulated_score``)."""
+    return all(not simulated_score(sim, scheme, params)[0] for sim in sims)
 
 
 def _splits_pass(nominal: Simulator, g: GainSet) -> bool:
@@ -405,10 +466,18 @@ DESIGNED: dict[tuple[str, str, int], GainSet | NormOptimalWeights] = {}
 def default_params(task: Task, scheme: str) -> GainSet | NormOptimalWeights:
     """The default parameters of ``scheme`` on ``task``: the task's ``[gains.<scheme>]`` table
     (``Task.default_gains``), else what ``designed_defaults`` designs from its nominal model
-    (``pi`` has no learning gains and gets the ``ilc`` set, unused)."""
+    (``pi`` has no learning gains: it gets the task's ``ilc`` table, else ``PI_UNUSED``, so that a
+    PI run designs nothing and runs where the rule refuses)."""
     if scheme in task.default_gains:
         return task.default_gains[scheme]
-    return designed_defaults(task, "ilc" if scheme == "pi" else scheme)
+    if scheme == "pi":
+        return task.default_gains.get("ilc", PI_UNUSED.replace(
+            q_cutoff_hz=min(PI_UNUSED.q_cutoff_hz, 0.4 * task.fs_hz)))
+    return designed_defaults(task, scheme)
+
+
+#: the gain set a PI run carries (the law never reads it; a learning gain of zero)
+PI_UNUSED = GainSet(kp=(0.0, 0.0), kd=(0.0, 0.0), ki=(0.0, 0.0), kp_eps=0.0, kd_eps=0.0, alpha=0.0)
 
 
 def designed_defaults(task: Task, scheme: str) -> GainSet | NormOptimalWeights:
@@ -511,6 +580,7 @@ def design_weights(model: Model, scheme: str, iteration: int = 30) -> NormOptima
     manifold, ``params.NO_ACTION_SCALES``)."""
     fs = model.fs_hz
     nominal = Simulator(model.task.with_nominal_truth())
+    check_class_feedback(model.task)
     w_h, e0 = pi_harmonics(model, nominal)
     grid = robust_grid(fs)
     p_grid, p_h = process_response(model, grid), process_response(model, w_h)

@@ -100,28 +100,46 @@ def test_designed_gains_hold_on_tasks_the_rule_has_not_seen(tmp_path, case):
     assert res["holds"] and beats
 
 
-def test_the_rule_widens_its_q_cutoffs_where_its_grid_does_not_hold():
-    """A stage sampled at 5 kHz, a 179 Hz circle of one period (28 samples) from rest, truth
-    plant at the class's corner (gain 0.85, poles 0.9): of the main grid one candidate meets the
-    robust condition, and its error climbs after iteration 30 (on the nominal model too), so
-    the rule adds the ``FALLBACK_Q_CUTOFFS_HZ``; its choice holds on the truth plant, for plain
-    ILC and the cross-coupled splits, and stays below the PI trial."""
-    from stage_env.design import CANDIDATES, FALLBACK_Q_CUTOFFS_HZ
-    from stage_env.model import Model
-
-    task = task_from_dict({
+def _five_khz_task(ki_scale: float = 1.0):
+    """A stage sampled at 5 kHz (drawn by the class sweep), a 179 Hz circle of one period (28
+    samples) from rest, truth plant at the class's corner (gain 0.85, poles 0.9)."""
+    return task_from_dict({
         "trajectory": {"kind": "circle", "freq_hz": 5000.0 / 28, "radius_um": 1.0, "periods": 1},
         "nominal": {"x": {"num": [1011415.9182653024], "den": [1.0, 3672.9109329789844, 3553057.5843921686]},
                     "y": {"num": [1011415.9182653024], "den": [1.0, 1507.9644737231008, 3553057.5843921686]}},
-        "feedback": {"kp": 0.2625933106617845, "ki": 4821.231621702852, "fs_hz": 5000.0},
+        "feedback": {"kp": 0.2625933106617845, "ki": 4821.231621702852 * ki_scale, "fs_hz": 5000.0},
         "truth": {"preset": "nominal", "gain_scale_x": 0.85, "pole_scale_x": 0.9, "gain_scale_y": 0.85,
                   "pole_scale_y": 0.9},
         "noise": {"measurement_std_um": 0.0}})
-    design = design_ilc(Model.of(task.with_nominal_truth()))
-    assert design.gains.q_cutoff_hz in FALLBACK_Q_CUTOFFS_HZ
-    assert design.gains.q_cutoff_hz not in CANDIDATES["q_cutoff_hz"]
+
+
+def test_a_pi_that_diverges_at_the_class_edge_gets_no_default_gains():
+    """The drawn stage's PI stabilises the nominal loop but not the y axis at gain x1.2, poles
+    x0.9 (a closed-loop pole at |z| 1.011): neither rule designs defaults (one line naming the
+    edge), and a PI run, which needs none, still runs."""
+    task = _five_khz_task()
+    for scheme in ("ilc", "ilc+nlccilc", "noilc"):
+        with pytest.raises(ValueError, match=r"does not stabilise the y axis at the class's edge "
+                                             r"\(gain x1.2, poles x0.9") as err:
+            default_params(task, scheme)
+        assert "\n" not in str(err.value)
+    res = learning_run(task, "pi", iterations=0).judge(ScoreSpec(1, 1))
+    assert np.isfinite(res["score_history_um"][0])
+
+
+def test_the_rule_widens_its_q_cutoffs_where_its_grid_does_not_hold(monkeypatch):
+    """Where no candidate of the main grid passes (here: its cutoffs above what 5 kHz admits),
+    the rule ranks the ``FALLBACK_Q_CUTOFFS_HZ`` too; its choice holds on the class's corner
+    for plain ILC and the cross-coupled splits and stays below the PI trial."""
+    from stage_env import design
+    from stage_env.model import Model
+
+    monkeypatch.setitem(design.CANDIDATES, "q_cutoff_hz", (3000.0,))
+    task = _five_khz_task(ki_scale=0.8)  # a PI that holds the loop on the class's edges
+    chosen = design_ilc(Model.of(task.with_nominal_truth()))
+    assert chosen.gains.q_cutoff_hz in design.FALLBACK_Q_CUTOFFS_HZ
     for scheme in LEARNING:
-        res, beats = _holds_and_beats_pi(task, scheme, split_gains(design.gains, scheme), first=1)
+        res, beats = _holds_and_beats_pi(task, scheme, split_gains(chosen.gains, scheme), first=1)
         assert res["holds"] and beats, scheme
 
 

@@ -4,6 +4,7 @@ Lissajous figures that may stop, sampled paths with dwells), each run through th
 ``benchmarks.sweep.check_task``. The long profile (``make sweep``, 300 tasks, every scheme) is
 reported in benchmarks/README.md."""
 
+import importlib
 import json
 
 from hypothesis import HealthCheck, Phase, given, settings
@@ -33,12 +34,19 @@ def test_drawn_tasks_run_through_every_command(drawn):
         assert set(rec["holds"]) == set(FAST_SCHEMES)
 
 
-def test_the_draw_is_fixed_and_the_report_counts_what_it_holds():
+def test_the_draw_is_fixed_and_the_report_counts_what_it_holds(tmp_path, monkeypatch):
     """The long profile's draw is the same on every call (an interrupted sweep resumes on the
     same tasks), covers every path kind and model form, and its report counts refusals by
     reason, failures with their task, and the defaults that hold."""
     a, b = draw_specs(40), draw_specs(40)
     assert [spec_id(*d) for d in a] == [spec_id(*d) for d in b]
+    # nor does it move when a module of the project with other literals is imported (Hypothesis
+    # draws constants from the imported code: the sweep's draw must not)
+    (tmp_path / "sweep_literals.py").write_text(
+        "A = 0.7531\nB = 4249.5\nC = (17, 601, 29999, 3.0e-6)\nD = 'lissajous'\n")
+    monkeypatch.syspath_prepend(str(tmp_path))
+    importlib.import_module("sweep_literals")
+    assert [spec_id(*d) for d in draw_specs(40)] == [spec_id(*d) for d in a]
     kinds = {s["trajectory"]["kind"] for s, _ in a}
     assert kinds == {"circle", "square", "lissajous", "samples"}
     forms = {next(iter(t)) for s, _ in a for t in s["nominal"].values()}
