@@ -29,7 +29,6 @@ from __future__ import annotations
 import csv
 import io
 import json
-import multiprocessing
 import os
 import platform
 import sys
@@ -313,13 +312,9 @@ class _Executor:
         if self.jobs == 0:
             return self
         if self.kind == "local" and self.workers > 1:
-            from concurrent.futures import ProcessPoolExecutor
+            from benchmarks.pool import process_pool
 
-            # spawn, not fork: the parent may have started Numba's OpenMP threads, which a
-            # forked child must not inherit
-            self.pool = ProcessPoolExecutor(max_workers=self.workers,
-                                            mp_context=multiprocessing.get_context("spawn"),
-                                            initializer=_end_with_parent, initargs=(os.getpid(),))
+            self.pool = process_pool(self.workers)  # spawned; they end with this process
         elif self.kind == "dask":
             from distributed import Client, LocalCluster
 
@@ -377,25 +372,6 @@ class _Executor:
 
 
 #: how often a pool worker checks that the process that started it still runs [s]
-PARENT_POLL_S = 1.0
-
-
-def _end_with_parent(parent_pid: int) -> None:
-    """A pool worker's initializer: a thread that ends the worker (``os._exit``) once its parent
-    ``parent_pid`` has gone (the worker is then re-parented), so that a leaderboard killed
-    outright (SIGKILL, a closed terminal, a cluster's time limit) leaves no worker running on:
-    the pool's own clean-up runs only when the parent can run it."""
-    import threading
-
-    def watch() -> None:
-        while True:
-            time.sleep(PARENT_POLL_S)
-            if os.getppid() != parent_pid:
-                os._exit(1)
-
-    threading.Thread(target=watch, name="end-with-parent", daemon=True).start()
-
-
 def _one_thread(fn, *args):
     """Run a job in a worker process with one Numba thread: the workers already share the
     cores, and threaded kernels in every worker would oversubscribe them."""

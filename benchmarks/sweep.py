@@ -2,7 +2,8 @@
 
 ``python -m benchmarks.sweep [--tasks 300] [--out sweep-out] [--workers 2] [--tune-every 10]``
 (``make sweep``) draws ``--tasks`` task specs with the Hypothesis strategy ``task_specs`` (a
-fixed derandomised draw: the same tasks every run), runs ``check_task`` on each over a pool of
+fixed derandomised draw: the same tasks every run with the same Hypothesis, whatever else is
+imported; ``_no_local_constants``), runs ``check_task`` on each over a pool of
 worker processes, appends each result to ``OUT/results.jsonl`` as it ends (a rerun skips the
 tasks already there: an interrupted sweep resumes) and writes ``OUT/sweep.md``: tasks drawn,
 refused (by reason), failed (each with its task), and the designed defaults holding.
@@ -26,8 +27,8 @@ What is drawn (``task_specs``), the class the README documents:
 
 What is checked on each task (``check_task``): the task builds, or is refused with one line;
 then, for ``pi`` and every learning scheme, the designed defaults and a 200-iteration run on the
-truth plant (``evaluate``, ``SEEDS`` seeds): finite metrics, the runs hold (``score.judge``),
-and every trial after the first scores below the PI trial (means over the seeds); ``analyze``
+truth plant (``evaluate``, ``SEEDS`` seeds, judged on their mean): finite metrics, the runs
+hold (``score.judge``), and every trial after the first scores below the PI trial; ``analyze``
 of each scheme (finite radii); the environment (reset, steps, the native vector env of 2
 runs; finite observations and rewards); one ``learn`` step from a simulated trial; on every
 ``--tune-every``-th task, ``tune --method random`` with a small budget (certified, finite). No
@@ -46,13 +47,14 @@ import sys
 import tempfile
 import time
 import traceback
-from concurrent.futures import ProcessPoolExecutor, as_completed
+from concurrent.futures import as_completed
 from pathlib import Path
 
 import numpy as np
 from hypothesis import HealthCheck, Phase, given, settings
 from hypothesis import strategies as st
 
+from benchmarks.pool import process_pool
 from stage_env.tasks import MIN_TRIAL_SAMPLES
 
 #: at most this many samples per trial (a drawn task's cost grows with its trial); at least
@@ -437,8 +439,8 @@ def table(records: list[dict]) -> str:
                  f"path's RMS, {MIN_PERIODS}+ periods): {len(followed)} of {len(ran)}")
     lines.append("")
     lines.append("| scheme | ran | hold | every trial after the first below PI | the same, where "
-                 "the PI loop follows the path |")
-    lines.append("|---|---:|---:|---:|---:|")
+                 "the PI loop follows the path | ranked score / PI trial's, median (10-90 %) |")
+    lines.append("|---|---:|---:|---:|---:|---:|")
 
     def share(n: int, of: int) -> str:
         return f"{n} of {of} ({100 * n / of:.1f} %)" if of else "-"
@@ -447,9 +449,13 @@ def table(records: list[dict]) -> str:
         got = [r for r in ran if s in r["holds"]]
         if got:
             fol = [r for r in got if _followed(r)]
+            ratios = [r["score_to_pi"][s] for r in got
+                      if r.get("score_to_pi", {}).get(s) is not None]
+            spread = (f"{np.median(ratios):.2f} ({np.quantile(ratios, 0.1):.2f}-"
+                      f"{np.quantile(ratios, 0.9):.2f})" if ratios else "-")
             lines.append(f"| {s} | {len(got)} | {share(sum(r['holds'][s] for r in got), len(got))} | "
                          f"{share(sum(r['beats_pi'][s] for r in got), len(got))} | "
-                         f"{share(sum(r['beats_pi'][s] for r in fol), len(fol))} |")
+                         f"{share(sum(r['beats_pi'][s] for r in fol), len(fol))} | {spread} |")
     miss = [(r, [s for s in r["holds"] if not r["holds"][s]]) for r in ran]
     miss = [(r, s) for r, s in miss if s]
     if miss:
@@ -497,7 +503,7 @@ def main(argv=None) -> int:
     drawn = draw_specs(a.tasks)
     jobs = [(spec, rows, a.tune_every > 0 and i % a.tune_every == 0)
             for i, (spec, rows) in enumerate(drawn) if spec_id(spec, rows) not in done]
-    with ProcessPoolExecutor(a.workers) as pool, results.open("a") as fh:
+    with process_pool(a.workers) as pool, results.open("a") as fh:
         futures = [pool.submit(_worker, job) for job in jobs]
         for f in tqdm(as_completed(futures), total=len(futures), desc="sweep", file=sys.stderr,
                       initial=0, disable=not sys.stderr.isatty()):

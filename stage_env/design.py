@@ -22,15 +22,27 @@ and ranks them by their predicted error after ``score.iteration`` trials (harmon
 nominal PI-only trial, both axes), together with the gauge noise the learning feeds back
 (``sigma^2 mean_w |P Q L / (1 - T)|^2``). The ``SIMULATED`` best-predicted are run on the
 nominal model (``simulated_score``), and the rule returns the one of least ranked score among
-those that hold and never score worse than the PI-only trial; where none does, it widens the
-search to the lower Q cutoffs of ``FALLBACK_Q_CUTOFFS_HZ`` before it chooses.
+those that hold and never score worse than the PI-only trial there and that hold, with their
+cross-coupled splits, on the class's edges too (``CLASS_EDGES``: the nominal model at gain
+x0.85 / x1 / x1.2 and poles x0.9 / x1 / x1.1 of both axes, 2 % coupling, no noise; 8 plants);
+where none does, it widens the search to the lower Q cutoffs of ``FALLBACK_Q_CUTOFFS_HZ``, and
+where none does then either, it returns the first that passes on the nominal model. The edges
+are simulated because the frequency-domain condition and the nominal run do not see a transient
+that an edge plant shows: the error spirals toward ``e_inf`` (``T`` is complex), dips below it
+near iteration 30 and settles 1.1-1.7x above that dip (class sweep, benchmarks/README.md). A
+task whose PI does not stabilise an axis at one of the edges gets no defaults from either rule
+(``check_class_feedback``: one line naming the edge). The norm-optimal rule (``design_weights``)
+simulates the nominal model only: its edge runs would cost a third of a sweep task's time, and
+in the class sweep its weights miss only where the truth plant's voltage limit saturates the
+learned input (2 of 285 tasks; both hold without the limit).
 
 The uncertainty class ``W(f)`` [assumed]: a relative plant error of ``R0 = 0.2`` at every
 frequency (gain within -15 % ... +20 % and poles within +-10 % per axis, coupling up to 2 %),
 plus the multiplicative error of one unmodelled unit-DC-gain mode of damping ``MODE_DAMPING``
 (0.01) at or above ``MODE_HZ`` (1.5 kHz) (the paper's model fits to about 100 Hz; a stage of this
 design has its first resonance near 2 kHz). The default gains must hold on every truth plant of
-that class.
+that class; what ``W`` covers on the named tasks' stage, and where the edge runs are the
+check instead, is in the README's assumptions.
 
 Why the integral term
 ---------------------
@@ -99,12 +111,12 @@ CANDIDATES = {
 #: best-predicted gain sets score up to 1.6x the PI trial in their first iterations; with 16
 #: the rule finds one that does not, and of a better ranked score: 2.54 nm on the truth plant)
 SIMULATED = 16
-#: how many candidates of each pass, at most, the rule also simulates as their cross-coupled
+#: how many candidates of each pass, at most, the rule checks further, as their cross-coupled
 #: splits and on ``CLASS_EDGES`` (the first ones that hold for plain ILC): the split's contour
 #: learning speeds the first iterations, and on a one-period trial at the class's corner the
 #: split's error dips at iteration 30 below where it settles (1.2x above it at 200), which
 #: ``holds`` calls a climb
-SPLITS_SIMULATED = 4
+CHECKED_PER_PASS = 4
 #: the edges of the class (gain, pole scale of both axes; ``CORNER_COUPLING``) on which the rule's
 #: choice must hold too, simulated without gauge noise: the nominal model alone passes gains
 #: whose error, on a truth plant at the class's edge, dips at iteration 30 below where it settles
@@ -316,10 +328,18 @@ def design_ilc(model: Model, iteration: int = 30) -> Design:
     condition, ranked by the predicted error after ``iteration`` trials; of the ``SIMULATED``
     best, the one of least ``simulated_score`` on the nominal model (those that hold and never
     score worse than the PI trial first), whose cross-coupled splits (``split_gains``) do the
-    same (``_splits_pass``, for at most ``SPLITS_SIMULATED`` candidates). Where none of them
-    passes, the rule ranks the candidates of ``FALLBACK_Q_CUTOFFS_HZ`` too, simulates their
-    ``SIMULATED`` best, and chooses among all it simulated by the same order (the first by
-    ``simulated_score`` where none passes)."""
+    same (``_splits_pass``) and which holds, with its splits, on ``edge_simulators`` (at most
+    ``CHECKED_PER_PASS`` candidates checked a pass). Where none of them passes, the rule ranks
+    the candidates of ``FALLBACK_Q_CUTOFFS_HZ`` too, simulates their ``SIMULATED`` best, and
+    chooses among all it simulated by the same order; where none passes then either, the first
+    whose splits pass on the nominal model, else the first by ``simulated_score``.
+
+    Raises
+    ------
+    ValueError
+        No candidate meets the robust condition, or the task's PI does not stabilise an axis at
+        one of ``CLASS_EDGES`` (``check_class_feedback``).
+    """
     fb = model.feedback
     fs = model.fs_hz
     nominal = Simulator(model.task.with_nominal_truth())
@@ -372,7 +392,7 @@ def design_ilc(model: Model, iteration: int = 30) -> Design:
             if fails or worse:
                 break  # the rest fail too (the order puts those that pass first)
             if i not in checked:
-                if new_checks >= SPLITS_SIMULATED:
+                if new_checks >= CHECKED_PER_PASS:
                     break
                 new_checks += 1
                 splits = _splits_pass(nominal, entry[-1])
@@ -573,9 +593,10 @@ def design_weights(model: Model, scheme: str, iteration: int = 30) -> NormOptima
     """The designed default weights of ``noilc`` / ``ccnoilc``: among ``NO_CANDIDATES`` (error
     weight 1), those whose robust condition (``norm_optimal_peaks``) holds with the margin
     (``norm_optimal_holds``), ranked by predicted error (``predicted_error``, the same prediction
-    as the PD rule's); of the ``SIMULATED`` best, the one of least ``simulated_score``.
-    ``ccnoilc`` weights the error as the PD rule splits its gains: ``w_x = w_y = 1`` along the
-    path and ``w_c = CC_SHARE`` more across it (the cost's minimiser does not change when every
+    as the PD rule's); of the ``SIMULATED`` best, the one of least ``simulated_score`` on the
+    nominal model (not on ``CLASS_EDGES``: see the module docstring). ``ccnoilc`` weights the
+    error as the PD rule splits its gains: ``w_x = w_y = 1`` along the path and ``w_c =
+    CC_SHARE`` more across it (the cost's minimiser does not change when every
     weight is scaled, so error weights of 1 lose nothing; they are the environments' action
     manifold, ``params.NO_ACTION_SCALES``)."""
     fs = model.fs_hz

@@ -146,8 +146,8 @@ def test_a_period_need_not_be_a_whole_number_of_samples():
     assert ref.shape == (2, 3 * 133 + 1)
     k = np.arange(ref.shape[1])
     np.testing.assert_allclose(ref[0], 5.0 * np.cos(2 * np.pi * 150.0 * k / 20000), atol=1e-12)
-    h = learning_run(task, "ilc", iterations=5, seeds=[0])
-    assert h.metrics["contour_rms_um"][-1, 0] < 0.5 * h.metrics["contour_rms_um"][0, 0]
+    h = learning_run(task, "ilc", iterations=30, seeds=[0])
+    assert h.metrics["contour_rms_um"][-1, 0] < 0.1 * h.metrics["contour_rms_um"][0, 0]
 
 
 def test_a_lissajous_figure_of_any_two_frequencies_with_a_common_period():
