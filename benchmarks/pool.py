@@ -4,8 +4,8 @@ with their parent.
 ``process_pool(workers)`` is a ``concurrent.futures.ProcessPoolExecutor`` whose workers are
 spawned, not forked (a forked child must not inherit Numba's or OpenBLAS's threads from a parent
 that has started them), whose kernels take ``cpu_count // workers`` threads (two workers whose
-threaded kernels each ask for every core wait on each other: a class-sweep task takes 1.7x as
-long), and which end within ``PARENT_POLL_S`` of their parent's death, however it died (SIGKILL,
+threaded kernels each ask for every core wait on each other: a class-sweep task takes about
+1.5x as long), and which end within ``PARENT_POLL_S`` of their parent's death, however it died (SIGKILL,
 a closed terminal, a cluster's time limit), when the pool's own clean-up cannot run.
 """
 
