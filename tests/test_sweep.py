@@ -7,24 +7,24 @@ reported in benchmarks/README.md."""
 import importlib
 import json
 
-from hypothesis import HealthCheck, Phase, given, settings
+import pytest
 
-from benchmarks.sweep import FAST_SCHEMES, check_task, draw_specs, spec_id, table, task_specs
+from benchmarks.sweep import FAST_SCHEMES, check_task, draw_specs, spec_id, table
 
-#: drawn tasks of the fast profile (about 5 s each: two schemes, 60 iterations)
+#: drawn tasks of the fast profile, the long profile's first (2-16 s each: two schemes, 60
+#: iterations; 111 s in all on one core)
 FAST_TASKS = 16
 
 
-@settings(max_examples=FAST_TASKS, derandomize=True, database=None, deadline=None,
-          phases=[Phase.explicit, Phase.generate], suppress_health_check=list(HealthCheck))
-@given(task_specs())
+@pytest.mark.parametrize("drawn", draw_specs(FAST_TASKS), ids=lambda d: spec_id(*d))
 def test_drawn_tasks_run_through_every_command(drawn):
-    """Each drawn task builds or is refused with one line; on those that build, the designed
-    defaults of ``ilc`` and ``ilc+nlccilc`` run 60 iterations on the drawn truth plant with
-    finite metrics, ``analyze`` gives finite radii, the environment and its vector env step
-    with finite observations and rewards, one ``learn`` step gives a finite input, and no
-    LAPACK or ARPACK message reaches the console. (Whether the defaults hold, and stay below
-    the PI trial, is the long profile's count: benchmarks/README.md.)"""
+    """Each of the long profile's first ``FAST_TASKS`` drawn tasks builds or is refused with one
+    line; on those that build, the designed defaults of ``ilc`` and ``ilc+nlccilc`` run 60
+    iterations on the drawn truth plant with finite metrics, ``analyze`` gives finite radii, the
+    environment and its vector env step with finite observations and rewards, one ``learn`` step
+    gives a finite input, and no LAPACK or ARPACK message reaches the console. (Whether the
+    defaults hold, and stay below the PI trial, is the long profile's count:
+    benchmarks/README.md.)"""
     spec, rows = drawn
     rec = check_task(spec, rows, schemes=FAST_SCHEMES, iterations=60)
     assert not rec["failures"], (rec["summary"], rec["failures"])
