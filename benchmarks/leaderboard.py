@@ -371,7 +371,6 @@ class _Executor:
         return False
 
 
-#: how often a pool worker checks that the process that started it still runs [s]
 def _one_thread(fn, *args):
     """Run a job in a worker process with one Numba thread: the workers already share the
     cores, and threaded kernels in every worker would oversubscribe them."""

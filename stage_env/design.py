@@ -70,7 +70,7 @@ from dataclasses import dataclass
 import numpy as np
 from scipy import signal
 
-from .feedback import closed_loop, is_stable
+from .feedback import closed_loop, loop_pole_radius
 from .gains import GainSet, NormOptimalWeights
 from .model import Model
 from .params import COL, NORM_OPTIMAL, gain_row
@@ -423,26 +423,25 @@ def check_class_feedback(task: Task) -> None:
         axes = discretise_truth(TruthPlant(gain_scale_x=gain, gain_scale_y=gain, pole_scale_x=pole,
                                            pole_scale_y=pole), task.nominal, fb.fs_hz)
         for a, axis in zip("xy", axes, strict=True):
-            den = closed_loop(axis, fb)["process"][1]
-            if not is_stable(den):
+            radius = loop_pole_radius(axis, fb)
+            if radius >= 1.0:
                 raise ValueError(
                     f"task {task.name!r}: the PI (kp {fb.kp:g}, ki {fb.ki:g}) does not stabilise the "
                     f"{a} axis at the class's edge (gain x{gain:g}, poles x{pole:g}: a closed-loop pole "
-                    f"at |z| = {np.max(np.abs(np.roots(den))):.4f}), so no default gains hold on the "
-                    "class; lower feedback.kp or feedback.ki, or give [gains] in the task file")
+                    f"at |z| = {radius:.4f}), so no default gains hold on the class; lower "
+                    "feedback.kp or feedback.ki, or give [gains] in the task file")
 
 
 def edge_simulators(task: Task) -> list[Simulator]:
     """Simulators of ``task``'s nominal model perturbed to each of ``CLASS_EDGES`` (both axes,
     ``CORNER_COUPLING``), without gauge noise or disturbance (``check_class_feedback`` first)."""
     check_class_feedback(task)
-    out = []
-    for gain, pole in CLASS_EDGES:
-        truth = {"preset": "nominal", "gain_scale_x": gain, "gain_scale_y": gain,
-                 "pole_scale_x": pole, "pole_scale_y": pole, "coupling": CORNER_COUPLING}
-        out.append(Simulator(task.with_nominal_truth().with_overrides(
-            truth=truth, noise={"measurement_std_um": 0.0, "disturbance_std_v": 0.0})))
-    return out
+    nominal = task.with_nominal_truth()
+    quiet = {"measurement_std_um": 0.0, "disturbance_std_v": 0.0}
+    return [Simulator(nominal.with_overrides(
+        truth={"preset": "nominal", "gain_scale_x": gain, "gain_scale_y": gain, "pole_scale_x": pole,
+               "pole_scale_y": pole, "coupling": CORNER_COUPLING}, noise=quiet))
+            for gain, pole in CLASS_EDGES]
 
 
 def _holds_on(sims: list[Simulator], scheme: str, params) -> bool:

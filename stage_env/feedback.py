@@ -116,3 +116,9 @@ def markov_parameters(b: np.ndarray, a: np.ndarray, n: int) -> np.ndarray:
 def is_stable(a: np.ndarray) -> bool:
     """True when every root of the denominator (in z) lies inside the unit circle."""
     return bool(np.all(np.abs(np.roots(a)) < 1.0))
+
+
+def loop_pole_radius(axis: DiscreteAxis, pi: PIController) -> float:
+    """The largest ``|z|`` of the closed-loop poles of ``axis`` under ``pi`` (the roots of the
+    process sensitivity's denominator, ``closed_loop``): the loop is stable where it is below 1."""
+    return float(np.max(np.abs(np.roots(closed_loop(axis, pi)["process"][1]))))

@@ -56,7 +56,7 @@ from typing import Any
 
 import numpy as np
 
-from .feedback import PIController, closed_loop, is_stable
+from .feedback import PIController, loop_pole_radius
 from .gains import GainSet, NormOptimalWeights
 from .params import NORM_OPTIMAL, SCHEMES
 from .plant import NOMINAL_PRESETS, TRUTH_PRESETS, AxisModel, LinearAxisModel, TruthPlant, discretise_nominal
@@ -286,11 +286,11 @@ def task_from_dict(spec: dict, name: str = "custom", base: Path | None = None) -
 
     nominal = _nominal(_section(spec, "nominal", {"preset", "x", "y"}))
     for a, axis in zip("xy", discretise_nominal(nominal, fb.fs_hz), strict=True):
-        den = closed_loop(axis, fb)["process"][1]
-        if not is_stable(den):
+        radius = loop_pole_radius(axis, fb)
+        if radius >= 1.0:
             raise ValueError(f"feedback: the PI (kp {fb.kp:g}, ki {fb.ki:g}) does not stabilise the "
-                             f"nominal {a} axis (a closed-loop pole at |z| = "
-                             f"{np.abs(np.roots(den)).max():.4f}); lower feedback.kp or feedback.ki")
+                             f"nominal {a} axis (a closed-loop pole at |z| = {radius:.4f}); lower "
+                             "feedback.kp or feedback.ki")
 
     t = dict(_section(spec, "truth", _TRUTH_KEYS))
     t_preset = t.pop("preset", "nominal")
