@@ -306,11 +306,13 @@ def check_task(spec: dict, rows: list | None, tune: bool = False, schemes=LEARNI
                iterations: int = 200) -> dict:
     """Run the commands on one drawn task; returns its record: ``id``, ``summary``,
     ``refused`` (the one-line reason, or None), ``failures`` (what went wrong, each a line),
-    ``holds`` and ``beats_pi`` per scheme, the worst score ratio to the PI trial and the ranked
+    ``holds``, ``beats_pi`` and ``learns`` (False: the defaults learn nothing,
+    ``design.no_learning``) per scheme, the worst score ratio to the PI trial and the ranked
     score's (``score_um``, the worst trial from 30 to 200) ratio to it, ``seconds``."""
     t0 = time.perf_counter()
     rec = {"id": spec_id(spec, rows), "summary": summary(spec, rows), "refused": None,
            "failures": [], "holds": {}, "beats_pi": {}, "worst_to_pi": {}, "score_to_pi": {},
+           "learns": {},
            "notes": []}
     with tempfile.TemporaryDirectory() as d, console_capture() as console:
         try:
@@ -331,7 +333,8 @@ def _check(spec, rows, folder: Path, rec: dict, tune: bool, schemes, iterations:
     import gymnasium as gym
 
     import stage_env  # noqa: F401  (registers the environments)
-    from stage_env.design import MARGIN, default_params, norm_optimal_holds, norm_optimal_peaks
+    from stage_env.design import MARGIN, default_params, learns, norm_optimal_holds, norm_optimal_peaks
+    from stage_env.gains import GainSet
     from stage_env.learn import LearningState
     from stage_env.lifted import analyze
     from stage_env.model import Model
@@ -370,6 +373,7 @@ def _check(spec, rows, folder: Path, rec: dict, tune: bool, schemes, iterations:
         hist = np.asarray(res["score_history_um"], dtype=float)
         _finite(f"evaluate {scheme}", hist, failures)
         rec["holds"][scheme] = bool(res["holds"])
+        rec["learns"][scheme] = not isinstance(g, GainSet) or learns(g)
         rec["beats_pi"][scheme] = bool(np.all(hist[1:] < pi_score))
         rec["worst_to_pi"][scheme] = float(hist[1:].max() / pi_score) if pi_score > 0 else None
         rec["score_to_pi"][scheme] = float(res["score_um"] / pi_score) if pi_score > 0 else None
@@ -437,6 +441,10 @@ def table(records: list[dict]) -> str:
     followed = [r for r in ran if _followed(r)]
     lines.append(f"- tasks whose PI loop follows the path (PI tracking RMS below {FOLLOWS:g}x the "
                  f"path's RMS, {MIN_PERIODS}+ periods): {len(followed)} of {len(ran)}")
+    idle = [r for r in ran if not all(r.get("learns", {}).values())]
+    lines.append(f"- tasks whose designed PD defaults learn nothing (none of the rule's candidates "
+                 f"holds and stays below the PI trial on the nominal model): {len(idle)}")
+    lines += [f"  - `{r['id']}` {r['summary']}" for r in idle]
     lines.append("")
     lines.append("| scheme | ran | hold | every trial after the first below PI | the same, where "
                  "the PI loop follows the path | ranked score / PI trial's, median (10-90 %) |")

@@ -18,7 +18,7 @@ from importlib.metadata import entry_points
 
 import numpy as np
 
-from .design import default_params
+from .design import LEARNING_PD, default_params, learns
 from .gains import GainSet, NormOptimalWeights
 from .params import ALL_SCHEMES, NORM_OPTIMAL, params_type
 
@@ -143,7 +143,13 @@ def _gains(args, task, scheme) -> GainSet | NormOptimalWeights:
     """``--gains`` (a gain set, or for the norm-optimal schemes their weights), else the task's
     defaults for the scheme."""
     if not args.gains:
-        return default_params(task, scheme)
+        g = default_params(task, scheme)
+        if scheme in LEARNING_PD and not learns(g):
+            print(f"stage-ilc: note: the default {scheme} gains learn nothing: none of the design "
+                  "rule's candidates holds and stays below the PI trial on the nominal model (a "
+                  "path faster than learning within the robust condition follows); give --gains "
+                  "or [gains] to learn", file=sys.stderr)
+        return g
     return params_type(scheme).from_json(args.gains)
 
 

@@ -26,7 +26,12 @@ those that hold and never score worse than the PI-only trial there and that hold
 cross-coupled splits, on the class's edges too (``CLASS_EDGES``: the nominal model at gain
 x0.85 / x1 / x1.2 and poles x0.9 / x1 / x1.1 of both axes, 2 % coupling, no noise; 8 plants);
 where none does, it widens the search to the lower Q cutoffs of ``FALLBACK_Q_CUTOFFS_HZ``, and
-where none does then either, it returns the first that passes on the nominal model. The edges
+where none does then either, it returns the first that passes on the nominal model, and where
+none of the candidates it simulated both holds and stays below the PI-only trial's score there
+in every trial (a path faster than learning within the condition follows: 4-7 samples a
+period), gains that learn nothing
+(``no_learning``; ``evaluate`` says so), since learning would leave the stage worse than no
+learning. The edges
 are simulated because the frequency-domain condition and the nominal run do not see a transient
 that an edge plant shows: the error spirals toward ``e_inf`` (``T`` is complex), dips below it
 near iteration 30 and settles 1.1-1.7x above that dip (class sweep, benchmarks/README.md). A
@@ -180,6 +185,7 @@ class Design:
     robust_peak: float  # max_w |Q| (|1 - L P| + W |L P|)
     predicted_um: float  # the predicted error (see the module docstring)
     candidates: int  # how many candidates met the robust condition
+    learns: bool = True  # False: no candidate beat the PI trial, the gains are ``no_learning``'s
 
 
 def contour_levels(scheme: str, alpha: float) -> tuple[float, ...]:
@@ -332,7 +338,9 @@ def design_ilc(model: Model, iteration: int = 30) -> Design:
     ``CHECKED_PER_PASS`` candidates checked a pass). Where none of them passes, the rule ranks
     the candidates of ``FALLBACK_Q_CUTOFFS_HZ`` too, simulates their ``SIMULATED`` best, and
     chooses among all it simulated by the same order; where none passes then either, the first
-    whose splits pass on the nominal model, else the first by ``simulated_score``.
+    whose splits pass on the nominal model, else the first by ``simulated_score``; but where none
+    it simulated holds and stays below the PI trial on the nominal model, ``no_learning``'s gains
+    (``Design.learns`` False).
 
     Raises
     ------
@@ -406,12 +414,29 @@ def design_ilc(model: Model, iteration: int = 30) -> Design:
     if not simulated:
         raise ValueError(f"task {model.task.name!r}: no default-gain candidate meets the robust "
                          "convergence condition; give [gains] in the task file")
-    if choice is None:  # none holds on the class's edges: the first whose splits pass, else the
-        # first by simulated_score
+    if choice is None:
+        fails, worse, _ = simulated[0][0]
+        if fails or worse:  # none it simulated holds and stays below the PI trial on the nominal
+            # model: learning would leave the stage worse than no learning, or not hold
+            return Design(no_learning(fs), 1.0, float("nan"), n_ok, learns=False)
+        # none holds on the class's edges: the first whose splits pass, else the first by
+        # simulated_score
         passing = [entry for _, i, entry in simulated if checked.get(i, (False,))[0]]
         choice = passing[0] if passing else simulated[0][2]
     pred, peak, g = choice
     return Design(g, peak, pred, n_ok)
+
+
+def no_learning(fs_hz: float) -> GainSet:
+    """A gain set that learns nothing (every learning gain 0; its Q cutoff, which no learned
+    input reaches, within ``fs_hz``'s cap): the rule's answer where no candidate it simulates
+    beats the PI trial on the nominal model (``learns``)."""
+    return PI_UNUSED.replace(q_cutoff_hz=min(PI_UNUSED.q_cutoff_hz, 0.4 * fs_hz))
+
+
+def learns(g: GainSet) -> bool:
+    """Whether ``g`` has a learning gain that is not 0 (``no_learning``'s sets have none)."""
+    return any(v != 0.0 for v in (*g.kp, *g.kd, *g.ki, g.kp_eps, g.kd_eps))
 
 
 def check_class_feedback(task: Task) -> None:
@@ -490,8 +515,7 @@ def default_params(task: Task, scheme: str) -> GainSet | NormOptimalWeights:
     if scheme in task.default_gains:
         return task.default_gains[scheme]
     if scheme == "pi":
-        return task.default_gains.get("ilc", PI_UNUSED.replace(
-            q_cutoff_hz=min(PI_UNUSED.q_cutoff_hz, 0.4 * task.fs_hz)))
+        return task.default_gains.get("ilc", no_learning(task.fs_hz))
     return designed_defaults(task, scheme)
 
 

@@ -220,3 +220,33 @@ def test_w_covers_the_relative_error_of_p_on_the_box_it_is_documented_to():
         assert worst(axis, box) <= 1.0
         beyond = worst(axis, [dict(gain=1.2, pole=1.1)])
         assert 1.5 < beyond < 1.8, beyond
+
+
+def test_a_path_faster_than_learning_follows_gets_defaults_that_learn_nothing(capsys, tmp_path):
+    """A 5 kHz circle sampled at 20 kHz (4 samples a period, 7 periods): no candidate of the rule
+    holds and stays below the PI trial on the nominal model, so the PD defaults learn nothing,
+    ``evaluate`` says so in one line, and on a truth plant at the class's corner the run holds
+    at the PI trial's score (the rule's best learning candidate there scores above it)."""
+    from stage_env import cli, design
+    from stage_env.model import Model
+
+    spec = {"trajectory": {"kind": "circle", "freq_hz": 5000.0, "periods": 7},
+            "feedback": {"fs_hz": 20000.0}}
+    task = task_from_dict(spec)
+    chosen = design_ilc(Model.of(task.with_nominal_truth()))
+    assert not chosen.learns and not design.learns(chosen.gains)
+    for scheme in LEARNING:
+        assert not design.learns(default_params(task, scheme)), scheme
+    corner = task.with_overrides(truth={"preset": "nominal", "gain_scale_x": 0.85, "pole_scale_x": 0.9,
+                                        "gain_scale_y": 1.2, "pole_scale_y": 1.1, "coupling": 0.02})
+    res, _ = _holds_and_beats_pi(corner, "ilc", default_params(task, "ilc"), first=1)
+    assert res["holds"]
+    pi = learning_run(corner, "pi", iterations=0).judge(ScoreSpec(1, 1))["score_history_um"][0]
+    assert res["score_um"] <= 1.01 * pi
+    path = tmp_path / "fast.toml"
+    path.write_text('[trajectory]\nkind = "circle"\nfreq_hz = 5000.0\nperiods = 7\n'
+                    '[feedback]\nfs_hz = 20000.0\n')
+    capsys.readouterr()
+    assert cli.main(["evaluate", str(path), "--scheme", "ilc", "--iterations", "2", "--json"]) == 0
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and "default ilc gains learn nothing" in err[0]
