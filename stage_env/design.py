@@ -82,6 +82,7 @@ from .params import COL, NORM_OPTIMAL, gain_row
 from .plant import TruthPlant, discretise_truth
 from .qfilter import Q_MAX_NYQUIST_FRACTION
 from .schemes import learning_response
+from .score import ScoreSpec
 from .simulate import LearningRun, Simulator
 from .tasks import Task
 
@@ -414,17 +415,31 @@ def design_ilc(model: Model, iteration: int = 30) -> Design:
     if not simulated:
         raise ValueError(f"task {model.task.name!r}: no default-gain candidate meets the robust "
                          "convergence condition; give [gains] in the task file")
-    if choice is None:
-        fails, worse, _ = simulated[0][0]
-        if fails or worse:  # none it simulated holds and stays below the PI trial on the nominal
-            # model: learning would leave the stage worse than no learning, or not hold
-            return Design(no_learning(fs), 1.0, float("nan"), n_ok, learns=False)
-        # none holds on the class's edges: the first whose splits pass, else the first by
-        # simulated_score
+    if choice is None and simulated[0][0][:2] == (False, False):
+        # some pass on the nominal model, none holds on the class's edges: the first whose
+        # splits pass, else the first by simulated_score
         passing = [entry for _, i, entry in simulated if checked.get(i, (False,))[0]]
         choice = passing[0] if passing else simulated[0][2]
+    if choice is None:  # none stays below the PI trial in every trial on the nominal model: a
+        # transient above it is accepted where the ranked score pays on the whole class
+        pi_score = pi_trial_score(nominal)
+        pays = [entry for (fails, _, score), _, entry in simulated if not fails and score < pi_score]
+        for entry in pays[:CHECKED_PER_PASS]:
+            if all(_pays_on(edges, sch, split_gains(entry[-1], sch)) for sch in LEARNING_PD):
+                choice = entry
+                break
+    if choice is None:  # learning would leave the stage worse than no learning somewhere in
+        # the class, or not hold
+        return Design(no_learning(fs), 1.0, float("nan"), n_ok, learns=False)
     pred, peak, g = choice
     return Design(g, peak, pred, n_ok)
+
+
+def pi_trial_score(sim: Simulator) -> float:
+    """The score of the PI-only first trial on ``sim`` (seed 0; with ``simulated_score``'s
+    common random numbers, its runs' first trial): what no learning gives."""
+    h = LearningRun(sim, "pi", [0]).history(None, 0)
+    return float(h.judge(ScoreSpec(1, 1))["score_history_um"][0])
 
 
 def no_learning(fs_hz: float) -> GainSet:
@@ -467,6 +482,16 @@ def edge_simulators(task: Task) -> list[Simulator]:
         truth={"preset": "nominal", "gain_scale_x": gain, "gain_scale_y": gain, "pole_scale_x": pole,
                "pole_scale_y": pole, "coupling": CORNER_COUPLING}, noise=quiet))
             for gain, pole in CLASS_EDGES]
+
+
+def _pays_on(sims: list[Simulator], scheme: str, params) -> bool:
+    """Whether ``scheme`` with ``params`` holds on every simulator of ``sims`` and its ranked
+    score there is below that simulator's PI trial (``simulated_score``, ``pi_trial_score``)."""
+    for sim in sims:
+        fails, _, score = simulated_score(sim, scheme, params)
+        if fails or score >= pi_trial_score(sim):
+            return False
+    return True
 
 
 def _holds_on(sims: list[Simulator], scheme: str, params) -> bool:

@@ -15,7 +15,15 @@ from __future__ import annotations
 
 import numpy as np
 
-from stage_env.design import MARGIN, RobustCondition, default_params, norm_optimal_peak, norm_optimal_peaks
+from stage_env.design import (
+    MARGIN,
+    RobustCondition,
+    default_params,
+    learns,
+    norm_optimal_peak,
+    norm_optimal_peaks,
+)
+from stage_env.gains import GainSet
 from stage_env.model import Model
 from stage_env.params import (
     NORM_OPTIMAL,
@@ -53,8 +61,11 @@ class Shield:
         self.condition = None if scheme in NORM_OPTIMAL else RobustCondition(self.model)
         self.limit = 1.0 - MARGIN
         if self.peaks(self.base[None])[0] > self.limit:
-            raise ValueError(f"task {task.name!r}: the default gains of {scheme!r} do not meet "
-                             "the robust condition, so they cannot anchor the shield")
+            why = ("learn nothing (design.no_learning: no candidate of the design rule beats the "
+                   "PI trial on its nominal model)" if isinstance(defaults, GainSet)
+                   and not learns(defaults) else "do not meet the robust condition")
+            raise ValueError(f"task {task.name!r}: the default gains of {scheme!r} {why}, so "
+                             "they cannot anchor the shield")
 
     def peaks(self, actions: np.ndarray) -> np.ndarray:
         """The condition's peak of each action's gains, shape ``(R,)`` (norm-optimal weights:

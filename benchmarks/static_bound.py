@@ -1,0 +1,179 @@
+"""How far static gains can go: the best gain set within the robust condition on the truth plant.
+
+``python -m benchmarks.static_bound [--tasks circle-200hz,square] [--scheme ilc] [--trials 120]
+[--orders 2,4,6,8] [--workers 2] [--out static-bound-out]``
+
+The tuners see the nominal model only; this benchmark gives an optimiser what no tuner has, the
+task's **truth plant** (an oracle), and asks how low a static gain set of the PD law can rank
+there while it keeps to the same robust monotone condition (``design.robust_peak <= 1 -
+MARGIN``) as the defaults and the tuners. It is the bound the tuners' criterion ("at most 0.8x
+the defaults' ranked score, or 1.5x the noise floor") is measured against: a tuner that only
+sees the nominal model cannot, except by chance, rank below the oracle's best.
+
+For each task and Q order, Optuna's TPE (seed 0) searches the tuners' box (``tuning.base``'s
+``search_to_params``: PD gains, the integral gain, the Q cutoff; the order fixed per study,
+the task's default gain set enqueued first where its order matches) for ``--trials`` trials,
+scoring each candidate by ``tuning.base.Objective`` on the truth plant, seeds 0-2 (a candidate
+that breaks the condition is rejected before it is simulated). The best of each study, and the
+task's defaults, are then judged on unseen seeds 101-103 (``stage-ilc evaluate --seeds
+101,102,103``'s score). One study per (task, order) runs in a worker of its own; each ends in
+``OUT/<task>__<scheme>__q<order>.json`` (written atomically; a rerun skips the studies already
+there), and ``OUT/static_bound.md`` holds the table.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import sys
+import time
+from concurrent.futures import as_completed
+from pathlib import Path
+
+import numpy as np
+
+from benchmarks.pool import process_pool
+
+SEARCH_SEEDS = (0, 1, 2)
+JUDGE_SEEDS = (101, 102, 103)
+
+
+def _write_json(path: Path, doc: dict) -> None:
+    tmp = path.with_suffix(".tmp")
+    tmp.write_text(json.dumps(doc, indent=2) + "\n")
+    os.replace(tmp, path)
+
+
+def judged(task, scheme: str, gains) -> dict:
+    """The truth-plant run of ``gains`` on ``JUDGE_SEEDS``: ranked score, holds, at 30 and 200."""
+    from stage_env.runs import learning_run
+
+    j = learning_run(task, scheme, gains, iterations=task.score.horizon, seeds=list(JUDGE_SEEDS)).judge()
+    return {"score_um": float(j["score_um"]), "holds": bool(j["holds"]),
+            "at_iteration_um": float(j["score_at_iteration_um"]),
+            "at_horizon_um": float(j["score_at_horizon_um"])}
+
+
+def study(task_name: str, scheme: str, order: int, trials: int) -> dict:
+    """One Optuna study of ``trials`` trials on ``task_name``'s truth plant, Q of ``order``."""
+    import optuna
+
+    from stage_env.design import default_params
+    from stage_env.params import params_to_search, search_dim, search_to_params
+    from stage_env.simulate import Simulator
+    from stage_env.tasks import load_task
+    from tuning.base import Budget, Objective
+
+    optuna.logging.set_verbosity(optuna.logging.WARNING)
+    task = load_task(task_name)
+    sim = Simulator(task)  # the truth plant: the oracle
+    obj = Objective(sim, scheme, Budget(10**12), seeds=list(SEARCH_SEEDS))
+    ki_fb, fs = task.feedback.ki, task.fs_hz
+    names = [f"z{j}" for j in range(search_dim(scheme))]
+    sampler = optuna.samplers.TPESampler(seed=0)
+    s = optuna.create_study(direction="minimize", sampler=sampler)
+    defaults = default_params(task, scheme)
+    if defaults.q_order == order:
+        z0 = params_to_search(defaults, scheme, ki_fb)
+        s.enqueue_trial({n: float(v) for n, v in zip(names, z0, strict=True)})
+
+    def objective(trial) -> float:
+        z = np.array([trial.suggest_float(n, -1.0, 1.0) for n in names])
+        value = obj(search_to_params(z, scheme, ki_fb, fs, order))
+        return 1e9 if np.isinf(value) else value
+
+    t0 = time.perf_counter()
+    s.optimize(objective, n_trials=trials)
+    if not obj.evaluations:
+        return {"task": task_name, "scheme": scheme, "q_order": order, "trials": trials,
+                "simulated": 0, "best": None, "seconds": time.perf_counter() - t0}
+    best, search_score = min(obj.evaluations, key=lambda e: e[1])
+    return {"task": task_name, "scheme": scheme, "q_order": order, "trials": trials,
+            "simulated": len(obj.evaluations), "rejected": obj.rejected,
+            "best": best.to_dict(), "search_score_um": search_score,
+            "judged": judged(task, scheme, best), "seconds": time.perf_counter() - t0}
+
+
+def _job(args):
+    return study(*args)
+
+
+def table(docs: list[dict], defaults: dict[str, dict], floors: dict[str, float]) -> str:
+    lines = ["| task | Q order | simulated / trials | best: kp, kd, ki (x), Q cutoff | ranked score "
+             "(nm) | / defaults' | / noise floor | holds |", "|---|---:|---:|---|---:|---:|---:|---|"]
+    for task, d in defaults.items():
+        lines.append(f"| {task} | defaults ({d['q_order']}) | - | {d['gains']} | "
+                     f"{d['score_um'] * 1e3:.3f} | 1.00 | {d['score_um'] / floors[task]:.2f} | "
+                     f"{d['holds']} |")
+        for doc in sorted((x for x in docs if x["task"] == task), key=lambda x: x["q_order"]):
+            if doc["best"] is None:
+                lines.append(f"| {task} | {doc['q_order']} | 0 / {doc['trials']} | none meets "
+                             "the condition | - | - | - | - |")
+                continue
+            b, j = doc["best"], doc["judged"]
+            lines.append(f"| {task} | {doc['q_order']} | {doc['simulated']} / {doc['trials']} | "
+                         f"{b['kp'][0]:.3g}, {b['kd'][0]:.3g}, {b['ki'][0]:.4g}, "
+                         f"{b['q_cutoff_hz']:.0f} Hz | {j['score_um'] * 1e3:.3f} | "
+                         f"{j['score_um'] / d['score_um']:.2f} | {j['score_um'] / floors[task]:.2f} | "
+                         f"{j['holds']} |")
+    return "\n".join(lines) + "\n"
+
+
+def main(argv=None) -> int:
+    ap = argparse.ArgumentParser(prog="python -m benchmarks.static_bound", description=__doc__.split("\n")[0])
+    ap.add_argument("--tasks", default="circle-200hz,square")
+    ap.add_argument("--scheme", default="ilc")
+    ap.add_argument("--trials", type=int, default=120, help="Optuna trials per (task, order) study")
+    ap.add_argument("--orders", default="2,4,6,8", help="the Q orders, one study each")
+    ap.add_argument("--workers", type=int, default=2)
+    ap.add_argument("--out", default="static-bound-out")
+    args = ap.parse_args(argv)
+    try:
+        orders = [int(v) for v in args.orders.split(",")]
+        if args.trials < 1 or any(not 1 <= o <= 8 for o in orders):
+            raise ValueError
+    except ValueError:
+        print("static_bound: --trials must be >= 1 and --orders whole numbers in 1 ... 8",
+              file=sys.stderr)
+        return 2
+    from stage_env.design import default_params
+    from stage_env.simulate import Simulator, noise_floor
+    from stage_env.tasks import load_task
+
+    out = Path(args.out)
+    out.mkdir(parents=True, exist_ok=True)
+    tasks = args.tasks.split(",")
+    jobs, docs = [], []
+    for t in tasks:
+        for o in orders:
+            f = out / f"{t}__{args.scheme}__q{o}.json"
+            if f.exists():
+                docs.append(json.loads(f.read_text()))
+            else:
+                jobs.append((t, args.scheme, o, args.trials))
+    with process_pool(args.workers) as pool:
+        futures = {pool.submit(_job, j): j for j in jobs}
+        for n, fut in enumerate(as_completed(futures), 1):
+            doc = fut.result()
+            _write_json(out / f"{doc['task']}__{doc['scheme']}__q{doc['q_order']}.json", doc)
+            docs.append(doc)
+            print(f"[{n}/{len(jobs)}] {doc['task']} q{doc['q_order']}: {doc['seconds']:.0f} s",
+                  file=sys.stderr, flush=True)
+    defaults, floors = {}, {}
+    for t in tasks:
+        task = load_task(t)
+        g = default_params(task, args.scheme)
+        defaults[t] = {**judged(task, args.scheme, g), "q_order": g.q_order,
+                       "gains": f"{g.kp[0]:.3g}, {g.kd[0]:.3g}, {g.ki[0]:.4g}, {g.q_cutoff_hz:.0f} Hz"}
+        floors[t] = noise_floor(Simulator(task))
+    text = table(docs, defaults, floors)
+    tmp = out / "static_bound.md.tmp"
+    tmp.write_text(text)
+    os.replace(tmp, out / "static_bound.md")
+    print(text)
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
