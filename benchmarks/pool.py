@@ -19,13 +19,21 @@ from concurrent.futures import ProcessPoolExecutor
 
 #: how often a worker checks that its parent is alive [s]
 PARENT_POLL_S = 1.0
-#: the thread counts a worker's libraries read when they load
-THREAD_VARIABLES = ("NUMBA_NUM_THREADS", "OMP_NUM_THREADS", "OPENBLAS_NUM_THREADS", "MKL_NUM_THREADS")
+#: the thread counts a worker's libraries read when they load (OpenBLAS and MKL: when NumPy loads,
+#: which in a spawned worker is while it imports its parent's main module, before the
+#: initializer runs; so the pool sets them in the parent's environment while it starts workers)
+BLAS_VARIABLES = ("OMP_NUM_THREADS", "OPENBLAS_NUM_THREADS", "MKL_NUM_THREADS")
 
 
-def end_with_parent(parent_pid: int) -> None:
-    """A pool worker's initializer: a thread that ends the worker (``os._exit``) once its parent
-    ``parent_pid`` has gone (the worker is then re-parented)."""
+def init_worker(parent_pid: int, threads: int) -> None:
+    """A pool worker's initializer: ``NUMBA_NUM_THREADS`` set to ``threads`` in the worker (before
+    it runs a kernel; unless set already), and a thread that ends the worker (``os._exit``) once
+    its parent ``parent_pid`` has gone (the worker is then re-parented).
+
+    Numba's thread count is set here, not in the parent: Numba rereads the variable whenever it
+    compiles, and a process whose threads run refuses a new value (``RuntimeError: Cannot set
+    NUMBA_NUM_THREADS to a different value once the threads have been launched``)."""
+    os.environ.setdefault("NUMBA_NUM_THREADS", str(threads))
 
     def watch() -> None:
         while True:
@@ -36,11 +44,29 @@ def end_with_parent(parent_pid: int) -> None:
     threading.Thread(target=watch, name="end-with-parent", daemon=True).start()
 
 
-def process_pool(workers: int) -> ProcessPoolExecutor:
-    """A pool of ``workers`` spawned processes (see the module docstring). The thread variables
-    are set in this process's environment, which the workers inherit, unless already set."""
-    threads = str(max(1, (os.cpu_count() or 1) // workers))
-    for var in THREAD_VARIABLES:
-        os.environ.setdefault(var, threads)
-    return ProcessPoolExecutor(max_workers=workers, mp_context=multiprocessing.get_context("spawn"),
-                               initializer=end_with_parent, initargs=(os.getpid(),))
+class ProcessPool(ProcessPoolExecutor):
+    """The pool of ``process_pool``: the BLAS thread variables are set in this process's
+    environment (unless set already) while the pool starts its workers, and restored when it
+    shuts down, so that this process's own environment is what it was."""
+
+    def __init__(self, workers: int) -> None:
+        threads = max(1, (os.cpu_count() or 1) // workers)
+        self._saved_env = {var: os.environ.get(var) for var in BLAS_VARIABLES}
+        for var in BLAS_VARIABLES:
+            os.environ.setdefault(var, str(threads))
+        super().__init__(max_workers=workers, mp_context=multiprocessing.get_context("spawn"),
+                         initializer=init_worker, initargs=(os.getpid(), threads))
+
+    def shutdown(self, wait: bool = True, *, cancel_futures: bool = False) -> None:
+        super().shutdown(wait=wait, cancel_futures=cancel_futures)
+        for var, value in self._saved_env.items():
+            if value is None:
+                os.environ.pop(var, None)
+            else:
+                os.environ[var] = value
+
+
+def process_pool(workers: int) -> ProcessPool:
+    """A pool of ``workers`` spawned processes, each of ``cpu_count // workers`` threads, that
+    end with their parent (see the module docstring)."""
+    return ProcessPool(workers)

@@ -442,8 +442,9 @@ def table(records: list[dict]) -> str:
     lines.append(f"- tasks whose PI loop follows the path (PI tracking RMS below {FOLLOWS:g}x the "
                  f"path's RMS, {MIN_PERIODS}+ periods): {len(followed)} of {len(ran)}")
     idle = [r for r in ran if not all(r.get("learns", {}).values())]
-    lines.append(f"- tasks whose designed PD defaults learn nothing (none of the rule's candidates "
-                 f"holds and stays below the PI trial on the nominal model): {len(idle)}")
+    lines.append(f"- tasks whose designed PD defaults learn nothing (no candidate of the rule holds "
+                 f"and ranks below the PI trial on the nominal model and the class's edges): "
+                 f"{len(idle)}")
     lines += [f"  - `{r['id']}` {r['summary']}" for r in idle]
     lines.append("")
     lines.append("| scheme | ran | hold | every trial after the first below PI | the same, where "

@@ -26,15 +26,18 @@ those that hold and never score worse than the PI-only trial there and that hold
 cross-coupled splits, on the class's edges too (``CLASS_EDGES``: the nominal model at gain
 x0.85 / x1 / x1.2 and poles x0.9 / x1 / x1.1 of both axes, 2 % coupling, no noise; 8 plants);
 where none does, it widens the search to the lower Q cutoffs of ``FALLBACK_Q_CUTOFFS_HZ``, and
-where none does then either, it returns the first that passes on the nominal model, and where
-none of the candidates it simulated both holds and stays below the PI-only trial's score there
-in every trial (a path faster than learning within the condition follows: 4-7 samples a
-period), gains that learn nothing
-(``no_learning``; ``evaluate`` says so), since learning would leave the stage worse than no
-learning. The edges
-are simulated because the frequency-domain condition and the nominal run do not see a transient
-that an edge plant shows: the error spirals toward ``e_inf`` (``T`` is complex), dips below it
-near iteration 30 and settles 1.1-1.7x above that dip (class sweep, benchmarks/README.md). A
+where none does then either, it returns the first that passes on the nominal model. Where none
+of the candidates it simulated stays below the PI-only trial in every trial on the nominal
+model (a path faster than learning within the condition follows, a trial of one period from
+rest), it accepts a transient above that trial only from a candidate that holds, with its
+splits, and ranks below the PI trial on the nominal model and on every edge; where none does,
+the defaults learn nothing (``no_learning``; ``evaluate`` says so): on the 42 swept tasks where
+that happens (none a path the PI loop follows), the least-bad candidate it would otherwise
+return ranked 0.67-4.1x the PI trial on the truth plant, median 1.11x, above 1x on 30 of them
+(benchmarks/README.md). The edges are simulated because the frequency-domain condition and
+the nominal run do not see a transient that an edge plant shows: the error spirals toward
+``e_inf`` (``T`` is complex), dips below it near iteration 30 and settles 1.1-1.7x above that
+dip (class sweep, benchmarks/README.md). A
 task whose PI does not stabilise an axis at one of the edges gets no defaults from either rule
 (``check_class_feedback``: one line naming the edge). The norm-optimal rule (``design_weights``)
 simulates the nominal model only: its edge runs would cost a third of a sweep task's time, and
@@ -339,8 +342,10 @@ def design_ilc(model: Model, iteration: int = 30) -> Design:
     ``CHECKED_PER_PASS`` candidates checked a pass). Where none of them passes, the rule ranks
     the candidates of ``FALLBACK_Q_CUTOFFS_HZ`` too, simulates their ``SIMULATED`` best, and
     chooses among all it simulated by the same order; where none passes then either, the first
-    whose splits pass on the nominal model, else the first by ``simulated_score``; but where none
-    it simulated holds and stays below the PI trial on the nominal model, ``no_learning``'s gains
+    whose splits pass on the nominal model, else the first by ``simulated_score``. Where none it
+    simulated stays below the PI trial in every trial on the nominal model, the first (of at most
+    ``CHECKED_PER_PASS``) that holds and ranks below the PI trial (``pi_trial_score``) there and,
+    with its splits, on every edge (``_pays_on``); where none does, ``no_learning``'s gains
     (``Design.learns`` False).
 
     Raises

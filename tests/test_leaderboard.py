@@ -239,3 +239,22 @@ def test_a_killed_leaderboard_parent_leaves_no_worker_running(tmp_path):
     finally:
         if parent.poll() is None:
             parent.kill()
+
+
+def test_a_pool_sets_its_workers_threads_and_leaves_this_processs_environment_as_it_was():
+    """Each worker of ``process_pool(2)`` runs Numba kernels on ``cpu_count // 2`` threads,
+    and this process's thread variables are what they were after the pool (Numba rereads
+    ``NUMBA_NUM_THREADS`` at every compile and refuses a new value once its threads run)."""
+    import numba
+
+    from benchmarks.pool import BLAS_VARIABLES, process_pool
+
+    names = ("NUMBA_NUM_THREADS", *BLAS_VARIABLES)
+    before = {v: os.environ.get(v) for v in names}
+    with process_pool(2) as pool:
+        threads = pool.submit(numba.get_num_threads).result()
+        worker_env = pool.submit(os.getenv, "OPENBLAS_NUM_THREADS").result()
+    share = str(max(1, (os.cpu_count() or 1) // 2))
+    assert threads == int(before["NUMBA_NUM_THREADS"] or share)
+    assert worker_env == (before["OPENBLAS_NUM_THREADS"] or share)
+    assert {v: os.environ.get(v) for v in names} == before
