@@ -1,24 +1,26 @@
-"""How far static gains can go: the best gain set within the robust condition on the truth plant.
+"""How far static gains can go: the best gain set within the robust condition, per Q order.
 
-``python -m benchmarks.static_bound [--tasks circle-200hz,square] [--scheme ilc] [--trials 120]
-[--orders 2,4,6,8] [--workers 2] [--out static-bound-out]``
+``python -m benchmarks.static_bound [--tasks circle-200hz,square] [--scheme ilc] [--trials 1500]
+[--orders 2,4,6,8] [--plant truth|nominal] [--workers 2] [--out static-bound-out]``
 
-The tuners see the nominal model only; this benchmark gives an optimiser what no tuner has, the
-task's **truth plant** (an oracle), and asks how low a static gain set of the PD law can rank
-there while it keeps to the same robust monotone condition (``design.robust_peak <= 1 -
-MARGIN``) as the defaults and the tuners. It is the bound the tuners' criterion ("at most 0.8x
-the defaults' ranked score, or 1.5x the noise floor") is measured against: a tuner that only
-sees the nominal model cannot, except by chance, rank below the oracle's best.
+The tuners see the nominal model only. With ``--plant truth`` (the default) this benchmark
+gives an optimiser what no tuner has, the task's **truth plant** (an oracle), and asks how low
+a static gain set of the PD law can rank there while it keeps to the same robust monotone
+condition (``design.robust_peak <= 1 - MARGIN``) as the defaults and the tuners: the bound
+against which the tuners' criterion ("at most 0.8x the defaults' ranked score, or 1.5x the
+noise floor") is measured, since a tuner that sees only the nominal model cannot, except by
+chance, rank below it. With ``--plant nominal`` the same search sees what a tuner sees, and it
+measures what a tuner that also searched Q's order could find.
 
 For each task and Q order, Optuna's TPE (seed 0) searches the tuners' box (``tuning.base``'s
 ``search_to_params``: PD gains, the integral gain, the Q cutoff; the order fixed per study,
-the task's default gain set enqueued first where its order matches) for ``--trials`` trials,
-scoring each candidate by ``tuning.base.Objective`` on the truth plant, seeds 0-2 (a candidate
-that breaks the condition is rejected before it is simulated). The best of each study, and the
-task's defaults, are then judged on unseen seeds 101-103 (``stage-ilc evaluate --seeds
-101,102,103``'s score). One study per (task, order) runs in a worker of its own; each ends in
-``OUT/<task>__<scheme>__q<order>.json`` (written atomically; a rerun skips the studies already
-there), and ``OUT/static_bound.md`` holds the table.
+the task's default gains, with the study's order, its first trial) for ``--trials`` trials,
+scoring each candidate by ``tuning.base.Objective`` on the plant, seeds 0-2 (a candidate that
+breaks the condition is rejected before it is simulated). The best of each study, and the
+task's defaults, are then judged on the truth plant, unseen seeds 101-103 (``stage-ilc
+evaluate --seeds 101,102,103``'s score). One study per (task, order) runs in a worker of its
+own; each ends in ``OUT/<task>__<scheme>__<plant>__q<order>.json`` (written atomically; a rerun
+skips the studies already there), and ``OUT/static_bound_<plant>.md`` holds the table.
 """
 
 from __future__ import annotations
@@ -55,8 +57,9 @@ def judged(task, scheme: str, gains) -> dict:
             "at_horizon_um": float(j["score_at_horizon_um"])}
 
 
-def study(task_name: str, scheme: str, order: int, trials: int) -> dict:
-    """One Optuna study of ``trials`` trials on ``task_name``'s truth plant, Q of ``order``."""
+def study(task_name: str, scheme: str, order: int, trials: int, plant: str = "truth") -> dict:
+    """One Optuna study of ``trials`` trials on ``task_name``'s ``plant`` ("truth": the oracle;
+    "nominal": the model a tuner sees), Q of ``order``; its best is judged on the truth plant."""
     import optuna
 
     from stage_env.design import default_params
@@ -67,16 +70,15 @@ def study(task_name: str, scheme: str, order: int, trials: int) -> dict:
 
     optuna.logging.set_verbosity(optuna.logging.WARNING)
     task = load_task(task_name)
-    sim = Simulator(task)  # the truth plant: the oracle
+    sim = Simulator(task if plant == "truth" else task.with_nominal_truth())
     obj = Objective(sim, scheme, Budget(10**12), seeds=list(SEARCH_SEEDS))
     ki_fb, fs = task.feedback.ki, task.fs_hz
     names = [f"z{j}" for j in range(search_dim(scheme))]
     sampler = optuna.samplers.TPESampler(seed=0)
     s = optuna.create_study(direction="minimize", sampler=sampler)
-    defaults = default_params(task, scheme)
-    if defaults.q_order == order:
-        z0 = params_to_search(defaults, scheme, ki_fb)
-        s.enqueue_trial({n: float(v) for n, v in zip(names, z0, strict=True)})
+    # the task's defaults, with this study's Q order, are the first trial
+    z0 = params_to_search(default_params(task, scheme), scheme, ki_fb)
+    s.enqueue_trial({n: float(v) for n, v in zip(names, z0, strict=True)})
 
     def objective(trial) -> float:
         z = np.array([trial.suggest_float(n, -1.0, 1.0) for n in names])
@@ -87,9 +89,9 @@ def study(task_name: str, scheme: str, order: int, trials: int) -> dict:
     s.optimize(objective, n_trials=trials)
     if not obj.evaluations:
         return {"task": task_name, "scheme": scheme, "q_order": order, "trials": trials,
-                "simulated": 0, "best": None, "seconds": time.perf_counter() - t0}
+                "plant": plant, "simulated": 0, "best": None, "seconds": time.perf_counter() - t0}
     best, search_score = min(obj.evaluations, key=lambda e: e[1])
-    return {"task": task_name, "scheme": scheme, "q_order": order, "trials": trials,
+    return {"task": task_name, "scheme": scheme, "q_order": order, "trials": trials, "plant": plant,
             "simulated": len(obj.evaluations), "rejected": obj.rejected,
             "best": best.to_dict(), "search_score_um": search_score,
             "judged": judged(task, scheme, best), "seconds": time.perf_counter() - t0}
@@ -124,8 +126,11 @@ def main(argv=None) -> int:
     ap = argparse.ArgumentParser(prog="python -m benchmarks.static_bound", description=__doc__.split("\n")[0])
     ap.add_argument("--tasks", default="circle-200hz,square")
     ap.add_argument("--scheme", default="ilc")
-    ap.add_argument("--trials", type=int, default=120, help="Optuna trials per (task, order) study")
+    ap.add_argument("--trials", type=int, default=1500, help="Optuna trials per (task, order) study")
     ap.add_argument("--orders", default="2,4,6,8", help="the Q orders, one study each")
+    ap.add_argument("--plant", choices=("truth", "nominal"), default="truth",
+                    help="what the search simulates: the truth plant (the oracle) or the nominal "
+                         "model (what a tuner sees); the best is judged on the truth plant")
     ap.add_argument("--workers", type=int, default=2)
     ap.add_argument("--out", default="static-bound-out")
     args = ap.parse_args(argv)
@@ -147,16 +152,17 @@ def main(argv=None) -> int:
     jobs, docs = [], []
     for t in tasks:
         for o in orders:
-            f = out / f"{t}__{args.scheme}__q{o}.json"
+            f = out / f"{t}__{args.scheme}__{args.plant}__q{o}.json"
             if f.exists():
                 docs.append(json.loads(f.read_text()))
             else:
-                jobs.append((t, args.scheme, o, args.trials))
+                jobs.append((t, args.scheme, o, args.trials, args.plant))
     with process_pool(args.workers) as pool:
         futures = {pool.submit(_job, j): j for j in jobs}
         for n, fut in enumerate(as_completed(futures), 1):
             doc = fut.result()
-            _write_json(out / f"{doc['task']}__{doc['scheme']}__q{doc['q_order']}.json", doc)
+            _write_json(out / f"{doc['task']}__{doc['scheme']}__{doc['plant']}__q{doc['q_order']}.json",
+                        doc)
             docs.append(doc)
             print(f"[{n}/{len(jobs)}] {doc['task']} q{doc['q_order']}: {doc['seconds']:.0f} s",
                   file=sys.stderr, flush=True)
@@ -168,9 +174,9 @@ def main(argv=None) -> int:
                        "gains": f"{g.kp[0]:.3g}, {g.kd[0]:.3g}, {g.ki[0]:.4g}, {g.q_cutoff_hz:.0f} Hz"}
         floors[t] = noise_floor(Simulator(task))
     text = table(docs, defaults, floors)
-    tmp = out / "static_bound.md.tmp"
+    tmp = out / f"static_bound_{args.plant}.md.tmp"
     tmp.write_text(text)
-    os.replace(tmp, out / "static_bound.md")
+    os.replace(tmp, out / f"static_bound_{args.plant}.md")
     print(text)
     return 0
 

@@ -189,7 +189,7 @@ class Design:
     robust_peak: float  # max_w |Q| (|1 - L P| + W |L P|)
     predicted_um: float  # the predicted error (see the module docstring)
     candidates: int  # how many candidates met the robust condition
-    learns: bool = True  # False: no candidate beat the PI trial, the gains are ``no_learning``'s
+    learns: bool = True  # False: the gains are ``no_learning``'s (no candidate paid on the class)
 
 
 def contour_levels(scheme: str, alpha: float) -> tuple[float, ...]:
@@ -434,8 +434,10 @@ def design_ilc(model: Model, iteration: int = 30) -> Design:
                 choice = entry
                 break
     if choice is None:  # learning would leave the stage worse than no learning somewhere in
-        # the class, or not hold
-        return Design(no_learning(fs), 1.0, float("nan"), n_ok, learns=False)
+        # the class, or not hold: the PI trial's error stays (``predicted_error`` with L = 0)
+        idle = no_learning(fs)
+        peak = float(condition.peaks(gain_row(idle)[None], "ilc", idle.q_order)[0])
+        return Design(idle, peak, float(np.sqrt(2.0 * np.sum(np.abs(e0) ** 2))), n_ok, learns=False)
     pred, peak, g = choice
     return Design(g, peak, pred, n_ok)
 
@@ -450,7 +452,7 @@ def pi_trial_score(sim: Simulator) -> float:
 def no_learning(fs_hz: float) -> GainSet:
     """A gain set that learns nothing (every learning gain 0; its Q cutoff, which no learned
     input reaches, within ``fs_hz``'s cap): the rule's answer where no candidate it simulates
-    beats the PI trial on the nominal model (``learns``)."""
+    beats the PI trial on the nominal model and the class's edges (``learns``)."""
     return PI_UNUSED.replace(q_cutoff_hz=min(PI_UNUSED.q_cutoff_hz, 0.4 * fs_hz))
 
 
