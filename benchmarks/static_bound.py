@@ -27,7 +27,6 @@ from __future__ import annotations
 
 import argparse
 import json
-import os
 import sys
 import time
 from concurrent.futures import as_completed
@@ -36,15 +35,10 @@ from pathlib import Path
 import numpy as np
 
 from benchmarks.pool import process_pool
+from stage_env.atomic import atomic_write, atomic_write_json
 
 SEARCH_SEEDS = (0, 1, 2)
 JUDGE_SEEDS = (101, 102, 103)
-
-
-def _write_json(path: Path, doc: dict) -> None:
-    tmp = path.with_suffix(".tmp")
-    tmp.write_text(json.dumps(doc, indent=2) + "\n")
-    os.replace(tmp, path)
 
 
 def judged(task, scheme: str, gains) -> dict:
@@ -101,6 +95,11 @@ def _job(args):
     return study(*args)
 
 
+def gains_cell(g: dict) -> str:
+    """A table cell of a gain set's dict (``GainSet.to_dict``): kp, kd, ki of x, Q cutoff."""
+    return f"{g['kp'][0]:.3g}, {g['kd'][0]:.3g}, {g['ki'][0]:.4g}, {g['q_cutoff_hz']:.0f} Hz"
+
+
 def table(docs: list[dict], defaults: dict[str, dict], floors: dict[str, float]) -> str:
     lines = ["| task | Q order | simulated / trials | best: kp, kd, ki (x), Q cutoff | ranked score "
              "(nm) | / defaults' | / noise floor | holds |", "|---|---:|---:|---|---:|---:|---:|---|"]
@@ -115,8 +114,7 @@ def table(docs: list[dict], defaults: dict[str, dict], floors: dict[str, float])
                 continue
             b, j = doc["best"], doc["judged"]
             lines.append(f"| {task} | {doc['q_order']} | {doc['simulated']} / {doc['trials']} | "
-                         f"{b['kp'][0]:.3g}, {b['kd'][0]:.3g}, {b['ki'][0]:.4g}, "
-                         f"{b['q_cutoff_hz']:.0f} Hz | {j['score_um'] * 1e3:.3f} | "
+                         f"{gains_cell(b)} | {j['score_um'] * 1e3:.3f} | "
                          f"{j['score_um'] / d['score_um']:.2f} | {j['score_um'] / floors[task]:.2f} | "
                          f"{j['holds']} |")
     return "\n".join(lines) + "\n"
@@ -161,8 +159,8 @@ def main(argv=None) -> int:
         futures = {pool.submit(_job, j): j for j in jobs}
         for n, fut in enumerate(as_completed(futures), 1):
             doc = fut.result()
-            _write_json(out / f"{doc['task']}__{doc['scheme']}__{doc['plant']}__q{doc['q_order']}.json",
-                        doc)
+            atomic_write_json(out / f"{doc['task']}__{doc['scheme']}__{doc['plant']}__q{doc['q_order']}.json",
+                              doc, indent=2)
             docs.append(doc)
             print(f"[{n}/{len(jobs)}] {doc['task']} q{doc['q_order']}: {doc['seconds']:.0f} s",
                   file=sys.stderr, flush=True)
@@ -171,12 +169,10 @@ def main(argv=None) -> int:
         task = load_task(t)
         g = default_params(task, args.scheme)
         defaults[t] = {**judged(task, args.scheme, g), "q_order": g.q_order,
-                       "gains": f"{g.kp[0]:.3g}, {g.kd[0]:.3g}, {g.ki[0]:.4g}, {g.q_cutoff_hz:.0f} Hz"}
+                       "gains": gains_cell(g.to_dict())}
         floors[t] = noise_floor(Simulator(task))
     text = table(docs, defaults, floors)
-    tmp = out / f"static_bound_{args.plant}.md.tmp"
-    tmp.write_text(text)
-    os.replace(tmp, out / f"static_bound_{args.plant}.md")
+    atomic_write(out / f"static_bound_{args.plant}.md", text)
     print(text)
     return 0
 

@@ -1,0 +1,32 @@
+"""The static-gain and schedule bounds (``benchmarks.static_bound``, ``benchmarks.schedule_bound``):
+their runner is the engine's, and bad options exit 2 with one line."""
+
+import numpy as np
+import pytest
+
+from benchmarks import schedule_bound, static_bound
+from stage_env.design import default_params
+from stage_env.runs import learning_run
+from stage_env.simulate import Simulator
+from stage_env.tasks import load_task
+
+
+def test_a_schedule_of_one_gain_set_is_the_static_run():
+    """A schedule whose two phases are the same gain set scores what ``learning_run`` does,
+    and switching to other gains changes the run from the switch on only."""
+    task = load_task("circle-200hz")
+    g = default_params(task, "ilc")
+    static = learning_run(task, "ilc", g, iterations=task.score.horizon, seeds=[101]).judge()
+    same = schedule_bound.scheduled_run(Simulator(task), "ilc", g, g, 5, [101])
+    assert same["score_history_um"] == static["score_history_um"]
+    other = schedule_bound.scheduled_run(Simulator(task), "ilc", g, g.replace(kd=(8.0, 8.0)), 5, [101])
+    h, o = np.array(static["score_history_um"]), np.array(other["score_history_um"])
+    assert np.array_equal(h[:6], o[:6]) and h[6] != o[6]  # trials 1-5 learn with A, 6 on with B
+
+
+@pytest.mark.parametrize("module, argv", [(static_bound, ["--trials", "0"]),
+                                          (static_bound, ["--orders", "2,9"]),
+                                          (schedule_bound, ["--trials", "0"])])
+def test_bad_options_exit_2_with_one_line(capsys, module, argv):
+    assert module.main(argv) == 2
+    assert len(capsys.readouterr().err.strip().splitlines()) == 1
