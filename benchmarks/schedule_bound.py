@@ -45,14 +45,9 @@ def scheduled_run(sim, scheme: str, a, b, switch: int, seeds) -> dict:
     from stage_env.score import judge
     from stage_env.simulate import LearningRun, noise_floor
 
-    task = sim.task
-    run = LearningRun(sim, scheme, list(seeds))
-    hist: dict[str, list] = {}
-    for it in range(task.score.horizon + 1):
-        met = run.step(None if it == 0 else (a if it <= switch else b))
-        for k, v in met.items():
-            hist.setdefault(k, []).append(v)
-    return judge({k: np.array(v) for k, v in hist.items()}, task.score, noise_floor(sim))
+    metrics = LearningRun(sim, scheme, list(seeds)).iterate(lambda i: a if i <= switch else b,
+                                                            sim.task.score.horizon)
+    return judge(metrics, sim.task.score, noise_floor(sim))
 
 
 def study(task_name: str, scheme: str, trials: int, plant: str, late: dict | None = None) -> dict:

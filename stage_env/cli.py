@@ -145,10 +145,10 @@ def _gains(args, task, scheme) -> GainSet | NormOptimalWeights:
     if not args.gains:
         g = default_params(task, scheme)
         if scheme in LEARNING_PD and not learns(g):
-            print(f"stage-ilc: note: the default {scheme} gains learn nothing: none of the design "
-                  "rule's candidates holds and stays below the PI trial on the nominal model (a "
-                  "path faster than learning within the robust condition follows); give --gains "
-                  "or [gains] to learn", file=sys.stderr)
+            print(f"stage-ilc: note: the default {scheme} gains learn nothing: no candidate of the "
+                  "design rule holds and ranks below the PI trial on the nominal model and the "
+                  "class's edges (a path faster than learning within the robust condition "
+                  "follows); give --gains or [gains] to learn", file=sys.stderr)
         return g
     return params_type(scheme).from_json(args.gains)
 

@@ -37,12 +37,12 @@ return ranked 0.67-4.1x the PI trial on the truth plant, median 1.11x, above 1x 
 (benchmarks/README.md). The edges are simulated because the frequency-domain condition and
 the nominal run do not see a transient that an edge plant shows: the error spirals toward
 ``e_inf`` (``T`` is complex), dips below it near iteration 30 and settles 1.1-1.7x above that
-dip (class sweep, benchmarks/README.md). A
-task whose PI does not stabilise an axis at one of the edges gets no defaults from either rule
-(``check_class_feedback``: one line naming the edge). The norm-optimal rule (``design_weights``)
-simulates the nominal model only: its edge runs would cost a third of a sweep task's time, and
-in the class sweep its weights miss only where the truth plant's voltage limit saturates the
-learned input (2 of 285 tasks; both hold without the limit).
+dip (class sweep, benchmarks/README.md). A task whose PI does not stabilise an axis at one of
+the edges gets no defaults from either rule (``check_class_feedback``: one line naming the
+edge). The norm-optimal rule (``design_weights``) simulates the nominal model only: its edge
+runs would cost a third of a sweep task's time, and in the class sweep its weights miss only
+where the truth plant's voltage limit saturates the learned input (2 of 285 tasks; both hold
+without the limit).
 
 The uncertainty class ``W(f)`` [assumed]: a relative plant error of ``R0 = 0.2`` at every
 frequency (gain within -15 % ... +20 % and poles within +-10 % per axis, coupling up to 2 %),
@@ -313,12 +313,20 @@ def simulated_score(nominal, scheme: str, params) -> tuple[bool, bool, float]:
     model, with the task's gauge noise (seed 0): what the rule can know of the transient before
     it chooses. Sorting by it puts the candidates that hold first, and of those the ones that
     never do worse than PI (a diverged run: ``(True, True, inf)``)."""
-    h = LearningRun(nominal, scheme, [0]).history(params, nominal.task.score.horizon)
+    return _run_scores(nominal, scheme, params)[:3]
+
+
+def _run_scores(sim: Simulator, scheme: str, params) -> tuple[bool, bool, float, float]:
+    """``simulated_score`` of ``params`` on ``sim``, and the score of the run's PI-only first
+    trial (``pi_trial_score``'s, bit for bit: the same seed's first trial; inf where the run
+    diverged)."""
+    h = LearningRun(sim, scheme, [0]).history(params, sim.model.task.score.horizon)
     if bool(h.diverged.any()):
-        return (True, True, float("inf"))
+        return (True, True, float("inf"), float("inf"))
     j = h.judge()
     history = np.asarray(j["score_history_um"])
-    return (not j["holds"], bool(history[1:].max() > history[0]), float(j["score_um"]))
+    return (not j["holds"], bool(history[1:].max() > history[0]), float(j["score_um"]),
+            float(history[0]))
 
 
 def _choose(nominal: Simulator, scheme: str, ranked: list) -> int:
@@ -493,10 +501,10 @@ def edge_simulators(task: Task) -> list[Simulator]:
 
 def _pays_on(sims: list[Simulator], scheme: str, params) -> bool:
     """Whether ``scheme`` with ``params`` holds on every simulator of ``sims`` and its ranked
-    score there is below that simulator's PI trial (``simulated_score``, ``pi_trial_score``)."""
+    score there is below that simulator's PI trial (``_run_scores``)."""
     for sim in sims:
-        fails, _, score = simulated_score(sim, scheme, params)
-        if fails or score >= pi_trial_score(sim):
+        fails, _, score, pi_score = _run_scores(sim, scheme, params)
+        if fails or score >= pi_score:
             return False
     return True
 

@@ -328,31 +328,39 @@ class LearningRun:
         return metrics_dict(out, k, eng.flags[0].copy())
 
 
-    def history(self, gains: GainSet | NormOptimalWeights | None, iterations: int,
-                progress: bool = False) -> RunHistory:
-        """Run the PI-only trial and ``iterations`` learning iterations with ``gains`` (a fresh
-        run: ``iteration`` -1), and return their ``RunHistory``."""
+    def iterate(self, gains_at, iterations: int, progress: bool = False) -> dict[str, np.ndarray]:
+        """Run the PI-only trial and ``iterations`` learning iterations (a fresh run:
+        ``iteration`` -1), learning iteration i (1 ... ``iterations``) with ``gains_at(i)`` (a
+        gain schedule; ``history`` holds one set), and return the trials' metrics stacked,
+        shape ``(iterations + 1, R, ...)`` (``RunHistory.metrics``)."""
         if isinstance(iterations, bool) or not isinstance(iterations, int) or iterations < 0:
             raise ValueError(f"iterations must be a whole number >= 0, got {iterations!r}")
         if self.iteration >= 0:
             raise ValueError("history runs a fresh LearningRun; this one has stepped already")
-        task = self.sim.task
         hist: dict[str, list] = {}
         it = range(iterations + 1)
         if progress:
             from tqdm import tqdm
 
-            it = tqdm(it, desc=f"{task.name} {self.scheme}", leave=False)
-        for _ in it:
-            met = self.step(gains)
+            it = tqdm(it, desc=f"{self.sim.task.name} {self.scheme}", leave=False)
+        for i in it:
+            met = self.step(gains_at(i) if i else None)
             for k, v in met.items():
                 hist.setdefault(k, []).append(v)
+        return {k: np.array(v) for k, v in hist.items()}
+
+    def history(self, gains: GainSet | NormOptimalWeights | None, iterations: int,
+                progress: bool = False) -> RunHistory:
+        """Run the PI-only trial and ``iterations`` learning iterations with ``gains`` (a fresh
+        run: ``iteration`` -1), and return their ``RunHistory``."""
+        metrics = self.iterate(lambda _: gains, iterations, progress)
+        task = self.sim.task
         return RunHistory(
             task=task.name,
             scheme=self.scheme,
             gains=gains if gains is not None else placeholder_gains(self.sim.fs_hz),
             seeds=self.seeds,
-            metrics={k: np.array(v) for k, v in hist.items()},
+            metrics=metrics,
             noise_floor_um=noise_floor(self.sim),
             last=self.record,
             score=task.score,

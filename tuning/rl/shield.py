@@ -61,8 +61,9 @@ class Shield:
         self.condition = None if scheme in NORM_OPTIMAL else RobustCondition(self.model)
         self.limit = 1.0 - MARGIN
         if self.peaks(self.base[None])[0] > self.limit:
-            why = ("learn nothing (design.no_learning: no candidate of the design rule beats the "
-                   "PI trial on its nominal model)" if isinstance(defaults, GainSet)
+            why = ("learn nothing (design.no_learning: no candidate of the design rule ranks "
+                   "below the PI trial on the nominal model and the class's edges)"
+                   if isinstance(defaults, GainSet)
                    and not learns(defaults) else "do not meet the robust condition")
             raise ValueError(f"task {task.name!r}: the default gains of {scheme!r} {why}, so "
                              "they cannot anchor the shield")
