@@ -8,7 +8,7 @@
   norm 1e-15 ||M|| (dense, at 1000 and 2000 samples per axis): the conditioning that limits any
   double-precision eigenvalue method;
 - with ``--random-gains K``, compares the matrix-free radius with the dense one on K random gain
-  sets (uniform actions of ``FlexureStage-v3``, schemes ``ilc`` and ``ilc+ccilc``, 600 samples
+  sets (uniform gain actions of ``FlexureStage-v4``, ki 0, schemes ``ilc`` and ``ilc+ccilc``, 600 samples
   per axis); where the two fall on different sides of 1 it also prints the growth per iteration
   of ``M^k v`` (the iterated filters, from a random start), which is what the learning does in
   floating point.
@@ -77,7 +77,9 @@ def random_gains(count: int, samples: int = 600) -> None:
     off = wrong = unresolved = total = 0
     t_mf = t_d = 0.0
     for _ in range(count):
-        g = array_to_gains(actions_to_array(rng.uniform(-1, 1, (1, 8)))[0], "ilc+nlccilc", 2)
+        # eight gain components of the action and its ki at -1 (ki 0: the paper's PD law)
+        a = np.append(rng.uniform(-1, 1, (1, 8)), [[-1.0]], axis=1)
+        g = array_to_gains(actions_to_array(a)[0], "ilc+nlccilc", 2)
         for scheme in ("ilc", "ilc+ccilc"):
             ls = LiftedSystem(s.model, scheme, g)
             t0 = time.perf_counter()

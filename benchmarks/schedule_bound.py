@@ -66,7 +66,7 @@ def study(task_name: str, scheme: str, trials: int, plant: str, late: dict | Non
     sim = Simulator(task if plant == "truth" else task.with_nominal_truth())
     condition = RobustCondition(sim.model)
     defaults = default_params(task, scheme)
-    order, ki_fb, fs = defaults.q_order, task.feedback.ki, task.fs_hz
+    order, ki_fb, kp_fb, fs = defaults.q_order, task.feedback.ki, task.feedback.kp, task.fs_hz
     from stage_env.gains import GainSet
 
     d = search_dim(scheme)
@@ -74,7 +74,7 @@ def study(task_name: str, scheme: str, trials: int, plant: str, late: dict | Non
     s = optuna.create_study(direction="minimize", sampler=optuna.samplers.TPESampler(seed=0))
     for g in (defaults, fixed_b):  # the static defaults (A = B), and A = the fixed B
         if g is not None:
-            z0 = params_to_search(g, scheme, ki_fb)
+            z0 = params_to_search(g, scheme, ki_fb, kp_fb)
             s.enqueue_trial({**{f"a{j}": float(v) for j, v in enumerate(z0)},
                              **({} if fixed_b is not None else
                                 {f"b{j}": float(v) for j, v in enumerate(z0)}),
@@ -87,12 +87,12 @@ def study(task_name: str, scheme: str, trials: int, plant: str, late: dict | Non
     def objective(trial) -> float:
         za = np.array([trial.suggest_float(f"a{j}", -1.0, 1.0) for j in range(d)])
         k = trial.suggest_categorical("switch", SWITCHES)
-        a = search_to_params(za, scheme, ki_fb, fs, order)
+        a = search_to_params(za, scheme, ki_fb, fs, order, kp_fb)
         if fixed_b is not None:
             b = fixed_b
         else:
             zb = np.array([trial.suggest_float(f"b{j}", -1.0, 1.0) for j in range(d)])
-            b = search_to_params(zb, scheme, ki_fb, fs, order)
+            b = search_to_params(zb, scheme, ki_fb, fs, order, kp_fb)
         if not (feasible(a) and feasible(b)):
             return 1e9
         j = scheduled_run(sim, scheme, a, b, k, SEARCH_SEEDS)

@@ -66,17 +66,17 @@ def study(task_name: str, scheme: str, order: int, trials: int, plant: str = "tr
     task = load_task(task_name)
     sim = Simulator(task if plant == "truth" else task.with_nominal_truth())
     obj = Objective(sim, scheme, Budget(10**12), seeds=list(SEARCH_SEEDS))
-    ki_fb, fs = task.feedback.ki, task.fs_hz
+    ki_fb, kp_fb, fs = task.feedback.ki, task.feedback.kp, task.fs_hz
     names = [f"z{j}" for j in range(search_dim(scheme))]
     sampler = optuna.samplers.TPESampler(seed=0)
     s = optuna.create_study(direction="minimize", sampler=sampler)
     # the task's defaults, with this study's Q order, are the first trial
-    z0 = params_to_search(default_params(task, scheme), scheme, ki_fb)
+    z0 = params_to_search(default_params(task, scheme), scheme, ki_fb, kp_fb)
     s.enqueue_trial({n: float(v) for n, v in zip(names, z0, strict=True)})
 
     def objective(trial) -> float:
         z = np.array([trial.suggest_float(n, -1.0, 1.0) for n in names])
-        value = obj(search_to_params(z, scheme, ki_fb, fs, order))
+        value = obj(search_to_params(z, scheme, ki_fb, fs, order, kp_fb))
         return 1e9 if np.isinf(value) else value
 
     t0 = time.perf_counter()

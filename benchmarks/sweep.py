@@ -387,20 +387,21 @@ def _check(spec, rows, folder: Path, rec: dict, tune: bool, schemes, iterations:
             a = analyze(task, scheme, g)
             _finite(f"analyze {scheme}", [a["rho"], a["norm2"]], failures)
     # the environment: a few steps of the single env and of the native vector env
-    env = gym.make("FlexureStage-v3", task=task, iterations_per_run=3)
+    env = gym.make("FlexureStage-v4", task=task, iterations_per_run=3)
     obs, _ = env.reset(seed=0)
     _finite("env reset", obs, failures)
     for _ in range(3):
         obs, reward, *_ = env.step(env.action_space.sample())
         _finite("env step", [*obs, reward], failures)
     env.close()
-    vec = gym.make_vec("FlexureStage-v3", num_envs=2, vectorization_mode="vector_entry_point",
+    vec = gym.make_vec("FlexureStage-v4", num_envs=2, vectorization_mode="vector_entry_point",
                        task=task, iterations_per_run=3)
     obs, _ = vec.reset(seed=0)
     for _ in range(2):
         obs, reward, *_ = vec.step(vec.action_space.sample())
         _finite("vector env step", [*obs.ravel(), *reward], failures)
     vec.close()
+    _check_actions(task, failures)
     # one learn step from a simulated trial
     g = default_params(task, "ilc")
     state = LearningState(folder / "state", task, "ilc", g)
@@ -420,6 +421,48 @@ def _check(spec, rows, folder: Path, rec: dict, tune: bool, schemes, iterations:
 
 
 # --- the long profile -----------------------------------------------------------------------------
+def _check_actions(task, failures: list[str]) -> None:
+    """The promises of the environment's action on a drawn task: the baseline's gains are an
+    action, and playing it gives rewards of exactly 0 in every PD-type scheme; the RL tuner's
+    robust map (``tuning.rl.shield.RobustActionMap``) applies only actions that meet the robust
+    condition, and the defaults' action unchanged."""
+    import gymnasium as gym
+    import numpy as np
+
+    from stage_env.design import default_params, learns
+
+    for scheme in ("ilc", "ilc+ccilc", "ilc+nlccilc"):
+        env = gym.make("FlexureStage-v4", task=task, scheme=scheme, iterations_per_run=3)
+        u = env.unwrapped
+        try:
+            a = u.gains_to_action(u.baseline_gains)
+        except ValueError as exc:
+            failures.append(f"env {scheme}: the baseline's gains are not an action: {exc}")
+            continue
+        env.reset(seed=0)
+        rewards = [env.step(a)[1] for _ in range(2)]
+        if rewards != [0.0, 0.0]:
+            failures.append(f"env {scheme}: the baseline's own gains get rewards {rewards}, not 0")
+        env.close()
+    if not learns(default_params(task, "ilc+nlccilc")):
+        return  # no anchor for the map (the shield refuses such a task by name)
+    from tuning.rl.shield import RobustActionMap, Shield
+
+    shield = Shield(task, "ilc+nlccilc")
+    robust = RobustActionMap(shield)
+    rng = np.random.default_rng(0)
+    drawn = np.vstack([rng.uniform(-1, 1, (16, shield.base.size)),
+                       np.clip(shield.base + 0.3 * rng.standard_normal((16, shield.base.size)), -1, 1),
+                       shield.base[None]])
+    applied, _ = robust(drawn)
+    peaks = shield.peaks(applied)
+    if not (peaks <= shield.limit).all():
+        failures.append(f"robust map: {int((peaks > shield.limit).sum())} of {len(drawn)} applied "
+                        f"actions break the condition (peak up to {peaks.max():.4f})")
+    if not np.allclose(applied[-1], shield.base):
+        failures.append("robust map: the defaults' action is not applied unchanged")
+
+
 def _worker(job):
     spec, rows, tune = job
     return check_task(spec, rows, tune=tune)

@@ -75,13 +75,15 @@ import itertools
 import json
 from dataclasses import dataclass
 
+import numba
 import numpy as np
 from scipy import signal
 
 from .feedback import closed_loop, loop_pole_radius
 from .gains import GainSet, NormOptimalWeights
 from .model import Model
-from .params import COL, NORM_OPTIMAL, gain_row
+from .params import ALPHA as ALPHA_COL
+from .params import COL, KD_EPS, KD_X, KI_X, KP_EPS, KP_X, NORM_OPTIMAL, Q_CUTOFF_HZ, gain_row
 from .plant import TruthPlant, discretise_truth
 from .qfilter import Q_MAX_NYQUIST_FRACTION
 from .schemes import learning_response
@@ -214,11 +216,14 @@ class RobustCondition:
     ----------
     model : Model
         Its nominal axes, feedback and sample rate are read.
+    step : int
+        1 (default): the whole ``robust_grid``; more: the subset ``condition_grid(fs, step)``,
+        whose peak is at most the whole grid's (a quick first check, not the condition).
     """
 
-    def __init__(self, model: Model) -> None:
+    def __init__(self, model: Model, step: int = 1) -> None:
         self.fs_hz = float(model.fs_hz)
-        self.grid = robust_grid(self.fs_hz)
+        self.grid = robust_grid(self.fs_hz) if step == 1 else condition_grid(self.fs_hz, step)
         self.weight = uncertainty(self.grid * self.fs_hz / (2 * np.pi))
         self.tan_half = np.tan(self.grid / 2)
         z = np.exp(1j * self.grid)
@@ -248,6 +253,56 @@ class RobustCondition:
             c = q[:, None, :] * (np.abs(1.0 - lp) + self.weight * np.abs(lp))
             peak = np.maximum(peak, c.max(axis=(1, 2)))
         return peak
+
+    def peaks_until(self, rows: np.ndarray, scheme: str, q_order: int, limit: float
+                    ) -> np.ndarray:
+        """``peaks`` compiled, each row's scan stopped at the first frequency where the peak
+        passes ``limit``: the peak where it is at most ``limit``, else a value above ``limit``
+        (enough to decide the condition; the RL tuner's map checks many rows a step). Equal to
+        ``peaks`` to rounding where the row meets ``limit`` (a test holds it there)."""
+        rows = np.ascontiguousarray(np.atleast_2d(np.asarray(rows, dtype=float)))
+        code = {"ilc": 0, "ilc+ccilc": 1}.get(scheme, 2)
+        out = np.empty(len(rows))
+        _peaks_until(rows, self.basis, self.weight, self.tan_half, self.fs_hz, int(q_order), code,
+                     float(limit), out)
+        return out
+
+
+@numba.njit(cache=True, nogil=True)
+def _peaks_until(rows, basis, weight, tan_half, fs_hz, q_order, code, limit, out):
+    """``RobustCondition.peaks_until``'s loop: per row, Q's ``|H|^2`` and ``|Q| (|1 - L P| + W
+    |L P|)`` at each frequency, both axes and the scheme's contour levels (``code``: 0 ``ilc``,
+    1 ``ilc+ccilc``, 2 ``ilc+nlccilc``), stopped once above ``limit``."""
+    n_grid = tan_half.shape[0]
+    th = np.empty(n_grid)  # tan(w/2)^(2 n): Q's |H|^2 is 1 / (1 + th / tan(pi f_c / f_s)^(2 n))
+    for g in range(n_grid):
+        th[g] = tan_half[g] ** (2 * q_order)
+    levels = np.empty(3)
+    n_levels = 1 if code == 0 else (2 if code == 1 else 3)
+    for r in range(rows.shape[0]):
+        row = rows[r]
+        tcp = np.tan(np.pi * row[Q_CUTOFF_HZ] / fs_hz) ** (2 * q_order)
+        levels[0] = 0.0
+        levels[1] = 1.0
+        levels[2] = 1.0 + row[ALPHA_COL]
+        peak = 0.0
+        for g in range(n_grid):
+            q = 1.0 / (1.0 + th[g] / tcp)
+            w = weight[g]
+            for ax in range(2):
+                b0, b1, b2 = basis[ax, 0, g], basis[ax, 1, g], basis[ax, 2, g]
+                ki = row[KI_X + ax]
+                for lv in range(n_levels):
+                    kp = row[KP_X + ax] + levels[lv] * row[KP_EPS]
+                    kd = row[KD_X + ax] + levels[lv] * row[KD_EPS]
+                    re = kp * b0.real + kd * b1.real + ki * b2.real
+                    im = kp * b0.imag + kd * b1.imag + ki * b2.imag
+                    c = q * (np.sqrt((1.0 - re) ** 2 + im * im) + w * np.sqrt(re * re + im * im))
+                    if c > peak:
+                        peak = c
+            if peak > limit:
+                break
+        out[r] = peak
 
 
 def robust_peak(model: Model, scheme: str, gains: GainSet) -> float:

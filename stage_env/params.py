@@ -37,11 +37,18 @@ index  gain           unit         scale  knee s  range     schemes
 7      alpha          1            log1p  0.01    0 ... 10  ilc+nlccilc
 8      delta_um       um           log            1e-4 ...  ilc+nlccilc
                                                   1
+last   ki (x and y)   V/(um s)     log1p  0.005   0 ... 2   all (as a multiple of the
+                                                            feedback's ki: ``KI_SCALE``)
 =====  =============  ===========  =====  ======  ========  =========================
 
-``d`` is 5 for ``ilc``, 7 for ``ilc+ccilc`` and 9 for ``ilc+nlccilc``; ``q_order`` and the
-integral learning gains ``ki`` (an extension of the paper's law, ``GainSet.ki``) are the task's
-(its default gains for the scheme), not part of the action.
+The learning gains kp, kd, kp_eps and kd_eps are multiples of the feedback's kp (the ranges
+above are for kp = 1 V/um, every named task's; ``kp_feedback``), so that the box holds the
+design rule's gains (kd up to 24 x the feedback's kp) on every task, as ``ki``'s scale does.
+
+``d`` is 6 for ``ilc``, 8 for ``ilc+ccilc`` and 10 for ``ilc+nlccilc``: the gains of the
+scheme's rows above, then the integral learning gain ``ki`` (an extension of the paper's law,
+``GainSet.ki``, one value for both axes) as the last component. Only the Q filter's order
+``q_order`` is fixed (the task's default gains' for the scheme), not an action.
 
 The norm-optimal reference laws (``stage_env.noilc``) take their weights as the action
 (``NO_ACTION_SCALES``; error weights ``w_e = w_x = w_y = 1``, ``w_u = 0``, Q order 2):
@@ -56,10 +63,10 @@ last   q_cutoff_hz    log            100 ... 5000  noilc, ccnoilc
 
 Search box
 ----------
-The tuners search the action box and, for the PD-type schemes, one more coordinate: the
-integral gain ``ki`` (both axes) as a multiple of the feedback's ki on ``KI_SCALE``
-(``search_to_params``, ``params_to_search``; ``tuning.base.search_to_gains`` and
-``gains_to_search`` supply a task's values).
+The tuners search the action box (``search_to_params``, ``params_to_search``: the action map
+with a task's feedback ki and sample rate; ``tuning.base.search_to_gains`` and
+``gains_to_search`` supply a task's values), so a tuner's point and an agent's action are the
+same vector.
 """
 
 from __future__ import annotations
@@ -86,7 +93,8 @@ KP_X, KP_Y, KD_X, KD_Y, Q_CUTOFF_HZ, KP_EPS, KD_EPS, ALPHA, DELTA_UM, KI_X, KI_Y
 #: entries of a gain row
 GAIN_ROW = len(GAIN_COLUMNS)
 
-#: Names of the action components, in order (the first ``d`` are used).
+#: Names of the gain components of the action, in order (the first ``d - 1`` are used; the last
+#: component is ``ki``: ``action_names``).
 ACTION_NAMES = ("kp_x", "kp_y", "kd_x", "kd_y", "q_cutoff_hz", "kp_eps", "kd_eps", "alpha", "delta_um")
 #: Names of a gain row's columns: the actions', then the integral gains
 GAIN_NAMES = GAIN_COLUMNS
@@ -96,7 +104,10 @@ ACTION_SCALES = (
     ("log", 100.0, 5000.0), ("log1p", 0.01, 50.0), ("log1p", 0.01, 50.0), ("log1p", 0.01, 10.0),
     ("log", 1.0e-4, 1.0),
 )
-ACTION_DIMS = {"ilc": 5, "ilc+ccilc": 7, "ilc+nlccilc": 9}
+#: the gain components of each PD-type scheme's action (its integral gain ``ki`` comes after them)
+GAIN_ACTION_DIMS = {"ilc": 5, "ilc+ccilc": 7, "ilc+nlccilc": 9}
+#: the action's length per PD-type scheme: the gain components, then ``ki``
+ACTION_DIMS = {scheme: n + 1 for scheme, n in GAIN_ACTION_DIMS.items()}
 
 #: the norm-optimal schemes' actions: (weight, scale, knee / low end, high end)
 NO_ACTION_SCALES = {
@@ -105,7 +116,7 @@ NO_ACTION_SCALES = {
                 ("q_cutoff_hz", "log", 100.0, 5000.0)),
 }
 
-#: the tuners' search coordinate of the integral learning gain (one for both axes): ``ki`` as a
+#: the action's last component, the integral learning gain (one for both axes): ``ki`` as a
 #: multiple of the feedback's ki, on the action map's log1p scale (knee 0.005, top 2); the
 #: coordinate -1 is ki = 0 (the paper's PD law), the design rule's candidates (0.05 ... 1/3) lie
 #: inside, and the robust condition at DC (``L P -> ki / ki_feedback``, ``|1 - r| + 0.2 r <=
@@ -179,13 +190,23 @@ def scale_action(kind: str, lo: float, hi: float, v: float, name: str) -> float:
     return float(np.clip(2.0 * t - 1.0, -1.0, 1.0))
 
 
-def actions_to_rows(actions: np.ndarray, scheme: str, ki=(0.0, 0.0), q_order: int = 2) -> np.ndarray:
+def action_names(scheme: str) -> tuple[str, ...]:
+    """The names of ``scheme``'s action components, in order (the table of the module
+    docstring; the norm-optimal schemes': their weights')."""
+    if check_scheme(scheme) in NORM_OPTIMAL:
+        return tuple(name for name, *_ in NO_ACTION_SCALES[scheme])
+    return ACTION_NAMES[: action_dim(scheme) - 1] + ("ki",)
+
+
+def actions_to_rows(actions: np.ndarray, scheme: str, ki_feedback: float = 0.0,
+                    q_order: int = 2, kp_feedback: float = 1.0) -> np.ndarray:
     """The learning engine's parameter rows of actions ``(R, d)``: gain rows
-    (``actions_to_array``, with the law's fixed integral gains ``ki``) for the PD-type schemes,
-    weight rows (``NormOptimalWeights.row``, with the law's fixed Q order ``q_order``) for the
-    norm-optimal ones."""
+    (``actions_to_array``; ``ki_feedback``, ``kp_feedback``: the feedback's gains, which the
+    action's ``ki`` and PD gains multiply) for the PD-type schemes, weight rows
+    (``NormOptimalWeights.row``, with the law's fixed Q order ``q_order``) for the norm-optimal
+    ones."""
     if scheme not in NORM_OPTIMAL:
-        return actions_to_array(actions, ki)
+        return actions_to_array(actions, ki_feedback, kp_feedback)
     a = np.asarray(actions, dtype=float)
     vals = {name: scale_value(kind, lo, hi, a[:, j])
             for j, (name, kind, lo, hi) in enumerate(NO_ACTION_SCALES[scheme])}
@@ -213,80 +234,118 @@ def row_to_params(row: np.ndarray, scheme: str, q_order: int) -> GainSet | NormO
     return NormOptimalWeights(*row[:7].tolist(), q_order=int(row[7]))
 
 
-def params_to_action(p: GainSet | NormOptimalWeights, scheme: str) -> np.ndarray:
-    """The action (float32, shape (d,)) that maps to a gain set (``gains_to_action_vector``) or
-    to norm-optimal weights; raises if a value is out of range."""
-    if scheme not in NORM_OPTIMAL:
-        return gains_to_action_vector(p, scheme)
-    return np.array([scale_action(kind, lo, hi, getattr(p, name), f"weight {name}")
-                     for name, kind, lo, hi in NO_ACTION_SCALES[scheme]], dtype=np.float32)
+def params_to_action(p: GainSet | NormOptimalWeights, scheme: str, ki_feedback: float = 0.0,
+                     kp_feedback: float = 1.0) -> np.ndarray:
+    """The action (float64, shape ``(action_dim(scheme),)``; the gain and weight components
+    rounded to float32) that maps to a gain set (its ki as a multiple of ``ki_feedback``) or to
+    norm-optimal weights (its PD gains as multiples of ``kp_feedback``); raises ``ValueError`` if a
+    value
+    is out of range, if the two axes' ki differ (the action's one ki holds both), or, for
+    weights, if their error weights are not the action's 1 (``w_u`` 0). The inverse of
+    ``actions_to_rows`` to rounding."""
+    if scheme in NORM_OPTIMAL:
+        fixed = ("w_e",) if scheme == "noilc" else ("w_x", "w_y")
+        if not isinstance(p, NormOptimalWeights):
+            raise ValueError(f"scheme {scheme!r} takes norm-optimal weights, got {type(p).__name__}")
+        if any(getattr(p, k) != 1.0 for k in fixed) or p.w_u != 0.0:
+            raise ValueError(f"weights {p} are off the action box (error weights "
+                             f"{', '.join(fixed)} 1, w_u 0)")
+        return np.array([scale_action(kind, lo, hi, getattr(p, name), f"weight {name}")
+                         for name, kind, lo, hi in NO_ACTION_SCALES[scheme]],
+                        dtype=np.float32).astype(float)
+    if not isinstance(p, GainSet):
+        raise ValueError(f"scheme {scheme!r} takes a GainSet, got {type(p).__name__}")
+    ki_x, ki_y = p.ki
+    if abs(ki_x - ki_y) > 1e-12 * max(abs(ki_x), abs(ki_y)):
+        raise ValueError(f"ki = ({ki_x:g}, {ki_y:g}) differs between the axes; the action's one "
+                         "ki holds both")
+    r = ki_x / ki_feedback if ki_feedback else (0.0 if ki_x == 0 else np.inf)
+    _, _, hi = KI_SCALE
+    if not 0.0 <= r <= hi * (1 + 1e-12):
+        raise ValueError(f"ki = {ki_x:g} is outside the action range [0, {hi * ki_feedback:g}]")
+    return np.append(_gain_actions(p, scheme, kp_feedback),
+                     scale_action(*KI_SCALE, r, "ki / feedback ki"))
+
+
+def snap_to_actions(p: GainSet | NormOptimalWeights, scheme: str, ki_feedback: float,
+                    fs_hz: float, kp_feedback: float = 1.0) -> GainSet | NormOptimalWeights:
+    """``p`` as the action map gives it back from its float32 action
+    (``search_to_params(params_to_action(p).astype(float32))``): within float32 rounding of
+    ``p`` (relative 6e-8), and exactly what an agent that plays ``params_to_action(p)`` in a
+    float32 action space applies. ``p`` itself where the action box cannot hold it."""
+    try:
+        a = params_to_action(p, scheme, ki_feedback, kp_feedback).astype(np.float32)
+    except ValueError:
+        return p
+    return search_to_params(a.astype(float), scheme, ki_feedback, fs_hz, p.q_order, kp_feedback)
 
 
 _LO = np.array([lo for _, lo, _ in ACTION_SCALES])
 _IS_LOG1P = np.array([kind == "log1p" for kind, _, _ in ACTION_SCALES])
 _RATE = np.array([np.log1p(hi / lo) if kind == "log1p" else np.log(hi / lo)
                   for kind, lo, hi in ACTION_SCALES])
+_KI_KNEE, _KI_RATE = KI_SCALE[1], np.log1p(KI_SCALE[2] / KI_SCALE[1])
 
 
-def actions_to_array(actions: np.ndarray, ki: tuple[float, float] = (0.0, 0.0)) -> np.ndarray:
+#: the gain columns that are multiples of the feedback's kp (``kp_feedback``)
+_PD = np.array([j in (KP_X, KP_Y, KD_X, KD_Y, KP_EPS, KD_EPS) for j in range(len(ACTION_SCALES))])
+
+
+def actions_to_array(actions: np.ndarray, ki_feedback: float = 0.0,
+                     kp_feedback: float = 1.0) -> np.ndarray:
     """Gain rows ``(R, GAIN_ROW)`` (``gain_row``: the columns ``GAIN_COLUMNS``) of actions
-    ``(R, d)`` in [-1, 1]; the action components beyond d are 0 (delta_um: 0.01, unused);
-    ``ki``: the integral learning gains of every row (not an action: the task's default for
-    the scheme)."""
-    a = np.asarray(actions, dtype=float)
-    d = a.shape[1]
+    ``(R, d)`` in [-1, 1]: the gain components first (kp, kd, kp_eps and kd_eps multiples of
+    ``kp_feedback``), the last column ``ki`` (both axes) as a multiple ``KI_SCALE`` of
+    ``ki_feedback``; the gains beyond the action's are 0 (delta_um: 0.01, unused)."""
+    a = np.minimum(np.maximum(np.asarray(actions, dtype=float), -1.0), 1.0)
+    d = a.shape[1] - 1
     out = np.zeros((a.shape[0], GAIN_ROW))
     out[:, COL["delta_um"]] = 0.01
-    out[:, COL["ki_x"]], out[:, COL["ki_y"]] = ki
-    x = 0.5 * (np.minimum(np.maximum(a, -1.0), 1.0) + 1.0) * _RATE[:d]
+    x = 0.5 * (a[:, :d] + 1.0) * _RATE[:d]
     out[:, :d] = _LO[:d] * np.where(_IS_LOG1P[:d], np.expm1(x), np.exp(x))
+    if kp_feedback != 1.0:
+        out[:, :d][:, _PD[:d]] *= kp_feedback
+    out[:, KI_X] = ki_feedback * (_KI_KNEE * np.expm1(0.5 * (a[:, d] + 1.0) * _KI_RATE))
+    out[:, KI_Y] = out[:, KI_X]
     return out
 
 
-def gains_to_action_vector(g: GainSet, scheme: str) -> np.ndarray:
-    """The action (float32, shape (d,)) that maps to ``g``; raises if a gain is out of range."""
+def _gain_actions(g: GainSet, scheme: str, kp_feedback: float = 1.0) -> np.ndarray:
+    """The gain components of ``g``'s action (all but its last, ``ki``; PD gains as multiples of
+    ``kp_feedback``); raises if a gain is out of range."""
     vals = gain_row(g)
-    out = np.array([scale_action(*ACTION_SCALES[j], vals[j], f"gain {ACTION_NAMES[j]}")
-                    for j in range(action_dim(scheme))])
-    return np.clip(out, -1.0, 1.0).astype(np.float32)
+    if kp_feedback != 1.0:
+        vals[: len(_PD)][_PD] /= kp_feedback
+    per = " / feedback kp" if kp_feedback != 1.0 else ""
+    out = np.array([scale_action(*ACTION_SCALES[j], vals[j],
+                                 f"gain {ACTION_NAMES[j]}{per if _PD[j] else ''}")
+                    for j in range(GAIN_ACTION_DIMS[scheme])])
+    return np.clip(out, -1.0, 1.0).astype(np.float32).astype(float)
 
 
 def search_dim(scheme: str) -> int:
-    """Coordinates of the tuners' search box: the environments' action, then (PD-type schemes)
-    the integral gain."""
-    return action_dim(scheme) + (0 if scheme in NORM_OPTIMAL else 1)
+    """Coordinates of the tuners' search box: the environments' action (``action_dim``)."""
+    return action_dim(scheme)
 
 
 def search_to_params(z: np.ndarray, scheme: str, ki_feedback: float, fs_hz: float,
-                     q_order: int) -> GainSet | NormOptimalWeights:
-    """The parameters of a point ``z`` (shape ``(search_dim(scheme),)``, in [-1, 1]) of the
-    search box: the action map, ``ki`` on ``KI_SCALE`` as a multiple of ``ki_feedback``, the Q
-    order ``q_order`` (the law's, not searched) and the cutoff capped at ``fs_hz``
-    (``cap_cutoffs``); for the norm-optimal schemes the weights of the action."""
+                     q_order: int, kp_feedback: float = 1.0) -> GainSet | NormOptimalWeights:
+    """The parameters of a point ``z`` (shape ``(action_dim(scheme),)``, in [-1, 1]) of the
+    action box: the action map, ``ki`` as a multiple of ``ki_feedback`` and the PD gains of
+    ``kp_feedback``, the Q order ``q_order``
+    (the law's, not searched) and the cutoff capped at ``fs_hz`` (``cap_cutoffs``); for the
+    norm-optimal schemes the weights of the action."""
     z = np.clip(np.asarray(z, dtype=float), -1.0, 1.0)
-    if scheme in NORM_OPTIMAL:
-        row = cap_cutoffs(actions_to_rows(z[None], scheme, q_order=q_order), scheme, fs_hz)[0]
-        return row_to_params(row, scheme, q_order)
-    ki = ki_feedback * float(scale_value(*KI_SCALE, z[-1]))
-    row = cap_cutoffs(actions_to_array(z[None, :-1], (ki, ki)), scheme, fs_hz)[0]
-    return array_to_gains(row, scheme, q_order)
+    row = cap_cutoffs(actions_to_rows(z[None], scheme, ki_feedback, q_order, kp_feedback), scheme,
+                      fs_hz)[0]
+    return row_to_params(row, scheme, q_order)
 
 
-def params_to_search(p: GainSet | NormOptimalWeights, scheme: str, ki_feedback: float
-                     ) -> np.ndarray:
-    """The search-box point of ``p`` (its mean ki of the two axes, as a multiple of
-    ``ki_feedback``); raises if a gain is out of range (or, for norm-optimal weights, if their
-    error weights are not the action's 1)."""
-    if scheme in NORM_OPTIMAL:
-        fixed = ("w_e",) if scheme == "noilc" else ("w_x", "w_y")
-        if any(getattr(p, k) != 1.0 for k in fixed) or p.w_u != 0.0:
-            raise ValueError(f"weights {p} are off the search box (error weights "
-                             f"{', '.join(fixed)} 1, w_u 0)")
-        return params_to_action(p, scheme).astype(float)
-    r = float(np.mean(p.ki)) / ki_feedback if ki_feedback else 0.0
-    _, _, hi = KI_SCALE
-    if not 0.0 <= r <= hi * (1 + 1e-12):
-        raise ValueError(f"ki = {np.mean(p.ki):g} is outside the search range [0, "
-                         f"{hi * ki_feedback:g}]")
-    return np.append(gains_to_action_vector(p, scheme).astype(float),
-                     scale_action(*KI_SCALE, r, "ki / feedback ki"))
+def params_to_search(p: GainSet | NormOptimalWeights, scheme: str, ki_feedback: float,
+                     kp_feedback: float = 1.0) -> np.ndarray:
+    """The search-box point of ``p``: its action (``params_to_action``), with the mean of the
+    two axes' ki where they differ (a tuner's warm start from gains of per-axis ki; the
+    environments' ``gains_to_action`` refuses those instead)."""
+    if scheme not in NORM_OPTIMAL and isinstance(p, GainSet) and p.ki[0] != p.ki[1]:
+        p = p.replace(ki=(float(np.mean(p.ki)),) * 2)
+    return params_to_action(p, scheme, ki_feedback, kp_feedback)

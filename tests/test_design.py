@@ -181,6 +181,42 @@ def test_robust_condition_of_many_gain_sets_equals_scipys_filter_response():
             assert got == pytest.approx(ref, rel=1e-10)
 
 
+def test_the_compiled_condition_decides_as_the_reference_does():
+    """``RobustCondition.peaks_until`` (compiled, stopped at the first frequency above the
+    limit) against ``peaks``: on 600 gain rows drawn over the action box and near the defaults,
+    of every PD scheme and Q orders 2 and 4, on two tasks and on the quick grid, the same
+    decision for every row, and the same peak to 1e-12 where the row meets the limit; above it
+    the value returned is above the limit."""
+    from stage_env.design import MARGIN, RobustCondition
+    from stage_env.params import action_dim, actions_to_rows
+
+    rng = np.random.default_rng(11)
+    limit = 1.0 - MARGIN
+    for name in ("square", "circle-200hz"):
+        task = load_task(name)
+        for step in (1, 10):
+            cond = RobustCondition(Simulator(task.with_nominal_truth()).model, step=step)
+            for scheme in LEARNING:
+                base = task_action(task, scheme)
+                a = np.vstack([rng.uniform(-1, 1, (50, action_dim(scheme))),
+                               np.clip(base + 0.2 * rng.standard_normal((50, base.size)), -1, 1)])
+                rows = actions_to_rows(a, scheme, task.feedback.ki, 2, task.feedback.kp)
+                for order in (2, 4):
+                    ref = cond.peaks(rows, scheme, order)
+                    got = cond.peaks_until(rows, scheme, order, limit)
+                    np.testing.assert_array_equal(got <= limit, ref <= limit)
+                    ok = ref <= limit
+                    assert ok.any() and (~ok).any()
+                    np.testing.assert_allclose(got[ok], ref[ok], rtol=1e-12)
+
+
+def task_action(task, scheme):
+    """The action of ``task``'s default gains for ``scheme``."""
+    from stage_env.params import params_to_action
+
+    return params_to_action(default_params(task, scheme), scheme, task.feedback.ki, task.feedback.kp)
+
+
 def test_w_covers_the_relative_error_of_p_on_the_box_it_is_documented_to():
     """The design rule's ``W(f)`` against the relative error ``|P'/P - 1|`` of the closed-loop
     process sensitivity ``P = G / (1 + C G)``, computed independently (scipy's ZOH of the paper's

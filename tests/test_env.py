@@ -16,7 +16,7 @@ from stage_env.design import default_params
 from stage_env.qfilter import ZeroPhaseLowpass, butter_lowpass_batch, filtfilt_rows
 from stage_env.runs import learning_run
 
-IDS = ["stage_env/FlexureStage-v3", "stage_env/FlexureStageRun-v3"]
+IDS = ["stage_env/FlexureStage-v4", "stage_env/FlexureStageRun-v4"]
 
 
 @pytest.mark.parametrize("env_id", IDS)
@@ -40,16 +40,16 @@ def test_gymnasium_and_sb3_checkers_pass_without_warnings(env_id):
 
 def test_make_by_module_prefix_without_prior_import():
     code = (
-        "import gymnasium as gym; env = gym.make('stage_env:FlexureStage-v3'); "
+        "import gymnasium as gym; env = gym.make('stage_env:FlexureStage-v4'); "
         "o, i = env.reset(seed=0); print(o.shape)"
     )
     out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=300)
     assert out.returncode == 0, out.stderr
-    assert "(19,)" in out.stdout
+    assert "(22,)" in out.stdout
 
 
 def test_one_episode_is_one_iteration_and_state_carries_over():
-    env = gym.make("stage_env/FlexureStage-v3", iterations_per_run=3)
+    env = gym.make("stage_env/FlexureStage-v4", iterations_per_run=3)
     base = env.unwrapped.baseline_gains
     obs, info = env.reset(seed=7)
     assert info["iteration"] == 0 and info["new_run"]
@@ -77,12 +77,12 @@ def test_one_episode_is_one_iteration_and_state_carries_over():
 
 def test_same_seed_same_numbers():
     def play(seed):
-        env = gym.make("stage_env/FlexureStage-v3", iterations_per_run=4)
+        env = gym.make("stage_env/FlexureStage-v4", iterations_per_run=4)
         rng = np.random.default_rng(0)
         obs, _ = env.reset(seed=seed)
         out = [obs]
         for _ in range(6):
-            obs, r, *_ = env.step(rng.uniform(-0.6, 0.6, 9).astype(np.float32))
+            obs, r, *_ = env.step(rng.uniform(-0.6, 0.6, 10).astype(np.float32))
             out += [obs, np.array([r])]
             env.reset()
         return np.concatenate(out)
@@ -91,26 +91,51 @@ def test_same_seed_same_numbers():
     assert not np.array_equal(play(5), play(6))
 
 
-def test_reward_is_zero_at_the_baseline_gains():
-    """The agent at the baseline's gains (its action; its integral gains ``ki``, not an action,
-    are the task's for the scheme, here made the baseline's) scores as the baseline."""
-    from stage_env.tasks import load_task
-
-    square = load_task("square")
-    same_ki = dict(default_params(square, "ilc+nlccilc").to_dict(), ki=list(default_params(square, "ilc").ki))
-    task = square.with_overrides(gains={"ilc+nlccilc": same_ki})
-    for scheme in ("ilc", "ilc+nlccilc"):
-        env = gym.make("stage_env/FlexureStage-v3", scheme=scheme, task=task)
+@pytest.mark.parametrize("task", ["circle-200hz", "square"])
+def test_playing_the_baselines_gains_gives_a_reward_of_exactly_zero_in_every_scheme(task):
+    """The first sanity check of an RL researcher: the agent that plays the baseline's own gains
+    (``gains_to_action(baseline_gains)``, every gain of the law an action but Q's order) runs
+    the baseline's arithmetic, so every reward is exactly 0, in every PD-type scheme (the
+    cross-coupled gains at 0) and for a norm-optimal law against its own baseline; the round trip
+    gives the baseline's gains back exactly; a different action gives a different reward."""
+    cases = [(s, "ilc") for s in ("ilc", "ilc+ccilc", "ilc+nlccilc")] + [("noilc", "noilc")]
+    for scheme, baseline in cases:
+        env = gym.make("stage_env/FlexureStage-v4", scheme=scheme, task=task, baseline=baseline)
+        u = env.unwrapped
+        base = u.baseline_gains
+        a = u.gains_to_action(base)
+        assert a.dtype == np.float32 and a.shape == u.action_space.shape
+        back = u.action_to_gains(a)
+        if scheme == "noilc":
+            assert back == base
+        else:  # every gain the law reads (delta_um only where alpha acts)
+            assert (back.kp, back.kd, back.ki, back.q_cutoff_hz, back.q_order) == \
+                (base.kp, base.kd, base.ki, base.q_cutoff_hz, base.q_order)
+            assert back.kp_eps == back.kd_eps == back.alpha == 0.0
+            # the snapped baseline is the task's default within float32 rounding of its action
+            d = default_params(u.engine.task, "ilc")
+            np.testing.assert_allclose(base.ki, d.ki, rtol=1e-6)
+            np.testing.assert_allclose(base.kd, d.kd, rtol=1e-6)
         env.reset(seed=1)
-        a = env.unwrapped.gains_to_action(env.unwrapped.baseline_gains)
-        for _ in range(4):
-            _, r, _, _, info = env.step(a)
-            assert abs(r) < 1e-6
-            assert info["baseline_contour_rms_um"] > 0
-            env.reset()
-        # and a different gain set gives a different reward
+        rewards = [env.step(a)[1] for _ in range(5)]
+        assert rewards == [0.0] * 5, (scheme, rewards)
         _, r, *_ = env.step(np.zeros_like(a))
         assert abs(r) > 1e-3
+
+
+def test_gains_the_action_box_cannot_hold_are_refused_by_name():
+    """``gains_to_action`` names what the action cannot express instead of dropping it: ki
+    differing between the axes, a gain beyond its range, another Q order than the law's."""
+    u = gym.make("stage_env/FlexureStage-v4", task="square").unwrapped
+    g = u.baseline_gains
+    with pytest.raises(ValueError, match="differs between the axes"):
+        u.gains_to_action(g.replace(ki=(g.ki[0], 0.5 * g.ki[0])))
+    with pytest.raises(ValueError, match="kp_x"):
+        u.gains_to_action(g.replace(kp=(80.0, 1.0)))
+    with pytest.raises(ValueError, match="ki = "):
+        u.gains_to_action(g.replace(ki=(1e9, 1e9)))
+    with pytest.raises(ValueError, match="q_order"):
+        u.gains_to_action(g.replace(q_order=g.q_order + 2))
 
 
 @pytest.mark.parametrize("env_id", IDS)
@@ -120,7 +145,7 @@ def test_vector_env_equals_single_envs(env_id):
                         iterations_per_run=3)
     assert type(venv.unwrapped).__name__.endswith("VectorEnv")
     rng = np.random.default_rng(2)
-    actions = rng.uniform(-0.5, 0.5, (steps, n, 9)).astype(np.float32)
+    actions = rng.uniform(-0.5, 0.5, (steps, n, 10)).astype(np.float32)
     vobs, _ = venv.reset(seed=seed)
     v_rewards, v_obs, v_final = [], [vobs], []
     for t in range(steps):
@@ -150,11 +175,12 @@ def test_compiled_action_check_clips_as_numpy_and_names_bad_values(rng):
     error."""
     from stage_env.envs.batch import check_actions
 
-    a = 1.5 * rng.standard_normal((64, 9))
+    a = 1.5 * rng.standard_normal((64, 10))
     a[0, :4] = (-1.0, 1.0, -0.0, 0.0)
-    a[1] = 0.5  # a row inside the box
+    a[1] = 0.5  # rows inside the box
+    a[2] = -0.25
     for batch in (a, a.astype(np.float32), a[::2]):
-        out, clipped = check_actions(batch, batch.shape[0], 9)
+        out, clipped = check_actions(batch, batch.shape[0], 10)
         want = np.clip(np.asarray(batch, dtype=np.float64), -1.0, 1.0)
         np.testing.assert_array_equal(out, want)
         np.testing.assert_array_equal(np.signbit(out), np.signbit(want))
@@ -164,38 +190,38 @@ def test_compiled_action_check_clips_as_numpy_and_names_bad_values(rng):
         b = a.copy()
         b[40, 7] = bad
         with pytest.raises(ValueError, match="NaN or inf"):
-            check_actions(b, 64, 9)
+            check_actions(b, 64, 10)
 
 
 def test_bad_input_is_named():
-    env = gym.make("stage_env/FlexureStage-v3")
+    env = gym.make("stage_env/FlexureStage-v4")
     env.reset(seed=0)
-    bad = np.zeros(9, dtype=np.float32)
+    bad = np.zeros(10, dtype=np.float32)
     bad[3] = np.nan
     with pytest.raises(ValueError, match="action"):
         env.unwrapped.step(bad)
     with pytest.raises(ValueError, match="action"):
-        env.unwrapped.step(np.full(9, np.inf, dtype=np.float32))
+        env.unwrapped.step(np.full(10, np.inf, dtype=np.float32))
     with pytest.raises(ValueError, match="shape"):
         env.unwrapped.step(np.zeros(4, dtype=np.float32))
-    _, r, _, _, info = env.unwrapped.step(np.full(9, 3.0))
+    _, r, _, _, info = env.unwrapped.step(np.full(10, 3.0))
     assert info["action_clipped"] and np.isfinite(r)
     with pytest.raises(ValueError, match="nope"):
-        gym.make("stage_env/FlexureStage-v3", task="nope")
+        gym.make("stage_env/FlexureStage-v4", task="nope")
     with pytest.raises(ValueError, match="scheme"):
-        gym.make("stage_env/FlexureStage-v3", scheme="pid")
+        gym.make("stage_env/FlexureStage-v4", scheme="pid")
     with pytest.raises(ValueError, match="scheme"):
-        gym.make("stage_env/FlexureStage-v3", scheme="pi")
+        gym.make("stage_env/FlexureStage-v4", scheme="pi")
     with pytest.raises(TypeError, match="colour"):
-        gym.make("stage_env/FlexureStage-v3", colour="red")
+        gym.make("stage_env/FlexureStage-v4", colour="red")
     with pytest.raises(ValueError, match="reward"):
-        gym.make("stage_env/FlexureStage-v3", reward="speed")
+        gym.make("stage_env/FlexureStage-v4", reward="speed")
     with pytest.warns(UserWarning, match="render_mode"), pytest.raises(ValueError, match="render_mode"):
-        gym.make("stage_env/FlexureStage-v3", render_mode="ansi")
+        gym.make("stage_env/FlexureStage-v4", render_mode="ansi")
     with pytest.raises(ValueError, match="gain_scale_x"):
-        gym.make("stage_env/FlexureStage-v3", truth={"gain_scale_x": -1.0})
+        gym.make("stage_env/FlexureStage-v4", truth={"gain_scale_x": -1.0})
     with pytest.raises(ValueError, match="iterations_per_run"):
-        gym.make("stage_env/FlexureStage-v3", iterations_per_run=0)
+        gym.make("stage_env/FlexureStage-v4", iterations_per_run=0)
     with pytest.raises(ValueError, match="option"):
         env.reset(options={"restart": True})
     with pytest.raises(ValueError, match="outside the action range"):
@@ -206,14 +232,14 @@ def test_divergence_ends_the_run_with_finite_numbers():
     for env_id in IDS:
         env = gym.make(env_id, task="circle-200hz", scheme="ilc")
         obs, _ = env.reset(seed=0)
-        wild = np.ones(5, dtype=np.float32)  # kp = kd = 20 V/um, Q at 5 kHz
+        wild = np.ones(6, dtype=np.float32)  # kp = kd = 50 V/um, Q at 5 kHz, ki 2 x feedback's
         for _ in range(30):
             obs, r, term, trunc, info = env.step(wild)
             assert np.all(np.isfinite(obs)) and np.isfinite(r)
             assert env.observation_space.contains(obs)
             if info["diverged"]:
                 break
-            if env_id.endswith("Run-v3"):
+            if env_id.endswith("Run-v4"):
                 assert not term
             else:
                 env.reset()
@@ -223,13 +249,13 @@ def test_divergence_ends_the_run_with_finite_numbers():
 
 
 def test_vector_env_restart_of_one_run_leaves_the_others_observation():
-    """FlexureStage-v3 ends every episode each step; when one sub-environment's run diverges
+    """FlexureStage-v4 ends every episode each step; when one sub-environment's run diverges
     and restarts, the others continue their runs, so their next observation is the step's own
     (a regression: it used to be zeros), and it equals the single environment's."""
     n = 3
-    venv = gym.make_vec("stage_env/FlexureStage-v3", num_envs=n, vectorization_mode="vector_entry_point",
+    venv = gym.make_vec("stage_env/FlexureStage-v4", num_envs=n, vectorization_mode="vector_entry_point",
                         task="circle-200hz", scheme="ilc")
-    single = gym.make("stage_env/FlexureStage-v3", task="circle-200hz", scheme="ilc")
+    single = gym.make("stage_env/FlexureStage-v4", task="circle-200hz", scheme="ilc")
     venv.reset(seed=0)
     single.reset(seed=1)  # sub-environment 1 is a single env reset with seed 0 + 1
     base = venv.unwrapped.gains_to_action(venv.unwrapped.engine.baseline_gains)
@@ -248,7 +274,7 @@ def test_vector_env_restart_of_one_run_leaves_the_others_observation():
 
 
 def test_run_env_truncates_after_iterations_per_run():
-    env = gym.make("stage_env/FlexureStageRun-v3", iterations_per_run=4)
+    env = gym.make("stage_env/FlexureStageRun-v4", iterations_per_run=4)
     env.reset(seed=0)
     a = env.unwrapped.gains_to_action(env.unwrapped.baseline_gains)
     flags = [env.step(a)[2:4] for _ in range(4)]
@@ -256,7 +282,7 @@ def test_run_env_truncates_after_iterations_per_run():
 
 
 def test_render_rgb_array():
-    env = gym.make("stage_env/FlexureStage-v3", render_mode="rgb_array", task="square")
+    env = gym.make("stage_env/FlexureStage-v4", render_mode="rgb_array", task="square")
     env.reset(seed=0)
     env.step(env.action_space.sample())
     img = env.render()
@@ -265,17 +291,19 @@ def test_render_rgb_array():
 
 
 def test_action_mapping_round_trip():
-    env = gym.make("stage_env/FlexureStage-v3").unwrapped
+    env = gym.make("stage_env/FlexureStage-v4").unwrapped
     rng = np.random.default_rng(0)
     for _ in range(20):
-        a = rng.uniform(-1, 1, 9).astype(np.float32)
+        a = rng.uniform(-1, 1, 10).astype(np.float32)
         back = env.gains_to_action(env.action_to_gains(a))
         np.testing.assert_allclose(back, a, atol=1e-5)
-    lo = env.action_to_gains(-np.ones(9))
-    assert lo.kp == (0.0, 0.0) and lo.kp_eps == 0.0 and lo.alpha == 0.0
+    ki_fb = env.engine.task.feedback.ki
+    lo = env.action_to_gains(-np.ones(10))
+    assert lo.kp == (0.0, 0.0) and lo.kp_eps == 0.0 and lo.alpha == 0.0 and lo.ki == (0.0, 0.0)
     assert lo.q_cutoff_hz == pytest.approx(100.0) and lo.delta_um == pytest.approx(1e-4)
-    hi = env.action_to_gains(np.ones(9))
+    hi = env.action_to_gains(np.ones(10))
     assert hi.kp == pytest.approx((50.0, 50.0)) and hi.q_cutoff_hz == pytest.approx(5000.0)
+    assert hi.ki == pytest.approx((2.0 * ki_fb, 2.0 * ki_fb))
 
 
 def test_batched_butterworth_and_filtfilt_match_scipy():
@@ -327,7 +355,6 @@ def test_fused_engine_step_equals_the_reference_path(task, scheme):
     that rounding to 2e-12 within two iterations, whichever end Q extends."""
     tol = 1e-11
     from stage_env.envs.batch import OBS_BANDS, EnvBatch
-    from stage_env.params import gains_to_action_vector
     from stage_env.tasks import load_task
 
     if task.endswith("+disturbance"):  # input disturbance drawn too, and a voltage limit
@@ -337,7 +364,7 @@ def test_fused_engine_step_equals_the_reference_path(task, scheme):
     engines = [EnvBatch(task, scheme, R, 30, fast=f) for f in (True, False)]
     assert [e.fused for e in engines] == [True, False]
     rng = np.random.default_rng(1)
-    base = gains_to_action_vector(default_params(engines[0].task, scheme), scheme)
+    base = engines[0].params_to_action(default_params(engines[0].task, scheme))
     for e in engines:
         e.start(np.arange(R), np.arange(R) + 40)
     for it in range(8):
@@ -393,11 +420,10 @@ def test_engine_history_grows_past_its_first_capacity_on_both_paths():
     reference path's (agent and baseline true contour RMS, the PI-only trial first) and the
     results' own contour RMS, row for row."""
     from stage_env.envs.batch import EnvBatch
-    from stage_env.params import gains_to_action_vector
 
     R, iterations = 4, 40
     engines = [EnvBatch("circle-200hz", "ilc", R, iterations, fast=f) for f in (True, False)]
-    action = gains_to_action_vector(default_params(engines[0].task, "ilc"), "ilc")
+    action = engines[0].params_to_action(default_params(engines[0].task, "ilc"))
     seen = [[], []]
     for e, rows in zip(engines, seen, strict=True):
         rows.append(e.start(np.arange(R), np.arange(R) + 3).contour_rms_um.copy())
@@ -567,7 +593,7 @@ def test_reward_is_the_score_against_the_baseline():
     below the baseline."""
     from stage_env.score import trial_score
 
-    env = gym.make("stage_env/FlexureStage-v3", task="circle-200hz")
+    env = gym.make("stage_env/FlexureStage-v4", task="circle-200hz")
     env.reset(seed=3)
     g = env.unwrapped.baseline_gains.replace(kp=(0.0, 0.0), kd=(0.0, 0.0), kp_eps=4.0,
                                              kd_eps=10.0, alpha=0.5)

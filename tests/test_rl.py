@@ -45,7 +45,7 @@ def _one_line_error(capsys, argv):
 @pytest.mark.parametrize("algo", ["ppo", "sac"])
 def test_zoo_layout_hyperparams_load(algo):
     cfg = load_config(algo)
-    assert cfg.env_id == "stage_env/FlexureStage-v3"
+    assert cfg.env_id == "stage_env/FlexureStage-v4"
     assert cfg.n_envs >= 1 and cfg.n_timesteps >= 1 and cfg.normalize == {"norm_obs": True,
                                                                           "norm_reward": False}
     assert "net_arch" in cfg.policy_kwargs and "n_envs" not in cfg.algo_kwargs
@@ -55,7 +55,7 @@ def test_hyperparams_reject_code_and_unknown_algorithm(tmp_path):
     with pytest.raises(ValueError, match="unknown algorithm"):
         load_config("dqn")
     bad = tmp_path / "ppo.yml"
-    bad.write_text("stage_env/FlexureStage-v3:\n  policy_kwargs: \"__import__('os').system('x')\"\n")
+    bad.write_text("stage_env/FlexureStage-v4:\n  policy_kwargs: \"__import__('os').system('x')\"\n")
     with pytest.raises(ValueError, match="policy_kwargs"):
         load_config("ppo", path=bad)
     bad.write_text("other-env: {}\n")
@@ -77,7 +77,7 @@ def test_sb3_vec_env_matches_native_vector_env():
     o1 = sb.reset()
     o2, _ = native.reset(seed=5)
     np.testing.assert_array_equal(o1, o2)
-    a = np.random.default_rng(0).uniform(-0.3, 0.3, (4, 9)).astype(np.float32)
+    a = np.random.default_rng(0).uniform(-0.3, 0.3, (4, 10)).astype(np.float32)
     obs, rew, done, infos = sb.step(a)
     obs2, rew2, term, trunc, info2 = native.step(a)
     np.testing.assert_allclose(rew, rew2, rtol=1e-6)
@@ -94,7 +94,7 @@ def test_sb3_vec_env_splits_runs_over_plants():
     assert [s.stop - s.start for s in sb.slices] == [2, 2, 1]
     sb.seed(0)
     obs = sb.reset()
-    assert obs.shape == (5, 19) and np.isfinite(obs).all()
+    assert obs.shape == (5, 22) and np.isfinite(obs).all()
     with pytest.raises(ValueError, match="plants"):
         StageVecEnv(2, plants=plants, task=TASK)
 
@@ -125,8 +125,12 @@ def test_rollout_baseline_is_plain_ilc_on_the_same_noise(trained):
 
     pol = load_policy(trained[0])
     ro = rollout(pol, TASK, [7], iterations=3)
-    h = learning_run(TASK, "ilc", iterations=3, seeds=[7])
+    baseline = FlexureStageVectorEnv(num_envs=1, task=TASK).baseline_gains
+    h = learning_run(TASK, "ilc", baseline, iterations=3, seeds=[7])
     np.testing.assert_allclose(ro.baseline_rms_um[:, 0], h.metrics["contour_rms_um"][:, 0], rtol=1e-9)
+    # the baseline's gains are the task's default ILC gains to float32 rounding of their action
+    d = learning_run(TASK, "ilc", iterations=3, seeds=[7])
+    np.testing.assert_allclose(ro.baseline_rms_um[:, 0], d.metrics["contour_rms_um"][:, 0], rtol=1e-5)
 
 
 def test_same_seed_same_policy(trained, tmp_path, monkeypatch):
@@ -327,6 +331,47 @@ def test_shield_moves_every_action_into_the_robust_condition():
     ok = before <= 1 - MARGIN
     np.testing.assert_array_equal(safe[ok], a[ok])
     assert np.all(kept[ok] == 1.0) and np.all(kept[~ok] < 1.0)
+
+
+@pytest.mark.parametrize(("task", "scheme"), [("circle-200hz", "ilc+nlccilc"), ("square", "ilc"),
+                                             ("square", "ilc+ccilc")])
+def test_the_robust_map_applies_only_actions_that_meet_the_condition(task, scheme):
+    """The RL tuner's actions safe by construction (``RobustActionMap``): of 96 drawn actions
+    (uniform over the box, and near the defaults' action) every applied one meets the robust
+    condition on its whole grid, so the shield behind the map moves none; the defaults' action
+    is applied unchanged; along one ray an action a fraction f of the way to the box's edge is
+    applied f of the way to the set's edge (the applied offset grows in proportion); in a
+    direction the condition does not see (``delta_um``, the nonlinear gain's threshold) the
+    action is applied as it is."""
+    from stage_env.params import action_names
+    from stage_env.tasks import load_task
+    from tuning.rl.shield import RobustActionMap, Shield
+
+    shield = Shield(load_task(task), scheme)
+    robust = RobustActionMap(shield)
+    b = shield.base
+    rng = np.random.default_rng(3)
+    drawn = np.vstack([rng.uniform(-1, 1, (48, b.size)),
+                       np.clip(b + 0.3 * rng.standard_normal((48, b.size)), -1, 1)])
+    assert (shield.peaks(drawn) > shield.limit).mean() > 0.5  # most lie outside the set
+    applied, fraction = robust(drawn)
+    assert np.all(shield.peaks(applied) <= shield.limit)
+    _, kept = shield(applied)
+    assert np.all(kept == 1.0)
+    assert np.all((fraction >= 0) & (fraction <= 1)) and (fraction < 1).any()
+    np.testing.assert_array_equal(robust(b[None])[0][0], b)
+    # one ray: offsets c u for c in (0, 1] apply c times the same point's offset
+    u = drawn[0] - b
+    ray = b + np.linspace(0.1, 1.0, 6)[:, None] * u
+    out, _ = robust(ray)
+    offsets = np.linalg.norm(out - b, axis=1)
+    np.testing.assert_allclose(offsets / offsets[-1], np.linspace(0.1, 1.0, 6), rtol=1e-9)
+    if scheme == "ilc+nlccilc":
+        a = b.copy()
+        a[action_names(scheme).index("delta_um")] = 0.9
+        out, f = robust(a[None])
+        np.testing.assert_allclose(out[0], a, rtol=0, atol=1e-15)
+        assert f[0] == 1.0
 
 
 def test_trained_policy_runs_behind_the_shield(trained):

@@ -298,10 +298,12 @@ class CasadiTuner(Tuner):
         names = [named[i][0] for i in rank]
         start = starts[0]
         z = ca.MX.sym("z", d)
-        fb_ki = model.feedback.ki
+        fb_ki, fb_kp = model.feedback.ki, model.feedback.kp
 
         def gains_of(zz, lib):
             g = [_gain_of(zz[j], j, lib) for j in range(d - 1)]
+            if fb_kp != 1.0:  # the PD gains are multiples of the feedback's kp (params)
+                g = [v * fb_kp if j in (0, 1, 2, 3, 5, 6) else v for j, v in enumerate(g)]
             _, lo, hi = KI_SCALE
             ki = fb_ki * lo * (lib.exp(0.5 * (zz[d - 1] + 1.0) * np.log1p(hi / lo)) - 1.0)
             out = {"kp": [g[0], g[1]], "kd": [g[2], g[3]], "q_cutoff_hz": g[4],

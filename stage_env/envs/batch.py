@@ -23,7 +23,11 @@ index    feature
 5 ... 8  log10 RMS of the measured contour error in the bands 0-500 Hz, 500-1500 Hz,
          1500-4000 Hz and 4000-10000 Hz [um]
 9        iteration / iterations_per_run (0 at the PI-only first trial)
-10 ...   the previous action (zeros at the first trial of a run)
+10       log10 (measured contour RMS / the previous trial's): below 0 while the run
+         converges, above 0 in a transient (0 at the PI-only first trial)
+11       log10 (measured contour RMS / the least of the run's trials so far): 0 on a new
+         best, how far a transient has climbed above it otherwise
+12 ...   the previous action (zeros at the first trial of a run)
 =======  ==========================================================================
 """
 
@@ -36,19 +40,26 @@ import numpy as np
 
 from ..design import default_params
 from ..engine import BASELINE_SCHEMES, LearningEngine
+from ..gains import GainSet, NormOptimalWeights
 from ..params import (
     ALPHA,
     KP_EPS,
+    NORM_OPTIMAL,
     action_dim,
-    actions_to_array,
     actions_to_rows,
     cap_cutoffs,
+    params_to_action,
+    row_to_params,
+    snap_to_actions,
 )
 from ..simulate import Simulator, noise_floor
 from ..tasks import Task, load_task
 
 BANDS_HZ = ((0.0, 500.0), (500.0, 1500.0), (1500.0, 4000.0), (4000.0, 10000.0))
-OBS_BASE = 10
+#: the observation's features before the previous action (the module docstring)
+OBS_BASE = 12
+#: the observation's index of the iteration count
+OBS_ITERATION = 9
 #: The observation's band features (log10 of the measured contour error's RMS in BANDS_HZ).
 OBS_BANDS = slice(5, 9)
 OBS_CLIP = 10.0
@@ -106,13 +117,17 @@ class StepResult(NamedTuple):
 
 class Tally(NamedTuple):
     """The environment's per-run bookkeeping beside the learning state: ``iteration (R,)``,
-    ``prev_action (R, d)``, and the history ``hist (R, width, 2)`` (true contour RMS of agent
-    and baseline per iteration, the first ``hist_len[r]`` rows of run r's current run)."""
+    ``prev_action (R, d)``, the history ``hist (R, width, 2)`` (true contour RMS of agent
+    and baseline per iteration, the first ``hist_len[r]`` rows of run r's current run), and
+    the measured contour RMS of the run's last trial and its least so far, ``last_um, best_um
+    (R,)`` [um]."""
 
     iteration: np.ndarray
     prev_action: np.ndarray
     hist: np.ndarray
     hist_len: np.ndarray
+    last_um: np.ndarray
+    best_um: np.ndarray
 
 
 class EnvBatch:
@@ -157,13 +172,20 @@ class EnvBatch:
         self.iterations_per_run = iterations_per_run
         self.R = R = int(num_runs)
         defaults = default_params(self.task, scheme)
+        #: the law's Q order (the task's default gains' for the scheme; not an action)
         self.q_order = defaults.q_order
         if baseline not in BASELINE_SCHEMES:
             raise ValueError(f"unknown baseline {baseline!r}; choose one of {', '.join(BASELINE_SCHEMES)}")
         self.baseline = baseline
-        self.baseline_gains = default_params(self.task, baseline)
-        #: the agent's integral learning gains (the task's for the scheme; not an action)
-        self.ki = getattr(defaults, "ki", (0.0, 0.0))
+        #: the feedback's gains, which the action's ki and PD gains multiply
+        self.ki_feedback = float(self.task.feedback.ki)
+        self.kp_feedback = float(self.task.feedback.kp)
+        #: the baseline's parameters: the task's defaults for its law as the action map gives
+        #: them back from their float32 action (``params.snap_to_actions``, within 6e-8 of them),
+        #: so that an agent playing ``params_to_action(baseline_gains)`` runs the baseline's
+        #: arithmetic exactly (a reward of 0)
+        self.baseline_gains = snap_to_actions(default_params(self.task, baseline), baseline,
+                                              self.ki_feedback, sim.fs_hz, self.kp_feedback)
         self.noise_floor_um = noise_floor(sim)
         self.core = LearningEngine(sim, scheme, R, baseline=self.baseline_gains, bands_hz=BANDS_HZ,
                                    baseline_scheme=baseline)
@@ -171,7 +193,8 @@ class EnvBatch:
         self.obs_dim = OBS_BASE + self.d
         self.seeds = np.zeros(R, dtype=np.int64)
         self.tally = Tally(np.zeros(R, dtype=np.int64), np.zeros((R, self.d)),
-                           np.zeros((R, 32, 2)), np.zeros(R, dtype=np.int64))
+                           np.zeros((R, 32, 2)), np.zeros(R, dtype=np.int64), np.ones(R),
+                           np.ones(R))
         self.last: StepResult | None = None
         #: (noise floor [um], iterations per run, the score's tracking weight) for _finish_loop
         self._scale = np.array([max(self.noise_floor_um, LOG_FLOOR_UM), iterations_per_run,
@@ -191,6 +214,33 @@ class EnvBatch:
         """``(R, 2, W)``: each agent run's true position over the window of its last trial."""
         return self.core.state.last_pos
 
+    # --- the action map ------------------------------------------------------------------------
+    def rows(self, actions: np.ndarray) -> np.ndarray:
+        """The parameter rows ``(R', width)`` of clipped actions ``(R', d)``
+        (``params.actions_to_rows`` with this task's feedback gains and the law's Q order)."""
+        return actions_to_rows(actions, self.scheme, self.ki_feedback, self.q_order,
+                               self.kp_feedback)
+
+    def action_to_params(self, action: np.ndarray) -> GainSet | NormOptimalWeights:
+        """The parameters one clipped action ``(d,)`` applies (the Q cutoff capped as ``step``
+        caps it)."""
+        row = cap_cutoffs(self.rows(np.asarray(action, dtype=float)[None]), self.scheme,
+                          self.sim.fs_hz)[0]
+        return row_to_params(row, self.scheme, self.q_order)
+
+    def params_to_action(self, p: GainSet | NormOptimalWeights) -> np.ndarray:
+        """The float32 action ``(d,)`` of parameters ``p`` (``params.params_to_action``): raises
+        ``ValueError`` if ``p`` is off the action box or its Q order is not the law's."""
+        if p.q_order != self.q_order:
+            raise ValueError(f"q_order {p.q_order} is not the law's: {self.scheme!r} on "
+                             f"{self.task.name!r} fixes Q's order at {self.q_order}")
+        if (self.scheme in NORM_OPTIMAL) != isinstance(p, NormOptimalWeights):
+            raise ValueError(f"scheme {self.scheme!r} takes "
+                             f"{'weights' if self.scheme in NORM_OPTIMAL else 'a GainSet'}, "
+                             f"got {type(p).__name__}")
+        return params_to_action(p, self.scheme, self.ki_feedback,
+                                self.kp_feedback).astype(np.float32)
+
     # --- runs ----------------------------------------------------------------------------------
     def start(self, idx: np.ndarray, seeds: np.ndarray) -> StepResult:
         """Start new runs ``idx`` with noise seeds ``seeds``: simulate their PI-only first trial
@@ -204,16 +254,15 @@ class EnvBatch:
 
     def step(self, idx: np.ndarray, actions: np.ndarray, gains: np.ndarray | None = None) -> StepResult:
         """One learning iteration of runs ``idx`` with clipped actions ``(len(idx), d)``
-        (``gains``: their gain rows, ``actions_to_array(actions, self.ki)``, if already known)."""
+        (``gains``: their parameter rows, ``rows(actions)``, if already known)."""
         idx = np.asarray(idx, dtype=np.int64)
         if self.core.norm_optimal:  # weight rows
-            rows = (actions_to_rows(actions, self.scheme, q_order=self.q_order) if gains is None
-                    else gains.copy())
+            rows = self.rows(actions) if gains is None else gains.copy()
             cap_cutoffs(rows, self.scheme, self.sim.fs_hz)
             out = self.core.step(idx, rows, 0, self._outs.get(len(idx)))
             self._outs[len(idx)] = out
             return self._finish(idx, out, actions, False)
-        g = actions_to_array(actions, self.ki) if gains is None else gains.copy()
+        g = self.rows(actions) if gains is None else gains.copy()
         if self.scheme == "ilc":
             g[:, KP_EPS:ALPHA + 1] = 0.0  # kp_eps, kd_eps, alpha
         elif self.scheme == "ilc+ccilc":
@@ -269,7 +318,7 @@ def _finish_loop(idx, out, flags, tally, scale, res, actions):
             return False
     d = tally.prev_action.shape[1]
     w = scale[2]
-    feat = np.empty(OBS_BASE - 1)
+    feat = np.empty(OBS_ITERATION)
     for j in range(k):
         r = idx[j]
         tally.iteration[r] += 1
@@ -300,9 +349,17 @@ def _finish_loop(idx, out, flags, tally, scale, res, actions):
         feat[4] = out.contour_rms_measured_um[j] / scale[0]
         for b in range(4):
             feat[5 + b] = out.band_rms_um[j, b]
-        for c in range(OBS_BASE - 1):
+        for c in range(OBS_ITERATION):
             res.obs[r, c] = min(max(np.log10(max(feat[c], LOG_FLOOR_UM)), -OBS_CLIP), OBS_CLIP)
-        res.obs[r, 9] = min(max(tally.iteration[r] / scale[1], -OBS_CLIP), OBS_CLIP)
+        res.obs[r, OBS_ITERATION] = min(max(tally.iteration[r] / scale[1], -OBS_CLIP), OBS_CLIP)
+        now = max(out.contour_rms_measured_um[j], LOG_FLOOR_UM)
+        if tally.iteration[r] == 0:  # the PI-only first trial of a run
+            tally.last_um[r] = now
+            tally.best_um[r] = now
+        res.obs[r, OBS_ITERATION + 1] = min(max(np.log10(now / tally.last_um[r]), -OBS_CLIP), OBS_CLIP)
+        tally.best_um[r] = min(tally.best_um[r], now)
+        res.obs[r, OBS_ITERATION + 2] = min(max(np.log10(now / tally.best_um[r]), -OBS_CLIP), OBS_CLIP)
+        tally.last_um[r] = now
         for c in range(d):
             res.obs[r, OBS_BASE + c] = min(max(tally.prev_action[r, c], -OBS_CLIP), OBS_CLIP)
         pos = hist_len[r]

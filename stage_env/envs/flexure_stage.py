@@ -1,4 +1,4 @@
-"""``stage_env/FlexureStage-v3``: one episode is one learning iteration."""
+"""``stage_env/FlexureStage-v4``: one episode is one learning iteration."""
 
 from __future__ import annotations
 
@@ -9,7 +9,7 @@ import numpy as np
 from gymnasium import spaces
 
 from ..gains import GainSet
-from ..params import action_dim, actions_to_rows, params_to_action, row_to_params
+from ..params import action_dim
 from .batch import OBS_CLIP, EnvBatch, StepResult, check_actions, make_task
 from .render import render_frame
 
@@ -39,31 +39,39 @@ class FlexureStageEnv(gym.Env):
 
     ## Action Space
 
-    ``Box(-1, 1, (d,), float32)``, ``d`` = 5 (``ilc``), 7 (``ilc+ccilc``) or 9
-    (``ilc+nlccilc``). Component j maps to a physical gain (``t = (a + 1) / 2``; ``log1p``:
-    ``g = s ((1 + hi/s)^t - 1)``, 0 at a = -1; ``log``: ``g = lo (hi/lo)^t``):
+    ``Box(-1, 1, (d,), float32)``, ``d`` = 6 (``ilc``), 8 (``ilc+ccilc``) or 10
+    (``ilc+nlccilc``): the scheme's gains, then the integral learning gain ``ki`` (an extension
+    of the paper's PD law, both axes) as the last component. Component j maps to a physical gain
+    (``t = (a + 1) / 2``; ``log1p``: ``g = s ((1 + hi/s)^t - 1)``, 0 at a = -1; ``log``:
+    ``g = lo (hi/lo)^t``):
 
-    | Num | Gain          | Unit | Scale | Range          |
-    |-----|---------------|------|-------|----------------|
-    | 0   | kp (x)        | V/um | log1p (s = 0.01) | 0 ... 50 |
-    | 1   | kp (y)        | V/um | log1p (s = 0.01) | 0 ... 50 |
-    | 2   | kd (x)        | V/um | log1p (s = 0.01) | 0 ... 50 |
-    | 3   | kd (y)        | V/um | log1p (s = 0.01) | 0 ... 50 |
-    | 4   | q_cutoff_hz   | Hz   | log   | 100 ... 5000   |
-    | 5   | kp_eps        | V/um | log1p (s = 0.01) | 0 ... 50 |
-    | 6   | kd_eps        | V/um | log1p (s = 0.01) | 0 ... 50 |
-    | 7   | alpha         | 1    | log1p (s = 0.01) | 0 ... 10 |
-    | 8   | delta_um      | um   | log   | 1e-4 ... 1     |
+    | Num   | Gain          | Unit     | Scale            | Range                        |
+    |-------|---------------|----------|------------------|------------------------------|
+    | 0     | kp (x)        | V/um     | log1p (s = 0.01) | 0 ... 50                     |
+    | 1     | kp (y)        | V/um     | log1p (s = 0.01) | 0 ... 50                     |
+    | 2     | kd (x)        | V/um     | log1p (s = 0.01) | 0 ... 50                     |
+    | 3     | kd (y)        | V/um     | log1p (s = 0.01) | 0 ... 50                     |
+    | 4     | q_cutoff_hz   | Hz       | log              | 100 ... 5000                 |
+    | 5     | kp_eps        | V/um     | log1p (s = 0.01) | 0 ... 50                     |
+    | 6     | kd_eps        | V/um     | log1p (s = 0.01) | 0 ... 50                     |
+    | 7     | alpha         | 1        | log1p (s = 0.01) | 0 ... 10                     |
+    | 8     | delta_um      | um       | log              | 1e-4 ... 1                   |
+    | d - 1 | ki (x and y)  | V/(um s) | log1p (s = 0.005) | 0 ... 2 x the feedback's ki |
 
-    ``q_order`` and the integral learning gains ``ki`` (``GainSet.ki``, an extension of the
-    paper's PD law) are the task's default gains' for the scheme, not actions. The mapping is
-    exposed as ``env.unwrapped.action_to_gains(a)`` and ``env.unwrapped.gains_to_action(g)``;
-    the baseline's gain set is ``env.unwrapped.baseline_gains``. Actions outside [-1, 1] are clipped
-    (``info["action_clipped"]``); NaN or inf raise ``ValueError``.
+    Every gain the law uses is an action except the Q filter's order ``q_order``, which is fixed
+    at the task's default gains' for the scheme (``env.unwrapped.engine.q_order``). The action
+    box is the tuners' search box (``stage_env.params``). The mapping is exposed as
+    ``env.unwrapped.action_to_gains(a)`` and ``env.unwrapped.gains_to_action(g)`` (which raises
+    ``ValueError`` for gains the box cannot hold); the baseline's gain set is
+    ``env.unwrapped.baseline_gains``, the task's default ``ilc`` gains as the action map gives
+    them back from their float32 action (within 6e-8 of them), so that playing
+    ``gains_to_action(baseline_gains)`` gives a reward of exactly 0 in every PD-type scheme.
+    Actions outside [-1, 1] are clipped (``info["action_clipped"]``); NaN or inf raise
+    ``ValueError``.
 
     ## Observation Space
 
-    ``Box(-10, 10, (10 + d,), float32)``: features of the last trial from the gauge readings
+    ``Box(-10, 10, (12 + d,), float32)``: features of the last trial from the gauge readings
     (what a real stage measures), over the task's measurement window; logs are base 10 of um,
     floored at 1e-8 um; finite always, even after divergence.
 
@@ -75,7 +83,9 @@ class FlexureStageEnv(gym.Env):
     | 4       | log10 (measured contour RMS / noise floor)                     |
     | 5 ... 8 | log10 RMS of the measured contour error in 0-500, 500-1500, 1500-4000, 4000-10000 Hz |
     | 9       | iteration / iterations_per_run (0 at the PI-only first trial)  |
-    | 10 ...  | the previous action (zeros at the first trial of a run)        |
+    | 10      | log10 (measured contour RMS / the previous trial's): < 0 converging, > 0 rising |
+    | 11      | log10 (measured contour RMS / the run's least so far)          |
+    | 12 ...  | the previous action (zeros at the first trial of a run)        |
 
     ## Rewards
 
@@ -105,7 +115,7 @@ class FlexureStageEnv(gym.Env):
     ## Arguments
 
     ```python
-    gymnasium.make("stage_env/FlexureStage-v3", task="circle-200hz", scheme="ilc+nlccilc",
+    gymnasium.make("stage_env/FlexureStage-v4", task="circle-200hz", scheme="ilc+nlccilc",
                    iterations_per_run=30, reward="baseline", render_mode=None,
                    measurement_std_um=None, disturbance_std_v=None, truth=None,
                    baseline="ilc")
@@ -134,6 +144,11 @@ class FlexureStageEnv(gym.Env):
 
     ## Version History
 
+    * v4: the integral learning gain ``ki`` is the action's last component (was fixed at the
+      scheme's default, so the baseline's gains could not be played in ``ilc+ccilc`` and
+      ``ilc+nlccilc``); the baseline's gains are the defaults snapped to the float32 action
+      grid; the observation adds the measured contour RMS against the previous trial's and
+      against the run's least (indices 10 and 11; the previous action moves to 12 ...).
     * v3: the design rule's derivative gains reach 24 times the feedback's kp (kd 12-16 on the
       named tasks), so the baseline's default gains change (``circle-200hz``: kp 4, kd 16,
       ki 1000; ``square``: kp 1, kd 16), and the kp and kd actions span 0 ... 50 (were
@@ -189,15 +204,14 @@ class FlexureStageEnv(gym.Env):
 
     # --- the documented mapping ----------------------------------------------------------------
     def action_to_gains(self, action) -> GainSet:
-        """The physical gain set of an action (clipped to [-1, 1])."""
+        """The physical gain set of an action (clipped to [-1, 1]), as ``step`` applies it."""
         a, _ = check_actions(action, 1, self.action_space.shape[0])
-        eng = self.engine
-        return row_to_params(actions_to_rows(a, self.scheme, eng.ki, eng.q_order)[0], self.scheme,
-                             eng.q_order)
+        return self.engine.action_to_params(a[0])
 
     def gains_to_action(self, gains: GainSet) -> np.ndarray:
-        """The action that maps to ``gains`` (raises ``ValueError`` if a gain is out of range)."""
-        return params_to_action(gains, self.scheme)
+        """The float32 action that maps to ``gains`` (raises ``ValueError`` if a gain is out of
+        range, the axes' ki differ or the Q order is not the law's)."""
+        return self.engine.params_to_action(gains)
 
     # --- Gymnasium API ---------------------------------------------------------------------------
     def reset(self, *, seed: int | None = None, options: dict[str, Any] | None = None):
@@ -240,9 +254,10 @@ class FlexureStageEnv(gym.Env):
         if self.engine.last is None:
             raise RuntimeError("call reset() before step()")
         a, clipped = check_actions(action, 1, self.action_space.shape[0])
-        g = actions_to_rows(a, self.scheme, self.engine.ki, self.engine.q_order)
-        self._last_gains = row_to_params(g[0], self.scheme, self.engine.q_order)
-        return self.engine.step(self._idx, a, g), bool(clipped[0])
+        g = self.engine.rows(a)
+        res = self.engine.step(self._idx, a, g)
+        self._last_gains = self.engine.action_to_params(a[0])
+        return res, bool(clipped[0])
 
     def _info(self, res: StepResult, action_clipped: bool) -> dict[str, Any]:
         eng = self.engine

@@ -1,8 +1,8 @@
 """Native vector environments: all runs of the batch in one engine call per step.
 
-``gymnasium.make_vec("stage_env/FlexureStage-v3", num_envs=64,
+``gymnasium.make_vec("stage_env/FlexureStage-v4", num_envs=64,
 vectorization_mode="vector_entry_point", task=...)`` returns a ``FlexureStageVectorEnv``
-(``FlexureStageRun-v3``: a ``FlexureStageRunVectorEnv``). Sub-environment i behaves exactly as a
+(``FlexureStageRun-v4``: a ``FlexureStageRunVectorEnv``). Sub-environment i behaves exactly as a
 single environment reset with seed ``seed + i`` (same numbers, same order), and resets itself in
 the same step where its episode ends (``AutoresetMode.SAME_STEP``): the step's own observation and
 info are then in ``infos["final_obs"]`` and ``infos["final_info"]``, as Gymnasium's
@@ -20,12 +20,12 @@ from gymnasium.vector import AutoresetMode, VectorEnv
 from gymnasium.vector.utils import batch_space
 
 from ..gains import WEIGHT_KEYS, GainSet
-from ..params import GAIN_NAMES, NORM_OPTIMAL, action_dim, actions_to_rows, params_to_action, row_to_params
+from ..params import GAIN_NAMES, NORM_OPTIMAL, action_dim
 from .batch import OBS_CLIP, EnvBatch, StepResult, check_actions, make_task
 
 
 class FlexureStageVectorEnv(VectorEnv):
-    """``num_envs`` independent ``FlexureStage-v3`` environments, batched (see the module
+    """``num_envs`` independent ``FlexureStage-v4`` environments, batched (see the module
     docstring and ``FlexureStageEnv`` for the contract). ``render_mode`` must be ``None``."""
 
     metadata = {"autoreset_mode": AutoresetMode.SAME_STEP, "render_modes": []}
@@ -72,13 +72,13 @@ class FlexureStageVectorEnv(VectorEnv):
         self._noise_floor = np.full(num_envs, self.engine.noise_floor_um)
 
     def action_to_gains(self, action) -> GainSet:
+        """As ``FlexureStageEnv.action_to_gains``."""
         a, _ = check_actions(action, 1, self.single_action_space.shape[0])
-        eng = self.engine
-        return row_to_params(actions_to_rows(a, self.scheme, eng.ki, eng.q_order)[0], self.scheme,
-                             eng.q_order)
+        return self.engine.action_to_params(a[0])
 
     def gains_to_action(self, gains: GainSet) -> np.ndarray:
-        return params_to_action(gains, self.scheme)
+        """As ``FlexureStageEnv.gains_to_action``."""
+        return self.engine.params_to_action(gains)
 
     # --- API -----------------------------------------------------------------------------------
     def reset(self, *, seed: int | list[int | None] | None = None, options: dict[str, Any] | None = None):
@@ -108,7 +108,7 @@ class FlexureStageVectorEnv(VectorEnv):
         if self._rngs is None:
             raise RuntimeError("call reset() before step()")
         a, clipped = check_actions(actions, self.num_envs, self.single_action_space.shape[0])
-        self._gains = actions_to_rows(a, self.scheme, self.engine.ki, self.engine.q_order)
+        self._gains = self.engine.rows(a)
         res = self.engine.step(self._all, a, self._gains)
         obs = res.obs.copy()
         rewards = res.reward.copy()
@@ -134,7 +134,7 @@ class FlexureStageVectorEnv(VectorEnv):
         infos["new_run"] = restart.copy()
         infos["_new_run"] = done.copy()
         final_obs = np.empty(self.num_envs, dtype=object)
-        if done.all():  # FlexureStage-v3: every step (rows of obs, as SyncVectorEnv's arrays)
+        if done.all():  # FlexureStage-v4: every step (rows of obs, as SyncVectorEnv's arrays)
             final_obs[:] = list(obs)
             new_obs = res.obs.copy()
         else:
@@ -179,7 +179,7 @@ class FlexureStageVectorEnv(VectorEnv):
 
 
 class FlexureStageRunVectorEnv(FlexureStageVectorEnv):
-    """``num_envs`` independent ``FlexureStageRun-v3`` environments, batched: every reset of a
+    """``num_envs`` independent ``FlexureStageRun-v4`` environments, batched: every reset of a
     sub-environment starts a new run; a finished run (diverged or ``iterations_per_run`` steps)
     restarts in the same step."""
 

@@ -78,6 +78,38 @@ def evaluate_policy(directory: str | Path, task: str | None = None, seeds=EVAL_S
     return doc
 
 
+def judge_policy(directory: str | Path, task: str | None = None, seeds=EVAL_SEEDS,
+                 truth: dict | None = None, iterations: int | None = None) -> dict[str, Any]:
+    """The policy in the loop against the task's default gains, both judged as the leaderboard
+    judges (``stage_env.score.judge``: the ranked score over ``score.horizon`` iterations, mean
+    over ``seeds``), on the task's truth plant or ``truth`` overrides, on the same noise.
+
+    Returns ``policy_score_um``, ``defaults_score_um``, ``ratio`` (policy / defaults),
+    ``holds`` and ``defaults_holds``, ``diverged_runs``, ``noise_floor_um`` and, per
+    iteration and run, ``shielded`` (the fraction of the policy's actions the shield moved),
+    ``mapped`` (the fraction the robust map changed) and ``mean_map_fraction`` (the mean
+    multiple of each action's offset from the defaults that was applied)."""
+    pol = load_policy(directory)
+    t = load_task(task or pol.manifest["task"])
+    k = t.score.horizon if iterations is None else iterations
+    ro = rollout(pol, t, seeds, k, truth=truth)
+    div = np.zeros(ro.rms_um.shape, dtype=bool)
+    div[-1] = ro.diverged
+    j = judge({"contour_rms_um": ro.rms_um, "tracking_rms_um": ro.tracking_um, "diverged": div},
+              t.score, ro.noise_floor_um)
+    h = learning_run(t.with_overrides(truth=truth) if truth else t, pol.scheme, iterations=k,
+                     seeds=list(ro.seeds))
+    jd = judge(h.metrics, t.score, ro.noise_floor_um)
+    return {"task": t.name, "seeds": list(ro.seeds), "iterations": k, "truth": truth,
+            "policy_score_um": j.get("score_um"), "defaults_score_um": jd.get("score_um"),
+            "ratio": (j["score_um"] / jd["score_um"]) if "score_um" in j and "score_um" in jd
+            else None,
+            "holds": j.get("holds"), "defaults_holds": jd.get("holds"),
+            "diverged_runs": int(ro.diverged.sum()), "noise_floor_um": ro.noise_floor_um,
+            "shielded": float(ro.shielded.mean()), "mapped": float(ro.mapped.mean()),
+            "mean_map_fraction": float(ro.map_fraction.mean())}
+
+
 def write_report(doc: dict[str, Any], out: str | Path, stem: str = "rl_eval") -> list[Path]:
     """Table (md, csv), JSON and PNG of ``evaluate_policy``'s result, each written atomically."""
     import matplotlib

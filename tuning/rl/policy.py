@@ -23,9 +23,9 @@ from typing import Any
 
 import numpy as np
 
-from stage_env.envs.batch import EnvBatch, make_task
+from stage_env.envs.batch import OBS_ITERATION, EnvBatch, make_task
 from stage_env.gains import WEIGHT_KEYS, GainSet, NormOptimalWeights
-from stage_env.params import GAIN_ROW, NORM_OPTIMAL, actions_to_rows, row_to_params
+from stage_env.params import GAIN_ROW, NORM_OPTIMAL, row_to_params
 from stage_env.tasks import Task
 
 from .config import ALGOS
@@ -47,6 +47,7 @@ MANIFEST_SCHEMA: dict[str, Any] = {
         "scheme": {"enum": ["ilc", "ilc+ccilc", "ilc+nlccilc", "noilc", "ccnoilc"]},
         "iterations_per_run": {"type": "integer", "minimum": 1},
         "shield": {"type": "boolean"},
+        "safe_actions": {"type": "boolean"},
         "obs_dim": {"type": "integer", "minimum": 1},
         "action_dim": {"type": "integer", "minimum": 1},
         "policy_kwargs": {"type": "string"},
@@ -166,7 +167,8 @@ def load_policy(directory: str | Path) -> Policy:
 class Rollout:
     """A policy run in the loop. ``rms_um`` and ``baseline_rms_um``: true contour RMS, shape
     ``(iterations + 1, R)`` (entry 0: the PI-only first trial); ``gains``: the physical gains the
-    policy chose, ``(iterations, R, 9)`` (``stage_env.params.ACTION_NAMES`` order);
+    policy chose, ``(iterations, R, GAIN_ROW)`` (``stage_env.params.GAIN_COLUMNS`` order; the
+    norm-optimal schemes: ``gains.WEIGHT_KEYS``);
     ``diverged``: ``(R,)``."""
 
     rms_um: np.ndarray
@@ -180,6 +182,12 @@ class Rollout:
     tracking_um: np.ndarray | None = None
     #: whether the voltage limit clipped any trial of each run, (R,)
     saturated: np.ndarray | None = None
+    #: per iteration and run, (K, R): whether the robust map changed the policy's action
+    #: (``mapped``; its applied fraction of the offset from the defaults: ``map_fraction``) and
+    #: whether the shield then moved it (``shielded``)
+    mapped: np.ndarray | None = None
+    map_fraction: np.ndarray | None = None
+    shielded: np.ndarray | None = None
 
     def schedule(self, run: int, scheme: str, q_order: int) -> list[GainSet | NormOptimalWeights]:
         return [row_to_params(g, scheme, q_order) for g in self.gains[:, run]]
@@ -211,18 +219,28 @@ def rollout(policy: Policy, task: Task | str, seeds, iterations: int | None = No
     sat = res.saturated.copy()
     idx = np.arange(R)
     ipr = policy.manifest["iterations_per_run"]
-    shield = None
-    if policy.manifest.get("shield"):  # the policy was trained behind the shield: so it runs
-        from .shield import Shield
+    shield = robust_map = None
+    if policy.manifest.get("shield") or policy.manifest.get("safe_actions"):
+        # the policy was trained behind the map and the shield: so it runs
+        from .shield import RobustActionMap, Shield
 
         shield = Shield(eng.task, scheme)
+        robust_map = RobustActionMap(shield) if policy.manifest.get("safe_actions") else None
+        shield = shield if policy.manifest.get("shield") else None
+    mapped = np.zeros((K, R), dtype=bool)
+    fraction = np.ones((K, R))
+    shielded = np.zeros((K, R), dtype=bool)
     for k in range(K):
         if k >= ipr:  # beyond the trained horizon the observation's iteration index stays at 1
-            obs[:, 9] = 1.0
+            obs[:, OBS_ITERATION] = 1.0
         a = policy.act(obs)
+        if robust_map is not None:
+            a, fraction[k] = robust_map(a)
+            mapped[k] = fraction[k] < 1.0
         if shield is not None:
-            a = shield(a)[0]
-        g = actions_to_rows(a, scheme, eng.ki, eng.q_order)
+            a, kept = shield(a)
+            shielded[k] = kept < 1.0
+        g = eng.rows(a)
         gains[k] = g
         res = eng.step(idx, a, g)
         obs = res.obs.copy()
@@ -230,4 +248,5 @@ def rollout(policy: Policy, task: Task | str, seeds, iterations: int | None = No
                                               res.contour_max_um)
         trk[k + 1] = res.tracking_rms_um
         sat |= res.saturated
-    return Rollout(rms, base, mx, gains, eng.diverged.copy(), eng.noise_floor_um, seeds, trk, sat)
+    return Rollout(rms, base, mx, gains, eng.diverged.copy(), eng.noise_floor_um, seeds, trk, sat,
+                   mapped, fraction, shielded)

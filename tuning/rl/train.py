@@ -1,4 +1,4 @@
-"""Training of the RL tuner: a stable-baselines3 agent on ``stage_env/FlexureStage-v3``.
+"""Training of the RL tuner: a stable-baselines3 agent on ``stage_env/FlexureStage-v4``.
 
 ``train(task, out, algo="ppo", ...)`` trains on the task's **nominal** model (a tuner never sees
 the truth plant) in the native vector environment (``StageVecEnv``), with the reward against
@@ -25,6 +25,7 @@ from __future__ import annotations
 import json
 import os
 import time
+from collections.abc import Callable
 from dataclasses import asdict
 from pathlib import Path
 from typing import Any
@@ -42,9 +43,12 @@ from .config import RLConfig, load_config
 
 #: default steps between checkpoints
 CHECKPOINT_EVERY = 20_000
-#: the agent's actions pass through the robust-condition shield (``tuning.rl.shield``) in
-#: training and in the loop, so that its gains hold on the class of truth plants the defaults and
-#: every other tuner's result hold on, over any number of iterations
+#: the agent's actions are mapped onto the robust set (``tuning.rl.shield.RobustActionMap``) in
+#: training and in the loop, so that it learns inside the condition instead of being overruled
+SAFE_ACTIONS = True
+#: and then pass through the robust-condition shield (``tuning.rl.shield.Shield``), so that its
+#: gains hold on the class of truth plants the defaults and every other tuner's result hold on,
+#: over any number of iterations (behind the map it moves nothing; it counts what it moved)
 SHIELD = True
 
 #: The uncertainty the RL tuner trains against (domain randomisation) [assumed]: plant 0 is the
@@ -101,7 +105,8 @@ def make_training_env(task: Task, scheme: str, n_envs: int, iterations_per_run: 
     from .vec_env import StageVecEnv
 
     base = StageVecEnv(n_envs, episode=episode, plants=plants, task=task, scheme=scheme,
-                       iterations_per_run=iterations_per_run, shield=SHIELD)
+                       iterations_per_run=iterations_per_run, shield=SHIELD,
+                       safe_actions=SAFE_ACTIONS)
     env = VecMonitor(base)
     if normalize is not None:
         env = VecNormalize(env, **{"norm_reward": False, **normalize})
@@ -128,17 +133,22 @@ class _Checkpoint:
 
     @staticmethod
     def make(out: Path, every: int, progress_total: int | None, deadline: float | None,
-             clock: _WallClock, base):
+             clock: _WallClock, base, curve: Callable[[Any], None] | None = None,
+             curve_every: int | None = None):
         from stable_baselines3.common.callbacks import BaseCallback
 
         class Checkpoint(BaseCallback):
             def __init__(self) -> None:
                 super().__init__()
                 self.next_at = 0
+                self.next_curve = 0
                 self.bar = None
 
             def _on_training_start(self) -> None:
                 self.next_at = (self.num_timesteps // every + 1) * every
+                if curve is not None:
+                    done = base.curve[-1]["timesteps"] if base.curve else -1
+                    self.next_curve = (done // curve_every + 1) * curve_every
                 if progress_total:
                     from tqdm.auto import tqdm
 
@@ -147,7 +157,11 @@ class _Checkpoint:
 
             def _on_rollout_start(self) -> None:
                 # a rollout boundary: the previous update is done and no step of the next
-                # rollout is taken, so the checkpoint holds everything the rest reads
+                # rollout is taken, so the checkpoint holds everything the rest reads (the
+                # learning curve's point first: it is part of what the checkpoint keeps)
+                if curve is not None and self.num_timesteps >= self.next_curve:
+                    curve(self.model)
+                    self.next_curve = (self.num_timesteps // curve_every + 1) * curve_every
                 if self.num_timesteps >= self.next_at:
                     save_checkpoint(self.model, out, base, clock.elapsed_s())
                     self.next_at = (self.num_timesteps // every + 1) * every
@@ -292,6 +306,8 @@ def train(
     max_minutes: float | None = None,
     warm_start: bool = True,
     n_plants: int = N_PLANTS,
+    curve_every: int | None = None,
+    curve_task: Task | str | None = None,
 ) -> dict[str, Any]:
     """Train (or resume) the agent; write ``model.zip``, ``vecnormalize.pkl`` and ``policy.pth``
     to ``out``. Returns the training record (config, steps, wall time, simulated trials).
@@ -301,7 +317,17 @@ def train(
     ``n_plants - 1`` perturbations of it (``training_plants``), ``n_envs`` runs split over them.
     ``iterations_per_run`` defaults to the task's ``score.horizon`` (200): the agent learns
     over the iterations it is judged on, not only the first 30, so a schedule that dips at 30
-    and climbs back after it earns less reward than one that stays down."""
+    and climbs back after it earns less reward than one that stays down.
+
+    ``curve_every``: record a learning curve in the record's ``learning_curve``: at the first
+    rollout boundary after every ``curve_every`` steps (and at the start), the deterministic
+    policy in the loop on ``curve_task`` (default: ``task`` as given, whose truth plant is the
+    nominal model when the ``rl`` tuner calls; a benchmark may pass the task with its truth
+    plant: the training never reads the curve), tuning seed ``10000 + seed``,
+    ``score.horizon`` iterations, judged by ``stage_env.score`` (``score_um``: the ranked
+    score), with the steps, the simulated trials
+    and the wall time so far; ``defaults_score_um`` is the task's default gains' on the same
+    plant and noise. Its runs are not counted as training trials."""
     import torch as th
 
     clock = _WallClock()
@@ -345,7 +371,8 @@ def train(
                     policy_kwargs=cfg.policy_kwargs,
                     tensorboard_log=str(tensorboard) if tensorboard else None, **kwargs)
         if warm_start:
-            a0 = params_to_action(default_params(full, scheme), scheme)
+            a0 = params_to_action(default_params(full, scheme), scheme, full.feedback.ki,
+                                  full.feedback.kp)
             _warm_start(model, algo, a0)
     left = total - int(model.num_timesteps)
     deadline = None if max_minutes is None else time.monotonic() + 60.0 * max_minutes
@@ -354,8 +381,15 @@ def train(
         from stable_baselines3.common.logger import Logger
 
         model.set_logger(Logger(folder=None, output_formats=[]))
+    curve = None
+    if curve_every is not None:
+        if isinstance(curve_every, bool) or not isinstance(curve_every, int) or curve_every < 1:
+            raise ValueError(f"curve_every must be a whole number >= 1, got {curve_every!r}")
+        judged_on = full if curve_task is None else load_task(curve_task)
+        curve = _curve_point(judged_on, scheme, seed, base, clock, cfg)
     if left > 0:
-        cb = _Checkpoint.make(out, checkpoint_every, total if progress else None, deadline, clock, base)
+        cb = _Checkpoint.make(out, checkpoint_every, total if progress else None, deadline, clock,
+                              base, curve, curve_every)
         model.learn(total_timesteps=left, callback=cb, reset_num_timesteps=resume is False,
                     tb_log_name=f"{algo}_{full.name}")
         if int(model.num_timesteps) >= total:  # the end is a rollout boundary too
@@ -380,8 +414,56 @@ def train(
         "train_wall_time_s": clock.elapsed_s(),
         "trials_simulated": int(base.trials),
         "shield": SHIELD,
+        "safe_actions": SAFE_ACTIONS,
+        "actions_taken": int(base.actions_taken),
         "shielded_actions": int(base.shielded),
-    } | {"obs_norm": _obs_norm(model)}
+        "mapped_actions": int(base.mapped),
+        "mean_map_fraction": base.map_fraction / max(base.actions_taken, 1),
+    } | ({"learning_curve": list(base.curve),
+          "defaults_score_um": _defaults_score(judged_on, scheme, seed)} if curve_every else {}) \
+      | {"obs_norm": _obs_norm(model)}
+
+
+def _policy_of(model, scheme: str, iterations: int, obs_dim: int):
+    """The live model as a ``tuning.rl.policy.Policy`` (deterministic actions, the training's
+    observation normalisation), behind the training's map and shield."""
+    from .policy import Policy
+
+    manifest = {"scheme": scheme, "iterations_per_run": iterations, "obs_dim": obs_dim,
+                "obs_norm": _obs_norm(model), "shield": SHIELD, "safe_actions": SAFE_ACTIONS}
+    return Policy(manifest, model.policy, Path("."))
+
+
+def _curve_point(task: Task, scheme: str, seed: int, base, clock: _WallClock, cfg: RLConfig):
+    """The learning curve's recorder (see ``train``'s ``curve_every``)."""
+    from stage_env.score import judge
+
+    from .policy import rollout
+
+    horizon = task.score.horizon
+
+    def record(model) -> None:
+        pol = _policy_of(model, scheme, horizon, base.observation_space.shape[0])
+        ro = rollout(pol, task, [TUNING_SEED_BASE + seed], horizon)
+        div = np.zeros(ro.rms_um.shape, dtype=bool)
+        div[-1] = ro.diverged
+        j = judge({"contour_rms_um": ro.rms_um, "tracking_rms_um": ro.tracking_um,
+                   "diverged": div}, task.score, ro.noise_floor_um)
+        base.curve.append({"timesteps": int(model.num_timesteps), "trials": int(base.trials),
+                           "wall_time_s": clock.elapsed_s(), "score_um": j.get("score_um"),
+                           "holds": j.get("holds"), "diverged": bool(ro.diverged.any()),
+                           "mapped": float(ro.mapped.mean()), "shielded": float(ro.shielded.mean())})
+
+    return record
+
+
+def _defaults_score(task: Task, scheme: str, seed: int) -> float:
+    """The ranked score of the task's default gains, as the learning curve judges its points."""
+    from stage_env.runs import learning_run
+    from stage_env.score import judge
+
+    h = learning_run(task, scheme, iterations=task.score.horizon, seeds=[TUNING_SEED_BASE + seed])
+    return float(judge(h.metrics, task.score)["score_um"])
 
 
 def _obs_norm(model) -> dict | None:

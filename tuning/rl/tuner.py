@@ -21,8 +21,9 @@ from typing import Any
 
 from stage_env.atomic import atomic_write_json
 from stage_env.design import default_params
+from stage_env.envs.batch import OBS_BASE
 from stage_env.gains import GainSet
-from stage_env.params import ACTION_NAMES, action_dim
+from stage_env.params import action_dim, action_names
 from stage_env.simulate import Simulator
 
 from ..base import Budget, Tuner, UncertifiedError, certify
@@ -33,7 +34,7 @@ from .train import train
 
 
 class RLTuner(Tuner):
-    """Stable-baselines3 agent on ``stage_env/FlexureStage-v3`` (see the module docstring).
+    """Stable-baselines3 agent on ``stage_env/FlexureStage-v4`` (see the module docstring).
 
     Parameters
     ----------
@@ -44,6 +45,9 @@ class RLTuner(Tuner):
         Continue from the last checkpoint in ``out``.
     n_envs, tensorboard, progress, hyperparams, max_minutes, checkpoint_every, n_plants
         See ``tuning.rl.train.train``.
+    curve_every, curve_task
+        A learning curve in the training record (``tuning.rl.train.train``): for benchmarks,
+        which may judge it on the task's truth plant; the training never reads it.
     """
 
     name = "rl"
@@ -53,7 +57,8 @@ class RLTuner(Tuner):
                  n_envs: int | None = None, tensorboard: str | Path | None = None,
                  progress: bool = False, hyperparams: str | Path | None = None,
                  max_minutes: float | None = None, checkpoint_every: int | None = None,
-                 n_plants: int | None = None) -> None:
+                 n_plants: int | None = None, curve_every: int | None = None,
+                 curve_task=None) -> None:
         self.cfg = load_config(algo, "iteration", hyperparams)  # validates algo and the file
         self.default_budget = self.cfg.n_timesteps
         self.out = out
@@ -64,6 +69,9 @@ class RLTuner(Tuner):
             self.opts["checkpoint_every"] = checkpoint_every
         if n_plants is not None:
             self.opts["n_plants"] = n_plants
+        if curve_every is not None:
+            self.opts["curve_every"] = curve_every
+            self.opts["curve_task"] = curve_task
 
     def _tune(self, sim: Simulator, scheme: str, budget: Budget, seed: int) -> tuple[GainSet, dict]:
         out = Path(self.out) if self.out is not None else Path(tempfile.mkdtemp(prefix="stage-rl-"))
@@ -127,9 +135,10 @@ def write_manifest(out: Path, task_name: str, scheme: str, rec: dict, policy_kwa
         "scheme": scheme,
         "iterations_per_run": rec["iterations_per_run"],
         "shield": bool(rec.get("shield", False)),
-        "obs_dim": 10 + action_dim(scheme),
+        "safe_actions": bool(rec.get("safe_actions", False)),
+        "obs_dim": OBS_BASE + action_dim(scheme),
         "action_dim": action_dim(scheme),
-        "action_names": list(ACTION_NAMES),
+        "action_names": list(action_names(scheme)),
         "policy_kwargs": policy_kwargs,
         "obs_norm": rec["obs_norm"],
         "files": files,

@@ -3,8 +3,8 @@
 ``StageVecEnv`` exposes ``stage_env``'s ``FlexureStageVectorEnv`` (all runs of the batch in one
 engine call per step) with SB3's vector API: ``step_wait`` returns ``(obs, rewards, dones,
 infos)`` with one info dict per environment, ``infos[i]["terminal_observation"]`` when episode i
-ended (every step of ``FlexureStage-v3``) and ``"TimeLimit.truncated"`` when it was cut by
-``iterations_per_run`` (``FlexureStageRun-v3``). The native env resets finished episodes in the
+ended (every step of ``FlexureStage-v4``) and ``"TimeLimit.truncated"`` when it was cut by
+``iterations_per_run`` (``FlexureStageRun-v4``). The native env resets finished episodes in the
 same step, which is SB3's convention too. Sub-environment i is seeded with ``seed + i``.
 
 It also counts the simulated trials (agent trials, baseline trials and the PI-only first trial
@@ -27,21 +27,23 @@ INFO_KEYS = ("contour_rms_um", "contour_max_um", "contour_rms_measured_um", "sco
 
 
 class StageVecEnv(VecEnv):
-    """SB3 ``VecEnv`` of ``num_envs`` runs of ``stage_env/FlexureStage-v3`` (``episode="iteration"``)
-    or ``FlexureStageRun-v3`` (``episode="run"``); ``env_kwargs`` go to the environment
+    """SB3 ``VecEnv`` of ``num_envs`` runs of ``stage_env/FlexureStage-v4`` (``episode="iteration"``)
+    or ``FlexureStageRun-v4`` (``episode="run"``); ``env_kwargs`` go to the environment
     (``task``, ``scheme``, ``iterations_per_run``, ``reward``, noise overrides).
 
     ``plants``: a list of truth-plant overrides (TOML ``[truth]`` dicts); the runs are split
     evenly over them (run i on plant ``i * len(plants) // num_envs``), one native batched
     environment per plant. Default: one plant, the task's truth (``env_kwargs["truth"]``).
 
-    ``shield``: pass every action through ``tuning.rl.shield.Shield`` (the robust condition on
-    the task's nominal model) before it reaches the environments; ``shielded`` counts the
-    actions it moved.
+    ``safe_actions``: map every action onto the robust set (``tuning.rl.shield.RobustActionMap``,
+    the robust condition on the task's nominal model) before it reaches the environments;
+    ``map_fraction`` sums the fraction of each action's offset from the defaults that was applied
+    and ``mapped`` counts the actions the map changed. ``shield``: pass every action (after the
+    map) through ``tuning.rl.shield.Shield``; ``shielded`` counts the actions it moved.
     """
 
     def __init__(self, num_envs: int, episode: str = "iteration", plants: list[dict] | None = None,
-                 shield: bool = False, **env_kwargs: Any) -> None:
+                 shield: bool = False, safe_actions: bool = False, **env_kwargs: Any) -> None:
         if episode not in ("iteration", "run"):
             raise ValueError(f"episode must be 'iteration' or 'run', got {episode!r}")
         cls = FlexureStageVectorEnv if episode == "iteration" else FlexureStageRunVectorEnv
@@ -58,13 +60,20 @@ class StageVecEnv(VecEnv):
         self._actions: np.ndarray | None = None
         self.trials = 0
         self.shielded = 0
-        self.shield = None
-        if shield:
+        self.mapped = 0
+        self.map_fraction = 0.0
+        self.actions_taken = 0
+        #: the training's learning curve, if it records one (``train(curve_every=...)``)
+        self.curve: list[dict] = []
+        self.shield = self.robust_map = None
+        if shield or safe_actions:
             from stage_env.tasks import load_task
 
-            from .shield import Shield
+            from .shield import RobustActionMap, Shield
 
-            self.shield = Shield(load_task(env_kwargs["task"]), first.scheme)
+            sh = Shield(load_task(env_kwargs["task"]), first.scheme)
+            self.shield = sh if shield else None
+            self.robust_map = RobustActionMap(sh) if safe_actions else None
 
     @property
     def venv(self):
@@ -85,6 +94,11 @@ class StageVecEnv(VecEnv):
 
     def step_async(self, actions: np.ndarray) -> None:
         self._actions = np.asarray(actions, dtype=np.float64).reshape(self.num_envs, -1)
+        self.actions_taken += self.num_envs
+        if self.robust_map is not None:
+            self._actions, s = self.robust_map(self._actions)
+            self.mapped += int(np.sum(s < 1.0))
+            self.map_fraction += float(np.sum(s))
         if self.shield is not None:
             self._actions, kept = self.shield(self._actions)
             self.shielded += int(np.sum(kept < 1.0))
