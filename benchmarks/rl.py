@@ -27,11 +27,9 @@ import numpy as np
 from stage_env.atomic import atomic_write, atomic_write_json
 from stage_env.gains import GainSet
 from tuning.rl.evaluate import EVAL_SEEDS, evaluate_policy, judge_policy, write_report
+from tuning.rl.train import SELECT_PLANTS
 from tuning.rl.tuner import RLTuner
 
-#: steps between the learning curve's points, per algorithm (about 20 points over the default
-#: budgets of ``tuning/rl/hyperparams``: PPO 500,000 steps, SAC 50,000)
-CURVE_EVERY = {"ppo": 25_000, "sac": 2_500}
 #: the targets of the policy (issue 32)
 MAX_SHIELDED = 0.2
 MAX_RATIO = 0.8
@@ -44,7 +42,7 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--timesteps", type=int, default=None, help="default: the YAML's n_timesteps")
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--curve-every", type=int, default=None,
-                   help="steps between the learning curve's points (default: ppo 25000, sac 2500)")
+                   help="steps between the evaluation points (default: a twentieth of the budget)")
     p.add_argument("--out", default="docs/rl")
     p.add_argument("--resume", action="store_true")
     p.add_argument("--n-plants", type=int, default=None,
@@ -59,14 +57,17 @@ def main(argv: list[str] | None = None) -> int:
 
     try:
         load_task(a.task)
+        if a.timesteps is not None and a.timesteps < 1 or a.curve_every is not None and a.curve_every < 1:
+            raise ValueError("--timesteps and --curve-every must be >= 1")
     except ValueError as exc:
-        p.error(str(exc))
+        print(f"benchmarks.rl: {str(exc).splitlines()[0]}", file=sys.stderr)
+        return 2
     if a.evaluate_only:
         rec = GainSet.from_json(out / "policy" / "gains.json").tuning
     else:
-        every = a.curve_every or CURVE_EVERY[a.algo]
+        every = a.curve_every
         tuner = RLTuner(out=out / "policy", algo=a.algo, resume=a.resume,
-                        progress=sys.stderr.isatty(), n_plants=a.n_plants, curve_every=every,
+                        progress=sys.stderr.isatty(), n_plants=a.n_plants, eval_every=every,
                         curve_task=a.task)
         rec = tuner.tune(a.task, budget=a.timesteps, seed=a.seed).tuning
     doc = evaluate_policy(out / "policy", a.task, EVAL_SEEDS)
@@ -92,6 +93,9 @@ def main(argv: list[str] | None = None) -> int:
         f"actions mapped onto the robust set: {changed:.1%} changed by the map (mean applied "
         f"fraction of the offset {tr.get('mean_map_fraction', 1.0):.3f}), "
         f"{tr['shielded_actions']} moved by the shield",
+        f"- the policy: the evaluation point of least mean ranked score on the first "
+        f"{SELECT_PLANTS} training plants (the nominal model and 3 perturbations), at "
+        f"{(tr.get('selected') or {}).get('timesteps')} steps",
         f"- in the loop on the truth plant, seeds {truth['seeds']} (never trained on), "
         f"{truth['iterations']} iterations: ranked score **{truth['policy_score_um'] * 1e3:.3f} nm** "
         f"against the defaults' {truth['defaults_score_um'] * 1e3:.3f} nm: ratio "
@@ -108,14 +112,22 @@ def main(argv: list[str] | None = None) -> int:
                      f"{r['defaults_score_um'] * 1e3:.3f} | {r['ratio']:.3f} | {r['holds']} | "
                      f"{r['defaults_holds']} | {r['shielded']:.1%} | {r['diverged_runs']} |")
     if curve:
-        lines += ["", "## Learning curve (truth plant, tuning seed; not read by the training)", "",
-                  "| steps | simulated trials | wall (s) | ranked score (nm) | over the defaults' |",
-                  "|---:|---:|---:|---:|---:|"]
+        sel = (tr.get("selected") or {}).get("timesteps")
+        lines += ["", "## Learning curve", "",
+                  "Each evaluation point: the deterministic policy in the loop for 200 "
+                  f"iterations, tuning seed; the mean over the first {SELECT_PLANTS} training "
+                  "plants (what selects the policy: the point of least mean ranked score that "
+                  "holds on all of them) and the truth plant (read by nothing in the "
+                  "training).", "",
+                  "| steps | simulated trials | wall (s) | training plants (nm) | truth (nm) | "
+                  "truth / defaults' | |", "|---:|---:|---:|---:|---:|---:|---|"]
         d = tr["defaults_score_um"]
         for c in curve:
-            sc = c["score_um"]
+            sc, nm = c.get("score_um"), c.get("nominal_score_um")
             lines.append(f"| {c['timesteps']} | {c['trials']} | {c['wall_time_s']:.0f} | "
-                         + (f"{sc * 1e3:.3f} | {sc / d:.3f} |" if sc is not None else "- | - |"))
+                         + (f"{nm * 1e3:.3f}" if nm is not None else "-") + " | "
+                         + (f"{sc * 1e3:.3f} | {sc / d:.3f}" if sc is not None else "- | -")
+                         + (" | selected |" if c["timesteps"] == sel else " | |"))
     sched = doc["schedule_seed0"]
     lines += ["", "## The schedule the policy chooses (seed 0, truth plant)", "",
               "| iteration | kp x, y | kd x, y | ki x | Q cutoff (Hz) | kp_eps | kd_eps | alpha | "
@@ -152,11 +164,11 @@ def write_curve(curve: list[dict], defaults_um: float, out: Path, task: str, alg
 
     rows = ["timesteps,trials,wall_time_s,score_um,score_over_defaults"]
     for c in curve:
-        sc = c["score_um"]
+        sc = c.get("score_um")
         rows.append(f"{c['timesteps']},{c['trials']},{c['wall_time_s']:.1f},"
                     + (f"{sc:.6g},{sc / defaults_um:.4f}" if sc is not None else ","))
     atomic_write(out / "rl_curve.csv", "\n".join(rows) + "\n")
-    ok = [c for c in curve if c["score_um"] is not None]
+    ok = [c for c in curve if c.get("score_um") is not None]
     r = np.array([c["score_um"] / defaults_um for c in ok])
     fig, axes = plt.subplots(1, 2, figsize=(9.0, 3.6), dpi=110, sharey=True)
     for ax, key, label in ((axes[0], "timesteps", "training steps"),

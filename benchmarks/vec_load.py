@@ -84,8 +84,9 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--seconds", type=float, default=120.0,
                    help="how long the load process runs at most (default 120)")
     a = p.parse_args(argv)
-    if a.repeats < 1 or a.steps < 1:
-        p.error("--repeats and --steps must be >= 1")
+    if a.repeats < 1 or a.steps < 1 or a.seconds <= 0:
+        print("vec_load: --repeats and --steps must be >= 1 and --seconds > 0", file=sys.stderr)
+        return 2
     res = {}
     for threads in (2, 1):
         for load in (False, True):

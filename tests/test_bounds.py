@@ -1,10 +1,11 @@
 """The static-gain and schedule bounds (``benchmarks.static_bound``, ``benchmarks.schedule_bound``):
-their runner is the engine's, and bad options exit 2 with one line."""
+their runner is the engine's, and bad options exit 2 with one line (as do ``benchmarks.rl``'s and
+``benchmarks.vec_load``'s)."""
 
 import numpy as np
 import pytest
 
-from benchmarks import schedule_bound, static_bound
+from benchmarks import rl, schedule_bound, static_bound, vec_load
 from stage_env.design import default_params
 from stage_env.runs import learning_run
 from stage_env.simulate import Simulator
@@ -26,7 +27,9 @@ def test_a_schedule_of_one_gain_set_is_the_static_run():
 
 @pytest.mark.parametrize("module, argv", [(static_bound, ["--trials", "0"]),
                                           (static_bound, ["--orders", "2,9"]),
-                                          (schedule_bound, ["--trials", "0"])])
+                                          (schedule_bound, ["--trials", "0"]),
+                                          (rl, ["--task", "nope"]), (rl, ["--timesteps", "0"]),
+                                          (vec_load, ["--repeats", "0"])])
 def test_bad_options_exit_2_with_one_line(capsys, module, argv):
     assert module.main(argv) == 2
     assert len(capsys.readouterr().err.strip().splitlines()) == 1

@@ -120,6 +120,36 @@ def test_short_training_loads_back_and_is_certified(trained):
     assert (r1.gains[..., 0] >= 0).all() and (r1.gains[..., 4] >= 100).all()
 
 
+def test_the_policy_is_the_evaluation_point_of_least_nominal_score(trained):
+    """The saved policy is the training's evaluation point of least mean ranked score on the
+    first ``SELECT_PLANTS`` training plants among those that hold (as SB3's EvalCallback keeps
+    its best model): the record names it, the points cover the start and the end, and the
+    loaded policy, run in the loop on those plants on the tuning seed, scores what that point
+    recorded."""
+    from stage_env.score import judge
+    from tuning.base import nominal_task
+    from tuning.random_search import TUNING_SEED_BASE
+    from tuning.rl.train import SELECT_PLANTS
+
+    out, g = trained
+    tr = g.tuning["training"]
+    curve, sel = tr["learning_curve"], tr["selected"]
+    steps = [c["timesteps"] for c in curve]
+    assert steps[0] == 0 and steps[-1] == tr["timesteps"] and steps == sorted(steps)
+    holding = [c for c in curve if c["nominal_holds"]]
+    best = min(holding, key=lambda c: c["nominal_score_um"])
+    assert sel == {"timesteps": best["timesteps"], "nominal_score_um": best["nominal_score_um"]}
+    nominal = nominal_task(TASK)
+    pol = load_policy(out)
+    scores = []
+    for plant in tr["training_plants"][:SELECT_PLANTS]:
+        ro = rollout(pol, nominal, [TUNING_SEED_BASE], iterations=200, truth=plant)
+        scores.append(judge({"contour_rms_um": ro.rms_um, "tracking_rms_um": ro.tracking_um,
+                             "diverged": np.zeros_like(ro.rms_um, dtype=bool)},
+                            nominal.score)["score_um"])
+    assert np.mean(scores) == pytest.approx(sel["nominal_score_um"], rel=1e-6)
+
+
 def test_rollout_baseline_is_plain_ilc_on_the_same_noise(trained):
     from stage_env.runs import learning_run
 

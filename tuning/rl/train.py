@@ -65,6 +65,15 @@ PLANT_FAMILY = {
 }
 #: default number of training plants (nominal + 7 perturbed)
 N_PLANTS = 8
+#: evaluation points of a training (``train``'s ``eval_every``: a twentieth of the budget): the
+#: policy is selected among them on the training plants; on ``circle-200hz`` PPO's deterministic
+#: policy reaches 0.81x the defaults' ranked score at 75,000 of its 500,000 steps and drifts back
+#: toward 1.0x by the end (truth plant, benchmarks/README.md#rl-tuner)
+EVAL_POINTS = 20
+#: the training plants the selection judges a policy on (``training_plants``: the nominal model
+#: and 3 perturbations), their mean ranked score: what the tuner knows of the class, not the one
+#: model a policy can exploit
+SELECT_PLANTS = 4
 
 
 def training_plants(n: int, seed: int) -> list[dict]:
@@ -133,8 +142,8 @@ class _Checkpoint:
 
     @staticmethod
     def make(out: Path, every: int, progress_total: int | None, deadline: float | None,
-             clock: _WallClock, base, curve: Callable[[Any], None] | None = None,
-             curve_every: int | None = None):
+             clock: _WallClock, base, evaluate: Callable[[Any], None] | None = None,
+             eval_every: int | None = None):
         from stable_baselines3.common.callbacks import BaseCallback
 
         class Checkpoint(BaseCallback):
@@ -146,9 +155,9 @@ class _Checkpoint:
 
             def _on_training_start(self) -> None:
                 self.next_at = (self.num_timesteps // every + 1) * every
-                if curve is not None:
+                if evaluate is not None:
                     done = base.curve[-1]["timesteps"] if base.curve else -1
-                    self.next_curve = (done // curve_every + 1) * curve_every
+                    self.next_curve = (done // eval_every + 1) * eval_every
                 if progress_total:
                     from tqdm.auto import tqdm
 
@@ -158,10 +167,10 @@ class _Checkpoint:
             def _on_rollout_start(self) -> None:
                 # a rollout boundary: the previous update is done and no step of the next
                 # rollout is taken, so the checkpoint holds everything the rest reads (the
-                # learning curve's point first: it is part of what the checkpoint keeps)
-                if curve is not None and self.num_timesteps >= self.next_curve:
-                    curve(self.model)
-                    self.next_curve = (self.num_timesteps // curve_every + 1) * curve_every
+                # evaluation point first: it is part of what the checkpoint keeps)
+                if evaluate is not None and self.num_timesteps >= self.next_curve:
+                    evaluate(self.model)
+                    self.next_curve = (self.num_timesteps // eval_every + 1) * eval_every
                 if self.num_timesteps >= self.next_at:
                     save_checkpoint(self.model, out, base, clock.elapsed_s())
                     self.next_at = (self.num_timesteps // every + 1) * every
@@ -306,7 +315,7 @@ def train(
     max_minutes: float | None = None,
     warm_start: bool = True,
     n_plants: int = N_PLANTS,
-    curve_every: int | None = None,
+    eval_every: int | None = None,
     curve_task: Task | str | None = None,
 ) -> dict[str, Any]:
     """Train (or resume) the agent; write ``model.zip``, ``vecnormalize.pkl`` and ``policy.pth``
@@ -319,15 +328,19 @@ def train(
     over the iterations it is judged on, not only the first 30, so a schedule that dips at 30
     and climbs back after it earns less reward than one that stays down.
 
-    ``curve_every``: record a learning curve in the record's ``learning_curve``: at the first
-    rollout boundary after every ``curve_every`` steps (and at the start), the deterministic
-    policy in the loop on ``curve_task`` (default: ``task`` as given, whose truth plant is the
-    nominal model when the ``rl`` tuner calls; a benchmark may pass the task with its truth
-    plant: the training never reads the curve), tuning seed ``10000 + seed``,
-    ``score.horizon`` iterations, judged by ``stage_env.score`` (``score_um``: the ranked
-    score), with the steps, the simulated trials
-    and the wall time so far; ``defaults_score_um`` is the task's default gains' on the same
-    plant and noise. Its runs are not counted as training trials."""
+    Selection (as SB3's ``EvalCallback`` keeps its best model): at the first rollout boundary
+    after every ``eval_every`` steps (default: a ``EVAL_POINTS``-th of the budget) and at the
+    start, the deterministic policy runs in the loop on the first ``SELECT_PLANTS`` training
+    plants (the nominal model and perturbations of it: what the tuner knows; tuning seed
+    ``10000 + seed``, ``score.horizon`` iterations, judged by ``stage_env.score``);
+    ``policy.pth`` and the record's ``obs_norm`` are those of the point of least mean ranked
+    score among those that hold on all of them (``selected``: its steps and score),
+    ``model.zip`` the training's last state (to resume). The record's ``learning_curve`` lists
+    every point (steps, simulated trials, wall time, ``nominal_score_um``: the mean over those
+    plants) and, with ``curve_task`` (a benchmark may pass the task with its
+    truth plant; nothing in the training reads it), ``score_um`` there and the defaults'
+    ``defaults_score_um`` on the same plant and noise. The evaluation runs are not counted as
+    training trials."""
     import torch as th
 
     clock = _WallClock()
@@ -381,20 +394,22 @@ def train(
         from stable_baselines3.common.logger import Logger
 
         model.set_logger(Logger(folder=None, output_formats=[]))
-    curve = None
-    if curve_every is not None:
-        if isinstance(curve_every, bool) or not isinstance(curve_every, int) or curve_every < 1:
-            raise ValueError(f"curve_every must be a whole number >= 1, got {curve_every!r}")
-        judged_on = full if curve_task is None else load_task(curve_task)
-        curve = _curve_point(judged_on, scheme, seed, base, clock, cfg)
+    every = max(1, total // EVAL_POINTS) if eval_every is None else eval_every
+    if isinstance(every, bool) or not isinstance(every, int) or every < 1:
+        raise ValueError(f"eval_every must be a whole number >= 1, got {eval_every!r}")
+    judged_on = None if curve_task is None else load_task(curve_task)
+    evaluator = _Evaluator(nominal, plants[:SELECT_PLANTS], judged_on, scheme, seed, base, clock)
     if left > 0:
         cb = _Checkpoint.make(out, checkpoint_every, total if progress else None, deadline, clock,
-                              base, curve, curve_every)
+                              base, evaluator, every)
         model.learn(total_timesteps=left, callback=cb, reset_num_timesteps=resume is False,
                     tb_log_name=f"{algo}_{full.name}")
+        if base.curve and base.curve[-1]["timesteps"] < int(model.num_timesteps):
+            evaluator(model)  # the last state is a candidate too
         if int(model.num_timesteps) >= total:  # the end is a rollout boundary too
             save_checkpoint(model, out, base, clock.elapsed_s())
-    save_final(model, out)
+    best = base.best
+    save_final(model, out, None if best is None else best["policy_state"])
     return {
         "algo": algo,
         "env_id": cfg.env_id,
@@ -419,9 +434,11 @@ def train(
         "shielded_actions": int(base.shielded),
         "mapped_actions": int(base.mapped),
         "mean_map_fraction": base.map_fraction / max(base.actions_taken, 1),
-    } | ({"learning_curve": list(base.curve),
-          "defaults_score_um": _defaults_score(judged_on, scheme, seed)} if curve_every else {}) \
-      | {"obs_norm": _obs_norm(model)}
+        "learning_curve": list(base.curve),
+        "selected": None if best is None else {"timesteps": best["timesteps"],
+                                               "nominal_score_um": best["nominal_score_um"]},
+    } | ({"defaults_score_um": _defaults_score(judged_on, scheme, seed)} if judged_on else {}) \
+      | {"obs_norm": _obs_norm(model) if best is None else best["obs_norm"]}
 
 
 def _policy_of(model, scheme: str, iterations: int, obs_dim: int):
@@ -434,27 +451,53 @@ def _policy_of(model, scheme: str, iterations: int, obs_dim: int):
     return Policy(manifest, model.policy, Path("."))
 
 
-def _curve_point(task: Task, scheme: str, seed: int, base, clock: _WallClock, cfg: RLConfig):
-    """The learning curve's recorder (see ``train``'s ``curve_every``)."""
-    from stage_env.score import judge
+class _Evaluator:
+    """The training's evaluation points (see ``train``): the live policy in the loop on the
+    nominal model (for the selection) and, if given, on ``curve_task`` (for the curve);
+    ``base.curve`` and ``base.best`` keep them (checkpointed with the environments)."""
 
-    from .policy import rollout
+    def __init__(self, nominal: Task, plants: list[dict], curve_task: Task | None, scheme: str,
+                 seed: int, base, clock: _WallClock) -> None:
+        self.nominal, self.plants, self.curve_task = nominal, plants, curve_task
+        self.scheme, self.seed, self.base, self.clock = scheme, seed, base, clock
 
-    horizon = task.score.horizon
+    def _judge(self, model, task: Task, truth: dict | None = None) -> dict:
+        from stage_env.score import judge
 
-    def record(model) -> None:
-        pol = _policy_of(model, scheme, horizon, base.observation_space.shape[0])
-        ro = rollout(pol, task, [TUNING_SEED_BASE + seed], horizon)
+        from .policy import rollout
+
+        horizon = task.score.horizon
+        pol = _policy_of(model, self.scheme, horizon, self.base.observation_space.shape[0])
+        ro = rollout(pol, task, [TUNING_SEED_BASE + self.seed], horizon, truth=truth)
         div = np.zeros(ro.rms_um.shape, dtype=bool)
         div[-1] = ro.diverged
         j = judge({"contour_rms_um": ro.rms_um, "tracking_rms_um": ro.tracking_um,
                    "diverged": div}, task.score, ro.noise_floor_um)
-        base.curve.append({"timesteps": int(model.num_timesteps), "trials": int(base.trials),
-                           "wall_time_s": clock.elapsed_s(), "score_um": j.get("score_um"),
-                           "holds": j.get("holds"), "diverged": bool(ro.diverged.any()),
-                           "mapped": float(ro.mapped.mean()), "shielded": float(ro.shielded.mean())})
+        return {"score_um": j.get("score_um"), "holds": bool(j.get("holds")),
+                "mapped": float(ro.mapped.mean()), "shielded": float(ro.shielded.mean())}
 
-    return record
+    def __call__(self, model) -> None:
+        import copy
+
+        base = self.base
+        each = [self._judge(model, self.nominal, p) for p in self.plants]
+        scores = [e["score_um"] for e in each]
+        nom = {"score_um": None if None in scores else float(np.mean(scores)),
+               "holds": all(e["holds"] for e in each)}
+        point = {"timesteps": int(model.num_timesteps), "trials": int(base.trials),
+                 "wall_time_s": self.clock.elapsed_s(), "nominal_score_um": nom["score_um"],
+                 "nominal_holds": nom["holds"]}
+        if self.curve_task is not None:
+            c = self._judge(model, self.curve_task)
+            point |= {"score_um": c["score_um"], "holds": c["holds"], "mapped": c["mapped"],
+                      "shielded": c["shielded"]}
+        base.curve.append(point)
+        sc = nom["score_um"]
+        if nom["holds"] and sc is not None and (base.best is None
+                                                or sc < base.best["nominal_score_um"]):
+            base.best = {"timesteps": point["timesteps"], "nominal_score_um": sc,
+                         "policy_state": copy.deepcopy(model.policy.state_dict()),
+                         "obs_norm": _obs_norm(model)}
 
 
 def _defaults_score(task: Task, scheme: str, seed: int) -> float:
@@ -474,11 +517,14 @@ def _obs_norm(model) -> dict | None:
             "clip_obs": float(vn.clip_obs), "epsilon": float(vn.epsilon)}
 
 
-def save_final(model, out: Path) -> None:
+def save_final(model, out: Path, policy_state: dict | None = None) -> None:
+    """``model.zip`` and ``vecnormalize.pkl`` (the training's last state) and ``policy.pth``
+    (``policy_state``, the selected point's weights, or the last state's)."""
     import torch as th
 
     atomic_write(out / "model.zip", lambda p: model.save(str(p)) or _fix_zip(p))
     vn = model.get_vec_normalize_env()
     if vn is not None:
         atomic_write(out / "vecnormalize.pkl", lambda p: vn.save(str(p)))
-    atomic_write(out / "policy.pth", lambda p: th.save(model.policy.state_dict(), p))
+    state = model.policy.state_dict() if policy_state is None else policy_state
+    atomic_write(out / "policy.pth", lambda p: th.save(state, p))

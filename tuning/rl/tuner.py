@@ -45,9 +45,10 @@ class RLTuner(Tuner):
         Continue from the last checkpoint in ``out``.
     n_envs, tensorboard, progress, hyperparams, max_minutes, checkpoint_every, n_plants
         See ``tuning.rl.train.train``.
-    curve_every, curve_task
-        A learning curve in the training record (``tuning.rl.train.train``): for benchmarks,
-        which may judge it on the task's truth plant; the training never reads it.
+    eval_every, curve_task
+        The evaluation points on the nominal model that select the policy, and a learning
+        curve on ``curve_task`` (a benchmark may pass the task with its truth plant; the
+        training never reads it): ``tuning.rl.train.train``.
     """
 
     name = "rl"
@@ -57,7 +58,7 @@ class RLTuner(Tuner):
                  n_envs: int | None = None, tensorboard: str | Path | None = None,
                  progress: bool = False, hyperparams: str | Path | None = None,
                  max_minutes: float | None = None, checkpoint_every: int | None = None,
-                 n_plants: int | None = None, curve_every: int | None = None,
+                 n_plants: int | None = None, eval_every: int | None = None,
                  curve_task=None) -> None:
         self.cfg = load_config(algo, "iteration", hyperparams)  # validates algo and the file
         self.default_budget = self.cfg.n_timesteps
@@ -69,8 +70,9 @@ class RLTuner(Tuner):
             self.opts["checkpoint_every"] = checkpoint_every
         if n_plants is not None:
             self.opts["n_plants"] = n_plants
-        if curve_every is not None:
-            self.opts["curve_every"] = curve_every
+        if eval_every is not None:
+            self.opts["eval_every"] = eval_every
+        if curve_task is not None:
             self.opts["curve_task"] = curve_task
 
     def _tune(self, sim: Simulator, scheme: str, budget: Budget, seed: int) -> tuple[GainSet, dict]:

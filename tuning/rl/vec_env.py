@@ -63,8 +63,9 @@ class StageVecEnv(VecEnv):
         self.mapped = 0
         self.map_fraction = 0.0
         self.actions_taken = 0
-        #: the training's learning curve, if it records one (``train(curve_every=...)``)
+        #: the training's evaluation points and the selected one (``tuning.rl.train.train``)
         self.curve: list[dict] = []
+        self.best: dict | None = None
         self.shield = self.robust_map = None
         if shield or safe_actions:
             from stage_env.tasks import load_task
