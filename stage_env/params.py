@@ -64,7 +64,7 @@ last   q_cutoff_hz    log            100 ... 5000  noilc, ccnoilc
 Search box
 ----------
 The tuners search the action box (``search_to_params``, ``params_to_search``: the action map
-with a task's feedback ki and sample rate; ``tuning.base.search_to_gains`` and
+with a task's feedback gains and sample rate; ``tuning.base.search_to_gains`` and
 ``gains_to_search`` supply a task's values), so a tuner's point and an agent's action are the
 same vector.
 """
@@ -237,10 +237,9 @@ def row_to_params(row: np.ndarray, scheme: str, q_order: int) -> GainSet | NormO
 def params_to_action(p: GainSet | NormOptimalWeights, scheme: str, ki_feedback: float = 0.0,
                      kp_feedback: float = 1.0) -> np.ndarray:
     """The action (float64, shape ``(action_dim(scheme),)``; the gain and weight components
-    rounded to float32) that maps to a gain set (its ki as a multiple of ``ki_feedback``) or to
-    norm-optimal weights (its PD gains as multiples of ``kp_feedback``); raises ``ValueError`` if a
-    value
-    is out of range, if the two axes' ki differ (the action's one ki holds both), or, for
+    rounded to float32) that maps to a gain set (its ki as a multiple of ``ki_feedback``, its PD
+    gains of ``kp_feedback``) or to norm-optimal weights; raises ``ValueError`` if a value is
+    out of range, if the two axes' ki differ (the action's one ki holds both), or, for
     weights, if their error weights are not the action's 1 (``w_u`` 0). The inverse of
     ``actions_to_rows`` to rounding."""
     if scheme in NORM_OPTIMAL:
