@@ -270,7 +270,8 @@ def snap_to_actions(p: GainSet | NormOptimalWeights, scheme: str, ki_feedback: f
                     fs_hz: float, kp_feedback: float = 1.0) -> GainSet | NormOptimalWeights:
     """``p`` as the action map gives it back from its float32 action
     (``search_to_params(params_to_action(p).astype(float32))``): within float32 rounding of
-    ``p`` (relative 6e-8), and exactly what an agent that plays ``params_to_action(p)`` in a
+    ``p`` (each gain within 3e-7 of itself plus its scale's knee: relative 3e-7 above the knee,
+    absolute near 0), and exactly what an agent that plays ``params_to_action(p)`` in a
     float32 action space applies. ``p`` itself where the action box cannot hold it."""
     try:
         a = params_to_action(p, scheme, ki_feedback, kp_feedback).astype(np.float32)

@@ -3,6 +3,8 @@ import math
 
 import numpy as np
 import pytest
+from hypothesis import given, settings
+from hypothesis import strategies as st
 
 from stage_env.design import default_params
 from stage_env.gains import GainSet
@@ -428,3 +430,32 @@ def test_bad_sample_rates(feedback, match):
 def test_a_mode_at_or_above_the_tasks_nyquist_is_refused():
     with pytest.raises(ValueError, match="below Nyquist"):
         task_from_dict({"feedback": {"fs_hz": 8000.0}, "truth": {"flexible_mode_hz": 4500.0}})
+
+
+_PD_SCHEMES = ("ilc", "ilc+ccilc", "ilc+nlccilc")
+
+
+@settings(max_examples=200, deadline=None, derandomize=True)
+@given(scheme=st.sampled_from(_PD_SCHEMES), kp_fb=st.floats(0.2, 5.0), ki_fb=st.floats(500.0, 30000.0),
+       seed=st.integers(0, 2**31 - 1))
+def test_the_action_map_round_trips_for_any_feedback(scheme, kp_fb, ki_fb, seed):
+    """For any feedback gains (the PD gains are multiples of its kp, ki of its ki) and any
+    action of the box: the gains of the action map back to the action (to float32 rounding of
+    the gain components), and snapping a gain set to the float32 action grid is idempotent and
+    moves it by at most float32 rounding, so an agent playing ``params_to_action(p)`` applies
+    the snapped set exactly."""
+    from stage_env.params import action_dim, params_to_action, search_to_params, snap_to_actions
+
+    a = np.random.default_rng(seed).uniform(-1, 1, action_dim(scheme))
+    g = search_to_params(a, scheme, ki_fb, 20000.0, 4, kp_fb)
+    back = params_to_action(g, scheme, ki_fb, kp_fb)
+    np.testing.assert_allclose(back, a, atol=1e-6)
+    snapped = snap_to_actions(g, scheme, ki_fb, 20000.0, kp_fb)
+    assert snap_to_actions(snapped, scheme, ki_fb, 20000.0, kp_fb) == snapped
+    a32 = params_to_action(snapped, scheme, ki_fb, kp_fb).astype(np.float32)
+    assert search_to_params(a32.astype(float), scheme, ki_fb, 20000.0, 4, kp_fb) == snapped
+    # float32 rounding of the action: 3e-7 of each gain plus its scale's knee (log1p scales)
+    knees = [0.01 * kp_fb] * 4 + [0.005 * ki_fb] * 2 + [0.0]
+    got = np.array([*snapped.kp, *snapped.kd, *snapped.ki, snapped.q_cutoff_hz])
+    want = np.array([*g.kp, *g.kd, *g.ki, g.q_cutoff_hz])
+    assert (np.abs(got - want) <= 3e-7 * (want + np.array(knees))).all(), (got, want)

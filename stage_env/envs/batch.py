@@ -181,7 +181,7 @@ class EnvBatch:
         self.ki_feedback = float(self.task.feedback.ki)
         self.kp_feedback = float(self.task.feedback.kp)
         #: the baseline's parameters: the task's defaults for its law as the action map gives
-        #: them back from their float32 action (``params.snap_to_actions``, within 6e-8 of them),
+        #: them back from their float32 action (``params.snap_to_actions``, within 3e-7 of them),
         #: so that an agent playing ``params_to_action(baseline_gains)`` runs the baseline's
         #: arithmetic exactly (a reward of 0)
         self.baseline_gains = snap_to_actions(default_params(self.task, baseline), baseline,

@@ -64,7 +64,7 @@ class FlexureStageEnv(gym.Env):
     ``env.unwrapped.action_to_gains(a)`` and ``env.unwrapped.gains_to_action(g)`` (which raises
     ``ValueError`` for gains the box cannot hold); the baseline's gain set is
     ``env.unwrapped.baseline_gains``, the task's default ``ilc`` gains as the action map gives
-    them back from their float32 action (within 6e-8 of them), so that playing
+    them back from their float32 action (within 3e-7 relative of them), so that playing
     ``gains_to_action(baseline_gains)`` gives a reward of exactly 0 in every PD-type scheme.
     Actions outside [-1, 1] are clipped (``info["action_clipped"]``); NaN or inf raise
     ``ValueError``.
