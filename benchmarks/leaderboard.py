@@ -166,11 +166,7 @@ def run_cell(task: str, method: str, seed: int, tuned: dict | None = None,
             """(metrics of one run, its final contour max, noise floor) on one plant."""
             if policy is not None:
                 ro = rollout(policy, t, [seed], k, truth=truth)
-                div = np.zeros((k + 1, 1), dtype=bool)
-                div[-1] = ro.diverged
-                met = {"contour_rms_um": ro.rms_um, "tracking_rms_um": ro.tracking_um,
-                       "diverged": div}
-                return met, ro.max_um[-1, 0], ro.noise_floor_um
+                return ro.metrics(), ro.max_um[-1, 0], ro.noise_floor_um
             tt = t if truth is None else t.with_overrides(truth=truth)
             h = learning_run(tt, scheme, gains, k, [seed])
             return h.metrics, h.final()["contour_max_um"][0], h.noise_floor_um

@@ -284,7 +284,6 @@ _LO = np.array([lo for _, lo, _ in ACTION_SCALES])
 _IS_LOG1P = np.array([kind == "log1p" for kind, _, _ in ACTION_SCALES])
 _RATE = np.array([np.log1p(hi / lo) if kind == "log1p" else np.log(hi / lo)
                   for kind, lo, hi in ACTION_SCALES])
-_KI_KNEE, _KI_RATE = KI_SCALE[1], np.log1p(KI_SCALE[2] / KI_SCALE[1])
 
 
 #: the gain columns that are multiples of the feedback's kp (``kp_feedback``)
@@ -305,7 +304,7 @@ def actions_to_array(actions: np.ndarray, ki_feedback: float = 0.0,
     out[:, :d] = _LO[:d] * np.where(_IS_LOG1P[:d], np.expm1(x), np.exp(x))
     if kp_feedback != 1.0:
         out[:, :d][:, _PD[:d]] *= kp_feedback
-    out[:, KI_X] = ki_feedback * (_KI_KNEE * np.expm1(0.5 * (a[:, d] + 1.0) * _KI_RATE))
+    out[:, KI_X] = ki_feedback * scale_value(*KI_SCALE, a[:, d])
     out[:, KI_Y] = out[:, KI_X]
     return out
 

@@ -44,7 +44,6 @@ from ..gains import GainSet, NormOptimalWeights
 from ..params import (
     ALPHA,
     KP_EPS,
-    NORM_OPTIMAL,
     action_dim,
     actions_to_rows,
     cap_cutoffs,
@@ -221,25 +220,23 @@ class EnvBatch:
         return actions_to_rows(actions, self.scheme, self.ki_feedback, self.q_order,
                                self.kp_feedback)
 
+    def row_to_params(self, row: np.ndarray) -> GainSet | NormOptimalWeights:
+        """The parameters a row of ``rows`` applies (the Q cutoff capped as ``step`` caps it)."""
+        return row_to_params(cap_cutoffs(row[None].copy(), self.scheme, self.sim.fs_hz)[0],
+                             self.scheme, self.q_order)
+
     def action_to_params(self, action: np.ndarray) -> GainSet | NormOptimalWeights:
-        """The parameters one clipped action ``(d,)`` applies (the Q cutoff capped as ``step``
-        caps it)."""
-        row = cap_cutoffs(self.rows(np.asarray(action, dtype=float)[None]), self.scheme,
-                          self.sim.fs_hz)[0]
-        return row_to_params(row, self.scheme, self.q_order)
+        """The parameters one clipped action ``(d,)`` applies."""
+        return self.row_to_params(self.rows(np.asarray(action, dtype=float)[None])[0])
 
     def params_to_action(self, p: GainSet | NormOptimalWeights) -> np.ndarray:
         """The float32 action ``(d,)`` of parameters ``p`` (``params.params_to_action``): raises
         ``ValueError`` if ``p`` is off the action box or its Q order is not the law's."""
+        a = params_to_action(p, self.scheme, self.ki_feedback, self.kp_feedback)
         if p.q_order != self.q_order:
             raise ValueError(f"q_order {p.q_order} is not the law's: {self.scheme!r} on "
                              f"{self.task.name!r} fixes Q's order at {self.q_order}")
-        if (self.scheme in NORM_OPTIMAL) != isinstance(p, NormOptimalWeights):
-            raise ValueError(f"scheme {self.scheme!r} takes "
-                             f"{'weights' if self.scheme in NORM_OPTIMAL else 'a GainSet'}, "
-                             f"got {type(p).__name__}")
-        return params_to_action(p, self.scheme, self.ki_feedback,
-                                self.kp_feedback).astype(np.float32)
+        return a.astype(np.float32)
 
     # --- runs ----------------------------------------------------------------------------------
     def start(self, idx: np.ndarray, seeds: np.ndarray) -> StepResult:

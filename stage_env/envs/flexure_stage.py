@@ -255,8 +255,8 @@ class FlexureStageEnv(gym.Env):
             raise RuntimeError("call reset() before step()")
         a, clipped = check_actions(action, 1, self.action_space.shape[0])
         g = self.engine.rows(a)
+        self._last_gains = self.engine.row_to_params(g[0])
         res = self.engine.step(self._idx, a, g)
-        self._last_gains = self.engine.action_to_params(a[0])
         return res, bool(clipped[0])
 
     def _info(self, res: StepResult, action_clipped: bool) -> dict[str, Any]:

@@ -38,9 +38,7 @@ def evaluate_policy(directory: str | Path, task: str | None = None, seeds=EVAL_S
     ro = rollout(pol, t, seeds, iterations, truth=truth)
     reward = np.log(ro.baseline_rms_um[1:] / ro.rms_um[1:])
     k = int(ro.rms_um.shape[0] - 1)
-    div = np.zeros(ro.rms_um.shape, dtype=bool)
-    div[-1] = ro.diverged
-    met = {"contour_rms_um": ro.rms_um, "tracking_rms_um": ro.tracking_um, "diverged": div}
+    met = ro.metrics()
     doc: dict[str, Any] = {
         "task": t.name,
         "scheme": pol.scheme,
@@ -93,10 +91,7 @@ def judge_policy(directory: str | Path, task: str | None = None, seeds=EVAL_SEED
     t = load_task(task or pol.manifest["task"])
     k = t.score.horizon if iterations is None else iterations
     ro = rollout(pol, t, seeds, k, truth=truth)
-    div = np.zeros(ro.rms_um.shape, dtype=bool)
-    div[-1] = ro.diverged
-    j = judge({"contour_rms_um": ro.rms_um, "tracking_rms_um": ro.tracking_um, "diverged": div},
-              t.score, ro.noise_floor_um)
+    j = judge(ro.metrics(), t.score, ro.noise_floor_um)
     h = learning_run(t.with_overrides(truth=truth) if truth else t, pol.scheme, iterations=k,
                      seeds=list(ro.seeds))
     jd = judge(h.metrics, t.score, ro.noise_floor_um)

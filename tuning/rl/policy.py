@@ -189,6 +189,13 @@ class Rollout:
     map_fraction: np.ndarray | None = None
     shielded: np.ndarray | None = None
 
+    def metrics(self) -> dict[str, np.ndarray]:
+        """The run's history in the keys of ``RunHistory.metrics`` (``contour_rms_um``,
+        ``tracking_rms_um``, ``diverged`` marked at the last trial), for ``stage_env.score.judge``."""
+        div = np.zeros(self.rms_um.shape, dtype=bool)
+        div[-1] = self.diverged
+        return {"contour_rms_um": self.rms_um, "tracking_rms_um": self.tracking_um, "diverged": div}
+
     def schedule(self, run: int, scheme: str, q_order: int) -> list[GainSet | NormOptimalWeights]:
         return [row_to_params(g, scheme, q_order) for g in self.gains[:, run]]
 

@@ -6,10 +6,11 @@ Two layers, both anchored at the action of the task's default gains (which meet 
 
 - ``RobustActionMap``: actions safe by construction. The action box is mapped radially onto the
   robust set: an action a fraction f of the way from the defaults' action to the box's edge in
-  its direction is applied f of the way to the robust set's edge in that direction (found by
-  bisection, ``BISECTIONS``; the point applied is one the condition was evaluated at). Every
-  action is inside, the map is the identity in directions where the set reaches the box's
-  edge, and the agent learns in the set's own coordinates instead of being overruled.
+  its direction is applied f of the way to the robust set's first edge in that direction
+  (found by a scan and bisection on a quick grid of the condition, ``SCAN``, ``BISECTIONS``;
+  the point applied is checked on the whole grid). Every action is inside, the map is the
+  identity in directions where the set reaches the box's edge, and the agent learns in the
+  set's own coordinates instead of being overruled.
 - ``Shield``: the check behind it. An action whose gains break the condition is moved toward
   the defaults' action to the first of ``STEPS`` that meets it; behind the map it changes
   nothing (its count is reported as the fraction of the policy's actions it moved).
@@ -89,11 +90,16 @@ class Shield:
             raise ValueError(f"task {task.name!r}: the default gains of {scheme!r} {why}, so "
                              "they cannot anchor the shield")
 
+    def rows(self, actions: np.ndarray) -> np.ndarray:
+        """The parameter rows of actions ``(R, d)`` as the environments apply them (the task's
+        feedback gains, the law's Q order, the cutoffs capped)."""
+        return cap_cutoffs(actions_to_rows(actions, self.scheme, self.ki_feedback, self.q_order,
+                                           self.kp_feedback), self.scheme, self.model.fs_hz)
+
     def peaks(self, actions: np.ndarray) -> np.ndarray:
         """The condition's peak of each action's gains, shape ``(R,)`` (norm-optimal weights:
         ``robust_peak``, or inf where a frequency grows, ``robust_peak_all`` above 1)."""
-        rows = cap_cutoffs(actions_to_rows(actions, self.scheme, self.ki_feedback, self.q_order,
-                                           self.kp_feedback), self.scheme, self.model.fs_hz)
+        rows = self.rows(actions)
         if self.condition is not None:
             return self.condition.peaks(rows, self.scheme, self.q_order)
         return np.array([norm_optimal_peak(norm_optimal_peaks(
@@ -104,9 +110,8 @@ class Shield:
         compiled ``RobustCondition.peaks_until``, which decides as ``peaks`` does)."""
         if self.condition is None:
             return self.peaks(actions) <= self.limit
-        rows = cap_cutoffs(actions_to_rows(actions, self.scheme, self.ki_feedback, self.q_order,
-                                           self.kp_feedback), self.scheme, self.model.fs_hz)
-        return self.condition.peaks_until(rows, self.scheme, self.q_order, self.limit) <= self.limit
+        return self.condition.peaks_until(self.rows(actions), self.scheme, self.q_order,
+                                          self.limit) <= self.limit
 
     def __call__(self, actions: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """Shielded actions ``(R, d)`` and the fraction of the way to each agent's action kept
@@ -156,9 +161,7 @@ class RobustActionMap:
         sh = self.shield
         if not quick or self.quick is None:
             return sh.meets(points)
-        rows = cap_cutoffs(actions_to_rows(points, sh.scheme, sh.ki_feedback, sh.q_order,
-                                           sh.kp_feedback), sh.scheme, sh.model.fs_hz)
-        return self.quick.peaks_until(rows, sh.scheme, sh.q_order, sh.limit) <= sh.limit
+        return self.quick.peaks_until(sh.rows(points), sh.scheme, sh.q_order, sh.limit) <= sh.limit
 
     def _edge(self, u: np.ndarray, top: np.ndarray, quick: bool) -> np.ndarray:
         """The robust set's first edge along each ray ``base + t u``, ``t`` in ``[0, top]``:

@@ -469,10 +469,7 @@ class _Evaluator:
         horizon = task.score.horizon
         pol = _policy_of(model, self.scheme, horizon, self.base.observation_space.shape[0])
         ro = rollout(pol, task, [TUNING_SEED_BASE + self.seed], horizon, truth=truth)
-        div = np.zeros(ro.rms_um.shape, dtype=bool)
-        div[-1] = ro.diverged
-        j = judge({"contour_rms_um": ro.rms_um, "tracking_rms_um": ro.tracking_um,
-                   "diverged": div}, task.score, ro.noise_floor_um)
+        j = judge(ro.metrics(), task.score, ro.noise_floor_um)
         return {"score_um": j.get("score_um"), "holds": bool(j.get("holds")),
                 "mapped": float(ro.mapped.mean()), "shielded": float(ro.shielded.mean())}
 
