@@ -28,7 +28,7 @@ import numba
 import numpy as np
 
 from .contour import circle_kernel, circle_lanes_kernel, polyline_kernel, square_kernel
-from .lanes import column8, fetch_add, load8, select_ge8, splat8, store_column8
+from .lanes import fetch_add, load8, load8_at, select_ge8, splat8, store8_at, store_column8
 from .metrics import (
     DIVERGENCE_LIMIT_UM,
     DIVERGENCE_LIMIT_V,
@@ -37,7 +37,7 @@ from .metrics import (
     trial_metrics_kernel,
 )
 from .params import Q_CUTOFF_HZ
-from .qfilter import biquad, butter_rows, extend, filtfilt_row, pad_length, quartic, tail_length
+from .qfilter import biquad, butter_rows, filtfilt_row, pad_length, quartic, tail_length, tail_point
 from .records import TrialIO
 from .schemes import update_row
 from .seeding import HAVE_PCG64_KERNEL, pcg64_standard_normal
@@ -50,9 +50,11 @@ PATH_SQUARE = 1
 PATH_POLYLINE = 2
 #: Batches of at least this many runs are spread over threads.
 PARALLEL_MIN_RUNS = 4
-#: The 8-lane Q filter runs all 16 rows of a group, real or not, at the cost of about 5-6 rows
-#: one by one (n = 500, a periodic tail: 123 us against 23 us a row for order 4, 90 against 15
-#: for order 2): a group with fewer trials than this filters its rows one by one.
+#: The 8-lane Q filter runs all 16 rows of a group, real or not, at the cost of about 4 rows
+#: one by one (n = 500, the periodic tail of an 800 Hz Q: 24 us against 5.8 us a row for order
+#: 4, 17 against 4.8 for order 2, each the mean of 2,000 calls in a compiled loop on the
+#: 2-core VM of benchmarks/README): a group with fewer trials than this (2 rows each) filters
+#: its rows one by one.
 LANE_Q_MIN_TRIALS = 3
 
 _inline = numba.njit(cache=True, nogil=True, inline="always")
@@ -77,28 +79,54 @@ def _lane_pair_loop(four, filters, sa, sb, za, zb):
 _lane_pair = _inline(_lane_pair_loop)
 
 
+def _extend16(x, left, right, period, ext):
+    """``qfilter.extend`` of the 16 rows of ``x (16, N)`` into the columns of ``ext (left + N +
+    right, 16)``, sample by sample (row ``r`` of the extension is column ``r``): the same
+    arithmetic, the periodic tail's interpolation nodes and weights (``qfilter.tail_point``)
+    found once for all rows."""
+    n = x.shape[1]
+    for k in range(left):
+        for r in range(16):
+            ext[k, r] = x[r, left - k]
+    for k in range(n):
+        for r in range(16):
+            ext[left + k, r] = x[r, k]
+    if period > 0.0:
+        for k in range(right):
+            i, w0, w1, w2, w3 = tail_point(n, k, period)
+            for r in range(16):
+                ext[left + n + k, r] = (w0 * x[r, i] + w1 * x[r, i + 1] + w2 * x[r, i + 2]
+                                        + w3 * x[r, i + 3])
+    else:
+        for k in range(right):
+            for r in range(16):
+                ext[left + n + k, r] = x[r, n - 2 - k]
+
+
 def _filtfilt16(coef, order, left, tails, period, x, ext, out):
     """``qfilter.filtfilt_row`` of the 16 rows of ``x (16, N)`` for filters of ``order`` 2 or 4,
     row ``i`` with ``coef[:, i]`` = (b0 ... b_order, a1 ... a_order, zi0 ... zi_order-1) and the
     extension ``(left, tails[i], period)``: the rows as two vectors of 8 lanes, each lane with
     the arithmetic of ``filtfilt_row`` in its order (``qfilter.biquad``, ``qfilter.quartic``),
-    so the same numbers bit for bit (``ext``: scratch (16, N + left + max(tails))). Every row
-    is extended to the longest tail (the periodic extension of a shorter one is the same
-    samples, and a mirrored end has one length for all); a lane's backward pass starts where its
-    own extension ends. Writes ``out (16, N)``: the backward pass's samples of the trial, as
-    they come."""
+    so the same numbers bit for bit. ``ext``: scratch ``(N + left + max(tails), 16)``, a sample
+    of the 16 extended rows a row of it, so that each step loads and stores two contiguous lane
+    vectors. Every row is extended to the longest tail (the periodic extension of a shorter one
+    is the same samples, and a mirrored end has one length for all); a lane's backward pass
+    starts where its own extension ends, and below the earliest such start no lane restarts.
+    Writes ``out (16, N)``: the backward pass's samples of the trial, as they come."""
     n = x.shape[1]
     longest = 0
+    first = 1 << 62
     for r in range(16):
-        if tails[r] > longest:
-            longest = tails[r]
+        longest = max(longest, tails[r])
+        first = min(first, tails[r])
     ln = n + left + longest
+    first_start = left + n + first - 1  # the earliest lane start of the backward pass
     starts = np.empty(16)
     for r in range(16):
-        extend(x[r], (left, longest, period), ext[r])
         starts[r] = float(left + n + tails[r] - 1)
+    _extend16(x, left, longest, period, ext)
     four = order == 4
-    ea, eb = ext[0:8], ext[8:16]
     lo, hi = coef[:, 0:8], coef[:, 8:16]
     m = order
     # per lane vector (rows 0-7: a, 8-15: b) the numerator (m + 1), a1 ... am and zi (m); order
@@ -118,31 +146,39 @@ def _filtfilt16(coef, order, left, tails, period, x, ext, out):
         ab = (ab[0], ab[1], load8(hi[m + 3]), load8(hi[m + 4]))
         ia = (ia[0], ia[1], load8(lo[2 * m + 3]), load8(lo[2 * m + 4]))
         ib = (ib[0], ib[1], load8(hi[2 * m + 3]), load8(hi[2 * m + 4]))
-    sa = column8(ea, 0)
-    sb = column8(eb, 0)
+    filters = (ba, aa, bb, ab)
+    sa = load8_at(ext[0], 0)
+    sb = load8_at(ext[0], 8)
     za = (ia[0] * sa, ia[1] * sa, ia[2] * sa, ia[3] * sa)
     zb = (ib[0] * sb, ib[1] * sb, ib[2] * sb, ib[3] * sb)
     for k in range(ln):  # forward over the extended rows, in place
-        sa = column8(ea, k)
-        sb = column8(eb, k)
-        ya, yb, za, zb = _lane_pair(four, (ba, aa, bb, ab), sa, sb, za, zb)
-        store_column8(ea, k, ya)
-        store_column8(eb, k, yb)
+        e = ext[k]
+        ya, yb, za, zb = _lane_pair(four, filters, load8_at(e, 0), load8_at(e, 8), za, zb)
+        store8_at(e, 0, ya)
+        store8_at(e, 8, yb)
     oa, ob = out[0:8], out[8:16]
     st_a, st_b = load8(starts[0:8]), load8(starts[8:16])
-    for j in range(ln):  # backward: each lane (re)starts from zi * x until its own start
-        k = ln - 1 - j
-        kv = splat8(float(k))
-        sa = column8(ea, k)
-        sb = column8(eb, k)
+    for k in range(ln - 1, first_start - 1, -1):  # backward: each lane (re)starts from zi * x
+        kv = splat8(float(k))                      # until its own start
+        e = ext[k]
+        sa = load8_at(e, 0)
+        sb = load8_at(e, 8)
         za = (select_ge8(kv, st_a, ia[0] * sa, za[0]), select_ge8(kv, st_a, ia[1] * sa, za[1]),
               select_ge8(kv, st_a, ia[2] * sa, za[2]), select_ge8(kv, st_a, ia[3] * sa, za[3]))
         zb = (select_ge8(kv, st_b, ib[0] * sb, zb[0]), select_ge8(kv, st_b, ib[1] * sb, zb[1]),
               select_ge8(kv, st_b, ib[2] * sb, zb[2]), select_ge8(kv, st_b, ib[3] * sb, zb[3]))
-        ya, yb, za, zb = _lane_pair(four, (ba, aa, bb, ab), sa, sb, za, zb)
+        ya, yb, za, zb = _lane_pair(four, filters, sa, sb, za, zb)
         if left <= k < left + n:
             store_column8(oa, k - left, ya)
             store_column8(ob, k - left, yb)
+    for k in range(first_start - 1, left + n - 1, -1):  # the rest of the tail: every lane running
+        e = ext[k]
+        ya, yb, za, zb = _lane_pair(four, filters, load8_at(e, 0), load8_at(e, 8), za, zb)
+    for k in range(min(first_start, left + n) - 1, left - 1, -1):  # the trial (the pad before
+        e = ext[k]
+        ya, yb, za, zb = _lane_pair(four, filters, load8_at(e, 0), load8_at(e, 8), za, zb)
+        store_column8(oa, k - left, ya)  # it is no output)
+        store_column8(ob, k - left, yb)
 
 
 def _run_inputs(j, laws, noise, state, batch, v, q, nz, dz):
@@ -205,7 +241,7 @@ def _group_q(laws, j0, m, tp, q, v, uff, lanes):
         for c in range(16):
             if rows_tail[c] > longest:
                 longest = rows_tail[c]
-        ext = np.empty((16, n + left + longest))
+        ext = np.empty((n + left + longest, 16))
         _filtfilt16_c(coef, order, left, rows_tail, period, v.reshape(16, n), ext, uff.reshape(16, n))
         return
     base_ends = (int(laws.base_qends[0]), int(laws.base_qends[1]), laws.base_qends[2])
@@ -421,6 +457,7 @@ def _fused_parallel_loop(nthreads, plant, path, laws, noise, state, batch, out, 
     _settle_c(batch, out, flags, state, held)
 
 
+_extend16 = _inline(_extend16)
 _filtfilt16_c = _compiled(_filtfilt16)
 run_inputs_kernel = _compiled(_run_inputs)
 group_q_kernel = _compiled(_group_q)

@@ -197,16 +197,17 @@ def _next_double(s_hi, s_lo, i_hi, i_lo):
 
 def _standard_normal(s_hi, s_lo, i_hi, i_lo):
     """NumPy's ``random_standard_normal`` (ziggurat) on PCG64 state words; returns the number
-    and the new state words (statement for statement Numba's port of NumPy's C function)."""
+    and the new state words (statement for statement Numba's port of NumPy's C function, the
+    sign applied by a product instead of a branch)."""
     while True:
         r, s_hi, s_lo = _next64(s_hi, s_lo, i_hi, i_lo)
         idx = r & _UFF
         r >>= _U8
         sign = r & _U1
         rabs = (r >> _U1) & _MASK52
-        x = rabs * _WI[idx]
-        if sign == _U1:
-            x = -x
+        # -x where the sign bit is set, as a product with -1.0 (exact) instead of a branch
+        # that fails half the time: the same numbers at half the cost
+        x = rabs * _WI[idx] * (1.0 - 2.0 * float(sign))
         if rabs < _KI[idx]:
             return x, s_hi, s_lo
         if idx == _U0:

@@ -508,7 +508,7 @@ def test_vector_lane_q_filter_and_worst_values_equal_the_scalar_ones_bit_for_bit
                 coef[:, 4 * run + row] = (*b, *a[1:], *zi)
         out = np.empty((16, n))
         per = 0.0 if ends_kind == "mirrored" else period
-        _filtfilt16_c(coef, order, p, tails, per, x, np.empty((16, n + p + tails.max())), out)
+        _filtfilt16_c(coef, order, p, tails, per, x, np.empty((n + p + tails.max(), 16)), out)
         for row, (b, a, zi, ends) in enumerate(filters):
             ref = np.empty(n)
             _filtfilt_row_c(b, a, zi, ends, x[row].copy(), np.empty(n + p + ends[1]),

@@ -129,7 +129,9 @@ class FlexureStageVectorEnv(VectorEnv):
         # SAME_STEP autoreset of the finished episodes
         if restart.any():
             res = self._start(np.flatnonzero(restart))
-        infos = self._infos(res, np.zeros(self.num_envs, dtype=bool))
+            infos = self._infos(res, np.zeros(self.num_envs, dtype=bool))
+        else:  # the next episodes start from this step's result: its info, with no clipping
+            infos = dict(step_info, action_clipped=np.zeros(self.num_envs, dtype=bool))
         infos["_gains"] = ~restart
         infos["new_run"] = restart.copy()
         infos["_new_run"] = done.copy()
