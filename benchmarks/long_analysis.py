@@ -8,7 +8,7 @@
   norm 1e-15 ||M|| (dense, at 1000 and 2000 samples per axis): the conditioning that limits any
   double-precision eigenvalue method;
 - with ``--random-gains K``, compares the matrix-free radius with the dense one on K random gain
-  sets (uniform gain actions of ``FlexureStage-v4``, ki 0, schemes ``ilc`` and ``ilc+ccilc``, 600 samples
+  sets (uniform gain actions of ``FlexureStage-v5``, ki 0, schemes ``ilc`` and ``ilc+ccilc``, 600 samples
   per axis); where the two fall on different sides of 1 it also prints the growth per iteration
   of ``M^k v`` (the iterated filters, from a random start), which is what the learning does in
   floating point.

@@ -8,7 +8,7 @@ table:
 2. learning iterations with 64 runs per call, per run-iteration, against 64 single-run calls;
    the engine behind the environments (agent and ILC baseline trial per run), 1 and 64 runs:
    the fused compiled step against the plain references by separate batch calls;
-3. ``FlexureStage-v4`` on ``circle-200hz``: steps per second of the single environment (ILC
+3. ``FlexureStage-v5`` on ``circle-200hz``: steps per second of the single environment (ILC
    baseline included), and learning iterations per second of the native vector environment with
    64 runs (each timing one whole 30-step run, its restart of all 64 runs included), against 64
    single environments stepped one after the other;
@@ -81,7 +81,7 @@ def env_times(repeats: int) -> tuple[float, float, float]:
 
     import stage_env  # noqa: F401
 
-    env = gym.make("stage_env/FlexureStage-v4").unwrapped
+    env = gym.make("stage_env/FlexureStage-v5").unwrapped
     env.reset(seed=0)
     a = env.gains_to_action(env.baseline_gains)
 
@@ -90,14 +90,14 @@ def env_times(repeats: int) -> tuple[float, float, float]:
         env.reset()
 
     t_single = _median_time(single, repeats, 200)
-    venv = gym.make_vec("stage_env/FlexureStage-v4", num_envs=64,
+    venv = gym.make_vec("stage_env/FlexureStage-v5", num_envs=64,
                         vectorization_mode="vector_entry_point")
     venv.reset(seed=0)
     acts = np.tile(a, (64, 1))
     # each timing spans one whole run of 30 steps (iterations_per_run), so every sample holds
     # exactly one restart of the 64 runs (new noise streams and their PI-only first trial)
     t_vec = _median_time(lambda: venv.step(acts), repeats, venv.unwrapped.iterations_per_run)
-    envs = [gym.make("stage_env/FlexureStage-v4").unwrapped for _ in range(64)]
+    envs = [gym.make("stage_env/FlexureStage-v5").unwrapped for _ in range(64)]
     for i, e in enumerate(envs):
         e.reset(seed=i)
 
@@ -239,9 +239,9 @@ def main(argv=None) -> None:
                      f"{ref * 1e3:.3f} ms (plain references)", f"{ref / fused:.1f}x",
                      f"{runs / fused:,.0f} agent iterations/s"))
     t_single, t_vec, t_loop = env_times(r)
-    rows.append(("FlexureStage-v4, circle-200hz, 1 env: step + reset (baseline included)",
+    rows.append(("FlexureStage-v5, circle-200hz, 1 env: step + reset (baseline included)",
                  f"{t_single * 1e3:.3f} ms", "", "", f"{1 / t_single:,.0f} steps/s"))
-    rows.append(("FlexureStage-v4 native vector env, 64 runs: one step (mean over a 30-step run, "
+    rows.append(("FlexureStage-v5 native vector env, 64 runs: one step (mean over a 30-step run, "
                  "its restart included)",
                  f"{t_vec * 1e3:.2f} ms", f"{t_loop * 1e3:.2f} ms (64 single envs)",
                  f"{t_loop / t_vec:.1f}x", f"{64 / t_vec:,.0f} learning iterations/s"))

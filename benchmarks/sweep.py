@@ -387,14 +387,14 @@ def _check(spec, rows, folder: Path, rec: dict, tune: bool, schemes, iterations:
             a = analyze(task, scheme, g)
             _finite(f"analyze {scheme}", [a["rho"], a["norm2"]], failures)
     # the environment: a few steps of the single env and of the native vector env
-    env = gym.make("FlexureStage-v4", task=task, iterations_per_run=3)
+    env = gym.make("FlexureStage-v5", task=task, iterations_per_run=3)
     obs, _ = env.reset(seed=0)
     _finite("env reset", obs, failures)
     for _ in range(3):
         obs, reward, *_ = env.step(env.action_space.sample())
         _finite("env step", [*obs, reward], failures)
     env.close()
-    vec = gym.make_vec("FlexureStage-v4", num_envs=2, vectorization_mode="vector_entry_point",
+    vec = gym.make_vec("FlexureStage-v5", num_envs=2, vectorization_mode="vector_entry_point",
                        task=task, iterations_per_run=3)
     obs, _ = vec.reset(seed=0)
     for _ in range(2):
@@ -432,7 +432,7 @@ def _check_actions(task, failures: list[str]) -> None:
     from stage_env.design import default_params, learns
 
     for scheme in ("ilc", "ilc+ccilc", "ilc+nlccilc"):
-        env = gym.make("FlexureStage-v4", task=task, scheme=scheme, iterations_per_run=3)
+        env = gym.make("FlexureStage-v5", task=task, scheme=scheme, iterations_per_run=3)
         u = env.unwrapped
         try:
             a = u.gains_to_action(u.baseline_gains)

@@ -1,7 +1,7 @@
 """The native vector environment's speed, quiet and beside another multi-threaded process.
 
 ``python -m benchmarks.vec_load [--repeats 5] [--seconds 20]`` measures learning iterations
-per second of ``gym.make_vec("stage_env/FlexureStage-v4", num_envs=64,
+per second of ``gym.make_vec("stage_env/FlexureStage-v5", num_envs=64,
 vectorization_mode="vector_entry_point")`` on ``circle-200hz`` (zero actions, 200-step blocks
 after a warm-up, the median of ``--repeats`` blocks), each case in a fresh process with
 ``NUMBA_NUM_THREADS`` 2 (every core of this machine) or 1, first alone, then beside a load: a
@@ -28,7 +28,7 @@ import numpy as np
 import stage_env  # noqa: F401
 
 repeats, steps = int(sys.argv[1]), int(sys.argv[2])
-venv = gym.make_vec("stage_env/FlexureStage-v4", num_envs=64, vectorization_mode="vector_entry_point")
+venv = gym.make_vec("stage_env/FlexureStage-v5", num_envs=64, vectorization_mode="vector_entry_point")
 venv.reset(seed=0)
 a = np.zeros(venv.action_space.shape, dtype=np.float32)
 for _ in range(60):  # warm-up: compiled kernels, caches

@@ -1,9 +1,9 @@
 """stage_env: a two-axis piezo flexure stage with ILC / CCILC, its lifted analysis, and Gymnasium
 environments.
 
-Importing the package registers the environments ``stage_env/FlexureStage-v4`` and
-``stage_env/FlexureStageRun-v4`` (and the aliases ``FlexureStage-v4``, ``FlexureStageRun-v4``
-used by ``gymnasium.make("stage_env:FlexureStage-v4")``). The environment modules themselves are
+Importing the package registers the environments ``stage_env/FlexureStage-v5`` and
+``stage_env/FlexureStageRun-v5`` (and the aliases ``FlexureStage-v5``, ``FlexureStageRun-v5``
+used by ``gymnasium.make("stage_env:FlexureStage-v5")``). The environment modules themselves are
 imported only when an environment is made.
 """
 
@@ -16,8 +16,8 @@ def _register() -> None:
     from gymnasium.envs.registration import register, registry
 
     envs = {
-        "FlexureStage-v4": ("FlexureStageEnv", "FlexureStageVectorEnv"),
-        "FlexureStageRun-v4": ("FlexureStageRunEnv", "FlexureStageRunVectorEnv"),
+        "FlexureStage-v5": ("FlexureStageEnv", "FlexureStageVectorEnv"),
+        "FlexureStageRun-v5": ("FlexureStageRunEnv", "FlexureStageRunVectorEnv"),
     }
     for name, (cls, vec) in envs.items():
         for env_id in (f"stage_env/{name}", name):

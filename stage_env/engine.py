@@ -50,7 +50,7 @@ from .fused import (
     settle,
 )
 from .gains import GainSet, NormOptimalWeights
-from .metrics import band_tables, metrics_rows
+from .metrics import band_tables, metrics_rows, update_rms_kernel
 from .noilc import nominal_processes, norm_optimal_update
 from .params import GAIN_ROW, NORM_OPTIMAL, Q_CUTOFF_HZ, SCHEME_CODES, array_to_gains, check_scheme, gain_row
 from .qfilter import check_cutoffs, q_filter
@@ -321,6 +321,8 @@ class LearningEngine:
         ce = contour_error(sim.path, meas, fast=sim.fast)
         eps_w = contour_error(sim.path, y[..., lo:hi], fast=sim.fast).eps
         metrics_rows(self.path, y, meas, volt, np.ascontiguousarray(eps_w), ce.eps, out)
+        for j, r in enumerate(idx.tolist()):
+            out.update_rms_v[j], out.learned_rms_v[j] = update_rms_kernel(uff[j], st.u[r])
         st.u[idx] = uff[:k]
         e = sim.reference - meas
         if self.contour == "linear":

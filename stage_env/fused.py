@@ -10,7 +10,8 @@ noise and disturbance drawn from the run's own PCG64 state words
 (``seeding.pcg64_standard_normal``: NumPy's numbers; agent and baseline share them), the
 trials (``trial._trial_loop``), the exact contour error of the agent's measured positions
 (the next update reads it) and of the true positions over the window, the window metrics
-(``_trial_metrics``) and the measured contour error's band RMS (``_band_rms``).
+(``_trial_metrics``), the measured contour error's band RMS (``_band_rms``) and the size of the
+update (``_update_rms``).
 
 The runs go in groups of one block of ``trial.LANE_TRIALS`` (8) trials: 4 runs with their
 baselines, or 8 runs. Threads claim groups one at a time from both ends of the batch
@@ -35,6 +36,7 @@ from .metrics import (
     band_rms_kernel,
     measured_metrics_kernel,
     trial_metrics_kernel,
+    update_rms_kernel,
 )
 from .params import Q_CUTOFF_HZ
 from .qfilter import biquad, butter_rows, filtfilt_row, pad_length, quartic, tail_length, tail_point
@@ -305,6 +307,7 @@ def _run_outputs(j, path, laws, state, batch, io, nz, out):
     measured_metrics_kernel(ref, meas[0], eps_m[0], io.u[0], lo, hi, j, out)
     if path.bins.shape[1] > 0:
         band_rms_kernel(eps_m[0, lo:hi], path.dft, path.bins, out.band_rms_um[j])
+    out.update_rms_v[j], out.learned_rms_v[j] = update_rms_kernel(io.uff[0], state.u[r])
     for a in range(2):
         for s in range(n):
             state.u[r, a, s] = io.uff[0, a, s]
@@ -373,6 +376,8 @@ def _copy_run(src, i, dst, o):
     dst.input_rms_v[o] = src.input_rms_v[i]
     dst.input_peak_v[o] = src.input_peak_v[i]
     dst.band_rms_um[o] = src.band_rms_um[i]
+    dst.update_rms_v[o] = src.update_rms_v[i]
+    dst.learned_rms_v[o] = src.learned_rms_v[i]
 
 
 def _fused_group(gi, plant, path, laws, noise, state, batch, out):

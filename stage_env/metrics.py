@@ -111,6 +111,24 @@ def _measured_metrics(ref, meas, eps_m, volt, lo, hi, j, out):
         out.input_peak_v[j, a] = METRIC_CAP if bu else min(pu, METRIC_CAP)
 
 
+def _update_rms(new, old):
+    """``(RMS of new - old, RMS of new)`` over all samples of ``new, old (2, N)`` [V]: the size
+    of a learning update's change of the learned input and of the input it gave, each capped at
+    ``METRIC_CAP`` (a non-finite sample gives the cap)."""
+    sd = 0.0
+    sn = 0.0
+    bad = False
+    m = new.shape[0] * new.shape[1]
+    for a in range(new.shape[0]):
+        for t in range(new.shape[1]):
+            v = new[a, t]
+            d = v - old[a, t]
+            bad = bad or not np.isfinite(d)
+            sd += d * d
+            sn += v * v
+    return _rms_c(sd, m, bad), _rms_c(sn, m, bad)
+
+
 def _band_rms(x, dft, bins, out):
     """The RMS of ``x`` (the window, ``n`` samples) in each band (``out (nbands,)``) from a
     direct DFT of the bins the bands hold (``bins (2, nbins)``: bin k, its band), folded: the
@@ -156,6 +174,7 @@ _rms_max_c = _inline(_rms_max)
 trial_metrics_kernel = _inline(_trial_metrics)
 measured_metrics_kernel = _inline(_measured_metrics)
 band_rms_kernel = _compiled(_band_rms)
+update_rms_kernel = _compiled(_update_rms)
 
 
 def _metrics_rows(path, y, meas, volt, eps_w, eps_m, out):

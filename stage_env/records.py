@@ -211,7 +211,10 @@ class Outputs(NamedTuple):
     contour_max_measured_um (k,)``: the measured contour RMS and max;
     ``tracking_rms_measured_um (k, 2)``: measured tracking RMS; ``input_rms_v, input_peak_v
     (k, 2)``: the voltage's RMS and peak; ``band_rms_um (k, nbands)``: the measured contour
-    error's RMS per band.
+    error's RMS per band; ``update_rms_v, learned_rms_v (k,)``: the RMS over both axes and the
+    whole trial of the last learning update's change of the learned input (``u_(k+1) - u_k``,
+    after Q) and of the learned input it gave (``u_(k+1)``) [V] (zeros where no engine step
+    wrote them).
     """
 
     contour_rms_um: np.ndarray
@@ -226,10 +229,12 @@ class Outputs(NamedTuple):
     input_rms_v: np.ndarray
     input_peak_v: np.ndarray
     band_rms_um: np.ndarray
+    update_rms_v: np.ndarray
+    learned_rms_v: np.ndarray
 
     @classmethod
     def empty(cls, trials: int, runs: int, nbands: int) -> Outputs:
         z = np.empty
         return cls(z(trials), z(trials), z(trials), z(trials), np.zeros(trials, dtype=np.bool_),
                    z((trials, 2)), z(runs), z(runs), z((runs, 2)), z((runs, 2)), z((runs, 2)),
-                   z((runs, nbands)))
+                   z((runs, nbands)), np.zeros(runs), np.zeros(runs))

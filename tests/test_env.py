@@ -16,7 +16,7 @@ from stage_env.design import default_params
 from stage_env.qfilter import ZeroPhaseLowpass, butter_lowpass_batch, filtfilt_rows
 from stage_env.runs import learning_run
 
-IDS = ["stage_env/FlexureStage-v4", "stage_env/FlexureStageRun-v4"]
+IDS = ["stage_env/FlexureStage-v5", "stage_env/FlexureStageRun-v5"]
 
 
 @pytest.mark.parametrize("env_id", IDS)
@@ -40,16 +40,16 @@ def test_gymnasium_and_sb3_checkers_pass_without_warnings(env_id):
 
 def test_make_by_module_prefix_without_prior_import():
     code = (
-        "import gymnasium as gym; env = gym.make('stage_env:FlexureStage-v4'); "
+        "import gymnasium as gym; env = gym.make('stage_env:FlexureStage-v5'); "
         "o, i = env.reset(seed=0); print(o.shape)"
     )
     out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=300)
     assert out.returncode == 0, out.stderr
-    assert "(22,)" in out.stdout
+    assert "(23,)" in out.stdout
 
 
 def test_one_episode_is_one_iteration_and_state_carries_over():
-    env = gym.make("stage_env/FlexureStage-v4", iterations_per_run=3)
+    env = gym.make("stage_env/FlexureStage-v5", iterations_per_run=3)
     base = env.unwrapped.baseline_gains
     obs, info = env.reset(seed=7)
     assert info["iteration"] == 0 and info["new_run"]
@@ -75,9 +75,35 @@ def test_one_episode_is_one_iteration_and_state_carries_over():
     assert info3["new_run"] and info3["iteration"] == 0
 
 
+def test_the_update_size_feature_is_the_learned_inputs_change_over_that_input():
+    """Observation 12: log10 of the RMS of the last update's change of the learned input over
+    the RMS of the input it gave (both axes, the whole trial), from the engine's learning state
+    before and after the step; 0 at the PI-only first trial and at the first update (a new
+    input), below 0 once learning settles."""
+    from stage_env.envs.batch import OBS_ITERATION, EnvBatch
+
+    R = 3
+    eng = EnvBatch("circle-200hz", "ilc+nlccilc", R, 30)
+    a = np.tile(eng.params_to_action(eng.baseline_gains.replace(kp_eps=0.5, kd_eps=2.0,
+                                                                alpha=0.5)), (R, 1))
+    res = eng.start(np.arange(R), np.arange(R) + 3)
+    np.testing.assert_array_equal(res.obs[:, OBS_ITERATION + 3], 0.0)
+    feats = []
+    for _ in range(12):
+        old = eng.core.state.u.copy()
+        res = eng.step(np.arange(R), a)
+        new = eng.core.state.u
+        ref = np.log10(np.sqrt(((new - old) ** 2).mean(axis=(1, 2)))
+                       / np.sqrt((new ** 2).mean(axis=(1, 2))))
+        np.testing.assert_allclose(res.obs[:, OBS_ITERATION + 3], ref, rtol=1e-6, atol=1e-7)  # float32
+        feats.append(res.obs[:, OBS_ITERATION + 3].copy())
+    np.testing.assert_allclose(feats[0], 0.0, atol=1e-7)  # u_0 = 0: the first update is all new
+    assert (feats[-1] < -0.5).all(), feats[-1]  # settled: updates a small part of the input
+
+
 def test_same_seed_same_numbers():
     def play(seed):
-        env = gym.make("stage_env/FlexureStage-v4", iterations_per_run=4)
+        env = gym.make("stage_env/FlexureStage-v5", iterations_per_run=4)
         rng = np.random.default_rng(0)
         obs, _ = env.reset(seed=seed)
         out = [obs]
@@ -100,7 +126,7 @@ def test_playing_the_baselines_gains_gives_a_reward_of_exactly_zero_in_every_sch
     gives the baseline's gains back exactly; a different action gives a different reward."""
     cases = [(s, "ilc") for s in ("ilc", "ilc+ccilc", "ilc+nlccilc")] + [("noilc", "noilc")]
     for scheme, baseline in cases:
-        env = gym.make("stage_env/FlexureStage-v4", scheme=scheme, task=task, baseline=baseline)
+        env = gym.make("stage_env/FlexureStage-v5", scheme=scheme, task=task, baseline=baseline)
         u = env.unwrapped
         base = u.baseline_gains
         a = u.gains_to_action(base)
@@ -126,7 +152,7 @@ def test_playing_the_baselines_gains_gives_a_reward_of_exactly_zero_in_every_sch
 def test_gains_the_action_box_cannot_hold_are_refused_by_name():
     """``gains_to_action`` names what the action cannot express instead of dropping it: ki
     differing between the axes, a gain beyond its range, another Q order than the law's."""
-    u = gym.make("stage_env/FlexureStage-v4", task="square").unwrapped
+    u = gym.make("stage_env/FlexureStage-v5", task="square").unwrapped
     g = u.baseline_gains
     with pytest.raises(ValueError, match="differs between the axes"):
         u.gains_to_action(g.replace(ki=(g.ki[0], 0.5 * g.ki[0])))
@@ -194,7 +220,7 @@ def test_compiled_action_check_clips_as_numpy_and_names_bad_values(rng):
 
 
 def test_bad_input_is_named():
-    env = gym.make("stage_env/FlexureStage-v4")
+    env = gym.make("stage_env/FlexureStage-v5")
     env.reset(seed=0)
     bad = np.zeros(10, dtype=np.float32)
     bad[3] = np.nan
@@ -207,21 +233,21 @@ def test_bad_input_is_named():
     _, r, _, _, info = env.unwrapped.step(np.full(10, 3.0))
     assert info["action_clipped"] and np.isfinite(r)
     with pytest.raises(ValueError, match="nope"):
-        gym.make("stage_env/FlexureStage-v4", task="nope")
+        gym.make("stage_env/FlexureStage-v5", task="nope")
     with pytest.raises(ValueError, match="scheme"):
-        gym.make("stage_env/FlexureStage-v4", scheme="pid")
+        gym.make("stage_env/FlexureStage-v5", scheme="pid")
     with pytest.raises(ValueError, match="scheme"):
-        gym.make("stage_env/FlexureStage-v4", scheme="pi")
+        gym.make("stage_env/FlexureStage-v5", scheme="pi")
     with pytest.raises(TypeError, match="colour"):
-        gym.make("stage_env/FlexureStage-v4", colour="red")
+        gym.make("stage_env/FlexureStage-v5", colour="red")
     with pytest.raises(ValueError, match="reward"):
-        gym.make("stage_env/FlexureStage-v4", reward="speed")
+        gym.make("stage_env/FlexureStage-v5", reward="speed")
     with pytest.warns(UserWarning, match="render_mode"), pytest.raises(ValueError, match="render_mode"):
-        gym.make("stage_env/FlexureStage-v4", render_mode="ansi")
+        gym.make("stage_env/FlexureStage-v5", render_mode="ansi")
     with pytest.raises(ValueError, match="gain_scale_x"):
-        gym.make("stage_env/FlexureStage-v4", truth={"gain_scale_x": -1.0})
+        gym.make("stage_env/FlexureStage-v5", truth={"gain_scale_x": -1.0})
     with pytest.raises(ValueError, match="iterations_per_run"):
-        gym.make("stage_env/FlexureStage-v4", iterations_per_run=0)
+        gym.make("stage_env/FlexureStage-v5", iterations_per_run=0)
     with pytest.raises(ValueError, match="option"):
         env.reset(options={"restart": True})
     with pytest.raises(ValueError, match="outside the action range"):
@@ -239,7 +265,7 @@ def test_divergence_ends_the_run_with_finite_numbers():
             assert env.observation_space.contains(obs)
             if info["diverged"]:
                 break
-            if env_id.endswith("Run-v4"):
+            if env_id.endswith("Run-v5"):
                 assert not term
             else:
                 env.reset()
@@ -249,13 +275,13 @@ def test_divergence_ends_the_run_with_finite_numbers():
 
 
 def test_vector_env_restart_of_one_run_leaves_the_others_observation():
-    """FlexureStage-v4 ends every episode each step; when one sub-environment's run diverges
+    """FlexureStage-v5 ends every episode each step; when one sub-environment's run diverges
     and restarts, the others continue their runs, so their next observation is the step's own
     (a regression: it used to be zeros), and it equals the single environment's."""
     n = 3
-    venv = gym.make_vec("stage_env/FlexureStage-v4", num_envs=n, vectorization_mode="vector_entry_point",
+    venv = gym.make_vec("stage_env/FlexureStage-v5", num_envs=n, vectorization_mode="vector_entry_point",
                         task="circle-200hz", scheme="ilc")
-    single = gym.make("stage_env/FlexureStage-v4", task="circle-200hz", scheme="ilc")
+    single = gym.make("stage_env/FlexureStage-v5", task="circle-200hz", scheme="ilc")
     venv.reset(seed=0)
     single.reset(seed=1)  # sub-environment 1 is a single env reset with seed 0 + 1
     base = venv.unwrapped.gains_to_action(venv.unwrapped.engine.baseline_gains)
@@ -274,7 +300,7 @@ def test_vector_env_restart_of_one_run_leaves_the_others_observation():
 
 
 def test_run_env_truncates_after_iterations_per_run():
-    env = gym.make("stage_env/FlexureStageRun-v4", iterations_per_run=4)
+    env = gym.make("stage_env/FlexureStageRun-v5", iterations_per_run=4)
     env.reset(seed=0)
     a = env.unwrapped.gains_to_action(env.unwrapped.baseline_gains)
     flags = [env.step(a)[2:4] for _ in range(4)]
@@ -282,7 +308,7 @@ def test_run_env_truncates_after_iterations_per_run():
 
 
 def test_render_rgb_array():
-    env = gym.make("stage_env/FlexureStage-v4", render_mode="rgb_array", task="square")
+    env = gym.make("stage_env/FlexureStage-v5", render_mode="rgb_array", task="square")
     env.reset(seed=0)
     env.step(env.action_space.sample())
     img = env.render()
@@ -291,7 +317,7 @@ def test_render_rgb_array():
 
 
 def test_action_mapping_round_trip():
-    env = gym.make("stage_env/FlexureStage-v4").unwrapped
+    env = gym.make("stage_env/FlexureStage-v5").unwrapped
     rng = np.random.default_rng(0)
     for _ in range(20):
         a = rng.uniform(-1, 1, 10).astype(np.float32)
@@ -593,7 +619,7 @@ def test_reward_is_the_score_against_the_baseline():
     below the baseline."""
     from stage_env.score import trial_score
 
-    env = gym.make("stage_env/FlexureStage-v4", task="circle-200hz")
+    env = gym.make("stage_env/FlexureStage-v5", task="circle-200hz")
     env.reset(seed=3)
     g = env.unwrapped.baseline_gains.replace(kp=(0.0, 0.0), kd=(0.0, 0.0), kp_eps=4.0,
                                              kd_eps=10.0, alpha=0.5)

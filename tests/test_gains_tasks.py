@@ -310,11 +310,11 @@ def test_a_third_order_task_runs_through_every_command(tmp_path, capsys, x_axis)
     assert main(["tune", str(path), "--method", "cvxpy", "--scheme", "ilc", "--budget", "603",
                  "--out", str(g)]) == 0
     capsys.readouterr()
-    env = gym.make("stage_env/FlexureStage-v4", task=str(path))
+    env = gym.make("stage_env/FlexureStage-v5", task=str(path))
     obs, _ = env.reset(seed=0)
     obs, r, *_ = env.step(env.action_space.sample())
     assert np.all(np.isfinite(obs)) and np.isfinite(r)
-    venv = gym.make_vec("stage_env/FlexureStage-v4", num_envs=2, task=str(path),
+    venv = gym.make_vec("stage_env/FlexureStage-v5", num_envs=2, task=str(path),
                         vectorization_mode="vector_entry_point")
     venv.reset(seed=0)
     obs, r, *_ = venv.step(np.zeros((2, venv.single_action_space.shape[0]), dtype=np.float32))
@@ -371,7 +371,7 @@ def test_a_fourth_order_task_at_10_khz_runs_through_every_command(tmp_path, caps
     assert main(["tune", str(path), "--method", "cvxpy", "--scheme", "ilc", "--budget", "603",
                  "--out", str(g)]) == 0
     capsys.readouterr()
-    env = gym.make("stage_env/FlexureStage-v4", task=str(path))
+    env = gym.make("stage_env/FlexureStage-v5", task=str(path))
     env.reset(seed=0)
     a = np.ones(env.action_space.shape, dtype=np.float32)  # the Q cutoff at its top: 5 kHz
     obs, r, *_ = env.step(a)
@@ -411,7 +411,7 @@ def test_a_sampled_path_at_another_spacing_runs_through_every_command(tmp_path, 
     assert main(["tune", str(path), "--method", "cvxpy", "--scheme", "ilc", "--budget", "603",
                  "--out", str(tmp_path / "g.json")]) == 0
     capsys.readouterr()
-    env = gym.make("stage_env/FlexureStage-v4", task=str(path))
+    env = gym.make("stage_env/FlexureStage-v5", task=str(path))
     env.reset(seed=0)
     obs, rew, *_ = env.step(env.action_space.sample())
     assert np.all(np.isfinite(obs)) and np.isfinite(rew)

@@ -172,7 +172,7 @@ def test_a_leaderboard_cell_of_a_reference_law_and_its_paper_rows():
 
 @pytest.mark.parametrize("scheme", ["noilc", "ccnoilc"])
 def test_environments_take_the_reference_laws_weights_as_actions(scheme):
-    """``FlexureStage-v4`` with ``scheme="noilc"|"ccnoilc"``: Gymnasium's and
+    """``FlexureStage-v5`` with ``scheme="noilc"|"ccnoilc"``: Gymnasium's and
     stable-baselines3's checkers pass; the action is the weights on log scales (round trip);
     stepping at the designed weights' action learns what ``learning_run`` learns with those
     weights and that run's noise; the vector environment steps them too."""
@@ -182,7 +182,7 @@ def test_environments_take_the_reference_laws_weights_as_actions(scheme):
 
     from stage_env.runs import learning_run
 
-    env = gym.make("stage_env/FlexureStage-v4", task="square", scheme=scheme, iterations_per_run=3)
+    env = gym.make("stage_env/FlexureStage-v5", task="square", scheme=scheme, iterations_per_run=3)
     check_env(env.unwrapped, skip_render_check=True)
     sb3_check_env(env.unwrapped, warn=True)
     u = env.unwrapped
@@ -197,7 +197,7 @@ def test_environments_take_the_reference_laws_weights_as_actions(scheme):
     rms = [env.step(a)[4]["contour_rms_um"] for _ in range(3)]
     h = learning_run("square", scheme, back, iterations=3, seeds=[info["run_seed"]])
     np.testing.assert_allclose(rms, h.metrics["contour_rms_um"][1:, 0], rtol=1e-9)
-    venv = gym.make_vec("stage_env/FlexureStage-v4", num_envs=2, vectorization_mode="vector_entry_point",
+    venv = gym.make_vec("stage_env/FlexureStage-v5", num_envs=2, vectorization_mode="vector_entry_point",
                         task="square", scheme=scheme, iterations_per_run=3)
     obs, _ = venv.reset(seed=0)
     obs, r, term, trunc, infos = venv.step(np.tile(a, (2, 1)))
@@ -216,7 +216,7 @@ def test_a_norm_optimal_law_is_the_rewards_baseline(baseline):
 
     from stage_env.runs import learning_run
 
-    env = gym.make("stage_env/FlexureStage-v4", task="square", scheme="ilc", baseline=baseline,
+    env = gym.make("stage_env/FlexureStage-v5", task="square", scheme="ilc", baseline=baseline,
                    iterations_per_run=4)
     check_env(env.unwrapped, skip_render_check=True)
     u = env.unwrapped
@@ -240,7 +240,7 @@ def test_a_norm_optimal_law_is_the_rewards_baseline(baseline):
     track = h.metrics["tracking_rms_um"][:, 0]
     assert np.all(track[-1] < 0.5 * track[0])  # it learns
     with pytest.raises(ValueError, match="unknown baseline"):
-        gym.make("stage_env/FlexureStage-v4", task="square", baseline="pd")
+        gym.make("stage_env/FlexureStage-v5", task="square", baseline="pd")
 
 
 @pytest.mark.parametrize("scheme", ["noilc", "ccnoilc"])

@@ -45,7 +45,7 @@ def _one_line_error(capsys, argv):
 @pytest.mark.parametrize("algo", ["ppo", "sac"])
 def test_zoo_layout_hyperparams_load(algo):
     cfg = load_config(algo)
-    assert cfg.env_id == "stage_env/FlexureStage-v4"
+    assert cfg.env_id == "stage_env/FlexureStage-v5"
     assert cfg.n_envs >= 1 and cfg.n_timesteps >= 1 and cfg.normalize == {"norm_obs": True,
                                                                           "norm_reward": False}
     assert "net_arch" in cfg.policy_kwargs and "n_envs" not in cfg.algo_kwargs
@@ -55,7 +55,7 @@ def test_hyperparams_reject_code_and_unknown_algorithm(tmp_path):
     with pytest.raises(ValueError, match="unknown algorithm"):
         load_config("dqn")
     bad = tmp_path / "ppo.yml"
-    bad.write_text("stage_env/FlexureStage-v4:\n  policy_kwargs: \"__import__('os').system('x')\"\n")
+    bad.write_text("stage_env/FlexureStage-v5:\n  policy_kwargs: \"__import__('os').system('x')\"\n")
     with pytest.raises(ValueError, match="policy_kwargs"):
         load_config("ppo", path=bad)
     bad.write_text("other-env: {}\n")
@@ -94,7 +94,7 @@ def test_sb3_vec_env_splits_runs_over_plants():
     assert [s.stop - s.start for s in sb.slices] == [2, 2, 1]
     sb.seed(0)
     obs = sb.reset()
-    assert obs.shape == (5, 22) and np.isfinite(obs).all()
+    assert obs.shape == (5, 23) and np.isfinite(obs).all()
     with pytest.raises(ValueError, match="plants"):
         StageVecEnv(2, plants=plants, task=TASK)
 

@@ -1,9 +1,9 @@
 """Gymnasium environments of the flexure stage (registered on ``import stage_env``).
 
-- ``stage_env/FlexureStage-v4`` (alias ``FlexureStage-v4``, so ``gymnasium.make(
-  "stage_env:FlexureStage-v4")`` works without a prior import): one episode = one learning
+- ``stage_env/FlexureStage-v5`` (alias ``FlexureStage-v5``, so ``gymnasium.make(
+  "stage_env:FlexureStage-v5")`` works without a prior import): one episode = one learning
   iteration (``FlexureStageEnv``).
-- ``stage_env/FlexureStageRun-v4`` (alias ``FlexureStageRun-v4``): one episode = one learning
+- ``stage_env/FlexureStageRun-v5`` (alias ``FlexureStageRun-v5``): one episode = one learning
   run, one step = one learning iteration (``FlexureStageRunEnv``).
 
 Both have a native vector entry point (``FlexureStageVectorEnv``,

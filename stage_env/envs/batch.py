@@ -27,7 +27,11 @@ index    feature
          converges, above 0 in a transient (0 at the PI-only first trial)
 11       log10 (measured contour RMS / the least of the run's trials so far): 0 on a new
          best, how far a transient has climbed above it otherwise
-12 ...   the previous action (zeros at the first trial of a run)
+12       log10 (RMS of the last update's change of the learned input / RMS of the
+         learned input it gave), both over the whole trial and both axes, floored at
+         1e-12 V: 0 for a new input (the PI-only first trial, the first update), below 0
+         as learning settles, back near 0 when an update remakes the input
+13 ...   the previous action (zeros at the first trial of a run)
 =======  ==========================================================================
 """
 
@@ -56,13 +60,15 @@ from ..tasks import Task, load_task
 
 BANDS_HZ = ((0.0, 500.0), (500.0, 1500.0), (1500.0, 4000.0), (4000.0, 10000.0))
 #: the observation's features before the previous action (the module docstring)
-OBS_BASE = 12
+OBS_BASE = 13
 #: the observation's index of the iteration count
 OBS_ITERATION = 9
 #: The observation's band features (log10 of the measured contour error's RMS in BANDS_HZ).
 OBS_BANDS = slice(5, 9)
 OBS_CLIP = 10.0
 LOG_FLOOR_UM = 1.0e-8
+#: the floor of the update-size feature's two RMS values [V] (both zero: a feature of 0)
+UPDATE_FLOOR_V = 1.0e-12
 REWARDS = ("baseline", "contour")
 
 
@@ -357,6 +363,8 @@ def _finish_loop(idx, out, flags, tally, scale, res, actions):
         tally.best_um[r] = min(tally.best_um[r], now)
         res.obs[r, OBS_ITERATION + 2] = min(max(np.log10(now / tally.best_um[r]), -OBS_CLIP), OBS_CLIP)
         tally.last_um[r] = now
+        du = max(out.update_rms_v[j], UPDATE_FLOOR_V) / max(out.learned_rms_v[j], UPDATE_FLOOR_V)
+        res.obs[r, OBS_ITERATION + 3] = min(max(np.log10(du), -OBS_CLIP), OBS_CLIP)
         for c in range(d):
             res.obs[r, OBS_BASE + c] = min(max(tally.prev_action[r, c], -OBS_CLIP), OBS_CLIP)
         pos = hist_len[r]

@@ -1,4 +1,4 @@
-"""``stage_env/FlexureStage-v4``: one episode is one learning iteration."""
+"""``stage_env/FlexureStage-v5``: one episode is one learning iteration."""
 
 from __future__ import annotations
 
@@ -71,7 +71,7 @@ class FlexureStageEnv(gym.Env):
 
     ## Observation Space
 
-    ``Box(-10, 10, (12 + d,), float32)``: features of the last trial from the gauge readings
+    ``Box(-10, 10, (13 + d,), float32)``: features of the last trial from the gauge readings
     (what a real stage measures), over the task's measurement window; logs are base 10 of um,
     floored at 1e-8 um; finite always, even after divergence.
 
@@ -85,7 +85,8 @@ class FlexureStageEnv(gym.Env):
     | 9       | iteration / iterations_per_run (0 at the PI-only first trial)  |
     | 10      | log10 (measured contour RMS / the previous trial's): < 0 converging, > 0 rising |
     | 11      | log10 (measured contour RMS / the run's least so far)          |
-    | 12 ...  | the previous action (zeros at the first trial of a run)        |
+    | 12      | log10 (RMS of the last update's change / RMS of the learned input): 0 new, < 0 settled |
+    | 13 ...  | the previous action (zeros at the first trial of a run)        |
 
     ## Rewards
 
@@ -115,7 +116,7 @@ class FlexureStageEnv(gym.Env):
     ## Arguments
 
     ```python
-    gymnasium.make("stage_env/FlexureStage-v4", task="circle-200hz", scheme="ilc+nlccilc",
+    gymnasium.make("stage_env/FlexureStage-v5", task="circle-200hz", scheme="ilc+nlccilc",
                    iterations_per_run=30, reward="baseline", render_mode=None,
                    measurement_std_um=None, disturbance_std_v=None, truth=None,
                    baseline="ilc")
@@ -144,6 +145,11 @@ class FlexureStageEnv(gym.Env):
 
     ## Version History
 
+    * v5: the observation adds the size of the last learning update (index 12: its change of
+      the learned input against that input, the RMS of each over the trial; the previous
+      action moves to 13 ...), so that a policy tells a run whose learning has settled from
+      one whose updates still remake the input; the dynamics, the action and the reward are
+      unchanged.
     * v4: the integral learning gain ``ki`` is the action's last component (was fixed at the
       scheme's default, so the baseline's gains could not be played in ``ilc+ccilc`` and
       ``ilc+nlccilc``); the baseline's gains are the defaults snapped to the float32 action

@@ -1,4 +1,4 @@
-"""``stage_env/FlexureStageRun-v4``: one episode is one learning run."""
+"""``stage_env/FlexureStageRun-v5``: one episode is one learning run."""
 
 from __future__ import annotations
 
@@ -11,23 +11,23 @@ class FlexureStageRunEnv(FlexureStageEnv):
     """
     ## Description
 
-    The dynamics of ``stage_env/FlexureStage-v4`` (see its documentation: the stage, the
+    The dynamics of ``stage_env/FlexureStage-v5`` (see its documentation: the stage, the
     learning laws, the spaces, the reward against the baseline and the info keys are the
     same), with **one episode = one learning run** and **one step = one learning iteration**,
     for research on credit assignment across iterations.
 
     ## Action Space
 
-    As ``FlexureStage-v4``: ``Box(-1, 1, (d,), float32)``, the learning gains of this
+    As ``FlexureStage-v5``: ``Box(-1, 1, (d,), float32)``, the learning gains of this
     iteration.
 
     ## Observation Space
 
-    As ``FlexureStage-v4``: ``Box(-10, 10, (12 + d,), float32)``.
+    As ``FlexureStage-v5``: ``Box(-10, 10, (13 + d,), float32)``.
 
     ## Rewards
 
-    As ``FlexureStage-v4``, per iteration: by default ``log(baseline score / agent score)`` at
+    As ``FlexureStage-v5``, per iteration: by default ``log(baseline score / agent score)`` at
     the same iteration (``stage_env.score``'s per-trial score), so the return of a run is the
     sum over its iterations.
 
@@ -44,12 +44,12 @@ class FlexureStageRunEnv(FlexureStageEnv):
 
     ## Arguments
 
-    As ``FlexureStage-v4``: ``task``, ``scheme``, ``iterations_per_run``, ``reward``,
+    As ``FlexureStage-v5``: ``task``, ``scheme``, ``iterations_per_run``, ``reward``,
     ``render_mode``, ``measurement_std_um``, ``disturbance_std_v``, ``truth``, ``baseline``.
 
     ## Version History
 
-    * v4: the spaces of ``FlexureStage-v4`` (``ki`` is an action; the observation adds the
+    * v4: the spaces of ``FlexureStage-v5`` (``ki`` is an action; the observation adds the
       error against the previous trial's and the run's least).
     * v3: the redesigned default gains of ``FlexureStage-v3`` (kd up to 24 x the feedback's kp).
     * v2: the dynamics of ``FlexureStage-v2`` (Q extends the trial's end by the path's period;

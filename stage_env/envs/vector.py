@@ -1,8 +1,8 @@
 """Native vector environments: all runs of the batch in one engine call per step.
 
-``gymnasium.make_vec("stage_env/FlexureStage-v4", num_envs=64,
+``gymnasium.make_vec("stage_env/FlexureStage-v5", num_envs=64,
 vectorization_mode="vector_entry_point", task=...)`` returns a ``FlexureStageVectorEnv``
-(``FlexureStageRun-v4``: a ``FlexureStageRunVectorEnv``). Sub-environment i behaves exactly as a
+(``FlexureStageRun-v5``: a ``FlexureStageRunVectorEnv``). Sub-environment i behaves exactly as a
 single environment reset with seed ``seed + i`` (same numbers, same order), and resets itself in
 the same step where its episode ends (``AutoresetMode.SAME_STEP``): the step's own observation and
 info are then in ``infos["final_obs"]`` and ``infos["final_info"]``, as Gymnasium's
@@ -25,7 +25,7 @@ from .batch import OBS_CLIP, EnvBatch, StepResult, check_actions, make_task
 
 
 class FlexureStageVectorEnv(VectorEnv):
-    """``num_envs`` independent ``FlexureStage-v4`` environments, batched (see the module
+    """``num_envs`` independent ``FlexureStage-v5`` environments, batched (see the module
     docstring and ``FlexureStageEnv`` for the contract). ``render_mode`` must be ``None``."""
 
     metadata = {"autoreset_mode": AutoresetMode.SAME_STEP, "render_modes": []}
@@ -136,7 +136,7 @@ class FlexureStageVectorEnv(VectorEnv):
         infos["new_run"] = restart.copy()
         infos["_new_run"] = done.copy()
         final_obs = np.empty(self.num_envs, dtype=object)
-        if done.all():  # FlexureStage-v4: every step (rows of obs, as SyncVectorEnv's arrays)
+        if done.all():  # FlexureStage-v5: every step (rows of obs, as SyncVectorEnv's arrays)
             final_obs[:] = list(obs)
             new_obs = res.obs.copy()
         else:
@@ -181,7 +181,7 @@ class FlexureStageVectorEnv(VectorEnv):
 
 
 class FlexureStageRunVectorEnv(FlexureStageVectorEnv):
-    """``num_envs`` independent ``FlexureStageRun-v4`` environments, batched: every reset of a
+    """``num_envs`` independent ``FlexureStageRun-v5`` environments, batched: every reset of a
     sub-environment starts a new run; a finished run (diverged or ``iterations_per_run`` steps)
     restarts in the same step."""
 

@@ -16,7 +16,7 @@ from typing import Any
 
 ALGOS = ("ppo", "sac")
 HYPERPARAMS_DIR = Path(__file__).parent / "hyperparams"
-ENV_IDS = {"iteration": "stage_env/FlexureStage-v4", "run": "stage_env/FlexureStageRun-v4"}
+ENV_IDS = {"iteration": "stage_env/FlexureStage-v5", "run": "stage_env/FlexureStageRun-v5"}
 #: zoo keys that are not constructor arguments and that this trainer does not support
 UNSUPPORTED = ("env_wrapper", "frame_stack", "callback", "vec_env_wrapper", "n_eval_envs")
 
@@ -61,7 +61,7 @@ def eval_dict(text: str, what: str) -> dict[str, Any]:
 
 def load_config(algo: str, episode: str = "iteration", path: str | Path | None = None) -> RLConfig:
     """The hyperparameters of ``algo`` for the environment of ``episode`` (``"iteration"``:
-    ``FlexureStage-v4``, ``"run"``: ``FlexureStageRun-v4``) from ``path`` (default: the
+    ``FlexureStage-v5``, ``"run"``: ``FlexureStageRun-v5``) from ``path`` (default: the
     package's ``hyperparams/<algo>.yml``)."""
     import yaml
 

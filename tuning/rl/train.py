@@ -1,4 +1,4 @@
-"""Training of the RL tuner: a stable-baselines3 agent on ``stage_env/FlexureStage-v4``.
+"""Training of the RL tuner: a stable-baselines3 agent on ``stage_env/FlexureStage-v5``.
 
 ``train(task, out, algo="ppo", ...)`` trains on the task's **nominal** model (a tuner never sees
 the truth plant) in the native vector environment (``StageVecEnv``), with the reward against

@@ -34,7 +34,7 @@ from .train import train
 
 
 class RLTuner(Tuner):
-    """Stable-baselines3 agent on ``stage_env/FlexureStage-v4`` (see the module docstring).
+    """Stable-baselines3 agent on ``stage_env/FlexureStage-v5`` (see the module docstring).
 
     Parameters
     ----------

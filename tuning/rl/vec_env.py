@@ -3,8 +3,8 @@
 ``StageVecEnv`` exposes ``stage_env``'s ``FlexureStageVectorEnv`` (all runs of the batch in one
 engine call per step) with SB3's vector API: ``step_wait`` returns ``(obs, rewards, dones,
 infos)`` with one info dict per environment, ``infos[i]["terminal_observation"]`` when episode i
-ended (every step of ``FlexureStage-v4``) and ``"TimeLimit.truncated"`` when it was cut by
-``iterations_per_run`` (``FlexureStageRun-v4``). The native env resets finished episodes in the
+ended (every step of ``FlexureStage-v5``) and ``"TimeLimit.truncated"`` when it was cut by
+``iterations_per_run`` (``FlexureStageRun-v5``). The native env resets finished episodes in the
 same step, which is SB3's convention too. Sub-environment i is seeded with ``seed + i``.
 
 It also counts the simulated trials (agent trials, baseline trials and the PI-only first trial
@@ -27,8 +27,8 @@ INFO_KEYS = ("contour_rms_um", "contour_max_um", "contour_rms_measured_um", "sco
 
 
 class StageVecEnv(VecEnv):
-    """SB3 ``VecEnv`` of ``num_envs`` runs of ``stage_env/FlexureStage-v4`` (``episode="iteration"``)
-    or ``FlexureStageRun-v4`` (``episode="run"``); ``env_kwargs`` go to the environment
+    """SB3 ``VecEnv`` of ``num_envs`` runs of ``stage_env/FlexureStage-v5`` (``episode="iteration"``)
+    or ``FlexureStageRun-v5`` (``episode="run"``); ``env_kwargs`` go to the environment
     (``task``, ``scheme``, ``iterations_per_run``, ``reward``, noise overrides).
 
     ``plants``: a list of truth-plant overrides (TOML ``[truth]`` dicts); the runs are split

@@ -1,13 +1,13 @@
 # PPO hyperparameters for the stage environments, in the layout of the RL Baselines3 Zoo
 # (hyperparams/<algo>.yml, keyed by environment id), so the same file runs under the zoo's trainer:
-#   python -m rl_zoo3.train --algo ppo --env stage_env/FlexureStage-v4 --gym-packages stage_env \
+#   python -m rl_zoo3.train --algo ppo --env stage_env/FlexureStage-v5 --gym-packages stage_env \
 #     --conf-file tuning/rl/hyperparams/ppo.yml \
 #     --env-kwargs task:"'circle-200hz'" truth:"{'preset': 'nominal'}"
 # `stage-ilc tune TASK --method rl --algo ppo` reads the same entry (n_envs, n_timesteps, policy,
-# normalize, policy_kwargs and the algorithm's own arguments). Every episode of FlexureStage-v4 is
+# normalize, policy_kwargs and the algorithm's own arguments). Every episode of FlexureStage-v5 is
 # one step (one learning iteration), so the problem is a contextual bandit: gamma and gae_lambda
 # do not matter; what matters is the policy's starting spread (log_std_init) and the batch size.
-stage_env/FlexureStage-v4:
+stage_env/FlexureStage-v5:
   n_envs: 16
   # about 3.5 min on two cores (benchmarks/README.md#rl-tuner); the issue's limit is 10 min
   n_timesteps: !!float 5e5
@@ -26,7 +26,7 @@ stage_env/FlexureStage-v4:
   policy_kwargs: "dict(log_std_init=-1.5, net_arch=dict(pi=[64, 64], vf=[64, 64]))"
 
 # One episode = one learning run (30 steps), for credit assignment across iterations.
-stage_env/FlexureStageRun-v4:
+stage_env/FlexureStageRun-v5:
   n_envs: 16
   n_timesteps: !!float 2e5
   policy: 'MlpPolicy'

@@ -1,5 +1,5 @@
 # SAC hyperparameters for the stage environments, in the RL Baselines3 Zoo layout (see ppo.yml).
-stage_env/FlexureStage-v4:
+stage_env/FlexureStage-v5:
   n_envs: 8
   n_timesteps: !!float 5e4
   policy: 'MlpPolicy'
@@ -15,7 +15,7 @@ stage_env/FlexureStage-v4:
   ent_coef: 'auto'
   policy_kwargs: "dict(log_std_init=-1.5, net_arch=[64, 64])"
 
-stage_env/FlexureStageRun-v4:
+stage_env/FlexureStageRun-v5:
   n_envs: 8
   n_timesteps: !!float 5e4
   policy: 'MlpPolicy'
