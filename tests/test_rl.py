@@ -99,6 +99,25 @@ def test_sb3_vec_env_splits_runs_over_plants():
         StageVecEnv(2, plants=plants, task=TASK)
 
 
+def test_error_location_replays_a_policys_run_from_its_schedule(trained):
+    """``benchmarks.error_location --policy``: the policy's gains in the loop, replayed one
+    iteration at a time on the same seed, give the rollout's contour RMS (the tool checks it and
+    raises otherwise); a schedule of the defaults' gains gives what the defaults give; a
+    schedule too short for the iterations asked for is refused."""
+    from benchmarks.error_location import locate, policy_schedule
+    from stage_env.design import default_params
+    from stage_env.tasks import load_task
+
+    out, _ = trained
+    scheme, schedule = policy_schedule(str(out), TASK, 5, 4, [1, 2, 4])
+    assert scheme == "ilc+nlccilc" and len(schedule) == 4
+    base = default_params(load_task(TASK), "ilc")
+    a, b = (locate(TASK, "ilc", 5, [2, 3], s) for s in (None, [base] * 3))
+    assert [r["contour_nm"] for r in a] == [r["contour_nm"] for r in b]
+    with pytest.raises(ValueError, match="does not reach"):
+        locate(TASK, "ilc", 5, [3], [base] * 2)
+
+
 # --- training, loading back, the schedule and the static gain set -------------------------------
 def test_short_training_loads_back_and_is_certified(trained):
     out, g = trained
