@@ -117,9 +117,8 @@ def _filtfilt16(coef, order, left, tails, period, x, ext, out):
     starts where its own extension ends, and below the earliest such start no lane restarts.
     Writes ``out (16, N)``: the backward pass's samples of the trial, as they come."""
     n = x.shape[1]
-    longest = 0
-    first = 1 << 62
-    for r in range(16):
+    longest = first = tails[0]
+    for r in range(1, 16):
         longest = max(longest, tails[r])
         first = min(first, tails[r])
     ln = n + left + longest
@@ -176,10 +175,11 @@ def _filtfilt16(coef, order, left, tails, period, x, ext, out):
     for k in range(first_start - 1, left + n - 1, -1):  # the rest of the tail: every lane running
         e = ext[k]
         ya, yb, za, zb = _lane_pair(four, filters, load8_at(e, 0), load8_at(e, 8), za, zb)
-    for k in range(min(first_start, left + n) - 1, left - 1, -1):  # the trial (the pad before
+    # the trial's samples; the left pad before them gives no output, so the pass stops there
+    for k in range(min(first_start, left + n) - 1, left - 1, -1):
         e = ext[k]
         ya, yb, za, zb = _lane_pair(four, filters, load8_at(e, 0), load8_at(e, 8), za, zb)
-        store_column8(oa, k - left, ya)  # it is no output)
+        store_column8(oa, k - left, ya)
         store_column8(ob, k - left, yb)
 
 

@@ -67,8 +67,9 @@ PLANT_FAMILY = {
 N_PLANTS = 8
 #: evaluation points of a training (``train``'s ``eval_every``: a twentieth of the budget): the
 #: policy is selected among them on the training plants; on ``circle-200hz`` PPO's deterministic
-#: policy reaches 0.81x the defaults' ranked score at 75,000 of its 500,000 steps and drifts back
-#: toward 1.0x by the end (truth plant, benchmarks/README.md#rl-tuner)
+#: policy moves by up to 10 % from one point to the next (0.80-0.87x the defaults' ranked score
+#: after 50,000 of its 500,000 steps with training seed 0, 0.83-1.12x with seed 1; truth plant,
+#: benchmarks/README.md#rl-tuner), so the last state is not the one to keep
 EVAL_POINTS = 20
 #: the training plants the selection judges a policy on (``training_plants``: the nominal model
 #: and 3 perturbations), their mean ranked score: what the tuner knows of the class, not the one

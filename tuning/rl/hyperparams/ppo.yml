@@ -9,7 +9,8 @@
 # do not matter; what matters is the policy's starting spread (log_std_init) and the batch size.
 stage_env/FlexureStage-v5:
   n_envs: 16
-  # about 3.5 min on two cores (benchmarks/README.md#rl-tuner); the issue's limit is 10 min
+  # 6-10 min on two cores (345 s on circle-200hz, 596 s on square;
+  # benchmarks/README.md#rl-tuner); the issue's limit is 10 min on circle-200hz
   n_timesteps: !!float 5e5
   policy: 'MlpPolicy'
   normalize: "{'norm_obs': True, 'norm_reward': False}"
