@@ -1,15 +1,16 @@
 """The native vector environment's speed, quiet and beside another multi-threaded process.
 
-``python -m benchmarks.vec_load [--repeats 5] [--seconds 20]`` measures learning iterations
+``python -m benchmarks.vec_load [--repeats 5] [--seconds 120]`` measures learning iterations
 per second of ``gym.make_vec("stage_env/FlexureStage-v5", num_envs=64,
 vectorization_mode="vector_entry_point")`` on ``circle-200hz`` (zero actions, 200-step blocks
 after a warm-up, the median of ``--repeats`` blocks), each case in a fresh process with
-``NUMBA_NUM_THREADS`` 2 (every core of this machine) or 1, first alone, then beside a load: a
+``NUMBA_NUM_THREADS`` 2 (every core of this machine) and each of the engine's thread modes
+(``STAGE_ENV_THREADS``: ``auto``, the default, which measures and holds the faster of two
+threads and one; ``all``; ``one``; ``stage_env.threads``), first alone, then beside a load: a
 second process that multiplies 1000 x 1000 matrices with two OpenBLAS threads for as long as the
 case runs (what a user's own RL code meets when it shares the machine with other work).
 
-Prints a Markdown table: threads, quiet, under load, and the ratio of each to the 2-thread quiet
-figure.
+Prints a Markdown table: mode, quiet, under load, and the ratio of each to ``all`` quiet.
 """
 
 from __future__ import annotations
@@ -20,6 +21,8 @@ import os
 import subprocess
 import sys
 import time
+
+from stage_env.threads import MODES
 
 CASE = r"""
 import json, sys, time
@@ -53,9 +56,9 @@ while time.monotonic() < end:
 """
 
 
-def run_case(threads: int, load: bool, repeats: int, steps: int, seconds: float) -> list[float]:
+def run_case(mode: str, load: bool, repeats: int, steps: int, seconds: float) -> list[float]:
     """Learning iterations per second of each block, in a fresh process."""
-    env = dict(os.environ, NUMBA_NUM_THREADS=str(threads), OMP_NUM_THREADS="1",
+    env = dict(os.environ, NUMBA_NUM_THREADS="2", STAGE_ENV_THREADS=mode, OMP_NUM_THREADS="1",
                OPENBLAS_NUM_THREADS="1", MKL_NUM_THREADS="1")
     hog = None
     if load:
@@ -88,16 +91,16 @@ def main(argv: list[str] | None = None) -> int:
         print("vec_load: --repeats and --steps must be >= 1 and --seconds > 0", file=sys.stderr)
         return 2
     res = {}
-    for threads in (2, 1):
+    for mode in MODES:
         for load in (False, True):
-            res[threads, load] = median(run_case(threads, load, a.repeats, a.steps, a.seconds))
-    ref = res[2, False]
-    print("| Numba threads | quiet (it/s) | beside a 2-thread BLAS process (it/s) | quiet / 2-thread quiet"
-          " | loaded / 2-thread quiet |")
-    print("|---:|---:|---:|---:|---:|")
-    for threads in (2, 1):
-        q, ld = res[threads, False], res[threads, True]
-        print(f"| {threads} | {q:,.0f} | {ld:,.0f} | {q / ref:.2f} | {ld / ref:.2f} |")
+            res[mode, load] = median(run_case(mode, load, a.repeats, a.steps, a.seconds))
+    ref = res["all", False]
+    print("| thread mode | quiet (it/s) | beside a 2-thread BLAS process (it/s) | quiet / all quiet"
+          " | loaded / all quiet |")
+    print("|---|---:|---:|---:|---:|")
+    for mode in MODES:
+        q, ld = res[mode, False], res[mode, True]
+        print(f"| {mode} | {q:,.0f} | {ld:,.0f} | {q / ref:.2f} | {ld / ref:.2f} |")
     return 0
 
 

@@ -33,6 +33,7 @@ the name it keeps to the JSON). The lockstep baseline is a law of its own (``Bas
 
 from __future__ import annotations
 
+import time
 from dataclasses import dataclass
 
 import numba
@@ -57,6 +58,7 @@ from .qfilter import check_cutoffs, q_filter
 from .records import Batch, Laws, Noise, Outputs, Path, State, TrialIO, no_segments
 from .schemes import learning_update
 from .seeding import NoiseStream, pcg64_spawn_array
+from .threads import ThreadChoice
 from .trajectory import Circle, Polyline, Square
 from .trial import run_trials
 
@@ -212,6 +214,9 @@ class LearningEngine:
         trials_per_run = 2 if self.paired else 1
         self._held = Outputs.empty(trials_per_run * R, R, self.band_weights.shape[1])
         self._learning = False  # whether the last step was a learning iteration (not PI-only)
+        #: whether a fused step goes over Numba's threads or stays on the calling thread (the
+        #: faster, measured step by step; ``threads.ThreadChoice``, ``STAGE_ENV_THREADS``)
+        self.threads = ThreadChoice()
         self._weights: list[NormOptimalWeights] | None = None
 
     @property
@@ -285,8 +290,11 @@ class LearningEngine:
         if out is None or out.contour_rms_measured_um.shape[0] != k:
             out = Outputs.empty(trials_per_run * k, k, self.nbands)
         if self.fused:
-            fused_step(self.sim.plant, self.path, laws, self.noise, self.state, batch, out,
-                       self._held, self.flags)
+            parallel = self.threads.parallel()
+            t0 = time.perf_counter()
+            if fused_step(self.sim.plant, self.path, laws, self.noise, self.state, batch, out,
+                          self._held, self.flags, parallel) == parallel:  # not a small batch
+                self.threads.record(parallel, time.perf_counter() - t0, k)
         else:
             self._batch_step(laws, batch, out)
             settle(batch, out, self.flags, self.state, self._held)

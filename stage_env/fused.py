@@ -479,19 +479,22 @@ _fused_parallel = numba.njit(cache=True, nogil=True, parallel=True)(_fused_paral
 _fused_serial = _compiled(_fused_serial_loop)
 
 
-def fused_step(plant, path, laws, noise, state, batch, out, held, flags) -> None:
+def fused_step(plant, path, laws, noise, state, batch, out, held, flags, parallel: bool = True
+               ) -> bool:
     """One learning iteration of the runs of ``batch`` in one compiled call (the records of
     ``stage_env.records``; writes ``state`` rows ``batch.idx``, ``noise.pcg``, ``out`` and,
-    through ``settle``, ``flags`` and ``held``). A batch of one group, or of fewer than
-    ``PARALLEL_MIN_RUNS`` runs, stays on the calling thread (waking the thread pool costs
-    more than it saves)."""
+    through ``settle``, ``flags`` and ``held``), over Numba's threads where ``parallel`` (the
+    same numbers either way). A batch of one group, or of fewer than ``PARALLEL_MIN_RUNS``
+    runs, stays on the calling thread (waking the thread pool costs more than it saves), as
+    does every batch with one Numba thread. Returns whether the step went over threads."""
     per = LANE_TRIALS // (2 if laws.paired else 1)
     k = batch.idx.shape[0]
-    if k < PARALLEL_MIN_RUNS or k <= per:
+    nthreads = numba.get_num_threads()
+    if not parallel or nthreads < 2 or k < PARALLEL_MIN_RUNS or k <= per:
         _fused_serial(plant, path, laws, noise, state, batch, out, held, flags)
-    else:
-        _fused_parallel(numba.get_num_threads(), plant, path, laws, noise, state, batch, out, held,
-                        flags)
+        return False
+    _fused_parallel(nthreads, plant, path, laws, noise, state, batch, out, held, flags)
+    return True
 
 
 #: Whether the fused step can run (a Numba whose PCG64 tables the noise kernel reads).

@@ -6,6 +6,7 @@ import sys
 import warnings
 
 import gymnasium as gym
+import numba
 import numpy as np
 import pytest
 from gymnasium.utils.env_checker import check_env
@@ -634,3 +635,81 @@ def test_reward_is_the_score_against_the_baseline():
         rewards.append(r)
         env.reset()
     assert rewards[-1] < 0 and max(info["tracking_rms_um"]) > 0.5  # um behind along the path
+
+
+def test_the_fused_step_gives_the_same_numbers_on_one_thread_and_on_all():
+    """``threads.ThreadChoice``'s two settings: 16 runs (4 groups) stepped over Numba's threads
+    and on the calling thread alone, the same actions, seeds, a run that diverges and a
+    restart of some: every result field and the learning state equal bit for bit, and each
+    engine went the way its mode says."""
+    from stage_env.envs.batch import EnvBatch
+    from stage_env.threads import ThreadChoice
+
+    R = 16
+    engines = [EnvBatch("circle-200hz", "ilc+nlccilc", R, 30) for _ in range(2)]
+    went = {"all": [], "one": []}
+    for e, mode in zip(engines, went, strict=True):
+        e.core.threads = ThreadChoice(mode)
+        rec = e.core.threads.record
+        e.core.threads.record = lambda par, s, runs, rec=rec, log=went[mode]: (log.append(par),
+                                                                            rec(par, s, runs))
+        e.start(np.arange(R), np.arange(R) + 3)
+    rng = np.random.default_rng(5)
+    for it in range(6):
+        a = rng.uniform(-0.5, 0.5, (R, engines[0].d))
+        a[7] = 1.0  # the largest gains: diverges
+        if it == 3:
+            results = [e.start(np.arange(4, 12), np.arange(8) + 50) for e in engines]
+        else:
+            results = [e.step(np.arange(R), a) for e in engines]
+        for name, x in results[0]._asdict().items():
+            np.testing.assert_array_equal(x, getattr(results[1], name), err_msg=f"{name}, {it}")
+    for x, y in zip(engines[0].core.state, engines[1].core.state, strict=True):
+        np.testing.assert_array_equal(x, y)
+    assert engines[0].diverged[7]
+    assert went["one"] and not any(went["one"])
+    if numba.get_num_threads() > 1:
+        assert went["all"] and all(went["all"])
+
+
+def _choose(choice, times):
+    """Steps of ``choice`` (``ThreadChoice``) with step times ``times(parallel, step)``; the
+    settings it ran, in order."""
+    ran = []
+    for step in range(600):
+        par = choice.parallel()
+        ran.append(par)
+        choice.record(par, times(par, step), 64)
+    return ran
+
+
+def test_the_thread_choice_holds_the_faster_setting_and_follows_a_load(monkeypatch):
+    """``auto`` on synthetic step times: on an idle machine (all threads 2x faster) it holds
+    them, probing one thread less and less often; when all threads slow down 10x (another
+    process took a core) it moves to one thread within a few steps, probing all threads for
+    one step only (hopeless); when they recover it goes back. ``all`` and ``one`` never move;
+    a bad mode raises, naming the variable."""
+    from stage_env.threads import ENV_VAR, ThreadChoice, mode_from_environment
+
+    ran = _choose(ThreadChoice("auto"), lambda par, step: 1.0 if par else 2.0)
+    assert all(ran[:31]) and not any(ran[31:34])  # the first probe: 3 steps on one thread
+    assert ran.count(False) == 3 * 4  # probes after 32, 64, 128 and 256 more steps
+    assert all(ran[-100:])
+
+    def loaded(par, step):  # all threads 10x slower for steps 100-299
+        return (10.0 if 100 <= step < 300 else 1.0) if par else 2.0
+
+    ran = _choose(ThreadChoice("auto"), loaded)
+    assert not any(ran[106:110])  # on one thread within 6 steps of the load
+    assert 1 <= ran[110:300].count(True) <= 3  # its probes of all threads: one step each
+    assert all(ran[340:350])  # back soon after it is gone
+    assert ran[-200:].count(False) <= 6
+    for mode in ("all", "one"):
+        assert set(_choose(ThreadChoice(mode), loaded)) == {mode == "all"}
+    with pytest.raises(ValueError, match="thread mode"):
+        ThreadChoice("two")
+    monkeypatch.setenv(ENV_VAR, "fast")
+    with pytest.raises(ValueError, match=ENV_VAR):
+        mode_from_environment()
+    monkeypatch.setenv(ENV_VAR, "One")
+    assert ThreadChoice().mode == "one"
