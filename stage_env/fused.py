@@ -84,25 +84,42 @@ _lane_pair = _inline(_lane_pair_loop)
 def _extend16(x, left, right, period, ext):
     """``qfilter.extend`` of the 16 rows of ``x (16, N)`` into the columns of ``ext (left + N +
     right, 16)``, sample by sample (row ``r`` of the extension is column ``r``): the same
-    arithmetic, the periodic tail's interpolation nodes and weights (``qfilter.tail_point``)
-    found once for all rows."""
+    arithmetic. The trial goes in first, 4 samples of a row at a time; the mirrored start and
+    the end then read it from ``ext``, 16 rows side by side, the periodic tail's interpolation
+    nodes and weights (``qfilter.tail_point``) found once for all rows."""
     n = x.shape[1]
-    for k in range(left):
+    body = n - n % 4
+    for kb in range(0, body, 4):
         for r in range(16):
-            ext[k, r] = x[r, left - k]
-    for k in range(n):
+            a0, a1, a2, a3 = x[r, kb], x[r, kb + 1], x[r, kb + 2], x[r, kb + 3]
+            ext[left + kb, r] = a0
+            ext[left + kb + 1, r] = a1
+            ext[left + kb + 2, r] = a2
+            ext[left + kb + 3, r] = a3
+    for k in range(body, n):
         for r in range(16):
             ext[left + k, r] = x[r, k]
+    for k in range(left):  # x[left - k]
+        src = ext[2 * left - k]
+        dst = ext[k]
+        store8_at(dst, 0, load8_at(src, 0))
+        store8_at(dst, 8, load8_at(src, 8))
     if period > 0.0:
         for k in range(right):
             i, w0, w1, w2, w3 = tail_point(n, k, period)
-            for r in range(16):
-                ext[left + n + k, r] = (w0 * x[r, i] + w1 * x[r, i + 1] + w2 * x[r, i + 2]
-                                        + w3 * x[r, i + 3])
+            v0, v1, v2, v3 = splat8(w0), splat8(w1), splat8(w2), splat8(w3)
+            e0, e1, e2, e3 = ext[left + i], ext[left + i + 1], ext[left + i + 2], ext[left + i + 3]
+            dst = ext[left + n + k]
+            store8_at(dst, 0, v0 * load8_at(e0, 0) + v1 * load8_at(e1, 0) + v2 * load8_at(e2, 0)
+                      + v3 * load8_at(e3, 0))
+            store8_at(dst, 8, v0 * load8_at(e0, 8) + v1 * load8_at(e1, 8) + v2 * load8_at(e2, 8)
+                      + v3 * load8_at(e3, 8))
     else:
-        for k in range(right):
-            for r in range(16):
-                ext[left + n + k, r] = x[r, n - 2 - k]
+        for k in range(right):  # x[n - 2 - k]
+            src = ext[left + n - 2 - k]
+            dst = ext[left + n + k]
+            store8_at(dst, 0, load8_at(src, 0))
+            store8_at(dst, 8, load8_at(src, 8))
 
 
 def _filtfilt16(coef, order, left, tails, period, x, ext, out):
