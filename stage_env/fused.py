@@ -295,8 +295,9 @@ def _run_outputs(j, path, laws, state, batch, io, nz, out):
     width = hi - lo
     meas = np.empty((1, 2, n + 1))
     for a in range(2):
+        m, ya, na = meas[0, a], y[0, a], nz[a]
         for t in range(n + 1):
-            meas[0, a, t] = y[0, a, t] + nz[a, t]
+            m[t] = ya[t] + na[t]
     frozen = batch.frozen[j]
     if frozen:  # a frozen run keeps its state: its contour errors go to scratch
         eps_m = np.empty((1, n + 1))
@@ -325,24 +326,31 @@ def _run_outputs(j, path, laws, state, batch, io, nz, out):
     if path.bins.shape[1] > 0:
         band_rms_kernel(eps_m[0, lo:hi], path.dft, path.bins, out.band_rms_um[j])
     out.update_rms_v[j], out.learned_rms_v[j] = update_rms_kernel(io.uff[0], state.u[r])
+    # the next learning state, row by row through 1-D views (unit strides: vector loops)
     for a in range(2):
-        for s in range(n):
-            state.u[r, a, s] = io.uff[0, a, s]
-            if tp == 2:
-                state.u_base[r, a, s] = io.uff[1, a, s]
+        _copy_row(io.uff[0, a], state.u[r, a])
+        if tp == 2:
+            _copy_row(io.uff[1, a], state.u_base[r, a])
     if not frozen:
         for a in range(2):
+            e, rf, m = state.e[r, a], ref[a], meas[0, a]
             for s in range(n + 1):
-                state.e[r, a, s] = ref[a, s] - meas[0, a, s]
-            for s in range(width):
-                state.last_pos[r, a, s] = y[0, a, lo + s]
+                e[s] = rf[s] - m[s]
+            _copy_row(y[0, a, lo:hi], state.last_pos[r, a])
         if state.position.shape[0] > 0:
             state.position[r] = y[0]
             state.voltage[r] = io.u[0]
     if tp == 2 and not batch.baseline_frozen[j]:
         for a in range(2):
+            e, rf, yb, na = state.e_base[r, a], ref[a], y[1, a], nz[a]
             for s in range(n + 1):
-                state.e_base[r, a, s] = ref[a, s] - (y[1, a, s] + nz[a, s])
+                e[s] = rf[s] - (yb[s] + na[s])
+
+
+def _copy_row(src, dst):
+    """``dst[:] = src`` for two 1-D rows of one length."""
+    for s in range(src.shape[0]):
+        dst[s] = src[s]
 
 
 def _settle_loop(batch, out, flags, state, held):
@@ -486,6 +494,7 @@ group_q_kernel = _compiled(_group_q)
 _run_outputs_c = _compiled(_run_outputs)
 _fused_group_c = _compiled(_fused_group)
 _copy_trial = _inline(_copy_trial)
+_copy_row = _inline(_copy_row)
 _copy_run = _inline(_copy_run)
 _settle_c = _compiled(_settle_loop)
 #: ``settle(batch, out, flags, state, held)``: a step's divergence judgement (``_settle_loop``)

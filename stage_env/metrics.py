@@ -71,17 +71,32 @@ def _rms_max(x, lo, hi):
 def _trial_metrics(ref, pos, eps_w, volt, lo, hi, row, out):
     """Trial ``row``'s true window metrics into ``out`` (``records.Outputs``): contour RMS and
     max of ``eps_w (W,)``, tracking RMS per axis of ``pos (2, N + 1)`` over samples
-    ``lo ... hi - 1``, and the worst |tracking error| and |voltage| over the whole trial."""
+    ``lo ... hi - 1``, and the worst |tracking error| and |voltage| over the whole trial. The
+    three sums run in one loop (three independent chains of additions, each in its order:
+    ``_rms_max``'s numbers)."""
     width = hi - lo
-    out.contour_rms_um[row], out.contour_max_um[row] = _rms_max_c(eps_w, 0, width)
+    s = 0.0
+    mx = 0.0
+    bad = False
+    st0 = 0.0
+    st1 = 0.0
+    r0, r1, p0, p1 = ref[0], ref[1], pos[0], pos[1]
+    for i in range(width):
+        v = eps_w[i]
+        bad = bad or not np.isfinite(v)
+        s += v * v
+        mx = max(mx, abs(v))
+        d0 = r0[lo + i] - p0[lo + i]
+        st0 += d0 * d0
+        d1 = r1[lo + i] - p1[lo + i]
+        st1 += d1 * d1
+    out.contour_rms_um[row] = _rms_c(s, width, bad)
+    out.contour_max_um[row] = METRIC_CAP if bad else min(mx, METRIC_CAP)
+    out.tracking_rms_um[row, 0] = _rms_c(st0, width, False)
+    out.tracking_rms_um[row, 1] = _rms_c(st1, width, False)
     we = 0.0
     wu = 0.0
     for a in range(2):
-        st = 0.0
-        for j in range(lo, hi):
-            d = ref[a, j] - pos[a, j]
-            st += d * d
-        out.tracking_rms_um[row, a] = _rms_c(st, width, False)
         we = _worst_c(ref[a], pos[a], we, True)
         wu = _worst_c(volt[a], volt[a], wu, False)
     out.worst_tracking_um[row] = we
@@ -91,24 +106,32 @@ def _trial_metrics(ref, pos, eps_w, volt, lo, hi, row, out):
 def _measured_metrics(ref, meas, eps_m, volt, lo, hi, j, out):
     """Run ``j``'s measured window metrics into ``out``: contour RMS and max of the measured
     contour error ``eps_m (N + 1,)``, tracking RMS of ``meas (2, N + 1)`` per axis, and the RMS and
-    peak of the voltage ``volt (2, N)``."""
+    peak of the voltage ``volt (2, N)``. Both axes in one loop (independent sums, each in its
+    order)."""
     width = hi - lo
     out.contour_rms_measured_um[j], out.contour_max_measured_um[j] = _rms_max_c(eps_m, lo, hi)
-    for a in range(2):
-        sm = 0.0
-        su = 0.0
-        pu = 0.0
-        bu = False
-        for t in range(lo, hi):
-            d = ref[a, t] - meas[a, t]
-            sm += d * d
-            w = volt[a, t]
-            bu = bu or not np.isfinite(w)
-            su += w * w
-            pu = max(pu, abs(w))
-        out.tracking_rms_measured_um[j, a] = _rms_c(sm, width, False)
-        out.input_rms_v[j, a] = _rms_c(su, width, bu)
-        out.input_peak_v[j, a] = METRIC_CAP if bu else min(pu, METRIC_CAP)
+    sm0 = sm1 = su0 = su1 = pu0 = pu1 = 0.0
+    bu0 = bu1 = False
+    r0, r1, m0, m1, u0, u1 = ref[0], ref[1], meas[0], meas[1], volt[0], volt[1]
+    for t in range(lo, hi):
+        d0 = r0[t] - m0[t]
+        sm0 += d0 * d0
+        w0 = u0[t]
+        bu0 = bu0 or not np.isfinite(w0)
+        su0 += w0 * w0
+        pu0 = max(pu0, abs(w0))
+        d1 = r1[t] - m1[t]
+        sm1 += d1 * d1
+        w1 = u1[t]
+        bu1 = bu1 or not np.isfinite(w1)
+        su1 += w1 * w1
+        pu1 = max(pu1, abs(w1))
+    out.tracking_rms_measured_um[j, 0] = _rms_c(sm0, width, False)
+    out.tracking_rms_measured_um[j, 1] = _rms_c(sm1, width, False)
+    out.input_rms_v[j, 0] = _rms_c(su0, width, bu0)
+    out.input_rms_v[j, 1] = _rms_c(su1, width, bu1)
+    out.input_peak_v[j, 0] = METRIC_CAP if bu0 else min(pu0, METRIC_CAP)
+    out.input_peak_v[j, 1] = METRIC_CAP if bu1 else min(pu1, METRIC_CAP)
 
 
 def _update_rms(new, old):
