@@ -54,8 +54,8 @@ from .gains import GainSet, NormOptimalWeights
 from .metrics import band_tables, metrics_rows, update_rms_kernel
 from .noilc import nominal_processes, norm_optimal_update
 from .params import GAIN_ROW, NORM_OPTIMAL, Q_CUTOFF_HZ, SCHEME_CODES, array_to_gains, check_scheme, gain_row
-from .qfilter import check_cutoffs, q_filter
-from .records import Batch, Laws, Noise, Outputs, Path, State, TrialIO, no_segments
+from .qfilter import check_cutoffs, pad_length, q_filter, tail_length
+from .records import Batch, Laws, Noise, Outputs, Path, Scratch, State, TrialIO, no_segments
 from .schemes import learning_update
 from .seeding import NoiseStream, pcg64_spawn_array
 from .threads import ThreadChoice
@@ -217,6 +217,9 @@ class LearningEngine:
         #: whether a fused step goes over Numba's threads or stays on the calling thread (the
         #: faster, measured step by step; ``threads.ThreadChoice``, ``STAGE_ENV_THREADS``)
         self.threads = ThreadChoice()
+        self._scratch: Scratch | None = None  # the fused step's work arrays (``_work``)
+        self._scratch_one: Scratch | None = None
+        self._room: dict[int, int] = {}  # samples of Q's extension to make room for, by Q order
         self._weights: list[NormOptimalWeights] | None = None
 
     @property
@@ -293,12 +296,31 @@ class LearningEngine:
             parallel = self.threads.parallel()
             t0 = time.perf_counter()
             if fused_step(self.sim.plant, self.path, laws, self.noise, self.state, batch, out,
-                          self._held, self.flags, parallel) == parallel:  # not a small batch
+                          self._held, self.flags, self._work(q_order, parallel)) == parallel:
                 self.threads.record(parallel, time.perf_counter() - t0, k)
         else:
             self._batch_step(laws, batch, out)
             settle(batch, out, self.flags, self.state, self._held)
         return out
+
+    def _work(self, q_order: int, parallel: bool) -> Scratch:
+        """The fused step's work arrays (``records.Scratch``): one slot per Numba thread, or
+        its first slot alone for a step on the calling thread (``parallel`` False). Made at
+        the first step and again when Numba's thread count changes or a Q order needs more
+        room: room for Q's extension at 100 Hz (the action map's lowest cutoff; a longer one
+        is allocated by the step) for the step's or the baseline's order."""
+        threads = numba.get_num_threads()
+        room = self._room.get(q_order)
+        if room is None:
+            order = max(int(q_order), int(self.base.laws_fields[3].shape[0]), 1)
+            room = self._room[q_order] = (int(pad_length(order))
+                                          + int(tail_length(100.0, order, float(self.sim.fs_hz))))
+        sc = self._scratch
+        if sc is None or sc.uff.shape[0] != threads or sc.ext.shape[1] < self.sim.n + room:
+            self._scratch = sc = Scratch.empty(threads, self.sim.n, self.path.hi - self.path.lo,
+                                               room, self.noise.dist_std > 0.0)
+            self._scratch_one = Scratch(*(a[:1] for a in sc))
+        return sc if parallel else self._scratch_one
 
     # --- the batch path --------------------------------------------------------------------
     def _batch_step(self, laws: Laws, batch: Batch, out: Outputs) -> None:
@@ -411,9 +433,10 @@ def _batch_inputs_loop(laws, noise, state, batch, uff, nz, dz):
     v = np.empty((trials_per_run, 2, n))
     u2 = np.empty((trials_per_run, 2, n))
     q = np.zeros((1, 3, laws.q_order + 1))
+    ext16, ext1 = np.empty((0, 16)), np.empty(0)  # the Q filter's scratch: allocated per row
     for j in range(k):
         run_inputs_kernel(j, laws, noise, state, batch, v, q[0], nz[j], dz[j])
-        group_q_kernel(laws, j, 1, trials_per_run, q, v, u2, False)
+        group_q_kernel(laws, j, 1, trials_per_run, q, v, u2, False, ext16, ext1)
         for t in range(trials_per_run):
             uff[j + t * k] = u2[t]
 

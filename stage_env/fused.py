@@ -228,13 +228,14 @@ def _run_inputs(j, laws, noise, state, batch, v, q, nz, dz):
         pcg64_standard_normal(noise.pcg[r, 1], dz, noise.dist_std)
 
 
-def _group_q(laws, j0, m, tp, q, v, uff, lanes):
+def _group_q(laws, j0, m, tp, q, v, uff, lanes, ext16, ext1):
     """The zero-phase Q filter of the updates ``v (tp m, 2, N)`` of runs ``j0 ... j0 + m - 1``
     into ``uff``: trial row ``t`` of run ``t // tp`` with the run's Q (``q (runs, 3, order +
     1)``, the extension of its cutoff, ``qfilter.q_ends``) or, for a baseline row, the
     baseline's; with ``lanes`` (a group of 8 trial rows) all 16 rows at once when every filter
     is of order 2 or 4 (``_filtfilt16``) and the group has ``LANE_Q_MIN_TRIALS`` real trials,
-    else row by row."""
+    else row by row. ``ext16 (L, 16)``, ``ext1 (L,)``: the extended rows' scratch (``Scratch``),
+    replaced by new arrays where the extension needs more than ``L`` samples."""
     n = v.shape[2]
     order = laws.q_order
     left = pad_length(order)
@@ -260,7 +261,7 @@ def _group_q(laws, j0, m, tp, q, v, uff, lanes):
         for c in range(16):
             if rows_tail[c] > longest:
                 longest = rows_tail[c]
-        ext = np.empty((n + left + longest, 16))
+        ext = ext16 if ext16.shape[0] >= n + left + longest else np.empty((n + left + longest, 16))
         _filtfilt16_c(coef, order, left, rows_tail, period, v.reshape(16, n), ext, uff.reshape(16, n))
         return
     base_ends = (int(laws.base_qends[0]), int(laws.base_qends[1]), laws.base_qends[2])
@@ -268,7 +269,7 @@ def _group_q(laws, j0, m, tp, q, v, uff, lanes):
     for run in range(m):
         if left + tails[run] > longest:
             longest = left + tails[run]
-    ext = np.empty(n + longest)
+    ext = ext1 if ext1.shape[0] >= n + longest else np.empty(n + longest)
     z = np.empty(max(order, laws.base_qzi.shape[0]))
     for trial in range(tp * m):
         run = trial // tp
@@ -281,10 +282,11 @@ def _group_q(laws, j0, m, tp, q, v, uff, lanes):
                              v[trial, a], ext, z, uff[trial, a])
 
 
-def _run_outputs(j, path, laws, state, batch, io, nz, out):
+def _run_outputs(j, path, laws, state, batch, io, nz, out, sc, w):
     """Run ``batch.idx[j]``'s contour errors, metrics and next learning state from its trials
     ``io`` (``records.TrialIO`` of its ``tp`` trials, agent first; ``nz (2, N + 1)``: the gauge
-    noise they share). Metrics rows: ``j`` for the agent, ``k + j`` for its baseline."""
+    noise they share). Metrics rows: ``j`` for the agent, ``k + j`` for its baseline. ``sc``,
+    ``w``: the work arrays (``records.Scratch``) and the thread's slot in them."""
     k = batch.idx.shape[0]
     r = batch.idx[j]
     lo, hi = path.lo, path.hi
@@ -293,21 +295,21 @@ def _run_outputs(j, path, laws, state, batch, io, nz, out):
     tp = y.shape[0]
     n = io.uff.shape[2]
     width = hi - lo
-    meas = np.empty((1, 2, n + 1))
+    meas = sc.meas[w]
     for a in range(2):
         m, ya, na = meas[0, a], y[0, a], nz[a]
         for t in range(n + 1):
             m[t] = ya[t] + na[t]
     frozen = batch.frozen[j]
     if frozen:  # a frozen run keeps its state: its contour errors go to scratch
-        eps_m = np.empty((1, n + 1))
-        dir_m = np.empty((1, 2, n + 1))
+        eps_m = sc.eps_m[w]
+        dir_m = sc.dir_m[w]
     else:  # straight into the learning state, which the next update reads
         eps_m = state.eps[r:r + 1]
         dir_m = state.direction[r:r + 1]
-    near = np.empty((tp, 2, n + 1))
-    eps_w = np.empty((tp, width))
-    dir_w = np.empty((tp, 2, width))
+    near = sc.near[w, :tp]
+    eps_w = sc.eps_w[w, :tp]
+    dir_w = sc.dir_w[w, :tp]
     if path.kind == PATH_CIRCLE:
         circle_kernel(path.cx, path.cy, path.size, meas, eps_m, dir_m, near[:1])
         circle_lanes_kernel(path.cx, path.cy, path.size, y[:, :, lo:hi], eps_w, dir_w,
@@ -405,10 +407,11 @@ def _copy_run(src, i, dst, o):
     dst.learned_rms_v[o] = src.learned_rms_v[i]
 
 
-def _fused_group(gi, plant, path, laws, noise, state, batch, out):
+def _fused_group(gi, plant, path, laws, noise, state, batch, out, sc, w):
     """Group ``gi`` of the fused step: ``LANE_TRIALS // tp`` runs (``tp`` = 2 trials per run
     with a baseline, else 1), their trials in one call of the 8-trial vector kernel
-    (``trial._trial_lanes_loop``; for plants of another state size the general kernel).
+    (``trial._trial_lanes_loop``; for plants of another state size the general kernel), in
+    the work arrays of slot ``w`` of ``sc`` (``records.Scratch``: the calling thread's).
     A last group of fewer runs fills its free trial rows with copies of its first trial."""
     k = batch.idx.shape[0]
     n = state.u.shape[2]
@@ -417,25 +420,25 @@ def _fused_group(gi, plant, path, laws, noise, state, batch, out):
     j0 = per * gi
     m = min(per, k - j0)
     has_dist = noise.dist_std > 0.0
-    uff = np.empty((LANE_TRIALS, 2, n))
-    v = np.empty((LANE_TRIALS, 2, n))
+    uff = sc.uff[w]
+    v = sc.v[w]
     v[tp * m:] = 0.0  # a short group's free rows (filtered, then replaced by copies)
-    nz = np.empty((per, 2, n + 1))  # one row per run: agent and baseline share it
-    dz = np.empty((per if has_dist else 0, 2, n))
-    dscratch = np.empty((2, n))
+    nz = sc.nz[w, :per]  # one row per run: agent and baseline share it
+    dz = sc.dz[w, :per] if has_dist else sc.dz[w, :0]
+    dscratch = sc.dz[w, 0]  # the disturbance row a run without one leaves alone
     q = np.zeros((per, 3, laws.q_order + 1))
     for t in range(m):
         run_inputs_kernel(j0 + t, laws, noise, state, batch, v[tp * t:tp * t + tp], q[t], nz[t],
                       dz[t] if has_dist else dscratch)
-    group_q_kernel(laws, j0, m, tp, q, v, uff, True)
+    group_q_kernel(laws, j0, m, tp, q, v, uff, True, sc.ext16[w], sc.ext[w])
     for t in range(tp * m, LANE_TRIALS):
         uff[t] = uff[0]
     for t in range(m, per):
         nz[t] = nz[0]
         if has_dist:
             dz[t] = dz[0]
-    y = np.empty((LANE_TRIALS, 2, n + 1))
-    volt = np.empty((LANE_TRIALS, 2, n))
+    y = sc.y[w]
+    volt = sc.volt[w]
     sat = np.zeros(LANE_TRIALS, dtype=np.bool_)
     if plant.A.shape[1] == 4:
         trial_lanes_kernel(plant, path.ref, TrialIO(uff, nz, dz, y, volt, sat), tp == 2)
@@ -451,21 +454,22 @@ def _fused_group(gi, plant, path, laws, noise, state, batch, out):
     for t in range(m):
         s = tp * t
         io = TrialIO(uff[s:s + tp], nz[t:t + 1], dz, y[s:s + tp], volt[s:s + tp], sat[s:s + tp])
-        _run_outputs_c(j0 + t, path, laws, state, batch, io, nz[t], out)
+        _run_outputs_c(j0 + t, path, laws, state, batch, io, nz[t], out, sc, w)
 
 
-def _fused_serial_loop(plant, path, laws, noise, state, batch, out, held, flags):
-    """The fused step, group after group on the calling thread, then ``settle``."""
+def _fused_serial_loop(plant, path, laws, noise, state, batch, out, held, flags, sc):
+    """The fused step, group after group on the calling thread (slot 0 of ``sc``), then
+    ``settle``."""
     per = LANE_TRIALS // (2 if laws.paired else 1)
     for gi in range((batch.idx.shape[0] + per - 1) // per):
-        _fused_group_c(gi, plant, path, laws, noise, state, batch, out)
+        _fused_group_c(gi, plant, path, laws, noise, state, batch, out, sc, 0)
     _settle_c(batch, out, flags, state, held)
 
 
-def _fused_parallel_loop(nthreads, plant, path, laws, noise, state, batch, out, held, flags):
-    """The fused step, the groups spread over Numba's threads.
+def _fused_parallel_loop(plant, path, laws, noise, state, batch, out, held, flags, sc):
+    """The fused step, the groups spread over as many of Numba's threads as ``sc`` has slots.
 
-    The groups are handed out dynamically, from both ends: each of ``nthreads`` threads claims
+    The groups are handed out dynamically, from both ends: each thread claims
     one group at a time (a counter of three: claims so far, next group from the front, one
     past the next from the back; ``lanes.fetch_add``), the even threads from the front and the
     odd ones from the back. A thread that the machine slows down (a shared VM's vCPU taken
@@ -475,6 +479,7 @@ def _fused_parallel_loop(nthreads, plant, path, laws, noise, state, batch, out, 
     not depend on which thread took it. Then ``settle``."""
     per = LANE_TRIALS // (2 if laws.paired else 1)
     ngroups = (batch.idx.shape[0] + per - 1) // per
+    nthreads = sc.uff.shape[0]
     counter = np.zeros(3, dtype=np.int64)
     counter[2] = ngroups
     for w in numba.prange(min(nthreads, ngroups)):
@@ -483,7 +488,7 @@ def _fused_parallel_loop(nthreads, plant, path, laws, noise, state, batch, out, 
                 gi = fetch_add(counter[1:2], 1)
             else:
                 gi = fetch_add(counter[2:3], -1) - 1
-            _fused_group_c(gi, plant, path, laws, noise, state, batch, out)
+            _fused_group_c(gi, plant, path, laws, noise, state, batch, out, sc, w)
     _settle_c(batch, out, flags, state, held)
 
 
@@ -505,21 +510,25 @@ _fused_parallel = numba.njit(cache=True, nogil=True, parallel=True)(_fused_paral
 _fused_serial = _compiled(_fused_serial_loop)
 
 
-def fused_step(plant, path, laws, noise, state, batch, out, held, flags, parallel: bool = True
-               ) -> bool:
+def fused_step(plant, path, laws, noise, state, batch, out, held, flags, scratch) -> bool:
     """One learning iteration of the runs of ``batch`` in one compiled call (the records of
     ``stage_env.records``; writes ``state`` rows ``batch.idx``, ``noise.pcg``, ``out`` and,
-    through ``settle``, ``flags`` and ``held``), over Numba's threads where ``parallel`` (the
-    same numbers either way). A batch of one group, or of fewer than ``PARALLEL_MIN_RUNS``
-    runs, stays on the calling thread (waking the thread pool costs more than it saves), as
-    does every batch with one Numba thread. Returns whether the step went over threads."""
+    through ``settle``, ``flags`` and ``held``), over as many of Numba's threads as
+    ``scratch`` (``records.Scratch``, the work arrays) has slots, at most
+    ``numba.get_num_threads()``: one slot keeps the step on the calling thread (the same
+    numbers either way). A batch of one group, or of fewer than
+    ``PARALLEL_MIN_RUNS`` runs, stays there too (waking the thread pool costs more than it
+    saves), as does every batch with one Numba thread. Returns whether the step went over
+    threads."""
     per = LANE_TRIALS // (2 if laws.paired else 1)
     k = batch.idx.shape[0]
-    nthreads = numba.get_num_threads()
-    if not parallel or nthreads < 2 or k < PARALLEL_MIN_RUNS or k <= per:
-        _fused_serial(plant, path, laws, noise, state, batch, out, held, flags)
+    threads = scratch.uff.shape[0]
+    if threads < 2 or k < PARALLEL_MIN_RUNS or k <= per:
+        _fused_serial(plant, path, laws, noise, state, batch, out, held, flags, scratch)
         return False
-    _fused_parallel(nthreads, plant, path, laws, noise, state, batch, out, held, flags)
+    if threads > numba.get_num_threads():
+        raise ValueError(f"scratch has {threads} slots for {numba.get_num_threads()} threads")
+    _fused_parallel(plant, path, laws, noise, state, batch, out, held, flags, scratch)
     return True
 
 

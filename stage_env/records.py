@@ -238,3 +238,46 @@ class Outputs(NamedTuple):
         return cls(z(trials), z(trials), z(trials), z(trials), np.zeros(trials, dtype=np.bool_),
                    z((trials, 2)), z(runs), z(runs), z((runs, 2)), z((runs, 2)), z((runs, 2)),
                    z((runs, nbands)), np.zeros(runs), np.zeros(runs))
+
+
+class Scratch(NamedTuple):
+    """The fused step's work arrays, one set per thread (the leading axis, ``P`` threads), kept
+    by the engine from step to step: a group that allocated them anew at every step would, on
+    long trials, have the C library map and return fresh pages each time and pay a page fault
+    for each (``circle-5hz``, N = 8000: a step 3.2x slower).
+
+    Per thread: the group's 8 trial rows ``uff, v, volt (8, 2, N)`` (v: the updates before Q)
+    and ``y (8, 2, N + 1)``; per run of the group ``nz (8, 2, N + 1)`` and ``dz (8, 2, N)`` (one
+    row without disturbance, unused); the Q filter's extended rows ``ext16 (N + X, 16)`` and
+    ``ext (N + X)`` (``X``: room for the extension, ``Scratch.empty``; a longer one is allocated
+    by the step); a run's measured position ``meas (1, 2, N + 1)``, nearest points ``near (2, 2,
+    N + 1)``, the window's contour errors ``eps_w (2, W)`` and directions ``dir_w (2, 2, W)``, and
+    a frozen run's discarded contour errors ``eps_m (1, N + 1)``, ``dir_m (1, 2, N + 1)``.
+    Every array is written before it is read (as from ``np.empty``)."""
+
+    uff: np.ndarray
+    v: np.ndarray
+    volt: np.ndarray
+    y: np.ndarray
+    nz: np.ndarray
+    dz: np.ndarray
+    ext16: np.ndarray
+    ext: np.ndarray
+    meas: np.ndarray
+    near: np.ndarray
+    eps_w: np.ndarray
+    dir_w: np.ndarray
+    eps_m: np.ndarray
+    dir_m: np.ndarray
+
+    @classmethod
+    def empty(cls, threads: int, n: int, width: int, room: int, disturbance: bool) -> Scratch:
+        """Work arrays for ``threads`` threads, trials of ``n`` input samples, a window of
+        ``width`` samples and ``room`` samples of Q's extension."""
+        z = np.empty
+        p = int(threads)
+        return cls(z((p, 8, 2, n)), z((p, 8, 2, n)), z((p, 8, 2, n)), z((p, 8, 2, n + 1)),
+                   z((p, 8, 2, n + 1)), z((p, 8 if disturbance else 1, 2, n)),
+                   z((p, n + room, 16)), z((p, n + room)), z((p, 1, 2, n + 1)),
+                   z((p, 2, 2, n + 1)), z((p, 2, width)), z((p, 2, 2, width)),
+                   z((p, 1, n + 1)), z((p, 1, 2, n + 1)))

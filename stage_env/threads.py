@@ -5,8 +5,8 @@ A step spread over threads ends when its slowest thread ends. Beside another bus
 user's RL code sharing the machine with other work) one of the threads waits for a core at
 every step, and the step on two threads takes longer than on one (the native vector env of
 64 runs on ``circle-200hz``, 2 cores, beside a process multiplying matrices on two OpenBLAS
-threads: 18,000-21,000 learning iterations/s on two threads, 28,000-31,000 on the calling
-thread alone; alone 85,000-92,000 against 43,000-44,000; ``benchmarks.vec_load``).
+threads: 24,000-27,000 learning iterations/s on two threads, at times 3,900, and 39,000-42,000
+on the calling thread alone; alone 88,000 against 54,000; ``benchmarks.vec_load``).
 
 ``ThreadChoice`` decides step by step: it times each step (per run) on the setting it holds
 and, now and then, probes the other one for a few steps; it holds whichever has the smaller
