@@ -271,6 +271,27 @@ def test_compiled_pcg64_normals_are_numpys(seed):
         assert (int(row[2]) << 64 | int(row[3])) == st["inc"]
 
 
+def test_a_q_extension_longer_than_the_work_arrays_room_runs_as_on_the_batch_path():
+    """A Q at 60 Hz (below the action map's 100 Hz) extends the trial by more samples than the
+    fused step's work arrays keep room for (``records.Scratch``): the step filters in arrays of
+    its own and gives the batch path's numbers, every metric of 8 iterations to 1e-12 (4 runs,
+    one with the slow Q, so the 8-lane filter runs it)."""
+    from stage_env.qfilter import pad_length, tail_length
+
+    t = load_task("circle-200hz")
+    g = default_params(t, "ilc+nlccilc")
+    slow = GainSet(**{**g.to_dict(), "q_cutoff_hz": 60.0})
+    runs = [LearningRun(Simulator(t), "ilc+nlccilc", [3, 4, 5, 6]) for _ in range(2)]
+    runs[1].engine.fused = False
+    hist = [[r.step([g, slow, g, g]) for _ in range(8)] for r in runs]
+    room = runs[0].engine._scratch.ext.shape[1] - runs[0].engine.sim.n
+    assert pad_length(4) + tail_length(60.0, 4, 20000.0) > room  # the step's own arrays
+    for it, (a, b) in enumerate(zip(*hist, strict=True)):
+        for key in a:
+            np.testing.assert_allclose(a[key], b[key], rtol=1e-12, atol=1e-15,
+                                       err_msg=f"{key} at iteration {it}")
+
+
 @pytest.mark.parametrize("task, scheme", [("circle-200hz", "ilc+nlccilc"), ("square", "ilc+ccilc"),
                                           ("lissajous", "ilc+nlccilc")])
 def test_one_engine_three_paths_give_the_same_learning_runs(task, scheme):
