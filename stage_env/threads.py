@@ -5,12 +5,13 @@ A step spread over threads ends when its slowest thread ends. Beside another bus
 user's RL code sharing the machine with other work) one of the threads waits for a core at
 every step, and the step on two threads takes longer than on one (the native vector env of
 64 runs on ``circle-200hz``, 2 cores, beside a process multiplying matrices on two OpenBLAS
-threads: 24,000-27,000 learning iterations/s on two threads, at times 3,900, and 39,000-42,000
-on the calling thread alone; alone 88,000 against 54,000; ``benchmarks.vec_load``).
+threads: 26,000-29,000 learning iterations/s on two threads, at times 3,900, and 36,000-40,000
+on the calling thread alone; alone 101,000-104,000 against 54,000-57,000;
+``benchmarks.vec_load``).
 
 ``ThreadChoice`` decides step by step: it times each step (per run) on the setting it holds
 and, now and then, probes the other one for a few steps; it holds whichever has the smaller
-median (the constants below), and probes at once when the held setting's median passes what
+mean time (the constants below), and probes at once when the held setting slows past what
 the other's last probe measured (another process took a core). A step's numbers do not
 depend on the threads (each group of runs reads and writes only its own rows), so the choice
 changes only its time.
@@ -24,24 +25,26 @@ from __future__ import annotations
 
 import os
 from collections import deque
-from statistics import median
+from statistics import fmean
 
 #: The first probe comes after 32 steps on the setting held; each probe that finds the held
 #: setting faster doubles the wait, up to ``MAX_PROBE_EVERY`` (on an idle machine a probe of
 #: one thread costs 3 steps at half speed: 0.15 % of 1,024 steps).
 PROBE_EVERY = 32
 MAX_PROBE_EVERY = 1024
-#: A probe is 3 consecutive steps on the other setting, judged by their median (the first step
-#: after a switch wakes or parks the thread pool).
+#: A probe is 3 consecutive steps on the other setting, judged by their mean time (a mean, not
+#: a median: beside a busy process two threads take either about what they take alone or 10x
+#: more, and what a step costs on average is the mean).
 PROBE_STEPS = 3
-#: The held setting's last 5 steps give its median.
+#: The held setting's last 5 steps give its mean.
 WINDOW = 5
-#: A probe wins only when its median is below 0.8 of the held setting's (and the held setting
-#: is probed early only when its median passes 1.25 times what the other measured): under load
+#: A probe wins only when its mean is below 0.8 of the held setting's (and the held setting
+#: is probed early only when its mean passes 1.25 times what the other measured): under load
 #: single steps vary by 2x, and each needless switch costs a probe's slower steps.
 MARGIN = 0.8
-#: A probe step slower than 3 times the held setting's median ends its probe as a loss (two
-#: threads beside a busy process can take 13x a step on one).
+#: A probe step slower than 3 times the held setting's mean ends its probe as a loss (two
+#: threads beside a busy process can take 13x a step on one), and a held step slower than 3
+#: times the other's last mean calls a probe at once.
 ABORT = 3.0
 MODES = ("auto", "all", "one")
 #: the environment variable that sets the mode
@@ -71,7 +74,7 @@ class ThreadChoice:
     probe_steps : int
         Consecutive steps of a probe on the setting not held.
     window : int
-        The held setting's steps whose median a probe's median is compared with.
+        The held setting's steps whose mean a probe's mean is compared with.
     """
 
     def __init__(self, mode: str | None = None, probe_every: int = PROBE_EVERY,
@@ -92,9 +95,9 @@ class ThreadChoice:
         #: seconds per run of the held setting's last ``window`` steps, and of the probe so far
         self.held_times: deque[float] = deque(maxlen=window)
         self.probe_times: list[float] = []
-        #: the other setting's median at the last probe (None before one): the held setting
-        #: is probed at once when its median passes it
-        self.other_median: float | None = None
+        #: the other setting's mean at the last probe (None before one): the held setting is
+        #: probed at once when its mean passes it
+        self.other_mean: float | None = None
         self.interval = probe_every
         self._until_probe = probe_every
 
@@ -109,27 +112,29 @@ class ThreadChoice:
 
     def record(self, parallel: bool, seconds: float, runs: int) -> None:
         """The time of a step of ``runs`` runs on ``parallel``; at a probe's end, holds the
-        setting with the smaller median per run."""
+        setting with the smaller mean time per run."""
         t = seconds / max(runs, 1)
         if self.mode != "auto" or parallel == self.held:
             self.held_times.append(t)
-            if (self.other_median is not None and len(self.held_times) >= self.probe_steps
-                    and MARGIN * median(self.held_times) > self.other_median):
+            other = self.other_mean
+            if other is not None and (t > ABORT * other or (
+                    len(self.held_times) >= self.probe_steps
+                    and MARGIN * fmean(self.held_times) > other)):
                 self._until_probe = 0  # the held setting slowed past the other: probe now
             return
         self.probe_times.append(t)
-        hopeless = bool(self.held_times) and t > ABORT * median(self.held_times)
+        hopeless = bool(self.held_times) and t > ABORT * fmean(self.held_times)
         if len(self.probe_times) < self.probe_steps and not hopeless:
             return
-        probe = median(self.probe_times)
-        held = median(self.held_times) if self.held_times else probe
+        probe = fmean(self.probe_times)
+        held = fmean(self.held_times) if self.held_times else probe
         if probe < MARGIN * held:
             self.held = not self.held
             self.held_times = deque(self.probe_times, maxlen=self.held_times.maxlen)
             self.interval = self.probe_every
-            self.other_median = held
+            self.other_mean = held
         else:
             self.interval = min(2 * self.interval, self.max_probe_every)
-            self.other_median = probe
+            self.other_mean = probe
         self.probe_times = []
         self._until_probe = self.interval
