@@ -100,15 +100,21 @@ class ThreadChoice:
         self.other_mean: float | None = None
         self.interval = probe_every
         self._until_probe = probe_every
+        self._probe_asked = 0  # steps asked of the running probe (0: none runs)
 
     def parallel(self) -> bool:
         """Whether the next step runs over all threads."""
         if self.mode != "auto":
             return self.mode == "all"
-        if self.probe_times or self._until_probe <= 0:
-            return not self.held
-        self._until_probe -= 1
-        return self.held if self._until_probe > 0 else not self.held
+        if not self._probe_asked:
+            self._until_probe -= 1
+            if self._until_probe > 0:
+                return self.held
+        self._probe_asked += 1
+        if self._probe_asked > 2 * self.probe_steps:  # its steps were not timed (a batch too
+            self._end_probe(False)                     # small to go over threads): let it go
+            return self.held
+        return not self.held
 
     def record(self, parallel: bool, seconds: float, runs: int) -> None:
         """The time of a step of ``runs`` runs on ``parallel``; at a probe's end, holds the
@@ -117,10 +123,12 @@ class ThreadChoice:
         if self.mode != "auto" or parallel == self.held:
             self.held_times.append(t)
             other = self.other_mean
-            if other is not None and (t > ABORT * other or (
+            if not self._probe_asked and other is not None and (t > ABORT * other or (
                     len(self.held_times) >= self.probe_steps
                     and MARGIN * fmean(self.held_times) > other)):
                 self._until_probe = 0  # the held setting slowed past the other: probe now
+            return
+        if not self._probe_asked:
             return
         self.probe_times.append(t)
         hopeless = bool(self.held_times) and t > ABORT * fmean(self.held_times)
@@ -128,13 +136,20 @@ class ThreadChoice:
             return
         probe = fmean(self.probe_times)
         held = fmean(self.held_times) if self.held_times else probe
-        if probe < MARGIN * held:
+        self._end_probe(probe < MARGIN * held)
+
+    def _end_probe(self, won: bool) -> None:
+        """End the running probe: hold the other setting if it ``won``; set the next probe."""
+        if won:
+            held = fmean(self.held_times) if self.held_times else None
             self.held = not self.held
             self.held_times = deque(self.probe_times, maxlen=self.held_times.maxlen)
             self.interval = self.probe_every
             self.other_mean = held
         else:
             self.interval = min(2 * self.interval, self.max_probe_every)
-            self.other_mean = probe
+            if self.probe_times:
+                self.other_mean = fmean(self.probe_times)
         self.probe_times = []
+        self._probe_asked = 0
         self._until_probe = self.interval

@@ -706,6 +706,11 @@ def test_the_thread_choice_holds_the_faster_setting_and_follows_a_load(monkeypat
     assert ran[-200:].count(False) <= 6
     for mode in ("all", "one"):
         assert set(_choose(ThreadChoice(mode), loaded)) == {mode == "all"}
+    # steps that are never timed (batches too small to go over threads) do not hold a probe
+    # open: it is given up after twice its steps, and the waits between probes still grow
+    idle = ThreadChoice("auto")
+    asked = [idle.parallel() for _ in range(300)]
+    assert 0 < asked.count(False) <= 4 * 2 * 3 and all(asked[-40:])
     with pytest.raises(ValueError, match="thread mode"):
         ThreadChoice("two")
     monkeypatch.setenv(ENV_VAR, "fast")
