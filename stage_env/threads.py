@@ -119,8 +119,10 @@ class ThreadChoice:
     def record(self, parallel: bool, seconds: float, runs: int) -> None:
         """The time of a step of ``runs`` runs on ``parallel``; at a probe's end, holds the
         setting with the smaller mean time per run."""
+        if self.mode != "auto":
+            return  # nothing to choose
         t = seconds / max(runs, 1)
-        if self.mode != "auto" or parallel == self.held:
+        if parallel == self.held:
             self.held_times.append(t)
             other = self.other_mean
             if not self._probe_asked and other is not None and (t > ABORT * other or (
