@@ -210,6 +210,22 @@ def run_cell(task: str, method: str, seed: int, tuned: dict | None = None,
     return out
 
 
+def read_record(path: Path) -> dict | None:
+    """A cell's or a tuning job's record, or None where there is none to resume from: no file,
+    or one that is not a JSON object with a ``task`` and a ``method`` (damaged or edited since
+    it was written; it is computed again, with a note on stderr)."""
+    if not path.is_file():
+        return None
+    try:
+        doc = json.loads(path.read_text())
+    except (json.JSONDecodeError, UnicodeDecodeError):
+        doc = None
+    if not isinstance(doc, dict) or not {"task", "method"} <= set(doc):
+        print(f"leaderboard: {str(path)!r} is not a record; computing it again", file=sys.stderr)
+        return None
+    return doc
+
+
 def _cells(tasks, methods, seeds) -> list[tuple[str, str, int]]:
     return [(t, m, s) for t in tasks for m in methods for s in range(seeds)]
 
@@ -252,8 +268,8 @@ def run_leaderboard(tasks=QUICK["tasks"], methods=ALL_METHODS, seeds: int = 3,
     jobs = [(t, m, budgets.get(m, budgets.get(TUNED_METHODS[m][0])),
              str((out / "tuned" / f"{Path(t).stem}__rl_policy").resolve()) if m == "rl" else None,
              (tuner_options or {}).get(m))
-            for t, m in tuners if not tuned_path(t, m).exists()]
-    todo = [c for c in _cells(tasks, methods, seeds) if not (out / "cells" / cell_name(*c)).exists()]
+            for t, m in tuners if read_record(tuned_path(t, m)) is None]
+    todo = [c for c in _cells(tasks, methods, seeds) if read_record(out / "cells" / cell_name(*c)) is None]
     bar = tqdm(total=len(jobs) + len(todo), desc="leaderboard", disable=not progress, file=sys.stderr)
 
     def cell_args(t, m, sd):

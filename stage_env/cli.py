@@ -129,7 +129,7 @@ def core_parser() -> tuple[argparse.ArgumentParser, argparse._SubParsersAction]:
     le = sub.add_parser("learn", help="the ILC update for a real stage: one measured trial in, "
                                       "the next trial's feedforward out")
     le.add_argument("task")
-    le.add_argument("--scheme", default="ilc+nlccilc")
+    le.add_argument("--scheme", type=scheme_arg, default="ilc+nlccilc", help="default: ilc+nlccilc")
     le.add_argument("--gains", default=None, help="gain-set JSON (default: the task's gains)")
     le.add_argument("--state", required=True, help="the learning state's folder")
     what = le.add_mutually_exclusive_group(required=True)

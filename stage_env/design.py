@@ -71,8 +71,10 @@ across the path, where both act, the learning is the designed one, and along it 
 
 from __future__ import annotations
 
+import functools
 import itertools
 import json
+import weakref
 from dataclasses import dataclass
 
 import numba
@@ -665,6 +667,30 @@ def error_weights(scheme: str, w: NormOptimalWeights) -> tuple[float, ...]:
     return (w.w_x, w.w_y, w.w_x + w.w_c, w.w_y + w.w_c)
 
 
+#: each model's nominal process sensitivity on ``robust_grid`` (``_robust_process``), kept as long
+#: as the model lives: it does not depend on the weights that a search or a shield checks
+_ROBUST_PROCESS: weakref.WeakKeyDictionary = weakref.WeakKeyDictionary()
+
+
+def _robust_process(model: Model) -> list[np.ndarray]:
+    """``process_response(model, robust_grid(model.fs_hz))``, computed once per model."""
+    got = _ROBUST_PROCESS.get(model)
+    if got is None:
+        got = process_response(model, robust_grid(model.fs_hz))
+        for p in got:
+            p.flags.writeable = False
+        _ROBUST_PROCESS[model] = got
+    return got
+
+
+@functools.lru_cache(maxsize=4096)
+def _robust_q(cutoff_hz: float, fs_hz: float, order: int) -> np.ndarray:
+    """``_q_response`` on ``robust_grid(fs_hz)``, kept for the cutoffs a search revisits."""
+    q = _q_response(cutoff_hz, fs_hz, robust_grid(fs_hz), order)
+    q.flags.writeable = False
+    return q
+
+
 def norm_optimal_peaks(model: Model, scheme: str, w: NormOptimalWeights) -> dict[str, float]:
     """The peaks of a norm-optimal law's input map per frequency, over ``robust_grid`` and both
     axes: ``|Q| (w_du + W a) / (a + w_du + w_u)`` with ``a = w_e |P|^2`` (with ``W = 0`` the
@@ -678,12 +704,12 @@ def norm_optimal_peaks(model: Model, scheme: str, w: NormOptimalWeights) -> dict
     at the unmodelled mode: the textbook law is not robust to it."""
     fs = model.fs_hz
     grid = robust_grid(fs)
-    q = (_q_response(w.q_cutoff_hz, fs, grid, w.q_order) if w.q_cutoff_hz > 0
+    q = (_robust_q(float(w.q_cutoff_hz), float(fs), int(w.q_order)) if w.q_cutoff_hz > 0
          else np.ones_like(grid))
     weight = uncertainty(grid * fs / (2 * np.pi))
     band = grid >= 2 * np.pi / model.n_measure * (1 - 1e-9)
     out = {"contraction": 0.0, "robust_peak": 0.0, "robust_peak_all": 0.0}
-    for p in process_response(model, grid):
+    for p in _robust_process(model):
         for we in error_weights(scheme, w):
             a = we * np.abs(p) ** 2
             den = a + w.w_du + w.w_u

@@ -462,8 +462,9 @@ def _fused_serial_loop(plant, path, laws, noise, state, batch, out, held, flags,
     """The fused step, group after group on the calling thread (slot 0 of ``sc``), then
     ``settle``."""
     per = LANE_TRIALS // (2 if laws.paired else 1)
+    slot = np.int64(0)  # typed as the parallel loop's slots: one build of the group for both
     for gi in range((batch.idx.shape[0] + per - 1) // per):
-        _fused_group_c(gi, plant, path, laws, noise, state, batch, out, sc, 0)
+        _fused_group_c(np.int64(gi), plant, path, laws, noise, state, batch, out, sc, slot)
     _settle_c(batch, out, flags, state, held)
 
 
@@ -489,7 +490,8 @@ def _fused_parallel_loop(plant, path, laws, noise, state, batch, out, held, flag
                 gi = fetch_add(counter[1:2], 1)
             else:
                 gi = fetch_add(counter[2:3], -1) - 1
-            _fused_group_c(gi, plant, path, laws, noise, state, batch, out, sc, w)
+            # the slot as int64 (prange's index is unsigned): the serial loop's build of the group
+            _fused_group_c(np.int64(gi), plant, path, laws, noise, state, batch, out, sc, np.int64(w))
     _settle_c(batch, out, flags, state, held)
 
 

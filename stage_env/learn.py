@@ -80,8 +80,11 @@ class LearningState:
         gains."""
         if not self.state_path.is_file():
             raise ValueError(f"no learning state in {str(self.folder)!r}; start one with --init")
-        doc = json.loads(self.state_path.read_text())
-        if doc.get("format") != FORMAT:
+        try:
+            doc = json.loads(self.state_path.read_text())
+        except (json.JSONDecodeError, UnicodeDecodeError) as exc:
+            raise ValueError(f"{self.state_path}: not valid JSON ({exc})") from None
+        if not isinstance(doc, dict) or doc.get("format") != FORMAT:
             raise ValueError(f"{self.state_path}: not a learning state")
         for key, mine, what in (("task_digest", task_digest(self.task), f"task {self.task.name!r}"),
                                 ("scheme", self.scheme, f"scheme {self.scheme!r}"),
@@ -92,7 +95,19 @@ class LearningState:
         return doc
 
     def input(self, doc: dict) -> np.ndarray:
-        return np.load(self.folder / doc["input"])
+        """The learned input the state names (a ``.npy`` file of the folder, read without
+        pickles), of the task's shape."""
+        name = doc.get("input")
+        if not isinstance(name, str) or Path(name).name != name or not name.endswith(".npy"):
+            raise ValueError(f"{self.state_path}: 'input' must name a .npy file of the folder, got {name!r}")
+        try:
+            u = np.load(self.folder / name, allow_pickle=False)
+        except (OSError, ValueError) as exc:
+            raise ValueError(f"{str(self.folder / name)!r}: cannot read the learned input ({exc})") from None
+        if u.shape != (2, self.model.n) or u.dtype != np.float64 or not np.all(np.isfinite(u)):
+            raise ValueError(f"{str(self.folder / name)!r}: not a finite learned input of shape "
+                             f"(2, {self.model.n})")
+        return u
 
     def _commit(self, doc: dict, u: np.ndarray) -> None:
         name = f"u_{doc['iteration']}.npy"

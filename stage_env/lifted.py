@@ -66,6 +66,9 @@ from .tasks import Task
 #: of M take 1.2 s each and Arnoldi 0.1 s, to 1e-14); above, matrix-free only
 DENSE_ONLY_SAMPLES = 100
 DENSE_MAX_SAMPLES = 1000
+#: ``route="dense"`` asked for by name: refused above this many samples per axis (M of 8000 x
+#: 8000 doubles is 512 MB and its eigenvalues take minutes; circle-5hz's 16000 would be 8 GB)
+DENSE_LIMIT_SAMPLES = 4000
 #: the note of a lazy result (``norms="if_stable"``) whose radius fails: not a failure of ARPACK
 LAZY_NOTE = "norms not computed"
 ARPACK_TOL = 1e-10
@@ -673,6 +676,9 @@ def analyze(
     gains = gains or default_params(model.task, scheme)
     if route not in ("auto", "dense", "matrix-free"):
         raise ValueError(f"route must be 'auto', 'dense' or 'matrix-free', got {route!r}")
+    if route == "dense" and model.n > DENSE_LIMIT_SAMPLES:
+        raise ValueError(f"route 'dense' builds M of {2 * model.n} x {2 * model.n} ({model.n} samples "
+                         f"per axis, at most {DENSE_LIMIT_SAMPLES}); use route 'matrix-free' or 'auto'")
     if route == "auto":
         if model.n <= DENSE_ONLY_SAMPLES:
             route = "dense"

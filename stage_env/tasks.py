@@ -147,13 +147,22 @@ class Task:
         return task_from_dict(spec, name=self.name)
 
 
-def _section(spec: dict, name: str, allowed: set[str]) -> dict:
+def _section(spec: dict, name: str, allowed: set[str], numbers: tuple[str, ...] = (),
+             strings: tuple[str, ...] = ()) -> dict:
+    """Section ``name`` of ``spec``: a table of ``allowed`` keys, those of ``numbers`` numbers
+    (not booleans) and those of ``strings`` strings; one ``ValueError`` line naming the key
+    otherwise."""
     sec = spec.get(name, {})
     if not isinstance(sec, dict):
         raise ValueError(f"[{name}] must be a table")
     unknown = sorted(set(sec) - allowed)
     if unknown:
         raise ValueError(f"unknown key(s) in [{name}]: {', '.join(unknown)}")
+    for k, v in sec.items():
+        if k in numbers and (isinstance(v, bool) or not isinstance(v, int | float)):
+            raise ValueError(f"{name}.{k} must be a number, got {v!r}")
+        if k in strings and not isinstance(v, str):
+            raise ValueError(f"{name}.{k} must be a string, got {v!r}")
     return sec
 
 
@@ -238,9 +247,11 @@ def _trajectory(sec: dict, base: Path | None, fs_hz: float) -> Trajectory:
         raise ValueError(f"trajectory.kind must be one of {TRAJECTORY_KINDS}, got {kind!r}")
     f = {k: _float("trajectory", k, v) for k, v in sec.items()
          if k not in {"kind", "file", "periods", "measure_periods", "center_um", "resample"}}
-    center = tuple(sec.get("center_um", (0.0, 0.0)))
-    if len(center) != 2:
-        raise ValueError("trajectory.center_um must be [x, y]")
+    center = sec.get("center_um", (0.0, 0.0))
+    if not isinstance(center, list | tuple) or len(center) != 2 or any(
+            isinstance(c, bool) or not isinstance(c, int | float) or not np.isfinite(c) for c in center):
+        raise ValueError(f"trajectory.center_um must be [x, y] in um, got {center!r}")
+    center = (float(center[0]), float(center[1]))
     if kind == "circle":
         return Circle(f.get("radius_um", 5.0), f.get("freq_hz", 200.0), center, fs_hz)
     if kind == "square":
@@ -265,12 +276,13 @@ def task_from_dict(spec: dict, name: str = "custom", base: Path | None = None) -
     unknown = sorted(set(spec) - _SECTIONS)
     if unknown:
         raise ValueError(f"unknown section(s) in task spec: {', '.join(unknown)}")
-    tr = _section(spec, "trajectory", _TRAJ_KEYS)
+    tr = _section(spec, "trajectory", _TRAJ_KEYS, strings=("kind", "file", "resample"))
     if base is not None and "file" in tr and not Path(tr["file"]).is_absolute():
         # the spec keeps the resolved path, so that copies (``with_overrides``) find the file
         tr = dict(tr, file=str(Path(base) / tr["file"]))
         spec = dict(spec, trajectory=tr)
-    fb = PIController(**_section(spec, "feedback", {"kp", "ki", "form", "fs_hz"}))
+    fb = PIController(**_section(spec, "feedback", {"kp", "ki", "form", "fs_hz"},
+                                 numbers=("kp", "ki", "fs_hz"), strings=("form",)))
     traj = _trajectory(tr, base, fb.fs_hz)
     periods = _int("trajectory", "periods", tr.get("periods", 5), 1)
     measure = _int("trajectory", "measure_periods", tr.get("measure_periods", 1), 1)
@@ -292,7 +304,7 @@ def task_from_dict(spec: dict, name: str = "custom", base: Path | None = None) -
                              f"nominal {a} axis (a closed-loop pole at |z| = {radius:.4f}); lower "
                              "feedback.kp or feedback.ki")
 
-    t = dict(_section(spec, "truth", _TRUTH_KEYS))
+    t = dict(_section(spec, "truth", _TRUTH_KEYS, strings=("preset",)))
     t_preset = t.pop("preset", "nominal")
     if t_preset not in TRUTH_PRESETS:
         raise ValueError(f"truth.preset must be one of {sorted(TRUTH_PRESETS)}, got {t_preset!r}")
@@ -310,7 +322,8 @@ def task_from_dict(spec: dict, name: str = "custom", base: Path | None = None) -
         raise ValueError(f"truth.flexible_mode_hz must be below Nyquist ({fb.fs_hz / 2:g} Hz), "
                          f"got {truth.flexible_mode_hz!r}")
 
-    noise = NoiseSpec(**_section(spec, "noise", {"measurement_std_um", "disturbance_std_v", "seed"}))
+    noise = NoiseSpec(**_section(spec, "noise", {"measurement_std_um", "disturbance_std_v", "seed"},
+                                 numbers=("measurement_std_um", "disturbance_std_v")))
     score = ScoreSpec.from_dict(_section(spec, "score", {"iteration", "horizon", "tracking_weight"}))
 
     gains_sec = spec.get("gains", {})

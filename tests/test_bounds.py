@@ -25,11 +25,14 @@ def test_a_schedule_of_one_gain_set_is_the_static_run():
     assert np.array_equal(h[:6], o[:6]) and h[6] != o[6]  # trials 1-5 learn with A, 6 on with B
 
 
-@pytest.mark.parametrize("module, argv", [(static_bound, ["--trials", "0"]),
-                                          (static_bound, ["--orders", "2,9"]),
-                                          (schedule_bound, ["--trials", "0"]),
-                                          (rl, ["--task", "nope"]), (rl, ["--timesteps", "0"]),
-                                          (vec_load, ["--repeats", "0"])])
-def test_bad_options_exit_2_with_one_line(capsys, module, argv):
+@pytest.mark.parametrize("module, argv, message", [
+    (static_bound, ["--trials", "0"], "static_bound: --trials must be >= 1"),
+    (static_bound, ["--orders", "2,9"], "--orders whole numbers in 1 ... 8"),
+    (schedule_bound, ["--trials", "0"], "schedule_bound: --trials must be >= 1"),
+    (rl, ["--task", "nope"], "unknown task 'nope'"),
+    (rl, ["--timesteps", "0"], "--timesteps and --curve-every must be >= 1"),
+    (vec_load, ["--repeats", "0"], "--repeats and --steps must be >= 1")])
+def test_bad_options_exit_2_with_one_line(capsys, module, argv, message):
     assert module.main(argv) == 2
-    assert len(capsys.readouterr().err.strip().splitlines()) == 1
+    err = capsys.readouterr().err.strip()
+    assert len(err.splitlines()) == 1 and message in err, err

@@ -225,14 +225,98 @@ def test_the_code_digest_covers_every_module_the_tuned_sets_run():
 
 
 def test_the_code_digest_reads_code_not_docstrings(tmp_path):
-    import ast
-
     import benchmarks.paper as paper
 
     a, b, c = tmp_path / "a.py", tmp_path / "b.py", tmp_path / "c.py"
-    a.write_text('"""One."""\n\ndef f(x):\n    """Doc."""\n    return x + 1  # note\n')
+    source = '"""One."""\n\ndef f(x):\n    """Doc."""\n    return x + 1  # note\n'
+    a.write_text(source)
     b.write_text('"""Two."""\n\ndef f(x):\n    """Other doc."""\n    return x + 1\n')
     c.write_text('def f(x):\n    return x + 2\n')
     text = [paper._code_text(f) for f in (a, b, c)]
     assert text[0] == text[1] != text[2] and "Doc" not in text[0]
-    assert ast.parse(a.read_text())  # the file itself is untouched
+    assert a.read_text() == source  # the file itself is untouched
+
+
+def _refused(capsys, argv) -> str:
+    """Run ``argv`` in this process: exit 2 and one line naming the problem, no traceback."""
+    try:
+        rc = main(argv)
+    except SystemExit as exc:  # argparse's refusals
+        rc = exc.code
+    err = capsys.readouterr().err.strip()
+    assert rc == 2, err
+    assert err.startswith("stage-ilc: error:") and "\n" not in err and "Traceback" not in err, err
+    return err
+
+
+@pytest.mark.parametrize("state, message", [
+    ("[1, 2, 3]", "not a learning state"),
+    ('"text"', "not a learning state"),
+    ("{not json", "not valid JSON"),
+    ("input-outside", "must name a .npy file"),
+    ("input-pickle", "cannot read the learned input"),
+    ("input-shape", "not a finite learned input"),
+])
+def test_learn_refuses_a_damaged_state_with_one_line(capsys, tmp_path, state, message):
+    """``learn --trial`` on a state folder whose ``state.json`` is a JSON list, a string, not
+    JSON, or names a learned input outside the folder, one that needs pickles (never loaded) or
+    one of another shape."""
+    import numpy as np
+
+    folder = tmp_path / "st"
+    assert main(["learn", "circle-200hz", "--state", str(folder), "--init"]) == 0
+    capsys.readouterr()
+    doc = json.loads((folder / "state.json").read_text())
+    if state == "input-outside":
+        (folder / "state.json").write_text(json.dumps({**doc, "input": "../u.npy"}))
+    elif state == "input-pickle":
+        np.save(folder / doc["input"], np.array([{"a": 1}], dtype=object), allow_pickle=True)
+    elif state == "input-shape":
+        np.save(folder / doc["input"], np.zeros((2, 3)))
+    else:
+        (folder / "state.json").write_text(state)
+    trial = tmp_path / "t.csv"
+    trial.write_text("x_um,y_um\n" + "5.0,0.0\n" * 501)  # the task's N + 1 samples
+    argv = ["learn", "circle-200hz", "--state", str(folder), "--trial", str(trial)]
+    assert message in _refused(capsys, argv)
+
+
+def test_bad_command_line_inputs_are_refused_with_one_line(capsys, tmp_path):
+    """An unknown scheme for ``learn``, a gain set that is a JSON array, a sampled path with
+    NaN or text, and the dense route asked for on a trial too long for it."""
+    assert "unknown scheme 'lqr'" in _refused(capsys, ["learn", "circle-200hz", "--scheme", "lqr",
+                                                        "--state", str(tmp_path / "s"), "--init"])
+    g = tmp_path / "g.json"
+    g.write_text("[1, 2, 3]")
+    assert "must be a JSON object" in _refused(capsys, ["evaluate", "square", "--gains", str(g),
+                                                         "--iterations", "1"])
+    for body, message in (("1.0,0.0\nnan,1.0\n0.0,1.0\n", "NaN or infinite"),
+                          ("1.0,0.0\nabc,1.0\n0.0,1.0\n", "not numeric CSV")):
+        (tmp_path / "p.csv").write_text("x_um,y_um\n" + body)
+        spec = tmp_path / "p.toml"
+        spec.write_text('[trajectory]\nkind = "samples"\nfile = "p.csv"\n')
+        assert message in _refused(capsys, ["evaluate", str(spec), "--iterations", "1"])
+    for toml, message in (('[feedback]\nkp = "one"\n', "feedback.kp must be a number"),
+                          ('[truth]\npreset = ["nominal"]\n', "truth.preset must be a string"),
+                          ('[trajectory]\ncenter_um = [1, "a"]\n', "trajectory.center_um")):
+        spec = tmp_path / "bad.toml"
+        spec.write_text(toml)
+        assert message in _refused(capsys, ["evaluate", str(spec), "--iterations", "1"])
+    assert "route 'dense'" in _refused(capsys, ["analyze", "circle-5hz", "--scheme", "ilc",
+                                                 "--route", "dense"])
+
+
+def test_a_damaged_leaderboard_record_is_computed_again(tmp_path, capsys):
+    """A cell file that is not a record (truncated, or edited into a list) is computed again on
+    resume, with a note, and the table is the one of an undamaged run."""
+    from benchmarks.leaderboard import cell_name, run_leaderboard
+
+    kw = {"tasks": ["circle-200hz"], "methods": ["pi", "ilc"], "seeds": 1, "iterations": 2,
+          "plants": {}}
+    doc = run_leaderboard(out_dir=tmp_path / "lb", workers=1, **kw)
+    cell = tmp_path / "lb" / "cells" / cell_name("circle-200hz", "ilc", 0)
+    for damage in ('{"task": "circle-200', "[1, 2]"):
+        cell.write_text(damage)
+        again = run_leaderboard(out_dir=tmp_path / "lb", workers=1, **kw)
+        assert "not a record" in capsys.readouterr().err
+        assert again["rows"] == doc["rows"] and json.loads(cell.read_text())["method"] == "ilc"

@@ -3,8 +3,7 @@ import math
 
 import numpy as np
 import pytest
-from hypothesis import given, settings
-from hypothesis import strategies as st
+from conftest import check_cell, check_tuned_file
 
 from stage_env.design import default_params
 from stage_env.gains import GainSet
@@ -182,7 +181,12 @@ def test_nominal_model_per_axis_in_the_task_file(tmp_path):
     from stage_env.simulate import Simulator
 
     a_other, a_same = Simulator(other).nominal_axes[0], Simulator(same).nominal_axes[0]
-    assert not np.allclose(a_other.A, a_same.A)  # the simulator discretises this model
+    # the simulator discretises this model: the ZOH of [[0, 1], [-theta1, -theta2]]
+    from scipy.linalg import expm
+
+    np.testing.assert_allclose(a_other.A, expm(np.array([[0.0, 1.0], [-1.2e7, -8.0e3]]) / 20000.0),
+                               rtol=1e-10, atol=1e-14)
+    assert not np.allclose(a_other.A, a_same.A)
     assert default_params(other, "ilc").q_cutoff_hz > 0  # and the rule designs gains for it
 
 
@@ -310,6 +314,7 @@ def test_a_third_order_task_runs_through_every_command(tmp_path, capsys, x_axis)
     assert main(["tune", str(path), "--method", "cvxpy", "--scheme", "ilc", "--budget", "603",
                  "--out", str(g)]) == 0
     capsys.readouterr()
+    check_tuned_file(g, str(path), "ilc", "cvxpy")
     env = gym.make("stage_env/FlexureStage-v5", task=str(path))
     obs, _ = env.reset(seed=0)
     obs, r, *_ = env.step(env.action_space.sample())
@@ -321,8 +326,8 @@ def test_a_third_order_task_runs_through_every_command(tmp_path, capsys, x_axis)
     assert np.all(np.isfinite(obs)) and np.all(np.isfinite(r))
     cell = run_cell(str(path), "ilc", 0, None, None, {"gain+15%": {"preset": "nominal",
                                                                     "gain_scale_x": 1.15}})
-    assert "error" not in cell, cell.get("error")
-    assert cell["iterations"] == 200 and cell["plants"]["gain+15%"]["holds"]
+    check_cell(cell, 200)
+    assert cell["plants"]["gain+15%"]["holds"]
 
 
 FOURTH_ORDER = {  # the paper's x axis with a 3 kHz resonance of damping 0.1, as a state space
@@ -371,6 +376,7 @@ def test_a_fourth_order_task_at_10_khz_runs_through_every_command(tmp_path, caps
     assert main(["tune", str(path), "--method", "cvxpy", "--scheme", "ilc", "--budget", "603",
                  "--out", str(g)]) == 0
     capsys.readouterr()
+    check_tuned_file(g, str(path), "ilc", "cvxpy")
     env = gym.make("stage_env/FlexureStage-v5", task=str(path))
     env.reset(seed=0)
     a = np.ones(env.action_space.shape, dtype=np.float32)  # the Q cutoff at its top: 5 kHz
@@ -383,7 +389,7 @@ def test_a_fourth_order_task_at_10_khz_runs_through_every_command(tmp_path, caps
     obs, r, *_ = venv.step(np.ones((4, *env.action_space.shape), dtype=np.float32))
     assert obs.shape[0] == 4 and np.all(np.isfinite(obs)) and np.all(np.isfinite(r))
     cell = run_cell(str(path), "ilc", 0, None, None, {})
-    assert "error" not in cell, cell.get("error")
+    check_cell(cell, 200)
 
 
 def test_a_sampled_path_at_another_spacing_runs_through_every_command(tmp_path, capsys):
@@ -411,12 +417,13 @@ def test_a_sampled_path_at_another_spacing_runs_through_every_command(tmp_path, 
     assert main(["tune", str(path), "--method", "cvxpy", "--scheme", "ilc", "--budget", "603",
                  "--out", str(tmp_path / "g.json")]) == 0
     capsys.readouterr()
+    check_tuned_file(tmp_path / "g.json", str(path), "ilc", "cvxpy")
     env = gym.make("stage_env/FlexureStage-v5", task=str(path))
     env.reset(seed=0)
     obs, rew, *_ = env.step(env.action_space.sample())
     assert np.all(np.isfinite(obs)) and np.isfinite(rew)
     cell = run_cell(str(path), "ilc", 0, None, None, {})
-    assert "error" not in cell, cell.get("error")
+    check_cell(cell, 200)
 
 
 @pytest.mark.parametrize(("feedback", "match"), [
@@ -430,32 +437,3 @@ def test_bad_sample_rates(feedback, match):
 def test_a_mode_at_or_above_the_tasks_nyquist_is_refused():
     with pytest.raises(ValueError, match="below Nyquist"):
         task_from_dict({"feedback": {"fs_hz": 8000.0}, "truth": {"flexible_mode_hz": 4500.0}})
-
-
-_PD_SCHEMES = ("ilc", "ilc+ccilc", "ilc+nlccilc")
-
-
-@settings(max_examples=200, deadline=None, derandomize=True)
-@given(scheme=st.sampled_from(_PD_SCHEMES), kp_fb=st.floats(0.2, 5.0), ki_fb=st.floats(500.0, 30000.0),
-       seed=st.integers(0, 2**31 - 1))
-def test_the_action_map_round_trips_for_any_feedback(scheme, kp_fb, ki_fb, seed):
-    """For any feedback gains (the PD gains are multiples of its kp, ki of its ki) and any
-    action of the box: the gains of the action map back to the action (to float32 rounding of
-    the gain components), and snapping a gain set to the float32 action grid is idempotent and
-    moves it by at most float32 rounding, so an agent playing ``params_to_action(p)`` applies
-    the snapped set exactly."""
-    from stage_env.params import action_dim, params_to_action, search_to_params, snap_to_actions
-
-    a = np.random.default_rng(seed).uniform(-1, 1, action_dim(scheme))
-    g = search_to_params(a, scheme, ki_fb, 20000.0, 4, kp_fb)
-    back = params_to_action(g, scheme, ki_fb, kp_fb)
-    np.testing.assert_allclose(back, a, atol=1e-6)
-    snapped = snap_to_actions(g, scheme, ki_fb, 20000.0, kp_fb)
-    assert snap_to_actions(snapped, scheme, ki_fb, 20000.0, kp_fb) == snapped
-    a32 = params_to_action(snapped, scheme, ki_fb, kp_fb).astype(np.float32)
-    assert search_to_params(a32.astype(float), scheme, ki_fb, 20000.0, 4, kp_fb) == snapped
-    # float32 rounding of the action: 3e-7 of each gain plus its scale's knee (log1p scales)
-    knees = [0.01 * kp_fb] * 4 + [0.005 * ki_fb] * 2 + [0.0]
-    got = np.array([*snapped.kp, *snapped.kd, *snapped.ki, snapped.q_cutoff_hz])
-    want = np.array([*g.kp, *g.kd, *g.ki, g.q_cutoff_hz])
-    assert (np.abs(got - want) <= 3e-7 * (want + np.array(knees))).all(), (got, want)

@@ -102,7 +102,7 @@ def test_bad_leaderboard_input(tmp_path):
 KILLABLE = {"tasks": ["circle-200hz"], "methods": ["pi", "random", "rl"], "seeds": 2,
             "iterations": 3, "budgets": {"random": 4 * 201, "rl": 2048},  # rl: two rollouts of 1024
             "plants": {"gain+15%": {"preset": "nominal", "gain_scale_x": 1.15}},
-            "tuner_options": {"rl": {"checkpoint_every": 1024}}}
+            "tuner_options": {"rl": {"checkpoint_every": 1024, "eval_every": 1024}}}
 TIMING = {"wall_time_s", "tuning_time_s", "train_wall_time_s"}
 
 

@@ -295,8 +295,22 @@ def test_freq_bound_is_one_at_dc_for_pd_learning(sim):
 
 
 def test_pi_scheme_has_zero_map(sim):
+    """``pi`` learns nothing: ``analyze`` says so (M = 0), and it is so in the loop, where the
+    learned input stays zero and, without noise, every trial repeats the PI-only one exactly
+    (a map that carried anything from trial to trial would change the next)."""
+    from stage_env.simulate import LearningRun, Simulator
+    from stage_env.tasks import load_task
+
     res = analyze(sim.model, "pi", GAINS)
     assert res["rho"] == 0.0 and res["norm2"] == 0.0
+    quiet = Simulator(load_task("circle-200hz").with_overrides(noise={"measurement_std_um": 0.0}))
+    run = LearningRun(quiet, "pi", [0])
+    first = None
+    for _ in range(3):
+        run.step(GAINS)
+        assert not run.u.any()
+        first = run.record.position.copy() if first is None else first
+        np.testing.assert_array_equal(run.record.position, first)
 
 
 @pytest.mark.parametrize("padtype", ["even", "odd"])

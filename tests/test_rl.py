@@ -9,25 +9,26 @@ import pytest
 
 pytest.importorskip("stable_baselines3")
 
+from conftest import RL_OPTIONS, RL_STEPS, RL_TASK, check_cell, check_tuned_file  # noqa: E402
+
 from stage_env.cli import main  # noqa: E402
 from stage_env.design import default_params
 from stage_env.envs.vector import FlexureStageVectorEnv  # noqa: E402
 from stage_env.params import GAIN_ROW  # noqa: F401
+from stage_env.tasks import load_task
 from tuning import get_tuner  # noqa: E402
 from tuning.rl.config import load_config  # noqa: E402
 from tuning.rl.policy import MANIFEST_SCHEMA, load_policy, rollout, validate_manifest  # noqa: E402
 from tuning.rl.train import train, training_plants  # noqa: E402
 from tuning.rl.vec_env import StageVecEnv  # noqa: E402
 
-TASK = "circle-200hz"
-STEPS = 2048  # one PPO rollout of 16 envs x 64 steps is 1024
+TASK, STEPS = RL_TASK, RL_STEPS  # one PPO rollout of 16 envs x 64 steps is 1024
 
 
-@pytest.fixture(scope="module")
-def trained(tmp_path_factory):
-    out = tmp_path_factory.mktemp("rl") / "policy"
-    g = get_tuner("rl", out=out, checkpoint_every=1024).tune(TASK, budget=STEPS, seed=0)
-    return out, g
+@pytest.fixture
+def trained(rl_policy):
+    """The run's one trained policy (``conftest.rl_policy``): ``(directory, gain set)``."""
+    return rl_policy
 
 
 def _one_line_error(capsys, argv):
@@ -127,8 +128,13 @@ def test_short_training_loads_back_and_is_certified(trained):
     assert rec["method"] == "rl" and rec["certificate"]["certified"]
     assert rec["timesteps"] >= STEPS and rec["trials_used"] > 2 * STEPS
     assert len(rec["schedule"]) == rec["training"]["iterations_per_run"] == 200  # the horizon
-    # the static gain set is the schedule's final (certified) entry
-    assert rec["schedule"][-1]["kp"] == list(g.kp) or rec["note"]
+    # the static gain set is the schedule's final entry when that is certified, else the warm
+    # start (the task's defaults) with a note saying so
+    if rec["note"]:
+        defaults = default_params(load_task(TASK), "ilc+nlccilc")
+        assert "not certified" in rec["note"] and g.replace(tuning=None) == defaults
+    else:
+        assert rec["schedule"][-1] == {k: v for k, v in g.to_dict().items() if k != "tuning"}
     doc = json.loads((out / "policy.json").read_text())
     validate_manifest(doc)
     pol = load_policy(out)
@@ -192,7 +198,8 @@ def test_same_seed_same_policy(trained, tmp_path, monkeypatch):
     tmp = tmp_path / "tmp"
     tmp.mkdir()
     monkeypatch.setattr(tempfile, "tempdir", str(tmp))
-    train(TASK, tmp_path / "again", timesteps=STEPS, seed=0, checkpoint_every=10**9)
+    train(TASK, tmp_path / "again", timesteps=STEPS, seed=0, checkpoint_every=10**9,
+          eval_every=RL_OPTIONS["eval_every"])
     assert list(tmp.iterdir()) == []
     a = torch.load(trained[0] / "policy.pth", weights_only=True)
     b = torch.load(tmp_path / "again" / "policy.pth", weights_only=True)
@@ -229,11 +236,11 @@ def test_a_killed_training_resumes_to_the_uninterrupted_policy(trained, tmp_path
     with monkeypatch.context() as m:
         _kill_after(m, 1024 // 16 + 10)
         with pytest.raises(_Killed):
-            train(TASK, out, timesteps=STEPS, seed=0, checkpoint_every=1024)
+            train(TASK, out, timesteps=STEPS, seed=0, **RL_OPTIONS)
     latest = json.loads((out / "checkpoints" / "latest.json").read_text())
     assert latest["timesteps"] == 1024 and (out / "checkpoints" / latest["state"]).is_file()
     assert not (out / "policy.pth").exists()
-    rec = train(TASK, out, timesteps=STEPS, seed=0, checkpoint_every=1024, resume=True)
+    rec = train(TASK, out, timesteps=STEPS, seed=0, resume=True, **RL_OPTIONS)
     a = torch.load(trained[0] / "policy.pth", weights_only=True)
     b = torch.load(out / "policy.pth", weights_only=True)
     for k in a:
@@ -249,7 +256,7 @@ def test_a_killed_training_resumes_to_the_uninterrupted_policy(trained, tmp_path
 def test_resume_beyond_the_first_budget_continues_the_training(trained, tmp_path):
     out = tmp_path / "p"
     shutil.copytree(trained[0], out)
-    rec = train(TASK, out, timesteps=STEPS + 1024, resume=True)
+    rec = train(TASK, out, timesteps=STEPS + 1024, resume=True, eval_every=RL_OPTIONS["eval_every"])
     assert rec["resumed_from"] == STEPS and rec["timesteps"] == STEPS + 1024  # the end's checkpoint
 
 
@@ -282,7 +289,7 @@ def test_evaluate_policy_json_has_the_keys_of_evaluate_scheme(trained, capsys):
 
 def test_sac_trains_saves_and_loads_back(tmp_path):
     out = tmp_path / "sac"
-    g = get_tuner("rl", out=out, algo="sac", n_envs=4).tune(TASK, budget=256, seed=1)
+    g = get_tuner("rl", out=out, algo="sac", n_envs=4, eval_every=128).tune(TASK, budget=256, seed=1)
     assert g.tuning["algo"] == "sac" and g.tuning["certificate"]["certified"]
     pol = load_policy(out)
     ro = rollout(pol, TASK, [0], iterations=2)
@@ -292,9 +299,12 @@ def test_sac_trains_saves_and_loads_back(tmp_path):
 def test_cli_trains_a_policy_directory(tmp_path, capsys):
     out = tmp_path / "cli"
     assert main(["tune", TASK, "--method", "rl", "--timesteps", "1024", "--checkpoint-every", "512",
-                 "--out", str(out)]) == 0
+                 "--eval-every", "512", "--out", str(out)]) == 0
     assert "evaluate" in capsys.readouterr().out
-    assert (out / "gains.json").is_file() and (out / "checkpoints" / "latest.json").is_file()
+    assert (out / "checkpoints" / "latest.json").is_file()
+    check_tuned_file(out / "gains.json", TASK, "ilc+nlccilc", "rl")
+    points = json.loads((out / "policy.json").read_text())["training"]["learning_curve"]
+    assert [p["timesteps"] for p in points] == [0, 1024]  # rollout boundaries (16 x 64 steps)
 
 
 # --- safety of saved models, bad input ------------------------------------------------------------
@@ -355,7 +365,7 @@ def test_leaderboard_rl_cell_runs_the_policy(trained):
     tuned = {"task": TASK, "method": "rl", "gains": g.to_dict(), "policy_dir": str(out)}
     plants = {"gain+15%": {"preset": "nominal", "gain_scale_x": 1.15, "gain_scale_y": 1.15}}
     cell = run_cell(TASK, "rl", 0, tuned, iterations=3, plants=plants)
-    assert "error" not in cell, cell.get("error")
+    check_cell(cell, 3)
     pol = load_policy(out)
     ro = rollout(pol, TASK, [0], iterations=3)
     assert cell["history_um"] == pytest.approx(ro.rms_um[:, 0].tolist())
@@ -473,10 +483,88 @@ def test_the_rl_tuner_tunes_the_norm_optimal_weights(tmp_path):
     assert (before > 1 - MARGIN).any() and (before <= 1 - MARGIN).any()
     assert np.all(shield.peaks(shield(a)[0]) <= 1 - MARGIN)
     out = tmp_path / "policy"
-    w = get_tuner("rl", out=out, n_envs=4).tune(TASK, "ccnoilc", budget=256, seed=0)
+    w = get_tuner("rl", out=out, n_envs=4, eval_every=128).tune(TASK, "ccnoilc", budget=256, seed=0)
     assert isinstance(w, NormOptimalWeights) and w.tuning["certificate"]["certified"]
     assert norm_optimal_holds(norm_optimal_peaks(Simulator(nominal_task(TASK)).model, "ccnoilc", w))
     assert all(set(g) >= {"w_du", "w_c", "q_cutoff_hz"} for g in w.tuning["schedule"])
     assert NormOptimalWeights.from_json(out / "gains.json") == w
     ro = rollout(load_policy(out), TASK, [0], iterations=3)
     assert ro.gains.shape == (3, 1, 8) and np.isfinite(ro.rms_um).all()
+
+
+class _Trap:
+    """A pickle that, loaded, creates the file ``path`` (what a booby-trapped file would do)."""
+
+    def __init__(self, path):
+        self.path = path
+
+    def __reduce__(self):
+        from pathlib import Path
+
+        return (Path.touch, (Path(self.path),))
+
+
+def test_pickles_beside_a_policy_are_never_loaded(trained, tmp_path, capsys):
+    """``model.zip`` and ``vecnormalize.pkl`` replaced by pickles that would create a file when
+    loaded, with the manifest's digests rewritten to match them (whoever can plant the files
+    can do that too): ``evaluate --policy`` runs the policy and nothing creates the file."""
+    import pickle
+
+    from tuning.rl.policy import sha256
+
+    bad = tmp_path / "trapped"
+    shutil.copytree(trained[0], bad)
+    marker = tmp_path / "ran"
+    payload = pickle.dumps(_Trap(str(marker)))
+    pickle.loads(payload)  # the trap works: loading it creates the marker
+    assert marker.exists()
+    marker.unlink()
+    doc = json.loads((bad / "policy.json").read_text())
+    for name in ("model.zip", "vecnormalize.pkl"):
+        (bad / name).write_bytes(payload)
+    for key, name in doc["files"].items():
+        doc["sha256"][key] = sha256(bad / name)
+    (bad / "policy.json").write_text(json.dumps(doc))
+    assert main(["evaluate", TASK, "--policy", str(bad), "--seeds", "0", "--iterations", "2",
+                 "--json"]) == 0
+    assert np.isfinite(json.loads(capsys.readouterr().out)["policy_rms_um"]).all()
+    assert not marker.exists()
+
+
+@pytest.mark.parametrize("damage, message", [
+    ("state-bytes", "does not match the SHA-256"),
+    ("model-missing", "model file"),
+    ("latest-not-json", "not valid JSON"),
+    ("latest-list", "not a checkpoint record"),
+    ("outside", "outside the folder"),
+    ("no-digests", "names no training state with its SHA-256"),
+])
+def test_a_damaged_checkpoint_is_refused_before_it_is_unpickled(trained, tmp_path, capsys, damage,
+                                                                message):
+    """``tune --method rl --resume`` on a checkpoint whose state file changed (a pickle that
+    would run code), whose model file is gone, whose ``latest.json`` is not a record or names
+    a file outside the folder, or has no digests: one line naming the problem, exit 2, and the
+    state file is never unpickled."""
+    import pickle
+
+    out = tmp_path / "p"
+    shutil.copytree(trained[0], out)
+    ck = out / "checkpoints"
+    latest = json.loads((ck / "latest.json").read_text())
+    marker = tmp_path / "ran"
+    if damage == "state-bytes":
+        (ck / latest["state"]).write_bytes(pickle.dumps(_Trap(str(marker))))
+    elif damage == "model-missing":
+        (ck / latest["model"]).unlink()
+    elif damage == "latest-not-json":
+        (ck / "latest.json").write_text("{not json")
+    elif damage == "latest-list":
+        (ck / "latest.json").write_text("[1, 2]")
+    elif damage == "outside":
+        (ck / "latest.json").write_text(json.dumps({**latest, "state": "../../x.pkl"}))
+    else:
+        (ck / "latest.json").write_text(json.dumps({k: v for k, v in latest.items() if k != "sha256"}))
+    err = _one_line_error(capsys, ["tune", TASK, "--method", "rl", "--resume", "--timesteps",
+                                   str(STEPS + 1024), "--out", str(out)])
+    assert message in err, err
+    assert not marker.exists()

@@ -22,16 +22,16 @@ def test_drawn_tasks_run_through_every_command(drawn):
     line; on those that build, the designed defaults of ``ilc`` and ``ilc+nlccilc`` run 60
     iterations on the drawn truth plant with finite metrics, ``analyze`` gives finite radii, the
     environment and its vector env step with finite observations and rewards, one ``learn`` step
-    gives a finite input, and no LAPACK or ARPACK message reaches the console. (Whether the
-    defaults hold, and stay below the PI trial, is the long profile's count:
-    benchmarks/README.md.)"""
+    gives a finite input, and no LAPACK or ARPACK message reaches the console; and the
+    defaults hold over those 60 iterations (judged at 30 and 60: the long profile judges 200,
+    benchmarks/README.md)."""
     spec, rows = drawn
     rec = check_task(spec, rows, schemes=FAST_SCHEMES, iterations=60)
     assert not rec["failures"], (rec["summary"], rec["failures"])
     if rec["refused"] is not None:
         assert "\n" not in rec["refused"] and rec["refused"]
     else:
-        assert set(rec["holds"]) == set(FAST_SCHEMES)
+        assert rec["holds"] == dict.fromkeys(FAST_SCHEMES, True), (rec["summary"], rec["holds"])
 
 
 def test_the_draw_is_fixed_and_the_report_counts_what_it_holds(tmp_path, monkeypatch):

@@ -63,6 +63,9 @@ def register(sub: argparse._SubParsersAction,
                     help="TensorBoard log folder (needs the tensorboard package)")
     rl.add_argument("--checkpoint-every", type=pos_int, default=None, metavar="STEPS",
                     help="steps between checkpoints in OUT/checkpoints (default 20000)")
+    rl.add_argument("--eval-every", type=pos_int, default=None, metavar="STEPS",
+                    help="steps between the evaluation points that choose the saved policy "
+                         "(default: a twentieth of the training)")
     rl.add_argument("--max-minutes", type=float, default=None, help="stop training after this long")
 
     ev = sub.choices["evaluate"]
@@ -116,7 +119,7 @@ def cmd_tune(args) -> int:
 
     rl_opts = (args.algo != "ppo", args.timesteps is not None, args.resume, args.n_envs is not None,
                args.hyperparams is not None, args.tensorboard is not None, args.max_minutes is not None,
-               args.checkpoint_every is not None)
+               args.checkpoint_every is not None, args.eval_every is not None)
     if args.method == "rl":
         if args.timesteps is not None and args.budget is not None and args.timesteps != args.budget:
             raise ValueError("--timesteps and --budget disagree; give one")
@@ -125,12 +128,13 @@ def cmd_tune(args) -> int:
         tuner = get_tuner("rl", out=args.out, algo=args.algo, resume=args.resume, n_envs=args.n_envs,
                           tensorboard=args.tensorboard, progress=sys.stderr.isatty(),
                           hyperparams=args.hyperparams, max_minutes=args.max_minutes,
-                          checkpoint_every=args.checkpoint_every)
+                          checkpoint_every=args.checkpoint_every, eval_every=args.eval_every)
         budget = args.timesteps if args.timesteps is not None else args.budget
     else:
         if any(rl_opts):
             raise ValueError("--algo, --timesteps, --resume, --n-envs, --hyperparams, --tensorboard, "
-                             "--checkpoint-every and --max-minutes are options of --method rl")
+                             "--checkpoint-every, --eval-every and --max-minutes are options of "
+                             "--method rl")
         tuner = get_tuner(args.method)
         budget = args.budget
     task = load_noted(args.task)

@@ -9,8 +9,10 @@ before anything else is read), ``policy.pth`` (the policy network's weights), ``
 one from an untrusted source runs its code. ``load_policy`` never unpickles: it rebuilds the
 network from the manifest and reads ``policy.pth`` with ``torch.load(weights_only=True)``, after
 checking every file's SHA-256 against the manifest; the normalisation statistics are plain
-numbers in the manifest. Only ``train(resume=True)`` loads the pickled files, and only from the
-directory the user names.
+numbers in the manifest (``model.zip`` and ``vecnormalize.pkl`` beside a policy are never
+read: tests plant pickles there that would run code). Only ``train(resume=True)`` unpickles, and
+only the checkpoint files of ``checkpoints/`` whose SHA-256 matches what the training wrote in
+``checkpoints/latest.json`` (``train.check_checkpoint``).
 """
 
 from __future__ import annotations

@@ -5,8 +5,9 @@ the truth plant) in the native vector environment (``StageVecEnv``), with the re
 the ILC baseline, observation normalisation (``VecNormalize``), an optional TensorBoard log, a
 progress bar, and a checkpoint at the first rollout boundary after every ``checkpoint_every``
 steps, written atomically to ``out/checkpoints/`` (SB3's model file, a pickle of the rest of the
-training's state, and ``latest.json`` naming them, each written then renamed; see
-``save_checkpoint``). ``resume=True`` continues from the last checkpoint and gives the
+training's state, and ``latest.json`` naming them with their SHA-256, each written then
+renamed; see ``save_checkpoint``; a resume unpickles only files that match those digests).
+``resume=True`` continues from the last checkpoint and gives the
 uninterrupted training's policy bit for bit on the same machine (the same random numbers in the
 same order: policy sampling, minibatch order, the environments' noise and run seeds); its record
 counts the whole training's steps, trials and wall time.
@@ -239,7 +240,9 @@ def save_checkpoint(model, out: Path, base, wall_time_s: float) -> None:
         "wall_time_s": wall_time_s,
     }
     atomic_write(ck / state_name, pickle.dumps(state, protocol=pickle.HIGHEST_PROTOCOL))
-    atomic_write_json(ck / "latest.json", {"timesteps": steps, "model": name, "state": state_name})
+    atomic_write_json(ck / "latest.json", {"timesteps": steps, "model": name, "state": state_name,
+                                           "sha256": {name: _sha256(ck / name),
+                                                      state_name: _sha256(ck / state_name)}})
     models = sorted(ck.glob("model_*_steps.zip"), key=lambda q: int(q.stem.split("_")[1]))
     for old in models[:-2]:  # keep the newest two
         s = old.stem.split("_")[1]
@@ -252,6 +255,53 @@ _MODEL_STATE = ("_last_obs", "_last_original_obs", "_last_episode_starts", "_epi
                 "ep_info_buffer", "ep_success_buffer")
 
 
+def _sha256(path: Path) -> str:
+    import hashlib
+
+    h = hashlib.sha256()
+    with open(path, "rb") as f:
+        for block in iter(lambda: f.read(1 << 20), b""):
+            h.update(block)
+    return h.hexdigest()
+
+
+def read_latest(ck: Path) -> dict:
+    """``ck/latest.json``, checked to be what ``save_checkpoint`` writes (one ``ValueError``
+    line otherwise)."""
+    where = str(ck / "latest.json")
+    if not (ck / "latest.json").is_file():
+        raise ValueError(f"--resume: no checkpoint in {str(ck)!r}")
+    try:
+        latest = json.loads((ck / "latest.json").read_text())
+    except (json.JSONDecodeError, UnicodeDecodeError) as exc:
+        raise ValueError(f"--resume: {where!r} is not valid JSON ({exc})") from None
+    if not isinstance(latest, dict) or not isinstance(latest.get("timesteps"), int):
+        raise ValueError(f"--resume: {where!r} is not a checkpoint record (no timesteps)")
+    return latest
+
+
+def check_checkpoint(ck: Path, latest: dict) -> None:
+    """Refuse a checkpoint whose files are missing, named outside ``ck``, or differ from the
+    SHA-256 that ``save_checkpoint`` wrote beside them: they are pickles, and only the files
+    this training wrote are unpickled. (The digests guard against a file corrupted, truncated
+    or swapped since; whoever can rewrite ``latest.json`` as well can run code as this user
+    anyway: resume only from a folder you trust, as with any pickle.)"""
+    where = str(ck / "latest.json")
+    digests = latest.get("sha256")
+    if "state" not in latest or not isinstance(digests, dict):
+        raise ValueError(f"--resume: {where!r} names no training state with its SHA-256 (a "
+                         "checkpoint of an older format); train again without --resume")
+    for key in ("model", "state"):
+        name = latest.get(key)
+        if not isinstance(name, str) or Path(name).name != name or name in ("", ".", ".."):
+            raise ValueError(f"--resume: {where!r} names a {key} file outside the folder: {name!r}")
+        if not (ck / name).is_file():
+            raise ValueError(f"--resume: the checkpoint's {key} file {name!r} is missing")
+        if digests.get(name) != _sha256(ck / name):
+            raise ValueError(f"--resume: {str(ck / name)!r} does not match the SHA-256 in "
+                             "latest.json (corrupt or changed); train again without --resume")
+
+
 def _restore(out: Path, cls, latest: dict):
     """The model and environments of the checkpoint ``latest`` (see ``save_checkpoint``);
     returns ``(model, env, base, wall_time_s)``."""
@@ -262,9 +312,7 @@ def _restore(out: Path, cls, latest: dict):
     from stable_baselines3.common.vec_env import VecMonitor
 
     ck = Path(out) / "checkpoints"
-    if "state" not in latest:
-        raise ValueError(f"--resume: {str(ck / 'latest.json')!r} names no training state (a "
-                         "checkpoint of an older format); train again without --resume")
+    check_checkpoint(ck, latest)
     state = pickle.loads((ck / latest["state"]).read_bytes())
     base = state["env"]
     env = VecMonitor(base)
@@ -369,9 +417,7 @@ def train(
     ck = out / "checkpoints" / "latest.json"
     resumed_from = None
     if resume:
-        if not ck.is_file():
-            raise ValueError(f"--resume: no checkpoint in {str(out / 'checkpoints')!r}")
-        latest = json.loads(ck.read_text())
+        latest = read_latest(ck.parent)
         model, env, base, before_s = _restore(out, cls, latest)
         if base.num_envs != n:
             raise ValueError(f"--resume: the checkpoint has {base.num_envs} environments, "
