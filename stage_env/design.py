@@ -89,8 +89,8 @@ from .params import COL, KD_EPS, KD_X, KI_X, KP_EPS, KP_X, NORM_OPTIMAL, Q_CUTOF
 from .plant import TruthPlant, discretise_truth
 from .qfilter import Q_MAX_NYQUIST_FRACTION
 from .schemes import learning_response
-from .score import ScoreSpec
-from .simulate import LearningRun, Simulator
+from .score import ScoreSpec, judge
+from .simulate import LearningRun, Simulator, noise_floor
 from .tasks import Task
 
 #: relative plant error at every frequency [assumed]
@@ -386,6 +386,31 @@ def _run_scores(sim: Simulator, scheme: str, params) -> tuple[bool, bool, float,
             float(history[0]))
 
 
+def _run_scores_many(sim: Simulator, scheme: str, params: list) -> list[tuple[bool, bool, float, float]]:
+    """``_run_scores`` of every entry of ``params``, simulated side by side as the runs of one
+    learning run (all of seed 0, each with its own gains: the same numbers as one at a time,
+    since each run's arithmetic is its own), one batch per Q order."""
+    out: list = [None] * len(params)
+    groups: dict = {}
+    for i, p in enumerate(params):
+        groups.setdefault(0 if scheme in NORM_OPTIMAL else p.q_order, []).append(i)
+    horizon = sim.model.task.score.horizon
+    for idx in groups.values():
+        sets = [params[i] for i in idx]
+        metrics = LearningRun(sim, scheme, [0] * len(idx)).iterate(lambda _, sets=sets: sets, horizon)
+        floor = noise_floor(sim)
+        for r, i in enumerate(idx):
+            m = {k: v[:, r:r + 1] for k, v in metrics.items()}
+            if bool(m["diverged"][-1].any()):
+                out[i] = (True, True, float("inf"), float("inf"))
+                continue
+            j = judge(m, sim.model.task.score, floor)
+            history = np.asarray(j["score_history_um"])
+            out[i] = (not j["holds"], bool(history[1:].max() > history[0]), float(j["score_um"]),
+                      float(history[0]))
+    return out
+
+
 def _choose(nominal: Simulator, scheme: str, ranked: list) -> int:
     """The index of the rule's choice in ``ranked`` (candidates sorted by predicted error, their
     parameters last in each entry): the first without ``SIMULATED``, else the one of least
@@ -394,7 +419,7 @@ def _choose(nominal: Simulator, scheme: str, ranked: list) -> int:
     the nominal model)."""
     if not SIMULATED:
         return 0
-    scores = [simulated_score(nominal, scheme, entry[-1]) for entry in ranked[:SIMULATED]]
+    scores = [r[:3] for r in _run_scores_many(nominal, scheme, [e[-1] for e in ranked[:SIMULATED]])]
     return min(range(len(scores)), key=lambda i: (scores[i], i))
 
 
@@ -463,8 +488,9 @@ def design_ilc(model: Model, iteration: int = 30) -> Design:
     for cutoffs in (CANDIDATES["q_cutoff_hz"], FALLBACK_Q_CUTOFFS_HZ):
         ranked, n = ranked_of(cutoffs)
         n_ok += n
-        simulated += [(simulated_score(nominal, "ilc", entry[-1]), len(simulated) + i, entry)
-                      for i, entry in enumerate(ranked[:SIMULATED])]
+        scores = _run_scores_many(nominal, "ilc", [entry[-1] for entry in ranked[:SIMULATED]])
+        simulated += [(score[:3], len(simulated) + i, entry)
+                      for i, (score, entry) in enumerate(zip(scores, ranked[:SIMULATED], strict=True))]
         simulated.sort(key=lambda s: (s[0], s[1]))
         new_checks = 0
         for (fails, worse, _), i, entry in simulated:
