@@ -49,6 +49,27 @@ def _envs(task) -> None:
         venv.close()
 
 
+def _loose_kernels(task, g) -> None:
+    """What the tests call outside a learning run: the update on one run and on a batch, the
+    contour error of one trial and of a batch, Q on rows."""
+    from stage_env.contour import contour_error
+    from stage_env.qfilter import q_filter
+    from stage_env.schemes import learning_update
+    from stage_env.simulate import Simulator
+
+    sim = Simulator(task)
+    n = sim.n
+    pts = sim.reference + 0.01
+    for lead in ((), (3,)):
+        e = np.broadcast_to(0.01 * np.ones((2, n + 1)), (*lead, 2, n + 1)).copy()
+        ce = contour_error(sim.path, np.broadcast_to(pts, (*lead, 2, n + 1)).copy())
+        for scheme in ("ilc", "ilc+nlccilc"):
+            learning_update(scheme, g, np.zeros((*lead, 2, n)), e, ce.eps, ce.direction,
+                            fs_hz=sim.fs_hz, period=sim.q_period)
+    for order in (2, 4):
+        q_filter(800.0, order, sim.fs_hz).apply(np.ones((2, n)))
+
+
 def circle() -> None:
     """The fused step on a circle (learning runs, the environments: serial and over threads;
     2- and 4-state plants; a disturbance and a voltage limit), the plain reference path, the
@@ -74,7 +95,11 @@ def circle() -> None:
             e.step(np.arange(2), np.zeros((2, e.d)))
         analyze(task, scheme)
     g = default_params(nominal, "ilc+nlccilc")
-    RobustCondition(Simulator(nominal).model).peaks(np.array([gain_row(g)]), "ilc+nlccilc", g.q_order)
+    cond = RobustCondition(Simulator(nominal).model)
+    cond.peaks(np.array([gain_row(g)]), "ilc+nlccilc", g.q_order)
+    for scheme in ("ilc", "ilc+nlccilc"):
+        cond.peaks_until(np.array([gain_row(g)]), scheme, g.q_order, 1.0)
+    _loose_kernels(task, g)
 
 
 def polyline() -> None:
@@ -89,6 +114,10 @@ def polyline() -> None:
     _envs(square)
     _runs(lissajous, ("ilc", "ilc+nlccilc"))
     _runs(square, ("noilc", "ccnoilc"))
+    from stage_env.design import default_params
+
+    for t in (square, lissajous):
+        _loose_kernels(t, default_params(square, "ilc+nlccilc"))
 
 
 SHARES = {"circle": circle, "polyline": polyline}
