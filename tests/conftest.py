@@ -106,3 +106,27 @@ def rl_policy(tmp_path_factory):
         if not (out / "gains.json").is_file():
             get_tuner("rl", out=out, **RL_OPTIONS).tune(RL_TASK, budget=RL_STEPS, seed=0)
     return out, GainSet.from_json(out / "gains.json")
+
+
+@pytest.fixture(autouse=True, scope="session")
+def _one_numba_thread_per_worker():
+    """Two test workers on two cores: each runs its kernels on one Numba thread, since two
+    threads each would wait for a core at every threaded step (the design rule's batches of
+    candidates ran 1.6x slower so). The one test of the threaded paths asks for every thread
+    (``all_threads``); the kernels' results do not depend on the count (tests)."""
+    import numba
+
+    if os.environ.get("PYTEST_XDIST_WORKER"):
+        numba.set_num_threads(1)
+    yield
+
+
+@pytest.fixture
+def all_threads():
+    """Every Numba thread for this test (``NUMBA_NUM_THREADS``), one again after it."""
+    import numba
+
+    before = numba.get_num_threads()
+    numba.set_num_threads(numba.config.NUMBA_NUM_THREADS)
+    yield numba.get_num_threads()
+    numba.set_num_threads(before)

@@ -637,7 +637,7 @@ def test_reward_is_the_score_against_the_baseline():
     assert rewards[-1] < 0 and max(info["tracking_rms_um"]) > 0.5  # um behind along the path
 
 
-def test_the_fused_step_gives_the_same_numbers_on_one_thread_and_on_all():
+def test_the_fused_step_gives_the_same_numbers_on_one_thread_and_on_all(all_threads):
     """``threads.ThreadChoice``'s two settings: 16 runs (4 groups) stepped over Numba's threads
     and on the calling thread alone, the same actions, seeds, a run that diverges and a
     restart of some: every result field and the learning state equal bit for bit, and each
