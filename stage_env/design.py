@@ -377,13 +377,7 @@ def _run_scores(sim: Simulator, scheme: str, params) -> tuple[bool, bool, float,
     """``simulated_score`` of ``params`` on ``sim``, and the score of the run's PI-only first
     trial (``pi_trial_score``'s, bit for bit: the same seed's first trial; inf where the run
     diverged)."""
-    h = LearningRun(sim, scheme, [0]).history(params, sim.model.task.score.horizon)
-    if bool(h.diverged.any()):
-        return (True, True, float("inf"), float("inf"))
-    j = h.judge()
-    history = np.asarray(j["score_history_um"])
-    return (not j["holds"], bool(history[1:].max() > history[0]), float(j["score_um"]),
-            float(history[0]))
+    return _run_scores_many(sim, scheme, [params])[0]
 
 
 def _run_scores_many(sim: Simulator, scheme: str, params: list) -> list[tuple[bool, bool, float, float]]:
@@ -395,10 +389,10 @@ def _run_scores_many(sim: Simulator, scheme: str, params: list) -> list[tuple[bo
     for i, p in enumerate(params):
         groups.setdefault(0 if scheme in NORM_OPTIMAL else p.q_order, []).append(i)
     horizon = sim.model.task.score.horizon
+    floor = noise_floor(sim)
     for idx in groups.values():
         sets = [params[i] for i in idx]
         metrics = LearningRun(sim, scheme, [0] * len(idx)).iterate(lambda _, sets=sets: sets, horizon)
-        floor = noise_floor(sim)
         for r, i in enumerate(idx):
             m = {k: v[:, r:r + 1] for k, v in metrics.items()}
             if bool(m["diverged"][-1].any()):

@@ -41,6 +41,7 @@ from stage_env.tasks import Task, load_task
 from ..base import nominal_task
 from ..random_search import TUNING_SEED_BASE
 from .config import RLConfig, load_config
+from .policy import sha256
 
 #: default steps between checkpoints
 CHECKPOINT_EVERY = 20_000
@@ -241,8 +242,8 @@ def save_checkpoint(model, out: Path, base, wall_time_s: float) -> None:
     }
     atomic_write(ck / state_name, pickle.dumps(state, protocol=pickle.HIGHEST_PROTOCOL))
     atomic_write_json(ck / "latest.json", {"timesteps": steps, "model": name, "state": state_name,
-                                           "sha256": {name: _sha256(ck / name),
-                                                      state_name: _sha256(ck / state_name)}})
+                                           "sha256": {name: sha256(ck / name),
+                                                      state_name: sha256(ck / state_name)}})
     models = sorted(ck.glob("model_*_steps.zip"), key=lambda q: int(q.stem.split("_")[1]))
     for old in models[:-2]:  # keep the newest two
         s = old.stem.split("_")[1]
@@ -253,16 +254,6 @@ def save_checkpoint(model, out: Path, base, wall_time_s: float) -> None:
 #: the model's attributes that the next rollout reads and the checkpoint keeps beside SB3's file
 _MODEL_STATE = ("_last_obs", "_last_original_obs", "_last_episode_starts", "_episode_num",
                 "ep_info_buffer", "ep_success_buffer")
-
-
-def _sha256(path: Path) -> str:
-    import hashlib
-
-    h = hashlib.sha256()
-    with open(path, "rb") as f:
-        for block in iter(lambda: f.read(1 << 20), b""):
-            h.update(block)
-    return h.hexdigest()
 
 
 def read_latest(ck: Path) -> dict:
@@ -297,7 +288,7 @@ def check_checkpoint(ck: Path, latest: dict) -> None:
             raise ValueError(f"--resume: {where!r} names a {key} file outside the folder: {name!r}")
         if not (ck / name).is_file():
             raise ValueError(f"--resume: the checkpoint's {key} file {name!r} is missing")
-        if digests.get(name) != _sha256(ck / name):
+        if digests.get(name) != sha256(ck / name):
             raise ValueError(f"--resume: {str(ck / name)!r} does not match the SHA-256 in "
                              "latest.json (corrupt or changed); train again without --resume")
 
@@ -414,10 +405,9 @@ def train(
     th.set_num_threads(1)
     plants = training_plants(min(n_plants, n), seed)
     cls = _algo_class(algo)
-    ck = out / "checkpoints" / "latest.json"
     resumed_from = None
     if resume:
-        latest = read_latest(ck.parent)
+        latest = read_latest(out / "checkpoints")
         model, env, base, before_s = _restore(out, cls, latest)
         if base.num_envs != n:
             raise ValueError(f"--resume: the checkpoint has {base.num_envs} environments, "
