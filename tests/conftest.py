@@ -130,3 +130,18 @@ def all_threads():
     numba.set_num_threads(numba.config.NUMBA_NUM_THREADS)
     yield numba.get_num_threads()
     numba.set_num_threads(before)
+
+
+def refused(capsys, argv) -> str:
+    """Run the command line ``argv`` in this process: exit 2 and one line naming the problem
+    (``stage-ilc: error: ...``), no traceback; returns the line."""
+    from stage_env.cli import main
+
+    try:
+        rc = main(argv)
+    except SystemExit as exc:  # argparse's refusals
+        rc = exc.code
+    err = capsys.readouterr().err.strip()
+    assert rc == 2, err
+    assert err.startswith("stage-ilc: error:") and "\n" not in err and "Traceback" not in err, err
+    return err

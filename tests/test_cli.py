@@ -4,6 +4,7 @@ import sys
 from pathlib import Path
 
 import pytest
+from conftest import refused
 
 from stage_env.cli import main
 from stage_env.design import default_params
@@ -237,18 +238,6 @@ def test_the_code_digest_reads_code_not_docstrings(tmp_path):
     assert a.read_text() == source  # the file itself is untouched
 
 
-def _refused(capsys, argv) -> str:
-    """Run ``argv`` in this process: exit 2 and one line naming the problem, no traceback."""
-    try:
-        rc = main(argv)
-    except SystemExit as exc:  # argparse's refusals
-        rc = exc.code
-    err = capsys.readouterr().err.strip()
-    assert rc == 2, err
-    assert err.startswith("stage-ilc: error:") and "\n" not in err and "Traceback" not in err, err
-    return err
-
-
 @pytest.mark.parametrize("state, message", [
     ("[1, 2, 3]", "not a learning state"),
     ('"text"', "not a learning state"),
@@ -278,31 +267,31 @@ def test_learn_refuses_a_damaged_state_with_one_line(capsys, tmp_path, state, me
     trial = tmp_path / "t.csv"
     trial.write_text("x_um,y_um\n" + "5.0,0.0\n" * 501)  # the task's N + 1 samples
     argv = ["learn", "circle-200hz", "--state", str(folder), "--trial", str(trial)]
-    assert message in _refused(capsys, argv)
+    assert message in refused(capsys, argv)
 
 
 def test_bad_command_line_inputs_are_refused_with_one_line(capsys, tmp_path):
     """An unknown scheme for ``learn``, a gain set that is a JSON array, a sampled path with
     NaN or text, and the dense route asked for on a trial too long for it."""
-    assert "unknown scheme 'lqr'" in _refused(capsys, ["learn", "circle-200hz", "--scheme", "lqr",
+    assert "unknown scheme 'lqr'" in refused(capsys, ["learn", "circle-200hz", "--scheme", "lqr",
                                                         "--state", str(tmp_path / "s"), "--init"])
     g = tmp_path / "g.json"
     g.write_text("[1, 2, 3]")
-    assert "must be a JSON object" in _refused(capsys, ["evaluate", "square", "--gains", str(g),
+    assert "must be a JSON object" in refused(capsys, ["evaluate", "square", "--gains", str(g),
                                                          "--iterations", "1"])
     for body, message in (("1.0,0.0\nnan,1.0\n0.0,1.0\n", "NaN or infinite"),
                           ("1.0,0.0\nabc,1.0\n0.0,1.0\n", "not numeric CSV")):
         (tmp_path / "p.csv").write_text("x_um,y_um\n" + body)
         spec = tmp_path / "p.toml"
         spec.write_text('[trajectory]\nkind = "samples"\nfile = "p.csv"\n')
-        assert message in _refused(capsys, ["evaluate", str(spec), "--iterations", "1"])
+        assert message in refused(capsys, ["evaluate", str(spec), "--iterations", "1"])
     for toml, message in (('[feedback]\nkp = "one"\n', "feedback.kp must be a number"),
                           ('[truth]\npreset = ["nominal"]\n', "truth.preset must be a string"),
                           ('[trajectory]\ncenter_um = [1, "a"]\n', "trajectory.center_um")):
         spec = tmp_path / "bad.toml"
         spec.write_text(toml)
-        assert message in _refused(capsys, ["evaluate", str(spec), "--iterations", "1"])
-    assert "route 'dense'" in _refused(capsys, ["analyze", "circle-5hz", "--scheme", "ilc",
+        assert message in refused(capsys, ["evaluate", str(spec), "--iterations", "1"])
+    assert "route 'dense'" in refused(capsys, ["analyze", "circle-5hz", "--scheme", "ilc",
                                                  "--route", "dense"])
 
 

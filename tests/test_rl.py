@@ -9,7 +9,7 @@ import pytest
 
 pytest.importorskip("stable_baselines3")
 
-from conftest import RL_OPTIONS, RL_STEPS, RL_TASK, check_cell, check_tuned_file  # noqa: E402
+from conftest import RL_OPTIONS, RL_STEPS, RL_TASK, check_cell, check_tuned_file, refused  # noqa: E402
 
 from stage_env.cli import main  # noqa: E402
 from stage_env.design import default_params
@@ -29,17 +29,6 @@ TASK, STEPS = RL_TASK, RL_STEPS  # one PPO rollout of 16 envs x 64 steps is 1024
 def trained(rl_policy):
     """The run's one trained policy (``conftest.rl_policy``): ``(directory, gain set)``."""
     return rl_policy
-
-
-def _one_line_error(capsys, argv):
-    try:
-        rc = main(argv)
-    except SystemExit as exc:  # argparse errors
-        rc = exc.code
-    assert rc == 2
-    err = capsys.readouterr().err.strip()
-    assert err.startswith("stage-ilc: error:") and "\n" not in err and "Traceback" not in err
-    return err
 
 
 # --- configuration ------------------------------------------------------------------------------
@@ -314,17 +303,17 @@ def test_corrupt_or_changed_policy_directory_is_refused(trained, tmp_path, capsy
     with open(bad / "policy.pth", "r+b") as f:  # flip bytes: the SHA-256 no longer matches
         f.seek(100)
         f.write(b"\x00\x01\x02\x03")
-    err = _one_line_error(capsys, ["evaluate", TASK, "--policy", str(bad)])
+    err = refused(capsys, ["evaluate", TASK, "--policy", str(bad)])
     assert "SHA-256" in err
     doc = json.loads((trained[0] / "policy.json").read_text())
     doc["files"]["policy"] = "../../etc/passwd"
     (bad / "policy.json").write_text(json.dumps(doc))
-    assert "not a valid policy manifest" in _one_line_error(capsys, ["evaluate", TASK, "--policy", str(bad)])
+    assert "not a valid policy manifest" in refused(capsys, ["evaluate", TASK, "--policy", str(bad)])
     (bad / "policy.json").write_text("{not json")
-    assert "not valid JSON" in _one_line_error(capsys, ["evaluate", TASK, "--policy", str(bad)])
+    assert "not valid JSON" in refused(capsys, ["evaluate", TASK, "--policy", str(bad)])
     (bad / "policy.json").unlink()
-    assert "no policy.json" in _one_line_error(capsys, ["evaluate", TASK, "--policy", str(bad)])
-    assert "does not exist" in _one_line_error(capsys, ["evaluate", TASK, "--policy", str(tmp_path / "x")])
+    assert "no policy.json" in refused(capsys, ["evaluate", TASK, "--policy", str(bad)])
+    assert "does not exist" in refused(capsys, ["evaluate", TASK, "--policy", str(tmp_path / "x")])
 
 
 def test_manifest_schema_requires_the_safety_fields(trained):
@@ -345,15 +334,15 @@ def test_manifest_schema_requires_the_safety_fields(trained):
     (["--timesteps", "ten"], "--timesteps must be a whole number"),
 ])
 def test_bad_rl_tune_input_exits_with_one_line(argv, message, capsys, tmp_path):
-    err = _one_line_error(capsys, ["tune", TASK, "--method", "rl", "--out", str(tmp_path / "o"), *argv])
+    err = refused(capsys, ["tune", TASK, "--method", "rl", "--out", str(tmp_path / "o"), *argv])
     assert message in err
 
 
 def test_resume_without_checkpoint_and_rl_options_elsewhere(capsys, tmp_path):
-    err = _one_line_error(capsys, ["tune", TASK, "--method", "rl", "--resume", "--timesteps", "10",
+    err = refused(capsys, ["tune", TASK, "--method", "rl", "--resume", "--timesteps", "10",
                                    "--out", str(tmp_path / "none")])
     assert "no checkpoint" in err
-    err = _one_line_error(capsys, ["tune", TASK, "--method", "random", "--algo", "sac", "--out", "x.json"])
+    err = refused(capsys, ["tune", TASK, "--method", "random", "--algo", "sac", "--out", "x.json"])
     assert "options of --method rl" in err
 
 
@@ -564,7 +553,7 @@ def test_a_damaged_checkpoint_is_refused_before_it_is_unpickled(trained, tmp_pat
         (ck / "latest.json").write_text(json.dumps({**latest, "state": "../../x.pkl"}))
     else:
         (ck / "latest.json").write_text(json.dumps({k: v for k, v in latest.items() if k != "sha256"}))
-    err = _one_line_error(capsys, ["tune", TASK, "--method", "rl", "--resume", "--timesteps",
+    err = refused(capsys, ["tune", TASK, "--method", "rl", "--resume", "--timesteps",
                                    str(STEPS + 1024), "--out", str(out)])
     assert message in err, err
     assert not marker.exists()
