@@ -385,21 +385,29 @@ class LearningEngine:
         each run that is not frozen, from its last trial's measured error and contour direction
         (samples 1 ... N) on the nominal lifted model, with its weights."""
         st = self.state
+
+        def row(j: int, r: int) -> None:
+            uff[j] = norm_optimal_update(self.scheme, self._processes, st.u[r], st.e[r][:, 1:],
+                                         st.direction[r][:, 1:], self._weights[j], self.sim.fs_hz,
+                                         self.sim.q_period)
+
         for j, r in enumerate(batch.idx.tolist()):
             if not batch.frozen[j]:
-                uff[j] = norm_optimal_update(self.scheme, self._processes, st.u[r], st.e[r][:, 1:],
-                                             st.direction[r][:, 1:], self._weights[j], self.sim.fs_hz,
-                                             self.sim.q_period)
+                row(j, r)
 
     def _norm_optimal_baseline(self, batch: Batch, ub) -> None:
         """The baseline rows ``ub`` by the norm-optimal baseline law (``baseline_scheme``) of
         each run whose baseline is not frozen, from its last trial (as ``_norm_optimal_inputs``)."""
         st = self.state
-        for j, r in enumerate(batch.idx.tolist()):
+
+        def row(j: int, r: int) -> None:
             direction = None if self.base.direction is None else self.base.direction[r][:, 1:]
             ub[j] = 0.0 if batch.baseline_frozen[j] else norm_optimal_update(
                 self.baseline_scheme, self._processes, st.u_base[r], st.e_base[r][:, 1:],
                 direction, self.base.weights, self.sim.fs_hz, self.sim.q_period)
+
+        for j, r in enumerate(batch.idx.tolist()):
+            row(j, r)
 
     def _reference_inputs(self, laws: Laws, batch: Batch, uff, nz, dz) -> None:
         """The batch path's inputs by the plain references: ``schemes.learning_update``'s NumPy

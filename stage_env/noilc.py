@@ -26,9 +26,12 @@ the finite-horizon LQ tracking problem on the model's state space (``x_{t+1} = A
 output ``C x_t`` at sample t, ``x_0 = 0``) with the output-error weight of each sample (``w_e``;
 for ``ccnoilc`` the 2 x 2 matrix ``diag(w_x, w_y) + w_c c_t c_t^T`` of that sample's contour
 direction), so a backward sweep (the Riccati matrix, its feedback gain and the adjoint of the
-error) and a forward sweep (the model driven by the optimal input change) give it, in one
-compiled call whose cost is linear in the trial length (``_lq_sweep``). No lifted matrix is
-formed; ``Process.dense`` is for the tests, which hold the sweep to the dense lifted solution.
+error) and a forward sweep (the model driven by the optimal input change) give it, in
+compiled calls whose cost is linear in the trial length (``_lq_sweep``). The Riccati part
+depends on the weights alone; ``noilc``'s weight is the same at every sample, so each
+``Process`` keeps its sweeps from trial to trial, while ``ccnoilc``'s follows the measured
+contour direction and is swept every trial. No lifted matrix is formed; ``Process.dense`` is
+for the tests, which hold the sweep to the dense lifted solution.
 """
 
 from __future__ import annotations
@@ -73,6 +76,18 @@ class Process:
         # b[1:] and a in descending powers of z are the same transfer function
         a_ss, b_ss, c_ss, _ = signal.tf2ss(self._b[1:], self._a)
         self.ss = (np.ascontiguousarray(a_ss), np.ascontiguousarray(b_ss), np.ascontiguousarray(c_ss))
+        self._riccati: dict[tuple[float, float, int], tuple[np.ndarray, np.ndarray]] = {}
+
+    def riccati(self, w_e: float, reg: float, n: int) -> tuple[np.ndarray, np.ndarray]:
+        """The Riccati sweep (``_riccati_loop``) of ``n`` samples of the error weight ``w_e``
+        (the same at every sample) and ``reg``: computed once per pair of weights and kept
+        (the last ``RICCATI_CACHE``), since it depends on nothing a trial measures."""
+        key = (float(w_e), float(reg), int(n))
+        if key not in self._riccati:
+            if len(self._riccati) >= RICCATI_CACHE:
+                del self._riccati[next(iter(self._riccati))]  # the oldest
+            self._riccati[key] = _riccati_gains(self.ss, np.full((n, 1, 1), float(w_e)), reg)
+        return self._riccati[key]
 
     def __call__(self, u: np.ndarray) -> np.ndarray:
         """``P u``: the output on samples 1 ... N of the input on samples 0 ... N-1."""
@@ -103,35 +118,26 @@ def _block_diagonal(px: Process, py: Process):
     return a, b, c
 
 
-def _lq_sweep_loop(a, b, c, w, reg, w_u, u, r, du):
-    """The input change ``du (m, N)`` minimising ``sum_t (r_t - y_t)^T W_t (r_t - y_t) + reg
-    |du_t|^2 + 2 w_u u_t^T du_t`` (``reg = w_du + w_u``; the norm-optimal cost less its
-    constant) for the model ``x_{t+1} = A x_t + B du_t``, ``y_t = C x_t``, ``x_0 = 0``; ``r``
-    and ``w (N, m, m)`` on samples 1 ... N (column / row t - 1), ``u`` and ``du`` on 0 ... N-1;
-    ``m`` is 1 or 2.
-
-    Backward: the Riccati matrix ``S_t`` and adjoint ``s_t`` of the cost-to-go ``x^T S x - 2
-    s^T x``, the gain ``K_t = G^-1 B^T S A`` and feedforward ``k_t = G^-1 (B^T s - w_u u_t)``
-    with ``G = reg I + B^T S B``; forward: ``du_t = k_t - K_t x_t``. Written out in loops: the
-    matrices are a few states wide."""
-    n = r.shape[1]
+def _riccati_loop(a, b, c, w, reg, gain, ginv):
+    """The backward Riccati sweep of ``_lq_sweep`` (what does not depend on the trial's input
+    or error): the gains ``K_t`` into ``gain (N, m, nx)`` and ``G^-1`` into ``ginv (N, m, m)``
+    (``G = reg I + B^T S B``), for the model ``x_{t+1} = A x_t + B du_t``, ``y_t = C x_t``
+    and the error weights ``w (N, m, m)`` on samples 1 ... N (row t - 1); ``m`` is 1 or 2.
+    ``S_t`` is the cost-to-go's matrix (``x^T S x - 2 s^T x``), ``K_t = G^-1 B^T S A``, and
+    ``S_t = A^T S A - (B^T S A)^T K_t + C^T W_t C``. Written out in loops: the matrices are a few
+    states wide."""
+    n = w.shape[0]
     nx = a.shape[0]
     m = b.shape[1]
-    gain = np.empty((n, m, nx))
-    ff = np.empty((n, m))
     S = np.zeros((nx, nx))
-    s = np.zeros(nx)
     sa = np.empty((nx, nx))  # S A
     sb = np.empty((nx, m))  # S B
     bsa = np.empty((m, nx))  # B^T S A
     g = np.empty((m, m))
-    ginv = np.empty((m, m))
-    q = np.empty(m)
     cw = np.empty((nx, m))  # C^T W_t
     s_new = np.empty((nx, nx))
-    v_new = np.empty(nx)
     for t in range(n, -1, -1):
-        if t < n:  # choose du_t against the cost-to-go from t + 1 (S, s)
+        if t < n:  # the gain of du_t against the cost-to-go from t + 1 (S)
             for i in range(nx):
                 for j in range(nx):
                     acc = 0.0
@@ -154,27 +160,19 @@ def _lq_sweep_loop(a, b, c, w, reg, w_u, u, r, du):
                     for k in range(nx):
                         acc += b[k, i] * sb[k, j]
                     g[i, j] = acc
-                acc = -w_u * u[i, t]
-                for k in range(nx):
-                    acc += b[k, i] * s[k]
-                q[i] = acc
             if m == 1:
-                ginv[0, 0] = 1.0 / g[0, 0]
+                ginv[t, 0, 0] = 1.0 / g[0, 0]
             else:
                 det = g[0, 0] * g[1, 1] - g[0, 1] * g[1, 0]
-                ginv[0, 0], ginv[1, 1] = g[1, 1] / det, g[0, 0] / det
-                ginv[0, 1], ginv[1, 0] = -g[0, 1] / det, -g[1, 0] / det
+                ginv[t, 0, 0], ginv[t, 1, 1] = g[1, 1] / det, g[0, 0] / det
+                ginv[t, 0, 1], ginv[t, 1, 0] = -g[0, 1] / det, -g[1, 0] / det
             for i in range(m):
                 for j in range(nx):
                     acc = 0.0
                     for k in range(m):
-                        acc += ginv[i, k] * bsa[k, j]
+                        acc += ginv[t, i, k] * bsa[k, j]
                     gain[t, i, j] = acc
-                acc = 0.0
-                for k in range(m):
-                    acc += ginv[i, k] * q[k]
-                ff[t, i] = acc
-            # S_t = A^T S A - (B^T S A)^T K, s_t = A^T s - K^T q
+            # S_t = A^T S A - (B^T S A)^T K
             for i in range(nx):
                 for j in range(nx):
                     acc = 0.0
@@ -183,17 +181,10 @@ def _lq_sweep_loop(a, b, c, w, reg, w_u, u, r, du):
                     for k in range(m):
                         acc -= bsa[k, i] * gain[t, k, j]
                     s_new[i, j] = acc
-                acc = 0.0
-                for k in range(nx):
-                    acc += a[k, i] * s[k]
-                for k in range(m):
-                    acc -= gain[t, k, i] * q[k]
-                v_new[i] = acc
             for i in range(nx):
-                s[i] = v_new[i]
                 for j in range(i, nx):
                     S[i, j] = S[j, i] = 0.5 * (s_new[i, j] + s_new[j, i])
-        if t >= 1:  # the error's cost at sample t: C^T W_t C and C^T W_t r_t
+        if t >= 1:  # the error's cost at sample t: C^T W_t C
             for i in range(nx):
                 for j in range(m):
                     acc = 0.0
@@ -206,6 +197,50 @@ def _lq_sweep_loop(a, b, c, w, reg, w_u, u, r, du):
                     for k in range(m):
                         acc += cw[i, k] * c[k, j]
                     S[i, j] += acc
+
+
+def _adjoint_loop(a, b, c, w, gain, ginv, w_u, u, r, du):
+    """The rest of ``_lq_sweep`` from ``_riccati_loop``'s ``gain`` and ``ginv``: backward, the
+    adjoint ``s_t`` (``s_t = A^T s - K_t^T q_t + C^T W_t r_t``) and the feedforward ``k_t =
+    G^-1 q_t`` with ``q_t = B^T s - w_u u_t``; forward, ``du_t = k_t - K_t x_t``. ``r`` on
+    samples 1 ... N (column t - 1), ``u`` and ``du (m, N)`` on 0 ... N-1."""
+    n = r.shape[1]
+    nx = a.shape[0]
+    m = b.shape[1]
+    ff = np.empty((n, m))
+    s = np.zeros(nx)
+    q = np.empty(m)
+    cw = np.empty((nx, m))  # C^T W_t
+    v_new = np.empty(nx)
+    for t in range(n, -1, -1):
+        if t < n:
+            for i in range(m):
+                acc = -w_u * u[i, t]
+                for k in range(nx):
+                    acc += b[k, i] * s[k]
+                q[i] = acc
+            for i in range(m):
+                acc = 0.0
+                for k in range(m):
+                    acc += ginv[t, i, k] * q[k]
+                ff[t, i] = acc
+            for i in range(nx):
+                acc = 0.0
+                for k in range(nx):
+                    acc += a[k, i] * s[k]
+                for k in range(m):
+                    acc -= gain[t, k, i] * q[k]
+                v_new[i] = acc
+            for i in range(nx):
+                s[i] = v_new[i]
+        if t >= 1:  # the error's cost at sample t: C^T W_t r_t
+            for i in range(nx):
+                for j in range(m):
+                    acc = 0.0
+                    for k in range(m):
+                        acc += c[k, i] * w[t - 1, k, j]
+                    cw[i, j] = acc
+            for i in range(nx):
                 acc = 0.0
                 for k in range(m):
                     acc += cw[i, k] * r[k, t - 1]
@@ -230,17 +265,49 @@ def _lq_sweep_loop(a, b, c, w, reg, w_u, u, r, du):
         x[:] = x2
 
 
-_lq_sweep = numba.njit(cache=True, nogil=True)(_lq_sweep_loop)
+_riccati = numba.njit(cache=True, nogil=True)(_riccati_loop)
+_adjoint = numba.njit(cache=True, nogil=True)(_adjoint_loop)
+
+
+def _riccati_gains(ss, w: np.ndarray, reg: float) -> tuple[np.ndarray, np.ndarray]:
+    """``_riccati_loop``'s ``(gain, ginv)`` of the state space ``ss = (A, B, C)``."""
+    a, b, _ = ss
+    n, m = w.shape[0], b.shape[1]
+    gain, ginv = np.empty((n, m, a.shape[0])), np.empty((n, m, m))
+    _riccati(*ss, w, reg, gain, ginv)
+    return gain, ginv
+
+
+def _lq_sweep(ss, w: np.ndarray, reg: float, w_u: float, u: np.ndarray, r: np.ndarray,
+              riccati: tuple[np.ndarray, np.ndarray] | None = None) -> np.ndarray:
+    """The input change ``du (m, N)`` minimising ``sum_t (r_t - y_t)^T W_t (r_t - y_t) + reg
+    |du_t|^2 + 2 w_u u_t^T du_t`` (``reg = w_du + w_u``; the norm-optimal cost less its
+    constant) for the model ``ss = (A, B, C)``: ``x_{t+1} = A x_t + B du_t``, ``y_t = C x_t``,
+    ``x_0 = 0``; ``r`` and ``w (N, m, m)`` on samples 1 ... N (column / row t - 1), ``u`` on
+    0 ... N-1; ``m`` is 1 or 2. The backward Riccati sweep (``_riccati_loop``; ``riccati``, if
+    given, is its result for these weights) and the adjoint and forward sweeps
+    (``_adjoint_loop``)."""
+    gain, ginv = _riccati_gains(ss, w, reg) if riccati is None else riccati
+    du = np.empty(r.shape)
+    _adjoint(*ss, w, gain, ginv, w_u, np.ascontiguousarray(u, dtype=float),
+             np.ascontiguousarray(r, dtype=float), du)
+    return du
+
+
+#: how many weights' Riccati sweeps each ``Process`` keeps (``noilc_update``): a batch of
+#: learning runs with as many weights steps them all once per iteration
+RICCATI_CACHE = 64
 
 
 def noilc_update(p: Process, u: np.ndarray, e: np.ndarray, w: NormOptimalWeights) -> np.ndarray:
     """``u_{i+1}`` of one axis from this trial's input ``u`` (N,) and error ``e`` (N,) on
-    samples 1 ... N."""
+    samples 1 ... N. The Riccati sweep depends on the weights alone (the error weight is the
+    same at every sample), so ``p`` keeps it for the next trial (``Process.riccati``): the
+    adjoint and forward sweeps are a third of the cost."""
     n = u.shape[-1]
-    du = np.empty((1, n))
-    _lq_sweep(*p.ss, np.full((n, 1, 1), w.w_e), w.w_du + w.w_u, w.w_u,
-              np.ascontiguousarray(u, dtype=float).reshape(1, n),
-              np.ascontiguousarray(e, dtype=float).reshape(1, n), du)
+    weight = np.full((n, 1, 1), w.w_e)
+    du = _lq_sweep(p.ss, weight, w.w_du + w.w_u, w.w_u, u.reshape(1, n), e.reshape(1, n),
+                   p.riccati(w.w_e, w.w_du + w.w_u, n))
     return u + du[0]
 
 
@@ -248,15 +315,11 @@ def ccnoilc_update(px: Process, py: Process, u: np.ndarray, e: np.ndarray, c: np
                    w: NormOptimalWeights) -> np.ndarray:
     """``u_{i+1}`` ``(2, N)`` from this trial's input ``u`` (2, N), error ``e`` (2, N) and
     contour direction ``c`` (2, N), all on samples 1 ... N (``u`` on 0 ... N-1)."""
-    n = u.shape[-1]
     c = np.asarray(c, dtype=float)
     weight = w.w_c * np.einsum("it,jt->tij", c, c)  # W_t = diag(w_x, w_y) + w_c c_t c_t^T
     weight[:, 0, 0] += w.w_x
     weight[:, 1, 1] += w.w_y
-    du = np.empty((2, n))
-    _lq_sweep(*_block_diagonal(px, py), weight, w.w_du + w.w_u, w.w_u,
-              np.ascontiguousarray(u, dtype=float), np.ascontiguousarray(e, dtype=float), du)
-    return u + du
+    return u + _lq_sweep(_block_diagonal(px, py), weight, w.w_du + w.w_u, w.w_u, u, e)
 
 
 def norm_optimal_update(scheme: str, processes: tuple[Process, Process], u: np.ndarray,

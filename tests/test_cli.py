@@ -1,4 +1,5 @@
 import json
+import shutil
 import subprocess
 import sys
 from pathlib import Path
@@ -124,22 +125,12 @@ def test_console_script_has_no_traceback():
     assert "Traceback" not in r.stderr and "unknown task 'nope'" in r.stderr
 
 
-def test_paper_writes_outputs(tmp_path):
-    from benchmarks.paper import run_paper
-
-    doc = run_paper(tmp_path, iterations=2, seeds=(0,), tuner=None)
-    for f in ("paper.md", "paper.csv", "paper.json", "paper_circle-200hz.png",
-              "paper_iterations.png"):
-        assert (tmp_path / f).stat().st_size > 0
-    # 3 tasks x (the paper's 4 schemes + the 2 reference laws)
-    assert len(doc["table"]) == 18 and len(doc["findings"]) == 4 and "tuned_alike" not in doc
-    assert not list(tmp_path.glob("*.tmp"))
-
-
-def test_paper_tuned_alike_table(tmp_path, monkeypatch):
-    """The tuned-alike runs: every scheme's gains (and the reference laws' weights) from the
-    tuners, the tables and the findings for them beside the defaults'. Tuned here to the
-    defaults (a stand-in tuner that returns them), so the two score tables must agree."""
+def test_paper_writes_its_outputs_and_the_tuned_alike_table(tmp_path, monkeypatch):
+    """``run_paper`` writes every output (and no temporary file), its table of 3 tasks x the
+    paper's 4 schemes and the 2 reference laws and its 4 findings; the tuned-alike runs give
+    every scheme's gains (and the reference laws' weights) from the tuners, and the tables and
+    the findings for them beside the defaults'. Tuned here to the defaults (a stand-in tuner
+    that returns them), so the two score tables must agree."""
     import benchmarks.paper as paper
 
     def defaults(out, method, budget, progress, retune=False):
@@ -151,6 +142,12 @@ def test_paper_tuned_alike_table(tmp_path, monkeypatch):
 
     monkeypatch.setattr(paper, "tune_alike", defaults)
     doc = paper.run_paper(tmp_path, iterations=2, seeds=(0,), tuner="random")
+    for f in ("paper.md", "paper.csv", "paper.json", "paper_circle-200hz.png",
+              "paper_iterations.png"):
+        assert (tmp_path / f).stat().st_size > 0
+    assert not list(tmp_path.glob("*.tmp"))
+    assert len(doc["table"]) == 18 and len(doc["findings"]) == 4
+    assert json.loads((tmp_path / "paper.json").read_text())["table"] == doc["table"]
     tuned = doc["tuned_alike"]
     assert len(tuned["table"]) == 18 and len(tuned["findings"]) == 4 and len(tuned["gains"]) == 15
     assert tuned["score_table"] == doc["score_table"] and tuned["method"] == "random"
@@ -158,11 +155,25 @@ def test_paper_tuned_alike_table(tmp_path, monkeypatch):
     assert "Tuned alike" in (tmp_path / "paper.md").read_text()
 
 
-def test_tune_alike_writes_each_result_and_reads_it_back(tmp_path, monkeypatch):
+@pytest.fixture(scope="module")
+def alike_tuned(tmp_path_factory):
+    """``tune_alike`` of circle-200hz by random search with a budget of 201, once for the two
+    tests below (each works on a copy of its folder): its sets and the folder."""
+    import benchmarks.paper as paper
+
+    out = tmp_path_factory.mktemp("alike") / "tuned-once"
+    with pytest.MonkeyPatch.context() as m:
+        m.setattr(paper, "TASKS", ("circle-200hz",))
+        return paper.tune_alike(out, "random", 201), out
+
+
+@pytest.mark.xdist_group("alike_tuned")
+def test_tune_alike_writes_each_result_and_reads_it_back(alike_tuned, tmp_path, monkeypatch):
     import benchmarks.paper as paper
 
     monkeypatch.setattr(paper, "TASKS", ("circle-200hz",))
-    found = paper.tune_alike(tmp_path, "random", 201)
+    found, tuned_once = alike_tuned
+    shutil.copytree(tuned_once, tmp_path, dirs_exist_ok=True)
     schemes = ("ilc", "ilc+ccilc", "ilc+nlccilc", "noilc", "ccnoilc")
     assert set(found) == {("circle-200hz", s) for s in schemes}
     assert found[("circle-200hz", "ccnoilc")].tuning["scheme"] == "ccnoilc"
@@ -177,12 +188,15 @@ def test_tune_alike_writes_each_result_and_reads_it_back(tmp_path, monkeypatch):
     assert [f.stat().st_mtime_ns for f in files] != stamps
 
 
-def test_tune_alike_reuses_a_generated_copy_made_by_the_same_code(tmp_path, monkeypatch):
+@pytest.mark.xdist_group("alike_tuned")
+def test_tune_alike_reuses_a_generated_copy_made_by_the_same_code(alike_tuned, tmp_path,
+                                                                  monkeypatch):
     import benchmarks.paper as paper
     import tuning
 
     monkeypatch.setattr(paper, "TASKS", ("circle-200hz",))
-    made = paper.tune_alike(tmp_path / "docs", "random", 201)
+    made, tuned_once = alike_tuned
+    shutil.copytree(tuned_once, tmp_path / "docs")
     monkeypatch.setattr(paper, "DOCS_TUNED", tmp_path / "docs" / "tuned")
 
     class NoTuning:

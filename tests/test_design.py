@@ -20,18 +20,20 @@ def _nominal_sim(task):
 
 
 @pytest.mark.parametrize("name", NAMED)
-def test_named_tasks_hold_the_rules_gains(name):
+@pytest.mark.parametrize("rule", ["pd", "noilc", "ccnoilc"])
+def test_named_tasks_hold_the_rules_gains(name, rule):
     """The [gains] tables of the named tasks are what the rules design for them (the PD gains'
     and the reference laws' weights), and the PD rule's robust monotone condition holds with its
     margin."""
     task = load_task(name)
     sim = _nominal_sim(task)
-    design = design_ilc(sim.model)  # what design_gains splits for each scheme, designed once here
-    assert design.robust_peak <= 1.0 - MARGIN
-    for scheme in LEARNING:
-        assert task.default_gains[scheme] == split_gains(design.gains, scheme), scheme
-    for scheme in ("noilc", "ccnoilc"):
-        assert task.default_gains[scheme] == design_weights(sim.model, scheme), scheme
+    if rule == "pd":
+        design = design_ilc(sim.model)  # what design_gains splits for each scheme, designed once
+        assert design.robust_peak <= 1.0 - MARGIN
+        for scheme in LEARNING:
+            assert task.default_gains[scheme] == split_gains(design.gains, scheme), scheme
+    else:
+        assert task.default_gains[rule] == design_weights(sim.model, rule)
 
 
 def _holds_and_beats_pi(task, scheme, gains=None, seeds=(0,), spec=None, first=None):

@@ -171,6 +171,7 @@ def _arm(point: str, m) -> None:
         m.setattr(lb, "atomic_write", write)
 
 
+@pytest.mark.xdist_group("leaderboard_uninterrupted")  # one worker computes the fixture
 @pytest.mark.parametrize("point", ["tuning", "rl-training", "between-cells", "cell-write"])
 def test_a_killed_leaderboard_resumes_to_the_uninterrupted_table(uninterrupted, tmp_path,
                                                                   monkeypatch, point):

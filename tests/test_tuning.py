@@ -6,6 +6,7 @@ import sys
 
 import numpy as np
 import pytest
+from conftest import refused
 from scipy import signal
 
 from stage_env.design import default_params
@@ -162,11 +163,12 @@ def test_cli_tune_writes_gains_that_evaluate_reads(tmp_path):
     (["--method", "random", "--scheme", "pi"], "pi"),
     (["--method", "cvxpy", "--budget", "5"], "budget"),
 ])
-def test_cli_tune_bad_input_is_one_line(tmp_path, args, needle):
-    r = _cli("tune", "circle-200hz", *args, "--out", str(tmp_path / "g.json"))
-    assert r.returncode == 2
-    lines = [ln for ln in r.stderr.splitlines() if ln.strip()]
-    assert len(lines) == 1 and needle in lines[0] and "Traceback" not in r.stderr
+def test_cli_tune_bad_input_is_one_line(tmp_path, capsys, args, needle):
+    """Refused before any search (in process: the console script is run by the test above),
+    and nothing written."""
+    out = tmp_path / "g.json"
+    assert needle in refused(capsys, ["tune", "circle-200hz", *args, "--out", str(out)])
+    assert not out.exists()
 
 
 @pytest.mark.parametrize("periods", [5, 1])  # 1: the measured window starts at sample 0

@@ -262,6 +262,9 @@ class Tuner:
     default_budget = 2000
     #: whether the tuner also tunes the norm-optimal schemes' weights (``params.NORM_OPTIMAL``)
     tunes_weights = False
+    #: whether the tuner scores candidates by ``Objective`` (a budget below one scored run,
+    #: ``score.horizon + 1`` trials, is refused before the search starts, not after it)
+    scores_runs = True
     #: the certificate of the current ``tune`` call (what ``best_certified`` and ``certify``
     #: inside ``_tune`` are given)
     rule = CertificateRule()
@@ -283,6 +286,10 @@ class Tuner:
         b = Budget(self.default_budget if budget is None else budget)
         t0 = time.perf_counter()
         full = load_task(task)
+        need = full.score.horizon + 1
+        if self.scores_runs and b.trials < need:
+            raise ValueError(f"budget of {b.trials} trials is too small for one evaluation "
+                             f"({need} trials)")
         sim = Simulator(nominal_task(full))
         gains, extra = self._tune(sim, scheme, b, seed)
         # a tuner that certified its result already passes the certificate on (one analysis)

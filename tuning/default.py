@@ -14,6 +14,7 @@ class DefaultTuner(Tuner):
 
     name = "default"
     tunes_weights = True
+    scores_runs = False
     default_budget = 1
 
     def _tune(self, sim: Simulator, scheme: str, budget: Budget, seed: int) -> tuple[GainSet, dict]:

@@ -53,6 +53,8 @@ class RLTuner(Tuner):
 
     name = "rl"
     tunes_weights = True
+    #: the budget is training steps (agent trials), not scored runs
+    scores_runs = False
 
     def __init__(self, out: str | Path | None = None, algo: str = "ppo", resume: bool = False,
                  n_envs: int | None = None, tensorboard: str | Path | None = None,
