@@ -19,12 +19,13 @@ from pathlib import Path
 from stage_env.atomic import atomic_write
 from stage_env.design import design_ilc, design_weights, split_gains
 from stage_env.model import Model
+from stage_env.registry import scheme_names
 from stage_env.tasks import load_task
 
 SPECS = Path(__file__).resolve().parents[1] / "stage_env" / "task_specs"
 NAMED = ("circle-200hz", "circle-5hz", "square")
-SCHEMES = ("ilc", "ilc+ccilc", "ilc+nlccilc")
-WEIGHTS = ("noilc", "ccnoilc")
+SCHEMES = scheme_names("pd")
+WEIGHTS = scheme_names("norm_optimal")
 MARKER = "# Default gains per scheme"
 HEADER = """# Default gains per scheme: what the design rule gives for this task (stage_env/design.py:
 # PD gains, an integral term, a Q cutoff and order that converge monotonically with a margin for

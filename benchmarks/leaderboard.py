@@ -41,10 +41,12 @@ import numpy as np
 
 from stage_env.atomic import atomic_write
 from stage_env.design import default_params
+from stage_env.registry import get_scheme, scheme_names
 
-PAPER_SCHEMES = ("pi", "ilc", "ilc+ccilc", "ilc+nlccilc")
+#: the feedback alone and the PD-type laws (the paper's), at their tasks' defaults
+PAPER_SCHEMES = scheme_names("pi", "pd")
 #: the reference laws beside the paper's (``stage_env.noilc``), with their designed weights
-REFERENCE_LAWS = ("noilc", "ccnoilc")
+REFERENCE_LAWS = scheme_names("norm_optimal")
 #: the methods that are a scheme at its task's defaults (no tuning job)
 SCHEME_METHODS = PAPER_SCHEMES + REFERENCE_LAWS
 TUNERS = ("random", "cvxpy", "casadi", "optuna", "rl")
@@ -129,7 +131,6 @@ def run_cell(task: str, method: str, seed: int, tuned: dict | None = None,
     ``iterations``: learning iterations of each run (default: the task's ``score.horizon``);
     the cell is judged by ``stage_env.score.judge`` over iterations ``min(score.iteration, K)``
     ... ``K``, on the truth plant and on every plant of ``plants``."""
-    from stage_env.params import params_type
     from stage_env.runs import learning_run
     from stage_env.score import ScoreSpec, judge
     from stage_env.tasks import load_task
@@ -146,13 +147,14 @@ def run_cell(task: str, method: str, seed: int, tuned: dict | None = None,
         if method in SCHEME_METHODS:
             scheme = method
             gains = default_params(t, scheme)
-            cert = certify(t, scheme, gains) if scheme != "pi" else {"rho": 0.0, "norm2": 0.0}
+            cert = (certify(t, scheme, gains) if get_scheme(scheme).learns
+                    else {"rho": 0.0, "norm2": 0.0})
             tune_s, trials = 0.0, 0
         else:
             if tuned is None or "error" in tuned:
                 raise RuntimeError((tuned or {}).get("error", "no tuning result"))
             scheme = tuned.get("scheme", TUNED_SCHEME)
-            gains = params_type(scheme).from_dict(tuned["gains"])
+            gains = get_scheme(scheme).params_type.from_dict(tuned["gains"])
             cert, tune_s, trials = (gains.tuning["certificate"], gains.tuning["wall_time_s"],
                                     gains.tuning["trials_used"])
             out["budget"] = gains.tuning["budget_trials"]

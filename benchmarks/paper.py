@@ -35,13 +35,15 @@ import numpy as np
 
 from stage_env.atomic import atomic_write
 from stage_env.contour import contour_error
-from stage_env.params import NORM_OPTIMAL, SCHEMES, params_type
+from stage_env.registry import get_scheme, scheme_names
 from stage_env.runs import learning_run
 from stage_env.simulate import Simulator
 
 TASKS = ("circle-5hz", "circle-200hz", "square")
-LABELS = {"pi": "PI", "ilc": "ILC", "ilc+ccilc": "ILC & CCILC", "ilc+nlccilc": "ILC & nonlinear CCILC",
-          "noilc": "norm-optimal ILC (reference)", "ccnoilc": "cross-coupled NO-ILC (reference)"}
+#: the paper's four schemes (its findings compare them), and the reference laws beside them
+SCHEMES = ("pi", "ilc", "ilc+ccilc", "ilc+nlccilc")
+NORM_OPTIMAL = scheme_names("norm_optimal")
+LABELS = {s: get_scheme(s).label for s in SCHEMES + NORM_OPTIMAL}
 
 
 def _savefig(fig, path: Path) -> None:
@@ -183,12 +185,12 @@ def tune_alike(out: Path, method: str = "cvxpy", budget: int | None = None,
     folder.mkdir(parents=True, exist_ok=True)
     digest = code_digest()
     found = {}
-    combos = [(t, s) for t in TASKS for s in SCHEMES + NORM_OPTIMAL if s != "pi"]
+    combos = [(t, s) for t in TASKS for s in SCHEMES + NORM_OPTIMAL if get_scheme(s).learns]
     bar = tqdm(combos, desc=f"tuning ({method})", disable=not progress, file=sys.stderr)
     for task, scheme in bar:
         bar.set_postfix_str(f"{task} {scheme}")
         name = f"{task}__{scheme}.json"
-        by = weight_tuner(method) if scheme in NORM_OPTIMAL else method
+        by = weight_tuner(method) if get_scheme(scheme).norm_optimal else method
         tuner = get_tuner(by)
         key = reuse_key(task, scheme, by, tuner.default_budget if budget is None else budget,
                         digest)
@@ -207,7 +209,7 @@ def _reusable(scheme: str, key: dict, paths) -> tuple[object | None, Path | None
     """The first tuned set among ``paths`` made for ``key`` and its path, else ``(None, None)``."""
     for path in paths:
         if path.is_file():
-            g = params_type(scheme).from_json(path)
+            g = get_scheme(scheme).params_type.from_json(path)
             if (g.tuning or {}).get("reuse_key") == key:
                 return g, path
     return None, None

@@ -55,6 +55,7 @@ from hypothesis import HealthCheck, Phase, given, settings
 from hypothesis import strategies as st
 
 from benchmarks.pool import process_pool
+from stage_env.registry import get_scheme, scheme_names
 from stage_env.tasks import MIN_TRIAL_SAMPLES
 
 #: at most this many samples per trial (a drawn task's cost grows with its trial); at least
@@ -62,7 +63,7 @@ from stage_env.tasks import MIN_TRIAL_SAMPLES
 #: points set the period)
 MAX_SAMPLES = 600
 #: the learning schemes whose designed defaults are checked (the fast profile: two of them)
-LEARNING = ("ilc", "ilc+ccilc", "ilc+nlccilc", "noilc", "ccnoilc")
+LEARNING = scheme_names("pd", "norm_optimal")
 FAST_SCHEMES = ("ilc", "ilc+nlccilc")
 #: what a console line of a numerical library's complaint contains
 CONSOLE_ALARMS = ("LAPACK", "ARPACK", "DLASCL", "illegal value", "** On entry", "BLAS")
@@ -377,7 +378,7 @@ def _check(spec, rows, folder: Path, rec: dict, tune: bool, schemes, iterations:
         rec["beats_pi"][scheme] = bool(np.all(hist[1:] < pi_score))
         rec["worst_to_pi"][scheme] = float(hist[1:].max() / pi_score) if pi_score > 0 else None
         rec["score_to_pi"][scheme] = float(res["score_um"] / pi_score) if pi_score > 0 else None
-        if scheme in ("noilc", "ccnoilc"):
+        if get_scheme(scheme).norm_optimal:
             peaks = norm_optimal_peaks(Model.of(task.with_nominal_truth()), scheme, g)
             _finite(f"analyze {scheme}", [peaks["robust_peak"], peaks["contraction"]], failures)
             if not norm_optimal_holds(peaks):
@@ -431,7 +432,7 @@ def _check_actions(task, failures: list[str]) -> None:
 
     from stage_env.design import default_params, learns
 
-    for scheme in ("ilc", "ilc+ccilc", "ilc+nlccilc"):
+    for scheme in scheme_names("pd"):
         env = gym.make("FlexureStage-v5", task=task, scheme=scheme, iterations_per_run=3)
         u = env.unwrapped
         try:

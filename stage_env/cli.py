@@ -18,9 +18,9 @@ from importlib.metadata import entry_points
 
 import numpy as np
 
-from .design import LEARNING_PD, default_params, learns
+from .design import default_params, learns
 from .gains import GainSet, NormOptimalWeights
-from .params import ALL_SCHEMES, NORM_OPTIMAL, params_type
+from .registry import get_scheme
 
 
 class _Parser(argparse.ArgumentParser):
@@ -85,9 +85,11 @@ def pos_int(text: str) -> int:
 
 
 def scheme_arg(text: str) -> str:
-    if text not in ALL_SCHEMES:
-        raise argparse.ArgumentTypeError(f"unknown scheme {text!r}; choose one of {', '.join(ALL_SCHEMES)}")
-    return text
+    """A registered scheme's name (``registry``), or argparse's one-line refusal."""
+    try:
+        return get_scheme(text).name
+    except ValueError as exc:
+        raise argparse.ArgumentTypeError(str(exc)) from None
 
 
 def core_parser() -> tuple[argparse.ArgumentParser, argparse._SubParsersAction]:
@@ -144,13 +146,13 @@ def _gains(args, task, scheme) -> GainSet | NormOptimalWeights:
     defaults for the scheme."""
     if not args.gains:
         g = default_params(task, scheme)
-        if scheme in LEARNING_PD and not learns(g):
+        if get_scheme(scheme).pd and not learns(g):
             print(f"stage-ilc: note: the default {scheme} gains learn nothing: no candidate of the "
                   "design rule holds and ranks below the PI trial on the nominal model and the "
                   "class's edges (a path faster than learning within the robust condition "
                   "follows); give --gains or [gains] to learn", file=sys.stderr)
         return g
-    return params_type(scheme).from_json(args.gains)
+    return get_scheme(scheme).params_type.from_json(args.gains)
 
 
 def cmd_tasks(args) -> int:
@@ -259,7 +261,7 @@ def cmd_analyze(args) -> int:
 
     task = load_noted(args.task)
     gains = _gains(args, task, args.scheme)
-    if args.scheme in NORM_OPTIMAL:
+    if get_scheme(args.scheme).norm_optimal:
         return _analyze_norm_optimal(args, task, gains)
     res = analyze(task, args.scheme, gains, route=args.route)
     res = {"task": task.name, "scheme": args.scheme, **res}

@@ -85,9 +85,10 @@ from .feedback import closed_loop, loop_pole_radius
 from .gains import GainSet, NormOptimalWeights
 from .model import Model
 from .params import ALPHA as ALPHA_COL
-from .params import COL, KD_EPS, KD_X, KI_X, KP_EPS, KP_X, NORM_OPTIMAL, Q_CUTOFF_HZ, gain_row
+from .params import COL, KD_EPS, KD_X, KI_X, KP_EPS, KP_X, Q_CUTOFF_HZ, gain_row
 from .plant import TruthPlant, discretise_truth
 from .qfilter import Q_MAX_NYQUIST_FRACTION
+from .registry import get_scheme, scheme_names
 from .schemes import learning_response
 from .score import ScoreSpec, judge
 from .simulate import LearningRun, Simulator, noise_floor
@@ -137,8 +138,6 @@ CHECKED_PER_PASS = 4
 #: frequency-domain condition nor the nominal run shows. The corners and the middles of the
 #: edges: on a circle near the loop's crossover the worst plant is not always a corner
 CLASS_EDGES = tuple((g, p) for g in (0.85, 1.0, 1.2) for p in (0.9, 1.0, 1.1) if (g, p) != (1.0, 1.0))
-#: the PD schemes, whose gains the rule designs as one set and its splits
-LEARNING_PD = ("ilc", "ilc+ccilc", "ilc+nlccilc")
 #: the cross-axis coupling of ``CLASS_EDGES`` (the class's largest)
 CORNER_COUPLING = 0.02
 #: the Q cutoffs [Hz] the rule adds where none of the ``SIMULATED`` best of ``CANDIDATES``
@@ -200,9 +199,10 @@ def contour_levels(scheme: str, alpha: float) -> tuple[float, ...]:
     """The levels s of the contour learning that a scheme's condition is checked at: 0 (along
     the path, ``L_e`` alone), and for the cross-coupled schemes 1 and ``1 + alpha`` (across it,
     ``L_e + s L_eps``, at both ends of the nonlinear gain)."""
-    if scheme == "ilc":
+    law = get_scheme(scheme)
+    if not law.cross_coupled:
         return (0.0,)
-    return (0.0, 1.0) if scheme == "ilc+ccilc" or alpha == 0.0 else (0.0, 1.0, 1.0 + alpha)
+    return (0.0, 1.0) if not law.nonlinear or alpha == 0.0 else (0.0, 1.0, 1.0 + alpha)
 
 
 class RobustCondition:
@@ -239,9 +239,10 @@ class RobustCondition:
         rows = np.atleast_2d(np.asarray(rows, dtype=float))
         tc = np.tan(np.pi * rows[:, COL["q_cutoff_hz"]] / self.fs_hz)
         q = 1.0 / (1.0 + (self.tan_half[None, :] / tc[:, None]) ** (2 * q_order))  # (R, G)
-        if scheme == "ilc":
+        law = get_scheme(scheme)
+        if not law.cross_coupled:
             levels = np.zeros((len(rows), 1))
-        elif scheme == "ilc+ccilc":
+        elif not law.nonlinear:
             levels = np.tile([0.0, 1.0], (len(rows), 1))
         else:
             levels = np.stack([np.zeros(len(rows)), np.ones(len(rows)), 1.0 + rows[:, COL["alpha"]]], axis=1)
@@ -263,7 +264,7 @@ class RobustCondition:
         (enough to decide the condition; the RL tuner's map checks many rows a step). Equal to
         ``peaks`` to rounding where the row meets ``limit`` (a test holds it there)."""
         rows = np.ascontiguousarray(np.atleast_2d(np.asarray(rows, dtype=float)))
-        code = {"ilc": 0, "ilc+ccilc": 1}.get(scheme, 2)
+        code = get_scheme(scheme).code
         out = np.empty(len(rows))
         _peaks_until(rows, self.basis, self.weight, self.tan_half, self.fs_hz, int(q_order), code,
                      float(limit), out)
@@ -387,7 +388,7 @@ def _run_scores_many(sim: Simulator, scheme: str, params: list) -> list[tuple[bo
     out: list = [None] * len(params)
     groups: dict = {}
     for i, p in enumerate(params):
-        groups.setdefault(0 if scheme in NORM_OPTIMAL else p.q_order, []).append(i)
+        groups.setdefault(0 if get_scheme(scheme).norm_optimal else p.q_order, []).append(i)
     horizon = sim.model.task.score.horizon
     floor = noise_floor(sim)
     for idx in groups.values():
@@ -496,7 +497,7 @@ def design_ilc(model: Model, iteration: int = 30) -> Design:
                 new_checks += 1
                 splits = _splits_pass(nominal, entry[-1])
                 checked[i] = (splits, splits and all(
-                    _holds_on(edges, sch, split_gains(entry[-1], sch)) for sch in LEARNING_PD))
+                    _holds_on(edges, sch, split_gains(entry[-1], sch)) for sch in scheme_names("pd")))
             if checked[i][1]:
                 choice = entry
                 break
@@ -515,7 +516,7 @@ def design_ilc(model: Model, iteration: int = 30) -> Design:
         pi_score = pi_trial_score(nominal)
         pays = [entry for (fails, _, score), _, entry in simulated if not fails and score < pi_score]
         for entry in pays[:CHECKED_PER_PASS]:
-            if all(_pays_on(edges, sch, split_gains(entry[-1], sch)) for sch in LEARNING_PD):
+            if all(_pays_on(edges, sch, split_gains(entry[-1], sch)) for sch in scheme_names("pd")):
                 choice = entry
                 break
     if choice is None:  # learning would leave the stage worse than no learning somewhere in
@@ -595,7 +596,9 @@ def _holds_on(sims: list[Simulator], scheme: str, params) -> bool:
 def _splits_pass(nominal: Simulator, g: GainSet) -> bool:
     """Whether the cross-coupled splits of ``g`` (``split_gains``) hold and never score worse
     than the PI trial on ``nominal`` (``simulated_score``), as ``g`` does for plain ILC."""
-    for scheme in ("ilc+ccilc", "ilc+nlccilc"):
+    for scheme in scheme_names("pd"):
+        if not get_scheme(scheme).cross_coupled:
+            continue
         fails, worse, _ = simulated_score(nominal, scheme, split_gains(g, scheme))
         if fails or worse:
             return False
@@ -610,9 +613,10 @@ def design_gains(model: Model, scheme: str, iteration: int = 30) -> GainSet:
 def split_gains(g: GainSet, scheme: str) -> GainSet:
     """The designed ``ilc`` gains ``g`` as the gains of ``scheme``: for the cross-coupled schemes
     ``CC_SHARE`` of the PD learning goes to the contour error (see the module's docstring)."""
-    if scheme == "ilc":
+    law = get_scheme(scheme)
+    if not law.cross_coupled:
         return g
-    alpha = ALPHA if scheme == "ilc+nlccilc" else 0.0
+    alpha = ALPHA if law.nonlinear else 0.0
     s = 1.0 + alpha
     f = 1.0 / (1.0 + CC_SHARE * s)
     return g.replace(kp=tuple(f * v for v in g.kp), kd=tuple(f * v for v in g.kd),
@@ -631,7 +635,7 @@ def default_params(task: Task, scheme: str) -> GainSet | NormOptimalWeights:
     PI run designs nothing and runs where the rule refuses)."""
     if scheme in task.default_gains:
         return task.default_gains[scheme]
-    if scheme == "pi":
+    if not get_scheme(scheme).learns:
         return task.default_gains.get("ilc", no_learning(task.fs_hz))
     return designed_defaults(task, scheme)
 
@@ -652,13 +656,14 @@ def designed_defaults(task: Task, scheme: str) -> GainSet | NormOptimalWeights:
     """
     nominal = task.with_nominal_truth()
     spec = {k: v for k, v in nominal.spec.items() if k not in ("gains", "description")}
-    rule = scheme if scheme in NORM_OPTIMAL else "ilc"
+    weights = get_scheme(scheme).norm_optimal
+    rule = scheme if weights else "ilc"  # the PD schemes: one design of ilc, split per scheme
     key = (json.dumps(spec, sort_keys=True, default=repr), rule, task.score.iteration)
     if key not in DESIGNED:
         model = Model.of(nominal)
-        DESIGNED[key] = (design_weights(model, rule, key[2]) if rule in NORM_OPTIMAL
+        DESIGNED[key] = (design_weights(model, rule, key[2]) if weights
                          else design_ilc(model, key[2]).gains)
-    return DESIGNED[key] if rule in NORM_OPTIMAL else split_gains(DESIGNED[key], scheme)
+    return DESIGNED[key] if weights else split_gains(DESIGNED[key], scheme)
 
 
 #: the norm-optimal rule's candidates: the input-change weight (error weight 1) and Q cutoffs;
@@ -682,7 +687,7 @@ def error_weights(scheme: str, w: NormOptimalWeights) -> tuple[float, ...]:
     """The error weights a norm-optimal scheme's condition is checked at: ``w_e`` for
     ``noilc``; for ``ccnoilc`` each axis's weight along the path and across it (``w_x``,
     ``w_y``, ``w_x + w_c``, ``w_y + w_c``; between them the condition's value is monotone)."""
-    if scheme == "noilc":
+    if not get_scheme(scheme).cross_coupled:
         return (w.w_e,)
     return (w.w_x, w.w_y, w.w_x + w.w_c, w.w_y + w.w_c)
 
@@ -762,7 +767,7 @@ def design_weights(model: Model, scheme: str, iteration: int = 30) -> NormOptima
     error as the PD rule splits its gains: ``w_x = w_y = 1`` along the path and ``w_c =
     CC_SHARE`` more across it (the cost's minimiser does not change when every
     weight is scaled, so error weights of 1 lose nothing; they are the environments' action
-    manifold, ``params.NO_ACTION_SCALES``)."""
+    manifold, ``registry.Scheme.weight_actions``)."""
     fs = model.fs_hz
     nominal = Simulator(model.task.with_nominal_truth())
     check_class_feedback(model.task)
@@ -770,7 +775,7 @@ def design_weights(model: Model, scheme: str, iteration: int = 30) -> NormOptima
     grid = robust_grid(fs)
     p_grid, p_h = process_response(model, grid), process_response(model, w_h)
     sigma = model.task.noise.measurement_std_um
-    share = CC_SHARE if scheme == "ccnoilc" else 0.0
+    share = CC_SHARE if get_scheme(scheme).cross_coupled else 0.0
     ranked = []
     for order in NO_CANDIDATES["q_order"]:
         for w_du in NO_CANDIDATES["w_du"]:

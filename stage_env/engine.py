@@ -22,8 +22,9 @@ exact contour error; one call per step, the runs over threads) and the batch pat
 the batch path runs the plain references instead (NumPy update and noise generators, the
 scalar trial recursion, the NumPy nearest point); the tests hold the paths together.
 
-Where a piece lives (and where a new one is added): a scheme's law in ``schemes._update_row``
-(and ``schemes.learning_update``, its NumPy reference), its name and parameter format in
+Where a piece lives (and where a new one is added): a scheme's record in ``registry`` (its
+family and traits, which every caller reads), its law in ``schemes._update_row`` (and
+``schemes.learning_update``, its NumPy reference) or ``noilc``, its parameter format in
 ``params``; a path kind in ``trajectory`` (its
 ``nearest``) and, for the fused path, a nearest-point kernel in ``contour`` with its code in
 ``fused._run_outputs``; a plant order needs nothing (the general trial kernel takes any; 4
@@ -53,9 +54,10 @@ from .fused import (
 from .gains import GainSet, NormOptimalWeights
 from .metrics import band_tables, metrics_rows, update_rms_kernel
 from .noilc import nominal_processes, norm_optimal_update
-from .params import GAIN_ROW, NORM_OPTIMAL, Q_CUTOFF_HZ, SCHEME_CODES, array_to_gains, check_scheme, gain_row
+from .params import GAIN_ROW, Q_CUTOFF_HZ, array_to_gains, gain_row
 from .qfilter import check_cutoffs, pad_length, q_filter, tail_length
 from .records import Batch, Laws, Noise, Outputs, Path, Scratch, State, TrialIO, no_segments
+from .registry import get_scheme, scheme_names
 from .schemes import learning_update
 from .seeding import NoiseStream, pcg64_spawn_array
 from .threads import ThreadChoice
@@ -63,8 +65,6 @@ from .trajectory import Circle, Polyline, Square
 from .trial import run_trials
 
 CONTOURS = ("exact", "linear")
-#: the laws a baseline run may follow
-BASELINE_SCHEMES = ("ilc", *NORM_OPTIMAL)
 
 
 def _path_record(sim, bands_hz) -> tuple[Path, np.ndarray]:
@@ -122,17 +122,19 @@ class BaselineLaw:
     @property
     def weights(self) -> NormOptimalWeights | None:
         """A norm-optimal baseline's weights (None: an ``ilc`` baseline, or none)."""
-        return self.params if self.scheme in NORM_OPTIMAL else None
+        return self.params if get_scheme(self.scheme).norm_optimal else None
 
     @classmethod
     def of(cls, scheme: str, params, sim, runs: int) -> BaselineLaw:
         """The law of a ``scheme`` baseline with ``params`` (None: none) for ``runs`` runs on
         ``sim``."""
-        gains = params if params is not None and scheme not in NORM_OPTIMAL \
+        law = get_scheme(scheme)
+        gains = params if params is not None and not law.norm_optimal \
             else placeholder_gains(sim.fs_hz)
         q = q_filter(gains.q_cutoff_hz, gains.q_order, sim.fs_hz, sim.q_period)
-        direction = (np.zeros((runs, 2, sim.n + 1)) if params is not None and scheme == "ccnoilc"
-                     else None)
+        # a cross-coupled norm-optimal baseline weighs its error by its own contour direction
+        direction = (np.zeros((runs, 2, sim.n + 1))
+                     if params is not None and law.norm_optimal and law.cross_coupled else None)
         return cls(scheme, params, gains,
                    (gain_row(gains), q.b, q.a, q.zi, np.array(q.ends, dtype=float)), direction)
 
@@ -172,19 +174,20 @@ class LearningEngine:
                  bands_hz=(), keep_trials: bool = False, baseline_scheme: str = "ilc") -> None:
         if contour not in CONTOURS:
             raise ValueError(f"contour must be 'exact' or 'linear', got {contour!r}")
-        if baseline_scheme not in BASELINE_SCHEMES:
+        if baseline_scheme not in scheme_names(baseline=True):
             raise ValueError(f"unknown baseline scheme {baseline_scheme!r}; choose one of "
-                             f"{', '.join(BASELINE_SCHEMES)}")
-        want = NormOptimalWeights if baseline_scheme in NORM_OPTIMAL else GainSet
+                             f"{', '.join(scheme_names(baseline=True))}")
+        want = get_scheme(baseline_scheme).params_type
         if baseline is not None and not isinstance(baseline, want):
             raise ValueError(f"a {baseline_scheme} baseline needs "
                              f"{'NormOptimalWeights' if want is NormOptimalWeights else 'a GainSet'}"
                              f", got {type(baseline).__name__}")
         self.sim = sim
-        self.scheme = check_scheme(scheme)
+        law = get_scheme(scheme)
+        self.scheme = law.name
         #: the norm-optimal laws (``noilc``): solved in Python on the batch path
-        self.norm_optimal = scheme in NORM_OPTIMAL
-        self.code = SCHEME_CODES.get(scheme, -1)
+        self.norm_optimal = law.norm_optimal
+        self.code = law.code
         self.contour = contour
         self.R = R = int(num_runs)
         n = sim.n

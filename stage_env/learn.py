@@ -35,7 +35,7 @@ from .atomic import atomic_write, atomic_write_json
 from .contour import contour_error
 from .gains import GainSet
 from .model import Model
-from .params import check_scheme
+from .registry import get_scheme
 from .schemes import learning_update
 from .tasks import Task
 from .trajectory import read_xy_csv
@@ -64,9 +64,8 @@ class LearningState:
 
     def __post_init__(self) -> None:
         self.folder = Path(self.folder)
-        check_scheme(self.scheme)
-        if self.scheme == "pi":
-            raise ValueError("scheme 'pi' does not learn")
+        if not get_scheme(self.scheme).learns:
+            raise ValueError(f"scheme {self.scheme!r} does not learn")
         #: what the update reads of the task (its model; a real stage is not simulated)
         self.model = Model.of(self.task)
 

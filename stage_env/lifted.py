@@ -55,8 +55,8 @@ from .design import default_params
 from .feedback import closed_loop, markov_parameters
 from .gains import GainSet
 from .model import Model
-from .params import check_scheme
 from .qfilter import extend, extend_adjoint, iir_rows, q_filter
+from .registry import get_scheme
 from .schemes import learning_response
 from .tasks import Task
 
@@ -253,14 +253,14 @@ class LiftedSystem:
     phi: float = 0.0
 
     def __post_init__(self) -> None:
-        check_scheme(self.scheme)
+        self.law = get_scheme(self.scheme)
         self.n = self.model.n
         self.cl = [closed_loop(ax, self.model.feedback)["process"] for ax in self.model.nominal_axes]
         self.q = q_filter(self.gains.q_cutoff_hz, self.gains.q_order, self.model.fs_hz,
                           self.model.q_period)
         self.k = self.model.normal[:, 1:]  # lifted index i <-> sample i + 1
         self.c = self.k
-        self.cc = self.scheme in ("ilc+ccilc", "ilc+nlccilc")
+        self.cc = self.law.cross_coupled
         self.kp = np.asarray(self.gains.kp, dtype=float)
         self.kd = np.asarray(self.gains.kd, dtype=float)
         self.ki_ts = np.asarray(self.gains.ki, dtype=float) * self.model.ts_s
@@ -384,7 +384,7 @@ class LiftedSystem:
         I = np.eye(n)
         Le = [self.L_dense(self.kp[a], self.kd[a], self.ki_ts[a]) for a in range(2)]
         M = np.zeros((2 * n, 2 * n))
-        if self.scheme == "pi":
+        if not self.law.learns:
             return M
         Leps = self.L_dense(self.gains.kp_eps, self.gains.kd_eps) if self.cc else np.zeros((n, n))
         NC = [(1.0 + self.phi) * self.c[a][:, None] for a in range(2)]
@@ -615,7 +615,7 @@ def freq_bounds(ls: LiftedSystem, points: int = 4096) -> tuple[list[float], list
     qmag = ls.q.frequency_response(w)
     g = ls.gains
     out, out_c = [], []
-    alpha = g.alpha if ls.scheme == "ilc+nlccilc" else 0.0
+    alpha = g.alpha if ls.law.nonlinear else 0.0
     for a in range(2):
         _, pw = signal.freqz(*ls.cl[a], worN=w)
         le = learning_response(w, ls.kp[a], ls.kd[a], g.ki[a], ls.model.ts_s)
@@ -672,7 +672,7 @@ def analyze(
         ``freq_bound_contour`` [x, y], ``size`` (the dimension 2N of M), ``route``.
     """
     model = Model.of(task)
-    check_scheme(scheme)
+    law = get_scheme(scheme)
     gains = gains or default_params(model.task, scheme)
     if route not in ("auto", "dense", "matrix-free"):
         raise ValueError(f"route must be 'auto', 'dense' or 'matrix-free', got {route!r}")
@@ -690,10 +690,10 @@ def analyze(
                 return res
             route = "dense"
     ls = LiftedSystem(model, scheme, gains)
-    alpha = gains.alpha if scheme == "ilc+nlccilc" else 0.0
+    alpha = gains.alpha if law.nonlinear else 0.0
     fb, fbc = freq_bounds(ls)
     out: dict = {"size": 2 * model.n, "route": route, "freq_bound": fb, "freq_bound_contour": fbc}
-    if scheme == "pi":
+    if not law.learns:
         out.update(rho=0.0, rho_upper_gain=0.0, norm2=0.0, norm2_robust=0.0)
         return out
     hi = _with_phi(ls, alpha)

@@ -44,6 +44,7 @@ from .feedback import closed_loop
 from .gains import NormOptimalWeights
 from .model import Model
 from .qfilter import iir_rows, q_filter
+from .registry import get_scheme
 
 __all__ = ["NormOptimalWeights", "Process", "ccnoilc_update", "input_map", "lifted_factors",
            "nominal_factors", "nominal_processes", "noilc_update", "norm_optimal_update"]
@@ -325,12 +326,12 @@ def ccnoilc_update(px: Process, py: Process, u: np.ndarray, e: np.ndarray, c: np
 def norm_optimal_update(scheme: str, processes: tuple[Process, Process], u: np.ndarray,
                         e: np.ndarray, direction: np.ndarray | None, w: NormOptimalWeights,
                         fs_hz: float, period: float) -> np.ndarray:
-    """The next learned input ``(2, N)`` of ``scheme`` ("noilc": ``noilc_update`` per axis,
-    "ccnoilc": ``ccnoilc_update`` with the contour direction ``direction``) from this trial's
+    """The next learned input ``(2, N)`` of the norm-optimal ``scheme`` (``noilc_update`` per
+    axis; cross-coupled, ``ccnoilc_update`` with the contour direction ``direction``) from this trial's
     input ``u`` and error ``e`` (samples 1 ... N), through ``w``'s zero-phase Q filter (the
     trial's end extended by the path's ``period`` in samples, ``qfilter``)."""
     px, py = processes
-    if scheme == "noilc":
+    if not get_scheme(scheme).cross_coupled:
         nxt = np.stack([noilc_update(px, u[0], e[0], w), noilc_update(py, u[1], e[1], w)])
     else:
         nxt = ccnoilc_update(px, py, u, e, direction, w)
@@ -353,7 +354,7 @@ def input_map(px: Process, py: Process, scheme: str, w: NormOptimalWeights, q=No
     ``q``: the zero-phase Q filter (``qfilter.ZeroPhaseLowpass``), or None."""
     n = px.n
     eye = np.eye(n)
-    if scheme == "noilc":
+    if not get_scheme(scheme).cross_coupled:
         maps = [np.column_stack([noilc_update(p, col, -p(col), w) for col in eye]) for p in (px, py)]
         return [q.apply(m.T).T if q is not None else m for m in maps]
     cols = []

@@ -1,7 +1,8 @@
-"""The learning laws' parameter formats: the schemes' names, the gain row with named
-columns, the weight row, the action map of the environments, the tuners' search box and the
-cap on Q's cutoff. The environments (``stage_env.envs``), the engine and the tuners read these
-formats here; nothing copies them.
+"""The learning laws' parameter formats: the gain row with named columns, the weight row, the
+action map of the environments, the tuners' search box and the cap on Q's cutoff. The
+environments (``stage_env.envs``), the engine and the tuners read these formats here; nothing
+copies them. Which of them a scheme takes (its family, its action's components) is its
+``registry.Scheme``'s.
 
 Gain row
 --------
@@ -51,7 +52,7 @@ scheme's rows above, then the integral learning gain ``ki`` (an extension of the
 ``q_order`` is fixed (the task's default gains' for the scheme), not an action.
 
 The norm-optimal reference laws (``stage_env.noilc``) take their weights as the action
-(``NO_ACTION_SCALES``; error weights ``w_e = w_x = w_y = 1``, ``w_u = 0``, Q order 2):
+(``registry.Scheme.weight_actions``; error weights ``w_e = w_x = w_y = 1``, ``w_u = 0``, Q order 2):
 
 =====  =============  =====  ======  ============  =================
 index  weight         scale  knee s  range         schemes
@@ -75,14 +76,7 @@ import numpy as np
 
 from .gains import WEIGHT_KEYS, GainSet, NormOptimalWeights
 from .qfilter import Q_MAX_NYQUIST_FRACTION
-
-SCHEMES = ("pi", "ilc", "ilc+ccilc", "ilc+nlccilc")
-#: the reference laws beside the paper's: norm-optimal ILC and its cross-coupled form
-#: (``stage_env.noilc``; their parameters are ``gains.NormOptimalWeights``)
-NORM_OPTIMAL = ("noilc", "ccnoilc")
-ALL_SCHEMES = SCHEMES + NORM_OPTIMAL
-#: scheme codes of the compiled update (``_update_row``) and the fused engine step
-SCHEME_CODES = {"ilc": 0, "ilc+ccilc": 1, "ilc+nlccilc": 2}
+from .registry import get_scheme, scheme_names
 
 #: the columns of a gain row, in order (see the module docstring)
 GAIN_COLUMNS = ("kp_x", "kp_y", "kd_x", "kd_y", "q_cutoff_hz", "kp_eps", "kd_eps", "alpha",
@@ -104,17 +98,6 @@ ACTION_SCALES = (
     ("log", 100.0, 5000.0), ("log1p", 0.01, 50.0), ("log1p", 0.01, 50.0), ("log1p", 0.01, 10.0),
     ("log", 1.0e-4, 1.0),
 )
-#: the gain components of each PD-type scheme's action (its integral gain ``ki`` comes after them)
-GAIN_ACTION_DIMS = {"ilc": 5, "ilc+ccilc": 7, "ilc+nlccilc": 9}
-#: the action's length per PD-type scheme: the gain components, then ``ki``
-ACTION_DIMS = {scheme: n + 1 for scheme, n in GAIN_ACTION_DIMS.items()}
-
-#: the norm-optimal schemes' actions: (weight, scale, knee / low end, high end)
-NO_ACTION_SCALES = {
-    "noilc": (("w_du", "log", 1e-6, 1.0), ("q_cutoff_hz", "log", 100.0, 5000.0)),
-    "ccnoilc": (("w_du", "log", 1e-6, 1.0), ("w_c", "log1p", 0.01, 10.0),
-                ("q_cutoff_hz", "log", 100.0, 5000.0)),
-}
 
 #: the action's last component, the integral learning gain (one for both axes): ``ki`` as a
 #: multiple of the feedback's ki, on the action map's log1p scale (knee 0.005, top 2); the
@@ -122,19 +105,6 @@ NO_ACTION_SCALES = {
 #: inside, and the robust condition at DC (``L P -> ki / ki_feedback``, ``|1 - r| + 0.2 r <=
 #: 0.98``) allows up to 1.65
 KI_SCALE = ("log1p", 0.005, 2.0)
-
-
-def check_scheme(scheme: str) -> str:
-    """``scheme`` if it is one of ``ALL_SCHEMES``, else ``ValueError`` naming them."""
-    if scheme not in ALL_SCHEMES:
-        raise ValueError(f"unknown scheme {scheme!r}; choose one of {', '.join(ALL_SCHEMES)}")
-    return scheme
-
-
-def params_type(scheme: str) -> type:
-    """The parameter record of ``scheme``: ``NormOptimalWeights`` for the norm-optimal laws,
-    else ``GainSet`` (read one with ``params_type(scheme).from_json`` / ``from_dict``)."""
-    return NormOptimalWeights if scheme in NORM_OPTIMAL else GainSet
 
 
 def gain_row(g: GainSet) -> np.ndarray:
@@ -151,9 +121,10 @@ def array_to_gains(row: np.ndarray, scheme: str, q_order: int) -> GainSet:
     (finite, >= 0, cutoff in range), so the value type's checks are skipped for them.
     """
     r = row.tolist()
-    kp_eps, kd_eps, alpha = ((r[KP_EPS], r[KD_EPS], r[ALPHA]) if scheme != "ilc"
+    law = get_scheme(scheme)
+    kp_eps, kd_eps, alpha = ((r[KP_EPS], r[KD_EPS], r[ALPHA]) if law.cross_coupled
                              else (0.0, 0.0, 0.0))
-    if scheme == "ilc+ccilc":
+    if not law.nonlinear:
         alpha = 0.0
     g = object.__new__(GainSet)
     ki = (r[KI_X], r[KI_Y]) if len(r) > KI_X else (0.0, 0.0)
@@ -166,13 +137,15 @@ def array_to_gains(row: np.ndarray, scheme: str, q_order: int) -> GainSet:
 
 
 def action_dim(scheme: str) -> int:
-    check_scheme(scheme)
-    if scheme in NORM_OPTIMAL:
-        return len(NO_ACTION_SCALES[scheme])
-    if scheme not in ACTION_DIMS:
+    """The length of ``scheme``'s action: a PD-type law's gain components and ``ki``, a
+    norm-optimal law's weights; ``ValueError`` for a scheme that learns nothing."""
+    law = get_scheme(scheme)
+    if law.norm_optimal:
+        return len(law.weight_actions)
+    if not law.pd:
         raise ValueError(f"scheme {scheme!r} has no learning gains; choose one of "
-                         f"{list(ACTION_DIMS) + list(NORM_OPTIMAL)}")
-    return ACTION_DIMS[scheme]
+                         f"{', '.join(scheme_names('pd', 'norm_optimal'))}")
+    return law.gain_actions + 1
 
 
 def scale_value(kind: str, lo: float, hi: float, a: np.ndarray) -> np.ndarray:
@@ -193,8 +166,9 @@ def scale_action(kind: str, lo: float, hi: float, v: float, name: str) -> float:
 def action_names(scheme: str) -> tuple[str, ...]:
     """The names of ``scheme``'s action components, in order (the table of the module
     docstring; the norm-optimal schemes': their weights')."""
-    if check_scheme(scheme) in NORM_OPTIMAL:
-        return tuple(name for name, *_ in NO_ACTION_SCALES[scheme])
+    law = get_scheme(scheme)
+    if law.norm_optimal:
+        return tuple(name for name, *_ in law.weight_actions)
     return ACTION_NAMES[: action_dim(scheme) - 1] + ("ki",)
 
 
@@ -205,11 +179,12 @@ def actions_to_rows(actions: np.ndarray, scheme: str, ki_feedback: float = 0.0,
     action's ``ki`` and PD gains multiply) for the PD-type schemes, weight rows
     (``NormOptimalWeights.row``, with the law's fixed Q order ``q_order``) for the norm-optimal
     ones."""
-    if scheme not in NORM_OPTIMAL:
+    law = get_scheme(scheme)
+    if not law.norm_optimal:
         return actions_to_array(actions, ki_feedback, kp_feedback)
     a = np.asarray(actions, dtype=float)
     vals = {name: scale_value(kind, lo, hi, a[:, j])
-            for j, (name, kind, lo, hi) in enumerate(NO_ACTION_SCALES[scheme])}
+            for j, (name, kind, lo, hi) in enumerate(law.weight_actions)}
     base = NormOptimalWeights(w_e=1.0, w_c=0.0, w_x=1.0, w_y=1.0, q_order=q_order).row()
     rows = np.tile(base, (a.shape[0], 1))
     for name, v in vals.items():
@@ -222,14 +197,14 @@ def cap_cutoffs(rows: np.ndarray, scheme: str, fs_hz: float) -> np.ndarray:
     ``Q_MAX_NYQUIST_FRACTION * fs_hz``, in place: the action map's cutoffs reach 5 kHz, and at
     sample rates below 11.1 kHz the top of that range would pass Nyquist (at 20 kHz nothing
     changes). Returns ``rows``."""
-    q = WEIGHT_KEYS.index("q_cutoff_hz") if scheme in NORM_OPTIMAL else COL["q_cutoff_hz"]
+    q = WEIGHT_KEYS.index("q_cutoff_hz") if get_scheme(scheme).norm_optimal else COL["q_cutoff_hz"]
     np.minimum(rows[:, q], Q_MAX_NYQUIST_FRACTION * fs_hz, out=rows[:, q])
     return rows
 
 
 def row_to_params(row: np.ndarray, scheme: str, q_order: int) -> GainSet | NormOptimalWeights:
     """The gain set (``array_to_gains``) or the weights of one parameter row."""
-    if scheme not in NORM_OPTIMAL:
+    if not get_scheme(scheme).norm_optimal:
         return array_to_gains(row, scheme, q_order)
     return NormOptimalWeights(*row[:7].tolist(), q_order=int(row[7]))
 
@@ -242,15 +217,16 @@ def params_to_action(p: GainSet | NormOptimalWeights, scheme: str, ki_feedback: 
     out of range, if the two axes' ki differ (the action's one ki holds both), or, for
     weights, if their error weights are not the action's 1 (``w_u`` 0). The inverse of
     ``actions_to_rows`` to rounding."""
-    if scheme in NORM_OPTIMAL:
-        fixed = ("w_e",) if scheme == "noilc" else ("w_x", "w_y")
+    law = get_scheme(scheme)
+    if law.norm_optimal:
+        fixed = law.fixed_weights
         if not isinstance(p, NormOptimalWeights):
             raise ValueError(f"scheme {scheme!r} takes norm-optimal weights, got {type(p).__name__}")
         if any(getattr(p, k) != 1.0 for k in fixed) or p.w_u != 0.0:
             raise ValueError(f"weights {p} are off the action box (error weights "
                              f"{', '.join(fixed)} 1, w_u 0)")
         return np.array([scale_action(kind, lo, hi, getattr(p, name), f"weight {name}")
-                         for name, kind, lo, hi in NO_ACTION_SCALES[scheme]],
+                         for name, kind, lo, hi in law.weight_actions],
                         dtype=np.float32).astype(float)
     if not isinstance(p, GainSet):
         raise ValueError(f"scheme {scheme!r} takes a GainSet, got {type(p).__name__}")
@@ -318,7 +294,7 @@ def _gain_actions(g: GainSet, scheme: str, kp_feedback: float = 1.0) -> np.ndarr
     per = " / feedback kp" if kp_feedback != 1.0 else ""
     out = np.array([scale_action(*ACTION_SCALES[j], vals[j],
                                  f"gain {ACTION_NAMES[j]}{per if _PD[j] else ''}")
-                    for j in range(GAIN_ACTION_DIMS[scheme])])
+                    for j in range(get_scheme(scheme).gain_actions)])
     return np.clip(out, -1.0, 1.0).astype(np.float32).astype(float)
 
 
@@ -345,6 +321,6 @@ def params_to_search(p: GainSet | NormOptimalWeights, scheme: str, ki_feedback: 
     """The search-box point of ``p``: its action (``params_to_action``), with the mean of the
     two axes' ki where they differ (a tuner's warm start from gains of per-axis ki; the
     environments' ``gains_to_action`` refuses those instead)."""
-    if scheme not in NORM_OPTIMAL and isinstance(p, GainSet) and p.ki[0] != p.ki[1]:
+    if not get_scheme(scheme).norm_optimal and isinstance(p, GainSet) and p.ki[0] != p.ki[1]:
         p = p.replace(ki=(float(np.mean(p.ki)),) * 2)
     return params_to_action(p, scheme, ki_feedback, kp_feedback)

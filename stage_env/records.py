@@ -134,7 +134,7 @@ class Path(NamedTuple):
 class Laws(NamedTuple):
     """The learning laws of one step.
 
-    ``scheme``: the agent's scheme code (``params.SCHEME_CODES``); ``g (k, GAIN_ROW)``: its gain
+    ``scheme``: the agent's scheme code (``registry.Scheme.code``); ``g (k, GAIN_ROW)``: its gain
     row per run (``params.GAIN_COLUMNS``); ``q_order``: its Q order; ``fs``: the sample rate
     [Hz]; ``period``: the path's period in samples, by which Q extends the trial's end
     (``qfilter.q_ends``); ``paired``: a lockstep ``ilc`` baseline runs beside each agent run,

@@ -26,13 +26,11 @@ from .params import (
     KI_X,
     KP_EPS,
     KP_X,
-    NORM_OPTIMAL,
-    SCHEME_CODES,
-    check_scheme,
     gain_row,
 )
 from .plant import FS_HZ
 from .qfilter import check_length, filtfilt_row, q_filter
+from .registry import get_scheme
 
 #: the sample time [s] of the learning function's integral term
 TS_S = 1.0 / FS_HZ
@@ -79,10 +77,11 @@ def learning_response(w_rad: np.ndarray, kp: float, kd: float, ki: float = 0.0,
 
 
 
-def _update_row(scheme, g, u, e, eps, direction, ts, out):
+def _update_row(code, g, u, e, eps, direction, ts, out):
     """Paper Eqs. 5, 8, 10 for one run before Q: ``out (2, N)`` from ``u (2, N)``, ``e (2, N+1)``,
     ``eps (N+1)``, ``direction (2, N+1)`` and the gain row ``g`` (``params.GAIN_COLUMNS``; 9
-    entries: no integral term); ``scheme``: 0 ``ilc``, 1 ``ilc+ccilc``, 2 ``ilc+nlccilc``. The operations of
+    entries: no integral term); ``code``: the scheme's (``registry.Scheme.code``: 0 the error
+    alone, 1 with the contour error's PD term, 2 with its nonlinear gain). The operations of
     ``learning_update`` (and ``EnvBatch._update``), in their order, so the same numbers
     bit for bit. The nonlinear gain's samples (a division
     each) go 8 at a time where the lanes exist (``_cc_lanes``, compiled): the same operations
@@ -100,7 +99,7 @@ def _update_row(scheme, g, u, e, eps, direction, ts, out):
             for j in range(n):
                 s += e[a, j + 1]
                 out[a, j] += ki_ts * s
-    if scheme == 0:
+    if code == 0:
         return
     ckp = g[KP_EPS]
     ckd = g[KD_EPS]
@@ -108,12 +107,12 @@ def _update_row(scheme, g, u, e, eps, direction, ts, out):
     alpha = g[ALPHA]
     delta = g[DELTA_UM]
     full = 0
-    if scheme == 2 and delta > 0.0 and _cc_lanes is not None:  # None: the scalar loop (a test)
+    if code == 2 and delta > 0.0 and _cc_lanes is not None:  # None: the scalar loop (a test)
         full = n - n % 8
         _cc_lanes(cc, ckd, alpha, delta, eps, direction, out, full)
     for j in range(full, n):
         s = cc * eps[j + 1] - ckd * eps[j]
-        if scheme == 2:
+        if code == 2:
             ae = abs(eps[j + 1])
             if delta > 0.0:
                 phi = alpha * max(0.0, 1.0 - delta / max(ae, delta))
@@ -142,7 +141,7 @@ def _cc_lanes_loop(cc, ckd, alpha, delta, eps, direction, out, full):
         store8_at(x1, j, load8_at(x1, j) + load8_at(d1, j + 1) * s)
 
 
-def _learning_update_loop(scheme, g, rows, ts, qf, out):
+def _learning_update_loop(code, g, rows, ts, qf, out):
     """``learning_update`` of every run (``rows = (u, e, eps, direction)``, each with a leading
     axis of runs) with one gain row ``g`` and one Q filter ``qf = (b, a, zi, ends)``
     (``qfilter.q_ends``): ``_update_row``, then ``qfilter.filtfilt_row`` per axis."""
@@ -153,13 +152,13 @@ def _learning_update_loop(scheme, g, rows, ts, qf, out):
     ext = np.empty(n + ends[0] + ends[1])
     z = np.empty(zi.shape[0])
     for r in range(u.shape[0]):
-        update_row(scheme, g, u[r], e[r], eps[r], direction[r], ts, v)
+        update_row(code, g, u[r], e[r], eps[r], direction[r], ts, v)
         for ax in range(2):
             filtfilt_row(b, a, zi, ends, v[ax], ext, z, out[r, ax])
 
 
 _cc_lanes = numba.njit(cache=True, nogil=True)(_cc_lanes_loop)
-#: ``update_row(scheme, g, u, e, eps, direction, ts, out)``: one run's update before Q, compiled
+#: ``update_row(code, g, u, e, eps, direction, ts, out)``: one run's update before Q, compiled
 update_row = numba.njit(cache=True, nogil=True)(_update_row)
 _learning_update_c = numba.njit(cache=True, nogil=True)(_learning_update_loop)
 
@@ -180,7 +179,7 @@ def learning_update(
     Parameters
     ----------
     scheme : str
-        One of ``SCHEMES``.
+        A registered scheme (``registry``) of the PD-type family, or the feedback alone.
     gains : GainSet
     u : array (..., 2, N)
         This trial's learned input [V].
@@ -204,10 +203,10 @@ def learning_update(
     array (..., 2, N)
         ``u_{i+1}`` [V]; zeros for ``pi``.
     """
-    check_scheme(scheme)
-    if scheme == "pi":
+    law = get_scheme(scheme)
+    if not law.learns:
         return np.zeros_like(u)
-    if scheme in NORM_OPTIMAL:
+    if law.norm_optimal:
         raise ValueError(f"{scheme} is a norm-optimal law (stage_env.noilc), not a PD-type update")
     q = q_filter(gains.q_cutoff_hz, gains.q_order, fs_hz, float(period))
     ts = 1.0 / fs_hz
@@ -225,7 +224,7 @@ def learning_update(
 
         g = gain_row(gains)
         out = np.empty((int(np.prod(lead, dtype=np.int64)), 2, n))
-        _learning_update_c(SCHEME_CODES[scheme], g,
+        _learning_update_c(law.code, g,
                            (rows(u, 2), rows(e, 2), rows(eps, 1), rows(direction, 2)), ts,
                            (q.b, q.a, q.zi, q.ends), out)
         return out.reshape(u.shape)
@@ -234,9 +233,9 @@ def learning_update(
     v = u + pd_lead(e, kp, kd)
     if any(gains.ki):
         v = v + integral_lead(e, np.asarray(gains.ki)[:, None], ts)
-    if scheme != "ilc":
+    if law.cross_coupled:
         s = pd_lead(eps, gains.kp_eps, gains.kd_eps)
-        if scheme == "ilc+nlccilc":
+        if law.nonlinear:
             s = s * (1.0 + nonlinear_gain(eps[..., 1:], gains.alpha, gains.delta_um))
         v = v + direction[..., 1:] * s[..., None, :]
     return q.apply(v)

@@ -25,9 +25,10 @@ from .feedback import closed_loop, markov_parameters
 from .gains import GainSet, NormOptimalWeights
 from .metrics import DIVERGENCE_LIMIT_UM, DIVERGENCE_LIMIT_V, metrics_rows
 from .model import Model
-from .params import NORM_OPTIMAL, check_scheme, gain_row
+from .params import gain_row
 from .plant import coupling_matrix, discretise_truth, equilibrium_state, padded
 from .records import Outputs, Path, Plant, TrialIO, no_segments
+from .registry import get_scheme
 from .score import ScoreSpec, judge
 from .seeding import NoiseStream
 from .tasks import Task, load_task
@@ -275,7 +276,8 @@ class LearningRun:
 
     def __init__(self, sim: Simulator, scheme: str, seeds, contour: str = "exact") -> None:
         self.sim = sim
-        self.scheme = check_scheme(scheme)
+        self.law = get_scheme(scheme)
+        self.scheme = self.law.name
         self.seeds = [int(s) for s in seeds]
         self.engine = LearningEngine(sim, scheme, len(self.seeds), contour=contour, keep_trials=True)
         self._idx = np.arange(len(self.seeds), dtype=np.int64)
@@ -309,13 +311,13 @@ class LearningRun:
         if self.iteration < 0:
             out = eng.start(self._idx, self.seeds)
         else:
-            if self.scheme == "pi":
+            if not self.law.learns:
                 gains = placeholder_gains(self.sim.fs_hz)
             elif gains is None:
                 raise ValueError(f"a {self.scheme} learning iteration needs its gains")
             many = isinstance(gains, list)
             sets = gains if many else [gains]
-            if self.scheme in NORM_OPTIMAL:  # each weight row holds its own Q
+            if self.law.norm_optimal:  # each weight row holds its own Q
                 rows, q_order = np.stack([w.row() for w in sets]), 0
             else:
                 orders = {g.q_order for g in sets}

@@ -58,8 +58,8 @@ import numpy as np
 
 from .feedback import PIController, loop_pole_radius
 from .gains import GainSet, NormOptimalWeights
-from .params import NORM_OPTIMAL, SCHEMES
 from .plant import NOMINAL_PRESETS, TRUTH_PRESETS, AxisModel, LinearAxisModel, TruthPlant, discretise_nominal
+from .registry import get_scheme
 from .score import ScoreSpec
 from .trajectory import Circle, Lissajous, SampledPath, Square, Trajectory
 
@@ -331,12 +331,13 @@ def task_from_dict(spec: dict, name: str = "custom", base: Path | None = None) -
         raise ValueError("[gains] must be a table of per-scheme tables")
     defaults: dict[str, GainSet | NormOptimalWeights] = {}
     for scheme, g in gains_sec.items():
-        if scheme in NORM_OPTIMAL:  # the reference laws' weights
-            defaults[scheme] = NormOptimalWeights.from_dict(g)
-        elif scheme in SCHEMES and scheme != "pi":
-            defaults[scheme] = GainSet.from_dict(g)
-        else:
+        try:
+            law = get_scheme(scheme)
+        except ValueError:
+            law = None
+        if law is None or not law.learns:
             raise ValueError(f"unknown scheme {scheme!r} in [gains]")
+        defaults[scheme] = law.params_type.from_dict(g)  # a gain set, or a reference law's weights
 
     return Task(
         name=str(spec.get("name", name)),

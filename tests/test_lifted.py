@@ -6,7 +6,7 @@ from scipy import signal
 from stage_env.design import default_params
 from stage_env.gains import GainSet
 from stage_env.lifted import DENSE_MAX_SAMPLES, LiftedSystem, analyze
-from stage_env.params import SCHEMES
+from stage_env.registry import scheme_names
 from stage_env.simulate import LearningRun, Simulator
 from stage_env.tasks import load_task
 
@@ -59,7 +59,7 @@ def test_dense_blocks_match_filters(sim, rng):
 
 
 @pytest.mark.parametrize("gains", [GAINS, GAINS_I], ids=["pd", "pid"])
-@pytest.mark.parametrize("scheme", SCHEMES)
+@pytest.mark.parametrize("scheme", scheme_names("pi", "pd"))
 def test_matrix_free_agrees_with_dense(scheme, gains):
     sim = Simulator(make_task("circle", periods=3))
     d = analyze(sim.model, scheme, gains, route="dense")

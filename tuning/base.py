@@ -47,12 +47,11 @@ from stage_env.lifted import analyze, below_one
 from stage_env.model import Model
 from stage_env.noilc import DENSE_MAX, nominal_factors
 from stage_env.params import (
-    NORM_OPTIMAL,
-    check_scheme,
     gain_row,
     params_to_search,
     search_to_params,
 )
+from stage_env.registry import get_scheme
 from stage_env.simulate import LearningRun, Simulator
 from stage_env.tasks import Task, load_task
 
@@ -95,7 +94,7 @@ def certify(task: Model | Task | str, scheme: str, gains: GainSet,
     spectral, margin 1e-3)."""
     rule = rule or CertificateRule()
     model = task if isinstance(task, Model) else Model.of(nominal_task(task))
-    if scheme in NORM_OPTIMAL:  # no lifted M of the PD form: the norm-optimal law's own map
+    if get_scheme(scheme).norm_optimal:  # no lifted M of the PD form: the norm-optimal law's own map
         peaks = norm_optimal_peaks(model, scheme, gains)
         exact = nominal_factors(model, scheme, gains)  # its lifted input map (short trials)
         rho = exact["rho_lifted"]
@@ -207,7 +206,8 @@ class Objective:
 
     def __post_init__(self) -> None:
         # the condition's frequency responses of the nominal model, once per objective
-        self._condition = None if self.scheme in NORM_OPTIMAL else RobustCondition(self.sim.model)
+        self._condition = (None if get_scheme(self.scheme).norm_optimal
+                           else RobustCondition(self.sim.model))
 
     def feasible(self, gains: GainSet | NormOptimalWeights) -> bool:
         """Whether ``gains`` meet the robust monotone condition (``design.robust_peak``; for
@@ -260,7 +260,7 @@ class Tuner:
     name = "base"
     #: default budget in simulated trials
     default_budget = 2000
-    #: whether the tuner also tunes the norm-optimal schemes' weights (``params.NORM_OPTIMAL``)
+    #: whether the tuner also tunes the norm-optimal schemes' weights (``registry.Scheme.norm_optimal``)
     tunes_weights = False
     #: whether the tuner scores candidates by ``Objective`` (a budget below one scored run,
     #: ``score.horizon + 1`` trials, is refused before the search starts, not after it)
@@ -274,10 +274,10 @@ class Tuner:
         """Tune ``scheme``'s gains on ``task``'s nominal model; the result passes the
         certificate ``certificate`` ("spectral" or "monotone") with ``margin``."""
         self.rule = CertificateRule(certificate, margin)
-        check_scheme(scheme)
-        if scheme == "pi":
-            raise ValueError("scheme 'pi' has no learning gains to tune")
-        if scheme in NORM_OPTIMAL and not self.tunes_weights:
+        law = get_scheme(scheme)
+        if not law.learns:
+            raise ValueError(f"scheme {scheme!r} has no learning gains to tune")
+        if law.norm_optimal and not self.tunes_weights:
             raise ValueError(f"method {self.name!r} tunes the PD-type schemes' gains only; the "
                              f"norm-optimal weights of {scheme!r} are tuned by "
                              f"{', '.join(WEIGHT_METHODS)}")

@@ -58,6 +58,7 @@ from stage_env.lifted import LiftedSystem
 from stage_env.model import Model
 from stage_env.params import ACTION_SCALES, KI_SCALE, search_dim
 from stage_env.qfilter import Q_MAX_NYQUIST_FRACTION, ZeroPhaseLowpass
+from stage_env.registry import get_scheme
 from stage_env.simulate import Simulator
 
 from .base import Budget, BudgetExhausted, Objective, Tuner, best_certified, gains_to_search
@@ -161,8 +162,8 @@ class Surrogate:
         ``gains``: kp (2,), kd (2,), ki (2,), kp_eps, kd_eps, alpha, delta_um, q_cutoff_hz, as
         numbers (``np_like=numpy``) or casadi expressions (``np_like=casadi``).
         """
-        cc = self.scheme != "ilc"
-        nl = self.scheme == "ilc+nlccilc"
+        law = get_scheme(self.scheme)
+        cc, nl = law.cross_coupled, law.nonlinear
         if np_like is np:
             const, mm, sumsqr = (lambda x: x), (lambda A, v: A @ v), (lambda v: float(v @ v))
             cumsum = np.cumsum
@@ -288,7 +289,7 @@ class CasadiTuner(Tuner):
         # surrogate's order
         named = [("given", self.warm_start)] if self.warm_start is not None else [("defaults", defaults)]
         if self.warm_start is None:
-            ratios = (0.0,) if scheme == "ilc" else START_CC_RATIOS
+            ratios = START_CC_RATIOS if get_scheme(scheme).cross_coupled else (0.0,)
             named += convex_starts(sim, scheme, defaults, ratios)
         starts = [g for _, g in named]
         start_nm = [float(sur.objective(_as_dict(g)) * 1e3) for g in starts]
@@ -317,8 +318,9 @@ class CasadiTuner(Tuner):
 
         gz = gains_of(z, ca)
         f = sur.objective(gz, ca) * 1e3  # nm: a well-scaled objective
-        levels = [0.0] if scheme == "ilc" else [0.0, 1.0]
-        if scheme == "ilc+nlccilc":
+        law = get_scheme(scheme)
+        levels = [0.0, 1.0] if law.cross_coupled else [0.0]
+        if law.nonlinear:
             levels.append(None)  # 1 + alpha, symbolic
         cons = []
         for s in levels:
@@ -405,7 +407,7 @@ def convex_starts(nominal: Simulator, scheme: str, defaults: GainSet,
     from .cvxpy_tuner import Q_CUTOFFS_HZ, harmonic_weights
 
     w_h, e0 = harmonic_weights(nominal)
-    alpha = defaults.alpha if scheme == "ilc+nlccilc" else 0.0
+    alpha = defaults.alpha if get_scheme(scheme).nonlinear else 0.0
     out = []
     for ratio in ratios:
         for fc in Q_CUTOFFS_HZ:

@@ -62,6 +62,7 @@ from stage_env.design import (
 from stage_env.gains import GainSet
 from stage_env.model import Model
 from stage_env.params import KI_SCALE
+from stage_env.registry import get_scheme
 from stage_env.simulate import Simulator
 
 from .base import Budget, BudgetExhausted, Objective, Tuner, best_certified
@@ -107,7 +108,7 @@ class CvxpyTuner(Tuner):
         docstring; None when infeasible), the objective's value and the solver's status."""
         import cvxpy as cp
 
-        cc = scheme != "ilc"
+        cc = get_scheme(scheme).cross_coupled
         levels = contour_levels(scheme, alpha)
         fs = model.fs_hz
         ki_max = model.feedback.ki * KI_SCALE[2]
@@ -168,8 +169,9 @@ class CvxpyTuner(Tuner):
         order = defaults.q_order
         nyq = sim.model.fs_hz / 2
         cutoffs = [c for c in Q_CUTOFFS_HZ if c < nyq]
-        alphas = ALPHAS if scheme == "ilc+nlccilc" else (0.0,)
-        ratios = CC_RATIOS if scheme != "ilc" else (0.0,)
+        law = get_scheme(scheme)
+        alphas = ALPHAS if law.nonlinear else (0.0,)
+        ratios = CC_RATIOS if law.cross_coupled else (0.0,)
         obj = Objective(sim, scheme, budget, seeds=[TUNING_SEED_BASE + seed])
         # every convex program first (cheap), then the simulations, visiting the families
         # (CC ratio x scale) in turn and, within each, the solutions by convex objective, so that

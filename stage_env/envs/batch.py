@@ -43,7 +43,7 @@ import numba
 import numpy as np
 
 from ..design import default_params
-from ..engine import BASELINE_SCHEMES, LearningEngine
+from ..engine import LearningEngine
 from ..gains import GainSet, NormOptimalWeights
 from ..params import (
     ALPHA,
@@ -55,6 +55,7 @@ from ..params import (
     row_to_params,
     snap_to_actions,
 )
+from ..registry import get_scheme, scheme_names
 from ..simulate import Simulator, noise_floor
 from ..tasks import Task, load_task
 
@@ -179,8 +180,9 @@ class EnvBatch:
         defaults = default_params(self.task, scheme)
         #: the law's Q order (the task's default gains' for the scheme; not an action)
         self.q_order = defaults.q_order
-        if baseline not in BASELINE_SCHEMES:
-            raise ValueError(f"unknown baseline {baseline!r}; choose one of {', '.join(BASELINE_SCHEMES)}")
+        if baseline not in scheme_names(baseline=True):
+            raise ValueError(f"unknown baseline {baseline!r}; choose one of "
+                             f"{', '.join(scheme_names(baseline=True))}")
         self.baseline = baseline
         #: the feedback's gains, which the action's ki and PD gains multiply
         self.ki_feedback = float(self.task.feedback.ki)
@@ -266,9 +268,10 @@ class EnvBatch:
             self._outs[len(idx)] = out
             return self._finish(idx, out, actions, False)
         g = self.rows(actions) if gains is None else gains.copy()
-        if self.scheme == "ilc":
+        law = get_scheme(self.scheme)
+        if not law.cross_coupled:
             g[:, KP_EPS:ALPHA + 1] = 0.0  # kp_eps, kd_eps, alpha
-        elif self.scheme == "ilc+ccilc":
+        elif not law.nonlinear:
             g[:, ALPHA] = 0.0
         cap_cutoffs(g, self.scheme, self.sim.fs_hz)
         # the outputs of the last step of as many runs are written over (_finish copies them)

@@ -125,7 +125,7 @@ class FlexureStageEnv(gym.Env):
     - ``task``: a registered task name or a TOML spec path (default ``"circle-200hz"``).
     - ``scheme``: ``"ilc"``, ``"ilc+ccilc"`` or ``"ilc+nlccilc"`` (default), or a reference
       law, ``"noilc"`` or ``"ccnoilc"`` (the action is then its weights, on log scales:
-      ``params.NO_ACTION_SCALES``; ``gains`` in ``info`` are the weights).
+      ``registry.Scheme.weight_actions``; ``gains`` in ``info`` are the weights).
     - ``iterations_per_run``: learning iterations per run (default 30).
     - ``reward``: ``"baseline"`` (default) or ``"contour"``.
     - ``render_mode``: ``None`` or ``"rgb_array"``.

@@ -20,7 +20,8 @@ from gymnasium.vector import AutoresetMode, VectorEnv
 from gymnasium.vector.utils import batch_space
 
 from ..gains import WEIGHT_KEYS, GainSet
-from ..params import GAIN_NAMES, NORM_OPTIMAL, action_dim
+from ..params import GAIN_NAMES, action_dim
+from ..registry import get_scheme
 from .batch import OBS_CLIP, EnvBatch, StepResult, check_actions, make_task
 
 
@@ -66,7 +67,7 @@ class FlexureStageVectorEnv(VectorEnv):
         self.baseline_gains: GainSet = self.engine.baseline_gains
         self._rngs: list[np.random.Generator] | None = None
         self._need_new_run = np.ones(num_envs, dtype=bool)
-        self._gain_names = WEIGHT_KEYS if scheme in NORM_OPTIMAL else GAIN_NAMES
+        self._gain_names = WEIGHT_KEYS if get_scheme(scheme).norm_optimal else GAIN_NAMES
         self._gains = np.zeros((num_envs, len(self._gain_names)))
         self._all = np.arange(num_envs)
         self._noise_floor = np.full(num_envs, self.engine.noise_floor_um)

@@ -15,7 +15,8 @@ import numpy as np
 
 from stage_env.atomic import atomic_write, atomic_write_json
 from stage_env.gains import WEIGHT_KEYS
-from stage_env.params import GAIN_NAMES, NORM_OPTIMAL, params_type
+from stage_env.params import GAIN_NAMES
+from stage_env.registry import get_scheme
 from stage_env.runs import learning_run
 from stage_env.score import floor_ratio, judge
 from stage_env.simulate import Simulator
@@ -61,14 +62,14 @@ def evaluate_policy(directory: str | Path, task: str | None = None, seeds=EVAL_S
         "reward_per_iteration": reward.mean(axis=1).tolist(),
         "mean_reward": float(reward.mean()),
         "final_ratio_to_baseline": float(ro.rms_um[-1].mean() / ro.baseline_rms_um[-1].mean()),
-        "schedule_seed0": [dict(zip(WEIGHT_KEYS if pol.scheme in NORM_OPTIMAL else GAIN_NAMES,
+        "schedule_seed0": [dict(zip(WEIGHT_KEYS if get_scheme(pol.scheme).norm_optimal else GAIN_NAMES,
                                     map(float, g), strict=True)) for g in ro.gains[:, 0]],
     }
     doc.update(judge(met, t.score, ro.noise_floor_um))
     doc.update(floor_ratio(doc, ro.noise_floor_um))
     gfile = Path(directory) / "gains.json"
     if static and gfile.is_file():
-        g = params_type(pol.scheme).from_json(gfile)
+        g = get_scheme(pol.scheme).params_type.from_json(gfile)
         h = learning_run(t.with_overrides(truth=truth) if truth else t, pol.scheme, g,
                          iterations=doc["iterations"], seeds=list(ro.seeds))
         doc["static_rms_um"] = h.metrics["contour_rms_um"].mean(axis=1).tolist()

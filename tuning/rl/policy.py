@@ -27,7 +27,8 @@ import numpy as np
 
 from stage_env.envs.batch import OBS_ITERATION, EnvBatch, make_task
 from stage_env.gains import WEIGHT_KEYS, GainSet, NormOptimalWeights
-from stage_env.params import GAIN_ROW, NORM_OPTIMAL, row_to_params
+from stage_env.params import GAIN_ROW, row_to_params
+from stage_env.registry import get_scheme, scheme_names
 from stage_env.tasks import Task
 
 from .config import ALGOS
@@ -46,7 +47,7 @@ MANIFEST_SCHEMA: dict[str, Any] = {
         "algo": {"enum": list(ALGOS)},
         "env_id": {"type": "string"},
         "task": {"type": "string"},
-        "scheme": {"enum": ["ilc", "ilc+ccilc", "ilc+nlccilc", "noilc", "ccnoilc"]},
+        "scheme": {"type": "string"},  # a learning scheme of the registry: validate_manifest
         "iterations_per_run": {"type": "integer", "minimum": 1},
         "shield": {"type": "boolean"},
         "safe_actions": {"type": "boolean"},
@@ -89,6 +90,10 @@ def validate_manifest(doc: Any, where: str = "policy.json") -> dict:
     except jsonschema.ValidationError as exc:
         path = "/".join(str(p) for p in exc.absolute_path) or "(top level)"
         raise ValueError(f"{where} is not a valid policy manifest: {path}: {exc.message}") from None
+    learning = scheme_names("pd", "norm_optimal")
+    if doc["scheme"] not in learning:
+        raise ValueError(f"{where} is not a valid policy manifest: scheme: {doc['scheme']!r} is not "
+                         f"one of {learning}")
     if doc["obs_norm"] is not None:
         for k in ("mean", "var"):
             if len(doc["obs_norm"][k]) != doc["obs_dim"]:
@@ -222,7 +227,7 @@ def rollout(policy: Policy, task: Task | str, seeds, iterations: int | None = No
     base = np.empty((K + 1, R))
     mx = np.empty((K + 1, R))
     trk = np.empty((K + 1, R, 2))
-    gains = np.empty((K, R, len(WEIGHT_KEYS) if scheme in NORM_OPTIMAL else GAIN_ROW))
+    gains = np.empty((K, R, len(WEIGHT_KEYS) if get_scheme(scheme).norm_optimal else GAIN_ROW))
     rms[0], base[0], mx[0] = res.contour_rms_um, res.baseline_contour_rms_um, res.contour_max_um
     trk[0] = res.tracking_rms_um
     sat = res.saturated.copy()

@@ -39,12 +39,12 @@ from stage_env.design import (
 from stage_env.gains import GainSet
 from stage_env.model import Model
 from stage_env.params import (
-    NORM_OPTIMAL,
     actions_to_rows,
     cap_cutoffs,
     params_to_action,
     row_to_params,
 )
+from stage_env.registry import get_scheme
 from stage_env.tasks import Task
 
 #: the fractions of the way from the defaults' action to the agent's that are tried, largest first
@@ -80,7 +80,7 @@ class Shield:
         self.q_order = defaults.q_order
         self.base = params_to_action(defaults, scheme, self.ki_feedback, self.kp_feedback)
         self.model = Model.of(nominal)
-        self.condition = None if scheme in NORM_OPTIMAL else RobustCondition(self.model)
+        self.condition = None if get_scheme(scheme).norm_optimal else RobustCondition(self.model)
         self.limit = 1.0 - MARGIN
         if self.peaks(self.base[None])[0] > self.limit:
             why = ("learn nothing (design.no_learning: no candidate of the design rule ranks "
