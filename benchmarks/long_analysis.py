@@ -70,7 +70,7 @@ def main(argv=None) -> None:
 def random_gains(count: int, samples: int = 600) -> None:
     """Matrix-free against dense radius on ``count`` random gain sets (see the module doc)."""
     from stage_env import lifted
-    from stage_env.params import actions_to_array, array_to_gains
+    from stage_env.params import actions_to_rows, array_to_gains
 
     s = _sim(samples)
     rng = np.random.default_rng(1)
@@ -79,7 +79,7 @@ def random_gains(count: int, samples: int = 600) -> None:
     for _ in range(count):
         # eight gain components of the action and its ki at -1 (ki 0: the paper's PD law)
         a = np.append(rng.uniform(-1, 1, (1, 8)), [[-1.0]], axis=1)
-        g = array_to_gains(actions_to_array(a)[0], "ilc+nlccilc", 2)
+        g = array_to_gains(actions_to_rows(a, "ilc+nlccilc")[0], "ilc+nlccilc", 2)
         for scheme in ("ilc", "ilc+ccilc"):
             ls = LiftedSystem(s.model, scheme, g)
             t0 = time.perf_counter()

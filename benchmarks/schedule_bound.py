@@ -56,7 +56,7 @@ def study(task_name: str, scheme: str, trials: int, plant: str, late: dict | Non
     import optuna
 
     from stage_env.design import MARGIN, RobustCondition, default_params
-    from stage_env.params import gain_row, params_to_search, search_dim, search_to_params
+    from stage_env.params import action_dim, gain_row, params_to_search, search_to_params
     from stage_env.simulate import Simulator
     from stage_env.tasks import load_task
     from tuning.base import NOT_HOLDING_PENALTY_UM
@@ -69,7 +69,7 @@ def study(task_name: str, scheme: str, trials: int, plant: str, late: dict | Non
     order, ki_fb, kp_fb, fs = defaults.q_order, task.feedback.ki, task.feedback.kp, task.fs_hz
     from stage_env.gains import GainSet
 
-    d = search_dim(scheme)
+    d = action_dim(scheme)
     fixed_b = None if late is None else GainSet.from_dict(late)
     s = optuna.create_study(direction="minimize", sampler=optuna.samplers.TPESampler(seed=0))
     for g in (defaults, fixed_b):  # the static defaults (A = B), and A = the fixed B

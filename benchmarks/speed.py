@@ -69,7 +69,7 @@ def engine_time(fast: bool, runs: int, repeats: int, inner: int) -> float:
     from stage_env.envs.batch import EnvBatch
 
     eng = EnvBatch("circle-200hz", "ilc+nlccilc", runs, 10**9, fast=fast)
-    a = np.tile(eng.params_to_action(default_params(eng.task, "ilc+nlccilc")), (runs, 1))
+    a = np.tile(eng.gains_to_action(default_params(eng.task, "ilc+nlccilc")), (runs, 1))
     idx = np.arange(runs)
     eng.start(idx, idx)
     return _median_time(lambda: eng.step(idx, a), repeats, inner)

@@ -57,7 +57,7 @@ def study(task_name: str, scheme: str, order: int, trials: int, plant: str = "tr
     import optuna
 
     from stage_env.design import default_params
-    from stage_env.params import params_to_search, search_dim, search_to_params
+    from stage_env.params import action_dim, params_to_search, search_to_params
     from stage_env.simulate import Simulator
     from stage_env.tasks import load_task
     from tuning.base import Budget, Objective
@@ -67,7 +67,7 @@ def study(task_name: str, scheme: str, order: int, trials: int, plant: str = "tr
     sim = Simulator(task if plant == "truth" else task.with_nominal_truth())
     obj = Objective(sim, scheme, Budget(10**12), seeds=list(SEARCH_SEEDS))
     ki_fb, kp_fb, fs = task.feedback.ki, task.feedback.kp, task.fs_hz
-    names = [f"z{j}" for j in range(search_dim(scheme))]
+    names = [f"z{j}" for j in range(action_dim(scheme))]
     sampler = optuna.samplers.TPESampler(seed=0)
     s = optuna.create_study(direction="minimize", sampler=sampler)
     # the task's defaults, with this study's Q order, are the first trial

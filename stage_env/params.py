@@ -90,8 +90,6 @@ GAIN_ROW = len(GAIN_COLUMNS)
 #: Names of the gain components of the action, in order (the first ``d - 1`` are used; the last
 #: component is ``ki``: ``action_names``).
 ACTION_NAMES = ("kp_x", "kp_y", "kd_x", "kd_y", "q_cutoff_hz", "kp_eps", "kd_eps", "alpha", "delta_um")
-#: Names of a gain row's columns: the actions', then the integral gains
-GAIN_NAMES = GAIN_COLUMNS
 #: Scale, knee / low end, high end of each component (see the module docstring).
 ACTION_SCALES = (
     ("log1p", 0.01, 50.0), ("log1p", 0.01, 50.0), ("log1p", 0.01, 50.0), ("log1p", 0.01, 50.0),
@@ -117,7 +115,7 @@ def array_to_gains(row: np.ndarray, scheme: str, q_order: int) -> GainSet:
     """The GainSet of one gain row (unused terms of the scheme set to 0; a row of 9 entries has
     ``ki = 0``).
 
-    Rows from ``actions_to_array`` and ``gain_row`` are valid by construction
+    Rows from ``actions_to_rows`` and ``gain_row`` are valid by construction
     (finite, >= 0, cutoff in range), so the value type's checks are skipped for them.
     """
     r = row.tolist()
@@ -175,13 +173,13 @@ def action_names(scheme: str) -> tuple[str, ...]:
 def actions_to_rows(actions: np.ndarray, scheme: str, ki_feedback: float = 0.0,
                     q_order: int = 2, kp_feedback: float = 1.0) -> np.ndarray:
     """The learning engine's parameter rows of actions ``(R, d)``: gain rows
-    (``actions_to_array``; ``ki_feedback``, ``kp_feedback``: the feedback's gains, which the
+    (``actions_to_rows``; ``ki_feedback``, ``kp_feedback``: the feedback's gains, which the
     action's ``ki`` and PD gains multiply) for the PD-type schemes, weight rows
     (``NormOptimalWeights.row``, with the law's fixed Q order ``q_order``) for the norm-optimal
     ones."""
     law = get_scheme(scheme)
     if not law.norm_optimal:
-        return actions_to_array(actions, ki_feedback, kp_feedback)
+        return _gain_rows(actions, ki_feedback, kp_feedback)
     a = np.asarray(actions, dtype=float)
     vals = {name: scale_value(kind, lo, hi, a[:, j])
             for j, (name, kind, lo, hi) in enumerate(law.weight_actions)}
@@ -266,7 +264,7 @@ _RATE = np.array([np.log1p(hi / lo) if kind == "log1p" else np.log(hi / lo)
 _PD = np.array([j in (KP_X, KP_Y, KD_X, KD_Y, KP_EPS, KD_EPS) for j in range(len(ACTION_SCALES))])
 
 
-def actions_to_array(actions: np.ndarray, ki_feedback: float = 0.0,
+def _gain_rows(actions: np.ndarray, ki_feedback: float = 0.0,
                      kp_feedback: float = 1.0) -> np.ndarray:
     """Gain rows ``(R, GAIN_ROW)`` (``gain_row``: the columns ``GAIN_COLUMNS``) of actions
     ``(R, d)`` in [-1, 1]: the gain components first (kp, kd, kp_eps and kd_eps multiples of
@@ -296,11 +294,6 @@ def _gain_actions(g: GainSet, scheme: str, kp_feedback: float = 1.0) -> np.ndarr
                                  f"gain {ACTION_NAMES[j]}{per if _PD[j] else ''}")
                     for j in range(get_scheme(scheme).gain_actions)])
     return np.clip(out, -1.0, 1.0).astype(np.float32).astype(float)
-
-
-def search_dim(scheme: str) -> int:
-    """Coordinates of the tuners' search box: the environments' action (``action_dim``)."""
-    return action_dim(scheme)
 
 
 def search_to_params(z: np.ndarray, scheme: str, ki_feedback: float, fs_hz: float,

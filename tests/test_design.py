@@ -160,7 +160,7 @@ def test_robust_condition_of_many_gain_sets_equals_scipys_filter_response():
     from scipy import signal
 
     from stage_env.design import RobustCondition, contour_levels, process_response, robust_grid, uncertainty
-    from stage_env.params import gain_row, search_dim
+    from stage_env.params import action_dim, gain_row
     from stage_env.schemes import learning_response
     from tuning.base import nominal_task, search_to_gains
 
@@ -172,7 +172,7 @@ def test_robust_condition_of_many_gain_sets_equals_scipys_filter_response():
     p_axes = process_response(sim.model, grid)
     rng = np.random.default_rng(3)
     for scheme in LEARNING:
-        gs = [search_to_gains(rng.uniform(-1, 1, search_dim(scheme)), scheme, sim.model) for _ in range(8)]
+        gs = [search_to_gains(rng.uniform(-1, 1, action_dim(scheme)), scheme, sim.model) for _ in range(8)]
         fast = cond.peaks(np.array([gain_row(g) for g in gs]), scheme, 2)
         for g, got in zip(gs, fast, strict=True):
             q = np.abs(signal.freqz(*signal.butter(2, g.q_cutoff_hz, fs=fs), worN=grid)[1]) ** 2

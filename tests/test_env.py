@@ -85,7 +85,7 @@ def test_the_update_size_feature_is_the_learned_inputs_change_over_that_input():
 
     R = 3
     eng = EnvBatch("circle-200hz", "ilc+nlccilc", R, 30)
-    a = np.tile(eng.params_to_action(eng.baseline_gains.replace(kp_eps=0.5, kd_eps=2.0,
+    a = np.tile(eng.gains_to_action(eng.baseline_gains.replace(kp_eps=0.5, kd_eps=2.0,
                                                                 alpha=0.5)), (R, 1))
     res = eng.start(np.arange(R), np.arange(R) + 3)
     np.testing.assert_array_equal(res.obs[:, OBS_ITERATION + 3], 0.0)
@@ -391,7 +391,7 @@ def test_fused_engine_step_equals_the_reference_path(task, scheme):
     engines = [EnvBatch(task, scheme, R, 30, fast=f) for f in (True, False)]
     assert [e.fused for e in engines] == [True, False]
     rng = np.random.default_rng(1)
-    base = engines[0].params_to_action(default_params(engines[0].task, scheme))
+    base = engines[0].gains_to_action(default_params(engines[0].task, scheme))
     for e in engines:
         e.start(np.arange(R), np.arange(R) + 40)
     for it in range(8):
@@ -450,7 +450,7 @@ def test_engine_history_grows_past_its_first_capacity_on_both_paths():
 
     R, iterations = 4, 40
     engines = [EnvBatch("circle-200hz", "ilc", R, iterations, fast=f) for f in (True, False)]
-    action = engines[0].params_to_action(default_params(engines[0].task, "ilc"))
+    action = engines[0].gains_to_action(default_params(engines[0].task, "ilc"))
     seen = [[], []]
     for e, rows in zip(engines, seen, strict=True):
         rows.append(e.start(np.arange(R), np.arange(R) + 3).contour_rms_um.copy())

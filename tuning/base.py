@@ -167,7 +167,7 @@ NOT_HOLDING_PENALTY_UM = 1.0e3
 
 def search_to_gains(z: np.ndarray, scheme: str, model: Model) -> GainSet | NormOptimalWeights:
     """The gain set (norm-optimal schemes: the weights) of a point ``z`` (shape
-    ``(search_dim(scheme),)``, in [-1, 1]) of the search box (``params.search_to_params``), with
+    ``(action_dim(scheme),)``, in [-1, 1]) of the search box (``params.search_to_params``), with
     ``model``'s feedback gains and sample rate and the Q order of the scheme's defaults."""
     return search_to_params(z, scheme, model.feedback.ki, model.fs_hz,
                             default_params(model.task, scheme).q_order, model.feedback.kp)

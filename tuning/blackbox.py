@@ -11,7 +11,7 @@ import numpy as np
 
 from stage_env.design import default_params
 from stage_env.gains import GainSet
-from stage_env.params import search_dim
+from stage_env.params import action_dim
 from stage_env.simulate import Simulator
 
 from .base import (
@@ -45,7 +45,7 @@ class OptunaTuner(Tuner):
 
         optuna.logging.set_verbosity(optuna.logging.WARNING)
         obj = Objective(sim, scheme, budget, seeds=[TUNING_SEED_BASE + seed])
-        names = [f"z{j}" for j in range(search_dim(scheme))]
+        names = [f"z{j}" for j in range(action_dim(scheme))]
         study = optuna.create_study(direction="minimize",
                                     sampler=optuna.samplers.TPESampler(seed=seed))
         default = gains_to_search(default_params(sim.model.task, scheme), scheme, sim.model)

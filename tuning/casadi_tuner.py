@@ -56,7 +56,7 @@ from stage_env.feedback import markov_parameters
 from stage_env.gains import GainSet
 from stage_env.lifted import LiftedSystem
 from stage_env.model import Model
-from stage_env.params import ACTION_SCALES, KI_SCALE, search_dim
+from stage_env.params import ACTION_SCALES, KI_SCALE, action_dim
 from stage_env.qfilter import Q_MAX_NYQUIST_FRACTION, ZeroPhaseLowpass
 from stage_env.registry import get_scheme
 from stage_env.simulate import Simulator
@@ -278,7 +278,7 @@ class CasadiTuner(Tuner):
         import casadi as ca
 
         self._scheme = scheme
-        d = search_dim(scheme)
+        d = action_dim(scheme)
         model = sim.model
         defaults = default_params(model.task, scheme)
         order = defaults.q_order

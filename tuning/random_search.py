@@ -6,7 +6,7 @@ import numpy as np
 
 from stage_env.design import default_params
 from stage_env.gains import GainSet
-from stage_env.params import search_dim
+from stage_env.params import action_dim
 from stage_env.simulate import Simulator
 
 from .base import Budget, BudgetExhausted, Objective, Tuner, best_certified, search_to_gains
@@ -36,7 +36,7 @@ class RandomSearchTuner(Tuner):
     def _tune(self, sim: Simulator, scheme: str, budget: Budget, seed: int) -> tuple[GainSet, dict]:
         rng = np.random.default_rng(seed)
         obj = Objective(sim, scheme, budget, seeds=[TUNING_SEED_BASE + seed])
-        d = search_dim(scheme)
+        d = action_dim(scheme)
         candidate = default_params(sim.model.task, scheme)
         misses = 0
         try:

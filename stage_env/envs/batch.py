@@ -233,11 +233,11 @@ class EnvBatch:
         return row_to_params(cap_cutoffs(row[None].copy(), self.scheme, self.sim.fs_hz)[0],
                              self.scheme, self.q_order)
 
-    def action_to_params(self, action: np.ndarray) -> GainSet | NormOptimalWeights:
+    def action_to_gains(self, action: np.ndarray) -> GainSet | NormOptimalWeights:
         """The parameters one clipped action ``(d,)`` applies."""
         return self.row_to_params(self.rows(np.asarray(action, dtype=float)[None])[0])
 
-    def params_to_action(self, p: GainSet | NormOptimalWeights) -> np.ndarray:
+    def gains_to_action(self, p: GainSet | NormOptimalWeights) -> np.ndarray:
         """The float32 action ``(d,)`` of parameters ``p`` (``params.params_to_action``): raises
         ``ValueError`` if ``p`` is off the action box or its Q order is not the law's."""
         a = params_to_action(p, self.scheme, self.ki_feedback, self.kp_feedback)

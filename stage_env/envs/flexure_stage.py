@@ -212,12 +212,12 @@ class FlexureStageEnv(gym.Env):
     def action_to_gains(self, action) -> GainSet:
         """The physical gain set of an action (clipped to [-1, 1]), as ``step`` applies it."""
         a, _ = check_actions(action, 1, self.action_space.shape[0])
-        return self.engine.action_to_params(a[0])
+        return self.engine.action_to_gains(a[0])
 
     def gains_to_action(self, gains: GainSet) -> np.ndarray:
         """The float32 action that maps to ``gains`` (raises ``ValueError`` if a gain is out of
         range, the axes' ki differ or the Q order is not the law's)."""
-        return self.engine.params_to_action(gains)
+        return self.engine.gains_to_action(gains)
 
     # --- Gymnasium API ---------------------------------------------------------------------------
     def reset(self, *, seed: int | None = None, options: dict[str, Any] | None = None):

@@ -20,7 +20,7 @@ from gymnasium.vector import AutoresetMode, VectorEnv
 from gymnasium.vector.utils import batch_space
 
 from ..gains import WEIGHT_KEYS, GainSet
-from ..params import GAIN_NAMES, action_dim
+from ..params import GAIN_COLUMNS, action_dim
 from ..registry import get_scheme
 from .batch import OBS_CLIP, EnvBatch, StepResult, check_actions, make_task
 
@@ -67,7 +67,7 @@ class FlexureStageVectorEnv(VectorEnv):
         self.baseline_gains: GainSet = self.engine.baseline_gains
         self._rngs: list[np.random.Generator] | None = None
         self._need_new_run = np.ones(num_envs, dtype=bool)
-        self._gain_names = WEIGHT_KEYS if get_scheme(scheme).norm_optimal else GAIN_NAMES
+        self._gain_names = WEIGHT_KEYS if get_scheme(scheme).norm_optimal else GAIN_COLUMNS
         self._gains = np.zeros((num_envs, len(self._gain_names)))
         self._all = np.arange(num_envs)
         self._noise_floor = np.full(num_envs, self.engine.noise_floor_um)
@@ -75,11 +75,11 @@ class FlexureStageVectorEnv(VectorEnv):
     def action_to_gains(self, action) -> GainSet:
         """As ``FlexureStageEnv.action_to_gains``."""
         a, _ = check_actions(action, 1, self.single_action_space.shape[0])
-        return self.engine.action_to_params(a[0])
+        return self.engine.action_to_gains(a[0])
 
     def gains_to_action(self, gains: GainSet) -> np.ndarray:
         """As ``FlexureStageEnv.gains_to_action``."""
-        return self.engine.params_to_action(gains)
+        return self.engine.gains_to_action(gains)
 
     # --- API -----------------------------------------------------------------------------------
     def reset(self, *, seed: int | list[int | None] | None = None, options: dict[str, Any] | None = None):

@@ -15,7 +15,7 @@ import numpy as np
 
 from stage_env.atomic import atomic_write, atomic_write_json
 from stage_env.gains import WEIGHT_KEYS
-from stage_env.params import GAIN_NAMES
+from stage_env.params import GAIN_COLUMNS
 from stage_env.registry import get_scheme
 from stage_env.runs import learning_run
 from stage_env.score import floor_ratio, judge
@@ -62,7 +62,7 @@ def evaluate_policy(directory: str | Path, task: str | None = None, seeds=EVAL_S
         "reward_per_iteration": reward.mean(axis=1).tolist(),
         "mean_reward": float(reward.mean()),
         "final_ratio_to_baseline": float(ro.rms_um[-1].mean() / ro.baseline_rms_um[-1].mean()),
-        "schedule_seed0": [dict(zip(WEIGHT_KEYS if get_scheme(pol.scheme).norm_optimal else GAIN_NAMES,
+        "schedule_seed0": [dict(zip(WEIGHT_KEYS if get_scheme(pol.scheme).norm_optimal else GAIN_COLUMNS,
                                     map(float, g), strict=True)) for g in ro.gains[:, 0]],
     }
     doc.update(judge(met, t.score, ro.noise_floor_um))
