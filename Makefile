@@ -45,7 +45,7 @@ sweep: $(VENV)/.installed
 	$(PY) -m benchmarks.sweep --tasks 300 --out sweep-out
 
 tuners: $(VENV)/.installed
-	$(PY) -m benchmarks.tuners --methods default,random,cvxpy,casadi,optuna --out tuners-out
+	$(PY) -m benchmarks.tuners --methods all --out tuners-out
 
 leaderboard: $(VENV)/.installed
 	$(VENV)/bin/stage-ilc leaderboard --quick --out leaderboard-out

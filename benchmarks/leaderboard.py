@@ -42,6 +42,7 @@ import numpy as np
 from stage_env.atomic import atomic_write
 from stage_env.design import default_params
 from stage_env.registry import get_scheme, scheme_names
+from tuning import METHODS
 
 #: the feedback alone and the PD-type laws (the paper's), at their tasks' defaults
 PAPER_SCHEMES = scheme_names("pi", "pd")
@@ -49,7 +50,8 @@ PAPER_SCHEMES = scheme_names("pi", "pd")
 REFERENCE_LAWS = scheme_names("norm_optimal")
 #: the methods that are a scheme at its task's defaults (no tuning job)
 SCHEME_METHODS = PAPER_SCHEMES + REFERENCE_LAWS
-TUNERS = ("random", "cvxpy", "casadi", "optuna", "rl")
+#: every tuner of ``tuning``'s registry but ``default`` (the defaults are the scheme methods)
+TUNERS = tuple(m for m in METHODS if m != "default")
 TUNED_SCHEME = "ilc+nlccilc"
 #: the tuners of the reference laws' weights (``tuning.base.WEIGHT_METHODS`` that search)
 WEIGHT_TUNERS = ("random", "optuna")

@@ -20,7 +20,7 @@ from stage_env.atomic import atomic_write
 from stage_env.lifted import radius_text
 from stage_env.runs import learning_run
 from stage_env.tasks import load_task
-from tuning import get_tuner
+from tuning import METHODS, get_tuner
 
 EVAL_SEEDS = (0, 1, 2, 3, 4)
 ROBUST_TRUTH = {"preset": "nominal", "gain_scale_x": 1.15, "gain_scale_y": 1.15,
@@ -88,11 +88,14 @@ def run(tasks, methods, scheme="ilc+nlccilc", out: Path | None = None) -> list[d
 def main(argv=None) -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--tasks", default="circle-200hz,square")
-    ap.add_argument("--methods", default="default,random,cvxpy")
+    ap.add_argument("--methods", default="default,random,cvxpy",
+                    help="comma-separated methods of tuning.METHODS, or all: every one but rl "
+                         "(benchmarks.rl runs it)")
     ap.add_argument("--scheme", default="ilc+nlccilc")
     ap.add_argument("--out", default=None)
     a = ap.parse_args(argv)
-    run(a.tasks.split(","), a.methods.split(","), a.scheme, Path(a.out) if a.out else None)
+    methods = ([m for m in METHODS if m != "rl"] if a.methods == "all" else a.methods.split(","))
+    run(a.tasks.split(","), methods, a.scheme, Path(a.out) if a.out else None)
 
 
 if __name__ == "__main__":  # pragma: no cover

@@ -439,68 +439,19 @@ def design_ilc(model: Model, iteration: int = 30) -> Design:
         No candidate meets the robust condition, or the task's PI does not stabilise an axis at
         one of ``CLASS_EDGES`` (``check_class_feedback``).
     """
-    fb = model.feedback
-    fs = model.fs_hz
-    nominal = Simulator(model.task.with_nominal_truth())
-    w_h, e0 = pi_harmonics(model, nominal)
-    grid = robust_grid(fs)
-    p_grid, p_h = process_response(model, grid), process_response(model, w_h)
-    sigma = model.task.noise.measurement_std_um
-    condition = RobustCondition(model)  # the condition the tuners keep to too
-
-    def ranked_of(cutoffs: tuple[float, ...]) -> tuple[list, int]:
-        ranked, n_ok = [], 0
-        for order in CANDIDATES["q_order"]:
-            cands = [GainSet(kp=(kp_r * fb.kp,) * 2, kd=(kd_r * fb.kp,) * 2, ki=(ki_r * fb.ki,) * 2,
-                             kp_eps=0.0, kd_eps=0.0, alpha=0.0, delta_um=DELTA_UM, q_cutoff_hz=fq,
-                             q_order=order)
-                     for fq in cutoffs if fq < Q_MAX_NYQUIST_FRACTION * fs
-                     for kp_r, kd_r, ki_r in itertools.product(CANDIDATES["kp"], CANDIDATES["kd"],
-                                                               CANDIDATES["ki"])]
-            if not cands:
-                continue
-            peaks = condition.peaks(np.array([gain_row(g) for g in cands]), "ilc", order)
-            # Q's response per cutoff, once (the candidates of a cutoff share it)
-            q_of = {fq: (_q_response(fq, fs, grid, order), _q_response(fq, fs, w_h, order))
-                    for fq in {g.q_cutoff_hz for g in cands}}
-            for g, peak in zip(cands, peaks, strict=True):
-                if peak > 1.0 - MARGIN:
-                    continue
-                n_ok += 1
-                q_grid, q_h = q_of[g.q_cutoff_hz]
-                l_grid = learning_response(grid, g.kp[0], g.kd[0], g.ki[0], model.ts_s)
-                l_h = learning_response(w_h, g.kp[0], g.kd[0], g.ki[0], model.ts_s)
-                pred = predicted_error(e0, (q_h, q_grid), [(l_h * p_h[ax], l_grid * p_grid[ax])
-                                                           for ax in range(2)], sigma, iteration)
-                ranked.append((pred, float(peak), g))
-        ranked.sort(key=lambda r: r[0])  # stable: the first of equal predictions
-        return ranked, n_ok
-
+    rule = _PDRule.of(model, iteration)
     edges = edge_simulators(model.task)
     simulated: list = []  # (simulated_score, index, entry), in the order the rule prefers
     checked: dict[int, tuple[bool, bool]] = {}  # index -> (its splits pass, it holds on the edges)
     n_ok, choice = 0, None
     for cutoffs in (CANDIDATES["q_cutoff_hz"], FALLBACK_Q_CUTOFFS_HZ):
-        ranked, n = ranked_of(cutoffs)
+        ranked, n = rule.ranked(cutoffs)
         n_ok += n
-        scores = _run_scores_many(nominal, "ilc", [entry[-1] for entry in ranked[:SIMULATED]])
+        scores = _run_scores_many(rule.nominal, "ilc", [entry[-1] for entry in ranked[:SIMULATED]])
         simulated += [(score[:3], len(simulated) + i, entry)
                       for i, (score, entry) in enumerate(zip(scores, ranked[:SIMULATED], strict=True))]
         simulated.sort(key=lambda s: (s[0], s[1]))
-        new_checks = 0
-        for (fails, worse, _), i, entry in simulated:
-            if fails or worse:
-                break  # the rest fail too (the order puts those that pass first)
-            if i not in checked:
-                if new_checks >= CHECKED_PER_PASS:
-                    break
-                new_checks += 1
-                splits = _splits_pass(nominal, entry[-1])
-                checked[i] = (splits, splits and all(
-                    _holds_on(edges, sch, split_gains(entry[-1], sch)) for sch in scheme_names("pd")))
-            if checked[i][1]:
-                choice = entry
-                break
+        choice = _first_that_holds(rule.nominal, edges, simulated, checked)
         if choice is not None:
             break
     if not simulated:
@@ -513,7 +464,7 @@ def design_ilc(model: Model, iteration: int = 30) -> Design:
         choice = passing[0] if passing else simulated[0][2]
     if choice is None:  # none stays below the PI trial in every trial on the nominal model: a
         # transient above it is accepted where the ranked score pays on the whole class
-        pi_score = pi_trial_score(nominal)
+        pi_score = pi_trial_score(rule.nominal)
         pays = [entry for (fails, _, score), _, entry in simulated if not fails and score < pi_score]
         for entry in pays[:CHECKED_PER_PASS]:
             if all(_pays_on(edges, sch, split_gains(entry[-1], sch)) for sch in scheme_names("pd")):
@@ -521,11 +472,97 @@ def design_ilc(model: Model, iteration: int = 30) -> Design:
                 break
     if choice is None:  # learning would leave the stage worse than no learning somewhere in
         # the class, or not hold: the PI trial's error stays (``predicted_error`` with L = 0)
-        idle = no_learning(fs)
-        peak = float(condition.peaks(gain_row(idle)[None], "ilc", idle.q_order)[0])
-        return Design(idle, peak, float(np.sqrt(2.0 * np.sum(np.abs(e0) ** 2))), n_ok, learns=False)
+        idle = no_learning(model.fs_hz)
+        peak = float(rule.condition.peaks(gain_row(idle)[None], "ilc", idle.q_order)[0])
+        return Design(idle, peak, float(np.sqrt(2.0 * np.sum(np.abs(rule.e0) ** 2))), n_ok,
+                      learns=False)
     pred, peak, g = choice
     return Design(g, peak, pred, n_ok)
+
+
+@dataclass(frozen=True)
+class _PDRule:
+    """What ``design_ilc`` ranks its candidates by, computed once per model: the nominal
+    simulator, the PI trial's harmonics ``w_h`` and error ``e0`` (``pi_harmonics``), the
+    process sensitivity on ``robust_grid`` and at the harmonics, the gauge noise, the robust
+    condition, and the iteration the prediction is made for."""
+
+    model: Model
+    nominal: Simulator
+    w_h: np.ndarray
+    e0: np.ndarray
+    grid: np.ndarray
+    p_grid: list
+    p_h: list
+    sigma: float
+    condition: RobustCondition
+    iteration: int
+
+    @classmethod
+    def of(cls, model: Model, iteration: int) -> _PDRule:
+        nominal = Simulator(model.task.with_nominal_truth())
+        w_h, e0 = pi_harmonics(model, nominal)
+        grid = robust_grid(model.fs_hz)
+        return cls(model, nominal, w_h, e0, grid, process_response(model, grid),
+                   process_response(model, w_h), model.task.noise.measurement_std_um,
+                   RobustCondition(model),  # the condition the tuners keep to too
+                   iteration)
+
+    def ranked(self, cutoffs: tuple[float, ...]) -> tuple[list, int]:
+        """The candidates of ``CANDIDATES`` with the Q cutoffs ``cutoffs`` that meet the robust
+        condition, as ``(predicted error, peak, gains)`` by predicted error (stable), and how
+        many met it."""
+        model, fs, fb = self.model, self.model.fs_hz, self.model.feedback
+        grid, w_h = self.grid, self.w_h
+        ranked, n_ok = [], 0
+        for order in CANDIDATES["q_order"]:
+            cands = [GainSet(kp=(kp_r * fb.kp,) * 2, kd=(kd_r * fb.kp,) * 2, ki=(ki_r * fb.ki,) * 2,
+                             kp_eps=0.0, kd_eps=0.0, alpha=0.0, delta_um=DELTA_UM, q_cutoff_hz=fq,
+                             q_order=order)
+                     for fq in cutoffs if fq < Q_MAX_NYQUIST_FRACTION * fs
+                     for kp_r, kd_r, ki_r in itertools.product(CANDIDATES["kp"], CANDIDATES["kd"],
+                                                               CANDIDATES["ki"])]
+            if not cands:
+                continue
+            peaks = self.condition.peaks(np.array([gain_row(g) for g in cands]), "ilc", order)
+            # Q's response per cutoff, once (the candidates of a cutoff share it)
+            q_of = {fq: (_q_response(fq, fs, grid, order), _q_response(fq, fs, w_h, order))
+                    for fq in {g.q_cutoff_hz for g in cands}}
+            for g, peak in zip(cands, peaks, strict=True):
+                if peak > 1.0 - MARGIN:
+                    continue
+                n_ok += 1
+                q_grid, q_h = q_of[g.q_cutoff_hz]
+                l_grid = learning_response(grid, g.kp[0], g.kd[0], g.ki[0], model.ts_s)
+                l_h = learning_response(w_h, g.kp[0], g.kd[0], g.ki[0], model.ts_s)
+                pred = predicted_error(self.e0, (q_h, q_grid),
+                                       [(l_h * self.p_h[ax], l_grid * self.p_grid[ax])
+                                        for ax in range(2)], self.sigma, self.iteration)
+                ranked.append((pred, float(peak), g))
+        ranked.sort(key=lambda r: r[0])  # stable: the first of equal predictions
+        return ranked, n_ok
+
+
+def _first_that_holds(nominal: Simulator, edges: list[Simulator], simulated: list,
+                      checked: dict[int, tuple[bool, bool]]):
+    """Of ``simulated`` (in the rule's order), the first entry that holds and never scores worse
+    than the PI trial on the nominal model, whose splits do the same (``_splits_pass``) and
+    which holds, with its splits, on ``edges``; at most ``CHECKED_PER_PASS`` entries not in
+    ``checked`` are checked (and added to it). None where none passes."""
+    new_checks = 0
+    for (fails, worse, _), i, entry in simulated:
+        if fails or worse:
+            return None  # the rest fail too (the order puts those that pass first)
+        if i not in checked:
+            if new_checks >= CHECKED_PER_PASS:
+                return None
+            new_checks += 1
+            splits = _splits_pass(nominal, entry[-1])
+            checked[i] = (splits, splits and all(
+                _holds_on(edges, sch, split_gains(entry[-1], sch)) for sch in scheme_names("pd")))
+        if checked[i][1]:
+            return entry
+    return None
 
 
 def pi_trial_score(sim: Simulator) -> float:

@@ -659,6 +659,10 @@ def analyze(
         The task's model (``Model.of`` of a task, a registered name or a TOML path).
     gains : GainSet, optional
         Default: the scheme's defaults (``design.default_params``).
+    route : {"auto", "dense", "matrix-free"}
+        ``auto``: dense up to ``DENSE_ONLY_SAMPLES`` per axis, matrix-free above
+        ``DENSE_MAX_SAMPLES``, and between them matrix-free unless ARPACK leaves a number
+        unresolved (then dense). ``dense`` is refused above ``DENSE_LIMIT_SAMPLES``.
     norms : bool or "if_stable"
         Compute ``norm2`` and ``norm2_robust`` (default ``True``). ``"if_stable"``, matrix-free
         route: only when ``rho < 1`` and ``rho_upper_gain < 1`` (else None; ``rho_upper_gain`` is
@@ -669,26 +673,19 @@ def analyze(
     -------
     dict
         ``rho``, ``rho_upper_gain``, ``norm2``, ``norm2_robust``, ``freq_bound`` [x, y],
-        ``freq_bound_contour`` [x, y], ``size`` (the dimension 2N of M), ``route``.
+        ``freq_bound_contour`` [x, y], ``size`` (the dimension 2N of M), ``route``; on the
+        matrix-free route ``notes`` where a number was bounded or not resolved, and
+        ``<key>_bound`` / ``<key>_bound_gamma`` for a radius given as its weighted-norm bound.
     """
     model = Model.of(task)
     law = get_scheme(scheme)
     gains = gains or default_params(model.task, scheme)
-    if route not in ("auto", "dense", "matrix-free"):
-        raise ValueError(f"route must be 'auto', 'dense' or 'matrix-free', got {route!r}")
-    if route == "dense" and model.n > DENSE_LIMIT_SAMPLES:
-        raise ValueError(f"route 'dense' builds M of {2 * model.n} x {2 * model.n} ({model.n} samples "
-                         f"per axis, at most {DENSE_LIMIT_SAMPLES}); use route 'matrix-free' or 'auto'")
-    if route == "auto":
-        if model.n <= DENSE_ONLY_SAMPLES:
-            route = "dense"
-        elif model.n > DENSE_MAX_SAMPLES:
-            route = "matrix-free"
-        else:  # matrix-free unless ARPACK leaves a number unresolved: then the exact one
-            res = analyze(model, scheme, gains, "matrix-free", norms)
-            if not [n for n in res.get("notes", []) if not n.startswith(LAZY_NOTE)]:
-                return res
-            route = "dense"
+    route = _route(model, route)
+    if route == "auto":  # matrix-free unless ARPACK leaves a number unresolved: then the exact one
+        res = analyze(model, scheme, gains, "matrix-free", norms)
+        if not [n for n in res.get("notes", []) if not n.startswith(LAZY_NOTE)]:
+            return res
+        route = "dense"
     ls = LiftedSystem(model, scheme, gains)
     alpha = gains.alpha if law.nonlinear else 0.0
     fb, fbc = freq_bounds(ls)
@@ -699,89 +696,124 @@ def analyze(
     hi = _with_phi(ls, alpha)
     mid = _with_phi(ls, alpha / 2)
     if route == "dense":
-        M = ls.M_dense()
-        out["rho"] = float(np.max(np.abs(np.linalg.eigvals(M))))
-        out["norm2"] = float(np.linalg.norm(M, 2))
-        if alpha > 0:
-            Mh = hi.M_dense()
-            out["rho_upper_gain"] = float(np.max(np.abs(np.linalg.eigvals(Mh))))
-            nm = float(np.linalg.norm(mid.M_dense(), 2))
-            qn = float(np.linalg.norm(ls.Q_dense(), 2))
-            B = np.column_stack([_b_operator(ls).matvec(e) for e in np.eye(2 * model.n)])
-            bn = float(np.linalg.norm(B, 2))
-            out["norm2_robust"] = nm + alpha / 2 * qn * bn
-    else:
-        lazy = norms == "if_stable"
-        notes = []
-
-        def radius(lsys, key):
-            # ARPACK's eigenvalue, else (no convergence: a long trial's tight, non-normal top of
-            # the spectrum) the weighted-norm bound, reported as such; above ARPACK_HUGE the
-            # bound first, and Arnoldi only where the bound does not certify
-            def bounded(bound, why):
-                b, gamma = bound
-                out[key] = None
-                if gamma is None:  # no weighted norm converged either
-                    out[key + "_bound"] = out[key + "_bound_gamma"] = None
-                    notes.append(f"{key}: {why}; its weighted-norm bound did not converge either")
-                    return
-                out[key + "_bound"] = b
-                out[key + "_bound_gamma"] = gamma
-                notes.append(f"{key}: {why}; bounded by the exponentially weighted norm "
-                             f"||D M D^-1||_2 = {b:.6f} (D = diag({gamma}^t))")
-
-            pre = None
-            if 2 * model.n > ARPACK_HUGE:
-                pre = rho_bound(lsys)
-                if pre[1] is not None and pre[0] < 1.0:
-                    bounded(pre, f"not computed by Arnoldi above {ARPACK_HUGE} unknowns (it "
-                                 f"does not converge there)")
-                    return
-            try:
-                out[key] = _rho_matrix_free(lsys)
-            except RuntimeError as exc:
-                bounded(pre if pre is not None else rho_bound(lsys), str(exc))
-
-        radius(ls, "rho")
-        if alpha > 0:
-            if lazy and not below_one(out, "rho"):
-                out["rho_upper_gain"] = None
-            else:
-                radius(hi, "rho_upper_gain")
-        else:
-            out["rho_upper_gain"] = out["rho"]
-            for k in ("_bound", "_bound_gamma"):
-                if "rho" + k in out:
-                    out["rho_upper_gain" + k] = out["rho" + k]
-        stable = below_one(out, "rho") and below_one(out, "rho_upper_gain")
-        if lazy and not stable:
-            out["norm2"] = out["norm2_robust"] = None
-            out["notes"] = notes + [LAZY_NOTE + ": the spectral radius condition fails"]
-            return out
-
-        def norm_or_none(op, what, k=None):
-            # a norm that ARPACK cannot resolve is reported as None with a note, not guessed;
-            # every factor with M's settings
-            try:
-                return _norm2_matrix_free(op, 2 * model.n, k)
-            except RuntimeError as exc:
-                notes.append(f"{what}: {exc}")
-                return None
-
-        out["norm2"] = norm_or_none(ls.operator(), "norm2")
-        if alpha > 0:
-            nm = norm_or_none(mid.operator(), "norm2_robust")
-            # ||Q||: its top singular value (1.0065, the even padding's boundary bump) stands
-            # apart from a cluster at 1 (the passband), so two Ritz values resolve it in
-            # tens of products where six (the plain norm's setting) ran into the cluster: 44 s
-            # at square, and no convergence in 200 restarts at circle-5hz
-            qn = (norm_or_none(_q_operator(ls), "norm2_robust (Q)", k=2)
-                  if nm is not None else None)
-            bn = norm_or_none(_b_operator(ls), "norm2_robust (B)") if qn is not None else None
-            out["norm2_robust"] = nm + alpha / 2 * qn * bn if bn is not None else None
-        if notes:
-            out["notes"] = notes
+        _dense_numbers(ls, hi, mid, alpha, out)
+    elif not _matrix_free_numbers(ls, hi, mid, alpha, norms == "if_stable", out):
+        return out  # "if_stable": the radius condition fails, no norms
     if alpha == 0:
         out["rho_upper_gain"] = out["rho"]
         out["norm2_robust"] = out["norm2"]
     return out
+
+
+def _route(model: Model, route: str) -> str:
+    """``route`` checked, and resolved by ``model``'s size where it can be: "dense",
+    "matrix-free", or "auto" between ``DENSE_ONLY_SAMPLES`` and ``DENSE_MAX_SAMPLES``."""
+    if route not in ("auto", "dense", "matrix-free"):
+        raise ValueError(f"route must be 'auto', 'dense' or 'matrix-free', got {route!r}")
+    if route == "dense" and model.n > DENSE_LIMIT_SAMPLES:
+        raise ValueError(f"route 'dense' builds M of {2 * model.n} x {2 * model.n} ({model.n} samples "
+                         f"per axis, at most {DENSE_LIMIT_SAMPLES}); use route 'matrix-free' or 'auto'")
+    if route == "auto" and model.n <= DENSE_ONLY_SAMPLES:
+        return "dense"
+    if route == "auto" and model.n > DENSE_MAX_SAMPLES:
+        return "matrix-free"
+    return route
+
+
+def _dense_numbers(ls: LiftedSystem, hi: LiftedSystem, mid: LiftedSystem, alpha: float,
+                   out: dict) -> None:
+    """``analyze``'s numbers by dense LAPACK into ``out``: ``rho`` and ``norm2`` of M, and
+    with the nonlinear gain (``alpha > 0``) ``rho_upper_gain`` (M at ``Phi = alpha``, ``hi``)
+    and ``norm2_robust`` (``||M(alpha / 2)|| + alpha / 2 ||Q|| ||B||``, ``mid``)."""
+    M = ls.M_dense()
+    out["rho"] = float(np.max(np.abs(np.linalg.eigvals(M))))
+    out["norm2"] = float(np.linalg.norm(M, 2))
+    if alpha > 0:
+        Mh = hi.M_dense()
+        out["rho_upper_gain"] = float(np.max(np.abs(np.linalg.eigvals(Mh))))
+        nm = float(np.linalg.norm(mid.M_dense(), 2))
+        qn = float(np.linalg.norm(ls.Q_dense(), 2))
+        B = np.column_stack([_b_operator(ls).matvec(e) for e in np.eye(2 * ls.n)])
+        bn = float(np.linalg.norm(B, 2))
+        out["norm2_robust"] = nm + alpha / 2 * qn * bn
+
+
+def _matrix_free_numbers(ls: LiftedSystem, hi: LiftedSystem, mid: LiftedSystem, alpha: float,
+                         lazy: bool, out: dict) -> bool:
+    """``analyze``'s numbers by ARPACK into ``out`` (``_dense_numbers``' numbers; a radius
+    ARPACK does not resolve is given by its weighted-norm bound, ``_radius``; a norm it does
+    not resolve is None with a note). ``lazy``: no ``rho_upper_gain`` where ``rho >= 1`` and
+    no norms where either radius is not below 1; returns False where it stopped there."""
+    notes: list[str] = []
+    _radius(ls, "rho", out, notes)
+    if alpha > 0:
+        if lazy and not below_one(out, "rho"):
+            out["rho_upper_gain"] = None
+        else:
+            _radius(hi, "rho_upper_gain", out, notes)
+    else:
+        out["rho_upper_gain"] = out["rho"]
+        for k in ("_bound", "_bound_gamma"):
+            if "rho" + k in out:
+                out["rho_upper_gain" + k] = out["rho" + k]
+    stable = below_one(out, "rho") and below_one(out, "rho_upper_gain")
+    if lazy and not stable:
+        out["norm2"] = out["norm2_robust"] = None
+        out["notes"] = notes + [LAZY_NOTE + ": the spectral radius condition fails"]
+        return False
+    size = 2 * ls.n
+    out["norm2"] = _norm_or_none(ls.operator(), size, "norm2", notes)
+    if alpha > 0:
+        nm = _norm_or_none(mid.operator(), size, "norm2_robust", notes)
+        # ||Q||: its top singular value (1.0065, the even padding's boundary bump) stands
+        # apart from a cluster at 1 (the passband), so two Ritz values resolve it in
+        # tens of products where six (the plain norm's setting) ran into the cluster: 44 s
+        # at square, and no convergence in 200 restarts at circle-5hz
+        qn = (_norm_or_none(_q_operator(ls), size, "norm2_robust (Q)", notes, k=2)
+              if nm is not None else None)
+        bn = (_norm_or_none(_b_operator(ls), size, "norm2_robust (B)", notes)
+              if qn is not None else None)
+        out["norm2_robust"] = nm + alpha / 2 * qn * bn if bn is not None else None
+    if notes:
+        out["notes"] = notes
+    return True
+
+
+def _radius(lsys: LiftedSystem, key: str, out: dict, notes: list[str]) -> None:
+    """``out[key]``: the spectral radius of ``lsys``'s M by ARPACK, else (no convergence: a
+    long trial's tight, non-normal top of the spectrum) None with its weighted-norm bound in
+    ``out[key + "_bound"]`` and a note; above ``ARPACK_HUGE`` unknowns the bound first, and
+    Arnoldi only where the bound does not certify."""
+    def bounded(bound, why):
+        b, gamma = bound
+        out[key] = None
+        if gamma is None:  # no weighted norm converged either
+            out[key + "_bound"] = out[key + "_bound_gamma"] = None
+            notes.append(f"{key}: {why}; its weighted-norm bound did not converge either")
+            return
+        out[key + "_bound"] = b
+        out[key + "_bound_gamma"] = gamma
+        notes.append(f"{key}: {why}; bounded by the exponentially weighted norm "
+                     f"||D M D^-1||_2 = {b:.6f} (D = diag({gamma}^t))")
+
+    pre = None
+    if 2 * lsys.n > ARPACK_HUGE:
+        pre = rho_bound(lsys)
+        if pre[1] is not None and pre[0] < 1.0:
+            bounded(pre, f"not computed by Arnoldi above {ARPACK_HUGE} unknowns (it "
+                         f"does not converge there)")
+            return
+    try:
+        out[key] = _rho_matrix_free(lsys)
+    except RuntimeError as exc:
+        bounded(pre if pre is not None else rho_bound(lsys), str(exc))
+
+
+def _norm_or_none(op, size: int, what: str, notes: list[str], k=None) -> float | None:
+    """The 2-norm of ``op`` (``size`` unknowns) by ARPACK, or None with a note where it does
+    not resolve it (not guessed); every factor with M's settings."""
+    try:
+        return _norm2_matrix_free(op, size, k)
+    except RuntimeError as exc:
+        notes.append(f"{what}: {exc}")
+        return None

@@ -7,7 +7,7 @@ every step, and the step on two threads takes longer than on one (the native vec
 64 runs on ``circle-200hz``, 2 cores, beside a process multiplying matrices on two OpenBLAS
 threads: 26,000-29,000 learning iterations/s on two threads, at times 3,900, and 36,000-40,000
 on the calling thread alone; alone 101,000-104,000 against 54,000-57,000;
-``benchmarks.vec_load``).
+``benchmarks.studies.vec_load``).
 
 ``ThreadChoice`` decides step by step: it times each step (per run) on the setting it holds
 and, now and then, probes the other one for a few steps; it holds whichever has the smaller

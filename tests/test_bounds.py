@@ -1,11 +1,13 @@
-"""The static-gain and schedule bounds (``benchmarks.static_bound``, ``benchmarks.schedule_bound``):
-their runner is the engine's, and bad options exit 2 with one line (as do ``benchmarks.rl``'s and
-``benchmarks.vec_load``'s)."""
+"""The static-gain and schedule bounds (``benchmarks.studies.static_bound``,
+``benchmarks.studies.schedule_bound``): their runner is the engine's, and bad options exit 2
+with one line (as do ``benchmarks.rl``'s and
+``benchmarks.studies.vec_load``'s)."""
 
 import numpy as np
 import pytest
 
-from benchmarks import rl, schedule_bound, static_bound, vec_load
+from benchmarks import rl
+from benchmarks.studies import schedule_bound, static_bound, vec_load
 from stage_env.design import default_params
 from stage_env.runs import learning_run
 from stage_env.simulate import Simulator

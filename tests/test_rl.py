@@ -90,11 +90,11 @@ def test_sb3_vec_env_splits_runs_over_plants():
 
 
 def test_error_location_replays_a_policys_run_from_its_schedule(trained):
-    """``benchmarks.error_location --policy``: the policy's gains in the loop, replayed one
+    """``benchmarks.studies.error_location --policy``: the policy's gains in the loop, replayed one
     iteration at a time on the same seed, give the rollout's contour RMS (the tool checks it and
     raises otherwise); a schedule of the defaults' gains gives what the defaults give; a
     schedule too short for the iterations asked for is refused."""
-    from benchmarks.error_location import locate, policy_schedule
+    from benchmarks.studies.error_location import locate, policy_schedule
     from stage_env.design import default_params
     from stage_env.tasks import load_task
 

@@ -1,6 +1,6 @@
 """Matrix-free against dense analysis on a long trial, and the conditioning of rho.
 
-``python -m benchmarks.long_analysis [--samples 4000] [--dense] [--sensitivity]``
+``python -m benchmarks.studies.long_analysis [--samples 4000] [--dense] [--sensitivity]``
 
 - times ``analyze`` on a 5 Hz circle of one period (``--samples`` per axis: 4000 by default, so M
   is 8000 x 8000) by the matrix-free route and, with ``--dense``, by dense LAPACK (minutes);

@@ -4,8 +4,9 @@
 (median of 3 after one warm-up), printed as one JSON line.
 
 Compare two trees by running this file in each, alternately, with nothing else running:
-``python -m benchmarks.law_speed`` here, and ``PYTHONPATH=OTHER python THIS/benchmarks/law_speed.py``
-from the other tree's root ``OTHER`` (which need not have the file).
+``python -m benchmarks.studies.law_speed`` here, and
+``PYTHONPATH=OTHER python THIS/benchmarks/studies/law_speed.py`` from the other tree's root
+``OTHER`` (which need not have the file).
 """
 import json
 import time

@@ -7,7 +7,7 @@ of 600-2400 Hz and kd up to 32), this prints how many meet the robust monotone c
 (``design.RobustCondition``'s peak at most ``1 - MARGIN``), the highest Q cutoff among them, and
 the best predicted error after 30 trials (``design.predicted_error``) with its parameters::
 
-    python -m benchmarks.lead [TASK ...]      # default: circle-200hz square
+    python -m benchmarks.studies.lead [TASK ...]      # default: circle-200hz square
 
 A lead would pay if it lowered the best predicted error or let a higher cutoff meet the
 condition. The condition's limit is ``W |Q L P|`` at the unmodelled mode (1.5 kHz), which a

@@ -1,6 +1,6 @@
 """The native vector environment's speed, quiet and beside another multi-threaded process.
 
-``python -m benchmarks.vec_load [--repeats 5] [--seconds 120]`` measures learning iterations
+``python -m benchmarks.studies.vec_load [--repeats 5] [--seconds 120]`` measures learning iterations
 per second of ``gym.make_vec("stage_env/FlexureStage-v5", num_envs=64,
 vectorization_mode="vector_entry_point")`` on ``circle-200hz`` (zero actions, 200-step blocks
 after a warm-up, the median of ``--repeats`` blocks), each case in a fresh process with
@@ -81,7 +81,7 @@ def median(v: list[float]) -> float:
 
 
 def main(argv: list[str] | None = None) -> int:
-    p = argparse.ArgumentParser(prog="python -m benchmarks.vec_load")
+    p = argparse.ArgumentParser(prog="python -m benchmarks.studies.vec_load")
     p.add_argument("--repeats", type=int, default=5, help="timed blocks per case (default 5)")
     p.add_argument("--steps", type=int, default=200, help="vector steps per block (default 200)")
     p.add_argument("--seconds", type=float, default=120.0,

@@ -1,6 +1,6 @@
 """How far static gains can go: the best gain set within the robust condition, per Q order.
 
-``python -m benchmarks.static_bound [--tasks circle-200hz,square] [--scheme ilc] [--trials 1500]
+``python -m benchmarks.studies.static_bound [--tasks circle-200hz,square] [--scheme ilc] [--trials 1500]
 [--orders 2,4,6,8] [--plant truth|nominal] [--workers 2] [--out static-bound-out]``
 
 The tuners see the nominal model only. With ``--plant truth`` (the default) this benchmark
@@ -121,7 +121,8 @@ def table(docs: list[dict], defaults: dict[str, dict], floors: dict[str, float])
 
 
 def main(argv=None) -> int:
-    ap = argparse.ArgumentParser(prog="python -m benchmarks.static_bound", description=__doc__.split("\n")[0])
+    ap = argparse.ArgumentParser(prog="python -m benchmarks.studies.static_bound",
+                                 description=__doc__.split("\n")[0])
     ap.add_argument("--tasks", default="circle-200hz,square")
     ap.add_argument("--scheme", default="ilc")
     ap.add_argument("--trials", type=int, default=1500, help="Optuna trials per (task, order) study")

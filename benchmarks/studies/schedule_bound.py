@@ -1,6 +1,6 @@
 """What a gain schedule can do that static gains cannot: a two-phase schedule within the condition.
 
-``python -m benchmarks.schedule_bound [--tasks circle-200hz,square] [--scheme ilc]
+``python -m benchmarks.studies.schedule_bound [--tasks circle-200hz,square] [--scheme ilc]
 [--trials 2000] [--plant nominal|truth] [--workers 2] [--out schedule-bound-out]``
 
 A schedule here is two gain sets of the PD law, ``A`` for learning iterations 1 ... k and ``B``
@@ -32,7 +32,7 @@ from pathlib import Path
 import numpy as np
 
 from benchmarks.pool import process_pool
-from benchmarks.static_bound import JUDGE_SEEDS, SEARCH_SEEDS, gains_cell
+from benchmarks.studies.static_bound import JUDGE_SEEDS, SEARCH_SEEDS, gains_cell
 from stage_env.atomic import atomic_write, atomic_write_json
 
 #: the learning iterations after which the schedule switches from A to B
@@ -137,7 +137,7 @@ def table(docs: list[dict], floors: dict[str, float]) -> str:
 
 
 def main(argv=None) -> int:
-    ap = argparse.ArgumentParser(prog="python -m benchmarks.schedule_bound",
+    ap = argparse.ArgumentParser(prog="python -m benchmarks.studies.schedule_bound",
                                  description=__doc__.split("\n")[0])
     ap.add_argument("--tasks", default="circle-200hz,square")
     ap.add_argument("--scheme", default="ilc")
@@ -145,7 +145,7 @@ def main(argv=None) -> int:
     ap.add_argument("--plant", choices=("nominal", "truth"), default="nominal")
     ap.add_argument("--late", default=None, metavar="STATIC_OUT",
                     help="hold B at the best static gains of the same plant and the defaults' Q "
-                         "order from a benchmarks.static_bound folder; search A and the switch")
+                         "order from a benchmarks.studies.static_bound folder; search A and the switch")
     ap.add_argument("--workers", type=int, default=2)
     ap.add_argument("--out", default="schedule-bound-out")
     args = ap.parse_args(argv)

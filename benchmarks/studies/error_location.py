@@ -7,8 +7,8 @@ trial, and the window's contour error split by harmonic of the path (the RMS tha
 contributes; ``mean``: the constant part; ``rest``: every harmonic above the fifth), whose
 squares add up to the contour RMS's square::
 
-    python -m benchmarks.error_location circle-200hz --scheme ilc --seed 101 --at 30,60,200
-    python -m benchmarks.error_location circle-200hz --policy docs/rl/circle-200hz-ppo/policy
+    python -m benchmarks.studies.error_location circle-200hz --scheme ilc --seed 101 --at 30,60,200
+    python -m benchmarks.studies.error_location circle-200hz --policy docs/rl/circle-200hz-ppo/policy
 
 A policy's run is replayed from its schedule (``tuning.rl.policy.rollout`` on the same seed,
 then the same gains one iteration at a time), and the replay is checked against the rollout's
