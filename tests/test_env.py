@@ -718,3 +718,34 @@ def test_the_thread_choice_holds_the_faster_setting_and_follows_a_load(monkeypat
         mode_from_environment()
     monkeypatch.setenv(ENV_VAR, "One")
     assert ThreadChoice().mode == "one"
+
+
+def test_the_action_table_of_the_docstring_is_the_action_map():
+    """Every row of ``FlexureStageEnv``'s Action Space table (name, scale, knee, range) is
+    ``params``' action map, the action's lengths it states are the registry's, and the
+    observation's length is ``13 + d``: the documentation is held to the code."""
+    import re
+
+    from stage_env.envs.flexure_stage import FlexureStageEnv
+    from stage_env.params import ACTION_NAMES, ACTION_SCALES, KI_SCALE, action_dim
+    from stage_env.registry import scheme_names
+
+    doc = FlexureStageEnv.__doc__
+    rows = re.findall(r"^\s*\| (\d+|d - 1)\s+\| (\w+)(?: \((x|y|x and y)\))?\s+\| [^|]+\| "
+                      r"(log1p|log)(?: \(s = ([\d.e-]+)\))?\s*\| ([\d.e-]+) \.\.\. ([\d.e-]+)",
+                      doc, flags=re.M)
+    assert len(rows) == len(ACTION_SCALES) + 1, rows
+    for num, name, axis, kind, knee, lo, hi in rows:
+        low = float(knee if kind == "log1p" else lo)
+        if num == "d - 1":  # ki, as a multiple of the feedback's
+            assert (name, axis, kind, low, float(hi)) == ("ki", "x and y", *KI_SCALE)
+            continue
+        j = int(num)
+        assert ACTION_NAMES[j] == (f"{name}_{axis}" if axis else name), (j, name, axis)
+        assert (kind, low, float(hi)) == ACTION_SCALES[j], (j, kind, low, hi)
+    section = doc.split("## Action Space")[1].split("##")[0]
+    stated = {s: int(d) for d, s in re.findall(r"(\d+)\s+\(``([\w+]+)``\)", section)}
+    assert stated == {s: action_dim(s) for s in scheme_names("pd")}
+    for s in scheme_names("pd"):
+        env = gym.make("stage_env/FlexureStage-v5", task="circle-200hz", scheme=s)
+        assert env.observation_space.shape == (13 + action_dim(s),)
