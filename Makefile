@@ -1,7 +1,7 @@
 # Two entry points (see README): `make paper` and `make test`. Both create .venv on first use.
 # `paper` installs the core (numpy, scipy, numba, gymnasium, matplotlib, tqdm) and the optimizer
 # tuners (cvxpy, casadi, optuna: its tuned-alike table); `test` adds the test and RL dependencies
-# (torch first, pinned to the CPU build).
+# (torch pinned to the CPU build), in one pip call.
 PYTHON ?= python3
 VENV   ?= .venv
 PY     := $(VENV)/bin/python
@@ -19,11 +19,14 @@ $(VENV)/.tune: $(VENV)/.core
 	$(PY) -m pip install -q -e ".[tune]"
 	touch $@
 
-$(VENV)/.installed: $(VENV)/.core
+# one resolver call for everything (the core's dependencies are the dev extra's too): 70 s
+# on a fresh clone against 92 s for the core, torch and the extra one after the other
+$(VENV)/.installed: pyproject.toml
+	test -x $(PY) || $(PYTHON) -m venv $(VENV)
+	$(PY) -m pip install -q --upgrade pip
 	# the CPU build of torch (a plain `torch` can pull a multi-GB CUDA build)
-	$(PY) -m pip install -q "torch==$(TORCH)"
-	$(PY) -m pip install -q -e ".[dev]"
-	touch $@
+	$(PY) -m pip install -q "torch==$(TORCH)" -e ".[dev]"
+	touch $(VENV)/.core $@
 
 paper: $(VENV)/.tune
 	$(VENV)/bin/stage-ilc paper --out paper-out
