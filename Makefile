@@ -19,7 +19,7 @@ $(VENV)/.tune: $(VENV)/.core
 	$(PY) -m pip install -q -e ".[tune]"
 	touch $@
 
-# one resolver call for everything (the core's dependencies are the dev extra's too): 70 s
+# one resolver call for everything (the core's dependencies are the dev extra's too): 85 s
 # on a fresh clone against 92 s for the core, torch and the extra one after the other
 $(VENV)/.installed: pyproject.toml
 	test -x $(PY) || $(PYTHON) -m venv $(VENV)
