@@ -271,6 +271,24 @@ def _trajectory(sec: dict, base: Path | None, fs_hz: float) -> Trajectory:
     return SampledPath.from_csv(p, f.get("period_s"), sec.get("resample", "time"), fs_hz)
 
 
+def _default_gains(spec: dict) -> dict[str, GainSet | NormOptimalWeights]:
+    """The ``[gains.<scheme>]`` tables of ``spec``: a gain set per PD-type scheme, the weights
+    of a reference law; ``ValueError`` (one line) for a scheme that learns nothing or none."""
+    gains_sec = spec.get("gains", {})
+    if not isinstance(gains_sec, dict):
+        raise ValueError("[gains] must be a table of per-scheme tables")
+    defaults: dict[str, GainSet | NormOptimalWeights] = {}
+    for scheme, g in gains_sec.items():
+        try:
+            law = get_scheme(scheme)
+        except ValueError:
+            law = None
+        if law is None or not law.learns:
+            raise ValueError(f"unknown scheme {scheme!r} in [gains]")
+        defaults[scheme] = law.params_type.from_dict(g)  # a gain set, or a reference law's weights
+    return defaults
+
+
 def task_from_dict(spec: dict, name: str = "custom", base: Path | None = None) -> Task:
     """Build and validate a task from a parsed TOML document."""
     unknown = sorted(set(spec) - _SECTIONS)
@@ -326,18 +344,7 @@ def task_from_dict(spec: dict, name: str = "custom", base: Path | None = None) -
                                  numbers=("measurement_std_um", "disturbance_std_v")))
     score = ScoreSpec.from_dict(_section(spec, "score", {"iteration", "horizon", "tracking_weight"}))
 
-    gains_sec = spec.get("gains", {})
-    if not isinstance(gains_sec, dict):
-        raise ValueError("[gains] must be a table of per-scheme tables")
-    defaults: dict[str, GainSet | NormOptimalWeights] = {}
-    for scheme, g in gains_sec.items():
-        try:
-            law = get_scheme(scheme)
-        except ValueError:
-            law = None
-        if law is None or not law.learns:
-            raise ValueError(f"unknown scheme {scheme!r} in [gains]")
-        defaults[scheme] = law.params_type.from_dict(g)  # a gain set, or a reference law's weights
+    defaults = _default_gains(spec)
 
     return Task(
         name=str(spec.get("name", name)),

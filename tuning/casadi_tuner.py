@@ -275,81 +275,16 @@ class CasadiTuner(Tuner):
         return ca.vertcat(*out)
 
     def _tune(self, sim: Simulator, scheme: str, budget: Budget, seed: int) -> tuple[GainSet, dict]:
-        import casadi as ca
-
         self._scheme = scheme
-        d = action_dim(scheme)
         model = sim.model
         defaults = default_params(model.task, scheme)
         order = defaults.q_order
         sur = Surrogate(model, scheme, order=order)
-        # starts: the given one, else the defaults and the convex solutions of the cvxpy tuner
-        # at its Q cutoffs (CC ratios 0.2, 1 and 5 for the cross-coupled schemes); IPOPT starts
-        # from the one the surrogate scores best, and the starts are scored by simulation in the
-        # surrogate's order
-        named = [("given", self.warm_start)] if self.warm_start is not None else [("defaults", defaults)]
-        if self.warm_start is None:
-            ratios = START_CC_RATIOS if get_scheme(scheme).cross_coupled else (0.0,)
-            named += convex_starts(sim, scheme, defaults, ratios)
-        starts = [g for _, g in named]
-        start_nm = [float(sur.objective(_as_dict(g)) * 1e3) for g in starts]
-        rank = np.argsort(start_nm, kind="stable")
-        starts = [starts[i] for i in rank]
-        start_nm = [start_nm[i] for i in rank]
-        names = [named[i][0] for i in rank]
+        starts, start_nm, names = self._ranked_starts(sim, scheme, defaults, sur)
         start = starts[0]
-        z = ca.MX.sym("z", d)
-        fb_ki, fb_kp = model.feedback.ki, model.feedback.kp
-
-        def gains_of(zz, lib):
-            g = [_gain_of(zz[j], j, lib) for j in range(d - 1)]
-            if fb_kp != 1.0:  # the PD gains are multiples of the feedback's kp (params)
-                g = [v * fb_kp if j in (0, 1, 2, 3, 5, 6) else v for j, v in enumerate(g)]
-            _, lo, hi = KI_SCALE
-            ki = fb_ki * lo * (lib.exp(0.5 * (zz[d - 1] + 1.0) * np.log1p(hi / lo)) - 1.0)
-            out = {"kp": [g[0], g[1]], "kd": [g[2], g[3]], "q_cutoff_hz": g[4],
-                   "kp_eps": 0.0, "kd_eps": 0.0, "alpha": 0.0, "delta_um": start.delta_um,
-                   "ki": [ki, ki]}
-            if d >= 8:
-                out["kp_eps"], out["kd_eps"] = g[5], g[6]
-            if d >= 10:
-                out["alpha"], out["delta_um"] = g[7], g[8]
-            return out
-
-        gz = gains_of(z, ca)
-        f = sur.objective(gz, ca) * 1e3  # nm: a well-scaled objective
-        law = get_scheme(scheme)
-        levels = [0.0, 1.0] if law.cross_coupled else [0.0]
-        if law.nonlinear:
-            levels.append(None)  # 1 + alpha, symbolic
-        cons = []
-        for s in levels:
-            if s is None:
-                s = 1.0 + gz["alpha"]
-            cons.append(self._constraints(model, gz, [s], ca))
-        gcon = ca.vertcat(*cons)
-        nlp = {"x": z, "f": f, "g": gcon}
-        # an iteration cap, not a time cap, ends IPOPT, so that the result does not depend on
-        # the machine or its load; surrogates of more than LARGE_SURROGATE samples per axis
-        # (square, long trials: seconds per evaluation) get fewer iterations
-        max_iter = self.max_iter if sur.n <= LARGE_SURROGATE else self.max_iter_large
-        solver = ca.nlpsol("s", "ipopt", nlp, {
-            "ipopt.print_level": 0, "print_time": False, "ipopt.max_iter": max_iter,
-            "ipopt.tol": 1e-6, "ipopt.sb": "yes",
-            # second derivatives through 30 iterations cost more than they bring: L-BFGS
-            "ipopt.hessian_approximation": "limited-memory",
-            "ipopt.max_cpu_time": self.max_cpu_s,
-        })
-        z0 = gains_to_search(start, scheme, model)
-        # the sampled condition a little inside the rule's margin, so that the rule's own check
-        # on its full grid (Objective.feasible) passes
-        ubx = np.ones(d)
-        _, q_lo, q_hi = ACTION_SCALES[4]  # the cutoff's coordinate: at most the surrogate's top
-        ubx[4] = min(1.0, 2.0 * np.log(sur.q_grid[-1] / q_lo) / np.log(q_hi / q_lo) - 1.0)
-        z0 = np.minimum(z0, ubx)
-        sol = solver(x0=z0, lbx=-np.ones(d), ubx=ubx, lbg=-np.inf,
-                     ubg=1.0 - MARGIN - CONSTRAINT_SLACK)
-        stats = solver.stats()
+        gains_of = _gains_map(action_dim(scheme), model.feedback.ki, model.feedback.kp,
+                              start.delta_um)
+        sol, stats, z0 = self._solve(model, scheme, sur, gains_of, start)
         zopt = np.clip(np.asarray(sol["x"]).ravel(), -1.0, 1.0)
 
         def gainset(zz):
@@ -390,6 +325,87 @@ class CasadiTuner(Tuner):
             f"start ({names[next(i for i, g in enumerate(starts) if g == gains)]})",
         )
         return gains, extra
+
+    def _ranked_starts(self, sim: Simulator, scheme: str, defaults: GainSet, sur: Surrogate
+                       ) -> tuple[list[GainSet], list[float], list[str]]:
+        """The starts, their surrogate scores [nm] and names, best first (stable): the given
+        one, else the defaults and the convex solutions of the cvxpy tuner at its Q cutoffs (CC
+        ratios 0.2, 1 and 5 for the cross-coupled schemes). IPOPT starts from the first; the
+        starts are scored by simulation in this order."""
+        named = [("given", self.warm_start)] if self.warm_start is not None else [("defaults", defaults)]
+        if self.warm_start is None:
+            ratios = START_CC_RATIOS if get_scheme(scheme).cross_coupled else (0.0,)
+            named += convex_starts(sim, scheme, defaults, ratios)
+        starts = [g for _, g in named]
+        start_nm = [float(sur.objective(_as_dict(g)) * 1e3) for g in starts]
+        rank = np.argsort(start_nm, kind="stable")
+        return ([starts[i] for i in rank], [start_nm[i] for i in rank],
+                [named[i][0] for i in rank])
+
+    def _solve(self, model: Model, scheme: str, sur: Surrogate, gains_of, start: GainSet):
+        """IPOPT on the surrogate from ``start``, within the sampled robust condition at the
+        scheme's contour levels: ``(solution, stats, z0)`` (``z0``: the start's search point)."""
+        import casadi as ca
+
+        d = action_dim(scheme)
+        z = ca.MX.sym("z", d)
+        gz = gains_of(z, ca)
+        f = sur.objective(gz, ca) * 1e3  # nm: a well-scaled objective
+        law = get_scheme(scheme)
+        levels = [0.0, 1.0] if law.cross_coupled else [0.0]
+        if law.nonlinear:
+            levels.append(None)  # 1 + alpha, symbolic
+        cons = []
+        for s in levels:
+            if s is None:
+                s = 1.0 + gz["alpha"]
+            cons.append(self._constraints(model, gz, [s], ca))
+        gcon = ca.vertcat(*cons)
+        nlp = {"x": z, "f": f, "g": gcon}
+        # an iteration cap, not a time cap, ends IPOPT, so that the result does not depend on
+        # the machine or its load; surrogates of more than LARGE_SURROGATE samples per axis
+        # (square, long trials: seconds per evaluation) get fewer iterations
+        max_iter = self.max_iter if sur.n <= LARGE_SURROGATE else self.max_iter_large
+        solver = ca.nlpsol("s", "ipopt", nlp, {
+            "ipopt.print_level": 0, "print_time": False, "ipopt.max_iter": max_iter,
+            "ipopt.tol": 1e-6, "ipopt.sb": "yes",
+            # second derivatives through 30 iterations cost more than they bring: L-BFGS
+            "ipopt.hessian_approximation": "limited-memory",
+            "ipopt.max_cpu_time": self.max_cpu_s,
+        })
+        z0 = gains_to_search(start, scheme, model)
+        # the sampled condition a little inside the rule's margin, so that the rule's own check
+        # on its full grid (Objective.feasible) passes
+        ubx = np.ones(d)
+        _, q_lo, q_hi = ACTION_SCALES[4]  # the cutoff's coordinate: at most the surrogate's top
+        ubx[4] = min(1.0, 2.0 * np.log(sur.q_grid[-1] / q_lo) / np.log(q_hi / q_lo) - 1.0)
+        z0 = np.minimum(z0, ubx)
+        sol = solver(x0=z0, lbx=-np.ones(d), ubx=ubx, lbg=-np.inf,
+                     ubg=1.0 - MARGIN - CONSTRAINT_SLACK)
+        return sol, solver.stats(), z0
+
+
+def _gains_map(d: int, fb_ki: float, fb_kp: float, delta_um: float):
+    """The map ``gains_of(z, lib)`` from a search point ``z`` (``d`` coordinates, numbers with
+    ``lib=numpy`` or casadi symbols with ``lib=casadi``) to the gains as a dict (the PD gains
+    multiples of the feedback's ``fb_kp``, ``ki`` of ``fb_ki``: ``params``' action map), with
+    ``delta_um`` where the scheme has no nonlinear gain."""
+    def gains_of(zz, lib):
+        g = [_gain_of(zz[j], j, lib) for j in range(d - 1)]
+        if fb_kp != 1.0:  # the PD gains are multiples of the feedback's kp (params)
+            g = [v * fb_kp if j in (0, 1, 2, 3, 5, 6) else v for j, v in enumerate(g)]
+        _, lo, hi = KI_SCALE
+        ki = fb_ki * lo * (lib.exp(0.5 * (zz[d - 1] + 1.0) * np.log1p(hi / lo)) - 1.0)
+        out = {"kp": [g[0], g[1]], "kd": [g[2], g[3]], "q_cutoff_hz": g[4],
+               "kp_eps": 0.0, "kd_eps": 0.0, "alpha": 0.0, "delta_um": delta_um,
+               "ki": [ki, ki]}
+        if d >= 8:
+            out["kp_eps"], out["kd_eps"] = g[5], g[6]
+        if d >= 10:
+            out["alpha"], out["delta_um"] = g[7], g[8]
+        return out
+
+    return gains_of
 
 
 def _as_dict(g: GainSet) -> dict:

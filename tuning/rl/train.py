@@ -16,6 +16,18 @@ Warm start: the policy's mean action starts at the task's default gains of the s
 last layer's bias is set to ``gains_to_action(defaults)``, its weights scaled down), so training
 begins at the gains the other tuners start from, and ``log_std_init`` sets how far it explores.
 
+Selection (as SB3's ``EvalCallback`` keeps its best model): at the first rollout boundary after
+every ``eval_every`` steps and at the start, the deterministic policy runs in the loop on the
+first ``SELECT_PLANTS`` training plants (the nominal model and perturbations of it: what the
+tuner knows; tuning seed ``10000 + seed``, ``score.horizon`` iterations, judged by
+``stage_env.score``); ``policy.pth`` and the record's ``obs_norm`` are those of the point of
+least mean ranked score among those that hold on all of them (``selected``: its steps and
+score), ``model.zip`` the training's last state (to resume). The record's ``learning_curve``
+lists every point (steps, simulated trials, wall time, ``nominal_score_um``: the mean over
+those plants) and, with ``curve_task`` (a benchmark may pass the task with its truth plant;
+nothing in the training reads it), ``score_um`` there and the defaults' ``defaults_score_um``
+on the same plant and noise. The evaluation runs are not counted as training trials.
+
 Outputs in ``out/`` (see ``tuning.rl.policy`` for the manifest): ``model.zip`` (SB3's format:
 contains pickles, needed to resume or to continue training), ``vecnormalize.pkl`` (pickle),
 ``policy.pth`` (the policy's weights, loadable without unpickling code) and ``policy.json``.
@@ -368,34 +380,14 @@ def train(
     over the iterations it is judged on, not only the first 30, so a schedule that dips at 30
     and climbs back after it earns less reward than one that stays down.
 
-    Selection (as SB3's ``EvalCallback`` keeps its best model): at the first rollout boundary
-    after every ``eval_every`` steps (default: a ``EVAL_POINTS``-th of the budget) and at the
-    start, the deterministic policy runs in the loop on the first ``SELECT_PLANTS`` training
-    plants (the nominal model and perturbations of it: what the tuner knows; tuning seed
-    ``10000 + seed``, ``score.horizon`` iterations, judged by ``stage_env.score``);
-    ``policy.pth`` and the record's ``obs_norm`` are those of the point of least mean ranked
-    score among those that hold on all of them (``selected``: its steps and score),
-    ``model.zip`` the training's last state (to resume). The record's ``learning_curve`` lists
-    every point (steps, simulated trials, wall time, ``nominal_score_um``: the mean over those
-    plants) and, with ``curve_task`` (a benchmark may pass the task with its
-    truth plant; nothing in the training reads it), ``score_um`` there and the defaults'
-    ``defaults_score_um`` on the same plant and noise. The evaluation runs are not counted as
-    training trials."""
+    ``eval_every`` (default: a ``EVAL_POINTS``-th of the budget) and ``curve_task``: the
+    selection's evaluation points and a learning curve on another plant (the module docstring,
+    Selection)."""
     import torch as th
 
-    clock = _WallClock()
     cfg: RLConfig = load_config(algo, "iteration", hyperparams)
-    total = cfg.n_timesteps if timesteps is None else timesteps
-    if isinstance(total, bool) or not isinstance(total, int) or total < 1:
-        raise ValueError(f"timesteps must be a whole number >= 1, got {total!r}")
-    if isinstance(seed, bool) or not isinstance(seed, int) or seed < 0:
-        raise ValueError(f"seed must be a whole number >= 0, got {seed!r}")
+    total, every = _checked_request(cfg, timesteps, seed, tensorboard, eval_every)
     n = cfg.n_envs if n_envs is None else int(n_envs)
-    if tensorboard:
-        try:
-            import tensorboard as _tb  # noqa: F401
-        except ImportError:
-            raise ValueError("--tensorboard needs the tensorboard package: pip install tensorboard") from None
     full = load_task(task)
     nominal = nominal_task(full)
     if iterations_per_run is None:
@@ -405,35 +397,21 @@ def train(
     th.set_num_threads(1)
     plants = training_plants(min(n_plants, n), seed)
     cls = _algo_class(algo)
-    resumed_from = None
     if resume:
         latest = read_latest(out / "checkpoints")
-        model, env, base, before_s = _restore(out, cls, latest)
+        model, _, base, before_s = _restore(out, cls, latest)
         if base.num_envs != n:
             raise ValueError(f"--resume: the checkpoint has {base.num_envs} environments, "
                              f"this training {n}")
-        clock = _WallClock(before_s)
-        resumed_from = int(latest["timesteps"])
+        clock, resumed_from = _WallClock(before_s), int(latest["timesteps"])
     else:
-        env, base = make_training_env(nominal, scheme, n, iterations_per_run, cfg.normalize, plants)
-        kwargs = dict(cfg.algo_kwargs)
-        model = cls(cfg.policy, env, seed=TUNING_SEED_BASE + seed, device="cpu", verbose=0,
-                    policy_kwargs=cfg.policy_kwargs,
-                    tensorboard_log=str(tensorboard) if tensorboard else None, **kwargs)
-        if warm_start:
-            a0 = params_to_action(default_params(full, scheme), scheme, full.feedback.ki,
-                                  full.feedback.kp)
-            _warm_start(model, algo, a0)
+        clock, resumed_from = _WallClock(), None
+        model, base = _new_model(cfg, cls, algo, full, nominal, scheme, n, iterations_per_run,
+                                 plants, seed, tensorboard, warm_start)
     left = total - int(model.num_timesteps)
     deadline = None if max_minutes is None else time.monotonic() + 60.0 * max_minutes
     if not tensorboard:
-        # SB3's default logger makes an empty /tmp/SB3-<date> folder at every learn(): log nowhere
-        from stable_baselines3.common.logger import Logger
-
-        model.set_logger(Logger(folder=None, output_formats=[]))
-    every = max(1, total // EVAL_POINTS) if eval_every is None else eval_every
-    if isinstance(every, bool) or not isinstance(every, int) or every < 1:
-        raise ValueError(f"eval_every must be a whole number >= 1, got {eval_every!r}")
+        _log_nowhere(model)
     judged_on = None if curve_task is None else load_task(curve_task)
     evaluator = _Evaluator(nominal, plants[:SELECT_PLANTS], judged_on, scheme, seed, base, clock)
     if left > 0:
@@ -447,7 +425,62 @@ def train(
             save_checkpoint(model, out, base, clock.elapsed_s())
     best = base.best
     save_final(model, out, None if best is None else best["policy_state"])
-    return {
+    return _record(cfg, algo, model, base, clock, total, resumed_from, n, iterations_per_run,
+                   plants, seed, scheme, judged_on)
+
+
+def _new_model(cfg: RLConfig, cls, algo: str, full: Task, nominal: Task, scheme: str, n: int,
+               iterations_per_run: int, plants, seed: int, tensorboard, warm_start: bool):
+    """A new agent on ``n`` training environments of ``nominal`` over ``plants`` (seed
+    ``TUNING_SEED_BASE + seed``), its last layer warm-started at the defaults' action of
+    ``full`` (``warm_start``): ``(model, base)``, ``base`` the training's vector env."""
+    env, base = make_training_env(nominal, scheme, n, iterations_per_run, cfg.normalize, plants)
+    model = cls(cfg.policy, env, seed=TUNING_SEED_BASE + seed, device="cpu", verbose=0,
+                policy_kwargs=cfg.policy_kwargs,
+                tensorboard_log=str(tensorboard) if tensorboard else None, **cfg.algo_kwargs)
+    if warm_start:
+        a0 = params_to_action(default_params(full, scheme), scheme, full.feedback.ki,
+                              full.feedback.kp)
+        _warm_start(model, algo, a0)
+    return model, base
+
+
+def _log_nowhere(model) -> None:
+    """SB3's default logger makes an empty /tmp/SB3-<date> folder at every learn(): a logger
+    that writes nowhere instead."""
+    from stable_baselines3.common.logger import Logger
+
+    model.set_logger(Logger(folder=None, output_formats=[]))
+
+
+def _checked_request(cfg: RLConfig, timesteps, seed, tensorboard, eval_every) -> tuple[int, int]:
+    """The training's steps (``timesteps``, default the configuration's) and the steps between
+    its evaluation points (``eval_every``, default a ``EVAL_POINTS``-th of them); ``ValueError``
+    for a bad number of steps, seed or interval, or ``tensorboard`` without its package."""
+    total = cfg.n_timesteps if timesteps is None else timesteps
+    if isinstance(total, bool) or not isinstance(total, int) or total < 1:
+        raise ValueError(f"timesteps must be a whole number >= 1, got {total!r}")
+    if isinstance(seed, bool) or not isinstance(seed, int) or seed < 0:
+        raise ValueError(f"seed must be a whole number >= 0, got {seed!r}")
+    if tensorboard:
+        try:
+            import tensorboard as _tb  # noqa: F401
+        except ImportError:
+            raise ValueError("--tensorboard needs the tensorboard package: pip install tensorboard") from None
+    every = max(1, total // EVAL_POINTS) if eval_every is None else eval_every
+    if isinstance(every, bool) or not isinstance(every, int) or every < 1:
+        raise ValueError(f"eval_every must be a whole number >= 1, got {eval_every!r}")
+    return total, every
+
+
+def _record(cfg: RLConfig, algo: str, model, base, clock: _WallClock, total: int,
+            resumed_from: int | None, n: int, iterations_per_run: int, plants, seed: int,
+            scheme: str, judged_on: Task | None) -> dict:
+    """``train``'s record of the training (its configuration, steps, time, trials, the shield's
+    counts, the learning curve, the selected point, the defaults' score on ``judged_on`` and
+    the observation normalisation of the selected point)."""
+    best = base.best
+    record = {
         "algo": algo,
         "env_id": cfg.env_id,
         "hyperparams": cfg.source,
@@ -474,8 +507,11 @@ def train(
         "learning_curve": list(base.curve),
         "selected": None if best is None else {"timesteps": best["timesteps"],
                                                "nominal_score_um": best["nominal_score_um"]},
-    } | ({"defaults_score_um": _defaults_score(judged_on, scheme, seed)} if judged_on else {}) \
-      | {"obs_norm": _obs_norm(model) if best is None else best["obs_norm"]}
+    }
+    if judged_on:
+        record["defaults_score_um"] = _defaults_score(judged_on, scheme, seed)
+    record["obs_norm"] = _obs_norm(model) if best is None else best["obs_norm"]
+    return record
 
 
 def _policy_of(model, scheme: str, iterations: int, obs_dim: int):
