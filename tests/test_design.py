@@ -225,7 +225,7 @@ def test_w_covers_the_relative_error_of_p_on_the_box_it_is_documented_to():
     continuous axes, the backward-Euler PI by hand) for the named tasks' stage: at most 1 at every
     frequency at the corners of the gain and pole errors W covers (gain -9 ... +12 %, poles +-6 %
     per axis) and at 40 plants drawn inside them. Beyond (gain +20 %, poles x1.1) the error near
-    the loop's crossover exceeds W by 1.5-1.8x, as docs/details.md says (The model.s assumptions in full)."""
+    the loop's crossover exceeds W by 1.5-1.8x, as docs/details.md says (the model's assumptions in full)."""
     import itertools
 
     from scipy import signal
