@@ -84,12 +84,36 @@ def pos_int(text: str) -> int:
     return v
 
 
+#: the ``--scheme`` value that takes the scheme the design recommends for the task
+AUTO = "auto"
+
+
 def scheme_arg(text: str) -> str:
-    """A registered scheme's name (``registry``), or argparse's one-line refusal."""
+    """A registered scheme's name (``registry``) or ``auto`` (``resolve_scheme``), or
+    argparse's one-line refusal."""
+    if text == AUTO:
+        return text
     try:
         return get_scheme(text).name
     except ValueError as exc:
-        raise argparse.ArgumentTypeError(str(exc)) from None
+        raise argparse.ArgumentTypeError(f"{exc}, or {AUTO}") from None
+
+
+def resolve_scheme(args, task) -> str:
+    """``args.scheme``, or for ``auto`` the scheme the design recommends for ``task``
+    (``design.recommended_scheme``: the paper's law unless the norm-optimal law ranks far
+    below it on the nominal model), with a note on stderr saying why; ``auto`` with
+    ``--gains`` is refused (a gain file is one law's)."""
+    if args.scheme != AUTO:
+        return args.scheme
+    if getattr(args, "gains", None):
+        raise ValueError("--scheme auto picks the law of the task's defaults; with --gains give "
+                         "the scheme the gains are for")
+    from .design import recommended_scheme
+
+    rec = recommended_scheme(task)
+    print(f"stage-ilc: note: --scheme auto: {rec.scheme} ({rec.reason})", file=sys.stderr)
+    return rec.scheme
 
 
 def core_parser() -> tuple[argparse.ArgumentParser, argparse._SubParsersAction]:
@@ -101,7 +125,8 @@ def core_parser() -> tuple[argparse.ArgumentParser, argparse._SubParsersAction]:
 
     ev = sub.add_parser("evaluate", help="run learning iterations and report contour errors")
     ev.add_argument("task", help="registered task name or path to a TOML task spec")
-    ev.add_argument("--scheme", type=scheme_arg, default="ilc+nlccilc", help="default: ilc+nlccilc")
+    ev.add_argument("--scheme", type=scheme_arg, default="ilc+nlccilc",
+                    help="default: ilc+nlccilc; auto: the law the design recommends for the task")
     ev.add_argument("--gains", help="gain set JSON (default: the task's defaults for the scheme)")
     ev.add_argument("--iterations", type=nonneg_int, default=30, help="default: 30")
     ev.add_argument("--seeds", type=seeds_arg, default=[0, 1, 2], help="default: 0,1,2")
@@ -109,7 +134,8 @@ def core_parser() -> tuple[argparse.ArgumentParser, argparse._SubParsersAction]:
 
     an = sub.add_parser("analyze", help="convergence numbers of the lifted system")
     an.add_argument("task")
-    an.add_argument("--scheme", type=scheme_arg, default="ilc+nlccilc", help="default: ilc+nlccilc")
+    an.add_argument("--scheme", type=scheme_arg, default="ilc+nlccilc",
+                    help="default: ilc+nlccilc; auto: the law the design recommends for the task")
     an.add_argument("--gains")
     an.add_argument("--route", choices=("auto", "dense", "matrix-free"), default="auto",
                     help="auto: dense up to 1000 samples per axis, matrix-free above")
@@ -131,7 +157,8 @@ def core_parser() -> tuple[argparse.ArgumentParser, argparse._SubParsersAction]:
     le = sub.add_parser("learn", help="the ILC update for a real stage: one measured trial in, "
                                       "the next trial's feedforward out")
     le.add_argument("task")
-    le.add_argument("--scheme", type=scheme_arg, default="ilc+nlccilc", help="default: ilc+nlccilc")
+    le.add_argument("--scheme", type=scheme_arg, default="ilc+nlccilc",
+                    help="default: ilc+nlccilc; auto: the law the design recommends for the task")
     le.add_argument("--gains", default=None, help="gain-set JSON (default: the task's gains)")
     le.add_argument("--state", required=True, help="the learning state's folder")
     what = le.add_mutually_exclusive_group(required=True)
@@ -169,6 +196,7 @@ def cmd_evaluate(args) -> int:
     from .simulate import Simulator
 
     task = load_noted(args.task)
+    args.scheme = resolve_scheme(args, task)
     gains = _gains(args, task, args.scheme)
     sim = Simulator(task)
     h = learning_run(task, args.scheme, gains, args.iterations, args.seeds, sim=sim,
@@ -260,6 +288,7 @@ def cmd_analyze(args) -> int:
     from .lifted import analyze
 
     task = load_noted(args.task)
+    args.scheme = resolve_scheme(args, task)
     gains = _gains(args, task, args.scheme)
     if get_scheme(args.scheme).norm_optimal:
         return _analyze_norm_optimal(args, task, gains)
@@ -315,6 +344,7 @@ def cmd_learn(args) -> int:
     from .learn import LearningState
 
     task = load_noted(args.task)
+    args.scheme = resolve_scheme(args, task)
     st = LearningState(args.state, task, args.scheme, _gains(args, task, args.scheme))
     doc = st.init() if args.init else st.apply(args.trial)
     last = doc["history"][-1] if doc["history"] else None

@@ -831,3 +831,54 @@ def design_weights(model: Model, scheme: str, iteration: int = 30) -> NormOptima
                          "convergence condition; give [gains.noilc] weights in the task file")
     ranked.sort(key=lambda r: r[0])  # stable: the first of equal predictions
     return ranked[_choose(nominal, scheme, ranked)][1]
+
+
+#: the recommendation's candidates: the paper's law with its designed defaults, and the
+#: cross-coupled norm-optimal law with its designed weights
+RECOMMEND_CANDIDATES = ("ilc+nlccilc", "ccnoilc")
+#: the paper's law is kept unless the reference law's ranked score on the nominal model is below
+#: this multiple of its own: the nominal model flatters a law that learns further (on
+#: ``circle-200hz`` with 0.5 nm gauges the norm-optimal law ranks 0.26x the PD law on the
+#: nominal model and 0.58x on the truth plant; with the named task's 5 nm, 1.37x and 1.12x)
+RECOMMEND_RATIO = 0.5
+
+
+@dataclass(frozen=True)
+class Recommendation:
+    """The scheme the design recommends for a task (``recommended_scheme``), the ranked score
+    [um] of each candidate's default parameters on the nominal model (seed 0, the task's score
+    horizon; ``inf`` where it does not hold), and why, in one line."""
+
+    scheme: str
+    scores_um: dict[str, float]
+    reason: str
+
+
+#: the recommendations of this process, by nominal task
+RECOMMENDED: dict[str, Recommendation] = {}
+
+
+def recommended_scheme(task: Task) -> Recommendation:
+    """The scheme whose designed defaults rank lowest on ``task``'s nominal model among
+    ``RECOMMEND_CANDIDATES``, the paper's law unless the norm-optimal one ranks below
+    ``RECOMMEND_RATIO`` of it (a user should not have to guess where the PD rule falls short:
+    on a stage of quiet gauges the norm-optimal law learns far below the PD law's plateau). The
+    judge is what the design rule sees (the nominal model); the truth plant is not read."""
+    nominal = task.with_nominal_truth()
+    key = json.dumps({k: v for k, v in nominal.spec.items() if k != "description"},
+                     sort_keys=True, default=repr)
+    if key not in RECOMMENDED:
+        scores = {}
+        for scheme in RECOMMEND_CANDIDATES:
+            res = LearningRun(Simulator(nominal), scheme, [0]).history(
+                default_params(task, scheme), task.score.horizon).judge()
+            scores[scheme] = float(res["score_um"]) if res["holds"] else float("inf")
+        pd_law, reference = RECOMMEND_CANDIDATES
+        ratio = scores[reference] / scores[pd_law] if scores[pd_law] > 0 else float("inf")
+        scheme = reference if ratio < RECOMMEND_RATIO else pd_law
+        verdict = (f"below {RECOMMEND_RATIO:g}x: {reference}" if scheme == reference else
+                   f"not below {RECOMMEND_RATIO:g}x: the paper's law, {pd_law}")
+        reason = (f"on the nominal model {reference} ranks {ratio:.2f}x {pd_law} "
+                  f"({scores[reference] * 1e3:.3g} against {scores[pd_law] * 1e3:.3g} nm), {verdict}")
+        RECOMMENDED[key] = Recommendation(scheme, scores, reason)
+    return RECOMMENDED[key]

@@ -323,3 +323,22 @@ def test_a_damaged_leaderboard_record_is_computed_again(tmp_path, capsys):
         again = run_leaderboard(out_dir=tmp_path / "lb", workers=1, **kw)
         assert "not a record" in capsys.readouterr().err
         assert again["rows"] == doc["rows"] and json.loads(cell.read_text())["method"] == "ilc"
+
+
+def test_scheme_auto_takes_the_recommended_law_and_says_why(capsys, tmp_path):
+    """``--scheme auto``: the scheme ``design.recommended_scheme`` names, in the output and in a
+    note on stderr; with ``--gains`` refused in one line (a gain file is one law's)."""
+    from stage_env.design import recommended_scheme
+    from stage_env.tasks import load_task
+
+    assert main(["evaluate", "circle-200hz", "--scheme", "auto", "--iterations", "1", "--seeds",
+                 "0", "--json"]) == 0
+    out = capsys.readouterr()
+    rec = recommended_scheme(load_task("circle-200hz"))
+    assert json.loads(out.out)["scheme"] == rec.scheme
+    assert out.err.strip() == f"stage-ilc: note: --scheme auto: {rec.scheme} ({rec.reason})"
+    gains = tmp_path / "g.json"
+    default_params(load_task("circle-200hz"), "ilc").to_json(gains)
+    assert "--gains" in refused(capsys, ["evaluate", "circle-200hz", "--scheme", "auto",
+                                         "--gains", str(gains)])
+    assert "or auto" in refused(capsys, ["evaluate", "circle-200hz", "--scheme", "pid"])

@@ -288,3 +288,28 @@ def test_a_path_faster_than_learning_follows_gets_defaults_that_learn_nothing(ca
     assert cli.main(["evaluate", str(path), "--scheme", "ilc", "--iterations", "2", "--json"]) == 0
     err = capsys.readouterr().err.strip().splitlines()
     assert len(err) == 1 and "default ilc gains learn nothing" in err[0]
+
+
+def test_the_recommended_scheme_follows_the_stage():
+    """``recommended_scheme``: on the named 200 Hz circle (5 nm gauges) the paper's law ranks
+    below the norm-optimal one on the nominal model and is kept; with 0.5 nm gauges and no
+    tables (the designed defaults) the norm-optimal law learns far below the PD law's plateau
+    (under ``RECOMMEND_RATIO`` of it) and is recommended. Each verdict is the rule applied to
+    the scores it reports, and those are the candidates' judged runs."""
+    from stage_env.design import RECOMMEND_CANDIDATES, RECOMMEND_RATIO, recommended_scheme
+
+    named = load_task("circle-200hz")
+    spec = {k: v for k, v in named.spec.items() if k != "gains"}
+    spec["noise"] = dict(spec.get("noise", {}), measurement_std_um=0.0005)
+    quiet = task_from_dict(spec, name="quiet-circle")
+    pd_law, reference = RECOMMEND_CANDIDATES
+    for task, want in ((named, pd_law), (quiet, reference)):
+        rec = recommended_scheme(task)
+        assert rec.scheme == want, rec
+        ratio = rec.scores_um[reference] / rec.scores_um[pd_law]
+        assert (ratio < RECOMMEND_RATIO) == (want == reference) and f"{ratio:.2f}x" in rec.reason
+        nominal = task.with_nominal_truth()
+        for scheme, score in rec.scores_um.items():
+            res = learning_run(nominal, scheme, default_params(task, scheme),
+                               iterations=task.score.horizon, seeds=[0]).judge()
+            assert res["holds"] and res["score_um"] == score, scheme

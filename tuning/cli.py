@@ -8,7 +8,7 @@ import json
 import sys
 from collections.abc import Callable
 
-from stage_env.cli import cmd_evaluate, load_noted, nonneg_int, pos_int, scheme_arg
+from stage_env.cli import cmd_evaluate, load_noted, nonneg_int, pos_int, resolve_scheme, scheme_arg
 
 
 def _timesteps(text: str) -> int:
@@ -36,7 +36,8 @@ def register(sub: argparse._SubParsersAction,
     tu.add_argument("task")
     tu.add_argument("--method", required=True,
                     help="default, random, cvxpy, casadi, optuna or rl (see `tuning.METHODS`)")
-    tu.add_argument("--scheme", type=scheme_arg, default="ilc+nlccilc", help="default: ilc+nlccilc")
+    tu.add_argument("--scheme", type=scheme_arg, default="ilc+nlccilc",
+                    help="default: ilc+nlccilc; auto: the law the design recommends for the task")
     tu.add_argument("--budget", type=pos_int, default=None,
                     help="simulated trials the tuner may use (default: the method's; for rl: "
                          "training steps, as --timesteps)")
@@ -138,6 +139,7 @@ def cmd_tune(args) -> int:
         tuner = get_tuner(args.method)
         budget = args.budget
     task = load_noted(args.task)
+    args.scheme = resolve_scheme(args, task)
     gains = tuner.tune(task, args.scheme, budget=budget, seed=args.seed,
                        certificate=args.certificate, margin=args.margin)
     if args.method != "rl":
