@@ -116,10 +116,11 @@ class Trajectory:
         return self.positions(np.array([0]))[:, 0]
 
     def reference(self, periods: int) -> np.ndarray:
-        """Reference ``(2, periods * period_samples + 1)`` in um."""
+        """Reference ``(2, periods * period_samples + 1)`` in um, C-contiguous (every path's
+        reference has the same layout: the compiled kernels that read it are built once)."""
         if int(periods) != periods or periods < 1:
             raise ValueError(f"periods must be a whole number >= 1, got {periods!r}")
-        return self.positions(np.arange(int(periods) * self.period_samples + 1))
+        return np.ascontiguousarray(self.positions(np.arange(int(periods) * self.period_samples + 1)))
 
     def reference_normal(self, periods: int) -> np.ndarray:
         """Unit left normal of the reference at each sample ``(2, N + 1)`` (Koren's K_x, K_y).

@@ -1,18 +1,24 @@
 """Compile (and cache) the Numba kernels the suite runs, before pytest-xdist starts its workers.
 
 Run by ``conftest.pytest_configure`` in the controlling process, as two processes side by side
-(``python tests/compile_kernels.py circle`` and ``... polyline``): each compiles a share of the
-kernels that the other does not need (the fused step's build for a circle, serial and over
-threads, the norm-optimal laws, the lifted analysis and the robust condition; the fused step's
-build for a polyline), so on two cores a cold cache is filled in about the time of the larger
-share, and every worker then loads the kernels from Numba's cache instead of compiling them
-again beside the other worker. With a warm cache each share takes a few seconds.
+(``python tests/compile_kernels.py serial`` and ``... threads``), so on two cores a cold cache
+is filled in about half the time one process takes, and every worker then loads the kernels
+from Numba's cache instead of compiling them again beside the other worker. With a warm cache
+each share takes a few seconds.
 
-What a share runs is what the tests run, in small: every path kind (a circle, a polyline: the
-square and a Lissajous figure), both plant sizes (2 states: the nominal truth; 4: the paper's
-truth with its mode), batches below and above the thread threshold, the compiled and the plain
-reference path, a disturbance with a voltage limit, every scheme. A kernel it misses is
-compiled by the first test that needs it, as without this step.
+The fused step is most of the work: one build serves every path kind and plant size (they are
+branches inside it), the serial loop and the loop over threads share the build of a group.
+The ``serial`` share compiles it (learning runs of one seed, environments of one copy) and then
+runs every path kind and both norm-optimal laws through it; the ``threads`` share compiles
+what the fused step does not use (the plain batch path, the loose kernels, the lifted analysis,
+the robust condition, the environments' batch), and last the loop over threads, whose group
+it then loads from the cache the ``serial`` share has filled by then (or builds it alongside).
+
+What the shares run is what the tests run, in small: every path kind (a circle, the square, a
+Lissajous figure), both plant sizes (2 states: the nominal truth; 4: the paper's truth with its
+mode), batches below and above the thread threshold, the compiled and the plain reference
+path, a disturbance with a voltage limit, every scheme. A kernel they miss is compiled by the
+first test that needs it, as without this step.
 """
 
 from __future__ import annotations
@@ -22,31 +28,29 @@ import sys
 import numpy as np
 
 PD = ("pi", "ilc", "ilc+ccilc", "ilc+nlccilc")
+ONE, MANY = [0], list(range(8))  # seeds: one run (the serial step), eight (over threads)
 
 
-def _runs(task, schemes) -> None:
+def _runs(task, schemes, seeds, fast=True) -> None:
     from stage_env.runs import learning_run
     from stage_env.simulate import Simulator
 
-    for fast in (True, False):
-        sim = Simulator(task, fast=fast)
-        for scheme in schemes:
-            for seeds in ([0], list(range(8))):
-                learning_run(task, scheme, iterations=2, seeds=seeds, sim=sim)
+    sim = Simulator(task, fast=fast)
+    for scheme in schemes:
+        learning_run(task, scheme, iterations=2, seeds=seeds, sim=sim)
 
 
-def _envs(task) -> None:
+def _envs(task, n) -> None:
     import gymnasium as gym
 
     import stage_env  # noqa: F401 (registers the environments)
 
-    for n in (1, 8):
-        venv = gym.make_vec("stage_env/FlexureStage-v5", num_envs=n, task=task,
-                            vectorization_mode="vector_entry_point")
-        venv.reset(seed=0)
-        for _ in range(2):
-            venv.step(np.zeros((n, *venv.single_action_space.shape), dtype=np.float32))
-        venv.close()
+    venv = gym.make_vec("stage_env/FlexureStage-v5", num_envs=n, task=task,
+                        vectorization_mode="vector_entry_point")
+    venv.reset(seed=0)
+    for _ in range(2):
+        venv.step(np.zeros((n, *venv.single_action_space.shape), dtype=np.float32))
+    venv.close()
 
 
 def _loose_kernels(task, g) -> None:
@@ -70,57 +74,66 @@ def _loose_kernels(task, g) -> None:
         q_filter(800.0, order, sim.fs_hz).apply(np.ones((2, n)))
 
 
-def circle() -> None:
-    """The fused step on a circle (learning runs, the environments: serial and over threads;
-    2- and 4-state plants; a disturbance and a voltage limit), the plain reference path, the
-    norm-optimal laws, the lifted analysis and the robust condition."""
+def _tasks():
+    from stage_env.tasks import load_task
+
+    task = load_task("circle-200hz")
+    return {
+        "circle": task,
+        "nominal": task.with_overrides(truth={"preset": "nominal"}),
+        "disturbed": task.with_overrides(noise={"disturbance_std_v": 0.02},
+                                         truth={"voltage_limit_v": 60.0}),
+        "square": load_task("square"),
+        "lissajous": task.with_overrides(trajectory={"kind": "lissajous", "freq_x_hz": 200.0,
+                                                     "freq_y_hz": 100.0, "periods": 2}),
+    }
+
+
+def serial() -> None:
+    """The fused step on the calling thread, through every path kind, plant size and scheme."""
+    tasks = _tasks()
+    _runs(tasks["circle"], PD, ONE)
+    for name in ("nominal", "disturbed", "square"):
+        _runs(tasks[name], PD, ONE)
+        _envs(tasks[name], 1)
+    _envs(tasks["circle"], 1)
+    _runs(tasks["lissajous"], ("ilc", "ilc+nlccilc"), ONE)
+    for name in ("circle", "square"):
+        _runs(tasks[name], ("noilc", "ccnoilc"), ONE)
+        _runs(tasks[name], ("noilc", "ccnoilc"), MANY)
+
+
+def threads() -> None:
+    """What the fused step does not use, then the fused step over threads."""
     from stage_env.design import RobustCondition, default_params
     from stage_env.envs.batch import EnvBatch
     from stage_env.lifted import analyze
     from stage_env.params import gain_row
     from stage_env.simulate import Simulator
-    from stage_env.tasks import load_task
 
-    task = load_task("circle-200hz")
-    nominal = task.with_overrides(truth={"preset": "nominal"})
-    disturbed = task.with_overrides(noise={"disturbance_std_v": 0.02}, truth={"voltage_limit_v": 60.0})
-    for t in (task, nominal, disturbed):
-        _runs(t, PD)
-        _envs(t)
-    _runs(task, ("noilc", "ccnoilc"))
-    for scheme in ("ilc", "ilc+nlccilc"):
-        for fast in (True, False):
-            e = EnvBatch(task, scheme, 2, 30, fast=fast)
-            e.start(np.arange(2), np.arange(2))
-            e.step(np.arange(2), np.zeros((2, e.d)))
-        analyze(task, scheme)
-    g = default_params(nominal, "ilc+nlccilc")
-    cond = RobustCondition(Simulator(nominal).model)
+    tasks = _tasks()
+    for name in ("circle", "nominal", "disturbed", "square", "lissajous"):
+        _runs(tasks[name], ("ilc", "ilc+nlccilc") if name == "lissajous" else PD, ONE, fast=False)
+    task = tasks["circle"]
+    g = default_params(tasks["nominal"], "ilc+nlccilc")
+    for t in (task, tasks["square"], tasks["lissajous"]):
+        _loose_kernels(t, g)
+    cond = RobustCondition(Simulator(tasks["nominal"]).model)
     cond.peaks(np.array([gain_row(g)]), "ilc+nlccilc", g.q_order)
     for scheme in ("ilc", "ilc+nlccilc"):
         cond.peaks_until(np.array([gain_row(g)]), scheme, g.q_order, 1.0)
-    _loose_kernels(task, g)
+        analyze(task, scheme)
+        for fast in (False, True):
+            e = EnvBatch(task, scheme, 2, 30, fast=fast)
+            e.start(np.arange(2), np.arange(2))
+            e.step(np.arange(2), np.zeros((2, e.d)))
+    for name in ("circle", "nominal", "disturbed", "square"):
+        _runs(tasks[name], PD, MANY)
+        _envs(tasks[name], 8)
+    _runs(tasks["lissajous"], ("ilc", "ilc+nlccilc"), MANY)
 
 
-def polyline() -> None:
-    """The fused step on polylines (the square's and a Lissajous figure's), serial and over
-    threads."""
-    from stage_env.tasks import load_task
-
-    square = load_task("square")
-    lissajous = load_task("circle-200hz").with_overrides(
-        trajectory={"kind": "lissajous", "freq_x_hz": 200.0, "freq_y_hz": 100.0, "periods": 2})
-    _runs(square, PD)
-    _envs(square)
-    _runs(lissajous, ("ilc", "ilc+nlccilc"))
-    _runs(square, ("noilc", "ccnoilc"))
-    from stage_env.design import default_params
-
-    for t in (square, lissajous):
-        _loose_kernels(t, default_params(square, "ilc+nlccilc"))
-
-
-SHARES = {"circle": circle, "polyline": polyline}
+SHARES = {"serial": serial, "threads": threads}
 
 
 if __name__ == "__main__":

@@ -22,7 +22,7 @@ def pytest_configure(config):
     if config.getoption("numprocesses", None) in (None, 0):
         return
     script = str(Path(__file__).with_name("compile_kernels.py"))
-    procs = [subprocess.Popen([sys.executable, script, share], cwd=ROOT) for share in ("circle", "polyline")]
+    procs = [subprocess.Popen([sys.executable, script, share], cwd=ROOT) for share in ("serial", "threads")]
     failed = [p.args[-1] for p in procs if p.wait() != 0]
     if failed:  # the tests will say what is wrong; compiling beforehand only saves time
         print(f"tests/compile_kernels.py: the {', '.join(failed)} share failed", file=sys.stderr)

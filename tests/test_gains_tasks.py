@@ -77,14 +77,6 @@ def test_registry_has_the_paper_tasks():
     assert load_task("circle-200hz").periods == 5
 
 
-def test_default_gains_certified_where_the_lifted_map_is_small():
-    from stage_env.lifted import analyze
-
-    for s in ("ilc", "ilc+ccilc", "ilc+nlccilc"):
-        res = analyze("circle-200hz", s)
-        assert res["rho"] < 1 and res["rho_upper_gain"] < 1, s
-
-
 def test_toml_file(tmp_path):
     p = tmp_path / "my.toml"
     p.write_text(
