@@ -1,5 +1,5 @@
-"""``stage-ilc leaderboard`` and ``stage-ilc paper``: the benchmarks' commands, added to the
-core command line through the entry-point group ``stage_env.cli.COMMAND_GROUP``."""
+"""``stage-ilc leaderboard``, ``stage-ilc paper`` and ``stage-ilc reachable``: the benchmarks'
+commands, added to the core command line through the entry-point group ``stage_env.cli.COMMAND_GROUP``."""
 
 from __future__ import annotations
 
@@ -21,7 +21,7 @@ def _budgets(text: str) -> dict[str, int]:
 
 def register(sub: argparse._SubParsersAction,
              handlers: dict[str, Callable[[argparse.Namespace], int]]) -> None:
-    """Add ``leaderboard`` and ``paper`` to ``sub``."""
+    """Add ``leaderboard``, ``paper`` and ``reachable`` to ``sub``."""
     lb = sub.add_parser("leaderboard", help="rank tuners: tasks x methods x seeds, resumable")
     lb.add_argument("--tasks", default=None,
                     help="comma-separated (default: circle-200hz,square)")
@@ -55,8 +55,19 @@ def register(sub: argparse._SubParsersAction,
                     help="tune the tuned-alike sets afresh (default: reuse those of OUT/tuned or "
                          "docs/paper/tuned made for the same task, scheme, tuner, budget, seed "
                          "and code)")
+    from .reachable import add_arguments
+
+    add_arguments(sub.add_parser(
+        "reachable", help="the best the project reaches on a task: the reference of its defaults"))
     handlers["leaderboard"] = cmd_leaderboard
     handlers["paper"] = cmd_paper
+    handlers["reachable"] = cmd_reachable
+
+
+def cmd_reachable(args) -> int:
+    from .reachable import cmd_reachable
+
+    return cmd_reachable(args)
 
 
 def cmd_leaderboard(args) -> int:

@@ -308,12 +308,13 @@ def check_task(spec: dict, rows: list | None, tune: bool = False, schemes=LEARNI
     """Run the commands on one drawn task; returns its record: ``id``, ``summary``,
     ``refused`` (the one-line reason, or None), ``failures`` (what went wrong, each a line),
     ``holds``, ``beats_pi`` and ``learns`` (False: the defaults learn nothing,
-    ``design.no_learning``) per scheme, the worst score ratio to the PI trial and the ranked
-    score's (``score_um``, the worst trial from 30 to 200) ratio to it, ``seconds``."""
+    ``design.no_learning``) per scheme, the worst score ratio to the PI trial, the ranked
+    score's (``score_um``, the worst trial from 30 to 200) ratio to it and to the noise floor
+    (``simulate.noise_floor``; None on a noise-free task), ``seconds``."""
     t0 = time.perf_counter()
     rec = {"id": spec_id(spec, rows), "summary": summary(spec, rows), "refused": None,
            "failures": [], "holds": {}, "beats_pi": {}, "worst_to_pi": {}, "score_to_pi": {},
-           "learns": {},
+           "score_to_floor": {}, "learns": {},
            "notes": []}
     with tempfile.TemporaryDirectory() as d, console_capture() as console:
         try:
@@ -341,7 +342,7 @@ def _check(spec, rows, folder: Path, rec: dict, tune: bool, schemes, iterations:
     from stage_env.model import Model
     from stage_env.runs import learning_run
     from stage_env.score import ScoreSpec
-    from stage_env.simulate import LearningRun, Simulator
+    from stage_env.simulate import LearningRun, Simulator, noise_floor
     from stage_env.tasks import task_from_dict
 
     if rows is not None:
@@ -364,6 +365,7 @@ def _check(spec, rows, folder: Path, rec: dict, tune: bool, schemes, iterations:
     rec["pi_tracking_ratio"] = float(np.mean(pi_tracking / np.maximum(path_rms, 1e-12)))
     rec["periods"] = int(spec["trajectory"]["periods"])
     _finite("evaluate pi", pi["score_history_um"], failures)
+    floor = noise_floor(Simulator(task))
     for scheme in schemes:
         try:
             g = default_params(task, scheme)
@@ -378,6 +380,7 @@ def _check(spec, rows, folder: Path, rec: dict, tune: bool, schemes, iterations:
         rec["beats_pi"][scheme] = bool(np.all(hist[1:] < pi_score))
         rec["worst_to_pi"][scheme] = float(hist[1:].max() / pi_score) if pi_score > 0 else None
         rec["score_to_pi"][scheme] = float(res["score_um"] / pi_score) if pi_score > 0 else None
+        rec["score_to_floor"][scheme] = float(res["score_um"] / floor) if floor > 0 else None
         if get_scheme(scheme).norm_optimal:
             peaks = norm_optimal_peaks(Model.of(task.with_nominal_truth()), scheme, g)
             _finite(f"analyze {scheme}", [peaks["robust_peak"], peaks["contraction"]], failures)
@@ -492,8 +495,9 @@ def table(records: list[dict]) -> str:
     lines += [f"  - `{r['id']}` {r['summary']}" for r in idle]
     lines.append("")
     lines.append("| scheme | ran | hold | every trial after the first below PI | the same, where "
-                 "the PI loop follows the path | ranked score / PI trial's, median (10-90 %) |")
-    lines.append("|---|---:|---:|---:|---:|---:|")
+                 "the PI loop follows the path | ranked score / PI trial's, median (10-90 %) | "
+                 "ranked score / noise floor, median (10-90 %) |")
+    lines.append("|---|---:|---:|---:|---:|---:|---:|")
 
     def share(n: int, of: int) -> str:
         return f"{n} of {of} ({100 * n / of:.1f} %)" if of else "-"
@@ -502,13 +506,11 @@ def table(records: list[dict]) -> str:
         got = [r for r in ran if s in r["holds"]]
         if got:
             fol = [r for r in got if _followed(r)]
-            ratios = [r["score_to_pi"][s] for r in got
-                      if r.get("score_to_pi", {}).get(s) is not None]
-            spread = (f"{np.median(ratios):.2f} ({np.quantile(ratios, 0.1):.2f}-"
-                      f"{np.quantile(ratios, 0.9):.2f})" if ratios else "-")
             lines.append(f"| {s} | {len(got)} | {share(sum(r['holds'][s] for r in got), len(got))} | "
                          f"{share(sum(r['beats_pi'][s] for r in got), len(got))} | "
-                         f"{share(sum(r['beats_pi'][s] for r in fol), len(fol))} | {spread} |")
+                         f"{share(sum(r['beats_pi'][s] for r in fol), len(fol))} | "
+                         f"{spread(r.get('score_to_pi', {}).get(s) for r in got)} | "
+                         f"{spread(r.get('score_to_floor', {}).get(s) for r in got)} |")
     miss = [(r, [s for s in r["holds"] if not r["holds"][s]]) for r in ran]
     miss = [(r, s) for r, s in miss if s]
     if miss:
@@ -524,6 +526,13 @@ def table(records: list[dict]) -> str:
                   f"path's RMS): " + ", ".join(f"{s} {r['worst_to_pi'][s]:.2f}x" for s in s_)
                   for r, s_ in worse]
     return "\n".join(lines) + "\n"
+
+
+def spread(values) -> str:
+    """``median (10 %-90 %)`` of the values that are not None, or ``-``."""
+    v = [x for x in values if x is not None]
+    return (f"{np.median(v):.2f} ({np.quantile(v, 0.1):.2f}-{np.quantile(v, 0.9):.2f})" if v
+            else "-")
 
 
 def _followed(rec: dict) -> bool:

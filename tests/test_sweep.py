@@ -58,14 +58,17 @@ def test_the_draw_is_fixed_and_the_report_counts_what_it_holds(tmp_path, monkeyp
              "worst_to_pi": {}},
             {"id": "b", "summary": "t", "refused": None, "failures": ["ValueError: x (f.py:1)"],
              "holds": {"ilc": True}, "beats_pi": {"ilc": False}, "worst_to_pi": {"ilc": 1.5},
-             "score_to_pi": {"ilc": 1.2}, "pi_tracking_ratio": 0.1, "periods": 3},
+             "score_to_pi": {"ilc": 1.2}, "score_to_floor": {"ilc": None}, "pi_tracking_ratio": 0.1,
+             "periods": 3},
             {"id": "c", "summary": "u", "refused": None, "failures": [], "holds": {"ilc": False},
              "beats_pi": {"ilc": False}, "worst_to_pi": {"ilc": 3.0}, "score_to_pi": {"ilc": 2.2},
-             "pi_tracking_ratio": 1.2, "periods": 1}]
+             "score_to_floor": {"ilc": 40.0}, "pi_tracking_ratio": 1.2, "periods": 1}]
     text = table(recs)
     assert "- refused: 1" in text and "1 x too short" in text and "- failed: 1" in text
     assert "`b` t: ValueError: x (f.py:1)" in text
     # ran 2, hold 1; below PI 0 of 2; where the PI loop follows the path (b only) 0 of 1
-    # the ranked score over the PI trial's: median of 1.2 and 2.2, and its 10 and 90 % points
-    assert "| ilc | 2 | 1 of 2 (50.0 %) | 0 of 2 (0.0 %) | 0 of 1 (0.0 %) | 1.70 (1.30-2.10) |" in text, text
+    # the ranked score over the PI trial's: median of 1.2 and 2.2, and its 10 and 90 % points;
+    # over the floor: the one noisy task's (a noise-free task has no ratio)
+    assert ("| ilc | 2 | 1 of 2 (50.0 %) | 0 of 2 (0.0 %) | 0 of 1 (0.0 %) | 1.70 (1.30-2.10) | "
+            "40.00 (40.00-40.00) |") in text, text
     assert "- `c` u: ilc" in text and "- `b` t (PI tracking 0.10x the path's RMS): ilc 1.50x" in text

@@ -35,20 +35,8 @@ from pathlib import Path
 import numpy as np
 
 from benchmarks.pool import process_pool
+from benchmarks.reachable import JUDGE_SEEDS, SEARCH_SEEDS, judged  # noqa: F401 (the judge)
 from stage_env.atomic import atomic_write, atomic_write_json
-
-SEARCH_SEEDS = (0, 1, 2)
-JUDGE_SEEDS = (101, 102, 103)
-
-
-def judged(task, scheme: str, gains) -> dict:
-    """The truth-plant run of ``gains`` on ``JUDGE_SEEDS``: ranked score, holds, at 30 and 200."""
-    from stage_env.runs import learning_run
-
-    j = learning_run(task, scheme, gains, iterations=task.score.horizon, seeds=list(JUDGE_SEEDS)).judge()
-    return {"score_um": float(j["score_um"]), "holds": bool(j["holds"]),
-            "at_iteration_um": float(j["score_at_iteration_um"]),
-            "at_horizon_um": float(j["score_at_horizon_um"])}
 
 
 def study(task_name: str, scheme: str, order: int, trials: int, plant: str = "truth") -> dict:
