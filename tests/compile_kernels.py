@@ -89,10 +89,20 @@ def _tasks():
     }
 
 
+def _env_batch(task, scheme, fast) -> None:
+    from stage_env.envs.batch import EnvBatch
+
+    e = EnvBatch(task, scheme, 2, 30, fast=fast)
+    e.start(np.arange(2), np.arange(2))
+    e.step(np.arange(2), np.zeros((2, e.d)))
+
+
 def serial() -> None:
     """The fused step on the calling thread, through every path kind, plant size and scheme."""
     tasks = _tasks()
     _runs(tasks["circle"], PD, ONE)
+    for scheme in ("ilc", "ilc+nlccilc"):
+        _env_batch(tasks["circle"], scheme, fast=True)
     for name in ("nominal", "disturbed", "square"):
         _runs(tasks[name], PD, ONE)
         _envs(tasks[name], 1)
@@ -106,7 +116,6 @@ def serial() -> None:
 def threads() -> None:
     """What the fused step does not use, then the fused step over threads."""
     from stage_env.design import RobustCondition, default_params
-    from stage_env.envs.batch import EnvBatch
     from stage_env.lifted import analyze
     from stage_env.params import gain_row
     from stage_env.simulate import Simulator
@@ -123,10 +132,7 @@ def threads() -> None:
     for scheme in ("ilc", "ilc+nlccilc"):
         cond.peaks_until(np.array([gain_row(g)]), scheme, g.q_order, 1.0)
         analyze(task, scheme)
-        for fast in (False, True):
-            e = EnvBatch(task, scheme, 2, 30, fast=fast)
-            e.start(np.arange(2), np.arange(2))
-            e.step(np.arange(2), np.zeros((2, e.d)))
+        _env_batch(task, scheme, fast=False)  # (the compiled one runs the serial fused step)
     for name in ("circle", "nominal", "disturbed", "square"):
         _runs(tasks[name], PD, MANY)
         _envs(tasks[name], 8)
