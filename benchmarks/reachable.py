@@ -34,8 +34,9 @@ scheme (``design.recommended_scheme``) and its defaults' multiple. Tasks: named 
 files, and ``--drawn N``, the first N stages of the class sweep's fixed draw
 (``benchmarks.sweep.draw_specs``; those the task loader refuses are listed, not used).
 
-Every study ends in ``OUT/<task>__<key>/<scheme>__q<order>.json``, the defaults' judgement in
-``.../defaults.json``, the record in ``.../reachable.json`` (written atomically; ``key``: a
+Every study ends in ``OUT/<task>__<key>/<scheme>__q<order>.json``, a scheme's defaults'
+judgement in ``.../<scheme>__defaults.json``, the recommendation in ``.../recommended.json``,
+the record in ``.../reachable.json`` (written atomically; ``key``: a
 digest of the task's spec and reference path, so a changed task is never matched with an old
 result); a rerun skips what is there, so an interrupted run resumes. ``OUT/reachable.md`` is
 the table. Cost, on one core of the 2-core VM of benchmarks/README: a study of 200 trials takes
@@ -209,34 +210,55 @@ def summarise(label: str, key: str, floor_um: float, defaults: dict, studies: li
             "recommended": recommended, "schemes": per}
 
 
-def _study_job(args):
-    task, scheme, order, trials, plant = args
-    return search(task, scheme, order, trials, plant)
-
-
-def _defaults_job(args):
-    task, schemes = args
-    return defaults_judged(task, schemes)
-
-
-def _done(path: Path, trials: int, plant: str) -> bool:
-    """Whether ``path`` holds a study of ``trials`` trials on ``plant`` (a damaged file: not)."""
+def _done(path: Path, trials: int | None = None, plant: str | None = None) -> bool:
+    """Whether ``path`` holds a record (a study: of ``trials`` trials on ``plant``); a damaged
+    file does not."""
     try:
         doc = json.loads(path.read_text())
     except (OSError, ValueError):
         return False
-    return isinstance(doc, dict) and doc.get("trials") == trials and doc.get("plant") == plant
+    return isinstance(doc, dict) and (trials is None or (doc.get("trials") == trials
+                                                         and doc.get("plant") == plant))
+
+
+def _scheme_job(args) -> str:
+    """One scheme on one task, in a pool worker: its defaults judged (``<scheme>__defaults.json``)
+    and a study per Q order (``<scheme>__q<order>.json``), each written as it ends, those
+    already there skipped (one design of the defaults serves them all)."""
+    folder, task, scheme, orders, trials, plant = args
+    if not _done(folder / f"{scheme}__defaults.json"):
+        atomic_write_json(folder / f"{scheme}__defaults.json", defaults_judged(task, [scheme])[scheme])
+    for order in orders:
+        if not _done(folder / f"{scheme}__q{order}.json", trials, plant):
+            atomic_write_json(folder / f"{scheme}__q{order}.json",
+                              search(task, scheme, order, trials, plant))
+    return scheme
+
+
+def _recommend_job(args) -> str:
+    """The recommended scheme of a task (``design.recommended_scheme``) into
+    ``recommended.json`` (``scheme`` None where the rule refuses the task)."""
+    from stage_env.design import recommended_scheme
+
+    folder, task = args
+    try:
+        r = recommended_scheme(task)
+        doc = {"scheme": r.scheme, "reason": r.reason}
+    except ValueError as exc:
+        doc = {"scheme": None, "reason": str(exc).splitlines()[0]}
+    atomic_write_json(folder / "recommended.json", doc)
+    return "recommended"
 
 
 def run_reachable(stages: list[tuple[str, object]], schemes, orders=ORDERS, trials: int = TRIALS,
                   plant: str = "truth", out: str | Path = "reachable-out", workers: int = 2,
                   progress: bool = False) -> list[dict]:
     """The reachable reference of each ``(label, task)`` of ``stages`` (``summarise``'s
-    records, in order), every study and judgement of defaults over a pool of ``workers``
-    processes, each written to ``out`` as it ends and reused by a rerun (the module docstring)."""
+    records, in order): one job per task and scheme (``_scheme_job``) and one for the
+    recommendation over a pool of ``workers`` processes, every result written to ``out`` as it
+    ends and reused by a rerun (the module docstring)."""
     from tqdm import tqdm
 
-    from stage_env.design import recommended_scheme
     from stage_env.simulate import Simulator, noise_floor
 
     from .pool import process_pool
@@ -248,30 +270,24 @@ def run_reachable(stages: list[tuple[str, object]], schemes, orders=ORDERS, tria
         folder = out / f"{label}__{key}"
         folder.mkdir(parents=True, exist_ok=True)
         folders[label] = (folder, key, task)
-        if not (folder / "defaults.json").is_file():
-            jobs.append(("defaults", label, (task, tuple(schemes))))
         for scheme in schemes:
-            for order in orders:
-                if not _done(folder / f"{scheme}__q{order}.json", trials, plant):
-                    jobs.append((f"{scheme}__q{order}", label, (task, scheme, order, trials, plant)))
+            if not (_done(folder / f"{scheme}__defaults.json") and all(
+                    _done(folder / f"{scheme}__q{o}.json", trials, plant) for o in orders)):
+                jobs.append((_scheme_job, label, (folder, task, scheme, tuple(orders), trials, plant)))
+        if not _done(folder / "recommended.json"):
+            jobs.append((_recommend_job, label, (folder, task)))
     bar = tqdm(total=len(jobs), desc="reachable", disable=not progress, file=sys.stderr)
     with process_pool(workers) as pool:
-        futures = {pool.submit(_defaults_job if name == "defaults" else _study_job, a): (name, label)
-                   for name, label, a in jobs}
+        futures = {pool.submit(fn, a): label for fn, label, a in jobs}
         for fut in as_completed(futures):
-            name, label = futures[fut]
-            atomic_write_json(folders[label][0] / f"{name}.json", fut.result(), indent=1)
-            bar.set_postfix_str(f"{label} {name}")
+            bar.set_postfix_str(f"{futures[fut]} {fut.result()}")
             bar.update()
     bar.close()
     records = []
     for label, (folder, key, task) in folders.items():
-        defaults = json.loads((folder / "defaults.json").read_text())
+        defaults = {s: json.loads((folder / f"{s}__defaults.json").read_text()) for s in schemes}
         studies = [json.loads((folder / f"{s}__q{o}.json").read_text()) for s in schemes for o in orders]
-        try:
-            rec_scheme = recommended_scheme(task).scheme
-        except ValueError:
-            rec_scheme = None
+        rec_scheme = json.loads((folder / "recommended.json").read_text())["scheme"]
         rec = summarise(label, key, noise_floor(Simulator(task)), defaults, studies, rec_scheme)
         atomic_write_json(folder / "reachable.json", rec, indent=1)
         records.append(rec)
@@ -333,7 +349,7 @@ def class_table(records: list[dict], schemes) -> str:
         lines.append(f"| {s} | {len(got)} | {sum(g['holds'] for g in got)} | "
                      f"{spread(g['to_reference'] for g in got)} | {spread(g['to_floor'] for g in got)} | "
                      f"{near} of {len(to_ref)} |")
-    far = sorted((r for r in records if r["recommended"] and r["schemes"][r["recommended"]].get(
+    far = sorted((r for r in records if r["schemes"].get(r["recommended"] or "", {}).get(
         "to_reference") is not None), key=lambda r: -r["schemes"][r["recommended"]]["to_reference"])
     lines += ["", "Furthest from the reference (the recommended scheme's defaults):"]
     lines += [f"- {r['task']}: {r['recommended']} {r['schemes'][r['recommended']]['to_reference']:.2f}x "

@@ -109,7 +109,8 @@ def test_the_command_writes_the_reference_resumes_and_recomputes_a_damaged_study
     assert d["to_floor"] == pytest.approx(d["score_um"] / rec["floor_um"])
     assert f"| small | {rec['floor_um'] * 1e3:.3f} | {rec['reference']['score_um'] * 1e3:.3f} |" in table
     files = sorted(folder.glob("*.json"))
-    assert [f.name for f in files] == ["defaults.json", "ilc__q2.json", "ilc__q4.json", "reachable.json"]
+    assert [f.name for f in files] == ["ilc__defaults.json", "ilc__q2.json", "ilc__q4.json",
+                                       "reachable.json", "recommended.json"]
     before = {f.name: f.stat().st_mtime_ns for f in files if f.name != "reachable.json"}
     first = json.loads((folder / "ilc__q4.json").read_text())
     assert main(argv) == 0
