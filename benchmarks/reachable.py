@@ -119,8 +119,12 @@ def search(task, scheme: str, order: int, trials: int = TRIALS, plant: str = "tr
     obj = Objective(sim, scheme, Budget(10**12), seeds=list(SEARCH_SEEDS))
     names = [f"z{j}" for j in range(action_dim(scheme))]
     study = optuna.create_study(direction="minimize", sampler=optuna.samplers.TPESampler(seed=0))
-    z0 = params_to_search(default_params(task, scheme), scheme, task.feedback.ki, task.feedback.kp)
-    study.enqueue_trial({n: float(v) for n, v in zip(names, z0, strict=True)})
+    try:
+        z0 = params_to_search(default_params(task, scheme), scheme, task.feedback.ki,
+                              task.feedback.kp)
+        study.enqueue_trial({n: float(v) for n, v in zip(names, z0, strict=True)})
+    except ValueError:  # the rule refuses the task: the search starts from TPE's own draws
+        pass
 
     def objective(trial) -> float:
         return _boxed(obj, np.array([trial.suggest_float(n, -1.0, 1.0) for n in names]), scheme,
@@ -277,14 +281,23 @@ def run_reachable(stages: list[tuple[str, object]], schemes, orders=ORDERS, tria
         if not _done(folder / "recommended.json"):
             jobs.append((_recommend_job, label, (folder, task)))
     bar = tqdm(total=len(jobs), desc="reachable", disable=not progress, file=sys.stderr)
+    failed: dict[str, str] = {}
     with process_pool(workers) as pool:
         futures = {pool.submit(fn, a): label for fn, label, a in jobs}
         for fut in as_completed(futures):
-            bar.set_postfix_str(f"{futures[fut]} {fut.result()}")
+            label = futures[fut]
+            try:
+                bar.set_postfix_str(f"{label} {fut.result()}")
+            except Exception as exc:  # one task's failure ends neither the run nor the others
+                failed[label] = f"{type(exc).__name__}: {str(exc).splitlines()[0] if str(exc) else ''}"
+                print(f"reachable: {label}: {failed[label]}", file=sys.stderr)
             bar.update()
     bar.close()
     records = []
     for label, (folder, key, task) in folders.items():
+        if label in failed:
+            records.append({"task": label, "key": key, "failed": failed[label]})
+            continue
         defaults = {s: json.loads((folder / f"{s}__defaults.json").read_text()) for s in schemes}
         studies = [json.loads((folder / f"{s}__q{o}.json").read_text()) for s in schemes for o in orders]
         rec_scheme = json.loads((folder / "recommended.json").read_text())["scheme"]
@@ -307,6 +320,9 @@ def table(records: list[dict], schemes) -> str:
             + " | ".join(f"{s} / ref, / floor" for s in schemes) + " | recommended / ref |")
     lines = [head, "|" + "---|" * 4 + "---:|" * (len(schemes) + 1)]
     for r in records:
+        if "failed" in r:
+            lines.append(f"| {r['task']} | failed: {r['failed']} |")
+            continue
         ref = r["reference"]
         cells = []
         for s in schemes:
@@ -338,6 +354,7 @@ def class_table(records: list[dict], schemes) -> str:
     recommended defaults are furthest from their reference."""
     from .sweep import spread
 
+    records = [r for r in records if "failed" not in r]
     lines = ["| scheme | tasks | hold | defaults / reference, median (10-90 %) | defaults / floor, "
              f"median (10-90 %) | within {WITHIN:g}x of the reference |", "|---|---:|---:|---:|---:|---:|"]
     rows = {s: [r["schemes"][s] for r in records if "holds" in r["schemes"].get(s, {})] for s in schemes}
@@ -448,11 +465,14 @@ def cmd_reachable(args) -> int:
     text = table(records, schemes)
     if len(records) > 1:
         text += "\n" + class_table(records, schemes)
+    failed = [r for r in records if "failed" in r]
+    if failed:
+        print(f"reachable: {len(failed)} task(s) failed (their rows say why)", file=sys.stderr)
     if refused:
         text += "\nRefused by the task loader:\n" + "".join(f"- {r}\n" for r in refused)
     atomic_write(out / "reachable.md", text)
     print(text, end="")
-    return 0
+    return 1 if failed else 0
 
 
 if __name__ == "__main__":
