@@ -1,7 +1,7 @@
 """What is reachable on a stage: the reference every default, tuner and policy is judged against.
 
-``python -m benchmarks.reachable [TASK ...] [--drawn N] [--schemes all] [--orders 2,4]
-[--trials 200] [--plant truth|nominal] [--workers 2] [--out reachable-out]``
+``python -m benchmarks.reachable [TASK ...] [--drawn N] [--schemes all] [--search SCHEMES]
+[--orders 2,4] [--trials 200] [--plant truth|nominal] [--workers 2] [--out reachable-out]``
 (``stage-ilc reachable`` is the same command.)
 
 A default that ranks 8 nm is good on a stage where nothing does better than 7 nm and poor on one
@@ -13,7 +13,8 @@ for a law that **holds**, judged on the task's truth plant on seeds ``JUDGE_SEED
 
 - every learning scheme's designed defaults (``design.default_params``): the reference is never
   above the defaults;
-- for every learning scheme and every Q order of ``--orders``, the best of a search of
+- for every searched scheme (``--search``, default every one) and every Q order of
+  ``--orders``, the best of a search of
   ``--trials`` trials over the tuners' search box (``params.search_to_params``: the PD and
   integral gains, or the norm-optimal weights, and the Q cutoff; the order fixed per search):
   half of them an Optuna TPE study (seed 0) whose first trial is the scheme's defaults with that
@@ -256,11 +257,14 @@ def _recommend_job(args) -> str:
 
 def run_reachable(stages: list[tuple[str, object]], schemes, orders=ORDERS, trials: int = TRIALS,
                   plant: str = "truth", out: str | Path = "reachable-out", workers: int = 2,
-                  progress: bool = False) -> list[dict]:
+                  progress: bool = False, searched=None) -> list[dict]:
     """The reachable reference of each ``(label, task)`` of ``stages`` (``summarise``'s
     records, in order): one job per task and scheme (``_scheme_job``) and one for the
     recommendation over a pool of ``workers`` processes, every result written to ``out`` as it
-    ends and reused by a rerun (the module docstring)."""
+    ends and reused by a rerun (the module docstring). ``searched``: the schemes whose
+    parameters are searched (default: every one of ``schemes``); the others count with their
+    defaults alone."""
+    searched = list(schemes) if searched is None else list(searched)
     from tqdm import tqdm
 
     from stage_env.simulate import Simulator, noise_floor
@@ -275,9 +279,10 @@ def run_reachable(stages: list[tuple[str, object]], schemes, orders=ORDERS, tria
         folder.mkdir(parents=True, exist_ok=True)
         folders[label] = (folder, key, task)
         for scheme in schemes:
+            mine = tuple(orders) if scheme in searched else ()
             if not (_done(folder / f"{scheme}__defaults.json") and all(
-                    _done(folder / f"{scheme}__q{o}.json", trials, plant) for o in orders)):
-                jobs.append((_scheme_job, label, (folder, task, scheme, tuple(orders), trials, plant)))
+                    _done(folder / f"{scheme}__q{o}.json", trials, plant) for o in mine)):
+                jobs.append((_scheme_job, label, (folder, task, scheme, mine, trials, plant)))
         if not _done(folder / "recommended.json"):
             jobs.append((_recommend_job, label, (folder, task)))
     bar = tqdm(total=len(jobs), desc="reachable", disable=not progress, file=sys.stderr)
@@ -299,7 +304,8 @@ def run_reachable(stages: list[tuple[str, object]], schemes, orders=ORDERS, tria
             records.append({"task": label, "key": key, "failed": failed[label]})
             continue
         defaults = {s: json.loads((folder / f"{s}__defaults.json").read_text()) for s in schemes}
-        studies = [json.loads((folder / f"{s}__q{o}.json").read_text()) for s in schemes for o in orders]
+        studies = [json.loads((folder / f"{s}__q{o}.json").read_text())
+                   for s in schemes if s in searched for o in orders]
         rec_scheme = json.loads((folder / "recommended.json").read_text())["scheme"]
         rec = summarise(label, key, noise_floor(Simulator(task)), defaults, studies, rec_scheme)
         atomic_write_json(folder / "reachable.json", rec, indent=1)
@@ -419,6 +425,9 @@ def add_arguments(ap: argparse.ArgumentParser) -> None:
                     help="also the first N stages of the class sweep's fixed draw")
     ap.add_argument("--schemes", default="all",
                     help="comma-separated learning schemes (default: all)")
+    ap.add_argument("--search", default=None,
+                    help="comma-separated schemes whose parameters are searched (default: those "
+                         "of --schemes; the others count with their designed defaults alone)")
     ap.add_argument("--orders", default=",".join(map(str, ORDERS)),
                     help="the Q orders searched, one study each (default: "
                          f"{','.join(map(str, ORDERS))})")
@@ -438,6 +447,10 @@ def cmd_reachable(args) -> int:
 
     learning = scheme_names("pd", "norm_optimal")
     schemes = list(learning) if args.schemes == "all" else args.schemes.split(",")
+    searched = schemes if args.search is None else args.search.split(",")
+    if not set(searched) <= set(schemes):
+        raise ValueError(f"--search: {', '.join(sorted(set(searched) - set(schemes)))} is not "
+                         "among --schemes")
     for s in schemes:
         try:
             ok = get_scheme(s).learns
@@ -461,7 +474,7 @@ def cmd_reachable(args) -> int:
         drawn, refused = drawn_stages(args.drawn, out)
         stages += drawn
     records = run_reachable(stages, schemes, orders, args.trials, args.plant, out, args.workers,
-                            progress=True)
+                            progress=True, searched=searched)
     text = table(records, schemes)
     if len(records) > 1:
         text += "\n" + class_table(records, schemes)

@@ -129,6 +129,7 @@ def test_the_command_writes_the_reference_resumes_and_recomputes_a_damaged_study
     (["reachable", "square", "--orders", "2,x"], "--orders"),
     (["reachable", "no-such-task"], "unknown task 'no-such-task'"),
     (["reachable", "square", "--trials", "0"], "--trials"),
+    (["reachable", "square", "--schemes", "ilc", "--search", "noilc"], "noilc is not among --schemes"),
 ])
 def test_bad_input_is_refused_in_one_line(capsys, argv, says):
     assert says in refused(capsys, argv)
