@@ -23,8 +23,9 @@ nominal PI-only trial, both axes), together with the gauge noise the learning fe
 (``sigma^2 mean_w |P Q L / (1 - T)|^2``). The ``SIMULATED`` best-predicted are run on the
 nominal model (``simulated_score``), and the rule returns the one of least ranked score among
 those that hold and never score worse than the PI-only trial there and that hold, with their
-cross-coupled splits, on the class's edges too (``CLASS_EDGES``: the nominal model at gain
-x0.85 / x1 / x1.2 and poles x0.9 / x1 / x1.1 of both axes, 2 % coupling, no noise; 8 plants);
+cross-coupled splits, on the class's edges too (``Uncertainty.edges``: by default the nominal
+model at gain x0.85 / x1 / x1.2 and poles x0.9 / x1 / x1.1 of both axes, 2 % coupling, no
+noise; 8 plants);
 where none does, it widens the search to the lower Q cutoffs of ``FALLBACK_Q_CUTOFFS_HZ``, and
 where none does then either, it returns the first that passes on the nominal model. Where none
 of the candidates it simulated stays below the PI-only trial in every trial on the nominal
@@ -44,13 +45,13 @@ runs would cost a third of a sweep task's time, and in the class sweep its weigh
 where the truth plant's voltage limit saturates the learned input (2 of 285 tasks; both hold
 without the limit).
 
-The uncertainty class ``W(f)`` [assumed]: a relative plant error of ``R0 = 0.2`` at every
-frequency (gain within -15 % ... +20 % and poles within +-10 % per axis, coupling up to 2 %),
-plus the multiplicative error of one unmodelled unit-DC-gain mode of damping ``MODE_DAMPING``
-(0.01) at or above ``MODE_HZ`` (1.5 kHz) (the paper's model fits to about 100 Hz; a stage of this
-design has its first resonance near 2 kHz). The default gains must hold on every truth plant of
-that class; what ``W`` covers on the named tasks' stage, and where the edge runs are the
-check instead, is in the README's assumptions.
+The uncertainty class ``W(f)`` is the task's (``stage_env.uncertainty``: a task file's
+``[uncertainty]`` table; without one, the class the named tasks were designed for [assumed]: a
+relative plant error of 0.2 at every frequency, gain within -15 % ... +20 % and poles within
++-10 % per axis, coupling up to 2 %, plus the multiplicative error of one unmodelled
+unit-DC-gain mode of damping 0.01 at or above 1.5 kHz). The default gains must hold on every
+truth plant of that class; what ``W`` covers on the named tasks' stage, and where the edge runs
+are the check instead, is in the README's assumptions.
 
 Why the integral term
 ---------------------
@@ -93,12 +94,8 @@ from .schemes import learning_response
 from .score import ScoreSpec, judge
 from .simulate import LearningRun, Simulator, noise_floor
 from .tasks import Task
+from .uncertainty import Uncertainty
 
-#: relative plant error at every frequency [assumed]
-R0 = 0.2
-#: the lowest frequency of the unmodelled mode [Hz] and its damping [assumed]
-MODE_HZ = 1500.0
-MODE_DAMPING = 0.01
 #: the robust monotone condition's margin below 1
 MARGIN = 0.02
 #: the candidates: kp, kd as multiples of the feedback's kp; ki as a multiple of its ki; Q cutoff
@@ -126,20 +123,18 @@ CANDIDATES = {
 #: the rule finds one that does not, and of a better ranked score: 2.54 nm on the truth plant)
 SIMULATED = 16
 #: how many candidates of each pass, at most, the rule checks further, as their cross-coupled
-#: splits and on ``CLASS_EDGES`` (the first ones that hold for plain ILC): the split's contour
+#: splits and on the class's edges (the first ones that hold for plain ILC): the split's contour
 #: learning speeds the first iterations, and on a one-period trial at the class's corner the
 #: split's error dips at iteration 30 below where it settles (1.2x above it at 200), which
 #: ``holds`` calls a climb
 CHECKED_PER_PASS = 4
-#: the edges of the class (gain, pole scale of both axes; ``CORNER_COUPLING``) on which the rule's
-#: choice must hold too, simulated without gauge noise: the nominal model alone passes gains
-#: whose error, on a truth plant at the class's edge, dips at iteration 30 below where it settles
-#: (1.1-1.7x above it at 200; class sweep, benchmarks/README.md), a transient that neither the
-#: frequency-domain condition nor the nominal run shows. The corners and the middles of the
-#: edges: on a circle near the loop's crossover the worst plant is not always a corner
-CLASS_EDGES = tuple((g, p) for g in (0.85, 1.0, 1.2) for p in (0.9, 1.0, 1.1) if (g, p) != (1.0, 1.0))
-#: the cross-axis coupling of ``CLASS_EDGES`` (the class's largest)
-CORNER_COUPLING = 0.02
+#: the class's edges (``Uncertainty.edges``: gain, pole scale of both axes, with
+#: ``Uncertainty.coupling``) are where the rule's choice must hold too, simulated without gauge
+#: noise: the nominal model alone passes gains whose error, on a truth plant at the class's
+#: edge, dips at iteration 30 below where it settles (1.1-1.7x above it at 200; class sweep,
+#: benchmarks/README.md), a transient that neither the frequency-domain condition nor the nominal
+#: run shows. The corners and the middles of the edges: on a circle near the loop's crossover the
+#: worst plant is not always a corner
 #: the Q cutoffs [Hz] the rule adds where none of the ``SIMULATED`` best of ``CANDIDATES``
 #: both holds and stays below the PI trial on the nominal model: a stage sampled at 5 kHz, or a
 #: trial of one period from rest, leaves one candidate of 600-1800 Hz within the robust
@@ -154,36 +149,6 @@ ALPHA = 0.5
 DELTA_UM = 0.01
 #: the norm-optimal rule's Q order
 Q_ORDER = 2
-#: frequency grid of the robust condition [rad/sample] (``robust_grid`` adds the mode frequency)
-GRID_RAD = np.geomspace(1e-5, np.pi * 0.999, 1500)
-
-
-def robust_grid(fs_hz: float) -> np.ndarray:
-    """The frequencies the robust condition is checked at [rad/sample]: ``GRID_RAD`` and
-    ``MODE_HZ`` itself, where ``W`` reaches its peak and ``|Q L P|`` is largest beyond it (the
-    condition's maximum there is a spike that a grid not holding that point misses)."""
-    w_mode = 2 * np.pi * MODE_HZ / fs_hz
-    return np.sort(np.append(GRID_RAD, w_mode)) if w_mode < np.pi else GRID_RAD
-
-
-def condition_grid(fs_hz: float, step: int) -> np.ndarray:
-    """A subset of ``robust_grid`` for optimisers that impose the robust condition: every
-    ``step``-th point, and every point from 0.6 to 1.1 x ``MODE_HZ``, where ``W`` rises steeply
-    to its peak (a subset that skips those misses the condition's maximum there)."""
-    grid = robust_grid(fs_hz)
-    f = grid * fs_hz / (2 * np.pi)
-    keep = (np.arange(len(grid)) % step == 0) | ((f >= 0.6 * MODE_HZ) & (f <= 1.1 * MODE_HZ))
-    keep[-1] = True
-    return grid[keep]
-
-
-def uncertainty(f_hz: np.ndarray) -> np.ndarray:
-    """``W(f)``: the relative plant error the default gains must tolerate (see the module)."""
-    x = np.minimum(np.asarray(f_hz, dtype=float) / MODE_HZ, 1.0)
-    z = MODE_DAMPING
-    return R0 + np.abs((x**2 - 2j * z * x) / (1.0 - x**2 + 2j * z * x))
-
-
 @dataclass(frozen=True)
 class Design:
     """The rule's choice: the gains and the numbers it was chosen by."""
@@ -208,25 +173,27 @@ def contour_levels(scheme: str, alpha: float) -> tuple[float, ...]:
 class RobustCondition:
     """The robust monotone condition of one nominal model, for many gain sets at once.
 
-    ``peaks(rows, scheme, q_order)`` gives ``max_w |Q| (|1 - L P| + W |L P|)`` over
-    ``robust_grid``, both axes and the scheme's ``contour_levels``, for gain rows ``(R,
-    GAIN_ROW)`` (``params.gain_row``): the condition holds where it is at most ``1 - MARGIN``.
+    ``peaks(rows, scheme, q_order)`` gives ``max_w |Q| (|1 - L P| + W |L P|)`` over the task's
+    ``Uncertainty.grid`` (``W``: its ``Uncertainty.weight``), both axes and the scheme's
+    ``contour_levels``, for gain rows ``(R, GAIN_ROW)`` (``params.gain_row``): the condition
+    holds where it is at most ``1 - MARGIN``.
     ``|Q|`` is the zero-phase filter's ``|H|^2`` of the digital Butterworth low-pass,
     ``1 / (1 + (tan(w/2) / tan(pi f_c / f_s))^(2 n))`` (what ``scipy.signal.butter`` designs).
 
     Parameters
     ----------
     model : Model
-        Its nominal axes, feedback and sample rate are read.
+        Its nominal axes, feedback, sample rate and the task's uncertainty class are read.
     step : int
-        1 (default): the whole ``robust_grid``; more: the subset ``condition_grid(fs, step)``,
+        1 (default): the whole grid; more: the subset ``Uncertainty.condition_grid(fs, step)``,
         whose peak is at most the whole grid's (a quick first check, not the condition).
     """
 
     def __init__(self, model: Model, step: int = 1) -> None:
         self.fs_hz = float(model.fs_hz)
-        self.grid = robust_grid(self.fs_hz) if step == 1 else condition_grid(self.fs_hz, step)
-        self.weight = uncertainty(self.grid * self.fs_hz / (2 * np.pi))
+        unc = model.task.uncertainty
+        self.grid = unc.grid(self.fs_hz) if step == 1 else unc.condition_grid(self.fs_hz, step)
+        self.weight = unc.weight(self.grid * self.fs_hz / (2 * np.pi))
         self.tan_half = np.tan(self.grid / 2)
         z = np.exp(1j * self.grid)
         p = np.array(process_response(model, self.grid))  # (2, G)
@@ -349,8 +316,8 @@ def _q_response(cutoff_hz: float, fs_hz: float, w_rad: np.ndarray, order: int = 
 def predicted_error(e0: np.ndarray, q: tuple, lp: list, sigma: float, iteration: int) -> float:
     """The rule's predicted error (module docstring) after ``iteration`` trials: the PI-only
     harmonics ``e0 (2, H)`` through ``T = Q (1 - L P)``, and the gauge noise ``sigma`` the
-    learning feeds back; ``q = (Q at the harmonics, Q on robust_grid)``, ``lp``: per axis
-    ``(L P at the harmonics, L P on robust_grid)``."""
+    learning feeds back; ``q = (Q at the harmonics, Q on the condition's grid)``, ``lp``: per
+    axis ``(L P at the harmonics, L P on that grid)``."""
     q_h, q_grid = q
     err2 = 0.0
     for ax, (lp_h, lp_grid) in enumerate(lp):
@@ -437,7 +404,7 @@ def design_ilc(model: Model, iteration: int = 30) -> Design:
     ------
     ValueError
         No candidate meets the robust condition, or the task's PI does not stabilise an axis at
-        one of ``CLASS_EDGES`` (``check_class_feedback``).
+        one of its class's edges (``check_class_feedback``).
     """
     rule = _PDRule.of(model, iteration)
     edges = edge_simulators(model.task)
@@ -484,7 +451,7 @@ def design_ilc(model: Model, iteration: int = 30) -> Design:
 class _PDRule:
     """What ``design_ilc`` ranks its candidates by, computed once per model: the nominal
     simulator, the PI trial's harmonics ``w_h`` and error ``e0`` (``pi_harmonics``), the
-    process sensitivity on ``robust_grid`` and at the harmonics, the gauge noise, the robust
+    process sensitivity on the condition's grid and at the harmonics, the gauge noise, the robust
     condition, and the iteration the prediction is made for."""
 
     model: Model
@@ -502,7 +469,7 @@ class _PDRule:
     def of(cls, model: Model, iteration: int) -> _PDRule:
         nominal = Simulator(model.task.with_nominal_truth())
         w_h, e0 = pi_harmonics(model, nominal)
-        grid = robust_grid(model.fs_hz)
+        grid = model.task.uncertainty.grid(model.fs_hz)
         return cls(model, nominal, w_h, e0, grid, process_response(model, grid),
                    process_response(model, w_h), model.task.noise.measurement_std_um,
                    RobustCondition(model),  # the condition the tuners keep to too
@@ -586,10 +553,10 @@ def learns(g: GainSet) -> bool:
 
 def check_class_feedback(task: Task) -> None:
     """Raise ``ValueError`` (one line, naming the edge) where ``task``'s PI does not stabilise an
-    axis at one of ``CLASS_EDGES``: no learning holds on a class whose feedback loop diverges in
-    it, so neither rule designs for it."""
+    axis at one of its class's edges (``Uncertainty.edges``): no learning holds on a class whose
+    feedback loop diverges in it, so neither rule designs for it."""
     fb = task.feedback
-    for gain, pole in CLASS_EDGES:
+    for gain, pole in task.uncertainty.edges:
         axes = discretise_truth(TruthPlant(gain_scale_x=gain, gain_scale_y=gain, pole_scale_x=pole,
                                            pole_scale_y=pole), task.nominal, fb.fs_hz)
         for a, axis in zip("xy", axes, strict=True):
@@ -603,15 +570,16 @@ def check_class_feedback(task: Task) -> None:
 
 
 def edge_simulators(task: Task) -> list[Simulator]:
-    """Simulators of ``task``'s nominal model perturbed to each of ``CLASS_EDGES`` (both axes,
-    ``CORNER_COUPLING``), without gauge noise or disturbance (``check_class_feedback`` first)."""
+    """Simulators of ``task``'s nominal model perturbed to each of its class's edges
+    (``Uncertainty.edges``, both axes, with ``Uncertainty.coupling``), without gauge noise or
+    disturbance (``check_class_feedback`` first)."""
     check_class_feedback(task)
     nominal = task.with_nominal_truth()
     quiet = {"measurement_std_um": 0.0, "disturbance_std_v": 0.0}
     return [Simulator(nominal.with_overrides(
         truth={"preset": "nominal", "gain_scale_x": gain, "gain_scale_y": gain, "pole_scale_x": pole,
-               "pole_scale_y": pole, "coupling": CORNER_COUPLING}, noise=quiet))
-            for gain, pole in CLASS_EDGES]
+               "pole_scale_y": pole, "coupling": task.uncertainty.coupling}, noise=quiet))
+            for gain, pole in task.uncertainty.edges]
 
 
 def _pays_on(sims: list[Simulator], scheme: str, params) -> bool:
@@ -729,16 +697,16 @@ def error_weights(scheme: str, w: NormOptimalWeights) -> tuple[float, ...]:
     return (w.w_x, w.w_y, w.w_x + w.w_c, w.w_y + w.w_c)
 
 
-#: each model's nominal process sensitivity on ``robust_grid`` (``_robust_process``), kept as long
+#: each model's nominal process sensitivity on its condition's grid (``_robust_process``), kept as long
 #: as the model lives: it does not depend on the weights that a search or a shield checks
 _ROBUST_PROCESS: weakref.WeakKeyDictionary = weakref.WeakKeyDictionary()
 
 
 def _robust_process(model: Model) -> list[np.ndarray]:
-    """``process_response(model, robust_grid(model.fs_hz))``, computed once per model."""
+    """``process_response`` on ``model``'s ``Uncertainty.grid``, computed once per model."""
     got = _ROBUST_PROCESS.get(model)
     if got is None:
-        got = process_response(model, robust_grid(model.fs_hz))
+        got = process_response(model, model.task.uncertainty.grid(model.fs_hz))
         for p in got:
             p.flags.writeable = False
         _ROBUST_PROCESS[model] = got
@@ -746,15 +714,16 @@ def _robust_process(model: Model) -> list[np.ndarray]:
 
 
 @functools.lru_cache(maxsize=4096)
-def _robust_q(cutoff_hz: float, fs_hz: float, order: int) -> np.ndarray:
-    """``_q_response`` on ``robust_grid(fs_hz)``, kept for the cutoffs a search revisits."""
-    q = _q_response(cutoff_hz, fs_hz, robust_grid(fs_hz), order)
+def _robust_q(cutoff_hz: float, fs_hz: float, order: int, unc: Uncertainty) -> np.ndarray:
+    """``_q_response`` on ``unc.grid(fs_hz)``, kept for the cutoffs a search revisits."""
+    q = _q_response(cutoff_hz, fs_hz, unc.grid(fs_hz), order)
     q.flags.writeable = False
     return q
 
 
 def norm_optimal_peaks(model: Model, scheme: str, w: NormOptimalWeights) -> dict[str, float]:
-    """The peaks of a norm-optimal law's input map per frequency, over ``robust_grid`` and both
+    """The peaks of a norm-optimal law's input map per frequency, over the task's condition grid
+    (``Uncertainty.grid``) and both
     axes: ``|Q| (w_du + W a) / (a + w_du + w_u)`` with ``a = w_e |P|^2`` (with ``W = 0`` the
     nominal contraction factor).
 
@@ -765,10 +734,11 @@ def norm_optimal_peaks(model: Model, scheme: str, w: NormOptimalWeights) -> dict
     (``robust_peak_all`` at most 1). Without Q the factor is at least 1 wherever ``W >= 1``, as
     at the unmodelled mode: the textbook law is not robust to it."""
     fs = model.fs_hz
-    grid = robust_grid(fs)
-    q = (_robust_q(float(w.q_cutoff_hz), float(fs), int(w.q_order)) if w.q_cutoff_hz > 0
+    unc = model.task.uncertainty
+    grid = unc.grid(fs)
+    q = (_robust_q(float(w.q_cutoff_hz), float(fs), int(w.q_order), unc) if w.q_cutoff_hz > 0
          else np.ones_like(grid))
-    weight = uncertainty(grid * fs / (2 * np.pi))
+    weight = unc.weight(grid * fs / (2 * np.pi))
     band = grid >= 2 * np.pi / model.n_measure * (1 - 1e-9)
     out = {"contraction": 0.0, "robust_peak": 0.0, "robust_peak_all": 0.0}
     for p in _robust_process(model):
@@ -800,7 +770,7 @@ def design_weights(model: Model, scheme: str, iteration: int = 30) -> NormOptima
     weight 1), those whose robust condition (``norm_optimal_peaks``) holds with the margin
     (``norm_optimal_holds``), ranked by predicted error (``predicted_error``, the same prediction
     as the PD rule's); of the ``SIMULATED`` best, the one of least ``simulated_score`` on the
-    nominal model (not on ``CLASS_EDGES``: see the module docstring). ``ccnoilc`` weights the
+    nominal model (not on the class's edges: see the module docstring). ``ccnoilc`` weights the
     error as the PD rule splits its gains: ``w_x = w_y = 1`` along the path and ``w_c =
     CC_SHARE`` more across it (the cost's minimiser does not change when every
     weight is scaled, so error weights of 1 lose nothing; they are the environments' action
@@ -809,7 +779,7 @@ def design_weights(model: Model, scheme: str, iteration: int = 30) -> NormOptima
     nominal = Simulator(model.task.with_nominal_truth())
     check_class_feedback(model.task)
     w_h, e0 = pi_harmonics(model, nominal)
-    grid = robust_grid(fs)
+    grid = model.task.uncertainty.grid(fs)
     p_grid, p_h = process_response(model, grid), process_response(model, w_h)
     sigma = model.task.noise.measurement_std_um
     share = CC_SHARE if get_scheme(scheme).cross_coupled else 0.0

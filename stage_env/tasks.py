@@ -62,6 +62,7 @@ from .plant import NOMINAL_PRESETS, TRUTH_PRESETS, AxisModel, LinearAxisModel, T
 from .registry import get_scheme
 from .score import ScoreSpec
 from .trajectory import Circle, Lissajous, SampledPath, Square, Trajectory
+from .uncertainty import Uncertainty
 
 TRAJECTORY_KINDS = ("circle", "square", "lissajous", "samples")
 _TRAJ_KEYS = {
@@ -73,7 +74,7 @@ _TRUTH_KEYS = {"preset"} | {f.name for f in fields(TruthPlant)}
 #: trial must be longer than that for every order a gain set may have (1 ... 8)
 MIN_TRIAL_SAMPLES = 3 * (8 + 1) + 1
 _SECTIONS = {"name", "description", "trajectory", "nominal", "truth", "noise", "feedback", "gains",
-             "score"}
+             "score", "uncertainty"}
 
 
 @dataclass(frozen=True)
@@ -117,6 +118,9 @@ class Task:
     feedback: PIController
     default_gains: dict[str, GainSet | NormOptimalWeights] = field(default_factory=dict)
     score: ScoreSpec = field(default_factory=ScoreSpec)
+    #: the class of truth plants the defaults and the tuners' condition must hold on
+    #: (``[uncertainty]``; without it, ``Uncertainty()``)
+    uncertainty: Uncertainty = field(default_factory=Uncertainty)
     description: str = ""
     spec: dict = field(default_factory=dict, repr=False, compare=False)
 
@@ -343,6 +347,8 @@ def task_from_dict(spec: dict, name: str = "custom", base: Path | None = None) -
     noise = NoiseSpec(**_section(spec, "noise", {"measurement_std_um", "disturbance_std_v", "seed"},
                                  numbers=("measurement_std_um", "disturbance_std_v")))
     score = ScoreSpec.from_dict(_section(spec, "score", {"iteration", "horizon", "tracking_weight"}))
+    uncertainty = Uncertainty.from_dict(_section(spec, "uncertainty",
+                                                 {f.name for f in fields(Uncertainty)}))
 
     defaults = _default_gains(spec)
 
@@ -357,6 +363,7 @@ def task_from_dict(spec: dict, name: str = "custom", base: Path | None = None) -
         feedback=fb,
         default_gains=defaults,
         score=score,
+        uncertainty=uncertainty,
         description=str(spec.get("description", "")),
         spec=spec,
     )

@@ -109,6 +109,13 @@ def test_bad_gain_files(capsys, tmp_path, gains, match):
         ('[trajectory]\nradius = 5.0\n', "unknown key"),
         ('[trajectory]\nradius_um = "five"\n', "radius_um"),
         ('[trajectory\n', "invalid TOML"),
+        ('[uncertainty]\nrelative_error = -0.1\n', "uncertainty.relative_error must be >= 0"),
+        ('[uncertainty]\nmode_hz = 2000.0\n', "unknown key(s) in [uncertainty]: mode_hz"),
+        ('[uncertainty]\ngain_range = [1.1, 1.2]\n', "uncertainty.gain_range must be [low, high]"),
+        ('[uncertainty]\nmode_damping = 0.0\n', "uncertainty.mode_damping must lie in (0, 1)"),
+        ('[uncertainty]\nmode_min_hz = "high"\n', "uncertainty.mode_min_hz must be a finite number"),
+        ('[uncertainty]\ncoupling = nan\n', "uncertainty.coupling must be a finite number"),
+        ('uncertainty = 0.2\n', "[uncertainty] must be a table"),
     ],
 )
 def test_bad_toml(capsys, tmp_path, toml, match):

@@ -153,22 +153,66 @@ def test_a_task_without_gains_gets_designed_gains_for_every_scheme():
     assert default_params(task, "ilc") is default_params(task, "ilc")  # designed once
 
 
-def test_robust_condition_of_many_gain_sets_equals_scipys_filter_response():
+def _hand_weight(f_hz, r0, mode_hz, z):
+    """``W(f)`` as the README states it, written here: ``r0`` plus the mode's relative error
+    below ``mode_hz`` and its peak above."""
+    out = []
+    for f in np.atleast_1d(f_hz):
+        x = min(f / mode_hz, 1.0)
+        out.append(r0 + abs(complex(x * x, -2 * z * x) / complex(1 - x * x, 2 * z * x)))
+    return np.array(out)
+
+
+#: a stage measured better than the default class: 5 % error, its mode at 3 kHz or above, damping 0.02
+KNOWN = {"relative_error": 0.05, "mode_min_hz": 3000.0, "mode_damping": 0.02}
+
+
+def test_the_uncertainty_class_is_the_tasks_and_its_weight_is_the_stated_one():
+    """Without ``[uncertainty]`` a task has the default class (the named tasks' numbers stay);
+    with one, ``W`` at three frequencies is the hand value (DC: the flat error; half the mode's
+    frequency: plus the mode's error there; above it: the peak ``r0 + |1 - 2jz| / 2z``), the edges
+    follow the ranges, and the robust condition of the same gains is smaller."""
+    from stage_env.design import robust_peak
+    from stage_env.uncertainty import Uncertainty
+
+    assert load_task("circle-200hz").uncertainty == Uncertainty()
+    task = load_task("circle-200hz").with_overrides(uncertainty={**KNOWN, "gain_range": [0.95, 1.0]})
+    unc = task.uncertainty
+    got = unc.weight(np.array([0.0, 1500.0, 4500.0]))
+    hand = [0.05, 0.05 + abs((0.25 - 0.02j) / (0.75 + 0.02j)), 0.05 + abs(1 - 0.04j) / 0.04]
+    assert got == pytest.approx(hand, rel=1e-12)
+    assert got == pytest.approx(_hand_weight([0.0, 1500.0, 4500.0], 0.05, 3000.0, 0.02), rel=1e-12)
+    assert unc.edges == ((0.95, 0.9), (0.95, 1.0), (0.95, 1.1), (1.0, 0.9), (1.0, 1.1))
+    g = task.default_gains["ilc"]
+    wide = robust_peak(Simulator(load_task("circle-200hz").with_nominal_truth()).model, "ilc", g)
+    narrow = robust_peak(Simulator(task.with_nominal_truth()).model, "ilc", g)
+    assert narrow < wide - 0.05, (narrow, wide)
+
+
+@pytest.mark.parametrize("known", [False, True], ids=["default-class", "known-stage"])
+def test_robust_condition_of_many_gain_sets_equals_scipys_filter_response(known):
     """``RobustCondition`` (the analytic |H|^2 of the digital Butterworth, all gain sets at
     once) against the condition written with ``scipy.signal.butter`` and ``freqz`` per gain
-    set, on random gain sets of every scheme."""
+    set and the stated ``W`` (``_hand_weight``), on random gain sets of every scheme: for the
+    default class and for a task's own ``[uncertainty]``."""
     from scipy import signal
 
-    from stage_env.design import RobustCondition, contour_levels, process_response, robust_grid, uncertainty
+    from stage_env.design import RobustCondition, contour_levels, process_response
     from stage_env.params import action_dim, gain_row
     from stage_env.schemes import learning_response
     from tuning.base import nominal_task, search_to_gains
 
-    sim = Simulator(nominal_task("square"))
+    task = nominal_task("square")
+    if known:
+        task = task.with_overrides(uncertainty=KNOWN)
+    sim = Simulator(task)
     cond = RobustCondition(sim.model)
     fs = sim.path.fs_hz
-    grid = robust_grid(fs)
-    wgt = uncertainty(grid * fs / (2 * np.pi))
+    r0, mode, z = ((KNOWN["relative_error"], KNOWN["mode_min_hz"], KNOWN["mode_damping"]) if known
+                   else (0.2, 1500.0, 0.01))
+    grid = np.sort(np.append(np.geomspace(1e-5, np.pi * 0.999, 1500), 2 * np.pi * mode / fs))
+    assert np.array_equal(grid, cond.grid)
+    wgt = _hand_weight(grid * fs / (2 * np.pi), r0, mode, z)
     p_axes = process_response(sim.model, grid)
     rng = np.random.default_rng(3)
     for scheme in LEARNING:
@@ -230,15 +274,13 @@ def test_w_covers_the_relative_error_of_p_on_the_box_it_is_documented_to():
 
     from scipy import signal
 
-    from stage_env.design import uncertainty
-
     task = load_task("circle-200hz")
     fs, ts = task.fs_hz, 1.0 / task.fs_hz
     kp, ki = task.feedback.kp, task.feedback.ki
     f = np.geomspace(1.0, 0.999 * fs / 2, 3000)
     w = 2 * np.pi * f / fs
     c = kp + ki * ts / (1 - np.exp(-1j * w))
-    weight = uncertainty(f)
+    weight = task.uncertainty.weight(f)
 
     def p(axis, gain=1.0, pole=1.0):
         num = [gain * axis.theta0 * pole**2]

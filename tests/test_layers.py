@@ -20,7 +20,7 @@ PACKAGES = ("stage_env", "tuning", "benchmarks")
 #: the layer of every module of ``stage_env`` (a new module must be given one here)
 STAGE_ENV_LAYERS = {
     "values": ("__init__", "plant", "trajectory", "gains", "score", "records", "atomic", "lanes",
-               "seeding", "feedback", "identify", "threads", "registry"),
+               "seeding", "feedback", "identify", "threads", "registry", "uncertainty"),
     "kernels": ("qfilter", "params", "trial", "contour", "metrics", "schemes"),
     "tasks": ("tasks", "model"),
     "laws": ("noilc",),

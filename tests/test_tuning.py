@@ -54,7 +54,7 @@ def test_convex_program_meets_the_robust_condition_on_a_finer_grid(ratio):
     """The SOCP imposes the default-gain rule's condition on a subset of the rule's grid; its
     solution meets it on the rule's full grid (what ``Objective`` checks) and, up to 1e-3, on a
     grid of 20,000 frequencies."""
-    from stage_env.design import MARGIN, robust_peak, uncertainty
+    from stage_env.design import MARGIN, robust_peak
 
     sim = Simulator(nominal_task("circle-200hz"))
     w_h, e0 = harmonic_weights(sim)
@@ -68,7 +68,7 @@ def test_convex_program_meets_the_robust_condition_on_a_finer_grid(ratio):
     fs = sim.path.fs_hz
     w = np.geomspace(1e-5, np.pi * 0.999, 20_000)
     q = np.abs(signal.freqz(*signal.butter(2, 1200.0, fs=fs), worN=w)[1]) ** 2
-    r = uncertainty(w * fs / (2 * np.pi))
+    r = sim.task.uncertainty.weight(w * fs / (2 * np.pi))
     z = np.exp(1j * w)
     worst = 0.0
     for ax, model in enumerate(sim.nominal_axes):

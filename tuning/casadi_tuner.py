@@ -51,7 +51,7 @@ from __future__ import annotations
 import numpy as np
 from scipy import linalg
 
-from stage_env.design import MARGIN, condition_grid, default_params, process_response, uncertainty
+from stage_env.design import MARGIN, default_params, process_response
 from stage_env.feedback import markov_parameters
 from stage_env.gains import GainSet
 from stage_env.lifted import LiftedSystem
@@ -249,10 +249,10 @@ class CasadiTuner(Tuner):
 
     def _constraints(self, model: Model, gains: dict, levels, ca):
         """The default-gain rule's robust monotone condition (``stage_env.design``) on a subset
-        of its grid (``design.condition_grid``), smooth in every gain and f_Q."""
+        of its grid (``Uncertainty.condition_grid``), smooth in every gain and f_Q."""
         fs = model.fs_hz
-        w = condition_grid(fs, CONSTRAINT_STEP)
-        r = uncertainty(w * fs / (2 * np.pi))
+        w = model.task.uncertainty.condition_grid(fs, CONSTRAINT_STEP)
+        r = model.task.uncertainty.weight(w * fs / (2 * np.pi))
         order = default_params(model.task, self._scheme).q_order
         tw = np.tan(w / 2)
         tc = ca.tan(np.pi * gains["q_cutoff_hz"] / fs)

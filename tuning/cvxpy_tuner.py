@@ -19,12 +19,12 @@ is *affine* in the gains ``x = (kp_x, kp_y, kd_x, kd_y, kp_eps, kd_eps, ki_x, ki
   gain act), is a convex quadratic: the error left after one learning iteration;
 - the default-gain rule's robust monotone condition (``stage_env.design``),
   ``|Q(w)| (|1 - L P_a(w)| + W(f) |L P_a(w)|) <= 1 - MARGIN`` at every contour level on the
-  rule's frequency grid, which holds for every plant of the uncertainty class ``W(f)`` (gain
-  -15 % ... +20 %, poles +-10 %, coupling up to 2 %, one unmodelled mode of damping 0.01 at or
-  above 1.5 kHz), is a set of second-order-cone constraints. The integral term makes it
-  feasible at low frequencies (with integral PI feedback P(DC) = 0, and no PD law meets it
-  there). Whatever the tuner returns therefore holds on the same class of truth plants as the
-  defaults.
+  rule's frequency grid, which holds for every plant of the task's uncertainty class ``W(f)``
+  (``Task.uncertainty``; by default gain -15 % ... +20 %, poles +-10 %, coupling up to 2 %, one
+  unmodelled mode of damping 0.01 at or above 1.5 kHz), is a set of second-order-cone
+  constraints. The integral term makes it feasible at low frequencies (with integral PI
+  feedback P(DC) = 0, and no PD law meets it there). Whatever the tuner returns therefore
+  holds on the same class of truth plants as the defaults.
 
 The program (Clarabel) is solved for every outer candidate (Q cutoff x alpha x the ratio of the
 CCILC gains to L_e's PD gains, an equality constraint); an infeasible candidate, or one the
@@ -52,12 +52,10 @@ from scipy import signal
 
 from stage_env.design import (
     MARGIN,
-    condition_grid,
     contour_levels,
     default_params,
     pi_harmonics,
     process_response,
-    uncertainty,
 )
 from stage_env.gains import GainSet
 from stage_env.model import Model
@@ -82,7 +80,7 @@ CC_RATIOS = (0.0, 0.2, 1.0, 5.0)
 #: noisy horizon than the one-iteration optimum
 SCALES = (1.0, 0.6, 0.3)
 #: the condition is imposed on every GRID_STEP-th frequency of the rule's grid, and on all of
-#: them near the mode (``design.condition_grid``)
+#: them near the mode (``Uncertainty.condition_grid``)
 GRID_STEP = 8
 
 
@@ -124,11 +122,12 @@ class CvxpyTuner(Tuner):
             cons += [x[4] == cc_ratio * (x[0] + x[1]) / 2, x[5] == cc_ratio * (x[2] + x[3]) / 2]
         b, a = signal.butter(order, cutoff_hz, fs=fs)
         limit = 1.0 - MARGIN - 1e-3  # so that the full grid's check (design.robust_peak) passes
-        grid = condition_grid(fs, GRID_STEP)
+        unc = model.task.uncertainty
+        grid = unc.condition_grid(fs, GRID_STEP)
         for w, is_obj in ((w_h, True), (grid, False)):
             qm = np.abs(signal.freqz(b, a, worN=w)[1]) ** 2
             z = np.exp(1j * w)
-            r = uncertainty(w * fs / (2 * np.pi))
+            r = unc.weight(w * fs / (2 * np.pi))
             for ax, p in enumerate(process_response(model, w)):
                 for s_lvl in levels:
                     # L P as an affine map of x (complex, G x 8)

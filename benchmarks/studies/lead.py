@@ -37,9 +37,9 @@ def lead_table(name: str) -> list[dict]:
     model = nominal.model
     fb, fs, ts = task.feedback, model.fs_hz, model.ts_s
     w_h, e0 = design.pi_harmonics(model, nominal)
-    grid = design.robust_grid(fs)
+    grid = task.uncertainty.grid(fs)
     p_grid, p_h = design.process_response(model, grid), design.process_response(model, w_h)
-    weight = design.uncertainty(grid * fs / (2 * np.pi))
+    weight = task.uncertainty.weight(grid * fs / (2 * np.pi))
     sigma = task.noise.measurement_std_um
     q_of = {(fq, order): (design._q_response(fq, fs, grid, order),
                           design._q_response(fq, fs, w_h, order))

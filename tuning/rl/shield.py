@@ -55,7 +55,7 @@ STEPS = (0.75, 0.5, 0.25, 0.0)
 #: box's width at most)
 SCAN = 8
 BISECTIONS = 5
-#: the quick grid's step (``design.condition_grid``) for the bisection: about a tenth of the
+#: the quick grid's step (``Uncertainty.condition_grid``) for the bisection: about a tenth of the
 #: condition's 1,501 frequencies, every one near the unmodelled mode kept
 COARSE_STEP = 10
 
@@ -138,7 +138,7 @@ class RobustActionMap:
     For an action ``a`` (clipped to [-1, 1]) and the defaults' action ``b``, with ``u = a - b``,
     ``tau_box`` the largest ``t`` with ``b + t u`` in the box (``>= 1``) and ``tau_set`` the
     first ``t <= tau_box`` where ``b + t u`` stops meeting the condition (``SCAN`` points, then
-    ``BISECTIONS`` steps, on the quick grid ``design.condition_grid(fs, COARSE_STEP)``), the
+    ``BISECTIONS`` steps, on the quick grid ``Uncertainty.condition_grid(fs, COARSE_STEP)``), the
     applied action is ``b + (tau_set / tau_box) u``, checked on the condition's whole grid;
     where it fails there (the quick grid missed a peak, or the set has a gap between two scan
     points), the first edge of the segment to it on the whole grid. ``fraction`` is the
