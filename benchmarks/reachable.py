@@ -74,6 +74,9 @@ LOCAL_STEP = 0.05
 REJECTED_UM = 1e9
 #: the Q orders searched (the design rule's orders: 2 and 4)
 ORDERS = (2, 4)
+#: floors below this [um] (1 pm: gauges of that noise) give no multiple of the floor (a drawn
+#: stage with 1e-13 um of noise would rank 1e11x its floor)
+FLOOR_MIN_UM = 1e-6
 
 
 def stage_key(task) -> str:
@@ -196,8 +199,8 @@ def summarise(label: str, key: str, floor_um: float, defaults: dict, studies: li
     its multiples of the reference and the floor, and the best searched score."""
     ref = reference(defaults, studies)
 
-    def ratio(a, b):
-        return a / b if b and b > 0 and np.isfinite(a) else None
+    def ratio(a, b, least=0.0):
+        return a / b if b and b > least and np.isfinite(a) else None
 
     per = {}
     for scheme, d in defaults.items():
@@ -209,21 +212,22 @@ def summarise(label: str, key: str, floor_um: float, defaults: dict, studies: li
         else:
             row.update(score_um=d["score_um"], holds=d["holds"],
                        to_reference=ratio(d["score_um"], ref["score_um"]) if ref else None,
-                       to_floor=ratio(d["score_um"], floor_um))
+                       to_floor=ratio(d["score_um"], floor_um, FLOOR_MIN_UM))
         per[scheme] = row
     return {"task": label, "key": key, "floor_um": floor_um, "reference": ref,
             "recommended": recommended, "schemes": per}
 
 
-def _done(path: Path, trials: int | None = None, plant: str | None = None) -> bool:
-    """Whether ``path`` holds a record (a study: of ``trials`` trials on ``plant``); a damaged
-    file does not."""
+def _done(path: Path, trials: int | None = None, plant: str | None = None,
+          key: str | None = None) -> bool:
+    """Whether ``path`` holds a record (a study: of ``trials`` trials on ``plant``; with
+    ``key``: one that has it); a damaged file does not."""
     try:
         doc = json.loads(path.read_text())
     except (OSError, ValueError):
         return False
-    return isinstance(doc, dict) and (trials is None or (doc.get("trials") == trials
-                                                         and doc.get("plant") == plant))
+    return (isinstance(doc, dict) and (key is None or key in doc)
+            and (trials is None or (doc.get("trials") == trials and doc.get("plant") == plant)))
 
 
 def _scheme_job(args) -> str:
@@ -241,16 +245,16 @@ def _scheme_job(args) -> str:
 
 
 def _recommend_job(args) -> str:
-    """The recommended scheme of a task (``design.recommended_scheme``) into
-    ``recommended.json`` (``scheme`` None where the rule refuses the task)."""
+    """The candidates' nominal scores of a task's recommendation (``design.recommended_scheme``)
+    into ``recommended.json`` (``scores_um`` None where the rule refuses the task), from which
+    ``design.recommend`` decides."""
     from stage_env.design import recommended_scheme
 
     folder, task = args
     try:
-        r = recommended_scheme(task)
-        doc = {"scheme": r.scheme, "reason": r.reason}
+        doc = {"scores_um": recommended_scheme(task).scores_um}
     except ValueError as exc:
-        doc = {"scheme": None, "reason": str(exc).splitlines()[0]}
+        doc = {"scores_um": None, "refused": str(exc).splitlines()[0]}
     atomic_write_json(folder / "recommended.json", doc)
     return "recommended"
 
@@ -267,6 +271,7 @@ def run_reachable(stages: list[tuple[str, object]], schemes, orders=ORDERS, tria
     searched = list(schemes) if searched is None else list(searched)
     from tqdm import tqdm
 
+    from stage_env.design import recommend
     from stage_env.simulate import Simulator, noise_floor
 
     from .pool import process_pool
@@ -283,7 +288,7 @@ def run_reachable(stages: list[tuple[str, object]], schemes, orders=ORDERS, tria
             if not (_done(folder / f"{scheme}__defaults.json") and all(
                     _done(folder / f"{scheme}__q{o}.json", trials, plant) for o in mine)):
                 jobs.append((_scheme_job, label, (folder, task, scheme, mine, trials, plant)))
-        if not _done(folder / "recommended.json"):
+        if not _done(folder / "recommended.json", key="scores_um"):
             jobs.append((_recommend_job, label, (folder, task)))
     bar = tqdm(total=len(jobs), desc="reachable", disable=not progress, file=sys.stderr)
     failed: dict[str, str] = {}
@@ -306,7 +311,8 @@ def run_reachable(stages: list[tuple[str, object]], schemes, orders=ORDERS, tria
         defaults = {s: json.loads((folder / f"{s}__defaults.json").read_text()) for s in schemes}
         studies = [json.loads((folder / f"{s}__q{o}.json").read_text())
                    for s in schemes if s in searched for o in orders]
-        rec_scheme = json.loads((folder / "recommended.json").read_text())["scheme"]
+        scores = json.loads((folder / "recommended.json").read_text())["scores_um"]
+        rec_scheme = None if scores is None else recommend(scores).scheme
         rec = summarise(label, key, noise_floor(Simulator(task)), defaults, studies, rec_scheme)
         atomic_write_json(folder / "reachable.json", rec, indent=1)
         records.append(rec)

@@ -809,8 +809,13 @@ RECOMMEND_CANDIDATES = ("ilc+nlccilc", "ccnoilc")
 #: the paper's law is kept unless the reference law's ranked score on the nominal model is below
 #: this multiple of its own: the nominal model flatters a law that learns further (on
 #: ``circle-200hz`` with 0.5 nm gauges the norm-optimal law ranks 0.26x the PD law on the
-#: nominal model and 0.58x on the truth plant; with the named task's 5 nm, 1.37x and 1.12x)
-RECOMMEND_RATIO = 0.5
+#: nominal model and 0.58x on the truth plant; with the named task's 5 nm, 1.37x and 1.12x).
+#: On the 31 stages of ``benchmarks.reachable`` (docs/reachable: the named tasks and 29 of the
+#: sweep's first 30) 0.7 is the largest threshold at which no stage gets a worse law than with
+#: 0.5: the recommended defaults' median goes from 1.04x to 1.01x the reachable reference, 29 of
+#: 31 within 2x of it instead of 26 (the stages at a nominal ratio of 0.51 and 0.58 rank 2.46x
+#: and 2.03x the reference with the PD law, 1.00x and 1.02x with the norm-optimal one)
+RECOMMEND_RATIO = 0.7
 
 
 @dataclass(frozen=True)
@@ -843,12 +848,19 @@ def recommended_scheme(task: Task) -> Recommendation:
             res = LearningRun(Simulator(nominal), scheme, [0]).history(
                 default_params(task, scheme), task.score.horizon).judge()
             scores[scheme] = float(res["score_um"]) if res["holds"] else float("inf")
-        pd_law, reference = RECOMMEND_CANDIDATES
-        ratio = scores[reference] / scores[pd_law] if scores[pd_law] > 0 else float("inf")
-        scheme = reference if ratio < RECOMMEND_RATIO else pd_law
-        verdict = (f"below {RECOMMEND_RATIO:g}x: {reference}" if scheme == reference else
-                   f"not below {RECOMMEND_RATIO:g}x: the paper's law, {pd_law}")
-        reason = (f"on the nominal model {reference} ranks {ratio:.2f}x {pd_law} "
-                  f"({scores[reference] * 1e3:.3g} against {scores[pd_law] * 1e3:.3g} nm), {verdict}")
-        RECOMMENDED[key] = Recommendation(scheme, scores, reason)
+        RECOMMENDED[key] = recommend(scores)
     return RECOMMENDED[key]
+
+
+def recommend(scores_um: dict[str, float]) -> Recommendation:
+    """``recommended_scheme``'s choice from the ranked scores [um] of ``RECOMMEND_CANDIDATES``'
+    defaults on the nominal model (``inf``: does not hold)."""
+    pd_law, reference = RECOMMEND_CANDIDATES
+    a, b = float(scores_um[pd_law]), float(scores_um[reference])
+    ratio = b / a if a > 0 else float("inf")
+    scheme = reference if ratio < RECOMMEND_RATIO else pd_law
+    verdict = (f"below {RECOMMEND_RATIO:g}x: {reference}" if scheme == reference else
+               f"not below {RECOMMEND_RATIO:g}x: the paper's law, {pd_law}")
+    reason = (f"on the nominal model {reference} ranks {ratio:.2f}x {pd_law} "
+              f"({b * 1e3:.3g} against {a * 1e3:.3g} nm), {verdict}")
+    return Recommendation(scheme, {pd_law: a, reference: b}, reason)
