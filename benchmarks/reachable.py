@@ -359,13 +359,18 @@ WITHIN = 2.0
 WORST = 10
 
 
+def spread(values) -> str:
+    """``median (10 %-90 %)`` of the values that are not None, or ``-``."""
+    v = [x for x in values if x is not None]
+    return (f"{np.median(v):.2f} ({np.quantile(v, 0.1):.2f}-{np.quantile(v, 0.9):.2f})" if v
+            else "-")
+
+
 def class_table(records: list[dict], schemes) -> str:
     """Over several tasks, per scheme and for the recommended scheme: how many tasks its
     defaults ran on and held on, their multiple of the reference and of the floor (median, 10-90
     %), and the share within ``WITHIN`` x of the reference; then the ``WORST`` tasks whose
     recommended defaults are furthest from their reference."""
-    from .sweep import spread
-
     records = [r for r in records if "failed" not in r]
     lines = ["| scheme | tasks | hold | defaults / reference, median (10-90 %) | defaults / floor, "
              f"median (10-90 %) | within {WITHIN:g}x of the reference |", "|---|---:|---:|---:|---:|---:|"]
@@ -392,7 +397,11 @@ def drawn_stages(count: int, folder: Path) -> tuple[list[tuple[str, object]], li
     ``folder/<id>/path.csv``), and one line for each the task loader refuses."""
     from stage_env.tasks import task_from_dict
 
-    from .sweep import draw_specs, spec_id, summary
+    try:
+        from .sweep import draw_specs, spec_id, summary
+    except ImportError as exc:  # the sweep's draw is Hypothesis's
+        raise ValueError(f"--drawn needs the class sweep's draw ({exc.name} is not installed: pip "
+                         "install -e '.[dev]')") from None
 
     stages, refused = [], []
     for spec, rows in draw_specs(count):
@@ -473,6 +482,10 @@ def cmd_reachable(args) -> int:
         raise ValueError(f"--orders: whole numbers in 1 ... 8, got {args.orders!r}")
     if not args.tasks and not args.drawn:
         raise ValueError("give a task (a name or a task file) or --drawn N")
+    try:
+        import optuna  # noqa: F401 (the searches' sampler)
+    except ImportError:
+        raise ValueError("reachable needs optuna: pip install -e '.[tune]'") from None
     out = Path(args.out)
     stages = [(load_task(t).name, load_task(t)) for t in args.tasks]
     refused = []

@@ -55,6 +55,7 @@ from hypothesis import HealthCheck, Phase, given, settings
 from hypothesis import strategies as st
 
 from benchmarks.pool import process_pool
+from benchmarks.reachable import spread
 from stage_env.registry import get_scheme, scheme_names
 from stage_env.tasks import MIN_TRIAL_SAMPLES
 
@@ -526,13 +527,6 @@ def table(records: list[dict]) -> str:
                   f"path's RMS): " + ", ".join(f"{s} {r['worst_to_pi'][s]:.2f}x" for s in s_)
                   for r, s_ in worse]
     return "\n".join(lines) + "\n"
-
-
-def spread(values) -> str:
-    """``median (10 %-90 %)`` of the values that are not None, or ``-``."""
-    v = [x for x in values if x is not None]
-    return (f"{np.median(v):.2f} ({np.quantile(v, 0.1):.2f}-{np.quantile(v, 0.9):.2f})" if v
-            else "-")
 
 
 def _followed(rec: dict) -> bool:

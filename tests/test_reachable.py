@@ -146,3 +146,17 @@ def test_the_drawn_stages_are_the_sweeps_draw_and_a_refusal_is_listed(tmp_path):
     assert [label for label, _ in stages] == [i for i in ids if not any(x.startswith(i) for x in refusals)]
     for label, task in stages:
         assert task.name == label and Simulator(task).n >= 28
+
+
+def test_a_missing_optional_dependency_is_refused_in_one_line(capsys, monkeypatch):
+    """Without optuna (the searches' sampler) or Hypothesis (the sweep's draw of ``--drawn``),
+    one line naming the extra to install, not a traceback from a worker."""
+    import sys
+
+    monkeypatch.setitem(sys.modules, "optuna", None)
+    assert "needs optuna: pip install -e '.[tune]'" in refused(capsys, ["reachable", "square"])
+    monkeypatch.undo()
+    monkeypatch.delitem(sys.modules, "benchmarks.sweep", raising=False)
+    monkeypatch.setitem(sys.modules, "hypothesis", None)
+    assert "--drawn needs the class sweep's draw" in refused(
+        capsys, ["reachable", "--drawn", "1", "--out", "/nonexistent-never-written"])
