@@ -14,14 +14,15 @@ for a law that **holds**, judged on the task's truth plant on seeds ``JUDGE_SEED
 - every learning scheme's designed defaults (``design.default_params``): the reference is never
   above the defaults;
 - for every searched scheme (``--search``, default every one) and every Q order of
-  ``--orders``, the best of a search of
-  ``--trials`` trials over the tuners' search box (``params.search_to_params``: the PD and
-  integral gains, or the norm-optimal weights, and the Q cutoff; the order fixed per search):
-  half of them an Optuna TPE study (seed 0) whose first trial is the scheme's defaults with that
-  order (the global phase), then Nelder-Mead from its best point (the local phase: the best
-  static gains often sit on the condition's edge, which TPE's draws seldom reach). A candidate that breaks the
-  robust monotone condition the defaults keep (``tuning.base.Objective``) is rejected before it
-  is simulated, so the reference stays within what the design may use. Each trial is scored
+  ``--orders``, the best of a search of ``--trials`` trials over the tuners' search box
+  (``params.search_to_params``: the PD and integral gains, or the norm-optimal weights, and the
+  Q cutoff; the order fixed per search): half of them an Optuna TPE study (seed 0) whose first
+  trial is the scheme's defaults with that order (the global phase), then Nelder-Mead from its
+  best point (the local phase: on ``circle-200hz``, ``ilc+nlccilc`` at Q order 4, 400 TPE
+  trials alone find nothing below the defaults; 100 of each find 0.84x their score). A
+  candidate that breaks the robust monotone condition the defaults keep
+  (``tuning.base.Objective``) is rejected before it is simulated, so the reference stays
+  within what the design may use. Each trial is scored
   on ``--plant``'s runs of seeds ``SEARCH_SEEDS`` (0-2); the study's best is then judged on
   the truth plant's unseen ``JUDGE_SEEDS``. ``--plant truth`` (the default) hands the search
   what no tuner sees, the truth plant (an oracle: the reference is what the laws can reach
@@ -31,13 +32,14 @@ for a law that **holds**, judged on the task's truth plant on seeds ``JUDGE_SEED
 A task's record (``reachable.json``) holds the reference (its score, the law and source that
 reach it), the noise floor (``simulate.noise_floor``), and, per scheme, its defaults' score as a
 multiple of the reference and of the floor, and its best searched score; plus the recommended
-scheme (``design.recommended_scheme``) and its defaults' multiple. Tasks: named tasks or task
+scheme (``design.recommend`` of the candidates' nominal scores that ``recommended.json``
+keeps, as ``design.recommended_scheme`` decides) and its defaults' multiple. Tasks: named tasks or task
 files, and ``--drawn N``, the first N stages of the class sweep's fixed draw
 (``benchmarks.sweep.draw_specs``; those the task loader refuses are listed, not used).
 
 Every study ends in ``OUT/<task>__<key>/<scheme>__q<order>.json``, a scheme's defaults'
-judgement in ``.../<scheme>__defaults.json``, the recommendation in ``.../recommended.json``,
-the record in ``.../reachable.json`` (written atomically; ``key``: a
+judgement in ``.../<scheme>__defaults.json``, the recommendation's scores in
+``.../recommended.json``, the record in ``.../reachable.json`` (written atomically; ``key``: a
 digest of the task's spec and reference path, so a changed task is never matched with an old
 result); a rerun skips what is there, so an interrupted run resumes. ``OUT/reachable.md`` is
 the table. Cost, on one core of the 2-core VM of benchmarks/README: a study of 200 trials takes
