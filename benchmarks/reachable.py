@@ -59,6 +59,7 @@ from pathlib import Path
 
 import numpy as np
 
+from benchmarks.report import spread
 from stage_env.atomic import atomic_write, atomic_write_json
 
 #: the search's own noise seeds (the tuners' seeds 0-2), never the judge's
@@ -359,13 +360,6 @@ def table(records: list[dict], schemes) -> str:
 WITHIN = 2.0
 #: how many of the tasks furthest from the reference the class table lists
 WORST = 10
-
-
-def spread(values) -> str:
-    """``median (10 %-90 %)`` of the values that are not None, or ``-``."""
-    v = [x for x in values if x is not None]
-    return (f"{np.median(v):.2f} ({np.quantile(v, 0.1):.2f}-{np.quantile(v, 0.9):.2f})" if v
-            else "-")
 
 
 def class_table(records: list[dict], schemes) -> str:

@@ -55,7 +55,7 @@ from hypothesis import HealthCheck, Phase, given, settings
 from hypothesis import strategies as st
 
 from benchmarks.pool import process_pool
-from benchmarks.reachable import spread
+from benchmarks.report import spread
 from stage_env.registry import get_scheme, scheme_names
 from stage_env.tasks import MIN_TRIAL_SAMPLES
 
