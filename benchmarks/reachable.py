@@ -85,10 +85,10 @@ FLOOR_MIN_UM = 1e-6
 def stage_key(task) -> str:
     """A 12-digit digest of ``task``'s spec and its reference path (a sampled path's points are
     in a file that the spec only names)."""
-    from stage_env.simulate import Simulator
+    from stage_env.model import Model
 
     h = hashlib.sha256(json.dumps(task.spec, sort_keys=True, default=repr).encode())
-    h.update(np.ascontiguousarray(Simulator(task).reference).tobytes())
+    h.update(np.ascontiguousarray(Model.of(task).reference).tobytes())
     return h.hexdigest()[:12]
 
 
@@ -104,13 +104,15 @@ def judged(task, scheme: str, params) -> dict:
             "at_horizon_um": float(j["score_at_horizon_um"])}
 
 
-def search(task, scheme: str, order: int, trials: int = TRIALS, plant: str = "truth") -> dict:
-    """One Optuna TPE study (seed 0) of ``trials`` trials of ``scheme``'s parameters with Q of
-    ``order`` on ``task``'s ``plant`` ("truth" or "nominal"), seeds ``SEARCH_SEEDS``, within
-    the robust condition (``tuning.base.Objective``); its best judged on the truth plant
-    (``judged``). Returns the study's record: ``best`` (the parameters' dict, None where no
-    trial met the condition), ``search_score_um``, ``judged``, ``simulated``, ``rejected``,
-    ``seconds``."""
+def search(task, scheme: str, order: int, trials: int = TRIALS, plant: str = "truth",
+           local: bool = True) -> dict:
+    """A search of ``trials`` trials of ``scheme``'s parameters with Q of ``order`` on
+    ``task``'s ``plant`` ("truth" or "nominal"), seeds ``SEARCH_SEEDS``, within the robust
+    condition (``tuning.base.Objective``): an Optuna TPE study (seed 0) from the defaults, then,
+    with ``local``, Nelder-Mead from its best for the second half of the trials (without: TPE
+    for all of them). Its best is judged on the truth plant (``judged``). Returns the record:
+    ``best`` (the parameters' dict, None where no trial met the condition),
+    ``search_score_um``, ``judged``, ``simulated``, ``rejected``, ``seconds``."""
     import optuna
     from scipy.optimize import minimize
 
@@ -138,8 +140,8 @@ def search(task, scheme: str, order: int, trials: int = TRIALS, plant: str = "tr
                       task, order)
 
     t0 = time.perf_counter()
-    study.optimize(objective, n_trials=trials - trials // 2)
-    local = trials // 2
+    local = trials // 2 if local else 0
+    study.optimize(objective, n_trials=trials - local)
     if local > 0 and obj.evaluations:  # the local phase, from the best point so far
         start = np.array([study.best_trial.params[n] for n in names])
         simplex = np.vstack([start, start + LOCAL_STEP * np.eye(len(names))])

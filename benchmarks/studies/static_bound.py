@@ -28,55 +28,22 @@ from __future__ import annotations
 import argparse
 import json
 import sys
-import time
 from concurrent.futures import as_completed
 from pathlib import Path
 
-import numpy as np
-
 from benchmarks.pool import process_pool
-from benchmarks.reachable import JUDGE_SEEDS, SEARCH_SEEDS, judged  # noqa: F401 (the judge)
+from benchmarks.reachable import JUDGE_SEEDS, SEARCH_SEEDS, judged, search  # noqa: F401 (the judge)
 from stage_env.atomic import atomic_write, atomic_write_json
 
 
 def study(task_name: str, scheme: str, order: int, trials: int, plant: str = "truth") -> dict:
-    """One Optuna study of ``trials`` trials on ``task_name``'s ``plant`` ("truth": the oracle;
-    "nominal": the model a tuner sees), Q of ``order``; its best is judged on the truth plant."""
-    import optuna
-
-    from stage_env.design import default_params
-    from stage_env.params import action_dim, params_to_search, search_to_params
-    from stage_env.simulate import Simulator
+    """One Optuna TPE study of ``trials`` trials on ``task_name``'s ``plant`` ("truth": the
+    oracle; "nominal": the model a tuner sees), Q of ``order``, its first trial the defaults
+    (``reachable.search`` without its local phase); its best is judged on the truth plant."""
     from stage_env.tasks import load_task
-    from tuning.base import Budget, Objective
 
-    optuna.logging.set_verbosity(optuna.logging.WARNING)
-    task = load_task(task_name)
-    sim = Simulator(task if plant == "truth" else task.with_nominal_truth())
-    obj = Objective(sim, scheme, Budget(10**12), seeds=list(SEARCH_SEEDS))
-    ki_fb, kp_fb, fs = task.feedback.ki, task.feedback.kp, task.fs_hz
-    names = [f"z{j}" for j in range(action_dim(scheme))]
-    sampler = optuna.samplers.TPESampler(seed=0)
-    s = optuna.create_study(direction="minimize", sampler=sampler)
-    # the task's defaults, with this study's Q order, are the first trial
-    z0 = params_to_search(default_params(task, scheme), scheme, ki_fb, kp_fb)
-    s.enqueue_trial({n: float(v) for n, v in zip(names, z0, strict=True)})
-
-    def objective(trial) -> float:
-        z = np.array([trial.suggest_float(n, -1.0, 1.0) for n in names])
-        value = obj(search_to_params(z, scheme, ki_fb, fs, order, kp_fb))
-        return 1e9 if np.isinf(value) else value
-
-    t0 = time.perf_counter()
-    s.optimize(objective, n_trials=trials)
-    if not obj.evaluations:
-        return {"task": task_name, "scheme": scheme, "q_order": order, "trials": trials,
-                "plant": plant, "simulated": 0, "best": None, "seconds": time.perf_counter() - t0}
-    best, search_score = min(obj.evaluations, key=lambda e: e[1])
-    return {"task": task_name, "scheme": scheme, "q_order": order, "trials": trials, "plant": plant,
-            "simulated": len(obj.evaluations), "rejected": obj.rejected,
-            "best": best.to_dict(), "search_score_um": search_score,
-            "judged": judged(task, scheme, best), "seconds": time.perf_counter() - t0}
+    return {"task": task_name, **search(load_task(task_name), scheme, order, trials, plant,
+                                        local=False)}
 
 
 def _job(args):
