@@ -119,6 +119,20 @@ def _block_diagonal(px: Process, py: Process):
     return a, b, c
 
 
+def _ct_w_loop(c, w_t, cw):
+    """``C^T W_t`` into ``cw (nx, m)`` (``c (m, nx)``, ``w_t (m, m)``): the error's weight at
+    one sample, which the Riccati sweep and the adjoint sweep both read."""
+    for i in range(c.shape[1]):
+        for j in range(c.shape[0]):
+            acc = 0.0
+            for k in range(c.shape[0]):
+                acc += c[k, i] * w_t[k, j]
+            cw[i, j] = acc
+
+
+_ct_w = numba.njit(cache=True, nogil=True, inline="always")(_ct_w_loop)
+
+
 def _riccati_loop(a, b, c, w, reg, gain, ginv):
     """The backward Riccati sweep of ``_lq_sweep`` (what does not depend on the trial's input
     or error): the gains ``K_t`` into ``gain (N, m, nx)`` and ``G^-1`` into ``ginv (N, m, m)``
@@ -186,12 +200,7 @@ def _riccati_loop(a, b, c, w, reg, gain, ginv):
                 for j in range(i, nx):
                     S[i, j] = S[j, i] = 0.5 * (s_new[i, j] + s_new[j, i])
         if t >= 1:  # the error's cost at sample t: C^T W_t C
-            for i in range(nx):
-                for j in range(m):
-                    acc = 0.0
-                    for k in range(m):
-                        acc += c[k, i] * w[t - 1, k, j]
-                    cw[i, j] = acc
+            _ct_w(c, w[t - 1], cw)
             for i in range(nx):
                 for j in range(nx):
                     acc = 0.0
@@ -235,12 +244,7 @@ def _adjoint_loop(a, b, c, w, gain, ginv, w_u, u, r, du):
             for i in range(nx):
                 s[i] = v_new[i]
         if t >= 1:  # the error's cost at sample t: C^T W_t r_t
-            for i in range(nx):
-                for j in range(m):
-                    acc = 0.0
-                    for k in range(m):
-                        acc += c[k, i] * w[t - 1, k, j]
-                    cw[i, j] = acc
+            _ct_w(c, w[t - 1], cw)
             for i in range(nx):
                 acc = 0.0
                 for k in range(m):
