@@ -298,9 +298,10 @@ def findings(table: list[dict], results: dict | None = None) -> list[tuple[str, 
         held = hi[3] < hi[2] < hi[1] if task == "circle-200hz" else (
             r[(task, order[0])] < r[(task, order[1])] < r[(task, order[2])])
         when = _spans(_ordered_iterations(results, task, order)) if results else "not computed"
+        when = "at no iteration" if when == "none" else f"at iterations {when}"
         if task == "circle-200hz":
             why = (
-                f"The ordering holds at iterations {when}. The cross-coupled term adds "
+                f"The ordering holds {when}. The cross-coupled term adds "
                 "learning along the path normal, and the nonlinear gain more where the contour "
                 "error is large; with the default gains (stage_env/design.py) every scheme gives "
                 "the designed learning across the path and the cross-coupled ones a fraction of "
@@ -308,13 +309,13 @@ def findings(table: list[dict], results: dict | None = None) -> list[tuple[str, 
                 "filter that the robustness margin asks for: which one is ahead depends on the "
                 "iteration you stop at."
                 if not held else
-                f"The ordering holds at iterations {when}: the cross-coupled term adds learning "
+                f"The ordering holds {when}: the cross-coupled term adds learning "
                 "gain along the path normal, and the nonlinear gain more where the error is "
                 "large, so the contour error falls faster."
             )
         else:
             why = (
-                f"The ordering holds at iterations {when}. At the corners the tracking errors "
+                f"The ordering holds {when}. At the corners the tracking errors "
                 "of the two axes are large and of opposite effect on the contour; CCILC learns "
                 "along the path normal directly, and the nonlinear gain raises that learning "
                 "where the contour error is large (the corners)."

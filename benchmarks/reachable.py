@@ -84,10 +84,14 @@ FLOOR_MIN_UM = 1e-6
 
 def stage_key(task) -> str:
     """A 12-digit digest of ``task``'s spec and its reference path (a sampled path's points are
-    in a file that the spec only names)."""
+    in a file that the spec only names: the digest holds the file's name, not its folder, so
+    that a checkout elsewhere finds the same records)."""
     from stage_env.model import Model
 
-    h = hashlib.sha256(json.dumps(task.spec, sort_keys=True, default=repr).encode())
+    spec = dict(task.spec)
+    if "file" in spec.get("trajectory", {}):
+        spec["trajectory"] = {**spec["trajectory"], "file": Path(spec["trajectory"]["file"]).name}
+    h = hashlib.sha256(json.dumps(spec, sort_keys=True, default=repr).encode())
     h.update(np.ascontiguousarray(Model.of(task).reference).tobytes())
     return h.hexdigest()[:12]
 
@@ -401,6 +405,7 @@ def drawn_stages(count: int, folder: Path) -> tuple[list[tuple[str, object]], li
         raise ValueError(f"--drawn needs the class sweep's draw ({exc.name} is not installed: pip "
                          "install -e '.[dev]')") from None
 
+    folder = Path(folder).resolve()  # the loader reads ``path.csv`` from ``base``, relative to it
     stages, refused = [], []
     for spec, rows in draw_specs(count):
         sid = spec_id(spec, rows)

@@ -25,9 +25,11 @@ nominal model (``simulated_score``), and the rule returns the one of least ranke
 those that hold and never score worse than the PI-only trial there and that hold, with their
 cross-coupled splits, on the class's edges too (``Uncertainty.edges``: by default the nominal
 model at gain x0.85 / x1 / x1.2 and poles x0.9 / x1 / x1.1 of both axes, 2 % coupling, no
-noise; 8 plants);
-where none does, it widens the search to the lower Q cutoffs of ``FALLBACK_Q_CUTOFFS_HZ``, and
-where none does then either, it returns the first that passes on the nominal model. Where none
+noise; 8 plants), its choice then refined (``_PDRule.refine``: a compass search in the
+tuners' search box of the worst PD scheme's ``simulated_score``, within the condition and
+holding on the edges). Where none does, it simulates the best-predicted candidates of the low Q
+cutoffs ``FALLBACK_Q_CUTOFFS_HZ`` (100-400 Hz) that it has not simulated, and where none does
+then either, it returns the first that passes on the nominal model. Where none
 of the candidates it simulated stays below the PI-only trial in every trial on the nominal
 model (a path faster than learning within the condition follows, a trial of one period from
 rest), it accepts a transient above that trial only from a candidate that holds, with its
@@ -86,12 +88,25 @@ from .feedback import closed_loop, loop_pole_radius
 from .gains import GainSet, NormOptimalWeights
 from .model import Model
 from .params import ALPHA as ALPHA_COL
-from .params import COL, KD_EPS, KD_X, KI_X, KP_EPS, KP_X, Q_CUTOFF_HZ, gain_row
+from .params import (
+    COL,
+    KD_EPS,
+    KD_X,
+    KI_X,
+    KP_EPS,
+    KP_X,
+    Q_CUTOFF_HZ,
+    array_to_gains,
+    gain_row,
+    params_to_search,
+    search_to_params,
+)
+from .pattern import compass_search
 from .plant import TruthPlant, discretise_truth
 from .qfilter import Q_MAX_NYQUIST_FRACTION
 from .registry import get_scheme, scheme_names
 from .schemes import learning_response
-from .score import ScoreSpec, judge
+from .score import HOLD_FLOOR, HOLD_RATIO, ScoreSpec, judge
 from .simulate import LearningRun, Simulator, noise_floor
 from .tasks import Task
 from .uncertainty import Uncertainty
@@ -103,15 +118,15 @@ MARGIN = 0.02
 #: condition on ``circle-200hz`` and leaves 5-10x less error than second order at 1200 Hz). kd
 #: reaches 24 because the process sensitivity rolls off like a second-order plant above the
 #: loop's crossover: a large derivative term keeps ``L P`` near 1 up to Q's cutoff, and the
-#: fourth-order Q's steep edge keeps ``|Q| W |L P|`` small at the unmodelled mode. The rule
-#: chooses kd 12-16 on the named tasks (interior points: 24 passes the condition and loses),
+#: fourth-order Q's steep edge keeps ``|Q| W |L P|`` small at the unmodelled mode. The grid's
+#: choice has kd 12-16 on the named tasks (interior points: 24 passes the condition and loses),
 #: which halves the ranked score on ``square`` against kd <= 5 (truth plant, seeds 101-103:
 #: 9.2 -> 5.0 nm) and lowers it by a quarter on ``circle-200hz`` (3.6 -> 2.6 nm)
 CANDIDATES = {
     "kp": (0.5, 1.0, 2.0, 4.0),
     "kd": (0.0, 2.0, 5.0, 8.0, 12.0, 16.0, 24.0),
     "ki": (0.05, 0.1, 1.0 / 6.0, 1.0 / 3.0),
-    "q_cutoff_hz": (600.0, 800.0, 1200.0, 1800.0),
+    "q_cutoff_hz": (100.0, 150.0, 250.0, 400.0, 600.0, 800.0, 1200.0, 1800.0),
     "q_order": (2, 4),
 }
 #: how many of the best-predicted candidates the rule simulates on the nominal model (with the
@@ -135,13 +150,38 @@ CHECKED_PER_PASS = 4
 #: benchmarks/README.md), a transient that neither the frequency-domain condition nor the nominal
 #: run shows. The corners and the middles of the edges: on a circle near the loop's crossover the
 #: worst plant is not always a corner
-#: the Q cutoffs [Hz] the rule adds where none of the ``SIMULATED`` best of ``CANDIDATES``
-#: both holds and stays below the PI trial on the nominal model: a stage sampled at 5 kHz, or a
-#: trial of one period from rest, leaves one candidate of 600-1800 Hz within the robust
-#: condition, whose error climbs after iteration 30; with a cutoff of 400 Hz it does not (the
-#: class sweep, benchmarks/README.md). Not in the main grid: on ``circle-5hz`` a 100 Hz cutoff
-#: would win the ranking, and the named tasks' tables are the main grid's choice
+#: the Q cutoffs [Hz] whose best-predicted candidates the rule simulates next where none of the
+#: ``SIMULATED`` best of ``CANDIDATES`` both holds and stays below the PI trial on the nominal
+#: model: a stage sampled at 5 kHz, or a trial of one period from rest, leaves one candidate of
+#: 600-1800 Hz within the robust condition, whose error climbs after iteration 30; with a cutoff
+#: of 400 Hz it does not (the class sweep, benchmarks/README.md). The main grid holds them too:
+#: on a noise-free drawn stage (``drawn-eca505ccf299``) the best PD gains have a 100 Hz Q, 0.3x
+#: the ranked score of the best at 600 Hz, which the prediction ranks below the higher cutoffs
 FALLBACK_Q_CUTOFFS_HZ = (100.0, 150.0, 250.0, 400.0)
+#: the refinement of the grid's choice (``_PDRule.refine``): a compass search in the tuners'
+#: search box (``params.search_to_params``; per-axis kp and kd, ki, the Q cutoff), first step
+#: ``REFINE_STEP`` (box units: about x1.5 on kp and kd, x1.3 on ki and the cutoff), halved to
+#: ``REFINE_MIN_STEP`` (about x1.05), at most ``REFINE_ROUNDS`` rounds of ``2 d = 12`` gain sets
+#: simulated side by side on the nominal model. The grid's factors of 1.3-2 leave the optimum
+#: between its points: on the first 30 stages of the class sweep's draw the grid's choice ranked
+#: a median 1.8x the best PD gains a 200-trial search found for the stage (docs/reachable), most
+#: of it a Q cutoff between two of the grid's (800 against 990 Hz) and per-axis gains
+REFINE_STEP = 0.1
+REFINE_MIN_STEP = 0.012
+REFINE_ROUNDS = 8
+REFINE_TRIES = 3
+#: the climb the refinement allows (a score at the horizon at most this multiple of the score
+#: at the iteration): on the nominal model, and on each edge where the grid's choice climbs less
+#: (else that choice's climb there): half the judge's ``score.HOLD_RATIO`` (1.1), since its moves
+#: end where holding ends on the plants it simulates, and a truth plant between them climbs
+#: further (``drawn-eca505ccf299``: 1.105 on the judge's seeds with 1.1 on the edges)
+REFINE_HOLD_RATIO = 1.05
+#: the significant digits of the refined gains (the box's float32 map gives 699.9999999999997
+#: for 700; three digits are finer than the search's last step)
+REFINE_DIGITS = 3
+#: the factors a refinement step's learning gains are scaled by where the step breaks the
+#: robust condition (``_PDRule.refine``), the largest that meets it taken
+REFINE_SCALES = np.linspace(1.0, 0.5, 11)
 #: the share of the designed PD learning given to the contour error (cross-coupled schemes)
 CC_SHARE = 0.1
 #: the nonlinear gain's height and threshold of the designed ``ilc+nlccilc`` gains
@@ -341,17 +381,21 @@ def simulated_score(nominal, scheme: str, params) -> tuple[bool, bool, float]:
     return _run_scores(nominal, scheme, params)[:3]
 
 
-def _run_scores(sim: Simulator, scheme: str, params) -> tuple[bool, bool, float, float]:
+def _run_scores(sim: Simulator, scheme: str, params) -> tuple[bool, bool, float, float, float]:
     """``simulated_score`` of ``params`` on ``sim``, and the score of the run's PI-only first
     trial (``pi_trial_score``'s, bit for bit: the same seed's first trial; inf where the run
     diverged)."""
     return _run_scores_many(sim, scheme, [params])[0]
 
 
-def _run_scores_many(sim: Simulator, scheme: str, params: list) -> list[tuple[bool, bool, float, float]]:
+def _run_scores_many(sim: Simulator, scheme: str, params: list, hold_ratio: float = HOLD_RATIO
+                     ) -> list[tuple[bool, bool, float, float, float]]:
     """``_run_scores`` of every entry of ``params``, simulated side by side as the runs of one
     learning run (all of seed 0, each with its own gains: the same numbers as one at a time,
-    since each run's arithmetic is its own), one batch per Q order."""
+    since each run's arithmetic is its own), one batch per Q order; with a ``hold_ratio`` below
+    the judge's ``score.HOLD_RATIO``, a run whose score at the horizon passes that multiple of its
+    score at the iteration (and ``HOLD_FLOOR`` times the floor) fails to hold too. Each entry
+    ends with that ratio of the scores (the climb; inf where the run diverged)."""
     out: list = [None] * len(params)
     groups: dict = {}
     for i, p in enumerate(params):
@@ -364,12 +408,14 @@ def _run_scores_many(sim: Simulator, scheme: str, params: list) -> list[tuple[bo
         for r, i in enumerate(idx):
             m = {k: v[:, r:r + 1] for k, v in metrics.items()}
             if bool(m["diverged"][-1].any()):
-                out[i] = (True, True, float("inf"), float("inf"))
+                out[i] = (True, True, float("inf"), float("inf"), float("inf"))
                 continue
             j = judge(m, sim.model.task.score, floor)
             history = np.asarray(j["score_history_um"])
-            out[i] = (not j["holds"], bool(history[1:].max() > history[0]), float(j["score_um"]),
-                      float(history[0]))
+            climbs = j["score_at_horizon_um"] > max(hold_ratio * j["score_at_iteration_um"],
+                                                    HOLD_FLOOR * floor)
+            out[i] = (not j["holds"] or climbs, bool(history[1:].max() > history[0]), float(j["score_um"]),
+                      float(history[0]), j["score_at_horizon_um"] / j["score_at_iteration_um"])
     return out
 
 
@@ -391,9 +437,10 @@ def design_ilc(model: Model, iteration: int = 30) -> Design:
     best, the one of least ``simulated_score`` on the nominal model (those that hold and never
     score worse than the PI trial first), whose cross-coupled splits (``split_gains``) do the
     same (``_splits_pass``) and which holds, with its splits, on ``edge_simulators`` (at most
-    ``CHECKED_PER_PASS`` candidates checked a pass). Where none of them passes, the rule ranks
-    the candidates of ``FALLBACK_Q_CUTOFFS_HZ`` too, simulates their ``SIMULATED`` best, and
-    chooses among all it simulated by the same order; where none passes then either, the first
+    ``CHECKED_PER_PASS`` candidates checked a pass), refined by ``_PDRule.refine``. Where none
+    of them passes, the rule simulates the ``SIMULATED`` best-predicted candidates of the
+    cutoffs ``FALLBACK_Q_CUTOFFS_HZ`` it has not simulated yet, and chooses among all it
+    simulated by the same order; where none passes then either, the first
     whose splits pass on the nominal model, else the first by ``simulated_score``. Where none it
     simulated stays below the PI trial in every trial on the nominal model, the first (of at most
     ``CHECKED_PER_PASS``) that holds and ranks below the PI trial (``pi_trial_score``) there and,
@@ -410,16 +457,21 @@ def design_ilc(model: Model, iteration: int = 30) -> Design:
     edges = edge_simulators(model.task)
     simulated: list = []  # (simulated_score, index, entry), in the order the rule prefers
     checked: dict[int, tuple[bool, bool]] = {}  # index -> (its splits pass, it holds on the edges)
-    n_ok, choice = 0, None
+    met: set = set()  # the candidates that met the condition, by gain row and order
+    done: set = set()  # those simulated
+    choice = None
     for cutoffs in (CANDIDATES["q_cutoff_hz"], FALLBACK_Q_CUTOFFS_HZ):
-        ranked, n = rule.ranked(cutoffs)
-        n_ok += n
-        scores = _run_scores_many(rule.nominal, "ilc", [entry[-1] for entry in ranked[:SIMULATED]])
+        ranked, _ = rule.ranked(cutoffs)
+        met |= {_candidate_key(e[-1]) for e in ranked}
+        batch = [e for e in ranked if _candidate_key(e[-1]) not in done][:SIMULATED]
+        done |= {_candidate_key(e[-1]) for e in batch}
+        scores = _run_scores_many(rule.nominal, "ilc", [entry[-1] for entry in batch])
         simulated += [(score[:3], len(simulated) + i, entry)
-                      for i, (score, entry) in enumerate(zip(scores, ranked[:SIMULATED], strict=True))]
+                      for i, (score, entry) in enumerate(zip(scores, batch, strict=True))]
         simulated.sort(key=lambda s: (s[0], s[1]))
         choice = _first_that_holds(rule.nominal, edges, simulated, checked)
         if choice is not None:
+            choice = rule.refine(choice, edges)
             break
     if not simulated:
         raise ValueError(f"task {model.task.name!r}: no default-gain candidate meets the robust "
@@ -441,10 +493,15 @@ def design_ilc(model: Model, iteration: int = 30) -> Design:
         # the class, or not hold: the PI trial's error stays (``predicted_error`` with L = 0)
         idle = no_learning(model.fs_hz)
         peak = float(rule.condition.peaks(gain_row(idle)[None], "ilc", idle.q_order)[0])
-        return Design(idle, peak, float(np.sqrt(2.0 * np.sum(np.abs(rule.e0) ** 2))), n_ok,
+        return Design(idle, peak, float(np.sqrt(2.0 * np.sum(np.abs(rule.e0) ** 2))), len(met),
                       learns=False)
     pred, peak, g = choice
-    return Design(g, peak, pred, n_ok)
+    return Design(g, peak, pred, len(met))
+
+
+def _candidate_key(g: GainSet) -> tuple:
+    """A grid candidate's identity: its gain row and Q order."""
+    return (gain_row(g).tobytes(), g.q_order)
 
 
 @dataclass(frozen=True)
@@ -508,6 +565,128 @@ class _PDRule:
                 ranked.append((pred, float(peak), g))
         ranked.sort(key=lambda r: r[0])  # stable: the first of equal predictions
         return ranked, n_ok
+
+    def predict(self, g: GainSet) -> float:
+        """``predicted_error`` of ``g`` (per-axis kp and kd, ``g.ki``, its Q)."""
+        fs, ts = self.model.fs_hz, self.model.ts_s
+        q = (_q_response(g.q_cutoff_hz, fs, self.w_h, g.q_order),
+             _q_response(g.q_cutoff_hz, fs, self.grid, g.q_order))
+        lp = [(learning_response(self.w_h, g.kp[ax], g.kd[ax], g.ki[ax], ts) * self.p_h[ax],
+               learning_response(self.grid, g.kp[ax], g.kd[ax], g.ki[ax], ts) * self.p_grid[ax])
+              for ax in range(2)]
+        return predicted_error(self.e0, q, lp, self.sigma, self.iteration)
+
+    def refine(self, entry: tuple, edges: list[Simulator]) -> tuple:
+        """The grid's choice ``entry`` (``(predicted error, peak, gains)``, which passes every
+        check of ``_first_that_holds``) refined by a compass search (``pattern.compass_search``,
+        ``REFINE_STEP`` ... ``REFINE_MIN_STEP``, ``REFINE_ROUNDS``) of ``simulated_score`` on the
+        nominal model in the tuners' search box, its Q order kept, every point within the robust
+        condition; of the points it moved to, the last (best) one whose splits pass and that
+        holds, with them, on ``edges`` (at most ``CHECKED_PER_PASS`` checked, the best first), as
+        an entry; ``entry`` where none passes or none improves on it."""
+        g0 = entry[-1]
+        fb, fs, order = self.model.feedback, self.model.fs_hz, g0.q_order
+        limit = 1.0 - MARGIN
+
+        def gains(z: np.ndarray) -> GainSet:  # to REFINE_DIGITS significant digits
+            g = search_to_params(z, "ilc", fb.ki, fs, order, fb.kp)
+            r = [float(f"{v:.{REFINE_DIGITS}g}") for v in (*g.kp, *g.kd, *g.ki, g.q_cutoff_hz)]
+            return g.replace(kp=(r[0], r[1]), kd=(r[2], r[3]), ki=(r[4], r[5]),
+                             q_cutoff_hz=min(r[6], Q_MAX_NYQUIST_FRACTION * fs))
+
+        active: list[Simulator] = []  # the edges on which a point of this search failed
+        current: list = []  # the key of the point the search is at
+
+        def meets(sets: list[GainSet]) -> np.ndarray:
+            # the condition for every PD scheme: with per-axis gains the splits' contour levels
+            # do not give back plain ILC's L on both axes
+            ok = np.ones(len(sets), dtype=bool)
+            for sch in scheme_names("pd"):
+                rows = np.array([gain_row(split_gains(g, sch)) for g in sets])
+                ok &= self.condition.peaks(rows, sch, order) <= limit
+            return ok
+
+        def score(zs: np.ndarray) -> list:
+            # the worst simulated_score of the PD schemes (their splits), a tuple's max; the
+            # splits are simulated only for points whose ilc score beats the current point's
+            sets = [gains(z) for z in zs]
+            ok = [int(i) for i in np.flatnonzero(meets(sets))]
+            out: list = [(True, True, float("inf"))] * len(sets)
+            for sch in scheme_names("pd"):
+                ok = [i for i in ok if not current or out[i] < current[-1]] if sch != "ilc" else ok
+                if not ok:
+                    break
+                runs = _run_scores_many(self.nominal, sch, [split_gains(sets[i], sch) for i in ok],
+                                        REFINE_HOLD_RATIO)
+                for i, s in zip(ok, runs, strict=True):
+                    out[i] = s[:3] if sch == "ilc" else max(out[i], s[:3])
+            if not current:  # compass_search's first call: the start alone
+                current.append(out[0])
+            return out
+
+        start: dict[int, float] = {}  # the start's climb on each edge
+
+        def accept(z: np.ndarray, key) -> bool:  # holds on every edge, those failed before first
+            g = gains(z)
+            for sim in active + [e for e in edges if e not in active]:
+                if id(sim) not in start:
+                    start[id(sim)] = _run_scores(sim, "ilc", g0)[4]
+                limit = max(REFINE_HOLD_RATIO, min(start[id(sim)], HOLD_RATIO))
+                if _run_scores_many(sim, "ilc", [g], limit)[0][0]:
+                    if sim not in active:
+                        active.append(sim)
+                    return False
+            current.append(key)
+            return True
+
+        def project(zs: np.ndarray) -> np.ndarray:
+            # a point beyond the condition: its learning gains (kp, kd, ki) scaled by the largest
+            # of ``REFINE_SCALES`` that meets it (a cutoff raised with the gains lowered)
+            sets = [gains(z) for z in zs]
+            rows = np.array([gain_row(g) for g in sets])
+            out = zs.copy()
+            bad = np.flatnonzero(~meets(sets))
+            if len(bad) == 0:
+                return out
+            cols = [COL[c] for c in ("kp_x", "kp_y", "kd_x", "kd_y", "ki_x", "ki_y")]
+            scaled = np.repeat(rows[bad], len(REFINE_SCALES), axis=0)
+            scaled[:, cols] *= np.tile(REFINE_SCALES, len(bad))[:, None]
+            ok = (self.condition.peaks(scaled, "ilc", order) <= limit).reshape(len(bad), -1)
+            for k, i in enumerate(bad):
+                for j in np.flatnonzero(ok[k]):  # the largest scale that meets it for every scheme
+                    g = array_to_gains(scaled[k * len(REFINE_SCALES) + int(j)], "ilc", order)
+                    if meets([g])[0]:
+                        out[i] = params_to_search(g, "ilc", fb.ki, fb.kp)
+                        break
+            return out
+
+        try:
+            z0 = params_to_search(g0, "ilc", fb.ki, fb.kp)
+        except ValueError:  # outside the search box: the grid's choice stays
+            return entry
+        path = compass_search(score, z0, REFINE_STEP, REFINE_MIN_STEP, REFINE_ROUNDS,
+                              project=project, accept=accept, tries=REFINE_TRIES)
+
+        def passes(k: int) -> bool:
+            g = gains(path[k][0])
+            return (not any(path[k][1][:2]) and _splits_pass(self.nominal, g)
+                    and all(_holds_on(edges, sch, split_gains(g, sch)) for sch in scheme_names("pd")))
+
+        # the furthest point of the path that passes, by bisection (the start passes: the
+        # points nearer the condition's boundary are the ones that fail on an edge)
+        lo, hi, checks = 0, len(path), 0
+        while hi - lo > 1 and checks < CHECKED_PER_PASS:
+            mid = (lo + hi) // 2 if checks else hi - 1  # the best point first
+            checks += 1
+            if passes(mid):
+                lo = mid
+            else:
+                hi = mid
+        if lo == 0:
+            return entry
+        g = gains(path[lo][0])
+        peak = float(self.condition.peaks(gain_row(g)[None], "ilc", order)[0])
+        return (self.predict(g), peak, g)
 
 
 def _first_that_holds(nominal: Simulator, edges: list[Simulator], simulated: list,
@@ -586,16 +765,16 @@ def _pays_on(sims: list[Simulator], scheme: str, params) -> bool:
     """Whether ``scheme`` with ``params`` holds on every simulator of ``sims`` and its ranked
     score there is below that simulator's PI trial (``_run_scores``)."""
     for sim in sims:
-        fails, _, score, pi_score = _run_scores(sim, scheme, params)
+        fails, _, score, pi_score = _run_scores(sim, scheme, params)[:4]
         if fails or score >= pi_score:
             return False
     return True
 
 
-def _holds_on(sims: list[Simulator], scheme: str, params) -> bool:
+def _holds_on(sims: list[Simulator], scheme: str, params, hold_ratio: float = HOLD_RATIO) -> bool:
     """Whether ``scheme`` with ``params`` holds on every simulator of ``sims``
-    (``simulated_score``)."""
-    return all(not simulated_score(sim, scheme, params)[0] for sim in sims)
+    (``simulated_score``; ``hold_ratio``: ``_run_scores_many``'s)."""
+    return all(not _run_scores_many(sim, scheme, [params], hold_ratio)[0][0] for sim in sims)
 
 
 def _splits_pass(nominal: Simulator, g: GainSet) -> bool:
@@ -807,15 +986,14 @@ def design_weights(model: Model, scheme: str, iteration: int = 30) -> NormOptima
 #: cross-coupled norm-optimal law with its designed weights
 RECOMMEND_CANDIDATES = ("ilc+nlccilc", "ccnoilc")
 #: the paper's law is kept unless the reference law's ranked score on the nominal model is below
-#: this multiple of its own: the nominal model flatters a law that learns further (on
-#: ``circle-200hz`` with 0.5 nm gauges the norm-optimal law ranks 0.26x the PD law on the
-#: nominal model and 0.58x on the truth plant; with the named task's 5 nm, 1.37x and 1.12x).
-#: On the 31 stages of ``benchmarks.reachable`` (docs/reachable: the named tasks and 29 of the
-#: sweep's first 30) 0.7 is the largest threshold at which no stage gets a worse law than with
-#: 0.5: the recommended defaults' median goes from 1.04x to 1.01x the reachable reference, 29 of
-#: 31 within 2x of it instead of 26 (the stages at a nominal ratio of 0.51 and 0.58 rank 2.46x
-#: and 2.03x the reference with the PD law, 1.00x and 1.02x with the norm-optimal one)
-RECOMMEND_RATIO = 0.7
+#: this multiple of its own. 1: the lower nominal score wins. On the 31 stages of
+#: ``benchmarks.reachable`` (docs/reachable: the named tasks and 29 of the sweep's first 30) with
+#: the refined PD defaults, a threshold of 0.5 leaves 2 stages above 2x the reachable reference
+#: with the PD law (2.46x, 2.25x), 0.6-0.9 one (2.25x: ``drawn-34c3583ff0bf``, nominal ratio
+#: 0.94, 0.44 on the truth plant), 1 none: every stage within 1.54x, median 1.00x, and no stage
+#: gets a worse law than with any lower threshold. The nominal model flatters a law that learns
+#: further, but on that draw not by enough to outweigh the PD law's own shortfall there
+RECOMMEND_RATIO = 1.0
 
 
 @dataclass(frozen=True)

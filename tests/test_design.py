@@ -137,11 +137,39 @@ def test_the_rule_widens_its_q_cutoffs_where_its_grid_does_not_hold(monkeypatch)
     from stage_env.model import Model
 
     monkeypatch.setitem(design.CANDIDATES, "q_cutoff_hz", (3000.0,))
+    monkeypatch.setattr(design, "REFINE_ROUNDS", 0)  # the grid's choice, not refined
     task = _five_khz_task(ki_scale=0.8)  # a PI that holds the loop on the class's edges
     chosen = design_ilc(Model.of(task.with_nominal_truth()))
     assert chosen.gains.q_cutoff_hz in design.FALLBACK_Q_CUTOFFS_HZ
     for scheme in LEARNING:
         res, beats = _holds_and_beats_pi(task, scheme, split_gains(chosen.gains, scheme), first=1)
+        assert res["holds"] and beats, scheme
+
+
+def test_the_refinement_improves_on_the_grids_choice_for_every_scheme_and_holds_on_the_edges(
+        monkeypatch):
+    """On the 5 kHz stage the compass search moves off the grid's choice (per-axis gains, a
+    cutoff between the grid's): a lower ranked score on the nominal model for plain ILC and both
+    cross-coupled splits, within the robust condition's margin, holding on every edge of the
+    class and, on the truth plant at its corner, below the PI trial in every trial."""
+    from stage_env import design
+    from stage_env.model import Model
+
+    task = _five_khz_task(ki_scale=0.8)
+    model = Model.of(task.with_nominal_truth())
+    refined = design_ilc(model)
+    monkeypatch.setattr(design, "REFINE_ROUNDS", 0)
+    grid = design_ilc(model)
+    assert refined.gains != grid.gains and refined.robust_peak <= 1.0 - MARGIN
+    nominal, edges = Simulator(task.with_nominal_truth()), design.edge_simulators(task)
+    for scheme in LEARNING:
+        new, old = (design.simulated_score(nominal, scheme, split_gains(d.gains, scheme))
+                    for d in (refined, grid))
+        assert new[:2] == (False, False) and new[2] < 0.9 * old[2], scheme
+        split = split_gains(refined.gains, scheme)
+        assert design.robust_peak(model, scheme, split) <= 1.0 - MARGIN, scheme  # per-axis gains
+        assert design._holds_on(edges, scheme, split), scheme
+        res, beats = _holds_and_beats_pi(task, scheme, split_gains(refined.gains, scheme), first=1)
         assert res["holds"] and beats, scheme
 
 
@@ -334,16 +362,17 @@ def test_a_path_faster_than_learning_follows_gets_defaults_that_learn_nothing(ca
 
 def test_the_recommended_scheme_follows_the_stage():
     """``recommended_scheme``: on the named 200 Hz circle (5 nm gauges) the paper's law ranks
-    below the norm-optimal one on the nominal model and is kept; with 0.5 nm gauges and no
-    tables (the designed defaults) the norm-optimal law learns far below the PD law's plateau
-    (under ``RECOMMEND_RATIO`` of it) and is recommended. Each verdict is the rule applied to
+    below the norm-optimal one on the nominal model and is kept; on a 100 / 200 Hz Lissajous
+    figure with noise-free gauges and no tables (the designed defaults) the norm-optimal law
+    learns far below the PD law's plateau (under ``RECOMMEND_RATIO`` of it: 0.19x) and is
+    recommended. Each verdict is the rule applied to
     the scores it reports, and those are the candidates' judged runs."""
     from stage_env.design import RECOMMEND_CANDIDATES, RECOMMEND_RATIO, recommended_scheme
 
     named = load_task("circle-200hz")
-    spec = {k: v for k, v in named.spec.items() if k != "gains"}
-    spec["noise"] = dict(spec.get("noise", {}), measurement_std_um=0.0005)
-    quiet = task_from_dict(spec, name="quiet-circle")
+    quiet = task_from_dict({"trajectory": {"kind": "lissajous", "amp_x_um": 4.0, "amp_y_um": 3.0,
+                                           "freq_x_hz": 100.0, "freq_y_hz": 200.0, "periods": 3},
+                            "noise": {"measurement_std_um": 0.0}}, name="quiet-lissajous")
     pd_law, reference = RECOMMEND_CANDIDATES
     for task, want in ((named, pd_law), (quiet, reference)):
         rec = recommended_scheme(task)

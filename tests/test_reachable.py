@@ -3,6 +3,7 @@ reference's rule on records made by hand, the command's output, resumption and r
 
 import json
 import os
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -25,12 +26,12 @@ def _small():
 
 @pytest.mark.parametrize("scheme", ["ilc", "ilc+nlccilc"])
 def test_the_search_beats_a_brute_force_scan_of_every_parameter_through_the_defaults(scheme):
-    """A search of 60 trials finds a lower score on its own seeds than the best of 21 values of
+    """A search of 100 trials finds a lower score on its own seeds than the best of 21 values of
     each parameter in turn through the defaults' point (the others held there), which the
     defaults themselves do not reach; its best holds on the judge's seeds, and no trial that
     breaks the robust condition was simulated."""
     task = _small()
-    doc = R.search(task, scheme, 4, trials=60)
+    doc = R.search(task, scheme, 4, trials=100)
     obj = Objective(Simulator(task), scheme, Budget(10**12), seeds=list(R.SEARCH_SEEDS))
     z0 = params_to_search(default_params(task, scheme), scheme, task.feedback.ki, task.feedback.kp)
     scan = []
@@ -42,7 +43,7 @@ def test_the_search_beats_a_brute_force_scan_of_every_parameter_through_the_defa
     at_defaults = R._boxed(obj, z0, scheme, task, 4)
     assert min(scan) < at_defaults  # the scan finds something: the comparison is not empty
     assert doc["search_score_um"] < min(scan)
-    assert doc["simulated"] + doc["rejected"] <= 60 and doc["simulated"] >= 30
+    assert doc["simulated"] + doc["rejected"] <= 100 and doc["simulated"] >= 50
     assert doc["judged"]["holds"] and np.isfinite(doc["judged"]["score_um"])
     assert doc["best"]["q_order"] == 4
 
@@ -135,12 +136,18 @@ def test_bad_input_is_refused_in_one_line(capsys, argv, says):
     assert says in refused(capsys, argv)
 
 
-def test_the_drawn_stages_are_the_sweeps_draw_and_a_refusal_is_listed(tmp_path):
+def test_the_drawn_stages_are_the_sweeps_draw_and_a_refusal_is_listed(tmp_path, monkeypatch):
     """``--drawn``: the sweep's first stages in its order, labelled by the sweep's ids, each
-    built (a sampled path from its written points) or listed with the loader's reason."""
+    built (a sampled path from its written points, also where ``--out`` is a relative folder)
+    or listed with the loader's reason."""
     from benchmarks.sweep import draw_specs, spec_id
 
-    stages, refusals = R.drawn_stages(6, tmp_path)
+    monkeypatch.chdir(tmp_path)
+    stages, refusals = R.drawn_stages(6, Path("out"))
+    assert not [r for r in refusals if "does not exist" in r]  # the 4th is a sampled path
+    elsewhere = dict(R.drawn_stages(6, tmp_path / "elsewhere")[0])
+    assert {label: R.stage_key(t) for label, t in stages} == {
+        label: R.stage_key(t) for label, t in elsewhere.items()}  # records found from any folder
     ids = [f"drawn-{spec_id(s, r)}" for s, r in draw_specs(6)]
     assert len(stages) + len(refusals) == 6
     assert [label for label, _ in stages] == [i for i in ids if not any(x.startswith(i) for x in refusals)]
