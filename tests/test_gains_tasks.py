@@ -228,7 +228,9 @@ def test_a_sampled_path_at_another_spacing_is_resampled(tmp_path, along):
     r = np.hypot(*ref)
     assert r.max() <= 4 + 1e-12 and r.min() >= 4 * np.cos(np.pi / 40) - 1e-12
     np.testing.assert_allclose(ref[:, ::10].T[:40], np.c_[4 * np.cos(th), 4 * np.sin(th)], atol=1e-9)
-    h = learning_run(task, "ilc", iterations=30, seeds=[0])
+    # the named stage's ilc table, not a design of this path's own (the resampling is the point)
+    gains = load_task("circle-200hz").default_gains["ilc"]
+    h = learning_run(task, "ilc", gains, iterations=30, seeds=[0])
     assert h.metrics["contour_rms_um"][-1, 0] < 0.2 * h.metrics["contour_rms_um"][0, 0]
 
 

@@ -309,7 +309,9 @@ def test_one_engine_three_paths_give_the_same_learning_runs(task, scheme):
                        ) if task == "lissajous" else load_task(task)
     t = t.with_overrides(noise={"disturbance_std_v": 0.01})
     sims = [Simulator(t), Simulator(t), Simulator(t, fast=False)]
-    g = default_params(t, scheme)
+    # the Lissajous task has no tables: it borrows the same stage's circle-200hz defaults
+    # rather than designing its own (a design is not what this test is about)
+    g = default_params(load_task("circle-200hz") if task == "lissajous" else t, scheme)
     wild = GainSet(**{**g.to_dict(), "kp": (20.0, 20.0), "kd": (20.0, 20.0), "kp_eps": 50.0,
                       "kd_eps": 50.0, "q_cutoff_hz": 5000.0})
     gains = [g, g, wild, g]
