@@ -106,7 +106,7 @@ from .plant import TruthPlant, discretise_truth
 from .qfilter import Q_MAX_NYQUIST_FRACTION
 from .registry import get_scheme, scheme_names
 from .schemes import learning_response
-from .score import HOLD_FLOOR, HOLD_RATIO, ScoreSpec, judge
+from .score import HOLD_RATIO, ScoreSpec, judge
 from .simulate import LearningRun, Simulator, noise_floor
 from .tasks import Task
 from .uncertainty import Uncertainty
@@ -392,10 +392,10 @@ def _run_scores_many(sim: Simulator, scheme: str, params: list, hold_ratio: floa
                      ) -> list[tuple[bool, bool, float, float, float]]:
     """``_run_scores`` of every entry of ``params``, simulated side by side as the runs of one
     learning run (all of seed 0, each with its own gains: the same numbers as one at a time,
-    since each run's arithmetic is its own), one batch per Q order; with a ``hold_ratio`` below
-    the judge's ``score.HOLD_RATIO``, a run whose score at the horizon passes that multiple of its
-    score at the iteration (and ``HOLD_FLOOR`` times the floor) fails to hold too. Each entry
-    ends with that ratio of the scores (the climb; inf where the run diverged)."""
+    since each run's arithmetic is its own), one batch per Q order, ``holds`` judged with
+    ``hold_ratio`` (``score.judge``'s; the judge's own ``score.HOLD_RATIO`` by default). Each
+    entry ends with the score at the horizon over the score at the iteration (the climb; inf
+    where the run diverged)."""
     out: list = [None] * len(params)
     groups: dict = {}
     for i, p in enumerate(params):
@@ -410,11 +410,9 @@ def _run_scores_many(sim: Simulator, scheme: str, params: list, hold_ratio: floa
             if bool(m["diverged"][-1].any()):
                 out[i] = (True, True, float("inf"), float("inf"), float("inf"))
                 continue
-            j = judge(m, sim.model.task.score, floor)
+            j = judge(m, sim.model.task.score, floor, hold_ratio)
             history = np.asarray(j["score_history_um"])
-            climbs = j["score_at_horizon_um"] > max(hold_ratio * j["score_at_iteration_um"],
-                                                    HOLD_FLOOR * floor)
-            out[i] = (not j["holds"] or climbs, bool(history[1:].max() > history[0]), float(j["score_um"]),
+            out[i] = (not j["holds"], bool(history[1:].max() > history[0]), float(j["score_um"]),
                       float(history[0]), j["score_at_horizon_um"] / j["score_at_iteration_um"])
     return out
 
@@ -536,7 +534,7 @@ class _PDRule:
         """The candidates of ``CANDIDATES`` with the Q cutoffs ``cutoffs`` that meet the robust
         condition, as ``(predicted error, peak, gains)`` by predicted error (stable), and how
         many met it."""
-        model, fs, fb = self.model, self.model.fs_hz, self.model.feedback
+        fs, fb = self.model.fs_hz, self.model.feedback
         grid, w_h = self.grid, self.w_h
         ranked, n_ok = [], 0
         for order in CANDIDATES["q_order"]:
@@ -557,20 +555,17 @@ class _PDRule:
                     continue
                 n_ok += 1
                 q_grid, q_h = q_of[g.q_cutoff_hz]
-                l_grid = learning_response(grid, g.kp[0], g.kd[0], g.ki[0], model.ts_s)
-                l_h = learning_response(w_h, g.kp[0], g.kd[0], g.ki[0], model.ts_s)
-                pred = predicted_error(self.e0, (q_h, q_grid),
-                                       [(l_h * self.p_h[ax], l_grid * self.p_grid[ax])
-                                        for ax in range(2)], self.sigma, self.iteration)
-                ranked.append((pred, float(peak), g))
+                ranked.append((self.predict(g, (q_h, q_grid)), float(peak), g))
         ranked.sort(key=lambda r: r[0])  # stable: the first of equal predictions
         return ranked, n_ok
 
-    def predict(self, g: GainSet) -> float:
-        """``predicted_error`` of ``g`` (per-axis kp and kd, ``g.ki``, its Q)."""
+    def predict(self, g: GainSet, q: tuple | None = None) -> float:
+        """``predicted_error`` of ``g`` (per-axis kp and kd, ``g.ki``, its Q); ``q``: its Q at
+        the harmonics and on the condition's grid, where already computed."""
         fs, ts = self.model.fs_hz, self.model.ts_s
-        q = (_q_response(g.q_cutoff_hz, fs, self.w_h, g.q_order),
-             _q_response(g.q_cutoff_hz, fs, self.grid, g.q_order))
+        if q is None:
+            q = (_q_response(g.q_cutoff_hz, fs, self.w_h, g.q_order),
+                 _q_response(g.q_cutoff_hz, fs, self.grid, g.q_order))
         lp = [(learning_response(self.w_h, g.kp[ax], g.kd[ax], g.ki[ax], ts) * self.p_h[ax],
                learning_response(self.grid, g.kp[ax], g.kd[ax], g.ki[ax], ts) * self.p_grid[ax])
               for ax in range(2)]
@@ -771,10 +766,10 @@ def _pays_on(sims: list[Simulator], scheme: str, params) -> bool:
     return True
 
 
-def _holds_on(sims: list[Simulator], scheme: str, params, hold_ratio: float = HOLD_RATIO) -> bool:
+def _holds_on(sims: list[Simulator], scheme: str, params) -> bool:
     """Whether ``scheme`` with ``params`` holds on every simulator of ``sims``
-    (``simulated_score``; ``hold_ratio``: ``_run_scores_many``'s)."""
-    return all(not _run_scores_many(sim, scheme, [params], hold_ratio)[0][0] for sim in sims)
+    (``simulated_score``)."""
+    return all(not simulated_score(sim, scheme, params)[0] for sim in sims)
 
 
 def _splits_pass(nominal: Simulator, g: GainSet) -> bool:

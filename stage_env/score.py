@@ -121,8 +121,8 @@ def trial_score(contour_rms_um: np.ndarray, tracking_rms_axes_um: np.ndarray,
     return np.sqrt(c**2 + tracking_weight**2 * tracking_rms(tracking_rms_axes_um) ** 2)
 
 
-def judge(metrics: dict[str, np.ndarray], spec: ScoreSpec, noise_floor_um: float = 0.0
-          ) -> dict[str, Any]:
+def judge(metrics: dict[str, np.ndarray], spec: ScoreSpec, noise_floor_um: float = 0.0,
+          hold_ratio: float = HOLD_RATIO) -> dict[str, Any]:
     """The score fields of a run history.
 
     Parameters
@@ -135,6 +135,9 @@ def judge(metrics: dict[str, np.ndarray], spec: ScoreSpec, noise_floor_um: float
     noise_floor_um : float
         The runs' noise floor [um] (``simulate.noise_floor``); 0 (the default) judges ``holds``
         by the ratio alone.
+    hold_ratio : float
+        The climb ``holds`` allows: ``HOLD_RATIO`` (the judge's), or less for a check with a
+        margin (the design rule's refinement).
 
     Returns
     -------
@@ -172,7 +175,7 @@ def judge(metrics: dict[str, np.ndarray], spec: ScoreSpec, noise_floor_um: float
         tracking_rms_at_iteration_um=t[lo].mean(axis=0).tolist(),
         tracking_rms_at_horizon_um=t[hi].mean(axis=0).tolist(),
         worst_iteration=int(lo + np.argmax(window.mean(axis=1))),
-        holds=bool(not diverged and at_h <= max(HOLD_RATIO * at_it, HOLD_FLOOR * noise_floor_um)),
+        holds=bool(not diverged and at_h <= max(hold_ratio * at_it, HOLD_FLOOR * noise_floor_um)),
     )
     return out
 
