@@ -45,6 +45,22 @@ def make_task(kind="circle", truth=None, noise_std=0.0, form="backward", **traj)
     )
 
 
+def named_tables(name: str = "circle-200hz") -> str:
+    """The ``[gains.<scheme>]`` tables of the named task ``name``'s file, as TOML text to append
+    to a test's task file: a test of something other than the design rule (a path, a model
+    form, the commands' plumbing) borrows them instead of designing defaults of its own
+    (seconds to a minute a task)."""
+    text = (ROOT / "stage_env" / "task_specs" / f"{name}.toml").read_text()
+    return "\n" + text[text.index("[gains."):]
+
+
+def named_gains(name: str = "circle-200hz") -> dict:
+    """``named_tables`` as the ``gains`` entry of a task spec (``task_from_dict``)."""
+    from stage_env.tasks import load_task
+
+    return load_task(name).spec["gains"]
+
+
 @pytest.fixture
 def rng():
     return np.random.default_rng(1234)

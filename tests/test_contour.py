@@ -2,6 +2,7 @@ import json
 
 import numpy as np
 import pytest
+from conftest import named_gains, named_tables
 
 from stage_env.contour import contour_error, linear_contour_error
 from stage_env.trajectory import Circle, Lissajous, SampledPath, Square
@@ -136,8 +137,10 @@ def test_a_path_that_stops_has_finite_normals_and_a_finite_cross_coupled_analysi
     near = ref[:, stops] + 1e-3 * k[:, stops]
     ce = contour_error(path, near)
     assert np.all(np.isfinite(ce.direction)) and np.all(np.isfinite(ce.eps))
+    # the named circle's tables on the same stage: the analysis, not a design, is the point
     task = task_from_dict({"trajectory": {"kind": "lissajous", "freq_x_hz": 150.0, "freq_y_hz": 100.0,
-                                          "phase_rad": np.pi / 4, "periods": 1}})
+                                          "phase_rad": np.pi / 4, "periods": 1},
+                           "gains": named_gains()})
     a = analyze(task, "ilc+nlccilc")
     assert not a.get("notes"), a.get("notes")
     for key in ("rho", "rho_upper_gain", "norm2", "norm2_robust"):
@@ -153,7 +156,7 @@ def test_a_path_that_stops_is_tuned_by_the_convex_program_with_a_certificate(tmp
 
     path = tmp_path / "stops.toml"
     path.write_text('[trajectory]\nkind = "lissajous"\nfreq_x_hz = 150.0\nfreq_y_hz = 100.0\n'
-                    f"phase_rad = {np.pi / 4!r}\nperiods = 1\n")
+                    f"phase_rad = {np.pi / 4!r}\nperiods = 1\n" + named_tables())
     out = tmp_path / "g.json"
     assert main(["tune", str(path), "--method", "cvxpy", "--scheme", "ilc+nlccilc", "--budget",
                  "403", "--out", str(out)]) == 0

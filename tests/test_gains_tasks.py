@@ -3,7 +3,7 @@ import math
 
 import numpy as np
 import pytest
-from conftest import check_cell, check_tuned_file
+from conftest import check_cell, check_tuned_file, named_gains, named_tables
 
 from stage_env.design import default_params
 from stage_env.gains import GainSet
@@ -132,7 +132,8 @@ def test_a_period_need_not_be_a_whole_number_of_samples():
     frequency, a period in the trial and the window is 133 samples, and the task runs."""
     from stage_env.runs import learning_run
 
-    task = task_from_dict({"trajectory": {"kind": "circle", "freq_hz": 150.0, "periods": 3}})
+    task = task_from_dict({"trajectory": {"kind": "circle", "freq_hz": 150.0, "periods": 3},
+                           "gains": named_gains()})  # the period, not a design, is the point
     path = task.trajectory
     assert path.period_exact == pytest.approx(20000 / 150) and path.period_samples == 133
     ref = path.reference(3)
@@ -293,7 +294,7 @@ def test_a_third_order_task_runs_through_every_command(tmp_path, capsys, x_axis)
              "[truth]", 'preset = "nominal"', "gain_scale_x = 1.1", "coupling = 0.01",
              "flexible_mode_hz = 2500.0"]
     path = tmp_path / "third.toml"
-    path.write_text("\n".join(lines) + "\n")
+    path.write_text("\n".join(lines) + "\n" + named_tables())  # the plumbing, not a design
     assert main(["evaluate", str(path), "--scheme", "ilc", "--iterations", "200", "--seeds", "0",
                  "--json"]) == 0
     doc = json.loads(capsys.readouterr().out)
@@ -354,7 +355,7 @@ def test_a_fourth_order_task_at_10_khz_runs_through_every_command(tmp_path, caps
              "[nominal.y]", f"num = {fmt(FOURTH_ORDER['num'])}", f"den = {fmt(FOURTH_ORDER['den'])}",
              "[truth]", 'preset = "nominal"', "gain_scale_y = 1.1", "coupling = 0.01"]
     path = tmp_path / "fourth.toml"
-    path.write_text("\n".join(lines) + "\n")
+    path.write_text("\n".join(lines) + "\n" + named_tables())  # the plumbing, not a design
     task = load_task(str(path))
     sim = Simulator(task)
     assert task.fs_hz == 10000.0 and sim.n_period == 500 and sim.truth_axes[0].order == 4
@@ -400,7 +401,8 @@ def test_a_sampled_path_at_another_spacing_runs_through_every_command(tmp_path, 
         f"{float(a)!r},{float(b)!r}\n" for a, b in zip(r * np.cos(th), r * np.sin(th), strict=True)))
     path = tmp_path / "tri.toml"
     path.write_text('[trajectory]\nkind = "samples"\nfile = "tri.csv"\nperiod_s = 0.0125\n'
-                    'resample = "arc"\nperiods = 4\n[truth]\npreset = "nominal"\ncoupling = 0.01\n')
+                    'resample = "arc"\nperiods = 4\n[truth]\npreset = "nominal"\ncoupling = 0.01\n'
+                    + named_tables())  # the path, not a design, is the point
     assert load_task(str(path)).trajectory.period_samples == 250
     assert main(["evaluate", str(path), "--scheme", "ilc+ccilc", "--iterations", "200",
                  "--seeds", "0", "--json"]) == 0

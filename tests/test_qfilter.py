@@ -8,12 +8,12 @@ from conftest import make_task
 from scipy import signal
 
 from stage_env import qfilter
-from stage_env.design import default_params
 from stage_env.gains import GainSet
 from stage_env.lifted import LiftedSystem
 from stage_env.qfilter import ZeroPhaseLowpass, q_ends, tail_length
 from stage_env.schemes import learning_update
 from stage_env.simulate import LearningRun, Simulator
+from stage_env.tasks import load_task
 
 
 def _reference(x, b, a, period):
@@ -113,12 +113,13 @@ def test_lifted_map_is_the_law_that_runs(rng, scheme):
 
 
 def test_nominal_180hz_circle_converges_to_the_end_of_the_trial():
-    """The default ``ilc`` gains (the design rule's) on a 180 Hz circle, nominal model as the
-    truth, no noise: at iteration 200 the contour RMS is at most 2 nm, and the last period's
-    error is within 1.5x of the period before it (the trial's end holds no edge of Q)."""
+    """The named 200 Hz circle's ``ilc`` table on a 180 Hz circle of the same stage, nominal
+    model as the truth, no noise: at iteration 200 the contour RMS is at most 2 nm, and the
+    last period's error is within 1.5x of the period before it (the trial's end holds no edge
+    of Q)."""
     task = make_task("circle", freq_hz=180.0, periods=5)
     sim = Simulator(task)
-    g = default_params(task, "ilc")
+    g = load_task("circle-200hz").default_gains["ilc"]
     run = LearningRun(sim, "ilc", [0])
     for _ in range(201):
         m = run.step(g)
