@@ -106,8 +106,8 @@ from .plant import TruthPlant, discretise_truth
 from .qfilter import Q_MAX_NYQUIST_FRACTION
 from .registry import get_scheme, scheme_names
 from .schemes import learning_response
-from .score import HOLD_RATIO, ScoreSpec, judge
-from .simulate import LearningRun, Simulator, noise_floor
+from .score import HOLD_RATIO, ScoreSpec, judge, trial_score
+from .simulate import LearningRun, Simulator, metrics_dict, noise_floor
 from .tasks import Task
 from .uncertainty import Uncertainty
 
@@ -388,33 +388,84 @@ def _run_scores(sim: Simulator, scheme: str, params) -> tuple[bool, bool, float,
     return _run_scores_many(sim, scheme, [params])[0]
 
 
-def _run_scores_many(sim: Simulator, scheme: str, params: list, hold_ratio: float = HOLD_RATIO
-                     ) -> list[tuple[bool, bool, float, float, float]]:
+#: what ``_run_scores_many`` reports for a run it stopped (``stop_above``): a key no candidate
+#: below the bound has
+STOPPED = (False, False, float("inf"), float("inf"), float("inf"))
+
+
+def _run_scores_many(sim: Simulator, scheme: str, params: list, hold_ratio: float = HOLD_RATIO,
+                     stop_above: float | None = None) -> list[tuple[bool, bool, float, float, float]]:
     """``_run_scores`` of every entry of ``params``, simulated side by side as the runs of one
     learning run (all of seed 0, each with its own gains: the same numbers as one at a time,
     since each run's arithmetic is its own), one batch per Q order, ``holds`` judged with
     ``hold_ratio`` (``score.judge``'s; the judge's own ``score.HOLD_RATIO`` by default). Each
     entry ends with the score at the horizon over the score at the iteration (the climb; inf
-    where the run diverged)."""
+    where the run diverged).
+
+    ``stop_above`` (PD gain sets only): a run whose ranked score cannot be below it (a trial from
+    ``score.iteration`` on scores at least that: the ranked score is the worst of them) stops
+    there and is reported as ``STOPPED``; a search that only asks which runs beat a score
+    skips the rest of their simulation. The runs that finish have the same numbers."""
     out: list = [None] * len(params)
     groups: dict = {}
     for i, p in enumerate(params):
         groups.setdefault(0 if get_scheme(scheme).norm_optimal else p.q_order, []).append(i)
-    horizon = sim.model.task.score.horizon
+    spec = sim.model.task.score
     floor = noise_floor(sim)
     for idx in groups.values():
         sets = [params[i] for i in idx]
-        metrics = LearningRun(sim, scheme, [0] * len(idx)).iterate(lambda _, sets=sets: sets, horizon)
-        for r, i in enumerate(idx):
-            m = {k: v[:, r:r + 1] for k, v in metrics.items()}
+        if stop_above is None:
+            metrics = LearningRun(sim, scheme, [0] * len(idx)).iterate(lambda _, sets=sets: sets,
+                                                                     spec.horizon)
+            runs = [{k: v[:, r:r + 1] for k, v in metrics.items()} for r in range(len(idx))]
+        else:
+            runs = _stopping_runs(sim, scheme, sets, stop_above)
+        for m, i in zip(runs, idx, strict=True):
+            if m is None:
+                out[i] = STOPPED
+                continue
             if bool(m["diverged"][-1].any()):
                 out[i] = (True, True, float("inf"), float("inf"), float("inf"))
                 continue
-            j = judge(m, sim.model.task.score, floor, hold_ratio)
+            j = judge(m, spec, floor, hold_ratio)
             history = np.asarray(j["score_history_um"])
             out[i] = (not j["holds"], bool(history[1:].max() > history[0]), float(j["score_um"]),
                       float(history[0]), j["score_at_horizon_um"] / j["score_at_iteration_um"])
     return out
+
+
+def _stopping_runs(sim: Simulator, scheme: str, sets: list[GainSet], stop_above: float
+                   ) -> list[dict | None]:
+    """The metrics (``RunHistory.metrics``, one run each, to ``score.horizon``) of PD gain sets
+    ``sets`` of one Q order run side by side from seed 0, as ``LearningRun.iterate`` gives them;
+    None for a run stopped once a trial from ``score.iteration`` on scores ``stop_above`` or more
+    (``score.trial_score``; a diverged run's capped metrics among them). The runs left step on
+    alone (``LearningEngine.step`` of their indices): the same numbers."""
+    spec = sim.model.task.score
+    run = LearningRun(sim, scheme, [0] * len(sets))
+    eng = run.engine
+    rows = np.stack([gain_row(g) for g in sets])
+    active = np.arange(len(sets), dtype=np.int64)
+    hist: list[dict[str, list]] = [{} for _ in sets]
+    stopped = np.zeros(len(sets), dtype=bool)
+    for it in range(spec.horizon + 1):
+        out = (eng.start(active, [0] * len(active)) if it == 0
+               else eng.step(active, rows[active], sets[0].q_order))
+        met = metrics_dict(out, len(active), eng.flags[0, active].copy())
+        for r, i in enumerate(active.tolist()):
+            for k, v in met.items():
+                hist[i].setdefault(k, []).append(v[r])
+        worst = trial_score(met["contour_rms_um"], met["tracking_rms_um"], spec.tracking_weight)
+        if it < spec.iteration:
+            continue
+        stop = worst >= stop_above
+        if stop.any():
+            stopped[active[stop]] = True
+            active = active[~stop]
+            if len(active) == 0:
+                break
+    return [None if stopped[i] else {k: np.array(v)[:, None] for k, v in hist[i].items()}
+            for i in range(len(sets))]
 
 
 def _choose(nominal: Simulator, scheme: str, ranked: list) -> int:
@@ -603,16 +654,18 @@ class _PDRule:
 
         def score(zs: np.ndarray) -> list:
             # the worst simulated_score of the PD schemes (their splits), a tuple's max; the
-            # splits are simulated only for points whose ilc score beats the current point's
+            # splits are simulated only for points whose ilc score beats the current point's,
+            # and every run stops once it cannot (the search asks only which points beat it)
             sets = [gains(z) for z in zs]
             ok = [int(i) for i in np.flatnonzero(meets(sets))]
             out: list = [(True, True, float("inf"))] * len(sets)
+            bound = current[-1][2] if current and not any(current[-1][:2]) else None
             for sch in scheme_names("pd"):
                 ok = [i for i in ok if not current or out[i] < current[-1]] if sch != "ilc" else ok
                 if not ok:
                     break
                 runs = _run_scores_many(self.nominal, sch, [split_gains(sets[i], sch) for i in ok],
-                                        REFINE_HOLD_RATIO)
+                                        REFINE_HOLD_RATIO, bound)
                 for i, s in zip(ok, runs, strict=True):
                     out[i] = s[:3] if sch == "ilc" else max(out[i], s[:3])
             if not current:  # compass_search's first call: the start alone

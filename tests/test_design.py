@@ -6,6 +6,7 @@ import pytest
 
 from stage_env.design import MARGIN, default_params, design_ilc, design_weights, split_gains
 from stage_env.lifted import analyze
+from stage_env.registry import get_scheme
 from stage_env.runs import learning_run
 from stage_env.score import ScoreSpec
 from stage_env.simulate import Simulator
@@ -363,17 +364,21 @@ def test_a_path_faster_than_learning_follows_gets_defaults_that_learn_nothing(ca
 def test_the_recommended_scheme_follows_the_stage():
     """``recommended_scheme``: on the named 200 Hz circle (5 nm gauges) the paper's law ranks
     below the norm-optimal one on the nominal model and is kept; on a 100 / 200 Hz Lissajous
-    figure with noise-free gauges and no tables (the designed defaults) the norm-optimal law
-    learns far below the PD law's plateau (under ``RECOMMEND_RATIO`` of it: 0.19x) and is
-    recommended. Each verdict is the rule applied to
-    the scores it reports, and those are the candidates' judged runs."""
+    figure with noise-free gauges, its PD law with the named circle's tables (a PD design of
+    this path costs 40 s) and its norm-optimal law designed, the norm-optimal law learns far
+    below the PD law's plateau (under ``RECOMMEND_RATIO`` of it: 0.02x) and is recommended.
+    Each verdict is the rule applied to the scores it reports, and those are the candidates'
+    judged runs."""
     from stage_env.design import RECOMMEND_CANDIDATES, RECOMMEND_RATIO, recommended_scheme
 
     named = load_task("circle-200hz")
+    pd_law, reference = RECOMMEND_CANDIDATES
+    tables = {k: v for k, v in named.spec["gains"].items() if get_scheme(k).pd}
     quiet = task_from_dict({"trajectory": {"kind": "lissajous", "amp_x_um": 4.0, "amp_y_um": 3.0,
                                            "freq_x_hz": 100.0, "freq_y_hz": 200.0, "periods": 3},
-                            "noise": {"measurement_std_um": 0.0}}, name="quiet-lissajous")
-    pd_law, reference = RECOMMEND_CANDIDATES
+                            "noise": {"measurement_std_um": 0.0}, "gains": tables},
+                           name="quiet-lissajous")
+    assert pd_law in quiet.default_gains and reference not in quiet.default_gains
     for task, want in ((named, pd_law), (quiet, reference)):
         rec = recommended_scheme(task)
         assert rec.scheme == want, rec
