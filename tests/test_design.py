@@ -389,3 +389,25 @@ def test_the_recommended_scheme_follows_the_stage():
             res = learning_run(nominal, scheme, default_params(task, scheme),
                                iterations=task.score.horizon, seeds=[0]).judge()
             assert res["holds"] and res["score_um"] == score, scheme
+
+
+def test_runs_stopped_above_a_bound_are_those_that_cannot_beat_it():
+    """``_run_scores_many(..., stop_above=b)``: a run it stops is one whose full run ranks at
+    ``b`` or above (the ranked score is the worst trial from ``score.iteration`` on), and the
+    runs it finishes have the full runs' numbers exactly."""
+    from stage_env.design import STOPPED, _run_scores_many
+
+    task = load_task("circle-200hz")
+    nominal = Simulator(task.with_nominal_truth())
+    g = task.default_gains["ilc"]
+    sets = [g.replace(kp=(f * g.kp[0], f * g.kp[1]), kd=(f * g.kd[0], f * g.kd[1]))
+            for f in (0.05, 0.2, 0.5, 1.0, 1.3, 1.6)]
+    full = _run_scores_many(nominal, "ilc", sets)
+    bound = float(np.median([s[2] for s in full]))
+    got = _run_scores_many(nominal, "ilc", sets, stop_above=bound)
+    assert STOPPED in got and any(s != STOPPED for s in got)
+    for a, b in zip(full, got, strict=True):
+        if b == STOPPED:
+            assert a[0] or a[2] >= bound, (a, bound)
+        else:
+            assert a == b and a[2] < bound
