@@ -383,7 +383,10 @@ _segment_d2_c = numba.njit(cache=True, inline="always")(_segment_d2)
 _scan_run_c = numba.njit(cache=True, inline="always")(_scan_run)
 _scan_cell_c = numba.njit(cache=True, inline="always")(_scan_cell)
 _box_d2_c = numba.njit(cache=True, inline="always")(_box_d2)
-_scan_groups_c = numba.njit(cache=True)(_scan_groups)
+# inlined although a point near the path never reaches it: a call that takes the segments'
+# record, even one not made, costs every point of the kernel about 100 ns (the record's arrays
+# are reference-counted around each inlined search), 2-3x the whole search on a coarse path
+_scan_groups_c = numba.njit(cache=True, inline="always")(_scan_groups)
 _nearest_segment_c = numba.njit(cache=True, inline="always")(_nearest_segment)
 polyline_kernel = numba.njit(cache=True, nogil=True)(_polyline_loop)
 _isclose_c = numba.njit(cache=True, inline="always")(_isclose)

@@ -244,11 +244,24 @@ class Square(Trajectory):
 #: it is near the cell's edge), and at least the path's box over ``GRID_CELLS`` (a point further
 #: off the path than ``contour.RINGS`` cells tests the boxes of groups of ``GROUP_RUNS`` runs).
 RUN_SEGMENTS = 8
+#: the fewest runs a polyline is cut into (``run_segments``): a coarse path (a sampled path of
+#: 60-120 points) in runs of 8 has boxes an eighth of the path wide, and its grid of cells 4
+#: boxes wide one or four cells, so a point near it tested most of its segments
+MIN_RUNS = 256
 #: runs per group: a point far from the path tests the groups' boxes, then the runs of the
 #: groups near enough (a Lissajous figure of 20,000 segments: 157 groups)
 GROUP_RUNS = 16
 CELL_RUNS = 4.0
 GRID_CELLS = 256
+
+
+def run_segments(m: int) -> int:
+    """The segments per run of a polyline of ``m`` segments: ``RUN_SEGMENTS``, halved until
+    the polyline has at least ``MIN_RUNS`` runs or a run is one segment."""
+    per = RUN_SEGMENTS
+    while per > 1 and m < MIN_RUNS * per:
+        per //= 2
+    return per
 
 
 def polyline_segments(vertices_um: np.ndarray) -> Segments:
@@ -259,11 +272,12 @@ def polyline_segments(vertices_um: np.ndarray) -> Segments:
     ss = s[:, 0] * s[:, 0] + s[:, 1] * s[:, 1]
     t = s / np.sqrt(ss)[:, None]
     m = len(a)
-    runs = -(-m // RUN_SEGMENTS)
+    per = run_segments(m)
+    runs = -(-m // per)
     ends = np.vstack([a, a + s])
-    idx = np.minimum(np.arange(runs * RUN_SEGMENTS), m - 1)  # the last run: its last segment again
-    lo = np.minimum(a, a + s)[idx].reshape(runs, RUN_SEGMENTS, 2).min(axis=1)
-    hi = np.maximum(a, a + s)[idx].reshape(runs, RUN_SEGMENTS, 2).max(axis=1)
+    idx = np.minimum(np.arange(runs * per), m - 1)  # the last run: its last segment again
+    lo = np.minimum(a, a + s)[idx].reshape(runs, per, 2).min(axis=1)
+    hi = np.maximum(a, a + s)[idx].reshape(runs, per, 2).max(axis=1)
     x0, y0 = ends.min(axis=0)
     extent = ends.max(axis=0) - (x0, y0)
     cell = max(CELL_RUNS * float(np.median((hi - lo).max(axis=1))), float(extent.max()) / GRID_CELLS)
@@ -282,7 +296,7 @@ def polyline_segments(vertices_um: np.ndarray) -> Segments:
     gidx = np.minimum(np.arange(groups * GROUP_RUNS), runs - 1)
     glo = lo[gidx].reshape(groups, GROUP_RUNS, 2).min(axis=1)
     ghi = hi[gidx].reshape(groups, GROUP_RUNS, 2).max(axis=1)
-    return Segments(a, np.ascontiguousarray(s), 1.0 / ss, np.ascontiguousarray(t), RUN_SEGMENTS,
+    return Segments(a, np.ascontiguousarray(s), 1.0 / ss, np.ascontiguousarray(t), per,
                     np.ascontiguousarray(np.hstack([lo, hi])), GROUP_RUNS,
                     np.ascontiguousarray(np.hstack([glo, ghi])), float(x0), float(y0), float(cell),
                     nx, ny, start, run[order].astype(np.int64))

@@ -183,6 +183,18 @@ def _polyline_cases():
     }
 
 
+def test_a_coarse_polyline_is_searched_in_shorter_runs():
+    """``trajectory.run_segments``: runs of 8 segments on a dense path, fewer on a coarse one
+    (at least ``MIN_RUNS`` runs, so that a run's box is not a large part of the path); the
+    brute-force cases below search both."""
+    from stage_env.trajectory import MIN_RUNS, RUN_SEGMENTS, run_segments
+
+    assert run_segments(20000) == RUN_SEGMENTS == 8
+    assert [run_segments(m) for m in (2048, 2047, 1024, 600, 511, 60, 1)] == [8, 4, 4, 2, 1, 1, 1]
+    assert all(-(-m // run_segments(m)) >= MIN_RUNS for m in (300, 700, 1500, 2500))
+    assert {p.segments.run for p in _polyline_cases().values()} == {1, 8}
+
+
 @pytest.mark.parametrize("case", ["lissajous", "dwell and turn-back", "long edge"])
 def test_compiled_polyline_nearest_point_equals_the_brute_force_reference(case):
     """The compiled nearest point of a polyline (a grid search, ``contour.polyline_kernel``)
