@@ -311,11 +311,12 @@ def check_task(spec: dict, rows: list | None, tune: bool = False, schemes=LEARNI
     ``holds``, ``beats_pi`` and ``learns`` (False: the defaults learn nothing,
     ``design.no_learning``) per scheme, the worst score ratio to the PI trial, the ranked
     score's (``score_um``, the worst trial from 30 to 200) ratio to it and to the noise floor
-    (``simulate.noise_floor``; None on a noise-free task), ``seconds``."""
+    (``simulate.noise_floor``; None on a noise-free task), ``design_s`` (the seconds each
+    scheme's defaults took: the PD schemes share one design, which the first pays), ``seconds``."""
     t0 = time.perf_counter()
     rec = {"id": spec_id(spec, rows), "summary": summary(spec, rows), "refused": None,
            "failures": [], "holds": {}, "beats_pi": {}, "worst_to_pi": {}, "score_to_pi": {},
-           "score_to_floor": {}, "learns": {},
+           "score_to_floor": {}, "learns": {}, "design_s": {},
            "notes": []}
     with tempfile.TemporaryDirectory() as d, console_capture() as console:
         try:
@@ -368,11 +369,13 @@ def _check(spec, rows, folder: Path, rec: dict, tune: bool, schemes, iterations:
     _finite("evaluate pi", pi["score_history_um"], failures)
     floor = noise_floor(Simulator(task))
     for scheme in schemes:
+        t0 = time.perf_counter()
         try:
             g = default_params(task, scheme)
         except ValueError as exc:  # the design rule's documented refusal: no candidate holds
             rec["refused"] = str(exc).splitlines()[0]
             return
+        rec["design_s"][scheme] = round(time.perf_counter() - t0, 2)  # the PD schemes: one design
         res = learning_run(task, scheme, g, iterations=iterations, seeds=seed).judge(judge)
         hist = np.asarray(res["score_history_um"], dtype=float)
         _finite(f"evaluate {scheme}", hist, failures)
@@ -494,6 +497,7 @@ def table(records: list[dict]) -> str:
                  f"and ranks below the PI trial on the nominal model and the class's edges): "
                  f"{len(idle)}")
     lines += [f"  - `{r['id']}` {r['summary']}" for r in idle]
+    lines += design_times(ran)
     lines.append("")
     lines.append("| scheme | ran | hold | every trial after the first below PI | the same, where "
                  "the PI loop follows the path | ranked score / PI trial's, median (10-90 %) | "
@@ -527,6 +531,25 @@ def table(records: list[dict]) -> str:
                   f"path's RMS): " + ", ".join(f"{s} {r['worst_to_pi'][s]:.2f}x" for s in s_)
                   for r, s_ in worse]
     return "\n".join(lines) + "\n"
+
+
+def design_times(records: list[dict]) -> list[str]:
+    """The report's lines on the designs' times: per rule (the PD rule, the norm-optimal
+    rule of each scheme), the median and the largest, with its task (records without
+    ``design_s``, from before it was recorded, are left out)."""
+    pd = [(sum(t for s, t in r["design_s"].items() if get_scheme(s).pd), r) for r in records
+          if any(get_scheme(s).pd for s in r.get("design_s", {}))]
+    rules = [("the PD rule (ilc, split for the cross-coupled schemes)", pd)]
+    for s in scheme_names("norm_optimal"):
+        rules.append((f"the {s} rule", [(r["design_s"][s], r) for r in records
+                                        if s in r.get("design_s", {})]))
+    out = []
+    for label, got in rules:
+        if got:
+            t, worst = max(got, key=lambda x: x[0])
+            out.append(f"- design time of {label}: median {np.median([x[0] for x in got]):.1f} s, "
+                       f"largest {t:.1f} s (`{worst['id']}`), over {len(got)} tasks")
+    return out
 
 
 def _followed(rec: dict) -> bool:

@@ -9,7 +9,7 @@ import json
 
 import pytest
 
-from benchmarks.sweep import FAST_SCHEMES, check_task, draw_specs, spec_id, table
+from benchmarks.sweep import FAST_SCHEMES, check_task, design_times, draw_specs, spec_id, table
 
 #: drawn tasks of the fast profile, the long profile's first (2-16 s each: two schemes, 60
 #: iterations; 111 s in all on one core)
@@ -72,3 +72,14 @@ def test_the_draw_is_fixed_and_the_report_counts_what_it_holds(tmp_path, monkeyp
     assert ("| ilc | 2 | 1 of 2 (50.0 %) | 0 of 2 (0.0 %) | 0 of 1 (0.0 %) | 1.70 (1.30-2.10) | "
             "40.00 (40.00-40.00) |") in text, text
     assert "- `c` u: ilc" in text and "- `b` t (PI tracking 0.10x the path's RMS): ilc 1.50x" in text
+
+
+def test_the_report_gives_each_rules_design_time():
+    """``design_times``: the PD schemes' seconds summed per task (they share one design, which
+    the first pays), each norm-optimal scheme's apart; the median and the largest with its task."""
+    recs = [{"id": "p", "design_s": {"ilc": 3.0, "ilc+nlccilc": 0.0, "noilc": 1.0}},
+            {"id": "q", "design_s": {"ilc": 5.0, "noilc": 2.5}}, {"id": "old"}]
+    lines = design_times(recs)
+    assert lines[0].endswith("median 4.0 s, largest 5.0 s (`q`), over 2 tasks"), lines
+    assert lines[1] == "- design time of the noilc rule: median 1.8 s, largest 2.5 s (`q`), over 2 tasks"
+    assert len(lines) == 2  # no ccnoilc times: no line
