@@ -77,6 +77,7 @@ from __future__ import annotations
 import functools
 import itertools
 import json
+import math
 import weakref
 from dataclasses import dataclass
 
@@ -634,11 +635,8 @@ class _PDRule:
         fb, fs, order = self.model.feedback, self.model.fs_hz, g0.q_order
         limit = 1.0 - MARGIN
 
-        def gains(z: np.ndarray) -> GainSet:  # to REFINE_DIGITS significant digits
-            g = search_to_params(z, "ilc", fb.ki, fs, order, fb.kp)
-            r = [float(f"{v:.{REFINE_DIGITS}g}") for v in (*g.kp, *g.kd, *g.ki, g.q_cutoff_hz)]
-            return g.replace(kp=(r[0], r[1]), kd=(r[2], r[3]), ki=(r[4], r[5]),
-                             q_cutoff_hz=min(r[6], Q_MAX_NYQUIST_FRACTION * fs))
+        def gains(z: np.ndarray) -> GainSet:
+            return rounded_in_box(search_to_params(z, "ilc", fb.ki, fs, order, fb.kp), fb, fs)
 
         active: list[Simulator] = []  # the edges on which a point of this search failed
         current: list = []  # the key of the point the search is at
@@ -735,6 +733,34 @@ class _PDRule:
         g = gains(path[lo][0])
         peak = float(self.condition.peaks(gain_row(g)[None], "ilc", order)[0])
         return (self.predict(g), peak, g)
+
+
+def rounded_in_box(g: GainSet, fb, fs_hz: float, digits: int = REFINE_DIGITS) -> GainSet:
+    """``g`` (a point of the tuners' search box, ``params.search_to_params``) with its gains and
+    Q cutoff to ``digits`` significant digits, the cutoff within ``fs_hz``'s cap, still in the
+    box: a value that rounding takes past the box's top edge is rounded down instead (a
+    default outside the box is no action of the environment). ``fb``: the task's feedback."""
+    v = (*g.kp, *g.kd, *g.ki, g.q_cutoff_hz)
+    r = [float(f"{x:.{digits}g}") for x in v]
+
+    def rounded(r: list) -> GainSet:
+        return g.replace(kp=(r[0], r[1]), kd=(r[2], r[3]), ki=(r[4], r[5]),
+                         q_cutoff_hz=min(r[6], Q_MAX_NYQUIST_FRACTION * fs_hz))
+
+    try:
+        params_to_search(rounded(r), "ilc", fb.ki, fb.kp)
+    except ValueError:
+        r = [_round_down(x, digits) if y > x else y for x, y in zip(v, r, strict=True)]
+    return rounded(r)
+
+
+def _round_down(x: float, digits: int) -> float:
+    """``x >= 0`` to ``digits`` significant digits, rounded toward zero (not past ``x``)."""
+    if x <= 0.0:
+        return x
+    e = math.floor(math.log10(x)) - digits + 1
+    r = float(f"{math.floor(x / 10.0**e) * 10.0**e:.{digits}g}")
+    return r if r <= x else float(f"{(math.floor(x / 10.0**e) - 1) * 10.0**e:.{digits}g}")
 
 
 def _first_that_holds(nominal: Simulator, edges: list[Simulator], simulated: list,

@@ -411,3 +411,26 @@ def test_runs_stopped_above_a_bound_are_those_that_cannot_beat_it():
             assert a[0] or a[2] >= bound, (a, bound)
         else:
             assert a == b and a[2] < bound
+
+
+def test_the_refined_gains_are_rounded_inside_the_search_box():
+    """``rounded_in_box``: 3 significant digits, but a gain at the box's top edge (kd = 50
+    feedback kp, 53.675 for kp 1.0735) that rounding would take past it (53.7: no action of
+    the environment, as a drawn sweep task found) is rounded down (53.6); values inside the
+    box round to nearest."""
+    from stage_env.design import rounded_in_box
+    from stage_env.params import action_names, params_to_search, search_to_params
+
+    task = task_from_dict({"feedback": {"kp": 1.0735}})
+    fb = task.feedback
+    z = np.zeros(len(action_names("ilc")))
+    z[list(action_names("ilc")).index("kd_x")] = 1.0  # the top of kd_x's range
+    g = search_to_params(z, "ilc", fb.ki, task.fs_hz, 4, fb.kp)
+    assert g.kd[0] == pytest.approx(53.675)
+    with pytest.raises(ValueError, match="outside the action range"):
+        params_to_search(g.replace(kd=(53.7, g.kd[1])), "ilc", fb.ki, fb.kp)
+    r = rounded_in_box(g, fb, task.fs_hz)
+    assert r.kd[0] == 53.6 and r.kd[1] == float(f"{g.kd[1]:.3g}") and r.kp[0] == float(f"{g.kp[0]:.3g}")
+    params_to_search(r, "ilc", fb.ki, fb.kp)  # in the box
+    inside = g.replace(kd=(12.345, g.kd[1]))
+    assert rounded_in_box(inside, fb, task.fs_hz).kd[0] == 12.3
