@@ -34,10 +34,11 @@ of the candidates it simulated stays below the PI-only trial in every trial on t
 model (a path faster than learning within the condition follows, a trial of one period from
 rest), it accepts a transient above that trial only from a candidate that holds, with its
 splits, and ranks below the PI trial on the nominal model and on every edge; where none does,
-the defaults learn nothing (``no_learning``; ``evaluate`` says so): on the 42 swept tasks where
-that happens (none a path the PI loop follows), the least-bad candidate it would otherwise
-return ranked 0.67-4.1x the PI trial on the truth plant, median 1.11x, above 1x on 30 of them
-(benchmarks/README.md). The edges are simulated because the frequency-domain condition and
+the defaults learn nothing (``no_learning``; ``evaluate`` says so): that happens on 47 of the
+285 swept tasks, none a path the PI loop follows; on the 42 of the rule before the refinement,
+the least-bad candidate it would otherwise return ranked 0.67-4.1x the PI trial on the truth
+plant, median 1.11x, above 1x on 30 of them (benchmarks/README.md). The edges are simulated
+because the frequency-domain condition and
 the nominal run do not see a transient that an edge plant shows: the error spirals toward
 ``e_inf`` (``T`` is complex), dips below it near iteration 30 and settles 1.1-1.7x above that
 dip (class sweep, benchmarks/README.md). A task whose PI does not stabilise an axis at one of
