@@ -457,10 +457,9 @@ def _stopping_runs(sim: Simulator, scheme: str, sets: list[GainSet], stop_above:
         for r, i in enumerate(active.tolist()):
             for k, v in met.items():
                 hist[i].setdefault(k, []).append(v[r])
-        worst = trial_score(met["contour_rms_um"], met["tracking_rms_um"], spec.tracking_weight)
         if it < spec.iteration:
             continue
-        stop = worst >= stop_above
+        stop = trial_score(met["contour_rms_um"], met["tracking_rms_um"], spec.tracking_weight) >= stop_above
         if stop.any():
             stopped[active[stop]] = True
             active = active[~stop]
