@@ -21,7 +21,10 @@ table:
    ``circle-200hz``, ``noilc`` against the dense solve with its Cholesky factor precomputed, on
    ``circle-5hz`` and on a 1 s trial (20000 samples per axis);
 7. the cost per sample of one learning iteration on a Lissajous figure and a sampled path
-   (polylines: the compiled nearest point on their segments' grid) against ``circle-5hz``'s.
+   (polylines: the compiled nearest point on their segments' grid) against ``circle-5hz``'s;
+8. identification (``stage-ilc excite`` then ``stage-ilc identify --order 4``, in process): the
+   experiment on ``circle-200hz``'s truth, and the CSV read, estimate, fits, ``[uncertainty]``
+   and Bode plot of its record, for records of 2 s and 10 s at 20 kHz.
 
 Each figure is the median of ``repeats`` timings (default 7) after one warm-up call.
 """
@@ -208,17 +211,40 @@ def path_rows(repeats: int) -> list[tuple[str, ...]]:
     return rows
 
 
+def identify_rows(repeats: int) -> list[tuple[str, ...]]:
+    """Item 8: ``excite`` and ``identify`` of a 2 s and a 10 s record (in process, through the
+    command line's functions, files in a temporary folder)."""
+    import tempfile
+    from pathlib import Path
+
+    from stage_env.cli import main as cli
+
+    rows = []
+    with tempfile.TemporaryDirectory() as tmp:
+        for seconds in ("2", "10"):
+            rec, out = Path(tmp) / "ex.csv", Path(tmp) / "m.toml"
+            t_ex = _median_time(lambda s=seconds, rec=rec: cli(
+                ["excite", "circle-200hz", "--out", str(rec), "--seconds", s]), max(3, repeats // 2))
+            t_id = _median_time(lambda rec=rec, out=out: cli(
+                ["identify", str(rec), "--order", "4", "--out", str(out)]), max(3, repeats // 2))
+            rows.append((f"identification, circle-200hz, a {seconds} s record at 20 kHz "
+                         f"({rec.stat().st_size / 1e6:.0f} MB CSV)", f"{t_id:.2f} s (identify)",
+                         "", "", f"{t_ex:.2f} s the experiment (excite)"))
+    return rows
+
+
 def main(argv=None) -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--repeats", type=int, default=7)
     ap.add_argument("--long", action="store_true", help="also time the matrix-free route on circle-5hz")
-    ap.add_argument("--only", choices=("all", "noilc", "paths"), default="all",
+    ap.add_argument("--only", choices=("all", "noilc", "paths", "identify"), default="all",
                     help="noilc: only the norm-optimal updates (item 6); paths: only the cost per "
-                         "sample on polylines (item 7)")
+                         "sample on polylines (item 7); identify: only identification (item 8)")
     args = ap.parse_args(argv)
     r = args.repeats
     if args.only != "all":
-        _print_table(noilc_rows(r) if args.only == "noilc" else path_rows(r), r)
+        only = {"noilc": noilc_rows, "paths": path_rows, "identify": identify_rows}[args.only]
+        _print_table(only(r), r)
         return
     rows = []
     fast1 = iteration_time(True, 1, r, 200)
@@ -259,6 +285,7 @@ def main(argv=None) -> None:
                  f"{dense:.3f} s (dense LAPACK)", f"{dense / mfree:.1f}x", ""))
     rows += noilc_rows(r)
     rows += path_rows(r)
+    rows += identify_rows(r)
     if args.long:
         sim5 = Simulator("circle-5hz")
         g5 = GainSet(**{**default_params(sim5.task, "ilc+nlccilc").to_dict(), "alpha": 0.0})

@@ -77,6 +77,16 @@ def _band(text: str) -> tuple[float, float]:
     return lo, hi
 
 
+def pos_float(text: str) -> float:
+    try:
+        v = float(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected a number, got {text!r}") from None
+    if not (np.isfinite(v) and v > 0):
+        raise argparse.ArgumentTypeError(f"expected a number > 0, got {text!r}")
+    return v
+
+
 def pos_int(text: str) -> int:
     v = nonneg_int(text)
     if v < 1:
@@ -141,14 +151,29 @@ def core_parser() -> tuple[argparse.ArgumentParser, argparse._SubParsersAction]:
                     help="auto: dense up to 1000 samples per axis, matrix-free above")
     an.add_argument("--json", action="store_true")
 
+    ex = sub.add_parser("excite", help="the identification experiment on the simulated stage: "
+                                       "a multisine through the loop, recorded as identify reads it")
+    ex.add_argument("task")
+    ex.add_argument("--out", required=True, help="CSV file of the record")
+    ex.add_argument("--seconds", type=pos_float, default=None,
+                    help="record length in s (whole periods of about 0.2 s; default 10)")
+    ex.add_argument("--band", type=_band, default=None,
+                    help="LO,HI excited band in Hz (default: 2.5 Hz to a quarter of the sample "
+                         "rate)")
+    ex.add_argument("--rms-v", type=pos_float, default=None,
+                    help="input RMS per axis in V (default 10)")
+    ex.add_argument("--seed", type=nonneg_int, default=0, help="phases and noise (default 0)")
+
     idf = sub.add_parser("identify", help="fit each axis's model from a measured frequency "
-                                          "response or swept-sine record (CSV)")
+                                          "response, swept-sine or periodic record (CSV)")
     idf.add_argument("data", help="CSV: freq_hz,x_re,x_im,y_re,y_im or freq_hz,x_mag,x_phase_deg,"
-                                  "y_mag,y_phase_deg (um/V), or t_s,u_x_v,u_y_v,x_um,y_um")
-    idf.add_argument("--out", required=True, help="TOML file to write the [nominal] section to")
-    idf.add_argument("--band", type=_band, default=(1.0, 100.0),
-                     help="LO,HI fit band in Hz (default 1,100: where the paper's second-order "
-                          "model holds)")
+                                  "y_mag,y_phase_deg (um/V), t_s,u_x_v,u_y_v,x_um,y_um, or "
+                                  "t_s,r_x_v,r_y_v,u_x_v,u_y_v,x_um,y_um (stage-ilc excite)")
+    idf.add_argument("--out", required=True, help="TOML file to write the [nominal] section (and "
+                                                  "from a periodic record [uncertainty]) to")
+    idf.add_argument("--band", type=_band, default=None,
+                     help="LO,HI fit band in Hz (default: a periodic record's excited lines; "
+                          "else 1,100, where the paper's second-order model holds)")
     idf.add_argument("--order", type=pos_int, default=2,
                      help="model order (default 2: theta0, theta1, theta2; others as num, den)")
     idf.add_argument("--plot", default=None,
@@ -316,26 +341,71 @@ def cmd_analyze(args) -> int:
     return 0
 
 
+def cmd_excite(args) -> int:
+    from .atomic import atomic_write
+    from .excite import RMS_V, SECONDS, excite
+
+    rec = excite(args.task, SECONDS if args.seconds is None else args.seconds, args.band,
+                 RMS_V if args.rms_v is None else args.rms_v, args.seed)
+    atomic_write(args.out, rec.csv_text())
+    n_p = rec.period
+    fs = 1.0 / (rec.t_s[1] - rec.t_s[0])
+    lines = np.concatenate(rec.lines) * fs / n_p
+    print(f"wrote {args.out}: {rec.t_s.size / fs:.3g} s at {fs:g} Hz, {rec.t_s.size // n_p} periods "
+          f"of {n_p} samples, {lines.size} lines {lines.min():.3g}-{lines.max():.4g} Hz "
+          f"({rec.lines[0].size} x, {rec.lines[1].size} y), input RMS "
+          f"{np.sqrt(np.mean(rec.u_v**2, axis=1)).round(2).tolist()} V, peak "
+          f"{np.abs(rec.u_v).max():.3g} V; next: stage-ilc identify {args.out} --order 4 --out "
+          "MODEL.toml")
+    return 0
+
+
 def cmd_identify(args) -> int:
     from pathlib import Path
 
     from .atomic import atomic_write
-    from .identify import bode_png, fit_axis, nominal_toml, read_data
+    from .identify import (
+        bode_png,
+        fit_axis,
+        identified_uncertainty,
+        modes_hz,
+        nominal_toml,
+        read_response,
+        uncertainty_toml,
+    )
 
-    f, h = read_data(args.data)
-    fits = tuple(fit_axis(f, h[a], args.band, args.order) for a in range(2))
-    for name, fit in zip(("x", "y"), fits, strict=True):
+    resp = read_response(args.data)
+    periodic = resp.sigma is not None
+    band = args.band or ((float(resp.f_hz.min()), float(resp.f_hz.max())) if periodic
+                         else (1.0, 100.0))
+    f, h = resp.f_hz, resp.h
+    fits = tuple(fit_axis(f, h[a], band, args.order, resp.fs_hz) for a in range(2))
+    for a, (name, fit) in enumerate(zip(("x", "y"), fits, strict=True)):
         if len(fit.den) == 3:
             t0, t1, t2 = fit.theta()
             what = f"theta0 {t0:.6g}, theta1 {t1:.6g}, theta2 {t2:.6g}"
         else:
             what = f"num {fit.num.tolist()}, den {[float(f'{v:.6g}') for v in fit.den]}"
+        noise = ""
+        if periodic:
+            on = (f >= band[0]) & (f <= band[1]) & np.isfinite(h[a])
+            share = np.sqrt(np.mean((resp.sigma[a, on] / np.abs(h[a, on])) ** 2))
+            noise = f" (the gauge noise's share {share:.2%})"
+        modes = ", ".join(f"{fm:.5g} Hz (damping {z:.3g})" for fm, z in modes_hz(fit))
         print(f"{name}: {what}; fit error {fit.fit_error:.2%} RMS over {fit.points} frequencies "
-              f"in {args.band[0]:g}-{args.band[1]:g} Hz")
+              f"in {band[0]:g}-{band[1]:g} Hz{noise}; resonances: {modes or 'none'}")
+    text = nominal_toml(fits)
+    ic = None
+    if periodic:
+        ic = identified_uncertainty(resp, fits, band)
+        u = ic.uncertainty
+        print(f"uncertainty: relative error {u.relative_error:.3g} below {u.mode_min_hz:g} Hz, "
+              f"pole scale 1 -+ {u.pole_range[1] - 1:.3g}, coupling {u.coupling:.3g}")
+        text += uncertainty_toml(ic)
     out = Path(args.out)
-    atomic_write(out, nominal_toml(fits))
+    atomic_write(out, text)
     plot = Path(args.plot) if args.plot else out.with_suffix(".png")
-    atomic_write(plot, bode_png(f, h, fits, args.band))
+    atomic_write(plot, bode_png(f, h, fits, band, resp.fs_hz, ic))
     print(f"wrote {out} and {plot}")
     return 0
 
@@ -363,7 +433,7 @@ COMMAND_GROUP = "stage_ilc.commands"
 
 CORE_HANDLERS: dict[str, Callable[[argparse.Namespace], int]] = {
     "tasks": cmd_tasks, "evaluate": cmd_evaluate, "analyze": cmd_analyze,
-    "identify": cmd_identify, "learn": cmd_learn}
+    "identify": cmd_identify, "excite": cmd_excite, "learn": cmd_learn}
 
 
 def build_parser() -> tuple[argparse.ArgumentParser, dict[str, Callable[[argparse.Namespace], int]]]:

@@ -121,6 +121,8 @@ NOMINAL_Y = AxisModel(theta0=1.937e6, theta1=1.296e7, theta2=1.254e4)
 #: same DC gain as Y (0.1495 um/V) to the table's four digits, the stage being symmetric.
 NOMINAL_X = AxisModel(theta0=1.546e6, theta1=1.034e7, theta2=9.463e3)
 
+NOMINAL_PRESETS: dict[str, tuple[AxisModel, AxisModel]] = {"paper": (NOMINAL_X, NOMINAL_Y)}
+
 
 @dataclass(frozen=True)
 class TruthPlant:
@@ -150,6 +152,12 @@ class TruthPlant:
     voltage_limit_v : float or None
         Symmetric actuator saturation ``|u| <= limit`` in V. None: no limit. The PI has no
         anti-windup.
+    base : str or None
+        The axis models the truth plant is built on: a name of ``NOMINAL_PRESETS`` (``"paper"``),
+        or None (default) for the task's nominal model. A task whose nominal model was
+        identified from the stage (``stage-ilc identify``) keeps the stage it was identified
+        on by naming that stage's models here: what the model knows changes, the truth does
+        not.
     """
 
     gain_scale_x: float = 1.0
@@ -164,8 +172,12 @@ class TruthPlant:
     hysteresis_b_per_v: float = 0.015
     hysteresis_g_per_v: float = 0.010
     voltage_limit_v: float | None = None
+    base: str | None = None
 
     def __post_init__(self) -> None:
+        if self.base is not None and self.base not in NOMINAL_PRESETS:
+            raise ValueError(f"truth.base must be one of {sorted(NOMINAL_PRESETS)}, got "
+                             f"{self.base!r}")
         for name in ("gain_scale_x", "gain_scale_y", "pole_scale_x", "pole_scale_y"):
             v = getattr(self, name)
             if not np.isfinite(v) or v <= 0:
@@ -208,8 +220,6 @@ TRUTH_PRESETS: dict[str, TruthPlant] = {
     "nominal": TruthPlant(),
     "paper-stage": TruthPlant(coupling=0.01, flexible_mode_hz=2000.0, hysteresis=True),
 }
-
-NOMINAL_PRESETS: dict[str, tuple[AxisModel, AxisModel]] = {"paper": (NOMINAL_X, NOMINAL_Y)}
 
 
 @dataclass(frozen=True)
@@ -296,7 +306,10 @@ def discretise_truth(
     models: tuple[AxisModel | LinearAxisModel, AxisModel | LinearAxisModel] = (NOMINAL_X, NOMINAL_Y),
     fs_hz: float = FS_HZ,
 ) -> tuple[DiscreteAxis, DiscreteAxis]:
-    """ZOH models of the truth plant's linear dynamics (mismatch and flexible mode)."""
+    """ZOH models of the truth plant's linear dynamics (mismatch and flexible mode) on
+    ``models`` (the task's nominal model), or on ``truth.base``'s models where it names them."""
+    if truth.base is not None:
+        models = NOMINAL_PRESETS[truth.base]
     out = []
     for m, g, p in zip(
         models,

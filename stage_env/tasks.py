@@ -24,6 +24,7 @@ A task is written as TOML (see ``stage_env/task_specs/*.toml`` for the named tas
 
     [truth]
     preset = "paper-stage"  # or "nominal"; any TruthPlant field overrides the preset
+    # base = "paper"        # the models the truth is built on (default: the nominal model)
 
     [noise]
     measurement_std_um = 0.005
@@ -326,11 +327,13 @@ def task_from_dict(spec: dict, name: str = "custom", base: Path | None = None) -
                              f"nominal {a} axis (a closed-loop pole at |z| = {radius:.4f}); lower "
                              "feedback.kp or feedback.ki")
 
-    t = dict(_section(spec, "truth", _TRUTH_KEYS, strings=("preset",)))
+    t = dict(_section(spec, "truth", _TRUTH_KEYS, strings=("preset", "base")))
     t_preset = t.pop("preset", "nominal")
     if t_preset not in TRUTH_PRESETS:
         raise ValueError(f"truth.preset must be one of {sorted(TRUTH_PRESETS)}, got {t_preset!r}")
     for k, v in t.items():
+        if k == "base":
+            continue
         if k == "hysteresis":
             if not isinstance(v, bool):
                 raise ValueError(f"truth.hysteresis must be true or false, got {v!r}")

@@ -117,3 +117,137 @@ def test_bad_identify_input_is_one_line(tmp_path, capsys, content, args, match):
     err = capsys.readouterr().err.strip()
     assert rc == 2 and match in err and "\n" not in err and "Traceback" not in err
     assert not (tmp_path / "m.toml").exists()
+
+
+# --- the identification experiment through the loop (stage-ilc excite) -------------------------
+
+def _truth_response(task, a, f_hz):
+    """The exact continuous response of the truth's linear dynamics of axis ``a`` (its base
+    model, gain and pole scales and flexible mode; without hysteresis and coupling)."""
+    from stage_env.plant import NOMINAL_PRESETS, axis_state_space
+
+    tr = task.truth
+    models = NOMINAL_PRESETS[tr.base] if tr.base else task.nominal
+    A, B, C = axis_state_space(models[a], (tr.gain_scale_x, tr.gain_scale_y)[a],
+                               (tr.pole_scale_x, tr.pole_scale_y)[a], tr.flexible_mode_hz,
+                               tr.flexible_mode_damping)
+    s = 2j * np.pi * np.asarray(f_hz)
+    return np.array([C @ np.linalg.solve(si * np.eye(len(A)) - A, B) for si in s])
+
+
+@pytest.mark.parametrize("seed", [0, 1, 2, 3])
+def test_the_paper_stages_mode_and_class_from_an_excitation_through_the_loop(seed):
+    """A 2 s record of the paper-stage truth (2 kHz mode of damping 0.02, 1 % coupling,
+    hysteresis, 5 nm gauges), fitted at order 4: the mode within 2 % of 2 kHz, and the written
+    W bounds the truth's exact relative difference from the fit at every frequency of the band,
+    for the truth's linear dynamics and for them at the hysteresis's small-signal gain 1 - a;
+    the coupling's bound covers the truth's 0.01 and is not loose."""
+    from stage_env.excite import excite
+    from stage_env.identify import fit_axis, identified_uncertainty, modes_hz, periodic_response, response
+
+    task = load_task("circle-200hz")
+    rec = excite(task, seconds=2.0, seed=seed)
+    resp = periodic_response(rec.t_s, rec.r_v, rec.u_v, rec.y_um)
+    band = (float(resp.f_hz.min()), float(resp.f_hz.max()))
+    assert band[1] == pytest.approx(5000.0, rel=0.01)
+    fits = tuple(fit_axis(resp.f_hz, resp.h[a], band, 4, resp.fs_hz) for a in range(2))
+    ic = identified_uncertainty(resp, fits, band)
+    unc = ic.uncertainty
+    assert unc.mode_min_hz <= band[1] and unc.relative_error < 0.1
+    f = np.geomspace(*band, 2000)
+    for a, fit in enumerate(fits):
+        (f_mode, z_mode), = modes_hz(fit)
+        assert abs(f_mode / 2000.0 - 1) < 0.02 and abs(z_mode / 0.02 - 1) < 0.1
+        truth = _truth_response(task, a, f)
+        for scale in (1.0, 1.0 - task.truth.hysteresis_a):
+            assert np.all(np.abs(scale * truth / response(fit, f) - 1) <= unc.weight(f))
+    assert 0.01 <= unc.coupling <= 0.015
+    for c in ic.coupling:
+        assert c == pytest.approx(0.01, abs=0.001)
+
+
+def test_the_sampled_response_of_a_held_input_is_the_zoh_models():
+    from stage_env.identify import zoh_response
+    from stage_env.plant import axis_state_space, c2d
+
+    A, B, C = axis_state_space(MODELS[0], flexible_mode_hz=2000.0)
+    num, den = signal.ss2tf(A, B[:, None], C[None, :], np.zeros((1, 1)))
+    d = c2d(A, B, C, 20_000.0)
+    f = np.array([3.0, 150.0, 1999.0, 2001.0, 7000.0])
+    z = np.exp(2j * np.pi * f / 20_000.0)
+    want = np.array([d.C @ np.linalg.solve(zi * np.eye(4) - d.A, d.B) for zi in z])
+    np.testing.assert_allclose(zoh_response(np.trim_zeros(num.ravel(), "f"), den, f, 20_000.0),
+                               want, rtol=1e-9)
+
+
+@pytest.mark.filterwarnings("ignore::scipy.signal.BadCoefficients")
+def test_excite_then_identify_writes_a_task_on_the_stage_it_was_identified_on(tmp_path, capsys):
+    """The commands as a user runs them: the written [nominal] and [uncertainty] load as a task;
+    with ``[truth] base = "paper"`` its truth plant is today's, whatever the model knows."""
+    from stage_env.simulate import Simulator
+
+    rec, out = tmp_path / "ex.csv", tmp_path / "m.toml"
+    assert main(["excite", "circle-200hz", "--out", str(rec), "--seconds", "2"]) == 0
+    assert main(["identify", str(rec), "--order", "4", "--out", str(out)]) == 0
+    said = capsys.readouterr().out
+    assert "resonances: 2" in said and "uncertainty: relative error" in said
+    assert out.with_suffix(".png").stat().st_size > 0
+    task_file = tmp_path / "task.toml"
+    task_file.write_text(out.read_text() + '[trajectory]\nkind = "circle"\nfreq_hz = 200.0\n'
+                         'radius_um = 5.0\n[truth]\npreset = "paper-stage"\nbase = "paper"\n')
+    task = load_task(str(task_file))
+    assert task.uncertainty.mode_min_hz == pytest.approx(5000.0, rel=0.01)
+    assert task.uncertainty.relative_error < 0.1 and task.nominal[0].tf()[1].size == 5
+    here, today = Simulator(task), Simulator("circle-200hz")
+    for mine, theirs in zip(here.truth_axes, today.truth_axes, strict=True):
+        np.testing.assert_array_equal(mine.A, theirs.A)
+        np.testing.assert_array_equal(mine.B, theirs.B)
+
+
+def _record_csv(path, t, r, u, y):
+    np.savetxt(path, np.c_[t, r.T, u.T, y.T], delimiter=",",
+               header="t_s,r_x_v,r_y_v,u_x_v,u_y_v,x_um,y_um", comments="")
+
+
+@pytest.mark.parametrize("what", ["nan", "not periodic", "shared lines"])
+def test_a_bad_periodic_record_is_one_line(tmp_path, capsys, what):
+    n_p, periods = 64, 5
+    t = np.arange(n_p * periods) / 20_000.0
+    base = np.fft.irfft(np.r_[0, np.ones(10), np.zeros(n_p // 2 - 10)], n_p)
+    zero = np.zeros(n_p)
+    r = np.tile(np.stack([base, zero]), periods) if what != "shared lines" else np.tile(
+        np.stack([base, base]), periods)
+    if what == "not periodic":
+        r = r + np.linspace(0, 1, r.shape[1])
+    u, y = r.copy(), 0.1 * r
+    if what == "nan":
+        y[0, 7] = np.nan
+    data = tmp_path / "rec.csv"
+    _record_csv(data, t, r, u, y)
+    rc = main(["identify", str(data), "--out", str(tmp_path / "m.toml"), "--order", "2"])
+    err = capsys.readouterr().err.strip()
+    match = {"nan": "NaN", "not periodic": "does not repeat", "shared lines": "share lines"}[what]
+    assert rc == 2 and match in err and "\n" not in err and "Traceback" not in err
+    assert not (tmp_path / "m.toml").exists()
+
+
+@pytest.mark.parametrize(("args", "match"), [
+    (["--band", "10,12000"], "fs / 2"),
+    (["--seconds", "0.3"], "at least 3"),
+    (["--rms-v", "0"], "expected a number > 0"),
+])
+def test_bad_excite_input_is_one_line(tmp_path, capsys, args, match):
+    try:
+        rc = main(["excite", "circle-200hz", "--out", str(tmp_path / "e.csv"), *args])
+    except SystemExit as exc:
+        rc = exc.code
+    err = capsys.readouterr().err.strip()
+    assert rc == 2 and match in err and "\n" not in err and "Traceback" not in err
+    assert not (tmp_path / "e.csv").exists()
+
+
+def test_an_unknown_truth_base_is_one_line(tmp_path):
+    f = tmp_path / "t.toml"
+    f.write_text('[trajectory]\nkind = "circle"\nfreq_hz = 100.0\n[truth]\nbase = "mine"\n')
+    with pytest.raises(ValueError, match="truth.base must be one of"):
+        load_task(str(f))

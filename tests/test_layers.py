@@ -25,7 +25,7 @@ STAGE_ENV_LAYERS = {
     "tasks": ("tasks", "model"),
     "laws": ("noilc",),
     "engine": ("fused", "engine", "simulate"),
-    "analysis": ("pattern", "design", "runs", "lifted", "learn"),
+    "analysis": ("pattern", "design", "runs", "lifted", "learn", "excite"),
     "environments": ("envs",),
     "commands": ("cli",),
 }
