@@ -85,8 +85,12 @@ RULE = (
     "iterations score.iteration ... score.horizon (30 ... 200) on the truth plant, mean over "
     "seeds); a method that diverges (truth or mismatched plants, any seed), fails a cell or "
     "does not hold (score at the horizon above 1.1x the score at iteration 30, truth plant, any "
-    "seed) comes after every method that holds. Overall order: mean rank over the tasks, ties "
-    "broken by the mean worst score over the plants."
+    "seed) comes after every method that holds. Overall order: where every task has a "
+    "reachable reference (docs/reachable) and the PI trial is on the board, the mean over the "
+    "tasks of the normalised score (score - reference) / (PI trial - reference), 0 at the "
+    "reference, 1 at the feedback alone (a method that comes after every holding one on a task "
+    "counts there as the larger of 1 and that task's worst normalised score); else the mean "
+    "rank over the tasks; ties broken by the mean worst score over the plants."
 )
 
 
@@ -304,7 +308,10 @@ def run_leaderboard(tasks=QUICK["tasks"], methods=ALL_METHODS, seeds: int = 3,
     bar.close()
     cells = [json.loads((out / "cells" / cell_name(*c)).read_text())
              for c in _cells(tasks, methods, seeds)]
-    doc = aggregate(cells, list(tasks), list(methods))
+    from .reachable import reference_um
+
+    doc = aggregate(cells, list(tasks), list(methods),
+                    {t: reference_um(load_task(t)) for t in tasks})
     doc["plants"] = list((PLANTS if plants is None else plants).keys())
     doc["seeds"] = seeds
     doc["iterations"] = iterations
@@ -412,8 +419,11 @@ def _iterations_to_10pct(hist: list[float]) -> int:
     return len(hist) - 1
 
 
-def aggregate(cells: list[dict], tasks: list[str], methods: list[str]) -> dict:
-    """Per (task, method) statistics over seeds, and the ranking (see ``RULE``)."""
+def aggregate(cells: list[dict], tasks: list[str], methods: list[str],
+              references: dict[str, float | None] | None = None) -> dict:
+    """Per (task, method) statistics over seeds, and the ranking (see ``RULE``);
+    ``references``: task -> its reachable reference's score [um] (``reachable.reference_um``),
+    which places each row's score between it and the task's PI trial (``normalised``)."""
     rows = []
     for t in tasks:
         for m in methods:
@@ -458,30 +468,61 @@ def aggregate(cells: list[dict], tasks: list[str], methods: list[str]) -> dict:
                     score_history_um=list(np.mean([c["score_history_um"] for c in ok], axis=0)),
                 )
             rows.append(row)
+    _place(rows, tasks, references or {})
     return {"rule": RULE, "tasks": tasks, "methods": methods, "rows": rows,
+            "references_um": {t: (references or {}).get(t) for t in tasks},
             "ranking": rank(rows, tasks, methods)}
+
+
+def _bad(r: dict) -> bool:
+    """A row that comes after every holding one on its task (``RULE``)."""
+    return (r["failed"] > 0 or r.get("divergences", 1) > 0 or "score_um" not in r
+            or not r.get("holds", False))
+
+
+def _place(rows: list[dict], tasks: list[str], references: dict[str, float | None]) -> None:
+    """Each row's ``normalised`` score (``reachable.normalised``) on a task with a reference and
+    a PI row; None elsewhere."""
+    from .reachable import normalised
+
+    for t in tasks:
+        rs = [r for r in rows if r["task"] == t]
+        pi = next((r.get("score_um") for r in rs if r["method"] == "pi"), None)
+        ref = references.get(t)
+        for r in rs:
+            ok = ref is not None and pi is not None and "score_um" in r and pi > ref
+            r["normalised"] = normalised(r["score_um"], ref, pi) if ok else None
 
 
 def rank(rows: list[dict], tasks: list[str], methods: list[str]) -> list[dict]:
     """The ranking of ``RULE`` from aggregated rows."""
     ranks: dict[str, list[int]] = {m: [] for m in methods}
     worst: dict[str, list[float]] = {m: [] for m in methods}
+    placed: dict[str, list[float]] = {m: [] for m in methods}
+    by_placed = True
     for t in tasks:
         rs = [r for r in rows if r["task"] == t]
-
-        def key(r):
-            bad = (r["failed"] > 0 or r.get("divergences", 1) > 0 or "score_um" not in r
-                   or not r.get("holds", False))
-            return (bad, r.get("score_um", np.inf))
-
-        for i, r in enumerate(sorted(rs, key=key)):
+        for i, r in enumerate(sorted(rs, key=lambda r: (_bad(r), r.get("score_um", np.inf)))):
             ranks[r["method"]].append(i + 1)
             worst[r["method"]].append(r.get("worst_plant_score_um", np.inf))
-    order = sorted(methods, key=lambda m: (np.mean(ranks[m]), np.mean(worst[m])))
+        good = [r["normalised"] for r in rs if not _bad(r) and r.get("normalised") is not None]
+        if not good or any(r.get("normalised") is None and not _bad(r) for r in rs):
+            by_placed = False
+            continue
+        last = max(1.0, max(good))
+        for r in rs:
+            placed[r["method"]].append(last if _bad(r) else r["normalised"])
+
+    def mean_placed(m):
+        return float(np.mean(placed[m])) if by_placed and placed[m] else None
+
+    first = mean_placed if by_placed else (lambda m: float(np.mean(ranks[m])))
+    order = sorted(methods, key=lambda m: (first(m), np.mean(worst[m])))
     out = []
     for i, m in enumerate(order):
         w = float(np.mean(worst[m]))
         out.append({"place": i + 1, "method": m, "mean_rank": float(np.mean(ranks[m])),
+                    "mean_normalised": mean_placed(m),
                     "mean_worst_plant_score_um": w if np.isfinite(w) else None})
     return out
 
@@ -499,18 +540,23 @@ def write_outputs(doc: dict, cells: list[dict], out: Path) -> None:
              f"Machine: {platform.machine()}, {os.cpu_count()} cores, Python "
              f"{platform.python_version()}, NumPy {numpy.__version__}, SciPy {scipy.__version__}. "
              f"Mismatched plants: {', '.join(doc['plants'])}.", "", "## Ranking", "",
-             "| place | method | mean rank | mean worst-plant score (nm) |", "|---:|---|---:|---:|"]
+             "| place | method | mean normalised score | mean rank | mean worst-plant score (nm) |",
+             "|---:|---|---:|---:|---:|"]
     for r in doc["ranking"]:
-        w = r["mean_worst_plant_score_um"]
-        lines.append(f"| {r['place']} | {r['method']} | {r['mean_rank']:.2f} | "
-                     f"{'n/a' if w is None else format(1e3 * w, '.1f')} |")
+        w, z = r["mean_worst_plant_score_um"], r.get("mean_normalised")
+        lines.append(f"| {r['place']} | {r['method']} | {'n/a' if z is None else format(z, '.3f')} "
+                     f"| {r['mean_rank']:.2f} | {'n/a' if w is None else format(1e3 * w, '.1f')} |")
+    refs = doc.get("references_um") or {}
+    lines += ["", "Reachable references (docs/reachable, `stage-ilc reachable`): " + "; ".join(
+        f"{t}: {'none' if v is None else format(1e3 * v, '.2f') + ' nm'}" for t, v in refs.items())]
     lines += ["", "## Per task", "",
               "Score: the ranked figure (worst over the judged iterations). Contour and tracking "
               "RMS (true, nm; tracking per axis x / y) at iteration 30 and at the horizon.", "",
-              "| task | method | score (nm) | std | contour @30 | contour @200 | tracking @30 "
-              "| tracking @200 | score / floor | holds | worst plant score (nm) | divergences "
-              "| failed | rho | norm2 | tuning (s) | budget | trials |",
-              "|---|---|---:|---:|---:|---:|---:|---:|---:|---|---:|---:|---:|---:|---:|---:|---:|---:|"]
+              "| task | method | score (nm) | normalised | std | contour @30 | contour @200 "
+              "| tracking @30 | tracking @200 | score / floor | holds | worst plant score (nm) "
+              "| divergences | failed | rho | norm2 | tuning (s) | budget | trials |",
+              "|---|---|---:|---:|---:|---:|---:|---:|---:|---:|---|---:|---:|---:|---:|---:|---:|"
+              "---:|---:|"]
 
     def f(v, fmt):
         return "n/a" if v is None else format(v, fmt)
@@ -523,14 +569,15 @@ def write_outputs(doc: dict, cells: list[dict], out: Path) -> None:
 
     for r in doc["rows"]:
         if "score_um" not in r:
-            lines.append(f"| {r['task']} | {r['method']} | failed |" + " |" * 9
+            lines.append(f"| {r['task']} | {r['method']} | failed |" + " |" * 10
                          + f" {r['failed']} |" + " |" * 5)
             continue
         holds = "yes" if r["holds"] else "no"
         if r["holds"] and not r["plants_hold"]:
             holds = "yes (not on every plant)"
         lines.append(
-            f"| {r['task']} | {r['method']} | {nm(r['score_um'])} | {nm(r['score_std_um'])} | "
+            f"| {r['task']} | {r['method']} | {nm(r['score_um'])} | "
+            f"{f(r.get('normalised'), '.3f')} | {nm(r['score_std_um'])} | "
             f"{nm(r['contour_rms_at_iteration_um'])} | {nm(r['contour_rms_um'])} | "
             f"{nm2(r['tracking_rms_at_iteration_um'])} | {nm2(r['tracking_rms_at_horizon_um'])} | "
             f"{r['ratio_to_floor']:.1f} | {holds} | {1e3 * r['worst_plant_score_um']:.1f} | "
@@ -547,7 +594,8 @@ def write_outputs(doc: dict, cells: list[dict], out: Path) -> None:
     atomic_write(out / "leaderboard.json", json.dumps(doc, indent=1))
     buf = io.StringIO()
     keys = ["task", "method", "cells", "failed", "score_um", "score_std_um", "score_at_iteration_um",
-            "score_at_horizon_um", "holds", "plants_hold", "contour_rms_at_iteration_um", "contour_rms_um",
+            "score_at_horizon_um", "normalised", "holds", "plants_hold",
+            "contour_rms_at_iteration_um", "contour_rms_um",
             "contour_max_um", "ratio_to_floor", "iterations_to_10pct", "worst_plant_score_um",
             "divergences", "rho", "norm2", "tuning_time_s", "trials_used"]
     w = csv.DictWriter(buf, fieldnames=keys, extrasaction="ignore")

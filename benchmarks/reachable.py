@@ -96,6 +96,37 @@ def stage_key(task) -> str:
     return h.hexdigest()[:12]
 
 
+#: where the references of the named and drawn stages are kept (``docs/reachable``)
+REFERENCES = Path(__file__).resolve().parents[1] / "docs" / "reachable"
+
+
+def reference_um(task, folder: str | Path = REFERENCES) -> float | None:
+    """The reachable reference's score [um] of ``task`` in ``folder`` (the record of a run of
+    this module whose stage key is ``task``'s: a changed task finds none), or None."""
+    key = stage_key(task)
+    for path in sorted(Path(folder).glob(f"*__{key}/reachable.json")):
+        rec = json.loads(path.read_text())
+        if rec.get("key") == key and rec.get("reference"):
+            return float(rec["reference"]["score_um"])
+    return None
+
+
+def normalised(score_um: float, reference_um: float, pi_um: float) -> float:
+    """The ranked score placed between the stage's reachable reference (0) and its PI trial
+    (1): ``(score - reference) / (pi - reference)``, a share of what learning can win on that
+    stage that is still left. Below 0: better than the reference; above 1: worse than the
+    feedback alone. ``ValueError`` for a number that is not finite or a PI trial at or below
+    the reference (nothing to learn: no scale to place a score on)."""
+    vals = (score_um, reference_um, pi_um)
+    if not all(isinstance(v, int | float) and np.isfinite(v) for v in vals):
+        raise ValueError(f"normalised: the score, reference and PI trial must be finite numbers, "
+                         f"got {vals!r}")
+    if pi_um <= reference_um:
+        raise ValueError(f"normalised: the PI trial ({pi_um:.4g} um) must lie above the reference "
+                         f"({reference_um:.4g} um)")
+    return float((score_um - reference_um) / (pi_um - reference_um))
+
+
 def judged(task, scheme: str, params) -> dict:
     """The truth-plant run of ``params`` on ``JUDGE_SEEDS`` to the score's horizon: its ranked
     score [um], whether it holds, and its score at the score's iteration and horizon [um]."""

@@ -9,6 +9,7 @@ import sys
 import time
 from pathlib import Path
 
+import numpy as np
 import pytest
 
 from benchmarks.leaderboard import cell_name, rank, run_leaderboard
@@ -38,6 +39,52 @@ def test_ranking_follows_the_stated_rule():
     assert [x["mean_rank"] for x in r] == [1.5, 2.5, 2.5, 3.5]
     # the tie of d and b in mean rank is broken by the worst score over the plants: d's is lower
     assert r[1]["mean_worst_plant_score_um"] < r[2]["mean_worst_plant_score_um"]
+
+
+def test_the_normalised_score_on_hand_made_numbers():
+    from benchmarks.reachable import normalised
+
+    assert normalised(2.0, 1.0, 5.0) == 0.25  # three quarters of what there is to win, won
+    assert normalised(1.0, 1.0, 5.0) == 0.0 and normalised(5.0, 1.0, 5.0) == 1.0
+    assert normalised(0.5, 1.0, 5.0) == -0.125  # better than the reference
+    assert normalised(7.0, 1.0, 5.0) == 1.5  # worse than the feedback alone
+    for bad in ((2.0, 5.0, 5.0), (2.0, 6.0, 5.0), (float("nan"), 1.0, 5.0), (2.0, 1.0, np.inf)):
+        with pytest.raises(ValueError, match="normalised"):
+            normalised(*bad)
+
+
+def test_the_board_ranks_by_the_mean_normalised_score_where_every_task_has_a_reference():
+    """Two stages of scales 1000x apart, each score placed between its stage's reference and PI
+    trial; a method that does not hold counts as 1 or the stage's worst, whichever is larger."""
+    from benchmarks.leaderboard import _place
+
+    rows = [_row("t1", "pi", 10.0, 10.0), _row("t1", "a", 1.1, 1.1), _row("t1", "b", 1.0, 1.0),
+            _row("t1", "c", 0.9, 0.9, holds=False),
+            _row("t2", "pi", 0.02, 0.02), _row("t2", "a", 0.010, 0.01),
+            _row("t2", "b", 0.018, 0.02), _row("t2", "c", 0.011, 0.011)]
+    _place(rows, ["t1", "t2"], {"t1": 1.0, "t2": 0.01})
+    got = {(r["task"], r["method"]): r["normalised"] for r in rows}
+    assert got[("t1", "a")] == pytest.approx(0.1 / 9) and got[("t2", "b")] == pytest.approx(0.8)
+    r = rank(rows, ["t1", "t2"], ["pi", "a", "b", "c"])
+    assert [x["method"] for x in r] == ["a", "b", "c", "pi"]
+    assert r[0]["mean_normalised"] == pytest.approx((0.1 / 9 + 0.0) / 2)
+    # c does not hold on t1: it counts there as 1 (the PI trial), not as its 0.9 um
+    assert r[2]["mean_normalised"] == pytest.approx((1.0 + 0.1) / 2)
+    # without a reference on one task the board falls back to the mean rank
+    _place(rows, ["t1", "t2"], {"t1": 1.0})
+    assert rank(rows, ["t1", "t2"], ["pi", "a", "b", "c"])[0]["mean_normalised"] is None
+
+
+def test_the_named_stages_references_are_found_and_a_changed_task_finds_none():
+    import json as _json
+
+    from benchmarks.reachable import REFERENCES, reference_um, stage_key
+    from stage_env.tasks import load_task
+
+    task = load_task("circle-200hz")
+    rec = _json.loads(next(REFERENCES.glob(f"*__{stage_key(task)}/reachable.json")).read_text())
+    assert reference_um(task) == rec["reference"]["score_um"] > 0
+    assert reference_um(task.with_overrides(noise={"measurement_std_um": 0.004})) is None
 
 
 def test_resume_skips_finished_cells_and_gives_the_same_table(tmp_path):
