@@ -138,7 +138,7 @@ def excite(task: Task | str, seconds: float = SECONDS, band_hz: tuple[float, flo
     record (whole periods, at least 3), lines in ``band_hz`` (default ``default_band``),
     input RMS ``rms_v`` per axis, phases and noise of ``seed``. ``ValueError`` for a band
     outside ``(0, fs / 2)``, a non-positive RMS or a record of fewer than 3 periods; and where
-    the input would pass the truth's voltage limit."""
+    the plant input reaches the truth's voltage limit (a saturated record is not linear)."""
     sim = Simulator(task)
     fs = sim.fs_hz
     band_hz = default_band(fs) if band_hz is None else tuple(float(v) for v in band_hz)
@@ -157,10 +157,6 @@ def excite(task: Task | str, seconds: float = SECONDS, band_hz: tuple[float, flo
     r, lines, n_p = multisine(sim, band_hz, rms_v, periods, seed)
     n = r.shape[1]
     hold = sim.reference[:, :1]
-    limit = sim.task.truth.voltage_limit_v
-    if limit is not None and np.max(np.abs(r) + np.abs(sim.plant.uf0)[:, None]) > limit:
-        raise ValueError(f"the excitation's peak ({np.max(np.abs(r)):.3g} V on the hold voltage) "
-                         f"passes the stage's {limit:g} V limit; lower --rms-v")
     nz = sim.task.noise
     stream = NoiseStream(int(seed))
     noise = nz.measurement_std_um * stream.measurement.standard_normal((1, 2, n + 1))
@@ -172,6 +168,11 @@ def excite(task: Task | str, seconds: float = SECONDS, band_hz: tuple[float, flo
     ref = np.ascontiguousarray(np.repeat(hold, n + 1, axis=1))
     run_trials(sim.plant, ref, TrialIO(np.ascontiguousarray(r[None]), noise, dist, y, u, sat),
                sim.fast)
+    limit = sim.task.truth.voltage_limit_v
+    if sat[0]:
+        raise ValueError(f"the plant input reached the stage's {limit:g} V limit during the "
+                         f"experiment (hold voltage {np.abs(sim.plant.uf0).max():.3g} V, input "
+                         f"RMS {rms_v:g} V); lower --rms-v")
     # the gauges read the position relative to the hold point, as a measurement would
     measured = (y + noise)[0, :, :n] - hold
     return Excitation(np.arange(n) / fs, r, u[0] - sim.plant.uf0[:, None], measured, n_p, lines)

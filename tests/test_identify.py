@@ -251,3 +251,19 @@ def test_an_unknown_truth_base_is_one_line(tmp_path):
     f.write_text('[trajectory]\nkind = "circle"\nfreq_hz = 100.0\n[truth]\nbase = "mine"\n')
     with pytest.raises(ValueError, match="truth.base must be one of"):
         load_task(str(f))
+
+
+def test_an_experiment_that_reaches_the_voltage_limit_is_refused(tmp_path, capsys):
+    """A saturated record is not the stage's linear response: one line, no file. The same
+    stage at a lower input RMS is identified (its 1.8 kHz mode at 10 kHz)."""
+    task = tmp_path / "t.toml"
+    task.write_text('[trajectory]\nkind = "circle"\nfreq_hz = 100.0\n[feedback]\nfs_hz = 10000.0\n'
+                    '[truth]\npreset = "paper-stage"\nflexible_mode_hz = 1800.0\n'
+                    'voltage_limit_v = 60.0\n')
+    rec = tmp_path / "e.csv"
+    assert main(["excite", str(task), "--out", str(rec)]) == 2
+    err = capsys.readouterr().err.strip()
+    assert "60 V limit" in err and "\n" not in err and not rec.exists()
+    assert main(["excite", str(task), "--out", str(rec), "--rms-v", "5", "--seconds", "2"]) == 0
+    assert main(["identify", str(rec), "--order", "4", "--out", str(tmp_path / "m.toml")]) == 0
+    assert "resonances: 1800" in capsys.readouterr().out
