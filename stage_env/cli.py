@@ -281,30 +281,27 @@ def cmd_evaluate(args) -> int:
 
 
 def _analyze_norm_optimal(args, task, weights) -> int:
-    """``analyze`` of a norm-optimal law: its input map's contraction per frequency on the
-    nominal model and under the default-gain rule's uncertainty class (``design``)."""
-    from .design import MARGIN, norm_optimal_holds, norm_optimal_peaks
-    from .model import Model
-    from .noilc import DENSE_MAX, nominal_factors
+    """``analyze`` of a norm-optimal law (``lifted.analyze_norm_optimal``), printed."""
+    from .design import MARGIN
+    from .lifted import analyze_norm_optimal
+    from .noilc import DENSE_MAX
 
-    model = Model.of(task.with_nominal_truth())
-    peaks = norm_optimal_peaks(model, args.scheme, weights)
-    exact = nominal_factors(model, args.scheme, weights)
-    res = {"task": task.name, "scheme": args.scheme, "weights": weights.to_dict(), **peaks,
-           "robust_monotone": norm_optimal_holds(peaks), **exact}
+    res = {"task": task.name, "scheme": args.scheme,
+           **analyze_norm_optimal(task, args.scheme, weights)}
+    n = res.pop("samples")
     if args.json:
         print(json.dumps(res))
         return 0
     print(f"{task.name}  {args.scheme}")
-    if exact["norm2_lifted"] is None:
-        print(f"  lifted input map: not formed above {DENSE_MAX} samples per axis ({model.n})")
+    if res["norm2_lifted"] is None:
+        print(f"  lifted input map: not formed above {DENSE_MAX} samples per axis ({n})")
     else:
-        print(f"  lifted input map, nominal: norm2 {exact['norm2_lifted']:.6f}, rho "
-              f"{exact['rho_lifted']:.6f}  (finite trial, exact)")
+        print(f"  lifted input map, nominal: norm2 {res['norm2_lifted']:.6f}, rho "
+              f"{res['rho_lifted']:.6f}  (finite trial, exact)")
     print("  per frequency (long-trial approximation, from the window's fundamental up):")
-    print(f"  contraction on the nominal model  {peaks['contraction']:.6f}")
-    print(f"  robust peak (uncertainty class)   {peaks['robust_peak']:.6f}  (rule: <= {1 - MARGIN:g})")
-    print(f"  robust peak, all frequencies      {peaks['robust_peak_all']:.6f}  (rule: <= 1)")
+    print(f"  contraction on the nominal model  {res['contraction']:.6f}")
+    print(f"  robust peak (uncertainty class)   {res['robust_peak']:.6f}  (rule: <= {1 - MARGIN:g})")
+    print(f"  robust peak, all frequencies      {res['robust_peak_all']:.6f}  (rule: <= 1)")
     print(f"  robust monotone                   {res['robust_monotone']}")
     return 0
 

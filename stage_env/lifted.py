@@ -53,7 +53,7 @@ from scipy.sparse.linalg import ArpackNoConvergence, LinearOperator, eigs, eigsh
 
 from .design import default_params
 from .feedback import closed_loop, markov_parameters
-from .gains import GainSet
+from .gains import GainSet, NormOptimalWeights
 from .model import Model
 from .qfilter import extend, extend_adjoint, iir_rows, q_filter
 from .registry import get_scheme
@@ -703,6 +703,35 @@ def analyze(
         out["rho_upper_gain"] = out["rho"]
         out["norm2_robust"] = out["norm2"]
     return out
+
+
+def analyze_norm_optimal(task: Model | Task | str, scheme: str = "noilc",
+                         weights: NormOptimalWeights | None = None) -> dict:
+    """Convergence numbers of a norm-optimal law (``noilc``, ``ccnoilc``) with ``weights``
+    (default: the task's designed weights): its input map's contraction per frequency on the
+    nominal model and its robust peaks under the task's uncertainty class
+    (``design.norm_optimal_peaks``, long-trial approximation from the window's fundamental up),
+    whether they pass the design rule's test (``robust_monotone``), and the lifted input map's
+    exact ``norm2_lifted`` and ``rho_lifted`` on the nominal model (``noilc.nominal_factors``;
+    None above ``noilc.DENSE_MAX`` samples per axis).
+
+    Returns
+    -------
+    dict
+        ``weights`` (as JSON), ``contraction``, ``robust_peak``, ``robust_peak_all``,
+        ``robust_monotone``, ``norm2_lifted``, ``rho_lifted`` and ``samples`` (per axis).
+    """
+    from .design import norm_optimal_holds, norm_optimal_peaks
+    from .noilc import nominal_factors
+
+    if not get_scheme(scheme).norm_optimal:
+        raise ValueError(f"analyze_norm_optimal is for the norm-optimal schemes, not {scheme!r}")
+    task = Model.of(task).task
+    weights = weights or default_params(task, scheme)
+    model = Model.of(task.with_nominal_truth())
+    peaks = norm_optimal_peaks(model, scheme, weights)
+    return {"weights": weights.to_dict(), **peaks, "robust_monotone": norm_optimal_holds(peaks),
+            **nominal_factors(model, scheme, weights), "samples": model.n}
 
 
 def _route(model: Model, route: str) -> str:

@@ -325,3 +325,25 @@ def test_the_lifted_input_map_has_its_known_factors():
 
     cert = certify(sim.model, "noilc", default_params(sim.task, "noilc"))
     assert cert["certified"] and 0 < cert["rho"] <= cert["norm2"] + 1e-12 < 1
+
+
+def test_the_norm_optimal_analysis_is_the_librarys_and_the_command_prints_it(capsys):
+    """``lifted.analyze_norm_optimal`` is what ``stage-ilc analyze --scheme noilc --json``
+    prints (the command adds the task and scheme); on a short trial the lifted map is formed and
+    a robust monotone law's nominal contraction lies below 1; a PD scheme is refused."""
+    import json
+
+    from stage_env.cli import main
+    from stage_env.lifted import analyze_norm_optimal
+
+    task = load_task("circle-200hz").with_overrides(trajectory={"periods": 1})
+    res = analyze_norm_optimal(task, "noilc")
+    assert res["samples"] <= 1000 and res["norm2_lifted"] is not None
+    assert res["robust_monotone"] and 0 < res["contraction"] < 1
+    assert main(["analyze", "circle-200hz", "--scheme", "noilc", "--json"]) == 0
+    printed = json.loads(capsys.readouterr().out)
+    lib = analyze_norm_optimal("circle-200hz", "noilc")
+    lib.pop("samples")
+    assert printed == {"task": "circle-200hz", "scheme": "noilc", **lib}
+    with pytest.raises(ValueError, match="norm-optimal schemes"):
+        analyze_norm_optimal(task, "ilc")
