@@ -87,7 +87,7 @@ RULE = (
     "does not hold (score at the horizon above 1.1x the score at iteration 30, truth plant, any "
     "seed) comes after every method that holds. Overall order: where every task has a "
     "reachable reference (docs/reachable) and the PI trial is on the board, the mean over the "
-    "tasks of the normalised score (score - reference) / (PI trial - reference), 0 at the "
+    "tasks of the normalised score log(score / reference) / log(PI trial / reference), 0 at the "
     "reference, 1 at the feedback alone (a method that comes after every holding one on a task "
     "counts there as the larger of 1 and that task's worst normalised score); else the mean "
     "rank over the tasks; ties broken by the mean worst score over the plants."
@@ -482,7 +482,8 @@ def _bad(r: dict) -> bool:
 
 def _place(rows: list[dict], tasks: list[str], references: dict[str, float | None]) -> None:
     """Each row's ``normalised`` score (``reachable.normalised``) on a task with a reference and
-    a PI row; None elsewhere."""
+    a PI row, and its score as a multiple of the reference (``to_reference``); None
+    elsewhere."""
     from .reachable import normalised
 
     for t in tasks:
@@ -492,6 +493,7 @@ def _place(rows: list[dict], tasks: list[str], references: dict[str, float | Non
         for r in rs:
             ok = ref is not None and pi is not None and "score_um" in r and pi > ref
             r["normalised"] = normalised(r["score_um"], ref, pi) if ok else None
+            r["to_reference"] = r["score_um"] / ref if ref and "score_um" in r else None
 
 
 def rank(rows: list[dict], tasks: list[str], methods: list[str]) -> list[dict]:
@@ -544,7 +546,7 @@ def write_outputs(doc: dict, cells: list[dict], out: Path) -> None:
              "|---:|---|---:|---:|---:|"]
     for r in doc["ranking"]:
         w, z = r["mean_worst_plant_score_um"], r.get("mean_normalised")
-        lines.append(f"| {r['place']} | {r['method']} | {'n/a' if z is None else format(z, '.3f')} "
+        lines.append(f"| {r['place']} | {r['method']} | {'n/a' if z is None else format(z, '.4f')} "
                      f"| {r['mean_rank']:.2f} | {'n/a' if w is None else format(1e3 * w, '.1f')} |")
     refs = doc.get("references_um") or {}
     lines += ["", "Reachable references (docs/reachable, `stage-ilc reachable`): " + "; ".join(
@@ -552,11 +554,12 @@ def write_outputs(doc: dict, cells: list[dict], out: Path) -> None:
     lines += ["", "## Per task", "",
               "Score: the ranked figure (worst over the judged iterations). Contour and tracking "
               "RMS (true, nm; tracking per axis x / y) at iteration 30 and at the horizon.", "",
-              "| task | method | score (nm) | normalised | std | contour @30 | contour @200 "
+              "| task | method | score (nm) | x reference | normalised | std | contour @30 "
+              "| contour @200 "
               "| tracking @30 | tracking @200 | score / floor | holds | worst plant score (nm) "
               "| divergences | failed | rho | norm2 | tuning (s) | budget | trials |",
-              "|---|---|---:|---:|---:|---:|---:|---:|---:|---:|---|---:|---:|---:|---:|---:|---:|"
-              "---:|---:|"]
+              "|---|---|---:|---:|---:|---:|---:|---:|---:|---:|---:|---|---:|---:|---:|---:|---:|"
+              "---:|---:|---:|"]
 
     def f(v, fmt):
         return "n/a" if v is None else format(v, fmt)
@@ -569,7 +572,7 @@ def write_outputs(doc: dict, cells: list[dict], out: Path) -> None:
 
     for r in doc["rows"]:
         if "score_um" not in r:
-            lines.append(f"| {r['task']} | {r['method']} | failed |" + " |" * 10
+            lines.append(f"| {r['task']} | {r['method']} | failed |" + " |" * 11
                          + f" {r['failed']} |" + " |" * 5)
             continue
         holds = "yes" if r["holds"] else "no"
@@ -577,7 +580,8 @@ def write_outputs(doc: dict, cells: list[dict], out: Path) -> None:
             holds = "yes (not on every plant)"
         lines.append(
             f"| {r['task']} | {r['method']} | {nm(r['score_um'])} | "
-            f"{f(r.get('normalised'), '.3f')} | {nm(r['score_std_um'])} | "
+            f"{f(r.get('to_reference'), '.3f')} | {f(r.get('normalised'), '.4f')} | "
+            f"{nm(r['score_std_um'])} | "
             f"{nm(r['contour_rms_at_iteration_um'])} | {nm(r['contour_rms_um'])} | "
             f"{nm2(r['tracking_rms_at_iteration_um'])} | {nm2(r['tracking_rms_at_horizon_um'])} | "
             f"{r['ratio_to_floor']:.1f} | {holds} | {1e3 * r['worst_plant_score_um']:.1f} | "
@@ -594,7 +598,7 @@ def write_outputs(doc: dict, cells: list[dict], out: Path) -> None:
     atomic_write(out / "leaderboard.json", json.dumps(doc, indent=1))
     buf = io.StringIO()
     keys = ["task", "method", "cells", "failed", "score_um", "score_std_um", "score_at_iteration_um",
-            "score_at_horizon_um", "normalised", "holds", "plants_hold",
+            "score_at_horizon_um", "to_reference", "normalised", "holds", "plants_hold",
             "contour_rms_at_iteration_um", "contour_rms_um",
             "contour_max_um", "ratio_to_floor", "iterations_to_10pct", "worst_plant_score_um",
             "divergences", "rho", "norm2", "tuning_time_s", "trials_used"]

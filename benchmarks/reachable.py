@@ -113,18 +113,22 @@ def reference_um(task, folder: str | Path = REFERENCES) -> float | None:
 
 def normalised(score_um: float, reference_um: float, pi_um: float) -> float:
     """The ranked score placed between the stage's reachable reference (0) and its PI trial
-    (1): ``(score - reference) / (pi - reference)``, a share of what learning can win on that
-    stage that is still left. Below 0: better than the reference; above 1: worse than the
-    feedback alone. ``ValueError`` for a number that is not finite or a PI trial at or below
-    the reference (nothing to learn: no scale to place a score on)."""
+    (1) on a log scale: ``log(score / reference) / log(pi / reference)``, the share of the
+    decades between the feedback alone and the best the project finds on that stage that is
+    still left. Below 0: better than the reference; above 1: worse than the feedback alone.
+    (A linear placement ``(score - reference) / (pi - reference)`` puts every learning method
+    at 0.000-0.009 on the paper's tasks, whose PI trial is 400-900x the reference: the
+    feedback alone would set the scale.) ``ValueError`` for a number that is not finite and
+    > 0, or a PI trial at or below the reference (nothing to learn: no scale to place a score
+    on)."""
     vals = (score_um, reference_um, pi_um)
-    if not all(isinstance(v, int | float) and np.isfinite(v) for v in vals):
-        raise ValueError(f"normalised: the score, reference and PI trial must be finite numbers, "
-                         f"got {vals!r}")
+    if not all(isinstance(v, int | float) and np.isfinite(v) and v > 0 for v in vals):
+        raise ValueError(f"normalised: the score, reference and PI trial must be finite numbers "
+                         f"> 0, got {vals!r}")
     if pi_um <= reference_um:
         raise ValueError(f"normalised: the PI trial ({pi_um:.4g} um) must lie above the reference "
                          f"({reference_um:.4g} um)")
-    return float((score_um - reference_um) / (pi_um - reference_um))
+    return float(np.log(score_um / reference_um) / np.log(pi_um / reference_um))
 
 
 def judged(task, scheme: str, params) -> dict:

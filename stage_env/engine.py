@@ -51,7 +51,7 @@ from .fused import (
     run_inputs_kernel,
     settle,
 )
-from .gains import GainSet, NormOptimalWeights
+from .gains import GainSet, NormOptimalWeights, learning_gain, relax
 from .metrics import band_tables, metrics_rows, update_rms_kernel
 from .noilc import nominal_processes, norm_optimal_update
 from .params import GAIN_ROW, Q_CUTOFF_HZ, array_to_gains, gain_row
@@ -224,6 +224,11 @@ class LearningEngine:
         self._scratch_one: Scratch | None = None
         self._room: dict[int, int] = {}  # samples of Q's extension to make room for, by Q order
         self._weights: list[NormOptimalWeights] | None = None
+        #: each run's learning iterations so far (the PI-only trial is 0): what the step
+        #: ``gains.learning_gain`` of an iteration-varying law reads
+        self.iterations = np.zeros(R, dtype=np.int64)
+        #: the baseline law's ``decay_iteration`` (0: the constant law)
+        self._base_decay = int(getattr(self.base.params, "decay_iteration", 0) or 0)
 
     @property
     def baseline(self) -> GainSet | NormOptimalWeights | None:
@@ -257,25 +262,33 @@ class LearningEngine:
         self.flags[:, idx] = False
         self._weights = None  # the PI-only trial: no learning law
         self._learning = False
+        self.iterations[idx] = 0
         return self._advance(idx, self._no_pd_rows(len(idx)), -1, 2)
 
-    def step(self, idx: np.ndarray, g: np.ndarray, q_order: int, out: Outputs | None = None
-             ) -> Outputs:
+    def step(self, idx: np.ndarray, g: np.ndarray, q_order: int, out: Outputs | None = None,
+             decay: np.ndarray | None = None) -> Outputs:
         """One learning iteration of runs ``idx`` with gain rows ``g (len(idx), GAIN_ROW)``
         (``params.gain_row``) and Q order ``q_order`` (for the norm-optimal schemes: weight
         rows ``(len(idx), len(WEIGHT_KEYS))``, ``NormOptimalWeights.row``, their Q in the row);
         ``out``: the outputs of
         an earlier step of as many runs to write over (a caller that copies them out), else
-        new ones."""
+        new ones; ``decay (len(idx),)``: each run's ``decay_iteration`` (the iteration-varying
+        law, ``gains.learning_gain``; default 0, the constant law). The baseline's is its own
+        parameters'."""
         idx = np.asarray(idx, dtype=np.int64)
         g = np.ascontiguousarray(g, dtype=float)
         self._learning = True
+        self.iterations[idx] += 1
+        its = self.iterations[idx].tolist()
+        dec = [0] * len(its) if decay is None else [int(d) for d in np.asarray(decay).tolist()]
+        relax = np.array([learning_gain(d, i) for d, i in zip(dec, its, strict=True)])
+        relax_base = np.array([learning_gain(self._base_decay, i) for i in its])
         if self.norm_optimal:
             self._weights = [NormOptimalWeights(*row[:7], q_order=int(row[7]))  # validated
                              for row in g.tolist()]
-            return self._advance(idx, self._no_pd_rows(len(idx)), -1, 2, out)
+            return self._advance(idx, self._no_pd_rows(len(idx)), -1, 2, out, relax, relax_base)
         check_cutoffs(g[:, Q_CUTOFF_HZ], self.sim.fs_hz)
-        return self._advance(idx, g, self.code, int(q_order), out)
+        return self._advance(idx, g, self.code, int(q_order), out, relax, relax_base)
 
     def _no_pd_rows(self, k: int) -> np.ndarray:
         """Gain rows for steps whose agent has no PD update (scheme code -1: the PI-only trial,
@@ -284,15 +297,17 @@ class LearningEngine:
         g[:, Q_CUTOFF_HZ] = self.base.gains.q_cutoff_hz
         return g
 
-    def _advance(self, idx, g, code, q_order, out=None) -> Outputs:
+    def _advance(self, idx, g, code, q_order, out=None, relax=None, relax_base=None) -> Outputs:
         k = len(idx)
+        relax = np.ones(k) if relax is None else relax
+        relax_base = np.ones(k) if relax_base is None else relax_base
         trials_per_run = 2 if self.paired else 1
         if k == self.R and (k == 1 or (idx == self._all).all()):  # every run: views, no copies
             batch = Batch(idx, self.flags[0], self.flags[1])
         else:
             batch = Batch(idx, self.flags[0, idx], self.flags[1, idx])
         laws = Laws(code, g, q_order, float(self.sim.fs_hz), self.sim.q_period, self.paired,
-                    *self.base.laws_fields)
+                    *self.base.laws_fields, relax, relax_base)
         if out is None or out.contour_rms_measured_um.shape[0] != k:
             out = Outputs.empty(trials_per_run * k, k, self.nbands)
         if self.fused:
@@ -345,6 +360,7 @@ class LearningEngine:
             self._norm_optimal_inputs(batch, uff)
         if laws.paired and self.base.weights is not None and self._learning:
             self._norm_optimal_baseline(batch, uff[k:])
+        self._relax(laws, batch, uff)
         noise = np.concatenate([nz] * trials_per_run)
         dist = np.concatenate([dz] * trials_per_run) if self.noise.dist_std > 0 else np.zeros((0, 2, n))
         y = np.empty((trials_per_run * k, 2, n + 1))
@@ -382,6 +398,18 @@ class LearningEngine:
                 else:
                     d_base = contour_error(sim.path, meas_base, fast=sim.fast).direction
                     self.base.direction[idx[kb]] = d_base[kb]
+
+    def _relax(self, laws: Laws, batch: Batch, uff) -> None:
+        """The iteration-varying law's step (``gains.relax``) on the batch path's inputs
+        ``uff``: agent rows ``j``, baseline rows ``k + j``, each from its run's last input (the
+        fused step does the same in its kernel, ``fused._relax_row``)."""
+        st = self.state
+        k = len(batch.idx)
+        for j, r in enumerate(batch.idx.tolist()):
+            if laws.relax[j] != 1.0 and not batch.frozen[j]:
+                uff[j] = relax(st.u[r], uff[j], laws.relax[j])
+            if laws.paired and laws.relax_base[j] != 1.0 and not batch.baseline_frozen[j]:
+                uff[k + j] = relax(st.u_base[r], uff[k + j], laws.relax_base[j])
 
     def _norm_optimal_inputs(self, batch: Batch, uff) -> None:
         """The agent rows of ``uff`` by the norm-optimal law (``noilc.norm_optimal_update``) of

@@ -408,6 +408,14 @@ def _copy_run(src, i, dst, o):
     dst.learned_rms_v[o] = src.learned_rms_v[i]
 
 
+def _relax_row(u, x, g):
+    """``x = u + g (x - u)`` in place, ``u``, ``x (2, N)``: ``gains.relax`` (the same
+    operations, so the fused and batch paths give the same numbers)."""
+    for a in range(2):
+        for i in range(x.shape[1]):
+            x[a, i] = u[a, i] + g * (x[a, i] - u[a, i])
+
+
 def _fused_group(gi, plant, path, laws, noise, state, batch, out, sc, w):
     """Group ``gi`` of the fused step: ``LANE_TRIALS // tp`` runs (``tp`` = 2 trials per run
     with a baseline, else 1), their trials in one call of the 8-trial vector kernel
@@ -432,6 +440,13 @@ def _fused_group(gi, plant, path, laws, noise, state, batch, out, sc, w):
         run_inputs_kernel(j0 + t, laws, noise, state, batch, v[tp * t:tp * t + tp], q[t], nz[t],
                       dz[t] if has_dist else dscratch)
     group_q_kernel(laws, j0, m, tp, q, v, uff, True, sc.ext16[w], sc.ext[w])
+    for t in range(m):  # the iteration-varying law's step (gains.relax), from the last inputs
+        j = j0 + t
+        r = batch.idx[j]
+        if laws.relax[j] != 1.0 and not batch.frozen[j]:
+            _relax_row(state.u[r], uff[tp * t], laws.relax[j])
+        if tp == 2 and laws.relax_base[j] != 1.0 and not batch.baseline_frozen[j]:
+            _relax_row(state.u_base[r], uff[tp * t + 1], laws.relax_base[j])
     for t in range(tp * m, LANE_TRIALS):
         uff[t] = uff[0]
     for t in range(m, per):
@@ -504,6 +519,7 @@ _fused_group_c = _compiled(_fused_group)
 _copy_trial = _inline(_copy_trial)
 _copy_row = _inline(_copy_row)
 _copy_run = _inline(_copy_run)
+_relax_row = _compiled(_relax_row)
 _settle_c = _compiled(_settle_loop)
 #: ``settle(batch, out, flags, state, held)``: a step's divergence judgement (``_settle_loop``)
 settle = _settle_c

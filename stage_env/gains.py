@@ -6,7 +6,27 @@ left out, for ``[0, 0]``, the paper's PD law)::
     {"kp": [8.0, 8.0], "kd": [4.0, 4.0], "ki": [0.0, 0.0], "kp_eps": 4.0, "kd_eps": 2.0,
      "alpha": 1.0, "delta_um": 0.01, "q_cutoff_hz": 1500.0, "q_order": 2}
 
-An optional ``"tuning"`` object (how the gains were obtained) is carried along unread.
+An optional ``"tuning"`` object (how the gains were obtained) is carried along unread, and an
+optional ``"decay_iteration"`` (default 0) makes the law's step fall off with the iterations
+(``learning_gain``); both gain sets and norm-optimal weights take it.
+
+The iteration-varying law
+-------------------------
+With ``decay_iteration = k0 > 0`` the learned input of trial i is
+
+    u_i = u_{i-1} + g_i (F(u_{i-1}, e_{i-1}) - u_{i-1}),   g_i = min(1, k0 / i),
+
+where ``F`` is the constant law's update (``Q(u + L e)`` of the PD-type laws, ``Q(u + du)`` of
+the norm-optimal ones) and i = 1, 2, ... counts the learning iterations: the full step while
+the repeating error is learned, then a step ~ 1/i (stochastic-approximation ILC), which averages
+the gauges' noise that each trial's update feeds back instead of passing it on. The fixed
+point is the constant law's (``u = F(u, e)``): unlike a learning gain scaled down inside Q,
+the relaxation does not let Q forget what was learned. Convergence: the trial-to-trial map is
+``M_i = (1 - g_i) I + g_i M`` with ``M`` the constant law's, so ``||M_i|| <= 1 - g_i (1 -
+||M||)`` in any norm: the constant law's certificate (``norm2 < 1``, or the robust monotone
+condition in the long-trial norm) makes every ``M_i`` a contraction in the same norm, which is
+what an iteration-varying law needs (``rho(M_i) < 1`` for each i alone would not be enough);
+``lifted.analyze`` reports the constant law's numbers.
 """
 
 from __future__ import annotations
@@ -25,7 +45,30 @@ from .plant import FS_HZ
 _SCALARS = ("kp_eps", "kd_eps", "alpha", "delta_um", "q_cutoff_hz")
 KEYS = ("kp", "kd", *_SCALARS, "q_order")
 #: keys that a gain set's JSON may leave out, with the value they then take
-OPTIONAL = {"ki": [0.0, 0.0]}
+OPTIONAL = {"ki": [0.0, 0.0], "decay_iteration": 0}
+
+
+def _check_decay(what: str, k: Any) -> int:
+    """``decay_iteration`` as an int; ``ValueError`` unless a whole number >= 0."""
+    if isinstance(k, bool) or not isinstance(k, int | float) or k != int(k) or k < 0:
+        raise ValueError(f"{what} decay_iteration must be a whole number >= 0, got {k!r}")
+    return int(k)
+
+
+def learning_gain(decay_iteration: int, iteration: int) -> float:
+    """The step ``g_i`` the law takes at learning iteration ``iteration`` (i = 1, 2, ...: the
+    update that forms trial i from trial i - 1; the module docstring): 1 while ``i <=
+    decay_iteration``, ``decay_iteration / i`` after it; 1 at every iteration for a
+    ``decay_iteration`` of 0 (the constant law)."""
+    if decay_iteration <= 0 or iteration <= decay_iteration:
+        return 1.0
+    return decay_iteration / iteration
+
+
+def relax(u: np.ndarray, u_next: np.ndarray, g: float) -> np.ndarray:
+    """The iteration-varying law's input ``u + g (u_next - u)`` from the last input ``u`` and
+    the constant law's next input ``u_next`` (the module docstring; ``g`` = 1: ``u_next``)."""
+    return u_next if g == 1.0 else u + g * (u_next - u)
 
 
 def _check_order(what: str, q: Any) -> int:
@@ -72,6 +115,9 @@ class GainSet:
         Cutoff of the zero-phase Butterworth Q filter, ``0 < f < fs/2``.
     q_order : int
         Order of the Butterworth filter (1 ... 8), applied forward and backward.
+    decay_iteration : int
+        The iteration after which the law's step falls off as ``decay_iteration / i``
+        (``learning_gain``; the module docstring); 0 (default): the constant law, the paper's.
     """
 
     kp: tuple[float, float] = (8.0, 8.0)
@@ -83,9 +129,11 @@ class GainSet:
     delta_um: float = 0.01
     q_cutoff_hz: float = 1500.0
     q_order: int = 2
+    decay_iteration: int = 0
     tuning: dict | None = field(default=None, compare=False, repr=False)
 
     def __post_init__(self) -> None:
+        object.__setattr__(self, "decay_iteration", _check_decay("gain", self.decay_iteration))
         for name in ("kp", "kd", "ki"):
             v = getattr(self, name)
             if isinstance(v, int | float) and not isinstance(v, bool):
@@ -109,6 +157,8 @@ class GainSet:
         d: dict[str, Any] = {"kp": list(self.kp), "kd": list(self.kd), "ki": list(self.ki)}
         for name in (*_SCALARS, "q_order"):
             d[name] = getattr(self, name)
+        if self.decay_iteration:  # left out at 0: the constant law's sets read as before
+            d["decay_iteration"] = self.decay_iteration
         if self.tuning is not None:
             d["tuning"] = deepcopy(self.tuning)
         return d
@@ -173,6 +223,7 @@ class NormOptimalWeights:
     (input change) and ``w_u`` (input size) [1/um^2, 1/V^2]; all finite and >= 0, with
     ``w_du + w_u > 0``. ``q_cutoff_hz``: the Q filter's cutoff (0: no Q, the textbook law,
     which is not robust to an unmodelled mode; ``stage_env.noilc``), ``q_order`` its order.
+    ``decay_iteration``: as a gain set's (the module docstring; 0, default: the constant law).
     """
 
     w_e: float = 1.0
@@ -183,9 +234,11 @@ class NormOptimalWeights:
     w_y: float = 0.1
     q_cutoff_hz: float = 0.0
     q_order: int = 2
+    decay_iteration: int = 0
     tuning: dict | None = field(default=None, compare=False, repr=False)
 
     def __post_init__(self) -> None:
+        object.__setattr__(self, "decay_iteration", _check_decay("weight", self.decay_iteration))
         for name in WEIGHT_KEYS[:7]:
             v = getattr(self, name)
             if isinstance(v, bool) or not isinstance(v, int | float) or not np.isfinite(v) or v < 0:
@@ -202,6 +255,8 @@ class NormOptimalWeights:
 
     def to_dict(self) -> dict[str, Any]:
         d: dict[str, Any] = {k: getattr(self, k) for k in WEIGHT_KEYS}
+        if self.decay_iteration:
+            d["decay_iteration"] = self.decay_iteration
         if self.tuning is not None:
             d["tuning"] = deepcopy(self.tuning)
         return d
@@ -210,10 +265,11 @@ class NormOptimalWeights:
     def from_dict(cls, d: dict[str, Any]) -> NormOptimalWeights:
         if not isinstance(d, dict):
             raise ValueError(f"norm-optimal weights must be a JSON object, got {type(d).__name__}")
-        unknown = sorted(set(d) - set(WEIGHT_KEYS) - {"tuning"})
+        unknown = sorted(set(d) - set(WEIGHT_KEYS) - {"tuning", "decay_iteration"})
         if unknown:
             raise ValueError(f"unknown weight key(s) {unknown}; expected some of {list(WEIGHT_KEYS)}")
-        return cls(**{k: d[k] for k in WEIGHT_KEYS if k in d}, tuning=d.get("tuning"))
+        return cls(**{k: d[k] for k in WEIGHT_KEYS if k in d},
+                   decay_iteration=d.get("decay_iteration", 0), tuning=d.get("tuning"))
 
     def to_json(self, path: str | Path | None = None) -> str:
         return _write_json(self.to_dict(), path)

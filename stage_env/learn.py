@@ -33,7 +33,7 @@ import numpy as np
 
 from .atomic import atomic_write, atomic_write_json
 from .contour import contour_error
-from .gains import GainSet
+from .gains import GainSet, learning_gain, relax
 from .model import Model
 from .registry import get_scheme
 from .schemes import learning_update
@@ -152,6 +152,8 @@ class LearningState:
         u_next = learning_update(self.scheme, self.gains, u[None], e[None], ce.eps,
                                  ce.direction, fast=True, fs_hz=self.model.fs_hz,
                                  period=self.model.q_period)[0]
+        # the iteration-varying law's step (gains.learning_gain; 1 for the constant law)
+        u_next = relax(u, u_next, learning_gain(self.gains.decay_iteration, doc["iteration"] + 1))
         if not np.all(np.isfinite(u_next)):
             raise ValueError("the update gave non-finite inputs; the state is left as it was")
         m = self.model.measure

@@ -653,6 +653,11 @@ def analyze(
 ) -> dict:
     """Convergence numbers of ``scheme`` with ``gains`` on the task's nominal model.
 
+    For a gain set of the iteration-varying law (``decay_iteration`` > 0) they are the constant
+    law's: each iteration's map ``(1 - g_i) I + g_i M`` is then a contraction in any norm in
+    which ``M`` is one (``gains``' module docstring), so the constant law's certificate is the
+    iteration-varying law's.
+
     Parameters
     ----------
     task : Model, Task or str

@@ -140,7 +140,9 @@ class Laws(NamedTuple):
     (``qfilter.q_ends``); ``paired``: a lockstep ``ilc`` baseline runs beside each agent run,
     with the gain row ``g_base (GAIN_ROW,)`` and the Q filter ``base_qb, base_qa (order +
     1,)``, ``base_qzi (order,)`` and extension ``base_qends (3,)`` (left, right, period, as
-    floats: a parallel kernel takes no tuple fields).
+    floats: a parallel kernel takes no tuple fields). ``relax (k,)`` and ``relax_base (k,)``:
+    the step ``g_i`` of each run's agent and baseline law this iteration (``gains.learning_gain``:
+    ``u + g (F(u, e) - u)``; 1, the constant law, leaves ``F``'s input as it is).
     """
 
     scheme: int
@@ -154,6 +156,8 @@ class Laws(NamedTuple):
     base_qa: np.ndarray
     base_qzi: np.ndarray
     base_qends: np.ndarray
+    relax: np.ndarray
+    relax_base: np.ndarray
 
 
 class Noise(NamedTuple):

@@ -324,7 +324,9 @@ class LearningRun:
                 if len(orders) != 1:
                     raise ValueError(f"the gain sets of one step must share q_order, got {sorted(orders)}")
                 rows, q_order = np.stack([gain_row(g) for g in sets]), orders.pop()
-            out = eng.step(self._idx, rows if many else np.tile(rows, (k, 1)), q_order)
+            decay = np.array([getattr(g, "decay_iteration", 0) for g in sets])
+            out = eng.step(self._idx, rows if many else np.tile(rows, (k, 1)), q_order,
+                           decay=decay if many else np.repeat(decay, k))
         self.iteration += 1
         self._sat = out.saturated[:k].copy()
         return metrics_dict(out, k, eng.flags[0].copy())

@@ -40,6 +40,9 @@ def test_gain_json_round_trip(tmp_path):
         ({"q_order": 2.5}, "q_order"),
         ({"kp": [1.0]}, r"\[x, y\]"),
         ({"kp_eps": "a"}, "number"),
+        ({"decay_iteration": -1}, "decay_iteration"),
+        ({"decay_iteration": 2.5}, "decay_iteration"),
+        ({"decay_iteration": True}, "decay_iteration"),
     ],
 )
 def test_bad_gains(change, match):
@@ -47,6 +50,22 @@ def test_bad_gains(change, match):
     d.update(change)
     with pytest.raises(ValueError, match=match):
         GainSet.from_dict(d)
+
+
+def test_the_iteration_varying_law_is_a_field_of_the_gain_set_and_the_weights():
+    """``decay_iteration`` reads and writes as JSON (left out at 0, so the constant law's sets
+    read as before) and sets the step ``learning_gain``: 1 up to it, ``k0 / i`` after."""
+    from stage_env.gains import NormOptimalWeights, learning_gain
+
+    assert "decay_iteration" not in GainSet().to_dict()
+    g = GainSet(decay_iteration=20)
+    assert GainSet.from_json(g.to_json()) == g and g.to_dict()["decay_iteration"] == 20
+    w = NormOptimalWeights(decay_iteration=7)
+    assert NormOptimalWeights.from_json(w.to_json()) == w
+    with pytest.raises(ValueError, match="decay_iteration"):
+        NormOptimalWeights(decay_iteration=-3)
+    assert [learning_gain(20, i) for i in (1, 20, 21, 40, 200)] == [1.0, 1.0, 20 / 21, 0.5, 0.1]
+    assert {learning_gain(0, i) for i in range(1, 300)} == {1.0}
 
 
 def test_gain_keys_checked(tmp_path):

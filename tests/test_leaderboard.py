@@ -44,11 +44,12 @@ def test_ranking_follows_the_stated_rule():
 def test_the_normalised_score_on_hand_made_numbers():
     from benchmarks.reachable import normalised
 
-    assert normalised(2.0, 1.0, 5.0) == 0.25  # three quarters of what there is to win, won
-    assert normalised(1.0, 1.0, 5.0) == 0.0 and normalised(5.0, 1.0, 5.0) == 1.0
-    assert normalised(0.5, 1.0, 5.0) == -0.125  # better than the reference
-    assert normalised(7.0, 1.0, 5.0) == 1.5  # worse than the feedback alone
-    for bad in ((2.0, 5.0, 5.0), (2.0, 6.0, 5.0), (float("nan"), 1.0, 5.0), (2.0, 1.0, np.inf)):
+    assert normalised(10.0, 1.0, 100.0) == pytest.approx(0.5)  # one decade of two left
+    assert normalised(1.0, 1.0, 100.0) == 0.0 and normalised(100.0, 1.0, 100.0) == 1.0
+    assert normalised(0.1, 1.0, 100.0) == pytest.approx(-0.5)  # better than the reference
+    assert normalised(1000.0, 1.0, 100.0) == pytest.approx(1.5)  # worse than the feedback alone
+    for bad in ((2.0, 5.0, 5.0), (2.0, 6.0, 5.0), (float("nan"), 1.0, 5.0), (2.0, 1.0, np.inf),
+                (0.0, 1.0, 5.0), (2.0, -1.0, 5.0)):
         with pytest.raises(ValueError, match="normalised"):
             normalised(*bad)
 
@@ -64,12 +65,16 @@ def test_the_board_ranks_by_the_mean_normalised_score_where_every_task_has_a_ref
             _row("t2", "b", 0.018, 0.02), _row("t2", "c", 0.011, 0.011)]
     _place(rows, ["t1", "t2"], {"t1": 1.0, "t2": 0.01})
     got = {(r["task"], r["method"]): r["normalised"] for r in rows}
-    assert got[("t1", "a")] == pytest.approx(0.1 / 9) and got[("t2", "b")] == pytest.approx(0.8)
+    def z(score, ref, pi):
+        return np.log(score / ref) / np.log(pi / ref)
+
+    assert got[("t1", "a")] == pytest.approx(z(1.1, 1.0, 10.0))
+    assert got[("t2", "b")] == pytest.approx(z(0.018, 0.01, 0.02))
     r = rank(rows, ["t1", "t2"], ["pi", "a", "b", "c"])
     assert [x["method"] for x in r] == ["a", "b", "c", "pi"]
-    assert r[0]["mean_normalised"] == pytest.approx((0.1 / 9 + 0.0) / 2)
+    assert r[0]["mean_normalised"] == pytest.approx((z(1.1, 1.0, 10.0) + 0.0) / 2)
     # c does not hold on t1: it counts there as 1 (the PI trial), not as its 0.9 um
-    assert r[2]["mean_normalised"] == pytest.approx((1.0 + 0.1) / 2)
+    assert r[2]["mean_normalised"] == pytest.approx((1.0 + z(0.011, 0.01, 0.02)) / 2)
     # without a reference on one task the board falls back to the mean rank
     _place(rows, ["t1", "t2"], {"t1": 1.0})
     assert rank(rows, ["t1", "t2"], ["pi", "a", "b", "c"])[0]["mean_normalised"] is None

@@ -46,6 +46,38 @@ def test_learn_driven_by_the_simulator_gives_its_inputs(tmp_path):
                                rtol=1e-12, atol=1e-15)
 
 
+def test_the_learning_states_steps_follow_the_iteration_varying_rule(tmp_path):
+    """Synthetic measured trials, a repeating error for four trials and then the gauges' noise
+    alone: each next input is ``u + g_i (F(u, e) - u)``, ``g_i = 1`` up to ``decay_iteration``
+    and ``k0 / i`` after it, ``F`` the constant law's update of the same trial."""
+    from stage_env.contour import contour_error
+    from stage_env.gains import learning_gain
+    from stage_env.model import Model
+    from stage_env.schemes import learning_update
+
+    task = load_task(TASK)
+    model = Model.of(task)
+    k0 = 3
+    gains = default_params(task, SCHEME).replace(decay_iteration=k0)
+    st = LearningState(tmp_path / "state", task, SCHEME, gains)
+    st.init()
+    ref = model.reference
+    rng = np.random.default_rng(5)
+    repeating = 0.05 * np.roll(ref, 7, axis=1) / np.abs(ref).max()
+    for i in range(1, 10):
+        measured = ref - (repeating if i <= 4 else 0.0) + 0.005 * rng.standard_normal(ref.shape)
+        u = st.input(st.read())
+        _write_trial(tmp_path / "trial.csv", measured)
+        st.apply(tmp_path / "trial.csv")
+        ce = contour_error(model.path, measured[None])
+        f = learning_update(SCHEME, gains, u[None], (ref - measured)[None], ce.eps, ce.direction,
+                            fs_hz=model.fs_hz, period=model.q_period)[0]
+        g = learning_gain(k0, i)
+        assert g == (1.0 if i <= k0 else k0 / i)
+        step = st.input(st.read()) - u
+        np.testing.assert_allclose(step, g * (f - u), rtol=0, atol=1e-12 * np.abs(f).max())
+
+
 @pytest.mark.parametrize("kill_at", [0, 1, 2])
 def test_learn_survives_a_kill_between_any_two_writes(tmp_path, monkeypatch, kill_at):
     """Killed before the first, second or third write of an update (input, state, next input),

@@ -299,8 +299,9 @@ def test_one_engine_three_paths_give_the_same_learning_runs(task, scheme):
     pieces and its plain references (``Simulator(fast=False)``: NumPy update and generators,
     the scalar trial recursion, NumPy's nearest point) give the same learning runs: every
     metric of every iteration to 1e-10 relative, with disturbance, a run
-    with its own gain set, and one that diverges and is frozen (its metrics those of the
-    trial it diverged in, its input zero)."""
+    with its own gain set, one of the iteration-varying law (``decay_iteration``), and one
+    that diverges and is frozen (its metrics those of the trial it diverged in, its input
+    zero)."""
     from stage_env.engine import LearningEngine
     from stage_env.tasks import task_from_dict
 
@@ -314,7 +315,7 @@ def test_one_engine_three_paths_give_the_same_learning_runs(task, scheme):
     g = default_params(load_task("circle-200hz") if task == "lissajous" else t, scheme)
     wild = GainSet(**{**g.to_dict(), "kp": (20.0, 20.0), "kd": (20.0, 20.0), "kp_eps": 50.0,
                       "kd_eps": 50.0, "q_cutoff_hz": 5000.0})
-    gains = [g, g, wild, g]
+    gains = [g, g, wild, g.replace(decay_iteration=4)]  # the last: the iteration-varying law
     runs = [LearningRun(sim, scheme, [3, 4, 5, 6]) for sim in sims]
     runs[1].engine.fused = False  # the batch path with the compiled pieces
     assert [r.engine.fused for r in runs] == [True, False, False]
@@ -349,3 +350,39 @@ def test_no_function_of_the_package_takes_more_than_ten_parameters():
                 if n > 10:
                     long.append(f"{path.name}:{node.name} ({n})")
     assert not long, long
+
+
+@pytest.mark.parametrize("scheme", ["ilc", "noilc"])
+def test_the_iteration_varying_law_is_the_stated_rule_in_the_engine(scheme):
+    """``u_i = u_{i-1} + g_i (F(u_{i-1}, e_{i-1}) - u_{i-1})``, ``g_i = min(1, k0 / i)``: the
+    engine's inputs equal the rule written out with the constant law's update ``F``
+    (``schemes.learning_update``, ``noilc.norm_optimal_update``) and the simulator's trials,
+    and differ from the constant law's from iteration ``k0 + 1`` on."""
+    from stage_env.noilc import nominal_processes, norm_optimal_update
+    from stage_env.schemes import learning_update
+
+    sim = Simulator(load_task("circle-200hz").with_overrides(trajectory={"periods": 2}))
+    k0 = 2
+    params = default_params(load_task("circle-200hz"), scheme).replace(decay_iteration=k0)
+    run = LearningRun(sim, scheme, [7])
+    const = LearningRun(sim, scheme, [7])
+    streams = sim.rngs([7])
+    procs = nominal_processes(sim.model) if scheme == "noilc" else None
+    u = np.zeros((1, 2, sim.n))
+    rec = None
+    for i in range(6):
+        if rec is not None:
+            e, eps, d = sim.errors(rec)
+            if procs:
+                f = norm_optimal_update(scheme, procs, u[0], e[0][:, 1:], d[0][:, 1:], params,
+                                        sim.fs_hz, sim.q_period)[None]
+            else:
+                f = learning_update(scheme, params, u, e, eps, d, fs_hz=sim.fs_hz,
+                                    period=sim.q_period)
+            u = u + min(1.0, k0 / i) * (f - u)
+        rec = sim.trial(u, *sim.draw_noise(streams))
+        sim.metrics(rec)
+        run.step(params if i else None)
+        const.step(params.replace(decay_iteration=0) if i else None)
+        np.testing.assert_allclose(run.u, u, rtol=0, atol=1e-10 * max(np.abs(u).max(), 1e-12))
+        assert np.array_equal(run.u, const.u) == (i <= k0)
