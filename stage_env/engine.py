@@ -229,6 +229,7 @@ class LearningEngine:
         self.iterations = np.zeros(R, dtype=np.int64)
         #: the baseline law's ``decay_iteration`` (0: the constant law)
         self._base_decay = int(getattr(self.base.params, "decay_iteration", 0) or 0)
+        self._ones = np.ones(R)  # the constant laws' steps (read only)
 
     @property
     def baseline(self) -> GainSet | NormOptimalWeights | None:
@@ -279,10 +280,12 @@ class LearningEngine:
         g = np.ascontiguousarray(g, dtype=float)
         self._learning = True
         self.iterations[idx] += 1
-        its = self.iterations[idx].tolist()
-        dec = [0] * len(its) if decay is None else [int(d) for d in np.asarray(decay).tolist()]
-        relax = np.array([learning_gain(d, i) for d, i in zip(dec, its, strict=True)])
-        relax_base = np.array([learning_gain(self._base_decay, i) for i in its])
+        if decay is None and not self._base_decay:  # the constant laws: every step 1
+            relax = relax_base = None
+        else:
+            its = self.iterations[idx]
+            relax = learning_gain(0 if decay is None else np.asarray(decay), its) * np.ones(len(idx))
+            relax_base = learning_gain(self._base_decay, its) * np.ones(len(idx))
         if self.norm_optimal:
             self._weights = [NormOptimalWeights(*row[:7], q_order=int(row[7]))  # validated
                              for row in g.tolist()]
@@ -299,8 +302,11 @@ class LearningEngine:
 
     def _advance(self, idx, g, code, q_order, out=None, relax=None, relax_base=None) -> Outputs:
         k = len(idx)
-        relax = np.ones(k) if relax is None else relax
-        relax_base = np.ones(k) if relax_base is None else relax_base
+        if relax is None or relax_base is None:
+            if self._ones.shape[0] < k:
+                self._ones = np.ones(k)
+            relax = self._ones[:k] if relax is None else relax
+            relax_base = self._ones[:k] if relax_base is None else relax_base
         trials_per_run = 2 if self.paired else 1
         if k == self.R and (k == 1 or (idx == self._all).all()):  # every run: views, no copies
             batch = Batch(idx, self.flags[0], self.flags[1])

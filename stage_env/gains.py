@@ -55,14 +55,16 @@ def _check_decay(what: str, k: Any) -> int:
     return int(k)
 
 
-def learning_gain(decay_iteration: int, iteration: int) -> float:
+def learning_gain(decay_iteration, iteration):
     """The step ``g_i`` the law takes at learning iteration ``iteration`` (i = 1, 2, ...: the
     update that forms trial i from trial i - 1; the module docstring): 1 while ``i <=
     decay_iteration``, ``decay_iteration / i`` after it; 1 at every iteration for a
-    ``decay_iteration`` of 0 (the constant law)."""
-    if decay_iteration <= 0 or iteration <= decay_iteration:
-        return 1.0
-    return decay_iteration / iteration
+    ``decay_iteration`` of 0 (the constant law). Numbers, or arrays of one shape (a float, or
+    an array of the steps)."""
+    k0 = np.asarray(decay_iteration, dtype=float)
+    i = np.asarray(iteration, dtype=float)
+    g = np.where((k0 > 0) & (i > k0), k0 / np.maximum(i, 1.0), 1.0)
+    return float(g) if g.ndim == 0 else g
 
 
 def relax(u: np.ndarray, u_next: np.ndarray, g: float) -> np.ndarray:

@@ -324,9 +324,11 @@ class LearningRun:
                 if len(orders) != 1:
                     raise ValueError(f"the gain sets of one step must share q_order, got {sorted(orders)}")
                 rows, q_order = np.stack([gain_row(g) for g in sets]), orders.pop()
-            decay = np.array([getattr(g, "decay_iteration", 0) for g in sets])
+            decay = [getattr(g, "decay_iteration", 0) for g in sets]
+            decay = (None if not any(decay) else np.array(decay) if many
+                     else np.repeat(decay, k))
             out = eng.step(self._idx, rows if many else np.tile(rows, (k, 1)), q_order,
-                           decay=decay if many else np.repeat(decay, k))
+                           decay=decay)
         self.iteration += 1
         self._sat = out.saturated[:k].copy()
         return metrics_dict(out, k, eng.flags[0].copy())
