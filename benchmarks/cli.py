@@ -35,6 +35,9 @@ def register(sub: argparse._SubParsersAction,
     lb.add_argument("--budgets", type=_budgets, default=None,
                     help="METHOD=N,... budgets of some tuners (simulated trials; rl: steps), over "
                          "the tuners' defaults or --quick's")
+    lb.add_argument("--drawn", type=nonneg_int, default=0,
+                    help="also the first N stages of the class sweep's draw that have a reachable "
+                         "reference (docs/reachable), written to OUT/stages (default 0)")
     lb.add_argument("--out", default="leaderboard-out", help="output folder (resumes if it exists)")
     lb.add_argument("--executor", choices=("local", "dask"), default="local")
     lb.add_argument("--address", default=None, help="Dask scheduler address (default: a LocalCluster)")
@@ -74,6 +77,12 @@ def cmd_leaderboard(args) -> int:
     from .leaderboard import ALL_METHODS, QUICK, TUNED_METHODS, run_leaderboard
 
     tasks = args.tasks.split(",") if args.tasks else list(QUICK["tasks"])
+    if args.drawn:
+        from pathlib import Path
+
+        from .reachable import board_stages
+
+        tasks += [str(p) for p in board_stages(args.drawn, Path(args.out) / "stages")]
     methods = args.methods.split(",") if args.methods else list(ALL_METHODS)
     budgets = dict(QUICK["budgets"]) if args.quick else {}
     budgets.update(args.budgets or {})
@@ -84,7 +93,9 @@ def cmd_leaderboard(args) -> int:
     doc = run_leaderboard(tasks, methods, args.seeds, args.out, args.executor, args.address,
                           budgets=budgets or None, progress=True)
     for r in doc["ranking"]:
-        print(f"{r['place']:2d}. {r['method']:12s} mean rank {r['mean_rank']:.2f}")
+        z = r.get("mean_normalised")
+        print(f"{r['place']:2d}. {r['method']:14s} mean rank {r['mean_rank']:.2f}"
+              + ("" if z is None else f", mean normalised score {z:.4f}"))
     print(f"wrote {args.out}/leaderboard.md, .csv, .json and figures")
     return 0
 

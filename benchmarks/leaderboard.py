@@ -94,6 +94,11 @@ RULE = (
 )
 
 
+def label(task: str) -> str:
+    """A task's name on the board: a registered name as it is, a task file by its stem."""
+    return Path(task).stem if str(task).endswith(".toml") else str(task)
+
+
 def cell_name(task: str, method: str, seed: int) -> str:
     safe = method.replace("+", "_")
     return f"{Path(task).stem}__{safe}__{seed}.json"
@@ -548,9 +553,18 @@ def write_outputs(doc: dict, cells: list[dict], out: Path) -> None:
         w, z = r["mean_worst_plant_score_um"], r.get("mean_normalised")
         lines.append(f"| {r['place']} | {r['method']} | {'n/a' if z is None else format(z, '.4f')} "
                      f"| {r['mean_rank']:.2f} | {'n/a' if w is None else format(1e3 * w, '.1f')} |")
+    stages = [t for t in doc["tasks"] if str(t).endswith(".toml")]
+    if stages:
+        from stage_env.tasks import load_task
+
+        from .reachable import stage_line
+
+        lines += ["", "## Stages", "", "| stage | what it is |", "|---|---|"]
+        lines += [f"| {label(t)} | {stage_line(load_task(t))} |" for t in stages]
     refs = doc.get("references_um") or {}
     lines += ["", "Reachable references (docs/reachable, `stage-ilc reachable`): " + "; ".join(
-        f"{t}: {'none' if v is None else format(1e3 * v, '.2f') + ' nm'}" for t, v in refs.items())]
+        f"{label(t)}: {'none' if v is None else format(1e3 * v, '.2f') + ' nm'}"
+        for t, v in refs.items())]
     lines += ["", "## Per task", "",
               "Score: the ranked figure (worst over the judged iterations). Contour and tracking "
               "RMS (true, nm; tracking per axis x / y) at iteration 30 and at the horizon.", "",
@@ -572,14 +586,14 @@ def write_outputs(doc: dict, cells: list[dict], out: Path) -> None:
 
     for r in doc["rows"]:
         if "score_um" not in r:
-            lines.append(f"| {r['task']} | {r['method']} | failed |" + " |" * 11
+            lines.append(f"| {label(r['task'])} | {r['method']} | failed |" + " |" * 11
                          + f" {r['failed']} |" + " |" * 5)
             continue
         holds = "yes" if r["holds"] else "no"
         if r["holds"] and not r["plants_hold"]:
             holds = "yes (not on every plant)"
         lines.append(
-            f"| {r['task']} | {r['method']} | {nm(r['score_um'])} | "
+            f"| {label(r['task'])} | {r['method']} | {nm(r['score_um'])} | "
             f"{f(r.get('to_reference'), '.3f')} | {f(r.get('normalised'), '.4f')} | "
             f"{nm(r['score_std_um'])} | "
             f"{nm(r['contour_rms_at_iteration_um'])} | {nm(r['contour_rms_um'])} | "
@@ -593,7 +607,7 @@ def write_outputs(doc: dict, cells: list[dict], out: Path) -> None:
     errors = [c for c in cells if "error" in c]
     if errors:
         lines += ["", "## Failed cells", ""]
-        lines += [f"- {c['task']} / {c['method']} / seed {c['seed']}: {c['error']}" for c in errors]
+        lines += [f"- {label(c['task'])} / {c['method']} / seed {c['seed']}: {c['error']}" for c in errors]
     atomic_write(out / "leaderboard.md", "\n".join(lines) + "\n")
     atomic_write(out / "leaderboard.json", json.dumps(doc, indent=1))
     buf = io.StringIO()
@@ -612,7 +626,7 @@ def write_outputs(doc: dict, cells: list[dict], out: Path) -> None:
         for r in doc["rows"]:
             if r["task"] == t and "score_history_um" in r:
                 ax.semilogy(1e3 * np.maximum(np.array(r["score_history_um"]), 1e-9), label=r["method"])
-        ax.set_title(t)
+        ax.set_title(label(t))
         ax.set_xlabel("iteration")
         ax.set_ylabel("score (nm): sqrt(contour^2 + w^2 tracking^2)")
     axes[0][0].legend(fontsize=7)

@@ -457,6 +457,111 @@ def drawn_stages(count: int, folder: Path) -> tuple[list[tuple[str, object]], li
     return stages, refused
 
 
+def _toml_value(v) -> str:
+    if isinstance(v, bool):
+        return "true" if v else "false"
+    if isinstance(v, int | float):
+        return repr(v)  # a float keeps its point and its digits, an int stays an int
+    if isinstance(v, str):
+        return json.dumps(v)
+    if isinstance(v, list | tuple):
+        return "[" + ", ".join(_toml_value(x) for x in v) + "]"
+    raise ValueError(f"no TOML value for {v!r}")
+
+
+def spec_toml(spec: dict) -> str:
+    """The TOML text of a task spec (``tasks.task_from_dict``'s dict: top-level scalars, tables
+    of scalars and lists, tables of such tables), which ``load_task`` reads back as the same
+    dict."""
+    top = [f"{k} = {_toml_value(v)}" for k, v in spec.items() if not isinstance(v, dict)]
+    out = top + [""] if top else []
+
+    def table(name: str, d: dict) -> None:
+        out.append(f"[{name}]")
+        out.extend(f"{k} = {_toml_value(v)}" for k, v in d.items() if not isinstance(v, dict))
+        out.append("")
+        for k, v in d.items():
+            if isinstance(v, dict):
+                table(f"{name}.{k}", v)
+
+    for k, v in spec.items():
+        if isinstance(v, dict):
+            table(k, v)
+    return "\n".join(out)
+
+
+#: the class sweep's draw that the board's stages and docs/reachable's references come from
+#: (``sweep.draw_specs(BOARD_DRAW)``: a draw of another size is another set of stages)
+BOARD_DRAW = 30
+
+
+def stage_line(task) -> str:
+    """One line that says what a stage is: its path, sample rate, axis models, truth plant and
+    gauges."""
+    from stage_env.plant import AxisModel
+
+    tr, t = task.trajectory, task.truth
+    path = {"sampledpath": "samples"}.get(type(tr).__name__.lower(), type(tr).__name__.lower())
+    f = getattr(tr, "freq_hz", None)
+    if f is None and hasattr(tr, "freq_x_hz"):
+        path += f" {tr.freq_x_hz:.4g}/{tr.freq_y_hz:.4g} Hz"
+    elif f is not None:
+        path += f" {f:.4g} Hz"
+    forms = "/".join("theta" if isinstance(m, AxisModel) else f"order {len(m.tf()[1]) - 1}"
+                     for m in task.nominal)
+    truth = [f"gain x{t.gain_scale_x:.3g}/{t.gain_scale_y:.3g}",
+             f"poles x{t.pole_scale_x:.3g}/{t.pole_scale_y:.3g}"]
+    if t.coupling:
+        truth.append(f"coupling {t.coupling:.3g}")
+    if t.flexible_mode_hz:
+        truth.append(f"mode {t.flexible_mode_hz:.4g} Hz")
+    if t.hysteresis:
+        truth.append("hysteresis")
+    if t.voltage_limit_v:
+        truth.append(f"limit {t.voltage_limit_v:.3g} V")
+    return (f"{path} x{task.periods}, fs {task.fs_hz / 1e3:g} kHz, axes {forms}; truth "
+            f"{', '.join(truth)}; gauges {1e3 * task.noise.measurement_std_um:.3g} nm")
+
+
+def board_stages(count: int, folder: str | Path, references: str | Path = REFERENCES
+                 ) -> list[Path]:
+    """The task files of the first ``count`` stages of the class sweep's draw of ``BOARD_DRAW``
+    that the task loader takes and that have a reachable reference in ``references``, written
+    to ``folder/<label>.toml`` (a sampled path's points to ``folder/paths/<id>/path.csv``), the
+    same files on every call; ``ValueError`` where fewer than ``count`` qualify."""
+    from stage_env.tasks import load_task
+
+    from .sweep import draw_specs, spec_id
+
+    folder = Path(folder).resolve()
+    folder.mkdir(parents=True, exist_ok=True)
+    out = []
+    for spec, rows in draw_specs(BOARD_DRAW):
+        if len(out) == count:
+            break
+        sid = spec_id(spec, rows)
+        label = f"drawn-{sid}"
+        spec = {**spec, "name": label}
+        if rows is not None:
+            base = folder / "paths" / sid
+            base.mkdir(parents=True, exist_ok=True)
+            atomic_write(base / "path.csv",
+                         "x_um,y_um\n" + "".join(f"{x!r},{y!r}\n" for x, y in rows))
+            spec["trajectory"] = {**spec["trajectory"], "file": f"paths/{sid}/path.csv"}
+        path = folder / f"{label}.toml"
+        atomic_write(path, spec_toml(spec))
+        try:
+            task = load_task(str(path))
+        except ValueError:
+            continue
+        if reference_um(task, references) is not None:
+            out.append(path)
+    if len(out) < count:
+        raise ValueError(f"--drawn {count}: only {len(out)} of the class sweep's {BOARD_DRAW} "
+                         "drawn stages load and have a reachable reference (docs/reachable)")
+    return out
+
+
 def main(argv=None) -> int:
     ap = argparse.ArgumentParser(prog="python -m benchmarks.reachable",
                                  description=__doc__.split("\n")[0])

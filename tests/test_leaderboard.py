@@ -311,3 +311,25 @@ def test_a_pool_sets_its_workers_threads_and_leaves_this_processs_environment_as
     assert threads == int(before["NUMBA_NUM_THREADS"] or share)
     assert worker_env == (before["OPENBLAS_NUM_THREADS"] or share)
     assert {v: os.environ.get(v) for v in names} == before
+
+
+def test_the_boards_drawn_stages_are_fixed_distinct_and_have_their_references(tmp_path):
+    """The drawn stages' task files are the same bytes on every call, load back as the spec
+    they were written from (a float stays a float, an int an int), have distinct labels and
+    each its reachable reference; more stages than qualify is one line."""
+    from benchmarks.reachable import BOARD_DRAW, board_stages, reference_um, spec_toml
+    from benchmarks.sweep import draw_specs
+    from stage_env.tasks import load_task
+
+    a = board_stages(4, tmp_path / "a")
+    b = board_stages(4, tmp_path / "b")
+    assert [p.name for p in a] == [p.name for p in b] and len({p.name for p in a}) == 4
+    assert [p.read_bytes() for p in a] == [p.read_bytes() for p in b]
+    for p in a:
+        assert reference_um(load_task(str(p))) is not None
+    spec, rows = next((s, r) for s, r in draw_specs(BOARD_DRAW) if r is None)
+    f = tmp_path / "t.toml"
+    f.write_text(spec_toml(spec))
+    assert load_task(str(f)).spec == spec
+    with pytest.raises(ValueError, match="only"):
+        board_stages(BOARD_DRAW + 1, tmp_path / "c")

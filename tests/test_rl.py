@@ -59,6 +59,22 @@ def test_training_plants_are_seeded_and_start_with_nominal():
     assert all(0.85 <= p["gain_scale_x"] <= 1.2 for p in a[1:])
 
 
+def test_training_plants_come_from_the_tasks_class_and_sample_rate():
+    """The perturbations lie in the task's uncertainty class, and every mode below the sample
+    rate's cap: a 5 kHz stage gets modes of 1.5-2.25 kHz (a fixed 1.5-4 kHz family would put
+    them above its Nyquist frequency), a class whose lowest mode is above the cap none."""
+    from stage_env.uncertainty import Uncertainty
+
+    modes = [p["flexible_mode_hz"] for p in training_plants(16, 0, fs_hz=5000.0)
+             if "flexible_mode_hz" in p]
+    assert len(modes) == 12 and all(1500.0 <= f <= 0.45 * 5000.0 for f in modes)
+    narrow = Uncertainty(gain_range=(0.97, 1.03), pole_range=(0.99, 1.01), coupling=0.005,
+                         mode_min_hz=3000.0)
+    ps = training_plants(16, 0, narrow, fs_hz=5000.0)[1:]
+    assert all(0.97 <= p["gain_scale_y"] <= 1.03 and 0.99 <= p["pole_scale_x"] <= 1.01
+               and abs(p["coupling"]) <= 0.005 and "flexible_mode_hz" not in p for p in ps)
+
+
 # --- the SB3 vector env over the native one -------------------------------------------------------
 def test_sb3_vec_env_matches_native_vector_env():
     sb = StageVecEnv(4, task=TASK)

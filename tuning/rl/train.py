@@ -48,7 +48,9 @@ import numpy as np
 from stage_env.atomic import atomic_write, atomic_write_json
 from stage_env.design import default_params
 from stage_env.params import params_to_action
+from stage_env.plant import FS_HZ
 from stage_env.tasks import Task, load_task
+from stage_env.uncertainty import Uncertainty
 
 from ..base import nominal_task
 from ..random_search import TUNING_SEED_BASE
@@ -65,18 +67,19 @@ SAFE_ACTIONS = True
 #: over any number of iterations (behind the map it moves nothing; it counts what it moved)
 SHIELD = True
 
-#: The uncertainty the RL tuner trains against (domain randomisation) [assumed]: plant 0 is the
-#: nominal model; every other training plant is the nominal model with these perturbations,
-#: drawn once per training seed. It is the margin of the RL tuner, as the uncertainty weight is
-#: the cvxpy tuner's: the same kinds of error a tuner must survive (issue 5: 15 % gain, a 2 kHz
-#: mode, 1 % coupling), none of them the task's truth plant itself.
-PLANT_FAMILY = {
-    "gain_scale": (0.85, 1.2),  # per axis, uniform
-    "pole_scale": (0.9, 1.1),  # per axis, uniform
-    "coupling": (-0.02, 0.02),  # uniform
-    "flexible_mode_hz": (1500.0, 4000.0),  # log-uniform, on 3 of 4 plants
-    "flexible_mode_damping": (0.01, 0.05),  # log-uniform
-}
+#: The uncertainty the RL tuner trains against (domain randomisation): plant 0 is the nominal
+#: model; every other training plant is the nominal model with perturbations drawn once per
+#: training seed from the task's uncertainty class (``training_plants``): gain and pole scale
+#: per axis uniform in its ``gain_range`` and ``pole_range``, coupling uniform within its
+#: ``coupling``, and on 3 of 4 plants a flexible mode log-uniform from its ``mode_min_hz`` to
+#: ``MODE_SPAN`` = 8 / 3 times that (capped at ``MODE_MAX_FS`` of the sample rate: a mode the sampled
+#: plant can hold; none where the class's lowest mode lies above the cap) with a damping
+#: log-uniform in ``MODE_DAMPING``. For the default class (``Uncertainty()``) that is the family
+#: the named tasks' policies were trained on: 15 % gain (0.85-1.2), 10 % poles, 2 % coupling,
+#: a mode at 1.5-4 kHz. None of them is the task's truth plant itself.
+MODE_SPAN = (8.0, 3.0)  # a ratio, applied as x * 8 / 3: 4000 Hz exactly for 1500 Hz
+MODE_MAX_FS = 0.45
+MODE_DAMPING = (0.01, 0.05)
 #: default number of training plants (nominal + 7 perturbed)
 N_PLANTS = 8
 #: evaluation points of a training (``train``'s ``eval_every``: a twentieth of the budget): the
@@ -91,24 +94,30 @@ EVAL_POINTS = 20
 SELECT_PLANTS = 4
 
 
-def training_plants(n: int, seed: int) -> list[dict]:
-    """``n`` truth-plant overrides: the nominal model and ``n - 1`` draws from ``PLANT_FAMILY``."""
+def training_plants(n: int, seed: int, uncertainty: Uncertainty | None = None,
+                    fs_hz: float = FS_HZ) -> list[dict]:
+    """``n`` truth-plant overrides: the nominal model and ``n - 1`` draws from ``uncertainty``
+    (default: the default class) at sample rate ``fs_hz`` (the comment above ``MODE_SPAN``)."""
     if n < 1:
         raise ValueError(f"the number of training plants must be >= 1, got {n}")
+    unc = Uncertainty() if uncertainty is None else uncertainty
     rng = np.random.default_rng([TUNING_SEED_BASE, seed, 7])
-    f = PLANT_FAMILY
+    mode_lo = unc.mode_min_hz
+    mode_hi = min(mode_lo * MODE_SPAN[0] / MODE_SPAN[1], MODE_MAX_FS * fs_hz)
     plants: list[dict] = [{"preset": "nominal"}]
     for j in range(1, n):
         p = {"preset": "nominal"}
         for ax in ("x", "y"):
-            p[f"gain_scale_{ax}"] = float(rng.uniform(*f["gain_scale"]))
-            p[f"pole_scale_{ax}"] = float(rng.uniform(*f["pole_scale"]))
-        p["coupling"] = float(rng.uniform(*f["coupling"]))
+            p[f"gain_scale_{ax}"] = float(rng.uniform(*unc.gain_range))
+            p[f"pole_scale_{ax}"] = float(rng.uniform(*unc.pole_range))
+        p["coupling"] = float(rng.uniform(-unc.coupling, unc.coupling))
         if j % 4 != 0:
-            lo, hi = np.log(f["flexible_mode_hz"])
-            p["flexible_mode_hz"] = float(np.exp(rng.uniform(lo, hi)))
-            lo, hi = np.log(f["flexible_mode_damping"])
-            p["flexible_mode_damping"] = float(np.exp(rng.uniform(lo, hi)))
+            f_mode = float(np.exp(rng.uniform(np.log(mode_lo), np.log(max(mode_hi, mode_lo)))))
+            lo, hi = np.log(MODE_DAMPING)
+            damping = float(np.exp(rng.uniform(lo, hi)))
+            if mode_lo <= mode_hi:  # the same draws either way: the next plant's are the same
+                p["flexible_mode_hz"] = f_mode
+                p["flexible_mode_damping"] = damping
         plants.append(p)
     return plants
 
@@ -395,7 +404,7 @@ def train(
     out = Path(out)
     out.mkdir(parents=True, exist_ok=True)
     th.set_num_threads(1)
-    plants = training_plants(min(n_plants, n), seed)
+    plants = training_plants(min(n_plants, n), seed, full.uncertainty, full.fs_hz)
     cls = _algo_class(algo)
     if resume:
         latest = read_latest(out / "checkpoints")
