@@ -87,6 +87,10 @@ def pos_float(text: str) -> float:
     return v
 
 
+def _order(text: str) -> int | str:
+    return "auto" if text == "auto" else pos_int(text)
+
+
 def pos_int(text: str) -> int:
     v = nonneg_int(text)
     if v < 1:
@@ -174,8 +178,10 @@ def core_parser() -> tuple[argparse.ArgumentParser, argparse._SubParsersAction]:
     idf.add_argument("--band", type=_band, default=None,
                      help="LO,HI fit band in Hz (default: a periodic record's excited lines; "
                           "else 1,100, where the paper's second-order model holds)")
-    idf.add_argument("--order", type=pos_int, default=2,
-                     help="model order (default 2: theta0, theta1, theta2; others as num, den)")
+    idf.add_argument("--order", type=_order, default=2,
+                     help="model order (default 2: theta0, theta1, theta2; others as num, den), or "
+                          "auto: the lowest of 2, 4, 6, 8 that fits a periodic record to within "
+                          "1.5x its spread")
     idf.add_argument("--plot", default=None,
                      help="Bode PNG of data against fit (default: next to --out, .png)")
 
@@ -362,6 +368,7 @@ def cmd_identify(args) -> int:
 
     from .atomic import atomic_write
     from .identify import (
+        auto_order,
         bode_png,
         fit_axis,
         identified_uncertainty,
@@ -376,7 +383,11 @@ def cmd_identify(args) -> int:
     band = args.band or ((float(resp.f_hz.min()), float(resp.f_hz.max())) if periodic
                          else (1.0, 100.0))
     f, h = resp.f_hz, resp.h
-    fits = tuple(fit_axis(f, h[a], band, args.order, resp.fs_hz) for a in range(2))
+    if args.order == "auto":
+        fits = auto_order(resp, band)
+        print(f"--order auto: order {len(fits[0].den) - 1}")
+    else:
+        fits = tuple(fit_axis(f, h[a], band, args.order, resp.fs_hz) for a in range(2))
     for a, (name, fit) in enumerate(zip(("x", "y"), fits, strict=True)):
         if len(fit.den) == 3:
             t0, t1, t2 = fit.theta()

@@ -40,7 +40,9 @@ the sweep's top (``--band 1,1500``) recovers all three.
 resonance inside the band (a peak in the Bode plot of the data): the paper's stage with its
 2 kHz mode is of order 4 up to 5 kHz. ``identify`` prints each fit's error beside the noise's
 share of it (the RMS of ``sigma / |G|``); a fit error well above that share says that the order
-is too low.
+is too low. From a periodic record ``--order auto`` takes the lowest of 2, 4, 6, 8 whose fit
+error is at most ``AUTO_TOLERANCE`` times the record's spread (noise or distortion, whichever
+is larger at each line: ``spread_share``) on both axes (``auto_order``).
 
 **The uncertainty** ``W`` written from a periodic record (``stage_env.uncertainty``): at each
 line of the band, the bound ``b = |G_data / G_fit - 1| + COVERAGE_Z sigma / |G_fit|`` on the
@@ -344,6 +346,43 @@ def fit_axis(f_hz: np.ndarray, h: np.ndarray, band_hz: tuple[float, float] = (1.
     num, den = q[:1], np.concatenate([[1.0], q[1:]])
     err = float(np.sqrt(np.mean(np.abs((hh - model(sol.x)) / hh) ** 2)))
     return AxisFit(num, den, err, int(sel.sum()))
+
+
+#: ``--order auto``: the orders tried, lowest first, and how far a fit's error may lie above the
+#: record's spread (noise and distortion) for its order to be taken
+AUTO_ORDERS = (2, 4, 6, 8)
+AUTO_TOLERANCE = 1.5
+
+
+def spread_share(resp: Response, a: int, band_hz: tuple[float, float]) -> float:
+    """The RMS over the band's lines of axis ``a`` of what no model order can fit: the larger of
+    the noise's share ``sigma / |G|`` and the distortion's (detection lines) at each line."""
+    on = (resp.f_hz >= band_hz[0]) & (resp.f_hz <= band_hz[1]) & np.isfinite(resp.h[a])
+    share = resp.sigma[a, on] / np.abs(resp.h[a, on])
+    if resp.distortion is not None:
+        share = np.maximum(share, resp.distortion[a, on])
+    return float(np.sqrt(np.mean(share**2)))
+
+
+def auto_order(resp: Response, band_hz: tuple[float, float]) -> tuple[AxisFit, AxisFit]:
+    """The fits of the lowest order of ``AUTO_ORDERS`` whose fit error is at most
+    ``AUTO_TOLERANCE`` times the record's spread (``spread_share``) on both axes: a higher order
+    would fit the noise. A periodic record only (the others carry no spread); ``ValueError``
+    where no order of them fits that well."""
+    if resp.sigma is None:
+        raise ValueError("--order auto needs a periodic record (stage-ilc excite's columns): "
+                         "the other kinds carry no spread to judge a fit by; give --order N")
+    tried = []
+    for order in AUTO_ORDERS:
+        fits = tuple(fit_axis(resp.f_hz, resp.h[a], band_hz, order, resp.fs_hz) for a in range(2))
+        ratios = [fit.fit_error / max(spread_share(resp, a, band_hz), 1e-12)
+                  for a, fit in enumerate(fits)]
+        if max(ratios) <= AUTO_TOLERANCE:
+            return fits
+        tried.append(f"order {order}: {max(ratios):.3g}x")
+    raise ValueError("--order auto: no order of 2-8 fits within "
+                     f"{AUTO_TOLERANCE:g}x the record's spread ({', '.join(tried)}); narrow the "
+                     "band or give --order N")
 
 
 def modes_hz(fit: AxisFit) -> list[tuple[float, float]]:

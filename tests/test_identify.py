@@ -105,6 +105,8 @@ def test_magnitude_and_phase_columns_and_a_third_order_fit(tmp_path):
      ["--band", "200,300"], "usable frequencies"),
     (None, [], "does not exist"),
     ("freq_hz,x_re,x_im,y_re,y_im\n1,1,0,1,0\n", ["--band", "5,1"], "0 < LO < HI"),
+    ("freq_hz,x_re,x_im,y_re,y_im\n1,1,0,1,0\n2,1,0,1,0\n3,1,0,1,0\n4,1,0,1,0\n",
+     ["--order", "auto"], "needs a periodic record"),
 ])
 def test_bad_identify_input_is_one_line(tmp_path, capsys, content, args, match):
     data = tmp_path / "d.csv"
@@ -255,7 +257,8 @@ def test_an_unknown_truth_base_is_one_line(tmp_path):
 
 def test_an_experiment_that_reaches_the_voltage_limit_is_refused(tmp_path, capsys):
     """A saturated record is not the stage's linear response: one line, no file. The same
-    stage at a lower input RMS is identified (its 1.8 kHz mode at 10 kHz)."""
+    stage at a lower input RMS is identified (its 1.8 kHz mode at 10 kHz), its order chosen by
+    ``--order auto``."""
     task = tmp_path / "t.toml"
     task.write_text('[trajectory]\nkind = "circle"\nfreq_hz = 100.0\n[feedback]\nfs_hz = 10000.0\n'
                     '[truth]\npreset = "paper-stage"\nflexible_mode_hz = 1800.0\n'
@@ -265,5 +268,7 @@ def test_an_experiment_that_reaches_the_voltage_limit_is_refused(tmp_path, capsy
     err = capsys.readouterr().err.strip()
     assert "60 V limit" in err and "\n" not in err and not rec.exists()
     assert main(["excite", str(task), "--out", str(rec), "--rms-v", "5", "--seconds", "2"]) == 0
-    assert main(["identify", str(rec), "--order", "4", "--out", str(tmp_path / "m.toml")]) == 0
-    assert "resonances: 1800" in capsys.readouterr().out
+    # --order auto: order 2 misses the mode by far more than the record's spread, order 4 not
+    assert main(["identify", str(rec), "--order", "auto", "--out", str(tmp_path / "m.toml")]) == 0
+    said = capsys.readouterr().out
+    assert "--order auto: order 4" in said and "resonances: 1800" in said
