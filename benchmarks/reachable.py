@@ -117,10 +117,10 @@ def normalised(score_um: float, reference_um: float, pi_um: float) -> float:
     decades between the feedback alone and the best the project finds on that stage that is
     still left. Below 0: better than the reference; above 1: worse than the feedback alone.
     (A linear placement ``(score - reference) / (pi - reference)`` puts every learning method
-    at 0.000-0.009 on the paper's tasks, whose PI trial is 400-900x the reference: the
-    feedback alone would set the scale.) ``ValueError`` for a number that is not finite and
-    > 0, or a PI trial at or below the reference (nothing to learn: no scale to place a score
-    on)."""
+    at 0.000-0.017 on ``circle-200hz`` and ``square``, whose PI trial is 880x and 23x the
+    reference (docs/leaderboard): the feedback alone would set the scale.) ``ValueError`` for a
+    number that is not finite and > 0, or a PI trial at or below the reference (nothing to
+    learn: no scale to place a score on)."""
     vals = (score_um, reference_um, pi_um)
     if not all(isinstance(v, int | float) and np.isfinite(v) and v > 0 for v in vals):
         raise ValueError(f"normalised: the score, reference and PI trial must be finite numbers "
@@ -428,27 +428,37 @@ def class_table(records: list[dict], schemes) -> str:
     return "\n".join(lines) + "\n"
 
 
+def _sweep_draw():
+    """The class sweep's ``draw_specs``, ``spec_id`` and ``summary``; ``ValueError`` (one line)
+    where its draw's library (Hypothesis, a dev dependency) is not installed."""
+    try:
+        from .sweep import draw_specs, spec_id, summary
+    except ImportError as exc:  # the sweep's draw is Hypothesis's
+        raise ValueError(f"--drawn needs the class sweep's draw ({exc.name} is not installed: pip "
+                         "install -e '.[dev]')") from None
+    return draw_specs, spec_id, summary
+
+
+def _write_path(base: Path, rows: list) -> None:
+    """A drawn sampled path's points as ``base/path.csv`` (``x_um,y_um``, every digit)."""
+    base.mkdir(parents=True, exist_ok=True)
+    atomic_write(base / "path.csv", "x_um,y_um\n" + "".join(f"{x!r},{y!r}\n" for x, y in rows))
+
+
 def drawn_stages(count: int, folder: Path) -> tuple[list[tuple[str, object]], list[str]]:
     """The first ``count`` stages of the class sweep's fixed draw (``sweep.draw_specs``) as
     ``(label, task)``, label ``drawn-<sweep id>`` (a sampled path's points written to
     ``folder/<id>/path.csv``), and one line for each the task loader refuses."""
     from stage_env.tasks import task_from_dict
 
-    try:
-        from .sweep import draw_specs, spec_id, summary
-    except ImportError as exc:  # the sweep's draw is Hypothesis's
-        raise ValueError(f"--drawn needs the class sweep's draw ({exc.name} is not installed: pip "
-                         "install -e '.[dev]')") from None
-
+    draw_specs, spec_id, summary = _sweep_draw()
     folder = Path(folder).resolve()  # the loader reads ``path.csv`` from ``base``, relative to it
     stages, refused = [], []
     for spec, rows in draw_specs(count):
         sid = spec_id(spec, rows)
         base = folder / "paths" / sid
         if rows is not None:
-            base.mkdir(parents=True, exist_ok=True)
-            atomic_write(base / "path.csv",
-                         "x_um,y_um\n" + "".join(f"{x!r},{y!r}\n" for x, y in rows))
+            _write_path(base, rows)
         try:
             label = f"drawn-{sid}"
             stages.append((label, task_from_dict({**spec, "name": label}, name=label, base=base)))
@@ -531,8 +541,7 @@ def board_stages(count: int, folder: str | Path, references: str | Path = REFERE
     same files on every call; ``ValueError`` where fewer than ``count`` qualify."""
     from stage_env.tasks import load_task
 
-    from .sweep import draw_specs, spec_id
-
+    draw_specs, spec_id, _ = _sweep_draw()
     folder = Path(folder).resolve()
     folder.mkdir(parents=True, exist_ok=True)
     out = []
@@ -543,10 +552,7 @@ def board_stages(count: int, folder: str | Path, references: str | Path = REFERE
         label = f"drawn-{sid}"
         spec = {**spec, "name": label}
         if rows is not None:
-            base = folder / "paths" / sid
-            base.mkdir(parents=True, exist_ok=True)
-            atomic_write(base / "path.csv",
-                         "x_um,y_um\n" + "".join(f"{x!r},{y!r}\n" for x, y in rows))
+            _write_path(folder / "paths" / sid, rows)
             spec["trajectory"] = {**spec["trajectory"], "file": f"paths/{sid}/path.csv"}
         path = folder / f"{label}.toml"
         atomic_write(path, spec_toml(spec))

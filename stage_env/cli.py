@@ -375,6 +375,7 @@ def cmd_identify(args) -> int:
         modes_hz,
         nominal_toml,
         read_response,
+        spread_share,
         uncertainty_toml,
     )
 
@@ -396,9 +397,7 @@ def cmd_identify(args) -> int:
             what = f"num {fit.num.tolist()}, den {[float(f'{v:.6g}') for v in fit.den]}"
         noise = ""
         if periodic:
-            on = (f >= band[0]) & (f <= band[1]) & np.isfinite(h[a])
-            share = np.sqrt(np.mean((resp.sigma[a, on] / np.abs(h[a, on])) ** 2))
-            noise = f" (the gauge noise's share {share:.2%})"
+            noise = f" (the gauge noise's share {spread_share(resp, a, band, False):.2%})"
         modes = ", ".join(f"{fm:.5g} Hz (damping {z:.3g})" for fm, z in modes_hz(fit))
         print(f"{name}: {what}; fit error {fit.fit_error:.2%} RMS over {fit.points} frequencies "
               f"in {band[0]:g}-{band[1]:g} Hz{noise}; resonances: {modes or 'none'}")

@@ -302,11 +302,8 @@ class LearningEngine:
 
     def _advance(self, idx, g, code, q_order, out=None, relax=None, relax_base=None) -> Outputs:
         k = len(idx)
-        if relax is None or relax_base is None:
-            if self._ones.shape[0] < k:
-                self._ones = np.ones(k)
-            relax = self._ones[:k] if relax is None else relax
-            relax_base = self._ones[:k] if relax_base is None else relax_base
+        relax = self._ones[:k] if relax is None else relax  # k <= R: runs of this engine
+        relax_base = self._ones[:k] if relax_base is None else relax_base
         trials_per_run = 2 if self.paired else 1
         if k == self.R and (k == 1 or (idx == self._all).all()):  # every run: views, no copies
             batch = Batch(idx, self.flags[0], self.flags[1])

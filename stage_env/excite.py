@@ -37,7 +37,9 @@ from __future__ import annotations
 from dataclasses import dataclass
 
 import numpy as np
+from scipy import signal
 
+from .feedback import closed_loop
 from .records import TrialIO
 from .seeding import NoiseStream
 from .simulate import Simulator
@@ -94,17 +96,11 @@ class Excitation:
         return buf.getvalue()
 
 
-def _sensitivity(sim: Simulator, f_hz: np.ndarray) -> np.ndarray:
-    """``S = 1 / (1 + C P)`` of each nominal axis with the task's PI at ``f_hz`` ``(2, F)``."""
-    z1 = np.exp(-2j * np.pi * f_hz / sim.fs_hz)  # z^-1
-    cb, ca = sim.task.feedback.tf(sim.fs_hz)
-    c = np.polyval(cb[::-1], z1) / np.polyval(ca[::-1], z1)
-    out = []
-    for ax in sim.nominal_axes:
-        b, a = ax.tf()
-        p = np.polyval(b[::-1], z1) / np.polyval(a[::-1], z1)
-        out.append(1.0 / (1.0 + c * p))
-    return np.stack(out)
+def _sensitivity(sim: Simulator, a: int, f_hz: np.ndarray) -> np.ndarray:
+    """``S = 1 / (1 + C P) = 1 - T`` of the nominal axis ``a`` with the task's PI at ``f_hz``
+    (``T``, the complementary sensitivity of ``feedback.closed_loop``)."""
+    b, den = closed_loop(sim.nominal_axes[a], sim.task.feedback, sim.fs_hz)["complementary"]
+    return 1.0 - signal.freqz(b, den, worN=2 * np.pi * np.asarray(f_hz) / sim.fs_hz)[1]
 
 
 def multisine(sim: Simulator, band_hz: tuple[float, float], rms_v: float, periods: int,
@@ -127,7 +123,7 @@ def multisine(sim: Simulator, band_hz: tuple[float, float], rms_v: float, period
         spec = np.zeros(n_p // 2 + 1, dtype=complex)
         spec[kb] = np.exp(2j * np.pi * rng.random(len(kb)))  # the input u's lines
         scale = rms_v / np.sqrt(np.mean(np.fft.irfft(spec, n_p) ** 2))
-        spec[kb] /= _sensitivity(sim, kb * sim.fs_hz / n_p)[a]  # r = u / S
+        spec[kb] /= _sensitivity(sim, a, kb * sim.fs_hz / n_p)  # r = u / S
         r[a] = scale * np.fft.irfft(spec, n_p)
     return np.tile(r, periods), lines, n_p
 

@@ -45,8 +45,10 @@ error is at most ``AUTO_TOLERANCE`` times the record's spread (noise or distorti
 is larger at each line: ``spread_share``) on both axes (``auto_order``).
 
 **The uncertainty** ``W`` written from a periodic record (``stage_env.uncertainty``): at each
-line of the band, the bound ``b = |G_data / G_fit - 1| + COVERAGE_Z sigma / |G_fit|`` on the
-truth's relative difference from the fit; ``mode_min_hz`` is the band's top (nothing is known
+line of the band, the bound ``b = |G_data / G_fit - 1| + COVERAGE_Z max(sigma / |G_fit|, d)``
+on the truth's relative difference from the fit, ``d`` the distortion's share of the nearest
+``DETECTION_NEAR`` detection lines (the bins neither axis excites: what the gauges read there
+beyond the noise is the stage's nonlinearity); ``mode_min_hz`` is the band's top (nothing is known
 above what was measured: an unmodelled mode may sit anywhere there), and ``relative_error`` the
 least value with ``b <= W`` at every line (``W`` rises toward ``mode_min_hz``, so a line near the
 top needs less of it). Coverage: a line's estimate error is near circular complex Gaussian of
@@ -221,7 +223,8 @@ def periodic_response(t_s: np.ndarray, r_v: np.ndarray, u_v: np.ndarray, y_um: n
                          "(a zippered multisine, as stage-ilc excite writes)")
     bins = np.flatnonzero(excited[0] | excited[1])
     axis = np.where(excited[0, bins], 0, 1)
-    um, ym = U.mean(axis=1)[:, bins], Y.mean(axis=1)[:, bins]
+    ymean = Y.mean(axis=1)
+    um, ym = U.mean(axis=1)[:, bins], ymean[:, bins]
     h = np.full((2, len(bins)), np.nan + 0j)
     sigma = np.full((2, len(bins)), np.nan)
     for a in range(2):
@@ -237,7 +240,6 @@ def periodic_response(t_s: np.ndarray, r_v: np.ndarray, u_v: np.ndarray, y_um: n
     distortion = None
     if len(det) >= DETECTION_NEAR:
         distortion = np.full((2, len(bins)), np.nan)
-        ymean = Y.mean(axis=1)
         for a in range(2):
             own = bins[axis == a]
             near = own[np.abs(own[None, :] - det[:, None]).argmin(axis=1)]
@@ -354,13 +356,23 @@ AUTO_ORDERS = (2, 4, 6, 8)
 AUTO_TOLERANCE = 1.5
 
 
-def spread_share(resp: Response, a: int, band_hz: tuple[float, float]) -> float:
-    """The RMS over the band's lines of axis ``a`` of what no model order can fit: the larger of
-    the noise's share ``sigma / |G|`` and the distortion's (detection lines) at each line."""
-    on = (resp.f_hz >= band_hz[0]) & (resp.f_hz <= band_hz[1]) & np.isfinite(resp.h[a])
-    share = resp.sigma[a, on] / np.abs(resp.h[a, on])
-    if resp.distortion is not None:
+def _line_spread(resp: Response, a: int, on: np.ndarray, mag: np.ndarray,
+                 distortion: bool = True) -> np.ndarray:
+    """At axis ``a``'s lines ``on``, what no model order can fit, relative to the response's
+    magnitude ``mag`` there: the noise's share ``sigma / mag``, or (``distortion``) the larger
+    of it and the distortion's share of the nearest detection lines."""
+    share = resp.sigma[a, on] / mag
+    if distortion and resp.distortion is not None:
         share = np.maximum(share, resp.distortion[a, on])
+    return share
+
+
+def spread_share(resp: Response, a: int, band_hz: tuple[float, float],
+                 distortion: bool = True) -> float:
+    """The RMS over the band's lines of axis ``a`` of ``_line_spread`` against the data's
+    magnitude: what no model order can fit (the noise's share alone without ``distortion``)."""
+    on = (resp.f_hz >= band_hz[0]) & (resp.f_hz <= band_hz[1]) & np.isfinite(resp.h[a])
+    share = _line_spread(resp, a, on, np.abs(resp.h[a, on]), distortion)
     return float(np.sqrt(np.mean(share**2)))
 
 
@@ -420,6 +432,12 @@ def _round_up(v: float, digits: int = 2) -> float:
     return float(f"{np.ceil(v / e - 1e-9) * e:.{digits + 1}g}")
 
 
+def _round_down(v: float, digits: int = 3) -> float:
+    """``v`` (> 0) rounded down to ``digits`` significant digits."""
+    e = 10.0 ** (np.floor(np.log10(v)) - digits + 1)
+    return float(np.floor(v / e + 1e-9) * e)
+
+
 def identified_uncertainty(resp: Response, fits: tuple[AxisFit, AxisFit],
                            band_hz: tuple[float, float]) -> IdentifiedClass:
     """The ``[uncertainty]`` a periodic record supports for ``fits`` over ``band_hz`` (the
@@ -436,27 +454,19 @@ def identified_uncertainty(resp: Response, fits: tuple[AxisFit, AxisFit],
         on = band & (resp.axis == a) & np.isfinite(resp.h[a])
         f = resp.f_hz[on]
         g = response(fit, f, fs)
-        spread = resp.sigma[a, on] / np.abs(g)
-        if resp.distortion is not None:
-            spread = np.maximum(spread, resp.distortion[a, on])
-        b = np.abs(resp.h[a, on] / g - 1) + COVERAGE_Z * spread
+        b = np.abs(resp.h[a, on] / g - 1) + COVERAGE_Z * _line_spread(resp, a, on, np.abs(g))
         freqs.append(f)
         bounds.append(b)
         need = max(need, float(np.max(b - mode.weight(f))))
     re = _round_up(need)
     # the edges that the design rule simulates, inside W: gain within 1 -+ re, the widest pole
     # scale whose fitted model stays within W of the fit at every line
-    widths = re * 0.5 ** np.arange(16)
+    fitted = [(fit, f, response(fit, f), re + mode.weight(f))
+              for fit, f in zip(fits, freqs, strict=True)]
     pole = 0.0
-    for d in widths:
-        ok = True
-        for fit, f in zip(fits, freqs, strict=True):
-            w = re + mode.weight(f)
-            g = response(fit, f)
-            for p in (1 - d, 1 + d):
-                gp = response(fit, f / p)
-                ok &= bool(np.all(np.abs(gp / g - 1) <= w))
-        if ok:
+    for d in re * 0.5 ** np.arange(16):
+        if all(np.all(np.abs(response(fit, f / p) / g - 1) <= w)
+               for fit, f, g, w in fitted for p in (1 - d, 1 + d)):
             pole = float(d)
             break
     coupling, coupling_se = [], []
@@ -482,11 +492,6 @@ def identified_uncertainty(resp: Response, fits: tuple[AxisFit, AxisFit],
     return IdentifiedClass(unc, tuple(freqs), tuple(bounds), tuple(coupling), tuple(coupling_se))
 
 
-def _round_down(v: float, digits: int = 3) -> float:
-    e = 10.0 ** (np.floor(np.log10(v)) - digits + 1)
-    return float(np.floor(v / e + 1e-9) * e)
-
-
 def uncertainty_toml(ic: IdentifiedClass) -> str:
     """The ``[uncertainty]`` section of a task file for an identified class."""
     u = ic.uncertainty
@@ -494,8 +499,9 @@ def uncertainty_toml(ic: IdentifiedClass) -> str:
     sx, sy = ic.coupling_se
     return "\n".join([
         f"# identified by stage-ilc identify: the data's bound on |P_truth / P_fit - 1| "
-        f"(difference from the fit + {COVERAGE_Z:g} sigma at each line, coverage "
-        f"1 - exp(-{COVERAGE_Z:g}^2) per line) below the band's top",
+        f"(difference from the fit + {COVERAGE_Z:g} x the larger of sigma and the distortion at "
+        f"each line, coverage 1 - exp(-{COVERAGE_Z:g}^2) per line for the noise) below the "
+        "band's top",
         "[uncertainty]",
         f"relative_error = {u.relative_error:.6g}",
         f"mode_min_hz = {u.mode_min_hz:.6g}  # the band's top: nothing is known above it",
@@ -555,7 +561,7 @@ def bode_png(f_hz: np.ndarray, h: np.ndarray, fits: tuple[AxisFit, AxisFit],
                                   label="|fit| (1 -+ W)")
             fb = identified.f_hz[a]
             ax[2, a].loglog(fb, identified.bound[a], ".", ms=3,
-                            label=f"data: |G/fit - 1| + {COVERAGE_Z:g} sigma")
+                            label=f"data: |G/fit - 1| + {COVERAGE_Z:g} max(sigma, distortion)")
             ax[2, a].loglog(fb, identified.uncertainty.weight(fb), "-", label="W")
             ax[2, a].set_ylabel("relative error")
             ax[2, a].legend()
